@@ -1,0 +1,68 @@
+//! The robot model of wmr-rt, as a plain library with no I/O: point-C kinematics (paper eq. 2),
+//! the DC-motor-driven dynamics (eq. 9), disturbance models `Fa(t)`, an optional motor-driver
+//! voltage limit, and the RK4 sub-stepped plant used by the offline simulator, the plant process,
+//! the tests and the benchmarks alike. See `../shared/MODEL.md` for the equations.
+
+pub mod disturbance;
+pub mod kinematics;
+pub mod params;
+pub mod plant;
+
+pub use disturbance::{Disturbance, DisturbanceSpec};
+pub use kinematics::{point_c_velocity, rk4_step};
+pub use params::{Dynamics, RobotParams};
+pub use plant::{AppliedVoltage, Plant, PlantConfig, PlantState};
+
+/// A parameter outside its allowed range. `field` is the parameter's name (the TOML key of the
+/// section it belongs to), `value` the rejected value and `allowed` what would be accepted.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[error("{field} = {value} is not allowed: expected {allowed}")]
+pub struct ParameterError {
+    /// Name of the rejected parameter.
+    pub field: &'static str,
+    /// The rejected value.
+    pub value: f64,
+    /// What would be accepted.
+    pub allowed: &'static str,
+}
+
+impl ParameterError {
+    /// `value` must be finite.
+    pub fn check_finite(field: &'static str, value: f64) -> Result<(), Self> {
+        if value.is_finite() {
+            Ok(())
+        } else {
+            Err(Self {
+                field,
+                value,
+                allowed: "a finite number",
+            })
+        }
+    }
+
+    /// `value` must be finite and > 0.
+    pub fn check_positive(field: &'static str, value: f64) -> Result<(), Self> {
+        if value.is_finite() && value > 0.0 {
+            Ok(())
+        } else {
+            Err(Self {
+                field,
+                value,
+                allowed: "a finite number > 0",
+            })
+        }
+    }
+
+    /// `value` must be finite and >= 0.
+    pub fn check_non_negative(field: &'static str, value: f64) -> Result<(), Self> {
+        if value.is_finite() && value >= 0.0 {
+            Ok(())
+        } else {
+            Err(Self {
+                field,
+                value,
+                allowed: "a finite number >= 0",
+            })
+        }
+    }
+}

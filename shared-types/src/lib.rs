@@ -1,0 +1,393 @@
+//! Fixed-size messages exchanged between the wmr-rt processes over iceoryx2.
+//!
+//! Every sample is `#[repr(C)]`, made of plain integers, floats and arrays (no pointers, no
+//! nalgebra types), and derives iceoryx2's [`ZeroCopySend`], so it can live in shared memory and be
+//! read by another process without copying or decoding.
+//!
+//! # Versioning
+//! Two processes built from different versions of this crate must refuse to talk rather than
+//! misread each other. Two mechanisms enforce it:
+//! - each type carries an iceoryx2 type name that embeds [`LAYOUT_VERSION`]
+//!   (`"wmr_rt.SensorSample.v1"`, ...). iceoryx2 compares type name, size and alignment when a
+//!   port opens a service, so a peer with another layout is refused at connection;
+//! - each sample's [`Header::layout_version`] carries the version again, so a receiver can check
+//!   a sample it got through any other path.
+//!
+//! Bump [`LAYOUT_VERSION`] *and* the `type_name` literals whenever a field changes; the layout tests
+//! (`size_of` pinned per type) fail until both are done.
+//!
+//! # Units
+//! SI throughout, stated in the field names: `_m`, `_rad`, `_m_s`, `_rad_s`, `_v`, `_ns`.
+//! Time stamps are CLOCK_MONOTONIC nanoseconds; plant time is `tick * period`.
+
+pub use iceoryx2_bb_derive_macros::ZeroCopySend;
+pub use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
+
+pub mod record;
+
+/// Version of the message layout; part of every type name and every [`Header`].
+pub const LAYOUT_VERSION: u32 = 1;
+
+/// Which process published a sample.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ProcessId {
+    /// The plant / sensor emulator.
+    Plant = 1,
+    /// The 1 kHz controller.
+    Controller = 2,
+    /// The logger.
+    Logger = 3,
+    /// The launcher / supervisor.
+    Supervisor = 4,
+    /// The offline simulator.
+    Simulator = 5,
+}
+
+impl ProcessId {
+    /// Decodes the raw value carried in a [`Header`]; `None` for an unknown value.
+    pub fn from_raw(raw: u32) -> Option<Self> {
+        match raw {
+            1 => Some(Self::Plant),
+            2 => Some(Self::Controller),
+            3 => Some(Self::Logger),
+            4 => Some(Self::Supervisor),
+            5 => Some(Self::Simulator),
+            _ => None,
+        }
+    }
+}
+
+/// Common first field of every sample.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("wmr_rt.Header.v1")]
+pub struct Header {
+    /// [`LAYOUT_VERSION`] of the publisher.
+    pub layout_version: u32,
+    /// Publishing process, a [`ProcessId`] as `u32`.
+    pub source: u32,
+    /// Per-topic sequence number, starting at 1 and increasing by 1 per published sample, so that a
+    /// receiver can count every lost sample.
+    pub seq: u64,
+    /// CLOCK_MONOTONIC time at which the sample was published, in ns.
+    pub stamp_ns: u64,
+}
+
+impl Header {
+    /// A header for the current layout.
+    pub fn new(source: ProcessId, seq: u64, stamp_ns: u64) -> Self {
+        Self {
+            layout_version: LAYOUT_VERSION,
+            source: source as u32,
+            seq,
+            stamp_ns,
+        }
+    }
+
+    /// Whether the publisher used the same layout as this build.
+    pub fn has_current_layout(&self) -> bool {
+        self.layout_version == LAYOUT_VERSION
+    }
+}
+
+/// Bits of [`SensorSample::flags`].
+pub mod sensor_flags {
+    /// The plant is in safe stop: it applies the safe-stop voltage, not the commands.
+    pub const SAFE_STOP: u32 = 1 << 0;
+    /// No fresh command arrived for `command_timeout`: the last command is being held.
+    pub const HOLDING_COMMAND: u32 = 1 << 1;
+    /// The applied voltage was clipped by the motor driver's limit.
+    pub const VOLTAGE_SATURATED: u32 = 1 << 2;
+    /// Ticks were missed since the previous sample (physics integrated the whole interval).
+    pub const MISSED_TICKS: u32 = 1 << 3;
+    /// The sample was deliberately corrupted by fault injection.
+    pub const FAULT_INJECTED: u32 = 1 << 4;
+}
+
+/// Measurement published by the plant every tick: the robot's state at `tick`, before the command
+/// for that tick is applied.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("wmr_rt.SensorSample.v1")]
+pub struct SensorSample {
+    /// Common header (sequence number, publish time).
+    pub header: Header,
+    /// Plant tick index k; plant time is `k * period`.
+    pub tick: u64,
+    /// Plant time `k * period`, in ns.
+    pub plant_time_ns: u64,
+    /// Pose of point C: `[x_m, y_m, phi_rad]`.
+    pub pose: [f64; 3],
+    /// Body velocities: `[v_m_s, w_rad_s]`.
+    pub velocity: [f64; 2],
+    /// Wheel speeds `[omega_r, omega_l]`, in rad/s.
+    pub wheel_speed_rad_s: [f64; 2],
+    /// Voltages applied over the previous tick `[u_r, u_l]`, in V.
+    pub applied_voltage_v: [f64; 2],
+    /// Sequence number of the command applied over the previous tick (0: none yet).
+    pub command_seq: u64,
+    /// Ticks missed since the plant started (late wake-ups), total.
+    pub missed_ticks_total: u64,
+    /// [`sensor_flags`] bits.
+    pub flags: u32,
+    /// Padding, always 0.
+    pub reserved: u32,
+}
+
+impl SensorSample {
+    /// Whether every physical value is finite.
+    pub fn is_finite(&self) -> bool {
+        self.pose
+            .iter()
+            .chain(&self.velocity)
+            .chain(&self.wheel_speed_rad_s)
+            .chain(&self.applied_voltage_v)
+            .all(|x| x.is_finite())
+    }
+}
+
+/// Bits of the controller's mode word ([`ActuatorCommand::mode`], [`ControllerTelemetry::mode`]).
+pub mod controller_flags {
+    /// The output is the safe command (zero voltage), not the control law's.
+    pub const SAFE_OUTPUT: u32 = 1 << 0;
+    /// An input (pose, velocity) was NaN or infinite.
+    pub const NON_FINITE_INPUT: u32 = 1 << 1;
+    /// The computed voltage was NaN or infinite (absurd but finite input).
+    pub const NON_FINITE_OUTPUT: u32 = 1 << 2;
+    /// The voltage was clamped to the actuator limit; the integral and the adaptive gain were frozen
+    /// this tick (anti-windup).
+    pub const SATURATED: u32 = 1 << 3;
+    /// The requested tick went backwards or jumped further than the controller catches up in one
+    /// step: the reference could not be evaluated at that time.
+    pub const INVALID_TICK: u32 = 1 << 4;
+    /// The sensor sample is stale (no new sequence number for `sensor_timeout`).
+    pub const SENSOR_STALE: u32 = 1 << 5;
+    /// The sensor sample is out of physical range.
+    pub const SENSOR_OUT_OF_RANGE: u32 = 1 << 6;
+    /// The controller started from a published state snapshot (warm restart).
+    pub const WARM_STARTED: u32 = 1 << 7;
+}
+
+/// Motor voltages computed by the controller from one sensor sample.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("wmr_rt.ActuatorCommand.v1")]
+pub struct ActuatorCommand {
+    /// Common header.
+    pub header: Header,
+    /// Sequence number of the sensor sample this command was computed from.
+    pub sensor_seq: u64,
+    /// Publish time of that sensor sample, in ns (CLOCK_MONOTONIC).
+    pub sensor_stamp_ns: u64,
+    /// Plant tick this command is for.
+    pub tick: u64,
+    /// Motor voltages `[u_r, u_l]`, in V.
+    pub voltage_v: [f64; 2],
+    /// [`controller_flags`] bits.
+    pub mode: u32,
+    /// Padding, always 0.
+    pub reserved: u32,
+}
+
+/// Everything a controller needs to resume without a transient (warm restart): the reference
+/// generator's state, the integral of the velocity error and the adaptive gain, as they stand
+/// *after* a step (ready for the next tick).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("wmr_rt.ControllerState.v1")]
+pub struct ControllerState {
+    /// The next tick the controller expects (the last step's tick + 1).
+    pub next_tick: u64,
+    /// Desired pose at `next_tick`: `[x_d_m, y_d_m, phi_d_rad]`.
+    pub reference_pose: [f64; 3],
+    /// Integral of the velocity error `I = h * sum e_v`, `[m, rad]`.
+    pub integral_ev: [f64; 2],
+    /// Adaptive switching gain `gamma_hat`, `[m/s^2, rad/s^2]`.
+    pub gamma_hat: [f64; 2],
+    /// Previous virtual velocity `[v_c, w_c]` (for the finite-difference `etadot_c` option).
+    pub previous_eta_c: [f64; 2],
+    /// 1 when `previous_eta_c` holds a value, else 0.
+    pub has_previous_eta_c: u32,
+    /// 1 when the snapshot is valid, else 0.
+    pub valid: u32,
+}
+
+/// Controller internals published every tick for the logger and for warm restarts.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("wmr_rt.ControllerTelemetry.v1")]
+pub struct ControllerTelemetry {
+    /// Common header.
+    pub header: Header,
+    /// Sequence number of the sensor sample used.
+    pub sensor_seq: u64,
+    /// Plant tick of that sample.
+    pub tick: u64,
+    /// Desired pose `[x_d_m, y_d_m, phi_d_rad]` at `tick`.
+    pub reference_pose: [f64; 3],
+    /// Virtual velocities from the kinematic law `[v_c_m_s, w_c_rad_s]`.
+    pub virtual_velocity: [f64; 2],
+    /// Pose error in the robot frame `[e_x_m, e_y_m, e_phi_rad]`.
+    pub pose_error: [f64; 3],
+    /// Velocity error `e_v = eta_c - eta`, `[m/s, rad/s]`.
+    pub velocity_error: [f64; 2],
+    /// Sliding variable `S = e_v + C * I`.
+    pub sliding: [f64; 2],
+    /// Adaptive gain used at this tick.
+    pub gamma_hat: [f64; 2],
+    /// Voltage output `[u_r, u_l]`, in V.
+    pub voltage_v: [f64; 2],
+    /// [`controller_flags`] bits.
+    pub mode: u32,
+    /// Padding, always 0.
+    pub reserved: u32,
+    /// State after this step, for warm restarts.
+    pub state: ControllerState,
+}
+
+/// What an [`Event`] reports.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EventKind {
+    /// A process started (`value[0]`: 1 for a warm start, 0 for a cold one).
+    ProcessStarted = 1,
+    /// A process is stopping cleanly.
+    ProcessStopping = 2,
+    /// The plant entered safe stop (`count`: ns from the last good command to the safe stop).
+    SafeStopEntered = 3,
+    /// The plant left safe stop (re-armed).
+    SafeStopCleared = 4,
+    /// The controller's sensor input became stale, non-finite or out of range (`count`: mode bits).
+    SensorFault = 5,
+    /// The controller's sensor input is valid again.
+    SensorRecovered = 6,
+    /// A loop overran its period (`count`: ticks skipped).
+    Overrun = 7,
+    /// A fault was injected (`count`: fault code).
+    FaultInjected = 8,
+}
+
+impl EventKind {
+    /// Decodes the raw value carried in an [`Event`]; `None` for an unknown value.
+    pub fn from_raw(raw: u32) -> Option<Self> {
+        Some(match raw {
+            1 => Self::ProcessStarted,
+            2 => Self::ProcessStopping,
+            3 => Self::SafeStopEntered,
+            4 => Self::SafeStopCleared,
+            5 => Self::SensorFault,
+            6 => Self::SensorRecovered,
+            7 => Self::Overrun,
+            8 => Self::FaultInjected,
+            _ => return None,
+        })
+    }
+}
+
+/// A discrete event (safe-state change, fault, start, stop) for the log.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("wmr_rt.Event.v1")]
+pub struct Event {
+    /// Common header (`source` says which process reports).
+    pub header: Header,
+    /// [`EventKind`] as `u32`.
+    pub kind: u32,
+    /// Padding, always 0.
+    pub reserved: u32,
+    /// Plant tick at which the event happened (as far as the reporter knows it).
+    pub tick: u64,
+    /// Event-specific integer (see [`EventKind`]).
+    pub count: u64,
+    /// Event-specific values (see [`EventKind`]).
+    pub value: [f64; 2],
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use core::mem::{align_of, size_of};
+
+    fn type_name_of<T: ZeroCopySend>() -> &'static str {
+        // SAFETY: `type_name` only returns the literal given to the derive macro.
+        unsafe { <T as ZeroCopySend>::type_name() }
+    }
+
+    #[test]
+    fn every_type_name_carries_the_layout_version() {
+        let suffix = format!(".v{LAYOUT_VERSION}");
+        for name in [
+            type_name_of::<Header>(),
+            type_name_of::<SensorSample>(),
+            type_name_of::<ActuatorCommand>(),
+            type_name_of::<ControllerState>(),
+            type_name_of::<ControllerTelemetry>(),
+            type_name_of::<Event>(),
+        ] {
+            assert!(name.starts_with("wmr_rt."), "{name}");
+            assert!(name.ends_with(&suffix), "{name} must end with {suffix}");
+        }
+    }
+
+    /// Pins every layout: a change here means a new `LAYOUT_VERSION` and new type names.
+    #[test]
+    fn layouts_are_pinned() {
+        assert_eq!(LAYOUT_VERSION, 1, "bump the sizes below together with the version");
+        assert_eq!(size_of::<Header>(), 24);
+        assert_eq!(size_of::<SensorSample>(), 24 + 16 + 24 + 16 + 16 + 16 + 16 + 8);
+        assert_eq!(size_of::<ActuatorCommand>(), 24 + 24 + 16 + 8);
+        assert_eq!(size_of::<ControllerState>(), 8 + 24 + 16 + 16 + 16 + 8);
+        assert_eq!(
+            size_of::<ControllerTelemetry>(),
+            24 + 16 + 24 + 16 + 24 + 16 + 16 + 16 + 16 + 8 + size_of::<ControllerState>()
+        );
+        assert_eq!(size_of::<Event>(), 24 + 8 + 16 + 16);
+        for align in [
+            align_of::<Header>(),
+            align_of::<SensorSample>(),
+            align_of::<ActuatorCommand>(),
+            align_of::<ControllerTelemetry>(),
+            align_of::<Event>(),
+        ] {
+            assert_eq!(align, 8);
+        }
+    }
+
+    #[test]
+    fn header_reports_layout_mismatch() {
+        let mut header = Header::new(ProcessId::Plant, 1, 0);
+        assert!(header.has_current_layout());
+        header.layout_version += 1;
+        assert!(!header.has_current_layout());
+    }
+
+    #[test]
+    fn raw_enums_round_trip_and_reject_unknown_values() {
+        for id in [
+            ProcessId::Plant,
+            ProcessId::Controller,
+            ProcessId::Logger,
+            ProcessId::Supervisor,
+            ProcessId::Simulator,
+        ] {
+            assert_eq!(ProcessId::from_raw(id as u32), Some(id));
+        }
+        assert_eq!(ProcessId::from_raw(0), None);
+        for raw in 1..=8 {
+            assert_eq!(EventKind::from_raw(raw).map(|k| k as u32), Some(raw));
+        }
+        assert_eq!(EventKind::from_raw(99), None);
+    }
+
+    #[test]
+    fn non_finite_sensor_values_are_detected() {
+        let mut sample = SensorSample::default();
+        assert!(sample.is_finite());
+        sample.velocity[1] = f64::NAN;
+        assert!(!sample.is_finite());
+        sample.velocity[1] = 0.0;
+        sample.pose[0] = f64::INFINITY;
+        assert!(!sample.is_finite());
+    }
+}

@@ -1,0 +1,56 @@
+//! Records written to run directories (not sent over IPC): one schema for every writer, so that the
+//! offline simulator and the real-time logger produce files that compare column by column.
+
+use serde::{Deserialize, Serialize};
+
+/// Column names of `trajectory.csv`, in order (the serialised field names of [`TrajectoryRow`]).
+pub const TRAJECTORY_HEADER: [&str; 20] = [
+    "t", "x", "y", "phi", "v", "w", "x_d", "y_d", "phi_d", "v_c", "w_c", "e_x", "e_y", "e_phi",
+    "s1", "s2", "gamma1", "gamma2", "u_r", "u_l",
+];
+
+/// One row of `trajectory.csv`: the state at `t_k` before `u_k` is applied, and the `u_k` computed
+/// from it. SI units: s, m, rad, m/s, rad/s, V.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct TrajectoryRow {
+    /// Plant time `t_k = k h`, s.
+    pub t: f64,
+    /// Pose of point C, m.
+    pub x: f64,
+    /// Pose of point C, m.
+    pub y: f64,
+    /// Heading, rad.
+    pub phi: f64,
+    /// Linear velocity, m/s.
+    pub v: f64,
+    /// Angular velocity, rad/s.
+    pub w: f64,
+    /// Desired pose, m.
+    pub x_d: f64,
+    /// Desired pose, m.
+    pub y_d: f64,
+    /// Desired heading, rad.
+    pub phi_d: f64,
+    /// Virtual linear velocity (eq. 10), m/s.
+    pub v_c: f64,
+    /// Virtual angular velocity (eq. 10), rad/s.
+    pub w_c: f64,
+    /// Pose error in the robot frame, m.
+    pub e_x: f64,
+    /// Pose error in the robot frame, m.
+    pub e_y: f64,
+    /// Heading error, rad.
+    pub e_phi: f64,
+    /// Sliding variable S_1 (eq. 14), m/s.
+    pub s1: f64,
+    /// Sliding variable S_2 (eq. 14), rad/s.
+    pub s2: f64,
+    /// Adaptive gain used at this tick (eq. 17), channel 1.
+    pub gamma1: f64,
+    /// Adaptive gain used at this tick (eq. 17), channel 2.
+    pub gamma2: f64,
+    /// Right motor voltage, V.
+    pub u_r: f64,
+    /// Left motor voltage, V.
+    pub u_l: f64,
+}

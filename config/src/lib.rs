@@ -1,1 +1,309 @@
-//! placeholder
+//! Scenario configuration of wmr-rt: one TOML file per scenario, parsed with serde and validated
+//! on load. The built-in scenarios (`paper`, the default, `nodist`, `sin`) are embedded in every
+//! binary, so no file is needed to run them. Every key is documented in `config/README.md`.
+//!
+//! Every error names the key (`robot.mass_kg`, `plant.disturbance[1].end_s`, ...), the rejected
+//! value and what is allowed.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use wmr_controller::{ControllerConfig, ReferenceConfig, TrackingController};
+use wmr_plant::{Disturbance, ParameterError, Plant, PlantConfig, RobotParams};
+
+/// The built-in scenarios, embedded at compile time: `(name, TOML text)`.
+pub const BUILTIN_SCENARIOS: [(&str, &str); 3] = [
+    ("paper", include_str!("../paper.toml")),
+    ("nodist", include_str!("../nodist.toml")),
+    ("sin", include_str!("../sin.toml")),
+];
+
+/// The scenario used when none is named.
+pub const DEFAULT_SCENARIO: &str = "paper";
+
+/// Why a configuration was rejected.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read configuration file {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The text is not valid TOML, has an unknown key, a missing key or a value of the wrong type.
+    #[error("{origin}: key `{key}`: {message}")]
+    Parse {
+        /// Where the text came from (a path or `builtin:NAME`).
+        origin: String,
+        /// Dotted path of the offending key (`.` for the top level).
+        key: String,
+        /// The parser's explanation.
+        message: String,
+    },
+    /// A value is out of its allowed range.
+    #[error("{origin}: key `{key}` = {value} is not allowed: expected {allowed}")]
+    Invalid {
+        /// Where the text came from.
+        origin: String,
+        /// Dotted path of the key.
+        key: String,
+        /// The rejected value.
+        value: f64,
+        /// What would be accepted.
+        allowed: &'static str,
+    },
+    /// `--scenario NAME` named no built-in scenario.
+    #[error("unknown scenario `{name}`; built-in scenarios: {available}")]
+    UnknownScenario {
+        /// The name asked for.
+        name: String,
+        /// The names that exist, comma-separated.
+        available: String,
+    },
+}
+
+/// The `[timing]` section.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TimingConfig {
+    /// Control period h, s: 1e-5 to 1. Default 0.001 (1 kHz).
+    #[serde(default = "default_period_s")]
+    pub period_s: f64,
+    /// Run length, s: > 0. Default 100 (the paper's t_f).
+    #[serde(default = "default_duration_s")]
+    pub duration_s: f64,
+}
+
+fn default_period_s() -> f64 {
+    0.001
+}
+fn default_duration_s() -> f64 {
+    100.0
+}
+
+impl Default for TimingConfig {
+    fn default() -> Self {
+        Self {
+            period_s: default_period_s(),
+            duration_s: default_duration_s(),
+        }
+    }
+}
+
+impl TimingConfig {
+    /// The control period in whole nanoseconds.
+    pub fn period_ns(&self) -> u64 {
+        (self.period_s * 1e9).round() as u64
+    }
+
+    /// Number of control ticks in `duration_s` (rounded to the nearest tick).
+    pub fn ticks(&self, duration_s: f64) -> u64 {
+        (duration_s / self.period_s).round() as u64
+    }
+}
+
+/// The `[actuator]` section: the motor driver.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActuatorConfig {
+    /// Symmetric voltage limit of the driver, V (> 0). The plant clips to it and the controller
+    /// uses it for anti-windup. Default: none (unlimited, as in the paper).
+    #[serde(default)]
+    pub voltage_limit_v: Option<f64>,
+}
+
+/// A complete scenario: the robot, its disturbance, the reference and the controller.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    /// Scenario name (used in summaries and run directories).
+    pub name: String,
+    /// Free text.
+    #[serde(default)]
+    pub description: String,
+    /// `[timing]`.
+    #[serde(default)]
+    pub timing: TimingConfig,
+    /// `[robot]`: the simulated robot. Default: Table I.
+    #[serde(default)]
+    pub robot: RobotParams,
+    /// `[controller_model]`: the nominal robot the control law inverts. Default: same as `robot`.
+    #[serde(default)]
+    pub controller_model: Option<RobotParams>,
+    /// `[actuator]`.
+    #[serde(default)]
+    pub actuator: ActuatorConfig,
+    /// `[plant]`.
+    #[serde(default)]
+    pub plant: PlantConfig,
+    /// `[reference]`.
+    #[serde(default)]
+    pub reference: ReferenceConfig,
+    /// `[controller]`.
+    #[serde(default)]
+    pub controller: ControllerConfig,
+}
+
+impl fmt::Display for Scenario {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}", self.name)?;
+        if !self.description.is_empty() {
+            write!(f, " ({})", self.description)?;
+        }
+        Ok(())
+    }
+}
+
+impl Scenario {
+    /// A built-in scenario by name.
+    pub fn builtin(name: &str) -> Result<Self, ConfigError> {
+        let Some((_, text)) = BUILTIN_SCENARIOS.iter().find(|(n, _)| *n == name) else {
+            return Err(ConfigError::UnknownScenario {
+                name: name.to_owned(),
+                available: BUILTIN_SCENARIOS
+                    .iter()
+                    .map(|(n, _)| *n)
+                    .collect::<Vec<_>>()
+                    .join(", "),
+            });
+        };
+        Self::from_toml_str(text, &format!("builtin:{name}"))
+    }
+
+    /// The default scenario (`paper`).
+    pub fn default_scenario() -> Result<Self, ConfigError> {
+        Self::builtin(DEFAULT_SCENARIO)
+    }
+
+    /// Loads and validates a scenario file.
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// Parses and validates TOML text; `origin` names the source in errors.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let parse_error = |key: String, message: String| ConfigError::Parse {
+            origin: origin.to_owned(),
+            key,
+            message,
+        };
+        let deserializer = toml::de::Deserializer::parse(text)
+            .map_err(|e| parse_error(".".to_owned(), e.to_string()))?;
+        let scenario: Self = serde_path_to_error::deserialize(deserializer).map_err(|e| {
+            let key = e.path().to_string();
+            parse_error(key, e.into_inner().message().trim().to_owned())
+        })?;
+        scenario.validate(origin)?;
+        Ok(scenario)
+    }
+
+    /// Checks every value; errors name the dotted key.
+    pub fn validate(&self, origin: &str) -> Result<(), ConfigError> {
+        let invalid = |section: &str, e: ParameterError| ConfigError::Invalid {
+            origin: origin.to_owned(),
+            key: format!("{section}.{}", e.field),
+            value: e.value,
+            allowed: e.allowed,
+        };
+        let t = &self.timing;
+        if !(t.period_s.is_finite() && (1e-5..=1.0).contains(&t.period_s)) {
+            return Err(invalid(
+                "timing",
+                ParameterError {
+                    field: "period_s",
+                    value: t.period_s,
+                    allowed: "a period from 1e-5 s to 1 s",
+                },
+            ));
+        }
+        ParameterError::check_positive("duration_s", t.duration_s)
+            .map_err(|e| invalid("timing", e))?;
+        self.robot.validate().map_err(|e| invalid("robot", e))?;
+        if let Some(model) = &self.controller_model {
+            model.validate().map_err(|e| invalid("controller_model", e))?;
+        }
+        if let Some(limit) = self.actuator.voltage_limit_v {
+            ParameterError::check_positive("voltage_limit_v", limit)
+                .map_err(|e| invalid("actuator", e))?;
+        }
+        for (i, term) in self.plant.disturbance.iter().enumerate() {
+            Disturbance::new(std::slice::from_ref(term))
+                .map_err(|e| invalid(&format!("plant.disturbance[{i}]"), e))?;
+        }
+        self.build_plant().map_err(|e| invalid("plant", e))?;
+        self.reference.validate().map_err(|e| invalid("reference", e))?;
+        self.controller
+            .validate()
+            .map_err(|e| invalid("controller", e))?;
+        Ok(())
+    }
+
+    /// The nominal model the controller inverts.
+    pub fn nominal_model(&self) -> &RobotParams {
+        self.controller_model.as_ref().unwrap_or(&self.robot)
+    }
+
+    /// The plant of this scenario at tick 0.
+    pub fn build_plant(&self) -> Result<Plant, ParameterError> {
+        Plant::new(
+            &self.robot,
+            &self.plant,
+            self.actuator.voltage_limit_v,
+            self.timing.period_s,
+        )
+    }
+
+    /// The controller of this scenario at tick 0 (the reference uses the plant's sub-steps).
+    pub fn build_controller(&self) -> Result<TrackingController, ParameterError> {
+        TrackingController::new(
+            &self.controller,
+            self.nominal_model(),
+            &self.reference,
+            self.timing.period_s,
+            self.plant.substeps,
+            self.actuator.voltage_limit_v,
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_builtin_scenario_loads() {
+        for (name, _) in BUILTIN_SCENARIOS {
+            let scenario = Scenario::builtin(name).unwrap();
+            assert_eq!(scenario.name, name);
+            scenario.build_plant().unwrap();
+            scenario.build_controller().unwrap();
+        }
+    }
+
+    #[test]
+    fn paper_is_table_i_with_the_calibrated_disturbance() {
+        let s = Scenario::default_scenario().unwrap();
+        assert_eq!(s.robot, RobotParams::table_i());
+        assert_eq!(s.controller, ControllerConfig::default());
+        assert_eq!(s.reference, ReferenceConfig::default());
+        assert_eq!(s.plant.initial_pose, [0.3, 0.4, 0.0]);
+        assert_eq!(s.plant.substeps, 10);
+        assert_eq!(s.timing.period_ns(), 1_000_000);
+        assert_eq!(s.timing.ticks(s.timing.duration_s), 100_000);
+        let plant = s.build_plant().unwrap();
+        assert_eq!(plant.disturbance().bound(), [2.64, 2.68]);
+    }
+
+    #[test]
+    fn unknown_scenario_lists_the_builtins() {
+        let err = Scenario::builtin("nope").unwrap_err().to_string();
+        assert!(err.contains("nope") && err.contains("paper, nodist, sin"), "{err}");
+    }
+}

@@ -190,27 +190,45 @@ pub struct ActuatorCommand {
     pub reserved: u32,
 }
 
+/// Bits of [`ControllerState::flags`].
+pub mod controller_state_flags {
+    /// The snapshot holds a controller's state (an all-zero snapshot is not one).
+    pub const VALID: u32 = 1 << 0;
+    /// `last_*` fields hold the last step's values (at least one step was taken).
+    pub const HAS_LAST_STEP: u32 = 1 << 1;
+    /// The last step saturated: its integral and gain updates were frozen (anti-windup).
+    pub const LAST_STEP_FROZEN: u32 = 1 << 2;
+    /// `previous_eta_c` holds a value (for the finite-difference `etadot_c` option).
+    pub const HAS_PREVIOUS_ETA_C: u32 = 1 << 3;
+}
+
 /// Everything a controller needs to resume without a transient (warm restart): the reference
 /// generator's state, the integral of the velocity error and the adaptive gain, as they stand
-/// *after* a step (ready for the next tick).
+/// *after* a step (ready for the tick after `last_tick`).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[type_name("wmr_rt.ControllerState.v1")]
 pub struct ControllerState {
-    /// The next tick the controller expects (the last step's tick + 1).
-    pub next_tick: u64,
-    /// Desired pose at `next_tick`: `[x_d_m, y_d_m, phi_d_rad]`.
+    /// Tick of the last step taken.
+    pub last_tick: u64,
+    /// Tick at which `reference_pose` holds.
+    pub reference_tick: u64,
+    /// Desired pose at `reference_tick`: `[x_d_m, y_d_m, phi_d_rad]`.
     pub reference_pose: [f64; 3],
-    /// Integral of the velocity error `I = h * sum e_v`, `[m, rad]`.
+    /// Integral of the velocity error `I = h * sum e_v`, ready for `last_tick + 1`, `[m, rad]`.
     pub integral_ev: [f64; 2],
-    /// Adaptive switching gain `gamma_hat`, `[m/s^2, rad/s^2]`.
+    /// Adaptive switching gain `gamma_hat`, ready for `last_tick + 1`.
     pub gamma_hat: [f64; 2],
+    /// Velocity error of the last step (held over skipped ticks), `[m/s, rad/s]`.
+    pub last_velocity_error: [f64; 2],
+    /// Sliding variable of the last step (held over skipped ticks).
+    pub last_sliding: [f64; 2],
     /// Previous virtual velocity `[v_c, w_c]` (for the finite-difference `etadot_c` option).
     pub previous_eta_c: [f64; 2],
-    /// 1 when `previous_eta_c` holds a value, else 0.
-    pub has_previous_eta_c: u32,
-    /// 1 when the snapshot is valid, else 0.
-    pub valid: u32,
+    /// [`controller_state_flags`] bits.
+    pub flags: u32,
+    /// Padding, always 0.
+    pub reserved: u32,
 }
 
 /// Controller internals published every tick for the logger and for warm restarts.
@@ -337,7 +355,7 @@ mod tests {
         assert_eq!(size_of::<Header>(), 24);
         assert_eq!(size_of::<SensorSample>(), 24 + 16 + 24 + 16 + 16 + 16 + 16 + 8);
         assert_eq!(size_of::<ActuatorCommand>(), 24 + 24 + 16 + 8);
-        assert_eq!(size_of::<ControllerState>(), 8 + 24 + 16 + 16 + 16 + 8);
+        assert_eq!(size_of::<ControllerState>(), 16 + 24 + 16 * 5 + 8);
         assert_eq!(
             size_of::<ControllerTelemetry>(),
             24 + 16 + 24 + 16 + 24 + 16 + 16 + 16 + 16 + 8 + size_of::<ControllerState>()

@@ -1,1 +1,702 @@
-//! placeholder
+//! The control law of wmr-rt, as a plain library with no I/O: the reference trajectory generator,
+//! the backstepping kinematic controller (paper eq. 10) and the adaptive sliding-mode dynamic
+//! controller (eq. 14-18) in the discrete scheme of `../shared/MODEL.md`, with the classic SMC and a
+//! boundary-layer variant for comparison, and anti-windup under voltage saturation.
+//!
+//! One [`TrackingController::step`] per control tick: no heap allocation, no I/O, no panic on any
+//! input; a non-finite input (or an output that overflows) gives zero voltage and a flag.
+
+pub mod kinematic;
+pub mod reference;
+
+use nalgebra::Vector2;
+use serde::Deserialize;
+use wmr_plant::{Dynamics, ParameterError, RobotParams};
+use wmr_shared_types::{ControllerState, controller_flags, controller_state_flags};
+
+pub use kinematic::{ErrorRotation, KinematicGains, KinematicLaw, KinematicOutput};
+pub use reference::{DesiredState, ReferenceConfig, ReferenceGenerator};
+
+/// The dynamic (velocity-loop) law, `sigma(S)` in eq. 18.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DynamicLaw {
+    /// Adaptive SMC (eq. 16-17): `sigma = gamma_hat .* sgn(S) + beta S` (the default).
+    #[default]
+    Asmc,
+    /// Classic SMC (eq. 15): `sigma = gamma sgn(S)` with the fixed `smc_gamma`.
+    Smc,
+    /// Boundary-layer SMC: `sigma = gamma tanh(S / boundary_layer)` with the fixed `smc_gamma`.
+    Tanh,
+}
+
+impl DynamicLaw {
+    /// The name used in files and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Asmc => "asmc",
+            Self::Smc => "smc",
+            Self::Tanh => "tanh",
+        }
+    }
+}
+
+/// How `etadot_c`, the derivative of the virtual velocities, is obtained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EtadotSource {
+    /// Analytic, from the error dynamics with the measured `eta` (the default).
+    #[default]
+    Analytic,
+    /// Backward difference `(eta_c,k - eta_c,k-1) / h`; 0 at the first tick.
+    FiniteDifference,
+}
+
+/// The `[controller]` section of a scenario (paper Table I defaults). Field names are TOML keys.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControllerConfig {
+    /// Kinematic gain `k_x`, 1/s. Default 1.
+    #[serde(default = "one")]
+    pub k_x: f64,
+    /// Kinematic gain `k_y`. Default 1.
+    #[serde(default = "one")]
+    pub k_y: f64,
+    /// Kinematic gain `k_phi`. Default 1.5.
+    #[serde(default = "default_k_phi")]
+    pub k_phi: f64,
+    /// Form of `w_c`: `printed` (default) or `kanayama`.
+    #[serde(default)]
+    pub kinematic_law: KinematicLaw,
+    /// Error rotation: `standard` (default) or `paper_printed` (wrong; regression guard only).
+    #[serde(default)]
+    pub error_rotation: ErrorRotation,
+    /// Dynamic law: `asmc` (default), `smc` or `tanh`.
+    #[serde(default)]
+    pub law: DynamicLaw,
+    /// Sliding-surface gains `C = diag(c)`, 1/s. Default `[50, 50]`.
+    #[serde(default = "default_c")]
+    pub c: [f64; 2],
+    /// Proportional term `beta = diag(beta)` of eq. 16, 1/s. Default `[30, 30]`.
+    #[serde(default = "default_beta")]
+    pub beta: [f64; 2],
+    /// `alpha1` of eq. 17, s. Default 0.1.
+    #[serde(default = "default_alpha1")]
+    pub alpha1: f64,
+    /// `alpha2` of eq. 17 (dimensionless). Default 10.
+    #[serde(default = "default_alpha2")]
+    pub alpha2: f64,
+    /// Fixed switching gain `gamma` of `smc` and `tanh`, `[m/s^2, rad/s^2]`. Default `[5, 5]`.
+    #[serde(default = "default_smc_gamma")]
+    pub smc_gamma: [f64; 2],
+    /// Boundary-layer width `eps` of `tanh`, same units as S. Default 0.01.
+    #[serde(default = "default_boundary_layer")]
+    pub boundary_layer: f64,
+    /// Source of `etadot_c`: `analytic` (default) or `finite_difference`.
+    #[serde(default)]
+    pub etadot_c: EtadotSource,
+    /// Upper bound of the adaptive gain per channel (anti-windup). Default: none.
+    #[serde(default)]
+    pub gamma_max: Option<[f64; 2]>,
+    /// Bound of `|I|`, the integral of the velocity error, per channel `[m, rad]`. Default: none.
+    #[serde(default)]
+    pub integral_limit: Option<[f64; 2]>,
+    /// Most ticks one step may advance the reference (a larger jump is refused as an invalid
+    /// tick). Default 1000 (1 s at 1 kHz).
+    #[serde(default = "default_max_catch_up_ticks")]
+    pub max_catch_up_ticks: u64,
+}
+
+fn one() -> f64 {
+    1.0
+}
+fn default_k_phi() -> f64 {
+    1.5
+}
+fn default_c() -> [f64; 2] {
+    [50.0, 50.0]
+}
+fn default_beta() -> [f64; 2] {
+    [30.0, 30.0]
+}
+fn default_alpha1() -> f64 {
+    0.1
+}
+fn default_alpha2() -> f64 {
+    10.0
+}
+fn default_smc_gamma() -> [f64; 2] {
+    [5.0, 5.0]
+}
+fn default_boundary_layer() -> f64 {
+    0.01
+}
+fn default_max_catch_up_ticks() -> u64 {
+    1000
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        Self {
+            k_x: one(),
+            k_y: one(),
+            k_phi: default_k_phi(),
+            kinematic_law: KinematicLaw::default(),
+            error_rotation: ErrorRotation::default(),
+            law: DynamicLaw::default(),
+            c: default_c(),
+            beta: default_beta(),
+            alpha1: default_alpha1(),
+            alpha2: default_alpha2(),
+            smc_gamma: default_smc_gamma(),
+            boundary_layer: default_boundary_layer(),
+            etadot_c: EtadotSource::default(),
+            gamma_max: None,
+            integral_limit: None,
+            max_catch_up_ticks: default_max_catch_up_ticks(),
+        }
+    }
+}
+
+impl ControllerConfig {
+    /// Checks every gain. Errors name the field (the TOML key).
+    pub fn validate(&self) -> Result<(), ParameterError> {
+        for (field, value) in [
+            ("k_x", self.k_x),
+            ("k_y", self.k_y),
+            ("k_phi", self.k_phi),
+            ("alpha1", self.alpha1),
+            ("boundary_layer", self.boundary_layer),
+        ] {
+            ParameterError::check_positive(field, value)?;
+        }
+        ParameterError::check_non_negative("alpha2", self.alpha2)?;
+        for (field, pair) in [
+            ("c", self.c),
+            ("beta", self.beta),
+            ("smc_gamma", self.smc_gamma),
+        ] {
+            for value in pair {
+                ParameterError::check_non_negative(field, value)?;
+            }
+        }
+        for (field, pair) in [
+            ("gamma_max", self.gamma_max),
+            ("integral_limit", self.integral_limit),
+        ] {
+            for value in pair.into_iter().flatten() {
+                if value.is_nan() || value <= 0.0 {
+                    return Err(ParameterError {
+                        field,
+                        value,
+                        allowed: "a number > 0 (inf allowed)",
+                    });
+                }
+            }
+        }
+        if self.max_catch_up_ticks == 0 {
+            return Err(ParameterError {
+                field: "max_catch_up_ticks",
+                value: 0.0,
+                allowed: "an integer >= 1",
+            });
+        }
+        Ok(())
+    }
+
+    /// The kinematic law's gains and form.
+    pub fn kinematic_gains(&self) -> KinematicGains {
+        KinematicGains {
+            k_x: self.k_x,
+            k_y: self.k_y,
+            k_phi: self.k_phi,
+            law: self.kinematic_law,
+            rotation: self.error_rotation,
+        }
+    }
+}
+
+/// Everything one step computed.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ControlOutput {
+    /// Motor voltages `[u_r, u_l]` to apply, V (zero in a safe output).
+    pub voltage_v: [f64; 2],
+    /// [`controller_flags`] bits.
+    pub flags: u32,
+    /// Desired state at this tick.
+    pub desired: DesiredState,
+    /// Errors and virtual velocities of the kinematic law.
+    pub kinematic: KinematicOutput,
+    /// `etadot_c` actually used (analytic or finite difference).
+    pub etadot_c: [f64; 2],
+    /// Velocity error `e_v = eta_c - eta`.
+    pub velocity_error: [f64; 2],
+    /// Sliding variable `S = e_v + C I`.
+    pub sliding: [f64; 2],
+    /// Switching gain used at this tick (`gamma_hat` for `asmc`, `smc_gamma` otherwise).
+    pub gamma: [f64; 2],
+}
+
+impl ControlOutput {
+    /// Whether the voltage is the safe output rather than the control law's.
+    pub fn is_safe_output(&self) -> bool {
+        self.flags & controller_flags::SAFE_OUTPUT != 0
+    }
+}
+
+/// `sgn` with `sgn(0) = 0` (MODEL.md).
+#[inline]
+fn sgn(x: f64) -> f64 {
+    if x > 0.0 {
+        1.0
+    } else if x < 0.0 {
+        -1.0
+    } else {
+        0.0
+    }
+}
+
+/// The complete trajectory-tracking controller: reference, kinematic law, dynamic law.
+///
+/// Discrete scheme (MODEL.md): at tick k, `S_k = e_v,k + C I_k` with `I_k = h sum_{j<k} e_v,j`,
+/// then `u_k`, then `I_{k+1} = I_k + h e_v,k` and
+/// `gamma_{k+1} = gamma_k + (h / alpha1)(|S_k| - alpha2 gamma_k)`, `gamma_0 = 0`.
+///
+/// Skipped ticks: when a step comes `n > 1` ticks after the previous one, the previous `e_v` and
+/// `|S|` are held over the `n - 1` ticks in between (the integral and the gain are updated as if
+/// the controller had run), and the reference is integrated up to the new tick.
+///
+/// Anti-windup (when a voltage limit is set): a channel whose `|u|` exceeds the limit is clamped,
+/// and on any saturated tick neither the integral nor the adaptive gain is updated (conditional
+/// integration). Independently, `gamma_max` and `integral_limit` clamp them at every update.
+#[derive(Debug, Clone)]
+pub struct TrackingController {
+    config: ControllerConfig,
+    gains: KinematicGains,
+    model: Dynamics,
+    reference: ReferenceGenerator,
+    voltage_limit_v: Option<f64>,
+    period_s: f64,
+    integral: Vector2<f64>,
+    gamma_hat: Vector2<f64>,
+    last_tick: Option<u64>,
+    last_velocity_error: Vector2<f64>,
+    last_sliding: Vector2<f64>,
+    last_frozen: bool,
+    previous_eta_c: Option<Vector2<f64>>,
+}
+
+impl TrackingController {
+    /// A controller at tick 0. `model` is the nominal robot the law inverts (it may differ from
+    /// the simulated one); `reference_substeps` the RK4 sub-steps of the reference integration;
+    /// `voltage_limit_v` the actuator limit used for anti-windup (`None`: unlimited).
+    pub fn new(
+        config: &ControllerConfig,
+        model: &RobotParams,
+        reference: &ReferenceConfig,
+        period_s: f64,
+        reference_substeps: u32,
+        voltage_limit_v: Option<f64>,
+    ) -> Result<Self, ParameterError> {
+        config.validate()?;
+        if let Some(limit) = voltage_limit_v {
+            ParameterError::check_positive("voltage_limit_v", limit)?;
+        }
+        let dynamics = Dynamics::new(model)?;
+        Ok(Self {
+            config: *config,
+            gains: config.kinematic_gains(),
+            model: dynamics,
+            reference: ReferenceGenerator::new(reference, model.d_m, period_s, reference_substeps)?,
+            voltage_limit_v,
+            period_s,
+            integral: Vector2::zeros(),
+            gamma_hat: Vector2::zeros(),
+            last_tick: None,
+            last_velocity_error: Vector2::zeros(),
+            last_sliding: Vector2::zeros(),
+            last_frozen: false,
+            previous_eta_c: None,
+        })
+    }
+
+    /// The configuration in use.
+    pub fn config(&self) -> &ControllerConfig {
+        &self.config
+    }
+
+    /// Integrates the reference up to `tick` without stepping the law (a cold start on a plant
+    /// that is already running). Not real-time: cost is proportional to `tick`.
+    pub fn sync_reference_to(&mut self, tick: u64) -> bool {
+        self.reference.advance_to(tick)
+    }
+
+    /// The state after the last step, for warm restarts.
+    pub fn snapshot(&self) -> ControllerState {
+        let mut flags = controller_state_flags::VALID;
+        if self.last_tick.is_some() {
+            flags |= controller_state_flags::HAS_LAST_STEP;
+        }
+        if self.last_frozen {
+            flags |= controller_state_flags::LAST_STEP_FROZEN;
+        }
+        if self.previous_eta_c.is_some() {
+            flags |= controller_state_flags::HAS_PREVIOUS_ETA_C;
+        }
+        ControllerState {
+            last_tick: self.last_tick.unwrap_or(0),
+            reference_tick: self.reference.tick(),
+            reference_pose: self.reference.pose(),
+            integral_ev: self.integral.into(),
+            gamma_hat: self.gamma_hat.into(),
+            last_velocity_error: self.last_velocity_error.into(),
+            last_sliding: self.last_sliding.into(),
+            previous_eta_c: self.previous_eta_c.unwrap_or_default().into(),
+            flags,
+            reserved: 0,
+        }
+    }
+
+    /// Resumes from a snapshot (warm restart). Returns `false`, changing nothing, for a snapshot
+    /// that is not valid or holds non-finite values.
+    pub fn restore(&mut self, state: &ControllerState) -> bool {
+        let finite = state
+            .reference_pose
+            .iter()
+            .chain(&state.integral_ev)
+            .chain(&state.gamma_hat)
+            .chain(&state.last_velocity_error)
+            .chain(&state.last_sliding)
+            .chain(&state.previous_eta_c)
+            .all(|x| x.is_finite());
+        if state.flags & controller_state_flags::VALID == 0 || !finite {
+            return false;
+        }
+        let has = |bit: u32| state.flags & bit != 0;
+        self.reference
+            .restore(state.reference_tick, state.reference_pose);
+        self.integral = Vector2::from(state.integral_ev);
+        self.gamma_hat = Vector2::from(state.gamma_hat);
+        self.last_tick = has(controller_state_flags::HAS_LAST_STEP).then_some(state.last_tick);
+        self.last_velocity_error = Vector2::from(state.last_velocity_error);
+        self.last_sliding = Vector2::from(state.last_sliding);
+        self.last_frozen = has(controller_state_flags::LAST_STEP_FROZEN);
+        self.previous_eta_c = has(controller_state_flags::HAS_PREVIOUS_ETA_C)
+            .then_some(Vector2::from(state.previous_eta_c));
+        true
+    }
+
+    fn safe_output(&self, flags: u32) -> ControlOutput {
+        ControlOutput {
+            voltage_v: [0.0; 2],
+            flags: flags | controller_flags::SAFE_OUTPUT,
+            desired: self.reference.desired(),
+            gamma: self.gamma_hat.into(),
+            ..ControlOutput::default()
+        }
+    }
+
+    /// One Euler update of the integral and the adaptive gain with a step's `e_v` and `S`.
+    #[inline]
+    fn integrate(&mut self, velocity_error: &Vector2<f64>, sliding: &Vector2<f64>) {
+        let h = self.period_s;
+        let mut integral = self.integral + velocity_error * h;
+        let mut gamma =
+            self.gamma_hat + (sliding.abs() - self.gamma_hat * self.config.alpha2) * (h / self.config.alpha1);
+        if let Some(limit) = self.config.integral_limit {
+            for i in 0..2 {
+                integral[i] = integral[i].clamp(-limit[i], limit[i]);
+            }
+        }
+        for i in 0..2 {
+            let upper = self.config.gamma_max.map_or(f64::INFINITY, |g| g[i]);
+            gamma[i] = gamma[i].clamp(0.0, upper);
+        }
+        self.integral = integral;
+        self.gamma_hat = gamma;
+    }
+
+    /// Computes the voltages for the measurement taken at plant tick `tick`. The tick must be later
+    /// than the previous step's and at most `max_catch_up_ticks` ahead of the reference; otherwise,
+    /// and for non-finite input, the output is the safe one (zero voltage) with a flag, and the
+    /// controller's state is left unchanged. Allocation-free.
+    pub fn step(&mut self, tick: u64, pose: [f64; 3], velocity: [f64; 2]) -> ControlOutput {
+        let max_ahead = self.config.max_catch_up_ticks;
+        let tick_valid = self
+            .last_tick
+            .is_none_or(|last| tick > last && tick - last <= max_ahead)
+            && tick >= self.reference.tick()
+            && tick - self.reference.tick() <= max_ahead;
+        if !tick_valid {
+            return self.safe_output(controller_flags::INVALID_TICK);
+        }
+        if !pose.iter().chain(&velocity).all(|x| x.is_finite()) {
+            return self.safe_output(controller_flags::NON_FINITE_INPUT);
+        }
+        // Work on a copy of the state; commit it only if the output is finite.
+        let before = (
+            self.integral,
+            self.gamma_hat,
+            self.reference.tick(),
+            self.reference.pose(),
+        );
+        if let Some(last) = self.last_tick
+            && !self.last_frozen
+        {
+            let held_error = self.last_velocity_error;
+            let held_sliding = self.last_sliding;
+            for _ in 1..(tick - last) {
+                self.integrate(&held_error, &held_sliding);
+            }
+        }
+        self.reference.advance_to(tick);
+        let desired = self.reference.desired();
+        let kinematic = self
+            .gains
+            .compute(self.model.d_m, &desired, &pose, &velocity);
+
+        let h = self.period_s;
+        let eta = Vector2::from(velocity);
+        let eta_c = Vector2::from(kinematic.eta_c);
+        let etadot_c = match self.config.etadot_c {
+            EtadotSource::Analytic => Vector2::from(kinematic.etadot_c),
+            EtadotSource::FiniteDifference => self
+                .previous_eta_c
+                .map_or(Vector2::zeros(), |previous| (eta_c - previous) / h),
+        };
+        let c = Vector2::from(self.config.c);
+        let velocity_error = eta_c - eta;
+        let sliding = velocity_error + c.component_mul(&self.integral);
+        let (gamma, sigma) = match self.config.law {
+            DynamicLaw::Asmc => (
+                self.gamma_hat,
+                self.gamma_hat.component_mul(&sliding.map(sgn))
+                    + Vector2::from(self.config.beta).component_mul(&sliding),
+            ),
+            DynamicLaw::Smc => {
+                let gamma = Vector2::from(self.config.smc_gamma);
+                (gamma, gamma.component_mul(&sliding.map(sgn)))
+            }
+            DynamicLaw::Tanh => {
+                let gamma = Vector2::from(self.config.smc_gamma);
+                let eps = self.config.boundary_layer;
+                (gamma, gamma.component_mul(&sliding.map(|s| (s / eps).tanh())))
+            }
+        };
+        // Eq. 18: u = Ba^-1 (etadot_c + C e_v - Aa(eta) eta + sigma(S)).
+        let demanded = etadot_c + c.component_mul(&velocity_error) - self.model.aa(eta.y) * eta
+            + sigma;
+        let mut voltage = self.model.ba_inv * demanded;
+        if !voltage.iter().all(|u| u.is_finite()) {
+            self.integral = before.0;
+            self.gamma_hat = before.1;
+            self.reference.restore(before.2, before.3);
+            return self.safe_output(controller_flags::NON_FINITE_OUTPUT);
+        }
+        let mut flags = 0;
+        if let Some(limit) = self.voltage_limit_v {
+            for u in voltage.iter_mut() {
+                if u.abs() > limit {
+                    *u = limit.copysign(*u);
+                    flags |= controller_flags::SATURATED;
+                }
+            }
+        }
+        let frozen = flags & controller_flags::SATURATED != 0;
+        if !frozen {
+            self.integrate(&velocity_error, &sliding);
+        }
+        self.last_tick = Some(tick);
+        self.last_velocity_error = velocity_error;
+        self.last_sliding = sliding;
+        self.last_frozen = frozen;
+        self.previous_eta_c = Some(eta_c);
+        ControlOutput {
+            voltage_v: voltage.into(),
+            flags,
+            desired,
+            kinematic,
+            etadot_c: etadot_c.into(),
+            velocity_error: velocity_error.into(),
+            sliding: sliding.into(),
+            gamma: gamma.into(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn controller(config: ControllerConfig, limit: Option<f64>) -> TrackingController {
+        TrackingController::new(
+            &config,
+            &RobotParams::table_i(),
+            &ReferenceConfig::default(),
+            1e-3,
+            10,
+            limit,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn paper_initial_voltage() {
+        let mut ctrl = controller(ControllerConfig::default(), None);
+        let out = ctrl.step(0, [0.3, 0.4, 0.0], [0.0, 0.0]);
+        assert!((out.voltage_v[0] - -10.953).abs() < 5e-4, "{:?}", out.voltage_v);
+        assert!((out.voltage_v[1] - 10.990).abs() < 5e-4, "{:?}", out.voltage_v);
+        assert_eq!(out.flags, 0);
+        // After the step: I_1 = h e_v,0 and gamma_1 = (h / alpha1) |S_0|.
+        let snapshot = ctrl.snapshot();
+        assert!((snapshot.integral_ev[1] - 1e-3 * -0.4).abs() < 1e-15);
+        assert!((snapshot.gamma_hat[1] - 0.01 * 0.4).abs() < 1e-15);
+    }
+
+    #[test]
+    fn non_finite_input_gives_zero_voltage_and_keeps_state() {
+        let mut ctrl = controller(ControllerConfig::default(), None);
+        ctrl.step(0, [0.3, 0.4, 0.0], [0.0, 0.0]);
+        let before = ctrl.snapshot();
+        let out = ctrl.step(1, [f64::NAN, 0.4, 0.0], [0.0, 0.0]);
+        assert_eq!(out.voltage_v, [0.0, 0.0]);
+        assert!(out.is_safe_output());
+        assert_ne!(out.flags & controller_flags::NON_FINITE_INPUT, 0);
+        assert_eq!(ctrl.snapshot(), before);
+        let out = ctrl.step(1, [0.3, 0.4, 0.0], [f64::INFINITY, 0.0]);
+        assert!(out.is_safe_output());
+        // It resumes when valid input returns.
+        let out = ctrl.step(1, [0.3, 0.4, 0.0], [0.0, 0.0]);
+        assert!(!out.is_safe_output());
+    }
+
+    #[test]
+    fn overflowing_output_is_caught() {
+        let mut ctrl = controller(ControllerConfig::default(), None);
+        let out = ctrl.step(0, [1e300, -1e300, 1e300], [1e300, -1e300]);
+        assert!(out.is_safe_output());
+        assert_ne!(out.flags & controller_flags::NON_FINITE_OUTPUT, 0);
+        assert_eq!(ctrl.snapshot().integral_ev, [0.0, 0.0]);
+    }
+
+    #[test]
+    fn ticks_must_move_forward_within_the_catch_up_window() {
+        let mut ctrl = controller(ControllerConfig::default(), None);
+        assert!(!ctrl.step(5, [0.3, 0.4, 0.0], [0.0; 2]).is_safe_output());
+        let repeat = ctrl.step(5, [0.3, 0.4, 0.0], [0.0; 2]);
+        assert_ne!(repeat.flags & controller_flags::INVALID_TICK, 0);
+        let back = ctrl.step(4, [0.3, 0.4, 0.0], [0.0; 2]);
+        assert_ne!(back.flags & controller_flags::INVALID_TICK, 0);
+        let far = ctrl.step(5 + 1001, [0.3, 0.4, 0.0], [0.0; 2]);
+        assert_ne!(far.flags & controller_flags::INVALID_TICK, 0);
+        assert!(!ctrl.step(5 + 1000, [0.3, 0.4, 0.0], [0.0; 2]).is_safe_output());
+    }
+
+    #[test]
+    fn skipped_ticks_hold_the_last_error_in_the_integral() {
+        let mut a = controller(ControllerConfig::default(), None);
+        let pose = [0.3, 0.4, 0.0];
+        a.step(0, pose, [0.0; 2]);
+        // Ticks 1 and 2 are missed: tick 0's error is held over them.
+        let e0 = a.snapshot();
+        a.step(3, pose, [0.0; 2]);
+        let mut expected = e0.integral_ev;
+        for _ in 0..2 {
+            expected[0] += 1e-3 * e0.last_velocity_error[0];
+            expected[1] += 1e-3 * e0.last_velocity_error[1];
+        }
+        // `a`'s integral after tick 3 = expected + h e_v,3.
+        let after = a.snapshot();
+        let ev3 = after.last_velocity_error;
+        assert!((after.integral_ev[1] - (expected[1] + 1e-3 * ev3[1])).abs() < 1e-15);
+        assert!((after.integral_ev[0] - (expected[0] + 1e-3 * ev3[0])).abs() < 1e-15);
+        assert_eq!(after.reference_tick, 3);
+    }
+
+    #[test]
+    fn saturation_clamps_and_freezes_integral_and_gain() {
+        let mut ctrl = controller(ControllerConfig::default(), Some(5.0));
+        let out = ctrl.step(0, [0.3, 0.4, 0.0], [0.0; 2]);
+        assert_eq!(out.voltage_v, [-5.0, 5.0]);
+        assert_ne!(out.flags & controller_flags::SATURATED, 0);
+        let snapshot = ctrl.snapshot();
+        assert_eq!(snapshot.integral_ev, [0.0, 0.0]);
+        assert_eq!(snapshot.gamma_hat, [0.0, 0.0]);
+    }
+
+    #[test]
+    fn gamma_max_and_integral_limit_clamp() {
+        let config = ControllerConfig {
+            gamma_max: Some([1e-4, 1e-4]),
+            integral_limit: Some([1e-5, 1e-5]),
+            ..ControllerConfig::default()
+        };
+        let mut ctrl = controller(config, None);
+        for k in 0..100 {
+            ctrl.step(k, [0.3, 0.4, 0.0], [0.0; 2]);
+        }
+        let s = ctrl.snapshot();
+        assert!(s.gamma_hat.iter().all(|g| *g <= 1e-4 && *g >= 0.0));
+        assert!(s.integral_ev.iter().all(|i| i.abs() <= 1e-5));
+    }
+
+    #[test]
+    fn warm_restart_continues_bit_for_bit() {
+        let mut original = controller(ControllerConfig::default(), None);
+        let mut pose = [0.3, 0.4, 0.0];
+        for k in 0..50 {
+            pose[0] -= 1e-3;
+            original.step(k, pose, [0.1, 0.01]);
+        }
+        let mut restarted = controller(ControllerConfig::default(), None);
+        assert!(restarted.restore(&original.snapshot()));
+        for k in 50..60 {
+            let a = original.step(k, pose, [0.1, 0.02]);
+            let b = restarted.step(k, pose, [0.1, 0.02]);
+            assert_eq!(a, b);
+        }
+        assert!(!restarted.restore(&ControllerState::default()));
+    }
+
+    #[test]
+    fn invalid_gains_name_their_field() {
+        let bad = ControllerConfig {
+            alpha1: 0.0,
+            ..ControllerConfig::default()
+        };
+        let err = TrackingController::new(
+            &bad,
+            &RobotParams::table_i(),
+            &ReferenceConfig::default(),
+            1e-3,
+            10,
+            None,
+        )
+        .unwrap_err();
+        assert_eq!(err.field, "alpha1");
+    }
+
+    mod no_panic {
+        use super::*;
+        use proptest::prelude::*;
+
+        proptest! {
+            #![proptest_config(ProptestConfig::with_cases(2000))]
+            /// Any input, finite or not, gives an output without panicking, and a finite voltage.
+            #[test]
+            fn step_never_panics(
+                tick in any::<u64>(),
+                pose in prop::array::uniform3(any::<f64>()),
+                velocity in prop::array::uniform2(any::<f64>()),
+                law in prop::sample::select(vec![DynamicLaw::Asmc, DynamicLaw::Smc, DynamicLaw::Tanh]),
+            ) {
+                let config = ControllerConfig { law, ..ControllerConfig::default() };
+                let mut ctrl = controller(config, Some(24.0));
+                let out = ctrl.step(tick % 2000, pose, velocity);
+                prop_assert!(out.voltage_v.iter().all(|u| u.is_finite() && u.abs() <= 24.0));
+                let out = ctrl.step(tick, pose, velocity);
+                prop_assert!(out.voltage_v.iter().all(|u| u.is_finite()));
+            }
+        }
+    }
+}

@@ -1,0 +1,236 @@
+//! The reference trajectory: desired velocities `v_d(t)`, `w_d(t)` and the desired pose integrated
+//! with the same point-C kinematics and RK4 sub-steps as the plant (MODEL.md, "The paper's
+//! scenario").
+
+use nalgebra::Vector3;
+use serde::Deserialize;
+use wmr_plant::{ParameterError, point_c_velocity, rk4_step};
+
+/// The `[reference]` section of a scenario: `v_d = v_d_m_s`,
+/// `w_d(t) = w_d_offset_rad_s + w_d_amplitude_rad_s * sin(w_d_omega_rad_s * t + w_d_phase_rad)`.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReferenceConfig {
+    /// Desired linear velocity, m/s. Default 0.3 (the paper).
+    #[serde(default = "default_v_d")]
+    pub v_d_m_s: f64,
+    /// Amplitude of the desired angular velocity's sine, rad/s. Default 0.1 (the paper).
+    #[serde(default = "default_w_d_amplitude")]
+    pub w_d_amplitude_rad_s: f64,
+    /// Angular frequency of that sine, rad/s. Default 0.07 (the paper).
+    #[serde(default = "default_w_d_omega")]
+    pub w_d_omega_rad_s: f64,
+    /// Phase of that sine, rad. Default 0.
+    #[serde(default)]
+    pub w_d_phase_rad: f64,
+    /// Constant part of the desired angular velocity, rad/s. Default 0.
+    #[serde(default)]
+    pub w_d_offset_rad_s: f64,
+    /// Desired pose at t = 0 `[x_d_m, y_d_m, phi_d_rad]`. Default `[0, 0, 0]`.
+    #[serde(default)]
+    pub initial_pose: [f64; 3],
+}
+
+fn default_v_d() -> f64 {
+    0.3
+}
+fn default_w_d_amplitude() -> f64 {
+    0.1
+}
+fn default_w_d_omega() -> f64 {
+    0.07
+}
+
+impl Default for ReferenceConfig {
+    fn default() -> Self {
+        Self {
+            v_d_m_s: default_v_d(),
+            w_d_amplitude_rad_s: default_w_d_amplitude(),
+            w_d_omega_rad_s: default_w_d_omega(),
+            w_d_phase_rad: 0.0,
+            w_d_offset_rad_s: 0.0,
+            initial_pose: [0.0; 3],
+        }
+    }
+}
+
+impl ReferenceConfig {
+    /// Every value must be finite.
+    pub fn validate(&self) -> Result<(), ParameterError> {
+        for (field, value) in [
+            ("v_d_m_s", self.v_d_m_s),
+            ("w_d_amplitude_rad_s", self.w_d_amplitude_rad_s),
+            ("w_d_omega_rad_s", self.w_d_omega_rad_s),
+            ("w_d_phase_rad", self.w_d_phase_rad),
+            ("w_d_offset_rad_s", self.w_d_offset_rad_s),
+        ] {
+            ParameterError::check_finite(field, value)?;
+        }
+        for value in self.initial_pose {
+            ParameterError::check_finite("initial_pose", value)?;
+        }
+        Ok(())
+    }
+
+    /// Desired body velocities `[v_d_m_s, w_d_rad_s]` at `t_s`.
+    #[inline]
+    pub fn velocity(&self, t_s: f64) -> [f64; 2] {
+        let angle = self.w_d_omega_rad_s * t_s + self.w_d_phase_rad;
+        [
+            self.v_d_m_s,
+            self.w_d_offset_rad_s + self.w_d_amplitude_rad_s * angle.sin(),
+        ]
+    }
+
+    /// Their time derivatives `[vdot_d_m_s2, wdot_d_rad_s2]` at `t_s`.
+    #[inline]
+    pub fn acceleration(&self, t_s: f64) -> [f64; 2] {
+        let angle = self.w_d_omega_rad_s * t_s + self.w_d_phase_rad;
+        [
+            0.0,
+            self.w_d_amplitude_rad_s * self.w_d_omega_rad_s * angle.cos(),
+        ]
+    }
+}
+
+/// The desired state at one tick.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct DesiredState {
+    /// `[x_d_m, y_d_m, phi_d_rad]`.
+    pub pose: [f64; 3],
+    /// `[v_d_m_s, w_d_rad_s]`.
+    pub velocity: [f64; 2],
+    /// `[vdot_d_m_s2, wdot_d_rad_s2]`.
+    pub acceleration: [f64; 2],
+}
+
+/// Integrates the desired pose tick by tick (RK4, `substeps` per period); can only move forward.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReferenceGenerator {
+    config: ReferenceConfig,
+    d_m: f64,
+    period_s: f64,
+    substeps: u32,
+    substep_s: f64,
+    tick: u64,
+    pose: Vector3<f64>,
+}
+
+impl ReferenceGenerator {
+    /// A generator at tick 0 for point C at `d_m` ahead of the axle.
+    pub fn new(
+        config: &ReferenceConfig,
+        d_m: f64,
+        period_s: f64,
+        substeps: u32,
+    ) -> Result<Self, ParameterError> {
+        config.validate()?;
+        ParameterError::check_non_negative("d_m", d_m)?;
+        ParameterError::check_positive("period_s", period_s)?;
+        if substeps == 0 {
+            return Err(ParameterError {
+                field: "substeps",
+                value: 0.0,
+                allowed: "an integer from 1 to 1000",
+            });
+        }
+        Ok(Self {
+            config: *config,
+            d_m,
+            period_s,
+            substeps,
+            substep_s: period_s / f64::from(substeps),
+            tick: 0,
+            pose: Vector3::from(config.initial_pose),
+        })
+    }
+
+    /// The tick the desired pose belongs to.
+    pub fn tick(&self) -> u64 {
+        self.tick
+    }
+
+    /// Desired pose at [`Self::tick`].
+    pub fn pose(&self) -> [f64; 3] {
+        self.pose.into()
+    }
+
+    /// Puts the generator at `tick` with `pose` (warm restart from a snapshot).
+    pub fn restore(&mut self, tick: u64, pose: [f64; 3]) {
+        self.tick = tick;
+        self.pose = Vector3::from(pose);
+    }
+
+    /// Integrates forward to `tick` (no-op when already there). Returns `false`, leaving the state
+    /// unchanged, when `tick` is in the past. Cost is proportional to the ticks advanced.
+    pub fn advance_to(&mut self, tick: u64) -> bool {
+        if tick < self.tick {
+            return false;
+        }
+        while self.tick < tick {
+            let t0 = self.tick as f64 * self.period_s;
+            let mut pose = self.pose;
+            for j in 0..self.substeps {
+                let t = t0 + f64::from(j) * self.substep_s;
+                pose = rk4_step(t, &pose, self.substep_s, |t, q| {
+                    let [v_d, w_d] = self.config.velocity(t);
+                    Vector3::from(point_c_velocity(self.d_m, q.z, v_d, w_d))
+                });
+            }
+            self.pose = pose;
+            self.tick += 1;
+        }
+        true
+    }
+
+    /// The desired state at the current tick.
+    pub fn desired(&self) -> DesiredState {
+        let t = self.tick as f64 * self.period_s;
+        DesiredState {
+            pose: self.pose.into(),
+            velocity: self.config.velocity(t),
+            acceleration: self.config.acceleration(t),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn heading_matches_its_closed_form() {
+        // phi_d(t) = (a / omega) (1 - cos(omega t)) for w_d = a sin(omega t).
+        let config = ReferenceConfig::default();
+        let mut generator = ReferenceGenerator::new(&config, 0.15, 1e-3, 10).unwrap();
+        assert!(generator.advance_to(20_000));
+        let t = 20.0;
+        let a = config.w_d_amplitude_rad_s;
+        let omega = config.w_d_omega_rad_s;
+        let expected = a / omega * (1.0 - (omega * t).cos());
+        assert!((generator.pose()[2] - expected).abs() < 1e-12);
+    }
+
+    #[test]
+    fn straight_line_when_w_d_is_zero() {
+        let config = ReferenceConfig {
+            w_d_amplitude_rad_s: 0.0,
+            ..ReferenceConfig::default()
+        };
+        let mut generator = ReferenceGenerator::new(&config, 0.15, 1e-3, 10).unwrap();
+        generator.advance_to(1000);
+        let [x, y, phi] = generator.pose();
+        assert!((x - 0.3).abs() < 1e-12 && y.abs() < 1e-15 && phi == 0.0);
+    }
+
+    #[test]
+    fn refuses_to_go_back_in_time() {
+        let mut generator =
+            ReferenceGenerator::new(&ReferenceConfig::default(), 0.15, 1e-3, 10).unwrap();
+        generator.advance_to(10);
+        let pose = generator.pose();
+        assert!(!generator.advance_to(9));
+        assert_eq!(generator.pose(), pose);
+        assert_eq!(generator.tick(), 10);
+    }
+}

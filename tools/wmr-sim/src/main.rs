@@ -1,0 +1,108 @@
+//! `wmr-sim`: runs a scenario's closed loop offline, deterministically, and writes
+//! `trajectory.csv` and `summary.json`.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Parser, ValueEnum};
+use wmr_config::Scenario;
+use wmr_controller::DynamicLaw;
+
+/// Deterministic offline closed-loop simulator of the wmr-rt robot and controller.
+#[derive(Debug, Parser)]
+#[command(version, about)]
+struct Args {
+    /// Built-in scenario: paper (default), nodist, sin.
+    #[arg(long, conflicts_with = "config")]
+    scenario: Option<String>,
+    /// Scenario file (TOML; keys documented in config/README.md).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Simulated time, s (default: the scenario's timing.duration_s).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Run directory (default: runs/sim/<scenario>-<law>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Dynamic law, overriding the scenario's controller.law.
+    #[arg(long, value_enum)]
+    law: Option<LawArg>,
+    /// Print nothing but errors.
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum LawArg {
+    /// Adaptive sliding mode (paper eq. 16-18).
+    Asmc,
+    /// Classic sliding mode with fixed gain (eq. 15).
+    Smc,
+    /// Boundary-layer sliding mode (tanh in place of sgn).
+    Tanh,
+}
+
+impl From<LawArg> for DynamicLaw {
+    fn from(law: LawArg) -> Self {
+        match law {
+            LawArg::Asmc => Self::Asmc,
+            LawArg::Smc => Self::Smc,
+            LawArg::Tanh => Self::Tanh,
+        }
+    }
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("WMR_LOG")
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let args = Args::parse();
+    let mut scenario = match (&args.config, &args.scenario) {
+        (Some(path), _) => Scenario::from_file(path)?,
+        (None, Some(name)) => Scenario::builtin(name)?,
+        (None, None) => Scenario::default_scenario()?,
+    };
+    if let Some(law) = args.law {
+        scenario.controller.law = law.into();
+    }
+    let duration_s = args.duration.unwrap_or(scenario.timing.duration_s);
+    if !(duration_s.is_finite() && duration_s > 0.0) {
+        anyhow::bail!("--duration = {duration_s} is not allowed: expected a number of seconds > 0");
+    }
+    let out = args.out.clone().unwrap_or_else(|| {
+        PathBuf::from("runs/sim").join(format!(
+            "{}-{}",
+            scenario.name,
+            scenario.controller.law.name()
+        ))
+    });
+    tracing::info!(scenario = %scenario, duration_s, "simulating");
+    let run = wmr_sim::simulate(&scenario, duration_s)
+        .with_context(|| format!("simulating scenario {}", scenario.name))?;
+    wmr_sim::write_run(&run, &out)?;
+    if !args.quiet {
+        let s = &run.summary;
+        println!("wmr-sim: scenario {} ({} law), {} s, {} steps", s.scenario, s.law, s.duration_s, s.steps);
+        println!("  IAE              [{:.4}, {:.4}]", s.iae[0], s.iae[1]);
+        println!(
+            "  final pose error [{:.3e} m, {:.3e} m, {:.3e} rad]",
+            s.final_pose_error[0], s.final_pose_error[1], s.final_pose_error[2]
+        );
+        println!("  max |u|          {:.3} V", s.max_abs_voltage_v);
+        println!(
+            "  chattering       [{:.3}, {:.3}] V/s (total variation of u per second)",
+            s.chattering_v_per_s[0], s.chattering_v_per_s[1]
+        );
+        println!(
+            "  wall time        {:.2} ms ({:.0}x real time)",
+            s.wall_time_s * 1e3,
+            s.real_time_factor
+        );
+        println!("  written to       {}", out.display());
+    }
+    Ok(())
+}

@@ -1,5 +1,5 @@
 //! Scenario configuration of wmr-rt: one TOML file per scenario, parsed with serde and validated
-//! on load. The built-in scenarios (`paper`, the default, `nodist`, `sin`) are embedded in every
+//! on load. The built-in scenarios (`paper`, the default, `nodist`, `sin`, `driver24v`) are embedded in every
 //! binary, so no file is needed to run them. Every key is documented in `config/README.md`.
 //!
 //! Every error names the key (`robot.mass_kg`, `plant.disturbance[1].end_s`, ...), the rejected
@@ -13,10 +13,11 @@ use wmr_controller::{ControllerConfig, ReferenceConfig, TrackingController};
 use wmr_plant::{Disturbance, ParameterError, Plant, PlantConfig, RobotParams};
 
 /// The built-in scenarios, embedded at compile time: `(name, TOML text)`.
-pub const BUILTIN_SCENARIOS: [(&str, &str); 3] = [
+pub const BUILTIN_SCENARIOS: [(&str, &str); 4] = [
     ("paper", include_str!("../paper.toml")),
     ("nodist", include_str!("../nodist.toml")),
     ("sin", include_str!("../sin.toml")),
+    ("driver24v", include_str!("../driver24v.toml")),
 ];
 
 /// The scenario used when none is named.
@@ -227,7 +228,9 @@ impl Scenario {
             .map_err(|e| invalid("timing", e))?;
         self.robot.validate().map_err(|e| invalid("robot", e))?;
         if let Some(model) = &self.controller_model {
-            model.validate().map_err(|e| invalid("controller_model", e))?;
+            model
+                .validate()
+                .map_err(|e| invalid("controller_model", e))?;
         }
         if let Some(limit) = self.actuator.voltage_limit_v {
             ParameterError::check_positive("voltage_limit_v", limit)
@@ -238,7 +241,9 @@ impl Scenario {
                 .map_err(|e| invalid(&format!("plant.disturbance[{i}]"), e))?;
         }
         self.build_plant().map_err(|e| invalid("plant", e))?;
-        self.reference.validate().map_err(|e| invalid("reference", e))?;
+        self.reference
+            .validate()
+            .map_err(|e| invalid("reference", e))?;
         self.controller
             .validate()
             .map_err(|e| invalid("controller", e))?;
@@ -304,6 +309,9 @@ mod tests {
     #[test]
     fn unknown_scenario_lists_the_builtins() {
         let err = Scenario::builtin("nope").unwrap_err().to_string();
-        assert!(err.contains("nope") && err.contains("paper, nodist, sin"), "{err}");
+        assert!(
+            err.contains("nope") && err.contains("paper, nodist, sin, driver24v"),
+            "{err}"
+        );
     }
 }

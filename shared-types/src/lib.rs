@@ -351,9 +351,15 @@ mod tests {
     /// Pins every layout: a change here means a new `LAYOUT_VERSION` and new type names.
     #[test]
     fn layouts_are_pinned() {
-        assert_eq!(LAYOUT_VERSION, 1, "bump the sizes below together with the version");
+        assert_eq!(
+            LAYOUT_VERSION, 1,
+            "bump the sizes below together with the version"
+        );
         assert_eq!(size_of::<Header>(), 24);
-        assert_eq!(size_of::<SensorSample>(), 24 + 16 + 24 + 16 + 16 + 16 + 16 + 8);
+        assert_eq!(
+            size_of::<SensorSample>(),
+            24 + 16 + 24 + 16 + 16 + 16 + 16 + 8
+        );
         assert_eq!(size_of::<ActuatorCommand>(), 24 + 24 + 16 + 8);
         assert_eq!(size_of::<ControllerState>(), 16 + 24 + 16 * 5 + 8);
         assert_eq!(

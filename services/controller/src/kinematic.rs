@@ -97,9 +97,7 @@ impl KinematicGains {
         let (w_c, wdot_c) = match self.law {
             KinematicLaw::Printed => (
                 w_d + self.k_y * e_y + v_d * self.k_phi * sin_e,
-                wdot_d
-                    + self.k_y * edot_y
-                    + self.k_phi * (vdot_d * sin_e + v_d * cos_e * edot_phi),
+                wdot_d + self.k_y * edot_y + self.k_phi * (vdot_d * sin_e + v_d * cos_e * edot_phi),
             ),
             KinematicLaw::Kanayama => {
                 let inner = self.k_y * e_y + self.k_phi * sin_e;
@@ -152,8 +150,17 @@ mod tests {
                 };
                 let at = |dt: f64| {
                     let pd = point_c_velocity(d, pose[2], vel[0], vel[1]);
-                    let rd = point_c_velocity(d, desired.pose[2], desired.velocity[0], desired.velocity[1]);
-                    let p = [pose[0] + pd[0] * dt, pose[1] + pd[1] * dt, pose[2] + pd[2] * dt];
+                    let rd = point_c_velocity(
+                        d,
+                        desired.pose[2],
+                        desired.velocity[0],
+                        desired.velocity[1],
+                    );
+                    let p = [
+                        pose[0] + pd[0] * dt,
+                        pose[1] + pd[1] * dt,
+                        pose[2] + pd[2] * dt,
+                    ];
                     let r = DesiredState {
                         pose: [
                             desired.pose[0] + rd[0] * dt,

@@ -386,6 +386,15 @@ impl TrackingController {
         true
     }
 
+    /// The safe output for a tick whose input cannot be used: the integral and the gain are
+    /// frozen over it (as on a saturated tick), so that a sensor fault never winds them up.
+    fn reject_input(&mut self, tick: u64, flags: u32) -> ControlOutput {
+        self.last_tick = Some(tick);
+        self.last_frozen = true;
+        self.previous_eta_c = None;
+        self.safe_output(flags)
+    }
+
     fn safe_output(&self, flags: u32) -> ControlOutput {
         ControlOutput {
             voltage_v: [0.0; 2],
@@ -401,8 +410,8 @@ impl TrackingController {
     fn integrate(&mut self, velocity_error: &Vector2<f64>, sliding: &Vector2<f64>) {
         let h = self.period_s;
         let mut integral = self.integral + velocity_error * h;
-        let mut gamma =
-            self.gamma_hat + (sliding.abs() - self.gamma_hat * self.config.alpha2) * (h / self.config.alpha1);
+        let mut gamma = self.gamma_hat
+            + (sliding.abs() - self.gamma_hat * self.config.alpha2) * (h / self.config.alpha1);
         if let Some(limit) = self.config.integral_limit {
             for i in 0..2 {
                 integral[i] = integral[i].clamp(-limit[i], limit[i]);
@@ -416,10 +425,14 @@ impl TrackingController {
         self.gamma_hat = gamma;
     }
 
-    /// Computes the voltages for the measurement taken at plant tick `tick`. The tick must be later
-    /// than the previous step's and at most `max_catch_up_ticks` ahead of the reference; otherwise,
-    /// and for non-finite input, the output is the safe one (zero voltage) with a flag, and the
-    /// controller's state is left unchanged. Allocation-free.
+    /// Computes the voltages for the measurement taken at plant tick `tick`. Allocation-free.
+    ///
+    /// Safe output (zero voltage, [`controller_flags::SAFE_OUTPUT`] and a reason flag):
+    /// - the tick is not later than the previous step's, or more than `max_catch_up_ticks` ahead
+    ///   (`INVALID_TICK`): nothing changes;
+    /// - the input is NaN or infinite (`NON_FINITE_INPUT`), or the voltage overflows
+    ///   (`NON_FINITE_OUTPUT`): the reference still advances to `tick`, the integral and the gain
+    ///   are frozen over the tick.
     pub fn step(&mut self, tick: u64, pose: [f64; 3], velocity: [f64; 2]) -> ControlOutput {
         let max_ahead = self.config.max_catch_up_ticks;
         let tick_valid = self
@@ -430,16 +443,14 @@ impl TrackingController {
         if !tick_valid {
             return self.safe_output(controller_flags::INVALID_TICK);
         }
+        // The reference depends on time alone: it follows the tick even when the input is bad.
+        self.reference.advance_to(tick);
+        let desired = self.reference.desired();
         if !pose.iter().chain(&velocity).all(|x| x.is_finite()) {
-            return self.safe_output(controller_flags::NON_FINITE_INPUT);
+            return self.reject_input(tick, controller_flags::NON_FINITE_INPUT);
         }
-        // Work on a copy of the state; commit it only if the output is finite.
-        let before = (
-            self.integral,
-            self.gamma_hat,
-            self.reference.tick(),
-            self.reference.pose(),
-        );
+        // Work on a copy of the integral and gain; commit them only if the output is finite.
+        let before = (self.integral, self.gamma_hat);
         if let Some(last) = self.last_tick
             && !self.last_frozen
         {
@@ -449,8 +460,6 @@ impl TrackingController {
                 self.integrate(&held_error, &held_sliding);
             }
         }
-        self.reference.advance_to(tick);
-        let desired = self.reference.desired();
         let kinematic = self
             .gains
             .compute(self.model.d_m, &desired, &pose, &velocity);
@@ -480,18 +489,19 @@ impl TrackingController {
             DynamicLaw::Tanh => {
                 let gamma = Vector2::from(self.config.smc_gamma);
                 let eps = self.config.boundary_layer;
-                (gamma, gamma.component_mul(&sliding.map(|s| (s / eps).tanh())))
+                (
+                    gamma,
+                    gamma.component_mul(&sliding.map(|s| (s / eps).tanh())),
+                )
             }
         };
         // Eq. 18: u = Ba^-1 (etadot_c + C e_v - Aa(eta) eta + sigma(S)).
-        let demanded = etadot_c + c.component_mul(&velocity_error) - self.model.aa(eta.y) * eta
-            + sigma;
+        let demanded =
+            etadot_c + c.component_mul(&velocity_error) - self.model.aa(eta.y) * eta + sigma;
         let mut voltage = self.model.ba_inv * demanded;
         if !voltage.iter().all(|u| u.is_finite()) {
-            self.integral = before.0;
-            self.gamma_hat = before.1;
-            self.reference.restore(before.2, before.3);
-            return self.safe_output(controller_flags::NON_FINITE_OUTPUT);
+            (self.integral, self.gamma_hat) = before;
+            return self.reject_input(tick, controller_flags::NON_FINITE_OUTPUT);
         }
         let mut flags = 0;
         if let Some(limit) = self.voltage_limit_v {
@@ -544,8 +554,16 @@ mod tests {
     fn paper_initial_voltage() {
         let mut ctrl = controller(ControllerConfig::default(), None);
         let out = ctrl.step(0, [0.3, 0.4, 0.0], [0.0, 0.0]);
-        assert!((out.voltage_v[0] - -10.953).abs() < 5e-4, "{:?}", out.voltage_v);
-        assert!((out.voltage_v[1] - 10.990).abs() < 5e-4, "{:?}", out.voltage_v);
+        assert!(
+            (out.voltage_v[0] - -10.953).abs() < 5e-4,
+            "{:?}",
+            out.voltage_v
+        );
+        assert!(
+            (out.voltage_v[1] - 10.990).abs() < 5e-4,
+            "{:?}",
+            out.voltage_v
+        );
         assert_eq!(out.flags, 0);
         // After the step: I_1 = h e_v,0 and gamma_1 = (h / alpha1) |S_0|.
         let snapshot = ctrl.snapshot();
@@ -554,7 +572,7 @@ mod tests {
     }
 
     #[test]
-    fn non_finite_input_gives_zero_voltage_and_keeps_state() {
+    fn non_finite_input_gives_zero_voltage_and_freezes_integral_and_gain() {
         let mut ctrl = controller(ControllerConfig::default(), None);
         ctrl.step(0, [0.3, 0.4, 0.0], [0.0, 0.0]);
         let before = ctrl.snapshot();
@@ -562,12 +580,18 @@ mod tests {
         assert_eq!(out.voltage_v, [0.0, 0.0]);
         assert!(out.is_safe_output());
         assert_ne!(out.flags & controller_flags::NON_FINITE_INPUT, 0);
-        assert_eq!(ctrl.snapshot(), before);
-        let out = ctrl.step(1, [0.3, 0.4, 0.0], [f64::INFINITY, 0.0]);
+        let out = ctrl.step(2, [0.3, 0.4, 0.0], [f64::INFINITY, 0.0]);
         assert!(out.is_safe_output());
-        // It resumes when valid input returns.
-        let out = ctrl.step(1, [0.3, 0.4, 0.0], [0.0, 0.0]);
+        let after = ctrl.snapshot();
+        assert_eq!(after.integral_ev, before.integral_ev);
+        assert_eq!(after.gamma_hat, before.gamma_hat);
+        assert_eq!(after.reference_tick, 2, "the reference follows time");
+        // It resumes when valid input returns, without integrating over the bad ticks.
+        let out = ctrl.step(3, [0.3, 0.4, 0.0], [0.0, 0.0]);
         assert!(!out.is_safe_output());
+        let resumed = ctrl.snapshot();
+        let expected = before.integral_ev[1] + 1e-3 * resumed.last_velocity_error[1];
+        assert!((resumed.integral_ev[1] - expected).abs() < 1e-15);
     }
 
     #[test]
@@ -577,6 +601,7 @@ mod tests {
         assert!(out.is_safe_output());
         assert_ne!(out.flags & controller_flags::NON_FINITE_OUTPUT, 0);
         assert_eq!(ctrl.snapshot().integral_ev, [0.0, 0.0]);
+        assert_eq!(ctrl.snapshot().gamma_hat, [0.0, 0.0]);
     }
 
     #[test]
@@ -589,7 +614,11 @@ mod tests {
         assert_ne!(back.flags & controller_flags::INVALID_TICK, 0);
         let far = ctrl.step(5 + 1001, [0.3, 0.4, 0.0], [0.0; 2]);
         assert_ne!(far.flags & controller_flags::INVALID_TICK, 0);
-        assert!(!ctrl.step(5 + 1000, [0.3, 0.4, 0.0], [0.0; 2]).is_safe_output());
+        assert!(
+            !ctrl
+                .step(5 + 1000, [0.3, 0.4, 0.0], [0.0; 2])
+                .is_safe_output()
+        );
     }
 
     #[test]

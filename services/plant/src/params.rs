@@ -5,9 +5,10 @@ use serde::Deserialize;
 
 use crate::ParameterError;
 
-/// Geometry, mass and motor constants of the robot (paper Table I). Field names are the TOML keys.
+/// Geometry, mass and motor constants of the robot (paper Table I). Field names are the TOML keys;
+/// a key left out takes its Table I value.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct RobotParams {
     /// Distance from the axle midpoint P to point C (the centre of mass), m. Table I: 0.15.
     pub d_m: f64,
@@ -174,7 +175,12 @@ mod tests {
         assert!((dynamics.aa22_per_s - -42.515).abs() < 1e-3);
         let expected = Matrix2::new(8.1, 8.1, 1.458, -1.458);
         assert!((dynamics.ba - expected).abs().max() < 1e-12);
-        assert!((dynamics.ba * dynamics.ba_inv - Matrix2::identity()).abs().max() < 1e-12);
+        assert!(
+            (dynamics.ba * dynamics.ba_inv - Matrix2::identity())
+                .abs()
+                .max()
+                < 1e-12
+        );
     }
 
     #[test]

@@ -4,10 +4,10 @@
 use nalgebra::{SVector, Vector2};
 use serde::Deserialize;
 
+use crate::ParameterError;
 use crate::disturbance::{Disturbance, DisturbanceSpec};
 use crate::kinematics::{point_c_velocity, rk4_step};
 use crate::params::{Dynamics, RobotParams};
-use crate::ParameterError;
 
 /// Default number of RK4 sub-steps per control period (MODEL.md: 10 sub-steps of 0.1 ms).
 pub const DEFAULT_SUBSTEPS: u32 = 10;

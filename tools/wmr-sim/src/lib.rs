@@ -175,7 +175,10 @@ fn summarise(
             variation[1] += (row.u_l - previous.u_l).abs();
         }
         if 2 * k >= rows.len() {
-            for (m, e) in max_second_half.iter_mut().zip([row.e_x, row.e_y, row.e_phi]) {
+            for (m, e) in max_second_half
+                .iter_mut()
+                .zip([row.e_x, row.e_y, row.e_phi])
+            {
                 *m = m.max(e.abs());
             }
         }
@@ -192,7 +195,10 @@ fn summarise(
         max_abs_voltage_v,
         final_pose_error: last.kinematic.pose_error,
         final_velocity_error: last.velocity_error,
-        final_v0: scenario.controller.kinematic_gains().lyapunov_v0(&last.kinematic.pose_error),
+        final_v0: scenario
+            .controller
+            .kinematic_gains()
+            .lyapunov_v0(&last.kinematic.pose_error),
         max_abs_pose_error_second_half: max_second_half,
         chattering_v_per_s: [variation[0] / duration_s, variation[1] / duration_s],
         chattering_index_v: [variation[0] / transitions, variation[1] / transitions],

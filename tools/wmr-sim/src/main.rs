@@ -2,6 +2,7 @@
 //! `trajectory.csv` and `summary.json`.
 
 use std::path::PathBuf;
+use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
@@ -12,14 +13,14 @@ use wmr_controller::DynamicLaw;
 #[derive(Debug, Parser)]
 #[command(version, about)]
 struct Args {
-    /// Built-in scenario: paper (default), nodist, sin.
+    /// Built-in scenario: paper (default), nodist, sin, driver24v.
     #[arg(long, conflicts_with = "config")]
     scenario: Option<String>,
     /// Scenario file (TOML; keys documented in config/README.md).
     #[arg(long)]
     config: Option<PathBuf>,
     /// Simulated time, s (default: the scenario's timing.duration_s).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     duration: Option<f64>,
     /// Run directory (default: runs/sim/<scenario>-<law>).
     #[arg(long)]
@@ -52,7 +53,17 @@ impl From<LawArg> for DynamicLaw {
     }
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> ExitCode {
+    match run() {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(error) => {
+            eprintln!("wmr-sim: error: {error:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("WMR_LOG")
@@ -86,7 +97,10 @@ fn main() -> anyhow::Result<()> {
     wmr_sim::write_run(&run, &out)?;
     if !args.quiet {
         let s = &run.summary;
-        println!("wmr-sim: scenario {} ({} law), {} s, {} steps", s.scenario, s.law, s.duration_s, s.steps);
+        println!(
+            "wmr-sim: scenario {} ({} law), {} s, {} steps",
+            s.scenario, s.law, s.duration_s, s.steps
+        );
         println!("  IAE              [{:.4}, {:.4}]", s.iae[0], s.iae[1]);
         println!(
             "  final pose error [{:.3e} m, {:.3e} m, {:.3e} rad]",

@@ -1,0 +1,105 @@
+//! Proof that the real-time paths of the libraries allocate nothing: a counting global allocator
+//! counts every allocation made on the test's own thread while the hot loop runs.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use wmr_rt::config::Scenario;
+use wmr_rt::controller::DynamicLaw;
+
+struct CountingAllocator;
+
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
+thread_local! {
+    /// Only allocations made on a thread that set this are counted (the harness has others).
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+}
+
+fn note_allocation() {
+    if COUNTING.with(Cell::get) {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+// SAFETY: forwards every call to the system allocator unchanged; only counts.
+unsafe impl GlobalAlloc for CountingAllocator {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        note_allocation();
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        note_allocation();
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        note_allocation();
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: CountingAllocator = CountingAllocator;
+
+/// Allocations made on this thread while `f` runs.
+fn allocations_during(f: impl FnOnce()) -> u64 {
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    COUNTING.with(|c| c.set(true));
+    f();
+    COUNTING.with(|c| c.set(false));
+    ALLOCATIONS.load(Ordering::Relaxed) - before
+}
+
+#[test]
+fn the_counter_sees_an_allocation() {
+    // Guards against a counter that can never fire.
+    let n = allocations_during(|| {
+        std::hint::black_box(Vec::<u8>::with_capacity(16));
+    });
+    assert_eq!(n, 1);
+}
+
+#[test]
+fn controller_step_and_plant_advance_allocate_nothing() {
+    for (name, law) in [
+        ("paper", DynamicLaw::Asmc),
+        ("paper", DynamicLaw::Smc),
+        ("paper", DynamicLaw::Tanh),
+        ("driver24v", DynamicLaw::Asmc),
+        ("sin", DynamicLaw::Asmc),
+    ] {
+        let mut scenario = Scenario::builtin(name).unwrap();
+        scenario.controller.law = law;
+        // A noise term exercises the band-limited generator too.
+        scenario
+            .plant
+            .disturbance
+            .push(wmr_rt::plant::DisturbanceSpec::Noise {
+                std_dev: [0.1, 0.1],
+                cutoff_hz: 5.0,
+                seed: 1,
+                components: 16,
+            });
+        let mut plant = scenario.build_plant().unwrap();
+        let mut controller = scenario.build_controller().unwrap();
+        let n = allocations_during(|| {
+            for k in 0..5_000 {
+                let state = plant.state();
+                let out = controller.step(k, state.pose, state.velocity);
+                // Faulty inputs and skipped ticks take other branches; they must not allocate either.
+                if k % 997 == 0 {
+                    std::hint::black_box(controller.step(k, [f64::NAN; 3], [0.0; 2]));
+                }
+                std::hint::black_box(controller.snapshot());
+                let ticks = if k % 1000 == 500 { 3 } else { 1 };
+                plant.advance(out.voltage_v, ticks);
+                std::hint::black_box(plant.wheel_speeds_rad_s());
+            }
+        });
+        assert_eq!(n, 0, "{name}/{law:?}: {n} allocations in the hot loop");
+    }
+}

@@ -1,0 +1,123 @@
+//! The `wmr-sim` command as a user runs it: files, formats, determinism, errors.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use wmr_shared_types::record::TRAJECTORY_HEADER;
+
+fn wmr_sim(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_wmr-sim"))
+        .args(args)
+        .output()
+        .expect("wmr-sim starts")
+}
+
+fn run_ok(out: &Path, extra: &[&str]) -> Output {
+    let mut args = vec!["--out", out.to_str().unwrap(), "--quiet"];
+    args.extend_from_slice(extra);
+    let output = wmr_sim(&args);
+    assert!(
+        output.status.success(),
+        "wmr-sim failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    output
+}
+
+#[test]
+fn writes_the_documented_csv_and_json() {
+    let dir = tempfile::tempdir().unwrap();
+    run_ok(dir.path(), &["--duration", "2"]);
+    let csv = std::fs::read_to_string(dir.path().join("trajectory.csv")).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(
+        lines.next().unwrap(),
+        "t,x,y,phi,v,w,x_d,y_d,phi_d,v_c,w_c,e_x,e_y,e_phi,s1,s2,gamma1,gamma2,u_r,u_l"
+    );
+    assert_eq!(TRAJECTORY_HEADER.join(","), csv.lines().next().unwrap());
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| l.split(',').map(|x| x.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(rows.len(), 2000);
+    assert!(rows.iter().all(|r| r.len() == 20));
+    assert_eq!(rows[0][0], 0.0);
+    assert!((rows[1999][0] - 1.999).abs() < 1e-12);
+
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
+            .unwrap();
+    for key in [
+        "iae",
+        "ise",
+        "max_abs_voltage_v",
+        "final_pose_error",
+        "chattering_v_per_s",
+        "steps",
+        "wall_time_s",
+    ] {
+        assert!(summary.get(key).is_some(), "summary.json lacks {key}");
+    }
+    assert_eq!(summary["steps"], 2000);
+    assert_eq!(summary["iae"].as_array().unwrap().len(), 2);
+    assert_eq!(summary["final_pose_error"].as_array().unwrap().len(), 3);
+    assert_eq!(summary["scenario"], "paper");
+    assert_eq!(summary["law"], "asmc");
+}
+
+#[test]
+fn two_runs_give_byte_identical_csv() {
+    let a = tempfile::tempdir().unwrap();
+    let b = tempfile::tempdir().unwrap();
+    run_ok(a.path(), &["--duration", "20", "--scenario", "sin"]);
+    run_ok(b.path(), &["--duration", "20", "--scenario", "sin"]);
+    let csv_a = std::fs::read(a.path().join("trajectory.csv")).unwrap();
+    let csv_b = std::fs::read(b.path().join("trajectory.csv")).unwrap();
+    assert!(csv_a.len() > 1_000_000);
+    assert!(csv_a == csv_b, "the CSVs differ");
+}
+
+#[test]
+fn law_flag_selects_the_dynamic_law() {
+    let dir = tempfile::tempdir().unwrap();
+    run_ok(dir.path(), &["--duration", "1", "--law", "smc"]);
+    let summary = std::fs::read_to_string(dir.path().join("summary.json")).unwrap();
+    assert!(summary.contains("\"law\": \"smc\""), "{summary}");
+}
+
+#[test]
+fn prints_a_human_summary() {
+    let dir = tempfile::tempdir().unwrap();
+    let output = wmr_sim(&["--duration", "1", "--out", dir.path().to_str().unwrap()]);
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(output.status.success());
+    assert!(
+        stdout.contains("IAE") && stdout.contains("real time"),
+        "{stdout}"
+    );
+}
+
+#[test]
+fn bad_arguments_give_clear_errors() {
+    let output = wmr_sim(&["--duration", "-1"]);
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("--duration = -1") && stderr.contains("> 0"),
+        "{stderr}"
+    );
+
+    let output = wmr_sim(&["--scenario", "nope"]);
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("unknown scenario `nope`"));
+
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "name = \"bad\"\n[robot]\nmass_kg = -1.0\n").unwrap();
+    let output = wmr_sim(&["--config", bad.to_str().unwrap()]);
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("robot.mass_kg") && stderr.contains("-1") && stderr.contains("> 0"),
+        "{stderr}"
+    );
+}

@@ -4,7 +4,7 @@
 
 use nalgebra::Vector3;
 use serde::Deserialize;
-use wmr_plant::{ParameterError, point_c_velocity, rk4_step};
+use wmr_plant::{AngleNear, ParameterError, point_c_velocity_from, rk4_step};
 
 /// The `[reference]` section of a scenario: `v_d = v_d_m_s`,
 /// `w_d(t) = w_d_offset_rad_s + w_d_amplitude_rad_s * sin(w_d_omega_rad_s * t + w_d_phase_rad)`.
@@ -72,13 +72,25 @@ impl ReferenceConfig {
         Ok(())
     }
 
+    /// Phase of the `w_d` sine at `t_s`, rad.
+    #[inline]
+    fn w_d_angle_rad(&self, t_s: f64) -> f64 {
+        self.w_d_omega_rad_s * t_s + self.w_d_phase_rad
+    }
+
     /// Desired body velocities `[v_d_m_s, w_d_rad_s]` at `t_s`.
     #[inline]
     pub fn velocity(&self, t_s: f64) -> [f64; 2] {
-        let angle = self.w_d_omega_rad_s * t_s + self.w_d_phase_rad;
+        self.velocity_near(t_s, &AngleNear::new(self.w_d_angle_rad(t_s)))
+    }
+
+    /// [`Self::velocity`] with the sine's phase anchored near `t_s` (no libm call).
+    #[inline]
+    fn velocity_near(&self, t_s: f64, phase: &AngleNear) -> [f64; 2] {
+        let sin = phase.sin_cos(self.w_d_angle_rad(t_s)).0;
         [
             self.v_d_m_s,
-            self.w_d_offset_rad_s + self.w_d_amplitude_rad_s * angle.sin(),
+            self.w_d_offset_rad_s + self.w_d_amplitude_rad_s * sin,
         ]
     }
 
@@ -169,12 +181,19 @@ impl ReferenceGenerator {
         }
         while self.tick < tick {
             let t0 = self.tick as f64 * self.period_s;
+            let phase = AngleNear::new(self.config.w_d_angle_rad(t0));
+            let heading = AngleNear::new(self.pose.z);
             let mut pose = self.pose;
             for j in 0..self.substeps {
                 let t = t0 + f64::from(j) * self.substep_s;
                 pose = rk4_step(t, &pose, self.substep_s, |t, q| {
-                    let [v_d, w_d] = self.config.velocity(t);
-                    Vector3::from(point_c_velocity(self.d_m, q.z, v_d, w_d))
+                    let [v_d, w_d] = self.config.velocity_near(t, &phase);
+                    Vector3::from(point_c_velocity_from(
+                        self.d_m,
+                        heading.sin_cos(q.z),
+                        v_d,
+                        w_d,
+                    ))
                 });
             }
             self.pose = pose;

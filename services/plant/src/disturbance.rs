@@ -11,6 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Deserialize;
 
 use crate::ParameterError;
+use crate::kinematics::AngleNear;
 
 /// Most disturbance terms one scenario may sum.
 pub const MAX_DISTURBANCE_TERMS: usize = 8;
@@ -220,29 +221,29 @@ impl Disturbance {
     /// `Fa(t)` at time `t_s`, `[m/s^2, rad/s^2]`.
     #[inline]
     pub fn value(&self, t_s: f64) -> Vector2<f64> {
-        let mut total = Vector2::zeros();
-        for term in &self.terms {
-            total += match term {
+        self.near(t_s).value(t_s)
+    }
+
+    /// An evaluator for times close to `t0_s` (within one control period): the sinusoids' phases
+    /// are anchored at `t0_s`, so each evaluation costs no libm call (see [`AngleNear`]).
+    #[inline]
+    pub fn near(&self, t0_s: f64) -> DisturbanceNear<'_> {
+        let anchors = self
+            .terms
+            .iter()
+            .map(|term| match term {
                 Term::Sine {
-                    amplitude,
                     omega_rad_s,
                     phase_rad,
-                } => amplitude * (omega_rad_s * t_s + phase_rad).sin(),
-                Term::Step {
-                    amplitude,
-                    start_s,
-                    end_s,
-                } => {
-                    if (*start_s..*end_s).contains(&t_s) {
-                        *amplitude
-                    } else {
-                        Vector2::zeros()
-                    }
-                }
-                Term::Noise(noise) => noise.value(t_s),
-            };
+                    ..
+                } => AngleNear::new(omega_rad_s * t0_s + phase_rad),
+                _ => AngleNear::new(0.0),
+            })
+            .collect();
+        DisturbanceNear {
+            terms: &self.terms,
+            anchors,
         }
-        total
     }
 
     /// An upper bound on `|Fa_i(t)|` per channel (Assumption 1's `delta`). For noise it is the sum
@@ -263,6 +264,43 @@ impl Disturbance {
             bound[1] += add[1];
         }
         bound
+    }
+}
+
+/// [`Disturbance`] evaluated near one instant (see [`Disturbance::near`]).
+#[derive(Debug, Clone)]
+pub struct DisturbanceNear<'a> {
+    terms: &'a ArrayVec<Term, MAX_DISTURBANCE_TERMS>,
+    anchors: ArrayVec<AngleNear, MAX_DISTURBANCE_TERMS>,
+}
+
+impl DisturbanceNear<'_> {
+    /// `Fa(t)` at time `t_s`, `[m/s^2, rad/s^2]`.
+    #[inline]
+    pub fn value(&self, t_s: f64) -> Vector2<f64> {
+        let mut total = Vector2::zeros();
+        for (term, anchor) in self.terms.iter().zip(&self.anchors) {
+            total += match term {
+                Term::Sine {
+                    amplitude,
+                    omega_rad_s,
+                    phase_rad,
+                } => amplitude * anchor.sin_cos(omega_rad_s * t_s + phase_rad).0,
+                Term::Step {
+                    amplitude,
+                    start_s,
+                    end_s,
+                } => {
+                    if (*start_s..*end_s).contains(&t_s) {
+                        *amplitude
+                    } else {
+                        Vector2::zeros()
+                    }
+                }
+                Term::Noise(noise) => noise.value(t_s),
+            };
+        }
+        total
     }
 }
 

@@ -3,11 +3,75 @@
 
 use nalgebra::SVector;
 
+/// Sine and cosine of angles close to a fixed anchor angle, without a libm call per evaluation.
+///
+/// RK4 evaluates `sin`/`cos` of the heading (and of time-driven sinusoids) at every stage, 40 times
+/// per 1 ms tick, always within a few mrad of the value at the tick's start. `AngleNear` computes
+/// `sin_cos` of the anchor once and then uses the angle-addition formulas with Taylor polynomials
+/// of the small offset `e`: for `|e| <= 0.03` rad the truncation error is below 1e-19, far under
+/// one ulp. Larger offsets fall back to `f64::sin_cos`. Results differ from a direct `sin_cos` by
+/// at most a couple of ulps, and are deterministic.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AngleNear {
+    anchor_rad: f64,
+    sin_anchor: f64,
+    cos_anchor: f64,
+}
+
+impl AngleNear {
+    /// Largest offset from the anchor served by the polynomials, rad.
+    pub const MAX_OFFSET_RAD: f64 = 0.03;
+
+    /// Anchors at `anchor_rad` (one `sin_cos` call).
+    #[inline]
+    pub fn new(anchor_rad: f64) -> Self {
+        let (sin_anchor, cos_anchor) = anchor_rad.sin_cos();
+        Self {
+            anchor_rad,
+            sin_anchor,
+            cos_anchor,
+        }
+    }
+
+    /// `(sin(angle), cos(angle))`.
+    #[inline]
+    pub fn sin_cos(&self, angle_rad: f64) -> (f64, f64) {
+        let e = angle_rad - self.anchor_rad;
+        if !(e.abs() <= Self::MAX_OFFSET_RAD) {
+            return angle_rad.sin_cos();
+        }
+        const S3: f64 = 1.0 / 6.0;
+        const S5: f64 = 1.0 / 20.0;
+        const S7: f64 = 1.0 / 42.0;
+        const C2: f64 = 0.5;
+        const C4: f64 = 1.0 / 12.0;
+        const C6: f64 = 1.0 / 30.0;
+        const C8: f64 = 1.0 / 56.0;
+        let e2 = e * e;
+        let sin_e = e * (1.0 - e2 * S3 * (1.0 - e2 * S5 * (1.0 - e2 * S7)));
+        let cos_e = 1.0 - e2 * C2 * (1.0 - e2 * C4 * (1.0 - e2 * C6 * (1.0 - e2 * C8)));
+        (
+            self.sin_anchor * cos_e + self.cos_anchor * sin_e,
+            self.cos_anchor * cos_e - self.sin_anchor * sin_e,
+        )
+    }
+}
+
 /// Velocity of point C in the world frame, eq. 2: `[xdot_m_s, ydot_m_s, phidot_rad_s]` for heading
 /// `phi_rad` and body velocities `v_m_s`, `w_rad_s`, with C at `d_m` ahead of the axle.
 #[inline]
 pub fn point_c_velocity(d_m: f64, phi_rad: f64, v_m_s: f64, w_rad_s: f64) -> [f64; 3] {
-    let (sin, cos) = phi_rad.sin_cos();
+    point_c_velocity_from(d_m, phi_rad.sin_cos(), v_m_s, w_rad_s)
+}
+
+/// [`point_c_velocity`] with `(sin phi, cos phi)` already known.
+#[inline]
+pub fn point_c_velocity_from(
+    d_m: f64,
+    (sin, cos): (f64, f64),
+    v_m_s: f64,
+    w_rad_s: f64,
+) -> [f64; 3] {
     [
         v_m_s * cos - d_m * w_rad_s * sin,
         v_m_s * sin + d_m * w_rad_s * cos,
@@ -49,6 +113,23 @@ mod tests {
         };
         let ratio = error(10) / error(20);
         assert!((14.0..18.0).contains(&ratio), "ratio {ratio}");
+    }
+
+    #[test]
+    fn angle_near_matches_libm_to_a_few_ulps() {
+        for anchor in [0.0, 0.7, -2.5, 3.2, 1e3] {
+            let near = AngleNear::new(anchor);
+            for i in -300..=300 {
+                let angle = anchor + f64::from(i) * 1e-4;
+                let (s, c) = near.sin_cos(angle);
+                let (s_ref, c_ref) = angle.sin_cos();
+                assert!((s - s_ref).abs() <= 4.0 * f64::EPSILON, "{anchor} {i}");
+                assert!((c - c_ref).abs() <= 4.0 * f64::EPSILON, "{anchor} {i}");
+            }
+            // Far from the anchor (and for NaN) it falls back to libm.
+            assert_eq!(near.sin_cos(anchor + 1.0), (anchor + 1.0).sin_cos());
+            assert!(near.sin_cos(f64::NAN).0.is_nan());
+        }
     }
 
     #[test]

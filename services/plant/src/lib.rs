@@ -9,7 +9,7 @@ pub mod params;
 pub mod plant;
 
 pub use disturbance::{Disturbance, DisturbanceSpec};
-pub use kinematics::{point_c_velocity, rk4_step};
+pub use kinematics::{AngleNear, point_c_velocity, point_c_velocity_from, rk4_step};
 pub use params::{Dynamics, RobotParams};
 pub use plant::{AppliedVoltage, Plant, PlantConfig, PlantState};
 

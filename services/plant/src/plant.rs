@@ -5,8 +5,8 @@ use nalgebra::{SVector, Vector2};
 use serde::Deserialize;
 
 use crate::ParameterError;
-use crate::disturbance::{Disturbance, DisturbanceSpec};
-use crate::kinematics::{point_c_velocity, rk4_step};
+use crate::disturbance::{Disturbance, DisturbanceNear, DisturbanceSpec};
+use crate::kinematics::{AngleNear, point_c_velocity_from, rk4_step};
 use crate::params::{Dynamics, RobotParams};
 
 /// Default number of RK4 sub-steps per control period (MODEL.md: 10 sub-steps of 0.1 ms).
@@ -200,14 +200,21 @@ impl Plant {
         applied
     }
 
-    /// The state derivative `[xdot, ydot, phidot, vdot, wdot]` at `t_s` for voltage `u_v`.
+    /// The state derivative `[xdot, ydot, phidot, vdot, wdot]` at `t_s`, with the input term
+    /// `Ba u` precomputed for the tick and sines anchored at the tick's start.
     #[inline]
-    fn derivative(&self, t_s: f64, s: &SVector<f64, 5>, u_v: &Vector2<f64>) -> SVector<f64, 5> {
-        let [xdot, ydot, phidot] = point_c_velocity(self.dynamics.d_m, s[2], s[3], s[4]);
+    fn derivative(
+        &self,
+        t_s: f64,
+        s: &SVector<f64, 5>,
+        ba_u: &Vector2<f64>,
+        heading: &AngleNear,
+        disturbance: &DisturbanceNear<'_>,
+    ) -> SVector<f64, 5> {
+        let [xdot, ydot, phidot] =
+            point_c_velocity_from(self.dynamics.d_m, heading.sin_cos(s[2]), s[3], s[4]);
         let eta = Vector2::new(s[3], s[4]);
-        let etadot = self
-            .dynamics
-            .acceleration(&eta, u_v, &self.disturbance.value(t_s));
+        let etadot = self.dynamics.aa(eta.y) * eta + ba_u + disturbance.value(t_s);
         SVector::from([xdot, ydot, phidot, etadot.x, etadot.y])
     }
 
@@ -216,13 +223,17 @@ impl Plant {
     /// follows the clock, nothing is replayed. Allocation-free.
     pub fn advance(&mut self, request_v: [f64; 2], ticks: u64) -> AppliedVoltage {
         let applied = self.apply_driver(request_v);
-        let u = Vector2::from(applied.voltage_v);
+        let ba_u = self.dynamics.ba * Vector2::from(applied.voltage_v);
         for _ in 0..ticks {
             let t0 = self.time_s();
+            let heading = AngleNear::new(self.state[2]);
+            let disturbance = self.disturbance.near(t0);
             let mut state = self.state;
             for j in 0..self.substeps {
                 let t = t0 + f64::from(j) * self.substep_s;
-                state = rk4_step(t, &state, self.substep_s, |t, s| self.derivative(t, s, &u));
+                state = rk4_step(t, &state, self.substep_s, |t, s| {
+                    self.derivative(t, s, &ba_u, &heading, &disturbance)
+                });
             }
             self.state = state;
             self.tick += 1;

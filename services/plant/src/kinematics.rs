@@ -37,7 +37,8 @@ impl AngleNear {
     #[inline]
     pub fn sin_cos(&self, angle_rad: f64) -> (f64, f64) {
         let e = angle_rad - self.anchor_rad;
-        if !(e.abs() <= Self::MAX_OFFSET_RAD) {
+        // NaN offsets also take the libm path.
+        if e.is_nan() || e.abs() > Self::MAX_OFFSET_RAD {
             return angle_rad.sin_cos();
         }
         const S3: f64 = 1.0 / 6.0;

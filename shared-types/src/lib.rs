@@ -105,6 +105,24 @@ pub mod sensor_flags {
     pub const FAULT_INJECTED: u32 = 1 << 4;
 }
 
+/// Timing of one loop iteration, measured by the process that publishes the sample (CLOCK_MONOTONIC,
+/// ns). These per-tick figures feed the jitter and latency histograms.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("wmr_rt.LoopTiming.v1")]
+pub struct LoopTiming {
+    /// The absolute deadline this iteration was scheduled for (0 in lockstep mode).
+    pub deadline_ns: u64,
+    /// Actual wake-up time minus the deadline (0 in lockstep mode).
+    pub wakeup_latency_ns: u64,
+    /// This wake-up minus the previous one.
+    pub period_ns: u64,
+    /// Wake-up to publish of the *previous* iteration (this one's is not known until it publishes).
+    pub previous_compute_ns: u64,
+    /// Deadlines missed so far (late wake-ups that skipped whole periods), total.
+    pub deadline_misses_total: u64,
+}
+
 /// Measurement published by the plant every tick: the robot's state at `tick`, before the command
 /// for that tick is applied.
 #[repr(C)]
@@ -129,6 +147,11 @@ pub struct SensorSample {
     pub command_seq: u64,
     /// Ticks missed since the plant started (late wake-ups), total.
     pub missed_ticks_total: u64,
+    /// Loop latency of the last command received: this plant's publish of the sensor sample it
+    /// was computed from to its arrival here, in ns (0: none yet).
+    pub loop_latency_ns: u64,
+    /// The plant loop's timing for this tick.
+    pub timing: LoopTiming,
     /// [`sensor_flags`] bits.
     pub flags: u32,
     /// Padding, always 0.
@@ -242,6 +265,10 @@ pub struct ControllerTelemetry {
     pub sensor_seq: u64,
     /// Plant tick of that sample.
     pub tick: u64,
+    /// The measurement used: pose `[x_m, y_m, phi_rad]` at `tick`.
+    pub measured_pose: [f64; 3],
+    /// The measurement used: body velocities `[v_m_s, w_rad_s]` at `tick`.
+    pub measured_velocity: [f64; 2],
     /// Desired pose `[x_d_m, y_d_m, phi_d_rad]` at `tick`.
     pub reference_pose: [f64; 3],
     /// Virtual velocities from the kinematic law `[v_c_m_s, w_c_rad_s]`.
@@ -260,6 +287,12 @@ pub struct ControllerTelemetry {
     pub mode: u32,
     /// Padding, always 0.
     pub reserved: u32,
+    /// Age of the sensor sample when the step used it (use time minus its publish time), ns.
+    pub sample_age_ns: u64,
+    /// Sensor publish to controller receive, ns.
+    pub ipc_hop_ns: u64,
+    /// The controller loop's timing for this step.
+    pub timing: LoopTiming,
     /// State after this step, for warm restarts.
     pub state: ControllerState,
 }
@@ -337,6 +370,7 @@ mod tests {
         let suffix = format!(".v{LAYOUT_VERSION}");
         for name in [
             type_name_of::<Header>(),
+            type_name_of::<LoopTiming>(),
             type_name_of::<SensorSample>(),
             type_name_of::<ActuatorCommand>(),
             type_name_of::<ControllerState>(),
@@ -356,15 +390,29 @@ mod tests {
             "bump the sizes below together with the version"
         );
         assert_eq!(size_of::<Header>(), 24);
+        assert_eq!(size_of::<LoopTiming>(), 40);
         assert_eq!(
             size_of::<SensorSample>(),
-            24 + 16 + 24 + 16 + 16 + 16 + 16 + 8
+            24 + 16 + 24 + 16 + 16 + 16 + 16 + 8 + 40 + 8
         );
         assert_eq!(size_of::<ActuatorCommand>(), 24 + 24 + 16 + 8);
         assert_eq!(size_of::<ControllerState>(), 16 + 24 + 16 * 5 + 8);
         assert_eq!(
             size_of::<ControllerTelemetry>(),
-            24 + 16 + 24 + 16 + 24 + 16 + 16 + 16 + 16 + 8 + size_of::<ControllerState>()
+            24 + 16
+                + 24
+                + 16
+                + 24
+                + 16
+                + 24
+                + 16
+                + 16
+                + 16
+                + 16
+                + 8
+                + 16
+                + 40
+                + size_of::<ControllerState>()
         );
         assert_eq!(size_of::<Event>(), 24 + 8 + 16 + 16);
         for align in [

@@ -54,3 +54,33 @@ pub struct TrajectoryRow {
     /// Left motor voltage, V.
     pub u_l: f64,
 }
+
+impl TrajectoryRow {
+    /// The row of one controller step, from the telemetry it published: the measurement it used,
+    /// and what it computed from it. `period_s` turns the tick into time.
+    pub fn from_telemetry(telemetry: &crate::ControllerTelemetry, period_s: f64) -> Self {
+        let t = telemetry;
+        Self {
+            t: t.tick as f64 * period_s,
+            x: t.measured_pose[0],
+            y: t.measured_pose[1],
+            phi: t.measured_pose[2],
+            v: t.measured_velocity[0],
+            w: t.measured_velocity[1],
+            x_d: t.reference_pose[0],
+            y_d: t.reference_pose[1],
+            phi_d: t.reference_pose[2],
+            v_c: t.virtual_velocity[0],
+            w_c: t.virtual_velocity[1],
+            e_x: t.pose_error[0],
+            e_y: t.pose_error[1],
+            e_phi: t.pose_error[2],
+            s1: t.sliding[0],
+            s2: t.sliding[1],
+            gamma1: t.gamma_hat[0],
+            gamma2: t.gamma_hat[1],
+            u_r: t.voltage_v[0],
+            u_l: t.voltage_v[1],
+        }
+    }
+}

@@ -12,7 +12,9 @@ pub mod reference;
 use nalgebra::Vector2;
 use serde::Deserialize;
 use wmr_plant::{Dynamics, ParameterError, RobotParams};
-use wmr_shared_types::{ControllerState, controller_flags, controller_state_flags};
+use wmr_shared_types::{
+    ControllerState, ControllerTelemetry, controller_flags, controller_state_flags,
+};
 
 pub use kinematic::{ErrorRotation, KinematicGains, KinematicLaw, KinematicOutput};
 pub use reference::{DesiredState, ReferenceConfig, ReferenceGenerator};
@@ -241,6 +243,29 @@ impl ControlOutput {
     /// Whether the voltage is the safe output rather than the control law's.
     pub fn is_safe_output(&self) -> bool {
         self.flags & controller_flags::SAFE_OUTPUT != 0
+    }
+
+    /// Writes this step's figures into `telemetry` (everything but the header, the sensor's
+    /// sequence number, the timing fields and the state snapshot, which the caller owns):
+    /// the one place that maps a step to the published record.
+    pub fn fill_telemetry(
+        &self,
+        tick: u64,
+        pose: [f64; 3],
+        velocity: [f64; 2],
+        telemetry: &mut ControllerTelemetry,
+    ) {
+        telemetry.tick = tick;
+        telemetry.measured_pose = pose;
+        telemetry.measured_velocity = velocity;
+        telemetry.reference_pose = self.desired.pose;
+        telemetry.virtual_velocity = self.kinematic.eta_c;
+        telemetry.pose_error = self.kinematic.pose_error;
+        telemetry.velocity_error = self.velocity_error;
+        telemetry.sliding = self.sliding;
+        telemetry.gamma_hat = self.gamma;
+        telemetry.voltage_v = self.voltage_v;
+        telemetry.mode = self.flags;
     }
 }
 

@@ -10,7 +10,7 @@ use serde::Serialize;
 use wmr_config::Scenario;
 use wmr_controller::ControlOutput;
 use wmr_plant::PlantState;
-use wmr_shared_types::controller_flags;
+use wmr_shared_types::{ControllerTelemetry, controller_flags};
 use wmr_shared_types::record::TrajectoryRow;
 
 /// Figures of one closed-loop run, written as `summary.json`.
@@ -63,38 +63,18 @@ pub struct SimRun {
     pub summary: Summary,
 }
 
-/// The row for tick time `t_s`: the state before `u_k` and the controller's output from it.
-pub fn trajectory_row(t_s: f64, state: &PlantState, out: &ControlOutput) -> TrajectoryRow {
-    let [x, y, phi] = state.pose;
-    let [v, w] = state.velocity;
-    let [x_d, y_d, phi_d] = out.desired.pose;
-    let [v_c, w_c] = out.kinematic.eta_c;
-    let [e_x, e_y, e_phi] = out.kinematic.pose_error;
-    let [s1, s2] = out.sliding;
-    let [gamma1, gamma2] = out.gamma;
-    let [u_r, u_l] = out.voltage_v;
-    TrajectoryRow {
-        t: t_s,
-        x,
-        y,
-        phi,
-        v,
-        w,
-        x_d,
-        y_d,
-        phi_d,
-        v_c,
-        w_c,
-        e_x,
-        e_y,
-        e_phi,
-        s1,
-        s2,
-        gamma1,
-        gamma2,
-        u_r,
-        u_l,
-    }
+/// The row for tick `tick`: the state before `u_k` and the controller's output from it, built
+/// through the same telemetry record the real-time controller publishes (so that a lockstep run
+/// of the processes and this simulator write identical rows).
+pub fn trajectory_row(
+    tick: u64,
+    period_s: f64,
+    state: &PlantState,
+    out: &ControlOutput,
+) -> TrajectoryRow {
+    let mut telemetry = ControllerTelemetry::default();
+    out.fill_telemetry(tick, state.pose, state.velocity, &mut telemetry);
+    TrajectoryRow::from_telemetry(&telemetry, period_s)
 }
 
 /// Runs the closed loop of `scenario` for `duration_s` (rounded to whole ticks).
@@ -125,7 +105,7 @@ pub fn simulate(scenario: &Scenario, duration_s: f64) -> anyhow::Result<SimRun> 
         let state = plant.state();
         last_output = controller.step(k, state.pose, state.velocity);
         counts.add(last_output.flags);
-        rows.push(trajectory_row(k as f64 * h, &state, &last_output));
+        rows.push(trajectory_row(k, h, &state, &last_output));
         plant.advance(last_output.voltage_v, 1);
     }
     let wall_time_s = start.elapsed().as_secs_f64();

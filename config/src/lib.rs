@@ -116,6 +116,119 @@ pub struct ActuatorConfig {
     pub voltage_limit_v: Option<f64>,
 }
 
+/// How the controller's loop is triggered in real-time mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControllerTrigger {
+    /// Its own absolute-deadline loop, `controller_phase_offset_s` after the plant's tick.
+    #[default]
+    Timer,
+    /// Woken by the plant's "sensor published" event through a WaitSet.
+    Sensor,
+}
+
+/// How the processes advance time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StackMode {
+    /// Wall-clock 1 kHz loops on CLOCK_MONOTONIC absolute deadlines.
+    #[default]
+    Realtime,
+    /// No wall clock: the plant advances one tick only when that tick's command has arrived.
+    Lockstep,
+}
+
+impl StackMode {
+    /// The name used in files and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Realtime => "realtime",
+            Self::Lockstep => "lockstep",
+        }
+    }
+}
+
+/// Real-time set-up of one process (`[runtime.plant]`, `[runtime.controller]`, `[runtime.logger]`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProcessRtConfig {
+    /// SCHED_FIFO priority 1-99 of the loop thread; absent: SCHED_OTHER.
+    #[serde(default)]
+    pub priority: Option<u8>,
+    /// CPU the loop thread is pinned to; absent: not pinned.
+    #[serde(default)]
+    pub cpu: Option<usize>,
+}
+
+/// The `[runtime]` section: how the real-time stack runs this scenario.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RuntimeConfig {
+    /// `realtime` (default) or `lockstep`; `--mode` overrides it.
+    #[serde(default)]
+    pub mode: StackMode,
+    /// `timer` (default) or `sensor`.
+    #[serde(default)]
+    pub controller_trigger: ControllerTrigger,
+    /// Delay of the controller's deadlines after the plant's, s: 0 <= offset < period.
+    /// Default 0.0002 (200 us).
+    #[serde(default = "default_phase_offset_s")]
+    pub controller_phase_offset_s: f64,
+    /// `mlockall` the loop processes. Default true.
+    #[serde(default = "default_true")]
+    pub lock_memory: bool,
+    /// Samples the logger's subscribers buffer per topic (safe overflow beyond). Default 8192.
+    #[serde(default = "default_logger_buffer")]
+    pub logger_buffer_samples: usize,
+    /// How long a process waits for its peers at start-up, s. Default 10.
+    #[serde(default = "default_startup_timeout_s")]
+    pub startup_timeout_s: f64,
+    /// Plant loop thread. Default: SCHED_FIFO 80, not pinned.
+    #[serde(default = "default_loop_rt")]
+    pub plant: ProcessRtConfig,
+    /// Controller loop thread. Default: SCHED_FIFO 80, not pinned.
+    #[serde(default = "default_loop_rt")]
+    pub controller: ProcessRtConfig,
+    /// Logger's draining thread. Default: SCHED_OTHER, not pinned.
+    #[serde(default)]
+    pub logger: ProcessRtConfig,
+}
+
+fn default_phase_offset_s() -> f64 {
+    0.0002
+}
+fn default_true() -> bool {
+    true
+}
+fn default_logger_buffer() -> usize {
+    8192
+}
+fn default_startup_timeout_s() -> f64 {
+    10.0
+}
+fn default_loop_rt() -> ProcessRtConfig {
+    ProcessRtConfig {
+        priority: Some(80),
+        cpu: None,
+    }
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        Self {
+            mode: StackMode::default(),
+            controller_trigger: ControllerTrigger::default(),
+            controller_phase_offset_s: default_phase_offset_s(),
+            lock_memory: true,
+            logger_buffer_samples: default_logger_buffer(),
+            startup_timeout_s: default_startup_timeout_s(),
+            plant: default_loop_rt(),
+            controller: default_loop_rt(),
+            logger: ProcessRtConfig::default(),
+        }
+    }
+}
+
 /// A complete scenario: the robot, its disturbance, the reference and the controller.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -146,6 +259,9 @@ pub struct Scenario {
     /// `[controller]`.
     #[serde(default)]
     pub controller: ControllerConfig,
+    /// `[runtime]`: how the real-time stack runs it.
+    #[serde(default)]
+    pub runtime: RuntimeConfig,
 }
 
 impl fmt::Display for Scenario {
@@ -247,6 +363,43 @@ impl Scenario {
         self.controller
             .validate()
             .map_err(|e| invalid("controller", e))?;
+        self.validate_runtime().map_err(|e| invalid("runtime", e))?;
+        Ok(())
+    }
+
+    fn validate_runtime(&self) -> Result<(), ParameterError> {
+        let r = &self.runtime;
+        let offset = r.controller_phase_offset_s;
+        if !(offset.is_finite() && offset >= 0.0 && offset < self.timing.period_s) {
+            return Err(ParameterError {
+                field: "controller_phase_offset_s",
+                value: offset,
+                allowed: "0 <= offset < timing.period_s",
+            });
+        }
+        ParameterError::check_positive("startup_timeout_s", r.startup_timeout_s)?;
+        if !(16..=1 << 20).contains(&r.logger_buffer_samples) {
+            return Err(ParameterError {
+                field: "logger_buffer_samples",
+                value: r.logger_buffer_samples as f64,
+                allowed: "an integer from 16 to 1048576",
+            });
+        }
+        for (field, process) in [
+            ("plant.priority", r.plant),
+            ("controller.priority", r.controller),
+            ("logger.priority", r.logger),
+        ] {
+            if let Some(priority) = process.priority
+                && !(1..=99).contains(&priority)
+            {
+                return Err(ParameterError {
+                    field,
+                    value: f64::from(priority),
+                    allowed: "a SCHED_FIFO priority from 1 to 99",
+                });
+            }
+        }
         Ok(())
     }
 

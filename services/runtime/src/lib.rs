@@ -1,1 +1,168 @@
-//! placeholder
+//! The thin shell shared by the wmr-rt processes: stack instances and their iceoryx2 topics, the
+//! real-time set-up of a loop thread, absolute-deadline periodic timing, latency histograms,
+//! command-line arguments, logging and shutdown signals. The control law and the model stay in
+//! their own libraries; this crate only moves their inputs and outputs.
+
+pub mod clock;
+pub mod histogram;
+pub mod ipc;
+pub mod rt;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::Context;
+use wmr_config::{Scenario, StackMode};
+
+pub use clock::{PeriodicTimer, Wake, monotonic_ns, sleep_until_ns};
+pub use ipc::{Instance, Topic, TopicQos, Wakeup, open_topic, open_wakeup};
+pub use rt::RtReport;
+
+/// Default instance name.
+pub const DEFAULT_INSTANCE: &str = "default";
+
+/// Arguments every process takes, so that each can also be started on its own (as systemd does)
+/// with the same configuration as `wmr-stack` gives it.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ProcessArgs {
+    /// Built-in scenario: paper (default), nodist, sin, driver24v.
+    #[arg(long, conflicts_with = "config")]
+    pub scenario: Option<String>,
+    /// Scenario file (TOML; keys documented in config/README.md).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Stack instance: names the iceoryx2 services `wmr/<instance>/...` and files `wmr_<instance>_*`.
+    #[arg(long, default_value = DEFAULT_INSTANCE)]
+    pub instance: String,
+    /// `realtime` or `lockstep` (default: the scenario's runtime.mode).
+    #[arg(long, value_parser = parse_mode)]
+    pub mode: Option<StackMode>,
+    /// Run length, s; 0 runs until SIGINT/SIGTERM (default: the scenario's timing.duration_s).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Log filter (tracing env-filter syntax, e.g. `info`, `wmr_runtime=debug`); default from
+    /// the `WMR_LOG` environment variable, else `info`.
+    #[arg(long)]
+    pub log: Option<String>,
+}
+
+fn parse_mode(text: &str) -> Result<StackMode, String> {
+    match text {
+        "realtime" => Ok(StackMode::Realtime),
+        "lockstep" => Ok(StackMode::Lockstep),
+        other => Err(format!(
+            "mode `{other}` is not allowed: expected realtime or lockstep"
+        )),
+    }
+}
+
+/// What a process resolved from its [`ProcessArgs`].
+#[derive(Debug, Clone)]
+pub struct ProcessSetup {
+    /// The scenario, validated.
+    pub scenario: Scenario,
+    /// The instance.
+    pub instance: Instance,
+    /// The mode in effect.
+    pub mode: StackMode,
+    /// Ticks to run (`None`: until a termination signal).
+    pub ticks: Option<u64>,
+    /// QoS every process of this run opens the topics with.
+    pub qos: TopicQos,
+}
+
+impl ProcessArgs {
+    /// Loads the scenario and checks every argument; errors name the argument and the value.
+    pub fn resolve(&self) -> anyhow::Result<ProcessSetup> {
+        let scenario = match (&self.config, &self.scenario) {
+            (Some(path), _) => Scenario::from_file(path)?,
+            (None, Some(name)) => Scenario::builtin(name)?,
+            (None, None) => Scenario::default_scenario()?,
+        };
+        let instance = Instance::new(&self.instance).context("--instance")?;
+        let mode = self.mode.unwrap_or(scenario.runtime.mode);
+        let duration_s = self.duration.unwrap_or(scenario.timing.duration_s);
+        if !(duration_s.is_finite() && duration_s >= 0.0) {
+            anyhow::bail!(
+                "--duration = {duration_s} is not allowed: expected seconds >= 0 (0: until SIGINT/SIGTERM)"
+            );
+        }
+        let ticks = (duration_s > 0.0).then(|| scenario.timing.ticks(duration_s).max(1));
+        if mode == StackMode::Lockstep && ticks.is_none() {
+            anyhow::bail!("--duration = 0 (run forever) is not allowed in lockstep mode");
+        }
+        // Lockstep runs must log every sample: size the logger's buffer to the whole run.
+        let logger_buffer_samples = match (mode, ticks) {
+            (StackMode::Lockstep, Some(ticks)) => {
+                (ticks as usize + 64).max(scenario.runtime.logger_buffer_samples)
+            }
+            _ => scenario.runtime.logger_buffer_samples,
+        };
+        Ok(ProcessSetup {
+            scenario,
+            instance,
+            mode,
+            ticks,
+            qos: TopicQos {
+                logger_buffer_samples,
+            },
+        })
+    }
+
+    /// Starts tracing: human-readable lines on stderr (journald keeps them as they are).
+    pub fn init_logging(&self, process: &str) {
+        let filter = self
+            .log
+            .clone()
+            .or_else(|| std::env::var("WMR_LOG").ok())
+            .unwrap_or_else(|| "info".to_owned());
+        let filter = tracing_subscriber::EnvFilter::try_new(&filter)
+            .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        let _ = tracing_subscriber::fmt()
+            .with_env_filter(filter)
+            .with_writer(std::io::stderr)
+            .with_target(false)
+            .try_init();
+        tracing::debug!(process, "logging started");
+    }
+}
+
+/// A flag raised by SIGINT or SIGTERM (checked by the loops; the handler only stores a bool).
+#[derive(Debug, Clone)]
+pub struct Shutdown {
+    flag: Arc<AtomicBool>,
+}
+
+impl Shutdown {
+    /// Installs the handlers.
+    pub fn install() -> anyhow::Result<Self> {
+        let flag = Arc::new(AtomicBool::new(false));
+        for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+            signal_hook::flag::register(signal, Arc::clone(&flag))
+                .context("installing the SIGINT/SIGTERM handler")?;
+        }
+        Ok(Self { flag })
+    }
+
+    /// Whether a termination was requested. Allocation-free, lock-free.
+    #[inline]
+    pub fn requested(&self) -> bool {
+        self.flag.load(Ordering::Relaxed)
+    }
+}
+
+/// Runs `main`, printing its error chain as one line and exiting with 1 on failure.
+pub fn exit_on_error(
+    process: &str,
+    main: impl FnOnce() -> anyhow::Result<()>,
+) -> std::process::ExitCode {
+    match main() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(error) => {
+            tracing::error!("{process}: {error:#}");
+            eprintln!("{process}: error: {error:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -10,8 +10,8 @@ use serde::Serialize;
 use wmr_config::Scenario;
 use wmr_controller::ControlOutput;
 use wmr_plant::PlantState;
-use wmr_shared_types::{ControllerTelemetry, controller_flags};
 use wmr_shared_types::record::TrajectoryRow;
+use wmr_shared_types::{ControllerTelemetry, controller_flags};
 
 /// Figures of one closed-loop run, written as `summary.json`.
 #[derive(Debug, Clone, PartialEq, Serialize)]

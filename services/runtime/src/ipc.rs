@@ -1,0 +1,236 @@
+//! iceoryx2 topics of one stack instance: names, quality of service, and the explicit iceoryx2
+//! configuration every process uses.
+//!
+//! **iceoryx2 configuration.** iceoryx2 reads `./config/iceoryx2.toml` relative to the working
+//! directory when it exists, which would collide with this project's `config/` folder and make
+//! the stack behave differently depending on where it is started. The stack never lets it: every
+//! node is created with an explicit [`iceoryx2::config::Config`] built in code from
+//! `Config::default()`, with the file prefix `wmr_<instance>_`, so every shared-memory file of an
+//! instance starts with that prefix (`/dev/shm/wmr_<instance>_*`) and two instances never meet.
+//! Service names are `wmr/<instance>/<topic>` on top of that.
+
+use iceoryx2::config::Config;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+use wmr_shared_types::{ActuatorCommand, ControllerTelemetry, Event, SensorSample};
+
+/// Longest instance name accepted.
+pub const MAX_INSTANCE_NAME_LEN: usize = 32;
+
+/// Why an instance name was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum InstanceNameError {
+    /// Empty or longer than [`MAX_INSTANCE_NAME_LEN`].
+    #[error("instance name `{name}` must have 1 to 32 characters")]
+    Length {
+        /// The name given.
+        name: String,
+    },
+    /// A character outside `[A-Za-z0-9_-]`.
+    #[error("instance name `{name}` may only use A-Z, a-z, 0-9, `_` and `-`")]
+    Character {
+        /// The name given.
+        name: String,
+    },
+}
+
+/// A validated stack instance name.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Instance {
+    name: String,
+}
+
+impl Instance {
+    /// Validates `name`.
+    pub fn new(name: &str) -> Result<Self, InstanceNameError> {
+        if name.is_empty() || name.len() > MAX_INSTANCE_NAME_LEN {
+            return Err(InstanceNameError::Length {
+                name: name.to_owned(),
+            });
+        }
+        if !name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+        {
+            return Err(InstanceNameError::Character {
+                name: name.to_owned(),
+            });
+        }
+        Ok(Self {
+            name: name.to_owned(),
+        })
+    }
+
+    /// The name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// Prefix of every shared-memory and lock file of this instance.
+    pub fn file_prefix(&self) -> String {
+        format!("wmr_{}_", self.name)
+    }
+
+    /// The explicit iceoryx2 configuration of this instance (never read from a file).
+    pub fn iceoryx_config(&self) -> anyhow::Result<Config> {
+        let mut config = Config::default();
+        config.global.prefix = FileName::new(self.file_prefix().as_bytes())
+            .map_err(|e| anyhow::anyhow!("instance prefix is not a valid file name: {e:?}"))?;
+        Ok(config)
+    }
+
+    /// `wmr/<instance>/<topic>`.
+    pub fn service_name(&self, topic: &str) -> anyhow::Result<ServiceName> {
+        let name = format!("wmr/{}/{topic}", self.name);
+        ServiceName::new(&name).map_err(|e| anyhow::anyhow!("bad service name {name}: {e:?}"))
+    }
+
+    /// An iceoryx2 node of this instance named after `process` (signals are left to the caller).
+    pub fn node(&self, process: &str) -> anyhow::Result<Node<ipc::Service>> {
+        let config = self.iceoryx_config()?;
+        let name = NodeName::new(&format!("wmr-{process}"))
+            .map_err(|e| anyhow::anyhow!("bad node name: {e:?}"))?;
+        NodeBuilder::new()
+            .config(&config)
+            .name(&name)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| anyhow::anyhow!("cannot create iceoryx2 node for {process}: {e:?}"))
+    }
+}
+
+/// The publish-subscribe topics of a stack.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Topic {
+    /// Plant -> controller, logger: [`SensorSample`].
+    Sensor,
+    /// Controller -> plant, logger: [`ActuatorCommand`].
+    Command,
+    /// Controller -> logger (and a restarted controller): [`ControllerTelemetry`].
+    Telemetry,
+    /// Any -> logger: [`Event`].
+    Events,
+}
+
+impl Topic {
+    /// The topic's part of the service name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Sensor => "sensor",
+            Self::Command => "command",
+            Self::Telemetry => "telemetry",
+            Self::Events => "events",
+        }
+    }
+}
+
+/// Wake-up events (iceoryx2 event services).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wakeup {
+    /// The plant published a sensor sample.
+    SensorReady,
+    /// The controller published a command.
+    CommandReady,
+}
+
+impl Wakeup {
+    fn name(self) -> &'static str {
+        match self {
+            Self::SensorReady => "sensor_ready",
+            Self::CommandReady => "command_ready",
+        }
+    }
+}
+
+/// Quality of service shared by every process of an instance (all must open with the same).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TopicQos {
+    /// Buffer of the logger's subscribers, samples per topic (the control loops use 1-2).
+    pub logger_buffer_samples: usize,
+}
+
+/// Publishers per topic allowed at once (a restarted process may briefly overlap a dead one).
+const MAX_PUBLISHERS: usize = 4;
+/// Subscribers per topic allowed at once.
+const MAX_SUBSCRIBERS: usize = 8;
+
+/// Opens (or creates) a publish-subscribe topic with the stack's QoS: safe overflow (a slow
+/// subscriber loses its oldest samples; a publisher never blocks), no history.
+pub fn open_topic<T: core::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    instance: &Instance,
+    topic: Topic,
+    qos: TopicQos,
+) -> anyhow::Result<PubSubFactory<ipc::Service, T, ()>> {
+    node.service_builder(&instance.service_name(topic.name())?)
+        .publish_subscribe::<T>()
+        .enable_safe_overflow(true)
+        .history_size(0)
+        .subscriber_max_buffer_size(qos.logger_buffer_samples)
+        .subscriber_max_borrowed_samples(2)
+        .max_publishers(MAX_PUBLISHERS)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .max_nodes(MAX_PUBLISHERS + MAX_SUBSCRIBERS)
+        .open_or_create()
+        .map_err(|e| {
+            anyhow::anyhow!(
+                "cannot open topic {} of instance {} (a peer built with another message layout \
+                 is refused here): {e:?}",
+                topic.name(),
+                instance.name()
+            )
+        })
+}
+
+/// Opens (or creates) a wake-up event service.
+pub fn open_wakeup(
+    node: &Node<ipc::Service>,
+    instance: &Instance,
+    wakeup: Wakeup,
+) -> anyhow::Result<EventFactory<ipc::Service>> {
+    node.service_builder(&instance.service_name(wakeup.name())?)
+        .event()
+        .max_notifiers(MAX_PUBLISHERS)
+        .max_listeners(MAX_SUBSCRIBERS)
+        .max_nodes(MAX_PUBLISHERS + MAX_SUBSCRIBERS)
+        .open_or_create()
+        .map_err(|e| anyhow::anyhow!("cannot open event {}: {e:?}", wakeup.name()))
+}
+
+/// All topic types, for compile-time checks that they stay zero-copy.
+pub type SensorTopic = PubSubFactory<ipc::Service, SensorSample, ()>;
+/// See [`SensorTopic`].
+pub type CommandTopic = PubSubFactory<ipc::Service, ActuatorCommand, ()>;
+/// See [`SensorTopic`].
+pub type TelemetryTopic = PubSubFactory<ipc::Service, ControllerTelemetry, ()>;
+/// See [`SensorTopic`].
+pub type EventTopic = PubSubFactory<ipc::Service, Event, ()>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn instance_names_are_validated() {
+        assert!(Instance::new("ci-test_1").is_ok());
+        assert!(matches!(
+            Instance::new(""),
+            Err(InstanceNameError::Length { .. })
+        ));
+        assert!(matches!(
+            Instance::new(&"x".repeat(33)),
+            Err(InstanceNameError::Length { .. })
+        ));
+        assert!(matches!(
+            Instance::new("a/b"),
+            Err(InstanceNameError::Character { .. })
+        ));
+        let instance = Instance::new("abc").unwrap();
+        assert_eq!(instance.file_prefix(), "wmr_abc_");
+        assert_eq!(
+            instance.service_name("sensor").unwrap().as_str(),
+            "wmr/abc/sensor"
+        );
+    }
+}

@@ -198,6 +198,24 @@ pub fn open_wakeup(
         .map_err(|e| anyhow::anyhow!("cannot open event {}: {e:?}", wakeup.name()))
 }
 
+/// Waits until `factory` has at least `count` subscribers, up to `timeout`. Returns whether they
+/// came (start-up only: polls every millisecond).
+pub fn wait_for_subscribers<T: core::fmt::Debug + ZeroCopySend + 'static>(
+    factory: &PubSubFactory<ipc::Service, T, ()>,
+    count: usize,
+    timeout: core::time::Duration,
+    shutdown: &crate::Shutdown,
+) -> bool {
+    let start = std::time::Instant::now();
+    while factory.dynamic_config().number_of_subscribers() < count {
+        if start.elapsed() > timeout || shutdown.requested() {
+            return false;
+        }
+        std::thread::sleep(core::time::Duration::from_millis(1));
+    }
+    true
+}
+
 /// All topic types, for compile-time checks that they stay zero-copy.
 pub type SensorTopic = PubSubFactory<ipc::Service, SensorSample, ()>;
 /// See [`SensorTopic`].

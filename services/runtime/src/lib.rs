@@ -41,6 +41,10 @@ pub struct ProcessArgs {
     /// Run length, s; 0 runs until SIGINT/SIGTERM (default: the scenario's timing.duration_s).
     #[arg(long)]
     pub duration: Option<f64>,
+    /// Run directory: the logger writes its files there, the loop processes their `rt-*.json`
+    /// (what real-time set-up they got). Default: `runs/<instance>`.
+    #[arg(long, visible_alias = "out")]
+    pub run_dir: Option<PathBuf>,
     /// Log filter (tracing env-filter syntax, e.g. `info`, `wmr_runtime=debug`); default from
     /// the `WMR_LOG` environment variable, else `info`.
     #[arg(long)]
@@ -70,6 +74,24 @@ pub struct ProcessSetup {
     pub ticks: Option<u64>,
     /// QoS every process of this run opens the topics with.
     pub qos: TopicQos,
+    /// The run directory.
+    pub run_dir: PathBuf,
+}
+
+impl ProcessSetup {
+    /// The control period, ns.
+    pub fn period_ns(&self) -> u64 {
+        self.scenario.timing.period_ns()
+    }
+
+    /// Writes `value` as pretty JSON to `<run_dir>/<file>` (creating the directory).
+    pub fn write_json(&self, file: &str, value: &impl serde::Serialize) -> anyhow::Result<()> {
+        std::fs::create_dir_all(&self.run_dir)
+            .with_context(|| format!("creating run directory {}", self.run_dir.display()))?;
+        let path = self.run_dir.join(file);
+        let text = serde_json::to_string_pretty(value).context("encoding JSON")?;
+        std::fs::write(&path, text + "\n").with_context(|| format!("writing {}", path.display()))
+    }
 }
 
 impl ProcessArgs {
@@ -99,7 +121,12 @@ impl ProcessArgs {
             }
             _ => scenario.runtime.logger_buffer_samples,
         };
+        let run_dir = self
+            .run_dir
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("runs").join(instance.name()));
         Ok(ProcessSetup {
+            run_dir,
             scenario,
             instance,
             mode,

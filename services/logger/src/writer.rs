@@ -1,0 +1,344 @@
+//! The logger's writer thread: every file of the run directory, written off the draining loop.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use hdrhistogram::serialization::V2DeflateSerializer;
+use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
+use serde::Serialize;
+use wmr_runtime::ProcessSetup;
+use wmr_runtime::histogram::{HistogramSummary, LatencyHistogram};
+use wmr_shared_types::record::TrajectoryRow;
+use wmr_shared_types::{ControllerTelemetry, Event, EventKind, ProcessId, SensorSample};
+
+/// Sample accounting of one topic, as `summary.json` reports it.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct TopicCounts {
+    /// Samples the publishers sent (over every restart of the publisher).
+    pub published: u64,
+    /// Samples the logger received.
+    pub logged: u64,
+    /// Samples missed (sequence gaps, and samples after the last one received).
+    pub lost: u64,
+    /// Bookkeeping for restarts.
+    #[serde(skip)]
+    pub published_before_restarts: u64,
+}
+
+/// What the drain loop hands to the writer.
+#[derive(Debug)]
+pub enum Record {
+    /// A sensor sample.
+    Sensor(SensorSample),
+    /// A telemetry sample.
+    Telemetry(ControllerTelemetry),
+    /// An event.
+    Event(Event),
+    /// The run is over: final counts.
+    Finish {
+        /// Per topic.
+        counts: [(&'static str, TopicCounts); 4],
+        /// Records the channel could not take (the writer fell behind).
+        dropped_by_channel: u64,
+    },
+}
+
+/// Names of the histograms (tags in `histograms.hlog`, keys in `summary.json`).
+const HISTOGRAMS: [&str; 11] = [
+    "plant.wakeup_latency",
+    "plant.wakeup_latency_co",
+    "plant.period",
+    "plant.compute",
+    "plant.loop_latency",
+    "controller.wakeup_latency",
+    "controller.wakeup_latency_co",
+    "controller.period",
+    "controller.compute",
+    "controller.sample_age",
+    "controller.ipc_hop",
+];
+
+fn index(name: &str) -> usize {
+    HISTOGRAMS
+        .iter()
+        .position(|n| *n == name)
+        .unwrap_or_else(|| unreachable!("histogram names are constants"))
+}
+
+/// `summary.json` of a stack run.
+#[derive(Debug, Serialize)]
+struct Summary {
+    mode: &'static str,
+    scenario: String,
+    instance: String,
+    duration_s: f64,
+    steps: u64,
+    iae: [f64; 2],
+    final_pose_error: [f64; 3],
+    max_abs_voltage_v: f64,
+    histograms: BTreeMap<&'static str, HistogramSummary>,
+    deadline_misses: BTreeMap<&'static str, u64>,
+    missed_ticks: u64,
+    safe_output_ticks: u64,
+    samples: BTreeMap<&'static str, TopicCounts>,
+    dropped_by_logger_channel: u64,
+    rt: BTreeMap<&'static str, serde_json::Value>,
+}
+
+/// Owns the files; consumes records until the channel closes.
+pub struct Writer {
+    dir: PathBuf,
+    period_s: f64,
+    period_ns: u64,
+    mode: &'static str,
+    scenario: String,
+    instance: String,
+    csv: csv::Writer<BufWriter<File>>,
+    events: BufWriter<File>,
+}
+
+struct Accumulated {
+    histograms: Vec<LatencyHistogram>,
+    iae: [f64; 2],
+    steps: u64,
+    last_telemetry: Option<ControllerTelemetry>,
+    max_abs_voltage_v: f64,
+    safe_output_ticks: u64,
+    plant_deadline_misses: u64,
+    controller_deadline_misses: u64,
+    missed_ticks: u64,
+    interval_start_tick: Option<u64>,
+}
+
+fn create(dir: &std::path::Path, name: &str) -> anyhow::Result<BufWriter<File>> {
+    let path = dir.join(name);
+    let file = File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+    Ok(BufWriter::new(file))
+}
+
+impl Writer {
+    /// Creates the run directory and its files.
+    pub fn create(setup: &ProcessSetup) -> anyhow::Result<Self> {
+        let dir = setup.run_dir.clone();
+        std::fs::create_dir_all(&dir)
+            .with_context(|| format!("creating run directory {}", dir.display()))?;
+        Ok(Self {
+            csv: csv::Writer::from_writer(create(&dir, "trajectory.csv")?),
+            events: create(&dir, "events.jsonl")?,
+            dir,
+            period_s: setup.scenario.timing.period_s,
+            period_ns: setup.period_ns(),
+            mode: setup.mode.name(),
+            scenario: setup.scenario.name.clone(),
+            instance: setup.instance.name().to_owned(),
+        })
+    }
+
+    /// Consumes records until the channel closes, then writes `summary.json`.
+    pub fn run(mut self, rx: crossbeam_channel::Receiver<Record>) -> anyhow::Result<()> {
+        let mut acc = Accumulated {
+            histograms: HISTOGRAMS.iter().map(|_| LatencyHistogram::new()).collect(),
+            iae: [0.0; 2],
+            steps: 0,
+            last_telemetry: None,
+            max_abs_voltage_v: 0.0,
+            safe_output_ticks: 0,
+            plant_deadline_misses: 0,
+            controller_deadline_misses: 0,
+            missed_ticks: 0,
+            interval_start_tick: None,
+        };
+        let mut hlog_out = create(&self.dir, "histograms.hlog")?;
+        let mut serializer = V2DeflateSerializer::new();
+        let mut hlog = IntervalLogWriterBuilder::new()
+            .add_comment(
+                "wmr-rt latency histograms, values in ns, one interval per second of plant time",
+            )
+            .begin_log_with(&mut hlog_out, &mut serializer)
+            .context("starting histograms.hlog")?;
+        let ticks_per_interval = (1.0 / self.period_s).round().max(1.0) as u64;
+        let mut finish = None;
+        for record in rx {
+            match record {
+                Record::Sensor(sample) => {
+                    let start = *acc.interval_start_tick.get_or_insert(sample.tick);
+                    if sample.tick >= start + ticks_per_interval {
+                        self.write_intervals(&mut hlog, &mut acc, start, sample.tick)?;
+                        acc.interval_start_tick = Some(sample.tick);
+                    }
+                    record_plant(&mut acc, &sample, self.period_ns);
+                }
+                Record::Telemetry(t) => {
+                    self.csv
+                        .serialize(TrajectoryRow::from_telemetry(&t, self.period_s))
+                        .context("writing trajectory.csv")?;
+                    record_controller(&mut acc, &t, self.period_s, self.period_ns);
+                }
+                Record::Event(event) => self.write_event(&event)?,
+                Record::Finish {
+                    counts,
+                    dropped_by_channel,
+                } => finish = Some((counts, dropped_by_channel)),
+            }
+        }
+        if let Some(start) = acc.interval_start_tick {
+            let end = start + ticks_per_interval;
+            self.write_intervals(&mut hlog, &mut acc, start, end)?;
+        }
+        drop(hlog);
+        hlog_out.flush().context("writing histograms.hlog")?;
+        self.csv.flush().context("writing trajectory.csv")?;
+        self.events.flush().context("writing events.jsonl")?;
+        let (counts, dropped) = finish.unwrap_or(([("sensor", TopicCounts::default()); 4], 0));
+        self.write_summary(&acc, counts, dropped)
+    }
+
+    fn write_intervals<W: Write, S: hdrhistogram::serialization::Serializer>(
+        &self,
+        hlog: &mut hdrhistogram::serialization::interval_log::IntervalLogWriter<'_, '_, W, S>,
+        acc: &mut Accumulated,
+        start_tick: u64,
+        end_tick: u64,
+    ) -> anyhow::Result<()>
+    where
+        S::SerializeError: std::fmt::Debug,
+    {
+        let start = Duration::from_secs_f64(start_tick as f64 * self.period_s);
+        let length = Duration::from_secs_f64((end_tick - start_tick) as f64 * self.period_s);
+        for (name, histogram) in HISTOGRAMS.iter().zip(acc.histograms.iter_mut()) {
+            if !histogram.interval().is_empty() {
+                hlog.write_histogram(histogram.interval(), start, length, Tag::new(name))
+                    .map_err(|e| anyhow::anyhow!("writing histograms.hlog: {e:?}"))?;
+            }
+            histogram.reset_interval();
+        }
+        Ok(())
+    }
+
+    fn write_event(&mut self, event: &Event) -> anyhow::Result<()> {
+        let source = match ProcessId::from_raw(event.header.source) {
+            Some(ProcessId::Plant) => "plant",
+            Some(ProcessId::Controller) => "controller",
+            Some(ProcessId::Logger) => "logger",
+            Some(ProcessId::Supervisor) => "supervisor",
+            Some(ProcessId::Simulator) => "simulator",
+            None => "unknown",
+        };
+        let kind = EventKind::from_raw(event.kind)
+            .map_or_else(|| format!("unknown({})", event.kind), |k| format!("{k:?}"));
+        let line = serde_json::json!({
+            "stamp_ns": event.header.stamp_ns,
+            "source": source,
+            "kind": kind,
+            "tick": event.tick,
+            "count": event.count,
+            "value": event.value,
+        });
+        writeln!(self.events, "{line}").context("writing events.jsonl")
+    }
+
+    fn write_summary(
+        &self,
+        acc: &Accumulated,
+        counts: [(&'static str, TopicCounts); 4],
+        dropped_by_channel: u64,
+    ) -> anyhow::Result<()> {
+        let mut rt = BTreeMap::new();
+        for process in ["plant", "controller", "logger"] {
+            let path = self.dir.join(format!("rt-{process}.json"));
+            let value = std::fs::read_to_string(&path)
+                .ok()
+                .and_then(|text| serde_json::from_str(&text).ok())
+                .unwrap_or(serde_json::Value::Null);
+            rt.insert(process, value);
+        }
+        let last = acc.last_telemetry.unwrap_or_default();
+        let summary = Summary {
+            mode: self.mode,
+            scenario: self.scenario.clone(),
+            instance: self.instance.clone(),
+            duration_s: acc.steps as f64 * self.period_s,
+            steps: acc.steps,
+            iae: acc.iae,
+            final_pose_error: last.pose_error,
+            max_abs_voltage_v: acc.max_abs_voltage_v,
+            histograms: HISTOGRAMS
+                .iter()
+                .zip(&acc.histograms)
+                .map(|(name, h)| (*name, h.summary()))
+                .collect(),
+            deadline_misses: [
+                ("plant", acc.plant_deadline_misses),
+                ("controller", acc.controller_deadline_misses),
+            ]
+            .into_iter()
+            .collect(),
+            missed_ticks: acc.missed_ticks,
+            safe_output_ticks: acc.safe_output_ticks,
+            samples: counts.into_iter().collect(),
+            dropped_by_logger_channel: dropped_by_channel,
+            rt,
+        };
+        let path = self.dir.join("summary.json");
+        let text = serde_json::to_string_pretty(&summary).context("encoding summary.json")?;
+        std::fs::write(&path, text + "\n").with_context(|| format!("writing {}", path.display()))
+    }
+}
+
+fn record_plant(acc: &mut Accumulated, sample: &SensorSample, period_ns: u64) {
+    let timing = &sample.timing;
+    acc.plant_deadline_misses = timing.deadline_misses_total;
+    acc.missed_ticks = sample.missed_ticks_total;
+    if timing.deadline_ns == 0 {
+        return; // lockstep: no wall clock
+    }
+    let h = &mut acc.histograms;
+    h[index("plant.wakeup_latency")].record(timing.wakeup_latency_ns);
+    h[index("plant.wakeup_latency_co")].record_corrected(timing.wakeup_latency_ns, period_ns);
+    if sample.header.seq > 1 {
+        h[index("plant.period")].record(timing.period_ns);
+    }
+    if timing.previous_compute_ns > 0 {
+        h[index("plant.compute")].record(timing.previous_compute_ns);
+    }
+    if sample.loop_latency_ns > 0 {
+        h[index("plant.loop_latency")].record(sample.loop_latency_ns);
+    }
+}
+
+fn record_controller(
+    acc: &mut Accumulated,
+    t: &ControllerTelemetry,
+    period_s: f64,
+    period_ns: u64,
+) {
+    acc.steps += 1;
+    for i in 0..2 {
+        acc.iae[i] += period_s * t.velocity_error[i].abs();
+        acc.max_abs_voltage_v = acc.max_abs_voltage_v.max(t.voltage_v[i].abs());
+    }
+    if t.mode & wmr_shared_types::controller_flags::SAFE_OUTPUT != 0 {
+        acc.safe_output_ticks += 1;
+    }
+    acc.last_telemetry = Some(*t);
+    let timing = &t.timing;
+    acc.controller_deadline_misses = timing.deadline_misses_total;
+    if timing.deadline_ns == 0 || timing.period_ns == 0 && t.header.seq == 1 {
+        return;
+    }
+    let h = &mut acc.histograms;
+    h[index("controller.wakeup_latency")].record(timing.wakeup_latency_ns);
+    h[index("controller.wakeup_latency_co")].record_corrected(timing.wakeup_latency_ns, period_ns);
+    if t.header.seq > 2 {
+        h[index("controller.period")].record(timing.period_ns);
+    }
+    if timing.previous_compute_ns > 0 {
+        h[index("controller.compute")].record(timing.previous_compute_ns);
+    }
+    h[index("controller.sample_age")].record(t.sample_age_ns);
+    h[index("controller.ipc_hop")].record(t.ipc_hop_ns);
+}

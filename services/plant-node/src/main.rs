@@ -1,0 +1,308 @@
+//! `wmr-plant`: the plant / sensor emulator process. Every control tick it integrates the robot
+//! model over the elapsed interval with the last command held, publishes a [`SensorSample`] and
+//! notifies the `sensor_ready` event.
+//!
+//! - `realtime`: an absolute-deadline loop on CLOCK_MONOTONIC. Physics follows the clock: after a
+//!   late wake-up the whole elapsed interval is integrated (in sub-steps), the missed ticks are
+//!   counted, and nothing is replayed.
+//! - `lockstep`: no wall clock; tick k+1 is integrated only once the command for tick k arrived.
+
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::Parser;
+use iceoryx2::prelude::*;
+use wmr_config::StackMode;
+use wmr_plant::{AppliedVoltage, Plant};
+use wmr_runtime::ipc::wait_for_subscribers;
+use wmr_runtime::{
+    PeriodicTimer, ProcessArgs, ProcessSetup, Shutdown, Topic, Wakeup, exit_on_error, monotonic_ns,
+    open_topic, open_wakeup, rt,
+};
+use wmr_shared_types::{
+    ActuatorCommand, Event, EventKind, Header, LoopTiming, ProcessId, SensorSample, sensor_flags,
+};
+
+/// The plant / sensor emulator of the wmr-rt stack.
+#[derive(Debug, Parser)]
+#[command(version, about)]
+struct Args {
+    #[command(flatten)]
+    common: ProcessArgs,
+}
+
+fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    args.common.init_logging("plant");
+    exit_on_error("wmr-plant", || run(&args))
+}
+
+/// The ports of the plant process.
+struct Ports {
+    sensor: iceoryx2::port::publisher::Publisher<ipc::Service, SensorSample, ()>,
+    command: iceoryx2::port::subscriber::Subscriber<ipc::Service, ActuatorCommand, ()>,
+    events: iceoryx2::port::publisher::Publisher<ipc::Service, Event, ()>,
+    sensor_ready: iceoryx2::port::notifier::Notifier<ipc::Service>,
+    command_ready: iceoryx2::port::listener::Listener<ipc::Service>,
+}
+
+/// The state of the loop that is not the model.
+#[derive(Debug, Default)]
+struct LoopState {
+    seq: u64,
+    event_seq: u64,
+    held_voltage: [f64; 2],
+    held_seq: u64,
+    applied: AppliedVoltage,
+    missed_ticks_total: u64,
+    loop_latency_ns: u64,
+    previous_wake_ns: u64,
+    previous_compute_ns: u64,
+}
+
+impl LoopState {
+    /// Takes the newest fresh command (a new sequence number, the current layout). Returns it.
+    #[inline]
+    fn take_newest_command(&mut self, ports: &Ports) -> Option<ActuatorCommand> {
+        let mut newest = None;
+        while let Ok(Some(sample)) = ports.command.receive() {
+            let command = *sample;
+            if command.header.has_current_layout() && command.header.seq > self.held_seq {
+                self.held_seq = command.header.seq;
+                newest = Some(command);
+            }
+        }
+        if let Some(command) = newest {
+            self.held_voltage = command.voltage_v;
+            self.loop_latency_ns = command
+                .header
+                .stamp_ns
+                .saturating_sub(command.sensor_stamp_ns);
+        }
+        newest
+    }
+
+    #[inline]
+    fn publish(&mut self, ports: &Ports, plant: &Plant, period_ns: u64, timing: LoopTiming) {
+        let state = plant.state();
+        self.seq += 1;
+        let mut flags = 0;
+        if self.applied.saturated {
+            flags |= sensor_flags::VOLTAGE_SATURATED;
+        }
+        if timing.deadline_misses_total > 0 && self.missed_ticks_total > 0 {
+            flags |= sensor_flags::MISSED_TICKS;
+        }
+        let sample = SensorSample {
+            header: Header::new(ProcessId::Plant, self.seq, monotonic_ns()),
+            tick: plant.tick(),
+            plant_time_ns: plant.tick() * period_ns,
+            pose: state.pose,
+            velocity: state.velocity,
+            wheel_speed_rad_s: plant.wheel_speeds_rad_s(),
+            applied_voltage_v: self.applied.voltage_v,
+            command_seq: self.held_seq,
+            missed_ticks_total: self.missed_ticks_total,
+            loop_latency_ns: self.loop_latency_ns,
+            timing,
+            flags,
+            reserved: 0,
+        };
+        // Errors here mean a broken shared-memory segment; the loop keeps its period regardless.
+        let _ = ports.sensor.send_copy(sample);
+        let _ = ports.sensor_ready.notify();
+    }
+
+    fn event(&mut self, ports: &Ports, kind: EventKind, tick: u64, count: u64) {
+        self.event_seq += 1;
+        let event = Event {
+            header: Header::new(ProcessId::Plant, self.event_seq, monotonic_ns()),
+            kind: kind as u32,
+            reserved: 0,
+            tick,
+            count,
+            value: [0.0; 2],
+        };
+        let _ = ports.events.send_copy(event);
+    }
+}
+
+fn open_ports(
+    setup: &ProcessSetup,
+    node: &Node<ipc::Service>,
+) -> anyhow::Result<(Ports, Factories)> {
+    let instance = &setup.instance;
+    let factories = Factories {
+        sensor: open_topic::<SensorSample>(node, instance, Topic::Sensor, setup.qos)?,
+        command: open_topic::<ActuatorCommand>(node, instance, Topic::Command, setup.qos)?,
+        telemetry: open_topic::<wmr_shared_types::ControllerTelemetry>(
+            node,
+            instance,
+            Topic::Telemetry,
+            setup.qos,
+        )?,
+    };
+    let events = open_topic::<Event>(node, instance, Topic::Events, setup.qos)?;
+    let ports = Ports {
+        sensor: factories
+            .sensor
+            .publisher_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("sensor publisher: {e:?}"))?,
+        command: factories
+            .command
+            .subscriber_builder()
+            .buffer_size(2)
+            .create()
+            .map_err(|e| anyhow::anyhow!("command subscriber: {e:?}"))?,
+        events: events
+            .publisher_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("events publisher: {e:?}"))?,
+        sensor_ready: open_wakeup(node, instance, Wakeup::SensorReady)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("sensor_ready notifier: {e:?}"))?,
+        command_ready: open_wakeup(node, instance, Wakeup::CommandReady)?
+            .listener_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("command_ready listener: {e:?}"))?,
+    };
+    Ok((ports, factories))
+}
+
+/// Topic factories kept alive for the run (and used to wait for the peers).
+struct Factories {
+    sensor: wmr_runtime::ipc::SensorTopic,
+    command: wmr_runtime::ipc::CommandTopic,
+    telemetry: wmr_runtime::ipc::TelemetryTopic,
+}
+
+fn run(args: &Args) -> anyhow::Result<()> {
+    let setup = args.common.resolve()?;
+    let shutdown = Shutdown::install()?;
+    let node = setup.instance.node("plant")?;
+    let (ports, factories) = open_ports(&setup, &node)?;
+    let mut plant = setup
+        .scenario
+        .build_plant()
+        .context("building the plant model")?;
+
+    // Start only when the controller and the logger listen, so that nothing is lost at start.
+    let timeout = Duration::from_secs_f64(setup.scenario.runtime.startup_timeout_s);
+    let peers = wait_for_subscribers(&factories.sensor, 2, timeout, &shutdown)
+        && wait_for_subscribers(&factories.command, 2, timeout, &shutdown)
+        && wait_for_subscribers(&factories.telemetry, 1, timeout, &shutdown);
+    if !peers {
+        tracing::warn!(
+            "controller or logger not subscribed after {timeout:?}: starting anyway \
+             (their first samples may be lost)"
+        );
+    }
+
+    let mut state = LoopState::default();
+    state.event(&ports, EventKind::ProcessStarted, 0, 0);
+    let report = match setup.mode {
+        StackMode::Realtime => {
+            let rt = rt::apply(
+                &setup.scenario.runtime.plant,
+                setup.scenario.runtime.lock_memory,
+            );
+            setup.write_json("rt-plant.json", &rt)?;
+            realtime_loop(&setup, &ports, &mut plant, &mut state, &shutdown)
+        }
+        StackMode::Lockstep => {
+            setup.write_json("rt-plant.json", &rt::RtReport::default())?;
+            lockstep_loop(&setup, &ports, &mut plant, &mut state, &shutdown)?
+        }
+    };
+    state.event(&ports, EventKind::ProcessStopping, plant.tick(), state.seq);
+    tracing::info!(
+        ticks = plant.tick(),
+        published = state.seq,
+        missed_ticks = state.missed_ticks_total,
+        deadline_misses = report,
+        "plant stopped"
+    );
+    Ok(())
+}
+
+/// The 1 kHz loop. Returns the number of deadline misses (late wake-ups that skipped periods).
+fn realtime_loop(
+    setup: &ProcessSetup,
+    ports: &Ports,
+    plant: &mut Plant,
+    state: &mut LoopState,
+    shutdown: &Shutdown,
+) -> u64 {
+    let period_ns = setup.period_ns();
+    // Tick 0 a few periods from now, so that the first wake-up is not already late.
+    let mut timer = PeriodicTimer::new(monotonic_ns() + 5 * period_ns, period_ns);
+    let mut deadline_misses = 0u64;
+    // --- real-time loop: no allocation, no lock, no logging, no blocking I/O below ---
+    loop {
+        let wake = timer.wait();
+        if shutdown.requested() || setup.ticks.is_some_and(|end| wake.tick >= end) {
+            break;
+        }
+        if wake.skipped > 0 {
+            deadline_misses += 1;
+        }
+        state.take_newest_command(ports);
+        let elapsed = wake.tick - plant.tick();
+        if elapsed > 0 {
+            state.missed_ticks_total += elapsed - 1;
+            state.applied = plant.advance(state.held_voltage, elapsed);
+        }
+        let timing = LoopTiming {
+            deadline_ns: wake.deadline_ns,
+            wakeup_latency_ns: wake.latency_ns(),
+            period_ns: wake.woke_ns.saturating_sub(state.previous_wake_ns),
+            previous_compute_ns: state.previous_compute_ns,
+            deadline_misses_total: deadline_misses,
+        };
+        state.publish(ports, plant, period_ns, timing);
+        state.previous_wake_ns = wake.woke_ns;
+        state.previous_compute_ns = monotonic_ns().saturating_sub(wake.woke_ns);
+    }
+    deadline_misses
+}
+
+/// Deterministic loop: publish tick k, wait for the command of tick k, integrate one period.
+fn lockstep_loop(
+    setup: &ProcessSetup,
+    ports: &Ports,
+    plant: &mut Plant,
+    state: &mut LoopState,
+    shutdown: &Shutdown,
+) -> anyhow::Result<u64> {
+    let period_ns = setup.period_ns();
+    let timeout = Duration::from_secs_f64(setup.scenario.runtime.startup_timeout_s);
+    let ticks = setup.ticks.unwrap_or(0);
+    while plant.tick() < ticks && !shutdown.requested() {
+        state.publish(ports, plant, period_ns, LoopTiming::default());
+        let tick = plant.tick();
+        let waited = std::time::Instant::now();
+        loop {
+            if let Some(command) = state.take_newest_command(ports)
+                && command.tick == tick
+            {
+                break;
+            }
+            if shutdown.requested() {
+                return Ok(0);
+            }
+            if waited.elapsed() > timeout {
+                anyhow::bail!(
+                    "lockstep: no command for tick {tick} within {timeout:?} (is wmr-controller running on instance {}?)",
+                    setup.instance.name()
+                );
+            }
+            let _ = ports
+                .command_ready
+                .timed_wait(|_| {}, Duration::from_millis(10));
+        }
+        state.applied = plant.advance(state.held_voltage, 1);
+    }
+    Ok(0)
+}

@@ -200,6 +200,16 @@ impl Loop<'_> {
 fn run(args: &Args) -> anyhow::Result<()> {
     let setup = args.common.resolve()?;
     let shutdown = Shutdown::install()?;
+    // Real-time set-up first (mlockall can take tens of ms): the plant starts its clock once we
+    // subscribe, and by then we must be ready to answer tick 0.
+    let rt = match setup.mode {
+        StackMode::Realtime => rt::apply(
+            &setup.scenario.runtime.controller,
+            setup.scenario.runtime.lock_memory,
+        ),
+        StackMode::Lockstep => rt::RtReport::default(),
+    };
+    setup.write_json("rt-controller.json", &rt)?;
     let node = setup.instance.node("controller")?;
     let ports = open_ports(&setup, &node)?;
     let controller = setup
@@ -224,7 +234,6 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let startup = Duration::from_secs_f64(setup.scenario.runtime.startup_timeout_s);
     match setup.mode {
         StackMode::Lockstep => {
-            setup.write_json("rt-controller.json", &rt::RtReport::default())?;
             while !lp.finished(setup.ticks) {
                 let Some((sample, received)) = lp.wait_for_sample(startup, &shutdown) else {
                     break;
@@ -233,17 +242,10 @@ fn run(args: &Args) -> anyhow::Result<()> {
                 lp.handle(&sample, received, received, 0);
             }
         }
-        StackMode::Realtime => {
-            let rt = rt::apply(
-                &setup.scenario.runtime.controller,
-                setup.scenario.runtime.lock_memory,
-            );
-            setup.write_json("rt-controller.json", &rt)?;
-            match setup.scenario.runtime.controller_trigger {
-                ControllerTrigger::Timer => timer_loop(&setup, &mut lp, &shutdown, startup),
-                ControllerTrigger::Sensor => sensor_loop(&setup, &mut lp, &shutdown)?,
-            }
-        }
+        StackMode::Realtime => match setup.scenario.runtime.controller_trigger {
+            ControllerTrigger::Timer => timer_loop(&setup, &mut lp, &shutdown, startup),
+            ControllerTrigger::Sensor => sensor_loop(&setup, &mut lp, &shutdown)?,
+        },
     }
     let last = lp.last_tick.unwrap_or(0);
     lp.event(EventKind::ProcessStopping, last, lp.command_seq);

@@ -181,6 +181,15 @@ struct Factories {
 fn run(args: &Args) -> anyhow::Result<()> {
     let setup = args.common.resolve()?;
     let shutdown = Shutdown::install()?;
+    // Real-time set-up before anything else (mlockall can take tens of ms).
+    let rt = match setup.mode {
+        StackMode::Realtime => rt::apply(
+            &setup.scenario.runtime.plant,
+            setup.scenario.runtime.lock_memory,
+        ),
+        StackMode::Lockstep => rt::RtReport::default(),
+    };
+    setup.write_json("rt-plant.json", &rt)?;
     let node = setup.instance.node("plant")?;
     let (ports, factories) = open_ports(&setup, &node)?;
     let mut plant = setup

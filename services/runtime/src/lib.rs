@@ -39,7 +39,7 @@ pub struct ProcessArgs {
     #[arg(long, value_parser = parse_mode)]
     pub mode: Option<StackMode>,
     /// Run length, s; 0 runs until SIGINT/SIGTERM (default: the scenario's timing.duration_s).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub duration: Option<f64>,
     /// Run directory: the logger writes its files there, the loop processes their `rt-*.json`
     /// (what real-time set-up they got). Default: `runs/<instance>`.

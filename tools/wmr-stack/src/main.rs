@@ -160,6 +160,7 @@ fn run(args: &ProcessArgs) -> anyhow::Result<()> {
     remove_dead_nodes(&setup.instance)?;
     let child = child_args(args, &setup);
     let mut logger = spawn("logger", "wmr-logger", &child)?;
+    wait_for_logger(&setup, &shutdown, &mut logger)?;
     let mut controller = spawn("controller", "wmr-controller", &child)?;
     let mut plant = spawn("plant", "wmr-plant", &child)?;
 
@@ -209,6 +210,35 @@ fn run(args: &ProcessArgs) -> anyhow::Result<()> {
     print_summary(&setup.run_dir)?;
     if let Some(failure) = failure {
         anyhow::bail!("the stack did not run cleanly: {failure}");
+    }
+    Ok(())
+}
+
+/// Waits until the logger subscribes to the events topic (its last subscription), so that the
+/// other processes' first samples and events are recorded.
+fn wait_for_logger(
+    setup: &wmr_runtime::ProcessSetup,
+    shutdown: &Shutdown,
+    logger: &mut Process,
+) -> anyhow::Result<()> {
+    let node = setup.instance.node("stack")?;
+    let events = wmr_runtime::open_topic::<wmr_shared_types::Event>(
+        &node,
+        &setup.instance,
+        wmr_runtime::Topic::Events,
+        setup.qos,
+    )?;
+    let timeout = Duration::from_secs_f64(setup.scenario.runtime.startup_timeout_s);
+    let start = Instant::now();
+    while events.dynamic_config().number_of_subscribers() < 1 {
+        if let Some(status) = logger.poll()? {
+            anyhow::bail!("the logger exited at start-up with {status}");
+        }
+        if shutdown.requested() || start.elapsed() > timeout {
+            tracing::warn!("the logger is not subscribed after {timeout:?}: starting anyway");
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(2));
     }
     Ok(())
 }

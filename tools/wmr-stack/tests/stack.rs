@@ -1,0 +1,308 @@
+//! The real-time stack as a user runs it: three processes over iceoryx2, launched by `wmr-stack`.
+//! Every test uses its own instance name, so they run in parallel without meeting. Timing bounds
+//! are generous: this machine is a small VM whose host can stall a vCPU for tens of ms.
+
+use std::path::Path;
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use wmr_config::Scenario;
+
+fn instance(test: &str) -> String {
+    format!("t{}-{test}", std::process::id())
+}
+
+fn wmr_stack(args: &[&str]) -> Command {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_wmr-stack"));
+    command.arg("run").args(args).env("WMR_LOG", "warn");
+    command
+}
+
+fn run_ok(args: &[&str]) -> Output {
+    let output = wmr_stack(args).output().expect("wmr-stack starts");
+    assert!(
+        output.status.success(),
+        "wmr-stack {args:?} failed:\nstdout:\n{}\nstderr:\n{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    output
+}
+
+fn summary(dir: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary.json exists");
+    serde_json::from_str(&text).expect("summary.json parses")
+}
+
+/// Shared-memory files of an instance still in /dev/shm.
+fn shm_files(instance: &str) -> Vec<String> {
+    let prefix = format!("wmr_{instance}_");
+    std::fs::read_dir("/dev/shm")
+        .map(|entries| {
+            entries
+                .filter_map(Result::ok)
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|name| name.starts_with(&prefix))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+fn trajectory_rows(dir: &Path) -> Vec<wmr_shared_types_row::Row> {
+    let mut reader = csv::Reader::from_path(dir.join("trajectory.csv")).expect("trajectory.csv");
+    let header: Vec<String> = reader
+        .headers()
+        .unwrap()
+        .iter()
+        .map(str::to_owned)
+        .collect();
+    assert_eq!(
+        header.join(","),
+        "t,x,y,phi,v,w,x_d,y_d,phi_d,v_c,w_c,e_x,e_y,e_phi,s1,s2,gamma1,gamma2,u_r,u_l"
+    );
+    reader
+        .records()
+        .map(|r| {
+            let r = r.expect("row parses");
+            r.iter()
+                .map(|x| x.parse::<f64>().expect("number"))
+                .collect()
+        })
+        .collect()
+}
+
+mod wmr_shared_types_row {
+    /// One parsed CSV row.
+    pub type Row = Vec<f64>;
+}
+
+fn assert_lockstep_equals_sim(scenario: &str, test: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let name = instance(test);
+    run_ok(&[
+        "--scenario",
+        scenario,
+        "--mode",
+        "lockstep",
+        "--duration",
+        "10",
+        "--instance",
+        &name,
+        "--out",
+        dir.path().to_str().unwrap(),
+    ]);
+    let sim_dir = tempfile::tempdir().unwrap();
+    let scenario_config = Scenario::builtin(scenario).unwrap();
+    let run = wmr_sim::simulate(&scenario_config, 10.0).unwrap();
+    wmr_sim::write_run(&run, sim_dir.path()).unwrap();
+    let stack_csv = std::fs::read(dir.path().join("trajectory.csv")).unwrap();
+    let sim_csv = std::fs::read(sim_dir.path().join("trajectory.csv")).unwrap();
+    assert_eq!(trajectory_rows(dir.path()).len(), 10_000);
+    assert!(
+        stack_csv == sim_csv,
+        "{scenario}: the lockstep stack and wmr-sim differ"
+    );
+    let s = summary(dir.path());
+    assert_eq!(s["mode"], "lockstep");
+    for topic in ["sensor", "command", "telemetry"] {
+        assert_eq!(s["samples"][topic]["lost"], 0, "{topic}: {s}");
+        assert_eq!(s["samples"][topic]["published"], 10_000, "{topic}: {s}");
+    }
+    assert!(shm_files(&name).is_empty(), "{:?}", shm_files(&name));
+}
+
+#[test]
+fn lockstep_run_is_bit_identical_to_wmr_sim_on_nodist() {
+    assert_lockstep_equals_sim("nodist", "lock-nodist");
+}
+
+#[test]
+fn lockstep_run_is_bit_identical_to_wmr_sim_on_paper() {
+    assert_lockstep_equals_sim("paper", "lock-paper");
+}
+
+#[test]
+fn realtime_run_tracks_logs_everything_and_cleans_up() {
+    let dir = tempfile::tempdir().unwrap();
+    let name = instance("rt");
+    let output = run_ok(&[
+        "--scenario",
+        "nodist",
+        "--duration",
+        "3",
+        "--instance",
+        &name,
+        "--out",
+        dir.path().to_str().unwrap(),
+    ]);
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        stdout.contains("realtime run of scenario nodist"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("plant.wakeup_latency"), "{stdout}");
+
+    let s = summary(dir.path());
+    assert_eq!(s["mode"], "realtime");
+    // Nothing lost in the logger.
+    for topic in ["sensor", "command", "telemetry", "events"] {
+        let c = &s["samples"][topic];
+        assert_eq!(c["lost"], 0, "{topic}: {c}");
+        assert_eq!(c["logged"], c["published"], "{topic}: {c}");
+    }
+    // Physics follows the clock: every tick is either published or counted as missed.
+    let published = s["samples"]["sensor"]["published"].as_u64().unwrap();
+    assert_eq!(published + s["missed_ticks"].as_u64().unwrap(), 3000, "{s}");
+    // The controller answers nearly every tick (a host stall may make it skip a few samples).
+    let steps = s["steps"].as_u64().unwrap();
+    assert!(steps >= 2700, "steps {steps}");
+    // About one value per tick in every histogram.
+    for (name, h) in s["histograms"].as_object().unwrap() {
+        let count = h["count"].as_u64().unwrap();
+        assert!(
+            (2500..=3100).contains(&count),
+            "{name}: {count} values for 3000 ticks"
+        );
+        assert!(h["p50_ns"].as_u64().unwrap() <= h["max_ns"].as_u64().unwrap());
+    }
+    // It tracks: the pose error shrinks from its initial 0.5 m.
+    let rows = trajectory_rows(dir.path());
+    assert_eq!(rows.len() as u64, steps);
+    let error = |r: &Vec<f64>| r[11].hypot(r[12]);
+    assert!(rows[0][0] < 0.01, "first step at t = {}", rows[0][0]);
+    assert!((error(&rows[0]) - 0.5).abs() < 0.01, "{}", error(&rows[0]));
+    assert!(
+        error(rows.last().unwrap()) < 0.2,
+        "final error {}",
+        error(rows.last().unwrap())
+    );
+    // The files are complete and parse.
+    let events = std::fs::read_to_string(dir.path().join("events.jsonl")).unwrap();
+    let kinds: Vec<String> = events
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["kind"].to_string())
+        .collect();
+    assert_eq!(
+        kinds
+            .iter()
+            .filter(|k| k.contains("ProcessStarted"))
+            .count(),
+        2
+    );
+    assert_eq!(
+        kinds
+            .iter()
+            .filter(|k| k.contains("ProcessStopping"))
+            .count(),
+        2
+    );
+    let hlog = std::fs::read(dir.path().join("histograms.hlog")).unwrap();
+    let intervals: Vec<_> =
+        hdrhistogram::serialization::interval_log::IntervalLogIterator::new(&hlog)
+            .filter_map(|entry| match entry {
+                Ok(hdrhistogram::serialization::interval_log::LogEntry::Interval(i)) => Some(i),
+                _ => None,
+            })
+            .collect();
+    assert!(intervals.len() >= 3 * 10, "{} intervals", intervals.len());
+    assert!(
+        intervals
+            .iter()
+            .any(|i| i.tag().map(|t| t.as_str()) == Some("controller.ipc_hop"))
+    );
+    for process in ["plant", "controller", "logger"] {
+        let rt: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.path().join(format!("rt-{process}.json"))).unwrap(),
+        )
+        .unwrap();
+        assert!(rt["policy"].is_string(), "{process}: {rt}");
+        assert_eq!(s["rt"][process], rt);
+    }
+    assert!(
+        shm_files(&name).is_empty(),
+        "left behind: {:?}",
+        shm_files(&name)
+    );
+}
+
+#[test]
+fn sigint_stops_the_stack_cleanly_with_files_flushed() {
+    let dir = tempfile::tempdir().unwrap();
+    let name = instance("sigint");
+    let mut child = wmr_stack(&[
+        "--scenario",
+        "paper",
+        "--duration",
+        "0",
+        "--instance",
+        &name,
+        "--out",
+        dir.path().to_str().unwrap(),
+    ])
+    .stdout(Stdio::piped())
+    .spawn()
+    .unwrap();
+    std::thread::sleep(Duration::from_secs(2));
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+    let start = Instant::now();
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "wmr-stack did not stop"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(status.success(), "{status}");
+    let s = summary(dir.path());
+    let steps = s["steps"].as_u64().unwrap();
+    assert!(steps > 500, "steps {steps}");
+    assert_eq!(trajectory_rows(dir.path()).len() as u64, steps);
+    assert_eq!(s["samples"]["telemetry"]["lost"], 0, "{s}");
+    assert!(
+        shm_files(&name).is_empty(),
+        "left behind: {:?}",
+        shm_files(&name)
+    );
+}
+
+#[test]
+fn two_instances_run_at_once_without_interfering() {
+    let dirs = [tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap()];
+    let names = [instance("twin-a"), instance("twin-b")];
+    let children: Vec<_> = dirs
+        .iter()
+        .zip(&names)
+        .zip(["nodist", "sin"])
+        .map(|((dir, name), scenario)| {
+            wmr_stack(&[
+                "--scenario",
+                scenario,
+                "--duration",
+                "2",
+                "--instance",
+                name,
+                "--out",
+                dir.path().to_str().unwrap(),
+            ])
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap()
+        })
+        .collect();
+    for mut child in children {
+        assert!(child.wait().unwrap().success());
+    }
+    for ((dir, name), scenario) in dirs.iter().zip(&names).zip(["nodist", "sin"]) {
+        let s = summary(dir.path());
+        assert_eq!(s["scenario"], scenario);
+        assert_eq!(s["instance"], name.as_str());
+        let published = s["samples"]["sensor"]["published"].as_u64().unwrap();
+        assert_eq!(published + s["missed_ticks"].as_u64().unwrap(), 2000, "{s}");
+        assert_eq!(s["samples"]["sensor"]["lost"], 0, "{s}");
+        assert!(shm_files(name).is_empty());
+    }
+}

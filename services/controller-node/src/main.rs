@@ -33,6 +33,10 @@ struct Args {
     common: ProcessArgs,
 }
 
+#[global_allocator]
+static ALLOCATOR: wmr_runtime::alloc_count::CountingAllocator =
+    wmr_runtime::alloc_count::CountingAllocator;
+
 fn main() -> std::process::ExitCode {
     let args = Args::parse();
     args.common.init_logging("controller");
@@ -56,32 +60,40 @@ fn open_ports(setup: &ProcessSetup, node: &Node<ipc::Service>) -> anyhow::Result
     let telemetry = open_topic::<ControllerTelemetry>(node, instance, Topic::Telemetry, qos)?;
     let events = open_topic::<Event>(node, instance, Topic::Events, qos)?;
     let err = |what: &'static str| move |e: &dyn core::fmt::Debug| anyhow::anyhow!("{what}: {e:?}");
+    let command = command
+        .publisher_builder()
+        .create()
+        .map_err(|e| err("command publisher")(&e))?;
+    let telemetry = telemetry
+        .publisher_builder()
+        .create()
+        .map_err(|e| err("telemetry publisher")(&e))?;
+    let events = events
+        .publisher_builder()
+        .create()
+        .map_err(|e| err("events publisher")(&e))?;
+    let sensor_ready = open_wakeup(node, instance, Wakeup::SensorReady)?
+        .listener_builder()
+        .create()
+        .map_err(|e| err("sensor_ready listener")(&e))?;
+    let command_ready = open_wakeup(node, instance, Wakeup::CommandReady)?
+        .notifier_builder()
+        .create()
+        .map_err(|e| err("command_ready notifier")(&e))?;
+    // The sensor subscription comes last: the plant starts its clock once it sees it, so every
+    // other port must already exist.
+    let sensor = sensor
+        .subscriber_builder()
+        .buffer_size(2)
+        .create()
+        .map_err(|e| err("sensor subscriber")(&e))?;
     Ok(Ports {
-        sensor: sensor
-            .subscriber_builder()
-            .buffer_size(2)
-            .create()
-            .map_err(|e| err("sensor subscriber")(&e))?,
-        command: command
-            .publisher_builder()
-            .create()
-            .map_err(|e| err("command publisher")(&e))?,
-        telemetry: telemetry
-            .publisher_builder()
-            .create()
-            .map_err(|e| err("telemetry publisher")(&e))?,
-        events: events
-            .publisher_builder()
-            .create()
-            .map_err(|e| err("events publisher")(&e))?,
-        sensor_ready: open_wakeup(node, instance, Wakeup::SensorReady)?
-            .listener_builder()
-            .create()
-            .map_err(|e| err("sensor_ready listener")(&e))?,
-        command_ready: open_wakeup(node, instance, Wakeup::CommandReady)?
-            .notifier_builder()
-            .create()
-            .map_err(|e| err("command_ready notifier")(&e))?,
+        sensor,
+        command,
+        telemetry,
+        events,
+        sensor_ready,
+        command_ready,
     })
 }
 
@@ -159,6 +171,10 @@ impl Loop<'_> {
     }
 
     fn event(&mut self, kind: EventKind, tick: u64, count: u64) {
+        self.event_with(kind, tick, count, [0.0; 2]);
+    }
+
+    fn event_with(&mut self, kind: EventKind, tick: u64, count: u64, value: [f64; 2]) {
         self.event_seq += 1;
         let event = Event {
             header: Header::new(ProcessId::Controller, self.event_seq, monotonic_ns()),
@@ -166,7 +182,7 @@ impl Loop<'_> {
             reserved: 0,
             tick,
             count,
-            value: [0.0; 2],
+            value,
         };
         let _ = self.ports.events.send_copy(event);
     }
@@ -210,12 +226,12 @@ fn run(args: &Args) -> anyhow::Result<()> {
         StackMode::Lockstep => rt::RtReport::default(),
     };
     setup.write_json("rt-controller.json", &rt)?;
-    let node = setup.instance.node("controller")?;
-    let ports = open_ports(&setup, &node)?;
     let controller = setup
         .scenario
         .build_controller()
         .context("building the controller")?;
+    let node = setup.instance.node("controller")?;
+    let ports = open_ports(&setup, &node)?;
     let mut lp = Loop {
         ports: &ports,
         controller,
@@ -232,6 +248,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
     };
     lp.event(EventKind::ProcessStarted, 0, 0);
     let startup = Duration::from_secs_f64(setup.scenario.runtime.startup_timeout_s);
+    let allocations_before = wmr_runtime::alloc_count::allocations();
     match setup.mode {
         StackMode::Lockstep => {
             while !lp.finished(setup.ticks) {
@@ -248,12 +265,22 @@ fn run(args: &Args) -> anyhow::Result<()> {
         },
     }
     let last = lp.last_tick.unwrap_or(0);
-    lp.event(EventKind::ProcessStopping, last, lp.command_seq);
+    let allocations_per_cycle = (wmr_runtime::alloc_count::allocations() - allocations_before)
+        as f64
+        / lp.command_seq.max(1) as f64;
+    // value[0]: allocations per loop cycle; value[1]: wake-ups that found no fresh sample.
+    lp.event_with(
+        EventKind::ProcessStopping,
+        last,
+        lp.command_seq,
+        [allocations_per_cycle, lp.stale_wakeups as f64],
+    );
     tracing::info!(
         commands = lp.command_seq,
         last_tick = last,
         deadline_misses = lp.deadline_misses,
         stale_wakeups = lp.stale_wakeups,
+        allocations_per_cycle,
         "controller stopped"
     );
     Ok(())

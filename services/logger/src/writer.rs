@@ -86,6 +86,8 @@ struct Summary {
     safe_output_ticks: u64,
     samples: BTreeMap<&'static str, TopicCounts>,
     dropped_by_logger_channel: u64,
+    allocations_per_cycle: BTreeMap<&'static str, f64>,
+    controller_stale_wakeups: u64,
     rt: BTreeMap<&'static str, serde_json::Value>,
 }
 
@@ -112,6 +114,8 @@ struct Accumulated {
     controller_deadline_misses: u64,
     missed_ticks: u64,
     interval_start_tick: Option<u64>,
+    allocations_per_cycle: BTreeMap<&'static str, f64>,
+    controller_stale_wakeups: u64,
 }
 
 fn create(dir: &std::path::Path, name: &str) -> anyhow::Result<BufWriter<File>> {
@@ -151,6 +155,8 @@ impl Writer {
             controller_deadline_misses: 0,
             missed_ticks: 0,
             interval_start_tick: None,
+            allocations_per_cycle: BTreeMap::new(),
+            controller_stale_wakeups: 0,
         };
         let mut hlog_out = create(&self.dir, "histograms.hlog")?;
         let mut serializer = V2DeflateSerializer::new();
@@ -178,7 +184,22 @@ impl Writer {
                         .context("writing trajectory.csv")?;
                     record_controller(&mut acc, &t, self.period_s, self.period_ns);
                 }
-                Record::Event(event) => self.write_event(&event)?,
+                Record::Event(event) => {
+                    if event.kind == EventKind::ProcessStopping as u32 {
+                        match ProcessId::from_raw(event.header.source) {
+                            Some(ProcessId::Plant) => {
+                                acc.allocations_per_cycle.insert("plant", event.value[0]);
+                            }
+                            Some(ProcessId::Controller) => {
+                                acc.allocations_per_cycle
+                                    .insert("controller", event.value[0]);
+                                acc.controller_stale_wakeups = event.value[1] as u64;
+                            }
+                            _ => {}
+                        }
+                    }
+                    self.write_event(&event)?;
+                }
                 Record::Finish {
                     counts,
                     dropped_by_channel,
@@ -281,6 +302,8 @@ impl Writer {
             safe_output_ticks: acc.safe_output_ticks,
             samples: counts.into_iter().collect(),
             dropped_by_logger_channel: dropped_by_channel,
+            allocations_per_cycle: acc.allocations_per_cycle.clone(),
+            controller_stale_wakeups: acc.controller_stale_wakeups,
             rt,
         };
         let path = self.dir.join("summary.json");

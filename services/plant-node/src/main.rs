@@ -31,6 +31,10 @@ struct Args {
     common: ProcessArgs,
 }
 
+#[global_allocator]
+static ALLOCATOR: wmr_runtime::alloc_count::CountingAllocator =
+    wmr_runtime::alloc_count::CountingAllocator;
+
 fn main() -> std::process::ExitCode {
     let args = Args::parse();
     args.common.init_logging("plant");
@@ -114,6 +118,17 @@ impl LoopState {
     }
 
     fn event(&mut self, ports: &Ports, kind: EventKind, tick: u64, count: u64) {
+        self.event_with(ports, kind, tick, count, [0.0; 2]);
+    }
+
+    fn event_with(
+        &mut self,
+        ports: &Ports,
+        kind: EventKind,
+        tick: u64,
+        count: u64,
+        value: [f64; 2],
+    ) {
         self.event_seq += 1;
         let event = Event {
             header: Header::new(ProcessId::Plant, self.event_seq, monotonic_ns()),
@@ -121,7 +136,7 @@ impl LoopState {
             reserved: 0,
             tick,
             count,
-            value: [0.0; 2],
+            value,
         };
         let _ = ports.events.send_copy(event);
     }
@@ -211,26 +226,29 @@ fn run(args: &Args) -> anyhow::Result<()> {
 
     let mut state = LoopState::default();
     state.event(&ports, EventKind::ProcessStarted, 0, 0);
+    let allocations_before = wmr_runtime::alloc_count::allocations();
+    let published_before = state.seq;
     let report = match setup.mode {
-        StackMode::Realtime => {
-            let rt = rt::apply(
-                &setup.scenario.runtime.plant,
-                setup.scenario.runtime.lock_memory,
-            );
-            setup.write_json("rt-plant.json", &rt)?;
-            realtime_loop(&setup, &ports, &mut plant, &mut state, &shutdown)
-        }
-        StackMode::Lockstep => {
-            setup.write_json("rt-plant.json", &rt::RtReport::default())?;
-            lockstep_loop(&setup, &ports, &mut plant, &mut state, &shutdown)?
-        }
+        StackMode::Realtime => realtime_loop(&setup, &ports, &mut plant, &mut state, &shutdown),
+        StackMode::Lockstep => lockstep_loop(&setup, &ports, &mut plant, &mut state, &shutdown)?,
     };
-    state.event(&ports, EventKind::ProcessStopping, plant.tick(), state.seq);
+    let cycles = (state.seq - published_before).max(1);
+    let allocations_per_cycle =
+        (wmr_runtime::alloc_count::allocations() - allocations_before) as f64 / cycles as f64;
+    // value[0]: allocations per loop cycle (iceoryx2's own; the project's code makes none).
+    state.event_with(
+        &ports,
+        EventKind::ProcessStopping,
+        plant.tick(),
+        state.seq,
+        [allocations_per_cycle, 0.0],
+    );
     tracing::info!(
         ticks = plant.tick(),
         published = state.seq,
         missed_ticks = state.missed_ticks_total,
         deadline_misses = report,
+        allocations_per_cycle,
         "plant stopped"
     );
     Ok(())

@@ -3,6 +3,7 @@
 //! command-line arguments, logging and shutdown signals. The control law and the model stay in
 //! their own libraries; this crate only moves their inputs and outputs.
 
+pub mod alloc_count;
 pub mod clock;
 pub mod histogram;
 pub mod ipc;

@@ -85,12 +85,12 @@ impl Process {
         }
     }
 
-    /// Waits up to `timeout` for the exit; then SIGTERM, then SIGKILL.
-    fn stop(&mut self, timeout: Duration) -> anyhow::Result<ExitStatus> {
+    /// Waits up to `own` for the exit on its own, then SIGTERM and up to `grace`, then SIGKILL.
+    fn stop(&mut self, own: Duration, grace: Duration) -> anyhow::Result<ExitStatus> {
         for (signal, wait) in [
-            (None, timeout),
-            (Some(libc::SIGTERM), timeout),
-            (Some(libc::SIGKILL), timeout),
+            (None, own),
+            (Some(libc::SIGTERM), grace),
+            (Some(libc::SIGKILL), grace),
         ] {
             if let Some(signal) = signal {
                 self.signal(signal);
@@ -185,21 +185,28 @@ fn run(args: &ProcessArgs) -> anyhow::Result<()> {
                 failure.get_or_insert(format!("{} exited with {status}", process.name));
             }
         }
-        if failure.is_some() || (plant_done.is_some() && controller_done.is_some()) {
+        // The plant owns the clock: once it has finished, the run is over.
+        if failure.is_some() || plant_done.is_some() {
             break;
         }
         std::thread::sleep(Duration::from_millis(10));
     }
-    // Stop in order: the loops first, the logger last (it drains and flushes on SIGTERM).
+    // Stop in order: the plant, then the controller (it has answered the last sample within a
+    // period; it may miss the last one, so it gets SIGTERM after a short wait), the logger last
+    // (it stops by itself once both loops announced their stop, and drains and flushes).
     let grace = Duration::from_secs(5);
-    plant.signal(libc::SIGTERM);
-    controller.signal(libc::SIGTERM);
-    let mut statuses = vec![];
-    for process in [&mut plant, &mut controller] {
-        statuses.push((process.name, process.stop(grace)?));
+    if shutdown.requested() || failure.is_some() {
+        plant.signal(libc::SIGTERM);
+        controller.signal(libc::SIGTERM);
     }
-    // The logger stops by itself once both loops announced their stop; SIGTERM if it does not.
-    statuses.push((logger.name, logger.stop(grace)?));
+    let statuses = [
+        (plant.name, plant.stop(Duration::ZERO, grace)?),
+        (
+            controller.name,
+            controller.stop(Duration::from_millis(200), grace)?,
+        ),
+        (logger.name, logger.stop(grace, grace)?),
+    ];
     for (name, status) in &statuses {
         if !status.success() && !shutdown.requested() {
             failure.get_or_insert(format!("{name} exited with {status}"));

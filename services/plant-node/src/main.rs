@@ -267,16 +267,21 @@ fn realtime_loop(
     let mut timer = PeriodicTimer::new(monotonic_ns() + 5 * period_ns, period_ns);
     let mut deadline_misses = 0u64;
     // --- real-time loop: no allocation, no lock, no logging, no blocking I/O below ---
+    let last_tick = setup.ticks.map_or(u64::MAX, |end| end - 1);
     loop {
         let wake = timer.wait();
-        if shutdown.requested() || setup.ticks.is_some_and(|end| wake.tick >= end) {
+        // A wake-up past the end still brings the physics to the last tick and publishes it, so
+        // that every tick is either published or counted as missed, and the controller sees the
+        // last one.
+        let tick = wake.tick.min(last_tick);
+        if shutdown.requested() || (tick == plant.tick() && tick > 0) {
             break;
         }
         if wake.skipped > 0 {
             deadline_misses += 1;
         }
         state.take_newest_command(ports);
-        let elapsed = wake.tick - plant.tick();
+        let elapsed = tick - plant.tick();
         if elapsed > 0 {
             state.missed_ticks_total += elapsed - 1;
             state.applied = plant.advance(state.held_voltage, elapsed);
@@ -291,6 +296,9 @@ fn realtime_loop(
         state.publish(ports, plant, period_ns, timing);
         state.previous_wake_ns = wake.woke_ns;
         state.previous_compute_ns = monotonic_ns().saturating_sub(wake.woke_ns);
+        if tick == last_tick {
+            break;
+        }
     }
     deadline_misses
 }

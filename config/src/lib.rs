@@ -460,6 +460,20 @@ mod tests {
     }
 
     #[test]
+    fn every_example_file_loads() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("examples");
+        let mut loaded = 0;
+        for entry in std::fs::read_dir(dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                Scenario::from_file(&path).unwrap();
+                loaded += 1;
+            }
+        }
+        assert!(loaded >= 1);
+    }
+
+    #[test]
     fn unknown_scenario_lists_the_builtins() {
         let err = Scenario::builtin("nope").unwrap_err().to_string();
         assert!(

@@ -27,7 +27,11 @@ struct Cli {
 enum Commands {
     /// Start plant, controller and logger; wait; stop them in order; print the summary.
     Run(ProcessArgs),
+    /// Measure the raw iceoryx2 one-way hop between two processes (the stack's IPC baseline).
+    Pingpong(pingpong::PingPongArgs),
 }
+
+mod pingpong;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
@@ -36,6 +40,7 @@ fn main() -> ExitCode {
             args.init_logging("stack");
             exit_on_error("wmr-stack", || run(&args))
         }
+        Commands::Pingpong(args) => exit_on_error("wmr-stack pingpong", || pingpong::run(&args)),
     }
 }
 
@@ -273,7 +278,7 @@ fn remove_dead_nodes(instance: &wmr_runtime::Instance) -> anyhow::Result<()> {
 
 /// iceoryx2 keeps one small node-counter segment per file prefix (`wmr_<instance>_..._global_mgmt`);
 /// once no node of the instance is alive, remove it so that a clean stop leaves no file behind.
-fn remove_instance_segment(instance: &wmr_runtime::Instance) -> anyhow::Result<()> {
+pub(crate) fn remove_instance_segment(instance: &wmr_runtime::Instance) -> anyhow::Result<()> {
     let config = instance.iceoryx_config()?;
     let mut alive = 0;
     let _ = Node::<ipc::Service>::list(&config, |state| {

@@ -308,3 +308,37 @@ fn two_instances_run_at_once_without_interfering() {
         assert!(shm_files(name).is_empty());
     }
 }
+
+#[test]
+fn pingpong_measures_the_raw_iceoryx2_hop() {
+    let dir = tempfile::tempdir().unwrap();
+    for wakeup in ["busy", "event"] {
+        let json = dir.path().join(format!("{wakeup}.json"));
+        let name = instance(&format!("pp-{wakeup}"));
+        let output = Command::new(env!("CARGO_BIN_EXE_wmr-stack"))
+            .args([
+                "pingpong",
+                "--samples",
+                "300",
+                "--wakeup",
+                wakeup,
+                "--instance",
+                &name,
+                "--json",
+                json.to_str().unwrap(),
+            ])
+            .output()
+            .unwrap();
+        assert!(
+            output.status.success(),
+            "{}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        let result: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        assert_eq!(result["one_way"]["count"], 300);
+        let p50 = result["one_way"]["p50_ns"].as_u64().unwrap();
+        assert!(p50 > 0 && p50 < 50_000_000, "{result}");
+        assert!(shm_files(&name).is_empty(), "{:?}", shm_files(&name));
+    }
+}

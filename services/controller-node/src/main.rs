@@ -59,34 +59,33 @@ fn open_ports(setup: &ProcessSetup, node: &Node<ipc::Service>) -> anyhow::Result
     let command = open_topic::<ActuatorCommand>(node, instance, Topic::Command, qos)?;
     let telemetry = open_topic::<ControllerTelemetry>(node, instance, Topic::Telemetry, qos)?;
     let events = open_topic::<Event>(node, instance, Topic::Events, qos)?;
-    let err = |what: &'static str| move |e: &dyn core::fmt::Debug| anyhow::anyhow!("{what}: {e:?}");
     let command = command
         .publisher_builder()
         .create()
-        .map_err(|e| err("command publisher")(&e))?;
+        .map_err(|e| anyhow::anyhow!("command publisher: {e:?}"))?;
     let telemetry = telemetry
         .publisher_builder()
         .create()
-        .map_err(|e| err("telemetry publisher")(&e))?;
+        .map_err(|e| anyhow::anyhow!("telemetry publisher: {e:?}"))?;
     let events = events
         .publisher_builder()
         .create()
-        .map_err(|e| err("events publisher")(&e))?;
+        .map_err(|e| anyhow::anyhow!("events publisher: {e:?}"))?;
     let sensor_ready = open_wakeup(node, instance, Wakeup::SensorReady)?
         .listener_builder()
         .create()
-        .map_err(|e| err("sensor_ready listener")(&e))?;
+        .map_err(|e| anyhow::anyhow!("sensor_ready listener: {e:?}"))?;
     let command_ready = open_wakeup(node, instance, Wakeup::CommandReady)?
         .notifier_builder()
         .create()
-        .map_err(|e| err("command_ready notifier")(&e))?;
+        .map_err(|e| anyhow::anyhow!("command_ready notifier: {e:?}"))?;
     // The sensor subscription comes last: the plant starts its clock once it sees it, so every
     // other port must already exist.
     let sensor = sensor
         .subscriber_builder()
         .buffer_size(2)
         .create()
-        .map_err(|e| err("sensor subscriber")(&e))?;
+        .map_err(|e| anyhow::anyhow!("sensor subscriber: {e:?}"))?;
     Ok(Ports {
         sensor,
         command,

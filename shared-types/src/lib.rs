@@ -355,6 +355,90 @@ pub struct Event {
     pub value: [f64; 2],
 }
 
+/// Names of the latency histograms, indexed by [`HistogramSnapshot::histogram`] (tags in
+/// `histograms.hlog`, keys in `summary.json`). Plant first, then controller.
+pub const HISTOGRAM_NAMES: [&str; 11] = [
+    "plant.wakeup_latency",
+    "plant.wakeup_latency_co",
+    "plant.period",
+    "plant.compute",
+    "plant.loop_latency",
+    "controller.wakeup_latency",
+    "controller.wakeup_latency_co",
+    "controller.period",
+    "controller.compute",
+    "controller.sample_age",
+    "controller.ipc_hop",
+];
+
+/// Indices into [`HISTOGRAM_NAMES`].
+pub mod histogram_ids {
+    /// `plant.wakeup_latency`: actual wake-up minus the absolute deadline.
+    pub const PLANT_WAKEUP_LATENCY: usize = 0;
+    /// `plant.wakeup_latency_co`: the same, corrected for coordinated omission.
+    pub const PLANT_WAKEUP_LATENCY_CO: usize = 1;
+    /// `plant.period`: wake-up minus the previous wake-up.
+    pub const PLANT_PERIOD: usize = 2;
+    /// `plant.compute`: wake-up to publish.
+    pub const PLANT_COMPUTE: usize = 3;
+    /// `plant.loop_latency`: sensor publish to the publish of the command computed from it.
+    pub const PLANT_LOOP_LATENCY: usize = 4;
+    /// `controller.wakeup_latency`.
+    pub const CONTROLLER_WAKEUP_LATENCY: usize = 5;
+    /// `controller.wakeup_latency_co`.
+    pub const CONTROLLER_WAKEUP_LATENCY_CO: usize = 6;
+    /// `controller.period`.
+    pub const CONTROLLER_PERIOD: usize = 7;
+    /// `controller.compute`.
+    pub const CONTROLLER_COMPUTE: usize = 8;
+    /// `controller.sample_age`: sensor publish to command publish.
+    pub const CONTROLLER_SAMPLE_AGE: usize = 9;
+    /// `controller.ipc_hop`: sensor publish to controller receive.
+    pub const CONTROLLER_IPC_HOP: usize = 10;
+}
+
+/// Bytes available for one encoded histogram interval.
+pub const HISTOGRAM_SNAPSHOT_BYTES: usize = 8192;
+
+/// One interval (one second of plant time) of one latency histogram, recorded in the loop process
+/// and encoded in HdrHistogram's V2 deflate format, published on the `histograms` topic.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("wmr_rt.HistogramSnapshot.v1")]
+pub struct HistogramSnapshot {
+    /// Common header (`source`: the process that recorded it).
+    pub header: Header,
+    /// Index into [`HISTOGRAM_NAMES`].
+    pub histogram: u32,
+    /// Bytes of `encoded` in use.
+    pub encoded_len: u32,
+    /// Plant time at the start of the interval, ns.
+    pub interval_start_ns: u64,
+    /// Length of the interval, ns.
+    pub interval_length_ns: u64,
+    /// Values the process could not record (its recording queue was full), total so far.
+    pub dropped_total: u64,
+    /// Values out of the histogram's range, clamped into it, total so far for this histogram.
+    pub clamped_total: u64,
+    /// The interval histogram, V2 deflate encoded.
+    pub encoded: [u8; HISTOGRAM_SNAPSHOT_BYTES],
+}
+
+impl Default for HistogramSnapshot {
+    fn default() -> Self {
+        Self {
+            header: Header::default(),
+            histogram: 0,
+            encoded_len: 0,
+            interval_start_ns: 0,
+            interval_length_ns: 0,
+            dropped_total: 0,
+            clamped_total: 0,
+            encoded: [0; HISTOGRAM_SNAPSHOT_BYTES],
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -376,6 +460,7 @@ mod tests {
             type_name_of::<ControllerState>(),
             type_name_of::<ControllerTelemetry>(),
             type_name_of::<Event>(),
+            type_name_of::<HistogramSnapshot>(),
         ] {
             assert!(name.starts_with("wmr_rt."), "{name}");
             assert!(name.ends_with(&suffix), "{name} must end with {suffix}");
@@ -415,6 +500,10 @@ mod tests {
                 + size_of::<ControllerState>()
         );
         assert_eq!(size_of::<Event>(), 24 + 8 + 16 + 16);
+        assert_eq!(
+            size_of::<HistogramSnapshot>(),
+            24 + 8 + 32 + HISTOGRAM_SNAPSHOT_BYTES
+        );
         for align in [
             align_of::<Header>(),
             align_of::<SensorSample>(),
@@ -423,6 +512,26 @@ mod tests {
             align_of::<Event>(),
         ] {
             assert_eq!(align, 8);
+        }
+    }
+
+    #[test]
+    fn histogram_ids_match_their_names() {
+        use histogram_ids::*;
+        for (id, name) in [
+            (PLANT_WAKEUP_LATENCY, "plant.wakeup_latency"),
+            (PLANT_WAKEUP_LATENCY_CO, "plant.wakeup_latency_co"),
+            (PLANT_PERIOD, "plant.period"),
+            (PLANT_COMPUTE, "plant.compute"),
+            (PLANT_LOOP_LATENCY, "plant.loop_latency"),
+            (CONTROLLER_WAKEUP_LATENCY, "controller.wakeup_latency"),
+            (CONTROLLER_WAKEUP_LATENCY_CO, "controller.wakeup_latency_co"),
+            (CONTROLLER_PERIOD, "controller.period"),
+            (CONTROLLER_COMPUTE, "controller.compute"),
+            (CONTROLLER_SAMPLE_AGE, "controller.sample_age"),
+            (CONTROLLER_IPC_HOP, "controller.ipc_hop"),
+        ] {
+            assert_eq!(HISTOGRAM_NAMES[id], name);
         }
     }
 

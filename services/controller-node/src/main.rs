@@ -16,13 +16,14 @@ use clap::Parser;
 use iceoryx2::prelude::*;
 use wmr_config::{ControllerTrigger, StackMode};
 use wmr_controller::TrackingController;
+use wmr_runtime::stats::StatsRecorder;
 use wmr_runtime::{
     PeriodicTimer, ProcessArgs, ProcessSetup, Shutdown, Topic, Wakeup, exit_on_error, monotonic_ns,
     open_topic, open_wakeup, rt,
 };
 use wmr_shared_types::{
     ActuatorCommand, ControllerTelemetry, Event, EventKind, Header, LoopTiming, ProcessId,
-    SensorSample,
+    SensorSample, histogram_ids as ids,
 };
 
 /// The 1 kHz controller of the wmr-rt stack.
@@ -99,6 +100,7 @@ fn open_ports(setup: &ProcessSetup, node: &Node<ipc::Service>) -> anyhow::Result
 /// Loop state around the control law.
 struct Loop<'a> {
     ports: &'a Ports,
+    stats: Option<StatsRecorder>,
     controller: TrackingController,
     telemetry: ControllerTelemetry,
     command_seq: u64,
@@ -164,6 +166,29 @@ impl Loop<'_> {
         };
         t.state = self.controller.snapshot();
         let _ = self.ports.telemetry.send_copy(*t);
+        if let Some(stats) = &self.stats
+            && deadline_ns != 0
+        {
+            let tick = sample.tick;
+            stats.record(
+                ids::CONTROLLER_WAKEUP_LATENCY,
+                tick,
+                t.timing.wakeup_latency_ns,
+            );
+            stats.record_corrected(
+                ids::CONTROLLER_WAKEUP_LATENCY_CO,
+                tick,
+                t.timing.wakeup_latency_ns,
+            );
+            if self.previous_wake_ns != 0 {
+                stats.record(ids::CONTROLLER_PERIOD, tick, t.timing.period_ns);
+            }
+            if self.previous_compute_ns != 0 {
+                stats.record(ids::CONTROLLER_COMPUTE, tick, self.previous_compute_ns);
+            }
+            stats.record(ids::CONTROLLER_SAMPLE_AGE, tick, t.sample_age_ns);
+            stats.record(ids::CONTROLLER_IPC_HOP, tick, t.ipc_hop_ns);
+        }
         self.last_tick = Some(sample.tick);
         self.previous_wake_ns = wake_ns;
         self.previous_compute_ns = monotonic_ns().saturating_sub(wake_ns);
@@ -231,8 +256,13 @@ fn run(args: &Args) -> anyhow::Result<()> {
         .context("building the controller")?;
     let node = setup.instance.node("controller")?;
     let ports = open_ports(&setup, &node)?;
+    let stats = match setup.mode {
+        StackMode::Realtime => Some(wmr_runtime::stats::spawn(&setup, ProcessId::Controller)?),
+        StackMode::Lockstep => None,
+    };
     let mut lp = Loop {
         ports: &ports,
+        stats: stats.as_ref().map(|(recorder, _)| recorder.clone()),
         controller,
         telemetry: ControllerTelemetry::default(),
         command_seq: 0,
@@ -262,6 +292,9 @@ fn run(args: &Args) -> anyhow::Result<()> {
             ControllerTrigger::Timer => timer_loop(&setup, &mut lp, &shutdown, startup),
             ControllerTrigger::Sensor => sensor_loop(&setup, &mut lp, &shutdown)?,
         },
+    }
+    if let Some((_, thread)) = stats {
+        thread.finish()?;
     }
     let last = lp.last_tick.unwrap_or(0);
     let allocations_per_cycle = (wmr_runtime::alloc_count::allocations() - allocations_before)

@@ -14,7 +14,8 @@ use std::time::Duration;
 use clap::Parser;
 use wmr_runtime::{ProcessArgs, Shutdown, Topic, exit_on_error, open_topic, rt};
 use wmr_shared_types::{
-    ActuatorCommand, ControllerTelemetry, Event, EventKind, ProcessId, SensorSample,
+    ActuatorCommand, ControllerTelemetry, Event, EventKind, HistogramSnapshot, ProcessId,
+    SensorSample,
 };
 
 use writer::{Record, TopicCounts, Writer};
@@ -80,6 +81,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let sensor = open_topic::<SensorSample>(&node, instance, Topic::Sensor, qos)?;
     let command = open_topic::<ActuatorCommand>(&node, instance, Topic::Command, qos)?;
     let telemetry = open_topic::<ControllerTelemetry>(&node, instance, Topic::Telemetry, qos)?;
+    let histograms = open_topic::<HistogramSnapshot>(&node, instance, Topic::Histograms, qos)?;
     let events = open_topic::<Event>(&node, instance, Topic::Events, qos)?;
     let sub_err =
         |topic: &str, e: &dyn core::fmt::Debug| anyhow::anyhow!("{topic} subscriber: {e:?}");
@@ -98,6 +100,12 @@ fn run(args: &Args) -> anyhow::Result<()> {
         .buffer_size(buffer)
         .create()
         .map_err(|e| sub_err("telemetry", &e))?;
+    let histograms_sub = histograms
+        .subscriber_builder()
+        .buffer_size(wmr_runtime::ipc::HISTOGRAM_BUFFER_SAMPLES)
+        .create()
+        .map_err(|e| sub_err("histograms", &e))?;
+    // The events subscription comes last: wmr-stack waits for it before starting the others.
     let events_sub = events
         .subscriber_builder()
         .buffer_size(buffer)
@@ -115,6 +123,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
     // Sensor, command, telemetry: one publisher each. Events: one sequence per source process.
     let mut trackers = [SeqTracker::default(); 3];
     let mut event_trackers = [SeqTracker::default(); 6];
+    let mut histogram_trackers = [SeqTracker::default(); 6];
     let mut dropped_by_channel = 0u64;
     let mut stopped = [false; 2]; // plant, controller announced their stop
     let mut announced = [None::<u64>; 2];
@@ -139,6 +148,12 @@ fn run(args: &Args) -> anyhow::Result<()> {
         while let Ok(Some(t)) = telemetry_sub.receive() {
             trackers[2].see(t.header.seq);
             send(Record::Telemetry(*t), &mut dropped_by_channel);
+            received += 1;
+        }
+        while let Ok(Some(h)) = histograms_sub.receive() {
+            let source = (h.header.source as usize).min(histogram_trackers.len() - 1);
+            histogram_trackers[source].see(h.header.seq);
+            send(Record::Histogram(Box::new(*h)), &mut dropped_by_channel);
             received += 1;
         }
         while let Ok(Some(e)) = events_sub.receive() {
@@ -168,20 +183,22 @@ fn run(args: &Args) -> anyhow::Result<()> {
             std::thread::sleep(Duration::from_millis(1));
         }
     }
+    let sum = |trackers: &mut [SeqTracker; 6]| {
+        let mut total = TopicCounts::default();
+        for tracker in trackers {
+            let c = tracker.finish(None);
+            total.published += c.published;
+            total.logged += c.logged;
+            total.lost += c.lost;
+        }
+        total
+    };
     let counts = [
         ("sensor", trackers[0].finish(announced[0])),
         ("command", trackers[1].finish(announced[1])),
         ("telemetry", trackers[2].finish(announced[1])),
-        ("events", {
-            let mut total = TopicCounts::default();
-            for tracker in &mut event_trackers {
-                let c = tracker.finish(None);
-                total.published += c.published;
-                total.logged += c.logged;
-                total.lost += c.lost;
-            }
-            total
-        }),
+        ("events", sum(&mut event_trackers)),
+        ("histograms", sum(&mut histogram_trackers)),
     ];
     // The last record may wait: the loops are done.
     let finish = Record::Finish {

@@ -7,13 +7,16 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use hdrhistogram::serialization::V2DeflateSerializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
+use hdrhistogram::serialization::{Deserializer, V2DeflateSerializer};
 use serde::Serialize;
 use wmr_runtime::ProcessSetup;
 use wmr_runtime::histogram::{HistogramSummary, LatencyHistogram};
 use wmr_shared_types::record::TrajectoryRow;
-use wmr_shared_types::{ControllerTelemetry, Event, EventKind, ProcessId, SensorSample};
+use wmr_shared_types::{
+    ControllerTelemetry, Event, EventKind, HISTOGRAM_NAMES, HistogramSnapshot, ProcessId,
+    SensorSample,
+};
 
 /// Sample accounting of one topic, as `summary.json` reports it.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -38,35 +41,15 @@ pub enum Record {
     Telemetry(ControllerTelemetry),
     /// An event.
     Event(Event),
+    /// One interval of one histogram, from a loop process's stats thread.
+    Histogram(Box<HistogramSnapshot>),
     /// The run is over: final counts.
     Finish {
         /// Per topic.
-        counts: [(&'static str, TopicCounts); 4],
+        counts: [(&'static str, TopicCounts); 5],
         /// Records the channel could not take (the writer fell behind).
         dropped_by_channel: u64,
     },
-}
-
-/// Names of the histograms (tags in `histograms.hlog`, keys in `summary.json`).
-const HISTOGRAMS: [&str; 11] = [
-    "plant.wakeup_latency",
-    "plant.wakeup_latency_co",
-    "plant.period",
-    "plant.compute",
-    "plant.loop_latency",
-    "controller.wakeup_latency",
-    "controller.wakeup_latency_co",
-    "controller.period",
-    "controller.compute",
-    "controller.sample_age",
-    "controller.ipc_hop",
-];
-
-fn index(name: &str) -> usize {
-    HISTOGRAMS
-        .iter()
-        .position(|n| *n == name)
-        .unwrap_or_else(|| unreachable!("histogram names are constants"))
 }
 
 /// `summary.json` of a stack run.
@@ -86,6 +69,7 @@ struct Summary {
     safe_output_ticks: u64,
     samples: BTreeMap<&'static str, TopicCounts>,
     dropped_by_logger_channel: u64,
+    dropped_by_recorders: BTreeMap<&'static str, u64>,
     allocations_per_cycle: BTreeMap<&'static str, f64>,
     controller_stale_wakeups: u64,
     rt: BTreeMap<&'static str, serde_json::Value>,
@@ -95,7 +79,6 @@ struct Summary {
 pub struct Writer {
     dir: PathBuf,
     period_s: f64,
-    period_ns: u64,
     mode: &'static str,
     scenario: String,
     instance: String,
@@ -104,7 +87,12 @@ pub struct Writer {
 }
 
 struct Accumulated {
+    /// Running totals per histogram, from the loop processes' interval snapshots.
     histograms: Vec<LatencyHistogram>,
+    /// Values clamped, per histogram, as the processes reported them.
+    clamped: Vec<u64>,
+    /// Values the processes could not queue for recording, per process.
+    dropped_by_recorders: BTreeMap<&'static str, u64>,
     iae: [f64; 2],
     steps: u64,
     last_telemetry: Option<ControllerTelemetry>,
@@ -113,7 +101,6 @@ struct Accumulated {
     plant_deadline_misses: u64,
     controller_deadline_misses: u64,
     missed_ticks: u64,
-    interval_start_tick: Option<u64>,
     allocations_per_cycle: BTreeMap<&'static str, f64>,
     controller_stale_wakeups: u64,
 }
@@ -135,7 +122,6 @@ impl Writer {
             events: create(&dir, "events.jsonl")?,
             dir,
             period_s: setup.scenario.timing.period_s,
-            period_ns: setup.period_ns(),
             mode: setup.mode.name(),
             scenario: setup.scenario.name.clone(),
             instance: setup.instance.name().to_owned(),
@@ -145,7 +131,12 @@ impl Writer {
     /// Consumes records until the channel closes, then writes `summary.json`.
     pub fn run(mut self, rx: crossbeam_channel::Receiver<Record>) -> anyhow::Result<()> {
         let mut acc = Accumulated {
-            histograms: HISTOGRAMS.iter().map(|_| LatencyHistogram::new()).collect(),
+            histograms: HISTOGRAM_NAMES
+                .iter()
+                .map(|_| LatencyHistogram::new())
+                .collect(),
+            clamped: vec![0; HISTOGRAM_NAMES.len()],
+            dropped_by_recorders: BTreeMap::new(),
             iae: [0.0; 2],
             steps: 0,
             last_telemetry: None,
@@ -154,7 +145,6 @@ impl Writer {
             plant_deadline_misses: 0,
             controller_deadline_misses: 0,
             missed_ticks: 0,
-            interval_start_tick: None,
             allocations_per_cycle: BTreeMap::new(),
             controller_stale_wakeups: 0,
         };
@@ -166,23 +156,46 @@ impl Writer {
             )
             .begin_log_with(&mut hlog_out, &mut serializer)
             .context("starting histograms.hlog")?;
-        let ticks_per_interval = (1.0 / self.period_s).round().max(1.0) as u64;
+        let mut deserializer = Deserializer::new();
         let mut finish = None;
         for record in rx {
             match record {
                 Record::Sensor(sample) => {
-                    let start = *acc.interval_start_tick.get_or_insert(sample.tick);
-                    if sample.tick >= start + ticks_per_interval {
-                        self.write_intervals(&mut hlog, &mut acc, start, sample.tick)?;
-                        acc.interval_start_tick = Some(sample.tick);
-                    }
-                    record_plant(&mut acc, &sample, self.period_ns);
+                    acc.plant_deadline_misses = sample.timing.deadline_misses_total;
+                    acc.missed_ticks = sample.missed_ticks_total;
                 }
                 Record::Telemetry(t) => {
                     self.csv
                         .serialize(TrajectoryRow::from_telemetry(&t, self.period_s))
                         .context("writing trajectory.csv")?;
-                    record_controller(&mut acc, &t, self.period_s, self.period_ns);
+                    record_controller(&mut acc, &t, self.period_s);
+                }
+                Record::Histogram(snapshot) => {
+                    let index = snapshot.histogram as usize;
+                    let len = (snapshot.encoded_len as usize).min(snapshot.encoded.len());
+                    let (Some(name), Ok(interval)) = (
+                        HISTOGRAM_NAMES.get(index),
+                        deserializer.deserialize::<u64, _>(&mut &snapshot.encoded[..len]),
+                    ) else {
+                        tracing::warn!(index, "unreadable histogram snapshot skipped");
+                        continue;
+                    };
+                    acc.histograms[index].add_interval(&interval);
+                    acc.clamped[index] = acc.clamped[index].max(snapshot.clamped_total);
+                    let source = match ProcessId::from_raw(snapshot.header.source) {
+                        Some(ProcessId::Plant) => "plant",
+                        Some(ProcessId::Controller) => "controller",
+                        _ => "other",
+                    };
+                    let dropped = acc.dropped_by_recorders.entry(source).or_insert(0);
+                    *dropped = (*dropped).max(snapshot.dropped_total);
+                    hlog.write_histogram(
+                        &interval,
+                        Duration::from_nanos(snapshot.interval_start_ns),
+                        Duration::from_nanos(snapshot.interval_length_ns),
+                        Tag::new(name),
+                    )
+                    .map_err(|e| anyhow::anyhow!("writing histograms.hlog: {e:?}"))?;
                 }
                 Record::Event(event) => {
                     if event.kind == EventKind::ProcessStopping as u32 {
@@ -206,38 +219,12 @@ impl Writer {
                 } => finish = Some((counts, dropped_by_channel)),
             }
         }
-        if let Some(start) = acc.interval_start_tick {
-            let end = start + ticks_per_interval;
-            self.write_intervals(&mut hlog, &mut acc, start, end)?;
-        }
         drop(hlog);
         hlog_out.flush().context("writing histograms.hlog")?;
         self.csv.flush().context("writing trajectory.csv")?;
         self.events.flush().context("writing events.jsonl")?;
-        let (counts, dropped) = finish.unwrap_or(([("sensor", TopicCounts::default()); 4], 0));
+        let (counts, dropped) = finish.unwrap_or(([("sensor", TopicCounts::default()); 5], 0));
         self.write_summary(&acc, counts, dropped)
-    }
-
-    fn write_intervals<W: Write, S: hdrhistogram::serialization::Serializer>(
-        &self,
-        hlog: &mut hdrhistogram::serialization::interval_log::IntervalLogWriter<'_, '_, W, S>,
-        acc: &mut Accumulated,
-        start_tick: u64,
-        end_tick: u64,
-    ) -> anyhow::Result<()>
-    where
-        S::SerializeError: std::fmt::Debug,
-    {
-        let start = Duration::from_secs_f64(start_tick as f64 * self.period_s);
-        let length = Duration::from_secs_f64((end_tick - start_tick) as f64 * self.period_s);
-        for (name, histogram) in HISTOGRAMS.iter().zip(acc.histograms.iter_mut()) {
-            if !histogram.interval().is_empty() {
-                hlog.write_histogram(histogram.interval(), start, length, Tag::new(name))
-                    .map_err(|e| anyhow::anyhow!("writing histograms.hlog: {e:?}"))?;
-            }
-            histogram.reset_interval();
-        }
-        Ok(())
     }
 
     fn write_event(&mut self, event: &Event) -> anyhow::Result<()> {
@@ -265,7 +252,7 @@ impl Writer {
     fn write_summary(
         &self,
         acc: &Accumulated,
-        counts: [(&'static str, TopicCounts); 4],
+        counts: [(&'static str, TopicCounts); 5],
         dropped_by_channel: u64,
     ) -> anyhow::Result<()> {
         let mut rt = BTreeMap::new();
@@ -287,11 +274,21 @@ impl Writer {
             iae: acc.iae,
             final_pose_error: last.pose_error,
             max_abs_voltage_v: acc.max_abs_voltage_v,
-            histograms: HISTOGRAMS
+            histograms: HISTOGRAM_NAMES
                 .iter()
                 .zip(&acc.histograms)
-                .map(|(name, h)| (*name, h.summary()))
+                .zip(&acc.clamped)
+                .map(|((name, h), clamped)| {
+                    (
+                        *name,
+                        HistogramSummary {
+                            clamped: *clamped,
+                            ..h.summary()
+                        },
+                    )
+                })
                 .collect(),
+            dropped_by_recorders: acc.dropped_by_recorders.clone(),
             deadline_misses: [
                 ("plant", acc.plant_deadline_misses),
                 ("controller", acc.controller_deadline_misses),
@@ -312,33 +309,7 @@ impl Writer {
     }
 }
 
-fn record_plant(acc: &mut Accumulated, sample: &SensorSample, period_ns: u64) {
-    let timing = &sample.timing;
-    acc.plant_deadline_misses = timing.deadline_misses_total;
-    acc.missed_ticks = sample.missed_ticks_total;
-    if timing.deadline_ns == 0 {
-        return; // lockstep: no wall clock
-    }
-    let h = &mut acc.histograms;
-    h[index("plant.wakeup_latency")].record(timing.wakeup_latency_ns);
-    h[index("plant.wakeup_latency_co")].record_corrected(timing.wakeup_latency_ns, period_ns);
-    if sample.header.seq > 1 {
-        h[index("plant.period")].record(timing.period_ns);
-    }
-    if timing.previous_compute_ns > 0 {
-        h[index("plant.compute")].record(timing.previous_compute_ns);
-    }
-    if sample.loop_latency_ns > 0 {
-        h[index("plant.loop_latency")].record(sample.loop_latency_ns);
-    }
-}
-
-fn record_controller(
-    acc: &mut Accumulated,
-    t: &ControllerTelemetry,
-    period_s: f64,
-    period_ns: u64,
-) {
+fn record_controller(acc: &mut Accumulated, t: &ControllerTelemetry, period_s: f64) {
     acc.steps += 1;
     for i in 0..2 {
         acc.iae[i] += period_s * t.velocity_error[i].abs();
@@ -348,20 +319,5 @@ fn record_controller(
         acc.safe_output_ticks += 1;
     }
     acc.last_telemetry = Some(*t);
-    let timing = &t.timing;
-    acc.controller_deadline_misses = timing.deadline_misses_total;
-    if timing.deadline_ns == 0 || timing.period_ns == 0 && t.header.seq == 1 {
-        return;
-    }
-    let h = &mut acc.histograms;
-    h[index("controller.wakeup_latency")].record(timing.wakeup_latency_ns);
-    h[index("controller.wakeup_latency_co")].record_corrected(timing.wakeup_latency_ns, period_ns);
-    if t.header.seq > 2 {
-        h[index("controller.period")].record(timing.period_ns);
-    }
-    if timing.previous_compute_ns > 0 {
-        h[index("controller.compute")].record(timing.previous_compute_ns);
-    }
-    h[index("controller.sample_age")].record(t.sample_age_ns);
-    h[index("controller.ipc_hop")].record(t.ipc_hop_ns);
+    acc.controller_deadline_misses = t.timing.deadline_misses_total;
 }

@@ -15,12 +15,14 @@ use iceoryx2::prelude::*;
 use wmr_config::StackMode;
 use wmr_plant::{AppliedVoltage, Plant};
 use wmr_runtime::ipc::wait_for_subscribers;
+use wmr_runtime::stats::StatsRecorder;
 use wmr_runtime::{
     PeriodicTimer, ProcessArgs, ProcessSetup, Shutdown, Topic, Wakeup, exit_on_error, monotonic_ns,
     open_topic, open_wakeup, rt,
 };
 use wmr_shared_types::{
-    ActuatorCommand, Event, EventKind, Header, LoopTiming, ProcessId, SensorSample, sensor_flags,
+    ActuatorCommand, Event, EventKind, Header, LoopTiming, ProcessId, SensorSample,
+    histogram_ids as ids, sensor_flags,
 };
 
 /// The plant / sensor emulator of the wmr-rt stack.
@@ -229,7 +231,12 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let allocations_before = wmr_runtime::alloc_count::allocations();
     let published_before = state.seq;
     let report = match setup.mode {
-        StackMode::Realtime => realtime_loop(&setup, &ports, &mut plant, &mut state, &shutdown),
+        StackMode::Realtime => {
+            let (stats, stats_thread) = wmr_runtime::stats::spawn(&setup, ProcessId::Plant)?;
+            let misses = realtime_loop(&setup, &ports, &mut plant, &mut state, &shutdown, &stats);
+            stats_thread.finish()?;
+            misses
+        }
         StackMode::Lockstep => lockstep_loop(&setup, &ports, &mut plant, &mut state, &shutdown)?,
     };
     let cycles = (state.seq - published_before).max(1);
@@ -261,6 +268,7 @@ fn realtime_loop(
     plant: &mut Plant,
     state: &mut LoopState,
     shutdown: &Shutdown,
+    stats: &StatsRecorder,
 ) -> u64 {
     let period_ns = setup.period_ns();
     // Tick 0 a few periods from now, so that the first wake-up is not already late.
@@ -280,7 +288,9 @@ fn realtime_loop(
         if wake.skipped > 0 {
             deadline_misses += 1;
         }
-        state.take_newest_command(ports);
+        if state.take_newest_command(ports).is_some() {
+            stats.record(ids::PLANT_LOOP_LATENCY, tick, state.loop_latency_ns);
+        }
         let elapsed = tick - plant.tick();
         if elapsed > 0 {
             state.missed_ticks_total += elapsed - 1;
@@ -294,6 +304,14 @@ fn realtime_loop(
             deadline_misses_total: deadline_misses,
         };
         state.publish(ports, plant, period_ns, timing);
+        stats.record(ids::PLANT_WAKEUP_LATENCY, tick, timing.wakeup_latency_ns);
+        stats.record_corrected(ids::PLANT_WAKEUP_LATENCY_CO, tick, timing.wakeup_latency_ns);
+        if state.previous_wake_ns != 0 {
+            stats.record(ids::PLANT_PERIOD, tick, timing.period_ns);
+        }
+        if state.previous_compute_ns != 0 {
+            stats.record(ids::PLANT_COMPUTE, tick, state.previous_compute_ns);
+        }
         state.previous_wake_ns = wake.woke_ns;
         state.previous_compute_ns = monotonic_ns().saturating_sub(wake.woke_ns);
         if tick == last_tick {

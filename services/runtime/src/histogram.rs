@@ -103,6 +103,17 @@ impl LatencyHistogram {
         self.interval.reset();
     }
 
+    /// Adds a recorded interval (e.g. decoded from a snapshot) to the running total.
+    pub fn add_interval(&mut self, interval: &Histogram<u64>) {
+        // Same bounds on both sides, so addition cannot fail; a foreign histogram is ignored.
+        let _ = self.total.add(interval);
+    }
+
+    /// Values clamped so far.
+    pub fn clamped(&self) -> u64 {
+        self.clamped
+    }
+
     /// Figures of the running total.
     pub fn summary(&self) -> HistogramSummary {
         summarise(&self.total, self.clamped)

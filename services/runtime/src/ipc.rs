@@ -111,6 +111,8 @@ pub enum Topic {
     Telemetry,
     /// Any -> logger: [`Event`].
     Events,
+    /// Loop processes' stats threads -> logger: [`wmr_shared_types::HistogramSnapshot`].
+    Histograms,
 }
 
 impl Topic {
@@ -121,6 +123,7 @@ impl Topic {
             Self::Command => "command",
             Self::Telemetry => "telemetry",
             Self::Events => "events",
+            Self::Histograms => "histograms",
         }
     }
 }
@@ -150,6 +153,10 @@ pub struct TopicQos {
     pub logger_buffer_samples: usize,
 }
 
+/// Snapshots the logger buffers on the `histograms` topic (11 per second of plant time; the
+/// samples are 8 KiB, so this topic gets a small buffer of its own).
+pub const HISTOGRAM_BUFFER_SAMPLES: usize = 512;
+
 /// Publishers per topic allowed at once (a restarted process may briefly overlap a dead one).
 const MAX_PUBLISHERS: usize = 4;
 /// Subscribers per topic allowed at once.
@@ -163,14 +170,18 @@ pub fn open_topic<T: core::fmt::Debug + ZeroCopySend + 'static>(
     topic: Topic,
     qos: TopicQos,
 ) -> anyhow::Result<PubSubFactory<ipc::Service, T, ()>> {
+    let (buffer, max_subscribers) = match topic {
+        Topic::Histograms => (HISTOGRAM_BUFFER_SAMPLES, 2),
+        _ => (qos.logger_buffer_samples, MAX_SUBSCRIBERS),
+    };
     node.service_builder(&instance.service_name(topic.name())?)
         .publish_subscribe::<T>()
         .enable_safe_overflow(true)
         .history_size(0)
-        .subscriber_max_buffer_size(qos.logger_buffer_samples)
+        .subscriber_max_buffer_size(buffer)
         .subscriber_max_borrowed_samples(2)
         .max_publishers(MAX_PUBLISHERS)
-        .max_subscribers(MAX_SUBSCRIBERS)
+        .max_subscribers(max_subscribers)
         .max_nodes(MAX_PUBLISHERS + MAX_SUBSCRIBERS)
         .open_or_create()
         .map_err(|e| {

@@ -8,6 +8,7 @@ pub mod clock;
 pub mod histogram;
 pub mod ipc;
 pub mod rt;
+pub mod stats;
 
 use std::path::PathBuf;
 use std::sync::Arc;

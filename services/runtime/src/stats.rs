@@ -1,0 +1,198 @@
+//! In-process latency histograms of a loop process. The real-time thread pushes each measured
+//! value into a lock-free bounded queue (crossbeam `ArrayQueue`: no lock, no allocation); a
+//! non-real-time stats thread records them into pre-allocated HdrHistograms and, once per second
+//! of plant time, publishes every histogram's interval (V2 deflate encoded) on the `histograms`
+//! topic for the logger, which writes `histograms.hlog` and the summary from them.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::Duration;
+
+use anyhow::Context;
+use crossbeam_queue::ArrayQueue;
+use hdrhistogram::serialization::{Serializer, V2DeflateSerializer};
+use wmr_shared_types::{
+    HISTOGRAM_NAMES, HISTOGRAM_SNAPSHOT_BYTES, Header, HistogramSnapshot, ProcessId,
+};
+
+use crate::histogram::LatencyHistogram;
+use crate::{ProcessSetup, Topic, monotonic_ns, open_topic};
+
+/// Values in flight between the loop and the stats thread (several seconds of a 1 kHz loop).
+const QUEUE_CAPACITY: usize = 1 << 15;
+
+#[derive(Debug, Clone, Copy)]
+struct Value {
+    histogram: u8,
+    corrected: bool,
+    tick: u64,
+    value_ns: u64,
+}
+
+/// The loop's handle: records values without locking or allocating.
+#[derive(Debug, Clone)]
+pub struct StatsRecorder {
+    queue: Arc<ArrayQueue<Value>>,
+    dropped: Arc<AtomicU64>,
+}
+
+impl StatsRecorder {
+    /// Records `value_ns` in histogram `histogram` (an index into [`HISTOGRAM_NAMES`]) for plant
+    /// tick `tick`. A full queue drops the value and counts it.
+    #[inline]
+    pub fn record(&self, histogram: usize, tick: u64, value_ns: u64) {
+        self.push(histogram, tick, value_ns, false);
+    }
+
+    /// Like [`Self::record`], with the coordinated-omission correction for the loop period.
+    #[inline]
+    pub fn record_corrected(&self, histogram: usize, tick: u64, value_ns: u64) {
+        self.push(histogram, tick, value_ns, true);
+    }
+
+    #[inline]
+    fn push(&self, histogram: usize, tick: u64, value_ns: u64, corrected: bool) {
+        let value = Value {
+            histogram: histogram as u8,
+            corrected,
+            tick,
+            value_ns,
+        };
+        if self.queue.push(value).is_err() {
+            self.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+/// The stats thread; [`StatsThread::finish`] flushes the last interval and joins it.
+pub struct StatsThread {
+    stop: Arc<AtomicBool>,
+    handle: std::thread::JoinHandle<anyhow::Result<()>>,
+}
+
+impl StatsThread {
+    /// Publishes the last (partial) interval and stops the thread.
+    pub fn finish(self) -> anyhow::Result<()> {
+        self.stop.store(true, Ordering::Relaxed);
+        match self.handle.join() {
+            Ok(result) => result,
+            Err(_) => anyhow::bail!("the stats thread panicked"),
+        }
+    }
+}
+
+/// Index of a histogram name in [`HISTOGRAM_NAMES`].
+pub fn histogram_index(name: &str) -> Option<usize> {
+    HISTOGRAM_NAMES.iter().position(|n| *n == name)
+}
+
+/// Starts the stats thread of `process`; it owns its own iceoryx2 node (ports are not `Send`).
+pub fn spawn(
+    setup: &ProcessSetup,
+    process: ProcessId,
+) -> anyhow::Result<(StatsRecorder, StatsThread)> {
+    let queue = Arc::new(ArrayQueue::new(QUEUE_CAPACITY));
+    let dropped = Arc::new(AtomicU64::new(0));
+    let stop = Arc::new(AtomicBool::new(false));
+    let recorder = StatsRecorder {
+        queue: Arc::clone(&queue),
+        dropped: Arc::clone(&dropped),
+    };
+    let setup = setup.clone();
+    let thread_stop = Arc::clone(&stop);
+    let handle = std::thread::Builder::new()
+        .name("wmr-stats".into())
+        .spawn(move || stats_thread(&setup, process, &queue, &dropped, &thread_stop))
+        .context("starting the stats thread")?;
+    Ok((recorder, StatsThread { stop, handle }))
+}
+
+fn stats_thread(
+    setup: &ProcessSetup,
+    process: ProcessId,
+    queue: &ArrayQueue<Value>,
+    dropped: &AtomicU64,
+    stop: &AtomicBool,
+) -> anyhow::Result<()> {
+    let name = match process {
+        ProcessId::Plant => "plant-stats",
+        ProcessId::Controller => "controller-stats",
+        _ => "stats",
+    };
+    let node = setup.instance.node(name)?;
+    let topic =
+        open_topic::<HistogramSnapshot>(&node, &setup.instance, Topic::Histograms, setup.qos)?;
+    let publisher = topic
+        .publisher_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("histograms publisher: {e:?}"))?;
+    let period_ns = setup.period_ns();
+    let ticks_per_interval = (1e9 / period_ns as f64).round().max(1.0) as u64;
+    let mut histograms: Vec<LatencyHistogram> = HISTOGRAM_NAMES
+        .iter()
+        .map(|_| LatencyHistogram::new())
+        .collect();
+    let mut interval: Option<u64> = None;
+    let mut seq = 0u64;
+    let mut serializer = V2DeflateSerializer::new();
+    let mut buffer = Vec::with_capacity(HISTOGRAM_SNAPSHOT_BYTES);
+    let mut publish = |histograms: &mut Vec<LatencyHistogram>, index: u64| {
+        for (h, histogram) in histograms.iter_mut().enumerate() {
+            if histogram.interval().is_empty() {
+                continue;
+            }
+            buffer.clear();
+            let encoded = serializer
+                .serialize(histogram.interval(), &mut buffer)
+                .is_ok()
+                && buffer.len() <= HISTOGRAM_SNAPSHOT_BYTES;
+            if encoded {
+                seq += 1;
+                let mut snapshot = Box::<HistogramSnapshot>::default();
+                snapshot.header = Header::new(process, seq, monotonic_ns());
+                snapshot.histogram = h as u32;
+                snapshot.encoded_len = buffer.len() as u32;
+                snapshot.interval_start_ns = index * ticks_per_interval * period_ns;
+                snapshot.interval_length_ns = ticks_per_interval * period_ns;
+                snapshot.dropped_total = dropped.load(Ordering::Relaxed);
+                snapshot.clamped_total = histogram.clamped();
+                snapshot.encoded[..buffer.len()].copy_from_slice(&buffer);
+                let _ = publisher.send_copy(*snapshot);
+            } else {
+                tracing::warn!(
+                    histogram = HISTOGRAM_NAMES[h],
+                    "interval too large to publish"
+                );
+            }
+            histogram.reset_interval();
+        }
+    };
+    loop {
+        let stopping = stop.load(Ordering::Relaxed);
+        while let Some(value) = queue.pop() {
+            let index = value.tick / ticks_per_interval;
+            match interval {
+                Some(current) if index > current => {
+                    publish(&mut histograms, current);
+                    interval = Some(index);
+                }
+                None => interval = Some(index),
+                _ => {}
+            }
+            if let Some(histogram) = histograms.get_mut(usize::from(value.histogram)) {
+                if value.corrected {
+                    histogram.record_corrected(value.value_ns, period_ns);
+                } else {
+                    histogram.record(value.value_ns);
+                }
+            }
+        }
+        if stopping {
+            if let Some(current) = interval {
+                publish(&mut histograms, current);
+            }
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}

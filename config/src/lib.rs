@@ -357,6 +357,10 @@ impl Scenario {
                 .map_err(|e| invalid(&format!("plant.disturbance[{i}]"), e))?;
         }
         self.build_plant().map_err(|e| invalid("plant", e))?;
+        self.plant
+            .watchdog
+            .validate()
+            .map_err(|e| invalid("plant.watchdog", e))?;
         self.reference
             .validate()
             .map_err(|e| invalid("reference", e))?;

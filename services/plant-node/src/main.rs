@@ -13,7 +13,7 @@ use anyhow::Context;
 use clap::Parser;
 use iceoryx2::prelude::*;
 use wmr_config::StackMode;
-use wmr_plant::{AppliedVoltage, Plant};
+use wmr_plant::{AppliedVoltage, CommandWatchdog, Plant, WatchdogState, WatchdogTransition};
 use wmr_runtime::ipc::wait_for_subscribers;
 use wmr_runtime::stats::StatsRecorder;
 use wmr_runtime::{
@@ -64,6 +64,8 @@ struct LoopState {
     loop_latency_ns: u64,
     previous_wake_ns: u64,
     previous_compute_ns: u64,
+    /// Watchdog bits of [`sensor_flags`] (`SAFE_STOP`, `HOLDING_COMMAND`).
+    watchdog_flags: u32,
 }
 
 impl LoopState {
@@ -92,7 +94,7 @@ impl LoopState {
     fn publish(&mut self, ports: &Ports, plant: &Plant, period_ns: u64, timing: LoopTiming) {
         let state = plant.state();
         self.seq += 1;
-        let mut flags = 0;
+        let mut flags = self.watchdog_flags;
         if self.applied.saturated {
             flags |= sensor_flags::VOLTAGE_SATURATED;
         }
@@ -233,7 +235,21 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let report = match setup.mode {
         StackMode::Realtime => {
             let (stats, stats_thread) = wmr_runtime::stats::spawn(&setup, ProcessId::Plant)?;
-            let misses = realtime_loop(&setup, &ports, &mut plant, &mut state, &shutdown, &stats);
+            let mut watchdog = CommandWatchdog::new(
+                &setup.scenario.plant.watchdog,
+                setup.scenario.timing.period_s,
+                0,
+            )
+            .context("building the command watchdog")?;
+            let misses = realtime_loop(
+                &setup,
+                &ports,
+                &mut plant,
+                &mut state,
+                &shutdown,
+                &stats,
+                &mut watchdog,
+            );
             stats_thread.finish()?;
             misses
         }
@@ -269,6 +285,7 @@ fn realtime_loop(
     state: &mut LoopState,
     shutdown: &Shutdown,
     stats: &StatsRecorder,
+    watchdog: &mut CommandWatchdog,
 ) -> u64 {
     let period_ns = setup.period_ns();
     // Tick 0 a few periods from now, so that the first wake-up is not already late.
@@ -288,13 +305,35 @@ fn realtime_loop(
         if wake.skipped > 0 {
             deadline_misses += 1;
         }
-        if state.take_newest_command(ports).is_some() {
+        let fresh = state.take_newest_command(ports).is_some();
+        if fresh {
             stats.record(ids::PLANT_LOOP_LATENCY, tick, state.loop_latency_ns);
         }
+        match watchdog.update(tick, fresh) {
+            Some(WatchdogTransition::SafeStopEntered {
+                ticks_since_last_command,
+            }) => state.event_with(
+                ports,
+                EventKind::SafeStopEntered,
+                tick,
+                ticks_since_last_command * period_ns,
+                [0.0; 2],
+            ),
+            Some(WatchdogTransition::SafeStopCleared) => {
+                state.event(ports, EventKind::SafeStopCleared, tick, 0);
+            }
+            Some(WatchdogTransition::Holding) | None => {}
+        }
+        state.watchdog_flags = match watchdog.state() {
+            WatchdogState::Armed => 0,
+            WatchdogState::Holding => sensor_flags::HOLDING_COMMAND,
+            WatchdogState::SafeStop { .. } => sensor_flags::SAFE_STOP,
+        };
         let elapsed = tick - plant.tick();
         if elapsed > 0 {
             state.missed_ticks_total += elapsed - 1;
-            state.applied = plant.advance(state.held_voltage, elapsed);
+            let request = watchdog.output(state.held_voltage, plant.wheel_speeds_rad_s());
+            state.applied = plant.advance(request, elapsed);
         }
         let timing = LoopTiming {
             deadline_ns: wake.deadline_ns,

@@ -7,11 +7,15 @@ pub mod disturbance;
 pub mod kinematics;
 pub mod params;
 pub mod plant;
+pub mod watchdog;
 
 pub use disturbance::{Disturbance, DisturbanceSpec};
 pub use kinematics::{AngleNear, point_c_velocity, point_c_velocity_from, rk4_step};
 pub use params::{Dynamics, RobotParams};
 pub use plant::{AppliedVoltage, Plant, PlantConfig, PlantState};
+pub use watchdog::{
+    CommandWatchdog, SafeStopLaw, WatchdogConfig, WatchdogState, WatchdogTransition,
+};
 
 /// A parameter outside its allowed range. `field` is the parameter's name (the TOML key of the
 /// section it belongs to), `value` the rejected value and `allowed` what would be accepted.

@@ -8,6 +8,7 @@ use crate::ParameterError;
 use crate::disturbance::{Disturbance, DisturbanceNear, DisturbanceSpec};
 use crate::kinematics::{AngleNear, point_c_velocity_from, rk4_step};
 use crate::params::{Dynamics, RobotParams};
+use crate::watchdog::WatchdogConfig;
 
 /// Default number of RK4 sub-steps per control period (MODEL.md: 10 sub-steps of 0.1 ms).
 pub const DEFAULT_SUBSTEPS: u32 = 10;
@@ -29,6 +30,9 @@ pub struct PlantConfig {
     /// Disturbance terms `Fa(t)` summed (`[[plant.disturbance]]`). Default: none.
     #[serde(default)]
     pub disturbance: Vec<DisturbanceSpec>,
+    /// The real-time plant's command watchdog (`[plant.watchdog]`). Unused offline.
+    #[serde(default)]
+    pub watchdog: WatchdogConfig,
 }
 
 fn default_substeps() -> u32 {
@@ -42,6 +46,7 @@ impl Default for PlantConfig {
             initial_pose: [0.0; 3],
             initial_velocity: [0.0; 2],
             disturbance: Vec::new(),
+            watchdog: WatchdogConfig::default(),
         }
     }
 }

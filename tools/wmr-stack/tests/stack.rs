@@ -342,3 +342,70 @@ fn pingpong_measures_the_raw_iceoryx2_hop() {
         assert!(shm_files(&name).is_empty(), "{:?}", shm_files(&name));
     }
 }
+
+/// The pid of this instance's process `name` (`wmr-controller`, ...), from /proc.
+fn pid_of(name: &str, instance: &str) -> Option<libc::pid_t> {
+    std::fs::read_dir("/proc")
+        .ok()?
+        .filter_map(Result::ok)
+        .find_map(|entry| {
+            let pid: libc::pid_t = entry.file_name().to_str()?.parse().ok()?;
+            let cmdline = std::fs::read(entry.path().join("cmdline")).ok()?;
+            let args: Vec<String> = cmdline
+                .split(|b| *b == 0)
+                .map(|a| String::from_utf8_lossy(a).into_owned())
+                .collect();
+            let matches = args.first()?.ends_with(name) && args.iter().any(|a| a == instance);
+            matches.then_some(pid)
+        })
+}
+
+#[test]
+fn stalled_controller_makes_the_plant_safe_stop_then_rearm() {
+    let dir = tempfile::tempdir().unwrap();
+    let name = instance("stall");
+    let mut child = wmr_stack(&[
+        "--scenario",
+        "nodist",
+        "--duration",
+        "4",
+        "--instance",
+        &name,
+        "--out",
+        dir.path().to_str().unwrap(),
+    ])
+    .stdout(Stdio::null())
+    .spawn()
+    .unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    let controller = pid_of("wmr-controller", &name).expect("the controller runs");
+    // SAFETY: signalling a process of this test's own stack.
+    unsafe { libc::kill(controller, libc::SIGSTOP) };
+    std::thread::sleep(Duration::from_millis(200));
+    // SAFETY: as above.
+    unsafe { libc::kill(controller, libc::SIGCONT) };
+    assert!(child.wait().unwrap().success());
+    let events = std::fs::read_to_string(dir.path().join("events.jsonl")).unwrap();
+    let events: Vec<serde_json::Value> = events
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let entered: Vec<_> = events
+        .iter()
+        .filter(|e| e["kind"] == "SafeStopEntered")
+        .collect();
+    let cleared: Vec<_> = events
+        .iter()
+        .filter(|e| e["kind"] == "SafeStopCleared")
+        .collect();
+    assert!(!entered.is_empty(), "no safe stop: {events:?}");
+    assert!(!cleared.is_empty(), "no re-arm after SIGCONT: {events:?}");
+    // Safe stop within command_timeout + grace + 2 ticks of the plant's clock (20 + 20 + 2 ms).
+    let ns = entered[0]["count"].as_u64().unwrap();
+    assert!(
+        (40_000_000..=42_000_000).contains(&ns),
+        "{ns} ns from last command to safe stop"
+    );
+    assert!(cleared[0]["tick"].as_u64() > entered[0]["tick"].as_u64());
+    assert_eq!(entered[0]["source"], "plant");
+}

@@ -355,6 +355,28 @@ pub struct Event {
     pub value: [f64; 2],
 }
 
+impl Event {
+    /// An event of `kind` published by `source` as its `seq`-th event, stamped `stamp_ns`.
+    pub fn new(
+        source: ProcessId,
+        seq: u64,
+        stamp_ns: u64,
+        kind: EventKind,
+        tick: u64,
+        count: u64,
+        value: [f64; 2],
+    ) -> Self {
+        Self {
+            header: Header::new(source, seq, stamp_ns),
+            kind: kind as u32,
+            reserved: 0,
+            tick,
+            count,
+            value,
+        }
+    }
+}
+
 /// Names of the latency histograms, indexed by [`HistogramSnapshot::histogram`] (tags in
 /// `histograms.hlog`, keys in `summary.json`). Plant first, then controller.
 pub const HISTOGRAM_NAMES: [&str; 11] = [

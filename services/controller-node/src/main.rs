@@ -103,8 +103,8 @@ struct Loop<'a> {
     stats: Option<StatsRecorder>,
     controller: TrackingController,
     telemetry: ControllerTelemetry,
+    /// Steps published: the sequence number of both the command and the telemetry of a step.
     command_seq: u64,
-    telemetry_seq: u64,
     event_seq: u64,
     last_sensor_seq: u64,
     last_tick: Option<u64>,
@@ -152,8 +152,7 @@ impl Loop<'_> {
 
         let t = &mut self.telemetry;
         out.fill_telemetry(sample.tick, sample.pose, sample.velocity, t);
-        self.telemetry_seq += 1;
-        t.header = Header::new(ProcessId::Controller, self.telemetry_seq, monotonic_ns());
+        t.header = Header::new(ProcessId::Controller, self.command_seq, monotonic_ns());
         t.sensor_seq = sample.header.seq;
         t.ipc_hop_ns = received_ns.saturating_sub(sample.header.stamp_ns);
         t.sample_age_ns = now.saturating_sub(sample.header.stamp_ns);
@@ -200,14 +199,15 @@ impl Loop<'_> {
 
     fn event_with(&mut self, kind: EventKind, tick: u64, count: u64, value: [f64; 2]) {
         self.event_seq += 1;
-        let event = Event {
-            header: Header::new(ProcessId::Controller, self.event_seq, monotonic_ns()),
-            kind: kind as u32,
-            reserved: 0,
+        let event = Event::new(
+            ProcessId::Controller,
+            self.event_seq,
+            monotonic_ns(),
+            kind,
             tick,
             count,
             value,
-        };
+        );
         let _ = self.ports.events.send_copy(event);
     }
 
@@ -266,7 +266,6 @@ fn run(args: &Args) -> anyhow::Result<()> {
         controller,
         telemetry: ControllerTelemetry::default(),
         command_seq: 0,
-        telemetry_seq: 0,
         event_seq: 0,
         last_sensor_seq: 0,
         last_tick: None,

@@ -66,6 +66,8 @@ struct LoopState {
     previous_compute_ns: u64,
     /// Watchdog bits of [`sensor_flags`] (`SAFE_STOP`, `HOLDING_COMMAND`).
     watchdog_flags: u32,
+    /// Ticks were integrated but not published since the previous sample.
+    missed_since_previous: bool,
 }
 
 impl LoopState {
@@ -98,7 +100,7 @@ impl LoopState {
         if self.applied.saturated {
             flags |= sensor_flags::VOLTAGE_SATURATED;
         }
-        if timing.deadline_misses_total > 0 && self.missed_ticks_total > 0 {
+        if self.missed_since_previous {
             flags |= sensor_flags::MISSED_TICKS;
         }
         let sample = SensorSample {
@@ -134,14 +136,15 @@ impl LoopState {
         value: [f64; 2],
     ) {
         self.event_seq += 1;
-        let event = Event {
-            header: Header::new(ProcessId::Plant, self.event_seq, monotonic_ns()),
-            kind: kind as u32,
-            reserved: 0,
+        let event = Event::new(
+            ProcessId::Plant,
+            self.event_seq,
+            monotonic_ns(),
+            kind,
             tick,
             count,
             value,
-        };
+        );
         let _ = ports.events.send_copy(event);
     }
 }
@@ -312,12 +315,11 @@ fn realtime_loop(
         match watchdog.update(tick, fresh) {
             Some(WatchdogTransition::SafeStopEntered {
                 ticks_since_last_command,
-            }) => state.event_with(
+            }) => state.event(
                 ports,
                 EventKind::SafeStopEntered,
                 tick,
                 ticks_since_last_command * period_ns,
-                [0.0; 2],
             ),
             Some(WatchdogTransition::SafeStopCleared) => {
                 state.event(ports, EventKind::SafeStopCleared, tick, 0);
@@ -330,6 +332,7 @@ fn realtime_loop(
             WatchdogState::SafeStop { .. } => sensor_flags::SAFE_STOP,
         };
         let elapsed = tick - plant.tick();
+        state.missed_since_previous = elapsed > 1;
         if elapsed > 0 {
             state.missed_ticks_total += elapsed - 1;
             let request = watchdog.output(state.held_voltage, plant.wheel_speeds_rad_s());

@@ -81,11 +81,6 @@ impl StatsThread {
     }
 }
 
-/// Index of a histogram name in [`HISTOGRAM_NAMES`].
-pub fn histogram_index(name: &str) -> Option<usize> {
-    HISTOGRAM_NAMES.iter().position(|n| *n == name)
-}
-
 /// Starts the stats thread of `process`; it owns its own iceoryx2 node (ports are not `Send`).
 pub fn spawn(
     setup: &ProcessSetup,

@@ -10,7 +10,7 @@ use anyhow::Context;
 use iceoryx2::prelude::*;
 use serde::Serialize;
 use wmr_runtime::histogram::{HistogramSummary, LatencyHistogram};
-use wmr_runtime::ipc::{Instance, TopicQos};
+use wmr_runtime::ipc::Instance;
 use wmr_runtime::{monotonic_ns, rt};
 use wmr_shared_types::{Header, ProcessId, SensorSample};
 
@@ -67,15 +67,12 @@ struct Side {
 
 fn side(instance: &Instance, send: &str, receive: &str) -> anyhow::Result<Side> {
     let node = instance.node(if send == "ping" { "ping" } else { "pong" })?;
-    let qos = TopicQos {
-        logger_buffer_samples: 16,
-    };
     let open = |topic: &str| -> anyhow::Result<_> {
         node.service_builder(&instance.service_name(topic)?)
             .publish_subscribe::<SensorSample>()
             .enable_safe_overflow(true)
             .history_size(0)
-            .subscriber_max_buffer_size(qos.logger_buffer_samples)
+            .subscriber_max_buffer_size(2)
             .open_or_create()
             .map_err(|e| anyhow::anyhow!("opening {topic}: {e:?}"))
     };

@@ -52,7 +52,8 @@ impl SeqTracker {
             self.counts.published_before_restarts += self.last_seq;
             self.last_seq = 0;
         }
-        self.counts.lost += seq - self.last_seq - 1;
+        // A garbage sample with sequence 0 must not underflow the count.
+        self.counts.lost += seq.saturating_sub(self.last_seq + 1);
         self.counts.logged += 1;
         self.last_seq = seq;
     }

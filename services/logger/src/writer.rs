@@ -223,7 +223,12 @@ impl Writer {
         hlog_out.flush().context("writing histograms.hlog")?;
         self.csv.flush().context("writing trajectory.csv")?;
         self.events.flush().context("writing events.jsonl")?;
-        let (counts, dropped) = finish.unwrap_or(([("sensor", TopicCounts::default()); 5], 0));
+        // Without the drain loop's final counts (it died), report every topic as unknown zeros.
+        let (counts, dropped) = finish.unwrap_or((
+            ["sensor", "command", "telemetry", "events", "histograms"]
+                .map(|topic| (topic, TopicCounts::default())),
+            0,
+        ));
         self.write_summary(&acc, counts, dropped)
     }
 

@@ -148,16 +148,98 @@ impl StackMode {
     }
 }
 
-/// Real-time set-up of one process (`[runtime.plant]`, `[runtime.controller]`, `[runtime.logger]`).
+/// When `wmr-stack` restarts a process that exited during a run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(rename_all = "kebab-case")]
+pub enum RestartPolicy {
+    /// Never: an exit stops the whole stack.
+    Never,
+    /// When it exits with a non-zero code or is killed by a signal (default).
+    #[default]
+    OnFailure,
+    /// On any exit before the end of the run.
+    Always,
+}
+
+impl RestartPolicy {
+    /// The name used in configuration files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Never => "never",
+            Self::OnFailure => "on-failure",
+            Self::Always => "always",
+        }
+    }
+}
+
+/// Real-time set-up and supervision of one process (`[runtime.plant]`, `[runtime.controller]`,
+/// `[runtime.logger]`).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct ProcessRtConfig {
     /// SCHED_FIFO priority 1-99 of the loop thread; absent: SCHED_OTHER.
-    #[serde(default)]
     pub priority: Option<u8>,
     /// CPU the loop thread is pinned to; absent: not pinned.
-    #[serde(default)]
     pub cpu: Option<usize>,
+    /// `never`, `on-failure` (default) or `always`.
+    pub restart: RestartPolicy,
+    /// Most restarts within `restart_window_s` before the stack gives up (0-100). Default 5.
+    pub max_restarts: u32,
+    /// Window over which restarts are counted, s (> 0). Default 60.
+    pub restart_window_s: f64,
+    /// Back-off before the first restart in a window, s (>= 0); doubled for each further one.
+    /// Default 0.05.
+    pub restart_backoff_s: f64,
+    /// Largest back-off, s (>= restart_backoff_s). Default 2.
+    pub restart_backoff_max_s: f64,
+}
+
+impl Default for ProcessRtConfig {
+    fn default() -> Self {
+        Self {
+            priority: None,
+            cpu: None,
+            restart: RestartPolicy::default(),
+            max_restarts: 5,
+            restart_window_s: 60.0,
+            restart_backoff_s: 0.05,
+            restart_backoff_max_s: 2.0,
+        }
+    }
+}
+
+impl ProcessRtConfig {
+    /// Checks every value; errors name the field.
+    pub fn validate(&self) -> Result<(), ParameterError> {
+        if let Some(priority) = self.priority
+            && !(1..=99).contains(&priority)
+        {
+            return Err(ParameterError {
+                field: "priority",
+                value: f64::from(priority),
+                allowed: "a SCHED_FIFO priority from 1 to 99",
+            });
+        }
+        if self.max_restarts > 100 {
+            return Err(ParameterError {
+                field: "max_restarts",
+                value: f64::from(self.max_restarts),
+                allowed: "an integer from 0 to 100",
+            });
+        }
+        ParameterError::check_positive("restart_window_s", self.restart_window_s)?;
+        ParameterError::check_non_negative("restart_backoff_s", self.restart_backoff_s)?;
+        if !(self.restart_backoff_max_s.is_finite()
+            && self.restart_backoff_max_s >= self.restart_backoff_s)
+        {
+            return Err(ParameterError {
+                field: "restart_backoff_max_s",
+                value: self.restart_backoff_max_s,
+                allowed: "a finite number of seconds >= restart_backoff_s",
+            });
+        }
+        Ok(())
+    }
 }
 
 /// The `[runtime]` section: how the real-time stack runs this scenario.
@@ -192,6 +274,14 @@ pub struct RuntimeConfig {
     /// Logger's draining thread. Default: SCHED_OTHER, not pinned.
     #[serde(default)]
     pub logger: ProcessRtConfig,
+    /// Honour fault-injection requests (`wmr-fault delay`, `corrupt`) on the `requests` topic.
+    /// Default false: off in deployment; the re-arm request is always honoured.
+    #[serde(default)]
+    pub fault_injection: bool,
+    /// A controller restarted by `wmr-stack` resumes from the last state it published (warm
+    /// restart); false: cold restart. Default true.
+    #[serde(default = "default_true")]
+    pub warm_restart: bool,
 }
 
 fn default_phase_offset_s() -> f64 {
@@ -209,7 +299,7 @@ fn default_startup_timeout_s() -> f64 {
 fn default_loop_rt() -> ProcessRtConfig {
     ProcessRtConfig {
         priority: Some(80),
-        cpu: None,
+        ..ProcessRtConfig::default()
     }
 }
 
@@ -225,6 +315,8 @@ impl Default for RuntimeConfig {
             plant: default_loop_rt(),
             controller: default_loop_rt(),
             logger: ProcessRtConfig::default(),
+            fault_injection: false,
+            warm_restart: true,
         }
     }
 }
@@ -367,7 +459,18 @@ impl Scenario {
         self.controller
             .validate()
             .map_err(|e| invalid("controller", e))?;
+        self.controller
+            .sensor_watchdog
+            .validate()
+            .map_err(|e| invalid("controller.sensor_watchdog", e))?;
         self.validate_runtime().map_err(|e| invalid("runtime", e))?;
+        for (section, process) in [
+            ("runtime.plant", &self.runtime.plant),
+            ("runtime.controller", &self.runtime.controller),
+            ("runtime.logger", &self.runtime.logger),
+        ] {
+            process.validate().map_err(|e| invalid(section, e))?;
+        }
         Ok(())
     }
 
@@ -388,21 +491,6 @@ impl Scenario {
                 value: r.logger_buffer_samples as f64,
                 allowed: "an integer from 16 to 1048576",
             });
-        }
-        for (field, process) in [
-            ("plant.priority", r.plant),
-            ("controller.priority", r.controller),
-            ("logger.priority", r.logger),
-        ] {
-            if let Some(priority) = process.priority
-                && !(1..=99).contains(&priority)
-            {
-                return Err(ParameterError {
-                    field,
-                    value: f64::from(priority),
-                    allowed: "a SCHED_FIFO priority from 1 to 99",
-                });
-            }
         }
         Ok(())
     }

@@ -8,7 +8,7 @@
 //! Two processes built from different versions of this crate must refuse to talk rather than
 //! misread each other. Two mechanisms enforce it:
 //! - each type carries an iceoryx2 type name that embeds [`LAYOUT_VERSION`]
-//!   (`"wmr_rt.SensorSample.v1"`, ...). iceoryx2 compares type name, size and alignment when a
+//!   (`"wmr_rt.SensorSample.v2"`, ...). iceoryx2 compares type name, size and alignment when a
 //!   port opens a service, so a peer with another layout is refused at connection;
 //! - each sample's [`Header::layout_version`] carries the version again, so a receiver can check
 //!   a sample it got through any other path.
@@ -26,7 +26,7 @@ pub use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
 pub mod record;
 
 /// Version of the message layout; part of every type name and every [`Header`].
-pub const LAYOUT_VERSION: u32 = 1;
+pub const LAYOUT_VERSION: u32 = 2;
 
 /// Which process published a sample.
 #[repr(u32)]
@@ -61,7 +61,7 @@ impl ProcessId {
 /// Common first field of every sample.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.Header.v1")]
+#[type_name("wmr_rt.Header.v2")]
 pub struct Header {
     /// [`LAYOUT_VERSION`] of the publisher.
     pub layout_version: u32,
@@ -109,7 +109,7 @@ pub mod sensor_flags {
 /// ns). These per-tick figures feed the jitter and latency histograms.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.LoopTiming.v1")]
+#[type_name("wmr_rt.LoopTiming.v2")]
 pub struct LoopTiming {
     /// The absolute deadline this iteration was scheduled for (0 in lockstep mode).
     pub deadline_ns: u64,
@@ -121,13 +121,15 @@ pub struct LoopTiming {
     pub previous_compute_ns: u64,
     /// Deadlines missed so far (late wake-ups that skipped whole periods), total.
     pub deadline_misses_total: u64,
+    /// Overruns so far: iterations whose work (wake-up to publish) exceeded the period, total.
+    pub overruns_total: u64,
 }
 
 /// Measurement published by the plant every tick: the robot's state at `tick`, before the command
 /// for that tick is applied.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.SensorSample.v1")]
+#[type_name("wmr_rt.SensorSample.v2")]
 pub struct SensorSample {
     /// Common header (sequence number, publish time).
     pub header: Header,
@@ -190,12 +192,15 @@ pub mod controller_flags {
     pub const SENSOR_OUT_OF_RANGE: u32 = 1 << 6;
     /// The controller started from a published state snapshot (warm restart).
     pub const WARM_STARTED: u32 = 1 << 7;
+    /// The controller re-synchronised its reference on this step (the plant restarted, or came
+    /// back after a stale period with a tick jump).
+    pub const RESYNCED: u32 = 1 << 8;
 }
 
 /// Motor voltages computed by the controller from one sensor sample.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.ActuatorCommand.v1")]
+#[type_name("wmr_rt.ActuatorCommand.v2")]
 pub struct ActuatorCommand {
     /// Common header.
     pub header: Header,
@@ -230,7 +235,7 @@ pub mod controller_state_flags {
 /// *after* a step (ready for the tick after `last_tick`).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.ControllerState.v1")]
+#[type_name("wmr_rt.ControllerState.v2")]
 pub struct ControllerState {
     /// Tick of the last step taken.
     pub last_tick: u64,
@@ -257,7 +262,7 @@ pub struct ControllerState {
 /// Controller internals published every tick for the logger and for warm restarts.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.ControllerTelemetry.v1")]
+#[type_name("wmr_rt.ControllerTelemetry.v2")]
 pub struct ControllerTelemetry {
     /// Common header.
     pub header: Header,
@@ -315,8 +320,26 @@ pub enum EventKind {
     SensorRecovered = 6,
     /// A loop overran its period (`count`: ticks skipped).
     Overrun = 7,
-    /// A fault was injected (`count`: fault code).
+    /// A fault was injected (`count`: the [`RequestKind`], `value[0]`: ticks, `value[1]`: the
+    /// delay in ns or the [`Corruption`] code).
     FaultInjected = 8,
+    /// The supervisor started a child (`subject`: which one, `count`: its pid).
+    ProcessSpawned = 9,
+    /// A child exited (`subject`: which one; `count`: the exit code, or the signal number when
+    /// `value[0]` is 1; `value[1]`: seconds it ran).
+    ProcessExited = 10,
+    /// The supervisor restarts a child (`subject`; `count`: restarts within the window so far;
+    /// `value[0]`: 1 for a warm restart, 0 for a cold one; `value[1]`: back-off, s).
+    ProcessRestarted = 11,
+    /// A child failed more often than its restart policy allows: the stack stops (`subject`,
+    /// `count`: restarts within the window).
+    RestartLimitReached = 12,
+    /// The controller re-synchronised on a plant that restarted or came back after a stall
+    /// (`count`: the new tick; `value[0]`: 1 when the adaptive state was reset, 0 when it was kept).
+    ControllerResynced = 13,
+    /// A request was refused (`count`: the [`RequestKind`]; `value[0]`: 1 when fault injection is
+    /// disabled by `runtime.fault_injection`, 2 when the request is malformed).
+    RequestRefused = 14,
 }
 
 impl EventKind {
@@ -331,6 +354,12 @@ impl EventKind {
             6 => Self::SensorRecovered,
             7 => Self::Overrun,
             8 => Self::FaultInjected,
+            9 => Self::ProcessSpawned,
+            10 => Self::ProcessExited,
+            11 => Self::ProcessRestarted,
+            12 => Self::RestartLimitReached,
+            13 => Self::ControllerResynced,
+            14 => Self::RequestRefused,
             _ => return None,
         })
     }
@@ -339,14 +368,15 @@ impl EventKind {
 /// A discrete event (safe-state change, fault, start, stop) for the log.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.Event.v1")]
+#[type_name("wmr_rt.Event.v2")]
 pub struct Event {
     /// Common header (`source` says which process reports).
     pub header: Header,
     /// [`EventKind`] as `u32`.
     pub kind: u32,
-    /// Padding, always 0.
-    pub reserved: u32,
+    /// The [`ProcessId`] the event is about, as `u32` (0: the source itself). The supervisor's
+    /// events name the child they concern.
+    pub subject: u32,
     /// Plant tick at which the event happened (as far as the reporter knows it).
     pub tick: u64,
     /// Event-specific integer (see [`EventKind`]).
@@ -369,12 +399,88 @@ impl Event {
         Self {
             header: Header::new(source, seq, stamp_ns),
             kind: kind as u32,
-            reserved: 0,
+            subject: 0,
             tick,
             count,
             value,
         }
     }
+
+    /// The same event, about `subject` (a supervisor's event about one of its children).
+    pub fn about(mut self, subject: ProcessId) -> Self {
+        self.subject = subject as u32;
+        self
+    }
+}
+
+/// What a [`Request`] asks for.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RequestKind {
+    /// Re-arm the plant out of safe stop (the explicit re-arm rule; always honoured).
+    Rearm = 1,
+    /// Fault injection: add `delay_ns` of busy compute time to each of the next `ticks` loop
+    /// iterations of `target`.
+    Delay = 2,
+    /// Fault injection: the plant publishes `ticks` corrupted sensor samples ([`Corruption`]).
+    CorruptSensor = 3,
+}
+
+impl RequestKind {
+    /// Decodes the raw value carried in a [`Request`]; `None` for an unknown value.
+    pub fn from_raw(raw: u32) -> Option<Self> {
+        match raw {
+            1 => Some(Self::Rearm),
+            2 => Some(Self::Delay),
+            3 => Some(Self::CorruptSensor),
+            _ => None,
+        }
+    }
+}
+
+/// How a fault-injected sensor sample is corrupted.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Corruption {
+    /// Pose and velocity are NaN.
+    NotANumber = 1,
+    /// Pose and velocity are finite but far out of physical range (1e9).
+    OutOfRange = 2,
+}
+
+impl Corruption {
+    /// Decodes the raw value carried in a [`Request`]; `None` for an unknown value.
+    pub fn from_raw(raw: u32) -> Option<Self> {
+        match raw {
+            1 => Some(Self::NotANumber),
+            2 => Some(Self::OutOfRange),
+            _ => None,
+        }
+    }
+}
+
+/// An operator or fault-injection request to a loop process, on the `requests` topic. The loops
+/// poll it once per tick; fault-injection kinds are honoured only when the scenario enables
+/// `runtime.fault_injection`, and every request is answered by an event (`FaultInjected`,
+/// `SafeStopCleared` or `RequestRefused`).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("wmr_rt.Request.v2")]
+pub struct Request {
+    /// Common header (`source`: the requesting tool, usually [`ProcessId::Supervisor`]).
+    pub header: Header,
+    /// The [`ProcessId`] the request is for, as `u32`.
+    pub target: u32,
+    /// [`RequestKind`] as `u32`.
+    pub kind: u32,
+    /// Loop iterations the fault lasts.
+    pub ticks: u64,
+    /// Extra compute time per iteration for [`RequestKind::Delay`], ns.
+    pub delay_ns: u64,
+    /// [`Corruption`] as `u32`, for [`RequestKind::CorruptSensor`].
+    pub corruption: u32,
+    /// Padding, always 0.
+    pub reserved: u32,
 }
 
 /// Names of the latency histograms, indexed by [`HistogramSnapshot::histogram`] (tags in
@@ -426,7 +532,7 @@ pub const HISTOGRAM_SNAPSHOT_BYTES: usize = 8192;
 /// and encoded in HdrHistogram's V2 deflate format, published on the `histograms` topic.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("wmr_rt.HistogramSnapshot.v1")]
+#[type_name("wmr_rt.HistogramSnapshot.v2")]
 pub struct HistogramSnapshot {
     /// Common header (`source`: the process that recorded it).
     pub header: Header,
@@ -493,14 +599,14 @@ mod tests {
     #[test]
     fn layouts_are_pinned() {
         assert_eq!(
-            LAYOUT_VERSION, 1,
+            LAYOUT_VERSION, 2,
             "bump the sizes below together with the version"
         );
         assert_eq!(size_of::<Header>(), 24);
-        assert_eq!(size_of::<LoopTiming>(), 40);
+        assert_eq!(size_of::<LoopTiming>(), 48);
         assert_eq!(
             size_of::<SensorSample>(),
-            24 + 16 + 24 + 16 + 16 + 16 + 16 + 8 + 40 + 8
+            24 + 16 + 24 + 16 + 16 + 16 + 16 + 8 + 48 + 8
         );
         assert_eq!(size_of::<ActuatorCommand>(), 24 + 24 + 16 + 8);
         assert_eq!(size_of::<ControllerState>(), 16 + 24 + 16 * 5 + 8);
@@ -518,10 +624,11 @@ mod tests {
                 + 16
                 + 8
                 + 16
-                + 40
+                + 48
                 + size_of::<ControllerState>()
         );
         assert_eq!(size_of::<Event>(), 24 + 8 + 16 + 16);
+        assert_eq!(size_of::<Request>(), 24 + 8 + 16 + 8);
         assert_eq!(
             size_of::<HistogramSnapshot>(),
             24 + 8 + 32 + HISTOGRAM_SNAPSHOT_BYTES
@@ -577,10 +684,22 @@ mod tests {
             assert_eq!(ProcessId::from_raw(id as u32), Some(id));
         }
         assert_eq!(ProcessId::from_raw(0), None);
-        for raw in 1..=8 {
+        for raw in 1..=14 {
             assert_eq!(EventKind::from_raw(raw).map(|k| k as u32), Some(raw));
         }
         assert_eq!(EventKind::from_raw(99), None);
+        for kind in [
+            RequestKind::Rearm,
+            RequestKind::Delay,
+            RequestKind::CorruptSensor,
+        ] {
+            assert_eq!(RequestKind::from_raw(kind as u32), Some(kind));
+        }
+        assert_eq!(RequestKind::from_raw(0), None);
+        for corruption in [Corruption::NotANumber, Corruption::OutOfRange] {
+            assert_eq!(Corruption::from_raw(corruption as u32), Some(corruption));
+        }
+        assert_eq!(Corruption::from_raw(3), None);
     }
 
     #[test]

@@ -8,6 +8,7 @@
 
 pub mod kinematic;
 pub mod reference;
+pub mod sensor_watchdog;
 
 use nalgebra::Vector2;
 use serde::Deserialize;
@@ -18,6 +19,7 @@ use wmr_shared_types::{
 
 pub use kinematic::{ErrorRotation, KinematicGains, KinematicLaw, KinematicOutput};
 pub use reference::{DesiredState, ReferenceConfig, ReferenceGenerator};
+pub use sensor_watchdog::{SampleVerdict, SensorTransition, SensorWatchdog, SensorWatchdogConfig};
 
 /// The dynamic (velocity-loop) law, `sigma(S)` in eq. 18.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
@@ -107,6 +109,10 @@ pub struct ControllerConfig {
     /// tick). Default 1000 (1 s at 1 kHz).
     #[serde(default = "default_max_catch_up_ticks")]
     pub max_catch_up_ticks: u64,
+    /// `[controller.sensor_watchdog]`: when a sensor sample is refused or the input is stale
+    /// (used by the real-time controller process; validated on its own).
+    #[serde(default)]
+    pub sensor_watchdog: SensorWatchdogConfig,
 }
 
 fn one() -> f64 {
@@ -156,6 +162,7 @@ impl Default for ControllerConfig {
             gamma_max: None,
             integral_limit: None,
             max_catch_up_ticks: default_max_catch_up_ticks(),
+            sensor_watchdog: SensorWatchdogConfig::default(),
         }
     }
 }
@@ -287,6 +294,15 @@ fn sgn(x: f64) -> f64 {
 /// then `u_k`, then `I_{k+1} = I_k + h e_v,k` and
 /// `gamma_{k+1} = gamma_k + (h / alpha1)(|S_k| - alpha2 gamma_k)`, `gamma_0 = 0`.
 ///
+/// How [`TrackingController::resync`] re-synchronised.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Resync {
+    /// The reference was integrated forward; the adaptive state was kept.
+    Forward,
+    /// The tick was behind the reference: reference and adaptive state were reset to tick 0.
+    Reset,
+}
+
 /// Skipped ticks: when a step comes `n > 1` ticks after the previous one, the previous `e_v` and
 /// `|S|` are held over the `n - 1` ticks in between (the integral and the gain are updated as if
 /// the controller had run), and the reference is integrated up to the new tick.
@@ -300,6 +316,8 @@ pub struct TrackingController {
     gains: KinematicGains,
     model: Dynamics,
     reference: ReferenceGenerator,
+    /// The reference at tick 0, for a reset on a plant that restarted from its start.
+    initial_reference: ReferenceGenerator,
     voltage_limit_v: Option<f64>,
     period_s: f64,
     integral: Vector2<f64>,
@@ -328,11 +346,13 @@ impl TrackingController {
             ParameterError::check_positive("voltage_limit_v", limit)?;
         }
         let dynamics = Dynamics::new(model)?;
+        let reference = ReferenceGenerator::new(reference, model.d_m, period_s, reference_substeps)?;
         Ok(Self {
             config: *config,
             gains: config.kinematic_gains(),
             model: dynamics,
-            reference: ReferenceGenerator::new(reference, model.d_m, period_s, reference_substeps)?,
+            initial_reference: reference.clone(),
+            reference,
             voltage_limit_v,
             period_s,
             integral: Vector2::zeros(),
@@ -354,6 +374,46 @@ impl TrackingController {
     /// that is already running). Not real-time: cost is proportional to `tick`.
     pub fn sync_reference_to(&mut self, tick: u64) -> bool {
         self.reference.advance_to(tick)
+    }
+
+    /// Re-synchronises on a plant whose ticks jumped (it restarted, or came back after a stall):
+    /// the next [`Self::step`] at `tick` is then accepted as a first step. When `tick` is ahead of
+    /// the reference, the reference is integrated up to it and the adaptive state (integral of
+    /// `e_v`, `gamma_hat`) is kept ([`Resync::Forward`]); when it is behind (a plant that started
+    /// over), everything is reset to tick 0 first ([`Resync::Reset`]). Allocation-free; cost is
+    /// proportional to the ticks integrated.
+    pub fn resync(&mut self, tick: u64) -> Resync {
+        let kind = if tick >= self.reference.tick() {
+            Resync::Forward
+        } else {
+            self.reference.clone_from(&self.initial_reference);
+            self.integral = Vector2::zeros();
+            self.gamma_hat = Vector2::zeros();
+            Resync::Reset
+        };
+        self.reference.advance_to(tick);
+        self.last_tick = None;
+        self.last_frozen = false;
+        self.last_velocity_error = Vector2::zeros();
+        self.last_sliding = Vector2::zeros();
+        self.previous_eta_c = None;
+        kind
+    }
+
+    /// The tick of the last step (accepted or refused), if any.
+    pub fn last_tick(&self) -> Option<u64> {
+        self.last_tick
+    }
+
+    /// The output for a sample that must not be used (the sensor watchdog refused it), with the
+    /// reason `flags`: zero voltage, the reference advanced to `tick` when the tick is valid, the
+    /// integral and the gain frozen over it. Allocation-free.
+    pub fn refuse(&mut self, tick: u64, flags: u32) -> ControlOutput {
+        if !self.tick_is_valid(tick) {
+            return self.safe_output(flags | controller_flags::INVALID_TICK);
+        }
+        self.reference.advance_to(tick);
+        self.reject_input(tick, flags)
     }
 
     /// The state after the last step, for warm restarts.
@@ -420,7 +480,9 @@ impl TrackingController {
         self.safe_output(flags)
     }
 
-    fn safe_output(&self, flags: u32) -> ControlOutput {
+    /// The safe output with `flags` (plus `SAFE_OUTPUT`), changing nothing: what the controller
+    /// sends while it has no usable sample at all (stale input).
+    pub fn safe_output(&self, flags: u32) -> ControlOutput {
         ControlOutput {
             voltage_v: [0.0; 2],
             flags: flags | controller_flags::SAFE_OUTPUT,
@@ -428,6 +490,16 @@ impl TrackingController {
             gamma: self.gamma_hat.into(),
             ..ControlOutput::default()
         }
+    }
+
+    /// A tick later than the last step's and at most `max_catch_up_ticks` ahead of it and of the
+    /// reference.
+    fn tick_is_valid(&self, tick: u64) -> bool {
+        let max_ahead = self.config.max_catch_up_ticks;
+        self.last_tick
+            .is_none_or(|last| tick > last && tick - last <= max_ahead)
+            && tick >= self.reference.tick()
+            && tick - self.reference.tick() <= max_ahead
     }
 
     /// One Euler update of the integral and the adaptive gain with a step's `e_v` and `S`.
@@ -459,13 +531,7 @@ impl TrackingController {
     ///   (`NON_FINITE_OUTPUT`): the reference still advances to `tick`, the integral and the gain
     ///   are frozen over the tick.
     pub fn step(&mut self, tick: u64, pose: [f64; 3], velocity: [f64; 2]) -> ControlOutput {
-        let max_ahead = self.config.max_catch_up_ticks;
-        let tick_valid = self
-            .last_tick
-            .is_none_or(|last| tick > last && tick - last <= max_ahead)
-            && tick >= self.reference.tick()
-            && tick - self.reference.tick() <= max_ahead;
-        if !tick_valid {
+        if !self.tick_is_valid(tick) {
             return self.safe_output(controller_flags::INVALID_TICK);
         }
         // The reference depends on time alone: it follows the tick even when the input is bad.
@@ -644,6 +710,63 @@ mod tests {
                 .step(5 + 1000, [0.3, 0.4, 0.0], [0.0; 2])
                 .is_safe_output()
         );
+    }
+
+    #[test]
+    fn resync_forward_keeps_the_adaptive_state_and_accepts_the_jump() {
+        let mut ctrl = controller(ControllerConfig::default(), None);
+        let pose = [0.3, 0.4, 0.0];
+        for k in 0..50 {
+            ctrl.step(k, pose, [0.0; 2]);
+        }
+        let before = ctrl.snapshot();
+        // A jump beyond the catch-up window is refused until the caller re-syncs.
+        assert!(ctrl.step(5000, pose, [0.0; 2]).is_safe_output());
+        assert_eq!(ctrl.resync(5000), Resync::Forward);
+        let out = ctrl.step(5000, pose, [0.0; 2]);
+        assert!(!out.is_safe_output(), "{:#x}", out.flags);
+        let after = ctrl.snapshot();
+        assert_eq!(after.reference_tick, 5000);
+        // The integral moved by one step (h e_v) only: nothing was integrated over the gap.
+        let step = 1e-3 * after.last_velocity_error[1];
+        assert!((after.integral_ev[1] - (before.integral_ev[1] + step)).abs() < 1e-12);
+        // The reference after the jump is the one a controller that ran all along would have.
+        let mut fresh = controller(ControllerConfig::default(), None);
+        fresh.sync_reference_to(5000);
+        assert_eq!(fresh.snapshot().reference_pose, after.reference_pose);
+    }
+
+    #[test]
+    fn resync_behind_the_reference_resets_to_tick_zero() {
+        let mut ctrl = controller(ControllerConfig::default(), None);
+        let pose = [0.3, 0.4, 0.0];
+        for k in 0..50 {
+            ctrl.step(k, pose, [0.0; 2]);
+        }
+        assert_eq!(ctrl.resync(0), Resync::Reset);
+        let mut fresh = controller(ControllerConfig::default(), None);
+        let a = ctrl.step(0, pose, [0.0; 2]);
+        let b = fresh.step(0, pose, [0.0; 2]);
+        assert_eq!(a.voltage_v, b.voltage_v);
+        assert_eq!(ctrl.snapshot(), fresh.snapshot());
+    }
+
+    #[test]
+    fn refused_samples_advance_the_reference_and_freeze_the_state() {
+        let mut ctrl = controller(ControllerConfig::default(), None);
+        ctrl.step(0, [0.3, 0.4, 0.0], [0.0; 2]);
+        let before = ctrl.snapshot();
+        let out = ctrl.refuse(1, controller_flags::SENSOR_OUT_OF_RANGE);
+        assert!(out.is_safe_output());
+        assert_eq!(out.voltage_v, [0.0; 2]);
+        assert_ne!(out.flags & controller_flags::SENSOR_OUT_OF_RANGE, 0);
+        let after = ctrl.snapshot();
+        assert_eq!(after.reference_tick, 1);
+        assert_eq!(after.integral_ev, before.integral_ev);
+        assert_eq!(ctrl.last_tick(), Some(1));
+        // A refused tick that goes backwards is flagged as such too.
+        let back = ctrl.refuse(0, controller_flags::SENSOR_OUT_OF_RANGE);
+        assert_ne!(back.flags & controller_flags::INVALID_TICK, 0);
     }
 
     #[test]

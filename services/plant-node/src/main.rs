@@ -6,23 +6,35 @@
 //!   late wake-up the whole elapsed interval is integrated (in sub-steps), the missed ticks are
 //!   counted, and nothing is replayed.
 //! - `lockstep`: no wall clock; tick k+1 is integrated only once the command for tick k arrived.
+//!
+//! Faults: the command watchdog holds the last command, then goes to safe stop (flagged in every
+//! sample, with events); requests on the `requests` topic re-arm it, and, when the scenario
+//! enables `runtime.fault_injection`, add compute time (`delay`) or corrupt samples (`corrupt`).
+//! An iteration whose work exceeds the period is an overrun: counted, one `Overrun` event per
+//! episode, and the ticks it made the loop miss are skipped (integrated, never replayed in a
+//! burst). A restarted plant resumes from `--resume-from FILE` (the supervisor writes it from the
+//! last sample the previous plant published); without it, it starts at tick 0.
 
+use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
 use iceoryx2::prelude::*;
 use wmr_config::StackMode;
-use wmr_plant::{AppliedVoltage, CommandWatchdog, Plant, WatchdogState, WatchdogTransition};
-use wmr_runtime::ipc::wait_for_subscribers;
+use wmr_plant::{
+    AppliedVoltage, CommandWatchdog, Plant, PlantState, WatchdogState, WatchdogTransition,
+};
+use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, fault_event_values};
+use wmr_runtime::restart::PlantResume;
 use wmr_runtime::stats::StatsRecorder;
 use wmr_runtime::{
-    PeriodicTimer, ProcessArgs, ProcessSetup, Shutdown, Topic, Wakeup, exit_on_error, monotonic_ns,
-    open_topic, open_wakeup, rt,
+    OverrunEpisode, OverrunMonitor, PeriodicTimer, ProcessArgs, ProcessSetup, Shutdown, Topic,
+    Wakeup, exit_on_error, monotonic_ns, open_topic, open_wakeup, rt,
 };
 use wmr_shared_types::{
-    ActuatorCommand, Event, EventKind, Header, LoopTiming, ProcessId, SensorSample,
-    histogram_ids as ids, sensor_flags,
+    ActuatorCommand, Corruption, Event, EventKind, Header, LoopTiming, ProcessId,
+    SensorSample, histogram_ids as ids, sensor_flags,
 };
 
 /// The plant / sensor emulator of the wmr-rt stack.
@@ -31,6 +43,9 @@ use wmr_shared_types::{
 struct Args {
     #[command(flatten)]
     common: ProcessArgs,
+    /// Resume from this state (JSON: tick, pose, velocity) instead of the scenario's tick 0.
+    #[arg(long)]
+    resume_from: Option<PathBuf>,
 }
 
 #[global_allocator]
@@ -59,6 +74,9 @@ struct LoopState {
     event_seq: u64,
     held_voltage: [f64; 2],
     held_seq: u64,
+    /// The publisher of the held command: a restarted controller is a new publisher whose
+    /// sequence starts over.
+    held_publisher: Option<u128>,
     applied: AppliedVoltage,
     missed_ticks_total: u64,
     loop_latency_ns: u64,
@@ -68,6 +86,9 @@ struct LoopState {
     watchdog_flags: u32,
     /// Ticks were integrated but not published since the previous sample.
     missed_since_previous: bool,
+    /// Corruption to apply to the next published sample (fault injection).
+    corruption: Option<Corruption>,
+    overruns: OverrunMonitor,
 }
 
 impl LoopState {
@@ -76,8 +97,16 @@ impl LoopState {
     fn take_newest_command(&mut self, ports: &Ports) -> Option<ActuatorCommand> {
         let mut newest = None;
         while let Ok(Some(sample)) = ports.command.receive() {
+            let publisher = sample.header().publisher_id().value();
             let command = *sample;
-            if command.header.has_current_layout() && command.header.seq > self.held_seq {
+            if !command.header.has_current_layout() {
+                continue;
+            }
+            if self.held_publisher != Some(publisher) {
+                self.held_publisher = Some(publisher);
+                self.held_seq = 0;
+            }
+            if command.header.seq > self.held_seq {
                 self.held_seq = command.header.seq;
                 newest = Some(command);
             }
@@ -103,12 +132,23 @@ impl LoopState {
         if self.missed_since_previous {
             flags |= sensor_flags::MISSED_TICKS;
         }
+        let (pose, velocity) = match self.corruption.take() {
+            None => (state.pose, state.velocity),
+            Some(corruption) => {
+                flags |= sensor_flags::FAULT_INJECTED;
+                let bad = match corruption {
+                    Corruption::NotANumber => f64::NAN,
+                    Corruption::OutOfRange => 1e9,
+                };
+                ([bad; 3], [bad; 2])
+            }
+        };
         let sample = SensorSample {
             header: Header::new(ProcessId::Plant, self.seq, monotonic_ns()),
             tick: plant.tick(),
             plant_time_ns: plant.tick() * period_ns,
-            pose: state.pose,
-            velocity: state.velocity,
+            pose,
+            velocity,
             wheel_speed_rad_s: plant.wheel_speeds_rad_s(),
             applied_voltage_v: self.applied.voltage_v,
             command_seq: self.held_seq,
@@ -147,6 +187,60 @@ impl LoopState {
         );
         let _ = ports.events.send_copy(event);
     }
+
+    /// Reports a closed overrun episode: `count` = iterations, `value` = [longest work ns, 0].
+    fn overrun_event(&mut self, ports: &Ports, episode: OverrunEpisode) {
+        self.event_with(
+            ports,
+            EventKind::Overrun,
+            episode.first_tick,
+            episode.iterations,
+            [episode.max_work_ns as f64, 0.0],
+        );
+    }
+
+    /// Answers one request (see [`RequestOutcome`]).
+    fn answer(
+        &mut self,
+        ports: &Ports,
+        outcome: RequestOutcome,
+        tick: u64,
+        watchdog: &mut CommandWatchdog,
+    ) {
+        match outcome {
+            RequestOutcome::Rearm(request) => match watchdog.rearm(tick) {
+                Some(WatchdogTransition::SafeStopCleared) => {
+                    // value[0] = 1: cleared by an explicit request.
+                    self.event_with(ports, EventKind::SafeStopCleared, tick, 0, [1.0, 0.0]);
+                }
+                _ => self.refuse(ports, tick, request.kind, RefusalReason::NothingToDo),
+            },
+            RequestOutcome::FaultAccepted(request) => {
+                let values = fault_event_values(&request);
+                self.event_with(
+                    ports,
+                    EventKind::FaultInjected,
+                    tick,
+                    u64::from(request.kind),
+                    values,
+                );
+            }
+            RequestOutcome::Refused(request, reason) => {
+                self.refuse(ports, tick, request.kind, reason);
+            }
+        }
+    }
+
+    fn refuse(&mut self, ports: &Ports, tick: u64, kind: u32, reason: RefusalReason) {
+        let value = [f64::from(reason as u32), 0.0];
+        self.event_with(
+            ports,
+            EventKind::RequestRefused,
+            tick,
+            u64::from(kind),
+            value,
+        );
+    }
 }
 
 fn open_ports(
@@ -157,14 +251,8 @@ fn open_ports(
     let factories = Factories {
         sensor: open_topic::<SensorSample>(node, instance, Topic::Sensor, setup.qos)?,
         command: open_topic::<ActuatorCommand>(node, instance, Topic::Command, setup.qos)?,
-        telemetry: open_topic::<wmr_shared_types::ControllerTelemetry>(
-            node,
-            instance,
-            Topic::Telemetry,
-            setup.qos,
-        )?,
+        events: open_topic::<Event>(node, instance, Topic::Events, setup.qos)?,
     };
-    let events = open_topic::<Event>(node, instance, Topic::Events, setup.qos)?;
     let ports = Ports {
         sensor: factories
             .sensor
@@ -177,7 +265,8 @@ fn open_ports(
             .buffer_size(2)
             .create()
             .map_err(|e| anyhow::anyhow!("command subscriber: {e:?}"))?,
-        events: events
+        events: factories
+            .events
             .publisher_builder()
             .create()
             .map_err(|e| anyhow::anyhow!("events publisher: {e:?}"))?,
@@ -197,7 +286,7 @@ fn open_ports(
 struct Factories {
     sensor: wmr_runtime::ipc::SensorTopic,
     command: wmr_runtime::ipc::CommandTopic,
-    telemetry: wmr_runtime::ipc::TelemetryTopic,
+    events: wmr_runtime::ipc::EventTopic,
 }
 
 fn run(args: &Args) -> anyhow::Result<()> {
@@ -219,20 +308,68 @@ fn run(args: &Args) -> anyhow::Result<()> {
         .build_plant()
         .context("building the plant model")?;
 
-    // Start only when the controller and the logger listen, so that nothing is lost at start.
-    let timeout = Duration::from_secs_f64(setup.scenario.runtime.startup_timeout_s);
-    let peers = wait_for_subscribers(&factories.sensor, 2, timeout, &shutdown)
-        && wait_for_subscribers(&factories.command, 2, timeout, &shutdown)
-        && wait_for_subscribers(&factories.telemetry, 1, timeout, &shutdown);
-    if !peers {
-        tracing::warn!(
-            "controller or logger not subscribed after {timeout:?}: starting anyway \
-             (their first samples may be lost)"
+    let resume = match &args.resume_from {
+        None => None,
+        Some(path) => match wmr_runtime::restart::read::<PlantResume>(path) {
+            Ok(resume) if resume.is_finite() => Some(resume),
+            Ok(_) => {
+                tracing::warn!(path = %path.display(), "resume state is not finite: cold start");
+                None
+            }
+            Err(e) => {
+                tracing::warn!("cannot resume ({e:#}): cold start at tick 0");
+                None
+            }
+        },
+    };
+    if let Some(resume) = resume {
+        plant.resume_at(
+            resume.tick,
+            PlantState {
+                pose: resume.pose,
+                velocity: resume.velocity,
+            },
         );
+        tracing::info!(tick = resume.tick, "resuming from the previous plant's last state");
+    }
+    let requests = RequestHandler::new(
+        &node,
+        &setup.instance,
+        setup.qos,
+        ProcessId::Plant,
+        setup.scenario.runtime.fault_injection,
+    )?;
+
+    // Start only when the controller and the logger are ready, so that nothing is lost at start:
+    // the controller creates its command publisher last (after its sensor subscription), the
+    // logger subscribes to the events last. A restarted plant finds them already there.
+    let timeout = Duration::from_secs_f64(setup.scenario.runtime.startup_timeout_s);
+    let start = std::time::Instant::now();
+    let ready = || {
+        factories.command.dynamic_config().number_of_publishers() >= 1
+            && factories.events.dynamic_config().number_of_subscribers() >= 1
+    };
+    while !ready() && !shutdown.requested() {
+        if start.elapsed() > timeout {
+            tracing::warn!(
+                "controller or logger not ready after {timeout:?}: starting anyway \
+                 (their first samples may be lost)"
+            );
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(1));
     }
 
     let mut state = LoopState::default();
-    state.event(&ports, EventKind::ProcessStarted, 0, 0);
+    // value[0] = 1: a warm start (resumed from the previous plant's state).
+    let warm = if resume.is_some() { 1.0 } else { 0.0 };
+    state.event_with(
+        &ports,
+        EventKind::ProcessStarted,
+        plant.tick(),
+        0,
+        [warm, 0.0],
+    );
     let allocations_before = wmr_runtime::alloc_count::allocations();
     let published_before = state.seq;
     let report = match setup.mode {
@@ -241,9 +378,10 @@ fn run(args: &Args) -> anyhow::Result<()> {
             let mut watchdog = CommandWatchdog::new(
                 &setup.scenario.plant.watchdog,
                 setup.scenario.timing.period_s,
-                0,
+                plant.tick(),
             )
             .context("building the command watchdog")?;
+            let mut requests = requests;
             let misses = realtime_loop(
                 &setup,
                 &ports,
@@ -252,6 +390,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
                 &shutdown,
                 &stats,
                 &mut watchdog,
+                &mut requests,
             );
             stats_thread.finish()?;
             misses
@@ -281,6 +420,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
 }
 
 /// The 1 kHz loop. Returns the number of deadline misses (late wake-ups that skipped periods).
+#[allow(clippy::too_many_arguments)]
 fn realtime_loop(
     setup: &ProcessSetup,
     ports: &Ports,
@@ -289,9 +429,12 @@ fn realtime_loop(
     shutdown: &Shutdown,
     stats: &StatsRecorder,
     watchdog: &mut CommandWatchdog,
+    requests: &mut RequestHandler,
 ) -> u64 {
     let period_ns = setup.period_ns();
-    // Tick 0 a few periods from now, so that the first wake-up is not already late.
+    // The first tick (0, or the resumed one) a few periods from now, so that the first wake-up is
+    // not already late; the timer counts ticks from there.
+    let first_tick = plant.tick();
     let mut timer = PeriodicTimer::new(monotonic_ns() + 5 * period_ns, period_ns);
     let mut deadline_misses = 0u64;
     // --- real-time loop: no allocation, no lock, no logging, no blocking I/O below ---
@@ -301,13 +444,16 @@ fn realtime_loop(
         // A wake-up past the end still brings the physics to the last tick and publishes it, so
         // that every tick is either published or counted as missed, and the controller sees the
         // last one.
-        let tick = wake.tick.min(last_tick);
-        if shutdown.requested() || (tick == plant.tick() && tick > 0) {
+        let tick = (first_tick + wake.tick).min(last_tick);
+        if shutdown.requested() || (tick == plant.tick() && wake.tick > 0) || tick < plant.tick() {
             break;
         }
         if wake.skipped > 0 {
             deadline_misses += 1;
         }
+        requests.poll(|outcome| state.answer(ports, outcome, tick, watchdog));
+        requests.inject_delay();
+        state.corruption = requests.take_corruption();
         let fresh = state.take_newest_command(ports).is_some();
         if fresh {
             stats.record(ids::PLANT_LOOP_LATENCY, tick, state.loop_latency_ns);
@@ -344,6 +490,7 @@ fn realtime_loop(
             period_ns: wake.woke_ns.saturating_sub(state.previous_wake_ns),
             previous_compute_ns: state.previous_compute_ns,
             deadline_misses_total: deadline_misses,
+            overruns_total: state.overruns.total(),
         };
         state.publish(ports, plant, period_ns, timing);
         stats.record(ids::PLANT_WAKEUP_LATENCY, tick, timing.wakeup_latency_ns);
@@ -356,9 +503,18 @@ fn realtime_loop(
         }
         state.previous_wake_ns = wake.woke_ns;
         state.previous_compute_ns = monotonic_ns().saturating_sub(wake.woke_ns);
+        if let Some(episode) = state
+            .overruns
+            .record(tick, state.previous_compute_ns, period_ns)
+        {
+            state.overrun_event(ports, episode);
+        }
         if tick == last_tick {
             break;
         }
+    }
+    if let Some(episode) = state.overruns.finish() {
+        state.overrun_event(ports, episode);
     }
     deadline_misses
 }

@@ -158,6 +158,13 @@ impl Plant {
         self.state = state.to_vector();
     }
 
+    /// Puts the plant at `tick` in `state`: a restarted emulator resumes where the previous one
+    /// stopped (the disturbances are functions of time, so they resume too).
+    pub fn resume_at(&mut self, tick: u64, state: PlantState) {
+        self.tick = tick;
+        self.set_state(state);
+    }
+
     /// The tick the state belongs to.
     pub fn tick(&self) -> u64 {
         self.tick

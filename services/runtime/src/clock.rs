@@ -105,6 +105,58 @@ impl PeriodicTimer {
     }
 }
 
+/// One overrun episode: consecutive loop iterations whose work exceeded the period.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct OverrunEpisode {
+    /// Tick of the first overrunning iteration.
+    pub first_tick: u64,
+    /// Iterations that overran.
+    pub iterations: u64,
+    /// Longest work of the episode, ns.
+    pub max_work_ns: u64,
+}
+
+/// Counts overruns (an iteration whose work, wake-up to publish, exceeded the period) and groups
+/// consecutive ones into episodes, so that a loop reports one event per episode instead of one
+/// per tick. The policy itself lives in [`PeriodicTimer`]: ticks whose deadline has passed are
+/// skipped, never run in a burst. Allocation-free.
+#[derive(Debug, Clone, Default)]
+pub struct OverrunMonitor {
+    total: u64,
+    episode: Option<OverrunEpisode>,
+}
+
+impl OverrunMonitor {
+    /// Overruns so far.
+    pub fn total(&self) -> u64 {
+        self.total
+    }
+
+    /// Records one iteration at `tick` that worked `work_ns` against `period_ns`. Returns the
+    /// episode that this iteration ends (the first one that did not overrun after some that did).
+    #[inline]
+    pub fn record(&mut self, tick: u64, work_ns: u64, period_ns: u64) -> Option<OverrunEpisode> {
+        if work_ns > period_ns {
+            self.total += 1;
+            let episode = self.episode.get_or_insert(OverrunEpisode {
+                first_tick: tick,
+                iterations: 0,
+                max_work_ns: 0,
+            });
+            episode.iterations += 1;
+            episode.max_work_ns = episode.max_work_ns.max(work_ns);
+            None
+        } else {
+            self.episode.take()
+        }
+    }
+
+    /// The episode still open at the end of a run, if any.
+    pub fn finish(&mut self) -> Option<OverrunEpisode> {
+        self.episode.take()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -127,5 +179,27 @@ mod tests {
         let next = timer.wait();
         assert_eq!(next.tick, late.tick + 1 + late.skipped);
         assert_eq!(next.deadline_ns, timer.deadline_of(next.tick));
+    }
+
+    #[test]
+    fn overruns_are_counted_and_grouped_into_episodes() {
+        let mut m = OverrunMonitor::default();
+        assert_eq!(m.record(0, 500, 1000), None);
+        assert_eq!(m.record(1, 1500, 1000), None);
+        assert_eq!(m.record(3, 2500, 1000), None);
+        let episode = m.record(5, 900, 1000).unwrap();
+        assert_eq!(
+            episode,
+            OverrunEpisode {
+                first_tick: 1,
+                iterations: 2,
+                max_work_ns: 2500
+            }
+        );
+        assert_eq!(m.total(), 2);
+        assert_eq!(m.record(6, 900, 1000), None, "one report per episode");
+        m.record(7, 1001, 1000);
+        assert_eq!(m.finish().map(|e| e.iterations), Some(1));
+        assert_eq!(m.total(), 3);
     }
 }

@@ -107,12 +107,15 @@ pub enum Topic {
     Sensor,
     /// Controller -> plant, logger: [`ActuatorCommand`].
     Command,
-    /// Controller -> logger (and a restarted controller): [`ControllerTelemetry`].
+    /// Controller -> logger, supervisor (which keeps the last state for a warm restart):
+    /// [`ControllerTelemetry`].
     Telemetry,
     /// Any -> logger: [`Event`].
     Events,
     /// Loop processes' stats threads -> logger: [`wmr_shared_types::HistogramSnapshot`].
     Histograms,
+    /// Tools (`wmr-fault`, `wmr-stack rearm`) -> plant, controller: [`wmr_shared_types::Request`].
+    Requests,
 }
 
 impl Topic {
@@ -124,6 +127,7 @@ impl Topic {
             Self::Telemetry => "telemetry",
             Self::Events => "events",
             Self::Histograms => "histograms",
+            Self::Requests => "requests",
         }
     }
 }
@@ -157,6 +161,14 @@ pub struct TopicQos {
 /// samples are 8 KiB, so this topic gets a small buffer of its own).
 pub const HISTOGRAM_BUFFER_SAMPLES: usize = 512;
 
+/// Requests a loop's subscriber buffers between two polls (one poll per tick).
+pub const REQUEST_BUFFER_SAMPLES: usize = 16;
+
+/// Events every publisher keeps for a subscriber that connects late: a logger restarted after a
+/// crash receives the supervisor's events about that crash (duplicates are recognised by their
+/// publisher and sequence number).
+pub const EVENT_HISTORY: usize = 64;
+
 /// Publishers per topic allowed at once (a restarted process may briefly overlap a dead one).
 const MAX_PUBLISHERS: usize = 4;
 /// Subscribers per topic allowed at once.
@@ -170,14 +182,16 @@ pub fn open_topic<T: core::fmt::Debug + ZeroCopySend + 'static>(
     topic: Topic,
     qos: TopicQos,
 ) -> anyhow::Result<PubSubFactory<ipc::Service, T, ()>> {
-    let (buffer, max_subscribers) = match topic {
-        Topic::Histograms => (HISTOGRAM_BUFFER_SAMPLES, 2),
-        _ => (qos.logger_buffer_samples, MAX_SUBSCRIBERS),
+    let (buffer, max_subscribers, history) = match topic {
+        Topic::Histograms => (HISTOGRAM_BUFFER_SAMPLES, 2, 0),
+        Topic::Requests => (REQUEST_BUFFER_SAMPLES, MAX_SUBSCRIBERS, 0),
+        Topic::Events => (qos.logger_buffer_samples, MAX_SUBSCRIBERS, EVENT_HISTORY),
+        _ => (qos.logger_buffer_samples, MAX_SUBSCRIBERS, 0),
     };
     node.service_builder(&instance.service_name(topic.name())?)
         .publish_subscribe::<T>()
         .enable_safe_overflow(true)
-        .history_size(0)
+        .history_size(history)
         .subscriber_max_buffer_size(buffer)
         .subscriber_max_borrowed_samples(2)
         .max_publishers(MAX_PUBLISHERS)

@@ -7,6 +7,8 @@ pub mod alloc_count;
 pub mod clock;
 pub mod histogram;
 pub mod ipc;
+pub mod requests;
+pub mod restart;
 pub mod rt;
 pub mod stats;
 
@@ -17,7 +19,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::Context;
 use wmr_config::{Scenario, StackMode};
 
-pub use clock::{PeriodicTimer, Wake, monotonic_ns, sleep_until_ns};
+pub use clock::{OverrunEpisode, OverrunMonitor, PeriodicTimer, Wake, monotonic_ns, sleep_until_ns};
 pub use ipc::{Instance, Topic, TopicQos, Wakeup, open_topic, open_wakeup};
 pub use rt::RtReport;
 

@@ -1,0 +1,305 @@
+//! The `requests` topic: operator requests (re-arm) and fault injection (delay, sensor
+//! corruption) for the loop processes, and the tool side that sends them.
+//!
+//! A loop polls its [`RequestHandler`] once per tick (a non-blocking `receive`, no allocation).
+//! Fault-injection requests are honoured only when the scenario sets `runtime.fault_injection`;
+//! every request addressed to a process is answered by that process with an event, so a tool can
+//! tell "done" from "refused" from "nobody listening".
+
+use std::time::Duration;
+
+use anyhow::Context;
+use iceoryx2::prelude::*;
+use wmr_shared_types::{Corruption, Header, ProcessId, Request, RequestKind};
+
+use crate::{Instance, Topic, TopicQos, monotonic_ns, open_topic};
+
+/// Longest extra compute time one delay request may add per tick, ns (100 ms).
+pub const MAX_DELAY_NS: u64 = 100_000_000;
+/// Most ticks one fault request may last.
+pub const MAX_FAULT_TICKS: u64 = 1_000_000;
+
+/// Why a request was refused (`value[0]` of the `RequestRefused` event).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RefusalReason {
+    /// Fault injection is disabled by `runtime.fault_injection = false`.
+    FaultInjectionDisabled = 1,
+    /// Unknown kind, a kind this process does not serve, or values out of range.
+    Malformed = 2,
+    /// Nothing to do (a re-arm while not in safe stop).
+    NothingToDo = 3,
+}
+
+/// What the loop must do about a request it received.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RequestOutcome {
+    /// Re-arm the plant's watchdog (the plant answers with `SafeStopCleared` or a refusal).
+    Rearm(Request),
+    /// A fault was accepted and is now active (answer: `FaultInjected`).
+    FaultAccepted(Request),
+    /// The request is refused (answer: `RequestRefused`).
+    Refused(Request, RefusalReason),
+}
+
+/// The loop side: receives requests for one process and keeps the active faults.
+pub struct RequestHandler {
+    subscriber: iceoryx2::port::subscriber::Subscriber<ipc::Service, Request, ()>,
+    faults: FaultState,
+}
+
+/// The requests' logic without the port: which request is accepted, and the active faults.
+#[derive(Debug, Clone)]
+pub struct FaultState {
+    me: ProcessId,
+    fault_injection: bool,
+    delay_ticks_left: u64,
+    delay_ns: u64,
+    corrupt_ticks_left: u64,
+    corruption: Corruption,
+}
+
+impl RequestHandler {
+    /// Subscribes `node` to the instance's requests for process `me`.
+    pub fn new(
+        node: &Node<ipc::Service>,
+        instance: &Instance,
+        qos: TopicQos,
+        me: ProcessId,
+        fault_injection: bool,
+    ) -> anyhow::Result<Self> {
+        let subscriber = open_topic::<Request>(node, instance, Topic::Requests, qos)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("requests subscriber: {e:?}"))?;
+        Ok(Self {
+            subscriber,
+            faults: FaultState::new(me, fault_injection),
+        })
+    }
+
+    /// Takes every pending request for this process; `answer` is called once per request.
+    /// Allocation-free and non-blocking.
+    #[inline]
+    pub fn poll(&mut self, mut answer: impl FnMut(RequestOutcome)) {
+        while let Ok(Some(sample)) = self.subscriber.receive() {
+            let request = *sample;
+            if request.target != self.faults.me as u32 || !request.header.has_current_layout() {
+                continue;
+            }
+            answer(self.faults.accept(request));
+        }
+    }
+
+    /// See [`FaultState::inject_delay`].
+    #[inline]
+    pub fn inject_delay(&mut self) -> bool {
+        self.faults.inject_delay()
+    }
+
+    /// See [`FaultState::take_corruption`].
+    #[inline]
+    pub fn take_corruption(&mut self) -> Option<Corruption> {
+        self.faults.take_corruption()
+    }
+}
+
+impl FaultState {
+    /// No active fault; fault-injection requests honoured only when `fault_injection`.
+    pub fn new(me: ProcessId, fault_injection: bool) -> Self {
+        Self {
+            me,
+            fault_injection,
+            delay_ticks_left: 0,
+            delay_ns: 0,
+            corrupt_ticks_left: 0,
+            corruption: Corruption::NotANumber,
+        }
+    }
+
+    /// Decides about one request addressed to this process, activating the fault it asks for.
+    pub fn accept(&mut self, request: Request) -> RequestOutcome {
+        let refuse = |reason| RequestOutcome::Refused(request, reason);
+        let Some(kind) = RequestKind::from_raw(request.kind) else {
+            return refuse(RefusalReason::Malformed);
+        };
+        if kind == RequestKind::Rearm {
+            return if self.me == ProcessId::Plant {
+                RequestOutcome::Rearm(request)
+            } else {
+                refuse(RefusalReason::Malformed)
+            };
+        }
+        if !self.fault_injection {
+            return refuse(RefusalReason::FaultInjectionDisabled);
+        }
+        if request.ticks == 0 || request.ticks > MAX_FAULT_TICKS {
+            return refuse(RefusalReason::Malformed);
+        }
+        match kind {
+            RequestKind::Delay if request.delay_ns > 0 && request.delay_ns <= MAX_DELAY_NS => {
+                self.delay_ticks_left = request.ticks;
+                self.delay_ns = request.delay_ns;
+            }
+            RequestKind::CorruptSensor if self.me == ProcessId::Plant => {
+                let Some(corruption) = Corruption::from_raw(request.corruption) else {
+                    return refuse(RefusalReason::Malformed);
+                };
+                self.corrupt_ticks_left = request.ticks;
+                self.corruption = corruption;
+            }
+            _ => return refuse(RefusalReason::Malformed),
+        }
+        RequestOutcome::FaultAccepted(request)
+    }
+
+    /// Spends the injected extra compute time of this tick, if a delay fault is active: a busy
+    /// wait (the loop is working, not sleeping). Returns whether it delayed.
+    #[inline]
+    pub fn inject_delay(&mut self) -> bool {
+        if self.delay_ticks_left == 0 {
+            return false;
+        }
+        self.delay_ticks_left -= 1;
+        let until = monotonic_ns() + self.delay_ns;
+        while monotonic_ns() < until {
+            core::hint::spin_loop();
+        }
+        true
+    }
+
+    /// The corruption to apply to this tick's sensor sample, if a corruption fault is active.
+    #[inline]
+    pub fn take_corruption(&mut self) -> Option<Corruption> {
+        if self.corrupt_ticks_left == 0 {
+            return None;
+        }
+        self.corrupt_ticks_left -= 1;
+        Some(self.corruption)
+    }
+}
+
+/// The event values that answer an accepted fault: `[ticks, delay_ns or corruption code]`.
+pub fn fault_event_values(request: &Request) -> [f64; 2] {
+    let detail = match RequestKind::from_raw(request.kind) {
+        Some(RequestKind::Delay) => request.delay_ns as f64,
+        _ => f64::from(request.corruption),
+    };
+    [request.ticks as f64, detail]
+}
+
+/// Sends one request to a running instance (tool side). Fails with a clear message when no loop
+/// process of the instance listens.
+pub fn send_request(instance: &Instance, qos: TopicQos, request: Request) -> anyhow::Result<()> {
+    let node = instance.node("tool")?;
+    let topic = open_topic::<Request>(&node, instance, Topic::Requests, qos)?;
+    let publisher = topic
+        .publisher_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("requests publisher: {e:?}"))?;
+    // A subscriber that just connected is reached only after the publisher updated its
+    // connections: give the loops a moment to be seen.
+    let start = std::time::Instant::now();
+    while topic.dynamic_config().number_of_subscribers() == 0 {
+        anyhow::ensure!(
+            start.elapsed() < Duration::from_secs(2),
+            "no process of instance {} listens to requests (is the stack running?)",
+            instance.name()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    publisher
+        .send_copy(request)
+        .map_err(|e| anyhow::anyhow!("sending the request: {e:?}"))
+        .context("requests topic")?;
+    Ok(())
+}
+
+/// A request of `kind` for `target`, stamped now, from the tool `source`.
+pub fn new_request(source: ProcessId, seq: u64, target: ProcessId, kind: RequestKind) -> Request {
+    Request {
+        header: Header::new(source, seq, monotonic_ns()),
+        target: target as u32,
+        kind: kind as u32,
+        ..Request::default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn request(target: ProcessId, kind: RequestKind, ticks: u64, delay_ns: u64) -> Request {
+        Request {
+            ticks,
+            delay_ns,
+            corruption: Corruption::OutOfRange as u32,
+            ..new_request(ProcessId::Supervisor, 1, target, kind)
+        }
+    }
+
+    #[test]
+    fn fault_injection_is_refused_unless_enabled_but_rearm_always_works() {
+        let mut off = FaultState::new(ProcessId::Plant, false);
+        let delay = request(ProcessId::Plant, RequestKind::Delay, 10, 1_000_000);
+        assert_eq!(
+            off.accept(delay),
+            RequestOutcome::Refused(delay, RefusalReason::FaultInjectionDisabled)
+        );
+        assert!(!off.inject_delay());
+        let rearm = request(ProcessId::Plant, RequestKind::Rearm, 0, 0);
+        assert_eq!(off.accept(rearm), RequestOutcome::Rearm(rearm));
+        // Only the plant can be re-armed or have its samples corrupted.
+        let mut controller = FaultState::new(ProcessId::Controller, true);
+        let rearm = request(ProcessId::Controller, RequestKind::Rearm, 0, 0);
+        assert!(matches!(
+            controller.accept(rearm),
+            RequestOutcome::Refused(_, RefusalReason::Malformed)
+        ));
+        let corrupt = request(ProcessId::Controller, RequestKind::CorruptSensor, 5, 0);
+        assert!(matches!(
+            controller.accept(corrupt),
+            RequestOutcome::Refused(_, RefusalReason::Malformed)
+        ));
+    }
+
+    #[test]
+    fn an_accepted_delay_lasts_exactly_its_ticks() {
+        let mut on = FaultState::new(ProcessId::Controller, true);
+        let delay = request(ProcessId::Controller, RequestKind::Delay, 3, 200_000);
+        assert_eq!(on.accept(delay), RequestOutcome::FaultAccepted(delay));
+        let start = monotonic_ns();
+        assert!(on.inject_delay() && on.inject_delay() && on.inject_delay());
+        assert!(monotonic_ns() - start >= 600_000, "busy-waits the delay");
+        assert!(!on.inject_delay());
+        assert_eq!(fault_event_values(&delay), [3.0, 200_000.0]);
+    }
+
+    #[test]
+    fn corruption_lasts_its_ticks_and_bad_values_are_refused() {
+        let mut on = FaultState::new(ProcessId::Plant, true);
+        let corrupt = request(ProcessId::Plant, RequestKind::CorruptSensor, 2, 0);
+        assert_eq!(on.accept(corrupt), RequestOutcome::FaultAccepted(corrupt));
+        assert_eq!(on.take_corruption(), Some(Corruption::OutOfRange));
+        assert_eq!(on.take_corruption(), Some(Corruption::OutOfRange));
+        assert_eq!(on.take_corruption(), None);
+        for bad in [
+            request(ProcessId::Plant, RequestKind::Delay, 0, 1000),
+            request(ProcessId::Plant, RequestKind::Delay, 5, 0),
+            request(ProcessId::Plant, RequestKind::Delay, 5, MAX_DELAY_NS + 1),
+            request(ProcessId::Plant, RequestKind::Delay, MAX_FAULT_TICKS + 1, 1000),
+            Request {
+                corruption: 9,
+                ..request(ProcessId::Plant, RequestKind::CorruptSensor, 5, 0)
+            },
+            Request {
+                kind: 77,
+                ..request(ProcessId::Plant, RequestKind::Delay, 5, 1000)
+            },
+        ] {
+            assert!(
+                matches!(on.accept(bad), RequestOutcome::Refused(_, RefusalReason::Malformed)),
+                "{bad:?}"
+            );
+        }
+    }
+}

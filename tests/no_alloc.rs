@@ -66,3 +66,71 @@ fn controller_step_and_plant_advance_allocate_nothing() {
         assert_eq!(n, 0, "{name}/{law:?}: {n} allocations in the hot loop");
     }
 }
+
+#[test]
+fn fault_paths_allocate_nothing() {
+    use wmr_rt::controller::SensorWatchdog;
+    use wmr_runtime::OverrunMonitor;
+    use wmr_runtime::requests::FaultState;
+    use wmr_shared_types::{ProcessId, Request, RequestKind};
+
+    let scenario = Scenario::default_scenario().unwrap();
+    let mut plant = scenario.build_plant().unwrap();
+    let mut controller = scenario.build_controller().unwrap();
+    let mut watchdog = SensorWatchdog::new(&scenario.controller.sensor_watchdog).unwrap();
+    let mut command_watchdog = wmr_rt::plant::CommandWatchdog::new(
+        &scenario.plant.watchdog,
+        scenario.timing.period_s,
+        0,
+    )
+    .unwrap();
+    let mut overruns = OverrunMonitor::default();
+    let mut faults = FaultState::new(ProcessId::Plant, true);
+    let request = Request {
+        ticks: 3,
+        delay_ns: 1_000,
+        corruption: 1,
+        ..wmr_runtime::requests::new_request(
+            ProcessId::Supervisor,
+            1,
+            ProcessId::Plant,
+            RequestKind::CorruptSensor,
+        )
+    };
+    let n = allocations_during(|| {
+        let mut tick = 0u64;
+        for k in 0..3_000u64 {
+            let now_ns = k * 1_000_000;
+            let state = plant.state();
+            // Every 500 ticks: a corrupted sample, a stall, a plant restart.
+            let pose = if k % 500 == 1 {
+                [f64::NAN; 3]
+            } else {
+                state.pose
+            };
+            if k % 500 == 250 {
+                std::hint::black_box(watchdog.on_no_sample(now_ns + 50_000_000));
+            }
+            let verdict = watchdog.on_sample(now_ns, pose, state.velocity);
+            let out = if verdict.usable {
+                if k % 500 == 400 {
+                    std::hint::black_box(controller.resync(tick + 2000));
+                    tick += 2000;
+                }
+                controller.step(tick, pose, state.velocity)
+            } else {
+                controller.refuse(tick, verdict.flags)
+            };
+            std::hint::black_box(controller.safe_output(0));
+            std::hint::black_box(command_watchdog.update(tick, k % 100 != 0));
+            std::hint::black_box(overruns.record(tick, (k % 3) * 600_000, 1_000_000));
+            std::hint::black_box(faults.accept(request));
+            std::hint::black_box(faults.take_corruption());
+            std::hint::black_box(faults.inject_delay());
+            plant.advance(out.voltage_v, 1);
+            tick += 1;
+        }
+        std::hint::black_box(controller.resync(0));
+    });
+    assert_eq!(n, 0, "{n} allocations on the fault paths");
+}

@@ -8,22 +8,33 @@
 //! the samples); or `sensor`, woken by the plant's `sensor_ready` event through a WaitSet. In
 //! lockstep mode it is woken by every sample and answers each one. The reference is evaluated at
 //! the plant's tick carried in the sample, so a missed tick never shifts it.
+//!
+//! Faults: the sensor watchdog (`[controller.sensor_watchdog]`) refuses non-finite and
+//! out-of-range samples and notices stale input; the controller then publishes its safe output
+//! (zero voltage, `SAFE_OUTPUT` and the reason in `mode`) every period, with a `SensorFault`
+//! event, until valid fresh samples return (`SensorRecovered`). After a gap (a restarted plant,
+//! which is a new publisher, a plant back from a stall, or its own restart) it re-synchronises
+//! its reference on the plant's tick (`ControllerResynced`). A restarted controller resumes from
+//! `--resume-from FILE` (warm restart: the supervisor writes the last published state).
 
+use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
 use iceoryx2::prelude::*;
 use wmr_config::{ControllerTrigger, StackMode};
-use wmr_controller::TrackingController;
+use wmr_controller::{ControlOutput, Resync, SensorTransition, SensorWatchdog, TrackingController};
+use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, fault_event_values};
+use wmr_runtime::restart::ControllerResume;
 use wmr_runtime::stats::StatsRecorder;
 use wmr_runtime::{
-    PeriodicTimer, ProcessArgs, ProcessSetup, Shutdown, Topic, Wakeup, exit_on_error, monotonic_ns,
-    open_topic, open_wakeup, rt,
+    OverrunEpisode, OverrunMonitor, PeriodicTimer, ProcessArgs, ProcessSetup, Shutdown, Topic,
+    Wakeup, exit_on_error, monotonic_ns, open_topic, open_wakeup, rt,
 };
 use wmr_shared_types::{
-    ActuatorCommand, ControllerTelemetry, Event, EventKind, Header, LoopTiming, ProcessId,
-    SensorSample, histogram_ids as ids,
+    ActuatorCommand, ControllerState, ControllerTelemetry, Event, EventKind, Header, LoopTiming,
+    ProcessId, SensorSample, controller_flags, histogram_ids as ids,
 };
 
 /// The 1 kHz controller of the wmr-rt stack.
@@ -32,6 +43,10 @@ use wmr_shared_types::{
 struct Args {
     #[command(flatten)]
     common: ProcessArgs,
+    /// Warm restart: resume from this state (JSON, the last `ControllerState` a previous
+    /// controller published) instead of a cold start.
+    #[arg(long)]
+    resume_from: Option<PathBuf>,
 }
 
 #[global_allocator]
@@ -60,10 +75,6 @@ fn open_ports(setup: &ProcessSetup, node: &Node<ipc::Service>) -> anyhow::Result
     let command = open_topic::<ActuatorCommand>(node, instance, Topic::Command, qos)?;
     let telemetry = open_topic::<ControllerTelemetry>(node, instance, Topic::Telemetry, qos)?;
     let events = open_topic::<Event>(node, instance, Topic::Events, qos)?;
-    let command = command
-        .publisher_builder()
-        .create()
-        .map_err(|e| anyhow::anyhow!("command publisher: {e:?}"))?;
     let telemetry = telemetry
         .publisher_builder()
         .create()
@@ -80,13 +91,17 @@ fn open_ports(setup: &ProcessSetup, node: &Node<ipc::Service>) -> anyhow::Result
         .notifier_builder()
         .create()
         .map_err(|e| anyhow::anyhow!("command_ready notifier: {e:?}"))?;
-    // The sensor subscription comes last: the plant starts its clock once it sees it, so every
-    // other port must already exist.
     let sensor = sensor
         .subscriber_builder()
         .buffer_size(2)
         .create()
         .map_err(|e| anyhow::anyhow!("sensor subscriber: {e:?}"))?;
+    // The command publisher comes last: the plant starts its clock once it sees it, so every
+    // other port (the sensor subscription above all) must already exist.
+    let command = command
+        .publisher_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("command publisher: {e:?}"))?;
     Ok(Ports {
         sensor,
         command,
@@ -100,29 +115,56 @@ fn open_ports(setup: &ProcessSetup, node: &Node<ipc::Service>) -> anyhow::Result
 /// Loop state around the control law.
 struct Loop<'a> {
     ports: &'a Ports,
+    requests: RequestHandler,
     stats: Option<StatsRecorder>,
     controller: TrackingController,
+    sensor_watchdog: SensorWatchdog,
+    /// Stale detection needs a wall clock: off in lockstep mode.
+    detect_stale: bool,
     telemetry: ControllerTelemetry,
     /// Steps published: the sequence number of both the command and the telemetry of a step.
     command_seq: u64,
     event_seq: u64,
     last_sensor_seq: u64,
+    /// The sensor publisher of `last_sensor_seq`: a restarted plant is a new publisher.
+    sensor_publisher: Option<u128>,
+    /// The next usable sample re-synchronises the reference unless it is the next tick (start,
+    /// warm start, a new plant, the end of a sensor fault).
+    resync_pending: bool,
+    /// Flags added to the first step's output (`WARM_STARTED`).
+    first_step_flags: u32,
     last_tick: Option<u64>,
     previous_wake_ns: u64,
     previous_compute_ns: u64,
     deadline_misses: u64,
     stale_wakeups: u64,
+    overruns: OverrunMonitor,
+    period_ns: u64,
+    /// A new sensor publisher appeared: the timer trigger re-aligns on its deadlines.
+    realign: bool,
 }
 
 impl Loop<'_> {
-    /// The newest fresh sample (new sequence number, current layout), if any.
+    /// The newest fresh sample (new sequence number of the current publisher, current layout).
     #[inline]
     fn newest_sample(&mut self) -> Option<(SensorSample, u64)> {
         let mut newest = None;
         while let Ok(Some(sample)) = self.ports.sensor.receive() {
             let received_ns = monotonic_ns();
+            let publisher = sample.header().publisher_id().value();
             let sample = *sample;
-            if sample.header.has_current_layout() && sample.header.seq > self.last_sensor_seq {
+            if !sample.header.has_current_layout() {
+                continue;
+            }
+            if self.sensor_publisher != Some(publisher) {
+                if self.sensor_publisher.is_some() {
+                    self.resync_pending = true;
+                    self.realign = true;
+                }
+                self.sensor_publisher = Some(publisher);
+                self.last_sensor_seq = 0;
+            }
+            if sample.header.seq > self.last_sensor_seq {
                 self.last_sensor_seq = sample.header.seq;
                 newest = Some((sample, received_ns));
             }
@@ -130,12 +172,165 @@ impl Loop<'_> {
         newest
     }
 
+    /// Start of every iteration: answer requests, spend an injected delay. Allocation-free.
+    #[inline]
+    fn begin_iteration(&mut self) {
+        let tick = self.last_tick.unwrap_or(0);
+        let mut answers = [None; wmr_runtime::ipc::REQUEST_BUFFER_SAMPLES];
+        let mut n = 0;
+        self.requests.poll(|outcome| {
+            if n < answers.len() {
+                answers[n] = Some(outcome);
+                n += 1;
+            }
+        });
+        for outcome in answers.into_iter().take(n).flatten() {
+            self.answer(outcome, tick);
+        }
+        self.requests.inject_delay();
+    }
+
+    fn answer(&mut self, outcome: RequestOutcome, tick: u64) {
+        match outcome {
+            RequestOutcome::FaultAccepted(request) => {
+                let values = fault_event_values(&request);
+                self.event_with(
+                    EventKind::FaultInjected,
+                    tick,
+                    u64::from(request.kind),
+                    values,
+                );
+            }
+            RequestOutcome::Refused(request, reason) => self.event_with(
+                EventKind::RequestRefused,
+                tick,
+                u64::from(request.kind),
+                [f64::from(reason as u32), 0.0],
+            ),
+            RequestOutcome::Rearm(request) => self.event_with(
+                EventKind::RequestRefused,
+                tick,
+                u64::from(request.kind),
+                [f64::from(RefusalReason::Malformed as u32), 0.0],
+            ),
+        }
+    }
+
+    /// The control output for one fresh sample, through the sensor watchdog and, after a gap,
+    /// a re-synchronisation. Allocation-free.
+    #[inline]
+    fn control(&mut self, sample: &SensorSample, received_ns: u64) -> ControlOutput {
+        let verdict = self
+            .sensor_watchdog
+            .on_sample(received_ns, sample.pose, sample.velocity);
+        match verdict.transition {
+            Some(SensorTransition::Fault(bits)) => {
+                self.event(EventKind::SensorFault, sample.tick, u64::from(bits));
+            }
+            Some(SensorTransition::Recovered) => {
+                self.event(EventKind::SensorRecovered, sample.tick, 0);
+                self.resync_pending = true;
+            }
+            None => {}
+        }
+        if !verdict.usable {
+            return self.controller.refuse(sample.tick, verdict.flags);
+        }
+        let mut flags = core::mem::take(&mut self.first_step_flags);
+        if self.resync_pending {
+            self.resync_pending = false;
+            let contiguous = match self.controller.last_tick() {
+                Some(last) => sample.tick == last + 1,
+                None => sample.tick == self.controller.reference_tick(),
+            };
+            if !contiguous {
+                let kind = self.controller.resync(sample.tick);
+                let reset = if kind == Resync::Reset { 1.0 } else { 0.0 };
+                self.event_with(
+                    EventKind::ControllerResynced,
+                    sample.tick,
+                    sample.tick,
+                    [reset, 0.0],
+                );
+                flags |= controller_flags::RESYNCED;
+            }
+        }
+        let mut out = self
+            .controller
+            .step(sample.tick, sample.pose, sample.velocity);
+        out.flags |= flags;
+        out
+    }
+
     /// Computes and publishes the command and telemetry for one sample. Allocation-free.
     #[inline]
     fn handle(&mut self, sample: &SensorSample, received_ns: u64, wake_ns: u64, deadline_ns: u64) {
-        let out = self
-            .controller
-            .step(sample.tick, sample.pose, sample.velocity);
+        let out = self.control(sample, received_ns);
+        self.publish(&out, sample, received_ns, wake_ns, deadline_ns);
+        if let Some(stats) = &self.stats
+            && deadline_ns != 0
+        {
+            let t = &self.telemetry;
+            let tick = sample.tick;
+            stats.record(
+                ids::CONTROLLER_WAKEUP_LATENCY,
+                tick,
+                t.timing.wakeup_latency_ns,
+            );
+            stats.record_corrected(
+                ids::CONTROLLER_WAKEUP_LATENCY_CO,
+                tick,
+                t.timing.wakeup_latency_ns,
+            );
+            if self.previous_wake_ns != 0 {
+                stats.record(ids::CONTROLLER_PERIOD, tick, t.timing.period_ns);
+            }
+            if self.previous_compute_ns != 0 {
+                stats.record(ids::CONTROLLER_COMPUTE, tick, self.previous_compute_ns);
+            }
+            stats.record(ids::CONTROLLER_SAMPLE_AGE, tick, t.sample_age_ns);
+            stats.record(ids::CONTROLLER_IPC_HOP, tick, t.ipc_hop_ns);
+        }
+        self.last_tick = Some(sample.tick);
+        self.end_iteration(sample.tick, wake_ns);
+    }
+
+    /// A wake-up without a fresh sample: once the input is stale, the safe output is published
+    /// every period (the measurement fields repeat the last sample). Allocation-free.
+    #[inline]
+    fn idle(&mut self, wake_ns: u64, deadline_ns: u64) {
+        self.stale_wakeups += 1;
+        if !self.detect_stale {
+            return;
+        }
+        let tick = self.last_tick.unwrap_or(0);
+        if let Some(SensorTransition::Fault(bits)) = self.sensor_watchdog.on_no_sample(wake_ns) {
+            self.event(EventKind::SensorFault, tick, u64::from(bits));
+        }
+        if self.sensor_watchdog.is_stale() {
+            let out = self
+                .controller
+                .safe_output(controller_flags::SENSOR_STALE);
+            let last = SensorSample {
+                tick,
+                pose: self.telemetry.measured_pose,
+                velocity: self.telemetry.measured_velocity,
+                ..SensorSample::default()
+            };
+            self.publish(&out, &last, wake_ns, wake_ns, deadline_ns);
+            self.end_iteration(tick, wake_ns);
+        }
+    }
+
+    #[inline]
+    fn publish(
+        &mut self,
+        out: &ControlOutput,
+        sample: &SensorSample,
+        received_ns: u64,
+        wake_ns: u64,
+        deadline_ns: u64,
+    ) {
         self.command_seq += 1;
         let now = monotonic_ns();
         let command = ActuatorCommand {
@@ -162,35 +357,31 @@ impl Loop<'_> {
             period_ns: wake_ns.saturating_sub(self.previous_wake_ns),
             previous_compute_ns: self.previous_compute_ns,
             deadline_misses_total: self.deadline_misses,
+            overruns_total: self.overruns.total(),
         };
         t.state = self.controller.snapshot();
         let _ = self.ports.telemetry.send_copy(*t);
-        if let Some(stats) = &self.stats
-            && deadline_ns != 0
-        {
-            let tick = sample.tick;
-            stats.record(
-                ids::CONTROLLER_WAKEUP_LATENCY,
-                tick,
-                t.timing.wakeup_latency_ns,
-            );
-            stats.record_corrected(
-                ids::CONTROLLER_WAKEUP_LATENCY_CO,
-                tick,
-                t.timing.wakeup_latency_ns,
-            );
-            if self.previous_wake_ns != 0 {
-                stats.record(ids::CONTROLLER_PERIOD, tick, t.timing.period_ns);
-            }
-            if self.previous_compute_ns != 0 {
-                stats.record(ids::CONTROLLER_COMPUTE, tick, self.previous_compute_ns);
-            }
-            stats.record(ids::CONTROLLER_SAMPLE_AGE, tick, t.sample_age_ns);
-            stats.record(ids::CONTROLLER_IPC_HOP, tick, t.ipc_hop_ns);
-        }
-        self.last_tick = Some(sample.tick);
+    }
+
+    #[inline]
+    fn end_iteration(&mut self, tick: u64, wake_ns: u64) {
         self.previous_wake_ns = wake_ns;
         self.previous_compute_ns = monotonic_ns().saturating_sub(wake_ns);
+        if let Some(episode) = self
+            .overruns
+            .record(tick, self.previous_compute_ns, self.period_ns)
+        {
+            self.overrun_event(episode);
+        }
+    }
+
+    fn overrun_event(&mut self, episode: OverrunEpisode) {
+        self.event_with(
+            EventKind::Overrun,
+            episode.first_tick,
+            episode.iterations,
+            [episode.max_work_ns as f64, 0.0],
+        );
     }
 
     fn event(&mut self, kind: EventKind, tick: u64, count: u64) {
@@ -237,6 +428,18 @@ impl Loop<'_> {
     }
 }
 
+/// Reads the warm-restart state, or says why the start is cold.
+fn warm_state(path: &Option<PathBuf>) -> Option<ControllerState> {
+    let path = path.as_ref()?;
+    match wmr_runtime::restart::read::<ControllerResume>(path) {
+        Ok(state) => Some(state.into()),
+        Err(e) => {
+            tracing::warn!("no warm restart ({e:#}): cold start");
+            None
+        }
+    }
+}
+
 fn run(args: &Args) -> anyhow::Result<()> {
     let setup = args.common.resolve()?;
     let shutdown = Shutdown::install()?;
@@ -250,11 +453,34 @@ fn run(args: &Args) -> anyhow::Result<()> {
         StackMode::Lockstep => rt::RtReport::default(),
     };
     setup.write_json("rt-controller.json", &rt)?;
-    let controller = setup
+    let mut controller = setup
         .scenario
         .build_controller()
         .context("building the controller")?;
+    let sensor_watchdog = SensorWatchdog::new(&setup.scenario.controller.sensor_watchdog)
+        .context("controller.sensor_watchdog")?;
+    let warm = match warm_state(&args.resume_from) {
+        Some(state) if controller.restore(&state) => {
+            tracing::info!(
+                last_tick = state.last_tick,
+                "warm restart from the previous controller's state"
+            );
+            true
+        }
+        Some(_) => {
+            tracing::warn!("the warm-restart state is not valid: cold start");
+            false
+        }
+        None => false,
+    };
     let node = setup.instance.node("controller")?;
+    let requests = RequestHandler::new(
+        &node,
+        &setup.instance,
+        setup.qos,
+        ProcessId::Controller,
+        setup.scenario.runtime.fault_injection,
+    )?;
     let ports = open_ports(&setup, &node)?;
     let stats = match setup.mode {
         StackMode::Realtime => Some(wmr_runtime::stats::spawn(&setup, ProcessId::Controller)?),
@@ -262,19 +488,38 @@ fn run(args: &Args) -> anyhow::Result<()> {
     };
     let mut lp = Loop {
         ports: &ports,
+        requests,
         stats: stats.as_ref().map(|(recorder, _)| recorder.clone()),
         controller,
+        sensor_watchdog,
+        detect_stale: setup.mode == StackMode::Realtime,
         telemetry: ControllerTelemetry::default(),
         command_seq: 0,
         event_seq: 0,
         last_sensor_seq: 0,
+        sensor_publisher: None,
+        resync_pending: true,
+        first_step_flags: if warm {
+            controller_flags::WARM_STARTED
+        } else {
+            0
+        },
         last_tick: None,
         previous_wake_ns: 0,
         previous_compute_ns: 0,
         deadline_misses: 0,
         stale_wakeups: 0,
+        overruns: OverrunMonitor::default(),
+        period_ns: setup.period_ns(),
+        realign: false,
     };
-    lp.event(EventKind::ProcessStarted, 0, 0);
+    // value[0] = 1: a warm start.
+    lp.event_with(
+        EventKind::ProcessStarted,
+        0,
+        0,
+        [if warm { 1.0 } else { 0.0 }, 0.0],
+    );
     let startup = Duration::from_secs_f64(setup.scenario.runtime.startup_timeout_s);
     let allocations_before = wmr_runtime::alloc_count::allocations();
     match setup.mode {
@@ -284,6 +529,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
                     break;
                 };
                 // No wall clock in lockstep: deadline 0 marks the timing as not measured.
+                lp.begin_iteration();
                 lp.handle(&sample, received, received, 0);
             }
         }
@@ -291,6 +537,9 @@ fn run(args: &Args) -> anyhow::Result<()> {
             ControllerTrigger::Timer => timer_loop(&setup, &mut lp, &shutdown, startup),
             ControllerTrigger::Sensor => sensor_loop(&setup, &mut lp, &shutdown)?,
         },
+    }
+    if let Some(episode) = lp.overruns.finish() {
+        lp.overrun_event(episode);
     }
     if let Some((_, thread)) = stats {
         thread.finish()?;
@@ -334,11 +583,19 @@ fn timer_loop(setup: &ProcessSetup, lp: &mut Loop<'_>, shutdown: &Shutdown, star
         if wake.skipped > 0 {
             lp.deadline_misses += 1;
         }
+        lp.begin_iteration();
         match lp.newest_sample() {
             Some((sample, received)) => {
-                lp.handle(&sample, received, wake.woke_ns, wake.deadline_ns)
+                lp.handle(&sample, received, wake.woke_ns, wake.deadline_ns);
+                if core::mem::take(&mut lp.realign) {
+                    // A restarted plant keeps other deadlines: follow them.
+                    timer = PeriodicTimer::new(
+                        sample.timing.deadline_ns + period_ns + offset_ns,
+                        period_ns,
+                    );
+                }
             }
-            None => lp.stale_wakeups += 1,
+            None => lp.idle(wake.woke_ns, wake.deadline_ns),
         }
     }
 }
@@ -353,16 +610,17 @@ fn sensor_loop(setup: &ProcessSetup, lp: &mut Loop<'_>, shutdown: &Shutdown) -> 
         .attach_notification(&lp.ports.sensor_ready)
         .map_err(|e| anyhow::anyhow!("attaching sensor_ready to the WaitSet: {e:?}"))?;
     // --- real-time loop: no allocation, no lock, no logging, no blocking I/O below ---
+    // Woken at least once per period without samples, so that stale input is noticed.
+    let period = Duration::from_nanos(setup.period_ns());
     while !shutdown.requested() && !lp.finished(setup.ticks) {
-        let _ = waitset.wait_and_process_once_with_timeout(
-            |_| CallbackProgression::Stop,
-            Duration::from_millis(100),
-        );
+        let _ = waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, period);
         let woke = monotonic_ns();
         let _ = lp.ports.sensor_ready.try_wait(|_| {});
-        if let Some((sample, received)) = lp.newest_sample() {
+        lp.begin_iteration();
+        match lp.newest_sample() {
             // In this trigger the deadline is the sample's publication.
-            lp.handle(&sample, received, woke, sample.header.stamp_ns);
+            Some((sample, received)) => lp.handle(&sample, received, woke, sample.header.stamp_ns),
+            None => lp.idle(woke, 0),
         }
     }
     Ok(())

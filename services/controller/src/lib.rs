@@ -400,6 +400,11 @@ impl TrackingController {
         kind
     }
 
+    /// The tick the reference is at.
+    pub fn reference_tick(&self) -> u64 {
+        self.reference.tick()
+    }
+
     /// The tick of the last step (accepted or refused), if any.
     pub fn last_tick(&self) -> Option<u64> {
         self.last_tick

@@ -4,8 +4,10 @@
 //!
 //! Files in the run directory: `trajectory.csv` (one row per controller step, the same columns as
 //! `wmr-sim`), `events.jsonl`, `histograms.hlog` (HdrHistogram interval log, one tag per
-//! histogram, one interval per second of plant time) and `summary.json`. On SIGINT/SIGTERM, or
-//! once plant and controller have both announced their stop, it drains, flushes and closes.
+//! histogram, one interval per second of plant time), `summary.json`, and `logger-ledger.json`
+//! (its checkpoint). On SIGINT/SIGTERM, or once plant and controller have both announced their
+//! stop, it drains, flushes and closes. With `--resume` it continues the run directory of a logger
+//! that died (see the writer's checkpoints); the loops never wait for it, dead or alive.
 
 mod writer;
 
@@ -18,7 +20,7 @@ use wmr_shared_types::{
     SensorSample,
 };
 
-use writer::{Record, TopicCounts, Writer};
+use writer::{Record, Writer};
 
 /// The logger of the wmr-rt stack.
 #[derive(Debug, Parser)]
@@ -26,6 +28,10 @@ use writer::{Record, TopicCounts, Writer};
 struct Args {
     #[command(flatten)]
     common: ProcessArgs,
+    /// Continue the run directory of a previous logger (from its `logger-ledger.json`) instead
+    /// of starting its files afresh.
+    #[arg(long)]
+    resume: bool,
 }
 
 fn main() -> std::process::ExitCode {
@@ -36,41 +42,6 @@ fn main() -> std::process::ExitCode {
 
 /// Records in flight between the drain loop and the writer thread.
 const CHANNEL_CAPACITY: usize = 1 << 16;
-
-/// Sequence-gap accounting of one topic (and one publisher: a restarted publisher starts over at
-/// 1, which is seen as a new publisher).
-#[derive(Debug, Default, Clone, Copy)]
-struct SeqTracker {
-    last_seq: u64,
-    counts: TopicCounts,
-}
-
-impl SeqTracker {
-    fn see(&mut self, seq: u64) {
-        if seq <= self.last_seq {
-            // A new publisher (restart): everything before it was already accounted for.
-            self.counts.published_before_restarts += self.last_seq;
-            self.last_seq = 0;
-        }
-        // A garbage sample with sequence 0 must not underflow the count.
-        self.counts.lost += seq.saturating_sub(self.last_seq + 1);
-        self.counts.logged += 1;
-        self.last_seq = seq;
-    }
-
-    fn finish(&mut self, announced: Option<u64>) -> TopicCounts {
-        let mut counts = self.counts;
-        // Samples published after the last one we saw are lost too.
-        if let Some(announced) = announced
-            && announced > self.last_seq
-        {
-            counts.lost += announced - self.last_seq;
-            self.last_seq = announced;
-        }
-        counts.published = counts.published_before_restarts + self.last_seq;
-        counts
-    }
-}
 
 fn run(args: &Args) -> anyhow::Result<()> {
     let setup = args.common.resolve()?;
@@ -116,15 +87,11 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let report = rt::apply(&setup.scenario.runtime.logger, false);
     setup.write_json("rt-logger.json", &report)?;
     let (tx, rx) = crossbeam_channel::bounded::<Record>(CHANNEL_CAPACITY);
-    let writer = Writer::create(&setup)?;
+    let writer = Writer::create(&setup, args.resume)?;
     let writer_thread = std::thread::Builder::new()
         .name("wmr-logger-writer".into())
         .spawn(move || writer.run(rx))?;
 
-    // Sensor, command, telemetry: one publisher each. Events: one sequence per source process.
-    let mut trackers = [SeqTracker::default(); 3];
-    let mut event_trackers = [SeqTracker::default(); 6];
-    let mut histogram_trackers = [SeqTracker::default(); 6];
     let mut dropped_by_channel = 0u64;
     let mut stopped = [false; 2]; // plant, controller announced their stop
     let mut announced = [None::<u64>; 2];
@@ -137,30 +104,34 @@ fn run(args: &Args) -> anyhow::Result<()> {
         let stop_requested = shutdown.requested() || (stopped[0] && stopped[1]);
         let mut received = 0usize;
         while let Ok(Some(s)) = sensor_sub.receive() {
-            trackers[0].see(s.header.seq);
-            send(Record::Sensor(*s), &mut dropped_by_channel);
+            let publisher = s.header().publisher_id().value();
+            send(Record::Sensor(publisher, *s), &mut dropped_by_channel);
             received += 1;
         }
         while let Ok(Some(c)) = command_sub.receive() {
-            // Commands are only counted: the telemetry carries what they carried and more.
-            trackers[1].see(c.header.seq);
+            let publisher = c.header().publisher_id().value();
+            send(
+                Record::Command(publisher, c.header.seq),
+                &mut dropped_by_channel,
+            );
             received += 1;
         }
         while let Ok(Some(t)) = telemetry_sub.receive() {
-            trackers[2].see(t.header.seq);
-            send(Record::Telemetry(*t), &mut dropped_by_channel);
+            let publisher = t.header().publisher_id().value();
+            send(Record::Telemetry(publisher, *t), &mut dropped_by_channel);
             received += 1;
         }
         while let Ok(Some(h)) = histograms_sub.receive() {
-            let source = (h.header.source as usize).min(histogram_trackers.len() - 1);
-            histogram_trackers[source].see(h.header.seq);
-            send(Record::Histogram(Box::new(*h)), &mut dropped_by_channel);
+            let publisher = h.header().publisher_id().value();
+            send(
+                Record::Histogram(publisher, Box::new(*h)),
+                &mut dropped_by_channel,
+            );
             received += 1;
         }
         while let Ok(Some(e)) = events_sub.receive() {
+            let publisher = e.header().publisher_id().value();
             let event = *e;
-            let source = (event.header.source as usize).min(event_trackers.len() - 1);
-            event_trackers[source].see(event.header.seq);
             if event.kind == EventKind::ProcessStopping as u32 {
                 match ProcessId::from_raw(event.header.source) {
                     Some(ProcessId::Plant) => {
@@ -174,7 +145,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
                     _ => {}
                 }
             }
-            send(Record::Event(event), &mut dropped_by_channel);
+            send(Record::Event(publisher, event), &mut dropped_by_channel);
             received += 1;
         }
         if stop_requested && received == 0 {
@@ -184,26 +155,9 @@ fn run(args: &Args) -> anyhow::Result<()> {
             std::thread::sleep(Duration::from_millis(1));
         }
     }
-    let sum = |trackers: &mut [SeqTracker; 6]| {
-        let mut total = TopicCounts::default();
-        for tracker in trackers {
-            let c = tracker.finish(None);
-            total.published += c.published;
-            total.logged += c.logged;
-            total.lost += c.lost;
-        }
-        total
-    };
-    let counts = [
-        ("sensor", trackers[0].finish(announced[0])),
-        ("command", trackers[1].finish(announced[1])),
-        ("telemetry", trackers[2].finish(announced[1])),
-        ("events", sum(&mut event_trackers)),
-        ("histograms", sum(&mut histogram_trackers)),
-    ];
     // The last record may wait: the loops are done.
     let finish = Record::Finish {
-        counts,
+        announced,
         dropped_by_channel,
     };
     if tx.send(finish).is_err() {

@@ -1,63 +1,188 @@
-//! The logger's writer thread: every file of the run directory, written off the draining loop.
+//! The logger's writer thread: every file of the run directory, written off the draining loop,
+//! and the sample accounting, kept where the files are written so that the two always agree.
+//!
+//! **Checkpoints.** Every [`CHECKPOINT_INTERVAL`] (and at the end) the writer flushes its files and
+//! then replaces `logger-ledger.json` (write to a temporary file, rename): the byte length of each
+//! file, the per-topic sequence accounting and the running totals of the summary. A logger started
+//! with `--resume` (the supervisor restarts a dead logger so) truncates each file to the length the
+//! ledger recorded (dropping a half-written last line), appends to them, and continues the
+//! accounting: the samples the dead logger received after its last checkpoint, and the ones
+//! published while no logger ran, appear as sequence gaps, so `published = logged + lost` holds
+//! exactly over the whole run.
 
+use std::cell::{Cell, RefCell};
 use std::collections::BTreeMap;
-use std::fs::File;
+use std::fs::{File, OpenOptions};
 use std::io::{BufWriter, Write};
-use std::path::PathBuf;
-use std::time::Duration;
+use std::path::{Path, PathBuf};
+use std::rc::Rc;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
+use base64::Engine;
+use hdrhistogram::serialization::interval_log::{
+    IntervalLogIterator, IntervalLogWriterBuilder, LogEntry, Tag,
+};
 use hdrhistogram::serialization::{Deserializer, V2DeflateSerializer};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use wmr_runtime::ProcessSetup;
 use wmr_runtime::histogram::{HistogramSummary, LatencyHistogram};
 use wmr_shared_types::record::TrajectoryRow;
 use wmr_shared_types::{
     ControllerTelemetry, Event, EventKind, HISTOGRAM_NAMES, HistogramSnapshot, ProcessId,
-    SensorSample,
+    SensorSample, controller_flags,
 };
 
+/// How often the writer flushes and checkpoints.
+pub const CHECKPOINT_INTERVAL: Duration = Duration::from_millis(200);
+
+const TRAJECTORY: &str = "trajectory.csv";
+const EVENTS: &str = "events.jsonl";
+const HISTOGRAMS: &str = "histograms.hlog";
+const LEDGER: &str = "logger-ledger.json";
+
 /// Sample accounting of one topic, as `summary.json` reports it.
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct TopicCounts {
     /// Samples the publishers sent (over every restart of the publisher).
     pub published: u64,
-    /// Samples the logger received.
+    /// Samples the logger received (over every restart of the logger).
     pub logged: u64,
     /// Samples missed (sequence gaps, and samples after the last one received).
     pub lost: u64,
-    /// Bookkeeping for restarts.
-    #[serde(skip)]
+    /// Samples of earlier publishers (before a publisher restart).
+    #[serde(default)]
     pub published_before_restarts: u64,
 }
 
-/// What the drain loop hands to the writer.
+/// Sequence accounting of one topic from one source. A restarted publisher is a new publisher
+/// (another iceoryx2 publisher id) whose sequence starts over; a sample of the current publisher
+/// that does not advance its sequence is a duplicate (history delivered again to a restarted
+/// logger) and is not logged twice.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SeqTracker {
+    /// The current publisher's iceoryx2 id.
+    publisher: Option<u128>,
+    last_seq: u64,
+    counts: TopicCounts,
+}
+
+impl SeqTracker {
+    /// Accounts for one sample; `false` for a duplicate, which must not be recorded.
+    pub fn see(&mut self, publisher: u128, seq: u64) -> bool {
+        if self.publisher != Some(publisher) {
+            self.counts.published_before_restarts += self.last_seq;
+            self.last_seq = 0;
+            self.publisher = Some(publisher);
+        }
+        if seq <= self.last_seq {
+            return false;
+        }
+        self.counts.lost += seq - self.last_seq - 1;
+        self.counts.logged += 1;
+        self.last_seq = seq;
+        true
+    }
+
+    /// The final counts; `announced` is the last sequence number the publisher said it sent.
+    pub fn finish(&self, announced: Option<u64>) -> TopicCounts {
+        let mut counts = self.counts;
+        let mut last = self.last_seq;
+        if let Some(announced) = announced
+            && announced > last
+        {
+            counts.lost += announced - last;
+            last = announced;
+        }
+        counts.published = counts.published_before_restarts + last;
+        counts
+    }
+}
+
+/// What the drain loop hands to the writer (with the iceoryx2 publisher id of each sample).
 #[derive(Debug)]
 pub enum Record {
     /// A sensor sample.
-    Sensor(SensorSample),
+    Sensor(u128, SensorSample),
+    /// A command (counted only: the telemetry carries what it carried and more).
+    Command(u128, u64),
     /// A telemetry sample.
-    Telemetry(ControllerTelemetry),
+    Telemetry(u128, ControllerTelemetry),
     /// An event.
-    Event(Event),
+    Event(u128, Event),
     /// One interval of one histogram, from a loop process's stats thread.
-    Histogram(Box<HistogramSnapshot>),
-    /// The run is over: final counts.
+    Histogram(u128, Box<HistogramSnapshot>),
+    /// The run is over.
     Finish {
-        /// Per topic.
-        counts: [(&'static str, TopicCounts); 5],
+        /// Last sequence numbers announced by the plant and the controller when they stopped.
+        announced: [Option<u64>; 2],
         /// Records the channel could not take (the writer fell behind).
         dropped_by_channel: u64,
     },
 }
 
+/// Every sequence tracker.
+#[derive(Debug, Default, Clone, Serialize, Deserialize)]
+struct Trackers {
+    sensor: SeqTracker,
+    command: SeqTracker,
+    telemetry: SeqTracker,
+    /// Per source process (index: `ProcessId` raw value, 0 for unknown).
+    events: [SeqTracker; 6],
+    /// Per source process.
+    histograms: [SeqTracker; 6],
+}
+
+fn source_index(raw: u32) -> usize {
+    (raw as usize).min(5)
+}
+
+/// Running totals behind `summary.json` (the histograms are rebuilt from `histograms.hlog`).
+#[derive(Debug, Default, Clone, Serialize, Deserialize)]
+struct Accumulated {
+    /// Values clamped, per histogram, as the processes reported them.
+    clamped: Vec<u64>,
+    /// Values the processes could not queue for recording, per process.
+    dropped_by_recorders: BTreeMap<String, u64>,
+    iae: [f64; 2],
+    steps: u64,
+    final_pose_error: [f64; 3],
+    max_abs_voltage_v: f64,
+    safe_output_ticks: u64,
+    stale_output_steps: u64,
+    plant_deadline_misses: u64,
+    controller_deadline_misses: u64,
+    plant_overruns: u64,
+    controller_overruns: u64,
+    missed_ticks: u64,
+    allocations_per_cycle: BTreeMap<String, f64>,
+    controller_stale_wakeups: u64,
+}
+
+/// Byte lengths of the files at a checkpoint.
+#[derive(Debug, Default, Clone, Copy, Serialize, Deserialize)]
+struct FileLengths {
+    trajectory: u64,
+    events: u64,
+    histograms: u64,
+}
+
+/// `logger-ledger.json`: the state a restarted logger continues from.
+#[derive(Debug, Default, Clone, Serialize, Deserialize)]
+struct Ledger {
+    files: FileLengths,
+    trackers: Trackers,
+    acc: Accumulated,
+    /// Times a logger resumed this run directory.
+    resumes: u32,
+}
+
 /// `summary.json` of a stack run.
 #[derive(Debug, Serialize)]
-struct Summary {
+struct Summary<'a> {
     mode: &'static str,
-    scenario: String,
-    instance: String,
+    scenario: &'a str,
+    instance: &'a str,
     duration_s: f64,
     steps: u64,
     iae: [f64; 2],
@@ -65,14 +190,38 @@ struct Summary {
     max_abs_voltage_v: f64,
     histograms: BTreeMap<&'static str, HistogramSummary>,
     deadline_misses: BTreeMap<&'static str, u64>,
+    overruns: BTreeMap<&'static str, u64>,
     missed_ticks: u64,
     safe_output_ticks: u64,
+    stale_output_steps: u64,
     samples: BTreeMap<&'static str, TopicCounts>,
     dropped_by_logger_channel: u64,
-    dropped_by_recorders: BTreeMap<&'static str, u64>,
-    allocations_per_cycle: BTreeMap<&'static str, f64>,
+    dropped_by_recorders: &'a BTreeMap<String, u64>,
+    allocations_per_cycle: &'a BTreeMap<String, f64>,
     controller_stale_wakeups: u64,
+    logger_resumes: u32,
     rt: BTreeMap<&'static str, serde_json::Value>,
+}
+
+/// The hlog's sink: shared between the interval-log writer (which borrows it for its lifetime)
+/// and the checkpoints (which flush it); it can swallow the header a resumed log must not repeat.
+#[derive(Clone)]
+struct HlogSink {
+    file: Rc<RefCell<BufWriter<File>>>,
+    discard: Rc<Cell<bool>>,
+}
+
+impl Write for HlogSink {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        if self.discard.get() {
+            return Ok(buf.len());
+        }
+        self.file.borrow_mut().write(buf)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.borrow_mut().flush()
+    }
 }
 
 /// Owns the files; consumes records until the channel closes.
@@ -84,93 +233,163 @@ pub struct Writer {
     instance: String,
     csv: csv::Writer<BufWriter<File>>,
     events: BufWriter<File>,
-}
-
-struct Accumulated {
-    /// Running totals per histogram, from the loop processes' interval snapshots.
+    /// Moved into an [`HlogSink`] when the writer runs (on its own thread).
+    hlog_file: Option<BufWriter<File>>,
+    /// The hlog already has its header (a resumed run directory).
+    hlog_has_header: bool,
+    ledger: Ledger,
     histograms: Vec<LatencyHistogram>,
-    /// Values clamped, per histogram, as the processes reported them.
-    clamped: Vec<u64>,
-    /// Values the processes could not queue for recording, per process.
-    dropped_by_recorders: BTreeMap<&'static str, u64>,
-    iae: [f64; 2],
-    steps: u64,
-    last_telemetry: Option<ControllerTelemetry>,
-    max_abs_voltage_v: f64,
-    safe_output_ticks: u64,
-    plant_deadline_misses: u64,
-    controller_deadline_misses: u64,
-    missed_ticks: u64,
-    allocations_per_cycle: BTreeMap<&'static str, f64>,
-    controller_stale_wakeups: u64,
 }
 
-fn create(dir: &std::path::Path, name: &str) -> anyhow::Result<BufWriter<File>> {
+/// Opens `name` for appending after truncating it to `length` (a resumed file), or creates it.
+fn open(dir: &Path, name: &str, resume_length: Option<u64>) -> anyhow::Result<BufWriter<File>> {
     let path = dir.join(name);
-    let file = File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+    let file = match resume_length {
+        Some(length) => {
+            let file = OpenOptions::new()
+                .append(true)
+                .open(&path)
+                .with_context(|| format!("opening {} to resume", path.display()))?;
+            file.set_len(length)
+                .with_context(|| format!("truncating {} to its checkpoint", path.display()))?;
+            file
+        }
+        None => File::create(&path).with_context(|| format!("creating {}", path.display()))?,
+    };
     Ok(BufWriter::new(file))
 }
 
+/// Re-reads the intervals of a resumed `histograms.hlog` into running totals.
+fn read_histograms(path: &Path) -> anyhow::Result<Vec<LatencyHistogram>> {
+    let mut totals: Vec<LatencyHistogram> = HISTOGRAM_NAMES
+        .iter()
+        .map(|_| LatencyHistogram::new())
+        .collect();
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut deserializer = Deserializer::new();
+    for entry in IntervalLogIterator::new(&bytes) {
+        let Ok(LogEntry::Interval(interval)) = entry else {
+            continue;
+        };
+        let Some(index) = interval
+            .tag()
+            .and_then(|tag| HISTOGRAM_NAMES.iter().position(|n| *n == tag.as_str()))
+        else {
+            continue;
+        };
+        let Ok(encoded) =
+            base64::engine::general_purpose::STANDARD.decode(interval.encoded_histogram())
+        else {
+            continue;
+        };
+        if let Ok(h) = deserializer.deserialize::<u64, _>(&mut encoded.as_slice()) {
+            totals[index].add_interval(&h);
+        }
+    }
+    Ok(totals)
+}
+
 impl Writer {
-    /// Creates the run directory and its files.
-    pub fn create(setup: &ProcessSetup) -> anyhow::Result<Self> {
+    /// Creates the run directory and its files; with `resume`, continues the files and the
+    /// accounting of a previous logger of this run directory (from its ledger).
+    pub fn create(setup: &ProcessSetup, resume: bool) -> anyhow::Result<Self> {
         let dir = setup.run_dir.clone();
         std::fs::create_dir_all(&dir)
             .with_context(|| format!("creating run directory {}", dir.display()))?;
+        let ledger = if resume {
+            match std::fs::read_to_string(dir.join(LEDGER)) {
+                Ok(text) => Some(
+                    serde_json::from_str::<Ledger>(&text)
+                        .with_context(|| format!("parsing {}", dir.join(LEDGER).display()))?,
+                ),
+                Err(e) => {
+                    tracing::warn!(
+                        "--resume: no ledger in {} ({e}): starting the files afresh",
+                        dir.display()
+                    );
+                    None
+                }
+            }
+        } else {
+            None
+        };
+        let resumed = ledger.is_some();
+        let mut ledger = ledger.unwrap_or_default();
+        let lengths = resumed.then_some(ledger.files);
+        let csv = csv::WriterBuilder::new()
+            .has_headers(!resumed)
+            .from_writer(open(&dir, TRAJECTORY, lengths.map(|l| l.trajectory))?);
+        let events = open(&dir, EVENTS, lengths.map(|l| l.events))?;
+        let hlog_file = open(&dir, HISTOGRAMS, lengths.map(|l| l.histograms))?;
+        let histograms = if resumed {
+            ledger.resumes += 1;
+            tracing::info!(
+                resumes = ledger.resumes,
+                "resuming the run directory {}",
+                dir.display()
+            );
+            read_histograms(&dir.join(HISTOGRAMS))?
+        } else {
+            HISTOGRAM_NAMES
+                .iter()
+                .map(|_| LatencyHistogram::new())
+                .collect()
+        };
+        if ledger.acc.clamped.len() != HISTOGRAM_NAMES.len() {
+            ledger.acc.clamped = vec![0; HISTOGRAM_NAMES.len()];
+        }
         Ok(Self {
-            csv: csv::Writer::from_writer(create(&dir, "trajectory.csv")?),
-            events: create(&dir, "events.jsonl")?,
+            csv,
+            events,
+            hlog_file: Some(hlog_file),
+            hlog_has_header: resumed,
             dir,
             period_s: setup.scenario.timing.period_s,
             mode: setup.mode.name(),
             scenario: setup.scenario.name.clone(),
             instance: setup.instance.name().to_owned(),
+            ledger,
+            histograms,
         })
     }
 
     /// Consumes records until the channel closes, then writes `summary.json`.
     pub fn run(mut self, rx: crossbeam_channel::Receiver<Record>) -> anyhow::Result<()> {
-        let mut acc = Accumulated {
-            histograms: HISTOGRAM_NAMES
-                .iter()
-                .map(|_| LatencyHistogram::new())
-                .collect(),
-            clamped: vec![0; HISTOGRAM_NAMES.len()],
-            dropped_by_recorders: BTreeMap::new(),
-            iae: [0.0; 2],
-            steps: 0,
-            last_telemetry: None,
-            max_abs_voltage_v: 0.0,
-            safe_output_ticks: 0,
-            plant_deadline_misses: 0,
-            controller_deadline_misses: 0,
-            missed_ticks: 0,
-            allocations_per_cycle: BTreeMap::new(),
-            controller_stale_wakeups: 0,
+        let hlog_file = self
+            .hlog_file
+            .take()
+            .context("the writer runs only once")?;
+        let hlog_sink = HlogSink {
+            file: Rc::new(RefCell::new(hlog_file)),
+            discard: Rc::new(Cell::new(self.hlog_has_header)),
         };
-        let mut hlog_out = create(&self.dir, "histograms.hlog")?;
+        let mut sink = hlog_sink.clone();
         let mut serializer = V2DeflateSerializer::new();
+        // A resumed log already has its header: the builder's header goes nowhere.
         let mut hlog = IntervalLogWriterBuilder::new()
             .add_comment(
                 "wmr-rt latency histograms, values in ns, one interval per second of plant time",
             )
-            .begin_log_with(&mut hlog_out, &mut serializer)
+            .begin_log_with(&mut sink, &mut serializer)
             .context("starting histograms.hlog")?;
+        hlog_sink.discard.set(false);
         let mut deserializer = Deserializer::new();
         let mut finish = None;
-        for record in rx {
+        let mut last_checkpoint = Instant::now();
+        loop {
+            let record = match rx.recv_timeout(CHECKPOINT_INTERVAL) {
+                Ok(record) => Some(record),
+                Err(crossbeam_channel::RecvTimeoutError::Timeout) => None,
+                Err(crossbeam_channel::RecvTimeoutError::Disconnected) => break,
+            };
             match record {
-                Record::Sensor(sample) => {
-                    acc.plant_deadline_misses = sample.timing.deadline_misses_total;
-                    acc.missed_ticks = sample.missed_ticks_total;
-                }
-                Record::Telemetry(t) => {
-                    self.csv
-                        .serialize(TrajectoryRow::from_telemetry(&t, self.period_s))
-                        .context("writing trajectory.csv")?;
-                    record_controller(&mut acc, &t, self.period_s);
-                }
-                Record::Histogram(snapshot) => {
+                None => {}
+                Some(Record::Histogram(publisher, snapshot)) => {
+                    let source = source_index(snapshot.header.source);
+                    if !self.ledger.trackers.histograms[source].see(publisher, snapshot.header.seq)
+                    {
+                        continue;
+                    }
                     let index = snapshot.histogram as usize;
                     let len = (snapshot.encoded_len as usize).min(snapshot.encoded.len());
                     let (Some(name), Ok(interval)) = (
@@ -180,14 +399,18 @@ impl Writer {
                         tracing::warn!(index, "unreadable histogram snapshot skipped");
                         continue;
                     };
-                    acc.histograms[index].add_interval(&interval);
+                    self.histograms[index].add_interval(&interval);
+                    let acc = &mut self.ledger.acc;
                     acc.clamped[index] = acc.clamped[index].max(snapshot.clamped_total);
                     let source = match ProcessId::from_raw(snapshot.header.source) {
                         Some(ProcessId::Plant) => "plant",
                         Some(ProcessId::Controller) => "controller",
                         _ => "other",
                     };
-                    let dropped = acc.dropped_by_recorders.entry(source).or_insert(0);
+                    let dropped = acc
+                        .dropped_by_recorders
+                        .entry(source.to_owned())
+                        .or_insert(0);
                     *dropped = (*dropped).max(snapshot.dropped_total);
                     hlog.write_histogram(
                         &interval,
@@ -197,43 +420,81 @@ impl Writer {
                     )
                     .map_err(|e| anyhow::anyhow!("writing histograms.hlog: {e:?}"))?;
                 }
-                Record::Event(event) => {
-                    if event.kind == EventKind::ProcessStopping as u32 {
-                        match ProcessId::from_raw(event.header.source) {
-                            Some(ProcessId::Plant) => {
-                                acc.allocations_per_cycle.insert("plant", event.value[0]);
-                            }
-                            Some(ProcessId::Controller) => {
-                                acc.allocations_per_cycle
-                                    .insert("controller", event.value[0]);
-                                acc.controller_stale_wakeups = event.value[1] as u64;
-                            }
-                            _ => {}
-                        }
-                    }
-                    self.write_event(&event)?;
-                }
-                Record::Finish {
-                    counts,
+                Some(Record::Finish {
+                    announced,
                     dropped_by_channel,
-                } => finish = Some((counts, dropped_by_channel)),
+                }) => finish = Some((announced, dropped_by_channel)),
+                Some(other) => self.record(other)?,
+            }
+            if last_checkpoint.elapsed() >= CHECKPOINT_INTERVAL {
+                self.checkpoint(&hlog_sink)?;
+                last_checkpoint = Instant::now();
             }
         }
         drop(hlog);
-        hlog_out.flush().context("writing histograms.hlog")?;
-        self.csv.flush().context("writing trajectory.csv")?;
-        self.events.flush().context("writing events.jsonl")?;
-        // Without the drain loop's final counts (it died), report every topic as unknown zeros.
-        let (counts, dropped) = finish.unwrap_or((
-            ["sensor", "command", "telemetry", "events", "histograms"]
-                .map(|topic| (topic, TopicCounts::default())),
-            0,
-        ));
-        self.write_summary(&acc, counts, dropped)
+        self.checkpoint(&hlog_sink)?;
+        let (announced, dropped) = finish.unwrap_or(([None; 2], 0));
+        self.write_summary(announced, dropped)
+    }
+
+    /// One sensor, command, telemetry or event record.
+    fn record(&mut self, record: Record) -> anyhow::Result<()> {
+        let trackers = &mut self.ledger.trackers;
+        let acc = &mut self.ledger.acc;
+        match record {
+            Record::Sensor(publisher, sample) => {
+                if trackers.sensor.see(publisher, sample.header.seq) {
+                    acc.plant_deadline_misses = sample.timing.deadline_misses_total;
+                    acc.plant_overruns = sample.timing.overruns_total;
+                    acc.missed_ticks = sample.missed_ticks_total;
+                }
+            }
+            Record::Command(publisher, seq) => {
+                trackers.command.see(publisher, seq);
+            }
+            Record::Telemetry(publisher, t) => {
+                if !trackers.telemetry.see(publisher, t.header.seq) {
+                    return Ok(());
+                }
+                if t.mode & controller_flags::SENSOR_STALE != 0 {
+                    // A safe output sent for want of any sample: no measurement, no row.
+                    acc.stale_output_steps += 1;
+                    acc.safe_output_ticks += 1;
+                    return Ok(());
+                }
+                self.csv
+                    .serialize(TrajectoryRow::from_telemetry(&t, self.period_s))
+                    .context("writing trajectory.csv")?;
+                record_controller(acc, &t, self.period_s);
+            }
+            Record::Event(publisher, event) => {
+                let source = source_index(event.header.source);
+                if !trackers.events[source].see(publisher, event.header.seq) {
+                    return Ok(());
+                }
+                if event.kind == EventKind::ProcessStopping as u32 {
+                    match ProcessId::from_raw(event.header.source) {
+                        Some(ProcessId::Plant) => {
+                            acc.allocations_per_cycle
+                                .insert("plant".to_owned(), event.value[0]);
+                        }
+                        Some(ProcessId::Controller) => {
+                            acc.allocations_per_cycle
+                                .insert("controller".to_owned(), event.value[0]);
+                            acc.controller_stale_wakeups = event.value[1] as u64;
+                        }
+                        _ => {}
+                    }
+                }
+                self.write_event(&event)?;
+            }
+            Record::Histogram(..) | Record::Finish { .. } => {}
+        }
+        Ok(())
     }
 
     fn write_event(&mut self, event: &Event) -> anyhow::Result<()> {
-        let source = match ProcessId::from_raw(event.header.source) {
+        let name = |raw: u32| match ProcessId::from_raw(raw) {
             Some(ProcessId::Plant) => "plant",
             Some(ProcessId::Controller) => "controller",
             Some(ProcessId::Logger) => "logger",
@@ -243,23 +504,48 @@ impl Writer {
         };
         let kind = EventKind::from_raw(event.kind)
             .map_or_else(|| format!("unknown({})", event.kind), |k| format!("{k:?}"));
-        let line = serde_json::json!({
+        let mut line = serde_json::json!({
             "stamp_ns": event.header.stamp_ns,
-            "source": source,
+            "source": name(event.header.source),
+            "seq": event.header.seq,
             "kind": kind,
             "tick": event.tick,
             "count": event.count,
             "value": event.value,
         });
+        if event.subject != 0 {
+            line["subject"] = serde_json::Value::from(name(event.subject));
+        }
         writeln!(self.events, "{line}").context("writing events.jsonl")
     }
 
-    fn write_summary(
-        &self,
-        acc: &Accumulated,
-        counts: [(&'static str, TopicCounts); 5],
-        dropped_by_channel: u64,
-    ) -> anyhow::Result<()> {
+    /// Flushes every file, then records their lengths and the accounting in the ledger.
+    fn checkpoint(&mut self, hlog: &HlogSink) -> anyhow::Result<()> {
+        self.csv.flush().context("writing trajectory.csv")?;
+        self.events.flush().context("writing events.jsonl")?;
+        hlog.file
+            .borrow_mut()
+            .flush()
+            .context("writing histograms.hlog")?;
+        let length = |name: &str| -> anyhow::Result<u64> {
+            let path = self.dir.join(name);
+            Ok(std::fs::metadata(&path)
+                .with_context(|| format!("reading the length of {}", path.display()))?
+                .len())
+        };
+        self.ledger.files = FileLengths {
+            trajectory: length(TRAJECTORY)?,
+            events: length(EVENTS)?,
+            histograms: length(HISTOGRAMS)?,
+        };
+        let text = serde_json::to_string(&self.ledger).context("encoding the ledger")?;
+        let tmp = self.dir.join(format!("{LEDGER}.tmp"));
+        std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+        std::fs::rename(&tmp, self.dir.join(LEDGER))
+            .with_context(|| format!("replacing {LEDGER}"))
+    }
+
+    fn write_summary(&self, announced: [Option<u64>; 2], dropped: u64) -> anyhow::Result<()> {
         let mut rt = BTreeMap::new();
         for process in ["plant", "controller", "logger"] {
             let path = self.dir.join(format!("rt-{process}.json"));
@@ -269,19 +555,38 @@ impl Writer {
                 .unwrap_or(serde_json::Value::Null);
             rt.insert(process, value);
         }
-        let last = acc.last_telemetry.unwrap_or_default();
+        let t = &self.ledger.trackers;
+        let acc = &self.ledger.acc;
+        let sum = |trackers: &[SeqTracker; 6]| {
+            trackers
+                .iter()
+                .fold(TopicCounts::default(), |mut total, tracker| {
+                    let c = tracker.finish(None);
+                    total.published += c.published;
+                    total.logged += c.logged;
+                    total.lost += c.lost;
+                    total
+                })
+        };
+        let samples = [
+            ("sensor", t.sensor.finish(announced[0])),
+            ("command", t.command.finish(announced[1])),
+            ("telemetry", t.telemetry.finish(announced[1])),
+            ("events", sum(&t.events)),
+            ("histograms", sum(&t.histograms)),
+        ];
         let summary = Summary {
             mode: self.mode,
-            scenario: self.scenario.clone(),
-            instance: self.instance.clone(),
+            scenario: &self.scenario,
+            instance: &self.instance,
             duration_s: acc.steps as f64 * self.period_s,
             steps: acc.steps,
             iae: acc.iae,
-            final_pose_error: last.pose_error,
+            final_pose_error: acc.final_pose_error,
             max_abs_voltage_v: acc.max_abs_voltage_v,
             histograms: HISTOGRAM_NAMES
                 .iter()
-                .zip(&acc.histograms)
+                .zip(&self.histograms)
                 .zip(&acc.clamped)
                 .map(|((name, h), clamped)| {
                     (
@@ -293,19 +598,27 @@ impl Writer {
                     )
                 })
                 .collect(),
-            dropped_by_recorders: acc.dropped_by_recorders.clone(),
+            dropped_by_recorders: &acc.dropped_by_recorders,
             deadline_misses: [
                 ("plant", acc.plant_deadline_misses),
                 ("controller", acc.controller_deadline_misses),
             ]
             .into_iter()
             .collect(),
+            overruns: [
+                ("plant", acc.plant_overruns),
+                ("controller", acc.controller_overruns),
+            ]
+            .into_iter()
+            .collect(),
             missed_ticks: acc.missed_ticks,
             safe_output_ticks: acc.safe_output_ticks,
-            samples: counts.into_iter().collect(),
-            dropped_by_logger_channel: dropped_by_channel,
-            allocations_per_cycle: acc.allocations_per_cycle.clone(),
+            stale_output_steps: acc.stale_output_steps,
+            samples: samples.into_iter().collect(),
+            dropped_by_logger_channel: dropped,
+            allocations_per_cycle: &acc.allocations_per_cycle,
             controller_stale_wakeups: acc.controller_stale_wakeups,
+            logger_resumes: self.ledger.resumes,
             rt,
         };
         let path = self.dir.join("summary.json");
@@ -320,9 +633,47 @@ fn record_controller(acc: &mut Accumulated, t: &ControllerTelemetry, period_s: f
         acc.iae[i] += period_s * t.velocity_error[i].abs();
         acc.max_abs_voltage_v = acc.max_abs_voltage_v.max(t.voltage_v[i].abs());
     }
-    if t.mode & wmr_shared_types::controller_flags::SAFE_OUTPUT != 0 {
+    if t.mode & controller_flags::SAFE_OUTPUT != 0 {
         acc.safe_output_ticks += 1;
     }
-    acc.last_telemetry = Some(*t);
+    acc.final_pose_error = t.pose_error;
     acc.controller_deadline_misses = t.timing.deadline_misses_total;
+    acc.controller_overruns = t.timing.overruns_total;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gaps_duplicates_and_publisher_restarts_are_counted_exactly() {
+        let mut t = SeqTracker::default();
+        for seq in [1, 2, 3, 5, 6] {
+            assert!(t.see(7, seq));
+        }
+        // History delivered again to a restarted logger: not logged twice.
+        assert!(!t.see(7, 6));
+        assert!(!t.see(7, 2));
+        // The publisher restarts: a new id, its sequence starts over.
+        assert!(t.see(8, 1));
+        assert!(t.see(8, 3));
+        let c = t.finish(Some(5));
+        assert_eq!(c.logged, 7);
+        assert_eq!(c.lost, 1 + 1 + 2);
+        assert_eq!(c.published, 6 + 5);
+        assert_eq!(c.published, c.logged + c.lost);
+    }
+
+    #[test]
+    fn the_ledger_round_trips_through_json() {
+        let mut ledger = Ledger::default();
+        ledger.trackers.sensor.see(u128::MAX - 3, 41);
+        ledger.acc.iae = [0.1, 0.2];
+        ledger.files.events = 77;
+        let text = serde_json::to_string(&ledger).unwrap();
+        let back: Ledger = serde_json::from_str(&text).unwrap();
+        assert_eq!(back.trackers.sensor, ledger.trackers.sensor);
+        assert_eq!(back.acc.iae, ledger.acc.iae);
+        assert_eq!(back.files.events, 77);
+    }
 }

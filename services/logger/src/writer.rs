@@ -100,7 +100,9 @@ impl SeqTracker {
 }
 
 /// What the drain loop hands to the writer (with the iceoryx2 publisher id of each sample).
+/// Samples travel by value: boxing the telemetry would cost an allocation per sample.
 #[derive(Debug)]
+#[allow(clippy::large_enum_variant)]
 pub enum Record {
     /// A sensor sample.
     Sensor(u128, SensorSample),

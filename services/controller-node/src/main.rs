@@ -239,9 +239,14 @@ impl Loop<'_> {
         let mut flags = core::mem::take(&mut self.first_step_flags);
         if self.resync_pending {
             self.resync_pending = false;
+            // A first step within the catch-up window needs no re-sync: the step itself
+            // integrates the reference up to its tick.
             let contiguous = match self.controller.last_tick() {
                 Some(last) => sample.tick == last + 1,
-                None => sample.tick == self.controller.reference_tick(),
+                None => sample
+                    .tick
+                    .checked_sub(self.controller.reference_tick())
+                    .is_some_and(|ahead| ahead <= self.controller.config().max_catch_up_ticks),
             };
             if !contiguous {
                 let kind = self.controller.resync(sample.tick);
@@ -481,11 +486,12 @@ fn run(args: &Args) -> anyhow::Result<()> {
         ProcessId::Controller,
         setup.scenario.runtime.fault_injection,
     )?;
-    let ports = open_ports(&setup, &node)?;
     let stats = match setup.mode {
         StackMode::Realtime => Some(wmr_runtime::stats::spawn(&setup, ProcessId::Controller)?),
         StackMode::Lockstep => None,
     };
+    // The ports last: the plant starts its clock once it sees our command publisher.
+    let ports = open_ports(&setup, &node)?;
     let mut lp = Loop {
         ports: &ports,
         requests,

@@ -12,6 +12,7 @@ use anyhow::Context;
 use iceoryx2::prelude::*;
 use wmr_shared_types::{Corruption, Header, ProcessId, Request, RequestKind};
 
+use crate::ipc::REQUEST_BUFFER_SAMPLES;
 use crate::{Instance, Topic, TopicQos, monotonic_ns, open_topic};
 
 /// Longest extra compute time one delay request may add per tick, ns (100 ms).
@@ -189,8 +190,12 @@ pub fn fault_event_values(request: &Request) -> [f64; 2] {
 
 /// Sends one request to a running instance (tool side). Fails with a clear message when no loop
 /// process of the instance listens.
-pub fn send_request(instance: &Instance, qos: TopicQos, request: Request) -> anyhow::Result<()> {
+pub fn send_request(instance: &Instance, request: Request) -> anyhow::Result<()> {
     let node = instance.node("tool")?;
+    // The requests topic's quality of service does not depend on the scenario.
+    let qos = TopicQos {
+        logger_buffer_samples: REQUEST_BUFFER_SAMPLES,
+    };
     let topic = open_topic::<Request>(&node, instance, Topic::Requests, qos)?;
     let publisher = topic
         .publisher_builder()

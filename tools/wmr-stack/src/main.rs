@@ -6,9 +6,8 @@
 //! table of `summary.json`. It finishes on its own after the scenario's duration (or
 //! `--duration`); `--duration 0` runs until SIGINT/SIGTERM, for deployment.
 
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitCode, ExitStatus};
-use std::time::{Duration, Instant};
+use std::path::Path;
+use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -29,9 +28,20 @@ enum Commands {
     Run(ProcessArgs),
     /// Measure the raw iceoryx2 one-way hop between two processes (the stack's IPC baseline).
     Pingpong(pingpong::PingPongArgs),
+    /// Ask the plant of a running instance to leave safe stop (explicit re-arm).
+    Rearm(InstanceArgs),
+}
+
+/// Arguments of the commands that talk to a running instance.
+#[derive(Debug, clap::Args)]
+struct InstanceArgs {
+    /// Stack instance.
+    #[arg(long, default_value = wmr_runtime::DEFAULT_INSTANCE)]
+    instance: String,
 }
 
 mod pingpong;
+mod supervisor;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
@@ -41,93 +51,8 @@ fn main() -> ExitCode {
             exit_on_error("wmr-stack", || run(&args))
         }
         Commands::Pingpong(args) => exit_on_error("wmr-stack pingpong", || pingpong::run(&args)),
+        Commands::Rearm(args) => exit_on_error("wmr-stack rearm", || rearm(&args)),
     }
-}
-
-/// The process binaries, found next to this executable (or in `$WMR_BIN_DIR`).
-fn binary(name: &str) -> anyhow::Result<PathBuf> {
-    let dir = match std::env::var_os("WMR_BIN_DIR") {
-        Some(dir) => PathBuf::from(dir),
-        None => std::env::current_exe()
-            .context("locating wmr-stack's own executable")?
-            .parent()
-            .map(Path::to_path_buf)
-            .context("wmr-stack's executable has no directory")?,
-    };
-    let path = dir.join(name);
-    anyhow::ensure!(
-        path.is_file(),
-        "{} not found (build the workspace: cargo build --release; or set WMR_BIN_DIR)",
-        path.display()
-    );
-    Ok(path)
-}
-
-/// One supervised child.
-struct Process {
-    name: &'static str,
-    child: Child,
-    status: Option<ExitStatus>,
-}
-
-impl Process {
-    fn poll(&mut self) -> anyhow::Result<Option<ExitStatus>> {
-        if self.status.is_none() {
-            self.status = self
-                .child
-                .try_wait()
-                .with_context(|| format!("waiting for {}", self.name))?;
-        }
-        Ok(self.status)
-    }
-
-    fn signal(&self, signal: libc::c_int) {
-        if self.status.is_none()
-            && let Ok(pid) = libc::pid_t::try_from(self.child.id())
-        {
-            // SAFETY: sending a signal to our own child process.
-            unsafe { libc::kill(pid, signal) };
-        }
-    }
-
-    /// Waits up to `own` for the exit on its own, then SIGTERM and up to `grace`, then SIGKILL.
-    fn stop(&mut self, own: Duration, grace: Duration) -> anyhow::Result<ExitStatus> {
-        for (signal, wait) in [
-            (None, own),
-            (Some(libc::SIGTERM), grace),
-            (Some(libc::SIGKILL), grace),
-        ] {
-            if let Some(signal) = signal {
-                self.signal(signal);
-            }
-            let start = Instant::now();
-            while start.elapsed() < wait {
-                if let Some(status) = self.poll()? {
-                    return Ok(status);
-                }
-                std::thread::sleep(Duration::from_millis(5));
-            }
-        }
-        let status = self
-            .child
-            .wait()
-            .with_context(|| format!("reaping {}", self.name))?;
-        self.status = Some(status);
-        Ok(status)
-    }
-}
-
-fn spawn(name: &'static str, binary_name: &str, args: &[String]) -> anyhow::Result<Process> {
-    let child = Command::new(binary(binary_name)?)
-        .args(args)
-        .spawn()
-        .with_context(|| format!("starting {binary_name}"))?;
-    tracing::info!(process = name, pid = child.id(), "started");
-    Ok(Process {
-        name,
-        child,
-        status: None,
-    })
 }
 
 /// The arguments every child gets: the same configuration as ours.
@@ -164,99 +89,36 @@ fn run(args: &ProcessArgs) -> anyhow::Result<()> {
     // A previous stack of this instance killed with -9 leaves dead nodes: clean them first.
     remove_dead_nodes(&setup.instance)?;
     let child = child_args(args, &setup);
-    let mut logger = spawn("logger", "wmr-logger", &child)?;
-    wait_for_logger(&setup, &shutdown, &mut logger)?;
-    let mut controller = spawn("controller", "wmr-controller", &child)?;
-    let mut plant = spawn("plant", "wmr-plant", &child)?;
-
-    // Wait for the end of the run, a signal, or a process that dies.
-    let mut failure = None;
-    loop {
-        if shutdown.requested() {
-            tracing::info!("termination requested: stopping the stack");
-            break;
-        }
-        let plant_done = plant.poll()?;
-        let controller_done = controller.poll()?;
-        let logger_done = logger.poll()?;
-        for (process, status) in [
-            (&plant, plant_done),
-            (&controller, controller_done),
-            (&logger, logger_done),
-        ] {
-            if let Some(status) = status
-                && !status.success()
-            {
-                failure.get_or_insert(format!("{} exited with {status}", process.name));
-            }
-        }
-        // The plant owns the clock: once it has finished, the run is over.
-        if failure.is_some() || plant_done.is_some() {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    // Stop in order: the plant, then the controller (it has answered the last sample within a
-    // period; it may miss the last one, so it gets SIGTERM after a short wait), the logger last
-    // (it stops by itself once both loops announced their stop, and drains and flushes).
-    let grace = Duration::from_secs(5);
-    if shutdown.requested() || failure.is_some() {
-        plant.signal(libc::SIGTERM);
-        controller.signal(libc::SIGTERM);
-    }
-    let statuses = [
-        (plant.name, plant.stop(Duration::ZERO, grace)?),
-        (
-            controller.name,
-            controller.stop(Duration::from_millis(200), grace)?,
-        ),
-        (logger.name, logger.stop(grace, grace)?),
-    ];
-    for (name, status) in &statuses {
-        if !status.success() && !shutdown.requested() {
-            failure.get_or_insert(format!("{name} exited with {status}"));
-        }
-    }
+    let outcome = supervisor::supervise(&setup, &shutdown, &child)?;
     remove_dead_nodes(&setup.instance)?;
     remove_instance_segment(&setup.instance)?;
     print_summary(&setup.run_dir)?;
-    if let Some(failure) = failure {
+    if let Some(failure) = outcome.failure {
         anyhow::bail!("the stack did not run cleanly: {failure}");
     }
     Ok(())
 }
 
-/// Waits until the logger subscribes to the events topic (its last subscription), so that the
-/// other processes' first samples and events are recorded.
-fn wait_for_logger(
-    setup: &wmr_runtime::ProcessSetup,
-    shutdown: &Shutdown,
-    logger: &mut Process,
-) -> anyhow::Result<()> {
-    let node = setup.instance.node("stack")?;
-    let events = wmr_runtime::open_topic::<wmr_shared_types::Event>(
-        &node,
-        &setup.instance,
-        wmr_runtime::Topic::Events,
-        setup.qos,
-    )?;
-    let timeout = Duration::from_secs_f64(setup.scenario.runtime.startup_timeout_s);
-    let start = Instant::now();
-    while events.dynamic_config().number_of_subscribers() < 1 {
-        if let Some(status) = logger.poll()? {
-            anyhow::bail!("the logger exited at start-up with {status}");
-        }
-        if shutdown.requested() || start.elapsed() > timeout {
-            tracing::warn!("the logger is not subscribed after {timeout:?}: starting anyway");
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(2));
-    }
+/// Asks the plant of a running instance to leave safe stop (the explicit re-arm rule).
+fn rearm(args: &InstanceArgs) -> anyhow::Result<()> {
+    let instance = wmr_runtime::Instance::new(&args.instance).context("--instance")?;
+    let request = wmr_runtime::requests::new_request(
+        wmr_shared_types::ProcessId::Supervisor,
+        1,
+        wmr_shared_types::ProcessId::Plant,
+        wmr_shared_types::RequestKind::Rearm,
+    );
+    wmr_runtime::requests::send_request(&instance, request)?;
+    println!(
+        "wmr-stack: re-arm requested on instance {} (the plant answers with a SafeStopCleared \
+         or RequestRefused event in events.jsonl)",
+        instance.name()
+    );
     Ok(())
 }
 
 /// Removes the resources of dead nodes of this instance (`Node::list` allocates: never in a loop).
-fn remove_dead_nodes(instance: &wmr_runtime::Instance) -> anyhow::Result<()> {
+pub(crate) fn remove_dead_nodes(instance: &wmr_runtime::Instance) -> anyhow::Result<()> {
     let config = instance.iceoryx_config()?;
     let mut dead = 0;
     let _ = Node::<ipc::Service>::list(&config, |state| {

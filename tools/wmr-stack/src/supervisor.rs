@@ -1,0 +1,567 @@
+//! Supervision of the three processes: start, watch, restart by policy, stop in order.
+//!
+//! Policy per process (`[runtime.plant]`, `[runtime.controller]`, `[runtime.logger]`): `never`,
+//! `on-failure` (default) or `always`; at most `max_restarts` within `restart_window_s`, after a
+//! back-off that doubles from `restart_backoff_s` up to `restart_backoff_max_s`. Every start,
+//! exit (code or signal), restart and give-up is published as an event from the supervisor, so it
+//! lands in `events.jsonl` (the events topic keeps a history, so a restarted logger receives the
+//! events about its own death).
+//!
+//! The supervisor keeps the last state each loop published (off the real-time path: it polls
+//! every few ms): a restarted controller resumes from the last `ControllerState` (warm restart,
+//! `runtime.warm_restart`), a restarted plant from its last sample, a restarted logger continues
+//! the run directory (`--resume`). Dead iceoryx2 nodes are cleaned up before every restart.
+
+use std::collections::VecDeque;
+use std::os::unix::process::ExitStatusExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use wmr_config::{ProcessRtConfig, RestartPolicy};
+use wmr_runtime::restart::{ControllerResume, PlantResume};
+use wmr_runtime::{ProcessSetup, Shutdown, Topic, monotonic_ns, open_topic};
+use wmr_shared_types::{
+    ControllerTelemetry, Event, EventKind, ProcessId as Pid, SensorSample, controller_state_flags,
+    sensor_flags,
+};
+
+/// The restart decision for one process (pure; unit-tested).
+#[derive(Debug, Clone)]
+pub struct RestartTracker {
+    config: ProcessRtConfig,
+    /// Seconds (on the supervisor's clock) of the restarts within the window.
+    recent_s: VecDeque<f64>,
+}
+
+/// What to do after an exit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Decision {
+    /// Restart after `backoff`; `attempt` counts the restarts within the window, this one included.
+    Restart {
+        /// Restarts within the window, this one included.
+        attempt: u32,
+        /// Wait before the restart.
+        backoff: Duration,
+    },
+    /// The policy does not restart this exit: the stack stops (`failed`: it stops as a failure).
+    NoRestart {
+        /// The exit was a failure.
+        failed: bool,
+    },
+    /// More restarts within the window than allowed: the stack stops as a failure.
+    GiveUp {
+        /// Restarts within the window.
+        restarts: u32,
+    },
+}
+
+impl RestartTracker {
+    /// A tracker for one process's policy.
+    pub fn new(config: &ProcessRtConfig) -> Self {
+        Self {
+            config: *config,
+            recent_s: VecDeque::new(),
+        }
+    }
+
+    /// Decides about an exit at `now_s`; `failed` for a non-zero code or a signal.
+    pub fn decide(&mut self, now_s: f64, failed: bool) -> Decision {
+        let restart = match self.config.restart {
+            RestartPolicy::Never => false,
+            RestartPolicy::OnFailure => failed,
+            RestartPolicy::Always => true,
+        };
+        if !restart {
+            return Decision::NoRestart { failed };
+        }
+        let window = self.config.restart_window_s;
+        while self
+            .recent_s
+            .front()
+            .is_some_and(|&t| now_s - t > window)
+        {
+            self.recent_s.pop_front();
+        }
+        let done = self.recent_s.len() as u32;
+        if done >= self.config.max_restarts {
+            return Decision::GiveUp { restarts: done };
+        }
+        let backoff_s = (self.config.restart_backoff_s * 2f64.powi(done as i32))
+            .min(self.config.restart_backoff_max_s);
+        self.recent_s.push_back(now_s);
+        Decision::Restart {
+            attempt: done + 1,
+            backoff: Duration::from_secs_f64(backoff_s),
+        }
+    }
+}
+
+/// The process binaries, found next to this executable (or in `$WMR_BIN_DIR`).
+pub fn binary(name: &str) -> anyhow::Result<PathBuf> {
+    let dir = match std::env::var_os("WMR_BIN_DIR") {
+        Some(dir) => PathBuf::from(dir),
+        None => std::env::current_exe()
+            .context("locating wmr-stack's own executable")?
+            .parent()
+            .map(Path::to_path_buf)
+            .context("wmr-stack's executable has no directory")?,
+    };
+    let path = dir.join(name);
+    anyhow::ensure!(
+        path.is_file(),
+        "{} not found (build the workspace: cargo build --release; or set WMR_BIN_DIR)",
+        path.display()
+    );
+    Ok(path)
+}
+
+/// One child process.
+pub struct Process {
+    /// `plant`, `controller` or `logger`.
+    pub name: &'static str,
+    child: Child,
+    started: Instant,
+    status: Option<ExitStatus>,
+}
+
+impl Process {
+    fn spawn(name: &'static str, args: &[String]) -> anyhow::Result<Self> {
+        let binary_name = format!("wmr-{name}");
+        let child = Command::new(binary(&binary_name)?)
+            .args(args)
+            .spawn()
+            .with_context(|| format!("starting {binary_name}"))?;
+        tracing::info!(process = name, pid = child.id(), "started");
+        Ok(Self {
+            name,
+            child,
+            started: Instant::now(),
+            status: None,
+        })
+    }
+
+    /// The exit status, once it exited.
+    pub fn poll(&mut self) -> anyhow::Result<Option<ExitStatus>> {
+        if self.status.is_none() {
+            self.status = self
+                .child
+                .try_wait()
+                .with_context(|| format!("waiting for {}", self.name))?;
+        }
+        Ok(self.status)
+    }
+
+    /// Sends `signal` if it still runs.
+    pub fn signal(&self, signal: libc::c_int) {
+        if self.status.is_none()
+            && let Ok(pid) = libc::pid_t::try_from(self.child.id())
+        {
+            // SAFETY: sending a signal to our own child process.
+            unsafe { libc::kill(pid, signal) };
+        }
+    }
+
+    /// Waits up to `own` for the exit on its own, then SIGTERM and up to `grace`, then SIGKILL.
+    pub fn stop(&mut self, own: Duration, grace: Duration) -> anyhow::Result<ExitStatus> {
+        for (signal, wait) in [
+            (None, own),
+            (Some(libc::SIGTERM), grace),
+            (Some(libc::SIGKILL), grace),
+        ] {
+            if let Some(signal) = signal {
+                self.signal(signal);
+            }
+            let start = Instant::now();
+            while start.elapsed() < wait {
+                if let Some(status) = self.poll()? {
+                    return Ok(status);
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        }
+        let status = self
+            .child
+            .wait()
+            .with_context(|| format!("reaping {}", self.name))?;
+        self.status = Some(status);
+        Ok(status)
+    }
+}
+
+/// The event fields of an exit: `(code or signal, 1.0 when a signal)`.
+pub fn exit_fields(status: ExitStatus) -> (u64, f64) {
+    match (status.code(), status.signal()) {
+        (Some(code), _) => (u64::from(code as u32), 0.0),
+        (None, Some(signal)) => (u64::from(signal as u32), 1.0),
+        (None, None) => (0, 0.0),
+    }
+}
+
+/// One supervised process: its policy, its current child, its pending restart.
+struct Slot {
+    name: &'static str,
+    id: Pid,
+    tracker: RestartTracker,
+    process: Option<Process>,
+    restart_at: Option<(Instant, u32)>,
+}
+
+/// The supervisor's ports and the last state of each loop.
+struct Watch {
+    events: iceoryx2::port::publisher::Publisher<ipc::Service, Event, ()>,
+    telemetry: iceoryx2::port::subscriber::Subscriber<ipc::Service, ControllerTelemetry, ()>,
+    sensor: iceoryx2::port::subscriber::Subscriber<ipc::Service, SensorSample, ()>,
+    event_seq: u64,
+    last_telemetry: Option<ControllerTelemetry>,
+    last_sample: Option<SensorSample>,
+}
+
+impl Watch {
+    fn drain(&mut self) {
+        while let Ok(Some(t)) = self.telemetry.receive() {
+            if t.header.has_current_layout()
+                && t.state.flags & controller_state_flags::VALID != 0
+            {
+                self.last_telemetry = Some(*t);
+            }
+        }
+        while let Ok(Some(s)) = self.sensor.receive() {
+            if s.header.has_current_layout()
+                && s.flags & sensor_flags::FAULT_INJECTED == 0
+                && s.is_finite()
+            {
+                self.last_sample = Some(*s);
+            }
+        }
+        // Delivers the events history to a logger that (re)connected.
+        let _ = self.events.update_connections();
+    }
+
+    fn tick(&self) -> u64 {
+        self.last_sample.map_or(0, |s| s.tick)
+    }
+
+    fn event(&mut self, kind: EventKind, subject: Pid, count: u64, value: [f64; 2]) {
+        self.event_seq += 1;
+        let event = Event::new(
+            Pid::Supervisor,
+            self.event_seq,
+            monotonic_ns(),
+            kind,
+            self.tick(),
+            count,
+            value,
+        )
+        .about(subject);
+        let _ = self.events.send_copy(event);
+    }
+}
+
+/// How a supervised run ended.
+pub struct Outcome {
+    /// What failed, if anything.
+    pub failure: Option<String>,
+}
+
+/// Starts the stack, supervises it until the plant finishes the run, a signal, or a failure the
+/// policies do not restart; then stops it in order.
+pub fn supervise(
+    setup: &ProcessSetup,
+    shutdown: &Shutdown,
+    child_args: &[String],
+) -> anyhow::Result<Outcome> {
+    let node = setup.instance.node("stack")?;
+    let instance = &setup.instance;
+    let events_topic = open_topic::<Event>(&node, instance, Topic::Events, setup.qos)?;
+    let mut watch = Watch {
+        events: events_topic
+            .publisher_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("supervisor events publisher: {e:?}"))?,
+        telemetry: open_topic::<ControllerTelemetry>(&node, instance, Topic::Telemetry, setup.qos)?
+            .subscriber_builder()
+            .buffer_size(4)
+            .create()
+            .map_err(|e| anyhow::anyhow!("supervisor telemetry subscriber: {e:?}"))?,
+        sensor: open_topic::<SensorSample>(&node, instance, Topic::Sensor, setup.qos)?
+            .subscriber_builder()
+            .buffer_size(4)
+            .create()
+            .map_err(|e| anyhow::anyhow!("supervisor sensor subscriber: {e:?}"))?,
+        event_seq: 0,
+        last_telemetry: None,
+        last_sample: None,
+    };
+    let runtime = &setup.scenario.runtime;
+    let mut slots = [
+        ("logger", Pid::Logger, &runtime.logger),
+        ("controller", Pid::Controller, &runtime.controller),
+        ("plant", Pid::Plant, &runtime.plant),
+    ]
+    .map(|(name, id, config)| Slot {
+        name,
+        id,
+        tracker: RestartTracker::new(config),
+        process: None,
+        restart_at: None,
+    });
+    let clock = Instant::now();
+
+    // Start: the logger first, and wait for it, so that the others' first samples are recorded.
+    let logger = start(&mut slots[0], child_args, &[], &mut watch)?;
+    wait_for_logger(setup, shutdown, logger, &events_topic)?;
+    start(&mut slots[1], child_args, &[], &mut watch)?;
+    start(&mut slots[2], child_args, &[], &mut watch)?;
+
+    let mut failure = None;
+    let mut run_over = false;
+    'supervise: while !shutdown.requested() {
+        watch.drain();
+        for index in 0..slots.len() {
+            let slot = &mut slots[index];
+            if let Some((at, attempt)) = slot.restart_at
+                && Instant::now() >= at
+            {
+                slot.restart_at = None;
+                restart(setup, slot, attempt, child_args, &mut watch)?;
+                continue;
+            }
+            let Some(process) = slot.process.as_mut() else {
+                continue;
+            };
+            let Some(status) = process.poll()? else {
+                continue;
+            };
+            let ran_s = process.started.elapsed().as_secs_f64();
+            let (code, by_signal) = exit_fields(status);
+            watch.event(EventKind::ProcessExited, slot.id, code, [by_signal, ran_s]);
+            slot.process = None;
+            // The plant owns the clock: its clean exit is the end of the run.
+            if slot.id == Pid::Plant && status.success() {
+                run_over = true;
+                break 'supervise;
+            }
+            // A loop's clean exit near the planned end is the end of its run, not a fault.
+            let near_end = setup.ticks.is_some_and(|ticks| {
+                let planned_s = ticks as f64 * setup.scenario.timing.period_s;
+                clock.elapsed().as_secs_f64() > planned_s - 1.0
+            });
+            if status.success() && near_end {
+                continue;
+            }
+            tracing::warn!(process = slot.name, %status, "exited during the run");
+            match slot
+                .tracker
+                .decide(clock.elapsed().as_secs_f64(), !status.success())
+            {
+                Decision::Restart { attempt, backoff } => {
+                    slot.restart_at = Some((Instant::now() + backoff, attempt));
+                    let warm = slot.id == Pid::Controller && runtime.warm_restart;
+                    watch.event(
+                        EventKind::ProcessRestarted,
+                        slot.id,
+                        u64::from(attempt),
+                        [if warm { 1.0 } else { 0.0 }, backoff.as_secs_f64()],
+                    );
+                    tracing::info!(process = slot.name, attempt, ?backoff, "restarting");
+                }
+                Decision::NoRestart { failed } => {
+                    if failed {
+                        failure = Some(format!("{} exited with {status}", slot.name));
+                    }
+                    break 'supervise;
+                }
+                Decision::GiveUp { restarts } => {
+                    watch.event(
+                        EventKind::RestartLimitReached,
+                        slot.id,
+                        u64::from(restarts),
+                        [0.0; 2],
+                    );
+                    failure = Some(format!(
+                        "{} exited with {status} after {restarts} restarts within {} s",
+                        slot.name,
+                        slot.tracker.config.restart_window_s
+                    ));
+                    break 'supervise;
+                }
+            }
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    if shutdown.requested() {
+        tracing::info!("termination requested: stopping the stack");
+    }
+    // Stop in order: the plant, then the controller (it has answered the last sample within a
+    // period; it may miss the last one, so it gets SIGTERM after a short wait), the logger last
+    // (it stops by itself once both loops announced their stop, and drains and flushes).
+    let grace = Duration::from_secs(5);
+    let [logger, controller, plant] = &mut slots;
+    if !run_over {
+        for slot in [&*plant, &*controller] {
+            if let Some(process) = &slot.process {
+                process.signal(libc::SIGTERM);
+            }
+        }
+    }
+    for (slot, own) in [
+        (plant, Duration::ZERO),
+        (controller, Duration::from_millis(200)),
+    ] {
+        if let Some(process) = slot.process.as_mut() {
+            let status = process.stop(own, grace)?;
+            if !status.success() && !shutdown.requested() {
+                failure.get_or_insert(format!("{} exited with {status}", slot.name));
+            }
+        }
+    }
+    watch.drain();
+    if let Some(process) = logger.process.as_mut() {
+        // The logger stops on its own once plant and controller announced their stop; when one
+        // of them could not (it was killed), it needs the signal.
+        let status = process.stop(grace, grace)?;
+        if !status.success() && !shutdown.requested() {
+            failure.get_or_insert(format!("logger exited with {status}"));
+        }
+    }
+    Ok(Outcome { failure })
+}
+
+fn start<'a>(
+    slot: &'a mut Slot,
+    child_args: &[String],
+    extra: &[String],
+    watch: &mut Watch,
+) -> anyhow::Result<&'a mut Process> {
+    let mut args = child_args.to_vec();
+    args.extend_from_slice(extra);
+    let process = Process::spawn(slot.name, &args)?;
+    watch.event(
+        EventKind::ProcessSpawned,
+        slot.id,
+        u64::from(process.child.id()),
+        [0.0; 2],
+    );
+    Ok(slot.process.insert(process))
+}
+
+/// Cleans up after the dead child, writes what its successor resumes from, starts it.
+fn restart(
+    setup: &ProcessSetup,
+    slot: &mut Slot,
+    attempt: u32,
+    child_args: &[String],
+    watch: &mut Watch,
+) -> anyhow::Result<()> {
+    crate::remove_dead_nodes(&setup.instance)?;
+    let mut extra = Vec::new();
+    match slot.id {
+        Pid::Controller if setup.scenario.runtime.warm_restart => {
+            if let Some(t) = watch.last_telemetry {
+                let path = setup.run_dir.join("controller-resume.json");
+                wmr_runtime::restart::write(&path, &ControllerResume::from(t.state))?;
+                extra.extend(["--resume-from".to_owned(), path.display().to_string()]);
+            } else {
+                tracing::warn!("no controller state seen: cold restart");
+            }
+        }
+        Pid::Plant => {
+            if let Some(sample) = watch.last_sample {
+                let mut resume = PlantResume::after(&sample);
+                // Never behind the controller: it refuses ticks that go back.
+                if let Some(t) = watch.last_telemetry {
+                    resume.tick = resume.tick.max(t.tick + 1);
+                }
+                let path = setup.run_dir.join("plant-resume.json");
+                wmr_runtime::restart::write(&path, &resume)?;
+                extra.extend(["--resume-from".to_owned(), path.display().to_string()]);
+            }
+        }
+        Pid::Logger => extra.push("--resume".to_owned()),
+        _ => {}
+    }
+    tracing::info!(process = slot.name, attempt, "restarted");
+    start(slot, child_args, &extra, watch)?;
+    Ok(())
+}
+
+/// Waits until the logger subscribes to the events topic (its last subscription), so that the
+/// other processes' first samples and events are recorded.
+fn wait_for_logger(
+    setup: &ProcessSetup,
+    shutdown: &Shutdown,
+    logger: &mut Process,
+    events: &wmr_runtime::ipc::EventTopic,
+) -> anyhow::Result<()> {
+    let timeout = Duration::from_secs_f64(setup.scenario.runtime.startup_timeout_s);
+    let start = Instant::now();
+    while events.dynamic_config().number_of_subscribers() < 1 {
+        if let Some(status) = logger.poll()? {
+            anyhow::bail!("the logger exited at start-up with {status}");
+        }
+        if shutdown.requested() || start.elapsed() > timeout {
+            tracing::warn!("the logger is not subscribed after {timeout:?}: starting anyway");
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn policy(restart: RestartPolicy, max_restarts: u32) -> ProcessRtConfig {
+        ProcessRtConfig {
+            restart,
+            max_restarts,
+            restart_window_s: 10.0,
+            restart_backoff_s: 0.1,
+            restart_backoff_max_s: 0.3,
+            ..ProcessRtConfig::default()
+        }
+    }
+
+    #[test]
+    fn policies_decide_which_exits_restart() {
+        let mut never = RestartTracker::new(&policy(RestartPolicy::Never, 5));
+        assert_eq!(never.decide(0.0, true), Decision::NoRestart { failed: true });
+        let mut on_failure = RestartTracker::new(&policy(RestartPolicy::OnFailure, 5));
+        assert_eq!(
+            on_failure.decide(0.0, false),
+            Decision::NoRestart { failed: false }
+        );
+        assert!(matches!(
+            on_failure.decide(0.0, true),
+            Decision::Restart { attempt: 1, .. }
+        ));
+        let mut always = RestartTracker::new(&policy(RestartPolicy::Always, 5));
+        assert!(matches!(
+            always.decide(0.0, false),
+            Decision::Restart { attempt: 1, .. }
+        ));
+    }
+
+    #[test]
+    fn backoff_doubles_up_to_its_cap_and_the_window_limits_restarts() {
+        let mut t = RestartTracker::new(&policy(RestartPolicy::OnFailure, 3));
+        let backoffs: Vec<_> = (0..3)
+            .map(|i| match t.decide(f64::from(i), true) {
+                Decision::Restart { backoff, .. } => backoff.as_secs_f64(),
+                other => panic!("{other:?}"),
+            })
+            .collect();
+        assert_eq!(backoffs, [0.1, 0.2, 0.3]);
+        assert_eq!(t.decide(3.0, true), Decision::GiveUp { restarts: 3 });
+        // Once the first restarts leave the 10 s window, restarts are allowed again.
+        assert!(matches!(
+            t.decide(11.5, true),
+            Decision::Restart { attempt: 2, .. }
+        ));
+    }
+}

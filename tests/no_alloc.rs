@@ -78,12 +78,9 @@ fn fault_paths_allocate_nothing() {
     let mut plant = scenario.build_plant().unwrap();
     let mut controller = scenario.build_controller().unwrap();
     let mut watchdog = SensorWatchdog::new(&scenario.controller.sensor_watchdog).unwrap();
-    let mut command_watchdog = wmr_rt::plant::CommandWatchdog::new(
-        &scenario.plant.watchdog,
-        scenario.timing.period_s,
-        0,
-    )
-    .unwrap();
+    let mut command_watchdog =
+        wmr_rt::plant::CommandWatchdog::new(&scenario.plant.watchdog, scenario.timing.period_s, 0)
+            .unwrap();
     let mut overruns = OverrunMonitor::default();
     let mut faults = FaultState::new(ProcessId::Plant, true);
     let request = Request {

@@ -42,6 +42,8 @@ pub enum ProcessId {
     Supervisor = 4,
     /// The offline simulator.
     Simulator = 5,
+    /// The fault-injection tool (`wmr-fault`).
+    FaultInjector = 6,
 }
 
 impl ProcessId {
@@ -53,6 +55,7 @@ impl ProcessId {
             3 => Some(Self::Logger),
             4 => Some(Self::Supervisor),
             5 => Some(Self::Simulator),
+            6 => Some(Self::FaultInjector),
             _ => None,
         }
     }
@@ -680,6 +683,7 @@ mod tests {
             ProcessId::Logger,
             ProcessId::Supervisor,
             ProcessId::Simulator,
+            ProcessId::FaultInjector,
         ] {
             assert_eq!(ProcessId::from_raw(id as u32), Some(id));
         }

@@ -313,9 +313,7 @@ impl Loop<'_> {
             self.event(EventKind::SensorFault, tick, u64::from(bits));
         }
         if self.sensor_watchdog.is_stale() {
-            let out = self
-                .controller
-                .safe_output(controller_flags::SENSOR_STALE);
+            let out = self.controller.safe_output(controller_flags::SENSOR_STALE);
             let last = SensorSample {
                 tick,
                 pose: self.telemetry.measured_pose,

@@ -346,7 +346,8 @@ impl TrackingController {
             ParameterError::check_positive("voltage_limit_v", limit)?;
         }
         let dynamics = Dynamics::new(model)?;
-        let reference = ReferenceGenerator::new(reference, model.d_m, period_s, reference_substeps)?;
+        let reference =
+            ReferenceGenerator::new(reference, model.d_m, period_s, reference_substeps)?;
         Ok(Self {
             config: *config,
             gains: config.kinematic_gains(),

@@ -50,7 +50,10 @@ impl SensorWatchdogConfig {
             ("sensor_timeout_s", self.sensor_timeout_s),
             ("max_abs_position_m", self.max_abs_position_m),
             ("max_abs_heading_rad", self.max_abs_heading_rad),
-            ("max_abs_linear_velocity_m_s", self.max_abs_linear_velocity_m_s),
+            (
+                "max_abs_linear_velocity_m_s",
+                self.max_abs_linear_velocity_m_s,
+            ),
             (
                 "max_abs_angular_velocity_rad_s",
                 self.max_abs_angular_velocity_rad_s,
@@ -234,7 +237,10 @@ mod tests {
         let v = w.on_sample(0, [f64::NAN, 0.0, 0.0], GOOD_VEL);
         assert!(!v.usable);
         assert_eq!(v.flags, NON_FINITE_INPUT);
-        assert_eq!(v.transition, Some(SensorTransition::Fault(NON_FINITE_INPUT)));
+        assert_eq!(
+            v.transition,
+            Some(SensorTransition::Fault(NON_FINITE_INPUT))
+        );
         // A second bad sample is no new transition.
         let v = w.on_sample(MS, [1e9, 0.0, 0.0], GOOD_VEL);
         assert_eq!(v.flags, SENSOR_OUT_OF_RANGE);

@@ -130,13 +130,17 @@ struct Trackers {
     command: SeqTracker,
     telemetry: SeqTracker,
     /// Per source process (index: `ProcessId` raw value, 0 for unknown).
-    events: [SeqTracker; 6],
+    events: [SeqTracker; SOURCES],
     /// Per source process.
-    histograms: [SeqTracker; 6],
+    histograms: [SeqTracker; SOURCES],
 }
 
+/// Sources a topic's samples are tracked by: every `ProcessId` raw value, 0 for unknown ones.
+const SOURCES: usize = 7;
+
 fn source_index(raw: u32) -> usize {
-    (raw as usize).min(5)
+    let index = raw as usize;
+    if index < SOURCES { index } else { 0 }
 }
 
 /// Running totals behind `summary.json` (the histograms are rebuilt from `histograms.hlog`).
@@ -357,10 +361,7 @@ impl Writer {
 
     /// Consumes records until the channel closes, then writes `summary.json`.
     pub fn run(mut self, rx: crossbeam_channel::Receiver<Record>) -> anyhow::Result<()> {
-        let hlog_file = self
-            .hlog_file
-            .take()
-            .context("the writer runs only once")?;
+        let hlog_file = self.hlog_file.take().context("the writer runs only once")?;
         let hlog_sink = HlogSink {
             file: Rc::new(RefCell::new(hlog_file)),
             discard: Rc::new(Cell::new(self.hlog_has_header)),
@@ -502,6 +503,7 @@ impl Writer {
             Some(ProcessId::Logger) => "logger",
             Some(ProcessId::Supervisor) => "supervisor",
             Some(ProcessId::Simulator) => "simulator",
+            Some(ProcessId::FaultInjector) => "fault-injector",
             None => "unknown",
         };
         let kind = EventKind::from_raw(event.kind)
@@ -543,8 +545,7 @@ impl Writer {
         let text = serde_json::to_string(&self.ledger).context("encoding the ledger")?;
         let tmp = self.dir.join(format!("{LEDGER}.tmp"));
         std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-        std::fs::rename(&tmp, self.dir.join(LEDGER))
-            .with_context(|| format!("replacing {LEDGER}"))
+        std::fs::rename(&tmp, self.dir.join(LEDGER)).with_context(|| format!("replacing {LEDGER}"))
     }
 
     fn write_summary(&self, announced: [Option<u64>; 2], dropped: u64) -> anyhow::Result<()> {
@@ -559,7 +560,7 @@ impl Writer {
         }
         let t = &self.ledger.trackers;
         let acc = &self.ledger.acc;
-        let sum = |trackers: &[SeqTracker; 6]| {
+        let sum = |trackers: &[SeqTracker; SOURCES]| {
             trackers
                 .iter()
                 .fold(TopicCounts::default(), |mut total, tracker| {

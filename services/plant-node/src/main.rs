@@ -33,8 +33,8 @@ use wmr_runtime::{
     Wakeup, exit_on_error, monotonic_ns, open_topic, open_wakeup, rt,
 };
 use wmr_shared_types::{
-    ActuatorCommand, Corruption, Event, EventKind, Header, LoopTiming, ProcessId,
-    SensorSample, histogram_ids as ids, sensor_flags,
+    ActuatorCommand, Corruption, Event, EventKind, Header, LoopTiming, ProcessId, SensorSample,
+    histogram_ids as ids, sensor_flags,
 };
 
 /// The plant / sensor emulator of the wmr-rt stack.
@@ -330,7 +330,10 @@ fn run(args: &Args) -> anyhow::Result<()> {
                 velocity: resume.velocity,
             },
         );
-        tracing::info!(tick = resume.tick, "resuming from the previous plant's last state");
+        tracing::info!(
+            tick = resume.tick,
+            "resuming from the previous plant's last state"
+        );
     }
     let requests = RequestHandler::new(
         &node,

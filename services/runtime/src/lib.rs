@@ -19,7 +19,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::Context;
 use wmr_config::{Scenario, StackMode};
 
-pub use clock::{OverrunEpisode, OverrunMonitor, PeriodicTimer, Wake, monotonic_ns, sleep_until_ns};
+pub use clock::{
+    OverrunEpisode, OverrunMonitor, PeriodicTimer, Wake, monotonic_ns, sleep_until_ns,
+};
 pub use ipc::{Instance, Topic, TopicQos, Wakeup, open_topic, open_wakeup};
 pub use rt::RtReport;
 
@@ -49,6 +51,9 @@ pub struct ProcessArgs {
     /// (what real-time set-up they got). Default: `runs/<instance>`.
     #[arg(long, visible_alias = "out")]
     pub run_dir: Option<PathBuf>,
+    /// Honour fault-injection requests (sets `runtime.fault_injection`; for test stands only).
+    #[arg(long)]
+    pub fault_injection: bool,
     /// Log filter (tracing env-filter syntax, e.g. `info`, `wmr_runtime=debug`); default from
     /// the `WMR_LOG` environment variable, else `info`.
     #[arg(long)]
@@ -106,6 +111,10 @@ impl ProcessArgs {
             (None, Some(name)) => Scenario::builtin(name)?,
             (None, None) => Scenario::default_scenario()?,
         };
+        let mut scenario = scenario;
+        if self.fault_injection {
+            scenario.runtime.fault_injection = true;
+        }
         let instance = Instance::new(&self.instance).context("--instance")?;
         let mode = self.mode.unwrap_or(scenario.runtime.mode);
         let duration_s = self.duration.unwrap_or(scenario.timing.duration_s);
@@ -141,22 +150,46 @@ impl ProcessArgs {
         })
     }
 
-    /// Starts tracing: human-readable lines on stderr (journald keeps them as they are).
+    /// Starts tracing (see [`init_logging`]) with `--log`.
     pub fn init_logging(&self, process: &str) {
-        let filter = self
-            .log
-            .clone()
-            .or_else(|| std::env::var("WMR_LOG").ok())
-            .unwrap_or_else(|| "info".to_owned());
-        let filter = tracing_subscriber::EnvFilter::try_new(&filter)
-            .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-        let _ = tracing_subscriber::fmt()
-            .with_env_filter(filter)
-            .with_writer(std::io::stderr)
-            .with_target(false)
-            .try_init();
-        tracing::debug!(process, "logging started");
+        init_logging(self.log.as_deref(), process);
     }
+}
+
+/// Starts tracing: human-readable lines on stderr (journald keeps them as they are). The filter
+/// is `log` (tracing env-filter syntax), else the `WMR_LOG` environment variable, else `info`.
+pub fn init_logging(log: Option<&str>, process: &str) {
+    let filter = log
+        .map(str::to_owned)
+        .or_else(|| std::env::var("WMR_LOG").ok())
+        .unwrap_or_else(|| "info".to_owned());
+    let filter = tracing_subscriber::EnvFilter::try_new(&filter)
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .try_init();
+    tracing::debug!(process, "logging started");
+}
+
+/// A binary of this workspace, found next to the running executable (or in `$WMR_BIN_DIR`).
+pub fn sibling_binary(name: &str) -> anyhow::Result<PathBuf> {
+    let dir = match std::env::var_os("WMR_BIN_DIR") {
+        Some(dir) => PathBuf::from(dir),
+        None => std::env::current_exe()
+            .context("locating the running executable")?
+            .parent()
+            .map(std::path::Path::to_path_buf)
+            .context("the running executable has no directory")?,
+    };
+    let path = dir.join(name);
+    anyhow::ensure!(
+        path.is_file(),
+        "{} not found (build the workspace: cargo build --release; or set WMR_BIN_DIR)",
+        path.display()
+    );
+    Ok(path)
 }
 
 /// A flag raised by SIGINT or SIGTERM (checked by the loops; the handler only stores a bool).

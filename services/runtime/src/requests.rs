@@ -10,9 +10,8 @@ use std::time::Duration;
 
 use anyhow::Context;
 use iceoryx2::prelude::*;
-use wmr_shared_types::{Corruption, Header, ProcessId, Request, RequestKind};
+use wmr_shared_types::{Corruption, Event, EventKind, Header, ProcessId, Request, RequestKind};
 
-use crate::ipc::REQUEST_BUFFER_SAMPLES;
 use crate::{Instance, Topic, TopicQos, monotonic_ns, open_topic};
 
 /// Longest extra compute time one delay request may add per tick, ns (100 ms).
@@ -188,25 +187,39 @@ pub fn fault_event_values(request: &Request) -> [f64; 2] {
     [request.ticks as f64, detail]
 }
 
-/// Sends one request to a running instance (tool side). Fails with a clear message when no loop
-/// process of the instance listens.
-pub fn send_request(instance: &Instance, request: Request) -> anyhow::Result<()> {
+/// How the target process answered a request.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Answer {
+    /// The fault is active (`FaultInjected`) or the plant re-armed (`SafeStopCleared`).
+    Done,
+    /// Refused, and why.
+    Refused(Option<RefusalReason>),
+}
+
+/// Sends one request to a running instance (tool side) and waits up to `timeout` for the target's
+/// answer event. `qos` must be the instance's (the events topic is opened with it). Fails with a
+/// clear message when no process listens or none answers in time.
+pub fn send_request(
+    instance: &Instance,
+    qos: TopicQos,
+    request: Request,
+    timeout: Duration,
+) -> anyhow::Result<Answer> {
     let node = instance.node("tool")?;
-    // The requests topic's quality of service does not depend on the scenario.
-    let qos = TopicQos {
-        logger_buffer_samples: REQUEST_BUFFER_SAMPLES,
-    };
+    let answers = open_topic::<Event>(&node, instance, Topic::Events, qos)?
+        .subscriber_builder()
+        .history_request(0)
+        .create()
+        .map_err(|e| anyhow::anyhow!("events subscriber: {e:?}"))?;
     let topic = open_topic::<Request>(&node, instance, Topic::Requests, qos)?;
     let publisher = topic
         .publisher_builder()
         .create()
         .map_err(|e| anyhow::anyhow!("requests publisher: {e:?}"))?;
-    // A subscriber that just connected is reached only after the publisher updated its
-    // connections: give the loops a moment to be seen.
     let start = std::time::Instant::now();
     while topic.dynamic_config().number_of_subscribers() == 0 {
         anyhow::ensure!(
-            start.elapsed() < Duration::from_secs(2),
+            start.elapsed() < timeout,
             "no process of instance {} listens to requests (is the stack running?)",
             instance.name()
         );
@@ -216,7 +229,33 @@ pub fn send_request(instance: &Instance, request: Request) -> anyhow::Result<()>
         .send_copy(request)
         .map_err(|e| anyhow::anyhow!("sending the request: {e:?}"))
         .context("requests topic")?;
-    Ok(())
+    // The publisher must live until the target took the request: wait for its answer.
+    while start.elapsed() < timeout {
+        while let Ok(Some(event)) = answers.receive() {
+            if event.header.source != request.target {
+                continue;
+            }
+            let about_this = event.count == u64::from(request.kind);
+            match EventKind::from_raw(event.kind) {
+                Some(EventKind::FaultInjected) if about_this => return Ok(Answer::Done),
+                Some(EventKind::SafeStopCleared) if request.kind == RequestKind::Rearm as u32 => {
+                    return Ok(Answer::Done);
+                }
+                Some(EventKind::RequestRefused) if about_this => {
+                    let reason = match event.value[0] as u32 {
+                        1 => Some(RefusalReason::FaultInjectionDisabled),
+                        2 => Some(RefusalReason::Malformed),
+                        3 => Some(RefusalReason::NothingToDo),
+                        _ => None,
+                    };
+                    return Ok(Answer::Refused(reason));
+                }
+                _ => {}
+            }
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    anyhow::bail!("no answer from the target within {timeout:?} (is it stopped or overloaded?)")
 }
 
 /// A request of `kind` for `target`, stamped now, from the tool `source`.
@@ -291,7 +330,12 @@ mod tests {
             request(ProcessId::Plant, RequestKind::Delay, 0, 1000),
             request(ProcessId::Plant, RequestKind::Delay, 5, 0),
             request(ProcessId::Plant, RequestKind::Delay, 5, MAX_DELAY_NS + 1),
-            request(ProcessId::Plant, RequestKind::Delay, MAX_FAULT_TICKS + 1, 1000),
+            request(
+                ProcessId::Plant,
+                RequestKind::Delay,
+                MAX_FAULT_TICKS + 1,
+                1000,
+            ),
             Request {
                 corruption: 9,
                 ..request(ProcessId::Plant, RequestKind::CorruptSensor, 5, 0)
@@ -302,7 +346,10 @@ mod tests {
             },
         ] {
             assert!(
-                matches!(on.accept(bad), RequestOutcome::Refused(_, RefusalReason::Malformed)),
+                matches!(
+                    on.accept(bad),
+                    RequestOutcome::Refused(_, RefusalReason::Malformed)
+                ),
                 "{bad:?}"
             );
         }

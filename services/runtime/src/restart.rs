@@ -93,7 +93,10 @@ impl PlantResume {
 
     /// Whether every value is finite (a corrupted sample must not be resumed from).
     pub fn is_finite(&self) -> bool {
-        self.pose.iter().chain(&self.velocity).all(|x| x.is_finite())
+        self.pose
+            .iter()
+            .chain(&self.velocity)
+            .all(|x| x.is_finite())
     }
 }
 

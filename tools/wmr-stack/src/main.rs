@@ -75,6 +75,9 @@ fn child_args(args: &ProcessArgs, setup: &wmr_runtime::ProcessSetup) -> Vec<Stri
     } else if let Some(name) = &args.scenario {
         out.extend(["--scenario".to_owned(), name.clone()]);
     }
+    if setup.scenario.runtime.fault_injection {
+        out.push("--fault-injection".to_owned());
+    }
     if let Some(log) = &args.log {
         out.extend(["--log".to_owned(), log.clone()]);
     }
@@ -108,13 +111,28 @@ fn rearm(args: &InstanceArgs) -> anyhow::Result<()> {
         wmr_shared_types::ProcessId::Plant,
         wmr_shared_types::RequestKind::Rearm,
     );
-    wmr_runtime::requests::send_request(&instance, request)?;
-    println!(
-        "wmr-stack: re-arm requested on instance {} (the plant answers with a SafeStopCleared \
-         or RequestRefused event in events.jsonl)",
-        instance.name()
-    );
-    Ok(())
+    let scenario = wmr_config::Scenario::default_scenario()?;
+    let qos = wmr_runtime::TopicQos {
+        logger_buffer_samples: scenario.runtime.logger_buffer_samples,
+    };
+    let answer = wmr_runtime::requests::send_request(
+        &instance,
+        qos,
+        request,
+        std::time::Duration::from_secs(2),
+    )?;
+    match answer {
+        wmr_runtime::requests::Answer::Done => {
+            println!(
+                "wmr-stack: the plant of instance {} re-armed",
+                instance.name()
+            );
+            Ok(())
+        }
+        wmr_runtime::requests::Answer::Refused(reason) => {
+            anyhow::bail!("the plant refused to re-arm: {reason:?} (it is not in safe stop)")
+        }
+    }
 }
 
 /// Removes the resources of dead nodes of this instance (`Node::list` allocates: never in a loop).

@@ -14,7 +14,6 @@
 
 use std::collections::VecDeque;
 use std::os::unix::process::ExitStatusExt;
-use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus};
 use std::time::{Duration, Instant};
 
@@ -79,11 +78,7 @@ impl RestartTracker {
             return Decision::NoRestart { failed };
         }
         let window = self.config.restart_window_s;
-        while self
-            .recent_s
-            .front()
-            .is_some_and(|&t| now_s - t > window)
-        {
+        while self.recent_s.front().is_some_and(|&t| now_s - t > window) {
             self.recent_s.pop_front();
         }
         let done = self.recent_s.len() as u32;
@@ -100,25 +95,6 @@ impl RestartTracker {
     }
 }
 
-/// The process binaries, found next to this executable (or in `$WMR_BIN_DIR`).
-pub fn binary(name: &str) -> anyhow::Result<PathBuf> {
-    let dir = match std::env::var_os("WMR_BIN_DIR") {
-        Some(dir) => PathBuf::from(dir),
-        None => std::env::current_exe()
-            .context("locating wmr-stack's own executable")?
-            .parent()
-            .map(Path::to_path_buf)
-            .context("wmr-stack's executable has no directory")?,
-    };
-    let path = dir.join(name);
-    anyhow::ensure!(
-        path.is_file(),
-        "{} not found (build the workspace: cargo build --release; or set WMR_BIN_DIR)",
-        path.display()
-    );
-    Ok(path)
-}
-
 /// One child process.
 pub struct Process {
     /// `plant`, `controller` or `logger`.
@@ -131,7 +107,7 @@ pub struct Process {
 impl Process {
     fn spawn(name: &'static str, args: &[String]) -> anyhow::Result<Self> {
         let binary_name = format!("wmr-{name}");
-        let child = Command::new(binary(&binary_name)?)
+        let child = Command::new(wmr_runtime::sibling_binary(&binary_name)?)
             .args(args)
             .spawn()
             .with_context(|| format!("starting {binary_name}"))?;
@@ -223,9 +199,7 @@ struct Watch {
 impl Watch {
     fn drain(&mut self) {
         while let Ok(Some(t)) = self.telemetry.receive() {
-            if t.header.has_current_layout()
-                && t.state.flags & controller_state_flags::VALID != 0
-            {
+            if t.header.has_current_layout() && t.state.flags & controller_state_flags::VALID != 0 {
                 self.last_telemetry = Some(*t);
             }
         }
@@ -321,8 +295,7 @@ pub fn supervise(
     let mut run_over = false;
     'supervise: while !shutdown.requested() {
         watch.drain();
-        for index in 0..slots.len() {
-            let slot = &mut slots[index];
+        for slot in &mut slots {
             if let Some((at, attempt)) = slot.restart_at
                 && Instant::now() >= at
             {
@@ -384,8 +357,7 @@ pub fn supervise(
                     );
                     failure = Some(format!(
                         "{} exited with {status} after {restarts} restarts within {} s",
-                        slot.name,
-                        slot.tracker.config.restart_window_s
+                        slot.name, slot.tracker.config.restart_window_s
                     ));
                     break 'supervise;
                 }
@@ -530,7 +502,10 @@ mod tests {
     #[test]
     fn policies_decide_which_exits_restart() {
         let mut never = RestartTracker::new(&policy(RestartPolicy::Never, 5));
-        assert_eq!(never.decide(0.0, true), Decision::NoRestart { failed: true });
+        assert_eq!(
+            never.decide(0.0, true),
+            Decision::NoRestart { failed: true }
+        );
         let mut on_failure = RestartTracker::new(&policy(RestartPolicy::OnFailure, 5));
         assert_eq!(
             on_failure.decide(0.0, false),

@@ -1,0 +1,835 @@
+//! Fault campaigns: a TOML list of faults at given times, each with its expected outcome. The
+//! runner starts the stack (`wmr-stack run`, fault injection enabled), injects the faults, waits
+//! for the end of the run, measures every expectation from the run directory (`events.jsonl`,
+//! `trajectory.csv`, `summary.json`) and writes `verdicts.json`.
+//!
+//! Each fault's window runs from its injection to the next fault's (or the end of the run); its
+//! expectations are measured in that window. Times in events are CLOCK_MONOTONIC ns, the clock
+//! the tool stamps its own injections with.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use serde::{Deserialize, Serialize};
+use wmr_runtime::{Instance, ProcessArgs};
+
+use crate::inject::{self, CorruptionMode, Observer, Target};
+
+/// A campaign file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Campaign {
+    /// Name, for the report.
+    pub name: String,
+    /// Built-in scenario to run (default `paper`); `config` takes a scenario file instead.
+    #[serde(default)]
+    pub scenario: Option<String>,
+    /// Scenario file, relative to the campaign file.
+    #[serde(default)]
+    pub config: Option<PathBuf>,
+    /// Run length, s (> the last fault's time).
+    pub duration_s: f64,
+    /// The faults, in time order.
+    #[serde(rename = "fault")]
+    pub faults: Vec<Fault>,
+}
+
+/// What a fault does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Action {
+    /// `kill -9` of `process`.
+    Kill,
+    /// SIGSTOP of `process` for `for_s`, then SIGCONT.
+    Stop,
+    /// `by_s` of extra compute time in `process`'s loop for `ticks` iterations.
+    Delay,
+    /// `ticks` corrupted sensor samples (`corruption`).
+    Corrupt,
+    /// `cpus` busy threads for `for_s`.
+    Hog,
+}
+
+/// One fault of a campaign.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Fault {
+    /// Name in the report (default: the action and the process).
+    #[serde(default)]
+    pub name: Option<String>,
+    /// Time after the first sensor sample, s.
+    pub at_s: f64,
+    /// The fault.
+    pub action: Action,
+    /// `plant`, `controller` or `logger` (kill, stop, delay).
+    #[serde(default)]
+    pub process: Option<Target>,
+    /// Duration, s (stop, hog).
+    #[serde(default)]
+    pub for_s: Option<f64>,
+    /// Loop iterations (delay, corrupt).
+    #[serde(default)]
+    pub ticks: Option<u64>,
+    /// Extra compute time per iteration, s (delay).
+    #[serde(default)]
+    pub by_s: Option<f64>,
+    /// `nan` or `out-of-range` (corrupt; default nan).
+    #[serde(default)]
+    pub corruption: Option<CorruptionMode>,
+    /// Busy threads (hog; default 2).
+    #[serde(default)]
+    pub cpus: Option<usize>,
+    /// Expected outcome.
+    #[serde(default)]
+    pub expect: Expect,
+}
+
+/// Expected outcome of one fault; every key present is checked.
+#[derive(Debug, Clone, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Expect {
+    /// The plant reaches safe stop within this many ms of the injection.
+    pub safe_stop_within_ms: Option<f64>,
+    /// The plant's own measure (last good command to safe stop) is at most this, ms.
+    pub safe_stop_plant_clock_max_ms: Option<f64>,
+    /// No safe stop at all in the window.
+    pub no_safe_stop: Option<bool>,
+    /// Restarts of the fault's process in the window (0: no restart).
+    pub restarts: Option<u32>,
+    /// The pose error `sqrt(e_x^2 + e_y^2)` is back under `error_below_m` within
+    /// `recovered_within_s` of the injection and stays under it for 0.5 s.
+    pub error_below_m: Option<f64>,
+    /// See `error_below_m`.
+    pub recovered_within_s: Option<f64>,
+    /// The controller reports a sensor fault and its recovery in the window.
+    pub sensor_fault: Option<bool>,
+    /// The controller's first safe output comes at most this many ticks after the first
+    /// corrupted sample.
+    pub safe_output_within_ticks: Option<u64>,
+    /// Overrunning iterations of the process in the window, at least.
+    pub min_overruns: Option<u64>,
+    /// Samples lost on sensor, command and telemetry over the whole run, at most.
+    pub max_lost_samples: Option<u64>,
+}
+
+/// A fault as injected.
+#[derive(Debug, Clone, Serialize)]
+pub struct Injected {
+    /// Report name.
+    pub name: String,
+    /// Its index in the campaign.
+    pub index: usize,
+    /// The process it targeted.
+    pub process: Option<Target>,
+    /// CLOCK_MONOTONIC time of the injection, ns.
+    pub stamp_ns: u64,
+    /// The plant's latest tick at the injection.
+    pub tick: u64,
+    /// The expectations.
+    pub expect: Expect,
+}
+
+/// One line of the verdict table.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Verdict {
+    /// Fault name (or `run`).
+    pub fault: String,
+    /// What was checked.
+    pub check: String,
+    /// The expectation.
+    pub expected: String,
+    /// What was measured.
+    pub measured: String,
+    /// Whether it holds.
+    pub pass: bool,
+}
+
+impl Campaign {
+    /// Reads and checks a campaign file; errors name the key.
+    pub fn from_file(path: &Path) -> anyhow::Result<Self> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let mut campaign: Self = toml::from_str(&text)
+            .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.to_string().trim()))?;
+        if let Some(config) = &campaign.config
+            && config.is_relative()
+        {
+            let base = path.parent().unwrap_or(Path::new("."));
+            campaign.config = Some(base.join(config));
+        }
+        campaign
+            .validate()
+            .with_context(|| path.display().to_string())?;
+        Ok(campaign)
+    }
+
+    fn validate(&self) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.duration_s.is_finite() && self.duration_s > 0.0,
+            "duration_s = {} is not allowed: expected seconds > 0",
+            self.duration_s
+        );
+        let mut previous = 0.0;
+        for (i, f) in self.faults.iter().enumerate() {
+            let key = |k: &str| format!("fault[{i}].{k}");
+            anyhow::ensure!(
+                f.at_s.is_finite() && f.at_s >= previous && f.at_s < self.duration_s,
+                "{} = {} is not allowed: expected faults in time order, before duration_s = {}",
+                key("at_s"),
+                f.at_s,
+                self.duration_s
+            );
+            previous = f.at_s;
+            let needs_process = matches!(f.action, Action::Kill | Action::Stop | Action::Delay);
+            anyhow::ensure!(
+                !needs_process || f.process.is_some(),
+                "{} is missing: {:?} needs plant, controller or logger",
+                key("process"),
+                f.action
+            );
+            if matches!(f.action, Action::Stop | Action::Hog) {
+                let d = f.for_s.unwrap_or(f64::NAN);
+                anyhow::ensure!(
+                    d.is_finite() && d > 0.0 && d <= 60.0,
+                    "{} = {d} is not allowed: expected seconds from 0 to 60",
+                    key("for_s")
+                );
+            }
+            if matches!(f.action, Action::Delay | Action::Corrupt) {
+                let ticks = f.ticks.unwrap_or(0);
+                anyhow::ensure!(
+                    (1..=wmr_runtime::requests::MAX_FAULT_TICKS).contains(&ticks),
+                    "{} = {ticks} is not allowed: expected 1 to {}",
+                    key("ticks"),
+                    wmr_runtime::requests::MAX_FAULT_TICKS
+                );
+            }
+            if f.action == Action::Delay {
+                let by = f.by_s.unwrap_or(f64::NAN);
+                anyhow::ensure!(
+                    by.is_finite() && by > 0.0 && by <= 0.1,
+                    "{} = {by} is not allowed: expected seconds from 0 to 0.1",
+                    key("by_s")
+                );
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Fault {
+    fn label(&self) -> String {
+        self.name.clone().unwrap_or_else(|| {
+            let action = format!("{:?}", self.action).to_lowercase();
+            match self.process {
+                Some(p) => format!("{action} {}", p.name()),
+                None => action,
+            }
+        })
+    }
+}
+
+/// Runs a campaign: the stack, the faults, the verdicts. Returns the verdicts (also written to
+/// `<run_dir>/verdicts.json`).
+pub fn run(
+    campaign: &Campaign,
+    instance: &Instance,
+    run_dir: &Path,
+    log: Option<&str>,
+) -> anyhow::Result<Vec<Verdict>> {
+    std::fs::create_dir_all(run_dir)
+        .with_context(|| format!("creating run directory {}", run_dir.display()))?;
+    let process_args = ProcessArgs {
+        scenario: campaign.scenario.clone(),
+        config: campaign.config.clone(),
+        instance: instance.name().to_owned(),
+        mode: Some(wmr_config::StackMode::Realtime),
+        duration: Some(campaign.duration_s),
+        run_dir: Some(run_dir.to_owned()),
+        fault_injection: true,
+        log: log.map(str::to_owned),
+    };
+    let setup = process_args.resolve()?;
+    let mut stack_args = vec![
+        "run".to_owned(),
+        "--instance".to_owned(),
+        instance.name().to_owned(),
+        "--duration".to_owned(),
+        campaign.duration_s.to_string(),
+        "--run-dir".to_owned(),
+        run_dir.display().to_string(),
+        "--mode".to_owned(),
+        "realtime".to_owned(),
+        "--fault-injection".to_owned(),
+    ];
+    if let Some(config) = &campaign.config {
+        stack_args.extend(["--config".to_owned(), config.display().to_string()]);
+    } else if let Some(scenario) = &campaign.scenario {
+        stack_args.extend(["--scenario".to_owned(), scenario.clone()]);
+    }
+    if let Some(log) = log {
+        stack_args.extend(["--log".to_owned(), log.to_owned()]);
+    }
+    let mut stack = Command::new(wmr_runtime::sibling_binary("wmr-stack")?)
+        .args(&stack_args)
+        .spawn()
+        .context("starting wmr-stack")?;
+    let result = inject_all(campaign, instance, &setup, &mut stack);
+    // Whatever happened, the stack must not outlive the campaign.
+    let status = match stack.try_wait().context("waiting for wmr-stack")? {
+        Some(status) => status,
+        None => {
+            let deadline = Instant::now() + Duration::from_secs_f64(campaign.duration_s + 30.0);
+            loop {
+                if let Some(status) = stack.try_wait().context("waiting for wmr-stack")? {
+                    break status;
+                }
+                if Instant::now() > deadline {
+                    let _ = stack.kill();
+                    break stack.wait().context("reaping wmr-stack")?;
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        }
+    };
+    let injected = result?;
+    std::fs::write(
+        run_dir.join("faults.json"),
+        serde_json::to_string_pretty(&injected).context("encoding faults.json")? + "\n",
+    )
+    .context("writing faults.json")?;
+    let run = RunFiles::read(run_dir)?;
+    let mut verdicts = evaluate(&injected, &run, setup.scenario.timing.period_s);
+    verdicts.push(Verdict {
+        fault: "run".to_owned(),
+        check: "stack exit".to_owned(),
+        expected: "exit code 0".to_owned(),
+        measured: status.to_string(),
+        pass: status.success(),
+    });
+    let report = serde_json::json!({
+        "campaign": campaign.name,
+        "instance": instance.name(),
+        "run_dir": run_dir,
+        "passed": verdicts.iter().all(|v| v.pass),
+        "verdicts": verdicts,
+    });
+    std::fs::write(
+        run_dir.join("verdicts.json"),
+        serde_json::to_string_pretty(&report).context("encoding verdicts.json")? + "\n",
+    )
+    .context("writing verdicts.json")?;
+    Ok(verdicts)
+}
+
+fn inject_all(
+    campaign: &Campaign,
+    instance: &Instance,
+    setup: &wmr_runtime::ProcessSetup,
+    stack: &mut std::process::Child,
+) -> anyhow::Result<Vec<Injected>> {
+    // The stack's topics exist once its logger runs: connect, then wait for the first sample.
+    let started = Instant::now();
+    let timeout = Duration::from_secs_f64(setup.scenario.runtime.startup_timeout_s + 10.0);
+    let mut observer = loop {
+        if let Some(status) = stack.try_wait().context("waiting for wmr-stack")? {
+            anyhow::bail!("wmr-stack exited at start-up with {status}");
+        }
+        if started.elapsed() > timeout {
+            anyhow::bail!("the stack did not start within {timeout:?}");
+        }
+        if inject::find_pids(instance.name(), Target::Logger)?.is_empty() {
+            std::thread::sleep(Duration::from_millis(20));
+            continue;
+        }
+        match Observer::new(instance, setup.qos) {
+            Ok(observer) => break observer,
+            Err(_) => std::thread::sleep(Duration::from_millis(20)),
+        }
+    };
+    while observer.latest_tick().is_none() {
+        if let Some(status) = stack.try_wait().context("waiting for wmr-stack")? {
+            anyhow::bail!("wmr-stack exited at start-up with {status}");
+        }
+        anyhow::ensure!(
+            started.elapsed() < timeout,
+            "no sensor sample within {timeout:?}"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let t0 = Instant::now();
+    let mut injected = Vec::new();
+    let mut hogs = Vec::new();
+    for (index, fault) in campaign.faults.iter().enumerate() {
+        let at = Duration::from_secs_f64(fault.at_s);
+        while t0.elapsed() < at {
+            let _ = observer.latest_tick();
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        let subject = fault.process.map(Target::id);
+        let (stamp_ns, tick) = observer.mark(index as u64, subject, [fault.at_s, 0.0]);
+        let name = fault.label();
+        tracing::info!(fault = %name, tick, "injecting");
+        let outcome = match fault.action {
+            Action::Kill => fault
+                .process
+                .context("kill needs a process")
+                .and_then(|p| inject::kill(instance.name(), p)),
+            Action::Stop => fault.process.context("stop needs a process").and_then(|p| {
+                inject::stop(
+                    instance.name(),
+                    p,
+                    Duration::from_secs_f64(fault.for_s.unwrap_or(0.05)),
+                )
+            }),
+            Action::Delay => fault
+                .process
+                .context("delay needs a process")
+                .and_then(|p| {
+                    inject::delay(
+                        instance,
+                        setup.qos,
+                        p,
+                        fault.ticks.unwrap_or(1),
+                        Duration::from_secs_f64(fault.by_s.unwrap_or(0.001)),
+                    )
+                }),
+            Action::Corrupt => inject::corrupt(
+                instance,
+                setup.qos,
+                fault.ticks.unwrap_or(1),
+                fault.corruption.unwrap_or(CorruptionMode::Nan),
+            ),
+            Action::Hog => {
+                hogs.extend(inject::hog(
+                    fault.cpus.unwrap_or(2),
+                    Duration::from_secs_f64(fault.for_s.unwrap_or(1.0)),
+                ));
+                Ok(())
+            }
+        };
+        if let Err(e) = outcome {
+            tracing::error!(fault = %name, "injection failed: {e:#}");
+        }
+        injected.push(Injected {
+            name,
+            index,
+            process: fault.process,
+            stamp_ns,
+            tick,
+            expect: fault.expect.clone(),
+        });
+    }
+    for hog in hogs {
+        let _ = hog.join();
+    }
+    Ok(injected)
+}
+
+/// What the evaluation reads from a run directory.
+#[derive(Debug, Default)]
+pub struct RunFiles {
+    /// `events.jsonl`, one value per line.
+    pub events: Vec<serde_json::Value>,
+    /// `(t_s, pose error norm_m)` per trajectory row.
+    pub errors: Vec<(f64, f64)>,
+    /// `summary.json` (Null when missing).
+    pub summary: serde_json::Value,
+}
+
+impl RunFiles {
+    /// Reads the run directory.
+    pub fn read(dir: &Path) -> anyhow::Result<Self> {
+        let events_path = dir.join("events.jsonl");
+        let events = std::fs::read_to_string(&events_path)
+            .with_context(|| format!("reading {}", events_path.display()))?
+            .lines()
+            .filter_map(|line| serde_json::from_str(line).ok())
+            .collect();
+        #[derive(Deserialize)]
+        struct Row {
+            t: f64,
+            e_x: f64,
+            e_y: f64,
+        }
+        let trajectory = dir.join("trajectory.csv");
+        let mut reader = csv::Reader::from_path(&trajectory)
+            .with_context(|| format!("reading {}", trajectory.display()))?;
+        let errors = reader
+            .deserialize::<Row>()
+            .filter_map(Result::ok)
+            .map(|r| (r.t, r.e_x.hypot(r.e_y)))
+            .collect();
+        let summary = std::fs::read_to_string(dir.join("summary.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .unwrap_or(serde_json::Value::Null);
+        Ok(Self {
+            events,
+            errors,
+            summary,
+        })
+    }
+}
+
+fn field<'a>(event: &'a serde_json::Value, key: &str) -> &'a serde_json::Value {
+    &event[key]
+}
+
+fn is(event: &serde_json::Value, source: &str, kind: &str) -> bool {
+    field(event, "source") == source && field(event, "kind") == kind
+}
+
+/// Measures every expectation of every injected fault in `run` (pure; unit-tested).
+pub fn evaluate(injected: &[Injected], run: &RunFiles, period_s: f64) -> Vec<Verdict> {
+    let mut verdicts = Vec::new();
+    let stamp = |e: &serde_json::Value| field(e, "stamp_ns").as_u64().unwrap_or(0);
+    for (i, fault) in injected.iter().enumerate() {
+        let end_ns = injected.get(i + 1).map_or(u64::MAX, |next| next.stamp_ns);
+        let window: Vec<&serde_json::Value> = run
+            .events
+            .iter()
+            .filter(|e| (fault.stamp_ns..end_ns).contains(&stamp(e)))
+            .collect();
+        let mut verdict = |check: &str, expected: String, measured: String, pass: bool| {
+            verdicts.push(Verdict {
+                fault: fault.name.clone(),
+                check: check.to_owned(),
+                expected,
+                measured,
+                pass,
+            });
+        };
+        let x = &fault.expect;
+        let safe_stop = window.iter().find(|e| is(e, "plant", "SafeStopEntered"));
+        if let Some(limit) = x.safe_stop_within_ms {
+            let measured = safe_stop.map(|e| (stamp(e) - fault.stamp_ns) as f64 / 1e6);
+            verdict(
+                "safe stop after the fault",
+                format!("within {limit} ms"),
+                measured.map_or("none".to_owned(), |ms| format!("{ms:.1} ms")),
+                measured.is_some_and(|ms| ms <= limit),
+            );
+        }
+        if let Some(limit) = x.safe_stop_plant_clock_max_ms {
+            let measured = safe_stop.and_then(|e| field(e, "count").as_u64());
+            verdict(
+                "last good command to safe stop (plant clock)",
+                format!("at most {limit} ms"),
+                measured.map_or("none".to_owned(), |ns| format!("{:.1} ms", ns as f64 / 1e6)),
+                measured.is_some_and(|ns| ns as f64 / 1e6 <= limit),
+            );
+        }
+        if x.no_safe_stop == Some(true) {
+            let n = window
+                .iter()
+                .filter(|e| is(e, "plant", "SafeStopEntered"))
+                .count();
+            verdict(
+                "no safe stop",
+                "0 safe stops".to_owned(),
+                format!("{n} safe stops"),
+                n == 0,
+            );
+        }
+        if let Some(expected) = x.restarts {
+            let name = fault.process.map_or("", Target::name);
+            let n = window
+                .iter()
+                .filter(|e| is(e, "supervisor", "ProcessRestarted") && field(e, "subject") == name)
+                .count();
+            verdict(
+                "restarts",
+                format!("{expected} restarts of {name}"),
+                format!("{n}"),
+                n == expected as usize,
+            );
+        }
+        if let (Some(limit_m), Some(within_s)) = (x.error_below_m, x.recovered_within_s) {
+            let start_s = fault.tick as f64 * period_s;
+            let end_s = injected
+                .get(i + 1)
+                .map_or(f64::INFINITY, |next| next.tick as f64 * period_s);
+            let (recovered, peak) = recovery(&run.errors, start_s, end_s, limit_m);
+            verdict(
+                "tracking error recovers",
+                format!("under {limit_m} m within {within_s} s"),
+                match recovered {
+                    Some(s) => format!("after {s:.3} s (peak {peak:.4} m)"),
+                    None => format!("not recovered (peak {peak:.4} m)"),
+                },
+                recovered.is_some_and(|s| s <= within_s),
+            );
+        }
+        if x.sensor_fault == Some(true) {
+            let fault_seen = window.iter().any(|e| is(e, "controller", "SensorFault"));
+            let recovered = window
+                .iter()
+                .any(|e| is(e, "controller", "SensorRecovered"));
+            verdict(
+                "controller sensor fault and recovery",
+                "SensorFault then SensorRecovered".to_owned(),
+                format!("fault {fault_seen}, recovered {recovered}"),
+                fault_seen && recovered,
+            );
+        }
+        if let Some(limit) = x.safe_output_within_ticks {
+            let first_bad = window
+                .iter()
+                .find(|e| is(e, "plant", "FaultInjected"))
+                .and_then(|e| field(e, "tick").as_u64());
+            let reaction = window
+                .iter()
+                .find(|e| is(e, "controller", "SensorFault"))
+                .and_then(|e| field(e, "tick").as_u64());
+            let measured = first_bad
+                .zip(reaction)
+                .map(|(bad, safe)| safe.saturating_sub(bad));
+            verdict(
+                "safe output after corrupted samples",
+                format!("within {limit} ticks"),
+                measured.map_or("none".to_owned(), |t| format!("{t} ticks")),
+                measured.is_some_and(|t| t <= limit),
+            );
+        }
+        if let Some(min) = x.min_overruns {
+            let name = fault.process.map_or("", Target::name);
+            let n: u64 = window
+                .iter()
+                .filter(|e| is(e, name, "Overrun"))
+                .filter_map(|e| field(e, "count").as_u64())
+                .sum();
+            verdict(
+                "overruns counted",
+                format!("at least {min}"),
+                format!("{n}"),
+                n >= min,
+            );
+        }
+        if let Some(max) = x.max_lost_samples {
+            let lost: u64 = ["sensor", "command", "telemetry"]
+                .iter()
+                .filter_map(|t| run.summary["samples"][t]["lost"].as_u64())
+                .sum();
+            verdict(
+                "samples lost over the run",
+                format!("at most {max}"),
+                format!("{lost}"),
+                lost <= max && !run.summary.is_null(),
+            );
+        }
+    }
+    // Exact accounting: published = logged + lost on every topic.
+    if let Some(samples) = run.summary["samples"].as_object() {
+        for (topic, c) in samples {
+            let n = |k: &str| c[k].as_u64().unwrap_or(0);
+            verdicts.push(Verdict {
+                fault: "run".to_owned(),
+                check: format!("{topic} accounting"),
+                expected: "published = logged + lost".to_owned(),
+                measured: format!("{} = {} + {}", n("published"), n("logged"), n("lost")),
+                pass: n("published") == n("logged") + n("lost"),
+            });
+        }
+    } else {
+        verdicts.push(Verdict {
+            fault: "run".to_owned(),
+            check: "summary.json".to_owned(),
+            expected: "written".to_owned(),
+            measured: "missing".to_owned(),
+            pass: false,
+        });
+    }
+    verdicts
+}
+
+/// Seconds after `start_s` when the error got under `limit_m` and stayed under it for 0.5 s (or
+/// until `end_s`), and the peak error in `[start_s, end_s)`.
+fn recovery(errors: &[(f64, f64)], start_s: f64, end_s: f64, limit_m: f64) -> (Option<f64>, f64) {
+    let window: Vec<(f64, f64)> = errors
+        .iter()
+        .copied()
+        .filter(|(t, _)| *t >= start_s && *t < end_s)
+        .collect();
+    let peak = window.iter().map(|(_, e)| *e).fold(0.0, f64::max);
+    let mut candidate: Option<f64> = None;
+    for (t, e) in &window {
+        if *e < limit_m {
+            let since = *candidate.get_or_insert(*t);
+            if t - since >= 0.5 {
+                return (Some(since - start_s), peak);
+            }
+        } else {
+            candidate = None;
+        }
+    }
+    // Under the limit up to the end of the window (shorter than 0.5 s after recovery).
+    (candidate.map(|since| since - start_s), peak)
+}
+
+/// Prints the verdict table.
+pub fn print_table(verdicts: &[Verdict]) {
+    println!(
+        "{:<24} {:<44} {:<30} {:<32} result",
+        "fault", "check", "expected", "measured"
+    );
+    for v in verdicts {
+        println!(
+            "{:<24} {:<44} {:<30} {:<32} {}",
+            v.fault,
+            v.check,
+            v.expected,
+            v.measured,
+            if v.pass { "pass" } else { "FAIL" }
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn injected(name: &str, stamp_ns: u64, tick: u64, process: Target, expect: Expect) -> Injected {
+        Injected {
+            name: name.to_owned(),
+            index: 0,
+            process: Some(process),
+            stamp_ns,
+            tick,
+            expect,
+        }
+    }
+
+    fn run_files() -> RunFiles {
+        let events = vec![
+            json!({"source":"plant","kind":"SafeStopEntered","stamp_ns":1_045_000_000u64,"count":41_000_000u64,"tick":1041}),
+            json!({"source":"supervisor","kind":"ProcessRestarted","subject":"controller","stamp_ns":1_001_000_000u64,"tick":1001}),
+            json!({"source":"controller","kind":"Overrun","stamp_ns":5_100_000_000u64,"count":60,"tick":5100}),
+        ];
+        // The error jumps to 0.3 m at 1 s and is back under 0.05 m from 1.8 s.
+        let errors = (0..4000)
+            .map(|k| {
+                let t = k as f64 * 1e-3;
+                (t, if (1.0..1.8).contains(&t) { 0.3 } else { 0.01 })
+            })
+            .collect();
+        let summary = json!({"samples": {
+            "sensor": {"published": 10, "logged": 8, "lost": 2},
+            "telemetry": {"published": 10, "logged": 10, "lost": 0},
+        }});
+        RunFiles {
+            events,
+            errors,
+            summary,
+        }
+    }
+
+    #[test]
+    fn verdicts_are_measured_from_the_run_files() {
+        let kill = injected(
+            "kill controller",
+            1_000_000_000,
+            1000,
+            Target::Controller,
+            Expect {
+                safe_stop_within_ms: Some(60.0),
+                safe_stop_plant_clock_max_ms: Some(42.0),
+                restarts: Some(1),
+                error_below_m: Some(0.05),
+                recovered_within_s: Some(1.0),
+                max_lost_samples: Some(1),
+                ..Expect::default()
+            },
+        );
+        let delay = injected(
+            "delay controller",
+            5_000_000_000,
+            5000,
+            Target::Controller,
+            Expect {
+                min_overruns: Some(50),
+                no_safe_stop: Some(true),
+                ..Expect::default()
+            },
+        );
+        let verdicts = evaluate(&[kill, delay], &run_files(), 1e-3);
+        let find = |check: &str| {
+            verdicts
+                .iter()
+                .find(|v| v.check.starts_with(check))
+                .unwrap()
+        };
+        assert!(find("safe stop after").pass);
+        assert_eq!(find("safe stop after").measured, "45.0 ms");
+        assert!(find("last good command").pass);
+        assert!(find("restarts").pass);
+        let recovery = find("tracking error");
+        assert!(recovery.pass, "{recovery:?}");
+        assert!(
+            recovery.measured.starts_with("after 0.800 s"),
+            "{recovery:?}"
+        );
+        // 2 samples lost on the sensor topic: more than the 1 allowed.
+        assert!(!find("samples lost").pass);
+        assert!(find("overruns").pass);
+        assert!(
+            find("no safe stop").pass,
+            "the safe stop is in the first window"
+        );
+        assert!(find("sensor accounting").pass);
+        assert!(find("telemetry accounting").pass);
+    }
+
+    #[test]
+    fn missing_outcomes_fail() {
+        let kill = injected(
+            "kill plant",
+            9_000_000_000,
+            9000,
+            Target::Plant,
+            Expect {
+                safe_stop_within_ms: Some(60.0),
+                sensor_fault: Some(true),
+                restarts: Some(1),
+                ..Expect::default()
+            },
+        );
+        let verdicts = evaluate(&[kill], &run_files(), 1e-3);
+        assert!(
+            verdicts
+                .iter()
+                .filter(|v| v.fault == "kill plant")
+                .all(|v| !v.pass)
+        );
+    }
+
+    #[test]
+    fn campaign_errors_name_the_key() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        std::fs::write(
+            &path,
+            "name = 'x'\nduration_s = 10\n[[fault]]\nat_s = 1\naction = 'delay'\nprocess = 'controller'\nticks = 10\n",
+        )
+        .unwrap();
+        let e = format!("{:#}", Campaign::from_file(&path).unwrap_err());
+        assert!(e.contains("fault[0].by_s"), "{e}");
+        std::fs::write(
+            &path,
+            "name = 'x'\nduration_s = 10\n[[fault]]\nat_s = 11\naction = 'hog'\nfor_s = 1\n",
+        )
+        .unwrap();
+        let e = format!("{:#}", Campaign::from_file(&path).unwrap_err());
+        assert!(e.contains("fault[0].at_s"), "{e}");
+        std::fs::write(
+            &path,
+            "name = 'x'\nduration_s = 10\n[[fault]]\nat_s = 1\naction = 'explode'\n",
+        )
+        .unwrap();
+        let e = format!("{:#}", Campaign::from_file(&path).unwrap_err());
+        assert!(e.contains("explode"), "{e}");
+    }
+}

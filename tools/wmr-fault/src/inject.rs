@@ -1,0 +1,333 @@
+//! One-shot faults on a running instance: signals to its processes, requests to its loops, CPU
+//! load, and the event that marks each fault in the run's log.
+
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use iceoryx2::prelude::*;
+use wmr_runtime::requests::{Answer, RefusalReason, new_request, send_request};
+use wmr_runtime::{Instance, Topic, TopicQos, monotonic_ns, open_topic};
+use wmr_shared_types::{Corruption, Event, EventKind, ProcessId as Pid, RequestKind, SensorSample};
+
+/// A process of the stack, as named on the command line.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Deserialize, serde::Serialize,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum Target {
+    /// The plant / sensor emulator.
+    Plant,
+    /// The controller.
+    Controller,
+    /// The logger.
+    Logger,
+}
+
+impl Target {
+    /// The process's name (`wmr-<name>` is its binary).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Plant => "plant",
+            Self::Controller => "controller",
+            Self::Logger => "logger",
+        }
+    }
+
+    /// Its process id in messages.
+    pub fn id(self) -> Pid {
+        match self {
+            Self::Plant => Pid::Plant,
+            Self::Controller => Pid::Controller,
+            Self::Logger => Pid::Logger,
+        }
+    }
+}
+
+/// How `corrupt` corrupts the samples.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Deserialize, serde::Serialize,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum CorruptionMode {
+    /// NaN pose and velocity.
+    Nan,
+    /// Finite values far out of range.
+    OutOfRange,
+}
+
+impl CorruptionMode {
+    fn code(self) -> Corruption {
+        match self {
+            Self::Nan => Corruption::NotANumber,
+            Self::OutOfRange => Corruption::OutOfRange,
+        }
+    }
+}
+
+/// Parses `1.5ms`, `500us`, `2s`, `100ns` (a number and a unit).
+pub fn parse_duration(text: &str) -> Result<Duration, String> {
+    let text = text.trim();
+    let split = text
+        .find(|c: char| c.is_ascii_alphabetic())
+        .ok_or_else(|| format!("`{text}`: expected a number and a unit (ns, us, ms, s)"))?;
+    let (number, unit) = text.split_at(split);
+    let value: f64 = number
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{text}`: `{number}` is not a number"))?;
+    let scale = match unit {
+        "ns" => 1e-9,
+        "us" => 1e-6,
+        "ms" => 1e-3,
+        "s" => 1.0,
+        other => {
+            return Err(format!(
+                "`{text}`: unit `{other}` is not one of ns, us, ms, s"
+            ));
+        }
+    };
+    let seconds = value * scale;
+    if !(seconds.is_finite() && (0.0..=3600.0).contains(&seconds)) {
+        return Err(format!("`{text}`: expected a duration from 0 to 1 h"));
+    }
+    Ok(Duration::from_secs_f64(seconds))
+}
+
+/// The pids of `wmr-<process>` processes started with `--instance <instance>` (from /proc).
+pub fn find_pids(instance: &str, process: Target) -> anyhow::Result<Vec<libc::pid_t>> {
+    let binary = format!("wmr-{}", process.name());
+    let mut pids = Vec::new();
+    for entry in std::fs::read_dir("/proc").context("listing /proc")? {
+        let Ok(entry) = entry else { continue };
+        let Some(pid) = entry
+            .file_name()
+            .to_str()
+            .and_then(|n| n.parse::<libc::pid_t>().ok())
+        else {
+            continue;
+        };
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<&[u8]> = cmdline.split(|b| *b == 0).collect();
+        let is_binary = args.first().is_some_and(|arg0| {
+            std::path::Path::new(std::ffi::OsStr::new(
+                std::str::from_utf8(arg0).unwrap_or_default(),
+            ))
+            .file_name()
+            .is_some_and(|name| name == binary.as_str())
+        });
+        let on_instance = args
+            .windows(2)
+            .any(|w| w[0] == b"--instance" && w[1] == instance.as_bytes());
+        let default_instance =
+            instance == wmr_runtime::DEFAULT_INSTANCE && !args.iter().any(|a| *a == b"--instance");
+        if is_binary && (on_instance || default_instance) {
+            pids.push(pid);
+        }
+    }
+    Ok(pids)
+}
+
+fn signal_all(instance: &str, process: Target, signal: libc::c_int) -> anyhow::Result<usize> {
+    let pids = find_pids(instance, process)?;
+    anyhow::ensure!(
+        !pids.is_empty(),
+        "no wmr-{} process runs on instance {instance}",
+        process.name()
+    );
+    for pid in &pids {
+        // SAFETY: kill(2) with a pid read from /proc; a vanished pid gives ESRCH, nothing else.
+        if unsafe { libc::kill(*pid, signal) } != 0 {
+            anyhow::bail!(
+                "cannot signal wmr-{} (pid {pid}): {}",
+                process.name(),
+                std::io::Error::last_os_error()
+            );
+        }
+    }
+    Ok(pids.len())
+}
+
+/// `kill -9` of the process.
+pub fn kill(instance: &str, process: Target) -> anyhow::Result<()> {
+    signal_all(instance, process, libc::SIGKILL).map(|_| ())
+}
+
+/// SIGSTOP, `duration`, SIGCONT.
+pub fn stop(instance: &str, process: Target, duration: Duration) -> anyhow::Result<()> {
+    signal_all(instance, process, libc::SIGSTOP)?;
+    std::thread::sleep(duration);
+    signal_all(instance, process, libc::SIGCONT).map(|_| ())
+}
+
+/// How long a request waits for the loop's answer.
+const ANSWER_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// Sends `request` and turns a refusal into an error that says why.
+fn request(
+    instance: &Instance,
+    qos: TopicQos,
+    request: wmr_shared_types::Request,
+) -> anyhow::Result<()> {
+    match send_request(instance, qos, request, ANSWER_TIMEOUT)? {
+        Answer::Done => Ok(()),
+        Answer::Refused(Some(RefusalReason::FaultInjectionDisabled)) => anyhow::bail!(
+            "refused: fault injection is disabled on instance {} (start the stack with \
+             --fault-injection or runtime.fault_injection = true)",
+            instance.name()
+        ),
+        Answer::Refused(reason) => anyhow::bail!("refused by the target: {reason:?}"),
+    }
+}
+
+/// Extra compute time in the loop of `process` for `ticks` iterations.
+pub fn delay(
+    instance: &Instance,
+    qos: TopicQos,
+    process: Target,
+    ticks: u64,
+    by: Duration,
+) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        process != Target::Logger,
+        "delay: only the loops (plant, controller) take delay requests"
+    );
+    let request = wmr_shared_types::Request {
+        ticks,
+        delay_ns: u64::try_from(by.as_nanos()).unwrap_or(u64::MAX),
+        ..new_request(Pid::FaultInjector, 1, process.id(), RequestKind::Delay)
+    };
+    self::request(instance, qos, request)
+}
+
+/// `ticks` corrupted sensor samples from the plant.
+pub fn corrupt(
+    instance: &Instance,
+    qos: TopicQos,
+    ticks: u64,
+    mode: CorruptionMode,
+) -> anyhow::Result<()> {
+    let request = wmr_shared_types::Request {
+        ticks,
+        corruption: mode.code() as u32,
+        ..new_request(
+            Pid::FaultInjector,
+            1,
+            Pid::Plant,
+            RequestKind::CorruptSensor,
+        )
+    };
+    self::request(instance, qos, request)
+}
+
+/// `cpus` busy threads for `duration` (SCHED_OTHER, not pinned); returns their handles.
+pub fn hog(cpus: usize, duration: Duration) -> Vec<std::thread::JoinHandle<()>> {
+    (0..cpus)
+        .map(|_| {
+            std::thread::spawn(move || {
+                let end = Instant::now() + duration;
+                let mut x = 0u64;
+                while Instant::now() < end {
+                    for _ in 0..10_000 {
+                        x = std::hint::black_box(
+                            x.wrapping_mul(6364136223846793005).wrapping_add(1),
+                        );
+                    }
+                }
+            })
+        })
+        .collect()
+}
+
+/// The tool's view of a running instance: the plant's latest tick, and an events publisher
+/// that marks each fault in the run's log.
+pub struct Observer {
+    _node: Node<ipc::Service>,
+    sensor: iceoryx2::port::subscriber::Subscriber<ipc::Service, SensorSample, ()>,
+    events: iceoryx2::port::publisher::Publisher<ipc::Service, Event, ()>,
+    event_seq: u64,
+    latest_tick: Option<u64>,
+}
+
+impl Observer {
+    /// Connects to `instance` (topics opened with `qos`, the instance's own).
+    pub fn new(instance: &Instance, qos: TopicQos) -> anyhow::Result<Self> {
+        let node = instance.node("fault")?;
+        let sensor = open_topic::<SensorSample>(&node, instance, Topic::Sensor, qos)?
+            .subscriber_builder()
+            .buffer_size(4)
+            .create()
+            .map_err(|e| anyhow::anyhow!("sensor subscriber: {e:?}"))?;
+        let events = open_topic::<Event>(&node, instance, Topic::Events, qos)?
+            .publisher_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("events publisher: {e:?}"))?;
+        Ok(Self {
+            _node: node,
+            sensor,
+            events,
+            event_seq: 0,
+            latest_tick: None,
+        })
+    }
+
+    /// The plant's latest tick seen so far.
+    pub fn latest_tick(&mut self) -> Option<u64> {
+        while let Ok(Some(sample)) = self.sensor.receive() {
+            self.latest_tick = Some(sample.tick);
+        }
+        self.latest_tick
+    }
+
+    /// Publishes the `FaultInjected` event of fault number `index` (`count`), about `subject`.
+    /// Returns its time stamp (CLOCK_MONOTONIC, ns, the clock of every event) and tick.
+    pub fn mark(&mut self, index: u64, subject: Option<Pid>, value: [f64; 2]) -> (u64, u64) {
+        let tick = self.latest_tick().unwrap_or(0);
+        self.event_seq += 1;
+        let stamp_ns = monotonic_ns();
+        let mut event = Event::new(
+            Pid::FaultInjector,
+            self.event_seq,
+            stamp_ns,
+            EventKind::FaultInjected,
+            tick,
+            index,
+            value,
+        );
+        if let Some(subject) = subject {
+            event = event.about(subject);
+        }
+        let _ = self.events.send_copy(event);
+        (stamp_ns, tick)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn durations_parse_with_units_and_errors_say_why() {
+        assert_eq!(
+            parse_duration("1.5ms").unwrap(),
+            Duration::from_micros(1500)
+        );
+        assert_eq!(parse_duration("500us").unwrap(), Duration::from_micros(500));
+        assert_eq!(parse_duration("2s").unwrap(), Duration::from_secs(2));
+        assert_eq!(parse_duration("100ns").unwrap(), Duration::from_nanos(100));
+        assert!(parse_duration("5").unwrap_err().contains("unit"));
+        assert!(parse_duration("5h").unwrap_err().contains("`h`"));
+        assert!(parse_duration("x ms").unwrap_err().contains("not a number"));
+        assert!(parse_duration("-1s").unwrap_err().contains("from 0"));
+    }
+
+    #[test]
+    fn find_pids_sees_no_process_on_an_unused_instance() {
+        assert!(
+            find_pids("no-such-instance-xyz", Target::Controller)
+                .unwrap()
+                .is_empty()
+        );
+    }
+}

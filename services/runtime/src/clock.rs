@@ -59,7 +59,9 @@ impl Wake {
 ///
 /// Overrun policy: after a late wake-up that passed whole periods, the skipped deadlines are not
 /// replayed; the next deadline is the first one still in the future, and `skipped` says how many
-/// were passed over (never a burst of catch-up iterations).
+/// were passed over (never a burst of catch-up iterations). A deadline passed by less than one
+/// period when the previous iteration ends is served at once, late: an iteration of 1.5 periods
+/// of work runs about twice every three deadlines.
 #[derive(Debug, Clone)]
 pub struct PeriodicTimer {
     start_ns: u64,

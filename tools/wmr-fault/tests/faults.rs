@@ -1,0 +1,553 @@
+//! Issue 4's "must be shown": every fault leads to its safe state, an event, and recovery, shown
+//! on the real stack (three processes, iceoryx2, the supervisor) through `wmr-fault campaign`.
+//!
+//! The tests run one at a time (a lock): each starts a whole stack at SCHED_FIFO, and two of them
+//! at once on a 2-vCPU machine would make each other's faults. Bounds are generous; the measured
+//! figures are printed and written to each run's `verdicts.json`.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+static ONE_STACK_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn instance(test: &str) -> String {
+    format!("f{}-{test}", std::process::id())
+}
+
+/// The events of a run directory.
+fn events(dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join("events.jsonl"))
+        .expect("events.jsonl")
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("event parses"))
+        .collect()
+}
+
+fn of<'a>(
+    events: &'a [serde_json::Value],
+    source: &'a str,
+    kind: &'a str,
+) -> impl Iterator<Item = &'a serde_json::Value> + 'a {
+    events
+        .iter()
+        .filter(move |e| e["source"] == source && e["kind"] == kind)
+}
+
+fn summary(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).expect("summary"))
+        .expect("summary parses")
+}
+
+/// `(t_s, gamma1, |e|)` per trajectory row.
+fn trajectory(dir: &Path) -> Vec<(f64, f64, f64)> {
+    let mut reader = csv::Reader::from_path(dir.join("trajectory.csv")).expect("trajectory.csv");
+    reader
+        .deserialize::<std::collections::HashMap<String, f64>>()
+        .map(|row| {
+            let row = row.expect("row parses");
+            (row["t"], row["gamma1"], row["e_x"].hypot(row["e_y"]))
+        })
+        .collect()
+}
+
+/// Runs a campaign of `faults` (TOML `[[fault]]` tables) over `duration_s`; returns the run
+/// directory (kept in a temporary directory) and whether every verdict passed.
+fn campaign(
+    test: &str,
+    duration_s: f64,
+    scenario_toml: Option<&str>,
+    faults: &str,
+) -> (tempfile::TempDir, PathBuf, serde_json::Value) {
+    let dir = tempfile::tempdir().unwrap();
+    let mut text = format!("name = '{test}'\nduration_s = {duration_s}\n");
+    if let Some(scenario) = scenario_toml {
+        std::fs::write(dir.path().join("scenario.toml"), scenario).unwrap();
+        text.push_str("config = 'scenario.toml'\n");
+    }
+    text.push_str(faults);
+    let file = dir.path().join("campaign.toml");
+    std::fs::write(&file, text).unwrap();
+    let run_dir = dir.path().join("run");
+    let output = Command::new(env!("CARGO_BIN_EXE_wmr-fault"))
+        .args(["--instance", &instance(test), "--log", "warn", "campaign"])
+        .arg(&file)
+        .arg("--run-dir")
+        .arg(&run_dir)
+        .output()
+        .expect("wmr-fault starts");
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    println!("{stdout}\n{}", String::from_utf8_lossy(&output.stderr));
+    let verdicts: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run_dir.join("verdicts.json")).expect("verdicts.json written"),
+    )
+    .expect("verdicts parse");
+    assert_eq!(
+        output.status.success(),
+        verdicts["passed"] == true,
+        "the exit code says what the verdicts say"
+    );
+    (dir, run_dir, verdicts)
+}
+
+fn assert_passed(verdicts: &serde_json::Value) {
+    let failed: Vec<_> = verdicts["verdicts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|v| v["pass"] != true)
+        .collect();
+    assert!(failed.is_empty(), "failed checks: {failed:#?}");
+}
+
+/// Kills every process of `instance` (the launcher included) with SIGKILL.
+fn kill_all(instance: &str) {
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<&[u8]> = cmdline.split(|b| *b == 0).collect();
+        let ours = args.first().is_some_and(|a| {
+            let a = String::from_utf8_lossy(a);
+            ["wmr-stack", "wmr-plant", "wmr-controller", "wmr-logger"]
+                .iter()
+                .any(|b| a.ends_with(b))
+        });
+        let on_instance = args
+            .windows(2)
+            .any(|w| w[0] == b"--instance" && w[1] == instance.as_bytes());
+        if ours
+            && on_instance
+            && let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>()
+        {
+            // SAFETY: kill(2) on a pid read from /proc.
+            unsafe { libc::kill(pid, libc::SIGKILL) };
+        }
+    }
+}
+
+#[test]
+fn kill_controller_safe_stop_restart_and_warm_vs_cold_recovery() {
+    let _one = ONE_STACK_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    let fault = "[[fault]]\nat_s = 2.0\naction = 'kill'\nprocess = 'controller'\n\
+                 [fault.expect]\nsafe_stop_plant_clock_max_ms = 60.0\nrestarts = 1\n\
+                 error_below_m = 0.1\nrecovered_within_s = 3.0\n";
+    let mut gamma_after = Vec::new();
+    for (kind, scenario) in [
+        ("warm", None),
+        (
+            "cold",
+            Some("name = 'paper-cold-restart'\n[runtime]\nwarm_restart = false\n"),
+        ),
+    ] {
+        let (_keep, run, verdicts) = campaign(&format!("kill-ctl-{kind}"), 5.0, scenario, fault);
+        assert_passed(&verdicts);
+        let events = events(&run);
+        // The plant's own measure: last good command to safe stop <= timeout + grace + 2 ticks
+        // (plus slack for a host stall of the plant's vCPU).
+        let safe_stop = of(&events, "plant", "SafeStopEntered")
+            .next()
+            .expect("safe stop");
+        let ns = safe_stop["count"].as_u64().unwrap();
+        assert!(ns >= 40_000_000, "not before timeout + grace: {ns} ns");
+        let restarted = of(&events, "supervisor", "ProcessRestarted")
+            .next()
+            .expect("restart event");
+        assert_eq!(restarted["subject"], "controller");
+        assert_eq!(
+            restarted["value"][0],
+            if kind == "warm" { 1.0 } else { 0.0 }
+        );
+        assert!(
+            of(&events, "supervisor", "ProcessExited").any(|e| {
+                e["subject"] == "controller" && e["count"] == 9 && e["value"][0] == 1.0
+            })
+        );
+        assert!(
+            of(&events, "plant", "SafeStopCleared").next().is_some(),
+            "re-armed"
+        );
+        // gamma_hat just before the kill and at the first step of the new controller.
+        let rows = trajectory(&run);
+        let kill_t = verdicts_fault_tick(&run) as f64 * 1e-3;
+        let before = rows.iter().rev().find(|r| r.0 < kill_t).unwrap();
+        let gap = rows
+            .windows(2)
+            .find(|w| w[0].0 >= before.0 && w[1].0 - w[0].0 > 0.01)
+            .expect("an outage in the trajectory");
+        let after = gap[1];
+        println!(
+            "{kind} restart: gamma1 {:.5} -> {:.5}; peak |e| after restart {:.4} m",
+            before.1,
+            after.1,
+            rows.iter()
+                .filter(|r| r.0 >= after.0 && r.0 < after.0 + 2.0)
+                .map(|r| r.2)
+                .fold(0.0, f64::max)
+        );
+        gamma_after.push((before.1, after.1));
+    }
+    // Warm: the adaptive gain carries over; cold: it starts again from zero.
+    let (warm_before, warm_after) = gamma_after[0];
+    let (_, cold_after) = gamma_after[1];
+    assert!(warm_before > 0.0);
+    assert!(
+        (warm_after - warm_before).abs() < 0.5 * warm_before,
+        "warm restart keeps gamma: {warm_before} -> {warm_after}"
+    );
+    assert!(
+        cold_after < 0.5 * warm_before,
+        "cold restart resets gamma: {cold_after}"
+    );
+}
+
+/// The tick of the first injected fault (from the run's `faults.json`).
+fn verdicts_fault_tick(run: &Path) -> u64 {
+    let faults: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("faults.json")).unwrap()).unwrap();
+    faults[0]["tick"].as_u64().unwrap()
+}
+
+#[test]
+fn sigstop_controller_50ms_safe_stop_then_recovery_without_restart() {
+    let _one = ONE_STACK_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    let (_keep, run, verdicts) = campaign(
+        "stop-ctl",
+        4.0,
+        None,
+        "[[fault]]\nat_s = 1.5\naction = 'stop'\nprocess = 'controller'\nfor_s = 0.05\n\
+         [fault.expect]\nsafe_stop_plant_clock_max_ms = 60.0\nrestarts = 0\n\
+         error_below_m = 0.1\nrecovered_within_s = 2.0\n",
+    );
+    assert_passed(&verdicts);
+    let events = events(&run);
+    assert_eq!(of(&events, "plant", "SafeStopEntered").count(), 1);
+    assert_eq!(of(&events, "plant", "SafeStopCleared").count(), 1);
+    assert_eq!(of(&events, "supervisor", "ProcessRestarted").count(), 0);
+}
+
+#[test]
+fn kill_plant_stale_sensor_safe_output_then_the_loop_resumes() {
+    let _one = ONE_STACK_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    let (_keep, run, verdicts) = campaign(
+        "kill-plant",
+        5.0,
+        None,
+        "[[fault]]\nat_s = 1.5\naction = 'kill'\nprocess = 'plant'\n\
+         [fault.expect]\nsensor_fault = true\nrestarts = 1\n\
+         error_below_m = 0.1\nrecovered_within_s = 2.0\n",
+    );
+    assert_passed(&verdicts);
+    let events = events(&run);
+    let stale = of(&events, "controller", "SensorFault")
+        .next()
+        .expect("stale sensor event");
+    assert_eq!(stale["count"], 1 << 5, "the SENSOR_STALE bit");
+    let s = summary(&run);
+    assert!(
+        s["stale_output_steps"].as_u64().unwrap() > 0,
+        "the controller published its safe output while the plant was down"
+    );
+    // The restarted plant resumed where the old one stopped: the loop goes on to the end.
+    let started: Vec<_> = of(&events, "plant", "ProcessStarted").collect();
+    assert_eq!(started.len(), 2);
+    assert_eq!(started[1]["value"][0], 1.0, "resumed, not from tick 0");
+    let rows = trajectory(&run);
+    assert!(rows.last().unwrap().0 > 4.9, "tracking went on to the end");
+    assert!(
+        rows.windows(2).all(|w| w[1].0 > w[0].0),
+        "time never goes back"
+    );
+}
+
+#[test]
+fn logger_kill_and_stall_leave_the_loops_alone_and_losses_are_counted_exactly() {
+    let _one = ONE_STACK_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    let (_keep, run, verdicts) = campaign(
+        "logger",
+        6.0,
+        None,
+        "[[fault]]\nat_s = 1.5\naction = 'kill'\nprocess = 'logger'\n\
+         [fault.expect]\nno_safe_stop = true\nrestarts = 1\n\
+         [[fault]]\nat_s = 3.5\naction = 'stop'\nprocess = 'logger'\nfor_s = 0.5\n\
+         [fault.expect]\nno_safe_stop = true\nrestarts = 0\n",
+    );
+    assert_passed(&verdicts);
+    let events = events(&run);
+    assert_eq!(of(&events, "plant", "SafeStopEntered").count(), 0);
+    // The supervisor's events about the logger's death reached the restarted logger.
+    assert!(
+        of(&events, "supervisor", "ProcessExited").any(|e| e["subject"] == "logger"),
+        "the logger's own exit is in its log"
+    );
+    let s = summary(&run);
+    assert_eq!(s["logger_resumes"], 1);
+    let telemetry = &s["samples"]["telemetry"];
+    let n = |k: &str| telemetry[k].as_u64().unwrap();
+    assert_eq!(n("published"), n("logged") + n("lost"));
+    assert!(n("lost") > 0, "samples were published while no logger ran");
+    // Logged means recorded: one trajectory row per logged telemetry sample.
+    let rows = trajectory(&run).len() as u64;
+    assert_eq!(
+        rows + s["stale_output_steps"].as_u64().unwrap(),
+        n("logged")
+    );
+    // The lost samples are the gap in the file, exactly.
+    let expected_rows = n("published") - s["stale_output_steps"].as_u64().unwrap();
+    assert_eq!(expected_rows - rows, n("lost"));
+    // The loops kept their period: deadline misses stay rare (1% of ticks is far above this
+    // machine's noise floor and far below what a blocked loop would show).
+    let ticks = s["samples"]["sensor"]["published"].as_u64().unwrap();
+    let misses = s["deadline_misses"]["plant"].as_u64().unwrap();
+    assert!(
+        misses * 100 < ticks,
+        "{misses} plant deadline misses in {ticks} ticks"
+    );
+}
+
+#[test]
+fn delay_injection_counts_overruns_without_burst_and_the_plant_holds() {
+    let _one = ONE_STACK_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    let (_keep, run, verdicts) = campaign(
+        "delay",
+        4.0,
+        None,
+        "[[fault]]\nat_s = 1.5\naction = 'delay'\nprocess = 'controller'\nticks = 100\nby_s = 0.0015\n\
+         [fault.expect]\nmin_overruns = 50\nno_safe_stop = true\n",
+    );
+    assert_passed(&verdicts);
+    let events = events(&run);
+    let accepted = of(&events, "controller", "FaultInjected")
+        .next()
+        .expect("the controller accepted the delay");
+    let first = accepted["tick"].as_u64().unwrap();
+    let overruns: u64 = of(&events, "controller", "Overrun")
+        .filter(|e| e["tick"].as_u64().unwrap() >= first)
+        .map(|e| e["count"].as_u64().unwrap())
+        .sum();
+    assert!((50..=110).contains(&overruns), "{overruns} overruns");
+    // No burst: an iteration that takes 1.5 ms serves the next deadline late or skips it, never
+    // two at once, so 100 ms of delayed work holds at most 100 / 1.5 iterations (+ the edges);
+    // no tick is answered twice and time never goes back; nothing is replayed afterwards.
+    let rows = trajectory(&run);
+    let window: Vec<_> = rows
+        .iter()
+        .filter(|r| (first as f64 * 1e-3..first as f64 * 1e-3 + 0.1).contains(&r.0))
+        .collect();
+    assert!(
+        window.len() <= 68,
+        "{} steps in 100 delayed ticks",
+        window.len()
+    );
+    assert!(rows.windows(2).all(|w| w[1].0 > w[0].0));
+    let s = summary(&run);
+    assert!(s["steps"].as_u64().unwrap() <= s["samples"]["sensor"]["published"].as_u64().unwrap());
+    assert!(s["overruns"]["controller"].as_u64().unwrap() >= 50);
+}
+
+#[test]
+fn corrupted_sensor_samples_give_a_safe_output_within_one_tick_then_recovery() {
+    let _one = ONE_STACK_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    let (_keep, run, verdicts) = campaign(
+        "corrupt",
+        4.0,
+        None,
+        "[[fault]]\nat_s = 1.5\naction = 'corrupt'\nticks = 20\ncorruption = 'out-of-range'\n\
+         [fault.expect]\nsafe_output_within_ticks = 1\nsensor_fault = true\nno_safe_stop = true\n",
+    );
+    assert_passed(&verdicts);
+    let events = events(&run);
+    let fault = of(&events, "controller", "SensorFault").next().unwrap();
+    assert_eq!(fault["count"], 1 << 6, "the SENSOR_OUT_OF_RANGE bit");
+    let corrupted_from = of(&events, "plant", "FaultInjected").next().unwrap()["tick"]
+        .as_u64()
+        .unwrap();
+    let recovered = of(&events, "controller", "SensorRecovered").next().unwrap()["tick"]
+        .as_u64()
+        .unwrap();
+    assert!(recovered >= corrupted_from + 20 && recovered <= corrupted_from + 40);
+    // The corrupted ticks were answered with zero voltage, not with the garbage.
+    let rows = trajectory(&run);
+    assert!(
+        rows.iter().all(|r| r.2 < 1.0),
+        "no 1e9 m error reached the log as a step"
+    );
+}
+
+#[test]
+fn a_stack_killed_with_sigkill_everywhere_restarts_cleanly_on_the_same_instance() {
+    let _one = ONE_STACK_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    let name = instance("kill-all");
+    let dir = tempfile::tempdir().unwrap();
+    let stack = env!("CARGO_BIN_EXE_wmr-fault").replace("wmr-fault", "wmr-stack");
+    let mut first = Command::new(&stack)
+        .args([
+            "run",
+            "--instance",
+            &name,
+            "--duration",
+            "0",
+            "--log",
+            "warn",
+        ])
+        .arg("--run-dir")
+        .arg(dir.path().join("first"))
+        .spawn()
+        .unwrap();
+    // Wait until the plant runs, then kill everything at once.
+    let start = Instant::now();
+    while !dir.path().join("first/rt-plant.json").exists() {
+        assert!(
+            start.elapsed() < Duration::from_secs(20),
+            "the stack never started"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    kill_all(&name);
+    let _ = first.wait();
+    std::thread::sleep(Duration::from_millis(100));
+    let prefix = format!("wmr_{name}_");
+    let leftovers = || {
+        std::fs::read_dir("/dev/shm")
+            .unwrap()
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+            .count()
+    };
+    assert!(leftovers() > 0, "kill -9 leaves iceoryx2 resources behind");
+    let output = Command::new(&stack)
+        .args([
+            "run",
+            "--instance",
+            &name,
+            "--duration",
+            "2",
+            "--log",
+            "warn",
+        ])
+        .arg("--run-dir")
+        .arg(dir.path().join("second"))
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let s = summary(&dir.path().join("second"));
+    assert_eq!(s["samples"]["sensor"]["lost"], 0);
+    assert!(s["steps"].as_u64().unwrap() > 1900);
+    assert_eq!(
+        leftovers(),
+        0,
+        "the new stack cleaned up the dead one's resources"
+    );
+}
+
+#[test]
+fn the_default_campaign_passes_end_to_end() {
+    let _one = ONE_STACK_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/campaigns/default.toml");
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let output = Command::new(env!("CARGO_BIN_EXE_wmr-fault"))
+        .args([
+            "--instance",
+            &instance("default"),
+            "--log",
+            "warn",
+            "campaign",
+        ])
+        .arg(&file)
+        .arg("--run-dir")
+        .arg(&run_dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    println!("{stdout}");
+    let verdicts: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("verdicts.json")).unwrap())
+            .unwrap();
+    assert_passed(&verdicts);
+    assert!(output.status.success());
+    // Every fault of the campaign was measured, not skipped.
+    let faults: std::collections::BTreeSet<_> = verdicts["verdicts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v["fault"].as_str().unwrap().to_owned())
+        .collect();
+    assert_eq!(faults.len(), 8 + 1, "{faults:?}");
+}
+
+#[test]
+fn one_shot_requests_are_refused_when_fault_injection_is_off() {
+    let _one = ONE_STACK_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    let name = instance("refused");
+    let dir = tempfile::tempdir().unwrap();
+    let stack = env!("CARGO_BIN_EXE_wmr-fault").replace("wmr-fault", "wmr-stack");
+    let mut run = Command::new(&stack)
+        .args([
+            "run",
+            "--instance",
+            &name,
+            "--duration",
+            "4",
+            "--log",
+            "warn",
+        ])
+        .arg("--run-dir")
+        .arg(dir.path())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    while !dir.path().join("rt-plant.json").exists() {
+        assert!(start.elapsed() < Duration::from_secs(20));
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let delay = Command::new(env!("CARGO_BIN_EXE_wmr-fault"))
+        .args([
+            "--instance",
+            &name,
+            "delay",
+            "controller",
+            "--for-ticks",
+            "10",
+            "--by",
+            "1ms",
+        ])
+        .output()
+        .unwrap();
+    assert!(!delay.status.success());
+    let stderr = String::from_utf8_lossy(&delay.stderr);
+    assert!(stderr.contains("fault injection is disabled"), "{stderr}");
+    // The explicit re-arm is an operator request, always answered: not in safe stop here.
+    let rearm = Command::new(&stack)
+        .args(["rearm", "--instance", &name])
+        .output()
+        .unwrap();
+    assert!(!rearm.status.success());
+    assert!(String::from_utf8_lossy(&rearm.stderr).contains("not in safe stop"));
+    assert!(run.wait().unwrap().success());
+}

@@ -135,14 +135,15 @@ fn kill_controller_safe_stop_restart_and_warm_vs_cold_recovery() {
     let fault = "[[fault]]\nat_s = 2.0\naction = 'kill'\nprocess = 'controller'\n\
                  [fault.expect]\nsafe_stop_plant_clock_max_ms = 60.0\nrestarts = 1\n\
                  error_below_m = 0.1\nrecovered_within_s = 3.0\n";
+    // The same scenario twice: the embedded `paper`, and `paper` with cold restarts.
+    let paper = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/paper.toml"),
+    )
+    .unwrap();
+    assert!(!paper.contains("[runtime]"));
+    let cold = format!("{paper}\n[runtime]\nwarm_restart = false\n");
     let mut gamma_after = Vec::new();
-    for (kind, scenario) in [
-        ("warm", None),
-        (
-            "cold",
-            Some("name = 'paper-cold-restart'\n[runtime]\nwarm_restart = false\n"),
-        ),
-    ] {
+    for (kind, scenario) in [("warm", None), ("cold", Some(cold.as_str()))] {
         let (_keep, run, verdicts) = campaign(&format!("kill-ctl-{kind}"), 5.0, scenario, fault);
         assert_passed(&verdicts);
         let events = events(&run);
@@ -179,28 +180,35 @@ fn kill_controller_safe_stop_restart_and_warm_vs_cold_recovery() {
             .find(|w| w[0].0 >= before.0 && w[1].0 - w[0].0 > 0.01)
             .expect("an outage in the trajectory");
         let after = gap[1];
+        let peak_after = rows
+            .iter()
+            .filter(|r| r.0 >= after.0 && r.0 < after.0 + 2.0)
+            .map(|r| r.2)
+            .fold(0.0, f64::max);
+        let at_end = rows.last().unwrap().2;
         println!(
-            "{kind} restart: gamma1 {:.5} -> {:.5}; peak |e| after restart {:.4} m",
+            "{kind} restart: gamma1 {:.5} -> {:.5}; |e| {:.4} m before the kill, {:.4} m at the \
+             first new step, peak {peak_after:.4} m in the 2 s after it, {at_end:.4} m at the end; \
+             IAE {}",
             before.1,
             after.1,
-            rows.iter()
-                .filter(|r| r.0 >= after.0 && r.0 < after.0 + 2.0)
-                .map(|r| r.2)
-                .fold(0.0, f64::max)
+            before.2,
+            after.2,
+            summary(&run)["iae"]
         );
         gamma_after.push((before.1, after.1));
     }
     // Warm: the adaptive gain carries over; cold: it starts again from zero.
     let (warm_before, warm_after) = gamma_after[0];
-    let (_, cold_after) = gamma_after[1];
-    assert!(warm_before > 0.0);
+    let (cold_before, cold_after) = gamma_after[1];
+    assert!(warm_before > 0.0 && cold_before > 0.0, "the gain had adapted before the kill");
     assert!(
         (warm_after - warm_before).abs() < 0.5 * warm_before,
         "warm restart keeps gamma: {warm_before} -> {warm_after}"
     );
     assert!(
-        cold_after < 0.5 * warm_before,
-        "cold restart resets gamma: {cold_after}"
+        cold_after < 0.5 * cold_before,
+        "cold restart resets gamma: {cold_before} -> {cold_after}"
     );
 }
 

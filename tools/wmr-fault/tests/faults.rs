@@ -201,7 +201,10 @@ fn kill_controller_safe_stop_restart_and_warm_vs_cold_recovery() {
     // Warm: the adaptive gain carries over; cold: it starts again from zero.
     let (warm_before, warm_after) = gamma_after[0];
     let (cold_before, cold_after) = gamma_after[1];
-    assert!(warm_before > 0.0 && cold_before > 0.0, "the gain had adapted before the kill");
+    assert!(
+        warm_before > 0.0 && cold_before > 0.0,
+        "the gain had adapted before the kill"
+    );
     assert!(
         (warm_after - warm_before).abs() < 0.5 * warm_before,
         "warm restart keeps gamma: {warm_before} -> {warm_after}"

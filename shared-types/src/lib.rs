@@ -236,8 +236,12 @@ pub mod controller_state_flags {
 /// Everything a controller needs to resume without a transient (warm restart): the reference
 /// generator's state, the integral of the velocity error and the adaptive gain, as they stand
 /// *after* a step (ready for the tick after `last_tick`).
+///
+/// It is also the JSON a restarted controller resumes from (`--resume-from`), hence serde.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[type_name("wmr_rt.ControllerState.v2")]
 pub struct ControllerState {
     /// Tick of the last step taken.

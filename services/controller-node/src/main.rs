@@ -25,8 +25,7 @@ use clap::Parser;
 use iceoryx2::prelude::*;
 use wmr_config::{ControllerTrigger, StackMode};
 use wmr_controller::{ControlOutput, Resync, SensorTransition, SensorWatchdog, TrackingController};
-use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, fault_event_values};
-use wmr_runtime::restart::ControllerResume;
+use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, refusal_event};
 use wmr_runtime::stats::StatsRecorder;
 use wmr_runtime::{
     OverrunEpisode, OverrunMonitor, PeriodicTimer, ProcessArgs, ProcessSetup, Shutdown, Topic,
@@ -191,29 +190,15 @@ impl Loop<'_> {
     }
 
     fn answer(&mut self, outcome: RequestOutcome, tick: u64) {
-        match outcome {
-            RequestOutcome::FaultAccepted(request) => {
-                let values = fault_event_values(&request);
-                self.event_with(
-                    EventKind::FaultInjected,
-                    tick,
-                    u64::from(request.kind),
-                    values,
-                );
-            }
-            RequestOutcome::Refused(request, reason) => self.event_with(
-                EventKind::RequestRefused,
-                tick,
-                u64::from(request.kind),
-                [f64::from(reason as u32), 0.0],
-            ),
-            RequestOutcome::Rearm(request) => self.event_with(
-                EventKind::RequestRefused,
-                tick,
-                u64::from(request.kind),
-                [f64::from(RefusalReason::Malformed as u32), 0.0],
-            ),
-        }
+        // Only the plant can be re-armed: the request handler refuses it here already.
+        let (kind, count, value) = match outcome {
+            RequestOutcome::Rearm(request) => refusal_event(&request, RefusalReason::Malformed),
+            other => match other.answer_event() {
+                Some(answer) => answer,
+                None => return,
+            },
+        };
+        self.event_with(kind, tick, count, value);
     }
 
     /// The control output for one fresh sample, through the sensor watchdog and, after a gap,
@@ -434,8 +419,8 @@ impl Loop<'_> {
 /// Reads the warm-restart state, or says why the start is cold.
 fn warm_state(path: &Option<PathBuf>) -> Option<ControllerState> {
     let path = path.as_ref()?;
-    match wmr_runtime::restart::read::<ControllerResume>(path) {
-        Ok(state) => Some(state.into()),
+    match wmr_runtime::restart::read::<ControllerState>(path) {
+        Ok(state) => Some(state),
         Err(e) => {
             tracing::warn!("no warm restart ({e:#}): cold start");
             None

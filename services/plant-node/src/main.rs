@@ -25,7 +25,7 @@ use wmr_config::StackMode;
 use wmr_plant::{
     AppliedVoltage, CommandWatchdog, Plant, PlantState, WatchdogState, WatchdogTransition,
 };
-use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, fault_event_values};
+use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, refusal_event};
 use wmr_runtime::restart::PlantResume;
 use wmr_runtime::stats::StatsRecorder;
 use wmr_runtime::{
@@ -207,39 +207,20 @@ impl LoopState {
         tick: u64,
         watchdog: &mut CommandWatchdog,
     ) {
-        match outcome {
+        let (kind, count, value) = match outcome {
             RequestOutcome::Rearm(request) => match watchdog.rearm(tick) {
+                // value[0] = 1: cleared by an explicit request.
                 Some(WatchdogTransition::SafeStopCleared) => {
-                    // value[0] = 1: cleared by an explicit request.
-                    self.event_with(ports, EventKind::SafeStopCleared, tick, 0, [1.0, 0.0]);
+                    (EventKind::SafeStopCleared, 0, [1.0, 0.0])
                 }
-                _ => self.refuse(ports, tick, request.kind, RefusalReason::NothingToDo),
+                _ => refusal_event(&request, RefusalReason::NothingToDo),
             },
-            RequestOutcome::FaultAccepted(request) => {
-                let values = fault_event_values(&request);
-                self.event_with(
-                    ports,
-                    EventKind::FaultInjected,
-                    tick,
-                    u64::from(request.kind),
-                    values,
-                );
-            }
-            RequestOutcome::Refused(request, reason) => {
-                self.refuse(ports, tick, request.kind, reason);
-            }
-        }
-    }
-
-    fn refuse(&mut self, ports: &Ports, tick: u64, kind: u32, reason: RefusalReason) {
-        let value = [f64::from(reason as u32), 0.0];
-        self.event_with(
-            ports,
-            EventKind::RequestRefused,
-            tick,
-            u64::from(kind),
-            value,
-        );
+            other => match other.answer_event() {
+                Some(answer) => answer,
+                None => return,
+            },
+        };
+        self.event_with(ports, kind, tick, count, value);
     }
 }
 

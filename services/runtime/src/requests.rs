@@ -178,13 +178,37 @@ impl FaultState {
     }
 }
 
-/// The event values that answer an accepted fault: `[ticks, delay_ns or corruption code]`.
-pub fn fault_event_values(request: &Request) -> [f64; 2] {
-    let detail = match RequestKind::from_raw(request.kind) {
-        Some(RequestKind::Delay) => request.delay_ns as f64,
-        _ => f64::from(request.corruption),
-    };
-    [request.ticks as f64, detail]
+impl RequestOutcome {
+    /// The answering event `(kind, count, value)` of a fault request: `FaultInjected`
+    /// (`count`: the request kind; `value`: ticks and the delay in ns or the corruption code) or
+    /// `RequestRefused` (`value[0]`: the [`RefusalReason`]). `None` for a re-arm, which only the
+    /// plant's watchdog can answer (see [`refusal_event`]).
+    pub fn answer_event(&self) -> Option<(EventKind, u64, [f64; 2])> {
+        match self {
+            Self::Rearm(_) => None,
+            Self::FaultAccepted(request) => {
+                let detail = match RequestKind::from_raw(request.kind) {
+                    Some(RequestKind::Delay) => request.delay_ns as f64,
+                    _ => f64::from(request.corruption),
+                };
+                Some((
+                    EventKind::FaultInjected,
+                    u64::from(request.kind),
+                    [request.ticks as f64, detail],
+                ))
+            }
+            Self::Refused(request, reason) => Some(refusal_event(request, *reason)),
+        }
+    }
+}
+
+/// The `RequestRefused` event `(kind, count, value)` for `request`.
+pub fn refusal_event(request: &Request, reason: RefusalReason) -> (EventKind, u64, [f64; 2]) {
+    (
+        EventKind::RequestRefused,
+        u64::from(request.kind),
+        [f64::from(reason as u32), 0.0],
+    )
 }
 
 /// How the target process answered a request.
@@ -315,7 +339,10 @@ mod tests {
         assert!(on.inject_delay() && on.inject_delay() && on.inject_delay());
         assert!(monotonic_ns() - start >= 600_000, "busy-waits the delay");
         assert!(!on.inject_delay());
-        assert_eq!(fault_event_values(&delay), [3.0, 200_000.0]);
+        assert_eq!(
+            RequestOutcome::FaultAccepted(delay).answer_event(),
+            Some((EventKind::FaultInjected, 2, [3.0, 200_000.0]))
+        );
     }
 
     #[test]

@@ -1,8 +1,9 @@
 //! What a restarted loop process resumes from: the last state its predecessor published, kept by
 //! the supervisor (`wmr-stack`) and handed over as a small JSON file (`--resume-from FILE`).
 //!
-//! - The controller resumes from [`ControllerState`] (the integral of `e_v`, `gamma_hat`, the
-//!   reference's tick and pose): a *warm* restart, with no transient from a reset adaptive state.
+//! - The controller resumes from [`wmr_shared_types::ControllerState`] (the integral of `e_v`,
+//!   `gamma_hat`, the reference's tick and pose; serialised as it is): a *warm* restart, with no
+//!   transient from a reset adaptive state.
 //! - The plant emulator resumes from its last sensor sample (tick, pose, velocity): the emulated
 //!   robot stood still while its process was down.
 //!
@@ -12,63 +13,7 @@ use std::path::Path;
 
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
-use wmr_shared_types::{ControllerState, SensorSample};
-
-/// The controller's warm-restart state as JSON (field for field [`ControllerState`]).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct ControllerResume {
-    /// Tick of the last step.
-    pub last_tick: u64,
-    /// Tick of the reference.
-    pub reference_tick: u64,
-    /// Desired pose at `reference_tick`, `[m, m, rad]`.
-    pub reference_pose: [f64; 3],
-    /// Integral of the velocity error, `[m, rad]`.
-    pub integral_ev: [f64; 2],
-    /// Adaptive gain.
-    pub gamma_hat: [f64; 2],
-    /// Last velocity error, `[m/s, rad/s]`.
-    pub last_velocity_error: [f64; 2],
-    /// Last sliding variable.
-    pub last_sliding: [f64; 2],
-    /// Last virtual velocity, `[m/s, rad/s]`.
-    pub previous_eta_c: [f64; 2],
-    /// `controller_state_flags`.
-    pub flags: u32,
-}
-
-impl From<ControllerState> for ControllerResume {
-    fn from(s: ControllerState) -> Self {
-        Self {
-            last_tick: s.last_tick,
-            reference_tick: s.reference_tick,
-            reference_pose: s.reference_pose,
-            integral_ev: s.integral_ev,
-            gamma_hat: s.gamma_hat,
-            last_velocity_error: s.last_velocity_error,
-            last_sliding: s.last_sliding,
-            previous_eta_c: s.previous_eta_c,
-            flags: s.flags,
-        }
-    }
-}
-
-impl From<ControllerResume> for ControllerState {
-    fn from(s: ControllerResume) -> Self {
-        Self {
-            last_tick: s.last_tick,
-            reference_tick: s.reference_tick,
-            reference_pose: s.reference_pose,
-            integral_ev: s.integral_ev,
-            gamma_hat: s.gamma_hat,
-            last_velocity_error: s.last_velocity_error,
-            last_sliding: s.last_sliding,
-            previous_eta_c: s.previous_eta_c,
-            flags: s.flags,
-            reserved: 0,
-        }
-    }
-}
+use wmr_shared_types::SensorSample;
 
 /// The plant emulator's resume state.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -116,6 +61,7 @@ pub fn read<T: for<'de> Deserialize<'de>>(path: &Path) -> anyhow::Result<T> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use wmr_shared_types::ControllerState;
 
     #[test]
     fn controller_state_round_trips_through_json() {
@@ -134,9 +80,9 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("wmr-resume-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("controller.json");
-        write(&path, &ControllerResume::from(state)).unwrap();
-        let back: ControllerResume = read(&path).unwrap();
-        assert_eq!(ControllerState::from(back), state);
+        write(&path, &state).unwrap();
+        let back: ControllerState = read(&path).unwrap();
+        assert_eq!(back, state);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -21,7 +21,7 @@ use anyhow::Context;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use wmr_config::{ProcessRtConfig, RestartPolicy};
-use wmr_runtime::restart::{ControllerResume, PlantResume};
+use wmr_runtime::restart::PlantResume;
 use wmr_runtime::{ProcessSetup, Shutdown, Topic, monotonic_ns, open_topic};
 use wmr_shared_types::{
     ControllerTelemetry, Event, EventKind, ProcessId as Pid, SensorSample, controller_state_flags,
@@ -435,7 +435,7 @@ fn restart(
         Pid::Controller if setup.scenario.runtime.warm_restart => {
             if let Some(t) = watch.last_telemetry {
                 let path = setup.run_dir.join("controller-resume.json");
-                wmr_runtime::restart::write(&path, &ControllerResume::from(t.state))?;
+                wmr_runtime::restart::write(&path, &t.state)?;
                 extra.extend(["--resume-from".to_owned(), path.display().to_string()]);
             } else {
                 tracing::warn!("no controller state seen: cold restart");

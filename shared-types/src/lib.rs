@@ -347,7 +347,13 @@ pub enum EventKind {
     /// A request was refused (`count`: the [`RequestKind`]; `value[0]`: 1 when fault injection is
     /// disabled by `runtime.fault_injection`, 2 when the request is malformed).
     RequestRefused = 14,
+    /// A loop woke up at least [`LATE_WAKEUP_EVENT_NS`] after its deadline: it was stalled (a
+    /// host stall of its vCPU, SIGSTOP, starvation) (`count`: ns late). Tells a stall from a fault.
+    LateWakeup = 15,
 }
+
+/// Lateness of a wake-up that is reported as a [`EventKind::LateWakeup`] event, ns (10 ms).
+pub const LATE_WAKEUP_EVENT_NS: u64 = 10_000_000;
 
 impl EventKind {
     /// Decodes the raw value carried in an [`Event`]; `None` for an unknown value.
@@ -367,6 +373,7 @@ impl EventKind {
             12 => Self::RestartLimitReached,
             13 => Self::ControllerResynced,
             14 => Self::RequestRefused,
+            15 => Self::LateWakeup,
             _ => return None,
         })
     }
@@ -692,7 +699,7 @@ mod tests {
             assert_eq!(ProcessId::from_raw(id as u32), Some(id));
         }
         assert_eq!(ProcessId::from_raw(0), None);
-        for raw in 1..=14 {
+        for raw in 1..=15 {
             assert_eq!(EventKind::from_raw(raw).map(|k| k as u32), Some(raw));
         }
         assert_eq!(EventKind::from_raw(99), None);

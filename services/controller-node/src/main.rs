@@ -32,8 +32,9 @@ use wmr_runtime::{
     Wakeup, exit_on_error, monotonic_ns, open_topic, open_wakeup, rt,
 };
 use wmr_shared_types::{
-    ActuatorCommand, ControllerState, ControllerTelemetry, Event, EventKind, Header, LoopTiming,
-    ProcessId, SensorSample, controller_flags, histogram_ids as ids,
+    ActuatorCommand, ControllerState, ControllerTelemetry, Event, EventKind, Header,
+    LATE_WAKEUP_EVENT_NS, LoopTiming, ProcessId, SensorSample, controller_flags,
+    histogram_ids as ids,
 };
 
 /// The 1 kHz controller of the wmr-rt stack.
@@ -571,6 +572,10 @@ fn timer_loop(setup: &ProcessSetup, lp: &mut Loop<'_>, shutdown: &Shutdown, star
         let wake = timer.wait();
         if wake.skipped > 0 {
             lp.deadline_misses += 1;
+        }
+        if wake.latency_ns() >= LATE_WAKEUP_EVENT_NS {
+            let tick = lp.last_tick.unwrap_or(0);
+            lp.event(EventKind::LateWakeup, tick, wake.latency_ns());
         }
         lp.begin_iteration();
         match lp.newest_sample() {

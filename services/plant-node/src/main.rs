@@ -33,8 +33,8 @@ use wmr_runtime::{
     Wakeup, exit_on_error, monotonic_ns, open_topic, open_wakeup, rt,
 };
 use wmr_shared_types::{
-    ActuatorCommand, Corruption, Event, EventKind, Header, LoopTiming, ProcessId, SensorSample,
-    histogram_ids as ids, sensor_flags,
+    ActuatorCommand, Corruption, Event, EventKind, Header, LATE_WAKEUP_EVENT_NS, LoopTiming,
+    ProcessId, SensorSample, histogram_ids as ids, sensor_flags,
 };
 
 /// The plant / sensor emulator of the wmr-rt stack.
@@ -434,6 +434,9 @@ fn realtime_loop(
         }
         if wake.skipped > 0 {
             deadline_misses += 1;
+        }
+        if wake.latency_ns() >= LATE_WAKEUP_EVENT_NS {
+            state.event(ports, EventKind::LateWakeup, tick, wake.latency_ns());
         }
         requests.poll(|outcome| state.answer(ports, outcome, tick, watchdog));
         requests.inject_delay();

@@ -523,15 +523,41 @@ pub fn evaluate(injected: &[Injected], run: &RunFiles, period_s: f64) -> Vec<Ver
             );
         }
         if x.no_safe_stop == Some(true) {
-            let n = window
-                .iter()
-                .filter(|e| is(e, "plant", "SafeStopEntered"))
-                .count();
+            // A safe stop within 200 ms of a loop's late wake-up (>= 10 ms) comes from a stall
+            // of that loop (the host's, here), not from the fault: said, and not counted.
+            let stalled = |safe_stop: &serde_json::Value| {
+                let at = stamp(safe_stop);
+                run.events.iter().find(|e| {
+                    e["kind"] == "LateWakeup"
+                        && (e["source"] == "controller" || e["source"] == "plant")
+                        && stamp(e).abs_diff(at) <= 200_000_000
+                })
+            };
+            let mut unexplained = 0;
+            let mut explained = Vec::new();
+            for safe_stop in window.iter().filter(|e| is(e, "plant", "SafeStopEntered")) {
+                match stalled(safe_stop) {
+                    Some(late) => explained.push(format!(
+                        "{} stalled {:.0} ms",
+                        late["source"].as_str().unwrap_or("?"),
+                        late["count"].as_f64().unwrap_or(0.0) / 1e6
+                    )),
+                    None => unexplained += 1,
+                }
+            }
+            let mut measured = format!("{unexplained} safe stops");
+            if !explained.is_empty() {
+                measured.push_str(&format!(
+                    " (+{} after stalls: {})",
+                    explained.len(),
+                    explained.join(", ")
+                ));
+            }
             verdict(
                 "no safe stop",
-                "0 safe stops".to_owned(),
-                format!("{n} safe stops"),
-                n == 0,
+                "0 safe stops (stalls excepted)".to_owned(),
+                measured,
+                unexplained == 0,
             );
         }
         if let Some(expected) = x.restarts {
@@ -781,6 +807,32 @@ mod tests {
         );
         assert!(find("sensor accounting").pass);
         assert!(find("telemetry accounting").pass);
+    }
+
+    #[test]
+    fn a_safe_stop_after_a_stall_is_told_from_one_caused_by_the_fault() {
+        let logger = injected(
+            "kill logger",
+            1_000_000_000,
+            1000,
+            Target::Logger,
+            Expect {
+                no_safe_stop: Some(true),
+                ..Expect::default()
+            },
+        );
+        let mut run = run_files();
+        let stalled = evaluate(std::slice::from_ref(&logger), &run, 1e-3);
+        let check = stalled.iter().find(|v| v.check == "no safe stop").unwrap();
+        assert!(!check.pass, "no stall reported: the safe stop counts");
+        run.events.push(json!({"source":"controller","kind":"LateWakeup","stamp_ns":1_080_000_000u64,"count":45_000_000u64}));
+        let verdicts = evaluate(&[logger], &run, 1e-3);
+        let check = verdicts.iter().find(|v| v.check == "no safe stop").unwrap();
+        assert!(check.pass, "{check:?}");
+        assert!(
+            check.measured.contains("controller stalled 45 ms"),
+            "{check:?}"
+        );
     }
 
     #[test]

@@ -308,6 +308,9 @@ impl Loop<'_> {
             };
             self.publish(&out, &last, wake_ns, wake_ns, deadline_ns);
             self.end_iteration(tick, wake_ns);
+        } else {
+            // Nothing published, but the iteration's work (an injected delay) still counts.
+            self.record_work(tick, monotonic_ns().saturating_sub(wake_ns));
         }
     }
 
@@ -356,10 +359,13 @@ impl Loop<'_> {
     fn end_iteration(&mut self, tick: u64, wake_ns: u64) {
         self.previous_wake_ns = wake_ns;
         self.previous_compute_ns = monotonic_ns().saturating_sub(wake_ns);
-        if let Some(episode) = self
-            .overruns
-            .record(tick, self.previous_compute_ns, self.period_ns)
-        {
+        self.record_work(tick, self.previous_compute_ns);
+    }
+
+    /// Counts an overrun when an iteration's work exceeded the period.
+    #[inline]
+    fn record_work(&mut self, tick: u64, work_ns: u64) {
+        if let Some(episode) = self.overruns.record(tick, work_ns, self.period_ns) {
             self.overrun_event(episode);
         }
     }

@@ -170,3 +170,54 @@ fn minimal_file_takes_documented_defaults() {
     assert!(scenario.plant.disturbance.is_empty());
     assert_eq!(scenario.actuator.voltage_limit_v, None);
 }
+
+#[test]
+fn fault_and_supervision_keys_are_checked_and_named() {
+    let paper = wmr_rt::config::BUILTIN_SCENARIOS[0].1;
+    let with = |extra: &str| format!("{paper}\n{extra}\n");
+    assert_invalid(
+        &with("[controller.sensor_watchdog]\nsensor_timeout_s = 0.0"),
+        "controller.sensor_watchdog.sensor_timeout_s",
+        "0",
+        "> 0",
+    );
+    assert_invalid(
+        &with("[controller.sensor_watchdog]\nresume_after_samples = 0"),
+        "controller.sensor_watchdog.resume_after_samples",
+        "0",
+        ">= 1",
+    );
+    assert_invalid(
+        &with("[runtime.controller]\nmax_restarts = 500"),
+        "runtime.controller.max_restarts",
+        "500",
+        "0 to 100",
+    );
+    assert_invalid(
+        &with("[runtime.logger]\nrestart_backoff_s = 1.0\nrestart_backoff_max_s = 0.5"),
+        "runtime.logger.restart_backoff_max_s",
+        "0.5",
+        ">= restart_backoff_s",
+    );
+    let (err, message) = error_of(&with("[runtime.plant]\nrestart = \"sometimes\""));
+    assert!(matches!(err, ConfigError::Parse { .. }), "{err:?}");
+    assert!(
+        message.contains("runtime.plant.restart") && message.contains("sometimes"),
+        "{message}"
+    );
+    // The defaults: on-failure everywhere, warm restarts, fault injection off.
+    let scenario = Scenario::from_toml_str(paper, "paper").unwrap();
+    assert_eq!(
+        scenario.runtime.controller.restart,
+        wmr_rt::config::RestartPolicy::OnFailure
+    );
+    assert!(scenario.runtime.warm_restart);
+    assert!(!scenario.runtime.fault_injection);
+    assert_eq!(scenario.runtime.controller.priority, Some(80));
+    // A table there for its restart keys keeps the real-time priority; 0 asks for SCHED_OTHER.
+    let text = with("[runtime.controller]\nrestart = \"never\"\n[runtime.plant]\npriority = 0");
+    let scenario = Scenario::from_toml_str(&text, "t").unwrap();
+    assert_eq!(scenario.runtime.controller.priority, Some(80));
+    assert_eq!(scenario.runtime.plant.priority, None);
+    assert_eq!(scenario.runtime.logger.priority, None);
+}

@@ -177,7 +177,8 @@ impl RestartPolicy {
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ProcessRtConfig {
-    /// SCHED_FIFO priority 1-99 of the loop thread; absent: SCHED_OTHER.
+    /// SCHED_FIFO priority 1-99 of the loop thread; 0: SCHED_OTHER; absent: 80 for the plant and
+    /// the controller, SCHED_OTHER for the logger.
     pub priority: Option<u8>,
     /// CPU the loop thread is pinned to; absent: not pinned.
     pub cpu: Option<usize>,
@@ -303,6 +304,25 @@ fn default_loop_rt() -> ProcessRtConfig {
     }
 }
 
+impl RuntimeConfig {
+    /// Applies the per-process priority defaults: a `[runtime.plant]` or `[runtime.controller]`
+    /// table without `priority` keeps SCHED_FIFO 80 (a table may be there for its restart keys
+    /// only); `priority = 0` asks for SCHED_OTHER.
+    pub fn resolve_priorities(&mut self) {
+        for (process, default) in [
+            (&mut self.plant, Some(80)),
+            (&mut self.controller, Some(80)),
+            (&mut self.logger, None),
+        ] {
+            process.priority = match process.priority {
+                None => default,
+                Some(0) => None,
+                explicit => explicit,
+            };
+        }
+    }
+}
+
 impl Default for RuntimeConfig {
     fn default() -> Self {
         Self {
@@ -409,6 +429,8 @@ impl Scenario {
             let key = e.path().to_string();
             parse_error(key, e.into_inner().message().trim().to_owned())
         })?;
+        let mut scenario = scenario;
+        scenario.runtime.resolve_priorities();
         scenario.validate(origin)?;
         Ok(scenario)
     }

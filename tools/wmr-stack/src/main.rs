@@ -30,6 +30,19 @@ enum Commands {
     Pingpong(pingpong::PingPongArgs),
     /// Ask the plant of a running instance to leave safe stop (explicit re-arm).
     Rearm(InstanceArgs),
+    /// Validate a scenario without running it (errors name the key, the value and the range).
+    Check(CheckArgs),
+}
+
+/// Arguments of `check`.
+#[derive(Debug, clap::Args)]
+struct CheckArgs {
+    /// Scenario file (TOML); default: the embedded default scenario.
+    #[arg(long, conflicts_with = "scenario")]
+    config: Option<std::path::PathBuf>,
+    /// Built-in scenario name.
+    #[arg(long)]
+    scenario: Option<String>,
 }
 
 /// Arguments of the commands that talk to a running instance.
@@ -52,6 +65,7 @@ fn main() -> ExitCode {
         }
         Commands::Pingpong(args) => exit_on_error("wmr-stack pingpong", || pingpong::run(&args)),
         Commands::Rearm(args) => exit_on_error("wmr-stack rearm", || rearm(&args)),
+        Commands::Check(args) => exit_on_error("wmr-stack check", || check(&args)),
     }
 }
 
@@ -99,6 +113,40 @@ fn run(args: &ProcessArgs) -> anyhow::Result<()> {
     if let Some(failure) = outcome.failure {
         anyhow::bail!("the stack did not run cleanly: {failure}");
     }
+    Ok(())
+}
+
+/// Loads and validates a scenario, and says in one line what it runs.
+fn check(args: &CheckArgs) -> anyhow::Result<()> {
+    let (origin, scenario) = match (&args.config, &args.scenario) {
+        (Some(path), _) => (
+            path.display().to_string(),
+            wmr_config::Scenario::from_file(path)?,
+        ),
+        (None, Some(name)) => (
+            format!("builtin:{name}"),
+            wmr_config::Scenario::builtin(name)?,
+        ),
+        (None, None) => (
+            "the embedded default".to_owned(),
+            wmr_config::Scenario::default_scenario()?,
+        ),
+    };
+    let r = &scenario.runtime;
+    println!(
+        "wmr-stack check: {origin} is valid: scenario {}, period {} s, {} s, {} mode, {} trigger, \
+         law {}, restart plant/controller/logger {}/{}/{}, fault injection {}",
+        scenario.name,
+        scenario.timing.period_s,
+        scenario.timing.duration_s,
+        r.mode.name(),
+        format!("{:?}", r.controller_trigger).to_lowercase(),
+        scenario.controller.law.name(),
+        r.plant.restart.name(),
+        r.controller.restart.name(),
+        r.logger.restart.name(),
+        if r.fault_injection { "on" } else { "off" },
+    );
     Ok(())
 }
 

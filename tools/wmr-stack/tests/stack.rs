@@ -409,3 +409,30 @@ fn stalled_controller_makes_the_plant_safe_stop_then_rearm() {
     assert!(cleared[0]["tick"].as_u64() > entered[0]["tick"].as_u64());
     assert_eq!(entered[0]["source"], "plant");
 }
+
+#[test]
+fn check_validates_without_running() {
+    let good =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/examples/paper-sensor.toml");
+    let output = Command::new(env!("CARGO_BIN_EXE_wmr-stack"))
+        .args(["check", "--config"])
+        .arg(&good)
+        .output()
+        .unwrap();
+    assert!(output.status.success());
+    assert!(String::from_utf8_lossy(&output.stdout).contains("is valid"));
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "name = 'bad'\n[timing]\nperiod_s = 0.0\n").unwrap();
+    let output = Command::new(env!("CARGO_BIN_EXE_wmr-stack"))
+        .args(["check", "--config"])
+        .arg(&bad)
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("timing.period_s") && stderr.contains('0'),
+        "{stderr}"
+    );
+}

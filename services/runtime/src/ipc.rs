@@ -98,6 +98,49 @@ impl Instance {
             .create::<ipc::Service>()
             .map_err(|e| anyhow::anyhow!("cannot create iceoryx2 node for {process}: {e:?}"))
     }
+
+    /// Removes the resources of this instance's dead nodes (`Node::list` allocates: never call it
+    /// from a real-time thread). Returns how many dead nodes it found.
+    pub fn remove_dead_nodes(&self) -> anyhow::Result<usize> {
+        let config = self.iceoryx_config()?;
+        let mut dead = 0;
+        let _ = Node::<ipc::Service>::list(&config, |state| {
+            if let NodeState::Dead(view) = state {
+                dead += 1;
+                let _ = view.try_remove_stale_resources();
+            }
+            CallbackProgression::Continue
+        });
+        if dead > 0 {
+            tracing::warn!(
+                dead,
+                instance = self.name(),
+                "removed the resources of dead iceoryx2 nodes"
+            );
+        }
+        Ok(dead)
+    }
+
+    /// iceoryx2 keeps one small node-counter segment per file prefix
+    /// (`wmr_<instance>_..._global_mgmt`); once no node of the instance is alive, this removes it,
+    /// so that a clean stop leaves no file behind.
+    pub fn remove_segment_if_unused(&self) -> anyhow::Result<()> {
+        let config = self.iceoryx_config()?;
+        let mut alive = 0;
+        let _ = Node::<ipc::Service>::list(&config, |state| {
+            if !matches!(state, NodeState::Dead(_)) {
+                alive += 1;
+            }
+            CallbackProgression::Continue
+        });
+        if alive == 0 {
+            // SAFETY: no node of this instance is alive (checked just above); the segment is
+            // re-created by the next node of the instance.
+            let _ =
+                unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&config) };
+        }
+        Ok(())
+    }
 }
 
 /// The publish-subscribe topics of a stack.
@@ -275,5 +318,44 @@ mod tests {
             instance.service_name("sensor").unwrap().as_str(),
             "wmr/abc/sensor"
         );
+    }
+
+    /// A sensor sample as a peer built from an older layout would declare it.
+    #[repr(C)]
+    #[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+    #[type_name("wmr_rt.SensorSample.v1")]
+    struct OldSensorSample {
+        header: [u64; 3],
+        tick: u64,
+    }
+
+    #[test]
+    fn a_peer_with_another_message_layout_is_refused_at_connection() {
+        let instance = Instance::new(&format!("layout-{}", std::process::id())).unwrap();
+        let node = instance.node("test").unwrap();
+        let qos = TopicQos {
+            logger_buffer_samples: 64,
+        };
+        let current = open_topic::<SensorSample>(&node, &instance, Topic::Sensor, qos).unwrap();
+        let Err(error) = open_topic::<OldSensorSample>(&node, &instance, Topic::Sensor, qos) else {
+            panic!("an old layout must be refused");
+        };
+        let message = format!("{error:#}");
+        assert!(
+            message.contains("sensor") && message.contains("another message layout"),
+            "{message}"
+        );
+        // The same layout still connects.
+        assert!(open_topic::<SensorSample>(&node, &instance, Topic::Sensor, qos).is_ok());
+        drop(current);
+        drop(node);
+        instance.remove_segment_if_unused().unwrap();
+        let prefix = instance.file_prefix();
+        let left: Vec<_> = std::fs::read_dir("/dev/shm")
+            .unwrap()
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+            .collect();
+        assert!(left.is_empty(), "{left:?}");
     }
 }

@@ -11,7 +11,6 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use iceoryx2::prelude::*;
 use wmr_runtime::{ProcessArgs, Shutdown, exit_on_error};
 
 /// Launcher of the wmr-rt real-time stack.
@@ -104,11 +103,11 @@ fn run(args: &ProcessArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&setup.run_dir)
         .with_context(|| format!("creating run directory {}", setup.run_dir.display()))?;
     // A previous stack of this instance killed with -9 leaves dead nodes: clean them first.
-    remove_dead_nodes(&setup.instance)?;
+    setup.instance.remove_dead_nodes()?;
     let child = child_args(args, &setup);
     let outcome = supervisor::supervise(&setup, &shutdown, &child)?;
-    remove_dead_nodes(&setup.instance)?;
-    remove_instance_segment(&setup.instance)?;
+    setup.instance.remove_dead_nodes()?;
+    setup.instance.remove_segment_if_unused()?;
     print_summary(&setup.run_dir)?;
     if let Some(failure) = outcome.failure {
         anyhow::bail!("the stack did not run cleanly: {failure}");
@@ -181,46 +180,6 @@ fn rearm(args: &InstanceArgs) -> anyhow::Result<()> {
             anyhow::bail!("the plant refused to re-arm: {reason:?} (it is not in safe stop)")
         }
     }
-}
-
-/// Removes the resources of dead nodes of this instance (`Node::list` allocates: never in a loop).
-pub(crate) fn remove_dead_nodes(instance: &wmr_runtime::Instance) -> anyhow::Result<()> {
-    let config = instance.iceoryx_config()?;
-    let mut dead = 0;
-    let _ = Node::<ipc::Service>::list(&config, |state| {
-        if let NodeState::Dead(view) = state {
-            dead += 1;
-            let _ = view.try_remove_stale_resources();
-        }
-        CallbackProgression::Continue
-    });
-    if dead > 0 {
-        tracing::warn!(
-            dead,
-            instance = instance.name(),
-            "removed the resources of dead iceoryx2 nodes"
-        );
-    }
-    Ok(())
-}
-
-/// iceoryx2 keeps one small node-counter segment per file prefix (`wmr_<instance>_..._global_mgmt`);
-/// once no node of the instance is alive, remove it so that a clean stop leaves no file behind.
-pub(crate) fn remove_instance_segment(instance: &wmr_runtime::Instance) -> anyhow::Result<()> {
-    let config = instance.iceoryx_config()?;
-    let mut alive = 0;
-    let _ = Node::<ipc::Service>::list(&config, |state| {
-        if !matches!(state, NodeState::Dead(_)) {
-            alive += 1;
-        }
-        CallbackProgression::Continue
-    });
-    if alive == 0 {
-        // SAFETY: no process of this instance is running (checked just above); the segment is
-        // re-created by the next node of the instance.
-        let _ = unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&config) };
-    }
-    Ok(())
 }
 
 fn print_summary(run_dir: &Path) -> anyhow::Result<()> {

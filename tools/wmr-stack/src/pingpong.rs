@@ -211,7 +211,7 @@ pub fn run(args: &PingPongArgs) -> anyhow::Result<()> {
     leader.send(u64::MAX, args.wakeup);
     let _ = child.wait();
     drop(leader);
-    crate::remove_instance_segment(&instance)?;
+    instance.remove_segment_if_unused()?;
     result?;
     let out = PingPongResult {
         wakeup: args.wakeup,

@@ -429,7 +429,7 @@ fn restart(
     child_args: &[String],
     watch: &mut Watch,
 ) -> anyhow::Result<()> {
-    crate::remove_dead_nodes(&setup.instance)?;
+    setup.instance.remove_dead_nodes()?;
     let mut extra = Vec::new();
     match slot.id {
         Pid::Controller if setup.scenario.runtime.warm_restart => {

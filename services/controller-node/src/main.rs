@@ -68,6 +68,30 @@ struct Ports {
     command_ready: iceoryx2::port::notifier::Notifier<ipc::Service>,
 }
 
+impl Ports {
+    /// Publishes the controller's next event (`event_seq` counts them).
+    fn send_event(
+        &self,
+        event_seq: &mut u64,
+        kind: EventKind,
+        tick: u64,
+        count: u64,
+        value: [f64; 2],
+    ) {
+        *event_seq += 1;
+        let event = Event::new(
+            ProcessId::Controller,
+            *event_seq,
+            monotonic_ns(),
+            kind,
+            tick,
+            count,
+            value,
+        );
+        let _ = self.events.send_copy(event);
+    }
+}
+
 fn open_ports(setup: &ProcessSetup, node: &Node<ipc::Service>) -> anyhow::Result<Ports> {
     let instance = &setup.instance;
     let qos = setup.qos;
@@ -176,30 +200,21 @@ impl Loop<'_> {
     #[inline]
     fn begin_iteration(&mut self) {
         let tick = self.last_tick.unwrap_or(0);
-        let mut answers = [None; wmr_runtime::ipc::REQUEST_BUFFER_SAMPLES];
-        let mut n = 0;
+        let ports = self.ports;
+        let event_seq = &mut self.event_seq;
         self.requests.poll(|outcome| {
-            if n < answers.len() {
-                answers[n] = Some(outcome);
-                n += 1;
+            // Only the plant can be re-armed: the request handler refuses it here already.
+            let answer = match outcome {
+                RequestOutcome::Rearm(request) => {
+                    Some(refusal_event(&request, RefusalReason::Malformed))
+                }
+                other => other.answer_event(),
+            };
+            if let Some((kind, count, value)) = answer {
+                ports.send_event(event_seq, kind, tick, count, value);
             }
         });
-        for outcome in answers.into_iter().take(n).flatten() {
-            self.answer(outcome, tick);
-        }
         self.requests.inject_delay();
-    }
-
-    fn answer(&mut self, outcome: RequestOutcome, tick: u64) {
-        // Only the plant can be re-armed: the request handler refuses it here already.
-        let (kind, count, value) = match outcome {
-            RequestOutcome::Rearm(request) => refusal_event(&request, RefusalReason::Malformed),
-            other => match other.answer_event() {
-                Some(answer) => answer,
-                None => return,
-            },
-        };
-        self.event_with(kind, tick, count, value);
     }
 
     /// The control output for one fresh sample, through the sensor watchdog and, after a gap,
@@ -384,17 +399,8 @@ impl Loop<'_> {
     }
 
     fn event_with(&mut self, kind: EventKind, tick: u64, count: u64, value: [f64; 2]) {
-        self.event_seq += 1;
-        let event = Event::new(
-            ProcessId::Controller,
-            self.event_seq,
-            monotonic_ns(),
-            kind,
-            tick,
-            count,
-            value,
-        );
-        let _ = self.ports.events.send_copy(event);
+        self.ports
+            .send_event(&mut self.event_seq, kind, tick, count, value);
     }
 
     fn finished(&self, ticks: Option<u64>) -> bool {

@@ -19,10 +19,7 @@ use std::rc::Rc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use base64::Engine;
-use hdrhistogram::serialization::interval_log::{
-    IntervalLogIterator, IntervalLogWriterBuilder, LogEntry, Tag,
-};
+use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
 use hdrhistogram::serialization::{Deserializer, V2DeflateSerializer};
 use serde::{Deserialize, Serialize};
 use wmr_runtime::ProcessSetup;
@@ -272,24 +269,9 @@ fn read_histograms(path: &Path) -> anyhow::Result<Vec<LatencyHistogram>> {
         .map(|_| LatencyHistogram::new())
         .collect();
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut deserializer = Deserializer::new();
-    for entry in IntervalLogIterator::new(&bytes) {
-        let Ok(LogEntry::Interval(interval)) = entry else {
-            continue;
-        };
-        let Some(index) = interval
-            .tag()
-            .and_then(|tag| HISTOGRAM_NAMES.iter().position(|n| *n == tag.as_str()))
-        else {
-            continue;
-        };
-        let Ok(encoded) =
-            base64::engine::general_purpose::STANDARD.decode(interval.encoded_histogram())
-        else {
-            continue;
-        };
-        if let Ok(h) = deserializer.deserialize::<u64, _>(&mut encoded.as_slice()) {
-            totals[index].add_interval(&h);
+    for interval in wmr_runtime::hlog::read_intervals(&bytes) {
+        if let Some(index) = HISTOGRAM_NAMES.iter().position(|n| *n == interval.tag) {
+            totals[index].add_interval(&interval.histogram);
         }
     }
     Ok(totals)

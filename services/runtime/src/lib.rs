@@ -6,7 +6,9 @@
 pub mod alloc_count;
 pub mod clock;
 pub mod histogram;
+pub mod hlog;
 pub mod ipc;
+pub mod machine;
 pub mod requests;
 pub mod restart;
 pub mod rt;

@@ -8,7 +8,7 @@
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use wmr_controller::{ControllerConfig, ReferenceConfig, TrackingController};
 use wmr_plant::{Disturbance, ParameterError, Plant, PlantConfig, RobotParams};
 
@@ -64,10 +64,16 @@ pub enum ConfigError {
         /// The names that exist, comma-separated.
         available: String,
     },
+    /// A scenario could not be written as TOML (a value TOML cannot hold, such as NaN).
+    #[error("cannot write the scenario as TOML: {message}")]
+    Encode {
+        /// The encoder's explanation.
+        message: String,
+    },
 }
 
 /// The `[timing]` section.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct TimingConfig {
     /// Control period h, s: 1e-5 to 1. Default 0.001 (1 kHz).
@@ -107,7 +113,7 @@ impl TimingConfig {
 }
 
 /// The `[actuator]` section: the motor driver.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ActuatorConfig {
     /// Symmetric voltage limit of the driver, V (> 0). The plant clips to it and the controller
@@ -117,7 +123,7 @@ pub struct ActuatorConfig {
 }
 
 /// How the controller's loop is triggered in real-time mode.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ControllerTrigger {
     /// Its own absolute-deadline loop, `controller_phase_offset_s` after the plant's tick.
@@ -128,7 +134,7 @@ pub enum ControllerTrigger {
 }
 
 /// How the processes advance time.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum StackMode {
     /// Wall-clock 1 kHz loops on CLOCK_MONOTONIC absolute deadlines.
@@ -149,7 +155,7 @@ impl StackMode {
 }
 
 /// When `wmr-stack` restarts a process that exited during a run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum RestartPolicy {
     /// Never: an exit stops the whole stack.
@@ -174,11 +180,12 @@ impl RestartPolicy {
 
 /// Real-time set-up and supervision of one process (`[runtime.plant]`, `[runtime.controller]`,
 /// `[runtime.logger]`).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ProcessRtConfig {
     /// SCHED_FIFO priority 1-99 of the loop thread; 0: SCHED_OTHER; absent: 80 for the plant and
     /// the controller, SCHED_OTHER for the logger.
+    #[serde(serialize_with = "serialize_priority")]
     pub priority: Option<u8>,
     /// CPU the loop thread is pinned to; absent: not pinned.
     pub cpu: Option<usize>,
@@ -193,6 +200,15 @@ pub struct ProcessRtConfig {
     pub restart_backoff_s: f64,
     /// Largest back-off, s (>= restart_backoff_s). Default 2.
     pub restart_backoff_max_s: f64,
+}
+
+/// Writes a resolved priority so that it reads back the same: SCHED_OTHER (`None` once
+/// [`RuntimeConfig::resolve_priorities`] ran) is written as `0`.
+fn serialize_priority<S: serde::Serializer>(
+    priority: &Option<u8>,
+    serializer: S,
+) -> Result<S::Ok, S::Error> {
+    serializer.serialize_u8(priority.unwrap_or(0))
 }
 
 impl Default for ProcessRtConfig {
@@ -244,7 +260,7 @@ impl ProcessRtConfig {
 }
 
 /// The `[runtime]` section: how the real-time stack runs this scenario.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct RuntimeConfig {
     /// `realtime` (default) or `lockstep`; `--mode` overrides it.
@@ -342,7 +358,7 @@ impl Default for RuntimeConfig {
 }
 
 /// A complete scenario: the robot, its disturbance, the reference and the controller.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Scenario {
     /// Scenario name (used in summaries and run directories).
@@ -414,6 +430,14 @@ impl Scenario {
             source,
         })?;
         Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// The scenario as TOML, every key written out (defaults included), so that a run directory
+    /// records exactly what ran; it loads back to an equal scenario.
+    pub fn to_toml_string(&self) -> Result<String, ConfigError> {
+        toml::to_string(self).map_err(|e| ConfigError::Encode {
+            message: e.to_string(),
+        })
     }
 
     /// Parses and validates TOML text; `origin` names the source in errors.
@@ -557,6 +581,22 @@ mod tests {
             scenario.build_plant().unwrap();
             scenario.build_controller().unwrap();
         }
+    }
+
+    #[test]
+    fn every_builtin_scenario_round_trips_through_its_toml() {
+        for (name, _) in BUILTIN_SCENARIOS {
+            let scenario = Scenario::builtin(name).unwrap();
+            let text = scenario.to_toml_string().unwrap();
+            let back = Scenario::from_toml_str(&text, "round trip").unwrap();
+            assert_eq!(back, scenario, "{name}:\n{text}");
+        }
+        // SCHED_OTHER and an explicit priority survive the trip.
+        let mut s = Scenario::default_scenario().unwrap();
+        s.runtime.controller.priority = None;
+        s.runtime.plant.priority = Some(42);
+        let back = Scenario::from_toml_str(&s.to_toml_string().unwrap(), "t").unwrap();
+        assert_eq!(back.runtime, s.runtime);
     }
 
     #[test]

@@ -1,12 +1,12 @@
 //! The backstepping kinematic controller of paper eq. 10 and the analytic derivative of its output.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use wmr_plant::point_c_velocity;
 
 use crate::reference::DesiredState;
 
 /// Which form of the angular virtual velocity to use.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum KinematicLaw {
     /// Eq. 10 exactly as printed: `w_c = w_d + k_y e_y + v_d k_phi sin(e_phi)` (the default).
@@ -17,7 +17,7 @@ pub enum KinematicLaw {
 }
 
 /// Which rotation takes the world-frame error into the robot frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ErrorRotation {
     /// `e_x = cos(phi) dx + sin(phi) dy`, `e_y = -sin(phi) dx + cos(phi) dy` (the default; correct).

@@ -11,7 +11,7 @@ pub mod reference;
 pub mod sensor_watchdog;
 
 use nalgebra::Vector2;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use wmr_plant::{Dynamics, ParameterError, RobotParams};
 use wmr_shared_types::{
     ControllerState, ControllerTelemetry, controller_flags, controller_state_flags,
@@ -22,7 +22,7 @@ pub use reference::{DesiredState, ReferenceConfig, ReferenceGenerator};
 pub use sensor_watchdog::{SampleVerdict, SensorTransition, SensorWatchdog, SensorWatchdogConfig};
 
 /// The dynamic (velocity-loop) law, `sigma(S)` in eq. 18.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum DynamicLaw {
     /// Adaptive SMC (eq. 16-17): `sigma = gamma_hat .* sgn(S) + beta S` (the default).
@@ -46,7 +46,7 @@ impl DynamicLaw {
 }
 
 /// How `etadot_c`, the derivative of the virtual velocities, is obtained.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EtadotSource {
     /// Analytic, from the error dynamics with the measured `eta` (the default).
@@ -57,7 +57,7 @@ pub enum EtadotSource {
 }
 
 /// The `[controller]` section of a scenario (paper Table I defaults). Field names are TOML keys.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ControllerConfig {
     /// Kinematic gain `k_x`, 1/s. Default 1.

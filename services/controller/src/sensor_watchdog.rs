@@ -7,12 +7,12 @@
 //! controller's clock. While faulted the controller outputs its safe command; it resumes after
 //! `resume_after_samples` consecutive valid fresh samples.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use wmr_plant::ParameterError;
 use wmr_shared_types::controller_flags;
 
 /// The `[controller.sensor_watchdog]` section. Field names are the TOML keys.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SensorWatchdogConfig {
     /// No fresh sample for this long makes the input stale, s (> 0). Default 0.01 (10 ticks at

@@ -8,7 +8,7 @@ use arrayvec::ArrayVec;
 use nalgebra::Vector2;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::ParameterError;
 use crate::kinematics::AngleNear;
@@ -19,7 +19,7 @@ pub const MAX_DISTURBANCE_TERMS: usize = 8;
 pub const MAX_NOISE_COMPONENTS: usize = 64;
 
 /// One disturbance term as written in a scenario file (`[[plant.disturbance]]`, tagged by `kind`).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum DisturbanceSpec {
     /// `amplitude * sin(omega t + phase)` on each channel.

@@ -1,13 +1,13 @@
 //! Physical parameters (paper Table I) and the dynamics matrices of eq. 9 built from them.
 
 use nalgebra::{Matrix2, Vector2};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::ParameterError;
 
 /// Geometry, mass and motor constants of the robot (paper Table I). Field names are the TOML keys;
 /// a key left out takes its Table I value.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RobotParams {
     /// Distance from the axle midpoint P to point C (the centre of mass), m. Table I: 0.15.

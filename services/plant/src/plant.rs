@@ -2,7 +2,7 @@
 //! RK4 in sub-steps while the motor voltage is held (zero-order hold).
 
 use nalgebra::{SVector, Vector2};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::ParameterError;
 use crate::disturbance::{Disturbance, DisturbanceNear, DisturbanceSpec};
@@ -14,7 +14,7 @@ use crate::watchdog::WatchdogConfig;
 pub const DEFAULT_SUBSTEPS: u32 = 10;
 
 /// The `[plant]` section of a scenario. Field names are the TOML keys.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct PlantConfig {
     /// RK4 sub-steps per control period, 1 to 1000. Default 10. The velocity pole sits at 0.38 ms:

@@ -3,12 +3,12 @@
 //! safe stop (zero voltage, or a braking law), and leaves it only by the re-arm rule. Pure logic on
 //! plant ticks, no clock, no allocation.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::ParameterError;
 
 /// What the driver applies in safe stop.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SafeStopLaw {
     /// 0 V on both motors (the default).
@@ -19,7 +19,7 @@ pub enum SafeStopLaw {
 }
 
 /// The `[plant.watchdog]` section. Field names are the TOML keys.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct WatchdogConfig {
     /// No fresh command for this long starts holding the last one, s (> 0). Default 0.02.

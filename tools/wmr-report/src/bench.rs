@@ -1,0 +1,340 @@
+//! The format of `wmr-bench`'s `bench.json` (this crate reads it; `wmr-bench` writes it), and its
+//! part of the report: the key table and one report per cell.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+use hdrhistogram::Histogram;
+use serde::{Deserialize, Serialize};
+use wmr_runtime::machine::MachineInfo;
+
+use crate::{Rendered, ReportError};
+
+/// The figures of one histogram that the key table compares.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Percentiles {
+    /// Values recorded.
+    pub count: u64,
+    /// Median, ns.
+    pub p50_ns: u64,
+    /// 99th percentile, ns.
+    pub p99_ns: u64,
+    /// 99.9th percentile, ns.
+    pub p999_ns: u64,
+    /// Largest value, ns.
+    pub max_ns: u64,
+}
+
+impl Percentiles {
+    /// The figures of a histogram (all 0 for an empty one).
+    pub fn of(h: &Histogram<u64>) -> Self {
+        if h.is_empty() {
+            return Self::default();
+        }
+        Self {
+            count: h.len(),
+            p50_ns: h.value_at_quantile(0.5),
+            p99_ns: h.value_at_quantile(0.99),
+            p999_ns: h.value_at_quantile(0.999),
+            max_ns: h.max(),
+        }
+    }
+}
+
+/// Stack over baseline, per percentile; `None` where the baseline is 0 or either side is empty.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Ratios {
+    /// p50 ratio.
+    pub p50: Option<f64>,
+    /// p99 ratio.
+    pub p99: Option<f64>,
+    /// p99.9 ratio.
+    pub p999: Option<f64>,
+    /// max ratio.
+    pub max: Option<f64>,
+}
+
+/// A goal a comparison is held against: `ratio <= limit` at one percentile.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Goal {
+    /// What it says (`wake-up p50 within 1.1x of the baseline`).
+    pub description: String,
+    /// Which percentile (`p50`, `p99`).
+    pub percentile: String,
+    /// Largest ratio that meets it.
+    pub limit: f64,
+    /// The measured ratio (`None`: could not be computed).
+    pub ratio: Option<f64>,
+    /// Met.
+    pub met: bool,
+}
+
+/// One row of the key table: a stack histogram against a baseline histogram.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Comparison {
+    /// What is compared (`wake-up latency`, `wake-up latency (CO-corrected)`, `IPC hop`).
+    pub metric: String,
+    /// The stack's histogram (`controller.wakeup_latency`).
+    pub stack_histogram: String,
+    /// The baseline's histogram (`baseline.cyclictest`).
+    pub baseline_histogram: String,
+    /// The stack's figures.
+    pub stack: Percentiles,
+    /// The baseline's figures.
+    pub baseline: Percentiles,
+    /// Stack / baseline.
+    pub ratio: Ratios,
+    /// The goals this row is held against.
+    pub goals: Vec<Goal>,
+}
+
+/// One cell of the matrix.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Cell {
+    /// `idle-fifo-timer-unpinned`, ...
+    pub name: String,
+    /// `idle` or `stress` (stress-ng, or the built-in hog where stress-ng is missing).
+    pub load: String,
+    /// What generated the load (`none`, `stress-ng --cpu N`, `built-in hog`).
+    pub load_source: String,
+    /// `fifo` or `other`.
+    pub policy: String,
+    /// `timer` or `sensor`.
+    pub trigger: String,
+    /// Loops pinned (plant and baseline on the last CPU, controller on the one before).
+    pub pinned: bool,
+    /// Length of each measurement of the cell, s.
+    pub duration_s: f64,
+    /// The baseline the ratios use: `cyclictest` or `builtin`.
+    pub baseline_source: String,
+    /// The stack's run directory, relative to the bench directory.
+    pub run_dir: String,
+    /// Every histogram of the stack's run.
+    pub stack_histograms: BTreeMap<String, Percentiles>,
+    /// Every baseline measured for this cell.
+    pub baselines: BTreeMap<String, Percentiles>,
+    /// The key table's rows.
+    pub comparisons: Vec<Comparison>,
+    /// `summary.json`'s `deadline_misses` of the run.
+    pub deadline_misses: serde_json::Value,
+    /// `summary.json`'s `allocations_per_cycle` of the run.
+    pub allocations_per_cycle: serde_json::Value,
+    /// `summary.json`'s `missed_ticks`.
+    pub missed_ticks: serde_json::Value,
+    /// What the stack's loops actually got (`summary.json`'s `rt`).
+    pub rt: serde_json::Value,
+}
+
+/// `bench.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BenchFile {
+    /// The machine.
+    pub machine: MachineInfo,
+    /// The command line that produced it.
+    pub command: String,
+    /// `cyclictest --help`'s first line, or `None` where it is not installed.
+    pub cyclictest: Option<String>,
+    /// `stress-ng --version`, or `None`.
+    pub stress_ng: Option<String>,
+    /// Raw iceoryx2 one-way hop (`busy`, `event`).
+    pub pingpong: BTreeMap<String, Percentiles>,
+    /// The cells, in the order measured.
+    pub cells: Vec<Cell>,
+}
+
+fn us(ns: u64) -> String {
+    format!("{:.1}", ns as f64 / 1e3)
+}
+
+fn ratio(r: Option<f64>) -> String {
+    r.map_or_else(|| "n/a".into(), |r| format!("{r:.2}x"))
+}
+
+impl BenchFile {
+    /// The key table: for each cell, the stack's p50/p99/p99.9/max next to the baseline's and
+    /// their ratio, as Markdown.
+    pub fn key_table_markdown(&self) -> String {
+        let mut out = String::from(
+            "| cell | metric | stack p50 / p99 / p99.9 / max (us) | baseline | baseline p50 / p99 / p99.9 / max (us) | ratio p50 / p99 / p99.9 / max | goals |\n|---|---|---|---|---|---|---|\n",
+        );
+        for cell in &self.cells {
+            for c in &cell.comparisons {
+                let (s, b, r) = (&c.stack, &c.baseline, &c.ratio);
+                let goals = c
+                    .goals
+                    .iter()
+                    .map(|g| {
+                        format!(
+                            "{} {} ({})",
+                            g.description,
+                            if g.met { "met" } else { "NOT met" },
+                            ratio(g.ratio)
+                        )
+                    })
+                    .collect::<Vec<_>>()
+                    .join("; ");
+                let _ = writeln!(
+                    out,
+                    "| {} | {} | {} / {} / {} / {} | `{}` | {} / {} / {} / {} | {} / {} / {} / {} | {} |",
+                    cell.name,
+                    c.metric,
+                    us(s.p50_ns),
+                    us(s.p99_ns),
+                    us(s.p999_ns),
+                    us(s.max_ns),
+                    c.baseline_histogram,
+                    us(b.p50_ns),
+                    us(b.p99_ns),
+                    us(b.p999_ns),
+                    us(b.max_ns),
+                    ratio(r.p50),
+                    ratio(r.p99),
+                    ratio(r.p999),
+                    ratio(r.max),
+                    goals
+                );
+            }
+        }
+        out
+    }
+
+    /// The key table as fixed-width text, for the terminal.
+    pub fn key_table_text(&self) -> String {
+        let mut out = format!(
+            "{:<30} {:<22} {:>34} {:>34} {:>30}\n",
+            "cell",
+            "metric",
+            "stack p50/p99/p99.9/max us",
+            "baseline p50/p99/p99.9/max us",
+            "ratio p50/p99/p99.9/max"
+        );
+        for cell in &self.cells {
+            for c in &cell.comparisons {
+                let (s, b, r) = (&c.stack, &c.baseline, &c.ratio);
+                let _ = writeln!(
+                    out,
+                    "{:<30} {:<22} {:>34} {:>34} {:>30}",
+                    cell.name,
+                    c.metric,
+                    format!(
+                        "{}/{}/{}/{}",
+                        us(s.p50_ns),
+                        us(s.p99_ns),
+                        us(s.p999_ns),
+                        us(s.max_ns)
+                    ),
+                    format!(
+                        "{}/{}/{}/{}",
+                        us(b.p50_ns),
+                        us(b.p99_ns),
+                        us(b.p999_ns),
+                        us(b.max_ns)
+                    ),
+                    format!(
+                        "{}/{}/{}/{}",
+                        ratio(r.p50),
+                        ratio(r.p99),
+                        ratio(r.p999),
+                        ratio(r.max)
+                    ),
+                );
+                for g in &c.goals {
+                    let _ = writeln!(
+                        out,
+                        "{:<30}   goal: {} -> {} ({})",
+                        "",
+                        g.description,
+                        if g.met { "met" } else { "NOT met" },
+                        ratio(g.ratio)
+                    );
+                }
+            }
+        }
+        out
+    }
+}
+
+/// Reads `bench.json`.
+pub fn read_bench(dir: &Path) -> Result<BenchFile, ReportError> {
+    let path = dir.join("bench.json");
+    let bytes = std::fs::read(&path).map_err(|source| ReportError::Read {
+        path: path.clone(),
+        source,
+    })?;
+    serde_json::from_slice(&bytes).map_err(|e| ReportError::Format {
+        path,
+        message: e.to_string(),
+    })
+}
+
+/// Renders a bench directory: one report per cell (in the cell's run directory), and
+/// `report.md` at the top with the machine, the key table and links to the cells.
+pub fn render_bench(dir: &Path, out: Option<&Path>) -> Result<Rendered, ReportError> {
+    let bench = read_bench(dir)?;
+    let out_dir = out.unwrap_or(dir).to_owned();
+    let mut figures = Vec::new();
+    let mut md = format!("# wmr-bench report: `{}`\n\n", dir.display());
+    let _ = writeln!(md, "Command: `{}`\n", bench.command);
+    md.push_str("## Machine\n\n");
+    md.push_str(&crate::machine_block(&bench.machine, true));
+    let _ = writeln!(
+        md,
+        "\ncyclictest: {}; stress-ng: {}.\n",
+        bench
+            .cyclictest
+            .as_deref()
+            .unwrap_or("not installed (the built-in loop is the baseline)"),
+        bench
+            .stress_ng
+            .as_deref()
+            .unwrap_or("not installed (the built-in hog loads the CPUs)")
+    );
+    md.push_str("## Key table\n\n");
+    md.push_str(&bench.key_table_markdown());
+    md.push_str("\n## Raw iceoryx2 one-way hop\n\n| wake-up | count | p50 | p99 | p99.9 | max (us) |\n|---|---|---|---|---|---|\n");
+    for (mode, p) in &bench.pingpong {
+        let _ = writeln!(
+            md,
+            "| {mode} | {} | {} | {} | {} | {} |",
+            p.count,
+            us(p.p50_ns),
+            us(p.p99_ns),
+            us(p.p999_ns),
+            us(p.max_ns)
+        );
+    }
+    md.push_str("\n## Cells\n\n");
+    for cell in &bench.cells {
+        let run_dir = dir.join(&cell.run_dir);
+        let cell_out = out.map(|o| o.join(&cell.run_dir));
+        if let Some(cell_out) = &cell_out {
+            std::fs::create_dir_all(cell_out).map_err(|source| ReportError::Write {
+                path: cell_out.clone(),
+                source,
+            })?;
+        }
+        let rendered = crate::render_run(&run_dir, cell_out.as_deref())?;
+        figures.extend(rendered.figures);
+        let _ = writeln!(
+            md,
+            "- [{}]({}/report.md): load {} ({}), {}, trigger {}, {}, {} s; deadline misses `{}`, allocations per cycle `{}`",
+            cell.name,
+            cell.run_dir,
+            cell.load,
+            cell.load_source,
+            cell.policy,
+            cell.trigger,
+            if cell.pinned { "pinned" } else { "not pinned" },
+            cell.duration_s,
+            cell.deadline_misses,
+            cell.allocations_per_cycle
+        );
+    }
+    let report = out_dir.join("report.md");
+    std::fs::write(&report, md).map_err(|source| ReportError::Write {
+        path: report.clone(),
+        source,
+    })?;
+    Ok(Rendered { report, figures })
+}

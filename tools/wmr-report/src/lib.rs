@@ -1,0 +1,833 @@
+//! `wmr-report`: renders a run directory, from `wmr-sim`, `wmr-stack`, `wmr-fault campaign` or
+//! `wmr-bench`, into a self-contained report: `report.md` beside a `figures/` folder of PNG and
+//! SVG images.
+//!
+//! What it shows, from what the run directory holds:
+//! - `trajectory.csv`: the path in the plane (desired and actual, start pose), the pose errors,
+//!   the velocity errors `e_v = eta_c - eta`, the voltages, `S` and `gamma_hat` (the paper's
+//!   figures 3-7);
+//! - `histograms.hlog` (real-time runs): percentile distributions (x: percentile on a log scale,
+//!   y: latency on a log scale), log-count histograms, and wake-up latency per second of plant
+//!   time; each against the baselines of `baseline.hlog` where `wmr-bench` measured them;
+//! - `events.jsonl`: a timeline of faults, safe stops and restarts over the tracking error;
+//! - `machine.json` (written by the tool that ran; else read now, and said so), `scenario.toml`,
+//!   `summary.json`, `verdicts.json`.
+//!
+//! The figures need no system font: the DejaVu font is embedded.
+
+pub mod bench;
+pub mod figures;
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use figures::{Axis, Figure, Panel, PointMark, Series, VerticalLine};
+use hdrhistogram::Histogram;
+use plotters::style::RGBColor;
+use serde::Deserialize;
+use wmr_runtime::hlog::{self, TaggedInterval};
+use wmr_runtime::machine::MachineInfo;
+use wmr_shared_types::record::TrajectoryRow;
+
+/// File a tool writes beside its run to say which machine it ran on.
+pub const MACHINE_FILE: &str = "machine.json";
+/// Baseline histograms measured by `wmr-bench` beside a stack run (tags `baseline.*`,
+/// `pingpong.*`).
+pub const BASELINE_FILE: &str = "baseline.hlog";
+/// Folder of the figures, inside the report's directory.
+pub const FIGURES_DIR: &str = "figures";
+
+/// Why a report could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    /// The run directory lacks the file every run has.
+    #[error("{dir} is not a run directory: it has no trajectory.csv")]
+    NotARunDirectory {
+        /// The directory.
+        dir: PathBuf,
+    },
+    /// A file of the run could not be read.
+    #[error("reading {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// What the OS said.
+        source: std::io::Error,
+    },
+    /// A file of the run is not in its format.
+    #[error("{path}: {message}")]
+    Format {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong, where.
+        message: String,
+    },
+    /// A figure could not be drawn.
+    #[error("drawing figure `{figure}`: {message}")]
+    Draw {
+        /// The figure.
+        figure: String,
+        /// The backend's message.
+        message: String,
+    },
+    /// The report could not be written.
+    #[error("writing {path}: {source}")]
+    Write {
+        /// The file or folder.
+        path: PathBuf,
+        /// What the OS said.
+        source: std::io::Error,
+    },
+}
+
+/// One line of `events.jsonl`.
+#[derive(Debug, Clone, Deserialize)]
+pub struct EventLine {
+    /// CLOCK_MONOTONIC stamp, ns.
+    pub stamp_ns: u64,
+    /// Publishing process.
+    pub source: String,
+    /// Event kind (`SafeStopEntered`, ...).
+    pub kind: String,
+    /// Plant tick the event refers to.
+    pub tick: u64,
+    /// Kind-specific count.
+    #[serde(default)]
+    pub count: u64,
+    /// Kind-specific values.
+    #[serde(default)]
+    pub value: [f64; 2],
+    /// The process a supervisor's or fault injector's event is about.
+    #[serde(default)]
+    pub subject: Option<String>,
+}
+
+/// What produced a run directory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RunKind {
+    /// `wmr-sim`: no clock, no events.
+    Simulation,
+    /// `wmr-stack run` (or its processes).
+    Stack,
+    /// `wmr-fault campaign`.
+    Campaign,
+    /// A cell of `wmr-bench`: a stack run with measured baselines.
+    BenchCell,
+}
+
+impl RunKind {
+    /// How the report names it.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Self::Simulation => "offline simulation (`wmr-sim`)",
+            Self::Stack => "real-time stack run (`wmr-stack run`)",
+            Self::Campaign => "fault campaign (`wmr-fault campaign`)",
+            Self::BenchCell => "benchmark cell (`wmr-bench`)",
+        }
+    }
+}
+
+/// Everything a report is drawn from.
+#[derive(Debug, Clone)]
+pub struct RunData {
+    /// The run directory.
+    pub dir: PathBuf,
+    /// What produced it.
+    pub kind: RunKind,
+    /// `trajectory.csv`.
+    pub rows: Vec<TrajectoryRow>,
+    /// `events.jsonl` (empty if absent).
+    pub events: Vec<EventLine>,
+    /// `histograms.hlog`'s intervals (empty if absent).
+    pub intervals: Vec<TaggedInterval>,
+    /// The sum of the intervals of each histogram.
+    pub totals: BTreeMap<String, Histogram<u64>>,
+    /// `baseline.hlog`'s histograms (empty if absent).
+    pub baselines: BTreeMap<String, Histogram<u64>>,
+    /// `summary.json`.
+    pub summary: Option<serde_json::Value>,
+    /// `verdicts.json` (campaigns).
+    pub verdicts: Option<serde_json::Value>,
+    /// The machine block, and whether it was recorded by the run (`true`) or read now.
+    pub machine: (MachineInfo, bool),
+    /// `scenario.toml`: the configuration that ran.
+    pub scenario_toml: Option<String>,
+}
+
+fn read_optional(path: &Path) -> Result<Option<Vec<u8>>, ReportError> {
+    match std::fs::read(path) {
+        Ok(bytes) => Ok(Some(bytes)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(source) => Err(ReportError::Read {
+            path: path.to_owned(),
+            source,
+        }),
+    }
+}
+
+fn read_json(path: &Path) -> Result<Option<serde_json::Value>, ReportError> {
+    read_optional(path)?
+        .map(|bytes| {
+            serde_json::from_slice(&bytes).map_err(|e| ReportError::Format {
+                path: path.to_owned(),
+                message: e.to_string(),
+            })
+        })
+        .transpose()
+}
+
+/// Reads a run directory.
+pub fn load(dir: &Path) -> Result<RunData, ReportError> {
+    let csv_path = dir.join("trajectory.csv");
+    if !csv_path.is_file() {
+        return Err(ReportError::NotARunDirectory {
+            dir: dir.to_owned(),
+        });
+    }
+    let mut reader = csv::Reader::from_path(&csv_path).map_err(|e| ReportError::Format {
+        path: csv_path.clone(),
+        message: e.to_string(),
+    })?;
+    let mut rows = Vec::new();
+    for (line, row) in reader.deserialize::<TrajectoryRow>().enumerate() {
+        match row {
+            Ok(row) => rows.push(row),
+            // A run killed mid-write may end in half a line: keep what is whole.
+            Err(e) if e.is_io_error() => break,
+            Err(e) => {
+                return Err(ReportError::Format {
+                    path: csv_path,
+                    message: format!("row {}: {e}", line + 1),
+                });
+            }
+        }
+    }
+    let events_path = dir.join("events.jsonl");
+    let mut events = Vec::new();
+    if let Some(bytes) = read_optional(&events_path)? {
+        for (number, line) in String::from_utf8_lossy(&bytes).lines().enumerate() {
+            if line.trim().is_empty() {
+                continue;
+            }
+            match serde_json::from_str::<EventLine>(line) {
+                Ok(event) => events.push(event),
+                Err(e) if e.is_eof() => break,
+                Err(e) => {
+                    return Err(ReportError::Format {
+                        path: events_path,
+                        message: format!("line {}: {e}", number + 1),
+                    });
+                }
+            }
+        }
+    }
+    let intervals = read_optional(&dir.join("histograms.hlog"))?
+        .map(|b| hlog::read_intervals(&b))
+        .unwrap_or_default();
+    let totals = hlog::totals(&intervals);
+    let baselines = read_optional(&dir.join(BASELINE_FILE))?
+        .map(|b| hlog::totals(&hlog::read_intervals(&b)))
+        .unwrap_or_default();
+    let summary = read_json(&dir.join("summary.json"))?;
+    let verdicts = read_json(&dir.join("verdicts.json"))?;
+    let machine = match read_json(&dir.join(MACHINE_FILE))? {
+        Some(value) => (
+            serde_json::from_value(value).map_err(|e| ReportError::Format {
+                path: dir.join(MACHINE_FILE),
+                message: e.to_string(),
+            })?,
+            true,
+        ),
+        None => (MachineInfo::probe(), false),
+    };
+    let scenario_toml = read_optional(&dir.join("scenario.toml"))?
+        .map(|b| String::from_utf8_lossy(&b).into_owned());
+    let kind = if !baselines.is_empty() {
+        RunKind::BenchCell
+    } else if verdicts.is_some() {
+        RunKind::Campaign
+    } else if summary.as_ref().is_some_and(|s| s.get("mode").is_some()) {
+        RunKind::Stack
+    } else {
+        RunKind::Simulation
+    };
+    Ok(RunData {
+        dir: dir.to_owned(),
+        kind,
+        rows,
+        events,
+        intervals,
+        totals,
+        baselines,
+        summary,
+        verdicts,
+        machine,
+        scenario_toml,
+    })
+}
+
+/// What was written.
+#[derive(Debug, Clone)]
+pub struct Rendered {
+    /// `report.md`.
+    pub report: PathBuf,
+    /// The figures' file names, relative to the report's `figures/` folder (PNG and SVG).
+    pub figures: Vec<String>,
+}
+
+/// Latency in ns to the plotted `log10(us)`.
+fn log_us(ns: u64) -> f64 {
+    (ns.max(1) as f64 / 1e3).log10()
+}
+
+/// The percentile distribution of a histogram from the median on: x = `-log10(1 - p)` up to the
+/// resolution its count allows (and at most 99.999%), y = `log10(latency in us)`.
+pub fn percentile_curve(h: &Histogram<u64>) -> Vec<(f64, f64)> {
+    if h.is_empty() {
+        return Vec::new();
+    }
+    let x_min = 2f64.log10();
+    let x_max = (h.len() as f64).log10().clamp(1.0, 5.0);
+    let steps = 250;
+    (0..=steps)
+        .map(|i| {
+            let x = x_min + (x_max - x_min) * f64::from(i) / f64::from(steps);
+            let q = 1.0 - 10f64.powf(-x);
+            (x, log_us(h.value_at_quantile(q)))
+        })
+        .collect()
+}
+
+/// A log-count histogram: 20 bins per decade of latency from 100 ns; x = `log10(bin upper edge,
+/// us)`, y = `log10(count)`; empty bins are left out.
+pub fn log_count_curve(h: &Histogram<u64>) -> Vec<(f64, f64)> {
+    if h.is_empty() {
+        return Vec::new();
+    }
+    let mut out = Vec::new();
+    for step in h.iter_log(100, 10f64.powf(0.05)) {
+        let count = step.count_since_last_iteration();
+        if count > 0 {
+            out.push((log_us(step.value_iterated_to()), (count as f64).log10()));
+        }
+    }
+    out
+}
+
+const TIMELINE_COLOURS: [(&str, RGBColor); 5] = [
+    ("fault injected", RGBColor(214, 39, 40)),
+    ("safe stop entered / cleared", RGBColor(255, 127, 14)),
+    ("process exited / restarted", RGBColor(31, 119, 180)),
+    ("sensor fault / recovered, re-sync", RGBColor(148, 103, 189)),
+    ("late wake-up (stall) / overrun", RGBColor(127, 127, 127)),
+];
+
+/// The timeline category of an event kind (index into the colours), or `None` for start-up and
+/// shut-down events.
+fn timeline_category(kind: &str) -> Option<usize> {
+    match kind {
+        "FaultInjected" | "RequestRefused" => Some(0),
+        "SafeStopEntered" | "SafeStopCleared" => Some(1),
+        "ProcessExited" | "ProcessRestarted" | "RestartLimitReached" => Some(2),
+        "SensorFault" | "SensorRecovered" | "ControllerResynced" => Some(3),
+        "LateWakeup" | "Overrun" => Some(4),
+        _ => None,
+    }
+}
+
+impl RunData {
+    fn period_s(&self) -> f64 {
+        match self.rows.as_slice() {
+            [a, b, ..] if b.t > a.t => b.t - a.t,
+            _ => 1e-3,
+        }
+    }
+
+    fn series(&self, name: &str, index: usize, f: impl Fn(&TrajectoryRow) -> f64) -> Series {
+        Series::new(name, self.rows.iter().map(|r| (r.t, f(r))).collect(), index)
+    }
+
+    /// The tracking figures (paper figures 3-7).
+    pub fn tracking_figures(&self) -> Vec<Figure> {
+        let mut path = Panel::new("Path of point C in the plane", "x (m)", "y (m)");
+        path.equal_aspect = true;
+        path.series.push(Series::new(
+            "actual",
+            self.rows.iter().map(|r| (r.x, r.y)).collect(),
+            0,
+        ));
+        let mut desired = Series::new(
+            "desired",
+            self.rows.iter().map(|r| (r.x_d, r.y_d)).collect(),
+            1,
+        );
+        desired.width = 1;
+        path.series.push(desired);
+        if let Some(first) = self.rows.first() {
+            path.points.push(PointMark {
+                at: (first.x, first.y),
+                name: format!(
+                    "start ({:.2} m, {:.2} m, {:.2} rad)",
+                    first.x, first.y, first.phi
+                ),
+                color: figures::PALETTE[2],
+            });
+            path.points.push(PointMark {
+                at: (first.x_d, first.y_d),
+                name: "desired start".into(),
+                color: figures::PALETTE[3],
+            });
+        }
+        let mut pose = Panel::new("Pose errors (robot frame)", "t (s)", "error (m, rad)");
+        pose.series = vec![
+            self.series("e_x (m)", 0, |r| r.e_x),
+            self.series("e_y (m)", 1, |r| r.e_y),
+            self.series("e_phi (rad)", 2, |r| r.e_phi),
+        ];
+        let mut velocity = Panel::new(
+            "Velocity errors e_v = eta_c - eta",
+            "t (s)",
+            "error (m/s, rad/s)",
+        );
+        velocity.series = vec![
+            self.series("v_c - v (m/s)", 0, |r| r.v_c - r.v),
+            self.series("w_c - w (rad/s)", 1, |r| r.w_c - r.w),
+        ];
+        let mut voltages = Panel::new("Motor voltages", "t (s)", "u (V)");
+        voltages.series = vec![
+            self.series("u_r", 0, |r| r.u_r),
+            self.series("u_l", 1, |r| r.u_l),
+        ];
+        let mut sliding = Panel::new("Sliding variable S (eq. 14)", "t (s)", "S");
+        sliding.series = vec![
+            self.series("S_1 (m/s)", 0, |r| r.s1),
+            self.series("S_2 (rad/s)", 1, |r| r.s2),
+        ];
+        let mut gamma = Panel::new("Switching gain gamma_hat (eq. 17)", "t (s)", "gamma");
+        gamma.series = vec![
+            self.series("gamma_1", 0, |r| r.gamma1),
+            self.series("gamma_2", 1, |r| r.gamma2),
+        ];
+        vec![
+            Figure {
+                name: "path".into(),
+                panels: vec![path],
+            },
+            Figure {
+                name: "pose_errors".into(),
+                panels: vec![pose],
+            },
+            Figure {
+                name: "velocity_errors".into(),
+                panels: vec![velocity],
+            },
+            Figure {
+                name: "voltages".into(),
+                panels: vec![voltages],
+            },
+            Figure {
+                name: "sliding_gamma".into(),
+                panels: vec![sliding, gamma],
+            },
+        ]
+    }
+
+    /// Histograms of the run and baselines whose tags match, for the latency figures.
+    fn histograms_for<'a>(
+        &'a self,
+        run: &[&'a str],
+        baselines: &[&'a str],
+    ) -> Vec<(String, &'a Histogram<u64>)> {
+        let mut out = Vec::new();
+        for name in run {
+            if let Some(h) = self.totals.get(*name).filter(|h| !h.is_empty()) {
+                out.push(((*name).to_owned(), h));
+            }
+        }
+        for name in baselines {
+            if let Some(h) = self.baselines.get(*name).filter(|h| !h.is_empty()) {
+                out.push((format!("{name} (baseline)"), h));
+            }
+        }
+        out
+    }
+
+    /// The latency figures; empty for a run without histograms.
+    pub fn latency_figures(&self) -> Vec<Figure> {
+        if self.totals.is_empty() {
+            return Vec::new();
+        }
+        let wakeup = self.histograms_for(
+            &[
+                "controller.wakeup_latency",
+                "controller.wakeup_latency_co",
+                "plant.wakeup_latency",
+            ],
+            &[
+                "baseline.cyclictest",
+                "baseline.cyclictest_co",
+                "baseline.builtin",
+                "baseline.builtin_co",
+            ],
+        );
+        let hop = self.histograms_for(
+            &[
+                "controller.ipc_hop",
+                "controller.sample_age",
+                "plant.compute",
+                "controller.compute",
+            ],
+            &["pingpong.event", "pingpong.busy"],
+        );
+        let percentile_panel = |title: &str, hs: &[(String, &Histogram<u64>)]| {
+            let mut panel = Panel::new(
+                title,
+                "percentile (from the median)",
+                "latency (us, log scale)",
+            );
+            panel.x_axis = Axis::Percentile;
+            panel.y_axis = Axis::Log10;
+            panel.legend_upper_left = true;
+            panel.series = hs
+                .iter()
+                .enumerate()
+                .map(|(i, (name, h))| Series::new(name.as_str(), percentile_curve(h), i))
+                .collect();
+            panel
+        };
+        let mut counts = Panel::new(
+            "Wake-up latency histogram (20 bins per decade)",
+            "latency (us, log scale)",
+            "count (log scale)",
+        );
+        counts.x_axis = Axis::Log10;
+        counts.y_axis = Axis::Log10;
+        counts.series = wakeup
+            .iter()
+            .filter(|(name, _)| !name.contains("_co"))
+            .enumerate()
+            .map(|(i, (name, h))| Series::new(name.as_str(), log_count_curve(h), i))
+            .collect();
+        let mut over_time = Panel::new(
+            "Wake-up latency per second of plant time",
+            "plant time (s)",
+            "latency (us, log scale)",
+        );
+        over_time.y_axis = Axis::Log10;
+        let mut index = 0;
+        let mut t_end: f64 = 0.0;
+        for (name, short) in [
+            ("controller.wakeup_latency", "controller"),
+            ("plant.wakeup_latency", "plant"),
+        ] {
+            let intervals: Vec<&TaggedInterval> = self
+                .intervals
+                .iter()
+                .filter(|i| i.tag == name && !i.histogram.is_empty())
+                .collect();
+            if intervals.is_empty() {
+                continue;
+            }
+            for (label, q) in [("p50", 0.5), ("p99", 0.99), ("max", 1.0)] {
+                over_time.series.push(Series::new(
+                    format!("{short} {label}"),
+                    intervals
+                        .iter()
+                        .map(|i| {
+                            t_end = t_end.max(i.start_s + i.duration_s);
+                            (i.start_s, log_us(i.histogram.value_at_quantile(q)))
+                        })
+                        .collect(),
+                    index,
+                ));
+                index += 1;
+            }
+        }
+        for name in ["baseline.cyclictest", "baseline.builtin"] {
+            if let Some(h) = self.baselines.get(name).filter(|h| !h.is_empty()) {
+                for (label, q) in [("p99", 0.99), ("max", 1.0)] {
+                    let y = log_us(h.value_at_quantile(q));
+                    let mut s = Series::new(
+                        format!("{name} {label} (whole run)"),
+                        vec![(0.0, y), (t_end, y)],
+                        index,
+                    );
+                    s.width = 1;
+                    over_time.series.push(s);
+                    index += 1;
+                }
+            }
+        }
+        let mut out = vec![Figure {
+            name: "latency_percentiles".into(),
+            panels: vec![percentile_panel("Wake-up latency by percentile", &wakeup)],
+        }];
+        if !hop.is_empty() {
+            out.push(Figure {
+                name: "ipc_percentiles".into(),
+                panels: vec![percentile_panel(
+                    "IPC hop, sample age and compute by percentile",
+                    &hop,
+                )],
+            });
+        }
+        out.push(Figure {
+            name: "latency_histogram".into(),
+            panels: vec![counts],
+        });
+        if !over_time.series.is_empty() {
+            out.push(Figure {
+                name: "wakeup_over_time".into(),
+                panels: vec![over_time],
+            });
+        }
+        out
+    }
+
+    /// The events drawn on the timeline: `(plant time s, category, event)`.
+    pub fn timeline(&self) -> Vec<(f64, usize, &EventLine)> {
+        let h = self.period_s();
+        self.events
+            .iter()
+            .filter_map(|e| timeline_category(&e.kind).map(|c| (e.tick as f64 * h, c, e)))
+            .collect()
+    }
+
+    /// The fault timeline over the tracking error; `None` when nothing happened.
+    pub fn fault_figure(&self) -> Option<Figure> {
+        let timeline = self.timeline();
+        if timeline.is_empty() {
+            return None;
+        }
+        let mut panel = Panel::new(
+            "Events over the tracking error",
+            "plant time (s)",
+            "|(e_x, e_y)| (m)",
+        );
+        panel
+            .series
+            .push(self.series("tracking error", 0, |r| r.e_x.hypot(r.e_y)));
+        panel.vertical_lines = timeline
+            .iter()
+            .map(|(t, c, _)| VerticalLine {
+                x: *t,
+                color: TIMELINE_COLOURS[*c].1,
+            })
+            .collect();
+        // Legend entries for the categories present (a zero-length series each).
+        let mut seen = [false; TIMELINE_COLOURS.len()];
+        for (_, c, _) in &timeline {
+            seen[*c] = true;
+        }
+        let t0 = self.rows.first().map_or(0.0, |r| r.t);
+        let e0 = self.rows.first().map_or(0.0, |r| r.e_x.hypot(r.e_y));
+        for (c, (name, color)) in TIMELINE_COLOURS.iter().enumerate() {
+            if seen[c] {
+                panel.series.push(Series {
+                    name: (*name).into(),
+                    points: vec![(t0, e0)],
+                    color: *color,
+                    width: 2,
+                });
+            }
+        }
+        Some(Figure {
+            name: "fault_timeline".into(),
+            panels: vec![panel],
+        })
+    }
+}
+
+fn us(ns: u64) -> String {
+    format!("{:.1}", ns as f64 / 1e3)
+}
+
+/// One row of a percentile table: name, count, p50, p90, p99, p99.9, max (us).
+fn percentile_row(name: &str, h: &Histogram<u64>) -> String {
+    format!(
+        "| `{name}` | {} | {} | {} | {} | {} | {} |\n",
+        h.len(),
+        us(h.value_at_quantile(0.5)),
+        us(h.value_at_quantile(0.9)),
+        us(h.value_at_quantile(0.99)),
+        us(h.value_at_quantile(0.999)),
+        us(h.max())
+    )
+}
+
+/// Markdown of the machine block.
+pub fn machine_block(machine: &MachineInfo, recorded: bool) -> String {
+    let mut out = String::new();
+    if !recorded {
+        out.push_str(
+            "_The run did not record its machine; this is the machine the report was made on._\n\n",
+        );
+    }
+    out.push_str("| | |\n|---|---|\n");
+    for (k, v) in machine.rows() {
+        let _ = writeln!(out, "| {k} | {v} |");
+    }
+    out
+}
+
+fn figure_links(out: &mut String, names: &[String], captions: &BTreeMap<&str, &str>) {
+    for name in names {
+        let caption = captions.get(name.as_str()).copied().unwrap_or("");
+        let _ = writeln!(
+            out,
+            "![{name}]({FIGURES_DIR}/{name}.png)\n\n{caption} ([SVG]({FIGURES_DIR}/{name}.svg))\n"
+        );
+    }
+}
+
+/// Renders the report of a run directory into `out` (default: the run directory itself).
+pub fn render_run(dir: &Path, out: Option<&Path>) -> Result<Rendered, ReportError> {
+    let data = load(dir)?;
+    let out_dir = out.unwrap_or(dir).to_owned();
+    let figures_dir = out_dir.join(FIGURES_DIR);
+    let mut written = Vec::new();
+    let mut render = |figures: Vec<Figure>| -> Result<Vec<String>, ReportError> {
+        let mut names = Vec::new();
+        for figure in figures {
+            written.extend(figures::render(&figure, &figures_dir)?);
+            names.push(figure.name.clone());
+        }
+        Ok(names)
+    };
+    let tracking = render(data.tracking_figures())?;
+    let latency = render(data.latency_figures())?;
+    let faults = render(data.fault_figure().into_iter().collect())?;
+    let captions: BTreeMap<&str, &str> = [
+        ("path", "Desired and actual path of point C; the dots mark the start poses (paper Fig. 3)."),
+        ("pose_errors", "Pose errors e_x, e_y, e_phi in the robot frame (paper Fig. 4)."),
+        ("velocity_errors", "Velocity errors v_c - v and w_c - w (paper Fig. 5)."),
+        ("voltages", "Motor voltages u_r, u_l (paper Fig. 6)."),
+        ("sliding_gamma", "Sliding variable S and adaptive gain gamma_hat (paper Fig. 7)."),
+        ("latency_percentiles", "Wake-up latency against percentile (HdrHistogram style: x = percentile on a log scale); `_co` is the coordinated-omission view (`record_correct` with the period); baselines measured in the same session where present."),
+        ("ipc_percentiles", "IPC hop, sample age and compute time against percentile; `pingpong.*` is the raw iceoryx2 one-way hop measured by `wmr-bench`."),
+        ("latency_histogram", "Wake-up latency histogram, log count, 20 bins per decade."),
+        ("wakeup_over_time", "Wake-up latency p50, p99 and max of each one-second interval of plant time; flat lines: the baseline's p99 and max over its whole run."),
+        ("fault_timeline", "Tracking error with the events: red fault injected, orange safe stop entered/cleared, blue process exited/restarted, purple sensor fault/recovered or re-sync, grey late wake-up (a stall of 10 ms or more) or overrun."),
+    ]
+    .into_iter()
+    .collect();
+
+    let mut md = String::new();
+    let _ = writeln!(md, "# wmr-rt report: `{}`\n", dir.display());
+    let _ = writeln!(md, "Run: {}.\n", data.kind.describe());
+    md.push_str("## Machine\n\n");
+    md.push_str(&machine_block(&data.machine.0, data.machine.1));
+    md.push_str("\n## Run\n\n");
+    if let Some(summary) = &data.summary {
+        md.push_str("| key | value |\n|---|---|\n");
+        for key in [
+            "scenario",
+            "law",
+            "mode",
+            "instance",
+            "duration_s",
+            "steps",
+            "iae",
+            "final_pose_error",
+            "max_abs_voltage_v",
+            "deadline_misses",
+            "missed_ticks",
+            "overruns",
+            "safe_output_ticks",
+            "stale_output_steps",
+            "allocations_per_cycle",
+            "logger_resumes",
+        ] {
+            if let Some(value) = summary.get(key) {
+                let _ = writeln!(md, "| `{key}` | `{value}` |");
+            }
+        }
+        if let Some(samples) = summary.get("samples").and_then(|s| s.as_object()) {
+            md.push_str("\n| topic | published | logged | lost |\n|---|---|---|---|\n");
+            for (topic, c) in samples {
+                let _ = writeln!(
+                    md,
+                    "| {topic} | {} | {} | {} |",
+                    c["published"], c["logged"], c["lost"]
+                );
+            }
+        }
+    } else {
+        md.push_str("_No summary.json._\n");
+    }
+    let _ = writeln!(
+        md,
+        "\n{} controller steps in `trajectory.csv`.\n",
+        data.rows.len()
+    );
+    md.push_str("## Tracking\n\n");
+    figure_links(&mut md, &tracking, &captions);
+    md.push_str("## Latency\n\n");
+    if data.totals.is_empty() {
+        md.push_str(
+            "_No latency recorded: an offline simulation or a lockstep run reads no clock._\n\n",
+        );
+    } else {
+        md.push_str("| histogram (us) | count | p50 | p90 | p99 | p99.9 | max |\n|---|---|---|---|---|---|---|\n");
+        for (name, h) in data.totals.iter().filter(|(_, h)| !h.is_empty()) {
+            md.push_str(&percentile_row(name, h));
+        }
+        for (name, h) in data.baselines.iter().filter(|(_, h)| !h.is_empty()) {
+            md.push_str(&percentile_row(&format!("{name} (baseline)"), h));
+        }
+        md.push('\n');
+        figure_links(&mut md, &latency, &captions);
+    }
+    md.push_str("## Faults and events\n\n");
+    if faults.is_empty() {
+        md.push_str("_No fault, safe stop, restart, sensor fault or stall in this run._\n\n");
+    } else {
+        figure_links(&mut md, &faults, &captions);
+        md.push_str("| plant time (s) | source | event | subject | count | value |\n|---|---|---|---|---|---|\n");
+        for (t, _, e) in data.timeline() {
+            let _ = writeln!(
+                md,
+                "| {t:.3} | {} | {} | {} | {} | {:?} |",
+                e.source,
+                e.kind,
+                e.subject.as_deref().unwrap_or(""),
+                e.count,
+                e.value
+            );
+        }
+        md.push('\n');
+    }
+    if let Some(verdicts) = &data.verdicts {
+        md.push_str("## Verdicts\n\n```json\n");
+        md.push_str(&serde_json::to_string_pretty(verdicts).unwrap_or_default());
+        md.push_str("\n```\n\n");
+    }
+    md.push_str("## Configuration\n\n");
+    match &data.scenario_toml {
+        Some(text) => {
+            md.push_str("`scenario.toml`, as it ran:\n\n```toml\n");
+            md.push_str(text.trim_end());
+            md.push_str("\n```\n");
+        }
+        None => md.push_str("_The run directory has no scenario.toml._\n"),
+    }
+    let report = out_dir.join("report.md");
+    std::fs::write(&report, md).map_err(|source| ReportError::Write {
+        path: report.clone(),
+        source,
+    })?;
+    Ok(Rendered {
+        report,
+        figures: written,
+    })
+}
+
+/// Renders any run directory: a `wmr-bench` directory (it has `bench.json`) or a single run.
+pub fn render(dir: &Path, out: Option<&Path>) -> Result<Rendered, ReportError> {
+    if dir.join("bench.json").is_file() {
+        bench::render_bench(dir, out)
+    } else {
+        render_run(dir, out)
+    }
+}

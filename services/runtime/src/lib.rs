@@ -8,6 +8,7 @@ pub mod clock;
 pub mod histogram;
 pub mod hlog;
 pub mod ipc;
+pub mod load;
 pub mod machine;
 pub mod requests;
 pub mod restart;

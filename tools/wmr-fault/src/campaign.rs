@@ -403,7 +403,7 @@ fn inject_all(
                 fault.corruption.unwrap_or(CorruptionMode::Nan),
             ),
             Action::Hog => {
-                hogs.extend(inject::hog(
+                hogs.push(wmr_runtime::load::CpuHog::start(
                     fault.cpus.unwrap_or(2),
                     Duration::from_secs_f64(fault.for_s.unwrap_or(1.0)),
                 ));
@@ -423,7 +423,7 @@ fn inject_all(
         });
     }
     for hog in hogs {
-        let _ = hog.join();
+        hog.join();
     }
     Ok(injected)
 }

@@ -1,7 +1,7 @@
 //! One-shot faults on a running instance: signals to its processes, requests to its loops, CPU
 //! load, and the event that marks each fault in the run's log.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::Context;
 use iceoryx2::prelude::*;
@@ -219,25 +219,6 @@ pub fn corrupt(
         )
     };
     self::request(instance, qos, request)
-}
-
-/// `cpus` busy threads for `duration` (SCHED_OTHER, not pinned); returns their handles.
-pub fn hog(cpus: usize, duration: Duration) -> Vec<std::thread::JoinHandle<()>> {
-    (0..cpus)
-        .map(|_| {
-            std::thread::spawn(move || {
-                let end = Instant::now() + duration;
-                let mut x = 0u64;
-                while Instant::now() < end {
-                    for _ in 0..10_000 {
-                        x = std::hint::black_box(
-                            x.wrapping_mul(6364136223846793005).wrapping_add(1),
-                        );
-                    }
-                }
-            })
-        })
-        .collect()
 }
 
 /// The tool's view of a running instance: the plant's latest tick, and an events publisher

@@ -155,9 +155,7 @@ fn run(cli: &Cli) -> anyhow::Result<bool> {
             );
         }
         Commands::Hog { cpus, duration } => {
-            for hog in inject::hog(*cpus, *duration) {
-                let _ = hog.join();
-            }
+            wmr_runtime::load::CpuHog::start(*cpus, *duration).join();
             println!("wmr-fault: loaded {cpus} CPUs for {duration:?}");
         }
         Commands::Campaign { file, run_dir } => {

@@ -193,8 +193,13 @@ impl Panel {
                 (lo - 0.04 * span, hi + 0.04 * span)
             }
         };
-        let (mut x0, mut x1) = widen(b.0, b.1);
-        let (mut y0, mut y1) = widen(b.2, b.3);
+        // Log axes span whole decades, so that their labels fall on powers of ten.
+        let span = |axis: Axis, lo: f64, hi: f64| match axis {
+            Axis::Log10 => (lo.floor(), hi.ceil().max(lo.floor() + 1.0)),
+            _ => widen(lo, hi),
+        };
+        let (mut x0, mut x1) = span(self.x_axis, b.0, b.1);
+        let (mut y0, mut y1) = span(self.y_axis, b.2, b.3);
         if self.equal_aspect {
             let (w, h) = (x1 - x0, y1 - y0);
             let ratio = f64::from(FIGURE_SIZE.0 - 100) / f64::from(FIGURE_SIZE.1 - 100);

@@ -447,7 +447,7 @@ impl RunData {
         }
         for name in baselines {
             if let Some(h) = self.baselines.get(*name).filter(|h| !h.is_empty()) {
-                out.push((format!("{name} (baseline)"), h));
+                out.push(((*name).to_owned(), h));
             }
         }
         out
@@ -492,7 +492,14 @@ impl RunData {
             panel.series = hs
                 .iter()
                 .enumerate()
-                .map(|(i, (name, h))| Series::new(name.as_str(), percentile_curve(h), i))
+                .map(|(i, (name, h))| {
+                    let mut s = Series::new(name.as_str(), percentile_curve(h), i);
+                    // The corrected view often equals the raw one: drawn thinner, on top of it.
+                    if name.contains("_co") {
+                        s.width = 1;
+                    }
+                    s
+                })
                 .collect();
             panel
         };
@@ -774,7 +781,10 @@ pub fn render_run(dir: &Path, out: Option<&Path>) -> Result<Rendered, ReportErro
             md.push_str(&percentile_row(name, h));
         }
         for (name, h) in data.baselines.iter().filter(|(_, h)| !h.is_empty()) {
-            md.push_str(&percentile_row(&format!("{name} (baseline)"), h));
+            md.push_str(&percentile_row(
+                &format!("{name} (measured by wmr-bench)"),
+                h,
+            ));
         }
         md.push('\n');
         figure_links(&mut md, &latency, &captions);
@@ -821,6 +831,22 @@ pub fn render_run(dir: &Path, out: Option<&Path>) -> Result<Rendered, ReportErro
         report,
         figures: written,
     })
+}
+
+/// Records beside a run what the report later shows about it: `machine.json` (this machine, read
+/// now) and `scenario.toml` (the configuration as it runs). Tools call it when the run starts.
+pub fn record_run_context(dir: &Path, scenario_toml: &str) -> Result<(), ReportError> {
+    let write = |name: &str, text: String| {
+        let path = dir.join(name);
+        std::fs::write(&path, text).map_err(|source| ReportError::Write { path, source })
+    };
+    std::fs::create_dir_all(dir).map_err(|source| ReportError::Write {
+        path: dir.to_owned(),
+        source,
+    })?;
+    let machine = serde_json::to_string_pretty(&MachineInfo::probe()).unwrap_or_default();
+    write(MACHINE_FILE, machine + "\n")?;
+    write("scenario.toml", scenario_toml.to_owned())
 }
 
 /// Renders any run directory: a `wmr-bench` directory (it has `bench.json`) or a single run.

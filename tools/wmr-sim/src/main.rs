@@ -31,6 +31,9 @@ struct Args {
     /// Print nothing but errors.
     #[arg(long)]
     quiet: bool,
+    /// Render the run directory into report.md and figures/ (wmr-report) at the end.
+    #[arg(long)]
+    report: bool,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -95,6 +98,9 @@ fn run() -> anyhow::Result<()> {
     let run = wmr_sim::simulate(&scenario, duration_s)
         .with_context(|| format!("simulating scenario {}", scenario.name))?;
     wmr_sim::write_run(&run, &out)?;
+    let mut ran = scenario.clone();
+    ran.timing.duration_s = duration_s;
+    wmr_report::record_run_context(&out, &ran.to_toml_string()?)?;
     if !args.quiet {
         let s = &run.summary;
         println!(
@@ -117,6 +123,13 @@ fn run() -> anyhow::Result<()> {
             s.real_time_factor
         );
         println!("  written to       {}", out.display());
+    }
+    if args.report {
+        let rendered = wmr_report::render(&out, None)
+            .with_context(|| format!("reporting {}", out.display()))?;
+        if !args.quiet {
+            println!("  report           {}", rendered.report.display());
+        }
     }
     Ok(())
 }

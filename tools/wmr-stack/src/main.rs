@@ -24,13 +24,23 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Commands {
     /// Start plant, controller and logger; wait; stop them in order; print the summary.
-    Run(ProcessArgs),
+    Run(RunArgs),
     /// Measure the raw iceoryx2 one-way hop between two processes (the stack's IPC baseline).
     Pingpong(pingpong::PingPongArgs),
     /// Ask the plant of a running instance to leave safe stop (explicit re-arm).
     Rearm(InstanceArgs),
     /// Validate a scenario without running it (errors name the key, the value and the range).
     Check(CheckArgs),
+}
+
+/// Arguments of `run`: the processes' own, and what to do at the end.
+#[derive(Debug, clap::Args)]
+struct RunArgs {
+    #[command(flatten)]
+    process: ProcessArgs,
+    /// Render the run directory into report.md and figures/ (wmr-report) at the end.
+    #[arg(long)]
+    report: bool,
 }
 
 /// Arguments of `check`.
@@ -59,7 +69,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
         Commands::Run(args) => {
-            args.init_logging("stack");
+            args.process.init_logging("stack");
             exit_on_error("wmr-stack", || run(&args))
         }
         Commands::Pingpong(args) => exit_on_error("wmr-stack pingpong", || pingpong::run(&args)),
@@ -97,11 +107,18 @@ fn child_args(args: &ProcessArgs, setup: &wmr_runtime::ProcessSetup) -> Vec<Stri
     out
 }
 
-fn run(args: &ProcessArgs) -> anyhow::Result<()> {
+fn run(run_args: &RunArgs) -> anyhow::Result<()> {
+    let args = &run_args.process;
     let setup = args.resolve()?;
     let shutdown = Shutdown::install()?;
     std::fs::create_dir_all(&setup.run_dir)
         .with_context(|| format!("creating run directory {}", setup.run_dir.display()))?;
+    let mut ran = setup.scenario.clone();
+    ran.runtime.mode = setup.mode;
+    ran.timing.duration_s = setup
+        .ticks
+        .map_or(0.0, |t| t as f64 * setup.scenario.timing.period_s);
+    wmr_report::record_run_context(&setup.run_dir, &ran.to_toml_string()?)?;
     // A previous stack of this instance killed with -9 leaves dead nodes: clean them first.
     setup.instance.remove_dead_nodes()?;
     let child = child_args(args, &setup);
@@ -109,6 +126,11 @@ fn run(args: &ProcessArgs) -> anyhow::Result<()> {
     setup.instance.remove_dead_nodes()?;
     setup.instance.remove_segment_if_unused()?;
     print_summary(&setup.run_dir)?;
+    if run_args.report {
+        let rendered = wmr_report::render(&setup.run_dir, None)
+            .with_context(|| format!("reporting {}", setup.run_dir.display()))?;
+        println!("  report            {}", rendered.report.display());
+    }
     if let Some(failure) = outcome.failure {
         anyhow::bail!("the stack did not run cleanly: {failure}");
     }

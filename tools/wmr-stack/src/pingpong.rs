@@ -39,6 +39,10 @@ pub struct PingPongArgs {
     /// Write the result as JSON to this file.
     #[arg(long)]
     pub json: Option<std::path::PathBuf>,
+    /// Write the one-way hop histogram to this HdrHistogram log, tagged `pingpong.<wakeup>`
+    /// (what `wmr-bench` compares the stack's hop with).
+    #[arg(long)]
+    pub hlog: Option<std::path::PathBuf>,
     /// Internal: run as the echo side.
     #[arg(long, hide = true)]
     pub echo: bool,
@@ -182,6 +186,7 @@ pub fn run(args: &PingPongArgs) -> anyhow::Result<()> {
     let mut histogram = LatencyHistogram::new();
     let warm_up = 100;
     let timeout = std::time::Instant::now() + Duration::from_secs(60);
+    let mut measure_start = 0;
     // Wait for the echo side: send seq 1 until it answers.
     let result = (|| -> anyhow::Result<()> {
         loop {
@@ -197,6 +202,7 @@ pub fn run(args: &PingPongArgs) -> anyhow::Result<()> {
                 "the echo process does not answer"
             );
         }
+        measure_start = monotonic_ns();
         for seq in 2..(2 + warm_up + args.samples) {
             let start = monotonic_ns();
             leader.send(seq, args.wakeup);
@@ -207,6 +213,7 @@ pub fn run(args: &PingPongArgs) -> anyhow::Result<()> {
         }
         Ok(())
     })();
+    let elapsed_ns = monotonic_ns().saturating_sub(measure_start);
     // The largest sequence number tells the echo side to stop.
     leader.send(u64::MAX, args.wakeup);
     let _ = child.wait();
@@ -229,6 +236,18 @@ pub fn run(args: &PingPongArgs) -> anyhow::Result<()> {
         s.p999_ns as f64 / 1e3,
         s.max_ns as f64 / 1e3
     );
+    if let Some(path) = &args.hlog {
+        let tag = match args.wakeup {
+            WakeupMode::Busy => "pingpong.busy",
+            WakeupMode::Event => "pingpong.event",
+        };
+        wmr_runtime::hlog::write_hlog(
+            path,
+            "wmr-stack pingpong: raw iceoryx2 one-way hop, ns",
+            Duration::from_nanos(elapsed_ns),
+            &[(tag, histogram.total())],
+        )?;
+    }
     if let Some(path) = &args.json {
         let text = serde_json::to_string_pretty(&out).context("encoding the result")?;
         std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;

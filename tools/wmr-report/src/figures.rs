@@ -397,7 +397,44 @@ pub fn render(figure: &Figure, dir: &Path) -> Result<[String; 2], ReportError> {
         figure,
     )
     .map_err(fail)?;
+    for file in [&png, &svg] {
+        let got = read_back(&dir.join(file))?;
+        if got != size {
+            return Err(fail(format!("{file} is {got:?}, expected {size:?}")));
+        }
+    }
     Ok([png, svg])
+}
+
+/// Reads a rendered figure back and returns its size: a PNG is decoded completely, an SVG must
+/// be one `<svg width=".." height="..">` element closed at its end.
+pub fn read_back(path: &Path) -> Result<(u32, u32), ReportError> {
+    let bad = |message: String| ReportError::Format {
+        path: path.to_owned(),
+        message,
+    };
+    if path.extension().is_some_and(|e| e == "png") {
+        let image = image::open(path).map_err(|e| bad(e.to_string()))?;
+        return Ok((image.width(), image.height()));
+    }
+    let text = std::fs::read_to_string(path).map_err(|source| ReportError::Read {
+        path: path.to_owned(),
+        source,
+    })?;
+    let root = text
+        .strip_prefix("<svg ")
+        .and_then(|rest| rest.split('>').next())
+        .ok_or_else(|| bad("does not start with an <svg> element".into()))?;
+    if !text.trim_end().ends_with("</svg>") {
+        return Err(bad("the <svg> element is not closed".into()));
+    }
+    let attribute = |name: &str| -> Result<u32, ReportError> {
+        root.split_whitespace()
+            .find_map(|a| a.strip_prefix(&format!("{name}=\"")))
+            .and_then(|v| v.trim_end_matches('"').parse().ok())
+            .ok_or_else(|| bad(format!("the <svg> element has no numeric {name}")))
+    };
+    Ok((attribute("width")?, attribute("height")?))
 }
 
 /// Pixel size of a rendered figure with `panels` panels.

@@ -185,16 +185,20 @@ pub fn load(dir: &Path) -> Result<RunData, ReportError> {
             dir: dir.to_owned(),
         });
     }
-    let mut reader = csv::Reader::from_path(&csv_path).map_err(|e| ReportError::Format {
+    let mut bytes = std::fs::read(&csv_path).map_err(|source| ReportError::Read {
         path: csv_path.clone(),
-        message: e.to_string(),
+        source,
     })?;
+    // A run killed mid-write may end in half a line: keep the whole lines only.
+    if !bytes.ends_with(b"\n") {
+        let whole = bytes.iter().rposition(|b| *b == b'\n').map_or(0, |i| i + 1);
+        bytes.truncate(whole);
+    }
+    let mut reader = csv::Reader::from_reader(bytes.as_slice());
     let mut rows = Vec::new();
     for (line, row) in reader.deserialize::<TrajectoryRow>().enumerate() {
         match row {
             Ok(row) => rows.push(row),
-            // A run killed mid-write may end in half a line: keep what is whole.
-            Err(e) if e.is_io_error() => break,
             Err(e) => {
                 return Err(ReportError::Format {
                     path: csv_path,

@@ -121,3 +121,39 @@ fn bad_arguments_give_clear_errors() {
         "{stderr}"
     );
 }
+
+#[test]
+fn report_renders_the_tracking_figures_and_records_what_ran() {
+    let dir = tempfile::tempdir().unwrap();
+    run_ok(dir.path(), &["--duration", "2", "--law", "smc", "--report"]);
+    // The configuration that ran, with the overrides, loads back.
+    let ran = wmr_config::Scenario::from_file(&dir.path().join("scenario.toml")).unwrap();
+    assert_eq!(ran.timing.duration_s, 2.0);
+    assert_eq!(ran.controller.law, wmr_controller::DynamicLaw::Smc);
+    let machine: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("machine.json")).unwrap())
+            .unwrap();
+    assert!(machine["logical_cpus"].as_u64().unwrap() >= 1, "{machine}");
+    let md = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
+    assert!(md.contains("offline simulation"), "{md}");
+    assert!(md.contains("2000 controller steps"), "{md}");
+    assert!(md.contains("law = \"smc\""), "{md}");
+    for name in [
+        "path",
+        "pose_errors",
+        "velocity_errors",
+        "voltages",
+        "sliding_gamma",
+    ] {
+        let panels = if name == "sliding_gamma" { 2 } else { 1 };
+        for ext in ["png", "svg"] {
+            let file = dir.path().join(format!("figures/{name}.{ext}"));
+            assert_eq!(
+                wmr_report::figures::read_back(&file).unwrap(),
+                wmr_report::figures::figure_size(panels),
+                "{}",
+                file.display()
+            );
+        }
+    }
+}

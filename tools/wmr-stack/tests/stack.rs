@@ -134,12 +134,14 @@ fn realtime_run_tracks_logs_everything_and_cleans_up() {
         &name,
         "--out",
         dir.path().to_str().unwrap(),
+        "--report",
     ]);
     let stdout = String::from_utf8_lossy(&output.stdout);
     assert!(
         stdout.contains("realtime run of scenario nodist"),
         "{stdout}"
     );
+    assert!(stdout.contains("report.md"), "{stdout}");
     assert!(stdout.contains("plant.wakeup_latency"), "{stdout}");
 
     let s = summary(dir.path());
@@ -225,6 +227,34 @@ fn realtime_run_tracks_logs_everything_and_cleans_up() {
         "left behind: {:?}",
         shm_files(&name)
     );
+    // The report: tracking and latency figures, valid images of their size, and the run's
+    // configuration and machine recorded at its start.
+    let md = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
+    assert!(md.contains("real-time stack run"), "{md}");
+    assert!(md.contains("| `controller.wakeup_latency` |"), "{md}");
+    assert!(!md.contains("did not record its machine"), "{md}");
+    assert!(md.contains("name = \"nodist\""), "{md}");
+    for (name, panels) in [
+        ("path", 1),
+        ("sliding_gamma", 2),
+        ("latency_percentiles", 1),
+        ("ipc_percentiles", 1),
+        ("latency_histogram", 1),
+        ("wakeup_over_time", 1),
+    ] {
+        for ext in ["png", "svg"] {
+            let file = dir.path().join(format!("figures/{name}.{ext}"));
+            assert_eq!(
+                wmr_report::figures::read_back(&file).unwrap(),
+                wmr_report::figures::figure_size(panels),
+                "{}",
+                file.display()
+            );
+        }
+    }
+    let ran = Scenario::from_file(&dir.path().join("scenario.toml")).unwrap();
+    assert_eq!(ran.name, "nodist");
+    assert_eq!(ran.timing.duration_s, 3.0);
 }
 
 #[test]

@@ -1,0 +1,192 @@
+//! `wmr-report` on run directories built here with known content: every figure is written as a
+//! valid PNG and SVG of the expected size, and the report says what the files hold.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use wmr_report::figures::{FIGURE_SIZE, figure_size};
+use wmr_runtime::hlog::{empty_total, write_hlog};
+use wmr_shared_types::record::TrajectoryRow;
+
+/// Width and height from a PNG's IHDR chunk, read without the decoder the report uses.
+fn png_size(path: &Path) -> (u32, u32) {
+    let bytes = std::fs::read(path).unwrap();
+    assert_eq!(
+        &bytes[..8],
+        b"\x89PNG\r\n\x1a\n",
+        "{} is not a PNG",
+        path.display()
+    );
+    assert_eq!(&bytes[12..16], b"IHDR");
+    let be = |i: usize| u32::from_be_bytes(bytes[i..i + 4].try_into().unwrap());
+    assert_eq!(
+        &bytes[bytes.len() - 8..bytes.len() - 4],
+        b"IEND",
+        "{} is cut",
+        path.display()
+    );
+    (be(16), be(20))
+}
+
+fn write_rows(dir: &Path, steps: usize, cut_last_line: bool) {
+    let mut w = csv::Writer::from_path(dir.join("trajectory.csv")).unwrap();
+    for k in 0..steps {
+        let t = k as f64 * 1e-3;
+        w.serialize(TrajectoryRow {
+            t,
+            x: t.cos(),
+            y: t.sin(),
+            x_d: t.cos() * 1.01,
+            y_d: t.sin() * 1.01,
+            e_x: 0.5 * (-t).exp(),
+            e_y: 0.1 * (-t).exp(),
+            u_r: 10.0 * t.sin(),
+            u_l: -10.0 * t.sin(),
+            gamma1: t,
+            ..TrajectoryRow::default()
+        })
+        .unwrap();
+    }
+    w.flush().unwrap();
+    if cut_last_line {
+        let path = dir.join("trajectory.csv");
+        let text = std::fs::read_to_string(&path).unwrap();
+        std::fs::write(&path, &text[..text.len() - 7]).unwrap();
+    }
+}
+
+fn stack_like_run(dir: &Path) {
+    write_rows(dir, 3000, true);
+    std::fs::write(
+        dir.join("events.jsonl"),
+        concat!(
+            r#"{"count":0,"kind":"ProcessStarted","seq":1,"source":"plant","stamp_ns":1,"tick":0,"value":[0.0,0.0]}"#, "\n",
+            r#"{"count":0,"kind":"FaultInjected","seq":1,"source":"fault","stamp_ns":2,"subject":"controller","tick":1000,"value":[0.0,0.0]}"#, "\n",
+            r#"{"count":0,"kind":"SafeStopEntered","seq":2,"source":"plant","stamp_ns":3,"tick":1041,"value":[0.041,0.0]}"#, "\n",
+            r#"{"count":1,"kind":"ProcessRestarted","seq":3,"source":"supervisor","stamp_ns":4,"subject":"controller","tick":1100,"value":[0.0,0.0]}"#, "\n",
+        ),
+    )
+    .unwrap();
+    let mut wake = empty_total();
+    let mut hop = empty_total();
+    for v in 0..1000u64 {
+        wake.record(20_000 + v * 10).unwrap();
+        hop.record(30_000 + v).unwrap();
+    }
+    write_hlog(
+        &dir.join("histograms.hlog"),
+        "test",
+        Duration::from_secs(1),
+        &[
+            ("controller.wakeup_latency", &wake),
+            ("plant.wakeup_latency", &wake),
+            ("controller.ipc_hop", &hop),
+        ],
+    )
+    .unwrap();
+    write_hlog(
+        &dir.join(wmr_report::BASELINE_FILE),
+        "test",
+        Duration::from_secs(1),
+        &[("baseline.cyclictest", &wake), ("pingpong.event", &hop)],
+    )
+    .unwrap();
+    std::fs::write(
+        dir.join("summary.json"),
+        r#"{"mode":"realtime","scenario":"paper","iae":[0.1,0.2]}"#,
+    )
+    .unwrap();
+}
+
+#[test]
+fn every_figure_of_a_stack_like_run_is_a_valid_png_and_svg_of_its_size() {
+    let dir = tempfile::tempdir().unwrap();
+    stack_like_run(dir.path());
+    let rendered = wmr_report::render(dir.path(), None).unwrap();
+    let figures = dir.path().join("figures");
+    for (name, panels) in [
+        ("path", 1),
+        ("pose_errors", 1),
+        ("velocity_errors", 1),
+        ("voltages", 1),
+        ("sliding_gamma", 2),
+        ("latency_percentiles", 1),
+        ("ipc_percentiles", 1),
+        ("latency_histogram", 1),
+        ("wakeup_over_time", 1),
+        ("fault_timeline", 1),
+    ] {
+        let size = figure_size(panels);
+        assert_eq!(
+            png_size(&figures.join(format!("{name}.png"))),
+            size,
+            "{name}"
+        );
+        assert_eq!(
+            wmr_report::figures::read_back(&figures.join(format!("{name}.svg"))).unwrap(),
+            size,
+            "{name}"
+        );
+        assert!(rendered.figures.contains(&format!("{name}.png")));
+    }
+    assert_eq!(figure_size(1), FIGURE_SIZE);
+    let md = std::fs::read_to_string(&rendered.report).unwrap();
+    // The half-written last row was left out, the whole ones kept.
+    assert!(md.contains("2999 controller steps"), "{md}");
+    assert!(md.contains("benchmark cell"), "{md}");
+    assert!(
+        md.contains("| 1.000 | fault | FaultInjected | controller |"),
+        "{md}"
+    );
+    assert!(md.contains("| 1.041 | plant | SafeStopEntered |"), "{md}");
+    assert!(
+        md.contains("`baseline.cyclictest (measured by wmr-bench)` | 1000 |"),
+        "{md}"
+    );
+    assert!(
+        md.contains("## Machine") && md.contains("| logical CPUs |"),
+        "{md}"
+    );
+    assert!(md.contains("did not record its machine"), "{md}");
+}
+
+#[test]
+fn a_simulation_has_the_tracking_figures_only_and_says_why() {
+    let dir = tempfile::tempdir().unwrap();
+    write_rows(dir.path(), 500, false);
+    let out = tempfile::tempdir().unwrap();
+    let output = Command::new(env!("CARGO_BIN_EXE_wmr-report"))
+        .arg(dir.path())
+        .arg("--out")
+        .arg(out.path())
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "{output:?}");
+    let md = std::fs::read_to_string(out.path().join("report.md")).unwrap();
+    assert!(md.contains("No latency recorded"), "{md}");
+    assert!(md.contains("No fault, safe stop"), "{md}");
+    assert!(out.path().join("figures/path.svg").is_file());
+    assert!(!out.path().join("figures/latency_percentiles.png").exists());
+    // Nothing was written into the run directory itself.
+    assert!(!dir.path().join("report.md").exists());
+}
+
+#[test]
+fn a_directory_without_a_run_is_refused_with_its_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let output = Command::new(env!("CARGO_BIN_EXE_wmr-report"))
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert_eq!(output.status.code(), Some(1));
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("is not a run directory: it has no trajectory.csv"),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains(&dir.path().display().to_string()),
+        "{stderr}"
+    );
+}

@@ -396,13 +396,22 @@ fn run_stack(
         .with_context(|| format!("starting {}", tools.wmr_stack.display()))
 }
 
-fn run_pingpong(tools: &Tools, args: &BenchArgs, dir: &Path) -> anyhow::Result<Baselines> {
+/// Raw iceoryx2 ping-pong in the given wake-up modes, the event mode's sides at `priority`
+/// (0: SCHED_OTHER); the histograms by tag (`pingpong.busy`, `pingpong.event`).
+fn run_pingpong(
+    tools: &Tools,
+    args: &BenchArgs,
+    modes: &[&str],
+    priority: u8,
+    dir: &Path,
+) -> anyhow::Result<Baselines> {
     let mut out = Baselines::new();
-    for mode in ["busy", "event"] {
+    for mode in modes {
         let file = dir.join(format!("pingpong-{mode}.hlog"));
         let status = Command::new(&tools.wmr_stack)
             .args(["pingpong", "--wakeup", mode, "--samples"])
             .arg(args.pingpong_samples.to_string())
+            .arg(format!("--priority={priority}"))
             .args([
                 "--instance",
                 &format!("{}{}pp", args.instance, std::process::id()),
@@ -522,7 +531,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
         specs.len(),
         args.duration
     );
-    let pingpong = run_pingpong(&tools, args, &args.out)?;
+    // The session's raw iceoryx2 figures: idle, the controller's default scheduling.
+    let pingpong = run_pingpong(&tools, args, &["busy", "event"], 80, &args.out)?;
     let mut bench = BenchFile {
         machine,
         command: std::env::args().collect::<Vec<_>>().join(" "),
@@ -565,8 +575,11 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
             tools.stress_ng.as_deref(),
             measurements * (args.duration + 5.0),
         )?;
-        let measured = (|| -> anyhow::Result<Baselines> {
-            match args.schedule {
+        let measured = (|| -> anyhow::Result<(Baselines, Baselines)> {
+            // The cell's own raw hop: under its load, with its policy.
+            let priority = scenario.runtime.controller.priority.unwrap_or(0);
+            let cell_pingpong = run_pingpong(&tools, args, &["event"], priority, &cell_dir)?;
+            let baselines = match args.schedule {
                 Schedule::Interleaved => {
                     let baselines = measure_baselines(
                         &tools,
@@ -579,7 +592,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
                         .wait()
                         .context("waiting for wmr-stack")?;
                     anyhow::ensure!(status.success(), "wmr-stack run failed ({status})");
-                    Ok(baselines)
+                    baselines
                 }
                 Schedule::Concurrent => {
                     let mut stack = run_stack(&tools, &config, &instance, args.duration, &run_dir)?;
@@ -594,17 +607,18 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
                     );
                     let status = stack.wait().context("waiting for wmr-stack")?;
                     anyhow::ensure!(status.success(), "wmr-stack run failed ({status})");
-                    baselines
+                    baselines?
                 }
-            }
+            };
+            Ok((baselines, cell_pingpong))
         })();
         load.stop();
-        let baselines = measured.with_context(|| format!("cell {name}"))?;
+        let (baselines, cell_pingpong) = measured.with_context(|| format!("cell {name}"))?;
         let stack = hlog::read_totals(&run_dir.join("histograms.hlog"))
             .with_context(|| format!("reading {}", run_dir.join("histograms.hlog").display()))?;
         let mut stored: Vec<(&str, &Histogram<u64>)> =
             baselines.iter().map(|(k, h)| (k.as_str(), h)).collect();
-        stored.extend(pingpong.iter().map(|(k, h)| (k.as_str(), h)));
+        stored.extend(cell_pingpong.iter().map(|(k, h)| (k.as_str(), h)));
         hlog::write_hlog(
             &run_dir.join(wmr_report::BASELINE_FILE),
             "wmr-bench baselines measured with this run, ns",
@@ -636,9 +650,10 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
                 .collect(),
             baselines: baselines
                 .iter()
+                .chain(&cell_pingpong)
                 .map(|(k, h)| (k.clone(), Percentiles::of(h)))
                 .collect(),
-            comparisons: comparisons(spec.trigger, &stack, &baselines, &pingpong),
+            comparisons: comparisons(spec.trigger, &stack, &baselines, &cell_pingpong),
             deadline_misses: summary["deadline_misses"].clone(),
             allocations_per_cycle: summary["allocations_per_cycle"].clone(),
             missed_ticks: summary["missed_ticks"].clone(),

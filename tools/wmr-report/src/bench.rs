@@ -112,7 +112,8 @@ pub struct Cell {
     pub run_dir: String,
     /// Every histogram of the stack's run.
     pub stack_histograms: BTreeMap<String, Percentiles>,
-    /// Every baseline measured for this cell.
+    /// Every baseline measured for this cell: cyclictest and/or the built-in loop, and the raw
+    /// iceoryx2 event hop (`pingpong.event`) under the cell's load and policy.
     pub baselines: BTreeMap<String, Percentiles>,
     /// The key table's rows.
     pub comparisons: Vec<Comparison>,
@@ -137,7 +138,8 @@ pub struct BenchFile {
     pub cyclictest: Option<String>,
     /// `stress-ng --version`, or `None`.
     pub stress_ng: Option<String>,
-    /// Raw iceoryx2 one-way hop (`busy`, `event`).
+    /// Raw iceoryx2 one-way hop (`busy`, `event`), idle, SCHED_FIFO 80 for the event mode: the
+    /// session's best case (each cell also measures its own event hop, under its conditions).
     pub pingpong: BTreeMap<String, Percentiles>,
     /// The cells, in the order measured.
     pub cells: Vec<Cell>,

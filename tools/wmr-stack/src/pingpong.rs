@@ -43,6 +43,10 @@ pub struct PingPongArgs {
     /// (what `wmr-bench` compares the stack's hop with).
     #[arg(long)]
     pub hlog: Option<std::path::PathBuf>,
+    /// SCHED_FIFO priority of both sides with `--wakeup event` (0: SCHED_OTHER); default: the
+    /// controller's (80). Busy polling always runs SCHED_OTHER.
+    #[arg(long)]
+    pub priority: Option<u8>,
     /// Internal: run as the echo side.
     #[arg(long, hide = true)]
     pub echo: bool,
@@ -148,10 +152,16 @@ impl Side {
     }
 }
 
-fn rt_for(mode: WakeupMode) -> rt::RtReport {
+fn rt_for(mode: WakeupMode, priority: Option<u8>) -> rt::RtReport {
     let config = match mode {
         WakeupMode::Busy => wmr_config::ProcessRtConfig::default(),
-        WakeupMode::Event => wmr_config::RuntimeConfig::default().controller,
+        WakeupMode::Event => {
+            let mut config = wmr_config::RuntimeConfig::default().controller;
+            if let Some(priority) = priority {
+                config.priority = (priority > 0).then_some(priority);
+            }
+            config
+        }
     };
     rt::apply(&config, true)
 }
@@ -160,13 +170,18 @@ fn rt_for(mode: WakeupMode) -> rt::RtReport {
 pub fn run(args: &PingPongArgs) -> anyhow::Result<()> {
     let instance = Instance::new(&args.instance).context("--instance")?;
     if args.echo {
-        return echo(&instance, args.wakeup);
+        return echo(&instance, args.wakeup, args.priority);
     }
     anyhow::ensure!(
         args.samples > 0,
         "--samples = 0 is not allowed: expected at least 1"
     );
-    let report = rt_for(args.wakeup);
+    if let Some(priority) = args.priority
+        && priority > 99
+    {
+        anyhow::bail!("--priority = {priority} is not allowed: expected 0 (SCHED_OTHER) to 99");
+    }
+    let report = rt_for(args.wakeup, args.priority);
     let leader = side(&instance, "ping", "pong")?;
     let exe = std::env::current_exe().context("locating wmr-stack")?;
     let mut child = Command::new(exe)
@@ -181,6 +196,7 @@ pub fn run(args: &PingPongArgs) -> anyhow::Result<()> {
             WakeupMode::Busy => "busy",
             WakeupMode::Event => "event",
         })
+        .args(args.priority.map(|p| format!("--priority={p}")))
         .spawn()
         .context("starting the echo process")?;
     let mut histogram = LatencyHistogram::new();
@@ -255,8 +271,8 @@ pub fn run(args: &PingPongArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn echo(instance: &Instance, mode: WakeupMode) -> anyhow::Result<()> {
-    let _ = rt_for(mode);
+fn echo(instance: &Instance, mode: WakeupMode, priority: Option<u8>) -> anyhow::Result<()> {
+    let _ = rt_for(mode, priority);
     let side = side(instance, "pong", "ping")?;
     let deadline = std::time::Instant::now() + Duration::from_secs(120);
     let mut last = 0;

@@ -24,10 +24,10 @@ pub enum ParseCyclictestError {
     /// The output has no `# Histogram` section (cyclictest ran without `-h`, or failed).
     #[error("cyclictest output has no histogram (no `# Total:` line)")]
     NoHistogram,
-    /// The counts do not add up to the total cyclictest printed.
-    #[error("cyclictest histogram holds {counted} values but its total says {total}")]
+    /// The buckets do not add up to the total cyclictest printed (which leaves out overflows).
+    #[error("cyclictest histogram buckets hold {counted} values but its total says {total}")]
     CountMismatch {
-        /// Sum of the buckets and overflows.
+        /// Sum of the buckets.
         counted: u64,
         /// `# Total:`.
         total: u64,
@@ -95,14 +95,15 @@ pub fn parse(output: &str) -> Result<CyclictestResult, ParseCyclictestError> {
         }
     }
     let total = total.ok_or(ParseCyclictestError::NoHistogram)?;
-    if overflows > 0 {
-        let _ = latency.record_n((max_us * 1000).max(1), overflows);
-    }
+    // cyclictest's total counts the buckets only; the overflows come on top of it.
     if latency.len() != total {
         return Err(ParseCyclictestError::CountMismatch {
             counted: latency.len(),
             total,
         });
+    }
+    if overflows > 0 {
+        let _ = latency.record_n((max_us * 1000).max(1), overflows);
     }
     Ok(CyclictestResult {
         latency,
@@ -161,7 +162,8 @@ pub fn arguments(
 mod tests {
     use super::*;
 
-    /// Shape of cyclictest 2.40's `-q -h 2000 -t 1` output (buckets shortened).
+    /// Shape of cyclictest 2.40's `-q -h 2000 -t 1` output (buckets shortened): the total is the
+    /// sum of the buckets, the overflow (one wake-up 2639 us late) comes on top.
     const OUTPUT: &str = "# /dev/cpu_dma_latency set to 0us
 000000 000000
 000009 000001
@@ -171,7 +173,7 @@ mod tests {
 000100 000002
 001999 000000
 # Histogram
-# Total: 000000999
+# Total: 000000998
 # Min Latencies: 00009
 # Avg Latencies: 00021
 # Max Latencies: 02639

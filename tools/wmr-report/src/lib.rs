@@ -341,11 +341,16 @@ fn timeline_category(kind: &str) -> Option<usize> {
 }
 
 impl RunData {
+    /// The control period: the smallest step between consecutive rows (a real-time controller
+    /// may skip ticks, so rows are multiples of it); 1 ms for fewer than two rows.
     fn period_s(&self) -> f64 {
-        match self.rows.as_slice() {
-            [a, b, ..] if b.t > a.t => b.t - a.t,
-            _ => 1e-3,
-        }
+        let smallest = self
+            .rows
+            .windows(2)
+            .map(|w| w[1].t - w[0].t)
+            .filter(|dt| *dt > 0.0)
+            .fold(f64::INFINITY, f64::min);
+        if smallest.is_finite() { smallest } else { 1e-3 }
     }
 
     fn series(&self, name: &str, index: usize, f: impl Fn(&TrajectoryRow) -> f64) -> Series {

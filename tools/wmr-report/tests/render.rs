@@ -31,7 +31,8 @@ fn png_size(path: &Path) -> (u32, u32) {
 
 fn write_rows(dir: &Path, steps: usize, cut_last_line: bool) {
     let mut w = csv::Writer::from_path(dir.join("trajectory.csv")).unwrap();
-    for k in 0..steps {
+    // Like a real-time run: the controller skipped tick 1, so rows 0 and 1 are 2 ms apart.
+    for k in (0..steps).filter(|k| *k != 1) {
         let t = k as f64 * 1e-3;
         w.serialize(TrajectoryRow {
             t,
@@ -133,7 +134,7 @@ fn every_figure_of_a_stack_like_run_is_a_valid_png_and_svg_of_its_size() {
     assert_eq!(figure_size(1), FIGURE_SIZE);
     let md = std::fs::read_to_string(&rendered.report).unwrap();
     // The half-written last row was left out, the whole ones kept.
-    assert!(md.contains("2999 controller steps"), "{md}");
+    assert!(md.contains("2998 controller steps"), "{md}");
     assert!(md.contains("benchmark cell"), "{md}");
     assert!(
         md.contains("| 1.000 | fault | FaultInjected | controller |"),

@@ -168,10 +168,10 @@ impl BenchFile {
                     .iter()
                     .map(|g| {
                         format!(
-                            "{} {} ({})",
-                            g.description,
-                            if g.met { "met" } else { "NOT met" },
-                            ratio(g.ratio)
+                            "{} <= {}x: {}",
+                            g.percentile,
+                            g.limit,
+                            if g.met { "met" } else { "**not met**" }
                         )
                     })
                     .collect::<Vec<_>>()

@@ -321,7 +321,7 @@ fn draw_panel<DB: DrawingBackend>(
         chart
             .draw_series(std::iter::once(PathElement::new(
                 vec![(line.x, y0), (line.x, y1)],
-                line.color.stroke_width(1),
+                line.color.stroke_width(2),
             )))
             .map_err(|e| e.to_string())?;
     }

@@ -621,9 +621,9 @@ impl RunData {
             "plant time (s)",
             "|(e_x, e_y)| (m)",
         );
-        panel
-            .series
-            .push(self.series("tracking error", 0, |r| r.e_x.hypot(r.e_y)));
+        let mut error = self.series("tracking error", 0, |r| r.e_x.hypot(r.e_y));
+        error.color = RGBColor(0, 0, 0);
+        panel.series.push(error);
         panel.vertical_lines = timeline
             .iter()
             .map(|(t, c, _)| VerticalLine {

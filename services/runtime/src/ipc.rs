@@ -121,19 +121,27 @@ impl Instance {
         Ok(dead)
     }
 
+    /// How many nodes of this instance iceoryx2 lists, alive and dead (read only).
+    pub fn node_counts(&self) -> anyhow::Result<crate::doctor::NodeCounts> {
+        let config = self.iceoryx_config()?;
+        let mut counts = crate::doctor::NodeCounts::default();
+        let _ = Node::<ipc::Service>::list(&config, |state| {
+            if matches!(state, NodeState::Dead(_)) {
+                counts.dead += 1;
+            } else {
+                counts.alive += 1;
+            }
+            CallbackProgression::Continue
+        });
+        Ok(counts)
+    }
+
     /// iceoryx2 keeps one small node-counter segment per file prefix
     /// (`wmr_<instance>_..._global_mgmt`); once no node of the instance is alive, this removes it,
     /// so that a clean stop leaves no file behind.
     pub fn remove_segment_if_unused(&self) -> anyhow::Result<()> {
         let config = self.iceoryx_config()?;
-        let mut alive = 0;
-        let _ = Node::<ipc::Service>::list(&config, |state| {
-            if !matches!(state, NodeState::Dead(_)) {
-                alive += 1;
-            }
-            CallbackProgression::Continue
-        });
-        if alive == 0 {
+        if self.node_counts()?.alive == 0 {
             // SAFETY: no node of this instance is alive (checked just above); the segment is
             // re-created by the next node of the instance.
             let _ =

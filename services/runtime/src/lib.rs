@@ -5,10 +5,12 @@
 
 pub mod alloc_count;
 pub mod clock;
+pub mod doctor;
 pub mod histogram;
 pub mod hlog;
 pub mod ipc;
 pub mod load;
+pub mod logging;
 pub mod machine;
 pub mod requests;
 pub mod restart;
@@ -26,6 +28,7 @@ pub use clock::{
     OverrunEpisode, OverrunMonitor, PeriodicTimer, Wake, monotonic_ns, sleep_until_ns,
 };
 pub use ipc::{Instance, Topic, TopicQos, Wakeup, open_topic, open_wakeup};
+pub use logging::init_logging;
 pub use rt::RtReport;
 
 /// Default instance name.
@@ -157,23 +160,6 @@ impl ProcessArgs {
     pub fn init_logging(&self, process: &str) {
         init_logging(self.log.as_deref(), process);
     }
-}
-
-/// Starts tracing: human-readable lines on stderr (journald keeps them as they are). The filter
-/// is `log` (tracing env-filter syntax), else the `WMR_LOG` environment variable, else `info`.
-pub fn init_logging(log: Option<&str>, process: &str) {
-    let filter = log
-        .map(str::to_owned)
-        .or_else(|| std::env::var("WMR_LOG").ok())
-        .unwrap_or_else(|| "info".to_owned());
-    let filter = tracing_subscriber::EnvFilter::try_new(&filter)
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .try_init();
-    tracing::debug!(process, "logging started");
 }
 
 /// A binary of this workspace, found next to the running executable (or in `$WMR_BIN_DIR`).

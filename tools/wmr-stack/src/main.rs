@@ -31,6 +31,16 @@ enum Commands {
     Rearm(InstanceArgs),
     /// Validate a scenario without running it (errors name the key, the value and the range).
     Check(CheckArgs),
+    /// Check what stands between this machine and a good 1 kHz loop (reads only; changes nothing).
+    Doctor(DoctorArgs),
+}
+
+/// Arguments of `doctor`.
+#[derive(Debug, clap::Args)]
+struct DoctorArgs {
+    /// Print the checks as JSON instead of a table.
+    #[arg(long)]
+    json: bool,
 }
 
 /// Arguments of `run`: the processes' own, and what to do at the end.
@@ -75,6 +85,7 @@ fn main() -> ExitCode {
         Commands::Pingpong(args) => exit_on_error("wmr-stack pingpong", || pingpong::run(&args)),
         Commands::Rearm(args) => exit_on_error("wmr-stack rearm", || rearm(&args)),
         Commands::Check(args) => exit_on_error("wmr-stack check", || check(&args)),
+        Commands::Doctor(args) => exit_on_error("wmr-stack doctor", || doctor(&args)),
     }
 }
 
@@ -134,6 +145,46 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
     if let Some(failure) = outcome.failure {
         anyhow::bail!("the stack did not run cleanly: {failure}");
     }
+    Ok(())
+}
+
+/// Runs the doctor's checks and prints them (a table, or JSON).
+fn doctor(args: &DoctorArgs) -> anyhow::Result<()> {
+    use wmr_runtime::doctor::{DoctorSources, checks};
+    let sources = DoctorSources::read(|name| {
+        wmr_runtime::Instance::new(name)
+            .ok()
+            .and_then(|instance| instance.node_counts().ok())
+    });
+    let checks = checks(&sources);
+    if args.json {
+        let machine = wmr_runtime::machine::MachineInfo::from_sources(&sources.machine);
+        let text = serde_json::to_string_pretty(&serde_json::json!({
+            "machine": machine,
+            "checks": checks,
+        }))
+        .context("encoding the checks")?;
+        println!("{text}");
+        return Ok(());
+    }
+    println!("{:<20} {:<5} {:<44} advice", "check", "", "found");
+    for c in &checks {
+        println!(
+            "{:<20} {:<5} {:<44} {}",
+            c.name,
+            c.status.name(),
+            c.found,
+            c.advice
+        );
+    }
+    let count = |s| checks.iter().filter(|c| c.status == s).count();
+    println!(
+        "wmr-stack doctor: {} ok, {} info, {} warnings, {} failures (nothing was changed)",
+        count(wmr_runtime::doctor::Status::Ok),
+        count(wmr_runtime::doctor::Status::Info),
+        count(wmr_runtime::doctor::Status::Warn),
+        count(wmr_runtime::doctor::Status::Fail)
+    );
     Ok(())
 }
 

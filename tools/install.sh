@@ -7,13 +7,15 @@
 # the system user and group `wmr`, /etc/wmr-rt/default.toml (the embedded default scenario, only if
 # absent), the unit template /etc/systemd/system/wmr-stack@.service, and the README. Then:
 #     systemctl enable --now wmr-stack@default
-# Re-running it upgrades the binaries and the unit and keeps /etc/wmr-rt as it is.
+# Re-running it upgrades the binaries and the unit and keeps /etc/wmr-rt as it is. PREFIX,
+# UNIT_DIR, CONFIG_DIR and BUILD_DIR (default target/release) can be set in the environment.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 PREFIX=${PREFIX:-/usr/local}
 UNIT_DIR=${UNIT_DIR:-/etc/systemd/system}
 CONFIG_DIR=${CONFIG_DIR:-/etc/wmr-rt}
+BUILD_DIR=${BUILD_DIR:-target/release}
 BINARIES=(wmr-stack wmr-plant wmr-controller wmr-logger wmr-fault wmr-bench wmr-report wmr-sim)
 
 if [ "$(id -u)" -ne 0 ]; then
@@ -21,15 +23,15 @@ if [ "$(id -u)" -ne 0 ]; then
   exit 1
 fi
 for binary in "${BINARIES[@]}"; do
-  if [ ! -x "target/release/$binary" ]; then
-    echo "install.sh: target/release/$binary is missing: run 'cargo build --release' first" >&2
+  if [ ! -x "$BUILD_DIR/$binary" ]; then
+    echo "install.sh: $BUILD_DIR/$binary is missing: run 'cargo build --release' first" >&2
     exit 1
   fi
 done
 
 install -d "$PREFIX/bin"
 for binary in "${BINARIES[@]}"; do
-  install -m 0755 "target/release/$binary" "$PREFIX/bin/$binary"
+  install -m 0755 "$BUILD_DIR/$binary" "$PREFIX/bin/$binary"
 done
 
 getent group wmr >/dev/null || groupadd --system wmr

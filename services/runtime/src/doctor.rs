@@ -13,10 +13,11 @@ use crate::machine::{MachineInfo, MachineSources, PreemptionModel};
 
 /// Priority the stack's loops ask for by default.
 pub const LOOP_PRIORITY: u64 = 80;
-/// Below this much free space in `/dev/shm` a stack cannot start, bytes.
-pub const SHM_FAIL_BYTES: u64 = 64 << 20;
-/// Below this much free space in `/dev/shm`, a warning, bytes.
-pub const SHM_WARN_BYTES: u64 = 256 << 20;
+/// Below this much free space in `/dev/shm` a stack cannot start, bytes (one instance of the
+/// default scenario maps about 90 MiB, most of it the logger's subscriber buffers).
+pub const SHM_FAIL_BYTES: u64 = 128 << 20;
+/// Below this much free space in `/dev/shm`, a warning (room for fewer than 5 instances), bytes.
+pub const SHM_WARN_BYTES: u64 = 512 << 20;
 /// Capability bit of CAP_SYS_NICE (SCHED_FIFO without RLIMIT_RTPRIO).
 pub const CAP_SYS_NICE: u32 = 23;
 /// Capability bit of CAP_IPC_LOCK (mlockall without RLIMIT_MEMLOCK).
@@ -367,7 +368,7 @@ pub fn checks(sources: &DoctorSources) -> Vec<Check> {
             "dev_shm",
             Status::Fail,
             format!("{} free of {}", mib(space.free), mib(space.total)),
-            "a stack needs tens of MiB of /dev/shm: remove stale files or enlarge the tmpfs (mount -o remount,size=512M /dev/shm)",
+            "one instance of the default scenario maps about 90 MiB (runtime.logger_buffer_samples sets most of it): remove stale files or enlarge the tmpfs (mount -o remount,size=1G /dev/shm)",
         ),
         Some(space) if space.free < SHM_WARN_BYTES => check(
             "dev_shm",

@@ -41,6 +41,31 @@ pub struct Instance {
     name: String,
 }
 
+/// Directory of iceoryx2's node and service files: `$WMR_IPC_DIR`, else
+/// `/tmp/iceoryx2-wmr-<euid>/`. One per user: iceoryx2 creates its directories 0750 and its files
+/// 0400/0600 for their owner, so a directory shared by all users (iceoryx2's default
+/// `/tmp/iceoryx2/`) would belong to whoever used it first and lock every other user out.
+pub fn ipc_root_dir() -> String {
+    match std::env::var("WMR_IPC_DIR") {
+        Ok(dir) if !dir.is_empty() => {
+            if dir.ends_with('/') {
+                dir
+            } else {
+                format!("{dir}/")
+            }
+        }
+        // SAFETY: geteuid cannot fail.
+        _ => format!("/tmp/iceoryx2-wmr-{}/", unsafe { libc::geteuid() }),
+    }
+}
+
+fn writable_by_us(meta: &std::fs::Metadata) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    // SAFETY: geteuid cannot fail.
+    let euid = unsafe { libc::geteuid() };
+    euid == 0 || (meta.uid() == euid && meta.mode() & 0o200 != 0)
+}
+
 impl Instance {
     /// Validates `name`.
     pub fn new(name: &str) -> Result<Self, InstanceNameError> {
@@ -72,11 +97,19 @@ impl Instance {
         format!("wmr_{}_", self.name)
     }
 
-    /// The explicit iceoryx2 configuration of this instance (never read from a file).
+    /// The explicit iceoryx2 configuration of this instance (never read from a file): the
+    /// instance's file prefix, and [`ipc_root_dir`] for iceoryx2's node and service files.
     pub fn iceoryx_config(&self) -> anyhow::Result<Config> {
         let mut config = Config::default();
         config.global.prefix = FileName::new(self.file_prefix().as_bytes())
             .map_err(|e| anyhow::anyhow!("instance prefix is not a valid file name: {e:?}"))?;
+        let root = ipc_root_dir();
+        let path = Path::new(root.as_bytes()).map_err(|e| {
+            anyhow::anyhow!(
+                "WMR_IPC_DIR = {root} is not allowed: expected an absolute directory path ({e:?})"
+            )
+        })?;
+        config.global.set_root_path(&path);
         Ok(config)
     }
 
@@ -91,12 +124,52 @@ impl Instance {
         let config = self.iceoryx_config()?;
         let name = NodeName::new(&format!("wmr-{process}"))
             .map_err(|e| anyhow::anyhow!("bad node name: {e:?}"))?;
-        NodeBuilder::new()
+        let node = NodeBuilder::new()
             .config(&config)
             .name(&name)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
-            .map_err(|e| anyhow::anyhow!("cannot create iceoryx2 node for {process}: {e:?}"))
+            .map_err(|e| {
+                let root = ipc_root_dir();
+                let hint = match std::fs::metadata(&root) {
+                    Ok(meta) if !writable_by_us(&meta) => format!(
+                        ": {root} belongs to another user (iceoryx2 makes its files owner-only): \
+                         run as the user the stack runs as, or set WMR_IPC_DIR"
+                    ),
+                    _ => String::new(),
+                };
+                anyhow::anyhow!("cannot create iceoryx2 node for {process}: {e:?}{hint}")
+            })?;
+        self.restrict_global_segment();
+        Ok(node)
+    }
+
+    /// iceoryx2 creates every file of an instance for its owner only (0600, services 0400), but
+    /// for the per-prefix node-id counter (`*.global_mgmt`, 0666, meant to be shared across
+    /// users). No other user can use an instance anyway, so the counter is made owner-only too:
+    /// otherwise any local user could overwrite it.
+    fn restrict_global_segment(&self) {
+        use std::os::unix::fs::{MetadataExt, PermissionsExt};
+        let prefix = self.file_prefix();
+        let Ok(entries) = std::fs::read_dir("/dev/shm") else {
+            return;
+        };
+        // SAFETY: geteuid cannot fail.
+        let euid = unsafe { libc::geteuid() };
+        for entry in entries.filter_map(Result::ok) {
+            let name = entry.file_name();
+            let name = name.to_string_lossy();
+            if name.starts_with(&prefix)
+                && name.ends_with(".global_mgmt")
+                && let Ok(meta) = entry.metadata()
+                && meta.uid() == euid
+                && meta.mode() & 0o077 != 0
+                && let Err(e) =
+                    std::fs::set_permissions(entry.path(), std::fs::Permissions::from_mode(0o600))
+            {
+                tracing::warn!(file = %name, "cannot make the node counter owner-only: {e}");
+            }
+        }
     }
 
     /// Removes the resources of this instance's dead nodes (`Node::list` allocates: never call it

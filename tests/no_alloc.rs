@@ -82,6 +82,7 @@ fn fault_paths_allocate_nothing() {
         wmr_rt::plant::CommandWatchdog::new(&scenario.plant.watchdog, scenario.timing.period_s, 0)
             .unwrap();
     let mut overruns = OverrunMonitor::default();
+    let mut headers = wmr_runtime::header_check::HeaderCheck::default();
     let mut faults = FaultState::new(ProcessId::Plant, true);
     let request = Request {
         ticks: 3,
@@ -119,6 +120,23 @@ fn fault_paths_allocate_nothing() {
                 controller.refuse(tick, verdict.flags)
             };
             std::hint::black_box(controller.safe_output(0));
+            // Headers: mostly fresh, every 7th going backwards, every 11th from the future,
+            // a new publisher every 1000 ticks; a refused one enters the watchdog as a fault.
+            let seq = if k % 7 == 3 { k / 2 } else { k + 1 };
+            let stamp = if k % 11 == 5 {
+                now_ns + 5_000_000_000
+            } else {
+                now_ns
+            };
+            let header = wmr_shared_types::Header::new(ProcessId::Plant, seq, stamp);
+            if let wmr_runtime::header_check::HeaderVerdict::Refused { .. } =
+                headers.check(u128::from(k / 1000), &header, now_ns)
+            {
+                std::hint::black_box(watchdog.on_refused(
+                    now_ns,
+                    wmr_shared_types::controller_flags::SENSOR_BAD_HEADER,
+                ));
+            }
             std::hint::black_box(command_watchdog.update(tick, k % 100 != 0));
             std::hint::black_box(overruns.record(tick, (k % 3) * 600_000, 1_000_000));
             std::hint::black_box(faults.accept(request));

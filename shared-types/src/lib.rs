@@ -106,6 +106,9 @@ pub mod sensor_flags {
     pub const MISSED_TICKS: u32 = 1 << 3;
     /// The sample was deliberately corrupted by fault injection.
     pub const FAULT_INJECTED: u32 = 1 << 4;
+    /// Commands were refused for their header since the previous sample (sequence number not
+    /// increasing, or stamp from the future); they were not applied.
+    pub const COMMAND_REFUSED: u32 = 1 << 5;
 }
 
 /// Timing of one loop iteration, measured by the process that publishes the sample (CLOCK_MONOTONIC,
@@ -198,6 +201,9 @@ pub mod controller_flags {
     /// The controller re-synchronised its reference on this step (the plant restarted, or came
     /// back after a stale period with a tick jump).
     pub const RESYNCED: u32 = 1 << 8;
+    /// A sensor sample was refused for its header: its sequence number did not increase, or its
+    /// stamp lies in the future (garbage from a broken or hostile publisher).
+    pub const SENSOR_BAD_HEADER: u32 = 1 << 9;
 }
 
 /// Motor voltages computed by the controller from one sensor sample.
@@ -350,6 +356,10 @@ pub enum EventKind {
     /// A loop woke up at least [`LATE_WAKEUP_EVENT_NS`] after its deadline: it was stalled (a
     /// host stall of its vCPU, SIGSTOP, starvation) (`count`: ns late). Tells a stall from a fault.
     LateWakeup = 15,
+    /// Samples were refused for their header (`value[0]`: reason bits, 1 sequence number not
+    /// increasing, 2 stamp from the future; `count`: refused so far by this process): once per
+    /// episode, from the loop that refused them.
+    InputRefused = 16,
 }
 
 /// Lateness of a wake-up that is reported as a [`EventKind::LateWakeup`] event, ns (10 ms).
@@ -374,6 +384,7 @@ impl EventKind {
             13 => Self::ControllerResynced,
             14 => Self::RequestRefused,
             15 => Self::LateWakeup,
+            16 => Self::InputRefused,
             _ => return None,
         })
     }
@@ -460,6 +471,11 @@ pub enum Corruption {
     NotANumber = 1,
     /// Pose and velocity are finite but far out of physical range (1e9).
     OutOfRange = 2,
+    /// The values are right but the header's sequence number goes backwards (the previous
+    /// sample's minus one).
+    SequenceBackwards = 3,
+    /// The values are right but the header's stamp lies 1 s in the future.
+    FutureStamp = 4,
 }
 
 impl Corruption {
@@ -468,6 +484,8 @@ impl Corruption {
         match raw {
             1 => Some(Self::NotANumber),
             2 => Some(Self::OutOfRange),
+            3 => Some(Self::SequenceBackwards),
+            4 => Some(Self::FutureStamp),
             _ => None,
         }
     }
@@ -699,7 +717,7 @@ mod tests {
             assert_eq!(ProcessId::from_raw(id as u32), Some(id));
         }
         assert_eq!(ProcessId::from_raw(0), None);
-        for raw in 1..=15 {
+        for raw in 1..=16 {
             assert_eq!(EventKind::from_raw(raw).map(|k| k as u32), Some(raw));
         }
         assert_eq!(EventKind::from_raw(99), None);
@@ -711,10 +729,15 @@ mod tests {
             assert_eq!(RequestKind::from_raw(kind as u32), Some(kind));
         }
         assert_eq!(RequestKind::from_raw(0), None);
-        for corruption in [Corruption::NotANumber, Corruption::OutOfRange] {
+        for corruption in [
+            Corruption::NotANumber,
+            Corruption::OutOfRange,
+            Corruption::SequenceBackwards,
+            Corruption::FutureStamp,
+        ] {
             assert_eq!(Corruption::from_raw(corruption as u32), Some(corruption));
         }
-        assert_eq!(Corruption::from_raw(3), None);
+        assert_eq!(Corruption::from_raw(5), None);
     }
 
     #[test]

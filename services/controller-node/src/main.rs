@@ -25,6 +25,7 @@ use clap::Parser;
 use iceoryx2::prelude::*;
 use wmr_config::{ControllerTrigger, StackMode};
 use wmr_controller::{ControlOutput, Resync, SensorTransition, SensorWatchdog, TrackingController};
+use wmr_runtime::header_check::{HeaderCheck, HeaderVerdict};
 use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, refusal_event};
 use wmr_runtime::stats::StatsRecorder;
 use wmr_runtime::{
@@ -149,9 +150,12 @@ struct Loop<'a> {
     /// Steps published: the sequence number of both the command and the telemetry of a step.
     command_seq: u64,
     event_seq: u64,
-    last_sensor_seq: u64,
-    /// The sensor publisher of `last_sensor_seq`: a restarted plant is a new publisher.
-    sensor_publisher: Option<u128>,
+    /// Sequence and stamp check of the sensor samples, per publisher (a restarted plant is a new
+    /// publisher).
+    sensor_header: HeaderCheck,
+    /// The sample [`Self::newest_sample`] returned was refused for its header: it gets the safe
+    /// output, and neither its tick nor its values are used.
+    header_refused: bool,
     /// The next usable sample re-synchronises the reference unless it is the next tick (start,
     /// warm start, a new plant, the end of a sensor fault).
     resync_pending: bool,
@@ -169,10 +173,13 @@ struct Loop<'a> {
 }
 
 impl Loop<'_> {
-    /// The newest fresh sample (new sequence number of the current publisher, current layout).
+    /// The newest fresh sample (increasing sequence number of the current publisher, stamp not in
+    /// the future, current layout); or, if any sample of the batch was refused for its header,
+    /// that sample with [`Self::header_refused`] set (garbage gets the safe output, at once).
     #[inline]
     fn newest_sample(&mut self) -> Option<(SensorSample, u64)> {
         let mut newest = None;
+        let mut refused = None;
         while let Ok(Some(sample)) = self.ports.sensor.receive() {
             let received_ns = monotonic_ns();
             let publisher = sample.header().publisher_id().value();
@@ -180,20 +187,22 @@ impl Loop<'_> {
             if !sample.header.has_current_layout() {
                 continue;
             }
-            if self.sensor_publisher != Some(publisher) {
-                if self.sensor_publisher.is_some() {
-                    self.resync_pending = true;
-                    self.realign = true;
+            match self
+                .sensor_header
+                .check(publisher, &sample.header, received_ns)
+            {
+                HeaderVerdict::Fresh { new_publisher } => {
+                    if new_publisher {
+                        self.resync_pending = true;
+                        self.realign = true;
+                    }
+                    newest = Some((sample, received_ns));
                 }
-                self.sensor_publisher = Some(publisher);
-                self.last_sensor_seq = 0;
-            }
-            if sample.header.seq > self.last_sensor_seq {
-                self.last_sensor_seq = sample.header.seq;
-                newest = Some((sample, received_ns));
+                HeaderVerdict::Refused { .. } => refused = Some((sample, received_ns)),
             }
         }
-        newest
+        self.header_refused = refused.is_some();
+        refused.or(newest)
     }
 
     /// Start of every iteration: answer requests, spend an injected delay. Allocation-free.
@@ -221,9 +230,13 @@ impl Loop<'_> {
     /// a re-synchronisation. Allocation-free.
     #[inline]
     fn control(&mut self, sample: &SensorSample, received_ns: u64) -> ControlOutput {
-        let verdict = self
-            .sensor_watchdog
-            .on_sample(received_ns, sample.pose, sample.velocity);
+        let verdict = if self.header_refused {
+            self.sensor_watchdog
+                .on_refused(received_ns, controller_flags::SENSOR_BAD_HEADER)
+        } else {
+            self.sensor_watchdog
+                .on_sample(received_ns, sample.pose, sample.velocity)
+        };
         match verdict.transition {
             Some(SensorTransition::Fault(bits)) => {
                 self.event(EventKind::SensorFault, sample.tick, u64::from(bits));
@@ -233,6 +246,10 @@ impl Loop<'_> {
                 self.resync_pending = true;
             }
             None => {}
+        }
+        if self.header_refused {
+            // Not even its tick can be trusted: nothing of the controller's state moves.
+            return self.controller.safe_output(verdict.flags);
         }
         if !verdict.usable {
             return self.controller.refuse(sample.tick, verdict.flags);
@@ -275,6 +292,7 @@ impl Loop<'_> {
         self.publish(&out, sample, received_ns, wake_ns, deadline_ns);
         if let Some(stats) = &self.stats
             && deadline_ns != 0
+            && !self.header_refused
         {
             let t = &self.telemetry;
             let tick = sample.tick;
@@ -297,7 +315,9 @@ impl Loop<'_> {
             stats.record(ids::CONTROLLER_SAMPLE_AGE, tick, t.sample_age_ns);
             stats.record(ids::CONTROLLER_IPC_HOP, tick, t.ipc_hop_ns);
         }
-        self.last_tick = Some(sample.tick);
+        if !self.header_refused {
+            self.last_tick = Some(sample.tick);
+        }
         self.end_iteration(sample.tick, wake_ns);
     }
 
@@ -498,8 +518,8 @@ fn run(args: &Args) -> anyhow::Result<()> {
         telemetry: ControllerTelemetry::default(),
         command_seq: 0,
         event_seq: 0,
-        last_sensor_seq: 0,
-        sensor_publisher: None,
+        sensor_header: HeaderCheck::default(),
+        header_refused: false,
         resync_pending: true,
         first_step_flags: if warm {
             controller_flags::WARM_STARTED

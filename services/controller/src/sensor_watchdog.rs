@@ -148,8 +148,18 @@ impl SensorWatchdog {
 
     /// A fresh sample arrived at `now_ns`.
     pub fn on_sample(&mut self, now_ns: u64, pose: [f64; 3], velocity: [f64; 2]) -> SampleVerdict {
-        self.last_fresh_ns = Some(now_ns);
         let bad = self.check(pose, velocity);
+        self.judge(now_ns, bad)
+    }
+
+    /// A sample arrived at `now_ns` that the caller refused before looking at its values, for
+    /// `flags` (e.g. [`controller_flags::SENSOR_BAD_HEADER`]): a fault like a bad value.
+    pub fn on_refused(&mut self, now_ns: u64, flags: u32) -> SampleVerdict {
+        self.judge(now_ns, flags)
+    }
+
+    fn judge(&mut self, now_ns: u64, bad: u32) -> SampleVerdict {
+        self.last_fresh_ns = Some(now_ns);
         if bad != 0 {
             let entering = self.fault == 0;
             // A stale fault ends with any fresh sample; a bad one replaces it.
@@ -208,6 +218,21 @@ impl SensorWatchdog {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_refused_header_is_a_fault_that_valid_samples_end() {
+        let mut w = SensorWatchdog::new(&SensorWatchdogConfig::default()).unwrap();
+        let refused = w.on_refused(1, controller_flags::SENSOR_BAD_HEADER);
+        assert!(!refused.usable);
+        assert_eq!(refused.flags, controller_flags::SENSOR_BAD_HEADER);
+        assert_eq!(
+            refused.transition,
+            Some(SensorTransition::Fault(controller_flags::SENSOR_BAD_HEADER))
+        );
+        let ok = w.on_sample(2, [0.0; 3], [0.0; 2]);
+        assert!(ok.usable);
+        assert_eq!(ok.transition, Some(SensorTransition::Recovered));
+    }
     use controller_flags::{NON_FINITE_INPUT, SENSOR_OUT_OF_RANGE, SENSOR_STALE};
 
     const MS: u64 = 1_000_000;

@@ -153,6 +153,10 @@ struct Accumulated {
     max_abs_voltage_v: f64,
     safe_output_ticks: u64,
     stale_output_steps: u64,
+    /// Safe outputs for sensor samples refused for their header (no row: nothing in them is
+    /// trustworthy, not even the tick).
+    #[serde(default)]
+    refused_input_steps: u64,
     plant_deadline_misses: u64,
     controller_deadline_misses: u64,
     plant_overruns: u64,
@@ -197,6 +201,7 @@ struct Summary<'a> {
     missed_ticks: u64,
     safe_output_ticks: u64,
     stale_output_steps: u64,
+    refused_input_steps: u64,
     samples: BTreeMap<&'static str, TopicCounts>,
     dropped_by_logger_channel: u64,
     dropped_by_recorders: &'a BTreeMap<String, u64>,
@@ -447,6 +452,12 @@ impl Writer {
                     acc.safe_output_ticks += 1;
                     return Ok(());
                 }
+                if t.mode & controller_flags::SENSOR_BAD_HEADER != 0 {
+                    // A safe output for a garbage sample: its tick and values mean nothing.
+                    acc.refused_input_steps += 1;
+                    acc.safe_output_ticks += 1;
+                    return Ok(());
+                }
                 self.csv
                     .serialize(TrajectoryRow::from_telemetry(&t, self.period_s))
                     .context("writing trajectory.csv")?;
@@ -599,6 +610,7 @@ impl Writer {
             missed_ticks: acc.missed_ticks,
             safe_output_ticks: acc.safe_output_ticks,
             stale_output_steps: acc.stale_output_steps,
+            refused_input_steps: acc.refused_input_steps,
             samples: samples.into_iter().collect(),
             dropped_by_logger_channel: dropped,
             allocations_per_cycle: &acc.allocations_per_cycle,

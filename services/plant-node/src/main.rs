@@ -25,6 +25,7 @@ use wmr_config::StackMode;
 use wmr_plant::{
     AppliedVoltage, CommandWatchdog, Plant, PlantState, WatchdogState, WatchdogTransition,
 };
+use wmr_runtime::header_check::{HeaderCheck, HeaderVerdict};
 use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, refusal_event};
 use wmr_runtime::restart::PlantResume;
 use wmr_runtime::stats::StatsRecorder;
@@ -74,9 +75,16 @@ struct LoopState {
     event_seq: u64,
     held_voltage: [f64; 2],
     held_seq: u64,
-    /// The publisher of the held command: a restarted controller is a new publisher whose
-    /// sequence starts over.
-    held_publisher: Option<u128>,
+    /// Sequence and stamp check of the commands, per publisher (a restarted controller is a new
+    /// publisher whose sequence starts over).
+    command_header: HeaderCheck,
+    /// Reasons of a refusal that starts an episode, to report as an `InputRefused` event.
+    refusal_to_report: Option<u32>,
+    /// Commands were refused since the previous published sample (`COMMAND_REFUSED`).
+    refused_since_previous: bool,
+    /// Sequence number of the last sample published uncorrupted (a `SequenceBackwards`
+    /// corruption goes below it).
+    last_clean_seq: u64,
     applied: AppliedVoltage,
     missed_ticks_total: u64,
     loop_latency_ns: u64,
@@ -92,23 +100,37 @@ struct LoopState {
 }
 
 impl LoopState {
-    /// Takes the newest fresh command (a new sequence number, the current layout). Returns it.
+    /// Takes the newest fresh command (increasing sequence number of the current publisher,
+    /// stamp not in the future, the current layout). Returns it. Refused commands are not
+    /// applied (the command watchdog sees no fresh command), flagged in the next sample, and
+    /// reported once per episode.
     #[inline]
     fn take_newest_command(&mut self, ports: &Ports) -> Option<ActuatorCommand> {
         let mut newest = None;
         while let Ok(Some(sample)) = ports.command.receive() {
+            let received_ns = monotonic_ns();
             let publisher = sample.header().publisher_id().value();
             let command = *sample;
             if !command.header.has_current_layout() {
                 continue;
             }
-            if self.held_publisher != Some(publisher) {
-                self.held_publisher = Some(publisher);
-                self.held_seq = 0;
-            }
-            if command.header.seq > self.held_seq {
-                self.held_seq = command.header.seq;
-                newest = Some(command);
+            match self
+                .command_header
+                .check(publisher, &command.header, received_ns)
+            {
+                HeaderVerdict::Fresh { .. } => {
+                    self.held_seq = command.header.seq;
+                    newest = Some(command);
+                }
+                HeaderVerdict::Refused {
+                    reasons,
+                    first_in_episode,
+                } => {
+                    self.refused_since_previous = true;
+                    if first_in_episode {
+                        self.refusal_to_report = Some(reasons);
+                    }
+                }
             }
         }
         if let Some(command) = newest {
@@ -132,19 +154,34 @@ impl LoopState {
         if self.missed_since_previous {
             flags |= sensor_flags::MISSED_TICKS;
         }
-        let (pose, velocity) = match self.corruption.take() {
+        if core::mem::take(&mut self.refused_since_previous) {
+            flags |= sensor_flags::COMMAND_REFUSED;
+        }
+        let now = monotonic_ns();
+        let mut header = Header::new(ProcessId::Plant, self.seq, now);
+        let corruption = self.corruption.take();
+        if corruption.is_some() {
+            flags |= sensor_flags::FAULT_INJECTED;
+        }
+        let (pose, velocity) = match corruption {
             None => (state.pose, state.velocity),
-            Some(corruption) => {
-                flags |= sensor_flags::FAULT_INJECTED;
-                let bad = match corruption {
-                    Corruption::NotANumber => f64::NAN,
-                    Corruption::OutOfRange => 1e9,
-                };
-                ([bad; 3], [bad; 2])
+            Some(Corruption::NotANumber) => ([f64::NAN; 3], [f64::NAN; 2]),
+            Some(Corruption::OutOfRange) => ([1e9; 3], [1e9; 2]),
+            Some(Corruption::SequenceBackwards) => {
+                // Below the last clean sample's: backwards for every corrupted tick.
+                header.seq = self.last_clean_seq.saturating_sub(1);
+                (state.pose, state.velocity)
+            }
+            Some(Corruption::FutureStamp) => {
+                header.stamp_ns = now + 1_000_000_000;
+                (state.pose, state.velocity)
             }
         };
+        if corruption.is_none() {
+            self.last_clean_seq = self.seq;
+        }
         let sample = SensorSample {
-            header: Header::new(ProcessId::Plant, self.seq, monotonic_ns()),
+            header,
             tick: plant.tick(),
             plant_time_ns: plant.tick() * period_ns,
             pose,
@@ -444,6 +481,16 @@ fn realtime_loop(
         let fresh = state.take_newest_command(ports).is_some();
         if fresh {
             stats.record(ids::PLANT_LOOP_LATENCY, tick, state.loop_latency_ns);
+        }
+        if let Some(reasons) = state.refusal_to_report.take() {
+            let total = state.command_header.refused_total();
+            state.event_with(
+                ports,
+                EventKind::InputRefused,
+                tick,
+                total,
+                [f64::from(reasons), 0.0],
+            );
         }
         match watchdog.update(tick, fresh) {
             Some(WatchdogTransition::SafeStopEntered {

@@ -6,6 +6,7 @@
 pub mod alloc_count;
 pub mod clock;
 pub mod doctor;
+pub mod header_check;
 pub mod histogram;
 pub mod hlog;
 pub mod ipc;

@@ -53,6 +53,10 @@ pub enum CorruptionMode {
     Nan,
     /// Finite values far out of range.
     OutOfRange,
+    /// Right values, sequence number going backwards.
+    SeqBackwards,
+    /// Right values, stamp 1 s in the future.
+    FutureStamp,
 }
 
 impl CorruptionMode {
@@ -60,6 +64,8 @@ impl CorruptionMode {
         match self {
             Self::Nan => Corruption::NotANumber,
             Self::OutOfRange => Corruption::OutOfRange,
+            Self::SeqBackwards => Corruption::SequenceBackwards,
+            Self::FutureStamp => Corruption::FutureStamp,
         }
     }
 }

@@ -421,6 +421,62 @@ fn corrupted_sensor_samples_give_a_safe_output_within_one_tick_then_recovery() {
 }
 
 #[test]
+fn samples_with_garbage_headers_give_the_safe_output_and_say_so() {
+    let _one = ONE_STACK_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    // 20 samples whose sequence number goes backwards, then 20 stamped 1 s in the future; the
+    // values in them are right, so only the header check can catch them.
+    let (_keep, run, verdicts) = campaign(
+        "garbage",
+        5.0,
+        None,
+        "[[fault]]\nat_s = 1.5\naction = 'corrupt'\nticks = 20\ncorruption = 'seq-backwards'\n\
+         [fault.expect]\nsensor_fault = true\nno_safe_stop = true\n\
+         [[fault]]\nat_s = 3.0\naction = 'corrupt'\nticks = 20\ncorruption = 'future-stamp'\n\
+         [fault.expect]\nsensor_fault = true\nno_safe_stop = true\n",
+    );
+    assert_passed(&verdicts);
+    let events = events(&run);
+    let injected: Vec<u64> = of(&events, "plant", "FaultInjected")
+        .map(|e| e["tick"].as_u64().unwrap())
+        .collect();
+    assert_eq!(injected.len(), 2, "{injected:?}");
+    for from in &injected {
+        // The controller's fault names the header (SENSOR_BAD_HEADER), then it recovers.
+        let fault = of(&events, "controller", "SensorFault")
+            .find(|e| e["tick"].as_u64().unwrap() >= *from)
+            .unwrap_or_else(|| panic!("no sensor fault after tick {from}"));
+        assert_eq!(fault["count"], 1 << 9, "the SENSOR_BAD_HEADER bit: {fault}");
+        let recovered = of(&events, "controller", "SensorRecovered")
+            .find(|e| e["tick"].as_u64().unwrap() >= *from)
+            .unwrap_or_else(|| panic!("no recovery after tick {from}"));
+        assert!(
+            recovered["tick"].as_u64().unwrap() <= from + 500,
+            "{recovered}"
+        );
+    }
+    let s = summary(&run);
+    // Every garbage sample the controller took was answered with the safe output, without a row.
+    let refused = s["refused_input_steps"].as_u64().unwrap();
+    assert!(
+        (10..=40).contains(&refused),
+        "refused_input_steps {refused}: {s}"
+    );
+    // The trajectory has no row at a tick from the garbage: no time beyond the run.
+    assert!(trajectory(&run).iter().all(|r| r.0 <= 5.0));
+    // The accounting still holds: the backwards sequence numbers are counted, not logged twice.
+    for topic in ["sensor", "command", "telemetry"] {
+        let c = &s["samples"][topic];
+        assert_eq!(
+            c["published"].as_u64().unwrap(),
+            c["logged"].as_u64().unwrap() + c["lost"].as_u64().unwrap(),
+            "{topic}: {c}"
+        );
+    }
+}
+
+#[test]
 fn a_stack_killed_with_sigkill_everywhere_restarts_cleanly_on_the_same_instance() {
     let _one = ONE_STACK_AT_A_TIME
         .lock()

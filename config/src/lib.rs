@@ -45,7 +45,7 @@ pub enum ConfigError {
         message: String,
     },
     /// A value is out of its allowed range.
-    #[error("{origin}: key `{key}` = {value} is not allowed: expected {allowed}")]
+    #[error("{origin}: key `{key}` = {} is not allowed: expected {allowed}", shown(.value))]
     Invalid {
         /// Where the text came from.
         origin: String,
@@ -70,6 +70,16 @@ pub enum ConfigError {
         /// The encoder's explanation.
         message: String,
     },
+}
+
+/// A rejected value as the error shows it: whole numbers as they are written (`-4`), others in
+/// the shortest form that reads back (`1e-300`, not three hundred zeros), `NaN`, `inf`.
+fn shown(value: &f64) -> String {
+    if value.is_finite() && value.fract() == 0.0 && value.abs() < 1e15 {
+        format!("{value}")
+    } else {
+        format!("{value:?}")
+    }
 }
 
 /// The `[timing]` section.

@@ -449,6 +449,9 @@ pub enum RequestKind {
     Delay = 2,
     /// Fault injection: the plant publishes `ticks` corrupted sensor samples ([`Corruption`]).
     CorruptSensor = 3,
+    /// Fault injection: the controller publishes `ticks` corrupted commands ([`Corruption`]:
+    /// NaN or out-of-range voltages, or a bad header).
+    CorruptCommand = 4,
 }
 
 impl RequestKind {
@@ -458,6 +461,7 @@ impl RequestKind {
             1 => Some(Self::Rearm),
             2 => Some(Self::Delay),
             3 => Some(Self::CorruptSensor),
+            4 => Some(Self::CorruptCommand),
             _ => None,
         }
     }
@@ -725,6 +729,7 @@ mod tests {
             RequestKind::Rearm,
             RequestKind::Delay,
             RequestKind::CorruptSensor,
+            RequestKind::CorruptCommand,
         ] {
             assert_eq!(RequestKind::from_raw(kind as u32), Some(kind));
         }

@@ -33,7 +33,7 @@ use wmr_runtime::{
     Wakeup, exit_on_error, monotonic_ns, open_topic, open_wakeup, rt,
 };
 use wmr_shared_types::{
-    ActuatorCommand, ControllerState, ControllerTelemetry, Event, EventKind, Header,
+    ActuatorCommand, ControllerState, ControllerTelemetry, Corruption, Event, EventKind, Header,
     LATE_WAKEUP_EVENT_NS, LoopTiming, ProcessId, SensorSample, controller_flags,
     histogram_ids as ids,
 };
@@ -156,6 +156,9 @@ struct Loop<'a> {
     /// The sample [`Self::newest_sample`] returned was refused for its header: it gets the safe
     /// output, and neither its tick nor its values are used.
     header_refused: bool,
+    /// Sequence number of the last command published uncorrupted (fault injection's
+    /// `SequenceBackwards` goes below it).
+    last_clean_command_seq: u64,
     /// The next usable sample re-synchronises the reference unless it is the next tick (start,
     /// warm start, a new plant, the end of a sensor fault).
     resync_pending: bool,
@@ -360,7 +363,7 @@ impl Loop<'_> {
     ) {
         self.command_seq += 1;
         let now = monotonic_ns();
-        let command = ActuatorCommand {
+        let mut command = ActuatorCommand {
             header: Header::new(ProcessId::Controller, self.command_seq, now),
             sensor_seq: sample.header.seq,
             sensor_stamp_ns: sample.header.stamp_ns,
@@ -369,6 +372,16 @@ impl Loop<'_> {
             mode: out.flags,
             reserved: 0,
         };
+        // Fault injection: a corrupted command (the telemetry still says what was computed).
+        match self.requests.take_corruption() {
+            None => self.last_clean_command_seq = self.command_seq,
+            Some(Corruption::NotANumber) => command.voltage_v = [f64::NAN; 2],
+            Some(Corruption::OutOfRange) => command.voltage_v = [1e9; 2],
+            Some(Corruption::SequenceBackwards) => {
+                command.header.seq = self.last_clean_command_seq.saturating_sub(1);
+            }
+            Some(Corruption::FutureStamp) => command.header.stamp_ns = now + 1_000_000_000,
+        }
         let _ = self.ports.command.send_copy(command);
         let _ = self.ports.command_ready.notify();
 
@@ -520,6 +533,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
         event_seq: 0,
         sensor_header: HeaderCheck::default(),
         header_refused: false,
+        last_clean_command_seq: 0,
         resync_pending: true,
         first_step_flags: if warm {
             controller_flags::WARM_STARTED

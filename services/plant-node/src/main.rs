@@ -25,7 +25,7 @@ use wmr_config::StackMode;
 use wmr_plant::{
     AppliedVoltage, CommandWatchdog, Plant, PlantState, WatchdogState, WatchdogTransition,
 };
-use wmr_runtime::header_check::{HeaderCheck, HeaderVerdict};
+use wmr_runtime::header_check::{HeaderCheck, HeaderVerdict, refusal};
 use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, refusal_event};
 use wmr_runtime::restart::PlantResume;
 use wmr_runtime::stats::StatsRecorder;
@@ -105,7 +105,11 @@ impl LoopState {
     /// applied (the command watchdog sees no fresh command), flagged in the next sample, and
     /// reported once per episode.
     #[inline]
-    fn take_newest_command(&mut self, ports: &Ports) -> Option<ActuatorCommand> {
+    fn take_newest_command(
+        &mut self,
+        ports: &Ports,
+        watchdog_config: &wmr_plant::WatchdogConfig,
+    ) -> Option<ActuatorCommand> {
         let mut newest = None;
         while let Ok(Some(sample)) = ports.command.receive() {
             let received_ns = monotonic_ns();
@@ -118,6 +122,14 @@ impl LoopState {
                 .command_header
                 .check(publisher, &command.header, received_ns)
             {
+                HeaderVerdict::Fresh { .. }
+                    if !watchdog_config.command_is_plausible(command.voltage_v) =>
+                {
+                    self.refused_since_previous = true;
+                    if self.command_header.refuse_values() {
+                        self.refusal_to_report = Some(refusal::IMPLAUSIBLE_VALUE);
+                    }
+                }
                 HeaderVerdict::Fresh { .. } => {
                     self.held_seq = command.header.seq;
                     newest = Some(command);
@@ -478,7 +490,9 @@ fn realtime_loop(
         requests.poll(|outcome| state.answer(ports, outcome, tick, watchdog));
         requests.inject_delay();
         state.corruption = requests.take_corruption();
-        let fresh = state.take_newest_command(ports).is_some();
+        let fresh = state
+            .take_newest_command(ports, &setup.scenario.plant.watchdog)
+            .is_some();
         if fresh {
             stats.record(ids::PLANT_LOOP_LATENCY, tick, state.loop_latency_ns);
         }
@@ -569,7 +583,7 @@ fn lockstep_loop(
         let tick = plant.tick();
         let waited = std::time::Instant::now();
         loop {
-            if let Some(command) = state.take_newest_command(ports)
+            if let Some(command) = state.take_newest_command(ports, &setup.scenario.plant.watchdog)
                 && command.tick == tick
             {
                 break;

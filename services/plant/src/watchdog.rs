@@ -33,6 +33,10 @@ pub struct WatchdogConfig {
     pub safe_stop: SafeStopLaw,
     /// Gain of the `brake` law, V per rad/s of wheel speed (>= 0). Default 0.5.
     pub brake_gain_v_per_rad_s: f64,
+    /// Largest plausible commanded voltage `|u_r|`, `|u_l|`, V (> 0). A command beyond it (or
+    /// NaN, infinite) is refused like one with a bad header: not applied, flagged, reported.
+    /// Default 1000.
+    pub max_abs_command_v: f64,
 }
 
 impl Default for WatchdogConfig {
@@ -43,6 +47,7 @@ impl Default for WatchdogConfig {
             rearm_after_commands: 10,
             safe_stop: SafeStopLaw::Zero,
             brake_gain_v_per_rad_s: 0.5,
+            max_abs_command_v: 1000.0,
         }
     }
 }
@@ -52,7 +57,15 @@ impl WatchdogConfig {
     pub fn validate(&self) -> Result<(), ParameterError> {
         ParameterError::check_positive("command_timeout_s", self.command_timeout_s)?;
         ParameterError::check_non_negative("grace_s", self.grace_s)?;
-        ParameterError::check_non_negative("brake_gain_v_per_rad_s", self.brake_gain_v_per_rad_s)
+        ParameterError::check_non_negative("brake_gain_v_per_rad_s", self.brake_gain_v_per_rad_s)?;
+        ParameterError::check_positive("max_abs_command_v", self.max_abs_command_v)
+    }
+
+    /// Whether a commanded voltage pair may be applied: finite and within `max_abs_command_v`.
+    pub fn command_is_plausible(&self, voltage_v: [f64; 2]) -> bool {
+        voltage_v
+            .iter()
+            .all(|u| u.is_finite() && u.abs() <= self.max_abs_command_v)
     }
 }
 
@@ -200,6 +213,20 @@ impl CommandWatchdog {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn implausible_commands_are_told_from_plausible_ones() {
+        let config = WatchdogConfig::default();
+        assert!(config.command_is_plausible([51.7, -1000.0]));
+        assert!(!config.command_is_plausible([1000.5, 0.0]));
+        assert!(!config.command_is_plausible([f64::NAN, 0.0]));
+        assert!(!config.command_is_plausible([0.0, f64::NEG_INFINITY]));
+        let bad = WatchdogConfig {
+            max_abs_command_v: 0.0,
+            ..config
+        };
+        assert_eq!(bad.validate().unwrap_err().field, "max_abs_command_v");
+    }
 
     fn watchdog(rearm: u32) -> CommandWatchdog {
         let config = WatchdogConfig {

@@ -19,6 +19,9 @@ pub mod refusal {
     pub const SEQUENCE_NOT_INCREASING: u32 = 1 << 0;
     /// The stamp lies more than [`super::MAX_FUTURE_STAMP_NS`] after the reception.
     pub const STAMP_FROM_THE_FUTURE: u32 = 1 << 1;
+    /// The values are not plausible (a command's voltage NaN, infinite or beyond
+    /// `plant.watchdog.max_abs_command_v`); set by the plant, not by the header check.
+    pub const IMPLAUSIBLE_VALUE: u32 = 1 << 2;
 }
 
 /// What [`HeaderCheck::check`] decided.
@@ -79,6 +82,15 @@ impl HeaderCheck {
     /// Samples refused so far.
     pub fn refused_total(&self) -> u64 {
         self.refused_total
+    }
+
+    /// The caller refused a sample whose header passed (for its values): counted as a refusal
+    /// of the same episode logic; returns whether it starts an episode.
+    pub fn refuse_values(&mut self) -> bool {
+        self.refused_total += 1;
+        let first = !self.refusing;
+        self.refusing = true;
+        first
     }
 }
 

@@ -147,6 +147,13 @@ impl FaultState {
                 self.corrupt_ticks_left = request.ticks;
                 self.corruption = corruption;
             }
+            RequestKind::CorruptCommand if self.me == ProcessId::Controller => {
+                let Some(corruption) = Corruption::from_raw(request.corruption) else {
+                    return refuse(RefusalReason::Malformed);
+                };
+                self.corrupt_ticks_left = request.ticks;
+                self.corruption = corruption;
+            }
             _ => return refuse(RefusalReason::Malformed),
         }
         RequestOutcome::FaultAccepted(request)

@@ -63,7 +63,8 @@ pub struct Fault {
     pub at_s: f64,
     /// The fault.
     pub action: Action,
-    /// `plant`, `controller` or `logger` (kill, stop, delay).
+    /// `plant`, `controller` or `logger` (kill, stop, delay; corrupt: `controller` corrupts the
+    /// commands, otherwise the sensor samples are corrupted).
     #[serde(default)]
     pub process: Option<Target>,
     /// Duration, s (stop, hog).
@@ -399,6 +400,8 @@ fn inject_all(
             Action::Corrupt => inject::corrupt(
                 instance,
                 setup.qos,
+                // `process = 'controller'` corrupts the commands; otherwise the sensor samples.
+                fault.process.unwrap_or(Target::Plant),
                 fault.ticks.unwrap_or(1),
                 fault.corruption.unwrap_or(CorruptionMode::Nan),
             ),

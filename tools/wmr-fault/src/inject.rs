@@ -211,18 +211,18 @@ pub fn delay(
 pub fn corrupt(
     instance: &Instance,
     qos: TopicQos,
+    target: Target,
     ticks: u64,
     mode: CorruptionMode,
 ) -> anyhow::Result<()> {
+    let (process, kind) = match target {
+        Target::Controller => (Pid::Controller, RequestKind::CorruptCommand),
+        _ => (Pid::Plant, RequestKind::CorruptSensor),
+    };
     let request = wmr_shared_types::Request {
         ticks,
         corruption: mode.code() as u32,
-        ..new_request(
-            Pid::FaultInjector,
-            1,
-            Pid::Plant,
-            RequestKind::CorruptSensor,
-        )
+        ..new_request(Pid::FaultInjector, 1, process, kind)
     };
     self::request(instance, qos, request)
 }

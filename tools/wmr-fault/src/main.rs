@@ -35,11 +35,13 @@ struct Cli {
     command: Commands,
 }
 
-/// Only the sensor stream can be corrupted.
+/// The streams that can be corrupted.
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 enum Stream {
     /// The plant's sensor samples.
     Sensor,
+    /// The controller's commands.
+    Command,
 }
 
 #[derive(Debug, Subcommand)]
@@ -68,14 +70,14 @@ enum Commands {
         #[arg(long, value_parser = parse_duration)]
         by: Duration,
     },
-    /// Corrupted sensor samples (needs fault injection enabled).
+    /// Corrupted sensor samples or commands (needs fault injection enabled).
     Corrupt {
-        /// The stream: sensor.
+        /// The stream: sensor (published by the plant) or command (by the controller).
         stream: Stream,
         /// Samples corrupted.
         #[arg(long)]
         ticks: u64,
-        /// nan or out-of-range.
+        /// nan, out-of-range (the values), seq-backwards or future-stamp (the header).
         #[arg(long, value_enum, default_value = "nan")]
         mode: CorruptionMode,
     },
@@ -144,13 +146,17 @@ fn run(cli: &Cli) -> anyhow::Result<bool> {
             );
         }
         Commands::Corrupt {
-            stream: Stream::Sensor,
+            stream,
             ticks,
             mode,
         } => {
-            inject::corrupt(&instance, default_qos()?, *ticks, *mode)?;
+            let target = match stream {
+                Stream::Sensor => Target::Plant,
+                Stream::Command => Target::Controller,
+            };
+            inject::corrupt(&instance, default_qos()?, target, *ticks, *mode)?;
             println!(
-                "wmr-fault: asked the plant to corrupt its next {ticks} samples ({mode:?}) \
+                "wmr-fault: asked the {target:?} to corrupt its next {ticks} samples ({mode:?}) \
                  (accepted)"
             );
         }

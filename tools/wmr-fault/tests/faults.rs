@@ -477,6 +477,57 @@ fn samples_with_garbage_headers_give_the_safe_output_and_say_so() {
 }
 
 #[test]
+fn garbage_commands_are_not_applied_and_the_plant_says_so() {
+    let _one = ONE_STACK_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    // 15 commands with a sequence number going backwards (shorter than the watchdog's 20 ms
+    // timeout: nothing but the refusal), then 100 with absurd voltages (the plant holds, then
+    // safe-stops, then re-arms on clean commands).
+    let (_keep, run, verdicts) = campaign(
+        "garbage-commands",
+        5.0,
+        None,
+        "[[fault]]\nat_s = 1.5\naction = 'corrupt'\nprocess = 'controller'\nticks = 15\n\
+         corruption = 'seq-backwards'\n\
+         [[fault]]\nat_s = 3.0\naction = 'corrupt'\nprocess = 'controller'\nticks = 100\n\
+         corruption = 'out-of-range'\n",
+    );
+    assert_passed(&verdicts);
+    let events = events(&run);
+    let injected: Vec<u64> = of(&events, "controller", "FaultInjected")
+        .map(|e| e["tick"].as_u64().unwrap())
+        .collect();
+    assert_eq!(injected.len(), 2, "{events:?}");
+    let refusals: Vec<&serde_json::Value> = of(&events, "plant", "InputRefused").collect();
+    // The first episode: sequence numbers (reason 1); the second: implausible values (4).
+    let first = refusals
+        .iter()
+        .find(|e| e["tick"].as_u64().unwrap() >= injected[0])
+        .unwrap_or_else(|| panic!("no InputRefused after tick {}: {events:?}", injected[0]));
+    assert_eq!(first["value"][0], 1.0, "{first}");
+    let second = refusals
+        .iter()
+        .find(|e| e["tick"].as_u64().unwrap() >= injected[1])
+        .unwrap_or_else(|| panic!("no InputRefused after tick {}", injected[1]));
+    assert_eq!(second["value"][0], 4.0, "{second}");
+    // 100 ms of absurd commands: the plant reached its safe stop (not the absurd voltage), and
+    // left it once clean commands came back.
+    let stop = of(&events, "plant", "SafeStopEntered")
+        .find(|e| e["tick"].as_u64().unwrap() >= injected[1])
+        .expect("safe stop during the absurd commands");
+    assert!(
+        stop["tick"].as_u64().unwrap() <= injected[1] + 100,
+        "{stop}"
+    );
+    assert!(
+        of(&events, "plant", "SafeStopCleared").any(|e| e["tick"].as_u64().unwrap() > injected[1])
+    );
+    // The robot never saw the 1e9 V: the tracking error stays small.
+    assert!(trajectory(&run).iter().all(|r| r.2 < 1.0));
+}
+
+#[test]
 fn a_stack_killed_with_sigkill_everywhere_restarts_cleanly_on_the_same_instance() {
     let _one = ONE_STACK_AT_A_TIME
         .lock()

@@ -437,6 +437,24 @@ pub fn read_back(path: &Path) -> Result<(u32, u32), ReportError> {
     Ok((attribute("width")?, attribute("height")?))
 }
 
+/// Checks that `<dir>/<name>.png` and `<dir>/<name>.svg` exist, read back, and have the size of a
+/// figure of `panels` panels, for each `(name, panels)`; the error names the first that does not.
+pub fn verify_figures(dir: &Path, figures: &[(&str, usize)]) -> Result<(), ReportError> {
+    for (name, panels) in figures {
+        for ext in ["png", "svg"] {
+            let path = dir.join(format!("{name}.{ext}"));
+            let size = read_back(&path)?;
+            if size != figure_size(*panels) {
+                return Err(ReportError::Format {
+                    path,
+                    message: format!("is {size:?}, expected {:?}", figure_size(*panels)),
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Pixel size of a rendered figure with `panels` panels.
 pub fn figure_size(panels: usize) -> (u32, u32) {
     if panels > 1 {

@@ -138,22 +138,15 @@ fn report_renders_the_tracking_figures_and_records_what_ran() {
     assert!(md.contains("offline simulation"), "{md}");
     assert!(md.contains("2000 controller steps"), "{md}");
     assert!(md.contains("law = \"smc\""), "{md}");
-    for name in [
-        "path",
-        "pose_errors",
-        "velocity_errors",
-        "voltages",
-        "sliding_gamma",
-    ] {
-        let panels = if name == "sliding_gamma" { 2 } else { 1 };
-        for ext in ["png", "svg"] {
-            let file = dir.path().join(format!("figures/{name}.{ext}"));
-            assert_eq!(
-                wmr_report::figures::read_back(&file).unwrap(),
-                wmr_report::figures::figure_size(panels),
-                "{}",
-                file.display()
-            );
-        }
-    }
+    wmr_report::figures::verify_figures(
+        &dir.path().join("figures"),
+        &[
+            ("path", 1),
+            ("pose_errors", 1),
+            ("velocity_errors", 1),
+            ("voltages", 1),
+            ("sliding_gamma", 2),
+        ],
+    )
+    .unwrap();
 }

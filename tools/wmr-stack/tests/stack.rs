@@ -234,24 +234,18 @@ fn realtime_run_tracks_logs_everything_and_cleans_up() {
     assert!(md.contains("| `controller.wakeup_latency` |"), "{md}");
     assert!(!md.contains("did not record its machine"), "{md}");
     assert!(md.contains("name = \"nodist\""), "{md}");
-    for (name, panels) in [
-        ("path", 1),
-        ("sliding_gamma", 2),
-        ("latency_percentiles", 1),
-        ("ipc_percentiles", 1),
-        ("latency_histogram", 1),
-        ("wakeup_over_time", 1),
-    ] {
-        for ext in ["png", "svg"] {
-            let file = dir.path().join(format!("figures/{name}.{ext}"));
-            assert_eq!(
-                wmr_report::figures::read_back(&file).unwrap(),
-                wmr_report::figures::figure_size(panels),
-                "{}",
-                file.display()
-            );
-        }
-    }
+    wmr_report::figures::verify_figures(
+        &dir.path().join("figures"),
+        &[
+            ("path", 1),
+            ("sliding_gamma", 2),
+            ("latency_percentiles", 1),
+            ("ipc_percentiles", 1),
+            ("latency_histogram", 1),
+            ("wakeup_over_time", 1),
+        ],
+    )
+    .unwrap();
     let ran = Scenario::from_file(&dir.path().join("scenario.toml")).unwrap();
     assert_eq!(ran.name, "nodist");
     assert_eq!(ran.timing.duration_s, 3.0);

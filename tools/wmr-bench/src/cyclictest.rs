@@ -114,10 +114,7 @@ pub fn parse(output: &str) -> Result<CyclictestResult, ParseCyclictestError> {
 
 /// cyclictest on `PATH`, if any.
 pub fn find() -> Option<PathBuf> {
-    let path = std::env::var_os("PATH")?;
-    std::env::split_paths(&path)
-        .map(|dir| dir.join("cyclictest"))
-        .find(|p| p.is_file())
+    crate::find_on_path("cyclictest")
 }
 
 /// The first line of `cyclictest --help` (its version), if it runs.

@@ -287,7 +287,8 @@ impl LoadGuard {
     }
 }
 
-fn find_on_path(name: &str) -> Option<PathBuf> {
+/// A program on `PATH`, if any.
+pub fn find_on_path(name: &str) -> Option<PathBuf> {
     let path = std::env::var_os("PATH")?;
     std::env::split_paths(&path)
         .map(|dir| dir.join(name))

@@ -130,7 +130,7 @@ fn fault_paths_allocate_nothing() {
             };
             let header = wmr_shared_types::Header::new(ProcessId::Plant, seq, stamp);
             if let wmr_runtime::header_check::HeaderVerdict::Refused { .. } =
-                headers.check(u128::from(k / 1000), &header, now_ns)
+                headers.check(u128::from(k / 1000), &header, now_ns, k % 13 != 0)
             {
                 std::hint::black_box(watchdog.on_refused(
                     now_ns,

@@ -455,6 +455,16 @@ pub enum RequestKind {
 }
 
 impl RequestKind {
+    /// The process that carries out a corruption request: the publisher of the stream it
+    /// corrupts (`None` for the other kinds).
+    pub fn corrupted_by(self) -> Option<ProcessId> {
+        match self {
+            Self::CorruptSensor => Some(ProcessId::Plant),
+            Self::CorruptCommand => Some(ProcessId::Controller),
+            Self::Rearm | Self::Delay => None,
+        }
+    }
+
     /// Decodes the raw value carried in a [`Request`]; `None` for an unknown value.
     pub fn from_raw(raw: u32) -> Option<Self> {
         match raw {
@@ -482,6 +492,9 @@ pub enum Corruption {
     FutureStamp = 4,
 }
 
+/// How far in the future a [`Corruption::FutureStamp`] stamps a sample, ns (1 s).
+pub const FUTURE_STAMP_OFFSET_NS: u64 = 1_000_000_000;
+
 impl Corruption {
     /// Decodes the raw value carried in a [`Request`]; `None` for an unknown value.
     pub fn from_raw(raw: u32) -> Option<Self> {
@@ -491,6 +504,30 @@ impl Corruption {
             3 => Some(Self::SequenceBackwards),
             4 => Some(Self::FutureStamp),
             _ => None,
+        }
+    }
+
+    /// Applies a header corruption to `header` (sequence number below `last_clean_seq`, the
+    /// publisher's last uncorrupted one, or a stamp [`FUTURE_STAMP_OFFSET_NS`] ahead); returns
+    /// `false`, leaving the header as it is, for a value corruption (the caller corrupts its
+    /// values, which differ per message).
+    pub fn corrupt_header(self, header: &mut Header, last_clean_seq: u64) -> bool {
+        match self {
+            Self::SequenceBackwards => header.seq = last_clean_seq.saturating_sub(1),
+            Self::FutureStamp => {
+                header.stamp_ns = header.stamp_ns.saturating_add(FUTURE_STAMP_OFFSET_NS)
+            }
+            Self::NotANumber | Self::OutOfRange => return false,
+        }
+        true
+    }
+
+    /// The value a value corruption puts in every field it corrupts (`None` for a header one).
+    pub fn bad_value(self) -> Option<f64> {
+        match self {
+            Self::NotANumber => Some(f64::NAN),
+            Self::OutOfRange => Some(1e9),
+            Self::SequenceBackwards | Self::FutureStamp => None,
         }
     }
 }

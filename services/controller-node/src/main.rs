@@ -33,7 +33,7 @@ use wmr_runtime::{
     Wakeup, exit_on_error, monotonic_ns, open_topic, open_wakeup, rt,
 };
 use wmr_shared_types::{
-    ActuatorCommand, ControllerState, ControllerTelemetry, Corruption, Event, EventKind, Header,
+    ActuatorCommand, ControllerState, ControllerTelemetry, Event, EventKind, Header,
     LATE_WAKEUP_EVENT_NS, LoopTiming, ProcessId, SensorSample, controller_flags,
     histogram_ids as ids,
 };
@@ -190,9 +190,10 @@ impl Loop<'_> {
             if !sample.header.has_current_layout() {
                 continue;
             }
+            // The values are the sensor watchdog's to judge (in `control`).
             match self
                 .sensor_header
-                .check(publisher, &sample.header, received_ns)
+                .check(publisher, &sample.header, received_ns, true)
             {
                 HeaderVerdict::Fresh { new_publisher } => {
                     if new_publisher {
@@ -375,12 +376,13 @@ impl Loop<'_> {
         // Fault injection: a corrupted command (the telemetry still says what was computed).
         match self.requests.take_corruption() {
             None => self.last_clean_command_seq = self.command_seq,
-            Some(Corruption::NotANumber) => command.voltage_v = [f64::NAN; 2],
-            Some(Corruption::OutOfRange) => command.voltage_v = [1e9; 2],
-            Some(Corruption::SequenceBackwards) => {
-                command.header.seq = self.last_clean_command_seq.saturating_sub(1);
+            Some(c) => {
+                if !c.corrupt_header(&mut command.header, self.last_clean_command_seq)
+                    && let Some(bad) = c.bad_value()
+                {
+                    command.voltage_v = [bad; 2];
+                }
             }
-            Some(Corruption::FutureStamp) => command.header.stamp_ns = now + 1_000_000_000,
         }
         let _ = self.ports.command.send_copy(command);
         let _ = self.ports.command_ready.notify();

@@ -25,7 +25,7 @@ use wmr_config::StackMode;
 use wmr_plant::{
     AppliedVoltage, CommandWatchdog, Plant, PlantState, WatchdogState, WatchdogTransition,
 };
-use wmr_runtime::header_check::{HeaderCheck, HeaderVerdict, refusal};
+use wmr_runtime::header_check::{HeaderCheck, HeaderVerdict};
 use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, refusal_event};
 use wmr_runtime::restart::PlantResume;
 use wmr_runtime::stats::StatsRecorder;
@@ -118,18 +118,12 @@ impl LoopState {
             if !command.header.has_current_layout() {
                 continue;
             }
-            match self
-                .command_header
-                .check(publisher, &command.header, received_ns)
-            {
-                HeaderVerdict::Fresh { .. }
-                    if !watchdog_config.command_is_plausible(command.voltage_v) =>
-                {
-                    self.refused_since_previous = true;
-                    if self.command_header.refuse_values() {
-                        self.refusal_to_report = Some(refusal::IMPLAUSIBLE_VALUE);
-                    }
-                }
+            match self.command_header.check(
+                publisher,
+                &command.header,
+                received_ns,
+                watchdog_config.command_is_plausible(command.voltage_v),
+            ) {
                 HeaderVerdict::Fresh { .. } => {
                     self.held_seq = command.header.seq;
                     newest = Some(command);
@@ -175,22 +169,16 @@ impl LoopState {
         if corruption.is_some() {
             flags |= sensor_flags::FAULT_INJECTED;
         }
-        let (pose, velocity) = match corruption {
-            None => (state.pose, state.velocity),
-            Some(Corruption::NotANumber) => ([f64::NAN; 3], [f64::NAN; 2]),
-            Some(Corruption::OutOfRange) => ([1e9; 3], [1e9; 2]),
-            Some(Corruption::SequenceBackwards) => {
-                // Below the last clean sample's: backwards for every corrupted tick.
-                header.seq = self.last_clean_seq.saturating_sub(1);
-                (state.pose, state.velocity)
+        let (mut pose, mut velocity) = (state.pose, state.velocity);
+        match corruption {
+            None => self.last_clean_seq = self.seq,
+            Some(c) => {
+                if !c.corrupt_header(&mut header, self.last_clean_seq)
+                    && let Some(bad) = c.bad_value()
+                {
+                    (pose, velocity) = ([bad; 3], [bad; 2]);
+                }
             }
-            Some(Corruption::FutureStamp) => {
-                header.stamp_ns = now + 1_000_000_000;
-                (state.pose, state.velocity)
-            }
-        };
-        if corruption.is_none() {
-            self.last_clean_seq = self.seq;
         }
         let sample = SensorSample {
             header,

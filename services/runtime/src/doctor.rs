@@ -158,8 +158,7 @@ pub fn checks(sources: &DoctorSources) -> Vec<Check> {
 
     // Kernel.
     let p = &machine.preemption;
-    let dynamic = if p.dynamic { ", PREEMPT_DYNAMIC" } else { "" };
-    let found = format!("{}{dynamic} (from {})", p.model.name(), p.source);
+    let found = machine.preemption_text();
     match p.model {
         PreemptionModel::Rt => check("preemption", Status::Ok, found, ""),
         PreemptionModel::Full => check(
@@ -200,15 +199,7 @@ pub fn checks(sources: &DoctorSources) -> Vec<Check> {
             "",
         ),
     }
-    let nohz = if machine.nohz_full.is_empty() {
-        match machine.no_hz_full_built {
-            Some(true) => "built, no CPU set".to_owned(),
-            Some(false) => "not built".to_owned(),
-            None => "unknown".to_owned(),
-        }
-    } else {
-        format!("CPUs {}", machine.nohz_full)
-    };
+    let nohz = machine.nohz_full_text();
     check(
         "nohz_full",
         if machine.nohz_full.is_empty() {
@@ -331,11 +322,7 @@ pub fn checks(sources: &DoctorSources) -> Vec<Check> {
         } else {
             Status::Ok
         },
-        if machine.isolated_cpus.is_empty() {
-            "none".into()
-        } else {
-            machine.isolated_cpus.clone()
-        },
+        machine.isolated_cpus_text(),
         if machine.isolated_cpus.is_empty() {
             "optional: isolcpus=<cpus> on the kernel command line, then [runtime.plant] / [runtime.controller] cpu = <one of them>"
         } else {
@@ -350,11 +337,7 @@ pub fn checks(sources: &DoctorSources) -> Vec<Check> {
         } else {
             Status::Ok
         },
-        if v.virtual_machine {
-            format!("VM ({})", v.evidence.join(", "))
-        } else {
-            "none detected".into()
-        },
+        machine.virtualization_text(),
         if v.virtual_machine {
             "the host can stall a vCPU for milliseconds: expect tails no guest setting removes; bare metal for hard real time"
         } else {

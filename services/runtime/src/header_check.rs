@@ -19,8 +19,8 @@ pub mod refusal {
     pub const SEQUENCE_NOT_INCREASING: u32 = 1 << 0;
     /// The stamp lies more than [`super::MAX_FUTURE_STAMP_NS`] after the reception.
     pub const STAMP_FROM_THE_FUTURE: u32 = 1 << 1;
-    /// The values are not plausible (a command's voltage NaN, infinite or beyond
-    /// `plant.watchdog.max_abs_command_v`); set by the plant, not by the header check.
+    /// The caller judged the values implausible (the plant: a command's voltage NaN, infinite or
+    /// beyond `plant.watchdog.max_abs_command_v`).
     pub const IMPLAUSIBLE_VALUE: u32 = 1 << 2;
 }
 
@@ -51,8 +51,16 @@ pub struct HeaderCheck {
 }
 
 impl HeaderCheck {
-    /// Checks a sample from `publisher` received at `received_ns`.
-    pub fn check(&mut self, publisher: u128, header: &Header, received_ns: u64) -> HeaderVerdict {
+    /// Checks a sample from `publisher` received at `received_ns`; `values_plausible` is the
+    /// caller's verdict on its values where it judges them here (`true` where it judges them
+    /// elsewhere): implausible values are refused like a bad header, in the same episodes.
+    pub fn check(
+        &mut self,
+        publisher: u128,
+        header: &Header,
+        received_ns: u64,
+        values_plausible: bool,
+    ) -> HeaderVerdict {
         let new_publisher = self.publisher.is_some_and(|p| p != publisher);
         if self.publisher != Some(publisher) {
             self.publisher = Some(publisher);
@@ -64,6 +72,9 @@ impl HeaderCheck {
         }
         if header.stamp_ns > received_ns.saturating_add(MAX_FUTURE_STAMP_NS) {
             reasons |= refusal::STAMP_FROM_THE_FUTURE;
+        }
+        if !values_plausible {
+            reasons |= refusal::IMPLAUSIBLE_VALUE;
         }
         if reasons != 0 {
             self.refused_total += 1;
@@ -83,15 +94,6 @@ impl HeaderCheck {
     pub fn refused_total(&self) -> u64 {
         self.refused_total
     }
-
-    /// The caller refused a sample whose header passed (for its values): counted as a refusal
-    /// of the same episode logic; returns whether it starts an episode.
-    pub fn refuse_values(&mut self) -> bool {
-        self.refused_total += 1;
-        let first = !self.refusing;
-        self.refusing = true;
-        first
-    }
 }
 
 #[cfg(test)]
@@ -107,41 +109,41 @@ mod tests {
     fn sequence_numbers_must_increase_per_publisher() {
         let mut c = HeaderCheck::default();
         assert_eq!(
-            c.check(7, &header(1, 10), 20),
+            c.check(7, &header(1, 10), 20, true),
             HeaderVerdict::Fresh {
                 new_publisher: false
             }
         );
         assert_eq!(
-            c.check(7, &header(5, 10), 20),
+            c.check(7, &header(5, 10), 20, true),
             HeaderVerdict::Fresh {
                 new_publisher: false
             }
         );
         // Backwards, then repeated: refused, reported once.
         assert_eq!(
-            c.check(7, &header(3, 10), 20),
+            c.check(7, &header(3, 10), 20, true),
             HeaderVerdict::Refused {
                 reasons: refusal::SEQUENCE_NOT_INCREASING,
                 first_in_episode: true
             }
         );
         assert_eq!(
-            c.check(7, &header(5, 10), 20),
+            c.check(7, &header(5, 10), 20, true),
             HeaderVerdict::Refused {
                 reasons: refusal::SEQUENCE_NOT_INCREASING,
                 first_in_episode: false
             }
         );
         assert_eq!(
-            c.check(7, &header(6, 10), 20),
+            c.check(7, &header(6, 10), 20, true),
             HeaderVerdict::Fresh {
                 new_publisher: false
             }
         );
         // A restarted publisher starts over at 1.
         assert_eq!(
-            c.check(8, &header(1, 10), 20),
+            c.check(8, &header(1, 10), 20, true),
             HeaderVerdict::Fresh {
                 new_publisher: true
             }
@@ -154,18 +156,18 @@ mod tests {
         let mut c = HeaderCheck::default();
         let now = 5_000_000_000;
         assert!(matches!(
-            c.check(1, &header(1, now + MAX_FUTURE_STAMP_NS), now),
+            c.check(1, &header(1, now + MAX_FUTURE_STAMP_NS), now, true),
             HeaderVerdict::Fresh { .. }
         ));
         assert_eq!(
-            c.check(1, &header(2, now + MAX_FUTURE_STAMP_NS + 1), now),
+            c.check(1, &header(2, now + MAX_FUTURE_STAMP_NS + 1), now, true),
             HeaderVerdict::Refused {
                 reasons: refusal::STAMP_FROM_THE_FUTURE,
                 first_in_episode: true
             }
         );
         assert_eq!(
-            c.check(1, &header(1, u64::MAX), now),
+            c.check(1, &header(1, u64::MAX), now, true),
             HeaderVerdict::Refused {
                 reasons: refusal::STAMP_FROM_THE_FUTURE | refusal::SEQUENCE_NOT_INCREASING,
                 first_in_episode: false
@@ -173,7 +175,19 @@ mod tests {
         );
         // Old stamps are fine (a sample may wait in the buffer).
         assert!(matches!(
-            c.check(1, &header(2, 1), now),
+            c.check(1, &header(2, 1), now, true),
+            HeaderVerdict::Fresh { .. }
+        ));
+        // Implausible values are refused like a bad header; the sequence does not advance.
+        assert_eq!(
+            c.check(1, &header(3, now), now, false),
+            HeaderVerdict::Refused {
+                reasons: refusal::IMPLAUSIBLE_VALUE,
+                first_in_episode: true
+            }
+        );
+        assert!(matches!(
+            c.check(1, &header(3, now), now, true),
             HeaderVerdict::Fresh { .. }
         ));
     }

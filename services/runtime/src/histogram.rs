@@ -2,7 +2,7 @@
 //! recording never allocates; values outside the bounds are clamped and counted.
 
 use hdrhistogram::Histogram;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Smallest value resolved, ns.
 pub const LOWEST_NS: u64 = 1;
@@ -12,7 +12,7 @@ pub const HIGHEST_NS: u64 = 10_000_000_000;
 pub const SIGNIFICANT_FIGURES: u8 = 3;
 
 /// The figures of a histogram that `summary.json` reports.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct HistogramSummary {
     /// Values recorded.
     pub count: u64,

@@ -365,9 +365,43 @@ impl MachineInfo {
         Self::from_sources(&MachineSources::read())
     }
 
+    /// The preemption model as printed: `none, PREEMPT_DYNAMIC (from kernel_config)`.
+    pub fn preemption_text(&self) -> String {
+        let p = &self.preemption;
+        let dynamic = if p.dynamic { ", PREEMPT_DYNAMIC" } else { "" };
+        format!("{}{dynamic} (from {})", p.model.name(), p.source)
+    }
+
+    /// NO_HZ_FULL as printed: the tickless CPUs, or whether the kernel was built with it.
+    pub fn nohz_full_text(&self) -> String {
+        match (self.no_hz_full_built, self.nohz_full.as_str()) {
+            (_, cpus) if !cpus.is_empty() => format!("CPUs {cpus}"),
+            (Some(true), _) => "built, no CPU set".into(),
+            (Some(false), _) => "not built".into(),
+            (None, _) => "unknown".into(),
+        }
+    }
+
+    /// The isolated CPUs as printed (`none` when there are none).
+    pub fn isolated_cpus_text(&self) -> String {
+        if self.isolated_cpus.is_empty() {
+            "none".into()
+        } else {
+            self.isolated_cpus.clone()
+        }
+    }
+
+    /// Virtualisation as printed: `VM (evidence)` or `none detected`.
+    pub fn virtualization_text(&self) -> String {
+        if self.virtualization.virtual_machine {
+            format!("VM ({})", self.virtualization.evidence.join(", "))
+        } else {
+            "none detected".into()
+        }
+    }
+
     /// `(label, value)` rows of the machine block, in the order reports print them.
     pub fn rows(&self) -> Vec<(&'static str, String)> {
-        let p = &self.preemption;
         vec![
             ("CPU", self.cpu_model.clone()),
             ("logical CPUs", self.logical_cpus.to_string()),
@@ -375,51 +409,21 @@ impl MachineInfo {
                 "kernel",
                 format!("{} {}", self.kernel_release, self.kernel_version),
             ),
-            (
-                "preemption",
-                format!(
-                    "{}{} (from {})",
-                    p.model.name(),
-                    if p.dynamic { ", PREEMPT_DYNAMIC" } else { "" },
-                    p.source
-                ),
-            ),
+            ("preemption", self.preemption_text()),
             (
                 "HZ",
                 self.hz
                     .map_or_else(|| "unknown".into(), |hz| hz.to_string()),
             ),
-            (
-                "NO_HZ_FULL",
-                match (self.no_hz_full_built, self.nohz_full.as_str()) {
-                    (_, cpus) if !cpus.is_empty() => format!("CPUs {cpus}"),
-                    (Some(true), _) => "built, no CPU set".into(),
-                    (Some(false), _) => "not built".into(),
-                    (None, _) => "unknown".into(),
-                },
-            ),
+            ("NO_HZ_FULL", self.nohz_full_text()),
             (
                 "governor",
                 self.governor
                     .clone()
                     .unwrap_or_else(|| "none (no cpufreq)".into()),
             ),
-            (
-                "isolated CPUs",
-                if self.isolated_cpus.is_empty() {
-                    "none".into()
-                } else {
-                    self.isolated_cpus.clone()
-                },
-            ),
-            (
-                "virtualisation",
-                if self.virtualization.virtual_machine {
-                    format!("VM ({})", self.virtualization.evidence.join(", "))
-                } else {
-                    "none detected".into()
-                },
-            ),
+            ("isolated CPUs", self.isolated_cpus_text()),
+            ("virtualisation", self.virtualization_text()),
         ]
     }
 }

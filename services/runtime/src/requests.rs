@@ -140,14 +140,9 @@ impl FaultState {
                 self.delay_ticks_left = request.ticks;
                 self.delay_ns = request.delay_ns;
             }
-            RequestKind::CorruptSensor if self.me == ProcessId::Plant => {
-                let Some(corruption) = Corruption::from_raw(request.corruption) else {
-                    return refuse(RefusalReason::Malformed);
-                };
-                self.corrupt_ticks_left = request.ticks;
-                self.corruption = corruption;
-            }
-            RequestKind::CorruptCommand if self.me == ProcessId::Controller => {
+            RequestKind::CorruptSensor | RequestKind::CorruptCommand
+                if kind.corrupted_by() == Some(self.me) =>
+            {
                 let Some(corruption) = Corruption::from_raw(request.corruption) else {
                     return refuse(RefusalReason::Malformed);
                 };

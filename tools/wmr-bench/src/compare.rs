@@ -3,7 +3,8 @@
 //! histograms and check every number.
 
 use hdrhistogram::Histogram;
-use wmr_report::bench::{Comparison, Goal, Percentiles, Ratios};
+use wmr_report::bench::{Comparison, Goal, Ratios};
+use wmr_runtime::histogram::{HistogramSummary, summarise};
 
 /// `stack / baseline`, or `None` when the baseline is 0 (or either side recorded nothing).
 pub fn ratio(stack_ns: u64, baseline_ns: u64, counts: (u64, u64)) -> Option<f64> {
@@ -11,7 +12,7 @@ pub fn ratio(stack_ns: u64, baseline_ns: u64, counts: (u64, u64)) -> Option<f64>
 }
 
 /// Per-percentile ratios of two sets of figures.
-pub fn ratios(stack: &Percentiles, baseline: &Percentiles) -> Ratios {
+pub fn ratios(stack: &HistogramSummary, baseline: &HistogramSummary) -> Ratios {
     let counts = (stack.count, baseline.count);
     Ratios {
         p50: ratio(stack.p50_ns, baseline.p50_ns, counts),
@@ -68,8 +69,8 @@ pub fn compare(
     baseline: &Histogram<u64>,
     goals: &[GoalSpec],
 ) -> Comparison {
-    let stack_p = Percentiles::of(stack);
-    let baseline_p = Percentiles::of(baseline);
+    let stack_p = summarise(stack, 0);
+    let baseline_p = summarise(baseline, 0);
     let ratio = ratios(&stack_p, &baseline_p);
     let goals = goals
         .iter()

@@ -20,7 +20,8 @@ use std::time::Duration;
 use anyhow::Context;
 use hdrhistogram::Histogram;
 use wmr_config::{ControllerTrigger, Scenario};
-use wmr_report::bench::{BenchFile, Cell, Comparison, Percentiles};
+use wmr_report::bench::{BenchFile, Cell, Comparison};
+use wmr_runtime::histogram::summarise;
 use wmr_runtime::hlog;
 use wmr_runtime::machine::MachineInfo;
 
@@ -544,7 +545,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
             .map(|(k, h)| {
                 (
                     k.trim_start_matches("pingpong.").to_owned(),
-                    Percentiles::of(h),
+                    summarise(h, 0),
                 )
             })
             .collect(),
@@ -580,37 +581,24 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
             // The cell's own raw hop: under its load, with its policy.
             let priority = scenario.runtime.controller.priority.unwrap_or(0);
             let cell_pingpong = run_pingpong(&tools, args, &["event"], priority, &cell_dir)?;
-            let baselines = match args.schedule {
+            let baselines =
+                || measure_baselines(&tools, args.baseline, &scenario, args.duration, &cell_dir);
+            let stack = || run_stack(&tools, &config, &instance, args.duration, &run_dir);
+            let (baselines, mut stack) = match args.schedule {
                 Schedule::Interleaved => {
-                    let baselines = measure_baselines(
-                        &tools,
-                        args.baseline,
-                        &scenario,
-                        args.duration,
-                        &cell_dir,
-                    )?;
-                    let status = run_stack(&tools, &config, &instance, args.duration, &run_dir)?
-                        .wait()
-                        .context("waiting for wmr-stack")?;
-                    anyhow::ensure!(status.success(), "wmr-stack run failed ({status})");
-                    baselines
+                    let baselines = baselines()?;
+                    (Ok(baselines), stack()?)
                 }
                 Schedule::Concurrent => {
-                    let mut stack = run_stack(&tools, &config, &instance, args.duration, &run_dir)?;
+                    let stack = stack()?;
                     // The stack's start-up (logger, controller, plant) takes a moment.
                     std::thread::sleep(Duration::from_millis(500));
-                    let baselines = measure_baselines(
-                        &tools,
-                        args.baseline,
-                        &scenario,
-                        args.duration,
-                        &cell_dir,
-                    );
-                    let status = stack.wait().context("waiting for wmr-stack")?;
-                    anyhow::ensure!(status.success(), "wmr-stack run failed ({status})");
-                    baselines?
+                    (baselines(), stack)
                 }
             };
+            let status = stack.wait().context("waiting for wmr-stack")?;
+            anyhow::ensure!(status.success(), "wmr-stack run failed ({status})");
+            let baselines = baselines?;
             Ok((baselines, cell_pingpong))
         })();
         load.stop();
@@ -647,12 +635,12 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
             run_dir: format!("cells/{name}/run"),
             stack_histograms: stack
                 .iter()
-                .map(|(k, h)| (k.clone(), Percentiles::of(h)))
+                .map(|(k, h)| (k.clone(), summarise(h, 0)))
                 .collect(),
             baselines: baselines
                 .iter()
                 .chain(&cell_pingpong)
-                .map(|(k, h)| (k.clone(), Percentiles::of(h)))
+                .map(|(k, h)| (k.clone(), summarise(h, 0)))
                 .collect(),
             comparisons: comparisons(spec.trigger, &stack, &baselines, &cell_pingpong),
             deadline_misses: summary["deadline_misses"].clone(),

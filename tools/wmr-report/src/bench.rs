@@ -5,42 +5,11 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
-use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
+use wmr_runtime::histogram::HistogramSummary;
 use wmr_runtime::machine::MachineInfo;
 
-use crate::{Rendered, ReportError};
-
-/// The figures of one histogram that the key table compares.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-pub struct Percentiles {
-    /// Values recorded.
-    pub count: u64,
-    /// Median, ns.
-    pub p50_ns: u64,
-    /// 99th percentile, ns.
-    pub p99_ns: u64,
-    /// 99.9th percentile, ns.
-    pub p999_ns: u64,
-    /// Largest value, ns.
-    pub max_ns: u64,
-}
-
-impl Percentiles {
-    /// The figures of a histogram (all 0 for an empty one).
-    pub fn of(h: &Histogram<u64>) -> Self {
-        if h.is_empty() {
-            return Self::default();
-        }
-        Self {
-            count: h.len(),
-            p50_ns: h.value_at_quantile(0.5),
-            p99_ns: h.value_at_quantile(0.99),
-            p999_ns: h.value_at_quantile(0.999),
-            max_ns: h.max(),
-        }
-    }
-}
+use crate::{Rendered, ReportError, us};
 
 /// Stack over baseline, per percentile; `None` where the baseline is 0 or either side is empty.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
@@ -80,9 +49,9 @@ pub struct Comparison {
     /// The baseline's histogram (`baseline.cyclictest`).
     pub baseline_histogram: String,
     /// The stack's figures.
-    pub stack: Percentiles,
+    pub stack: HistogramSummary,
     /// The baseline's figures.
-    pub baseline: Percentiles,
+    pub baseline: HistogramSummary,
     /// Stack / baseline.
     pub ratio: Ratios,
     /// The goals this row is held against.
@@ -111,10 +80,10 @@ pub struct Cell {
     /// The stack's run directory, relative to the bench directory.
     pub run_dir: String,
     /// Every histogram of the stack's run.
-    pub stack_histograms: BTreeMap<String, Percentiles>,
+    pub stack_histograms: BTreeMap<String, HistogramSummary>,
     /// Every baseline measured for this cell: cyclictest and/or the built-in loop, and the raw
     /// iceoryx2 event hop (`pingpong.event`) under the cell's load and policy.
-    pub baselines: BTreeMap<String, Percentiles>,
+    pub baselines: BTreeMap<String, HistogramSummary>,
     /// The key table's rows.
     pub comparisons: Vec<Comparison>,
     /// `summary.json`'s `deadline_misses` of the run.
@@ -140,13 +109,9 @@ pub struct BenchFile {
     pub stress_ng: Option<String>,
     /// Raw iceoryx2 one-way hop (`busy`, `event`), idle, SCHED_FIFO 80 for the event mode: the
     /// session's best case (each cell also measures its own event hop, under its conditions).
-    pub pingpong: BTreeMap<String, Percentiles>,
+    pub pingpong: BTreeMap<String, HistogramSummary>,
     /// The cells, in the order measured.
     pub cells: Vec<Cell>,
-}
-
-fn us(ns: u64) -> String {
-    format!("{:.1}", ns as f64 / 1e3)
 }
 
 fn ratio(r: Option<f64>) -> String {

@@ -397,12 +397,7 @@ pub fn render(figure: &Figure, dir: &Path) -> Result<[String; 2], ReportError> {
         figure,
     )
     .map_err(fail)?;
-    for file in [&png, &svg] {
-        let got = read_back(&dir.join(file))?;
-        if got != size {
-            return Err(fail(format!("{file} is {got:?}, expected {size:?}")));
-        }
-    }
+    verify_figures(dir, &[(&figure.name, figure.panels.len())])?;
     Ok([png, svg])
 }
 

@@ -655,7 +655,8 @@ impl RunData {
     }
 }
 
-fn us(ns: u64) -> String {
+/// Nanoseconds as microseconds with one decimal, as the report's tables print them.
+pub(crate) fn us(ns: u64) -> String {
     format!("{:.1}", ns as f64 / 1e3)
 }
 

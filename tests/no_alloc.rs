@@ -115,7 +115,16 @@ fn fault_paths_allocate_nothing() {
                     std::hint::black_box(controller.resync(tick + 2000));
                     tick += 2000;
                 }
-                controller.step(tick, pose, state.velocity)
+                // Every 500 ticks, 50 ticks of the plant in safe stop (hold, paused re-sync,
+                // bumpless re-engagement).
+                match k % 500 {
+                    100..150 => controller.hold(tick),
+                    150 => {
+                        std::hint::black_box(controller.resync_paused(tick, tick - 20));
+                        controller.hold(tick)
+                    }
+                    _ => controller.step(tick, pose, state.velocity),
+                }
             } else {
                 controller.refuse(tick, verdict.flags)
             };
@@ -137,7 +146,10 @@ fn fault_paths_allocate_nothing() {
                     wmr_shared_types::controller_flags::SENSOR_BAD_HEADER,
                 ));
             }
-            std::hint::black_box(command_watchdog.update(tick, k % 100 != 0));
+            let fresh = (k % 100 != 0).then_some(out.voltage_v);
+            std::hint::black_box(command_watchdog.update(tick, fresh));
+            let _ = std::hint::black_box(command_watchdog.rearm(tick, out.voltage_v));
+            std::hint::black_box(command_watchdog.output(tick, 1, out.voltage_v, [1.0, 1.0]));
             std::hint::black_box(overruns.record(tick, (k % 3) * 600_000, 1_000_000));
             std::hint::black_box(faults.accept(request));
             std::hint::black_box(faults.take_corruption());

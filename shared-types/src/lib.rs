@@ -8,7 +8,7 @@
 //! Two processes built from different versions of this crate must refuse to talk rather than
 //! misread each other. Two mechanisms enforce it:
 //! - each type carries an iceoryx2 type name that embeds [`LAYOUT_VERSION`]
-//!   (`"wmr_rt.SensorSample.v2"`, ...). iceoryx2 compares type name, size and alignment when a
+//!   (`"wmr_rt.SensorSample.v3"`, ...). iceoryx2 compares type name, size and alignment when a
 //!   port opens a service, so a peer with another layout is refused at connection;
 //! - each sample's [`Header::layout_version`] carries the version again, so a receiver can check
 //!   a sample it got through any other path.
@@ -26,7 +26,7 @@ pub use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
 pub mod record;
 
 /// Version of the message layout; part of every type name and every [`Header`].
-pub const LAYOUT_VERSION: u32 = 2;
+pub const LAYOUT_VERSION: u32 = 3;
 
 /// Which process published a sample.
 #[repr(u32)]
@@ -64,7 +64,7 @@ impl ProcessId {
 /// Common first field of every sample.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.Header.v2")]
+#[type_name("wmr_rt.Header.v3")]
 pub struct Header {
     /// [`LAYOUT_VERSION`] of the publisher.
     pub layout_version: u32,
@@ -109,13 +109,16 @@ pub mod sensor_flags {
     /// Commands were refused for their header since the previous sample (sequence number not
     /// increasing, or stamp from the future); they were not applied.
     pub const COMMAND_REFUSED: u32 = 1 << 5;
+    /// The plant re-armed less than `plant.watchdog.rearm_ramp_s` ago: the growth of the
+    /// applied voltage is limited to `rearm_slew_v_per_s` (the re-arm ramp).
+    pub const REARM_RAMP: u32 = 1 << 6;
 }
 
 /// Timing of one loop iteration, measured by the process that publishes the sample (CLOCK_MONOTONIC,
 /// ns). These per-tick figures feed the jitter and latency histograms.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.LoopTiming.v2")]
+#[type_name("wmr_rt.LoopTiming.v3")]
 pub struct LoopTiming {
     /// The absolute deadline this iteration was scheduled for (0 in lockstep mode).
     pub deadline_ns: u64,
@@ -135,7 +138,7 @@ pub struct LoopTiming {
 /// for that tick is applied.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.SensorSample.v2")]
+#[type_name("wmr_rt.SensorSample.v3")]
 pub struct SensorSample {
     /// Common header (sequence number, publish time).
     pub header: Header,
@@ -153,6 +156,9 @@ pub struct SensorSample {
     pub applied_voltage_v: [f64; 2],
     /// Sequence number of the command applied over the previous tick (0: none yet).
     pub command_seq: u64,
+    /// Plant tick at which that command arrived (the plant's first tick before any): while the
+    /// plant is in safe stop, the tick the robot stopped being driven.
+    pub last_command_tick: u64,
     /// Ticks missed since the plant started (late wake-ups), total.
     pub missed_ticks_total: u64,
     /// Loop latency of the last command received: this plant's publish of the sensor sample it
@@ -204,12 +210,19 @@ pub mod controller_flags {
     /// A sensor sample was refused for its header: its sequence number did not increase, or its
     /// stamp lies in the future (garbage from a broken or hostile publisher).
     pub const SENSOR_BAD_HEADER: u32 = 1 << 9;
+    /// The plant is in safe stop (the sample says `SAFE_STOP`): the controller's voltage is not
+    /// applied, so it outputs 0 V, freezes the integral and the adaptive gain, and pauses its
+    /// reference until the plant re-arms (bumpless re-engagement).
+    pub const PLANT_STOPPED: u32 = 1 << 10;
+    /// The first step after a hold: the integral was initialised from the current state so that
+    /// the sliding variable starts at zero (bumpless re-engagement).
+    pub const REENGAGED: u32 = 1 << 11;
 }
 
 /// Motor voltages computed by the controller from one sensor sample.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.ActuatorCommand.v2")]
+#[type_name("wmr_rt.ActuatorCommand.v3")]
 pub struct ActuatorCommand {
     /// Common header.
     pub header: Header,
@@ -237,6 +250,9 @@ pub mod controller_state_flags {
     pub const LAST_STEP_FROZEN: u32 = 1 << 2;
     /// `previous_eta_c` holds a value (for the finite-difference `etadot_c` option).
     pub const HAS_PREVIOUS_ETA_C: u32 = 1 << 3;
+    /// The last output was a hold (the plant was in safe stop): the next step re-engages
+    /// bumplessly (integral initialised so that the sliding variable starts at zero).
+    pub const REENGAGE_PENDING: u32 = 1 << 4;
 }
 
 /// Everything a controller needs to resume without a transient (warm restart): the reference
@@ -248,11 +264,11 @@ pub mod controller_state_flags {
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
-#[type_name("wmr_rt.ControllerState.v2")]
+#[type_name("wmr_rt.ControllerState.v3")]
 pub struct ControllerState {
     /// Tick of the last step taken.
     pub last_tick: u64,
-    /// Tick at which `reference_pose` holds.
+    /// Tick of the reference generator (its own time: plant tick minus `reference_lag_ticks`).
     pub reference_tick: u64,
     /// Desired pose at `reference_tick`: `[x_d_m, y_d_m, phi_d_rad]`.
     pub reference_pose: [f64; 3],
@@ -266,6 +282,10 @@ pub struct ControllerState {
     pub last_sliding: [f64; 2],
     /// Previous virtual velocity `[v_c, w_c]` (for the finite-difference `etadot_c` option).
     pub previous_eta_c: [f64; 2],
+    /// Plant ticks the reference was paused for (while the plant was in safe stop): the
+    /// reference is evaluated at plant tick minus this lag (0 when absent from a resume file).
+    #[serde(default)]
+    pub reference_lag_ticks: u64,
     /// [`controller_state_flags`] bits.
     pub flags: u32,
     /// Padding, always 0.
@@ -275,7 +295,7 @@ pub struct ControllerState {
 /// Controller internals published every tick for the logger and for warm restarts.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.ControllerTelemetry.v2")]
+#[type_name("wmr_rt.ControllerTelemetry.v3")]
 pub struct ControllerTelemetry {
     /// Common header.
     pub header: Header,
@@ -348,10 +368,13 @@ pub enum EventKind {
     /// `count`: restarts within the window).
     RestartLimitReached = 12,
     /// The controller re-synchronised on a plant that restarted or came back after a stall
-    /// (`count`: the new tick; `value[0]`: 1 when the adaptive state was reset, 0 when it was kept).
+    /// (`count`: the new tick; `value[0]`: 1 when the adaptive state was reset, 0 when it was kept;
+    /// `value[1]`: 1 when the reference was paused because the plant is in safe stop).
     ControllerResynced = 13,
     /// A request was refused (`count`: the [`RequestKind`]; `value[0]`: 1 when fault injection is
-    /// disabled by `runtime.fault_injection`, 2 when the request is malformed).
+    /// disabled by `runtime.fault_injection`, 2 when the request is malformed, 3 nothing to do (a
+    /// re-arm outside safe stop), 4 a re-arm onto a command outside the envelope, 5 a re-arm while
+    /// no fresh command arrives).
     RequestRefused = 14,
     /// A loop woke up at least [`LATE_WAKEUP_EVENT_NS`] after its deadline: it was stalled (a
     /// host stall of its vCPU, SIGSTOP, starvation) (`count`: ns late). Tells a stall from a fault.
@@ -393,7 +416,7 @@ impl EventKind {
 /// A discrete event (safe-state change, fault, start, stop) for the log.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.Event.v2")]
+#[type_name("wmr_rt.Event.v3")]
 pub struct Event {
     /// Common header (`source` says which process reports).
     pub header: Header,
@@ -538,7 +561,7 @@ impl Corruption {
 /// `SafeStopCleared` or `RequestRefused`).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.Request.v2")]
+#[type_name("wmr_rt.Request.v3")]
 pub struct Request {
     /// Common header (`source`: the requesting tool, usually [`ProcessId::Supervisor`]).
     pub header: Header,
@@ -605,7 +628,7 @@ pub const HISTOGRAM_SNAPSHOT_BYTES: usize = 8192;
 /// and encoded in HdrHistogram's V2 deflate format, published on the `histograms` topic.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("wmr_rt.HistogramSnapshot.v2")]
+#[type_name("wmr_rt.HistogramSnapshot.v3")]
 pub struct HistogramSnapshot {
     /// Common header (`source`: the process that recorded it).
     pub header: Header,

@@ -35,7 +35,7 @@ use wmr_runtime::{
 use wmr_shared_types::{
     ActuatorCommand, ControllerState, ControllerTelemetry, Event, EventKind, Header,
     LATE_WAKEUP_EVENT_NS, LoopTiming, ProcessId, SensorSample, controller_flags,
-    histogram_ids as ids,
+    histogram_ids as ids, sensor_flags,
 };
 
 /// The 1 kHz controller of the wmr-rt stack.
@@ -259,6 +259,9 @@ impl Loop<'_> {
             return self.controller.refuse(sample.tick, verdict.flags);
         }
         let mut flags = core::mem::take(&mut self.first_step_flags);
+        // In safe stop the plant does not apply our voltage: hold (0 V, state frozen, reference
+        // paused) until it re-arms, then re-engage bumplessly.
+        let plant_stopped = sample.flags & sensor_flags::SAFE_STOP != 0;
         if self.resync_pending {
             self.resync_pending = false;
             // A first step within the catch-up window needs no re-sync: the step itself
@@ -271,20 +274,29 @@ impl Loop<'_> {
                     .is_some_and(|ahead| ahead <= self.controller.config().max_catch_up_ticks),
             };
             if !contiguous {
-                let kind = self.controller.resync(sample.tick);
-                let reset = if kind == Resync::Reset { 1.0 } else { 0.0 };
+                let kind = if plant_stopped {
+                    self.controller
+                        .resync_paused(sample.tick, sample.last_command_tick)
+                } else {
+                    self.controller.resync(sample.tick)
+                };
+                // value[0] = 1: reset to tick 0; value[1] = 1: reference paused (safe stop).
+                let flag = |k: Resync| if kind == k { 1.0 } else { 0.0 };
                 self.event_with(
                     EventKind::ControllerResynced,
                     sample.tick,
                     sample.tick,
-                    [reset, 0.0],
+                    [flag(Resync::Reset), flag(Resync::Paused)],
                 );
                 flags |= controller_flags::RESYNCED;
             }
         }
-        let mut out = self
-            .controller
-            .step(sample.tick, sample.pose, sample.velocity);
+        let mut out = if plant_stopped {
+            self.controller.hold(sample.tick)
+        } else {
+            self.controller
+                .step(sample.tick, sample.pose, sample.velocity)
+        };
         out.flags |= flags;
         out
     }

@@ -301,6 +301,9 @@ pub enum Resync {
     Forward,
     /// The tick was behind the reference: reference and adaptive state were reset to tick 0.
     Reset,
+    /// The plant is in safe stop: the reference stayed where it was (paused; the lag grew) and
+    /// the adaptive state was kept ([`TrackingController::resync_paused`]).
+    Paused,
 }
 
 /// Skipped ticks: when a step comes `n > 1` ticks after the previous one, the previous `e_v` and
@@ -327,6 +330,11 @@ pub struct TrackingController {
     last_sliding: Vector2<f64>,
     last_frozen: bool,
     previous_eta_c: Option<Vector2<f64>>,
+    /// Plant ticks the reference was paused for (safe stops): the reference is evaluated at
+    /// plant tick `k - reference_lag_ticks`.
+    reference_lag_ticks: u64,
+    /// The last output was a [`Self::hold`]: the next step re-engages bumplessly.
+    reengage_pending: bool,
 }
 
 impl TrackingController {
@@ -363,6 +371,8 @@ impl TrackingController {
             last_sliding: Vector2::zeros(),
             last_frozen: false,
             previous_eta_c: None,
+            reference_lag_ticks: 0,
+            reengage_pending: false,
         })
     }
 
@@ -374,7 +384,8 @@ impl TrackingController {
     /// Integrates the reference up to `tick` without stepping the law (a cold start on a plant
     /// that is already running). Not real-time: cost is proportional to `tick`.
     pub fn sync_reference_to(&mut self, tick: u64) -> bool {
-        self.reference.advance_to(tick)
+        tick.checked_sub(self.reference_lag_ticks)
+            .is_some_and(|reference_tick| self.reference.advance_to(reference_tick))
     }
 
     /// Re-synchronises on a plant whose ticks jumped (it restarted, or came back after a stall):
@@ -384,26 +395,65 @@ impl TrackingController {
     /// over), everything is reset to tick 0 first ([`Resync::Reset`]). Allocation-free; cost is
     /// proportional to the ticks integrated.
     pub fn resync(&mut self, tick: u64) -> Resync {
-        let kind = if tick >= self.reference.tick() {
+        let kind = if tick >= self.reference_tick() {
             Resync::Forward
         } else {
-            self.reference.clone_from(&self.initial_reference);
-            self.integral = Vector2::zeros();
-            self.gamma_hat = Vector2::zeros();
+            self.reset_to_start();
             Resync::Reset
         };
-        self.reference.advance_to(tick);
+        self.reference.advance_to(tick - self.reference_lag_ticks);
+        self.forget_last_step();
+        kind
+    }
+
+    /// Re-synchronises on `tick` while the plant is in safe stop (the robot is not driven), so
+    /// that the mission continues from where the robot stopped instead of sprinting after a
+    /// reference that ran on: a controller that has a trajectory to resume (it stepped before,
+    /// or was warm-started) keeps its reference where it is; a cold one (nothing stepped, at tick
+    /// 0) syncs its reference to `driven_until_tick`, the plant tick of the last command the
+    /// plant applied (when the robot stopped being driven). Either way the reference then stays
+    /// paused (the lag grows) until the plant re-arms. A tick behind the reference (a plant that
+    /// started over) resets as [`Self::resync`] does. Allocation-free; cost is proportional to the
+    /// ticks integrated.
+    pub fn resync_paused(&mut self, tick: u64, driven_until_tick: u64) -> Resync {
+        let has_trajectory = self.last_tick.is_some() || self.reference.tick() > 0;
+        if tick < self.reference_tick() {
+            return self.resync(tick);
+        }
+        if !has_trajectory {
+            self.resync(driven_until_tick.min(tick));
+        }
+        self.reference_lag_ticks = tick - self.reference.tick();
+        self.forget_last_step();
+        Resync::Paused
+    }
+
+    /// Reference, lag and adaptive state back to tick 0.
+    fn reset_to_start(&mut self) {
+        self.reference.clone_from(&self.initial_reference);
+        self.reference_lag_ticks = 0;
+        self.reengage_pending = false;
+        self.integral = Vector2::zeros();
+        self.gamma_hat = Vector2::zeros();
+    }
+
+    /// The next step is a first step: nothing is held over the gap before it.
+    fn forget_last_step(&mut self) {
         self.last_tick = None;
         self.last_frozen = false;
         self.last_velocity_error = Vector2::zeros();
         self.last_sliding = Vector2::zeros();
         self.previous_eta_c = None;
-        kind
     }
 
-    /// The tick the reference is at.
+    /// The plant tick the reference is at (its own tick plus the pause lag).
     pub fn reference_tick(&self) -> u64 {
-        self.reference.tick()
+        self.reference.tick() + self.reference_lag_ticks
+    }
+
+    /// Plant ticks the reference was paused for (see [`Self::hold`]).
+    pub fn reference_lag_ticks(&self) -> u64 {
+        self.reference_lag_ticks
     }
 
     /// The tick of the last step (accepted or refused), if any.
@@ -418,7 +468,31 @@ impl TrackingController {
         if !self.tick_is_valid(tick) {
             return self.safe_output(flags | controller_flags::INVALID_TICK);
         }
-        self.reference.advance_to(tick);
+        self.reference.advance_to(tick - self.reference_lag_ticks);
+        self.reject_input(tick, flags)
+    }
+
+    /// The output for plant tick `tick` while the plant is in safe stop (its sample says
+    /// `SAFE_STOP`): the plant does not apply our voltage and the robot is not driven, so the
+    /// controller outputs 0 V (`SAFE_OUTPUT | PLANT_STOPPED`), freezes the integral and the
+    /// adaptive gain, and pauses the reference (the lag grows by the ticks held). When the plant
+    /// re-arms, the next step continues from the paused reference with the frozen gain and
+    /// re-engages bumplessly: the integral is initialised from the current state so that the
+    /// sliding variable starts at zero (`I = -e_v / C`, the integrator initialisation of a
+    /// bumpless transfer), so the robot resumes its trajectory from where it stopped, from rest,
+    /// with no wound-up integral or gain and no overshoot from the integral. Allocation-free.
+    pub fn hold(&mut self, tick: u64) -> ControlOutput {
+        let flags = controller_flags::PLANT_STOPPED;
+        let max_ahead = self.config.max_catch_up_ticks;
+        if self
+            .last_tick
+            .is_some_and(|last| tick <= last || tick - last > max_ahead)
+            || tick < self.reference_tick()
+        {
+            return self.safe_output(flags | controller_flags::INVALID_TICK);
+        }
+        self.reference_lag_ticks = tick - self.reference.tick();
+        self.reengage_pending = true;
         self.reject_input(tick, flags)
     }
 
@@ -434,6 +508,9 @@ impl TrackingController {
         if self.previous_eta_c.is_some() {
             flags |= controller_state_flags::HAS_PREVIOUS_ETA_C;
         }
+        if self.reengage_pending {
+            flags |= controller_state_flags::REENGAGE_PENDING;
+        }
         ControllerState {
             last_tick: self.last_tick.unwrap_or(0),
             reference_tick: self.reference.tick(),
@@ -443,6 +520,7 @@ impl TrackingController {
             last_velocity_error: self.last_velocity_error.into(),
             last_sliding: self.last_sliding.into(),
             previous_eta_c: self.previous_eta_c.unwrap_or_default().into(),
+            reference_lag_ticks: self.reference_lag_ticks,
             flags,
             reserved: 0,
         }
@@ -466,12 +544,14 @@ impl TrackingController {
         let has = |bit: u32| state.flags & bit != 0;
         self.reference
             .restore(state.reference_tick, state.reference_pose);
+        self.reference_lag_ticks = state.reference_lag_ticks;
         self.integral = Vector2::from(state.integral_ev);
         self.gamma_hat = Vector2::from(state.gamma_hat);
         self.last_tick = has(controller_state_flags::HAS_LAST_STEP).then_some(state.last_tick);
         self.last_velocity_error = Vector2::from(state.last_velocity_error);
         self.last_sliding = Vector2::from(state.last_sliding);
         self.last_frozen = has(controller_state_flags::LAST_STEP_FROZEN);
+        self.reengage_pending = has(controller_state_flags::REENGAGE_PENDING);
         self.previous_eta_c = has(controller_state_flags::HAS_PREVIOUS_ETA_C)
             .then_some(Vector2::from(state.previous_eta_c));
         true
@@ -502,10 +582,11 @@ impl TrackingController {
     /// reference.
     fn tick_is_valid(&self, tick: u64) -> bool {
         let max_ahead = self.config.max_catch_up_ticks;
+        let reference_tick = self.reference_tick();
         self.last_tick
             .is_none_or(|last| tick > last && tick - last <= max_ahead)
-            && tick >= self.reference.tick()
-            && tick - self.reference.tick() <= max_ahead
+            && tick >= reference_tick
+            && tick - reference_tick <= max_ahead
     }
 
     /// One Euler update of the integral and the adaptive gain with a step's `e_v` and `S`.
@@ -541,7 +622,7 @@ impl TrackingController {
             return self.safe_output(controller_flags::INVALID_TICK);
         }
         // The reference depends on time alone: it follows the tick even when the input is bad.
-        self.reference.advance_to(tick);
+        self.reference.advance_to(tick - self.reference_lag_ticks);
         let desired = self.reference.desired();
         if !pose.iter().chain(&velocity).all(|x| x.is_finite()) {
             return self.reject_input(tick, controller_flags::NON_FINITE_INPUT);
@@ -572,6 +653,17 @@ impl TrackingController {
         };
         let c = Vector2::from(self.config.c);
         let velocity_error = eta_c - eta;
+        // Bumpless re-engagement (the first step after a hold): the integral starts from the
+        // current state, so that S starts at zero.
+        let bumpless = self.reengage_pending;
+        if bumpless {
+            for i in 0..2 {
+                if c[i] > 0.0 {
+                    let limit = self.config.integral_limit.map_or(f64::INFINITY, |l| l[i]);
+                    self.integral[i] = (-velocity_error[i] / c[i]).clamp(-limit, limit);
+                }
+            }
+        }
         let sliding = velocity_error + c.component_mul(&self.integral);
         let (gamma, sigma) = match self.config.law {
             DynamicLaw::Asmc => (
@@ -601,6 +693,9 @@ impl TrackingController {
             return self.reject_input(tick, controller_flags::NON_FINITE_OUTPUT);
         }
         let mut flags = 0;
+        if core::mem::take(&mut self.reengage_pending) {
+            flags |= controller_flags::REENGAGED;
+        }
         if let Some(limit) = self.voltage_limit_v {
             for u in voltage.iter_mut() {
                 if u.abs() > limit {
@@ -609,7 +704,7 @@ impl TrackingController {
                 }
             }
         }
-        let frozen = flags & controller_flags::SATURATED != 0;
+        let frozen = bumpless || flags & controller_flags::SATURATED != 0;
         if !frozen {
             self.integrate(&velocity_error, &sliding);
         }
@@ -839,6 +934,89 @@ mod tests {
             assert_eq!(a, b);
         }
         assert!(!restarted.restore(&ControllerState::default()));
+    }
+
+    #[test]
+    fn hold_freezes_the_state_pauses_the_reference_and_reengages_bumplessly() {
+        let mut ctrl = controller(ControllerConfig::default(), None);
+        let pose = [0.3, 0.4, 0.0];
+        for k in 0..100 {
+            ctrl.step(k, pose, [0.05, 0.0]);
+        }
+        let before = ctrl.snapshot();
+        // The plant is in safe stop for 3 s (longer than the catch-up window).
+        for k in 100..3100 {
+            let out = ctrl.hold(k);
+            assert_eq!(out.voltage_v, [0.0; 2]);
+            assert_ne!(out.flags & controller_flags::PLANT_STOPPED, 0);
+        }
+        let held = ctrl.snapshot();
+        assert_eq!(held.integral_ev, before.integral_ev, "integral frozen");
+        assert_eq!(held.gamma_hat, before.gamma_hat, "gain frozen");
+        assert_eq!(
+            held.reference_pose, before.reference_pose,
+            "reference paused"
+        );
+        assert_eq!(ctrl.reference_lag_ticks(), 3000);
+        // Re-armed: the step continues from the paused reference with S = 0.
+        let out = ctrl.step(3100, pose, [0.0; 2]);
+        assert!(!out.is_safe_output(), "{:#x}", out.flags);
+        assert_ne!(out.flags & controller_flags::REENGAGED, 0);
+        assert!(
+            out.sliding.iter().all(|s| s.abs() < 1e-12),
+            "{:?}",
+            out.sliding
+        );
+        let mut reference = ReferenceGenerator::new(
+            &ReferenceConfig::default(),
+            RobotParams::table_i().d_m,
+            1e-3,
+            10,
+        )
+        .unwrap();
+        reference.advance_to(100);
+        assert_eq!(out.desired.pose, reference.pose(), "tick 3100 - 3000 lag");
+        assert!(
+            out.voltage_v.iter().all(|u| u.abs() < 20.0),
+            "{:?}",
+            out.voltage_v
+        );
+        // A warm restart keeps the lag.
+        let mut restarted = controller(ControllerConfig::default(), None);
+        assert!(restarted.restore(&ctrl.snapshot()));
+        assert_eq!(restarted.reference_tick(), ctrl.reference_tick());
+        assert_eq!(
+            restarted.step(3101, pose, [0.0; 2]),
+            ctrl.step(3101, pose, [0.0; 2])
+        );
+    }
+
+    #[test]
+    fn a_cold_controller_in_safe_stop_resumes_where_the_robot_stopped() {
+        let mut cold = controller(ControllerConfig::default(), None);
+        assert_eq!(cold.resync_paused(2500, 2040), Resync::Paused);
+        let out = cold.hold(2500);
+        assert!(out.is_safe_output());
+        let mut reference = ReferenceGenerator::new(
+            &ReferenceConfig::default(),
+            RobotParams::table_i().d_m,
+            1e-3,
+            10,
+        )
+        .unwrap();
+        reference.advance_to(2040);
+        assert_eq!(cold.snapshot().reference_pose, reference.pose());
+        assert_eq!(cold.reference_lag_ticks(), 460);
+        // A warm one keeps its own reference; a plant that started over resets.
+        let mut warm = controller(ControllerConfig::default(), None);
+        for k in 0..10 {
+            warm.step(k, [0.3, 0.4, 0.0], [0.0; 2]);
+        }
+        assert_eq!(warm.resync_paused(2500, 2040), Resync::Paused);
+        assert_eq!(warm.reference_tick(), 2500);
+        assert_eq!(warm.reference_lag_ticks(), 2500 - 9);
+        assert_eq!(warm.resync_paused(3, 3), Resync::Reset);
+        assert_eq!(warm.reference_lag_ticks(), 0);
     }
 
     #[test]

@@ -23,7 +23,8 @@ use clap::Parser;
 use iceoryx2::prelude::*;
 use wmr_config::StackMode;
 use wmr_plant::{
-    AppliedVoltage, CommandWatchdog, Plant, PlantState, WatchdogState, WatchdogTransition,
+    AppliedVoltage, CommandWatchdog, Plant, PlantState, RearmRefusal, WatchdogState,
+    WatchdogTransition,
 };
 use wmr_runtime::header_check::{HeaderCheck, HeaderVerdict};
 use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, refusal_event};
@@ -75,6 +76,8 @@ struct LoopState {
     event_seq: u64,
     held_voltage: [f64; 2],
     held_seq: u64,
+    /// Plant tick at which the held command arrived.
+    held_tick: u64,
     /// Sequence and stamp check of the commands, per publisher (a restarted controller is a new
     /// publisher whose sequence starts over).
     command_header: HeaderCheck,
@@ -189,6 +192,7 @@ impl LoopState {
             wheel_speed_rad_s: plant.wheel_speeds_rad_s(),
             applied_voltage_v: self.applied.voltage_v,
             command_seq: self.held_seq,
+            last_command_tick: self.held_tick,
             missed_ticks_total: self.missed_ticks_total,
             loop_latency_ns: self.loop_latency_ns,
             timing,
@@ -245,12 +249,19 @@ impl LoopState {
         watchdog: &mut CommandWatchdog,
     ) {
         let (kind, count, value) = match outcome {
-            RequestOutcome::Rearm(request) => match watchdog.rearm(tick) {
+            RequestOutcome::Rearm(request) => match watchdog.rearm(tick, self.held_voltage) {
                 // value[0] = 1: cleared by an explicit request.
-                Some(WatchdogTransition::SafeStopCleared) => {
-                    (EventKind::SafeStopCleared, 0, [1.0, 0.0])
-                }
-                _ => refusal_event(&request, RefusalReason::NothingToDo),
+                Ok(_) => (EventKind::SafeStopCleared, 0, [1.0, 0.0]),
+                Err(refusal) => refusal_event(
+                    &request,
+                    match refusal {
+                        RearmRefusal::NotInSafeStop => RefusalReason::NothingToDo,
+                        RearmRefusal::NoFreshCommand => RefusalReason::NoFreshCommand,
+                        RearmRefusal::CommandOutsideEnvelope => {
+                            RefusalReason::CommandOutsideEnvelope
+                        }
+                    },
+                ),
             },
             other => match other.answer_event() {
                 Some(answer) => answer,
@@ -381,7 +392,10 @@ fn run(args: &Args) -> anyhow::Result<()> {
         std::thread::sleep(Duration::from_millis(1));
     }
 
-    let mut state = LoopState::default();
+    let mut state = LoopState {
+        held_tick: plant.tick(),
+        ..LoopState::default()
+    };
     // value[0] = 1: a warm start (resumed from the previous plant's state).
     let warm = if resume.is_some() { 1.0 } else { 0.0 };
     state.event_with(
@@ -480,8 +494,9 @@ fn realtime_loop(
         state.corruption = requests.take_corruption();
         let fresh = state
             .take_newest_command(ports, &setup.scenario.plant.watchdog)
-            .is_some();
-        if fresh {
+            .map(|command| command.voltage_v);
+        if fresh.is_some() {
+            state.held_tick = tick;
             stats.record(ids::PLANT_LOOP_LATENCY, tick, state.loop_latency_ns);
         }
         if let Some(reasons) = state.refusal_to_report.take() {
@@ -509,6 +524,7 @@ fn realtime_loop(
             Some(WatchdogTransition::Holding) | None => {}
         }
         state.watchdog_flags = match watchdog.state() {
+            WatchdogState::Armed if watchdog.ramping(tick) => sensor_flags::REARM_RAMP,
             WatchdogState::Armed => 0,
             WatchdogState::Holding => sensor_flags::HOLDING_COMMAND,
             WatchdogState::SafeStop { .. } => sensor_flags::SAFE_STOP,
@@ -517,7 +533,12 @@ fn realtime_loop(
         state.missed_since_previous = elapsed > 1;
         if elapsed > 0 {
             state.missed_ticks_total += elapsed - 1;
-            let request = watchdog.output(state.held_voltage, plant.wheel_speeds_rad_s());
+            let request = watchdog.output(
+                tick,
+                elapsed,
+                state.held_voltage,
+                plant.wheel_speeds_rad_s(),
+            );
             state.applied = plant.advance(request, elapsed);
         }
         let timing = LoopTiming {

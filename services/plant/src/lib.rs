@@ -14,7 +14,7 @@ pub use kinematics::{AngleNear, point_c_velocity, point_c_velocity_from, rk4_ste
 pub use params::{Dynamics, RobotParams};
 pub use plant::{AppliedVoltage, Plant, PlantConfig, PlantState};
 pub use watchdog::{
-    CommandWatchdog, SafeStopLaw, WatchdogConfig, WatchdogState, WatchdogTransition,
+    CommandWatchdog, RearmRefusal, SafeStopLaw, WatchdogConfig, WatchdogState, WatchdogTransition,
 };
 
 /// A parameter outside its allowed range. `field` is the parameter's name (the TOML key of the

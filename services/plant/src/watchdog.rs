@@ -1,7 +1,9 @@
 //! The actuator side's command watchdog: when no fresh command (a new sequence number) has
 //! arrived for `command_timeout_s`, the plant holds the last command for `grace_s`, then goes to
-//! safe stop (zero voltage, or a braking law), and leaves it only by the re-arm rule. Pure logic on
-//! plant ticks, no clock, no allocation.
+//! safe stop (zero voltage, or a braking law), and leaves it only by the re-arm rule. A re-arm
+//! needs fresh commands inside the normal envelope (`rearm_max_command_v`), and for
+//! `rearm_ramp_s` after it the applied voltage ramps (its rate of change is limited to
+//! `rearm_slew_v_per_s`). Pure logic on plant ticks, no clock, no allocation.
 
 use serde::{Deserialize, Serialize};
 
@@ -37,6 +39,17 @@ pub struct WatchdogConfig {
     /// NaN, infinite) is refused like one with a bad header: not applied, flagged, reported.
     /// Default 1000.
     pub max_abs_command_v: f64,
+    /// Largest `|u_r|`, `|u_l|` of a command the plant re-arms onto, V (> 0): in safe stop, only
+    /// fresh commands within it count towards `rearm_after_commands`, and an explicit re-arm
+    /// onto a larger one is refused. Default 12 (a controller that follows the plant's safe stop
+    /// sends 0 V while it lasts).
+    pub rearm_max_command_v: f64,
+    /// How long after a re-arm the applied voltage ramps, s (>= 0; 0: no ramp). Default 0.5.
+    pub rearm_ramp_s: f64,
+    /// The ramp: during `rearm_ramp_s` after a re-arm, the applied voltage changes by at most
+    /// this much per second from the safe-stop output, V/s (> 0). Default 1000 (1 V per 1 ms
+    /// tick: 0 to 50 V in 50 ms; a command that jumps to 1000 V would take a whole second).
+    pub rearm_slew_v_per_s: f64,
 }
 
 impl Default for WatchdogConfig {
@@ -48,6 +61,9 @@ impl Default for WatchdogConfig {
             safe_stop: SafeStopLaw::Zero,
             brake_gain_v_per_rad_s: 0.5,
             max_abs_command_v: 1000.0,
+            rearm_max_command_v: 12.0,
+            rearm_ramp_s: 0.5,
+            rearm_slew_v_per_s: 1000.0,
         }
     }
 }
@@ -58,7 +74,17 @@ impl WatchdogConfig {
         ParameterError::check_positive("command_timeout_s", self.command_timeout_s)?;
         ParameterError::check_non_negative("grace_s", self.grace_s)?;
         ParameterError::check_non_negative("brake_gain_v_per_rad_s", self.brake_gain_v_per_rad_s)?;
-        ParameterError::check_positive("max_abs_command_v", self.max_abs_command_v)
+        ParameterError::check_positive("max_abs_command_v", self.max_abs_command_v)?;
+        ParameterError::check_positive("rearm_max_command_v", self.rearm_max_command_v)?;
+        ParameterError::check_non_negative("rearm_ramp_s", self.rearm_ramp_s)?;
+        ParameterError::check_positive("rearm_slew_v_per_s", self.rearm_slew_v_per_s)
+    }
+
+    /// Whether a command is inside the envelope the plant re-arms onto.
+    pub fn command_allows_rearm(&self, voltage_v: [f64; 2]) -> bool {
+        voltage_v
+            .iter()
+            .all(|u| u.is_finite() && u.abs() <= self.rearm_max_command_v)
     }
 
     /// Whether a commanded voltage pair may be applied: finite and within `max_abs_command_v`.
@@ -97,14 +123,32 @@ pub enum WatchdogTransition {
     SafeStopCleared,
 }
 
+/// Why an explicit re-arm was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RearmRefusal {
+    /// The plant is not in safe stop.
+    NotInSafeStop,
+    /// No fresh command arrived within `command_timeout_s`: nobody is driving.
+    NoFreshCommand,
+    /// The newest command is outside `rearm_max_command_v`.
+    CommandOutsideEnvelope,
+}
+
 /// The command watchdog, on plant ticks.
 #[derive(Debug, Clone)]
 pub struct CommandWatchdog {
     config: WatchdogConfig,
     timeout_ticks: u64,
     grace_ticks: u64,
+    ramp_ticks: u64,
+    /// Largest change of the applied voltage per tick during the ramp, V.
+    ramp_step_v: f64,
     last_fresh_tick: u64,
     state: WatchdogState,
+    /// Tick of the last re-arm while its ramp lasts.
+    ramp_start_tick: Option<u64>,
+    /// The last output, V (the ramp starts from it).
+    last_output_v: [f64; 2],
 }
 
 impl CommandWatchdog {
@@ -121,8 +165,12 @@ impl CommandWatchdog {
             config: *config,
             timeout_ticks: ticks(config.command_timeout_s).max(1),
             grace_ticks: ticks(config.grace_s),
+            ramp_ticks: ticks(config.rearm_ramp_s),
+            ramp_step_v: config.rearm_slew_v_per_s * period_s,
             last_fresh_tick: start_tick,
             state: WatchdogState::Armed,
+            ramp_start_tick: None,
+            last_output_v: [0.0; 2],
         })
     }
 
@@ -141,12 +189,24 @@ impl CommandWatchdog {
         (self.timeout_ticks, self.grace_ticks)
     }
 
-    /// Advances to plant tick `tick`; `fresh` says whether a fresh command arrived for it.
+    /// Advances to plant tick `tick`; `fresh_command_v` is the fresh command that arrived for it,
+    /// if one did.
     #[inline]
-    pub fn update(&mut self, tick: u64, fresh: bool) -> Option<WatchdogTransition> {
+    pub fn update(
+        &mut self,
+        tick: u64,
+        fresh_command_v: Option<[f64; 2]>,
+    ) -> Option<WatchdogTransition> {
+        let fresh = fresh_command_v.is_some();
         let since = tick.saturating_sub(self.last_fresh_tick);
         if fresh {
             self.last_fresh_tick = tick;
+        }
+        if self
+            .ramp_start_tick
+            .is_some_and(|start| tick.saturating_sub(start) >= self.ramp_ticks)
+        {
+            self.ramp_start_tick = None;
         }
         match self.state {
             WatchdogState::Armed | WatchdogState::Holding if fresh => {
@@ -160,10 +220,14 @@ impl CommandWatchdog {
             }
             WatchdogState::Holding => self.check_safe_stop(since),
             WatchdogState::SafeStop { fresh: count } => {
-                let count = if fresh { count + 1 } else { 0 };
+                // Only commands inside the envelope count: never re-arm onto a wild one.
+                let count = match fresh_command_v {
+                    Some(v) if self.config.command_allows_rearm(v) => count + 1,
+                    _ => 0,
+                };
                 let rearm = self.config.rearm_after_commands;
                 if rearm > 0 && count >= rearm {
-                    self.state = WatchdogState::Armed;
+                    self.arm(tick);
                     Some(WatchdogTransition::SafeStopCleared)
                 } else {
                     self.state = WatchdogState::SafeStop { fresh: count };
@@ -185,34 +249,88 @@ impl CommandWatchdog {
         }
     }
 
-    /// Leaves safe stop on an explicit request (the `rearm_after_commands = 0` rule).
-    pub fn rearm(&mut self, tick: u64) -> Option<WatchdogTransition> {
-        if self.in_safe_stop() {
-            self.state = WatchdogState::Armed;
-            self.last_fresh_tick = tick;
-            Some(WatchdogTransition::SafeStopCleared)
-        } else {
-            None
+    /// Leaves safe stop on an explicit request (the `rearm_after_commands = 0` rule), onto
+    /// `newest_command_v`, the newest fresh command. Refused when the plant is not in safe stop,
+    /// when no fresh command came within `command_timeout_s` (nobody drives), or when the command
+    /// is outside the envelope (`rearm_max_command_v`).
+    pub fn rearm(
+        &mut self,
+        tick: u64,
+        newest_command_v: [f64; 2],
+    ) -> Result<WatchdogTransition, RearmRefusal> {
+        if !self.in_safe_stop() {
+            return Err(RearmRefusal::NotInSafeStop);
         }
+        if tick.saturating_sub(self.last_fresh_tick) > self.timeout_ticks {
+            return Err(RearmRefusal::NoFreshCommand);
+        }
+        if !self.config.command_allows_rearm(newest_command_v) {
+            return Err(RearmRefusal::CommandOutsideEnvelope);
+        }
+        self.arm(tick);
+        Ok(WatchdogTransition::SafeStopCleared)
     }
 
-    /// The voltage to request from the driver: the held command unless in safe stop.
+    /// Armed at `tick`, with the re-arm ramp starting there.
+    fn arm(&mut self, tick: u64) {
+        self.state = WatchdogState::Armed;
+        self.last_fresh_tick = tick;
+        self.ramp_start_tick = (self.ramp_ticks > 0).then_some(tick);
+    }
+
+    /// Whether the re-arm ramp is on at `tick`.
     #[inline]
-    pub fn output(&self, held_v: [f64; 2], wheel_speed_rad_s: [f64; 2]) -> [f64; 2] {
-        match (self.state, self.config.safe_stop) {
+    pub fn ramping(&self, tick: u64) -> bool {
+        self.ramp_start_tick
+            .is_some_and(|start| tick.saturating_sub(start) < self.ramp_ticks)
+    }
+
+    /// The voltage to request from the driver at `tick` (called once per integrated interval):
+    /// the held command unless in safe stop; during the re-arm ramp, the held command with the
+    /// growth of its magnitude over the previous output limited to `rearm_slew_v_per_s` per tick
+    /// elapsed.
+    #[inline]
+    pub fn output(
+        &mut self,
+        tick: u64,
+        elapsed_ticks: u64,
+        held_v: [f64; 2],
+        wheel_speed_rad_s: [f64; 2],
+    ) -> [f64; 2] {
+        let out = match (self.state, self.config.safe_stop) {
             (WatchdogState::SafeStop { .. }, SafeStopLaw::Zero) => [0.0; 2],
             (WatchdogState::SafeStop { .. }, SafeStopLaw::Brake) => {
                 let k = self.config.brake_gain_v_per_rad_s;
                 [-k * wheel_speed_rad_s[0], -k * wheel_speed_rad_s[1]]
             }
+            _ if self.ramping(tick) => {
+                let step = self.ramp_step_v * elapsed_ticks.max(1) as f64;
+                let mut out = held_v;
+                // The magnitude grows by at most `step` (it may drop at once; a reversal starts
+                // from 0 V). A NaN command stays NaN: the driver turns it into 0 V.
+                for (u, last) in out.iter_mut().zip(self.last_output_v) {
+                    let bound = if *u * last > 0.0 {
+                        last.abs() + step
+                    } else {
+                        step
+                    };
+                    *u = u.clamp(-bound, bound);
+                }
+                out
+            }
             _ => held_v,
-        }
+        };
+        self.last_output_v = out;
+        out
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A fresh command inside the re-arm envelope.
+    const OK: Option<[f64; 2]> = Some([1.0, -1.0]);
 
     #[test]
     fn implausible_commands_are_told_from_plausible_ones() {
@@ -243,35 +361,35 @@ mod tests {
         let mut w = watchdog(3);
         assert_eq!(w.limits_ticks(), (5, 3));
         for tick in 0..=10 {
-            assert_eq!(w.update(tick, true), None);
+            assert_eq!(w.update(tick, OK), None);
         }
         // Last fresh command at tick 10; ticks 11..=15 are within the timeout.
         for tick in 11..=15 {
-            assert_eq!(w.update(tick, false), None, "tick {tick}");
+            assert_eq!(w.update(tick, None), None, "tick {tick}");
         }
-        assert_eq!(w.update(16, false), Some(WatchdogTransition::Holding));
-        assert_eq!(w.output([3.0, 4.0], [0.0; 2]), [3.0, 4.0]);
+        assert_eq!(w.update(16, None), Some(WatchdogTransition::Holding));
+        assert_eq!(w.output(16, 1, [3.0, 4.0], [0.0; 2]), [3.0, 4.0]);
         for tick in 17..=18 {
-            assert_eq!(w.update(tick, false), None);
+            assert_eq!(w.update(tick, None), None);
         }
         assert_eq!(
-            w.update(19, false),
+            w.update(19, None),
             Some(WatchdogTransition::SafeStopEntered {
                 ticks_since_last_command: 9
             })
         );
         assert!(w.in_safe_stop());
-        assert_eq!(w.output([3.0, 4.0], [10.0, -10.0]), [0.0, 0.0]);
+        assert_eq!(w.output(19, 1, [3.0, 4.0], [10.0, -10.0]), [0.0, 0.0]);
     }
 
     #[test]
     fn holding_recovers_on_a_fresh_command_without_safe_stop() {
         let mut w = watchdog(3);
         for tick in 1..=6 {
-            w.update(tick, false);
+            w.update(tick, None);
         }
         assert_eq!(w.state(), WatchdogState::Holding);
-        assert_eq!(w.update(7, true), None);
+        assert_eq!(w.update(7, OK), None);
         assert_eq!(w.state(), WatchdogState::Armed);
     }
 
@@ -279,18 +397,15 @@ mod tests {
     fn rearms_after_n_consecutive_fresh_commands_only() {
         let mut w = watchdog(3);
         for tick in 1..=9 {
-            w.update(tick, false);
+            w.update(tick, None);
         }
         assert!(w.in_safe_stop());
-        assert_eq!(w.update(10, true), None);
-        assert_eq!(w.update(11, true), None);
-        assert_eq!(w.update(12, false), None, "a gap restarts the count");
-        assert_eq!(w.update(13, true), None);
-        assert_eq!(w.update(14, true), None);
-        assert_eq!(
-            w.update(15, true),
-            Some(WatchdogTransition::SafeStopCleared)
-        );
+        assert_eq!(w.update(10, OK), None);
+        assert_eq!(w.update(11, OK), None);
+        assert_eq!(w.update(12, None), None, "a gap restarts the count");
+        assert_eq!(w.update(13, OK), None);
+        assert_eq!(w.update(14, OK), None);
+        assert_eq!(w.update(15, OK), Some(WatchdogTransition::SafeStopCleared));
         assert_eq!(w.state(), WatchdogState::Armed);
     }
 
@@ -298,14 +413,18 @@ mod tests {
     fn explicit_rearm_rule() {
         let mut w = watchdog(0);
         for tick in 1..=9 {
-            w.update(tick, false);
+            w.update(tick, None);
         }
         for tick in 10..100 {
-            assert_eq!(w.update(tick, true), None);
+            assert_eq!(w.update(tick, OK), None);
         }
         assert!(w.in_safe_stop());
-        assert_eq!(w.rearm(100), Some(WatchdogTransition::SafeStopCleared));
+        assert_eq!(
+            w.rearm(100, [0.0; 2]),
+            Ok(WatchdogTransition::SafeStopCleared)
+        );
         assert!(!w.in_safe_stop());
+        assert_eq!(w.rearm(101, [0.0; 2]), Err(RearmRefusal::NotInSafeStop));
     }
 
     #[test]
@@ -317,9 +436,9 @@ mod tests {
         };
         let mut w = CommandWatchdog::new(&config, 0.001, 0).unwrap();
         for tick in 1..=50 {
-            w.update(tick, false);
+            w.update(tick, None);
         }
-        assert_eq!(w.output([9.0, 9.0], [4.0, -2.0]), [-2.0, 1.0]);
+        assert_eq!(w.output(50, 1, [9.0, 9.0], [4.0, -2.0]), [-2.0, 1.0]);
     }
 
     #[test]
@@ -334,5 +453,112 @@ mod tests {
             ..WatchdogConfig::default()
         };
         assert_eq!(bad.validate().unwrap_err().field, "grace_s");
+    }
+
+    fn stopped(rearm: u32) -> CommandWatchdog {
+        let mut w = watchdog(rearm);
+        for tick in 1..=9 {
+            w.update(tick, None);
+        }
+        assert!(w.in_safe_stop());
+        w
+    }
+
+    #[test]
+    fn commands_outside_the_envelope_never_rearm() {
+        let mut w = stopped(3);
+        // A wound-up controller's command: fresh, plausible for the driver, but not to re-arm on.
+        for tick in 10..100 {
+            assert_eq!(w.update(tick, Some([900.0, 0.0])), None);
+        }
+        assert!(w.in_safe_stop());
+        assert_eq!(w.update(100, OK), None);
+        assert_eq!(
+            w.update(101, Some([0.0, 12.5])),
+            None,
+            "one outside restarts the count"
+        );
+        assert_eq!(w.update(102, OK), None);
+        assert_eq!(w.update(103, OK), None);
+        assert_eq!(w.update(104, OK), Some(WatchdogTransition::SafeStopCleared));
+    }
+
+    #[test]
+    fn an_explicit_rearm_needs_fresh_commands_inside_the_envelope() {
+        let mut w = stopped(0);
+        // Nobody drives: nothing fresh since tick 0.
+        assert_eq!(w.rearm(20, [0.0; 2]), Err(RearmRefusal::NoFreshCommand));
+        w.update(21, Some([1000.0, 0.0]));
+        assert_eq!(
+            w.rearm(22, [1000.0, 0.0]),
+            Err(RearmRefusal::CommandOutsideEnvelope)
+        );
+        assert_eq!(
+            w.rearm(22, [f64::NAN, 0.0]),
+            Err(RearmRefusal::CommandOutsideEnvelope)
+        );
+        assert!(w.in_safe_stop());
+        assert_eq!(
+            w.rearm(22, [3.0, -3.0]),
+            Ok(WatchdogTransition::SafeStopCleared)
+        );
+    }
+
+    #[test]
+    fn the_voltage_ramps_up_after_a_rearm() {
+        let config = WatchdogConfig {
+            command_timeout_s: 0.005,
+            grace_s: 0.003,
+            rearm_after_commands: 1,
+            rearm_ramp_s: 0.006,
+            rearm_slew_v_per_s: 2000.0,
+            ..WatchdogConfig::default()
+        };
+        let mut w = CommandWatchdog::new(&config, 0.001, 0).unwrap();
+        assert!(!w.ramping(0), "no ramp at the first start");
+        assert_eq!(w.output(0, 1, [8.0, -8.0], [0.0; 2]), [8.0, -8.0]);
+        for tick in 1..=9 {
+            w.update(tick, None);
+            w.output(tick, 1, [8.0, -8.0], [0.0; 2]);
+        }
+        assert!(w.in_safe_stop());
+        assert_eq!(w.output(9, 1, [8.0, -8.0], [0.0; 2]), [0.0; 2]);
+        assert_eq!(w.update(10, OK), Some(WatchdogTransition::SafeStopCleared));
+        assert!(w.ramping(10));
+        // 2 V per tick from the safe stop's 0 V; a tick missed counts double; small commands
+        // pass unchanged; after 6 ticks the ramp is over.
+        let mut applied = vec![w.output(10, 1, [8.0, -8.0], [0.0; 2])];
+        for (tick, elapsed, command) in [
+            (11, 1, [8.0, -8.0]),
+            (13, 2, [8.0, -8.0]),
+            (14, 1, [1.0, -1.0]),
+            (15, 1, [9.0, -9.0]),
+            (16, 1, [9.0, -9.0]),
+        ] {
+            w.update(tick, OK);
+            applied.push(w.output(tick, elapsed, command, [0.0; 2]));
+        }
+        assert_eq!(
+            applied,
+            [
+                [2.0, -2.0],
+                [4.0, -4.0],
+                [8.0, -8.0],
+                [1.0, -1.0],
+                [3.0, -3.0],
+                [9.0, -9.0]
+            ]
+        );
+        assert!(!w.ramping(16));
+        let no_ramp = WatchdogConfig {
+            rearm_ramp_s: 0.0,
+            ..config
+        };
+        let mut w = CommandWatchdog::new(&no_ramp, 0.001, 0).unwrap();
+        for tick in 1..=9 {
+            w.update(tick, None);
+        }
+        w.update(10, OK);
+        assert_eq!(w.output(10, 1, [8.0, -8.0], [0.0; 2]), [8.0, -8.0]);
     }
 }

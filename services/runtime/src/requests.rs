@@ -28,6 +28,42 @@ pub enum RefusalReason {
     Malformed = 2,
     /// Nothing to do (a re-arm while not in safe stop).
     NothingToDo = 3,
+    /// A re-arm onto a command outside the normal envelope
+    /// (`plant.watchdog.rearm_max_command_v`): the plant stays in safe stop.
+    CommandOutsideEnvelope = 4,
+    /// A re-arm while no fresh command arrives (no controller is driving): the plant stays in
+    /// safe stop.
+    NoFreshCommand = 5,
+}
+
+impl RefusalReason {
+    /// Decodes `value[0]` of a `RequestRefused` event; `None` for an unknown value.
+    pub fn from_raw(raw: u32) -> Option<Self> {
+        Some(match raw {
+            1 => Self::FaultInjectionDisabled,
+            2 => Self::Malformed,
+            3 => Self::NothingToDo,
+            4 => Self::CommandOutsideEnvelope,
+            5 => Self::NoFreshCommand,
+            _ => return None,
+        })
+    }
+
+    /// What the refusal means, for an operator.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Self::FaultInjectionDisabled => {
+                "fault injection is disabled (runtime.fault_injection = false)"
+            }
+            Self::Malformed => "the request is malformed or not served by this process",
+            Self::NothingToDo => "nothing to do (the plant is not in safe stop)",
+            Self::CommandOutsideEnvelope => {
+                "the command the plant would re-arm onto is outside the normal envelope \
+                 (plant.watchdog.rearm_max_command_v)"
+            }
+            Self::NoFreshCommand => "no fresh command arrives (no controller is driving)",
+        }
+    }
 }
 
 /// What the loop must do about a request it received.
@@ -268,13 +304,9 @@ pub fn send_request(
                     return Ok(Answer::Done);
                 }
                 Some(EventKind::RequestRefused) if about_this => {
-                    let reason = match event.value[0] as u32 {
-                        1 => Some(RefusalReason::FaultInjectionDisabled),
-                        2 => Some(RefusalReason::Malformed),
-                        3 => Some(RefusalReason::NothingToDo),
-                        _ => None,
-                    };
-                    return Ok(Answer::Refused(reason));
+                    return Ok(Answer::Refused(RefusalReason::from_raw(
+                        event.value[0] as u32,
+                    )));
                 }
                 _ => {}
             }

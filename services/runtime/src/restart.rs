@@ -74,6 +74,7 @@ mod tests {
             last_velocity_error: [0.1, -0.1],
             last_sliding: [0.2, -0.2],
             previous_eta_c: [0.3, 0.4],
+            reference_lag_ticks: 7,
             flags: 0b1011,
             reserved: 0,
         };

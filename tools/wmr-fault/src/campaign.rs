@@ -50,6 +50,8 @@ pub enum Action {
     Corrupt,
     /// `cpus` busy threads for `for_s`.
     Hog,
+    /// An explicit re-arm request to the plant (what `wmr-stack rearm` sends).
+    Rearm,
 }
 
 /// One fault of a campaign.
@@ -113,6 +115,13 @@ pub struct Expect {
     pub min_overruns: Option<u64>,
     /// Samples lost on sensor, command and telemetry over the whole run, at most.
     pub max_lost_samples: Option<u64>,
+    /// The largest `|u_r|`, `|u_l|` in the window, at most, V (a re-arm must not launch the
+    /// robot).
+    pub max_voltage_v: Option<f64>,
+    /// The largest `|v|` (linear speed) in the window, at most, m/s.
+    pub max_speed_m_s: Option<f64>,
+    /// The plant leaves safe stop in the window (`SafeStopCleared`).
+    pub rearmed: Option<bool>,
 }
 
 /// A fault as injected.
@@ -405,6 +414,7 @@ fn inject_all(
                 fault.ticks.unwrap_or(1),
                 fault.corruption.unwrap_or(CorruptionMode::Nan),
             ),
+            Action::Rearm => inject::rearm(instance, setup.qos),
             Action::Hog => {
                 hogs.push(wmr_runtime::load::CpuHog::start(
                     fault.cpus.unwrap_or(2),
@@ -438,6 +448,8 @@ pub struct RunFiles {
     pub events: Vec<serde_json::Value>,
     /// `(t_s, pose error norm_m)` per trajectory row.
     pub errors: Vec<(f64, f64)>,
+    /// `(t_s, |v|_m_s, max(|u_r|, |u_l|)_v)` per trajectory row.
+    pub motion: Vec<(f64, f64, f64)>,
     /// `summary.json` (Null when missing).
     pub summary: serde_json::Value,
 }
@@ -456,14 +468,18 @@ impl RunFiles {
             t: f64,
             e_x: f64,
             e_y: f64,
+            v: f64,
+            u_r: f64,
+            u_l: f64,
         }
         let trajectory = dir.join("trajectory.csv");
         let mut reader = csv::Reader::from_path(&trajectory)
             .with_context(|| format!("reading {}", trajectory.display()))?;
-        let errors = reader
-            .deserialize::<Row>()
-            .filter_map(Result::ok)
-            .map(|r| (r.t, r.e_x.hypot(r.e_y)))
+        let rows: Vec<Row> = reader.deserialize::<Row>().filter_map(Result::ok).collect();
+        let errors = rows.iter().map(|r| (r.t, r.e_x.hypot(r.e_y))).collect();
+        let motion = rows
+            .iter()
+            .map(|r| (r.t, r.v.abs(), r.u_r.abs().max(r.u_l.abs())))
             .collect();
         let summary = std::fs::read_to_string(dir.join("summary.json"))
             .ok()
@@ -472,6 +488,7 @@ impl RunFiles {
         Ok(Self {
             events,
             errors,
+            motion,
             summary,
         })
     }
@@ -576,11 +593,43 @@ pub fn evaluate(injected: &[Injected], run: &RunFiles, period_s: f64) -> Vec<Ver
                 n == expected as usize,
             );
         }
+        let start_s = fault.tick as f64 * period_s;
+        let end_s = injected
+            .get(i + 1)
+            .map_or(f64::INFINITY, |next| next.tick as f64 * period_s);
+        let in_window = || {
+            run.motion
+                .iter()
+                .filter(move |(t, _, _)| *t >= start_s && *t < end_s)
+        };
+        if let Some(limit) = x.max_voltage_v {
+            let peak = in_window().map(|m| m.2).fold(0.0, f64::max);
+            verdict(
+                "peak voltage",
+                format!("at most {limit} V"),
+                format!("{peak:.2} V"),
+                peak <= limit && in_window().next().is_some(),
+            );
+        }
+        if let Some(limit) = x.max_speed_m_s {
+            let peak = in_window().map(|m| m.1).fold(0.0, f64::max);
+            verdict(
+                "peak speed",
+                format!("at most {limit} m/s"),
+                format!("{peak:.3} m/s"),
+                peak <= limit && in_window().next().is_some(),
+            );
+        }
+        if x.rearmed == Some(true) {
+            let cleared = window.iter().any(|e| is(e, "plant", "SafeStopCleared"));
+            verdict(
+                "plant re-armed",
+                "SafeStopCleared".to_owned(),
+                format!("{cleared}"),
+                cleared,
+            );
+        }
         if let (Some(limit_m), Some(within_s)) = (x.error_below_m, x.recovered_within_s) {
-            let start_s = fault.tick as f64 * period_s;
-            let end_s = injected
-                .get(i + 1)
-                .map_or(f64::INFINITY, |next| next.tick as f64 * period_s);
             let (recovered, peak) = recovery(&run.errors, start_s, end_s, limit_m);
             verdict(
                 "tracking error recovers",
@@ -752,6 +801,7 @@ mod tests {
         RunFiles {
             events,
             errors,
+            motion: Vec::new(),
             summary,
         }
     }

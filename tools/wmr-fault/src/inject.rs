@@ -183,8 +183,20 @@ fn request(
              --fault-injection or runtime.fault_injection = true)",
             instance.name()
         ),
-        Answer::Refused(reason) => anyhow::bail!("refused by the target: {reason:?}"),
+        Answer::Refused(reason) => anyhow::bail!(
+            "refused by the target: {}",
+            reason.map_or(
+                "for a reason this tool does not know",
+                RefusalReason::describe
+            )
+        ),
     }
+}
+
+/// Asks the plant to leave safe stop (what `wmr-stack rearm` does).
+pub fn rearm(instance: &Instance, qos: TopicQos) -> anyhow::Result<()> {
+    let request = new_request(Pid::FaultInjector, 1, Pid::Plant, RequestKind::Rearm);
+    self::request(instance, qos, request)
 }
 
 /// Extra compute time in the loop of `process` for `ticks` iterations.

@@ -770,3 +770,60 @@ fn explicit_rearm_rule_keeps_the_plant_in_safe_stop_until_asked() {
     let held_ticks = cleared[0]["tick"].as_u64().unwrap() - entered["tick"].as_u64().unwrap();
     assert!(held_ticks >= 400, "re-armed after {held_ticks} ticks");
 }
+
+/// Issue 11, case 1: a controller restarted while the plant is in safe stop must not launch the
+/// robot when the plant re-arms (it once applied ~1000 V: 5.9 m/s for 70 ms). For automatic and
+/// explicit re-arm, warm and cold restarts, |u| and the speed after the kill stay within 10% of
+/// the scenario's normal figures (its peak voltage and peak speed over a whole undisturbed
+/// `wmr-sim` run).
+#[test]
+fn a_rearm_after_a_controller_restart_never_launches_the_robot() {
+    let _one = ONE_STACK_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    let paper_path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/paper.toml");
+    let paper = std::fs::read_to_string(&paper_path).unwrap();
+    let normal = wmr_sim::simulate(
+        &wmr_config::Scenario::from_file(&paper_path).unwrap(),
+        100.0,
+    )
+    .unwrap();
+    let peak_speed = normal.rows.iter().map(|r| r.v.abs()).fold(0.0, f64::max);
+    let max_voltage = 1.1 * normal.summary.max_abs_voltage_v;
+    let max_speed = 1.1 * peak_speed;
+    println!(
+        "normal figures (wmr-sim, 100 s): peak {:.2} V, {peak_speed:.3} m/s",
+        normal.summary.max_abs_voltage_v
+    );
+    let bounds = format!("max_voltage_v = {max_voltage}\nmax_speed_m_s = {max_speed}\n");
+    for (rearm, warm) in [
+        ("explicit", true),
+        ("explicit", false),
+        ("auto", true),
+        ("auto", false),
+    ] {
+        let rule = if rearm == "explicit" { 0 } else { 10 };
+        let scenario = format!(
+            "{paper}\n[runtime]\nwarm_restart = {warm}\n[plant.watchdog]\nrearm_after_commands = {rule}\n"
+        );
+        let mut faults = format!(
+            "[[fault]]\nat_s = 2.0\naction = 'kill'\nprocess = 'controller'\n\
+             [fault.expect]\nrestarts = 1\n{bounds}"
+        );
+        if rearm == "explicit" {
+            faults.push_str(&format!(
+                "[[fault]]\nat_s = 4.5\naction = 'rearm'\n[fault.expect]\nrearmed = true\n{bounds}"
+            ));
+        } else {
+            faults.push_str("rearmed = true\n");
+        }
+        let name = format!("rearm-{rearm}-{}", if warm { "warm" } else { "cold" });
+        let (_keep, run, verdicts) = campaign(&name, 8.0, Some(&scenario), &faults);
+        assert_passed(&verdicts);
+        let events = events(&run);
+        assert!(
+            of(&events, "controller", "ControllerResynced").any(|e| e["value"][1] == 1.0),
+            "{name}: the restarted controller paused its reference"
+        );
+    }
+}

@@ -249,9 +249,14 @@ fn rearm(args: &InstanceArgs) -> anyhow::Result<()> {
             );
             Ok(())
         }
-        wmr_runtime::requests::Answer::Refused(reason) => {
-            anyhow::bail!("the plant refused to re-arm: {reason:?} (it is not in safe stop)")
-        }
+        wmr_runtime::requests::Answer::Refused(reason) => anyhow::bail!(
+            "the plant of instance {} refused to re-arm: {}",
+            instance.name(),
+            reason.map_or(
+                "for a reason this tool does not know",
+                wmr_runtime::requests::RefusalReason::describe
+            )
+        ),
     }
 }
 

@@ -30,7 +30,7 @@ use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, refus
 use wmr_runtime::stats::StatsRecorder;
 use wmr_runtime::{
     OverrunEpisode, OverrunMonitor, PeriodicTimer, ProcessArgs, ProcessSetup, Shutdown, Topic,
-    Wakeup, exit_on_error, monotonic_ns, open_topic, open_wakeup, rt,
+    Wakeup, monotonic_ns, open_topic, open_wakeup, rt,
 };
 use wmr_shared_types::{
     ActuatorCommand, ControllerState, ControllerTelemetry, Event, EventKind, Header,
@@ -57,7 +57,7 @@ static ALLOCATOR: wmr_runtime::alloc_count::CountingAllocator =
 fn main() -> std::process::ExitCode {
     let args = Args::parse();
     args.common.init_logging("controller");
-    exit_on_error("wmr-controller", || run(&args))
+    wmr_runtime::exit_on_error_or_stop_signal("wmr-controller", || run(&args))
 }
 
 struct Ports {

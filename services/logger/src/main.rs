@@ -14,13 +14,17 @@ mod writer;
 use std::time::Duration;
 
 use clap::Parser;
-use wmr_runtime::{ProcessArgs, Shutdown, Topic, exit_on_error, open_topic, rt};
+use wmr_runtime::{ProcessArgs, Shutdown, Topic, open_topic, rt};
 use wmr_shared_types::{
     ActuatorCommand, ControllerTelemetry, Event, EventKind, HistogramSnapshot, ProcessId,
     SensorSample,
 };
 
 use writer::{Record, Writer};
+
+/// How long the logger keeps recording after a stop signal while a loop has not announced its
+/// stop yet.
+const STOP_DRAIN: Duration = Duration::from_millis(500);
 
 /// The logger of the wmr-rt stack.
 #[derive(Debug, Parser)]
@@ -37,7 +41,7 @@ struct Args {
 fn main() -> std::process::ExitCode {
     let args = Args::parse();
     args.common.init_logging("logger");
-    exit_on_error("wmr-logger", || run(&args))
+    wmr_runtime::exit_on_error_or_stop_signal("wmr-logger", || run(&args))
 }
 
 /// Records in flight between the drain loop and the writer thread.
@@ -100,8 +104,16 @@ fn run(args: &Args) -> anyhow::Result<()> {
             *dropped += 1;
         }
     };
+    // On SIGINT/SIGTERM (from the supervisor, or its death through the parent-death signal, which
+    // reaches the loops at the same time) the logger keeps recording until both loops announced
+    // their stop (the plant's last act is a safe stop), or for `STOP_DRAIN` at most.
+    let mut stop_signal_at = None;
     loop {
-        let stop_requested = shutdown.requested() || (stopped[0] && stopped[1]);
+        if shutdown.requested() && stop_signal_at.is_none() {
+            stop_signal_at = Some(std::time::Instant::now());
+        }
+        let stop_requested = (stopped[0] && stopped[1])
+            || stop_signal_at.is_some_and(|at| at.elapsed() >= STOP_DRAIN);
         let mut received = 0usize;
         while let Ok(Some(s)) = sensor_sub.receive() {
             let publisher = s.header().publisher_id().value();

@@ -32,7 +32,7 @@ use wmr_runtime::restart::PlantResume;
 use wmr_runtime::stats::StatsRecorder;
 use wmr_runtime::{
     OverrunEpisode, OverrunMonitor, PeriodicTimer, ProcessArgs, ProcessSetup, Shutdown, Topic,
-    Wakeup, exit_on_error, monotonic_ns, open_topic, open_wakeup, rt,
+    Wakeup, monotonic_ns, open_topic, open_wakeup, rt,
 };
 use wmr_shared_types::{
     ActuatorCommand, Corruption, Event, EventKind, Header, LATE_WAKEUP_EVENT_NS, LoopTiming,
@@ -57,7 +57,7 @@ static ALLOCATOR: wmr_runtime::alloc_count::CountingAllocator =
 fn main() -> std::process::ExitCode {
     let args = Args::parse();
     args.common.init_logging("plant");
-    exit_on_error("wmr-plant", || run(&args))
+    wmr_runtime::exit_on_error_or_stop_signal("wmr-plant", || run(&args))
 }
 
 /// The ports of the plant process.
@@ -427,6 +427,11 @@ fn run(args: &Args) -> anyhow::Result<()> {
                 &mut watchdog,
                 &mut requests,
             );
+            if shutdown.requested() {
+                // Stopped by a signal (the supervisor's stop, or its death through the parent-
+                // death signal): the plant's last act is a safe stop, announced and published.
+                stop_safely(&setup, &ports, &plant, &mut state, &mut watchdog, misses);
+            }
             stats_thread.finish()?;
             misses
         }
@@ -452,6 +457,41 @@ fn run(args: &Args) -> anyhow::Result<()> {
         "plant stopped"
     );
     Ok(())
+}
+
+/// Enters safe stop at once (if not in it yet: event `SafeStopEntered` with `value[0] = 1`, the
+/// plant stopping) and publishes a last sample flagged `SAFE_STOP` with 0 V applied.
+fn stop_safely(
+    setup: &ProcessSetup,
+    ports: &Ports,
+    plant: &Plant,
+    state: &mut LoopState,
+    watchdog: &mut CommandWatchdog,
+    deadline_misses: u64,
+) {
+    let tick = plant.tick();
+    let period_ns = setup.period_ns();
+    if let Some(WatchdogTransition::SafeStopEntered {
+        ticks_since_last_command,
+    }) = watchdog.stop_now(tick)
+    {
+        state.event_with(
+            ports,
+            EventKind::SafeStopEntered,
+            tick,
+            ticks_since_last_command * period_ns,
+            [1.0, 0.0],
+        );
+    }
+    state.watchdog_flags = sensor_flags::SAFE_STOP;
+    state.applied.voltage_v = [0.0; 2];
+    let timing = LoopTiming {
+        previous_compute_ns: state.previous_compute_ns,
+        deadline_misses_total: deadline_misses,
+        overruns_total: state.overruns.total(),
+        ..LoopTiming::default()
+    };
+    state.publish(ports, plant, period_ns, timing);
 }
 
 /// The 1 kHz loop. Returns the number of deadline misses (late wake-ups that skipped periods).

@@ -271,6 +271,18 @@ impl CommandWatchdog {
         Ok(WatchdogTransition::SafeStopCleared)
     }
 
+    /// Enters safe stop at once (the plant is stopping). Returns the transition unless it was in
+    /// safe stop already.
+    pub fn stop_now(&mut self, tick: u64) -> Option<WatchdogTransition> {
+        if self.in_safe_stop() {
+            return None;
+        }
+        self.state = WatchdogState::SafeStop { fresh: 0 };
+        Some(WatchdogTransition::SafeStopEntered {
+            ticks_since_last_command: tick.saturating_sub(self.last_fresh_tick),
+        })
+    }
+
     /// Armed at `tick`, with the re-arm ramp starting there.
     fn arm(&mut self, tick: u64) {
         self.state = WatchdogState::Armed;

@@ -35,6 +35,44 @@ pub enum InstanceNameError {
     },
 }
 
+/// The lock of a running instance (see [`Instance::lock`]); released when dropped and every
+/// process that inherited it is gone.
+#[derive(Debug)]
+pub struct InstanceLock {
+    _file: std::fs::File,
+}
+
+/// Why an instance could not be locked.
+#[derive(Debug, thiserror::Error)]
+pub enum InstanceLockError {
+    /// Another run holds the lock.
+    #[error("instance {instance} is running{}", pid.map(|p| format!(" (pid {p})")).unwrap_or_default())]
+    Running {
+        /// The instance.
+        instance: String,
+        /// The pid of the process that took the lock, as it wrote it.
+        pid: Option<u32>,
+    },
+    /// The lock file belongs to another user or others can write it.
+    #[error("{} is not safe to use: owned by uid {owner} with mode {mode:o} (expected ours, 0600)", path.display())]
+    Unsafe {
+        /// The lock file.
+        path: std::path::PathBuf,
+        /// Its owner.
+        owner: u32,
+        /// Its mode.
+        mode: u32,
+    },
+    /// The lock file could not be created or locked.
+    #[error("cannot lock {}: {source}", path.display())]
+    Io {
+        /// The lock file.
+        path: std::path::PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+}
+
 /// A validated stack instance name.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Instance {
@@ -192,6 +230,65 @@ impl Instance {
             );
         }
         Ok(dead)
+    }
+
+    /// Takes the instance's lock for a run: an owner-only file `wmr_<instance>.lock` in
+    /// [`ipc_root_dir`], locked with `flock` and holding the owner's pid. The lock is inherited
+    /// by the processes the owner starts, so it holds while any of them lives, even after the
+    /// owner died. Refused with [`InstanceLockError::Running`] while another run holds it.
+    pub fn lock(&self) -> Result<InstanceLock, InstanceLockError> {
+        use std::io::{Read, Seek, Write};
+        use std::os::fd::AsRawFd;
+        use std::os::unix::fs::{DirBuilderExt, MetadataExt, OpenOptionsExt};
+        let dir = ipc_root_dir();
+        let path = std::path::PathBuf::from(&dir)
+            .join(format!("{}.lock", self.file_prefix().trim_end_matches('_')));
+        let io = |e: std::io::Error| InstanceLockError::Io {
+            path: path.clone(),
+            source: e,
+        };
+        std::fs::DirBuilder::new()
+            .recursive(true)
+            .mode(0o700)
+            .create(&dir)
+            .map_err(io)?;
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .mode(0o600)
+            .open(&path)
+            .map_err(io)?;
+        // SAFETY: geteuid cannot fail.
+        let euid = unsafe { libc::geteuid() };
+        let meta = file.metadata().map_err(io)?;
+        if meta.uid() != euid || meta.mode() & 0o077 != 0 {
+            return Err(InstanceLockError::Unsafe {
+                path: path.clone(),
+                owner: meta.uid(),
+                mode: meta.mode() & 0o7777,
+            });
+        }
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                let mut text = String::new();
+                let _ = file.read_to_string(&mut text);
+                return Err(InstanceLockError::Running {
+                    instance: self.name.clone(),
+                    pid: text.trim().parse().ok(),
+                });
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(io(e)),
+        }
+        file.set_len(0).map_err(io)?;
+        file.rewind().map_err(io)?;
+        writeln!(file, "{}", std::process::id()).map_err(io)?;
+        // Inherited by the children (no close-on-exec): the lock lives as long as the run.
+        // SAFETY: fcntl on a descriptor we own.
+        unsafe { libc::fcntl(file.as_raw_fd(), libc::F_SETFD, 0) };
+        Ok(InstanceLock { _file: file })
     }
 
     /// How many nodes of this instance iceoryx2 lists, alive and dead (read only).

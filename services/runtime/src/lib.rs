@@ -20,7 +20,7 @@ pub mod stats;
 
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use anyhow::Context;
 use wmr_config::{Scenario, StackMode};
@@ -182,28 +182,59 @@ pub fn sibling_binary(name: &str) -> anyhow::Result<PathBuf> {
     Ok(path)
 }
 
-/// A flag raised by SIGINT or SIGTERM (checked by the loops; the handler only stores a bool).
+/// The signal that asked this process to stop (0: none), set by the handlers of [`Shutdown`].
+static STOP_SIGNAL: std::sync::OnceLock<Arc<AtomicUsize>> = std::sync::OnceLock::new();
+
+/// A flag raised by SIGINT or SIGTERM (checked by the loops; the handler only stores the signal's
+/// number).
 #[derive(Debug, Clone)]
 pub struct Shutdown {
-    flag: Arc<AtomicBool>,
+    signal: Arc<AtomicUsize>,
 }
 
 impl Shutdown {
-    /// Installs the handlers.
+    /// Installs the handlers (once per process; later calls share them).
     pub fn install() -> anyhow::Result<Self> {
-        let flag = Arc::new(AtomicBool::new(false));
-        for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-            signal_hook::flag::register(signal, Arc::clone(&flag))
+        if let Some(signal) = STOP_SIGNAL.get() {
+            return Ok(Self {
+                signal: Arc::clone(signal),
+            });
+        }
+        let signal = Arc::new(AtomicUsize::new(0));
+        for number in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+            signal_hook::flag::register_usize(number, Arc::clone(&signal), number as usize)
                 .context("installing the SIGINT/SIGTERM handler")?;
         }
-        Ok(Self { flag })
+        let _ = STOP_SIGNAL.set(Arc::clone(&signal));
+        Ok(Self { signal })
     }
 
     /// Whether a termination was requested. Allocation-free, lock-free.
     #[inline]
     pub fn requested(&self) -> bool {
-        self.flag.load(Ordering::Relaxed)
+        self.signal.load(Ordering::Relaxed) != 0
     }
+}
+
+/// The exit code of a process that stopped cleanly because of `signal`: `128 + signal`, the
+/// shell's convention, so that a supervisor tells "stopped by a signal" from "finished".
+pub const fn stop_signal_exit_code(signal: i32) -> u8 {
+    (128 + signal) as u8
+}
+
+/// [`exit_on_error`] for the stack's children (plant, controller, logger): a clean stop caused
+/// by SIGINT or SIGTERM exits with [`stop_signal_exit_code`], never 0, so that a supervisor
+/// that did not send the signal sees a failure (and restarts by policy).
+pub fn exit_on_error_or_stop_signal(
+    process: &str,
+    main: impl FnOnce() -> anyhow::Result<()>,
+) -> std::process::ExitCode {
+    let code = exit_on_error(process, main);
+    let signal = STOP_SIGNAL.get().map_or(0, |s| s.load(Ordering::Relaxed));
+    if code == std::process::ExitCode::SUCCESS && signal != 0 {
+        return std::process::ExitCode::from(stop_signal_exit_code(signal as i32));
+    }
+    code
 }
 
 /// Runs `main`, printing its error chain as one line and exiting with 1 on failure.
@@ -214,7 +245,7 @@ pub fn exit_on_error(
     match main() {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(error) => {
-            tracing::error!("{process}: {error:#}");
+            // One line, once (not also as a tracing line): under systemd stderr is the journal.
             eprintln!("{process}: error: {error:#}");
             std::process::ExitCode::FAILURE
         }

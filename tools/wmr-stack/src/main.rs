@@ -51,6 +51,9 @@ struct RunArgs {
     /// Render the run directory into report.md and figures/ (wmr-report) at the end.
     #[arg(long)]
     report: bool,
+    /// Write into `--out`/`--run-dir` even when it is not empty (its files are replaced).
+    #[arg(long)]
+    force: bool,
 }
 
 /// Arguments of `check`.
@@ -120,10 +123,13 @@ fn child_args(args: &ProcessArgs, setup: &wmr_runtime::ProcessSetup) -> Vec<Stri
 
 fn run(run_args: &RunArgs) -> anyhow::Result<()> {
     let args = &run_args.process;
-    let setup = args.resolve()?;
+    let mut setup = args.resolve()?;
+    // Nothing is touched before the instance is ours: a second stack on a running instance is
+    // refused here, in one line.
+    let _instance_lock = setup.instance.lock()?;
     let shutdown = Shutdown::install()?;
-    std::fs::create_dir_all(&setup.run_dir)
-        .with_context(|| format!("creating run directory {}", setup.run_dir.display()))?;
+    setup.run_dir = run_directory(&setup.run_dir, args.run_dir.is_some(), run_args.force)?;
+    let _run_dir_lock = lock_run_directory(&setup.run_dir)?;
     let mut ran = setup.scenario.clone();
     ran.runtime.mode = setup.mode;
     ran.timing.duration_s = setup
@@ -146,6 +152,48 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
         anyhow::bail!("the stack did not run cleanly: {failure}");
     }
     Ok(())
+}
+
+/// The run directory to write: `dir` if it is empty or new; a non-empty one given with `--out`
+/// is refused unless `--force`; the default one (`runs/<instance>`) moves on to the first
+/// `runs/<instance>-N` (N = 2, 3, ...) that is empty or new, so that no run is overwritten.
+fn run_directory(dir: &Path, explicit: bool, force: bool) -> anyhow::Result<std::path::PathBuf> {
+    let empty =
+        |d: &Path| std::fs::read_dir(d).map_or(true, |mut entries| entries.next().is_none());
+    if empty(dir) || force {
+        return Ok(dir.to_owned());
+    }
+    if explicit {
+        anyhow::bail!(
+            "run directory {} is not empty: give another --out, or --force to replace its files",
+            dir.display()
+        );
+    }
+    let name = dir
+        .file_name()
+        .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+    (2..10_000)
+        .map(|n| dir.with_file_name(format!("{name}-{n}")))
+        .find(|candidate| empty(candidate))
+        .context("no free numbered run directory next to the default one")
+}
+
+/// Creates the run directory and locks it (`flock` on the directory) for the run: two stacks
+/// given the same `--out` never write into one directory.
+fn lock_run_directory(dir: &Path) -> anyhow::Result<std::fs::File> {
+    std::fs::create_dir_all(dir)
+        .with_context(|| format!("creating run directory {}", dir.display()))?;
+    let handle = std::fs::File::open(dir)
+        .with_context(|| format!("opening run directory {}", dir.display()))?;
+    match handle.try_lock() {
+        Ok(()) => Ok(handle),
+        Err(std::fs::TryLockError::WouldBlock) => {
+            anyhow::bail!("run directory {} is in use by another run", dir.display())
+        }
+        Err(std::fs::TryLockError::Error(e)) => {
+            Err(e).with_context(|| format!("locking run directory {}", dir.display()))
+        }
+    }
 }
 
 /// Runs the doctor's checks and prints them (a table, or JSON).

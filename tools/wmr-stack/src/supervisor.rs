@@ -102,13 +102,34 @@ pub struct Process {
     child: Child,
     started: Instant,
     status: Option<ExitStatus>,
+    /// The supervisor sent it SIGTERM (a stop it asked for).
+    asked_to_stop: bool,
 }
 
 impl Process {
     fn spawn(name: &'static str, args: &[String]) -> anyhow::Result<Self> {
+        use std::os::unix::process::CommandExt;
         let binary_name = format!("wmr-{name}");
-        let child = Command::new(wmr_runtime::sibling_binary(&binary_name)?)
-            .args(args)
+        let mut command = Command::new(wmr_runtime::sibling_binary(&binary_name)?);
+        command.args(args);
+        // SAFETY: getpid, prctl and getppid are async-signal-safe, and the closure allocates
+        // nothing (the error is built from a raw OS code).
+        let supervisor = unsafe { libc::getpid() };
+        unsafe {
+            command.pre_exec(move || {
+                // A child never outlives its supervisor: when this thread dies (even by
+                // SIGKILL) the kernel sends the child SIGTERM, and the loops stop safely.
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM, 0, 0, 0) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                // The supervisor died between fork and prctl: do not start at all.
+                if libc::getppid() != supervisor {
+                    return Err(std::io::Error::from_raw_os_error(libc::ESRCH));
+                }
+                Ok(())
+            });
+        }
+        let child = command
             .spawn()
             .with_context(|| format!("starting {binary_name}"))?;
         tracing::info!(process = name, pid = child.id(), "started");
@@ -117,6 +138,7 @@ impl Process {
             child,
             started: Instant::now(),
             status: None,
+            asked_to_stop: false,
         })
     }
 
@@ -132,13 +154,25 @@ impl Process {
     }
 
     /// Sends `signal` if it still runs.
-    pub fn signal(&self, signal: libc::c_int) {
+    pub fn signal(&mut self, signal: libc::c_int) {
+        if signal == libc::SIGTERM {
+            self.asked_to_stop = true;
+        }
         if self.status.is_none()
             && let Ok(pid) = libc::pid_t::try_from(self.child.id())
         {
             // SAFETY: sending a signal to our own child process.
             unsafe { libc::kill(pid, signal) };
         }
+    }
+
+    /// Whether `status` is a stop as planned: a clean exit, or the clean stop of a SIGTERM the
+    /// supervisor sent (exit code 128 + 15).
+    pub fn stopped_as_asked(&self, status: ExitStatus) -> bool {
+        status.success()
+            || (self.asked_to_stop
+                && status.code()
+                    == Some(i32::from(wmr_runtime::stop_signal_exit_code(libc::SIGTERM))))
     }
 
     /// Waits up to `own` for the exit on its own, then SIGTERM and up to `grace`, then SIGKILL.
@@ -300,7 +334,14 @@ pub fn supervise(
                 && Instant::now() >= at
             {
                 slot.restart_at = None;
-                restart(setup, slot, attempt, child_args, &mut watch)?;
+                // A restart that cannot be made (the run directory became unwritable, the
+                // binary is gone) stops the stack in order, with the plant safe-stopped, rather
+                // than leaving the others unsupervised.
+                if let Err(e) = restart(setup, slot, attempt, child_args, &mut watch) {
+                    tracing::error!(process = slot.name, "cannot restart: {e:#}");
+                    failure = Some(format!("cannot restart {}: {e:#}", slot.name));
+                    break 'supervise;
+                }
                 continue;
             }
             let Some(process) = slot.process.as_mut() else {
@@ -327,6 +368,8 @@ pub fn supervise(
                 continue;
             }
             tracing::warn!(process = slot.name, %status, "exited during the run");
+            // Not asked to stop, not at the planned end: a signal it got from elsewhere (its
+            // clean stop then exits 128 + the signal), a crash, or an early clean exit.
             match slot
                 .tracker
                 .decide(clock.elapsed().as_secs_f64(), !status.success())
@@ -343,9 +386,11 @@ pub fn supervise(
                     tracing::info!(process = slot.name, attempt, ?backoff, "restarting");
                 }
                 Decision::NoRestart { failed } => {
-                    if failed {
-                        failure = Some(format!("{} exited with {status}", slot.name));
-                    }
+                    failure = Some(if failed {
+                        format!("{} exited with {status}", slot.name)
+                    } else {
+                        format!("{} exited cleanly before the end of the run", slot.name)
+                    });
                     break 'supervise;
                 }
                 Decision::GiveUp { restarts } => {
@@ -374,8 +419,8 @@ pub fn supervise(
     let grace = Duration::from_secs(5);
     let [logger, controller, plant] = &mut slots;
     if !run_over {
-        for slot in [&*plant, &*controller] {
-            if let Some(process) = &slot.process {
+        for slot in [&mut *plant, &mut *controller] {
+            if let Some(process) = &mut slot.process {
                 process.signal(libc::SIGTERM);
             }
         }
@@ -386,7 +431,7 @@ pub fn supervise(
     ] {
         if let Some(process) = slot.process.as_mut() {
             let status = process.stop(own, grace)?;
-            if !status.success() && !shutdown.requested() {
+            if !process.stopped_as_asked(status) && !shutdown.requested() {
                 failure.get_or_insert(format!("{} exited with {status}", slot.name));
             }
         }
@@ -396,7 +441,7 @@ pub fn supervise(
         // The logger stops on its own once plant and controller announced their stop; when one
         // of them could not (it was killed), it needs the signal.
         let status = process.stop(grace, grace)?;
-        if !status.success() && !shutdown.requested() {
+        if !process.stopped_as_asked(status) && !shutdown.requested() {
             failure.get_or_insert(format!("logger exited with {status}"));
         }
     }
@@ -435,8 +480,14 @@ fn restart(
         Pid::Controller if setup.scenario.runtime.warm_restart => {
             if let Some(t) = watch.last_telemetry {
                 let path = setup.run_dir.join("controller-resume.json");
-                wmr_runtime::restart::write(&path, &t.state)?;
-                extra.extend(["--resume-from".to_owned(), path.display().to_string()]);
+                match wmr_runtime::restart::write(&path, &t.state) {
+                    Ok(()) => {
+                        extra.extend(["--resume-from".to_owned(), path.display().to_string()])
+                    }
+                    // The controller can start cold: it syncs on the plant, which holds it in
+                    // safe stop until it re-arms.
+                    Err(e) => tracing::warn!("{e:#}: cold restart instead of a warm one"),
+                }
             } else {
                 tracing::warn!("no controller state seen: cold restart");
             }

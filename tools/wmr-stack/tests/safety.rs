@@ -1,0 +1,345 @@
+//! Issue 11: the failures an operator meets, each on the real stack. One stack at a time (a
+//! lock): each runs SCHED_FIFO loops where it may, and two at once on a 2-vCPU machine would make
+//! each other's faults. Readiness is waited for on events (the plant's `ProcessStarted` in
+//! `events.jsonl`), never on sleeps.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+static ONE_STACK_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn one_stack() -> std::sync::MutexGuard<'static, ()> {
+    ONE_STACK_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+}
+
+fn instance(test: &str) -> String {
+    format!("s{}-{test}", std::process::id())
+}
+
+fn stack(args: &[&str]) -> Command {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_wmr-stack"));
+    command.args(args).env("WMR_LOG", "warn");
+    command
+}
+
+/// A stack started by a test: killed (with its children, by their parent-death signal) if the
+/// test fails before it ends.
+struct Running(Child);
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+impl std::ops::Deref for Running {
+    type Target = Child;
+    fn deref(&self) -> &Child {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for Running {
+    fn deref_mut(&mut self) -> &mut Child {
+        &mut self.0
+    }
+}
+
+/// `wmr-stack run --instance NAME --out DIR ARGS...`, started in the background.
+fn start(name: &str, out: &Path, args: &[&str]) -> Running {
+    Running(
+        stack(&["run", "--instance", name])
+            .arg("--out")
+            .arg(out)
+            .args(args)
+            .stdout(Stdio::null())
+            .spawn()
+            .expect("wmr-stack starts"),
+    )
+}
+
+/// The events of a run directory (the lines written so far).
+fn events(dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join("events.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
+}
+
+/// Waits until `events.jsonl` holds an event of `source` and `kind` (the logger checkpoints
+/// every 200 ms), failing after 30 s or when `stack` exits first.
+fn wait_for_event(dir: &Path, stack: &mut Child, source: &str, kind: &str) {
+    let start = Instant::now();
+    while !events(dir)
+        .iter()
+        .any(|e| e["source"] == source && e["kind"] == kind)
+    {
+        assert!(
+            stack.try_wait().unwrap().is_none(),
+            "the stack exited before {source} {kind}"
+        );
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "no {source} {kind} within 30 s"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Pids of the stack's processes (`wmr-stack`, `wmr-plant`, ...) on `instance`.
+fn pids(instance: &str, binaries: &[&str]) -> Vec<i32> {
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<&[u8]> = cmdline.split(|b| *b == 0).collect();
+        let ours = args.first().is_some_and(|a| {
+            let a = String::from_utf8_lossy(a);
+            binaries.iter().any(|b| a.ends_with(b))
+        });
+        let on_instance = args
+            .windows(2)
+            .any(|w| w[0] == b"--instance" && w[1] == instance.as_bytes());
+        // A zombie still has no cmdline; a stopped process does.
+        if ours
+            && on_instance
+            && let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>()
+        {
+            found.push(pid);
+        }
+    }
+    found
+}
+
+const CHILDREN: [&str; 3] = ["wmr-plant", "wmr-controller", "wmr-logger"];
+
+fn signal(pid: i32, signal: i32) {
+    // SAFETY: kill(2) on a pid this test found.
+    unsafe { libc::kill(pid, signal) };
+}
+
+fn temp_dir() -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    (dir, out)
+}
+
+/// Case 2: `kill -9` of the supervisor. Every child dies with it (parent-death signal) within a
+/// second, and the plant's last act is a safe stop.
+#[test]
+fn a_killed_supervisor_takes_its_children_with_it_and_the_plant_stops_safely() {
+    let _one = one_stack();
+    let name = instance("supkill");
+    let (_keep, out) = temp_dir();
+    let mut run = start(&name, &out, &["--duration", "0"]);
+    wait_for_event(&out, &mut run, "plant", "ProcessStarted");
+    assert_eq!(pids(&name, &CHILDREN).len(), 3, "three children run");
+    run.kill().unwrap();
+    run.wait().unwrap();
+    let killed = Instant::now();
+    while !pids(&name, &CHILDREN).is_empty() {
+        assert!(
+            killed.elapsed() < Duration::from_secs(1),
+            "children left a second after the supervisor died: {:?}",
+            pids(&name, &CHILDREN)
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    println!("children gone {:?} after the supervisor", killed.elapsed());
+    let events = events(&out);
+    let plant: Vec<_> = events.iter().filter(|e| e["source"] == "plant").collect();
+    let n = plant.len();
+    assert!(n >= 3, "{plant:#?}");
+    assert_eq!(plant[n - 2]["kind"], "SafeStopEntered", "{plant:#?}");
+    assert_eq!(plant[n - 2]["value"][0], 1.0, "entered because it stops");
+    assert_eq!(plant[n - 1]["kind"], "ProcessStopping");
+    assert!(
+        out.join("summary.json").exists(),
+        "the logger finished its files"
+    );
+}
+
+/// Case 3: a second stack on a running instance is refused in one line, touching nothing.
+#[test]
+fn a_second_stack_on_a_running_instance_is_refused_and_touches_nothing() {
+    let _one = one_stack();
+    let name = instance("double");
+    let (_keep, out) = temp_dir();
+    let mut first = start(&name, &out, &["--duration", "0"]);
+    wait_for_event(&out, &mut first, "plant", "ProcessStarted");
+    let other = out.with_file_name("other");
+    let second = stack(&["run", "--instance", &name, "--duration", "2"])
+        .arg("--out")
+        .arg(&other)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&second.stderr);
+    assert!(!second.status.success());
+    let expected = format!("instance {name} is running (pid {})", first.id());
+    assert!(stderr.contains(&expected), "{stderr}");
+    assert_eq!(stderr.trim().lines().count(), 1, "one line: {stderr}");
+    assert!(!other.exists(), "nothing written for the refused run");
+    // The first run is untouched: its plant still publishes (its events go on), then it stops.
+    assert_eq!(pids(&name, &CHILDREN).len(), 3);
+    signal(first.id() as i32, libc::SIGTERM);
+    assert!(first.wait().unwrap().success());
+    let events = events(&out);
+    assert_eq!(
+        events
+            .iter()
+            .filter(|e| e["source"] == "plant" && e["kind"] == "ProcessStarted")
+            .count(),
+        1,
+        "one plant only"
+    );
+    // Once it is gone, the instance is free again.
+    let again = stack(&["run", "--instance", &name, "--duration", "0.5", "--out"])
+        .arg(&other)
+        .output()
+        .unwrap();
+    assert!(
+        again.status.success(),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+}
+
+/// Case 6: SIGTERM to one child (not from the supervisor) is a failure: the child is restarted by
+/// policy, and a child that is not restarted makes the run end non-zero.
+#[test]
+fn a_child_stopped_by_a_foreign_signal_is_a_failure() {
+    let _one = one_stack();
+    let name = instance("sigterm");
+    let (_keep, out) = temp_dir();
+    let mut run = start(&name, &out, &["--duration", "6"]);
+    wait_for_event(&out, &mut run, "plant", "ProcessStarted");
+    let controller = pids(&name, &["wmr-controller"]);
+    assert_eq!(controller.len(), 1);
+    signal(controller[0], libc::SIGTERM);
+    let status = run.wait().unwrap();
+    assert!(
+        status.success(),
+        "restarted, the run ends as planned: {status}"
+    );
+    let events = events(&out);
+    let exited = events
+        .iter()
+        .find(|e| e["kind"] == "ProcessExited" && e["subject"] == "controller")
+        .expect("exit event");
+    assert_eq!(exited["count"], 143, "128 + SIGTERM: {exited}");
+    assert!(
+        events
+            .iter()
+            .any(|e| e["kind"] == "ProcessRestarted" && e["subject"] == "controller"),
+        "restarted by the on-failure policy"
+    );
+    // With `restart = never`, the same signal ends the run as a failure.
+    let scenario = out.with_file_name("never.toml");
+    let paper = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/paper.toml"),
+    )
+    .unwrap();
+    std::fs::write(
+        &scenario,
+        format!("{paper}\n[runtime.controller]\nrestart = \"never\"\n"),
+    )
+    .unwrap();
+    let out2 = out.with_file_name("never");
+    let mut run = stack(&["run", "--instance", &name, "--duration", "6"])
+        .arg("--config")
+        .arg(&scenario)
+        .arg("--out")
+        .arg(&out2)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_for_event(&out2, &mut run, "plant", "ProcessStarted");
+    signal(pids(&name, &["wmr-controller"])[0], libc::SIGTERM);
+    let output = run.wait_with_output().unwrap();
+    assert!(!output.status.success(), "a failure ends the run non-zero");
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("controller exited with exit status: 143"),
+        "{stderr}"
+    );
+}
+
+/// Case 7: a non-empty run directory given with `--out` is refused unless `--force`, and the
+/// refused start writes nothing into it.
+#[test]
+fn a_used_run_directory_is_never_overwritten() {
+    let _one = one_stack();
+    let name = instance("outdir");
+    let (_keep, out) = temp_dir();
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("trajectory.csv"), "precious\n").unwrap();
+    let refused = stack(&["run", "--instance", &name, "--duration", "0.5", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        stderr.contains("is not empty") && stderr.contains("--force"),
+        "{stderr}"
+    );
+    let left: Vec<_> = std::fs::read_dir(&out).unwrap().flatten().collect();
+    assert_eq!(left.len(), 1, "nothing written: {left:?}");
+    assert_eq!(
+        std::fs::read_to_string(out.join("trajectory.csv")).unwrap(),
+        "precious\n"
+    );
+    let forced = stack(&[
+        "run",
+        "--instance",
+        &name,
+        "--duration",
+        "0.5",
+        "--force",
+        "--out",
+    ])
+    .arg(&out)
+    .output()
+    .unwrap();
+    assert!(
+        forced.status.success(),
+        "{}",
+        String::from_utf8_lossy(&forced.stderr)
+    );
+    assert!(out.join("summary.json").exists());
+}
+
+/// Case 4: an I/O error in the supervisor's restart path (the controller's warm-restart file
+/// cannot be written: a directory stands in its place). The restart falls back to a cold one and
+/// the supervisor stays in charge: the run ends as planned, nothing is left behind.
+#[test]
+fn an_io_error_on_restart_falls_back_to_a_cold_restart() {
+    let _one = one_stack();
+    let name = instance("ioerr");
+    let (_keep, out) = temp_dir();
+    let mut run = start(&name, &out, &["--duration", "5"]);
+    wait_for_event(&out, &mut run, "plant", "ProcessStarted");
+    std::fs::create_dir_all(out.join("controller-resume.json").join("blocker")).unwrap();
+    signal(pids(&name, &["wmr-controller"])[0], libc::SIGKILL);
+    let status = run.wait().unwrap();
+    assert!(status.success(), "{status}");
+    assert!(pids(&name, &CHILDREN).is_empty());
+    let events = events(&out);
+    let started: Vec<_> = events
+        .iter()
+        .filter(|e| e["source"] == "controller" && e["kind"] == "ProcessStarted")
+        .collect();
+    assert_eq!(started.len(), 2, "restarted");
+    assert_eq!(
+        started[1]["value"][0], 0.0,
+        "cold, since the state could not be written"
+    );
+}

@@ -695,17 +695,17 @@ mod tests {
     #[test]
     fn layouts_are_pinned() {
         assert_eq!(
-            LAYOUT_VERSION, 2,
+            LAYOUT_VERSION, 3,
             "bump the sizes below together with the version"
         );
         assert_eq!(size_of::<Header>(), 24);
         assert_eq!(size_of::<LoopTiming>(), 48);
         assert_eq!(
             size_of::<SensorSample>(),
-            24 + 16 + 24 + 16 + 16 + 16 + 16 + 8 + 48 + 8
+            24 + 16 + 24 + 16 + 16 + 16 + 16 + 8 + 8 + 48 + 8
         );
         assert_eq!(size_of::<ActuatorCommand>(), 24 + 24 + 16 + 8);
-        assert_eq!(size_of::<ControllerState>(), 16 + 24 + 16 * 5 + 8);
+        assert_eq!(size_of::<ControllerState>(), 16 + 24 + 16 * 5 + 8 + 8);
         assert_eq!(
             size_of::<ControllerTelemetry>(),
             24 + 16

@@ -359,11 +359,14 @@ pub fn supervise(
                 run_over = true;
                 break 'supervise;
             }
-            // A loop's clean exit near the planned end is the end of its run, not a fault.
-            let near_end = setup.ticks.is_some_and(|ticks| {
-                let planned_s = ticks as f64 * setup.scenario.timing.period_s;
-                clock.elapsed().as_secs_f64() > planned_s - 1.0
-            });
+            // A loop's clean exit near the planned end is the end of its run, not a fault (in
+            // lockstep, where plant time runs faster than the wall clock, any clean exit: a
+            // process stopped by a signal exits 128 + the signal, never 0).
+            let near_end = setup.mode == wmr_config::StackMode::Lockstep
+                || setup.ticks.is_some_and(|ticks| {
+                    let planned_s = ticks as f64 * setup.scenario.timing.period_s;
+                    clock.elapsed().as_secs_f64() > planned_s - 1.0
+                });
             if status.success() && near_end {
                 continue;
             }

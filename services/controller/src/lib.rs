@@ -936,6 +936,19 @@ mod tests {
         assert!(!restarted.restore(&ControllerState::default()));
     }
 
+    /// The default reference's pose at `tick`, integrated on its own.
+    fn reference_pose_at(tick: u64) -> [f64; 3] {
+        let mut reference = ReferenceGenerator::new(
+            &ReferenceConfig::default(),
+            RobotParams::table_i().d_m,
+            1e-3,
+            10,
+        )
+        .unwrap();
+        reference.advance_to(tick);
+        reference.pose()
+    }
+
     #[test]
     fn hold_freezes_the_state_pauses_the_reference_and_reengages_bumplessly() {
         let mut ctrl = controller(ControllerConfig::default(), None);
@@ -967,15 +980,11 @@ mod tests {
             "{:?}",
             out.sliding
         );
-        let mut reference = ReferenceGenerator::new(
-            &ReferenceConfig::default(),
-            RobotParams::table_i().d_m,
-            1e-3,
-            10,
-        )
-        .unwrap();
-        reference.advance_to(100);
-        assert_eq!(out.desired.pose, reference.pose(), "tick 3100 - 3000 lag");
+        assert_eq!(
+            out.desired.pose,
+            reference_pose_at(100),
+            "tick 3100 - 3000 lag"
+        );
         assert!(
             out.voltage_v.iter().all(|u| u.abs() < 20.0),
             "{:?}",
@@ -997,15 +1006,7 @@ mod tests {
         assert_eq!(cold.resync_paused(2500, 2040), Resync::Paused);
         let out = cold.hold(2500);
         assert!(out.is_safe_output());
-        let mut reference = ReferenceGenerator::new(
-            &ReferenceConfig::default(),
-            RobotParams::table_i().d_m,
-            1e-3,
-            10,
-        )
-        .unwrap();
-        reference.advance_to(2040);
-        assert_eq!(cold.snapshot().reference_pose, reference.pose());
+        assert_eq!(cold.snapshot().reference_pose, reference_pose_at(2040));
         assert_eq!(cold.reference_lag_ticks(), 460);
         // A warm one keeps its own reference; a plant that started over resets.
         let mut warm = controller(ControllerConfig::default(), None);

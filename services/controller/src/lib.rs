@@ -483,12 +483,7 @@ impl TrackingController {
     /// with no wound-up integral or gain and no overshoot from the integral. Allocation-free.
     pub fn hold(&mut self, tick: u64) -> ControlOutput {
         let flags = controller_flags::PLANT_STOPPED;
-        let max_ahead = self.config.max_catch_up_ticks;
-        if self
-            .last_tick
-            .is_some_and(|last| tick <= last || tick - last > max_ahead)
-            || tick < self.reference_tick()
-        {
+        if !self.follows_last_step(tick) {
             return self.safe_output(flags | controller_flags::INVALID_TICK);
         }
         self.reference_lag_ticks = tick - self.reference.tick();
@@ -581,12 +576,17 @@ impl TrackingController {
     /// A tick later than the last step's and at most `max_catch_up_ticks` ahead of it and of the
     /// reference.
     fn tick_is_valid(&self, tick: u64) -> bool {
+        self.follows_last_step(tick)
+            && tick - self.reference_tick() <= self.config.max_catch_up_ticks
+    }
+
+    /// A tick later than the last step's and at most `max_catch_up_ticks` ahead of it, not behind
+    /// the reference (a hold may be any distance ahead of the paused reference).
+    fn follows_last_step(&self, tick: u64) -> bool {
         let max_ahead = self.config.max_catch_up_ticks;
-        let reference_tick = self.reference_tick();
         self.last_tick
             .is_none_or(|last| tick > last && tick - last <= max_ahead)
-            && tick >= reference_tick
-            && tick - reference_tick <= max_ahead
+            && tick >= self.reference_tick()
     }
 
     /// One Euler update of the integral and the adaptive gain with a step's `e_v` and `S`.

@@ -258,6 +258,14 @@ pub enum Answer {
     Refused(Option<RefusalReason>),
 }
 
+/// What a refusal means, for an operator (also for a reason code this build does not know).
+pub fn describe_refusal(reason: Option<RefusalReason>) -> &'static str {
+    reason.map_or(
+        "for a reason this tool does not know",
+        RefusalReason::describe,
+    )
+}
+
 /// Sends one request to a running instance (tool side) and waits up to `timeout` for the target's
 /// answer event. `qos` must be the instance's (the events topic is opened with it). Fails with a
 /// clear message when no process listens or none answers in time.

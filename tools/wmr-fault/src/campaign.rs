@@ -602,23 +602,21 @@ pub fn evaluate(injected: &[Injected], run: &RunFiles, period_s: f64) -> Vec<Ver
                 .iter()
                 .filter(move |(t, _, _)| *t >= start_s && *t < end_s)
         };
-        if let Some(limit) = x.max_voltage_v {
-            let peak = in_window().map(|m| m.2).fold(0.0, f64::max);
-            verdict(
-                "peak voltage",
-                format!("at most {limit} V"),
-                format!("{peak:.2} V"),
-                peak <= limit && in_window().next().is_some(),
-            );
-        }
-        if let Some(limit) = x.max_speed_m_s {
-            let peak = in_window().map(|m| m.1).fold(0.0, f64::max);
-            verdict(
-                "peak speed",
-                format!("at most {limit} m/s"),
-                format!("{peak:.3} m/s"),
-                peak <= limit && in_window().next().is_some(),
-            );
+        type Of = fn(&(f64, f64, f64)) -> f64;
+        let peaks: [(Option<f64>, &str, &str, Of); 2] = [
+            (x.max_voltage_v, "peak voltage", "V", |m| m.2),
+            (x.max_speed_m_s, "peak speed", "m/s", |m| m.1),
+        ];
+        for (limit, check, unit, of) in peaks {
+            if let Some(limit) = limit {
+                let peak = in_window().map(of).fold(0.0, f64::max);
+                verdict(
+                    check,
+                    format!("at most {limit} {unit}"),
+                    format!("{peak:.3} {unit}"),
+                    peak <= limit && in_window().next().is_some(),
+                );
+            }
         }
         if x.rearmed == Some(true) {
             let cleared = window.iter().any(|e| is(e, "plant", "SafeStopCleared"));

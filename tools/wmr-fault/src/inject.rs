@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use iceoryx2::prelude::*;
-use wmr_runtime::requests::{Answer, RefusalReason, new_request, send_request};
+use wmr_runtime::requests::{Answer, RefusalReason, describe_refusal, new_request, send_request};
 use wmr_runtime::{Instance, Topic, TopicQos, monotonic_ns, open_topic};
 use wmr_shared_types::{Corruption, Event, EventKind, ProcessId as Pid, RequestKind, SensorSample};
 
@@ -183,13 +183,9 @@ fn request(
              --fault-injection or runtime.fault_injection = true)",
             instance.name()
         ),
-        Answer::Refused(reason) => anyhow::bail!(
-            "refused by the target: {}",
-            reason.map_or(
-                "for a reason this tool does not know",
-                RefusalReason::describe
-            )
-        ),
+        Answer::Refused(reason) => {
+            anyhow::bail!("refused by the target: {}", describe_refusal(reason))
+        }
     }
 }
 

@@ -300,10 +300,7 @@ fn rearm(args: &InstanceArgs) -> anyhow::Result<()> {
         wmr_runtime::requests::Answer::Refused(reason) => anyhow::bail!(
             "the plant of instance {} refused to re-arm: {}",
             instance.name(),
-            reason.map_or(
-                "for a reason this tool does not know",
-                wmr_runtime::requests::RefusalReason::describe
-            )
+            wmr_runtime::requests::describe_refusal(reason)
         ),
     }
 }

@@ -4,7 +4,7 @@
 //! `events.jsonl`), never on sleeps.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command, Output, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
@@ -61,6 +61,25 @@ fn start(name: &str, out: &Path, args: &[&str]) -> Running {
             .spawn()
             .expect("wmr-stack starts"),
     )
+}
+
+/// `wmr-stack run --instance NAME --out DIR ARGS...` to its end.
+fn run_to_end(name: &str, out: &Path, args: &[&str]) -> Output {
+    stack(&["run", "--instance", name])
+        .arg("--out")
+        .arg(out)
+        .args(args)
+        .output()
+        .expect("wmr-stack starts")
+}
+
+/// Asserts that a run ended as planned, showing its stderr otherwise.
+fn assert_ran(output: &Output) {
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
 }
 
 /// The events of a run directory (the lines written so far).
@@ -175,11 +194,7 @@ fn a_second_stack_on_a_running_instance_is_refused_and_touches_nothing() {
     let mut first = start(&name, &out, &["--duration", "0"]);
     wait_for_event(&out, &mut first, "plant", "ProcessStarted");
     let other = out.with_file_name("other");
-    let second = stack(&["run", "--instance", &name, "--duration", "2"])
-        .arg("--out")
-        .arg(&other)
-        .output()
-        .unwrap();
+    let second = run_to_end(&name, &other, &["--duration", "2"]);
     let stderr = String::from_utf8_lossy(&second.stderr);
     assert!(!second.status.success());
     let expected = format!("instance {name} is running (pid {})", first.id());
@@ -200,15 +215,7 @@ fn a_second_stack_on_a_running_instance_is_refused_and_touches_nothing() {
         "one plant only"
     );
     // Once it is gone, the instance is free again.
-    let again = stack(&["run", "--instance", &name, "--duration", "0.5", "--out"])
-        .arg(&other)
-        .output()
-        .unwrap();
-    assert!(
-        again.status.success(),
-        "{}",
-        String::from_utf8_lossy(&again.stderr)
-    );
+    assert_ran(&run_to_end(&name, &other, &["--duration", "0.5"]));
 }
 
 /// Case 6: SIGTERM to one child (not from the supervisor) is a failure: the child is restarted by
@@ -281,10 +288,7 @@ fn a_used_run_directory_is_never_overwritten() {
     let (_keep, out) = temp_dir();
     std::fs::create_dir_all(&out).unwrap();
     std::fs::write(out.join("trajectory.csv"), "precious\n").unwrap();
-    let refused = stack(&["run", "--instance", &name, "--duration", "0.5", "--out"])
-        .arg(&out)
-        .output()
-        .unwrap();
+    let refused = run_to_end(&name, &out, &["--duration", "0.5"]);
     assert!(!refused.status.success());
     let stderr = String::from_utf8_lossy(&refused.stderr);
     assert!(
@@ -297,23 +301,7 @@ fn a_used_run_directory_is_never_overwritten() {
         std::fs::read_to_string(out.join("trajectory.csv")).unwrap(),
         "precious\n"
     );
-    let forced = stack(&[
-        "run",
-        "--instance",
-        &name,
-        "--duration",
-        "0.5",
-        "--force",
-        "--out",
-    ])
-    .arg(&out)
-    .output()
-    .unwrap();
-    assert!(
-        forced.status.success(),
-        "{}",
-        String::from_utf8_lossy(&forced.stderr)
-    );
+    assert_ran(&run_to_end(&name, &out, &["--duration", "0.5", "--force"]));
     assert!(out.join("summary.json").exists());
 }
 

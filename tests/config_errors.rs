@@ -139,10 +139,66 @@ fn bad_disturbance_term_is_named_by_index() {
 }
 
 #[test]
-fn syntax_error_is_reported() {
+fn syntax_error_is_one_line_with_its_position() {
     let (err, message) = error_of("name = \"x\"\n[robot\n");
-    assert!(matches!(err, ConfigError::Parse { .. }), "{err:?}");
-    assert!(message.contains("test.toml"), "{message}");
+    assert!(
+        matches!(err, ConfigError::Syntax { line: 2, .. }),
+        "{err:?}"
+    );
+    assert!(message.starts_with("test.toml:2:"), "{message}");
+    assert!(!message.contains('\n'), "one line: {message}");
+    assert!(!message.contains("key `.`"), "{message}");
+    let (err, message) = error_of("name = \"x\"\n[timing]\nperiod_s = = 1\n");
+    assert!(
+        matches!(err, ConfigError::Syntax { line: 3, .. }),
+        "{err:?}"
+    );
+    assert!(!message.contains('\n'), "one line: {message}");
+}
+
+#[test]
+fn timeouts_shorter_than_two_periods_are_refused() {
+    // 0.1 s period with the default 10 ms sensor timeout: 39 of 40 ticks would be safe output.
+    assert_invalid(
+        &paper_with("period_s = 0.001", "period_s = 0.1"),
+        "controller.sensor_watchdog.sensor_timeout_s",
+        "0.01",
+        "2 x timing.period_s = 0.2 s",
+    );
+    let paper = wmr_rt::config::BUILTIN_SCENARIOS[0].1;
+    assert_invalid(
+        &format!("{paper}\n[plant.watchdog]\ncommand_timeout_s = 0.0015\n"),
+        "plant.watchdog.command_timeout_s",
+        "0.0015",
+        "2 x timing.period_s = 0.002 s",
+    );
+    assert_invalid(
+        &paper_with("[controller]", "[controller]\nmax_catch_up_ticks = 5"),
+        "controller.max_catch_up_ticks",
+        "5",
+        "sensor_timeout_s / timing.period_s = 10 ticks",
+    );
+    // Two periods exactly is allowed.
+    Scenario::from_toml_str(
+        &format!("{paper}\n[controller.sensor_watchdog]\nsensor_timeout_s = 0.002\n"),
+        "test.toml",
+    )
+    .unwrap();
+}
+
+#[test]
+fn durations_beyond_the_documented_maximum_are_refused() {
+    for bad in ["1e300", "1e7", "inf"] {
+        let (err, message) = error_of(&paper_with(
+            "duration_s = 100.0",
+            &format!("duration_s = {bad}"),
+        ));
+        assert!(matches!(err, ConfigError::Invalid { .. }), "{err:?}");
+        assert!(
+            message.contains("timing.duration_s") && message.contains("at most 1e6"),
+            "{message}"
+        );
+    }
 }
 
 #[test]

@@ -159,7 +159,7 @@ fn check(text: &str, touched: &[String]) -> Result<(), TestCaseError> {
                 ConfigError::Parse { key, .. } => {
                     prop_assert!(!key.is_empty(), "{}", message);
                     prop_assert!(message.contains("key `"), "{}", message);
-                    if !touched.is_empty() && key.as_str() != "." {
+                    if !touched.is_empty() && key.as_str() != "(top level)" {
                         // A structural error is about a key the mutations changed, or its table.
                         prop_assert!(
                             touched.iter().any(|t| key.split('.').any(|part| part == t)),
@@ -179,12 +179,25 @@ fn check(text: &str, touched: &[String]) -> Result<(), TestCaseError> {
                 }
                 ConfigError::Invalid { key, .. } => {
                     let last = key.rsplit('.').next().unwrap_or(key);
+                    // A rule between keys names the other key in what it expects.
                     prop_assert!(
-                        text.contains(last) || touched.iter().any(|t| t == last),
+                        text.contains(last)
+                            || touched
+                                .iter()
+                                .any(|t| t == last || message.contains(t.as_str())),
                         "{}",
                         message
                     );
                     prop_assert!(message.contains("expected"), "{}", message);
+                }
+                ConfigError::Syntax { line, column, .. } => {
+                    prop_assert!(*line >= 1 && *column >= 1, "{}", message);
+                    prop_assert!(
+                        message.starts_with(&format!("fuzz.toml:{line}:{column}: ")),
+                        "{}",
+                        message
+                    );
+                    prop_assert!(!message.contains('\n'), "{}", message);
                 }
                 other => prop_assert!(false, "unexpected error kind {:?}", other),
             }

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use wmr_controller::{ControllerConfig, ReferenceConfig, TrackingController};
-use wmr_plant::{Disturbance, ParameterError, Plant, PlantConfig, RobotParams};
+use wmr_plant::{Disturbance, ParameterError, Plant, PlantConfig, RobotParams, shown_value};
 
 /// The built-in scenarios, embedded at compile time: `(name, TOML text)`.
 pub const BUILTIN_SCENARIOS: [(&str, &str); 4] = [
@@ -19,6 +19,18 @@ pub const BUILTIN_SCENARIOS: [(&str, &str); 4] = [
     ("sin", include_str!("../sin.toml")),
     ("driver24v", include_str!("../driver24v.toml")),
 ];
+
+/// The shortest loop timeout (the controller's `sensor_timeout_s`, the plant's
+/// `command_timeout_s`), in control periods.
+pub const MIN_TIMEOUT_PERIODS: f64 = 2.0;
+
+/// The longest run a scenario or `--duration` may ask for, s (11.6 days; 1e9 ticks at 1 kHz).
+/// A deployment that must run longer runs until it is stopped (`wmr-stack run --duration 0`).
+pub const MAX_DURATION_S: f64 = 1e6;
+
+/// The most samples a subscriber of the logger may buffer per topic (`logger_buffer_samples`;
+/// a lockstep run buffers its whole length, so this also bounds a lockstep run's ticks).
+pub const MAX_LOGGER_BUFFER_SAMPLES: usize = 1 << 20;
 
 /// The scenario used when none is named.
 pub const DEFAULT_SCENARIO: &str = "paper";
@@ -34,18 +46,30 @@ pub enum ConfigError {
         /// The OS error.
         source: std::io::Error,
     },
-    /// The text is not valid TOML, has an unknown key, a missing key or a value of the wrong type.
+    /// The text is not valid TOML (a syntax error), at `line`:`column` (from 1).
+    #[error("{origin}:{line}:{column}: not valid TOML: {message}")]
+    Syntax {
+        /// Where the text came from (a path or `builtin:NAME`).
+        origin: String,
+        /// Line of the error, from 1.
+        line: usize,
+        /// Column of the error (in characters), from 1.
+        column: usize,
+        /// The parser's explanation, one line.
+        message: String,
+    },
+    /// The text has an unknown key, a missing key or a value of the wrong type.
     #[error("{origin}: key `{key}`: {message}")]
     Parse {
         /// Where the text came from (a path or `builtin:NAME`).
         origin: String,
-        /// Dotted path of the offending key (`.` for the top level).
+        /// Dotted path of the offending key (`(top level)` for the file itself).
         key: String,
         /// The parser's explanation.
         message: String,
     },
     /// A value is out of its allowed range.
-    #[error("{origin}: key `{key}` = {} is not allowed: expected {allowed}", shown(.value))]
+    #[error("{origin}: key `{key}` = {} is not allowed: expected {allowed}", shown_value(*.value))]
     Invalid {
         /// Where the text came from.
         origin: String,
@@ -53,8 +77,8 @@ pub enum ConfigError {
         key: String,
         /// The rejected value.
         value: f64,
-        /// What would be accepted.
-        allowed: &'static str,
+        /// What would be accepted (for a rule between keys, with the other key's value).
+        allowed: String,
     },
     /// `--scenario NAME` named no built-in scenario.
     #[error("unknown scenario `{name}`; built-in scenarios: {available}")]
@@ -72,14 +96,26 @@ pub enum ConfigError {
     },
 }
 
-/// A rejected value as the error shows it: whole numbers as they are written (`-4`), others in
-/// the shortest form that reads back (`1e-300`, not three hundred zeros), `NaN`, `inf`.
-fn shown(value: &f64) -> String {
-    if value.is_finite() && value.fract() == 0.0 && value.abs() < 1e15 {
-        format!("{value}")
-    } else {
-        format!("{value:?}")
-    }
+/// A parser's message on one line: its lines joined with `; `.
+fn one_line(message: &str) -> String {
+    message
+        .lines()
+        .map(str::trim)
+        .filter(|line| !line.is_empty())
+        .collect::<Vec<_>>()
+        .join("; ")
+}
+
+/// Line and column (from 1, the column in characters) of byte `offset` in `text`.
+fn line_and_column(text: &str, offset: usize) -> (usize, usize) {
+    let before = text.get(..offset.min(text.len())).unwrap_or(text);
+    let line = before.matches('\n').count() + 1;
+    let column = before
+        .rsplit('\n')
+        .next()
+        .map_or(0, |last| last.chars().count())
+        + 1;
+    (line, column)
 }
 
 /// The `[timing]` section.
@@ -89,7 +125,7 @@ pub struct TimingConfig {
     /// Control period h, s: 1e-5 to 1. Default 0.001 (1 kHz).
     #[serde(default = "default_period_s")]
     pub period_s: f64,
-    /// Run length, s: > 0. Default 100 (the paper's t_f).
+    /// Run length, s: > 0 and at most [`MAX_DURATION_S`]. Default 100 (the paper's t_f).
     #[serde(default = "default_duration_s")]
     pub duration_s: f64,
 }
@@ -114,6 +150,20 @@ impl TimingConfig {
     /// The control period in whole nanoseconds.
     pub fn period_ns(&self) -> u64 {
         (self.period_s * 1e9).round() as u64
+    }
+
+    /// Checks a run length, s: finite, > 0 and at most [`MAX_DURATION_S`]; the error names
+    /// `field`.
+    pub fn check_duration(field: &'static str, duration_s: f64) -> Result<(), ParameterError> {
+        if duration_s.is_finite() && duration_s > 0.0 && duration_s <= MAX_DURATION_S {
+            Ok(())
+        } else {
+            Err(ParameterError {
+                field,
+                value: duration_s,
+                allowed: "seconds > 0 and at most 1e6 (11.6 days; a longer deployment runs until stopped: --duration 0)",
+            })
+        }
     }
 
     /// Number of control ticks in `duration_s` (rounded to the nearest tick).
@@ -452,16 +502,29 @@ impl Scenario {
 
     /// Parses and validates TOML text; `origin` names the source in errors.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        let parse_error = |key: String, message: String| ConfigError::Parse {
-            origin: origin.to_owned(),
-            key,
-            message,
-        };
-        let deserializer = toml::de::Deserializer::parse(text)
-            .map_err(|e| parse_error(".".to_owned(), e.to_string()))?;
+        let deserializer = toml::de::Deserializer::parse(text).map_err(|e| {
+            let (line, column) = e
+                .span()
+                .map_or((1, 1), |span| line_and_column(text, span.start));
+            ConfigError::Syntax {
+                origin: origin.to_owned(),
+                line,
+                column,
+                message: one_line(e.message()),
+            }
+        })?;
         let scenario: Self = serde_path_to_error::deserialize(deserializer).map_err(|e| {
-            let key = e.path().to_string();
-            parse_error(key, e.into_inner().message().trim().to_owned())
+            let path = e.path().to_string();
+            let key = if path == "." {
+                "(top level)".to_owned()
+            } else {
+                path
+            };
+            ConfigError::Parse {
+                origin: origin.to_owned(),
+                key,
+                message: one_line(e.into_inner().message()),
+            }
         })?;
         let mut scenario = scenario;
         scenario.runtime.resolve_priorities();
@@ -475,7 +538,7 @@ impl Scenario {
             origin: origin.to_owned(),
             key: format!("{section}.{}", e.field),
             value: e.value,
-            allowed: e.allowed,
+            allowed: e.allowed.to_owned(),
         };
         let t = &self.timing;
         if !(t.period_s.is_finite() && (1e-5..=1.0).contains(&t.period_s)) {
@@ -488,7 +551,7 @@ impl Scenario {
                 },
             ));
         }
-        ParameterError::check_positive("duration_s", t.duration_s)
+        TimingConfig::check_duration("duration_s", t.duration_s)
             .map_err(|e| invalid("timing", e))?;
         self.robot.validate().map_err(|e| invalid("robot", e))?;
         if let Some(model) = &self.controller_model {
@@ -520,12 +583,59 @@ impl Scenario {
             .validate()
             .map_err(|e| invalid("controller.sensor_watchdog", e))?;
         self.validate_runtime().map_err(|e| invalid("runtime", e))?;
+        self.validate_across_sections(origin)?;
         for (section, process) in [
             ("runtime.plant", &self.runtime.plant),
             ("runtime.controller", &self.runtime.controller),
             ("runtime.logger", &self.runtime.logger),
         ] {
             process.validate().map_err(|e| invalid(section, e))?;
+        }
+        Ok(())
+    }
+
+    /// The rules between keys of different sections: the loops' timeouts against the period (a
+    /// timeout shorter than two periods fires between two healthy samples), and the catch-up
+    /// bound against the sensor timeout (a gap the watchdog still calls fresh must not be refused
+    /// as a jump of the tick).
+    fn validate_across_sections(&self, origin: &str) -> Result<(), ConfigError> {
+        let period_s = self.timing.period_s;
+        let min_timeout_s = MIN_TIMEOUT_PERIODS * period_s;
+        let too_short = |key: &str, value: f64| ConfigError::Invalid {
+            origin: origin.to_owned(),
+            key: key.to_owned(),
+            value,
+            allowed: format!(
+                "a timeout >= {MIN_TIMEOUT_PERIODS} x timing.period_s = {} s",
+                shown_value(min_timeout_s)
+            ),
+        };
+        let sensor_timeout_s = self.controller.sensor_watchdog.sensor_timeout_s;
+        if sensor_timeout_s < min_timeout_s {
+            return Err(too_short(
+                "controller.sensor_watchdog.sensor_timeout_s",
+                sensor_timeout_s,
+            ));
+        }
+        let command_timeout_s = self.plant.watchdog.command_timeout_s;
+        if command_timeout_s < min_timeout_s {
+            return Err(too_short(
+                "plant.watchdog.command_timeout_s",
+                command_timeout_s,
+            ));
+        }
+        let catch_up_s = self.controller.max_catch_up_ticks as f64 * period_s;
+        if catch_up_s < sensor_timeout_s {
+            let min_ticks = (sensor_timeout_s / period_s).ceil();
+            return Err(ConfigError::Invalid {
+                origin: origin.to_owned(),
+                key: "controller.max_catch_up_ticks".to_owned(),
+                value: self.controller.max_catch_up_ticks as f64,
+                allowed: format!(
+                    "at least controller.sensor_watchdog.sensor_timeout_s / timing.period_s = {} ticks",
+                    shown_value(min_ticks)
+                ),
+            });
         }
         Ok(())
     }
@@ -541,7 +651,7 @@ impl Scenario {
             });
         }
         ParameterError::check_positive("startup_timeout_s", r.startup_timeout_s)?;
-        if !(16..=1 << 20).contains(&r.logger_buffer_samples) {
+        if !(16..=MAX_LOGGER_BUFFER_SAMPLES).contains(&r.logger_buffer_samples) {
             return Err(ParameterError {
                 field: "logger_buffer_samples",
                 value: r.logger_buffer_samples as f64,

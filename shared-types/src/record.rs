@@ -84,3 +84,53 @@ impl TrajectoryRow {
         }
     }
 }
+
+/// Whether a run tracked, as its `summary.json` says it (`tracking`): `tracked` if every step's
+/// output was the control law's; `partly` if some were the safe output but the run ended
+/// tracking; `lost` if its last step was the safe output for want of a usable measurement (not a
+/// hold during the plant's safe stop: [`step_lost_tracking`]); `never` if no step tracked. For
+/// `lost` and `never` the run's figures mean nothing: its IAE and final pose error are written
+/// as null, never as a perfect zero, and `wmr-stack` exits non-zero.
+pub fn tracking_verdict(steps: u64, tracked_steps: u64, ended_lost: bool) -> &'static str {
+    if tracked_steps == 0 {
+        "never"
+    } else if ended_lost {
+        "lost"
+    } else if tracked_steps < steps {
+        "partly"
+    } else {
+        "tracked"
+    }
+}
+
+/// Whether the figures of a run with this verdict (IAE, final pose error) are meaningful.
+pub fn verdict_has_figures(verdict: &str) -> bool {
+    matches!(verdict, "tracked" | "partly")
+}
+
+/// Whether a step with these controller flags gave the safe output for want of a usable
+/// measurement (stale, refused or non-finite input, an invalid tick), as opposed to tracking or
+/// holding while the plant is in safe stop.
+pub fn step_lost_tracking(flags: u32) -> bool {
+    use crate::controller_flags::{PLANT_STOPPED, SAFE_OUTPUT};
+    flags & SAFE_OUTPUT != 0 && flags & PLANT_STOPPED == 0
+}
+
+#[cfg(test)]
+mod tracking_tests {
+    use super::{step_lost_tracking, tracking_verdict, verdict_has_figures};
+    use crate::controller_flags::{PLANT_STOPPED, SAFE_OUTPUT, SENSOR_STALE};
+
+    #[test]
+    fn a_run_is_judged_by_its_tracked_steps_and_how_it_ended() {
+        assert_eq!(tracking_verdict(0, 0, false), "never");
+        assert_eq!(tracking_verdict(40, 0, true), "never");
+        assert_eq!(tracking_verdict(40, 1, true), "lost");
+        assert_eq!(tracking_verdict(40, 39, false), "partly");
+        assert_eq!(tracking_verdict(40, 40, false), "tracked");
+        assert!(verdict_has_figures("partly") && !verdict_has_figures("lost"));
+        assert!(step_lost_tracking(SAFE_OUTPUT | SENSOR_STALE));
+        assert!(!step_lost_tracking(SAFE_OUTPUT | PLANT_STOPPED));
+        assert!(!step_lost_tracking(0));
+    }
+}

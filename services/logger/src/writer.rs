@@ -24,7 +24,9 @@ use hdrhistogram::serialization::{Deserializer, V2DeflateSerializer};
 use serde::{Deserialize, Serialize};
 use wmr_runtime::ProcessSetup;
 use wmr_runtime::histogram::{HistogramSummary, LatencyHistogram};
-use wmr_shared_types::record::TrajectoryRow;
+use wmr_shared_types::record::{
+    TrajectoryRow, step_lost_tracking, tracking_verdict, verdict_has_figures,
+};
 use wmr_shared_types::{
     ControllerTelemetry, Event, EventKind, HISTOGRAM_NAMES, HistogramSnapshot, ProcessId,
     SensorSample, controller_flags,
@@ -149,7 +151,14 @@ struct Accumulated {
     dropped_by_recorders: BTreeMap<String, u64>,
     iae: [f64; 2],
     steps: u64,
+    /// Steps whose output was the control law's (not the safe output).
+    #[serde(default)]
+    tracked_steps: u64,
+    /// The pose error of the last tracked step.
     final_pose_error: [f64; 3],
+    /// The last step was the safe output for want of a usable measurement.
+    #[serde(default)]
+    ended_lost: bool,
     max_abs_voltage_v: f64,
     safe_output_ticks: u64,
     stale_output_steps: u64,
@@ -192,7 +201,14 @@ struct Summary<'a> {
     instance: &'a str,
     duration_s: f64,
     steps: u64,
+    /// Steps whose output was the control law's, not the safe output.
+    tracked_steps: u64,
+    /// `tracked`, `partly`, `lost` or `never` ([`tracking_verdict`]; for `lost` and `never`,
+    /// `iae` and `final_pose_error` are null, not a perfect zero).
+    tracking: &'static str,
+    /// IAE over the tracked steps; null unless the run tracked (`tracking` above).
     iae: [f64; 2],
+    /// Pose error of the last tracked step; null unless the run tracked.
     final_pose_error: [f64; 3],
     max_abs_voltage_v: f64,
     histograms: BTreeMap<&'static str, HistogramSummary>,
@@ -571,14 +587,22 @@ impl Writer {
             ("events", sum(&t.events)),
             ("histograms", sum(&t.histograms)),
         ];
+        let tracking = tracking_verdict(acc.steps, acc.tracked_steps, acc.ended_lost);
+        let has_figures = verdict_has_figures(tracking);
         let summary = Summary {
             mode: self.mode,
             scenario: &self.scenario,
             instance: &self.instance,
             duration_s: acc.steps as f64 * self.period_s,
             steps: acc.steps,
-            iae: acc.iae,
-            final_pose_error: acc.final_pose_error,
+            tracked_steps: acc.tracked_steps,
+            tracking,
+            iae: if has_figures { acc.iae } else { [f64::NAN; 2] },
+            final_pose_error: if has_figures {
+                acc.final_pose_error
+            } else {
+                [f64::NAN; 3]
+            },
             max_abs_voltage_v: acc.max_abs_voltage_v,
             histograms: HISTOGRAM_NAMES
                 .iter()
@@ -632,8 +656,11 @@ fn record_controller(acc: &mut Accumulated, t: &ControllerTelemetry, period_s: f
     }
     if t.mode & controller_flags::SAFE_OUTPUT != 0 {
         acc.safe_output_ticks += 1;
+    } else {
+        acc.tracked_steps += 1;
+        acc.final_pose_error = t.pose_error;
     }
-    acc.final_pose_error = t.pose_error;
+    acc.ended_lost = step_lost_tracking(t.mode);
     acc.controller_deadline_misses = t.timing.deadline_misses_total;
     acc.controller_overruns = t.timing.overruns_total;
 }

@@ -17,10 +17,20 @@ pub use watchdog::{
     CommandWatchdog, RearmRefusal, SafeStopLaw, WatchdogConfig, WatchdogState, WatchdogTransition,
 };
 
+/// A rejected value as an error shows it: whole numbers as they are written (`-4`), others in
+/// the shortest form that reads back (`1e-300`, `1e300`, not three hundred digits), `NaN`, `inf`.
+pub fn shown_value(value: f64) -> String {
+    if value.is_finite() && value.fract() == 0.0 && value.abs() < 1e15 {
+        format!("{value}")
+    } else {
+        format!("{value:?}")
+    }
+}
+
 /// A parameter outside its allowed range. `field` is the parameter's name (the TOML key of the
 /// section it belongs to), `value` the rejected value and `allowed` what would be accepted.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
-#[error("{field} = {value} is not allowed: expected {allowed}")]
+#[error("{field} = {} is not allowed: expected {allowed}", shown_value(*.value))]
 pub struct ParameterError {
     /// Name of the rejected parameter.
     pub field: &'static str,

@@ -23,7 +23,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use anyhow::Context;
-use wmr_config::{Scenario, StackMode};
+use wmr_config::{MAX_LOGGER_BUFFER_SAMPLES, Scenario, StackMode, TimingConfig};
 
 pub use clock::{
     OverrunEpisode, OverrunMonitor, PeriodicTimer, Wake, monotonic_ns, sleep_until_ns,
@@ -110,6 +110,9 @@ impl ProcessSetup {
     }
 }
 
+/// Samples a lockstep run's logger buffers beyond one per tick.
+const LOCKSTEP_BUFFER_SLACK: usize = 64;
+
 impl ProcessArgs {
     /// Loads the scenario and checks every argument; errors name the argument and the value.
     pub fn resolve(&self) -> anyhow::Result<ProcessSetup> {
@@ -125,10 +128,8 @@ impl ProcessArgs {
         let instance = Instance::new(&self.instance).context("--instance")?;
         let mode = self.mode.unwrap_or(scenario.runtime.mode);
         let duration_s = self.duration.unwrap_or(scenario.timing.duration_s);
-        if !(duration_s.is_finite() && duration_s >= 0.0) {
-            anyhow::bail!(
-                "--duration = {duration_s} is not allowed: expected seconds >= 0 (0: until SIGINT/SIGTERM)"
-            );
+        if duration_s != 0.0 {
+            TimingConfig::check_duration("--duration", duration_s)?;
         }
         let ticks = (duration_s > 0.0).then(|| scenario.timing.ticks(duration_s).max(1));
         if mode == StackMode::Lockstep && ticks.is_none() {
@@ -137,7 +138,14 @@ impl ProcessArgs {
         // Lockstep runs must log every sample: size the logger's buffer to the whole run.
         let logger_buffer_samples = match (mode, ticks) {
             (StackMode::Lockstep, Some(ticks)) => {
-                (ticks as usize + 64).max(scenario.runtime.logger_buffer_samples)
+                let max_ticks = (MAX_LOGGER_BUFFER_SAMPLES - LOCKSTEP_BUFFER_SLACK) as u64;
+                if ticks > max_ticks {
+                    anyhow::bail!(
+                        "--duration = {duration_s} s is not allowed in lockstep mode: expected at most {} s ({max_ticks} ticks: the logger buffers a lockstep run whole)",
+                        max_ticks as f64 * scenario.timing.period_s
+                    );
+                }
+                (ticks as usize + LOCKSTEP_BUFFER_SLACK).max(scenario.runtime.logger_buffer_samples)
             }
             _ => scenario.runtime.logger_buffer_samples,
         };

@@ -99,6 +99,30 @@ pub fn parse_duration(text: &str) -> Result<Duration, String> {
     Ok(Duration::from_secs_f64(seconds))
 }
 
+/// `--for-ticks` / `--ticks`: iterations one fault request lasts, 1 to
+/// [`wmr_runtime::requests::MAX_FAULT_TICKS`] (what the loops accept).
+pub fn parse_fault_ticks(text: &str) -> Result<u64, String> {
+    let max = wmr_runtime::requests::MAX_FAULT_TICKS;
+    text.trim()
+        .parse::<u64>()
+        .ok()
+        .filter(|ticks| (1..=max).contains(ticks))
+        .ok_or_else(|| format!("`{text}`: expected a whole number of ticks from 1 to {max}"))
+}
+
+/// `--by`: extra compute time per delayed iteration, above 0 and at most
+/// [`wmr_runtime::requests::MAX_DELAY_NS`] (100 ms, what the loops accept).
+pub fn parse_delay(text: &str) -> Result<Duration, String> {
+    let delay = parse_duration(text)?;
+    let max = Duration::from_nanos(wmr_runtime::requests::MAX_DELAY_NS);
+    if delay.is_zero() || delay > max {
+        return Err(format!(
+            "`{text}`: expected a delay above 0 and at most {max:?} per iteration"
+        ));
+    }
+    Ok(delay)
+}
+
 /// The pids of `wmr-<process>` processes started with `--instance <instance>` (from /proc).
 pub fn find_pids(instance: &str, process: Target) -> anyhow::Result<Vec<libc::pid_t>> {
     let binary = format!("wmr-{}", process.name());
@@ -315,6 +339,24 @@ mod tests {
         assert!(parse_duration("5h").unwrap_err().contains("`h`"));
         assert!(parse_duration("x ms").unwrap_err().contains("not a number"));
         assert!(parse_duration("-1s").unwrap_err().contains("from 0"));
+    }
+
+    #[test]
+    fn fault_lengths_and_delays_are_range_checked_before_sending() {
+        assert_eq!(parse_fault_ticks("5"), Ok(5));
+        assert_eq!(parse_fault_ticks("1000000"), Ok(1_000_000));
+        for bad in ["0", "99999999999", "-3", "ten"] {
+            let err = parse_fault_ticks(bad).unwrap_err();
+            assert!(
+                err.contains(bad) && err.contains("from 1 to 1000000"),
+                "{err}"
+            );
+        }
+        assert_eq!(parse_delay("1.5ms"), Ok(Duration::from_micros(1500)));
+        for bad in ["10s", "0ms", "101ms"] {
+            let err = parse_delay(bad).unwrap_err();
+            assert!(err.contains(bad) && err.contains("at most 100ms"), "{err}");
+        }
     }
 
     #[test]

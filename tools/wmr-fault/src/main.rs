@@ -18,7 +18,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use inject::{CorruptionMode, Target, parse_duration};
+use inject::{CorruptionMode, Target, parse_delay, parse_duration, parse_fault_ticks};
 use wmr_runtime::{Instance, exit_on_error};
 
 /// Fault injection for the wmr-rt stack.
@@ -63,19 +63,19 @@ enum Commands {
     Delay {
         /// plant or controller.
         process: Target,
-        /// Iterations delayed.
-        #[arg(long)]
+        /// Iterations delayed (1 to 1000000).
+        #[arg(long, value_parser = parse_fault_ticks)]
         for_ticks: u64,
-        /// Extra time per iteration (e.g. 1.5ms).
-        #[arg(long, value_parser = parse_duration)]
+        /// Extra time per iteration (e.g. 1.5ms; above 0, at most 100ms).
+        #[arg(long, value_parser = parse_delay)]
         by: Duration,
     },
     /// Corrupted sensor samples or commands (needs fault injection enabled).
     Corrupt {
         /// The stream: sensor (published by the plant) or command (by the controller).
         stream: Stream,
-        /// Samples corrupted.
-        #[arg(long)]
+        /// Samples corrupted (1 to 1000000).
+        #[arg(long, value_parser = parse_fault_ticks)]
         ticks: u64,
         /// nan, out-of-range (the values), seq-backwards or future-stamp (the header).
         #[arg(long, value_enum, default_value = "nan")]

@@ -3,14 +3,16 @@
 //! numbers, bit for bit; the real-time stack's lockstep mode must reproduce them.
 
 use std::path::Path;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use serde::Serialize;
-use wmr_config::Scenario;
+use wmr_config::{Scenario, TimingConfig};
 use wmr_controller::ControlOutput;
 use wmr_plant::PlantState;
-use wmr_shared_types::record::TrajectoryRow;
+use wmr_shared_types::record::{
+    TrajectoryRow, step_lost_tracking, tracking_verdict, verdict_has_figures,
+};
 use wmr_shared_types::{ControllerTelemetry, controller_flags};
 
 /// Figures of one closed-loop run, written as `summary.json`.
@@ -26,17 +28,22 @@ pub struct Summary {
     pub period_s: f64,
     /// Controller steps taken (one per tick, rows of `trajectory.csv`).
     pub steps: u64,
+    /// Steps whose output was the control law's, not the safe output.
+    pub tracked_steps: u64,
+    /// `tracked`, `partly`, `lost` or `never` ([`tracking_verdict`]); for `lost` and `never`,
+    /// the IAE, ISE and final errors are NaN (null in `summary.json`), never a perfect zero.
+    pub tracking: &'static str,
     /// `IAE_i = h sum_k |e_v,i,k|` (paper eq. 25), `[m, rad]`.
     pub iae: [f64; 2],
     /// `ISE_i = h sum_k e_v,i,k^2`.
     pub ise: [f64; 2],
     /// Largest `|u_r|` or `|u_l|` over the run, V.
     pub max_abs_voltage_v: f64,
-    /// Pose error `[e_x_m, e_y_m, e_phi_rad]` at the last tick.
+    /// Pose error `[e_x_m, e_y_m, e_phi_rad]` at the last tracked tick.
     pub final_pose_error: [f64; 3],
-    /// Velocity error `e_v` at the last tick `[m/s, rad/s]`.
+    /// Velocity error `e_v` at the last tracked tick `[m/s, rad/s]`.
     pub final_velocity_error: [f64; 2],
-    /// Eq. 11's `V0` at the last tick.
+    /// Eq. 11's `V0` at the last tracked tick.
     pub final_v0: f64,
     /// Largest `|e_x|, |e_y|, |e_phi|` over the second half of the run.
     pub max_abs_pose_error_second_half: [f64; 3],
@@ -63,6 +70,10 @@ pub struct SimRun {
     pub summary: Summary,
 }
 
+/// Rows the streaming simulator computes before handing them on (and the most it keeps in
+/// memory): 65536 rows, about 10 MB.
+pub const CHUNK_ROWS: usize = 1 << 16;
+
 /// The row for tick `tick`: the state before `u_k` and the controller's output from it, built
 /// through the same telemetry record the real-time controller publishes (so that a lockstep run
 /// of the processes and this simulator write identical rows).
@@ -77,12 +88,39 @@ pub fn trajectory_row(
     TrajectoryRow::from_telemetry(&telemetry, period_s)
 }
 
-/// Runs the closed loop of `scenario` for `duration_s` (rounded to whole ticks).
+/// Runs the closed loop of `scenario` for `duration_s` (rounded to whole ticks) and keeps every
+/// row in memory (for tests and analysis; [`simulate_to_dir`] streams a run of any allowed length
+/// to disk). Refused when the rows would not fit in memory.
 pub fn simulate(scenario: &Scenario, duration_s: f64) -> anyhow::Result<SimRun> {
-    anyhow::ensure!(
-        duration_s.is_finite() && duration_s > 0.0,
-        "duration = {duration_s} s is not allowed: expected a finite number of seconds > 0"
-    );
+    let steps = checked_steps(scenario, duration_s)?;
+    let mut rows = Vec::new();
+    let bytes = steps as f64 * std::mem::size_of::<TrajectoryRow>() as f64;
+    usize::try_from(steps)
+        .ok()
+        .and_then(|n| rows.try_reserve_exact(n).ok())
+        .with_context(|| {
+            format!(
+                "duration = {duration_s} s: keeping {steps} rows in memory needs {:.1} GB; stream it to disk instead (wmr-sim --out DIR)",
+                bytes / 1e9
+            )
+        })?;
+    let summary = simulate_streaming(scenario, duration_s, |chunk| {
+        rows.extend_from_slice(chunk);
+        Ok(())
+    })?;
+    Ok(SimRun { rows, summary })
+}
+
+/// Runs the closed loop and hands the rows on in order, [`CHUNK_ROWS`] at a time, to `on_rows`
+/// (which may write them out): memory stays bounded whatever the duration. `wall_time_s` counts
+/// the simulation alone, not `on_rows`. The duration must be allowed by
+/// [`TimingConfig::check_duration`] (at most [`wmr_config::MAX_DURATION_S`]).
+pub fn simulate_streaming(
+    scenario: &Scenario,
+    duration_s: f64,
+    mut on_rows: impl FnMut(&[TrajectoryRow]) -> anyhow::Result<()>,
+) -> anyhow::Result<Summary> {
+    let steps = checked_steps(scenario, duration_s)?;
     let mut plant = scenario
         .build_plant()
         .with_context(|| format!("building the plant of scenario {}", scenario.name))?;
@@ -90,27 +128,52 @@ pub fn simulate(scenario: &Scenario, duration_s: f64) -> anyhow::Result<SimRun> 
         .build_controller()
         .with_context(|| format!("building the controller of scenario {}", scenario.name))?;
     let h = scenario.timing.period_s;
+    let chunk_len = usize::try_from(steps).map_or(CHUNK_ROWS, |n| n.min(CHUNK_ROWS));
+    let mut chunk = Vec::with_capacity(chunk_len);
+    let mut figures = Figures::new(steps);
+    let mut last_output = ControlOutput::default();
+    let mut last_tracked = None;
+    let mut wall_time = Duration::ZERO;
+    let mut k = 0;
+    while k < steps {
+        let end = steps.min(k + CHUNK_ROWS as u64);
+        let start = Instant::now();
+        for tick in k..end {
+            let state = plant.state();
+            last_output = controller.step(tick, state.pose, state.velocity);
+            figures.counts.add(last_output.flags);
+            if last_output.flags & controller_flags::SAFE_OUTPUT == 0 {
+                last_tracked = Some(last_output);
+            }
+            chunk.push(trajectory_row(tick, h, &state, &last_output));
+            plant.advance(last_output.voltage_v, 1);
+        }
+        wall_time += start.elapsed();
+        for row in &chunk {
+            figures.add(row, h);
+        }
+        on_rows(&chunk)?;
+        chunk.clear();
+        k = end;
+    }
+    Ok(figures.summary(
+        scenario,
+        last_tracked.as_ref(),
+        step_lost_tracking(last_output.flags),
+        wall_time.as_secs_f64(),
+    ))
+}
+
+/// Ticks of a run of `duration_s`: refused beyond [`wmr_config::MAX_DURATION_S`] or below one
+/// period.
+fn checked_steps(scenario: &Scenario, duration_s: f64) -> anyhow::Result<u64> {
+    TimingConfig::check_duration("duration", duration_s)?;
     let steps = scenario.timing.ticks(duration_s);
     anyhow::ensure!(
         steps > 0,
         "duration = {duration_s} s is shorter than one period"
     );
-    let capacity = usize::try_from(steps).context("duration too long for this machine")?;
-    let mut rows = Vec::with_capacity(capacity);
-    let mut last_output = ControlOutput::default();
-    let mut counts = FlagCounts::default();
-
-    let start = Instant::now();
-    for k in 0..steps {
-        let state = plant.state();
-        last_output = controller.step(k, state.pose, state.velocity);
-        counts.add(last_output.flags);
-        rows.push(trajectory_row(k, h, &state, &last_output));
-        plant.advance(last_output.voltage_v, 1);
-    }
-    let wall_time_s = start.elapsed().as_secs_f64();
-    let summary = summarise(scenario, &rows, &last_output, counts, wall_time_s);
-    Ok(SimRun { rows, summary })
+    Ok(steps)
 }
 
 /// How many ticks carried each flag of interest.
@@ -127,66 +190,149 @@ impl FlagCounts {
     }
 }
 
-fn summarise(
-    scenario: &Scenario,
-    rows: &[TrajectoryRow],
-    last: &ControlOutput,
+/// The running figures of a run, row by row, in tick order.
+struct Figures {
+    steps: u64,
+    seen: u64,
     counts: FlagCounts,
-    wall_time_s: f64,
-) -> Summary {
-    let h = scenario.timing.period_s;
-    let steps = rows.len() as u64;
-    let duration_s = steps as f64 * h;
-    let mut iae = [0.0; 2];
-    let mut ise = [0.0; 2];
-    let mut variation = [0.0; 2];
-    let mut max_abs_voltage_v: f64 = 0.0;
-    let mut max_second_half = [0.0f64; 3];
-    for (k, row) in rows.iter().enumerate() {
+    iae: [f64; 2],
+    ise: [f64; 2],
+    variation: [f64; 2],
+    max_abs_voltage_v: f64,
+    max_second_half: [f64; 3],
+    previous_voltage_v: Option<[f64; 2]>,
+}
+
+impl Figures {
+    fn new(steps: u64) -> Self {
+        Self {
+            steps,
+            seen: 0,
+            counts: FlagCounts::default(),
+            iae: [0.0; 2],
+            ise: [0.0; 2],
+            variation: [0.0; 2],
+            max_abs_voltage_v: 0.0,
+            max_second_half: [0.0; 3],
+            previous_voltage_v: None,
+        }
+    }
+
+    fn add(&mut self, row: &TrajectoryRow, h: f64) {
         let e_v = [row.v_c - row.v, row.w_c - row.w];
-        for i in 0..2 {
-            iae[i] += h * e_v[i].abs();
-            ise[i] += h * e_v[i] * e_v[i];
+        for (i, e) in e_v.into_iter().enumerate() {
+            self.iae[i] += h * e.abs();
+            self.ise[i] += h * e * e;
         }
-        max_abs_voltage_v = max_abs_voltage_v.max(row.u_r.abs()).max(row.u_l.abs());
-        if k > 0 {
-            let previous = &rows[k - 1];
-            variation[0] += (row.u_r - previous.u_r).abs();
-            variation[1] += (row.u_l - previous.u_l).abs();
+        self.max_abs_voltage_v = self.max_abs_voltage_v.max(row.u_r.abs()).max(row.u_l.abs());
+        if let Some([u_r, u_l]) = self.previous_voltage_v {
+            self.variation[0] += (row.u_r - u_r).abs();
+            self.variation[1] += (row.u_l - u_l).abs();
         }
-        if 2 * k >= rows.len() {
-            for (m, e) in max_second_half
+        self.previous_voltage_v = Some([row.u_r, row.u_l]);
+        if 2 * self.seen >= self.steps {
+            for (m, e) in self
+                .max_second_half
                 .iter_mut()
                 .zip([row.e_x, row.e_y, row.e_phi])
             {
                 *m = m.max(e.abs());
             }
         }
+        self.seen += 1;
     }
-    let transitions = (steps.saturating_sub(1)).max(1) as f64;
-    Summary {
-        scenario: scenario.name.clone(),
-        law: scenario.controller.law.name().to_owned(),
-        duration_s,
-        period_s: h,
-        steps,
-        iae,
-        ise,
-        max_abs_voltage_v,
-        final_pose_error: last.kinematic.pose_error,
-        final_velocity_error: last.velocity_error,
-        final_v0: scenario
-            .controller
-            .kinematic_gains()
-            .lyapunov_v0(&last.kinematic.pose_error),
-        max_abs_pose_error_second_half: max_second_half,
-        chattering_v_per_s: [variation[0] / duration_s, variation[1] / duration_s],
-        chattering_index_v: [variation[0] / transitions, variation[1] / transitions],
-        safe_output_ticks: counts.safe_output,
-        saturated_ticks: counts.saturated,
-        wall_time_s,
-        real_time_factor: duration_s / wall_time_s.max(1e-12),
+
+    /// The figures; `last_tracked` is the output of the last step that was not the safe output,
+    /// `ended_lost` whether the last step lost tracking ([`step_lost_tracking`]).
+    fn summary(
+        &self,
+        scenario: &Scenario,
+        last_tracked: Option<&ControlOutput>,
+        ended_lost: bool,
+        wall_time_s: f64,
+    ) -> Summary {
+        let h = scenario.timing.period_s;
+        let steps = self.seen;
+        let duration_s = steps as f64 * h;
+        let transitions = (steps.saturating_sub(1)).max(1) as f64;
+        let tracked_steps = steps - self.counts.safe_output;
+        let tracking = tracking_verdict(steps, tracked_steps, ended_lost);
+        let figures = last_tracked.filter(|_| verdict_has_figures(tracking));
+        let if_tracked = |values: [f64; 2]| {
+            if figures.is_some() {
+                values
+            } else {
+                [f64::NAN; 2]
+            }
+        };
+        let pose_error = figures.map_or([f64::NAN; 3], |out| out.kinematic.pose_error);
+        Summary {
+            scenario: scenario.name.clone(),
+            law: scenario.controller.law.name().to_owned(),
+            duration_s,
+            period_s: h,
+            steps,
+            tracked_steps,
+            tracking,
+            iae: if_tracked(self.iae),
+            ise: if_tracked(self.ise),
+            max_abs_voltage_v: self.max_abs_voltage_v,
+            final_pose_error: pose_error,
+            final_velocity_error: figures.map_or([f64::NAN; 2], |out| out.velocity_error),
+            final_v0: scenario
+                .controller
+                .kinematic_gains()
+                .lyapunov_v0(&pose_error),
+            max_abs_pose_error_second_half: self.max_second_half,
+            chattering_v_per_s: [
+                self.variation[0] / duration_s,
+                self.variation[1] / duration_s,
+            ],
+            chattering_index_v: [
+                self.variation[0] / transitions,
+                self.variation[1] / transitions,
+            ],
+            safe_output_ticks: self.counts.safe_output,
+            saturated_ticks: self.counts.saturated,
+            wall_time_s,
+            real_time_factor: duration_s / wall_time_s.max(1e-12),
+        }
     }
+}
+
+/// Simulates `scenario` for `duration_s` and streams `trajectory.csv` into `dir` (created if
+/// needed) as it goes, then writes `summary.json`; memory stays bounded whatever the duration.
+pub fn simulate_to_dir(
+    scenario: &Scenario,
+    duration_s: f64,
+    dir: &Path,
+) -> anyhow::Result<Summary> {
+    std::fs::create_dir_all(dir)
+        .with_context(|| format!("creating run directory {}", dir.display()))?;
+    let csv_path = dir.join("trajectory.csv");
+    let mut writer = csv::Writer::from_path(&csv_path)
+        .with_context(|| format!("creating {}", csv_path.display()))?;
+    let summary = simulate_streaming(scenario, duration_s, |rows| {
+        for row in rows {
+            writer
+                .serialize(row)
+                .with_context(|| format!("writing {}", csv_path.display()))?;
+        }
+        Ok(())
+    })
+    .with_context(|| format!("simulating scenario {}", scenario.name))?;
+    writer
+        .flush()
+        .with_context(|| format!("writing {}", csv_path.display()))?;
+    write_summary(&summary, dir)?;
+    Ok(summary)
+}
+
+fn write_summary(summary: &Summary, dir: &Path) -> anyhow::Result<()> {
+    let json_path = dir.join("summary.json");
+    let json = serde_json::to_string_pretty(summary).context("encoding summary.json")?;
+    std::fs::write(&json_path, json + "\n")
+        .with_context(|| format!("writing {}", json_path.display()))
 }
 
 /// Writes `trajectory.csv` and `summary.json` into `dir` (created if needed).
@@ -204,9 +350,43 @@ pub fn write_run(run: &SimRun, dir: &Path) -> anyhow::Result<()> {
     writer
         .flush()
         .with_context(|| format!("writing {}", csv_path.display()))?;
-    let json_path = dir.join("summary.json");
-    let json = serde_json::to_string_pretty(&run.summary).context("encoding summary.json")?;
-    std::fs::write(&json_path, json + "\n")
-        .with_context(|| format!("writing {}", json_path.display()))?;
-    Ok(())
+    write_summary(&run.summary, dir)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn streaming_to_disk_gives_the_rows_and_figures_of_the_run_in_memory() {
+        // Longer than one chunk, so that rows cross a chunk boundary.
+        let scenario = Scenario::default_scenario().unwrap();
+        let duration_s = 1.5 * CHUNK_ROWS as f64 * scenario.timing.period_s;
+        let run = simulate(&scenario, duration_s).unwrap();
+        assert!(run.rows.len() > CHUNK_ROWS);
+        let in_memory = tempfile::tempdir().unwrap();
+        write_run(&run, in_memory.path()).unwrap();
+        let streamed = tempfile::tempdir().unwrap();
+        let summary = simulate_to_dir(&scenario, duration_s, streamed.path()).unwrap();
+        let csv = |dir: &Path| std::fs::read(dir.join("trajectory.csv")).unwrap();
+        assert!(
+            csv(in_memory.path()) == csv(streamed.path()),
+            "trajectory.csv differs"
+        );
+        let timeless = |s: &Summary| Summary {
+            wall_time_s: 0.0,
+            real_time_factor: 0.0,
+            ..s.clone()
+        };
+        assert_eq!(timeless(&summary), timeless(&run.summary));
+    }
+
+    #[test]
+    fn durations_beyond_the_maximum_are_refused_before_anything_runs() {
+        let scenario = Scenario::default_scenario().unwrap();
+        for duration_s in [1e300, 2.0 * wmr_config::MAX_DURATION_S, f64::INFINITY, 0.0] {
+            let err = simulate_streaming(&scenario, duration_s, |_| Ok(())).unwrap_err();
+            assert!(err.to_string().contains("at most 1e6"), "{err}");
+        }
+    }
 }

@@ -6,7 +6,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
-use wmr_config::Scenario;
+use wmr_config::{Scenario, TimingConfig};
 use wmr_controller::DynamicLaw;
 
 /// Deterministic offline closed-loop simulator of the wmr-rt robot and controller.
@@ -19,7 +19,8 @@ struct Args {
     /// Scenario file (TOML; keys documented in config/README.md).
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Simulated time, s (default: the scenario's timing.duration_s).
+    /// Simulated time, s (default: the scenario's timing.duration_s; at most 1e6: rows are streamed
+    /// to trajectory.csv, never kept in memory).
     #[arg(long, allow_negative_numbers = true)]
     duration: Option<f64>,
     /// Run directory (default: runs/sim/<scenario>-<law>).
@@ -84,9 +85,7 @@ fn run() -> anyhow::Result<()> {
         scenario.controller.law = law.into();
     }
     let duration_s = args.duration.unwrap_or(scenario.timing.duration_s);
-    if !(duration_s.is_finite() && duration_s > 0.0) {
-        anyhow::bail!("--duration = {duration_s} is not allowed: expected a number of seconds > 0");
-    }
+    TimingConfig::check_duration("--duration", duration_s)?;
     let out = args.out.clone().unwrap_or_else(|| {
         PathBuf::from("runs/sim").join(format!(
             "{}-{}",
@@ -95,14 +94,12 @@ fn run() -> anyhow::Result<()> {
         ))
     });
     tracing::info!(scenario = %scenario, duration_s, "simulating");
-    let run = wmr_sim::simulate(&scenario, duration_s)
-        .with_context(|| format!("simulating scenario {}", scenario.name))?;
-    wmr_sim::write_run(&run, &out)?;
+    let summary = wmr_sim::simulate_to_dir(&scenario, duration_s, &out)?;
     let mut ran = scenario.clone();
     ran.timing.duration_s = duration_s;
     wmr_report::record_run_context(&out, &ran.to_toml_string()?)?;
     if !args.quiet {
-        let s = &run.summary;
+        let s = &summary;
         println!(
             "wmr-sim: scenario {} ({} law), {} s, {} steps",
             s.scenario, s.law, s.duration_s, s.steps

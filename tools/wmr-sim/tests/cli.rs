@@ -106,6 +106,18 @@ fn bad_arguments_give_clear_errors() {
         "{stderr}"
     );
 
+    // Beyond the documented maximum: a one-line refusal, not a panic or a 160 TB allocation.
+    for huge in ["1e300", "1e9", "1000001"] {
+        let output = wmr_sim(&["--duration", huge, "--out", "/nonexistent/never-written"]);
+        assert_eq!(output.status.code(), Some(1), "{huge}");
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(
+            stderr.contains("--duration = ") && stderr.contains("at most 1e6"),
+            "{stderr}"
+        );
+        assert_eq!(stderr.lines().count(), 1, "{stderr}");
+    }
+
     let output = wmr_sim(&["--scenario", "nope"]);
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("unknown scenario `nope`"));
@@ -149,4 +161,39 @@ fn report_renders_the_tracking_figures_and_records_what_ran() {
         ],
     )
     .unwrap();
+}
+
+#[test]
+fn a_run_that_lost_tracking_has_no_perfect_score() {
+    // A disturbance of 1e300 makes the plant non-finite from the first step on: the controller
+    // tracks tick 0 only, then gives its safe output, and the summary must not show IAE [0, 0].
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("nan.toml");
+    std::fs::write(
+        &config,
+        "name = \"nan\"\n[[plant.disturbance]]\nkind = \"step\"\namplitude = [1e300, 1e300]\nstart_s = 0.0\nend_s = 10.0\n",
+    )
+    .unwrap();
+    let out = dir.path().join("run");
+    run_ok(
+        &out,
+        &["--config", config.to_str().unwrap(), "--duration", "0.5"],
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["tracking"], "lost", "{summary}");
+    assert_eq!(summary["tracked_steps"], 1);
+    assert!(
+        summary["iae"][0].is_null() && summary["iae"][1].is_null(),
+        "{summary}"
+    );
+    assert!(summary["final_pose_error"][0].is_null(), "{summary}");
+    // The paper scenario tracks every step.
+    let paper = dir.path().join("paper");
+    run_ok(&paper, &["--duration", "0.5"]);
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(paper.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary["tracking"], "tracked", "{summary}");
+    assert_eq!(summary["tracked_steps"], 500);
 }

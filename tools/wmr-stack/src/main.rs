@@ -142,7 +142,7 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
     let outcome = supervisor::supervise(&setup, &shutdown, &child)?;
     setup.instance.remove_dead_nodes()?;
     setup.instance.remove_segment_if_unused()?;
-    print_summary(&setup.run_dir)?;
+    let summary = print_summary(&setup.run_dir)?;
     if run_args.report {
         let rendered = wmr_report::render(&setup.run_dir, None)
             .with_context(|| format!("reporting {}", setup.run_dir.display()))?;
@@ -150,6 +150,21 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
     }
     if let Some(failure) = outcome.failure {
         anyhow::bail!("the stack did not run cleanly: {failure}");
+    }
+    if let Some(s) = summary
+        && let Some(tracking) = s["tracking"].as_str()
+        && !wmr_shared_types::record::verdict_has_figures(tracking)
+    {
+        anyhow::bail!(
+            "the controller {} tracking: {} of {} steps were the control law's, the run ended on its safe output (see events.jsonl)",
+            if tracking == "never" {
+                "never started"
+            } else {
+                "lost"
+            },
+            s["tracked_steps"],
+            s["steps"]
+        );
     }
     Ok(())
 }
@@ -305,11 +320,12 @@ fn rearm(args: &InstanceArgs) -> anyhow::Result<()> {
     }
 }
 
-fn print_summary(run_dir: &Path) -> anyhow::Result<()> {
+/// Prints the table of the run's `summary.json` and returns it (None if it is missing).
+fn print_summary(run_dir: &Path) -> anyhow::Result<Option<serde_json::Value>> {
     let path = run_dir.join("summary.json");
     let Ok(text) = std::fs::read_to_string(&path) else {
         println!("wmr-stack: no summary ({} missing)", path.display());
-        return Ok(());
+        return Ok(None);
     };
     let s: serde_json::Value =
         serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
@@ -319,6 +335,12 @@ fn print_summary(run_dir: &Path) -> anyhow::Result<()> {
         s["scenario"].as_str().unwrap_or("?"),
         s["instance"].as_str().unwrap_or("?"),
         s["duration_s"],
+        s["steps"]
+    );
+    println!(
+        "  tracking          {} ({} of {} steps the control law's)",
+        s["tracking"].as_str().unwrap_or("?"),
+        s["tracked_steps"],
         s["steps"]
     );
     println!("  IAE               {}", s["iae"]);
@@ -362,5 +384,5 @@ fn print_summary(run_dir: &Path) -> anyhow::Result<()> {
         }
     }
     println!("  files in          {}", run_dir.display());
-    Ok(())
+    Ok(Some(s))
 }

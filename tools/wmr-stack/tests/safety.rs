@@ -144,6 +144,20 @@ fn signal(pid: i32, signal: i32) {
     unsafe { libc::kill(pid, signal) };
 }
 
+/// Writes the `paper` scenario with `extra` TOML appended to `path`; returns `path`.
+fn paper_with(path: &Path, extra: &str) -> PathBuf {
+    let paper = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/paper.toml"),
+    )
+    .unwrap();
+    std::fs::write(path, format!("{paper}\n{extra}\n")).unwrap();
+    path.to_owned()
+}
+
+fn stderr_of(output: &Output) -> String {
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
 fn temp_dir() -> (tempfile::TempDir, PathBuf) {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
@@ -248,16 +262,10 @@ fn a_child_stopped_by_a_foreign_signal_is_a_failure() {
         "restarted by the on-failure policy"
     );
     // With `restart = never`, the same signal ends the run as a failure.
-    let scenario = out.with_file_name("never.toml");
-    let paper = std::fs::read_to_string(
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/paper.toml"),
-    )
-    .unwrap();
-    std::fs::write(
-        &scenario,
-        format!("{paper}\n[runtime.controller]\nrestart = \"never\"\n"),
-    )
-    .unwrap();
+    let scenario = paper_with(
+        &out.with_file_name("never.toml"),
+        "[runtime.controller]\nrestart = \"never\"",
+    );
     let out2 = out.with_file_name("never");
     let mut run = stack(&["run", "--instance", &name, "--duration", "6"])
         .arg("--config")
@@ -330,4 +338,89 @@ fn an_io_error_on_restart_falls_back_to_a_cold_restart() {
         started[1]["value"][0], 0.0,
         "cold, since the state could not be written"
     );
+}
+
+/// Case 12: a scenario whose timeouts cannot work with its period is refused by `check` (and by
+/// `run`, before anything starts), naming both keys; a run whose plant goes non-finite ends
+/// non-zero, and its summary says it lost tracking instead of showing a perfect IAE.
+#[test]
+fn inputs_that_cannot_work_are_refused_and_a_failed_run_never_looks_perfect() {
+    let _one = one_stack();
+    let name = instance("badinput");
+    let (_keep, out) = temp_dir();
+    let slow = out.with_file_name("slow.toml");
+    let paper = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/paper.toml"),
+    )
+    .unwrap();
+    std::fs::write(
+        &slow,
+        paper.replacen("period_s = 0.001", "period_s = 0.1", 1),
+    )
+    .unwrap();
+    let run = ["run", "--instance", &name, "--out", out.to_str().unwrap()];
+    for command in [&["check"][..], &run[..]] {
+        let output = stack(command).arg("--config").arg(&slow).output().unwrap();
+        assert!(!output.status.success(), "{command:?}");
+        let stderr = stderr_of(&output);
+        assert!(
+            stderr.contains("controller.sensor_watchdog.sensor_timeout_s")
+                && stderr.contains("timing.period_s"),
+            "{stderr}"
+        );
+    }
+    assert!(!out.exists(), "nothing written for a refused scenario");
+
+    let nan = paper_with(
+        &out.with_file_name("nan.toml"),
+        "[[plant.disturbance]]\nkind = \"step\"\namplitude = [1e300, 1e300]\nstart_s = 0.0\nend_s = 100.0",
+    );
+    let output = stack(&[
+        "run",
+        "--instance",
+        &name,
+        "--mode",
+        "lockstep",
+        "--duration",
+        "0.5",
+    ])
+    .arg("--config")
+    .arg(&nan)
+    .arg("--out")
+    .arg(&out)
+    .output()
+    .unwrap();
+    assert!(!output.status.success(), "a run that lost tracking fails");
+    let stderr = stderr_of(&output);
+    assert!(stderr.contains("lost tracking"), "{stderr}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["tracking"], "lost", "{summary}");
+    assert!(summary["iae"][0].is_null(), "no perfect score: {summary}");
+    assert!(summary["final_pose_error"][0].is_null(), "{summary}");
+    assert!(
+        summary["safe_output_ticks"].as_u64().unwrap() >= 490,
+        "{summary}"
+    );
+}
+
+/// Case 13: a duration beyond the documented maximum is refused in one line, before anything
+/// runs (no clamping, no overflowing buffer).
+#[test]
+fn durations_beyond_the_maximum_are_refused_in_one_line() {
+    let _one = one_stack();
+    let name = instance("duration");
+    let (_keep, out) = temp_dir();
+    for (mode, duration, expected) in [
+        ("realtime", "1e300", "at most 1e6"),
+        ("realtime", "1e9", "at most 1e6"),
+        ("lockstep", "2000", "at most 1048.512 s"),
+    ] {
+        let output = run_to_end(&name, &out, &["--mode", mode, "--duration", duration]);
+        assert!(!output.status.success(), "{mode} {duration}");
+        let stderr = stderr_of(&output);
+        assert!(stderr.contains(expected), "{stderr}");
+        assert_eq!(stderr.trim().lines().count(), 1, "one line: {stderr}");
+        assert!(!out.exists(), "nothing written");
+    }
 }

@@ -260,6 +260,13 @@ pub struct ProcessRtConfig {
     pub restart_backoff_s: f64,
     /// Largest back-off, s (>= restart_backoff_s). Default 2.
     pub restart_backoff_max_s: f64,
+    /// A child that makes no progress for this long is stalled (stopped, hung): the supervisor
+    /// reports `ProcessStalled`, kills it and restarts it by `restart`, s (0: never judged;
+    /// else 0.05 to 3600). Progress is a loop's samples (the plant's sensor samples in realtime
+    /// mode, the controller's telemetry while the plant publishes), and for every child not being
+    /// stopped (state T) in /proc. Default 2 (longer than the stalls the fault campaign injects
+    /// on purpose: those must be ridden out, not restarted).
+    pub stall_timeout_s: f64,
 }
 
 /// Writes a resolved priority so that it reads back the same: SCHED_OTHER (`None` once
@@ -281,6 +288,7 @@ impl Default for ProcessRtConfig {
             restart_window_s: 60.0,
             restart_backoff_s: 0.05,
             restart_backoff_max_s: 2.0,
+            stall_timeout_s: 2.0,
         }
     }
 }
@@ -313,6 +321,14 @@ impl ProcessRtConfig {
                 field: "restart_backoff_max_s",
                 value: self.restart_backoff_max_s,
                 allowed: "a finite number of seconds >= restart_backoff_s",
+            });
+        }
+        let stall = self.stall_timeout_s;
+        if !(stall == 0.0 || (0.05..=3600.0).contains(&stall)) {
+            return Err(ParameterError {
+                field: "stall_timeout_s",
+                value: stall,
+                allowed: "0 (never judged) or 0.05 to 3600 s",
             });
         }
         Ok(())

@@ -383,6 +383,18 @@ pub enum EventKind {
     /// increasing, 2 stamp from the future; `count`: refused so far by this process): once per
     /// episode, from the loop that refused them.
     InputRefused = 16,
+    /// The supervisor found a child stalled (`subject`; `count`: ms without progress; `value[0]`:
+    /// 1 when it was stopped, state T; `value[1]`: its `stall_timeout_s`): it kills it, and the
+    /// restart policy decides what follows.
+    ProcessStalled = 17,
+    /// The supervisor found the instance's shared memory or IPC files removed during the run
+    /// (`count`: files missing; `value[0]`: files expected): the processes can no longer connect,
+    /// so the stack stops, non-zero.
+    IpcLost = 18,
+    /// The logger cannot write its files (disk full, I/O error): from now on records are counted
+    /// as lost (`count`: records written so far; `value[0]`: the OS error number, `value[1]`:
+    /// plant time of the failure, s).
+    LogWriteFailed = 19,
 }
 
 /// Lateness of a wake-up that is reported as a [`EventKind::LateWakeup`] event, ns (10 ms).
@@ -408,6 +420,9 @@ impl EventKind {
             14 => Self::RequestRefused,
             15 => Self::LateWakeup,
             16 => Self::InputRefused,
+            17 => Self::ProcessStalled,
+            18 => Self::IpcLost,
+            19 => Self::LogWriteFailed,
             _ => return None,
         })
     }
@@ -781,7 +796,7 @@ mod tests {
             assert_eq!(ProcessId::from_raw(id as u32), Some(id));
         }
         assert_eq!(ProcessId::from_raw(0), None);
-        for raw in 1..=16 {
+        for raw in 1..=19 {
             assert_eq!(EventKind::from_raw(raw).map(|k| k as u32), Some(raw));
         }
         assert_eq!(EventKind::from_raw(99), None);

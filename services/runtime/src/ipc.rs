@@ -63,6 +63,9 @@ pub enum InstanceLockError {
         /// Its mode.
         mode: u32,
     },
+    /// The IPC directory that holds the lock is not safe to use.
+    #[error(transparent)]
+    Directory(#[from] OwnershipError),
     /// The lock file could not be created or locked.
     #[error("cannot lock {}: {source}", path.display())]
     Io {
@@ -79,29 +82,35 @@ pub struct Instance {
     name: String,
 }
 
-/// Directory of iceoryx2's node and service files: `$WMR_IPC_DIR`, else
-/// `/tmp/iceoryx2-wmr-<euid>/`. One per user: iceoryx2 creates its directories 0750 and its files
-/// 0400/0600 for their owner, so a directory shared by all users (iceoryx2's default
-/// `/tmp/iceoryx2/`) would belong to whoever used it first and lock every other user out.
-pub fn ipc_root_dir() -> String {
-    match std::env::var("WMR_IPC_DIR") {
-        Ok(dir) if !dir.is_empty() => {
-            if dir.ends_with('/') {
-                dir
-            } else {
-                format!("{dir}/")
-            }
-        }
-        // SAFETY: geteuid cannot fail.
-        _ => format!("/tmp/iceoryx2-wmr-{}/", unsafe { libc::geteuid() }),
-    }
-}
+pub use crate::ownership::ipc_root_dir;
+use crate::ownership::{self, OwnershipError};
 
-fn writable_by_us(meta: &std::fs::Metadata) -> bool {
-    use std::os::unix::fs::MetadataExt;
-    // SAFETY: geteuid cannot fail.
-    let euid = unsafe { libc::geteuid() };
-    euid == 0 || (meta.uid() == euid && meta.mode() & 0o200 != 0)
+/// Why a tool cannot talk to an instance.
+#[derive(Debug, thiserror::Error)]
+pub enum NotRunning {
+    /// No stack holds the instance's lock.
+    #[error("instance {instance} is not running (no stack holds {})", lock.display())]
+    NoStack {
+        /// The instance.
+        instance: String,
+        /// Its lock file.
+        lock: std::path::PathBuf,
+    },
+    /// The instance's shared memory belongs to another user: its stack runs under their account.
+    #[error(
+        "instance {instance} is not this user's: its shared memory belongs to uid {owner}{}; run \
+         this tool as that user (with the stack's WMR_IPC_DIR)",
+        ownership::user_name(*owner).map(|n| format!(" ({n})")).unwrap_or_default()
+    )]
+    OtherUser {
+        /// The instance.
+        instance: String,
+        /// The owner of its segments.
+        owner: u32,
+    },
+    /// The IPC directory or the lock file is not safe to use.
+    #[error(transparent)]
+    Unsafe(#[from] OwnershipError),
 }
 
 impl Instance {
@@ -141,6 +150,7 @@ impl Instance {
         let mut config = Config::default();
         config.global.prefix = FileName::new(self.file_prefix().as_bytes())
             .map_err(|e| anyhow::anyhow!("instance prefix is not a valid file name: {e:?}"))?;
+        ownership::prepare_ipc_root()?;
         let root = ipc_root_dir();
         let path = Path::new(root.as_bytes()).map_err(|e| {
             anyhow::anyhow!(
@@ -158,8 +168,12 @@ impl Instance {
     }
 
     /// An iceoryx2 node of this instance named after `process` (signals are left to the caller).
+    /// The IPC directory and the instance's shared-memory files are checked before (and the
+    /// files again after): a file another user created or can write is refused, naming it.
     pub fn node(&self, process: &str) -> anyhow::Result<Node<ipc::Service>> {
         let config = self.iceoryx_config()?;
+        let prefix = self.file_prefix();
+        ownership::check_instance_segments(&prefix)?;
         let name = NodeName::new(&format!("wmr-{process}"))
             .map_err(|e| anyhow::anyhow!("bad node name: {e:?}"))?;
         let node = NodeBuilder::new()
@@ -167,46 +181,57 @@ impl Instance {
             .name(&name)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
-            .map_err(|e| {
-                let root = ipc_root_dir();
-                let hint = match std::fs::metadata(&root) {
-                    Ok(meta) if !writable_by_us(&meta) => format!(
-                        ": {root} belongs to another user (iceoryx2 makes its files owner-only): \
-                         run as the user the stack runs as, or set WMR_IPC_DIR"
-                    ),
-                    _ => String::new(),
-                };
-                anyhow::anyhow!("cannot create iceoryx2 node for {process}: {e:?}{hint}")
-            })?;
-        self.restrict_global_segment();
+            .map_err(|e| anyhow::anyhow!("cannot create iceoryx2 node for {process}: {e:?}"))?;
+        // The node counter iceoryx2 just created (0666) is made ours alone; a file someone slipped
+        // in between the first check and iceoryx2's open is refused.
+        ownership::check_instance_segments(&prefix)?;
         Ok(node)
     }
 
-    /// iceoryx2 creates every file of an instance for its owner only (0600, services 0400), but
-    /// for the per-prefix node-id counter (`*.global_mgmt`, 0666, meant to be shared across
-    /// users). No other user can use an instance anyway, so the counter is made owner-only too:
-    /// otherwise any local user could overwrite it.
-    fn restrict_global_segment(&self) {
-        use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    /// The instance's lock file, `wmr_<instance>.lock` in [`ipc_root_dir`].
+    fn lock_path(&self) -> std::path::PathBuf {
+        std::path::PathBuf::from(ipc_root_dir())
+            .join(format!("{}.lock", self.file_prefix().trim_end_matches('_')))
+    }
+
+    /// For the tools that talk to a running stack (`wmr-stack rearm`, `wmr-fault`): Ok when a
+    /// stack holds the instance's lock; otherwise says why not (no stack, or the instance is
+    /// another user's), having created nothing (no directory, no node, no segment).
+    pub fn require_running(&self) -> Result<(), NotRunning> {
+        use std::os::unix::fs::MetadataExt;
         let prefix = self.file_prefix();
-        let Ok(entries) = std::fs::read_dir("/dev/shm") else {
-            return;
+        if let Some(owner) = ownership::foreign_owner_of_segments(&prefix) {
+            return Err(NotRunning::OtherUser {
+                instance: self.name.clone(),
+                owner,
+            });
+        }
+        let lock = self.lock_path();
+        let no_stack = || NotRunning::NoStack {
+            instance: self.name.clone(),
+            lock: lock.clone(),
         };
-        // SAFETY: geteuid cannot fail.
-        let euid = unsafe { libc::geteuid() };
-        for entry in entries.filter_map(Result::ok) {
-            let name = entry.file_name();
-            let name = name.to_string_lossy();
-            if name.starts_with(&prefix)
-                && name.ends_with(".global_mgmt")
-                && let Ok(meta) = entry.metadata()
-                && meta.uid() == euid
-                && meta.mode() & 0o077 != 0
-                && let Err(e) =
-                    std::fs::set_permissions(entry.path(), std::fs::Permissions::from_mode(0o600))
-            {
-                tracing::warn!(file = %name, "cannot make the node counter owner-only: {e}");
+        let Ok(file) = std::fs::File::open(&lock) else {
+            return Err(no_stack());
+        };
+        ownership::prepare_ipc_root()?;
+        let meta = file.metadata().map_err(|source| OwnershipError::Io {
+            path: lock.clone(),
+            source,
+        })?;
+        if meta.uid() != ownership::effective_uid() || meta.mode() & 0o022 != 0 {
+            return Err(OwnershipError::UnsafeFile {
+                path: lock.clone(),
+                owner: meta.uid(),
+                mode: meta.mode() & 0o7777,
             }
+            .into());
+        }
+        // A shared lock is refused while a stack holds the exclusive one; taken (for an instant),
+        // nobody runs the instance.
+        match file.try_lock_shared() {
+            Err(std::fs::TryLockError::WouldBlock) => Ok(()),
+            _ => Err(no_stack()),
         }
     }
 
@@ -239,19 +264,13 @@ impl Instance {
     pub fn lock(&self) -> Result<InstanceLock, InstanceLockError> {
         use std::io::{Read, Seek, Write};
         use std::os::fd::AsRawFd;
-        use std::os::unix::fs::{DirBuilderExt, MetadataExt, OpenOptionsExt};
-        let dir = ipc_root_dir();
-        let path = std::path::PathBuf::from(&dir)
-            .join(format!("{}.lock", self.file_prefix().trim_end_matches('_')));
+        use std::os::unix::fs::{MetadataExt, OpenOptionsExt};
+        let path = self.lock_path();
         let io = |e: std::io::Error| InstanceLockError::Io {
             path: path.clone(),
             source: e,
         };
-        std::fs::DirBuilder::new()
-            .recursive(true)
-            .mode(0o700)
-            .create(&dir)
-            .map_err(io)?;
+        ownership::prepare_ipc_root()?;
         let mut file = std::fs::OpenOptions::new()
             .read(true)
             .write(true)

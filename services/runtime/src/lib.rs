@@ -13,6 +13,7 @@ pub mod ipc;
 pub mod load;
 pub mod logging;
 pub mod machine;
+pub mod ownership;
 pub mod requests;
 pub mod restart;
 pub mod rt;

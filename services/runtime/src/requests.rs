@@ -275,6 +275,7 @@ pub fn send_request(
     request: Request,
     timeout: Duration,
 ) -> anyhow::Result<Answer> {
+    instance.require_running()?;
     let node = instance.node("tool")?;
     let answers = open_topic::<Event>(&node, instance, Topic::Events, qos)?
         .subscriber_builder()

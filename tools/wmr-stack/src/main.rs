@@ -151,9 +151,11 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
     if let Some(failure) = outcome.failure {
         anyhow::bail!("the stack did not run cleanly: {failure}");
     }
+    // A run stopped before its first step tracked nothing and lost nothing.
     if let Some(s) = summary
         && let Some(tracking) = s["tracking"].as_str()
         && !wmr_shared_types::record::verdict_has_figures(tracking)
+        && s["steps"].as_u64().is_some_and(|steps| steps > 0)
     {
         anyhow::bail!(
             "the controller {} tracking: {} of {} steps were the control law's, the run ended on its safe output (see events.jsonl)",

@@ -95,6 +95,116 @@ impl RestartTracker {
     }
 }
 
+/// Why a child is judged stalled.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Stall {
+    /// It has been stopped (state T) for this long.
+    Stopped(Duration),
+    /// It has published nothing for this long.
+    NoProgress(Duration),
+}
+
+impl Stall {
+    /// How long it made no progress.
+    pub fn duration(self) -> Duration {
+        match self {
+            Self::Stopped(d) | Self::NoProgress(d) => d,
+        }
+    }
+}
+
+/// Whether one child still makes progress (pure: the caller feeds it the clock, the samples and
+/// the /proc state; unit-tested).
+#[derive(Debug, Clone)]
+pub struct StallWatch {
+    /// None: never judged.
+    timeout: Option<Duration>,
+    /// Earliest time its progress is judged from (spawn + start-up time).
+    not_before: Instant,
+    last_progress: Option<Instant>,
+    /// Since when its progress may be judged (its input flows), None while it may not.
+    judged_since: Option<Instant>,
+    stopped_since: Option<Instant>,
+}
+
+impl StallWatch {
+    /// A watch for a child spawned at `now` that may take `startup` to publish its first sample.
+    pub fn new(timeout_s: f64, startup: Duration, now: Instant) -> Self {
+        Self {
+            timeout: (timeout_s > 0.0).then(|| Duration::from_secs_f64(timeout_s)),
+            not_before: now + startup,
+            last_progress: None,
+            judged_since: None,
+            stopped_since: None,
+        }
+    }
+
+    /// It published something at `now`.
+    pub fn progressed(&mut self, now: Instant) {
+        self.last_progress = Some(now);
+    }
+
+    /// Its /proc state at `now`: stopped (T) or not.
+    pub fn observe_stopped(&mut self, stopped: bool, now: Instant) {
+        if !stopped {
+            self.stopped_since = None;
+        } else if self.stopped_since.is_none() {
+            self.stopped_since = Some(now);
+        }
+    }
+
+    /// Whether it is stalled at `now`; `judge_progress`: whether its progress may be judged now
+    /// (a loop whose input does not flow is waiting, not stalled; the logger has no progress
+    /// signal).
+    pub fn stalled(&mut self, now: Instant, judge_progress: bool) -> Option<Stall> {
+        let timeout = self.timeout?;
+        if let Some(since) = self.stopped_since
+            && now.duration_since(since) >= timeout
+        {
+            return Some(Stall::Stopped(now.duration_since(since)));
+        }
+        if !judge_progress {
+            self.judged_since = None;
+            return None;
+        }
+        let judged_since = *self.judged_since.get_or_insert(now);
+        let reference = [
+            Some(self.not_before),
+            Some(judged_since),
+            self.last_progress,
+        ]
+        .into_iter()
+        .flatten()
+        .max()
+        .unwrap_or(now);
+        let silent = now.saturating_duration_since(reference);
+        (silent >= timeout).then_some(Stall::NoProgress(silent))
+    }
+
+    /// Whether it made progress within its timeout at `now` (always true when not judged).
+    pub fn fresh(&self, now: Instant) -> bool {
+        match (self.timeout, self.last_progress) {
+            (None, _) => true,
+            (Some(timeout), Some(last)) => now.duration_since(last) < timeout,
+            (Some(_), None) => now < self.not_before,
+        }
+    }
+}
+
+/// Whether process `pid` is stopped (state `T`, or `t` when traced), from `/proc/<pid>/stat`.
+fn process_is_stopped(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        .and_then(|stat| {
+            let after_name = &stat[stat.rfind(')')? + 1..];
+            after_name
+                .split_whitespace()
+                .next()
+                .map(|state| matches!(state, "T" | "t"))
+        })
+        .unwrap_or(false)
+}
+
 /// One child process.
 pub struct Process {
     /// `plant`, `controller` or `logger`.
@@ -211,6 +321,9 @@ pub fn exit_fields(status: ExitStatus) -> (u64, f64) {
     }
 }
 
+/// How often the supervisor judges its children's progress.
+const STALL_CHECK_PERIOD: Duration = Duration::from_millis(100);
+
 /// One supervised process: its policy, its current child, its pending restart.
 struct Slot {
     name: &'static str,
@@ -218,6 +331,11 @@ struct Slot {
     tracker: RestartTracker,
     process: Option<Process>,
     restart_at: Option<(Instant, u32)>,
+    /// Progress of the current child.
+    stall: StallWatch,
+    /// Time a (re)started child may take before its first sample is expected, beyond its
+    /// `stall_timeout_s` (`runtime.startup_timeout_s`: the wait for its peers).
+    startup: Duration,
 }
 
 /// The supervisor's ports and the last state of each loop.
@@ -230,14 +348,24 @@ struct Watch {
     last_sample: Option<SensorSample>,
 }
 
+/// What arrived in one [`Watch::drain`].
+#[derive(Debug, Clone, Copy, Default)]
+struct Arrived {
+    sensor: bool,
+    telemetry: bool,
+}
+
 impl Watch {
-    fn drain(&mut self) {
+    fn drain(&mut self) -> Arrived {
+        let mut arrived = Arrived::default();
         while let Ok(Some(t)) = self.telemetry.receive() {
+            arrived.telemetry = true;
             if t.header.has_current_layout() && t.state.flags & controller_state_flags::VALID != 0 {
                 self.last_telemetry = Some(*t);
             }
         }
         while let Ok(Some(s)) = self.sensor.receive() {
+            arrived.sensor = true;
             if s.header.has_current_layout()
                 && s.flags & sensor_flags::FAULT_INJECTED == 0
                 && s.is_finite()
@@ -247,6 +375,7 @@ impl Watch {
         }
         // Delivers the events history to a logger that (re)connected.
         let _ = self.events.update_connections();
+        arrived
     }
 
     fn tick(&self) -> u64 {
@@ -316,8 +445,11 @@ pub fn supervise(
         tracker: RestartTracker::new(config),
         process: None,
         restart_at: None,
+        stall: StallWatch::new(0.0, Duration::ZERO, Instant::now()),
+        startup: Duration::from_secs_f64(runtime.startup_timeout_s),
     });
     let clock = Instant::now();
+    let mut next_stall_check = Instant::now();
 
     // Start: the logger first, and wait for it, so that the others' first samples are recorded.
     let logger = start(&mut slots[0], child_args, &[], &mut watch)?;
@@ -328,7 +460,55 @@ pub fn supervise(
     let mut failure = None;
     let mut run_over = false;
     'supervise: while !shutdown.requested() {
-        watch.drain();
+        let arrived = watch.drain();
+        let now = Instant::now();
+        let [logger_slot, controller_slot, plant_slot] = &mut slots;
+        if arrived.sensor {
+            plant_slot.stall.progressed(now);
+        }
+        if arrived.telemetry {
+            controller_slot.stall.progressed(now);
+        }
+        if now >= next_stall_check {
+            next_stall_check = now + STALL_CHECK_PERIOD;
+            // The plant's samples are judged in realtime mode (in lockstep it waits for the
+            // controller); the controller's while the plant publishes (it may wait for samples);
+            // the logger has no progress signal but its /proc state.
+            let plant_fresh = plant_slot.stall.fresh(now);
+            let judge = [
+                (logger_slot, false),
+                (controller_slot, plant_fresh),
+                (plant_slot, setup.mode == wmr_config::StackMode::Realtime),
+            ];
+            for (slot, judge_progress) in judge {
+                let Some(process) = slot.process.as_mut() else {
+                    continue;
+                };
+                if process.status.is_some() {
+                    continue;
+                }
+                slot.stall
+                    .observe_stopped(process_is_stopped(process.child.id()), now);
+                if let Some(stall) = slot.stall.stalled(now, judge_progress) {
+                    let stopped = matches!(stall, Stall::Stopped(_));
+                    tracing::warn!(
+                        process = slot.name,
+                        ?stall,
+                        "stalled: killing it (restarted by its policy)"
+                    );
+                    watch.event(
+                        EventKind::ProcessStalled,
+                        slot.id,
+                        stall.duration().as_millis() as u64,
+                        [
+                            if stopped { 1.0 } else { 0.0 },
+                            slot.tracker.config.stall_timeout_s,
+                        ],
+                    );
+                    process.signal(libc::SIGKILL);
+                }
+            }
+        }
         for slot in &mut slots {
             if let Some((at, attempt)) = slot.restart_at
                 && Instant::now() >= at
@@ -460,6 +640,11 @@ fn start<'a>(
     let mut args = child_args.to_vec();
     args.extend_from_slice(extra);
     let process = Process::spawn(slot.name, &args)?;
+    slot.stall = StallWatch::new(
+        slot.tracker.config.stall_timeout_s,
+        slot.startup,
+        Instant::now(),
+    );
     watch.event(
         EventKind::ProcessSpawned,
         slot.id,
@@ -574,6 +759,66 @@ mod tests {
             always.decide(0.0, false),
             Decision::Restart { attempt: 1, .. }
         ));
+    }
+
+    #[test]
+    fn a_child_is_stalled_when_stopped_or_silent_beyond_its_timeout_but_not_while_it_waits() {
+        let t0 = Instant::now();
+        let s = Duration::from_secs_f64;
+        let mut watch = StallWatch::new(1.0, s(2.0), t0);
+        // Start-up: silent, but not judged before spawn + start-up + timeout.
+        assert_eq!(watch.stalled(t0 + s(0.1), true), None);
+        assert_eq!(watch.stalled(t0 + s(2.9), true), None);
+        assert!(matches!(
+            watch.stalled(t0 + s(3.1), true),
+            Some(Stall::NoProgress(_))
+        ));
+        watch.progressed(t0 + s(3.2));
+        assert_eq!(watch.stalled(t0 + s(4.0), true), None);
+        assert!(watch.fresh(t0 + s(4.0)) && !watch.fresh(t0 + s(4.3)));
+        // Waiting for its input (not judged), then judged again: a fresh grace period.
+        assert_eq!(watch.stalled(t0 + s(9.0), false), None);
+        assert_eq!(watch.stalled(t0 + s(9.1), true), None);
+        assert_eq!(watch.stalled(t0 + s(10.0), true), None);
+        assert!(matches!(
+            watch.stalled(t0 + s(10.2), true),
+            Some(Stall::NoProgress(d)) if d >= s(1.0)
+        ));
+        // Stopped (state T): judged even when its progress is not.
+        watch.progressed(t0 + s(11.0));
+        watch.observe_stopped(true, t0 + s(11.0));
+        assert_eq!(watch.stalled(t0 + s(11.5), false), None);
+        watch.observe_stopped(true, t0 + s(11.5));
+        assert!(matches!(
+            watch.stalled(t0 + s(12.1), false),
+            Some(Stall::Stopped(_))
+        ));
+        // Continued in time: not stalled.
+        watch.observe_stopped(false, t0 + s(12.2));
+        watch.progressed(t0 + s(12.2));
+        assert_eq!(watch.stalled(t0 + s(12.3), true), None);
+        // 0: never judged.
+        let mut off = StallWatch::new(0.0, Duration::ZERO, t0);
+        off.observe_stopped(true, t0);
+        assert_eq!(off.stalled(t0 + s(100.0), true), None);
+    }
+
+    #[test]
+    fn a_stopped_process_is_seen_in_proc() {
+        let mut child = Command::new("sleep").arg("10").spawn().unwrap();
+        assert!(!process_is_stopped(child.id()));
+        // SAFETY: signals to our own child.
+        unsafe { libc::kill(child.id() as i32, libc::SIGSTOP) };
+        let start = Instant::now();
+        while !process_is_stopped(child.id()) {
+            assert!(
+                start.elapsed() < Duration::from_secs(5),
+                "never seen stopped"
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let _ = child.kill();
+        let _ = child.wait();
     }
 
     #[test]

@@ -37,8 +37,12 @@ fn the_unit_template_is_valid_and_matches_the_stack() {
         "LimitMEMLOCK=infinity".to_owned(),
         "Restart=on-failure".to_owned(),
         "User=wmr".to_owned(),
-        "UMask=0007".to_owned(),
+        "UMask=0077".to_owned(),
         "KillSignal=SIGTERM".to_owned(),
+        // The IPC directory: systemd's runtime directory, the user's alone.
+        "RuntimeDirectory=wmr-rt/%i".to_owned(),
+        "RuntimeDirectoryMode=0700".to_owned(),
+        "Environment=WMR_IPC_DIR=%t/wmr-rt/%i".to_owned(),
     ] {
         assert!(unit.lines().any(|l| l == line), "the unit lacks `{line}`");
     }

@@ -424,3 +424,69 @@ fn durations_beyond_the_maximum_are_refused_in_one_line() {
         assert!(!out.exists(), "nothing written");
     }
 }
+
+/// Case 5: a child left stopped (SIGSTOP, as by a `wmr-fault stop` whose tool was killed) is
+/// noticed once it made no progress for its `stall_timeout_s` (`ProcessStalled`), killed and
+/// restarted by policy; the run then ends as planned. Each of the three children in turn.
+#[test]
+fn a_child_left_stopped_is_noticed_and_restarted() {
+    let _one = one_stack();
+    let name = instance("stopped");
+    let (_keep, out) = temp_dir();
+    let scenario = paper_with(
+        &out.with_file_name("stall.toml"),
+        "[runtime.plant]\nstall_timeout_s = 0.5\n[runtime.controller]\nstall_timeout_s = 0.5\n\
+         [runtime.logger]\nstall_timeout_s = 0.5",
+    );
+    let mut run = stack(&["run", "--instance", &name, "--duration", "0"])
+        .arg("--config")
+        .arg(&scenario)
+        .arg("--out")
+        .arg(&out)
+        .stdout(Stdio::null())
+        .spawn()
+        .map(Running)
+        .unwrap();
+    wait_for_event(&out, &mut run, "plant", "ProcessStarted");
+    for (round, child) in ["controller", "logger", "plant"].into_iter().enumerate() {
+        let pid = pids(&name, &[&format!("wmr-{child}")]);
+        assert_eq!(pid.len(), 1, "{child}: {pid:?}");
+        let stopped = Instant::now();
+        signal(pid[0], libc::SIGSTOP);
+        // Noticed and restarted: the supervisor spawned a second one.
+        let start = Instant::now();
+        loop {
+            let events = events(&out);
+            let stalled: Vec<_> = events
+                .iter()
+                .filter(|e| e["kind"] == "ProcessStalled" && e["subject"] == child)
+                .collect();
+            let started = events
+                .iter()
+                .filter(|e| e["kind"] == "ProcessSpawned" && e["subject"] == child)
+                .count();
+            if stalled.len() == 1 && started == 2 {
+                assert_eq!(stalled[0]["value"][0], 1.0, "seen stopped: {stalled:?}");
+                break;
+            }
+            assert!(
+                run.try_wait().unwrap().is_none(),
+                "the stack exited (round {round}, {child})"
+            );
+            assert!(
+                start.elapsed() < Duration::from_secs(30),
+                "{child} not restarted: {events:#?}"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        println!("{child}: restarted {:?} after SIGSTOP", stopped.elapsed());
+        assert!(
+            stopped.elapsed() >= Duration::from_millis(500),
+            "not before its stall timeout"
+        );
+    }
+    signal(run.id() as i32, libc::SIGTERM);
+    let status = run.wait().unwrap();
+    assert!(status.success(), "{status}");
+    assert!(pids(&name, &CHILDREN).is_empty());
+}

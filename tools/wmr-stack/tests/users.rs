@@ -253,8 +253,9 @@ fn a_user_outside_the_stack_can_neither_publish_commands_nor_read_the_sensor_str
         );
         assert!(!write.status.success(), "write {}", file.display());
     }
-    // The tools, run as the outsider against the stack's iceoryx2 directory, fail and say why.
-    let ipc_dir = "/tmp/iceoryx2-wmr-0/";
+    // The tools, run as the outsider against the stack's IPC directory, fail and say why.
+    let ipc_dir = wmr_runtime::ipc::ipc_root_dir();
+    let ipc_dir = ipc_dir.as_str();
     let corrupt = as_outsider(
         &bin.join("wmr-fault"),
         &[
@@ -271,7 +272,11 @@ fn a_user_outside_the_stack_can_neither_publish_commands_nor_read_the_sensor_str
     );
     assert!(!corrupt.status.success(), "{corrupt:?}");
     let message = String::from_utf8_lossy(&corrupt.stderr);
-    assert!(message.contains("belongs to another user"), "{message}");
+    assert!(
+        message.contains(&format!("instance {instance} is not this user's"))
+            && message.contains("belongs to uid 0 (root)"),
+        "{message}"
+    );
     let rearm = as_outsider(
         &bin.join("wmr-stack"),
         &["rearm", "--instance", &instance],
@@ -296,4 +301,198 @@ fn a_user_outside_the_stack_can_neither_publish_commands_nor_read_the_sensor_str
     ] {
         assert!(!events.contains(kind), "{kind} in {events}");
     }
+}
+
+/// Waits until a file of `instance` whose name ends with `suffix` shows in /dev/shm; returns it.
+fn wait_for_segment(instance: &str, suffix: &str, stack: &mut std::process::Child) -> PathBuf {
+    let prefix = format!("wmr_{instance}_");
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let found = std::fs::read_dir("/dev/shm")
+            .unwrap()
+            .filter_map(Result::ok)
+            .map(|e| e.path())
+            .find(|p| {
+                let name = p.file_name().unwrap().to_string_lossy().into_owned();
+                name.starts_with(&prefix) && name.ends_with(suffix)
+            });
+        if let Some(path) = found {
+            return path;
+        }
+        assert!(stack.try_wait().unwrap().is_none(), "the stack exited");
+        assert!(Instant::now() < deadline, "no {suffix} segment");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Issue 11, case 10: another local user creates the instance's node counter first (16 zero
+/// bytes, mode 0666, as the attack was reproduced). The owner's stack refuses to start, naming
+/// the file and its owner, instead of failing with `UnableToGenerateUniqueNodeId` or running on
+/// a segment the intruder can write; once the file is gone, it starts.
+#[test]
+fn a_node_counter_squatted_by_another_user_is_refused_naming_the_file_and_its_owner() {
+    if let Some(why) = cannot_run() {
+        eprintln!("SKIPPED: {why}");
+        return;
+    }
+    let instance = format!("q{}", std::process::id());
+    let run = tempfile::tempdir().unwrap();
+    // The counter's name, as the stack creates it.
+    let mut first = Command::new(env!("CARGO_BIN_EXE_wmr-stack"))
+        .args(["run", "--instance", &instance, "--duration", "0", "--out"])
+        .arg(run.path().join("first"))
+        .env("WMR_LOG", "warn")
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let counter = wait_for_segment(&instance, ".global_mgmt", &mut first);
+    // SAFETY: kill(2) on our child.
+    unsafe { libc::kill(first.id() as i32, libc::SIGTERM) };
+    assert!(first.wait().unwrap().success());
+    assert!(!counter.exists(), "a clean stop removes the counter");
+    // The outsider squats it.
+    let squat = as_outsider(
+        Path::new("/bin/sh"),
+        &[
+            "-c",
+            &format!(
+                "head -c 16 /dev/zero > {0} && chmod 666 {0}",
+                counter.display()
+            ),
+        ],
+        &[],
+    );
+    assert!(squat.status.success(), "{squat:?}");
+    let refused = Command::new(env!("CARGO_BIN_EXE_wmr-stack"))
+        .args(["run", "--instance", &instance, "--duration", "1", "--out"])
+        .arg(run.path().join("refused"))
+        .env("WMR_LOG", "warn")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success(), "{stderr}");
+    assert!(
+        stderr.contains(&counter.display().to_string()) && stderr.contains(OUTSIDER),
+        "names the file and its owner: {stderr}"
+    );
+    assert!(!stderr.contains("UnableToGenerateUniqueNodeId"), "{stderr}");
+    // The intruder's file was not written to, nor made the owner's.
+    let meta = std::fs::metadata(&counter).unwrap();
+    assert_ne!(meta.uid(), 0);
+    assert_eq!(std::fs::read(&counter).unwrap(), vec![0u8; 16]);
+    std::fs::remove_file(&counter).unwrap();
+    let ok = Command::new(env!("CARGO_BIN_EXE_wmr-stack"))
+        .args(["run", "--instance", &instance, "--duration", "0.5", "--out"])
+        .arg(run.path().join("ok"))
+        .env("WMR_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+}
+
+/// Issue 11, case 10: the IPC directory of a user without a runtime directory is
+/// `/tmp/wmr-rt-<uid>`; one created first by someone else (here root, mode 0777) is refused with
+/// a message naming it and its owner, and nothing of the stack starts.
+#[test]
+fn an_ipc_directory_created_first_by_someone_else_is_refused() {
+    if let Some(why) = cannot_run() {
+        eprintln!("SKIPPED: {why}");
+        return;
+    }
+    let (_bin_dir, bin) = public_binaries();
+    let uid = String::from_utf8(
+        Command::new("id")
+            .args(["-u", OUTSIDER])
+            .output()
+            .unwrap()
+            .stdout,
+    )
+    .unwrap()
+    .trim()
+    .to_owned();
+    let squatted = PathBuf::from(format!("/tmp/wmr-rt-{uid}"));
+    let _ = std::fs::remove_dir_all(&squatted);
+    std::fs::create_dir(&squatted).unwrap();
+    std::fs::set_permissions(&squatted, std::fs::Permissions::from_mode(0o777)).unwrap();
+    let run = tempfile::tempdir().unwrap();
+    std::fs::set_permissions(run.path(), std::fs::Permissions::from_mode(0o777)).unwrap();
+    let instance = format!("d{}", std::process::id());
+    let out = run.path().join("r");
+    let output = as_outsider(
+        &bin.join("wmr-stack"),
+        &[
+            "run",
+            "--instance",
+            &instance,
+            "--duration",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        &[("WMR_LOG", "warn")],
+    );
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    std::fs::remove_dir_all(&squatted).unwrap();
+    assert!(!output.status.success(), "{stderr}");
+    assert!(
+        stderr.contains(&squatted.display().to_string())
+            && stderr.contains("belongs to another user (uid 0, root)")
+            && stderr.contains("777"),
+        "{stderr}"
+    );
+    assert_eq!(stderr.trim().lines().count(), 1, "one line: {stderr}");
+    assert!(!out.exists(), "nothing started");
+}
+
+/// Issue 11, case 10: with `$XDG_RUNTIME_DIR`, the IPC directory is `$XDG_RUNTIME_DIR/wmr-rt`;
+/// a tool on an instance that does not run says so, creating nothing (no directory, no
+/// `global_mgmt` segment left behind).
+#[test]
+fn tools_on_a_missing_instance_say_so_and_leave_nothing_behind() {
+    let runtime = tempfile::tempdir().unwrap();
+    let instance = format!("m{}", std::process::id());
+    let output = Command::new(env!("CARGO_BIN_EXE_wmr-stack"))
+        .args(["rearm", "--instance", &instance])
+        .env("XDG_RUNTIME_DIR", runtime.path())
+        .env_remove("WMR_IPC_DIR")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success());
+    let lock = runtime
+        .path()
+        .join("wmr-rt")
+        .join(format!("wmr_{instance}.lock"));
+    assert!(
+        stderr.contains(&format!("instance {instance} is not running"))
+            && stderr.contains(&lock.display().to_string()),
+        "{stderr}"
+    );
+    let fault =
+        Command::new(Path::new(env!("CARGO_BIN_EXE_wmr-stack")).with_file_name("wmr-fault"))
+            .args(["--instance", &instance, "corrupt", "sensor", "--ticks", "5"])
+            .env("XDG_RUNTIME_DIR", runtime.path())
+            .env_remove("WMR_IPC_DIR")
+            .output()
+            .unwrap();
+    assert!(!fault.status.success());
+    assert!(
+        String::from_utf8_lossy(&fault.stderr).contains("is not running"),
+        "{fault:?}"
+    );
+    assert!(
+        !runtime.path().join("wmr-rt").exists(),
+        "no IPC directory created"
+    );
+    let prefix = format!("wmr_{instance}_");
+    let left: Vec<_> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .filter_map(Result::ok)
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
 }

@@ -395,6 +395,48 @@ pub enum EventKind {
     /// as lost (`count`: records written so far; `value[0]`: the OS error number, `value[1]`:
     /// plant time of the failure, s).
     LogWriteFailed = 19,
+    /// The supervisor's account of what a dead child published on one topic, so that the
+    /// logger counts what it never received as lost even when it was down itself (`subject`: the
+    /// child; `count`: [`publisher_key`] of the publisher; `value[0]`: its last sequence number;
+    /// `value[1]`: the [`AccountedTopic`]).
+    LastPublished = 20,
+}
+
+/// The topics whose samples are accounted `published = logged + lost` (the codes of
+/// [`EventKind::LastPublished`]'s `value[1]`).
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AccountedTopic {
+    /// [`SensorSample`]s.
+    Sensor = 1,
+    /// [`ActuatorCommand`]s.
+    Command = 2,
+    /// [`ControllerTelemetry`].
+    Telemetry = 3,
+    /// [`Event`]s.
+    Events = 4,
+    /// [`HistogramSnapshot`]s.
+    Histograms = 5,
+}
+
+impl AccountedTopic {
+    /// Decodes a code; `None` for an unknown one.
+    pub fn from_raw(raw: u32) -> Option<Self> {
+        Some(match raw {
+            1 => Self::Sensor,
+            2 => Self::Command,
+            3 => Self::Telemetry,
+            4 => Self::Events,
+            5 => Self::Histograms,
+            _ => return None,
+        })
+    }
+}
+
+/// An iceoryx2 publisher id (128 bits) folded to the 64 bits an [`Event`] carries: the two
+/// halves xor-ed. Used only to tell the publishers of one topic from one process apart.
+pub fn publisher_key(publisher_id: u128) -> u64 {
+    ((publisher_id >> 64) as u64) ^ (publisher_id as u64)
 }
 
 /// Lateness of a wake-up that is reported as a [`EventKind::LateWakeup`] event, ns (10 ms).
@@ -423,6 +465,7 @@ impl EventKind {
             17 => Self::ProcessStalled,
             18 => Self::IpcLost,
             19 => Self::LogWriteFailed,
+            20 => Self::LastPublished,
             _ => return None,
         })
     }
@@ -796,7 +839,7 @@ mod tests {
             assert_eq!(ProcessId::from_raw(id as u32), Some(id));
         }
         assert_eq!(ProcessId::from_raw(0), None);
-        for raw in 1..=19 {
+        for raw in 1..=20 {
             assert_eq!(EventKind::from_raw(raw).map(|k| k as u32), Some(raw));
         }
         assert_eq!(EventKind::from_raw(99), None);

@@ -91,10 +91,16 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let report = rt::apply(&setup.scenario.runtime.logger, false);
     setup.write_json("rt-logger.json", &report)?;
     let (tx, rx) = crossbeam_channel::bounded::<Record>(CHANNEL_CAPACITY);
+    let (failed_tx, failed_rx) = crossbeam_channel::bounded(1);
     let writer = Writer::create(&setup, args.resume)?;
     let writer_thread = std::thread::Builder::new()
         .name("wmr-logger-writer".into())
-        .spawn(move || writer.run(rx))?;
+        .spawn(move || writer.run(rx, failed_tx))?;
+    // The logger's own events (a write failure) go to every subscriber of the events topic.
+    let events_publisher = events
+        .publisher_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("logger events publisher: {e:?}"))?;
 
     let mut dropped_by_channel = 0u64;
     let mut stopped = [false; 2]; // plant, controller announced their stop
@@ -160,6 +166,22 @@ fn run(args: &Args) -> anyhow::Result<()> {
             send(Record::Event(publisher, event), &mut dropped_by_channel);
             received += 1;
         }
+        if let Ok(failure) = failed_rx.try_recv() {
+            let failure: writer::WriteFailure = failure;
+            let event = Event::new(
+                ProcessId::Logger,
+                1,
+                wmr_runtime::monotonic_ns(),
+                EventKind::LogWriteFailed,
+                (failure.since_plant_time_s / setup.scenario.timing.period_s) as u64,
+                0,
+                [
+                    f64::from(failure.os_error.unwrap_or(0)),
+                    failure.since_plant_time_s,
+                ],
+            );
+            let _ = events_publisher.send_copy(event);
+        }
         if stop_requested && received == 0 {
             break;
         }
@@ -176,9 +198,18 @@ fn run(args: &Args) -> anyhow::Result<()> {
         tracing::error!("the writer thread is gone: summary.json not written");
     }
     drop(tx);
-    match writer_thread.join() {
+    let failure = match writer_thread.join() {
         Ok(result) => result?,
         Err(_) => anyhow::bail!("the writer thread panicked"),
+    };
+    if let Some(failure) = failure {
+        let unwritten: u64 = failure.unwritten.values().sum();
+        anyhow::bail!(
+            "the run's files are incomplete: {}; {unwritten} records from plant time {:.3} s on \
+             were not written (summary.json says which)",
+            failure.error,
+            failure.since_plant_time_s
+        );
     }
     tracing::info!("logger stopped");
     Ok(())

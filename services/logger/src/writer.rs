@@ -28,8 +28,8 @@ use wmr_shared_types::record::{
     TrajectoryRow, step_lost_tracking, tracking_verdict, verdict_has_figures,
 };
 use wmr_shared_types::{
-    ControllerTelemetry, Event, EventKind, HISTOGRAM_NAMES, HistogramSnapshot, ProcessId,
-    SensorSample, controller_flags,
+    AccountedTopic, ControllerTelemetry, Event, EventKind, HISTOGRAM_NAMES, HistogramSnapshot,
+    ProcessId, SensorSample, controller_flags, publisher_key,
 };
 
 /// How often the writer flushes and checkpoints.
@@ -57,21 +57,42 @@ pub struct TopicCounts {
 /// Sequence accounting of one topic from one source. A restarted publisher is a new publisher
 /// (another iceoryx2 publisher id) whose sequence starts over; a sample of the current publisher
 /// that does not advance its sequence is a duplicate (history delivered again to a restarted
-/// logger) and is not logged twice.
+/// logger) and is not logged twice. The supervisor's account of a dead publisher's last sequence
+/// number ([`SeqTracker::announce_end`]) makes what this logger never received (because it was
+/// down too) count as lost, so that `published = logged + lost` holds whatever was killed.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct SeqTracker {
     /// The current publisher's iceoryx2 id.
     publisher: Option<u128>,
     last_seq: u64,
+    /// The last sequence number the supervisor says the current publisher sent.
+    #[serde(default)]
+    announced: u64,
     counts: TopicCounts,
+    /// Replaced publishers, `(publisher_key, last sequence accounted)`, newest first.
+    #[serde(default)]
+    ended: [Option<(u64, u64)>; ENDED_PUBLISHERS],
 }
 
+/// Replaced publishers a tracker remembers (for late announcements and late samples).
+const ENDED_PUBLISHERS: usize = 8;
+
 impl SeqTracker {
-    /// Accounts for one sample; `false` for a duplicate, which must not be recorded.
+    /// Accounts for one sample; `false` for a duplicate, which must not be recorded (or a late
+    /// sample of a publisher already replaced and accounted for).
     pub fn see(&mut self, publisher: u128, seq: u64) -> bool {
         if self.publisher != Some(publisher) {
-            self.counts.published_before_restarts += self.last_seq;
+            if self.ended_slot(publisher_key(publisher)).is_some() {
+                return false;
+            }
+            if let Some(old) = self.publisher {
+                let last = self.last_seq.max(self.announced);
+                self.counts.lost += last - self.last_seq;
+                self.counts.published_before_restarts += last;
+                self.remember_ended(publisher_key(old), last);
+            }
             self.last_seq = 0;
+            self.announced = 0;
             self.publisher = Some(publisher);
         }
         if seq <= self.last_seq {
@@ -83,16 +104,55 @@ impl SeqTracker {
         true
     }
 
+    /// The sample just accepted by [`SeqTracker::see`] could not be recorded: count it lost.
+    pub fn unlog_last(&mut self) {
+        self.counts.logged -= 1;
+        self.counts.lost += 1;
+    }
+
+    /// The supervisor's account: the publisher with key `key` (see [`publisher_key`]) is dead
+    /// and its last sample had sequence number `last`. Idempotent.
+    pub fn announce_end(&mut self, key: u64, last: u64) {
+        if self.publisher.map(publisher_key) == Some(key) {
+            self.announced = self.announced.max(last);
+            return;
+        }
+        let accounted = match self.ended_slot(key) {
+            Some(index) => self.ended[index].map_or(0, |(_, seen)| seen),
+            None => {
+                // A publisher this logger never received a sample of.
+                self.remember_ended(key, 0);
+                0
+            }
+        };
+        if last > accounted {
+            self.counts.lost += last - accounted;
+            self.counts.published_before_restarts += last - accounted;
+            if let Some(index) = self.ended_slot(key) {
+                self.ended[index] = Some((key, last));
+            }
+        }
+    }
+
+    fn ended_slot(&self, key: u64) -> Option<usize> {
+        self.ended
+            .iter()
+            .position(|slot| slot.is_some_and(|(k, _)| k == key))
+    }
+
+    fn remember_ended(&mut self, key: u64, last: u64) {
+        self.ended.rotate_right(1);
+        self.ended[0] = Some((key, last));
+    }
+
     /// The final counts; `announced` is the last sequence number the publisher said it sent.
     pub fn finish(&self, announced: Option<u64>) -> TopicCounts {
         let mut counts = self.counts;
-        let mut last = self.last_seq;
-        if let Some(announced) = announced
-            && announced > last
-        {
-            counts.lost += announced - last;
-            last = announced;
-        }
+        let last = self
+            .last_seq
+            .max(self.announced)
+            .max(announced.unwrap_or(0));
+        counts.lost += last - self.last_seq;
         counts.published = counts.published_before_restarts + last;
         counts
     }
@@ -173,6 +233,9 @@ struct Accumulated {
     missed_ticks: u64,
     allocations_per_cycle: BTreeMap<String, f64>,
     controller_stale_wakeups: u64,
+    /// Plant tick of the last sensor sample recorded.
+    #[serde(default)]
+    last_tick: u64,
 }
 
 /// Byte lengths of the files at a checkpoint.
@@ -225,6 +288,10 @@ struct Summary<'a> {
     controller_stale_wakeups: u64,
     logger_resumes: u32,
     rt: BTreeMap<&'static str, serde_json::Value>,
+    /// The first error writing the run's files, if any: what failed, from which plant time on
+    /// nothing is in the files, and how many records of each topic were not written (they are
+    /// counted lost in `samples`).
+    log_write_failure: Option<&'a WriteFailure>,
 }
 
 /// The hlog's sink: shared between the interval-log writer (which borrows it for its lifetime)
@@ -263,7 +330,28 @@ pub struct Writer {
     hlog_has_header: bool,
     ledger: Ledger,
     histograms: Vec<LatencyHistogram>,
+    /// The first write error: from then on nothing is written, and every record is counted lost.
+    failure: Option<WriteFailure>,
 }
+
+/// The first error writing the run's files (a full disk, an I/O error).
+#[derive(Debug, Clone, Serialize)]
+pub struct WriteFailure {
+    /// What failed, with its cause.
+    pub error: String,
+    /// The OS error number, if the cause was an OS error (28: no space left on device).
+    pub os_error: Option<i32>,
+    /// Plant time of the last sample received before the failure, s: from then on nothing of
+    /// the run is in the files.
+    pub since_plant_time_s: f64,
+    /// Records received after the failure, per topic, that are not in the files (counted lost).
+    pub unwritten: BTreeMap<&'static str, u64>,
+}
+
+/// Space kept aside for `summary.json`: a file of this size, `summary.reserve`, deleted to make
+/// room when the summary cannot be written otherwise (a full disk).
+const SUMMARY_RESERVE_BYTES: usize = 64 << 10;
+const SUMMARY_RESERVE: &str = "summary.reserve";
 
 /// Opens `name` for appending after truncating it to `length` (a resumed file), or creates it.
 fn open(dir: &Path, name: &str, resume_length: Option<u64>) -> anyhow::Result<BufWriter<File>> {
@@ -347,6 +435,12 @@ impl Writer {
         if ledger.acc.clamped.len() != HISTOGRAM_NAMES.len() {
             ledger.acc.clamped = vec![0; HISTOGRAM_NAMES.len()];
         }
+        // Room for summary.json should the disk fill up during the run.
+        let reserve = dir.join(SUMMARY_RESERVE);
+        if !reserve.exists() {
+            std::fs::write(&reserve, vec![b' '; SUMMARY_RESERVE_BYTES])
+                .with_context(|| format!("creating {}", reserve.display()))?;
+        }
         Ok(Self {
             csv,
             events,
@@ -359,11 +453,61 @@ impl Writer {
             instance: setup.instance.name().to_owned(),
             ledger,
             histograms,
+            failure: None,
         })
     }
 
+    /// Enters the failed mode on the first write error: says so at once (a log line here, the
+    /// `LogWriteFailed` event through `notify`), and writes nothing more.
+    fn fail(&mut self, error: anyhow::Error, notify: &crossbeam_channel::Sender<WriteFailure>) {
+        if self.failure.is_some() {
+            return;
+        }
+        let os_error = error.chain().find_map(|cause| {
+            if let Some(io) = cause.downcast_ref::<std::io::Error>() {
+                return io.raw_os_error();
+            }
+            match cause.downcast_ref::<csv::Error>().map(csv::Error::kind) {
+                Some(csv::ErrorKind::Io(io)) => io.raw_os_error(),
+                _ => None,
+            }
+        });
+        let failure = WriteFailure {
+            error: format!("{error:#}"),
+            os_error,
+            since_plant_time_s: self.ledger.acc.last_tick as f64 * self.period_s,
+            unwritten: BTreeMap::new(),
+        };
+        tracing::error!(
+            "cannot write the run's files in {} ({}); from plant time {:.3} s on nothing more is \
+             recorded, every sample is counted lost, and summary.json says so",
+            self.dir.display(),
+            failure.error,
+            failure.since_plant_time_s
+        );
+        let _ = notify.try_send(failure.clone());
+        self.failure = Some(failure);
+    }
+
+    /// In the failed mode: one accepted record of `topic` that is not in the files (counted
+    /// lost). Returns whether the writer is in the failed mode.
+    fn unwritten(&mut self, topic: &'static str) -> bool {
+        let Some(failure) = self.failure.as_mut() else {
+            return false;
+        };
+        *failure.unwritten.entry(topic).or_insert(0) += 1;
+        true
+    }
+
     /// Consumes records until the channel closes, then writes `summary.json`.
-    pub fn run(mut self, rx: crossbeam_channel::Receiver<Record>) -> anyhow::Result<()> {
+    /// Consumes records until the channel closes, then writes `summary.json`. A write error does
+    /// not stop it: it is reported through `notify` at once and in the summary, and the records
+    /// after it are counted lost. Returns the failure, if there was one.
+    pub fn run(
+        mut self,
+        rx: crossbeam_channel::Receiver<Record>,
+        notify: crossbeam_channel::Sender<WriteFailure>,
+    ) -> anyhow::Result<Option<WriteFailure>> {
         let hlog_file = self.hlog_file.take().context("the writer runs only once")?;
         let hlog_sink = HlogSink {
             file: Rc::new(RefCell::new(hlog_file)),
@@ -396,6 +540,10 @@ impl Writer {
                     {
                         continue;
                     }
+                    if self.unwritten("histograms") {
+                        self.ledger.trackers.histograms[source].unlog_last();
+                        continue;
+                    }
                     let index = snapshot.histogram as usize;
                     let len = (snapshot.encoded_len as usize).min(snapshot.encoded.len());
                     let (Some(name), Ok(interval)) = (
@@ -418,29 +566,41 @@ impl Writer {
                         .entry(source.to_owned())
                         .or_insert(0);
                     *dropped = (*dropped).max(snapshot.dropped_total);
-                    hlog.write_histogram(
+                    if let Err(e) = hlog.write_histogram(
                         &interval,
                         Duration::from_nanos(snapshot.interval_start_ns),
                         Duration::from_nanos(snapshot.interval_length_ns),
                         Tag::new(name),
-                    )
-                    .map_err(|e| anyhow::anyhow!("writing histograms.hlog: {e:?}"))?;
+                    ) {
+                        self.fail(anyhow::anyhow!("writing histograms.hlog: {e:?}"), &notify);
+                    }
                 }
                 Some(Record::Finish {
                     announced,
                     dropped_by_channel,
                 }) => finish = Some((announced, dropped_by_channel)),
-                Some(other) => self.record(other)?,
+                Some(other) => {
+                    if let Err(e) = self.record(other) {
+                        self.fail(e, &notify);
+                    }
+                }
             }
-            if last_checkpoint.elapsed() >= CHECKPOINT_INTERVAL {
-                self.checkpoint(&hlog_sink)?;
+            if self.failure.is_none() && last_checkpoint.elapsed() >= CHECKPOINT_INTERVAL {
+                if let Err(e) = self.checkpoint(&hlog_sink) {
+                    self.fail(e, &notify);
+                }
                 last_checkpoint = Instant::now();
             }
         }
         drop(hlog);
-        self.checkpoint(&hlog_sink)?;
+        if self.failure.is_none()
+            && let Err(e) = self.checkpoint(&hlog_sink)
+        {
+            self.fail(e, &notify);
+        }
         let (announced, dropped) = finish.unwrap_or(([None; 2], 0));
-        self.write_summary(announced, dropped)
+        self.write_summary(announced, dropped)?;
+        Ok(self.failure)
     }
 
     /// One sensor, command, telemetry or event record.
@@ -450,16 +610,32 @@ impl Writer {
         match record {
             Record::Sensor(publisher, sample) => {
                 if trackers.sensor.see(publisher, sample.header.seq) {
+                    if let Some(failure) = self.failure.as_mut() {
+                        trackers.sensor.unlog_last();
+                        *failure.unwritten.entry("sensor").or_insert(0) += 1;
+                        return Ok(());
+                    }
+                    acc.last_tick = sample.tick;
                     acc.plant_deadline_misses = sample.timing.deadline_misses_total;
                     acc.plant_overruns = sample.timing.overruns_total;
                     acc.missed_ticks = sample.missed_ticks_total;
                 }
             }
             Record::Command(publisher, seq) => {
-                trackers.command.see(publisher, seq);
+                if trackers.command.see(publisher, seq)
+                    && let Some(failure) = self.failure.as_mut()
+                {
+                    trackers.command.unlog_last();
+                    *failure.unwritten.entry("command").or_insert(0) += 1;
+                }
             }
             Record::Telemetry(publisher, t) => {
                 if !trackers.telemetry.see(publisher, t.header.seq) {
+                    return Ok(());
+                }
+                if let Some(failure) = self.failure.as_mut() {
+                    trackers.telemetry.unlog_last();
+                    *failure.unwritten.entry("telemetry").or_insert(0) += 1;
                     return Ok(());
                 }
                 if t.mode & controller_flags::SENSOR_STALE != 0 {
@@ -474,15 +650,31 @@ impl Writer {
                     acc.safe_output_ticks += 1;
                     return Ok(());
                 }
+                record_controller(acc, &t, self.period_s);
                 self.csv
                     .serialize(TrajectoryRow::from_telemetry(&t, self.period_s))
                     .context("writing trajectory.csv")?;
-                record_controller(acc, &t, self.period_s);
             }
             Record::Event(publisher, event) => {
                 let source = source_index(event.header.source);
                 if !trackers.events[source].see(publisher, event.header.seq) {
                     return Ok(());
+                }
+                if event.kind == EventKind::LastPublished as u32 {
+                    let (key, last) = (event.count, event.value[0] as u64);
+                    let of = source_index(event.subject);
+                    match AccountedTopic::from_raw(event.value[1] as u32) {
+                        Some(AccountedTopic::Sensor) => trackers.sensor.announce_end(key, last),
+                        Some(AccountedTopic::Command) => trackers.command.announce_end(key, last),
+                        Some(AccountedTopic::Telemetry) => {
+                            trackers.telemetry.announce_end(key, last);
+                        }
+                        Some(AccountedTopic::Events) => trackers.events[of].announce_end(key, last),
+                        Some(AccountedTopic::Histograms) => {
+                            trackers.histograms[of].announce_end(key, last);
+                        }
+                        None => {}
+                    }
                 }
                 if event.kind == EventKind::ProcessStopping as u32 {
                     match ProcessId::from_raw(event.header.source) {
@@ -497,6 +689,11 @@ impl Writer {
                         }
                         _ => {}
                     }
+                }
+                if let Some(failure) = self.failure.as_mut() {
+                    trackers.events[source].unlog_last();
+                    *failure.unwritten.entry("events").or_insert(0) += 1;
+                    return Ok(());
                 }
                 self.write_event(&event)?;
             }
@@ -641,10 +838,21 @@ impl Writer {
             controller_stale_wakeups: acc.controller_stale_wakeups,
             logger_resumes: self.ledger.resumes,
             rt,
+            log_write_failure: self.failure.as_ref(),
         };
         let path = self.dir.join("summary.json");
-        let text = serde_json::to_string_pretty(&summary).context("encoding summary.json")?;
-        std::fs::write(&path, text + "\n").with_context(|| format!("writing {}", path.display()))
+        let text = serde_json::to_string_pretty(&summary).context("encoding summary.json")? + "\n";
+        let reserve = self.dir.join(SUMMARY_RESERVE);
+        let written = std::fs::write(&path, &text).or_else(|first| {
+            // A full disk: the space kept aside makes room for the summary.
+            if std::fs::remove_file(&reserve).is_ok() {
+                std::fs::write(&path, &text)
+            } else {
+                Err(first)
+            }
+        });
+        let _ = std::fs::remove_file(&reserve);
+        written.with_context(|| format!("writing {}", path.display()))
     }
 }
 
@@ -688,10 +896,49 @@ mod tests {
         assert_eq!(c.published, c.logged + c.lost);
     }
 
+    /// Issue 11, case 9: the logger and a publisher killed together. The restarted logger
+    /// resumes from a checkpoint that saw the old publisher up to 3; the old one had sent 10; a
+    /// new one starts over. The supervisor's account of the dead one, whenever it arrives (before
+    /// or after the new publisher's first sample, once or twice), makes the 7 never received lost.
+    #[test]
+    fn a_dead_publishers_last_sequence_counts_what_nobody_received_as_lost() {
+        let old = 0xAAAA_u128 << 64 | 0x1;
+        let new = 0xBBBB_u128 << 64 | 0x2;
+        for announce_first in [true, false] {
+            let mut t = SeqTracker::default();
+            for seq in 1..=3 {
+                assert!(t.see(old, seq));
+            }
+            if announce_first {
+                t.announce_end(publisher_key(old), 10);
+            }
+            assert!(t.see(new, 1));
+            assert!(t.see(new, 2));
+            t.announce_end(publisher_key(old), 10);
+            // A late sample of the old publisher (history) is not counted again.
+            assert!(!t.see(old, 4));
+            let c = t.finish(Some(2));
+            assert_eq!(
+                (c.published, c.logged, c.lost),
+                (12, 5, 7),
+                "{announce_first}"
+            );
+        }
+        // A whole publisher this logger never saw, and the current one killed too.
+        let mut t = SeqTracker::default();
+        assert!(t.see(new, 1));
+        t.announce_end(publisher_key(old), 4);
+        t.announce_end(publisher_key(new), 3);
+        let c = t.finish(None);
+        assert_eq!((c.published, c.logged, c.lost), (7, 1, 6));
+    }
+
     #[test]
     fn the_ledger_round_trips_through_json() {
         let mut ledger = Ledger::default();
         ledger.trackers.sensor.see(u128::MAX - 3, 41);
+        ledger.trackers.sensor.see(u128::MAX - 4, 1);
+        ledger.trackers.sensor.announce_end(7, 9);
         ledger.acc.iae = [0.1, 0.2];
         ledger.files.events = 77;
         let text = serde_json::to_string(&ledger).unwrap();

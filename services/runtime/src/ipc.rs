@@ -310,6 +310,39 @@ impl Instance {
         Ok(InstanceLock { _file: file })
     }
 
+    /// Removes what an earlier run of this instance left behind (segments, service files, node
+    /// directories: after a `kill -9` of the whole stack, or files deleted under a running one),
+    /// once no node of the instance is alive. Only for the holder of the instance's lock.
+    /// Returns how many entries it removed.
+    pub fn remove_stale_files(&self, _lock: &InstanceLock) -> anyhow::Result<usize> {
+        self.remove_dead_nodes()?;
+        if self.node_counts()?.alive > 0 {
+            tracing::warn!(
+                instance = self.name(),
+                "live iceoryx2 nodes of this instance run outside this stack: its files are left alone"
+            );
+            return Ok(0);
+        }
+        let root = ownership::prepare_ipc_root()?;
+        let removed = ownership::remove_instance_files(&self.file_prefix(), &root);
+        if removed > 0 {
+            tracing::warn!(
+                removed,
+                instance = self.name(),
+                "removed the files an earlier run of this instance left behind"
+            );
+        }
+        Ok(removed)
+    }
+
+    /// The static file iceoryx2 keeps for a service of this instance while any node uses it
+    /// (`<ipc dir>/services/<prefix><service hash>.service`).
+    pub fn service_file(&self, service_hash: &impl std::fmt::Display) -> std::path::PathBuf {
+        std::path::PathBuf::from(ipc_root_dir())
+            .join("services")
+            .join(format!("{}{service_hash}.service", self.file_prefix()))
+    }
+
     /// How many nodes of this instance iceoryx2 lists, alive and dead (read only).
     pub fn node_counts(&self) -> anyhow::Result<crate::doctor::NodeCounts> {
         let config = self.iceoryx_config()?;
@@ -409,8 +442,9 @@ pub const REQUEST_BUFFER_SAMPLES: usize = 16;
 /// publisher and sequence number).
 pub const EVENT_HISTORY: usize = 64;
 
-/// Publishers per topic allowed at once (a restarted process may briefly overlap a dead one).
-const MAX_PUBLISHERS: usize = 4;
+/// Publishers per topic allowed at once (events: plant, controller, supervisor, logger and tools;
+/// a restarted process may briefly overlap a dead one).
+const MAX_PUBLISHERS: usize = 8;
 /// Subscribers per topic allowed at once.
 const MAX_SUBSCRIBERS: usize = 8;
 
@@ -423,7 +457,8 @@ pub fn open_topic<T: core::fmt::Debug + ZeroCopySend + 'static>(
     qos: TopicQos,
 ) -> anyhow::Result<PubSubFactory<ipc::Service, T, ()>> {
     let (buffer, max_subscribers, history) = match topic {
-        Topic::Histograms => (HISTOGRAM_BUFFER_SAMPLES, 2, 0),
+        // The logger, a restarted one overlapping a dead one, and the supervisor.
+        Topic::Histograms => (HISTOGRAM_BUFFER_SAMPLES, 3, 0),
         Topic::Requests => (REQUEST_BUFFER_SAMPLES, MAX_SUBSCRIBERS, 0),
         Topic::Events => (qos.logger_buffer_samples, MAX_SUBSCRIBERS, EVENT_HISTORY),
         _ => (qos.logger_buffer_samples, MAX_SUBSCRIBERS, 0),

@@ -269,6 +269,50 @@ pub fn foreign_owner_of_segments(prefix: &str) -> Option<u32> {
         .find(|uid| *uid != euid)
 }
 
+/// Removes every file of the instance with file prefix `prefix` that is ours: its `/dev/shm`
+/// segments, and in the IPC directory `root` its event sockets and node monitors, its service
+/// files (`services/`) and its node directories (`nodes/<id>/` holding `<prefix>node.details`).
+/// Only for a stack that holds the instance's lock while no node of the instance is alive: what
+/// is left then was left by an earlier run (killed, or whose files were partly deleted under
+/// it). Returns how many entries it removed.
+pub fn remove_instance_files(prefix: &str, root: &Path) -> usize {
+    let euid = effective_uid();
+    let ours = |path: &Path| {
+        std::fs::symlink_metadata(path)
+            .is_ok_and(|m| m.uid() == euid && !m.file_type().is_symlink())
+    };
+    let mut removed = 0;
+    let mut remove_matching = |dir: &Path| {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for entry in entries.filter_map(Result::ok) {
+            let path = entry.path();
+            if is_file_of_instance(prefix, &entry.file_name().to_string_lossy())
+                && ours(&path)
+                && std::fs::remove_file(&path).is_ok()
+            {
+                removed += 1;
+            }
+        }
+    };
+    remove_matching(Path::new(SHM_DIR));
+    remove_matching(root);
+    remove_matching(&root.join("services"));
+    if let Ok(nodes) = std::fs::read_dir(root.join("nodes")) {
+        for node in nodes.filter_map(Result::ok) {
+            let dir = node.path();
+            if dir.join(format!("{prefix}node.details")).exists()
+                && ours(&dir)
+                && std::fs::remove_dir_all(&dir).is_ok()
+            {
+                removed += 1;
+            }
+        }
+    }
+    removed
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -293,6 +337,39 @@ mod tests {
         ] {
             assert!(!is_file_of_instance("wmr_a_", &name), "{name}");
         }
+    }
+
+    #[test]
+    fn stale_files_of_an_instance_are_removed_and_nothing_else() {
+        let root = tempfile::tempdir().unwrap();
+        let hash = "0986337b885c0d036918799ea5baae1305fa2e3c";
+        let prefix = format!("wmr_stale{}_", std::process::id());
+        std::fs::create_dir_all(root.path().join("services")).unwrap();
+        std::fs::create_dir_all(root.path().join("nodes/123")).unwrap();
+        std::fs::create_dir_all(root.path().join("nodes/456")).unwrap();
+        let mine = [
+            root.path().join(format!("services/{prefix}{hash}.service")),
+            root.path()
+                .join(format!("{prefix}475369279700442773569285391413.event")),
+            root.path().join(format!("nodes/123/{prefix}node.details")),
+            PathBuf::from(SHM_DIR).join(format!("{prefix}{hash}_1234.data")),
+        ];
+        let others = [
+            root.path()
+                .join(format!("services/{prefix}x_{hash}.service")),
+            root.path()
+                .join(format!("nodes/456/{prefix}x_node.details")),
+            root.path()
+                .join(format!("{}.lock", prefix.trim_end_matches('_'))),
+        ];
+        for path in mine.iter().chain(&others) {
+            std::fs::write(path, b"x").unwrap();
+        }
+        assert_eq!(remove_instance_files(&prefix, root.path()), 4);
+        assert!(mine.iter().all(|p| !p.exists()), "{mine:?}");
+        assert!(!root.path().join("nodes/123").exists());
+        assert!(others.iter().all(|p| p.exists()), "{others:?}");
+        std::fs::remove_file(&others[1]).unwrap();
     }
 
     #[test]

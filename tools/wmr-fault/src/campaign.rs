@@ -52,6 +52,12 @@ pub enum Action {
     Hog,
     /// An explicit re-arm request to the plant (what `wmr-stack rearm` sends).
     Rearm,
+    /// A second `wmr-stack run` on the same instance while the stack runs (it must be refused
+    /// and write nothing).
+    DoubleStart,
+    /// `kill -9` of the supervisor (`wmr-stack`): its children must die with it and the plant's
+    /// last act be a safe stop. Ends the run: only as the last fault.
+    KillSupervisor,
 }
 
 /// One fault of a campaign.
@@ -122,6 +128,13 @@ pub struct Expect {
     pub max_speed_m_s: Option<f64>,
     /// The plant leaves safe stop in the window (`SafeStopCleared`).
     pub rearmed: Option<bool>,
+    /// `double-start`: the second stack is refused (`instance X is running`) and writes nothing.
+    pub refused: Option<bool>,
+    /// `kill-supervisor`: no child left this many seconds after the kill, at most.
+    pub children_gone_within_s: Option<f64>,
+    /// `kill-supervisor`: the plant's last events are a safe stop (`SafeStopEntered` with
+    /// `value[0]` = 1) and its stop.
+    pub plant_stopped_safely: Option<bool>,
 }
 
 /// A fault as injected.
@@ -139,6 +152,28 @@ pub struct Injected {
     pub tick: u64,
     /// The expectations.
     pub expect: Expect,
+    /// What the tool itself saw of the fault (`double-start`: the second stack's answer;
+    /// `kill-supervisor`: how long its children took to go).
+    pub observed: Option<Observed>,
+}
+
+/// What the campaign tool itself saw of a fault.
+#[derive(Debug, Clone, Serialize)]
+pub enum Observed {
+    /// `double-start`: whether the second stack was refused with `instance X is running`
+    /// without writing anything, and its first error line.
+    SecondStack {
+        /// Refused, nothing written.
+        refused: bool,
+        /// Its first stderr line (or its exit status).
+        answer: String,
+    },
+    /// `kill-supervisor`: seconds until no child of the instance was left (None: some were left
+    /// after 5 s).
+    ChildrenGone {
+        /// Seconds from the kill.
+        after_s: Option<f64>,
+    },
 }
 
 /// One line of the verdict table.
@@ -192,6 +227,12 @@ impl Campaign {
                 self.duration_s
             );
             previous = f.at_s;
+            anyhow::ensure!(
+                f.action != Action::KillSupervisor || i + 1 == self.faults.len(),
+                "{} = kill-supervisor is not allowed here: it ends the run, so only the last fault \
+                 may be one",
+                key("action")
+            );
             let needs_process = matches!(f.action, Action::Kill | Action::Stop | Action::Delay);
             anyhow::ensure!(
                 !needs_process || f.process.is_some(),
@@ -312,12 +353,25 @@ pub fn run(
     .context("writing faults.json")?;
     let run = RunFiles::read(run_dir)?;
     let mut verdicts = evaluate(&injected, &run, setup.scenario.timing.period_s);
+    // A campaign that ends by killing the supervisor expects exactly that end.
+    let supervisor_killed = campaign
+        .faults
+        .last()
+        .is_some_and(|f| f.action == Action::KillSupervisor);
     verdicts.push(Verdict {
         fault: "run".to_owned(),
         check: "stack exit".to_owned(),
-        expected: "exit code 0".to_owned(),
+        expected: if supervisor_killed {
+            "killed by SIGKILL".to_owned()
+        } else {
+            "exit code 0".to_owned()
+        },
         measured: status.to_string(),
-        pass: status.success(),
+        pass: if supervisor_killed {
+            std::os::unix::process::ExitStatusExt::signal(&status) == Some(libc::SIGKILL)
+        } else {
+            status.success()
+        },
     });
     let report = serde_json::json!({
         "campaign": campaign.name,
@@ -382,6 +436,7 @@ fn inject_all(
         let (stamp_ns, tick) = observer.mark(index as u64, subject, [fault.at_s, 0.0]);
         let name = fault.label();
         tracing::info!(fault = %name, tick, "injecting");
+        let mut observed = None;
         let outcome = match fault.action {
             Action::Kill => fault
                 .process
@@ -415,6 +470,16 @@ fn inject_all(
                 fault.corruption.unwrap_or(CorruptionMode::Nan),
             ),
             Action::Rearm => inject::rearm(instance, setup.qos),
+            Action::DoubleStart => {
+                observed = Some(second_stack(instance, setup, &fault.label()));
+                Ok(())
+            }
+            Action::KillSupervisor => {
+                let killed = stack.kill().context("killing wmr-stack");
+                let _ = stack.wait();
+                observed = Some(children_gone(instance));
+                killed
+            }
             Action::Hog => {
                 hogs.push(wmr_runtime::load::CpuHog::start(
                     fault.cpus.unwrap_or(2),
@@ -433,12 +498,83 @@ fn inject_all(
             stamp_ns,
             tick,
             expect: fault.expect.clone(),
+            observed,
         });
     }
     for hog in hogs {
         hog.join();
     }
     Ok(injected)
+}
+
+/// `double-start`: a second `wmr-stack run` on the running instance, into a run directory of
+/// its own beside the campaign's (which must stay unwritten).
+fn second_stack(instance: &Instance, setup: &wmr_runtime::ProcessSetup, label: &str) -> Observed {
+    let dir =
+        setup
+            .run_dir
+            .with_file_name(format!("{}-{}", file_stem(&setup.run_dir), slug(label)));
+    let output = wmr_runtime::sibling_binary("wmr-stack").and_then(|binary| {
+        Command::new(binary)
+            .args([
+                "run",
+                "--instance",
+                instance.name(),
+                "--duration",
+                "1",
+                "--out",
+            ])
+            .arg(&dir)
+            .output()
+            .context("starting the second wmr-stack")
+    });
+    match output {
+        Ok(output) => {
+            let stderr = String::from_utf8_lossy(&output.stderr);
+            let answer = stderr
+                .lines()
+                .next()
+                .map_or_else(|| output.status.to_string(), str::to_owned);
+            let expected = format!("instance {} is running", instance.name());
+            Observed::SecondStack {
+                refused: !output.status.success() && answer.contains(&expected) && !dir.exists(),
+                answer,
+            }
+        }
+        Err(e) => Observed::SecondStack {
+            refused: false,
+            answer: format!("{e:#}"),
+        },
+    }
+}
+
+fn file_stem(path: &Path) -> String {
+    path.file_name()
+        .map_or_else(|| "run".to_owned(), |n| n.to_string_lossy().into_owned())
+}
+
+fn slug(label: &str) -> String {
+    label
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
+        .collect()
+}
+
+/// `kill-supervisor`: how long until no child of the instance is left (5 s at most).
+fn children_gone(instance: &Instance) -> Observed {
+    let killed = Instant::now();
+    while killed.elapsed() < Duration::from_secs(5) {
+        let left = [Target::Plant, Target::Controller, Target::Logger]
+            .iter()
+            .any(|t| inject::find_pids(instance.name(), *t).is_ok_and(|p| !p.is_empty()));
+        if !left {
+            return Observed::ChildrenGone {
+                after_s: Some(killed.elapsed().as_secs_f64()),
+            };
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    Observed::ChildrenGone { after_s: None }
 }
 
 /// What the evaluation reads from a run directory.
@@ -627,6 +763,54 @@ pub fn evaluate(injected: &[Injected], run: &RunFiles, period_s: f64) -> Vec<Ver
                 cleared,
             );
         }
+        if let Some(expected) = x.refused {
+            let (refused, answer) = match &fault.observed {
+                Some(Observed::SecondStack { refused, answer }) => (*refused, answer.clone()),
+                _ => (false, "not observed".to_owned()),
+            };
+            verdict(
+                "second stack refused",
+                if expected {
+                    "refused, nothing written".to_owned()
+                } else {
+                    "started".to_owned()
+                },
+                answer,
+                refused == expected,
+            );
+        }
+        if let Some(limit) = x.children_gone_within_s {
+            let after_s = match fault.observed {
+                Some(Observed::ChildrenGone { after_s }) => after_s,
+                _ => None,
+            };
+            verdict(
+                "no child left",
+                format!("within {limit} s"),
+                after_s.map_or("children left after 5 s".to_owned(), |s| {
+                    format!("{s:.3} s")
+                }),
+                after_s.is_some_and(|s| s <= limit),
+            );
+        }
+        if x.plant_stopped_safely == Some(true) {
+            let plant: Vec<_> = window.iter().filter(|e| e["source"] == "plant").collect();
+            let n = plant.len();
+            let safe = n >= 2
+                && is(plant[n - 2], "plant", "SafeStopEntered")
+                && plant[n - 2]["value"][0] == 1.0
+                && is(plant[n - 1], "plant", "ProcessStopping");
+            verdict(
+                "plant's last act",
+                "a safe stop, then its stop".to_owned(),
+                plant[n.saturating_sub(2)..]
+                    .iter()
+                    .map(|e| e["kind"].as_str().unwrap_or("?").to_owned())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+                safe,
+            );
+        }
         if let (Some(limit_m), Some(within_s)) = (x.error_below_m, x.recovered_within_s) {
             let (recovered, peak) = recovery(&run.errors, start_s, end_s, limit_m);
             verdict(
@@ -776,6 +960,7 @@ mod tests {
             stamp_ns,
             tick,
             expect,
+            observed: None,
         }
     }
 

@@ -334,6 +334,60 @@ fn logger_kill_and_stall_leave_the_loops_alone_and_losses_are_counted_exactly() 
     assert!(worst_ms < 300.0, "a loop woke up {worst_ms} ms late");
 }
 
+/// Issue 11, case 9: the logger killed together with a publisher (the controller, then the
+/// plant). What the dead publisher sent after the logger's last checkpoint reached nobody; the
+/// supervisor's `LastPublished` account of the dead publisher makes it count as lost, so that
+/// `published = logged + lost` holds on every topic with the gap counted (it used to say lost 0
+/// with about 100 samples missing from the file).
+#[test]
+fn a_logger_killed_together_with_a_publisher_still_accounts_for_every_sample() {
+    let _one = ONE_STACK_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    let (_keep, run, verdicts) = campaign(
+        "pairs",
+        7.0,
+        None,
+        "[[fault]]\nat_s = 1.5\naction = 'kill'\nprocess = 'logger'\n\
+         [[fault]]\nat_s = 1.5\naction = 'kill'\nprocess = 'controller'\n\
+         [fault.expect]\nrestarts = 1\n\
+         [[fault]]\nat_s = 4.0\naction = 'kill'\nprocess = 'logger'\n\
+         [[fault]]\nat_s = 4.0\naction = 'kill'\nprocess = 'plant'\n\
+         [fault.expect]\nrestarts = 1\n",
+    );
+    // Among the verdicts: published = logged + lost on every topic.
+    assert_passed(&verdicts);
+    let events = events(&run);
+    let last_published = |subject: &str, topic: f64| {
+        of(&events, "supervisor", "LastPublished")
+            .filter(|e| e["subject"] == subject && e["value"][1] == topic)
+            .count()
+    };
+    // Sensor 1, command 2, telemetry 3 (AccountedTopic).
+    assert_eq!(last_published("controller", 2.0), 1, "{events:#?}");
+    assert_eq!(last_published("controller", 3.0), 1);
+    assert_eq!(last_published("plant", 1.0), 1);
+    let s = summary(&run);
+    assert_eq!(s["logger_resumes"], 2);
+    for topic in ["sensor", "command", "telemetry"] {
+        let c = &s["samples"][topic];
+        let n = |k: &str| c[k].as_u64().unwrap();
+        assert_eq!(n("published"), n("logged") + n("lost"), "{topic}: {c}");
+        assert!(
+            n("lost") > 0,
+            "{topic}: what the dead publisher sent while no logger ran is lost: {c}"
+        );
+    }
+    // Logged means recorded: one row per logged telemetry sample with a measurement.
+    let telemetry = &s["samples"]["telemetry"];
+    let rows = trajectory(&run).len() as u64;
+    assert_eq!(
+        rows + s["stale_output_steps"].as_u64().unwrap()
+            + s["refused_input_steps"].as_u64().unwrap(),
+        telemetry["logged"].as_u64().unwrap()
+    );
+}
+
 #[test]
 fn delay_injection_counts_overruns_without_burst_and_the_plant_holds() {
     let _one = ONE_STACK_AT_A_TIME
@@ -637,7 +691,16 @@ fn the_default_campaign_passes_end_to_end() {
         .iter()
         .map(|v| v["fault"].as_str().unwrap().to_owned())
         .collect();
-    assert_eq!(faults.len(), 8 + 1, "{faults:?}");
+    let campaign = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/campaigns/default.toml"),
+    )
+    .unwrap();
+    let in_the_file = campaign.matches("[[fault]]").count();
+    assert_eq!(
+        in_the_file, 10,
+        "the supervisor kill and the double start are in it"
+    );
+    assert_eq!(faults.len(), in_the_file + 1, "{faults:?}");
 }
 
 #[test]

@@ -126,7 +126,7 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
     let mut setup = args.resolve()?;
     // Nothing is touched before the instance is ours: a second stack on a running instance is
     // refused here, in one line.
-    let _instance_lock = setup.instance.lock()?;
+    let instance_lock = setup.instance.lock()?;
     let shutdown = Shutdown::install()?;
     setup.run_dir = run_directory(&setup.run_dir, args.run_dir.is_some(), run_args.force)?;
     let _run_dir_lock = lock_run_directory(&setup.run_dir)?;
@@ -136,8 +136,9 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
         .ticks
         .map_or(0.0, |t| t as f64 * setup.scenario.timing.period_s);
     wmr_report::record_run_context(&setup.run_dir, &ran.to_toml_string()?)?;
-    // A previous stack of this instance killed with -9 leaves dead nodes: clean them first.
-    setup.instance.remove_dead_nodes()?;
+    // A previous stack of this instance killed with -9 leaves dead nodes, and one whose files
+    // were deleted under it leaves the rest: clean them first.
+    setup.instance.remove_stale_files(&instance_lock)?;
     let child = child_args(args, &setup);
     let outcome = supervisor::supervise(&setup, &shutdown, &child)?;
     setup.instance.remove_dead_nodes()?;

@@ -12,7 +12,7 @@
 //! `runtime.warm_restart`), a restarted plant from its last sample, a restarted logger continues
 //! the run directory (`--resume`). Dead iceoryx2 nodes are cleaned up before every restart.
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::os::unix::process::ExitStatusExt;
 use std::process::{Child, Command, ExitStatus};
 use std::time::{Duration, Instant};
@@ -24,8 +24,8 @@ use wmr_config::{ProcessRtConfig, RestartPolicy};
 use wmr_runtime::restart::PlantResume;
 use wmr_runtime::{ProcessSetup, Shutdown, Topic, monotonic_ns, open_topic};
 use wmr_shared_types::{
-    ControllerTelemetry, Event, EventKind, ProcessId as Pid, SensorSample, controller_state_flags,
-    sensor_flags,
+    AccountedTopic, ActuatorCommand, ControllerTelemetry, Event, EventKind, HistogramSnapshot,
+    ProcessId as Pid, SensorSample, controller_state_flags, publisher_key, sensor_flags,
 };
 
 /// The restart decision for one process (pure; unit-tested).
@@ -321,6 +321,50 @@ pub fn exit_fields(status: ExitStatus) -> (u64, f64) {
     }
 }
 
+/// How often the supervisor checks that the instance's files are still there.
+const IPC_CHECK_PERIOD: Duration = Duration::from_millis(250);
+
+/// The files without which the processes of an instance cannot connect: the static files of the
+/// services the supervisor itself keeps open (events, telemetry, sensor; they exist while it
+/// runs) and their dynamic segments in `/dev/shm`. Someone deleting them (`rm /dev/shm/wmr_*`)
+/// leaves the stack half-connected: a restarted child could no longer find its peers.
+struct IpcWatch {
+    service_files: [std::path::PathBuf; 3],
+    prefix: String,
+}
+
+/// Files of the instance found missing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct IpcLost {
+    missing: usize,
+    expected: usize,
+}
+
+impl std::fmt::Display for IpcLost {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "the instance's iceoryx2 files were removed during the run ({} of {} missing: its \
+             /dev/shm segments or its IPC directory were deleted)",
+            self.missing, self.expected
+        )
+    }
+}
+
+impl IpcWatch {
+    /// What is missing, if anything.
+    fn lost(&self) -> Option<IpcLost> {
+        let services_missing = self.service_files.iter().filter(|f| !f.exists()).count();
+        let dynamic = wmr_runtime::ownership::instance_segments(&self.prefix)
+            .iter()
+            .filter(|(path, _)| path.extension().is_some_and(|e| e == "dynamic"))
+            .count();
+        let expected = 2 * self.service_files.len();
+        let missing = services_missing + self.service_files.len().saturating_sub(dynamic);
+        (missing > 0).then_some(IpcLost { missing, expected })
+    }
+}
+
 /// How often the supervisor judges its children's progress.
 const STALL_CHECK_PERIOD: Duration = Duration::from_millis(100);
 
@@ -338,14 +382,23 @@ struct Slot {
     startup: Duration,
 }
 
+type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<ipc::Service, T, ()>;
+
 /// The supervisor's ports and the last state of each loop.
 struct Watch {
     events: iceoryx2::port::publisher::Publisher<ipc::Service, Event, ()>,
-    telemetry: iceoryx2::port::subscriber::Subscriber<ipc::Service, ControllerTelemetry, ()>,
-    sensor: iceoryx2::port::subscriber::Subscriber<ipc::Service, SensorSample, ()>,
+    telemetry: Subscriber<ControllerTelemetry>,
+    sensor: Subscriber<SensorSample>,
+    /// The other accounted topics, read only for their last sequence numbers.
+    command: Subscriber<ActuatorCommand>,
+    child_events: Subscriber<Event>,
+    histograms: Subscriber<HistogramSnapshot>,
     event_seq: u64,
     last_telemetry: Option<ControllerTelemetry>,
     last_sample: Option<SensorSample>,
+    /// The last sample each child's publishers sent on each accounted topic:
+    /// `(topic, child) -> (publisher id, sequence number)`.
+    last_published: BTreeMap<(u32, u32), (u128, u64)>,
 }
 
 /// What arrived in one [`Watch::drain`].
@@ -358,13 +411,63 @@ struct Arrived {
 impl Watch {
     fn drain(&mut self) -> Arrived {
         let mut arrived = Arrived::default();
+        let mut seen = |topic: AccountedTopic, source: u32, publisher: u128, seq: u64| {
+            let entry = self
+                .last_published
+                .entry((topic as u32, source))
+                .or_insert((publisher, 0));
+            if entry.0 != publisher || seq > entry.1 {
+                *entry = (publisher, seq);
+            }
+        };
+        while let Ok(Some(c)) = self.command.receive() {
+            let publisher = c.header().publisher_id().value();
+            seen(
+                AccountedTopic::Command,
+                c.header.source,
+                publisher,
+                c.header.seq,
+            );
+        }
+        while let Ok(Some(e)) = self.child_events.receive() {
+            let publisher = e.header().publisher_id().value();
+            seen(
+                AccountedTopic::Events,
+                e.header.source,
+                publisher,
+                e.header.seq,
+            );
+        }
+        while let Ok(Some(h)) = self.histograms.receive() {
+            let publisher = h.header().publisher_id().value();
+            seen(
+                AccountedTopic::Histograms,
+                h.header.source,
+                publisher,
+                h.header.seq,
+            );
+        }
         while let Ok(Some(t)) = self.telemetry.receive() {
+            let publisher = t.header().publisher_id().value();
+            seen(
+                AccountedTopic::Telemetry,
+                t.header.source,
+                publisher,
+                t.header.seq,
+            );
             arrived.telemetry = true;
             if t.header.has_current_layout() && t.state.flags & controller_state_flags::VALID != 0 {
                 self.last_telemetry = Some(*t);
             }
         }
         while let Ok(Some(s)) = self.sensor.receive() {
+            let publisher = s.header().publisher_id().value();
+            seen(
+                AccountedTopic::Sensor,
+                s.header.source,
+                publisher,
+                s.header.seq,
+            );
             arrived.sensor = true;
             if s.header.has_current_layout()
                 && s.flags & sensor_flags::FAULT_INJECTED == 0
@@ -376,6 +479,27 @@ impl Watch {
         // Delivers the events history to a logger that (re)connected.
         let _ = self.events.update_connections();
         arrived
+    }
+
+    /// After `child` died: what its publishers sent last, one `LastPublished` event per topic,
+    /// so that the logger counts what it did not receive as lost (it may have been down too).
+    fn announce_last_published(&mut self, child: Pid) {
+        self.drain();
+        let ended: Vec<_> = self
+            .last_published
+            .iter()
+            .filter(|((_, source), _)| *source == child as u32)
+            .map(|(&(topic, _), &(publisher, seq))| (topic, publisher, seq))
+            .collect();
+        for (topic, publisher, seq) in ended {
+            self.last_published.remove(&(topic, child as u32));
+            self.event(
+                EventKind::LastPublished,
+                child,
+                publisher_key(publisher),
+                [seq as f64, f64::from(topic)],
+            );
+        }
     }
 
     fn tick(&self) -> u64 {
@@ -414,21 +538,49 @@ pub fn supervise(
     let node = setup.instance.node("stack")?;
     let instance = &setup.instance;
     let events_topic = open_topic::<Event>(&node, instance, Topic::Events, setup.qos)?;
+    let telemetry_topic =
+        open_topic::<ControllerTelemetry>(&node, instance, Topic::Telemetry, setup.qos)?;
+    let sensor_topic = open_topic::<SensorSample>(&node, instance, Topic::Sensor, setup.qos)?;
+    let ipc_watch = IpcWatch {
+        service_files: [
+            instance.service_file(events_topic.service_hash()),
+            instance.service_file(telemetry_topic.service_hash()),
+            instance.service_file(sensor_topic.service_hash()),
+        ],
+        prefix: instance.file_prefix(),
+    };
+    let mut next_ipc_check = Instant::now();
     let mut watch = Watch {
         events: events_topic
             .publisher_builder()
             .create()
             .map_err(|e| anyhow::anyhow!("supervisor events publisher: {e:?}"))?,
-        telemetry: open_topic::<ControllerTelemetry>(&node, instance, Topic::Telemetry, setup.qos)?
+        telemetry: telemetry_topic
             .subscriber_builder()
             .buffer_size(4)
             .create()
             .map_err(|e| anyhow::anyhow!("supervisor telemetry subscriber: {e:?}"))?,
-        sensor: open_topic::<SensorSample>(&node, instance, Topic::Sensor, setup.qos)?
+        sensor: sensor_topic
             .subscriber_builder()
             .buffer_size(4)
             .create()
             .map_err(|e| anyhow::anyhow!("supervisor sensor subscriber: {e:?}"))?,
+        command: open_topic::<ActuatorCommand>(&node, instance, Topic::Command, setup.qos)?
+            .subscriber_builder()
+            .buffer_size(4)
+            .create()
+            .map_err(|e| anyhow::anyhow!("supervisor command subscriber: {e:?}"))?,
+        child_events: events_topic
+            .subscriber_builder()
+            .buffer_size(64)
+            .create()
+            .map_err(|e| anyhow::anyhow!("supervisor events subscriber: {e:?}"))?,
+        histograms: open_topic::<HistogramSnapshot>(&node, instance, Topic::Histograms, setup.qos)?
+            .subscriber_builder()
+            .buffer_size(16)
+            .create()
+            .map_err(|e| anyhow::anyhow!("supervisor histograms subscriber: {e:?}"))?,
+        last_published: BTreeMap::new(),
         event_seq: 0,
         last_telemetry: None,
         last_sample: None,
@@ -468,6 +620,20 @@ pub fn supervise(
         }
         if arrived.telemetry {
             controller_slot.stall.progressed(now);
+        }
+        if now >= next_ipc_check {
+            next_ipc_check = now + IPC_CHECK_PERIOD;
+            if let Some(lost) = ipc_watch.lost() {
+                tracing::error!("{lost}: stopping the stack");
+                watch.event(
+                    EventKind::IpcLost,
+                    Pid::Supervisor,
+                    lost.missing as u64,
+                    [lost.expected as f64, 0.0],
+                );
+                failure = Some(lost.to_string());
+                break 'supervise;
+            }
         }
         if now >= next_stall_check {
             next_stall_check = now + STALL_CHECK_PERIOD;
@@ -533,6 +699,9 @@ pub fn supervise(
             let ran_s = process.started.elapsed().as_secs_f64();
             let (code, by_signal) = exit_fields(status);
             watch.event(EventKind::ProcessExited, slot.id, code, [by_signal, ran_s]);
+            if !status.success() {
+                watch.announce_last_published(slot.id);
+            }
             slot.process = None;
             // The plant owns the clock: its clean exit is the end of the run.
             if slot.id == Pid::Plant && status.success() {

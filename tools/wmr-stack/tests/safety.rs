@@ -490,3 +490,137 @@ fn a_child_left_stopped_is_noticed_and_restarted() {
     assert!(status.success(), "{status}");
     assert!(pids(&name, &CHILDREN).is_empty());
 }
+
+/// Case 11: the instance's shared memory deleted under a running stack (`rm /dev/shm/wmr_X_*`)
+/// is detected: an `IpcLost` event, the stack stopped, a non-zero exit; the next start of the
+/// instance cleans what is left and runs, and a clean stop leaves nothing behind.
+#[test]
+fn deleted_shared_memory_is_detected_and_cleaned_at_the_next_start() {
+    let _one = one_stack();
+    let name = instance("shmgone");
+    let (_keep, out) = temp_dir();
+    let mut run = stack(&["run", "--instance", &name, "--duration", "0"])
+        .arg("--out")
+        .arg(&out)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .map(Running)
+        .unwrap();
+    wait_for_event(&out, &mut run, "plant", "ProcessStarted");
+    let removed = shm_files(&name);
+    assert!(removed.len() > 5, "{removed:?}");
+    for file in &removed {
+        let _ = std::fs::remove_file(file);
+    }
+    let deleted = Instant::now();
+    let status = loop {
+        if let Some(status) = run.try_wait().unwrap() {
+            break status;
+        }
+        assert!(
+            deleted.elapsed() < Duration::from_secs(20),
+            "the stack did not notice"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    println!("stopped {:?} after the deletion", deleted.elapsed());
+    assert!(!status.success(), "{status}");
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(run.0.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(stderr.contains("removed during the run"), "{stderr}");
+    assert!(
+        events(&out).iter().any(|e| e["kind"] == "IpcLost"),
+        "{:#?}",
+        events(&out)
+    );
+    assert!(pids(&name, &CHILDREN).is_empty());
+    // The next start cleans up and runs; its clean stop leaves no segment.
+    let again = out.with_file_name("again");
+    assert_ran(&run_to_end(&name, &again, &["--duration", "1"]));
+    assert!(shm_files(&name).is_empty(), "{:?}", shm_files(&name));
+}
+
+/// The `/dev/shm` files of instance `name`.
+fn shm_files(name: &str) -> Vec<PathBuf> {
+    let prefix = format!("wmr_{name}_");
+    std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .unwrap()
+                .to_string_lossy()
+                .starts_with(&prefix)
+        })
+        .collect()
+}
+
+/// Case 8: the disk fills up (a 200 KB tmpfs). The logger says so at once (an error line while
+/// the run goes on, and a `LogWriteFailed` event), the loops are unaffected (the plant publishes
+/// the whole run), `summary.json` is still written (from the space the logger kept aside) and
+/// says what was lost and from when, and the run ends non-zero. Needs root (to mount the tmpfs);
+/// skipped, with a message, elsewhere.
+#[test]
+fn a_full_disk_is_reported_at_once_and_the_summary_says_what_was_lost() {
+    let _one = one_stack();
+    // SAFETY: geteuid cannot fail.
+    if unsafe { libc::geteuid() } != 0 {
+        eprintln!("SKIPPED: not root: cannot mount a tiny tmpfs");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let mount = Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=200k", "tmpfs"])
+        .arg(dir.path())
+        .output();
+    if !mount.as_ref().is_ok_and(|o| o.status.success()) {
+        eprintln!("SKIPPED: cannot mount a tmpfs here: {mount:?}");
+        return;
+    }
+    struct Unmount(PathBuf);
+    impl Drop for Unmount {
+        fn drop(&mut self) {
+            let _ = Command::new("umount").arg(&self.0).status();
+        }
+    }
+    let _unmount = Unmount(dir.path().to_owned());
+    let name = instance("diskfull");
+    let out = dir.path().join("run");
+    let started = Instant::now();
+    let output = run_to_end(&name, &out, &["--duration", "4"]);
+    let stderr = stderr_of(&output);
+    assert!(!output.status.success(), "{stderr}");
+    // Said at once: the logger's error line comes long before the end of the run.
+    let error_line = stderr
+        .lines()
+        .position(|l| l.starts_with("wmr-logger:") && l.contains("cannot write the run's files"))
+        .unwrap_or_else(|| panic!("no error line from the logger: {stderr}"));
+    let stopped_line = stderr
+        .lines()
+        .position(|l| l.contains("plant stopped"))
+        .unwrap_or(usize::MAX);
+    assert!(error_line < stopped_line, "{stderr}");
+    assert!(started.elapsed() < Duration::from_secs(30));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let failure = &summary["log_write_failure"];
+    assert_eq!(failure["os_error"], 28, "ENOSPC: {summary}");
+    let since = failure["since_plant_time_s"].as_f64().unwrap();
+    assert!(since < 3.0, "the disk filled early: {failure}");
+    assert!(
+        failure["unwritten"]["telemetry"].as_u64().unwrap() > 100,
+        "{failure}"
+    );
+    for topic in ["sensor", "command", "telemetry", "events", "histograms"] {
+        let c = &summary["samples"][topic];
+        let n = |k: &str| c[k].as_u64().unwrap();
+        assert_eq!(n("published"), n("logged") + n("lost"), "{topic}: {c}");
+    }
+    // The loops ran the whole run: the plant published about 4000 samples.
+    let sensor = summary["samples"]["sensor"]["published"].as_u64().unwrap();
+    assert!(sensor > 3500, "{summary}");
+    assert!(summary["samples"]["telemetry"]["lost"].as_u64().unwrap() > 100);
+    assert!(pids(&name, &CHILDREN).is_empty());
+}

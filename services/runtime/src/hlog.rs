@@ -24,7 +24,7 @@ pub enum WriteHlogError {
     )]
     InvalidTag(String),
     /// The file could not be written.
-    #[error("writing {path}: {source}")]
+    #[error("writing {path}")]
     Io {
         /// The file.
         path: std::path::PathBuf,

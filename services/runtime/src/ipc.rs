@@ -67,7 +67,7 @@ pub enum InstanceLockError {
     #[error(transparent)]
     Directory(#[from] OwnershipError),
     /// The lock file could not be created or locked.
-    #[error("cannot lock {}: {source}", path.display())]
+    #[error("cannot lock {}", path.display())]
     Io {
         /// The lock file.
         path: std::path::PathBuf,
@@ -477,6 +477,29 @@ pub fn open_topic<T: core::fmt::Debug + ZeroCopySend + 'static>(
             anyhow::anyhow!(
                 "cannot open topic {} of instance {} (a peer built with another message layout \
                  is refused here): {e:?}",
+                topic.name(),
+                instance.name()
+            )
+        })
+}
+
+/// Opens a topic of a running instance as a tool does (`wmr-stack rearm`, `wmr-fault`): with
+/// no requirement on its quality of service, so that it connects whatever buffer sizes the
+/// stack's scenario gave it (the stack's `logger_buffer_samples` is not the default scenario's);
+/// only the message type (and so its layout version) must match. Fails when the topic does not
+/// exist.
+pub fn open_running_topic<T: core::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    instance: &Instance,
+    topic: Topic,
+) -> anyhow::Result<PubSubFactory<ipc::Service, T, ()>> {
+    node.service_builder(&instance.service_name(topic.name())?)
+        .publish_subscribe::<T>()
+        .open()
+        .map_err(|e| {
+            anyhow::anyhow!(
+                "cannot open topic {} of the running instance {} (a peer built with another \
+                 message layout is refused here): {e:?}",
                 topic.name(),
                 instance.name()
             )

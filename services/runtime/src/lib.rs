@@ -29,7 +29,7 @@ use wmr_config::{MAX_LOGGER_BUFFER_SAMPLES, Scenario, StackMode, TimingConfig};
 pub use clock::{
     OverrunEpisode, OverrunMonitor, PeriodicTimer, Wake, monotonic_ns, sleep_until_ns,
 };
-pub use ipc::{Instance, Topic, TopicQos, Wakeup, open_topic, open_wakeup};
+pub use ipc::{Instance, Topic, TopicQos, Wakeup, open_running_topic, open_topic, open_wakeup};
 pub use logging::init_logging;
 pub use rt::RtReport;
 

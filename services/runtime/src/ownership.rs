@@ -58,7 +58,7 @@ pub enum OwnershipError {
         mode: u32,
     },
     /// The IPC directory could not be created or read.
-    #[error("cannot use the IPC directory {}: {source}", path.display())]
+    #[error("cannot use the IPC directory {}", path.display())]
     Io {
         /// The directory.
         path: PathBuf,

@@ -12,7 +12,7 @@ use anyhow::Context;
 use iceoryx2::prelude::*;
 use wmr_shared_types::{Corruption, Event, EventKind, Header, ProcessId, Request, RequestKind};
 
-use crate::{Instance, Topic, TopicQos, monotonic_ns, open_topic};
+use crate::{Instance, Topic, TopicQos, monotonic_ns, open_running_topic, open_topic};
 
 /// Longest extra compute time one delay request may add per tick, ns (100 ms).
 pub const MAX_DELAY_NS: u64 = 100_000_000;
@@ -267,22 +267,22 @@ pub fn describe_refusal(reason: Option<RefusalReason>) -> &'static str {
 }
 
 /// Sends one request to a running instance (tool side) and waits up to `timeout` for the target's
-/// answer event. `qos` must be the instance's (the events topic is opened with it). Fails with a
-/// clear message when no process listens or none answers in time.
+/// answer event. The topics are opened as the running stack made them, whatever its scenario's
+/// buffer sizes ([`open_running_topic`]). Fails with a clear message when the instance does not
+/// run, no process listens or none answers in time.
 pub fn send_request(
     instance: &Instance,
-    qos: TopicQos,
     request: Request,
     timeout: Duration,
 ) -> anyhow::Result<Answer> {
     instance.require_running()?;
     let node = instance.node("tool")?;
-    let answers = open_topic::<Event>(&node, instance, Topic::Events, qos)?
+    let answers = open_running_topic::<Event>(&node, instance, Topic::Events)?
         .subscriber_builder()
         .history_request(0)
         .create()
         .map_err(|e| anyhow::anyhow!("events subscriber: {e:?}"))?;
-    let topic = open_topic::<Request>(&node, instance, Topic::Requests, qos)?;
+    let topic = open_running_topic::<Request>(&node, instance, Topic::Requests)?;
     let publisher = topic
         .publisher_builder()
         .create()

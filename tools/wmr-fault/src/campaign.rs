@@ -408,7 +408,7 @@ fn inject_all(
             std::thread::sleep(Duration::from_millis(20));
             continue;
         }
-        match Observer::new(instance, setup.qos) {
+        match Observer::new(instance) {
             Ok(observer) => break observer,
             Err(_) => std::thread::sleep(Duration::from_millis(20)),
         }
@@ -455,7 +455,6 @@ fn inject_all(
                 .and_then(|p| {
                     inject::delay(
                         instance,
-                        setup.qos,
                         p,
                         fault.ticks.unwrap_or(1),
                         Duration::from_secs_f64(fault.by_s.unwrap_or(0.001)),
@@ -463,13 +462,12 @@ fn inject_all(
                 }),
             Action::Corrupt => inject::corrupt(
                 instance,
-                setup.qos,
                 // `process = 'controller'` corrupts the commands; otherwise the sensor samples.
                 fault.process.unwrap_or(Target::Plant),
                 fault.ticks.unwrap_or(1),
                 fault.corruption.unwrap_or(CorruptionMode::Nan),
             ),
-            Action::Rearm => inject::rearm(instance, setup.qos),
+            Action::Rearm => inject::rearm(instance),
             Action::DoubleStart => {
                 observed = Some(second_stack(instance, setup, &fault.label()));
                 Ok(())

@@ -6,7 +6,7 @@ use std::time::Duration;
 use anyhow::Context;
 use iceoryx2::prelude::*;
 use wmr_runtime::requests::{Answer, RefusalReason, describe_refusal, new_request, send_request};
-use wmr_runtime::{Instance, Topic, TopicQos, monotonic_ns, open_topic};
+use wmr_runtime::{Instance, Topic, monotonic_ns, open_running_topic};
 use wmr_shared_types::{Corruption, Event, EventKind, ProcessId as Pid, RequestKind, SensorSample};
 
 /// A process of the stack, as named on the command line.
@@ -195,12 +195,8 @@ pub fn stop(instance: &str, process: Target, duration: Duration) -> anyhow::Resu
 const ANSWER_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// Sends `request` and turns a refusal into an error that says why.
-fn request(
-    instance: &Instance,
-    qos: TopicQos,
-    request: wmr_shared_types::Request,
-) -> anyhow::Result<()> {
-    match send_request(instance, qos, request, ANSWER_TIMEOUT)? {
+fn request(instance: &Instance, request: wmr_shared_types::Request) -> anyhow::Result<()> {
+    match send_request(instance, request, ANSWER_TIMEOUT)? {
         Answer::Done => Ok(()),
         Answer::Refused(Some(RefusalReason::FaultInjectionDisabled)) => anyhow::bail!(
             "refused: fault injection is disabled on instance {} (start the stack with \
@@ -214,19 +210,13 @@ fn request(
 }
 
 /// Asks the plant to leave safe stop (what `wmr-stack rearm` does).
-pub fn rearm(instance: &Instance, qos: TopicQos) -> anyhow::Result<()> {
+pub fn rearm(instance: &Instance) -> anyhow::Result<()> {
     let request = new_request(Pid::FaultInjector, 1, Pid::Plant, RequestKind::Rearm);
-    self::request(instance, qos, request)
+    self::request(instance, request)
 }
 
 /// Extra compute time in the loop of `process` for `ticks` iterations.
-pub fn delay(
-    instance: &Instance,
-    qos: TopicQos,
-    process: Target,
-    ticks: u64,
-    by: Duration,
-) -> anyhow::Result<()> {
+pub fn delay(instance: &Instance, process: Target, ticks: u64, by: Duration) -> anyhow::Result<()> {
     anyhow::ensure!(
         process != Target::Logger,
         "delay: only the loops (plant, controller) take delay requests"
@@ -236,13 +226,12 @@ pub fn delay(
         delay_ns: u64::try_from(by.as_nanos()).unwrap_or(u64::MAX),
         ..new_request(Pid::FaultInjector, 1, process.id(), RequestKind::Delay)
     };
-    self::request(instance, qos, request)
+    self::request(instance, request)
 }
 
 /// `ticks` corrupted sensor samples from the plant.
 pub fn corrupt(
     instance: &Instance,
-    qos: TopicQos,
     target: Target,
     ticks: u64,
     mode: CorruptionMode,
@@ -256,7 +245,7 @@ pub fn corrupt(
         corruption: mode.code() as u32,
         ..new_request(Pid::FaultInjector, 1, process, kind)
     };
-    self::request(instance, qos, request)
+    self::request(instance, request)
 }
 
 /// The tool's view of a running instance: the plant's latest tick, and an events publisher
@@ -270,15 +259,15 @@ pub struct Observer {
 }
 
 impl Observer {
-    /// Connects to `instance` (topics opened with `qos`, the instance's own).
-    pub fn new(instance: &Instance, qos: TopicQos) -> anyhow::Result<Self> {
+    /// Connects to the running `instance` (its topics as the stack made them).
+    pub fn new(instance: &Instance) -> anyhow::Result<Self> {
         let node = instance.node("fault")?;
-        let sensor = open_topic::<SensorSample>(&node, instance, Topic::Sensor, qos)?
+        let sensor = open_running_topic::<SensorSample>(&node, instance, Topic::Sensor)?
             .subscriber_builder()
             .buffer_size(4)
             .create()
             .map_err(|e| anyhow::anyhow!("sensor subscriber: {e:?}"))?;
-        let events = open_topic::<Event>(&node, instance, Topic::Events, qos)?
+        let events = open_running_topic::<Event>(&node, instance, Topic::Events)?
             .publisher_builder()
             .create()
             .map_err(|e| anyhow::anyhow!("events publisher: {e:?}"))?;

@@ -138,7 +138,7 @@ fn run(cli: &Cli) -> anyhow::Result<bool> {
             for_ticks,
             by,
         } => {
-            inject::delay(&instance, default_qos()?, *process, *for_ticks, *by)?;
+            inject::delay(&instance, *process, *for_ticks, *by)?;
             println!(
                 "wmr-fault: asked wmr-{} to add {by:?} to each of its next {for_ticks} iterations \
                  (accepted)",
@@ -154,7 +154,7 @@ fn run(cli: &Cli) -> anyhow::Result<bool> {
                 Stream::Sensor => Target::Plant,
                 Stream::Command => Target::Controller,
             };
-            inject::corrupt(&instance, default_qos()?, target, *ticks, *mode)?;
+            inject::corrupt(&instance, target, *ticks, *mode)?;
             println!(
                 "wmr-fault: asked the {target:?} to corrupt its next {ticks} samples ({mode:?}) \
                  (accepted)"
@@ -182,13 +182,4 @@ fn run(cli: &Cli) -> anyhow::Result<bool> {
         }
     }
     Ok(false)
-}
-
-/// The topics' quality of service of an instance running the default scenario (one-shot commands
-/// act on such an instance; a campaign uses its own scenario's).
-fn default_qos() -> anyhow::Result<wmr_runtime::TopicQos> {
-    let scenario = wmr_config::Scenario::default_scenario()?;
-    Ok(wmr_runtime::TopicQos {
-        logger_buffer_samples: scenario.runtime.logger_buffer_samples,
-    })
 }

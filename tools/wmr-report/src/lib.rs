@@ -48,7 +48,7 @@ pub enum ReportError {
         dir: PathBuf,
     },
     /// A file of the run could not be read.
-    #[error("reading {path}: {source}")]
+    #[error("reading {path}")]
     Read {
         /// The file.
         path: PathBuf,
@@ -72,7 +72,7 @@ pub enum ReportError {
         message: String,
     },
     /// The report could not be written.
-    #[error("writing {path}: {source}")]
+    #[error("writing {path}")]
     Write {
         /// The file or folder.
         path: PathBuf,

@@ -297,16 +297,8 @@ fn rearm(args: &InstanceArgs) -> anyhow::Result<()> {
         wmr_shared_types::ProcessId::Plant,
         wmr_shared_types::RequestKind::Rearm,
     );
-    let scenario = wmr_config::Scenario::default_scenario()?;
-    let qos = wmr_runtime::TopicQos {
-        logger_buffer_samples: scenario.runtime.logger_buffer_samples,
-    };
-    let answer = wmr_runtime::requests::send_request(
-        &instance,
-        qos,
-        request,
-        std::time::Duration::from_secs(2),
-    )?;
+    let answer =
+        wmr_runtime::requests::send_request(&instance, request, std::time::Duration::from_secs(2))?;
     match answer {
         wmr_runtime::requests::Answer::Done => {
             println!(

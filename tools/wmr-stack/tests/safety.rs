@@ -624,3 +624,95 @@ fn a_full_disk_is_reported_at_once_and_the_summary_says_what_was_lost() {
     assert!(summary["samples"]["telemetry"]["lost"].as_u64().unwrap() > 100);
     assert!(pids(&name, &CHILDREN).is_empty());
 }
+
+/// Cases 10 and 11: the IPC directory's `services` renamed under a running stack (as the
+/// attack on a shared `/tmp` directory did; in the user's own directory only they can) is
+/// detected the same way: `IpcLost`, non-zero exit. Runs on an IPC directory of its own.
+#[test]
+fn renamed_ipc_files_are_detected() {
+    let _one = one_stack();
+    let name = instance("ipcgone");
+    let (keep, out) = temp_dir();
+    let ipc = keep.path().join("ipc");
+    let mut run = stack(&["run", "--instance", &name, "--duration", "0"])
+        .env("WMR_IPC_DIR", &ipc)
+        .arg("--out")
+        .arg(&out)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .map(Running)
+        .unwrap();
+    wait_for_event(&out, &mut run, "plant", "ProcessStarted");
+    std::fs::rename(ipc.join("services"), ipc.join("services.moved")).unwrap();
+    let renamed = Instant::now();
+    let status = loop {
+        if let Some(status) = run.try_wait().unwrap() {
+            break status;
+        }
+        assert!(
+            renamed.elapsed() < Duration::from_secs(20),
+            "the stack did not notice"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(!status.success(), "{status}");
+    assert!(
+        events(&out).iter().any(|e| e["kind"] == "IpcLost"),
+        "{:#?}",
+        events(&out)
+    );
+    assert!(pids(&name, &CHILDREN).is_empty());
+    let _ = std::fs::remove_dir_all(ipc.join("services.moved"));
+    for file in shm_files(&name) {
+        let _ = std::fs::remove_file(file);
+    }
+}
+
+/// The tools talk to a running stack whatever its scenario's buffer sizes: against a stack with
+/// `logger_buffer_samples = 1024` (not the default 8192), `wmr-fault corrupt` is accepted and
+/// `wmr-stack rearm` gets the plant's answer (refused: not in safe stop), where both used to fail
+/// opening the events topic, leaving a robot that waits for an explicit re-arm stopped.
+#[test]
+fn the_tools_work_against_a_stack_with_non_default_buffer_sizes() {
+    let _one = one_stack();
+    let name = instance("buffers");
+    let (_keep, out) = temp_dir();
+    let scenario = paper_with(
+        &out.with_file_name("buffers.toml"),
+        "[runtime]\nlogger_buffer_samples = 1024",
+    );
+    let mut run = stack(&[
+        "run",
+        "--instance",
+        &name,
+        "--duration",
+        "0",
+        "--fault-injection",
+    ])
+    .arg("--config")
+    .arg(&scenario)
+    .arg("--out")
+    .arg(&out)
+    .stdout(Stdio::null())
+    .spawn()
+    .map(Running)
+    .unwrap();
+    wait_for_event(&out, &mut run, "plant", "ProcessStarted");
+    let fault =
+        Command::new(Path::new(env!("CARGO_BIN_EXE_wmr-stack")).with_file_name("wmr-fault"))
+            .args(["--instance", &name, "corrupt", "sensor", "--ticks", "3"])
+            .output()
+            .unwrap();
+    assert!(fault.status.success(), "{}", stderr_of(&fault));
+    let rearm = stack(&["rearm", "--instance", &name]).output().unwrap();
+    let stderr = stderr_of(&rearm);
+    assert!(!rearm.status.success());
+    assert!(
+        stderr.contains("refused to re-arm") && stderr.contains("not in safe stop"),
+        "the plant's own answer: {stderr}"
+    );
+    wait_for_event(&out, &mut run, "plant", "FaultInjected");
+    signal(run.id() as i32, libc::SIGTERM);
+    assert!(run.wait().unwrap().success());
+}

@@ -51,6 +51,8 @@ chmod 0644 "$UNIT_DIR/wmr-stack@.service"
 install -d "$PREFIX/share/doc/wmr-rt"
 install -m 0644 README.md ARCHITECTURE.md "$PREFIX/share/doc/wmr-rt/"
 install -m 0644 config/README.md "$PREFIX/share/doc/wmr-rt/CONFIGURATION.md"
+install -d "$PREFIX/share/doc/wmr-rt/docs"
+install -m 0644 docs/*.md "$PREFIX/share/doc/wmr-rt/docs/"
 
 if [ -d /run/systemd/system ]; then
   systemctl daemon-reload

@@ -604,8 +604,9 @@ pub fn supervise(
     let mut next_stall_check = Instant::now();
 
     // Start: the logger first, and wait for it, so that the others' first samples are recorded.
+    let own_subscribers = events_topic.dynamic_config().number_of_subscribers();
     let logger = start(&mut slots[0], child_args, &[], &mut watch)?;
-    wait_for_logger(setup, shutdown, logger, &events_topic)?;
+    wait_for_logger(setup, shutdown, logger, &events_topic, own_subscribers)?;
     start(&mut slots[1], child_args, &[], &mut watch)?;
     start(&mut slots[2], child_args, &[], &mut watch)?;
 
@@ -869,17 +870,21 @@ fn restart(
     Ok(())
 }
 
-/// Waits until the logger subscribes to the events topic (its last subscription), so that the
-/// other processes' first samples and events are recorded.
+/// Waits until the logger subscribes to the events topic (its last subscription; the topic had
+/// `own_subscribers` before), so that the other processes' first samples and events are
+/// recorded.
 fn wait_for_logger(
     setup: &ProcessSetup,
     shutdown: &Shutdown,
     logger: &mut Process,
     events: &wmr_runtime::ipc::EventTopic,
+    own_subscribers: usize,
 ) -> anyhow::Result<()> {
     let timeout = Duration::from_secs_f64(setup.scenario.runtime.startup_timeout_s);
     let start = Instant::now();
-    while events.dynamic_config().number_of_subscribers() < 1 {
+    // The supervisor subscribes to the events itself (for its `LastPublished` accounts): the
+    // logger's subscription is one more than the count before it started.
+    while events.dynamic_config().number_of_subscribers() <= own_subscribers {
         if let Some(status) = logger.poll()? {
             anyhow::bail!("the logger exited at start-up with {status}");
         }

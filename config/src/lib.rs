@@ -499,6 +499,19 @@ impl Scenario {
         Self::builtin(DEFAULT_SCENARIO)
     }
 
+    /// The one way every program picks its scenario (`--config FILE`, else `--scenario NAME`,
+    /// else the default): the scenario, and where it came from (the path, `builtin:NAME`).
+    pub fn load(config: Option<&Path>, name: Option<&str>) -> Result<(Self, String), ConfigError> {
+        match (config, name) {
+            (Some(path), _) => Ok((Self::from_file(path)?, path.display().to_string())),
+            (None, Some(name)) => Ok((Self::builtin(name)?, format!("builtin:{name}"))),
+            (None, None) => Ok((
+                Self::default_scenario()?,
+                format!("builtin:{DEFAULT_SCENARIO}"),
+            )),
+        }
+    }
+
     /// Loads and validates a scenario file.
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {

@@ -4,15 +4,12 @@
 //! their own libraries; this crate only moves their inputs and outputs.
 
 pub mod alloc_count;
+/// The run-directory pieces (no IPC) live in `wmr-rundir`; re-exported here for the processes.
+pub use wmr_rundir::{histogram, hlog, load, logging, machine};
 pub mod clock;
 pub mod doctor;
 pub mod header_check;
-pub mod histogram;
-pub mod hlog;
 pub mod ipc;
-pub mod load;
-pub mod logging;
-pub mod machine;
 pub mod ownership;
 pub mod requests;
 pub mod restart;
@@ -117,11 +114,7 @@ const LOCKSTEP_BUFFER_SLACK: usize = 64;
 impl ProcessArgs {
     /// Loads the scenario and checks every argument; errors name the argument and the value.
     pub fn resolve(&self) -> anyhow::Result<ProcessSetup> {
-        let scenario = match (&self.config, &self.scenario) {
-            (Some(path), _) => Scenario::from_file(path)?,
-            (None, Some(name)) => Scenario::builtin(name)?,
-            (None, None) => Scenario::default_scenario()?,
-        };
+        let (scenario, _) = Scenario::load(self.config.as_deref(), self.scenario.as_deref())?;
         let mut scenario = scenario;
         if self.fault_injection {
             scenario.runtime.fault_injection = true;

@@ -508,11 +508,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
         args.pingpong_samples > 0,
         "--pingpong-samples = 0 is not allowed: expected at least 1"
     );
-    let base = match (&args.config, &args.scenario) {
-        (Some(path), _) => Scenario::from_file(path)?,
-        (None, Some(name)) => Scenario::builtin(name)?,
-        (None, None) => Scenario::default_scenario()?,
-    };
+    let (base, _) = Scenario::load(args.config.as_deref(), args.scenario.as_deref())?;
     let tools = Tools {
         wmr_stack: wmr_runtime::sibling_binary("wmr-stack")?,
         cyclictest: cyclictest::find(),

@@ -6,8 +6,8 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
-use wmr_runtime::histogram::HistogramSummary;
-use wmr_runtime::machine::MachineInfo;
+use wmr_rundir::histogram::HistogramSummary;
+use wmr_rundir::machine::MachineInfo;
 
 use crate::{Rendered, ReportError, us};
 

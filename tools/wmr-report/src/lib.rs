@@ -26,12 +26,15 @@ use figures::{Axis, Figure, Panel, PointMark, Series, VerticalLine};
 use hdrhistogram::Histogram;
 use plotters::style::RGBColor;
 use serde::Deserialize;
-use wmr_runtime::hlog::{self, TaggedInterval};
-use wmr_runtime::machine::MachineInfo;
+use wmr_rundir::hlog::{self, TaggedInterval};
+use wmr_rundir::machine::MachineInfo;
 use wmr_shared_types::record::TrajectoryRow;
 
 /// File a tool writes beside its run to say which machine it ran on.
 pub const MACHINE_FILE: &str = "machine.json";
+
+/// The scenario exactly as a run ran it, every key written out (a stack's children start from it).
+pub const SCENARIO_FILE: &str = "scenario.toml";
 /// Baseline histograms measured by `wmr-bench` beside a stack run (tags `baseline.*`,
 /// `pingpong.*`).
 pub const BASELINE_FILE: &str = "baseline.hlog";
@@ -245,8 +248,8 @@ pub fn load(dir: &Path) -> Result<RunData, ReportError> {
         ),
         None => (MachineInfo::probe(), false),
     };
-    let scenario_toml = read_optional(&dir.join("scenario.toml"))?
-        .map(|b| String::from_utf8_lossy(&b).into_owned());
+    let scenario_toml =
+        read_optional(&dir.join(SCENARIO_FILE))?.map(|b| String::from_utf8_lossy(&b).into_owned());
     let kind = if !baselines.is_empty() {
         RunKind::BenchCell
     } else if verdicts.is_some() {
@@ -856,7 +859,7 @@ pub fn record_run_context(dir: &Path, scenario_toml: &str) -> Result<(), ReportE
     })?;
     let machine = serde_json::to_string_pretty(&MachineInfo::probe()).unwrap_or_default();
     write(MACHINE_FILE, machine + "\n")?;
-    write("scenario.toml", scenario_toml.to_owned())
+    write(SCENARIO_FILE, scenario_toml.to_owned())
 }
 
 /// Renders any run directory: a `wmr-bench` directory (it has `bench.json`) or a single run.

@@ -20,7 +20,7 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    wmr_runtime::init_logging(None, "report");
+    wmr_rundir::init_logging(None, "report");
     match wmr_report::render(&args.run_dir, args.out.as_deref())
         .with_context(|| format!("reporting {}", args.run_dir.display()))
     {

@@ -6,7 +6,7 @@ use std::process::Command;
 use std::time::Duration;
 
 use wmr_report::figures::{FIGURE_SIZE, figure_size};
-use wmr_runtime::hlog::{empty_total, write_hlog};
+use wmr_rundir::hlog::{empty_total, write_hlog};
 use wmr_shared_types::record::TrajectoryRow;
 
 /// Width and height from a PNG's IHDR chunk, read without the decoder the report uses.

@@ -76,11 +76,7 @@ fn run() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let args = Args::parse();
-    let mut scenario = match (&args.config, &args.scenario) {
-        (Some(path), _) => Scenario::from_file(path)?,
-        (None, Some(name)) => Scenario::builtin(name)?,
-        (None, None) => Scenario::default_scenario()?,
-    };
+    let (mut scenario, _) = Scenario::load(args.config.as_deref(), args.scenario.as_deref())?;
     if let Some(law) = args.law {
         scenario.controller.law = law.into();
     }

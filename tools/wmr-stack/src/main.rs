@@ -92,7 +92,7 @@ fn main() -> ExitCode {
     }
 }
 
-/// The arguments every child gets: the same configuration as ours.
+/// The arguments every child gets: the scenario as this stack resolved it.
 fn child_args(args: &ProcessArgs, setup: &wmr_runtime::ProcessSetup) -> Vec<String> {
     let mut out = vec![
         "--instance".to_owned(),
@@ -107,11 +107,17 @@ fn child_args(args: &ProcessArgs, setup: &wmr_runtime::ProcessSetup) -> Vec<Stri
         "--run-dir".to_owned(),
         setup.run_dir.display().to_string(),
     ];
-    if let Some(path) = &args.config {
-        out.extend(["--config".to_owned(), path.display().to_string()]);
-    } else if let Some(name) = &args.scenario {
-        out.extend(["--scenario".to_owned(), name.clone()]);
-    }
+    // Every child, and every restart, runs the scenario as the stack resolved it at the start
+    // (the run directory's `scenario.toml`), never the original file again (it may have been
+    // edited since).
+    out.extend([
+        "--config".to_owned(),
+        setup
+            .run_dir
+            .join(wmr_report::SCENARIO_FILE)
+            .display()
+            .to_string(),
+    ]);
     if setup.scenario.runtime.fault_injection {
         out.push("--fault-injection".to_owned());
     }
@@ -132,10 +138,17 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
     let _run_dir_lock = lock_run_directory(&setup.run_dir)?;
     let mut ran = setup.scenario.clone();
     ran.runtime.mode = setup.mode;
-    ran.timing.duration_s = setup
-        .ticks
-        .map_or(0.0, |t| t as f64 * setup.scenario.timing.period_s);
-    wmr_report::record_run_context(&setup.run_dir, &ran.to_toml_string()?)?;
+    // What ran, loadable as it is (the children start from it): a run without a planned end
+    // keeps the scenario's own duration, and says so.
+    let mut text = String::new();
+    match setup.ticks {
+        Some(ticks) => ran.timing.duration_s = ticks as f64 * setup.scenario.timing.period_s,
+        None => text.push_str(
+            "# This run had no planned end (--duration 0): timing.duration_s is the scenario's own.\n",
+        ),
+    }
+    text.push_str(&ran.to_toml_string()?);
+    wmr_report::record_run_context(&setup.run_dir, &text)?;
     // A previous stack of this instance killed with -9 leaves dead nodes, and one whose files
     // were deleted under it leaves the rest: clean them first.
     setup.instance.remove_stale_files(&instance_lock)?;
@@ -256,20 +269,8 @@ fn doctor(args: &DoctorArgs) -> anyhow::Result<()> {
 
 /// Loads and validates a scenario, and says in one line what it runs.
 fn check(args: &CheckArgs) -> anyhow::Result<()> {
-    let (origin, scenario) = match (&args.config, &args.scenario) {
-        (Some(path), _) => (
-            path.display().to_string(),
-            wmr_config::Scenario::from_file(path)?,
-        ),
-        (None, Some(name)) => (
-            format!("builtin:{name}"),
-            wmr_config::Scenario::builtin(name)?,
-        ),
-        (None, None) => (
-            "the embedded default".to_owned(),
-            wmr_config::Scenario::default_scenario()?,
-        ),
-    };
+    let (scenario, origin) =
+        wmr_config::Scenario::load(args.config.as_deref(), args.scenario.as_deref())?;
     let r = &scenario.runtime;
     println!(
         "wmr-stack check: {origin} is valid: scenario {}, period {} s, {} s, {} mode, {} trigger, \

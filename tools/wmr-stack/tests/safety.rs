@@ -716,3 +716,38 @@ fn the_tools_work_against_a_stack_with_non_default_buffer_sizes() {
     signal(run.id() as i32, libc::SIGTERM);
     assert!(run.wait().unwrap().success());
 }
+
+/// The scenario is resolved once: every child, and every restart, starts from the run
+/// directory's `scenario.toml`. A scenario file edited (here: broken) after the start does not
+/// reach a restarted controller, which starts as the others did.
+#[test]
+fn a_restarted_child_runs_the_scenario_the_stack_started_with() {
+    let _one = one_stack();
+    let name = instance("resolved");
+    let (_keep, out) = temp_dir();
+    let scenario = paper_with(&out.with_file_name("edited.toml"), "");
+    let mut run = stack(&["run", "--instance", &name, "--duration", "4"])
+        .arg("--config")
+        .arg(&scenario)
+        .arg("--out")
+        .arg(&out)
+        .stdout(Stdio::null())
+        .spawn()
+        .map(Running)
+        .unwrap();
+    wait_for_event(&out, &mut run, "plant", "ProcessStarted");
+    std::fs::write(&scenario, "this is not a scenario any more\n").unwrap();
+    signal(pids(&name, &["wmr-controller"])[0], libc::SIGKILL);
+    let status = run.wait().unwrap();
+    assert!(status.success(), "{status}");
+    let started = events(&out)
+        .iter()
+        .filter(|e| e["source"] == "controller" && e["kind"] == "ProcessStarted")
+        .count();
+    assert_eq!(
+        started, 2,
+        "the controller restarted from the run's scenario.toml"
+    );
+    let toml = std::fs::read_to_string(out.join("scenario.toml")).unwrap();
+    assert!(toml.contains("name = \"paper\""), "{toml}");
+}

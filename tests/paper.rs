@@ -143,6 +143,10 @@ fn kanayama_variant_also_converges() {
         summary.final_pose_error.iter().all(|e| e.abs() < 1e-4),
         "{summary:?}"
     );
+    // It is another law, not the default one under another name: the transient differs.
+    let default = run(&Scenario::builtin("nodist").unwrap()).summary;
+    let change = (summary.iae[0] / default.iae[0] - 1.0).abs();
+    assert!(change > 1e-3, "Kanayama's IAE1 equals eq. 10's: {change}");
 }
 
 #[test]
@@ -163,13 +167,26 @@ fn saturating_driver_stays_within_its_limit_and_tracks() {
 }
 
 #[test]
-fn finite_difference_etadot_changes_results_by_about_one_percent() {
-    let analytic = run(&Scenario::builtin("paper").unwrap()).summary;
+fn finite_difference_etadot_changes_the_voltages_but_not_the_tracking() {
+    let analytic = run(&Scenario::builtin("paper").unwrap());
     let mut scenario = Scenario::builtin("paper").unwrap();
     scenario.controller.etadot_c = wmr_rt::controller::EtadotSource::FiniteDifference;
-    let fd = run(&scenario).summary;
+    let fd = run(&scenario);
+    // At 1 kHz the finite difference of eta_c is close to its derivative: the IAE moves by about
+    // 2e-5 (measured), well under 1%.
     for i in 0..2 {
-        let change = (fd.iae[i] / analytic.iae[i] - 1.0).abs();
-        assert!(change < 0.05, "IAE{} changed by {change}", i + 1);
+        let change = (fd.summary.iae[i] / analytic.summary.iae[i] - 1.0).abs();
+        assert!(change < 0.01, "IAE{} changed by {change}", i + 1);
     }
+    // But the source is really switched: the voltages differ.
+    let largest = analytic
+        .rows
+        .iter()
+        .zip(&fd.rows)
+        .map(|(a, b)| (a.u_r - b.u_r).abs().max((a.u_l - b.u_l).abs()))
+        .fold(0.0, f64::max);
+    assert!(
+        largest > 1e-6,
+        "finite differences changed no voltage: {largest} V"
+    );
 }

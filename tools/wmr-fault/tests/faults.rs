@@ -10,10 +10,34 @@ use std::process::Command;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
+use wmr_shared_types::controller_flags;
+
 static ONE_STACK_AT_A_TIME: Mutex<()> = Mutex::new(());
 
 fn instance(test: &str) -> String {
     format!("f{}-{test}", std::process::id())
+}
+
+/// Waits until the plant of the run in `dir` has published its `ProcessStarted` event (the
+/// logger writes it within its 200 ms checkpoint), failing after 30 s.
+fn wait_for_plant(dir: &Path) {
+    let start = Instant::now();
+    loop {
+        let started = std::fs::read_to_string(dir.join("events.jsonl"))
+            .unwrap_or_default()
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .any(|e| e["source"] == "plant" && e["kind"] == "ProcessStarted");
+        if started {
+            return;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "the plant never started in {}",
+            dir.display()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 /// The events of a run directory.
@@ -264,7 +288,11 @@ fn kill_plant_stale_sensor_safe_output_then_the_loop_resumes() {
     let stale = of(&events, "controller", "SensorFault")
         .next()
         .expect("stale sensor event");
-    assert_eq!(stale["count"], 1 << 5, "the SENSOR_STALE bit");
+    assert_eq!(
+        stale["count"],
+        controller_flags::SENSOR_STALE,
+        "the SENSOR_STALE bit"
+    );
     let s = summary(&run);
     assert!(
         s["stale_output_steps"].as_u64().unwrap() > 0,
@@ -453,7 +481,11 @@ fn corrupted_sensor_samples_give_a_safe_output_within_one_tick_then_recovery() {
     let fault = of(&events, "controller", "SensorFault")
         .find(|e| e["tick"].as_u64().unwrap() >= corrupted_at)
         .unwrap();
-    assert_eq!(fault["count"], 1 << 6, "the SENSOR_OUT_OF_RANGE bit");
+    assert_eq!(
+        fault["count"],
+        controller_flags::SENSOR_OUT_OF_RANGE,
+        "the SENSOR_OUT_OF_RANGE bit"
+    );
     let corrupted_from = of(&events, "plant", "FaultInjected").next().unwrap()["tick"]
         .as_u64()
         .unwrap();
@@ -501,7 +533,11 @@ fn samples_with_garbage_headers_give_the_safe_output_and_say_so() {
         let fault = of(&events, "controller", "SensorFault")
             .find(|e| e["tick"].as_u64().unwrap() >= *from)
             .unwrap_or_else(|| panic!("no sensor fault after tick {from}"));
-        assert_eq!(fault["count"], 1 << 9, "the SENSOR_BAD_HEADER bit: {fault}");
+        assert_eq!(
+            fault["count"],
+            controller_flags::SENSOR_BAD_HEADER,
+            "the SENSOR_BAD_HEADER bit: {fault}"
+        );
         let recovered = of(&events, "controller", "SensorRecovered")
             .find(|e| e["tick"].as_u64().unwrap() >= *from)
             .unwrap_or_else(|| panic!("no recovery after tick {from}"));
@@ -604,15 +640,7 @@ fn a_stack_killed_with_sigkill_everywhere_restarts_cleanly_on_the_same_instance(
         .spawn()
         .unwrap();
     // Wait until the plant runs, then kill everything at once.
-    let start = Instant::now();
-    while !dir.path().join("first/rt-plant.json").exists() {
-        assert!(
-            start.elapsed() < Duration::from_secs(20),
-            "the stack never started"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    std::thread::sleep(Duration::from_millis(500));
+    wait_for_plant(&dir.path().join("first"));
     kill_all(&name);
     let _ = first.wait();
     std::thread::sleep(Duration::from_millis(100));
@@ -725,12 +753,7 @@ fn one_shot_requests_are_refused_when_fault_injection_is_off() {
         .arg(dir.path())
         .spawn()
         .unwrap();
-    let start = Instant::now();
-    while !dir.path().join("rt-plant.json").exists() {
-        assert!(start.elapsed() < Duration::from_secs(20));
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    std::thread::sleep(Duration::from_millis(500));
+    wait_for_plant(dir.path());
     let delay = Command::new(env!("CARGO_BIN_EXE_wmr-fault"))
         .args([
             "--instance",
@@ -792,12 +815,7 @@ fn explicit_rearm_rule_keeps_the_plant_in_safe_stop_until_asked() {
         .arg(&run_dir)
         .spawn()
         .unwrap();
-    let start = Instant::now();
-    while !run_dir.join("rt-plant.json").exists() {
-        assert!(start.elapsed() < Duration::from_secs(20));
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    std::thread::sleep(Duration::from_millis(500));
+    wait_for_plant(&run_dir);
     let fault = |args: &[&str]| {
         Command::new(env!("CARGO_BIN_EXE_wmr-fault"))
             .args(["--instance", &name])

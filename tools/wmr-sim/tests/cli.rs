@@ -82,6 +82,28 @@ fn law_flag_selects_the_dynamic_law() {
     run_ok(dir.path(), &["--duration", "1", "--law", "smc"]);
     let summary = std::fs::read_to_string(dir.path().join("summary.json")).unwrap();
     assert!(summary.contains("\"law\": \"smc\""), "{summary}");
+    // Not only echoed: the classic law has no adaptive gain, so gamma stays at its start while
+    // ASMC's moves.
+    let column = TRAJECTORY_HEADER
+        .iter()
+        .position(|c| *c == "gamma1")
+        .unwrap();
+    let gammas = |dir: &Path| -> Vec<f64> {
+        let csv = std::fs::read_to_string(dir.join("trajectory.csv")).unwrap();
+        csv.lines()
+            .skip(1)
+            .map(|l| l.split(',').nth(column).unwrap().parse().unwrap())
+            .collect()
+    };
+    let smc = gammas(dir.path());
+    assert!(smc.windows(2).all(|w| w[0] == w[1]), "SMC's gamma1 moved");
+    let asmc_dir = tempfile::tempdir().unwrap();
+    run_ok(asmc_dir.path(), &["--duration", "1", "--law", "asmc"]);
+    let asmc = gammas(asmc_dir.path());
+    assert!(
+        asmc.windows(2).any(|w| w[0] != w[1]),
+        "ASMC's gamma1 never moved"
+    );
 }
 
 #[test]

@@ -72,12 +72,13 @@ fn the_unit_template_is_valid_and_matches_the_stack() {
 }
 
 #[test]
+#[ignore = "needs root; run as root with `cargo test -- --ignored` (.ci/run does)"]
 fn install_sh_installs_a_stack_the_wmr_user_runs() {
     // SAFETY: geteuid cannot fail.
-    if unsafe { libc::geteuid() } != 0 || !have("useradd") || !have("runuser") {
-        eprintln!("SKIPPED: needs root, useradd and runuser (it creates the system user wmr)");
-        return;
-    }
+    assert!(
+        unsafe { libc::geteuid() } == 0 && have("useradd") && have("runuser"),
+        "needs root, useradd and runuser (it creates the system user wmr)"
+    );
     let root = tempfile::tempdir().unwrap();
     std::fs::set_permissions(root.path(), std::fs::Permissions::from_mode(0o755)).unwrap();
     let prefix = root.path().join("usr");

@@ -560,25 +560,26 @@ fn shm_files(name: &str) -> Vec<PathBuf> {
 /// Case 8: the disk fills up (a 200 KB tmpfs). The logger says so at once (an error line while
 /// the run goes on, and a `LogWriteFailed` event), the loops are unaffected (the plant publishes
 /// the whole run), `summary.json` is still written (from the space the logger kept aside) and
-/// says what was lost and from when, and the run ends non-zero. Needs root (to mount the tmpfs);
-/// skipped, with a message, elsewhere.
+/// says what was lost and from when, and the run ends non-zero. Needs root (to mount the tmpfs):
+/// ignored unless run with `--ignored` (as `.ci/run` does as root).
 #[test]
+#[ignore = "needs root; run as root with `cargo test -- --ignored` (.ci/run does)"]
 fn a_full_disk_is_reported_at_once_and_the_summary_says_what_was_lost() {
     let _one = one_stack();
     // SAFETY: geteuid cannot fail.
-    if unsafe { libc::geteuid() } != 0 {
-        eprintln!("SKIPPED: not root: cannot mount a tiny tmpfs");
-        return;
-    }
+    assert!(
+        unsafe { libc::geteuid() } == 0,
+        "needs root: it mounts a tiny tmpfs"
+    );
     let dir = tempfile::tempdir().unwrap();
     let mount = Command::new("mount")
         .args(["-t", "tmpfs", "-o", "size=200k", "tmpfs"])
         .arg(dir.path())
         .output();
-    if !mount.as_ref().is_ok_and(|o| o.status.success()) {
-        eprintln!("SKIPPED: cannot mount a tmpfs here: {mount:?}");
-        return;
-    }
+    assert!(
+        mount.as_ref().is_ok_and(|o| o.status.success()),
+        "cannot mount a tmpfs here: {mount:?}"
+    );
     struct Unmount(PathBuf);
     impl Drop for Unmount {
         fn drop(&mut self) {

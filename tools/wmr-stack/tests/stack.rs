@@ -29,6 +29,30 @@ fn run_ok(args: &[&str]) -> Output {
     output
 }
 
+/// Waits until `stack` has recorded `rows` trajectory rows in `dir` (the logger flushes every
+/// 200 ms), failing after 30 s or when it exits first: readiness and progress by what the run
+/// wrote, never by a fixed sleep.
+fn wait_for_rows(dir: &Path, rows: usize, stack: &mut std::process::Child) {
+    let start = Instant::now();
+    loop {
+        let written = std::fs::read_to_string(dir.join("trajectory.csv"))
+            .map(|text| text.lines().count().saturating_sub(1))
+            .unwrap_or(0);
+        if written >= rows {
+            return;
+        }
+        assert!(
+            stack.try_wait().unwrap().is_none(),
+            "the stack exited after {written} rows"
+        );
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "{written} of {rows} rows after 30 s"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 fn summary(dir: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary.json exists");
     serde_json::from_str(&text).expect("summary.json parses")
@@ -268,7 +292,7 @@ fn sigint_stops_the_stack_cleanly_with_files_flushed() {
     .stdout(Stdio::piped())
     .spawn()
     .unwrap();
-    std::thread::sleep(Duration::from_secs(2));
+    wait_for_rows(dir.path(), 600, &mut child);
     // SAFETY: signalling our own child.
     unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
     let start = Instant::now();
@@ -401,7 +425,7 @@ fn stalled_controller_makes_the_plant_safe_stop_then_rearm() {
     .stdout(Stdio::null())
     .spawn()
     .unwrap();
-    std::thread::sleep(Duration::from_millis(1500));
+    wait_for_rows(dir.path(), 500, &mut child);
     let controller = pid_of("wmr-controller", &name).expect("the controller runs");
     // SAFETY: signalling a process of this test's own stack.
     unsafe { libc::kill(controller, libc::SIGSTOP) };
@@ -424,11 +448,17 @@ fn stalled_controller_makes_the_plant_safe_stop_then_rearm() {
         .collect();
     assert!(!entered.is_empty(), "no safe stop: {events:?}");
     assert!(!cleared.is_empty(), "no re-arm after SIGCONT: {events:?}");
-    // Safe stop within command_timeout + grace + 2 ticks of the plant's clock (20 + 20 + 2 ms).
+    // Safe stop within command_timeout + grace + 2 ticks of the plant's clock (20 + 20 + 2 ms),
+    // plus the longest stall of the plant's own loop measured in this run (a host stall of its
+    // vCPU adds its length to the plant's tick count; this VM's reach tens of ms).
     let ns = entered[0]["count"].as_u64().unwrap();
+    let longest_period_ns = summary(dir.path())["histograms"]["plant.period"]["max_ns"]
+        .as_u64()
+        .unwrap();
+    let stall_ns = longest_period_ns.saturating_sub(1_000_000);
     assert!(
-        (40_000_000..=42_000_000).contains(&ns),
-        "{ns} ns from last command to safe stop"
+        (40_000_000..=42_000_000 + stall_ns).contains(&ns),
+        "{ns} ns from last command to safe stop (longest plant period {longest_period_ns} ns)"
     );
     assert!(cleared[0]["tick"].as_u64() > entered[0]["tick"].as_u64());
     assert_eq!(entered[0]["source"], "plant");

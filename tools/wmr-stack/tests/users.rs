@@ -1,5 +1,6 @@
-//! The stack and other local users. Needs root (to create a user and run commands as it); skips
-//! with a message where it cannot. The user `wmr-test-outsider` is created once and left in place
+//! The stack and other local users. Needs root (to create a user and run commands as it): those
+//! tests are `#[ignore]`d, so that a run without root says they were not run, and `.ci/run` runs
+//! them as root (`cargo test -- --ignored`); run without root, they fail saying why. The user `wmr-test-outsider` is created once and left in place
 //! (tests in parallel never race on deleting it).
 //!
 //! - A stack run by an unprivileged user starts, warns once per real-time feature it cannot get,
@@ -93,10 +94,10 @@ fn as_outsider(program: &Path, args: &[&str], envs: &[(&str, &str)]) -> Output {
 }
 
 #[test]
+#[ignore = "needs root; run as root with `cargo test -- --ignored` (.ci/run does)"]
 fn an_unprivileged_user_runs_the_stack_with_one_warning_per_missing_feature() {
     if let Some(why) = cannot_run() {
-        eprintln!("SKIPPED: {why}");
-        return;
+        panic!("cannot run here: {why}");
     }
     let (_bin_dir, bin) = public_binaries();
     let run = tempfile::tempdir().unwrap();
@@ -164,10 +165,10 @@ fn an_unprivileged_user_runs_the_stack_with_one_warning_per_missing_feature() {
 }
 
 #[test]
+#[ignore = "needs root; run as root with `cargo test -- --ignored` (.ci/run does)"]
 fn a_user_outside_the_stack_can_neither_publish_commands_nor_read_the_sensor_stream() {
     if let Some(why) = cannot_run() {
-        eprintln!("SKIPPED: {why}");
-        return;
+        panic!("cannot run here: {why}");
     }
     let (_bin_dir, bin) = public_binaries();
     let run = tempfile::tempdir().unwrap();
@@ -330,10 +331,10 @@ fn wait_for_segment(instance: &str, suffix: &str, stack: &mut std::process::Chil
 /// the file and its owner, instead of failing with `UnableToGenerateUniqueNodeId` or running on
 /// a segment the intruder can write; once the file is gone, it starts.
 #[test]
+#[ignore = "needs root; run as root with `cargo test -- --ignored` (.ci/run does)"]
 fn a_node_counter_squatted_by_another_user_is_refused_naming_the_file_and_its_owner() {
     if let Some(why) = cannot_run() {
-        eprintln!("SKIPPED: {why}");
-        return;
+        panic!("cannot run here: {why}");
     }
     let instance = format!("q{}", std::process::id());
     let run = tempfile::tempdir().unwrap();
@@ -398,10 +399,10 @@ fn a_node_counter_squatted_by_another_user_is_refused_naming_the_file_and_its_ow
 /// `/tmp/wmr-rt-<uid>`; one created first by someone else (here root, mode 0777) is refused with
 /// a message naming it and its owner, and nothing of the stack starts.
 #[test]
+#[ignore = "needs root; run as root with `cargo test -- --ignored` (.ci/run does)"]
 fn an_ipc_directory_created_first_by_someone_else_is_refused() {
     if let Some(why) = cannot_run() {
-        eprintln!("SKIPPED: {why}");
-        return;
+        panic!("cannot run here: {why}");
     }
     let (_bin_dir, bin) = public_binaries();
     let uid = String::from_utf8(

@@ -591,12 +591,7 @@ pub struct RunFiles {
 impl RunFiles {
     /// Reads the run directory.
     pub fn read(dir: &Path) -> anyhow::Result<Self> {
-        let events_path = dir.join("events.jsonl");
-        let events = std::fs::read_to_string(&events_path)
-            .with_context(|| format!("reading {}", events_path.display()))?
-            .lines()
-            .filter_map(|line| serde_json::from_str(line).ok())
-            .collect();
+        let events = wmr_rundir::files::read_json_lines(&dir.join("events.jsonl"))?;
         #[derive(Deserialize)]
         struct Row {
             t: f64,
@@ -606,10 +601,7 @@ impl RunFiles {
             u_r: f64,
             u_l: f64,
         }
-        let trajectory = dir.join("trajectory.csv");
-        let mut reader = csv::Reader::from_path(&trajectory)
-            .with_context(|| format!("reading {}", trajectory.display()))?;
-        let rows: Vec<Row> = reader.deserialize::<Row>().filter_map(Result::ok).collect();
+        let rows: Vec<Row> = wmr_rundir::files::read_csv_rows(&dir.join("trajectory.csv"))?;
         let errors = rows.iter().map(|r| (r.t, r.e_x.hypot(r.e_y))).collect();
         let motion = rows
             .iter()
@@ -743,12 +735,35 @@ pub fn evaluate(injected: &[Injected], run: &RunFiles, period_s: f64) -> Vec<Ver
         ];
         for (limit, check, unit, of) in peaks {
             if let Some(limit) = limit {
-                let peak = in_window().map(of).fold(0.0, f64::max);
+                let (peak_t, peak) =
+                    in_window()
+                        .map(|m| (m.0, of(m)))
+                        .fold(
+                            (start_s, 0.0),
+                            |best, m| if m.1 > best.1 { m } else { best },
+                        );
+                // A peak right after a loop's late wake-up (a host stall of its vCPU: the plant
+                // held the last command while nobody could correct it) may exceed the bound by a
+                // bounded factor; said, with the stall. A launch (the re-arm bug: 20x) never
+                // passes.
+                let stall = (peak > limit)
+                    .then(|| stall_before(&run.events, peak_t, period_s))
+                    .flatten();
+                let (pass, measured) = match stall {
+                    Some((source, ms)) if peak <= STALL_PEAK_FACTOR * limit => (
+                        true,
+                        format!(
+                            "{peak:.3} {unit} at {peak_t:.3} s, {ms:.0} ms after {source} woke up \
+                             late (a host stall; allowed up to x{STALL_PEAK_FACTOR})"
+                        ),
+                    ),
+                    _ => (peak <= limit, format!("{peak:.3} {unit}")),
+                };
                 verdict(
                     check,
                     format!("at most {limit} {unit}"),
-                    format!("{peak:.3} {unit}"),
-                    peak <= limit && in_window().next().is_some(),
+                    measured,
+                    pass && in_window().next().is_some(),
                 );
             }
         }
@@ -903,6 +918,32 @@ pub fn evaluate(injected: &[Injected], run: &RunFiles, period_s: f64) -> Vec<Ver
     verdicts
 }
 
+/// How long before a voltage or speed peak a loop's late wake-up explains it, s.
+const STALL_PEAK_WINDOW_S: f64 = 0.3;
+/// How far a peak explained by a host stall may exceed its bound.
+const STALL_PEAK_FACTOR: f64 = 1.5;
+
+/// The loop (`plant`, `controller`) that woke up late (a `LateWakeup` event, >= 10 ms) within
+/// [`STALL_PEAK_WINDOW_S`] before plant time `t_s`, and how late, ms.
+fn stall_before(events: &[serde_json::Value], t_s: f64, period_s: f64) -> Option<(String, f64)> {
+    events
+        .iter()
+        .filter(|e| {
+            e["kind"] == "LateWakeup" && (e["source"] == "plant" || e["source"] == "controller")
+        })
+        .filter(|e| {
+            let at = e["tick"].as_f64().unwrap_or(f64::NAN) * period_s;
+            at <= t_s && t_s - at <= STALL_PEAK_WINDOW_S
+        })
+        .map(|e| {
+            (
+                e["source"].as_str().unwrap_or("?").to_owned(),
+                e["count"].as_f64().unwrap_or(0.0) / 1e6,
+            )
+        })
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+}
+
 /// Seconds after `start_s` when the error got under `limit_m` and stayed under it for 0.5 s (or
 /// until `end_s`), and the peak error in `[start_s, end_s)`.
 fn recovery(errors: &[(f64, f64)], start_s: f64, end_s: f64, limit_m: f64) -> (Option<f64>, f64) {
@@ -985,6 +1026,45 @@ mod tests {
             motion: Vec::new(),
             summary,
         }
+    }
+
+    #[test]
+    fn a_peak_right_after_a_host_stall_is_said_and_allowed_within_a_bound_a_launch_never() {
+        let expect = Expect {
+            max_voltage_v: Some(50.0),
+            ..Expect::default()
+        };
+        let fault = injected("rearm", 1_000_000_000, 1000, Target::Plant, expect);
+        // A 60 V peak at 2.1 s.
+        let motion = |peak_v: f64| -> Vec<(f64, f64, f64)> {
+            (1000..3000)
+                .map(|k| {
+                    let t = k as f64 * 1e-3;
+                    (t, 0.1, if k == 2100 { peak_v } else { 10.0 })
+                })
+                .collect()
+        };
+        let stall = json!({"source":"controller","kind":"LateWakeup","stamp_ns":2_050_000_000u64,"count":37_000_000u64,"tick":2050});
+        let verdict = |peak_v: f64, events: Vec<serde_json::Value>| {
+            let run = RunFiles {
+                events,
+                motion: motion(peak_v),
+                ..RunFiles::default()
+            };
+            evaluate(std::slice::from_ref(&fault), &run, 1e-3)
+                .into_iter()
+                .find(|v| v.check == "peak voltage")
+                .unwrap()
+        };
+        let without = verdict(60.0, Vec::new());
+        assert!(!without.pass, "{without:?}");
+        let with = verdict(60.0, vec![stall.clone()]);
+        assert!(
+            with.pass && with.measured.contains("37 ms after controller"),
+            "{with:?}"
+        );
+        let launch = verdict(1000.0, vec![stall]);
+        assert!(!launch.pass, "{launch:?}");
     }
 
     #[test]

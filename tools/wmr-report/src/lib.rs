@@ -26,6 +26,7 @@ use figures::{Axis, Figure, Panel, PointMark, Series, VerticalLine};
 use hdrhistogram::Histogram;
 use plotters::style::RGBColor;
 use serde::Deserialize;
+use wmr_rundir::files;
 use wmr_rundir::hlog::{self, TaggedInterval};
 use wmr_rundir::machine::MachineInfo;
 use wmr_shared_types::record::TrajectoryRow;
@@ -58,6 +59,9 @@ pub enum ReportError {
         /// What the OS said.
         source: std::io::Error,
     },
+    /// A line of `trajectory.csv` or `events.jsonl` could not be read or parsed.
+    #[error(transparent)]
+    RunFile(#[from] files::RunFileError),
     /// A file of the run is not in its format.
     #[error("{path}: {message}")]
     Format {
@@ -188,47 +192,13 @@ pub fn load(dir: &Path) -> Result<RunData, ReportError> {
             dir: dir.to_owned(),
         });
     }
-    let mut bytes = std::fs::read(&csv_path).map_err(|source| ReportError::Read {
-        path: csv_path.clone(),
-        source,
-    })?;
-    // A run killed mid-write may end in half a line: keep the whole lines only.
-    if !bytes.ends_with(b"\n") {
-        let whole = bytes.iter().rposition(|b| *b == b'\n').map_or(0, |i| i + 1);
-        bytes.truncate(whole);
-    }
-    let mut reader = csv::Reader::from_reader(bytes.as_slice());
-    let mut rows = Vec::new();
-    for (line, row) in reader.deserialize::<TrajectoryRow>().enumerate() {
-        match row {
-            Ok(row) => rows.push(row),
-            Err(e) => {
-                return Err(ReportError::Format {
-                    path: csv_path,
-                    message: format!("row {}: {e}", line + 1),
-                });
-            }
-        }
-    }
+    let rows = files::read_csv_rows::<TrajectoryRow>(&csv_path)?;
     let events_path = dir.join("events.jsonl");
-    let mut events = Vec::new();
-    if let Some(bytes) = read_optional(&events_path)? {
-        for (number, line) in String::from_utf8_lossy(&bytes).lines().enumerate() {
-            if line.trim().is_empty() {
-                continue;
-            }
-            match serde_json::from_str::<EventLine>(line) {
-                Ok(event) => events.push(event),
-                Err(e) if e.is_eof() => break,
-                Err(e) => {
-                    return Err(ReportError::Format {
-                        path: events_path,
-                        message: format!("line {}: {e}", number + 1),
-                    });
-                }
-            }
-        }
-    }
+    let events = if events_path.is_file() {
+        files::read_json_lines::<EventLine>(&events_path)?
+    } else {
+        Vec::new()
+    };
     let intervals = read_optional(&dir.join("histograms.hlog"))?
         .map(|b| hlog::read_intervals(&b))
         .unwrap_or_default();

@@ -111,6 +111,18 @@ fn wait_for_event(dir: &Path, stack: &mut Child, source: &str, kind: &str) {
     }
 }
 
+/// Waits up to 20 s for `stack` to exit on its own; fails with `why` otherwise.
+fn wait_for_exit(stack: &mut Child, why: &str) -> std::process::ExitStatus {
+    let start = Instant::now();
+    loop {
+        if let Some(status) = stack.try_wait().unwrap() {
+            return status;
+        }
+        assert!(start.elapsed() < Duration::from_secs(20), "{why}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// Pids of the stack's processes (`wmr-stack`, `wmr-plant`, ...) on `instance`.
 fn pids(instance: &str, binaries: &[&str]) -> Vec<i32> {
     let mut found = Vec::new();
@@ -514,16 +526,7 @@ fn deleted_shared_memory_is_detected_and_cleaned_at_the_next_start() {
         let _ = std::fs::remove_file(file);
     }
     let deleted = Instant::now();
-    let status = loop {
-        if let Some(status) = run.try_wait().unwrap() {
-            break status;
-        }
-        assert!(
-            deleted.elapsed() < Duration::from_secs(20),
-            "the stack did not notice"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let status = wait_for_exit(&mut run, "the stack did not notice the deletion");
     println!("stopped {:?} after the deletion", deleted.elapsed());
     assert!(!status.success(), "{status}");
     let mut stderr = String::new();
@@ -646,17 +649,7 @@ fn renamed_ipc_files_are_detected() {
         .unwrap();
     wait_for_event(&out, &mut run, "plant", "ProcessStarted");
     std::fs::rename(ipc.join("services"), ipc.join("services.moved")).unwrap();
-    let renamed = Instant::now();
-    let status = loop {
-        if let Some(status) = run.try_wait().unwrap() {
-            break status;
-        }
-        assert!(
-            renamed.elapsed() < Duration::from_secs(20),
-            "the stack did not notice"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let status = wait_for_exit(&mut run, "the stack did not notice the rename");
     assert!(!status.success(), "{status}");
     assert!(
         events(&out).iter().any(|e| e["kind"] == "IpcLost"),

@@ -8,6 +8,16 @@ use std::time::{Duration, Instant};
 
 use wmr_config::Scenario;
 
+/// One real-time stack at a time: these tests assert that nothing is lost, and two SCHED_FIFO
+/// stacks at once on a 2-vCPU machine would make each other lose samples.
+static ONE_STACK_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_stack() -> std::sync::MutexGuard<'static, ()> {
+    ONE_STACK_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+}
+
 fn instance(test: &str) -> String {
     format!("t{}-{test}", std::process::id())
 }
@@ -101,6 +111,7 @@ mod wmr_shared_types_row {
 }
 
 fn assert_lockstep_equals_sim(scenario: &str, test: &str) {
+    let _one = one_stack();
     let dir = tempfile::tempdir().unwrap();
     let name = instance(test);
     run_ok(&[
@@ -147,6 +158,7 @@ fn lockstep_run_is_bit_identical_to_wmr_sim_on_paper() {
 
 #[test]
 fn realtime_run_tracks_logs_everything_and_cleans_up() {
+    let _one = one_stack();
     let dir = tempfile::tempdir().unwrap();
     let name = instance("rt");
     let output = run_ok(&[
@@ -277,6 +289,7 @@ fn realtime_run_tracks_logs_everything_and_cleans_up() {
 
 #[test]
 fn sigint_stops_the_stack_cleanly_with_files_flushed() {
+    let _one = one_stack();
     let dir = tempfile::tempdir().unwrap();
     let name = instance("sigint");
     let mut child = wmr_stack(&[
@@ -321,6 +334,7 @@ fn sigint_stops_the_stack_cleanly_with_files_flushed() {
 
 #[test]
 fn two_instances_run_at_once_without_interfering() {
+    let _one = one_stack();
     let dirs = [tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap()];
     let names = [instance("twin-a"), instance("twin-b")];
     let children: Vec<_> = dirs
@@ -359,6 +373,7 @@ fn two_instances_run_at_once_without_interfering() {
 
 #[test]
 fn pingpong_measures_the_raw_iceoryx2_hop() {
+    let _one = one_stack();
     let dir = tempfile::tempdir().unwrap();
     for wakeup in ["busy", "event"] {
         let json = dir.path().join(format!("{wakeup}.json"));
@@ -410,6 +425,7 @@ fn pid_of(name: &str, instance: &str) -> Option<libc::pid_t> {
 
 #[test]
 fn stalled_controller_makes_the_plant_safe_stop_then_rearm() {
+    let _one = one_stack();
     let dir = tempfile::tempdir().unwrap();
     let name = instance("stall");
     let mut child = wmr_stack(&[

@@ -212,7 +212,20 @@ fn a_user_outside_the_stack_can_neither_publish_commands_nor_read_the_sensor_str
         );
         std::thread::sleep(Duration::from_millis(50));
     };
-    std::thread::sleep(Duration::from_millis(300));
+    // Every process has its node (and has made the node counter its own) once the plant started.
+    let started = Instant::now();
+    while !std::fs::read_to_string(run.path().join("events.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .any(|e| e["source"] == "plant" && e["kind"] == "ProcessStarted")
+    {
+        assert!(
+            started.elapsed() < Duration::from_secs(20),
+            "the plant never started"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
     // Every file of the instance is the stack user's alone, the node counter included.
     for file in &files {
         let Ok(meta) = std::fs::metadata(file) else {

@@ -766,6 +766,17 @@ pub fn supervise(
     if shutdown.requested() {
         tracing::info!("termination requested: stopping the stack");
     }
+    // A child that failed and was waiting for its restart when the run ended was never recovered
+    // (the logger failing in the last moments, say): the run did not end as planned.
+    if let Some(slot) = slots
+        .iter()
+        .find(|slot| slot.restart_at.is_some() && !shutdown.requested())
+    {
+        failure.get_or_insert(format!(
+            "{} failed at the end of the run and was not restarted",
+            slot.name
+        ));
+    }
     // Stop in order: the plant, then the controller (it has answered the last sample within a
     // period; it may miss the last one, so it gets SIGTERM after a short wait), the logger last
     // (it stops by itself once both loops announced their stop, and drains and flushes).

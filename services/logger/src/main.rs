@@ -167,7 +167,6 @@ fn run(args: &Args) -> anyhow::Result<()> {
             received += 1;
         }
         if let Ok(failure) = failed_rx.try_recv() {
-            let failure: writer::WriteFailure = failure;
             let event = Event::new(
                 ProcessId::Logger,
                 1,

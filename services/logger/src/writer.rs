@@ -489,16 +489,6 @@ impl Writer {
         self.failure = Some(failure);
     }
 
-    /// In the failed mode: one accepted record of `topic` that is not in the files (counted
-    /// lost). Returns whether the writer is in the failed mode.
-    fn unwritten(&mut self, topic: &'static str) -> bool {
-        let Some(failure) = self.failure.as_mut() else {
-            return false;
-        };
-        *failure.unwritten.entry(topic).or_insert(0) += 1;
-        true
-    }
-
     /// Consumes records until the channel closes, then writes `summary.json`.
     /// Consumes records until the channel closes, then writes `summary.json`. A write error does
     /// not stop it: it is reported through `notify` at once and in the summary, and the records
@@ -540,8 +530,11 @@ impl Writer {
                     {
                         continue;
                     }
-                    if self.unwritten("histograms") {
-                        self.ledger.trackers.histograms[source].unlog_last();
+                    if lost_after_failure(
+                        &mut self.failure,
+                        &mut self.ledger.trackers.histograms[source],
+                        "histograms",
+                    ) {
                         continue;
                     }
                     let index = snapshot.histogram as usize;
@@ -610,9 +603,7 @@ impl Writer {
         match record {
             Record::Sensor(publisher, sample) => {
                 if trackers.sensor.see(publisher, sample.header.seq) {
-                    if let Some(failure) = self.failure.as_mut() {
-                        trackers.sensor.unlog_last();
-                        *failure.unwritten.entry("sensor").or_insert(0) += 1;
+                    if lost_after_failure(&mut self.failure, &mut trackers.sensor, "sensor") {
                         return Ok(());
                     }
                     acc.last_tick = sample.tick;
@@ -622,20 +613,15 @@ impl Writer {
                 }
             }
             Record::Command(publisher, seq) => {
-                if trackers.command.see(publisher, seq)
-                    && let Some(failure) = self.failure.as_mut()
-                {
-                    trackers.command.unlog_last();
-                    *failure.unwritten.entry("command").or_insert(0) += 1;
+                if trackers.command.see(publisher, seq) {
+                    lost_after_failure(&mut self.failure, &mut trackers.command, "command");
                 }
             }
             Record::Telemetry(publisher, t) => {
                 if !trackers.telemetry.see(publisher, t.header.seq) {
                     return Ok(());
                 }
-                if let Some(failure) = self.failure.as_mut() {
-                    trackers.telemetry.unlog_last();
-                    *failure.unwritten.entry("telemetry").or_insert(0) += 1;
+                if lost_after_failure(&mut self.failure, &mut trackers.telemetry, "telemetry") {
                     return Ok(());
                 }
                 if t.mode & controller_flags::SENSOR_STALE != 0 {
@@ -690,9 +676,7 @@ impl Writer {
                         _ => {}
                     }
                 }
-                if let Some(failure) = self.failure.as_mut() {
-                    trackers.events[source].unlog_last();
-                    *failure.unwritten.entry("events").or_insert(0) += 1;
+                if lost_after_failure(&mut self.failure, &mut trackers.events[source], "events") {
                     return Ok(());
                 }
                 self.write_event(&event)?;
@@ -854,6 +838,21 @@ impl Writer {
         let _ = std::fs::remove_file(&reserve);
         written.with_context(|| format!("writing {}", path.display()))
     }
+}
+
+/// After a write failure, the record `tracker` just accepted is not in the files: it is counted
+/// lost (and as unwritten for `topic`). Returns whether the writer is in the failed mode.
+fn lost_after_failure(
+    failure: &mut Option<WriteFailure>,
+    tracker: &mut SeqTracker,
+    topic: &'static str,
+) -> bool {
+    let Some(failure) = failure.as_mut() else {
+        return false;
+    };
+    tracker.unlog_last();
+    *failure.unwritten.entry(topic).or_insert(0) += 1;
+    true
 }
 
 fn record_controller(acc: &mut Accumulated, t: &ControllerTelemetry, period_s: f64) {

@@ -168,15 +168,10 @@ impl StallWatch {
             return None;
         }
         let judged_since = *self.judged_since.get_or_insert(now);
-        let reference = [
-            Some(self.not_before),
-            Some(judged_since),
-            self.last_progress,
-        ]
-        .into_iter()
-        .flatten()
-        .max()
-        .unwrap_or(now);
+        let reference = self
+            .not_before
+            .max(judged_since)
+            .max(self.last_progress.unwrap_or(self.not_before));
         let silent = now.saturating_duration_since(reference);
         (silent >= timeout).then_some(Stall::NoProgress(silent))
     }

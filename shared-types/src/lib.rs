@@ -59,6 +59,24 @@ impl ProcessId {
             _ => None,
         }
     }
+
+    /// The name run-directory files use (`plant`, `controller`, `logger`, `supervisor`,
+    /// `simulator`, `fault-injector`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Plant => "plant",
+            Self::Controller => "controller",
+            Self::Logger => "logger",
+            Self::Supervisor => "supervisor",
+            Self::Simulator => "simulator",
+            Self::FaultInjector => "fault-injector",
+        }
+    }
+
+    /// The name of a raw process id (`unknown` for one this build does not know).
+    pub fn name_of_raw(raw: u32) -> &'static str {
+        Self::from_raw(raw).map_or("unknown", Self::name)
+    }
 }
 
 /// Common first field of every sample.
@@ -93,6 +111,39 @@ impl Header {
         self.layout_version == LAYOUT_VERSION
     }
 }
+
+/// A sample that starts with a [`Header`]: every type published on the stack's topics. The loop
+/// toolkit (`wmr_runtime::loop_kit`) checks and stamps samples through it.
+pub trait Message: Copy + core::fmt::Debug + Default + 'static {
+    /// The sample's header.
+    fn header(&self) -> &Header;
+    /// The sample's header, to stamp it.
+    fn header_mut(&mut self) -> &mut Header;
+}
+
+macro_rules! impl_message {
+    ($($t:ty),*) => {$(
+        impl Message for $t {
+            #[inline]
+            fn header(&self) -> &Header {
+                &self.header
+            }
+            #[inline]
+            fn header_mut(&mut self) -> &mut Header {
+                &mut self.header
+            }
+        }
+    )*};
+}
+
+impl_message!(
+    SensorSample,
+    ActuatorCommand,
+    ControllerTelemetry,
+    Event,
+    Request,
+    HistogramSnapshot
+);
 
 /// Bits of [`SensorSample::flags`].
 pub mod sensor_flags {

@@ -12,8 +12,10 @@
 mod writer;
 
 use std::time::Duration;
+use wmr_runtime::loop_kit::EventSink;
 
 use clap::Parser;
+use wmr_runtime::ipc::TopicError;
 use wmr_runtime::{ProcessArgs, Shutdown, Topic, open_topic, rt};
 use wmr_shared_types::{
     ActuatorCommand, ControllerTelemetry, Event, EventKind, HistogramSnapshot, ProcessId,
@@ -59,34 +61,32 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let telemetry = open_topic::<ControllerTelemetry>(&node, instance, Topic::Telemetry, qos)?;
     let histograms = open_topic::<HistogramSnapshot>(&node, instance, Topic::Histograms, qos)?;
     let events = open_topic::<Event>(&node, instance, Topic::Events, qos)?;
-    let sub_err =
-        |topic: &str, e: &dyn core::fmt::Debug| anyhow::anyhow!("{topic} subscriber: {e:?}");
     let sensor_sub = sensor
         .subscriber_builder()
         .buffer_size(buffer)
         .create()
-        .map_err(|e| sub_err("sensor", &e))?;
+        .map_err(|e| TopicError::port("subscriber", Topic::Sensor.name(), instance, e))?;
     let command_sub = command
         .subscriber_builder()
         .buffer_size(buffer)
         .create()
-        .map_err(|e| sub_err("command", &e))?;
+        .map_err(|e| TopicError::port("subscriber", Topic::Command.name(), instance, e))?;
     let telemetry_sub = telemetry
         .subscriber_builder()
         .buffer_size(buffer)
         .create()
-        .map_err(|e| sub_err("telemetry", &e))?;
+        .map_err(|e| TopicError::port("subscriber", Topic::Telemetry.name(), instance, e))?;
     let histograms_sub = histograms
         .subscriber_builder()
         .buffer_size(wmr_runtime::ipc::HISTOGRAM_BUFFER_SAMPLES)
         .create()
-        .map_err(|e| sub_err("histograms", &e))?;
+        .map_err(|e| TopicError::port("subscriber", Topic::Histograms.name(), instance, e))?;
     // The events subscription comes last: wmr-stack waits for it before starting the others.
     let events_sub = events
         .subscriber_builder()
         .buffer_size(buffer)
         .create()
-        .map_err(|e| sub_err("events", &e))?;
+        .map_err(|e| TopicError::port("subscriber", Topic::Events.name(), instance, e))?;
 
     let report = rt::apply(&setup.scenario.runtime.logger, false);
     setup.write_json("rt-logger.json", &report)?;
@@ -97,10 +97,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
         .name("wmr-logger-writer".into())
         .spawn(move || writer.run(rx, failed_tx))?;
     // The logger's own events (a write failure) go to every subscriber of the events topic.
-    let events_publisher = events
-        .publisher_builder()
-        .create()
-        .map_err(|e| anyhow::anyhow!("logger events publisher: {e:?}"))?;
+    let mut events_publisher = EventSink::on(&events, &setup.instance, ProcessId::Logger)?;
 
     let mut dropped_by_channel = 0u64;
     let mut stopped = [false; 2]; // plant, controller announced their stop
@@ -167,10 +164,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
             received += 1;
         }
         if let Ok(failure) = failed_rx.try_recv() {
-            let event = Event::new(
-                ProcessId::Logger,
-                1,
-                wmr_runtime::monotonic_ns(),
+            events_publisher.emit(
                 EventKind::LogWriteFailed,
                 (failure.since_plant_time_s / setup.scenario.timing.period_s) as u64,
                 0,
@@ -179,7 +173,6 @@ fn run(args: &Args) -> anyhow::Result<()> {
                     failure.since_plant_time_s,
                 ],
             );
-            let _ = events_publisher.send_copy(event);
         }
         if stop_requested && received == 0 {
             break;

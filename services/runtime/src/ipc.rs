@@ -9,6 +9,7 @@
 //! instance starts with that prefix (`/dev/shm/wmr_<instance>_*`) and two instances never meet.
 //! Service names are `wmr/<instance>/<topic>` on top of that.
 
+use anyhow::Context;
 use iceoryx2::config::Config;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
@@ -149,7 +150,7 @@ impl Instance {
     pub fn iceoryx_config(&self) -> anyhow::Result<Config> {
         let mut config = Config::default();
         config.global.prefix = FileName::new(self.file_prefix().as_bytes())
-            .map_err(|e| anyhow::anyhow!("instance prefix is not a valid file name: {e:?}"))?;
+            .context("instance prefix is not a valid file name")?;
         ownership::prepare_ipc_root()?;
         let root = ipc_root_dir();
         let path = Path::new(root.as_bytes()).map_err(|e| {
@@ -164,7 +165,7 @@ impl Instance {
     /// `wmr/<instance>/<topic>`.
     pub fn service_name(&self, topic: &str) -> anyhow::Result<ServiceName> {
         let name = format!("wmr/{}/{topic}", self.name);
-        ServiceName::new(&name).map_err(|e| anyhow::anyhow!("bad service name {name}: {e:?}"))
+        ServiceName::new(&name).with_context(|| format!("bad service name {name}"))
     }
 
     /// An iceoryx2 node of this instance named after `process` (signals are left to the caller).
@@ -174,14 +175,13 @@ impl Instance {
         let config = self.iceoryx_config()?;
         let prefix = self.file_prefix();
         ownership::check_instance_segments(&prefix)?;
-        let name = NodeName::new(&format!("wmr-{process}"))
-            .map_err(|e| anyhow::anyhow!("bad node name: {e:?}"))?;
+        let name = NodeName::new(&format!("wmr-{process}")).context("bad node name")?;
         let node = NodeBuilder::new()
             .config(&config)
             .name(&name)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
-            .map_err(|e| anyhow::anyhow!("cannot create iceoryx2 node for {process}: {e:?}"))?;
+            .with_context(|| format!("cannot create iceoryx2 node for {process}"))?;
         // The node counter iceoryx2 just created (0666) is made ours alone; a file someone slipped
         // in between the first check and iceoryx2's open is refused.
         ownership::check_instance_segments(&prefix)?;
@@ -415,7 +415,8 @@ pub enum Wakeup {
 }
 
 impl Wakeup {
-    fn name(self) -> &'static str {
+    /// The event's part of the service name.
+    pub fn name(self) -> &'static str {
         match self {
             Self::SensorReady => "sensor_ready",
             Self::CommandReady => "command_ready",
@@ -448,6 +449,143 @@ const MAX_PUBLISHERS: usize = 8;
 /// Subscribers per topic allowed at once.
 const MAX_SUBSCRIBERS: usize = 8;
 
+/// Why a topic (or a port on it) could not be opened. iceoryx2's per-operation error enums are
+/// kept as the source; the variants a user can act on get their own message.
+#[derive(Debug, thiserror::Error)]
+pub enum TopicError {
+    /// The service exists with another payload type: a peer built from another message layout
+    /// (another [`wmr_shared_types::LAYOUT_VERSION`]) holds it.
+    #[error(
+        "topic {topic} of instance {instance} is held by a peer built with another message \
+         layout (this build sends {type_name}): rebuild and restart every process of the instance"
+    )]
+    OtherLayout {
+        /// The topic's name.
+        topic: &'static str,
+        /// The instance.
+        instance: String,
+        /// This build's payload type.
+        type_name: &'static str,
+    },
+    /// A tool opened a topic of an instance that does not have it (no stack running).
+    #[error("topic {topic} of instance {instance} does not exist (is the stack running?)")]
+    DoesNotExist {
+        /// The topic's name.
+        topic: &'static str,
+        /// The instance.
+        instance: String,
+    },
+    /// The service exists with other buffer sizes or port counts than this process asks for
+    /// (a process started with another scenario than the stack's).
+    #[error(
+        "topic {topic} of instance {instance} was created with another quality of service \
+         ({reason:?}): start every process of an instance from the same scenario"
+    )]
+    OtherQos {
+        /// The topic's name.
+        topic: &'static str,
+        /// The instance.
+        instance: String,
+        /// iceoryx2's verdict.
+        reason: iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError,
+    },
+    /// Any other failure to open the service.
+    #[error("cannot open topic {topic} of instance {instance}")]
+    Open {
+        /// The topic's name.
+        topic: &'static str,
+        /// The instance.
+        instance: String,
+        /// iceoryx2's error.
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+    /// A port (publisher, subscriber, notifier, listener) could not be created on the service.
+    #[error("cannot create the {port} of topic {topic} of instance {instance}")]
+    Port {
+        /// `publisher`, `subscriber`, `notifier` or `listener`.
+        port: &'static str,
+        /// The topic's name.
+        topic: &'static str,
+        /// The instance.
+        instance: String,
+        /// iceoryx2's error.
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+    /// The instance and topic make no valid iceoryx2 service name.
+    #[error("topic {topic} of instance {instance} has no valid service name")]
+    Name {
+        /// The topic's name.
+        topic: &'static str,
+        /// The instance.
+        instance: String,
+        /// iceoryx2's error.
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+}
+
+impl TopicError {
+    /// A port that could not be created on `topic` of `instance`.
+    pub fn port(
+        port: &'static str,
+        topic: &'static str,
+        instance: &Instance,
+        source: impl std::error::Error + Send + Sync + 'static,
+    ) -> Self {
+        Self::Port {
+            port,
+            topic,
+            instance: instance.name().to_owned(),
+            source: Box::new(source),
+        }
+    }
+
+    fn from_open<T>(
+        topic: &'static str,
+        instance: &Instance,
+        error: iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError,
+    ) -> Self {
+        use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError as E;
+        let instance = instance.name().to_owned();
+        match error {
+            E::IncompatibleTypes => Self::OtherLayout {
+                topic,
+                instance,
+                type_name: core::any::type_name::<T>(),
+            },
+            E::DoesNotExist => Self::DoesNotExist { topic, instance },
+            E::DoesNotSupportRequestedMinBufferSize
+            | E::DoesNotSupportRequestedMinHistorySize
+            | E::DoesNotSupportRequestedMinSubscriberBorrowedSamples
+            | E::DoesNotSupportRequestedAmountOfPublishers
+            | E::DoesNotSupportRequestedAmountOfSubscribers
+            | E::DoesNotSupportRequestedAmountOfNodes
+            | E::IncompatibleOverflowBehavior => Self::OtherQos {
+                topic,
+                instance,
+                reason: error,
+            },
+            other => Self::Open {
+                topic,
+                instance,
+                source: Box::new(other),
+            },
+        }
+    }
+}
+
+/// The service name of `topic` on `instance`.
+fn service_name_of(instance: &Instance, topic: &'static str) -> Result<ServiceName, TopicError> {
+    let name = format!("wmr/{}/{topic}", instance.name());
+    ServiceName::new(&name).map_err(|source| TopicError::Name {
+        topic,
+        instance: instance.name().to_owned(),
+        source: Box::new(source),
+    })
+}
+
 /// Opens (or creates) a publish-subscribe topic with the stack's QoS: safe overflow (a slow
 /// subscriber loses its oldest samples; a publisher never blocks), no history.
 pub fn open_topic<T: core::fmt::Debug + ZeroCopySend + 'static>(
@@ -455,7 +593,8 @@ pub fn open_topic<T: core::fmt::Debug + ZeroCopySend + 'static>(
     instance: &Instance,
     topic: Topic,
     qos: TopicQos,
-) -> anyhow::Result<PubSubFactory<ipc::Service, T, ()>> {
+) -> Result<PubSubFactory<ipc::Service, T, ()>, TopicError> {
+    use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError as E;
     let (buffer, max_subscribers, history) = match topic {
         // The logger, a restarted one overlapping a dead one, and the supervisor.
         Topic::Histograms => (HISTOGRAM_BUFFER_SAMPLES, 3, 0),
@@ -463,7 +602,7 @@ pub fn open_topic<T: core::fmt::Debug + ZeroCopySend + 'static>(
         Topic::Events => (qos.logger_buffer_samples, MAX_SUBSCRIBERS, EVENT_HISTORY),
         _ => (qos.logger_buffer_samples, MAX_SUBSCRIBERS, 0),
     };
-    node.service_builder(&instance.service_name(topic.name())?)
+    node.service_builder(&service_name_of(instance, topic.name())?)
         .publish_subscribe::<T>()
         .enable_safe_overflow(true)
         .history_size(history)
@@ -473,13 +612,15 @@ pub fn open_topic<T: core::fmt::Debug + ZeroCopySend + 'static>(
         .max_subscribers(max_subscribers)
         .max_nodes(MAX_PUBLISHERS + MAX_SUBSCRIBERS)
         .open_or_create()
-        .map_err(|e| {
-            anyhow::anyhow!(
-                "cannot open topic {} of instance {} (a peer built with another message layout \
-                 is refused here): {e:?}",
-                topic.name(),
-                instance.name()
-            )
+        .map_err(|error| match error {
+            E::PublishSubscribeOpenError(open) => {
+                TopicError::from_open::<T>(topic.name(), instance, open)
+            }
+            other => TopicError::Open {
+                topic: topic.name(),
+                instance: instance.name().to_owned(),
+                source: Box::new(other),
+            },
         })
 }
 
@@ -492,18 +633,11 @@ pub fn open_running_topic<T: core::fmt::Debug + ZeroCopySend + 'static>(
     node: &Node<ipc::Service>,
     instance: &Instance,
     topic: Topic,
-) -> anyhow::Result<PubSubFactory<ipc::Service, T, ()>> {
-    node.service_builder(&instance.service_name(topic.name())?)
+) -> Result<PubSubFactory<ipc::Service, T, ()>, TopicError> {
+    node.service_builder(&service_name_of(instance, topic.name())?)
         .publish_subscribe::<T>()
         .open()
-        .map_err(|e| {
-            anyhow::anyhow!(
-                "cannot open topic {} of the running instance {} (a peer built with another \
-                 message layout is refused here): {e:?}",
-                topic.name(),
-                instance.name()
-            )
-        })
+        .map_err(|error| TopicError::from_open::<T>(topic.name(), instance, error))
 }
 
 /// Opens (or creates) a wake-up event service.
@@ -511,14 +645,18 @@ pub fn open_wakeup(
     node: &Node<ipc::Service>,
     instance: &Instance,
     wakeup: Wakeup,
-) -> anyhow::Result<EventFactory<ipc::Service>> {
-    node.service_builder(&instance.service_name(wakeup.name())?)
+) -> Result<EventFactory<ipc::Service>, TopicError> {
+    node.service_builder(&service_name_of(instance, wakeup.name())?)
         .event()
         .max_notifiers(MAX_PUBLISHERS)
         .max_listeners(MAX_SUBSCRIBERS)
         .max_nodes(MAX_PUBLISHERS + MAX_SUBSCRIBERS)
         .open_or_create()
-        .map_err(|e| anyhow::anyhow!("cannot open event {}: {e:?}", wakeup.name()))
+        .map_err(|source| TopicError::Open {
+            topic: wakeup.name(),
+            instance: instance.name().to_owned(),
+            source: Box::new(source),
+        })
 }
 
 /// Waits until `factory` has at least `count` subscribers, up to `timeout`. Returns whether they

@@ -10,6 +10,7 @@ pub mod clock;
 pub mod doctor;
 pub mod header_check;
 pub mod ipc;
+pub mod loop_kit;
 pub mod ownership;
 pub mod requests;
 pub mod restart;

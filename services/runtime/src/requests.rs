@@ -106,7 +106,7 @@ impl RequestHandler {
         let subscriber = open_topic::<Request>(node, instance, Topic::Requests, qos)?
             .subscriber_builder()
             .create()
-            .map_err(|e| anyhow::anyhow!("requests subscriber: {e:?}"))?;
+            .context("requests subscriber")?;
         Ok(Self {
             subscriber,
             faults: FaultState::new(me, fault_injection),
@@ -281,12 +281,12 @@ pub fn send_request(
         .subscriber_builder()
         .history_request(0)
         .create()
-        .map_err(|e| anyhow::anyhow!("events subscriber: {e:?}"))?;
+        .context("events subscriber")?;
     let topic = open_running_topic::<Request>(&node, instance, Topic::Requests)?;
     let publisher = topic
         .publisher_builder()
         .create()
-        .map_err(|e| anyhow::anyhow!("requests publisher: {e:?}"))?;
+        .context("requests publisher")?;
     let start = std::time::Instant::now();
     while topic.dynamic_config().number_of_subscribers() == 0 {
         anyhow::ensure!(
@@ -298,7 +298,7 @@ pub fn send_request(
     }
     publisher
         .send_copy(request)
-        .map_err(|e| anyhow::anyhow!("sending the request: {e:?}"))
+        .context("sending the request")
         .context("requests topic")?;
     // The publisher must live until the target took the request: wait for its answer.
     while start.elapsed() < timeout {

@@ -58,6 +58,19 @@ pub fn read<T: for<'de> Deserialize<'de>>(path: &Path) -> anyhow::Result<T> {
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
 }
 
+/// The resume state at `path` for a restarted process (`None`: no `--resume-from`), or `None`
+/// with a warning saying why the start is cold (missing, unreadable, or not a state).
+pub fn read_resume<T: for<'de> Deserialize<'de>>(path: Option<&Path>) -> Option<T> {
+    let path = path?;
+    match read(path) {
+        Ok(state) => Some(state),
+        Err(e) => {
+            tracing::warn!("cannot resume ({e:#}): cold start");
+            None
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

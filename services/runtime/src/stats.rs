@@ -120,7 +120,7 @@ fn stats_thread(
     let publisher = topic
         .publisher_builder()
         .create()
-        .map_err(|e| anyhow::anyhow!("histograms publisher: {e:?}"))?;
+        .context("histograms publisher")?;
     let period_ns = setup.period_ns();
     let ticks_per_interval = (1e9 / period_ns as f64).round().max(1.0) as u64;
     let mut histograms: Vec<LatencyHistogram> = HISTOGRAM_NAMES

@@ -5,8 +5,9 @@ use std::time::Duration;
 
 use anyhow::Context;
 use iceoryx2::prelude::*;
+use wmr_runtime::loop_kit::EventSink;
 use wmr_runtime::requests::{Answer, RefusalReason, describe_refusal, new_request, send_request};
-use wmr_runtime::{Instance, Topic, monotonic_ns, open_running_topic};
+use wmr_runtime::{Instance, Topic, open_running_topic};
 use wmr_shared_types::{Corruption, Event, EventKind, ProcessId as Pid, RequestKind, SensorSample};
 
 /// A process of the stack, as named on the command line.
@@ -253,8 +254,7 @@ pub fn corrupt(
 pub struct Observer {
     _node: Node<ipc::Service>,
     sensor: iceoryx2::port::subscriber::Subscriber<ipc::Service, SensorSample, ()>,
-    events: iceoryx2::port::publisher::Publisher<ipc::Service, Event, ()>,
-    event_seq: u64,
+    events: EventSink,
     latest_tick: Option<u64>,
 }
 
@@ -266,16 +266,13 @@ impl Observer {
             .subscriber_builder()
             .buffer_size(4)
             .create()
-            .map_err(|e| anyhow::anyhow!("sensor subscriber: {e:?}"))?;
-        let events = open_running_topic::<Event>(&node, instance, Topic::Events)?
-            .publisher_builder()
-            .create()
-            .map_err(|e| anyhow::anyhow!("events publisher: {e:?}"))?;
+            .context("sensor subscriber")?;
+        let events_topic = open_running_topic::<Event>(&node, instance, Topic::Events)?;
+        let events = EventSink::on(&events_topic, instance, Pid::FaultInjector)?;
         Ok(Self {
             _node: node,
             sensor,
             events,
-            event_seq: 0,
             latest_tick: None,
         })
     }
@@ -292,21 +289,9 @@ impl Observer {
     /// Returns its time stamp (CLOCK_MONOTONIC, ns, the clock of every event) and tick.
     pub fn mark(&mut self, index: u64, subject: Option<Pid>, value: [f64; 2]) -> (u64, u64) {
         let tick = self.latest_tick().unwrap_or(0);
-        self.event_seq += 1;
-        let stamp_ns = monotonic_ns();
-        let mut event = Event::new(
-            Pid::FaultInjector,
-            self.event_seq,
-            stamp_ns,
-            EventKind::FaultInjected,
-            tick,
-            index,
-            value,
-        );
-        if let Some(subject) = subject {
-            event = event.about(subject);
-        }
-        let _ = self.events.send_copy(event);
+        let stamp_ns =
+            self.events
+                .emit_about(EventKind::FaultInjected, subject, tick, index, value);
         (stamp_ns, tick)
     }
 }

@@ -82,13 +82,13 @@ fn side(instance: &Instance, send: &str, receive: &str) -> anyhow::Result<Side> 
             .history_size(0)
             .subscriber_max_buffer_size(2)
             .open_or_create()
-            .map_err(|e| anyhow::anyhow!("opening {topic}: {e:?}"))
+            .with_context(|| format!("opening {topic}"))
     };
     let event = |name: &str| -> anyhow::Result<_> {
         node.service_builder(&instance.service_name(name)?)
             .event()
             .open_or_create()
-            .map_err(|e| anyhow::anyhow!("opening {name}: {e:?}"))
+            .with_context(|| format!("opening {name}"))
     };
     let out = open(send)?;
     let inp = open(receive)?;
@@ -96,20 +96,20 @@ fn side(instance: &Instance, send: &str, receive: &str) -> anyhow::Result<Side> 
         publisher: out
             .publisher_builder()
             .create()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?,
+            .context("creating the ping-pong publisher")?,
         subscriber: inp
             .subscriber_builder()
             .buffer_size(2)
             .create()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?,
+            .context("creating the ping-pong subscriber")?,
         notifier: event(&format!("{send}_event"))?
             .notifier_builder()
             .create()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?,
+            .context("creating the ping-pong notifier")?,
         listener: event(&format!("{receive}_event"))?
             .listener_builder()
             .create()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?,
+            .context("creating the ping-pong listener")?,
         _node: node,
     })
 }

@@ -18,11 +18,11 @@ use std::process::{Child, Command, ExitStatus};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use wmr_config::{ProcessRtConfig, RestartPolicy};
+use wmr_runtime::loop_kit::EventSink;
 use wmr_runtime::restart::PlantResume;
-use wmr_runtime::{ProcessSetup, Shutdown, Topic, monotonic_ns, open_topic};
+use wmr_runtime::{ProcessSetup, Shutdown, Topic, open_topic};
 use wmr_shared_types::{
     AccountedTopic, ActuatorCommand, ControllerTelemetry, Event, EventKind, HistogramSnapshot,
     ProcessId as Pid, SensorSample, controller_state_flags, publisher_key, sensor_flags,
@@ -381,14 +381,13 @@ type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<ipc::Service, T, ()>
 
 /// The supervisor's ports and the last state of each loop.
 struct Watch {
-    events: iceoryx2::port::publisher::Publisher<ipc::Service, Event, ()>,
+    events: EventSink,
     telemetry: Subscriber<ControllerTelemetry>,
     sensor: Subscriber<SensorSample>,
     /// The other accounted topics, read only for their last sequence numbers.
     command: Subscriber<ActuatorCommand>,
     child_events: Subscriber<Event>,
     histograms: Subscriber<HistogramSnapshot>,
-    event_seq: u64,
     last_telemetry: Option<ControllerTelemetry>,
     last_sample: Option<SensorSample>,
     /// The last sample each child's publishers sent on each accounted topic:
@@ -472,7 +471,7 @@ impl Watch {
             }
         }
         // Delivers the events history to a logger that (re)connected.
-        let _ = self.events.update_connections();
+        self.events.update_connections();
         arrived
     }
 
@@ -502,18 +501,9 @@ impl Watch {
     }
 
     fn event(&mut self, kind: EventKind, subject: Pid, count: u64, value: [f64; 2]) {
-        self.event_seq += 1;
-        let event = Event::new(
-            Pid::Supervisor,
-            self.event_seq,
-            monotonic_ns(),
-            kind,
-            self.tick(),
-            count,
-            value,
-        )
-        .about(subject);
-        let _ = self.events.send_copy(event);
+        let tick = self.tick();
+        self.events
+            .emit_about(kind, Some(subject), tick, count, value);
     }
 }
 
@@ -546,37 +536,33 @@ pub fn supervise(
     };
     let mut next_ipc_check = Instant::now();
     let mut watch = Watch {
-        events: events_topic
-            .publisher_builder()
-            .create()
-            .map_err(|e| anyhow::anyhow!("supervisor events publisher: {e:?}"))?,
+        events: EventSink::on(&events_topic, instance, Pid::Supervisor)?,
         telemetry: telemetry_topic
             .subscriber_builder()
             .buffer_size(4)
             .create()
-            .map_err(|e| anyhow::anyhow!("supervisor telemetry subscriber: {e:?}"))?,
+            .context("supervisor telemetry subscriber")?,
         sensor: sensor_topic
             .subscriber_builder()
             .buffer_size(4)
             .create()
-            .map_err(|e| anyhow::anyhow!("supervisor sensor subscriber: {e:?}"))?,
+            .context("supervisor sensor subscriber")?,
         command: open_topic::<ActuatorCommand>(&node, instance, Topic::Command, setup.qos)?
             .subscriber_builder()
             .buffer_size(4)
             .create()
-            .map_err(|e| anyhow::anyhow!("supervisor command subscriber: {e:?}"))?,
+            .context("supervisor command subscriber")?,
         child_events: events_topic
             .subscriber_builder()
             .buffer_size(64)
             .create()
-            .map_err(|e| anyhow::anyhow!("supervisor events subscriber: {e:?}"))?,
+            .context("supervisor events subscriber")?,
         histograms: open_topic::<HistogramSnapshot>(&node, instance, Topic::Histograms, setup.qos)?
             .subscriber_builder()
             .buffer_size(16)
             .create()
-            .map_err(|e| anyhow::anyhow!("supervisor histograms subscriber: {e:?}"))?,
+            .context("supervisor histograms subscriber")?,
         last_published: BTreeMap::new(),
-        event_seq: 0,
         last_telemetry: None,
         last_sample: None,
     };

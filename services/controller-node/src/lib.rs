@@ -1,0 +1,563 @@
+//! `wmr-controller`: the 1 kHz loop around the control-law library. For every fresh sensor sample
+//! it computes the voltages, publishes an [`ActuatorCommand`] carrying the sample's sequence number
+//! and time stamp, and publishes [`ControllerTelemetry`] (errors, S, gamma_hat, mode, the state
+//! snapshot for warm restarts, and the loop's timing) for the logger.
+//!
+//! Triggers (`runtime.controller_trigger`, realtime mode): `timer`, its own absolute-deadline loop
+//! `controller_phase_offset_s` after the plant's tick (aligned on the plant's deadlines carried in
+//! the samples); or `sensor`, woken by the plant's `sensor_ready` event through a WaitSet. In
+//! lockstep mode it is woken by every sample and answers each one. The reference is evaluated at
+//! the plant's tick carried in the sample, so a missed tick never shifts it.
+//!
+//! Faults: the sensor watchdog (`[controller.sensor_watchdog]`) refuses non-finite and
+//! out-of-range samples and notices stale input; the controller then publishes its safe output
+//! (zero voltage, `SAFE_OUTPUT` and the reason in `mode`) every period, with a `SensorFault`
+//! event, until valid fresh samples return (`SensorRecovered`). After a gap (a restarted plant,
+//! which is a new publisher, a plant back from a stall, or its own restart) it re-synchronises
+//! its reference on the plant's tick (`ControllerResynced`). A restarted controller resumes from
+//! `--resume-from FILE` (warm restart: the supervisor writes the last published state).
+//!
+//! The process is this library's [`run`]; the plumbing (intake, publishing, events, timing) is
+//! the runtime's loop toolkit ([`wmr_runtime::loop_kit`]).
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::Parser;
+use iceoryx2::prelude::*;
+use wmr_config::{ControllerTrigger, StackMode};
+use wmr_controller::{ControlOutput, Resync, SensorTransition, SensorWatchdog, TrackingController};
+use wmr_runtime::loop_kit::{EventSink, Inbox, IterationClock, Outbox, TimingHistograms};
+use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, refusal_event};
+use wmr_runtime::stats::StatsRecorder;
+use wmr_runtime::{
+    PeriodicTimer, ProcessArgs, ProcessSetup, Shutdown, Topic, Wakeup, loop_kit, monotonic_ns,
+    open_topic, rt,
+};
+use wmr_shared_types::{
+    ActuatorCommand, ControllerState, ControllerTelemetry, EventKind, ProcessId, SensorSample,
+    controller_flags, histogram_ids as ids, sensor_flags,
+};
+
+/// The 1 kHz controller of the wmr-rt stack.
+#[derive(Debug, Parser)]
+#[command(name = "wmr-controller", version, about)]
+pub struct Args {
+    /// The arguments every process of the stack takes.
+    #[command(flatten)]
+    pub common: ProcessArgs,
+    /// Warm restart: resume from this state (JSON, the last `ControllerState` a previous
+    /// controller published) instead of a cold start.
+    #[arg(long)]
+    pub resume_from: Option<PathBuf>,
+}
+
+/// The histograms the controller's loop records its timing in.
+const TIMING_HISTOGRAMS: TimingHistograms = TimingHistograms {
+    wakeup_latency: ids::CONTROLLER_WAKEUP_LATENCY,
+    wakeup_latency_corrected: ids::CONTROLLER_WAKEUP_LATENCY_CO,
+    period: ids::CONTROLLER_PERIOD,
+    compute: ids::CONTROLLER_COMPUTE,
+};
+
+/// The ports of the controller process.
+struct Ports {
+    sensor: Inbox<SensorSample>,
+    command: Outbox<ActuatorCommand>,
+    telemetry: Outbox<ControllerTelemetry>,
+    events: EventSink,
+    command_ready: iceoryx2::port::notifier::Notifier<ipc::Service>,
+}
+
+/// The `sensor_ready` listener the loop sleeps on (beside the ports: a WaitSet borrows it).
+type SensorReady = iceoryx2::port::listener::Listener<ipc::Service>;
+
+fn open_ports(
+    setup: &ProcessSetup,
+    node: &Node<ipc::Service>,
+) -> anyhow::Result<(Ports, SensorReady)> {
+    let instance = &setup.instance;
+    let qos = setup.qos;
+    let sensor = open_topic::<SensorSample>(node, instance, Topic::Sensor, qos)?;
+    let command = open_topic::<ActuatorCommand>(node, instance, Topic::Command, qos)?;
+    let telemetry = open_topic::<ControllerTelemetry>(node, instance, Topic::Telemetry, qos)?;
+    let me = ProcessId::Controller;
+    let telemetry = Outbox::new(&telemetry, instance, Topic::Telemetry, me)?;
+    let events = EventSink::new(node, instance, qos, me)?;
+    let sensor_ready = loop_kit::listener(node, instance, Wakeup::SensorReady)?;
+    let command_ready = loop_kit::notifier(node, instance, Wakeup::CommandReady)?;
+    let sensor = Inbox::new(&sensor, instance, Topic::Sensor, 2)?;
+    // The command publisher comes last: the plant starts its clock once it sees it, so every
+    // other port (the sensor subscription above all) must already exist.
+    let command = Outbox::new(&command, instance, Topic::Command, me)?;
+    let ports = Ports {
+        sensor,
+        command,
+        telemetry,
+        events,
+        command_ready,
+    };
+    Ok((ports, sensor_ready))
+}
+
+/// Loop state around the control law.
+struct Loop {
+    ports: Ports,
+    requests: RequestHandler,
+    stats: Option<StatsRecorder>,
+    controller: TrackingController,
+    sensor_watchdog: SensorWatchdog,
+    /// Stale detection needs a wall clock: off in lockstep mode.
+    detect_stale: bool,
+    telemetry: ControllerTelemetry,
+    /// The sample [`Self::newest_sample`] returned was refused for its header: it gets the safe
+    /// output, and neither its tick nor its values are used.
+    header_refused: bool,
+    /// The next usable sample re-synchronises the reference unless it is the next tick (start,
+    /// warm start, a new plant, the end of a sensor fault).
+    resync_pending: bool,
+    /// Flags added to the first step's output (`WARM_STARTED`).
+    first_step_flags: u32,
+    last_tick: Option<u64>,
+    clock: IterationClock,
+    stale_wakeups: u64,
+    /// A new sensor publisher appeared: the timer trigger re-aligns on its deadlines.
+    realign: bool,
+}
+
+impl Loop {
+    /// The newest fresh sample (increasing sequence number of the current publisher, stamp not in
+    /// the future, current layout); or, if any sample of the batch was refused for its header,
+    /// that sample with [`Self::header_refused`] set (garbage gets the safe output, at once).
+    #[inline]
+    fn newest_sample(&mut self) -> Option<(SensorSample, u64)> {
+        // The values are the sensor watchdog's to judge (in `control`).
+        let intake = self.ports.sensor.take(|_| true);
+        if intake.new_publisher {
+            self.resync_pending = true;
+            self.realign = true;
+        }
+        self.header_refused = intake.refused.is_some();
+        intake
+            .refused
+            .or(intake.newest)
+            .map(|r| (r.sample, r.received_ns))
+    }
+
+    /// Start of every iteration: answer requests, spend an injected delay. Allocation-free.
+    #[inline]
+    fn begin_iteration(&mut self) {
+        let tick = self.last_tick.unwrap_or(0);
+        let events = &mut self.ports.events;
+        self.requests.poll(|outcome| {
+            // Only the plant can be re-armed: the request handler refuses it here already.
+            let answer = match outcome {
+                RequestOutcome::Rearm(request) => {
+                    Some(refusal_event(&request, RefusalReason::Malformed))
+                }
+                other => other.answer_event(),
+            };
+            if let Some((kind, count, value)) = answer {
+                events.emit(kind, tick, count, value);
+            }
+        });
+        self.requests.inject_delay();
+    }
+
+    /// The control output for one fresh sample, through the sensor watchdog and, after a gap,
+    /// a re-synchronisation. Allocation-free.
+    #[inline]
+    fn control(&mut self, sample: &SensorSample, received_ns: u64) -> ControlOutput {
+        let verdict = if self.header_refused {
+            self.sensor_watchdog
+                .on_refused(received_ns, controller_flags::SENSOR_BAD_HEADER)
+        } else {
+            self.sensor_watchdog
+                .on_sample(received_ns, sample.pose, sample.velocity)
+        };
+        match verdict.transition {
+            Some(SensorTransition::Fault(bits)) => {
+                self.event(EventKind::SensorFault, sample.tick, u64::from(bits));
+            }
+            Some(SensorTransition::Recovered) => {
+                self.event(EventKind::SensorRecovered, sample.tick, 0);
+                self.resync_pending = true;
+            }
+            None => {}
+        }
+        if self.header_refused {
+            // Not even its tick can be trusted: nothing of the controller's state moves.
+            return self.controller.safe_output(verdict.flags);
+        }
+        if !verdict.usable {
+            return self.controller.refuse(sample.tick, verdict.flags);
+        }
+        let mut flags = core::mem::take(&mut self.first_step_flags);
+        // In safe stop the plant does not apply our voltage: hold (0 V, state frozen, reference
+        // paused) until it re-arms, then re-engage bumplessly.
+        let plant_stopped = sample.flags & sensor_flags::SAFE_STOP != 0;
+        if self.resync_pending {
+            self.resync_pending = false;
+            // A first step within the catch-up window needs no re-sync: the step itself
+            // integrates the reference up to its tick.
+            let contiguous = match self.controller.last_tick() {
+                Some(last) => sample.tick == last + 1,
+                None => sample
+                    .tick
+                    .checked_sub(self.controller.reference_tick())
+                    .is_some_and(|ahead| ahead <= self.controller.config().max_catch_up_ticks),
+            };
+            if !contiguous {
+                let kind = if plant_stopped {
+                    self.controller
+                        .resync_paused(sample.tick, sample.last_command_tick)
+                } else {
+                    self.controller.resync(sample.tick)
+                };
+                // value[0] = 1: reset to tick 0; value[1] = 1: reference paused (safe stop).
+                let flag = |k: Resync| if kind == k { 1.0 } else { 0.0 };
+                self.event_with(
+                    EventKind::ControllerResynced,
+                    sample.tick,
+                    sample.tick,
+                    [flag(Resync::Reset), flag(Resync::Paused)],
+                );
+                flags |= controller_flags::RESYNCED;
+            }
+        }
+        let mut out = if plant_stopped {
+            self.controller.hold(sample.tick)
+        } else {
+            self.controller
+                .step(sample.tick, sample.pose, sample.velocity)
+        };
+        out.flags |= flags;
+        out
+    }
+
+    /// Computes and publishes the command and telemetry for one sample. Allocation-free.
+    #[inline]
+    fn handle(&mut self, sample: &SensorSample, received_ns: u64, wake_ns: u64, deadline_ns: u64) {
+        let out = self.control(sample, received_ns);
+        self.publish(&out, sample, received_ns, wake_ns, deadline_ns);
+        if let Some(stats) = &self.stats
+            && deadline_ns != 0
+            && !self.header_refused
+        {
+            let t = &self.telemetry;
+            let tick = sample.tick;
+            self.clock.record(stats, TIMING_HISTOGRAMS, tick, &t.timing);
+            stats.record(ids::CONTROLLER_SAMPLE_AGE, tick, t.sample_age_ns);
+            stats.record(ids::CONTROLLER_IPC_HOP, tick, t.ipc_hop_ns);
+        }
+        if !self.header_refused {
+            self.last_tick = Some(sample.tick);
+        }
+        self.end_iteration(sample.tick, wake_ns);
+    }
+
+    /// A wake-up without a fresh sample: once the input is stale, the safe output is published
+    /// every period (the measurement fields repeat the last sample). Allocation-free.
+    #[inline]
+    fn idle(&mut self, wake_ns: u64, deadline_ns: u64) {
+        self.stale_wakeups += 1;
+        if !self.detect_stale {
+            return;
+        }
+        let tick = self.last_tick.unwrap_or(0);
+        if let Some(SensorTransition::Fault(bits)) = self.sensor_watchdog.on_no_sample(wake_ns) {
+            self.event(EventKind::SensorFault, tick, u64::from(bits));
+        }
+        if self.sensor_watchdog.is_stale() {
+            let out = self.controller.safe_output(controller_flags::SENSOR_STALE);
+            let last = SensorSample {
+                tick,
+                pose: self.telemetry.measured_pose,
+                velocity: self.telemetry.measured_velocity,
+                ..SensorSample::default()
+            };
+            self.publish(&out, &last, wake_ns, wake_ns, deadline_ns);
+            self.end_iteration(tick, wake_ns);
+        } else {
+            // Nothing published, but the iteration's work (an injected delay) still counts.
+            let work_ns = monotonic_ns().saturating_sub(wake_ns);
+            self.clock
+                .record_work(tick, work_ns, &mut self.ports.events);
+        }
+    }
+
+    #[inline]
+    fn publish(
+        &mut self,
+        out: &ControlOutput,
+        sample: &SensorSample,
+        received_ns: u64,
+        wake_ns: u64,
+        deadline_ns: u64,
+    ) {
+        let now = monotonic_ns();
+        let corruption = self.requests.take_corruption();
+        self.ports.command.send(
+            now,
+            corruption,
+            |command| {
+                command.sensor_seq = sample.header.seq;
+                command.sensor_stamp_ns = sample.header.stamp_ns;
+                command.tick = sample.tick;
+                command.voltage_v = out.voltage_v;
+                command.mode = out.flags;
+            },
+            // Fault injection: a corrupted command (the telemetry still says what was computed).
+            |command, bad| {
+                if let Some(bad) = bad {
+                    command.voltage_v = [bad; 2];
+                }
+            },
+        );
+        let _ = self.ports.command_ready.notify();
+
+        let t = &mut self.telemetry;
+        out.fill_telemetry(sample.tick, sample.pose, sample.velocity, t);
+        t.sensor_seq = sample.header.seq;
+        t.ipc_hop_ns = received_ns.saturating_sub(sample.header.stamp_ns);
+        t.sample_age_ns = now.saturating_sub(sample.header.stamp_ns);
+        t.timing = self.clock.timing(deadline_ns, wake_ns);
+        t.state = self.controller.snapshot();
+        // Same sequence number as the command: both outboxes publish once per step.
+        let telemetry = *t;
+        self.ports
+            .telemetry
+            .send(monotonic_ns(), None, |t| *t = telemetry, |_, _| {});
+    }
+
+    #[inline]
+    fn end_iteration(&mut self, tick: u64, wake_ns: u64) {
+        self.clock.end(tick, wake_ns, &mut self.ports.events);
+    }
+
+    fn event(&mut self, kind: EventKind, tick: u64, count: u64) {
+        self.event_with(kind, tick, count, [0.0; 2]);
+    }
+
+    fn event_with(&mut self, kind: EventKind, tick: u64, count: u64, value: [f64; 2]) {
+        self.ports.events.emit(kind, tick, count, value);
+    }
+
+    fn finished(&self, ticks: Option<u64>) -> bool {
+        matches!((self.last_tick, ticks), (Some(last), Some(end)) if last + 1 >= end)
+    }
+
+    /// Waits up to `timeout` for a fresh sample, sleeping on the `sensor_ready` event.
+    fn wait_for_sample(
+        &mut self,
+        sensor_ready: &SensorReady,
+        timeout: Duration,
+        shutdown: &Shutdown,
+    ) -> Option<(SensorSample, u64)> {
+        let start = std::time::Instant::now();
+        loop {
+            if let Some(found) = self.newest_sample() {
+                return Some(found);
+            }
+            if shutdown.requested() || start.elapsed() > timeout {
+                return None;
+            }
+            let _ = sensor_ready.timed_wait(|_| {}, Duration::from_millis(10));
+        }
+    }
+}
+
+/// The controller process: set-up, the loop of its mode and trigger, and the stop.
+pub fn run(args: &Args) -> anyhow::Result<()> {
+    let setup = args.common.resolve()?;
+    let shutdown = Shutdown::install()?;
+    // Real-time set-up first (mlockall can take tens of ms): the plant starts its clock once we
+    // subscribe, and by then we must be ready to answer tick 0.
+    let rt = match setup.mode {
+        StackMode::Realtime => rt::apply(
+            &setup.scenario.runtime.controller,
+            setup.scenario.runtime.lock_memory,
+        ),
+        StackMode::Lockstep => rt::RtReport::default(),
+    };
+    setup.write_json("rt-controller.json", &rt)?;
+    let mut controller = setup
+        .scenario
+        .build_controller()
+        .context("building the controller")?;
+    let sensor_watchdog = SensorWatchdog::new(&setup.scenario.controller.sensor_watchdog)
+        .context("controller.sensor_watchdog")?;
+    let resume = wmr_runtime::restart::read_resume::<ControllerState>(args.resume_from.as_deref());
+    let warm = match resume {
+        Some(state) if controller.restore(&state) => {
+            tracing::info!(
+                last_tick = state.last_tick,
+                "warm restart from the previous controller's state"
+            );
+            true
+        }
+        Some(_) => {
+            tracing::warn!("the warm-restart state is not valid: cold start");
+            false
+        }
+        None => false,
+    };
+    let node = setup.instance.node("controller")?;
+    let requests = RequestHandler::new(
+        &node,
+        &setup.instance,
+        setup.qos,
+        ProcessId::Controller,
+        setup.scenario.runtime.fault_injection,
+    )?;
+    let stats = match setup.mode {
+        StackMode::Realtime => Some(wmr_runtime::stats::spawn(&setup, ProcessId::Controller)?),
+        StackMode::Lockstep => None,
+    };
+    // The ports last: the plant starts its clock once it sees our command publisher.
+    let (ports, sensor_ready) = open_ports(&setup, &node)?;
+    let mut lp = Loop {
+        ports,
+        requests,
+        stats: stats.as_ref().map(|(recorder, _)| recorder.clone()),
+        controller,
+        sensor_watchdog,
+        detect_stale: setup.mode == StackMode::Realtime,
+        telemetry: ControllerTelemetry::default(),
+        header_refused: false,
+        resync_pending: true,
+        first_step_flags: if warm {
+            controller_flags::WARM_STARTED
+        } else {
+            0
+        },
+        last_tick: None,
+        clock: IterationClock::new(setup.period_ns()),
+        stale_wakeups: 0,
+        realign: false,
+    };
+    // value[0] = 1: a warm start.
+    lp.event_with(
+        EventKind::ProcessStarted,
+        0,
+        0,
+        [if warm { 1.0 } else { 0.0 }, 0.0],
+    );
+    let startup = Duration::from_secs_f64(setup.scenario.runtime.startup_timeout_s);
+    let allocations_before = wmr_runtime::alloc_count::allocations();
+    match setup.mode {
+        StackMode::Lockstep => {
+            while !lp.finished(setup.ticks) {
+                let Some((sample, received)) =
+                    lp.wait_for_sample(&sensor_ready, startup, &shutdown)
+                else {
+                    break;
+                };
+                // No wall clock in lockstep: deadline 0 marks the timing as not measured.
+                lp.begin_iteration();
+                lp.handle(&sample, received, received, 0);
+            }
+        }
+        StackMode::Realtime => match setup.scenario.runtime.controller_trigger {
+            ControllerTrigger::Timer => {
+                timer_loop(&setup, &mut lp, &sensor_ready, &shutdown, startup);
+            }
+            ControllerTrigger::Sensor => sensor_loop(&setup, &mut lp, &sensor_ready, &shutdown)?,
+        },
+    }
+    lp.clock.finish(&mut lp.ports.events);
+    if let Some((_, thread)) = stats {
+        thread.finish()?;
+    }
+    let last = lp.last_tick.unwrap_or(0);
+    let allocations_per_cycle = (wmr_runtime::alloc_count::allocations() - allocations_before)
+        as f64
+        / lp.ports.command.seq().max(1) as f64;
+    // value[0]: allocations per loop cycle; value[1]: wake-ups that found no fresh sample.
+    lp.event_with(
+        EventKind::ProcessStopping,
+        last,
+        lp.ports.command.seq(),
+        [allocations_per_cycle, lp.stale_wakeups as f64],
+    );
+    tracing::info!(
+        commands = lp.ports.command.seq(),
+        last_tick = last,
+        deadline_misses = lp.clock.deadline_misses(),
+        stale_wakeups = lp.stale_wakeups,
+        allocations_per_cycle,
+        "controller stopped"
+    );
+    Ok(())
+}
+
+/// Own absolute-deadline loop, `controller_phase_offset_s` after the plant's deadlines.
+fn timer_loop(
+    setup: &ProcessSetup,
+    lp: &mut Loop,
+    sensor_ready: &SensorReady,
+    shutdown: &Shutdown,
+    startup: Duration,
+) {
+    let period_ns = setup.period_ns();
+    let offset_ns = (setup.scenario.runtime.controller_phase_offset_s * 1e9).round() as u64;
+    let Some((first, received)) = lp.wait_for_sample(sensor_ready, startup, shutdown) else {
+        tracing::warn!("no sensor sample within {startup:?}: stopping");
+        return;
+    };
+    lp.handle(&first, received, received, received);
+    // Align on the plant: our deadline k is the plant's deadline k + offset.
+    let mut timer = PeriodicTimer::new(first.timing.deadline_ns + period_ns + offset_ns, period_ns);
+    // --- real-time loop: no allocation, no lock, no logging, no blocking I/O below ---
+    while !shutdown.requested() && !lp.finished(setup.ticks) {
+        let wake = timer.wait();
+        let tick = lp.last_tick.unwrap_or(0);
+        lp.clock.on_timer_wake(&wake, tick, &mut lp.ports.events);
+        lp.begin_iteration();
+        match lp.newest_sample() {
+            Some((sample, received)) => {
+                lp.handle(&sample, received, wake.woke_ns, wake.deadline_ns);
+                if core::mem::take(&mut lp.realign) {
+                    // A restarted plant keeps other deadlines: follow them.
+                    timer = PeriodicTimer::new(
+                        sample.timing.deadline_ns + period_ns + offset_ns,
+                        period_ns,
+                    );
+                }
+            }
+            None => lp.idle(wake.woke_ns, wake.deadline_ns),
+        }
+    }
+}
+
+/// Woken by the plant's `sensor_ready` event through a WaitSet.
+fn sensor_loop(
+    setup: &ProcessSetup,
+    lp: &mut Loop,
+    sensor_ready: &SensorReady,
+    shutdown: &Shutdown,
+) -> anyhow::Result<()> {
+    let waitset = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .context("creating the WaitSet")?;
+    let _guard = waitset
+        .attach_notification(sensor_ready)
+        .context("attaching sensor_ready to the WaitSet")?;
+    // --- real-time loop: no allocation, no lock, no logging, no blocking I/O below ---
+    // Woken at least once per period without samples, so that stale input is noticed.
+    let period = Duration::from_nanos(setup.period_ns());
+    while !shutdown.requested() && !lp.finished(setup.ticks) {
+        let _ = waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, period);
+        let woke = monotonic_ns();
+        let _ = sensor_ready.try_wait(|_| {});
+        lp.begin_iteration();
+        match lp.newest_sample() {
+            // In this trigger the deadline is the sample's publication.
+            Some((sample, received)) => lp.handle(&sample, received, woke, sample.header.stamp_ns),
+            None => lp.idle(woke, 0),
+        }
+    }
+    Ok(())
+}

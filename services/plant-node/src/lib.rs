@@ -1,0 +1,525 @@
+//! `wmr-plant`: the plant / sensor emulator process. Every control tick it integrates the robot
+//! model over the elapsed interval with the last command held, publishes a [`SensorSample`] and
+//! notifies the `sensor_ready` event.
+//!
+//! - `realtime`: an absolute-deadline loop on CLOCK_MONOTONIC. Physics follows the clock: after a
+//!   late wake-up the whole elapsed interval is integrated (in sub-steps), the missed ticks are
+//!   counted, and nothing is replayed.
+//! - `lockstep`: no wall clock; tick k+1 is integrated only once the command for tick k arrived.
+//!
+//! Faults: the command watchdog holds the last command, then goes to safe stop (flagged in every
+//! sample, with events); requests on the `requests` topic re-arm it, and, when the scenario
+//! enables `runtime.fault_injection`, add compute time (`delay`) or corrupt samples (`corrupt`).
+//! An iteration whose work exceeds the period is an overrun: counted, one `Overrun` event per
+//! episode, and the ticks it made the loop miss are skipped (integrated, never replayed in a
+//! burst). A restarted plant resumes from `--resume-from FILE` (the supervisor writes it from the
+//! last sample the previous plant published); without it, it starts at tick 0.
+//!
+//! The process is this library's [`run`]; the plumbing (intake, publishing, events, timing) is
+//! the runtime's loop toolkit ([`wmr_runtime::loop_kit`]).
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::Parser;
+use iceoryx2::prelude::*;
+use wmr_config::StackMode;
+use wmr_plant::{
+    AppliedVoltage, CommandWatchdog, Plant, PlantState, RearmRefusal, WatchdogConfig,
+    WatchdogState, WatchdogTransition,
+};
+use wmr_runtime::loop_kit::{EventSink, Inbox, IterationClock, Outbox, TimingHistograms};
+use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, refusal_event};
+use wmr_runtime::restart::PlantResume;
+use wmr_runtime::stats::StatsRecorder;
+use wmr_runtime::{
+    PeriodicTimer, ProcessArgs, ProcessSetup, Shutdown, Topic, Wakeup, loop_kit, monotonic_ns,
+    open_topic, rt,
+};
+use wmr_shared_types::{
+    ActuatorCommand, EventKind, LoopTiming, ProcessId, SensorSample, histogram_ids as ids,
+    sensor_flags,
+};
+
+/// The plant / sensor emulator of the wmr-rt stack.
+#[derive(Debug, Parser)]
+#[command(name = "wmr-plant", version, about)]
+pub struct Args {
+    /// The arguments every process of the stack takes.
+    #[command(flatten)]
+    pub common: ProcessArgs,
+    /// Resume from this state (JSON: tick, pose, velocity) instead of the scenario's tick 0.
+    #[arg(long)]
+    pub resume_from: Option<PathBuf>,
+}
+
+/// The histograms the plant's loop records its timing in.
+const TIMING_HISTOGRAMS: TimingHistograms = TimingHistograms {
+    wakeup_latency: ids::PLANT_WAKEUP_LATENCY,
+    wakeup_latency_corrected: ids::PLANT_WAKEUP_LATENCY_CO,
+    period: ids::PLANT_PERIOD,
+    compute: ids::PLANT_COMPUTE,
+};
+
+/// The ports of the plant process.
+struct Ports {
+    sensor: Outbox<SensorSample>,
+    command: Inbox<ActuatorCommand>,
+    events: EventSink,
+    sensor_ready: iceoryx2::port::notifier::Notifier<ipc::Service>,
+    command_ready: iceoryx2::port::listener::Listener<ipc::Service>,
+}
+
+/// The plant's loop around the model: its ports and the state that is not the model.
+struct PlantLoop {
+    ports: Ports,
+    clock: IterationClock,
+    held_voltage: [f64; 2],
+    held_seq: u64,
+    /// Plant tick at which the held command arrived.
+    held_tick: u64,
+    /// Commands were refused since the previous published sample (`COMMAND_REFUSED`).
+    refused_since_previous: bool,
+    applied: AppliedVoltage,
+    missed_ticks_total: u64,
+    loop_latency_ns: u64,
+    /// Watchdog bits of [`sensor_flags`] (`SAFE_STOP`, `HOLDING_COMMAND`).
+    watchdog_flags: u32,
+    /// Ticks were integrated but not published since the previous sample.
+    missed_since_previous: bool,
+    period_ns: u64,
+}
+
+impl PlantLoop {
+    fn new(ports: Ports, period_ns: u64, held_tick: u64) -> Self {
+        Self {
+            ports,
+            clock: IterationClock::new(period_ns),
+            held_voltage: [0.0; 2],
+            held_seq: 0,
+            held_tick,
+            refused_since_previous: false,
+            applied: AppliedVoltage::default(),
+            missed_ticks_total: 0,
+            loop_latency_ns: 0,
+            watchdog_flags: 0,
+            missed_since_previous: false,
+            period_ns,
+        }
+    }
+
+    /// Takes the newest fresh command (see [`Inbox::take`]; a command's voltage must also be
+    /// plausible to the watchdog) at `tick`. Returns it. Refused commands are not applied (the
+    /// command watchdog sees no fresh command), flagged in the next sample, and reported once
+    /// per episode (`InputRefused`: `count` = refused so far, `value[0]` = reason bits).
+    #[inline]
+    fn take_newest_command(
+        &mut self,
+        watchdog: &WatchdogConfig,
+        tick: u64,
+    ) -> Option<ActuatorCommand> {
+        let intake = self
+            .ports
+            .command
+            .take(|command| watchdog.command_is_plausible(command.voltage_v));
+        if intake.refused.is_some() {
+            self.refused_since_previous = true;
+        }
+        if let Some(reasons) = intake.refusal_to_report {
+            let total = self.ports.command.refused_total();
+            self.ports.events.emit(
+                EventKind::InputRefused,
+                tick,
+                total,
+                [f64::from(reasons), 0.0],
+            );
+        }
+        let command = intake.newest?.sample;
+        self.held_seq = command.header.seq;
+        self.held_voltage = command.voltage_v;
+        self.loop_latency_ns = command
+            .header
+            .stamp_ns
+            .saturating_sub(command.sensor_stamp_ns);
+        Some(command)
+    }
+
+    /// Publishes the plant's state as the next sensor sample (with `corruption` when a fault is
+    /// injected) and notifies `sensor_ready`.
+    #[inline]
+    fn publish(
+        &mut self,
+        plant: &Plant,
+        timing: LoopTiming,
+        corruption: Option<wmr_shared_types::Corruption>,
+    ) {
+        let state = plant.state();
+        let mut flags = self.watchdog_flags;
+        if self.applied.saturated {
+            flags |= sensor_flags::VOLTAGE_SATURATED;
+        }
+        if self.missed_since_previous {
+            flags |= sensor_flags::MISSED_TICKS;
+        }
+        if core::mem::take(&mut self.refused_since_previous) {
+            flags |= sensor_flags::COMMAND_REFUSED;
+        }
+        let period_ns = self.period_ns;
+        let (applied_v, held_seq, held_tick) =
+            (self.applied.voltage_v, self.held_seq, self.held_tick);
+        let (missed, latency) = (self.missed_ticks_total, self.loop_latency_ns);
+        self.ports.sensor.send(
+            monotonic_ns(),
+            corruption,
+            |sample| {
+                sample.tick = plant.tick();
+                sample.plant_time_ns = plant.tick() * period_ns;
+                sample.pose = state.pose;
+                sample.velocity = state.velocity;
+                sample.wheel_speed_rad_s = plant.wheel_speeds_rad_s();
+                sample.applied_voltage_v = applied_v;
+                sample.command_seq = held_seq;
+                sample.last_command_tick = held_tick;
+                sample.missed_ticks_total = missed;
+                sample.loop_latency_ns = latency;
+                sample.timing = timing;
+                sample.flags = flags;
+            },
+            |sample, bad| {
+                sample.flags |= sensor_flags::FAULT_INJECTED;
+                if let Some(bad) = bad {
+                    (sample.pose, sample.velocity) = ([bad; 3], [bad; 2]);
+                }
+            },
+        );
+        // Errors here mean a broken shared-memory segment; the loop keeps its period regardless.
+        let _ = self.ports.sensor_ready.notify();
+    }
+
+    /// Answers one request (see [`RequestOutcome`]).
+    fn answer(&mut self, outcome: RequestOutcome, tick: u64, watchdog: &mut CommandWatchdog) {
+        let (kind, count, value) = match outcome {
+            RequestOutcome::Rearm(request) => match watchdog.rearm(tick, self.held_voltage) {
+                // value[0] = 1: cleared by an explicit request.
+                Ok(_) => (EventKind::SafeStopCleared, 0, [1.0, 0.0]),
+                Err(refusal) => refusal_event(
+                    &request,
+                    match refusal {
+                        RearmRefusal::NotInSafeStop => RefusalReason::NothingToDo,
+                        RearmRefusal::NoFreshCommand => RefusalReason::NoFreshCommand,
+                        RearmRefusal::CommandOutsideEnvelope => {
+                            RefusalReason::CommandOutsideEnvelope
+                        }
+                    },
+                ),
+            },
+            other => match other.answer_event() {
+                Some(answer) => answer,
+                None => return,
+            },
+        };
+        self.ports.events.emit(kind, tick, count, value);
+    }
+
+    /// Enters safe stop at once (if not in it yet: event `SafeStopEntered` with `value[0] = 1`,
+    /// the plant stopping) and publishes a last sample flagged `SAFE_STOP` with 0 V applied.
+    fn stop_safely(&mut self, plant: &Plant, watchdog: &mut CommandWatchdog) {
+        let tick = plant.tick();
+        if let Some(WatchdogTransition::SafeStopEntered {
+            ticks_since_last_command,
+        }) = watchdog.stop_now(tick)
+        {
+            self.ports.events.emit(
+                EventKind::SafeStopEntered,
+                tick,
+                ticks_since_last_command * self.period_ns,
+                [1.0, 0.0],
+            );
+        }
+        self.watchdog_flags = sensor_flags::SAFE_STOP;
+        self.applied.voltage_v = [0.0; 2];
+        let timing = LoopTiming {
+            previous_compute_ns: self.clock.previous_compute_ns(),
+            deadline_misses_total: self.clock.deadline_misses(),
+            overruns_total: self.clock.overruns(),
+            ..LoopTiming::default()
+        };
+        self.publish(plant, timing, None);
+    }
+}
+
+fn open_ports(
+    setup: &ProcessSetup,
+    node: &Node<ipc::Service>,
+) -> anyhow::Result<(Ports, Factories)> {
+    let instance = &setup.instance;
+    let factories = Factories {
+        sensor: open_topic::<SensorSample>(node, instance, Topic::Sensor, setup.qos)?,
+        command: open_topic::<ActuatorCommand>(node, instance, Topic::Command, setup.qos)?,
+        events: open_topic(node, instance, Topic::Events, setup.qos)?,
+    };
+    let ports = Ports {
+        sensor: Outbox::new(&factories.sensor, instance, Topic::Sensor, ProcessId::Plant)?,
+        command: Inbox::new(&factories.command, instance, Topic::Command, 2)?,
+        events: EventSink::on(&factories.events, instance, ProcessId::Plant)?,
+        sensor_ready: loop_kit::notifier(node, instance, Wakeup::SensorReady)?,
+        command_ready: loop_kit::listener(node, instance, Wakeup::CommandReady)?,
+    };
+    Ok((ports, factories))
+}
+
+/// Topic factories kept alive for the run (and used to wait for the peers).
+struct Factories {
+    sensor: wmr_runtime::ipc::SensorTopic,
+    command: wmr_runtime::ipc::CommandTopic,
+    events: wmr_runtime::ipc::EventTopic,
+}
+
+/// The resume state, if `--resume-from` names a usable one.
+fn resume_state(args: &Args) -> Option<PlantResume> {
+    let resume = wmr_runtime::restart::read_resume::<PlantResume>(args.resume_from.as_deref())?;
+    if !resume.is_finite() {
+        tracing::warn!("the resume state is not finite: cold start at tick 0");
+        return None;
+    }
+    Some(resume)
+}
+
+/// The plant process: set-up, the loop of its mode, and the stop.
+pub fn run(args: &Args) -> anyhow::Result<()> {
+    let setup = args.common.resolve()?;
+    let shutdown = Shutdown::install()?;
+    // Real-time set-up before anything else (mlockall can take tens of ms).
+    let rt = match setup.mode {
+        StackMode::Realtime => rt::apply(
+            &setup.scenario.runtime.plant,
+            setup.scenario.runtime.lock_memory,
+        ),
+        StackMode::Lockstep => rt::RtReport::default(),
+    };
+    setup.write_json("rt-plant.json", &rt)?;
+    let node = setup.instance.node("plant")?;
+    let (ports, factories) = open_ports(&setup, &node)?;
+    let mut plant = setup
+        .scenario
+        .build_plant()
+        .context("building the plant model")?;
+    let resume = resume_state(args);
+    if let Some(resume) = resume {
+        plant.resume_at(
+            resume.tick,
+            PlantState {
+                pose: resume.pose,
+                velocity: resume.velocity,
+            },
+        );
+        tracing::info!(
+            tick = resume.tick,
+            "resuming from the previous plant's last state"
+        );
+    }
+    let requests = RequestHandler::new(
+        &node,
+        &setup.instance,
+        setup.qos,
+        ProcessId::Plant,
+        setup.scenario.runtime.fault_injection,
+    )?;
+
+    // Start only when the controller and the logger are ready, so that nothing is lost at start:
+    // the controller creates its command publisher last (after its sensor subscription), the
+    // logger subscribes to the events last. A restarted plant finds them already there.
+    let timeout = Duration::from_secs_f64(setup.scenario.runtime.startup_timeout_s);
+    let start = std::time::Instant::now();
+    let ready = || {
+        factories.command.dynamic_config().number_of_publishers() >= 1
+            && factories.events.dynamic_config().number_of_subscribers() >= 1
+    };
+    while !ready() && !shutdown.requested() {
+        if start.elapsed() > timeout {
+            tracing::warn!(
+                "controller or logger not ready after {timeout:?}: starting anyway \
+                 (their first samples may be lost)"
+            );
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+
+    let mut lp = PlantLoop::new(ports, setup.period_ns(), plant.tick());
+    // value[0] = 1: a warm start (resumed from the previous plant's state).
+    let warm = if resume.is_some() { 1.0 } else { 0.0 };
+    lp.ports
+        .events
+        .emit(EventKind::ProcessStarted, plant.tick(), 0, [warm, 0.0]);
+    let allocations_before = wmr_runtime::alloc_count::allocations();
+    let published_before = lp.ports.sensor.seq();
+    match setup.mode {
+        StackMode::Realtime => {
+            let (stats, stats_thread) = wmr_runtime::stats::spawn(&setup, ProcessId::Plant)?;
+            let mut watchdog = CommandWatchdog::new(
+                &setup.scenario.plant.watchdog,
+                setup.scenario.timing.period_s,
+                plant.tick(),
+            )
+            .context("building the command watchdog")?;
+            let mut requests = requests;
+            realtime_loop(
+                &setup,
+                &mut lp,
+                &mut plant,
+                &shutdown,
+                &stats,
+                &mut watchdog,
+                &mut requests,
+            );
+            if shutdown.requested() {
+                // Stopped by a signal (the supervisor's stop, or its death through the parent-
+                // death signal): the plant's last act is a safe stop, announced and published.
+                lp.stop_safely(&plant, &mut watchdog);
+            }
+            stats_thread.finish()?;
+        }
+        StackMode::Lockstep => lockstep_loop(&setup, &mut lp, &mut plant, &shutdown)?,
+    }
+    let published = lp.ports.sensor.seq();
+    let cycles = (published - published_before).max(1);
+    let allocations_per_cycle =
+        (wmr_runtime::alloc_count::allocations() - allocations_before) as f64 / cycles as f64;
+    // value[0]: allocations per loop cycle (iceoryx2's own; the project's code makes none).
+    lp.ports.events.emit(
+        EventKind::ProcessStopping,
+        plant.tick(),
+        published,
+        [allocations_per_cycle, 0.0],
+    );
+    tracing::info!(
+        ticks = plant.tick(),
+        published,
+        missed_ticks = lp.missed_ticks_total,
+        deadline_misses = lp.clock.deadline_misses(),
+        allocations_per_cycle,
+        "plant stopped"
+    );
+    Ok(())
+}
+
+/// The 1 kHz loop, until the run's last tick or a stop signal.
+#[allow(clippy::too_many_arguments)]
+fn realtime_loop(
+    setup: &ProcessSetup,
+    lp: &mut PlantLoop,
+    plant: &mut Plant,
+    shutdown: &Shutdown,
+    stats: &StatsRecorder,
+    watchdog: &mut CommandWatchdog,
+    requests: &mut RequestHandler,
+) {
+    let period_ns = setup.period_ns();
+    // The first tick (0, or the resumed one) a few periods from now, so that the first wake-up is
+    // not already late; the timer counts ticks from there.
+    let first_tick = plant.tick();
+    let mut timer = PeriodicTimer::new(monotonic_ns() + 5 * period_ns, period_ns);
+    // --- real-time loop: no allocation, no lock, no logging, no blocking I/O below ---
+    let last_tick = setup.ticks.map_or(u64::MAX, |end| end - 1);
+    loop {
+        let wake = timer.wait();
+        // A wake-up past the end still brings the physics to the last tick and publishes it, so
+        // that every tick is either published or counted as missed, and the controller sees the
+        // last one.
+        let tick = (first_tick + wake.tick).min(last_tick);
+        if shutdown.requested() || (tick == plant.tick() && wake.tick > 0) || tick < plant.tick() {
+            break;
+        }
+        lp.clock.on_timer_wake(&wake, tick, &mut lp.ports.events);
+        requests.poll(|outcome| lp.answer(outcome, tick, watchdog));
+        requests.inject_delay();
+        let corruption = requests.take_corruption();
+        let fresh = lp
+            .take_newest_command(&setup.scenario.plant.watchdog, tick)
+            .map(|command| command.voltage_v);
+        if fresh.is_some() {
+            lp.held_tick = tick;
+            stats.record(ids::PLANT_LOOP_LATENCY, tick, lp.loop_latency_ns);
+        }
+        match watchdog.update(tick, fresh) {
+            Some(WatchdogTransition::SafeStopEntered {
+                ticks_since_last_command,
+            }) => {
+                lp.ports.events.emit(
+                    EventKind::SafeStopEntered,
+                    tick,
+                    ticks_since_last_command * period_ns,
+                    [0.0; 2],
+                );
+            }
+            Some(WatchdogTransition::SafeStopCleared) => {
+                lp.ports
+                    .events
+                    .emit(EventKind::SafeStopCleared, tick, 0, [0.0; 2]);
+            }
+            Some(WatchdogTransition::Holding) | None => {}
+        }
+        lp.watchdog_flags = match watchdog.state() {
+            WatchdogState::Armed if watchdog.ramping(tick) => sensor_flags::REARM_RAMP,
+            WatchdogState::Armed => 0,
+            WatchdogState::Holding => sensor_flags::HOLDING_COMMAND,
+            WatchdogState::SafeStop { .. } => sensor_flags::SAFE_STOP,
+        };
+        let elapsed = tick - plant.tick();
+        lp.missed_since_previous = elapsed > 1;
+        if elapsed > 0 {
+            lp.missed_ticks_total += elapsed - 1;
+            let request =
+                watchdog.output(tick, elapsed, lp.held_voltage, plant.wheel_speeds_rad_s());
+            lp.applied = plant.advance(request, elapsed);
+        }
+        let timing = lp.clock.timing(wake.deadline_ns, wake.woke_ns);
+        lp.publish(plant, timing, corruption);
+        lp.clock.record(stats, TIMING_HISTOGRAMS, tick, &timing);
+        lp.clock.end(tick, wake.woke_ns, &mut lp.ports.events);
+        if tick == last_tick {
+            break;
+        }
+    }
+    lp.clock.finish(&mut lp.ports.events);
+}
+
+/// Deterministic loop: publish tick k, wait for the command of tick k, integrate one period.
+fn lockstep_loop(
+    setup: &ProcessSetup,
+    lp: &mut PlantLoop,
+    plant: &mut Plant,
+    shutdown: &Shutdown,
+) -> anyhow::Result<()> {
+    let timeout = Duration::from_secs_f64(setup.scenario.runtime.startup_timeout_s);
+    let ticks = setup.ticks.unwrap_or(0);
+    while plant.tick() < ticks && !shutdown.requested() {
+        lp.publish(plant, LoopTiming::default(), None);
+        let tick = plant.tick();
+        let waited = std::time::Instant::now();
+        loop {
+            if let Some(command) = lp.take_newest_command(&setup.scenario.plant.watchdog, tick)
+                && command.tick == tick
+            {
+                break;
+            }
+            if shutdown.requested() {
+                return Ok(());
+            }
+            if waited.elapsed() > timeout {
+                anyhow::bail!(
+                    "lockstep: no command for tick {tick} within {timeout:?} (is wmr-controller running on instance {}?)",
+                    setup.instance.name()
+                );
+            }
+            let _ = lp
+                .ports
+                .command_ready
+                .timed_wait(|_| {}, Duration::from_millis(10));
+        }
+        lp.applied = plant.advance(lp.held_voltage, 1);
+    }
+    Ok(())
+}

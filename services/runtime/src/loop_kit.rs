@@ -1,0 +1,672 @@
+//! The loop toolkit: the plumbing every loop of the stack shares, written once.
+//!
+//! - [`Inbox`]: a subscriber with the header check ([`HeaderCheck`]): takes the newest fresh
+//!   sample of the current publisher and says what it refused.
+//! - [`Outbox`]: a publisher that numbers its samples, writes each one in place into the loaned
+//!   shared-memory sample, keeps the last clean sequence number and applies an injected
+//!   [`Corruption`].
+//! - [`EventSink`]: the events publisher of one process (its own sequence).
+//! - [`IterationClock`]: a loop's timing bookkeeping (the [`LoopTiming`] every sample carries,
+//!   deadline misses, overruns and their events, the timing histograms).
+//!
+//! Everything called per tick is allocation-free, lock-free and non-blocking (the real-time loops
+//! call it; `tests/no_alloc.rs` runs it under a counting allocator).
+
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+use wmr_shared_types::{
+    Corruption, Event, EventKind, Header, LATE_WAKEUP_EVENT_NS, LoopTiming, Message, ProcessId,
+};
+
+use crate::clock::{OverrunEpisode, OverrunMonitor, Wake, monotonic_ns};
+use crate::header_check::{HeaderCheck, HeaderVerdict};
+use crate::ipc::{Instance, Topic, TopicError, TopicQos, Wakeup, open_topic, open_wakeup};
+use crate::stats::StatsRecorder;
+
+/// A sample taken from an [`Inbox`], with its reception time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Received<T> {
+    /// The sample.
+    pub sample: T,
+    /// CLOCK_MONOTONIC time at which it was taken from the subscriber, ns.
+    pub received_ns: u64,
+}
+
+/// What one [`Inbox::take`] found.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Intake<T> {
+    /// The newest fresh sample (increasing sequence number of the current publisher, stamp not
+    /// in the future, current layout, values the caller found plausible).
+    pub newest: Option<Received<T>>,
+    /// The last refused sample of the batch, if any.
+    pub refused: Option<Received<T>>,
+    /// [`crate::header_check::refusal`] bits of the last refusal that started an episode (report
+    /// it once per episode).
+    pub refusal_to_report: Option<u32>,
+    /// A fresh sample came from a publisher other than the previous one (a restarted peer).
+    pub new_publisher: bool,
+}
+
+impl<T> Default for Intake<T> {
+    fn default() -> Self {
+        Self {
+            newest: None,
+            refused: None,
+            refusal_to_report: None,
+            new_publisher: false,
+        }
+    }
+}
+
+/// A subscriber with the per-publisher header check.
+pub struct Inbox<T: Message + ZeroCopySend> {
+    subscriber: iceoryx2::port::subscriber::Subscriber<ipc::Service, T, ()>,
+    header: HeaderCheck,
+}
+
+impl<T: Message + ZeroCopySend> Inbox<T> {
+    /// Subscribes to `topic` of `factory` with a buffer of `buffer_samples`.
+    pub fn new(
+        factory: &PubSubFactory<ipc::Service, T, ()>,
+        instance: &Instance,
+        topic: Topic,
+        buffer_samples: usize,
+    ) -> Result<Self, TopicError> {
+        let subscriber = factory
+            .subscriber_builder()
+            .buffer_size(buffer_samples)
+            .create()
+            .map_err(|e| TopicError::port("subscriber", topic.name(), instance, e))?;
+        Ok(Self {
+            subscriber,
+            header: HeaderCheck::default(),
+        })
+    }
+
+    /// Takes every pending sample. Samples of another layout are skipped; the others go through
+    /// the header check, with `plausible` as the caller's verdict on their values (return `true`
+    /// where the values are judged elsewhere). Allocation-free, non-blocking.
+    #[inline]
+    pub fn take(&mut self, plausible: impl Fn(&T) -> bool) -> Intake<T> {
+        let mut intake = Intake::default();
+        while let Ok(Some(sample)) = self.subscriber.receive() {
+            let received_ns = monotonic_ns();
+            let publisher = sample.header().publisher_id().value();
+            let sample = *sample;
+            if !sample.header().has_current_layout() {
+                continue;
+            }
+            let received = Received {
+                sample,
+                received_ns,
+            };
+            let verdict =
+                self.header
+                    .check(publisher, sample.header(), received_ns, plausible(&sample));
+            match verdict {
+                HeaderVerdict::Fresh { new_publisher } => {
+                    intake.new_publisher |= new_publisher;
+                    intake.newest = Some(received);
+                }
+                HeaderVerdict::Refused {
+                    reasons,
+                    first_in_episode,
+                } => {
+                    intake.refused = Some(received);
+                    if first_in_episode {
+                        intake.refusal_to_report = Some(reasons);
+                    }
+                }
+            }
+        }
+        intake
+    }
+
+    /// Samples refused so far.
+    pub fn refused_total(&self) -> u64 {
+        self.header.refused_total()
+    }
+}
+
+/// A publisher that numbers its samples (1, 2, ...), writes them in place and applies injected
+/// corruption.
+pub struct Outbox<T: Message + ZeroCopySend> {
+    publisher: iceoryx2::port::publisher::Publisher<ipc::Service, T, ()>,
+    source: ProcessId,
+    seq: u64,
+    last_clean_seq: u64,
+}
+
+impl<T: Message + ZeroCopySend> Outbox<T> {
+    /// A publisher on `topic` of `factory` for process `source`.
+    pub fn new(
+        factory: &PubSubFactory<ipc::Service, T, ()>,
+        instance: &Instance,
+        topic: Topic,
+        source: ProcessId,
+    ) -> Result<Self, TopicError> {
+        let publisher = factory
+            .publisher_builder()
+            .create()
+            .map_err(|e| TopicError::port("publisher", topic.name(), instance, e))?;
+        Ok(Self {
+            publisher,
+            source,
+            seq: 0,
+            last_clean_seq: 0,
+        })
+    }
+
+    /// Sequence number of the last sample published (0: none yet).
+    pub fn seq(&self) -> u64 {
+        self.seq
+    }
+
+    /// Publishes the next sample: loans it (initialised to `T::default()`), lets `fill` write its
+    /// fields in place, stamps its header (the next sequence number, `stamp_ns`) and sends it.
+    ///
+    /// With an injected `corruption`, the header is corrupted (a sequence number below the last
+    /// clean one, a stamp from the future) or `spoil` is called with the bad value to write into
+    /// the sample's measurements; either way `spoil` sees the sample, so that it can flag it
+    /// (`spoil(sample, None)` after a header corruption). A failed loan or send (a broken
+    /// shared-memory segment) loses the sample, never the period. Allocation-free.
+    #[inline]
+    pub fn send(
+        &mut self,
+        stamp_ns: u64,
+        corruption: Option<Corruption>,
+        fill: impl FnOnce(&mut T),
+        spoil: impl FnOnce(&mut T, Option<f64>),
+    ) {
+        self.seq += 1;
+        let Ok(mut loaned) = self.publisher.loan() else {
+            return;
+        };
+        let sample = loaned.payload_mut();
+        fill(sample);
+        let mut header = Header::new(self.source, self.seq, stamp_ns);
+        match corruption {
+            None => self.last_clean_seq = self.seq,
+            Some(c) => {
+                let bad = if c.corrupt_header(&mut header, self.last_clean_seq) {
+                    None
+                } else {
+                    c.bad_value()
+                };
+                spoil(sample, bad);
+            }
+        }
+        *sample.header_mut() = header;
+        let _ = loaned.send();
+    }
+}
+
+/// The events publisher of one process.
+pub struct EventSink {
+    publisher: iceoryx2::port::publisher::Publisher<ipc::Service, Event, ()>,
+    source: ProcessId,
+    seq: u64,
+}
+
+impl EventSink {
+    /// An events publisher for process `source` on the instance's `events` topic.
+    pub fn new(
+        node: &Node<ipc::Service>,
+        instance: &Instance,
+        qos: TopicQos,
+        source: ProcessId,
+    ) -> Result<Self, TopicError> {
+        let factory = open_topic::<Event>(node, instance, Topic::Events, qos)?;
+        Self::on(&factory, instance, source)
+    }
+
+    /// An events publisher for process `source` on an events topic already open.
+    pub fn on(
+        factory: &PubSubFactory<ipc::Service, Event, ()>,
+        instance: &Instance,
+        source: ProcessId,
+    ) -> Result<Self, TopicError> {
+        let publisher = factory
+            .publisher_builder()
+            .create()
+            .map_err(|e| TopicError::port("publisher", Topic::Events.name(), instance, e))?;
+        Ok(Self {
+            publisher,
+            source,
+            seq: 0,
+        })
+    }
+
+    /// Events published so far.
+    pub fn seq(&self) -> u64 {
+        self.seq
+    }
+
+    /// Publishes an event of `kind` at plant tick `tick` (see [`EventKind`] for what `count`
+    /// and `value` mean). Returns its stamp (CLOCK_MONOTONIC, ns). Allocation-free.
+    #[inline]
+    pub fn emit(&mut self, kind: EventKind, tick: u64, count: u64, value: [f64; 2]) -> u64 {
+        self.emit_about(kind, None, tick, count, value)
+    }
+
+    /// [`Self::emit`] for an event about another process (`subject`: a supervisor's event about
+    /// its child, a fault injector's about its target).
+    #[inline]
+    pub fn emit_about(
+        &mut self,
+        kind: EventKind,
+        subject: Option<ProcessId>,
+        tick: u64,
+        count: u64,
+        value: [f64; 2],
+    ) -> u64 {
+        self.seq += 1;
+        let stamp_ns = monotonic_ns();
+        let mut event = Event::new(self.source, self.seq, stamp_ns, kind, tick, count, value);
+        if let Some(subject) = subject {
+            event = event.about(subject);
+        }
+        let _ = self.publisher.send_copy(event);
+        stamp_ns
+    }
+
+    /// Connects subscribers that arrived since the last publish and delivers them the events
+    /// history (a restarted logger receives the events about the crash it missed).
+    pub fn update_connections(&self) {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        let _ = self.publisher.update_connections();
+    }
+
+    /// Reports a closed overrun episode: `count` = iterations, `value` = [longest work, ns; 0].
+    #[inline]
+    pub fn overrun(&mut self, episode: OverrunEpisode) {
+        self.emit(
+            EventKind::Overrun,
+            episode.first_tick,
+            episode.iterations,
+            [episode.max_work_ns as f64, 0.0],
+        );
+    }
+}
+
+/// The histograms a loop records its timing in (indices into
+/// [`wmr_shared_types::histogram_ids`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TimingHistograms {
+    /// Wake-up latency (deadline to wake-up).
+    pub wakeup_latency: usize,
+    /// The same, corrected for coordinated omission.
+    pub wakeup_latency_corrected: usize,
+    /// Wake-up to wake-up.
+    pub period: usize,
+    /// Wake-up to the end of the iteration's work (the previous iteration's).
+    pub compute: usize,
+}
+
+/// A loop's timing bookkeeping across iterations.
+#[derive(Debug, Clone)]
+pub struct IterationClock {
+    period_ns: u64,
+    previous_wake_ns: u64,
+    previous_compute_ns: u64,
+    deadline_misses: u64,
+    overruns: OverrunMonitor,
+}
+
+impl IterationClock {
+    /// A clock for a loop of period `period_ns`.
+    pub fn new(period_ns: u64) -> Self {
+        Self {
+            period_ns,
+            previous_wake_ns: 0,
+            previous_compute_ns: 0,
+            deadline_misses: 0,
+            overruns: OverrunMonitor::default(),
+        }
+    }
+
+    /// Counts a timer wake-up: a deadline miss when it skipped periods, a `LateWakeup` event
+    /// (at `tick`) when it came [`LATE_WAKEUP_EVENT_NS`] or more after its deadline.
+    #[inline]
+    pub fn on_timer_wake(&mut self, wake: &Wake, tick: u64, events: &mut EventSink) {
+        if wake.skipped > 0 {
+            self.deadline_misses += 1;
+        }
+        if wake.latency_ns() >= LATE_WAKEUP_EVENT_NS {
+            events.emit(EventKind::LateWakeup, tick, wake.latency_ns(), [0.0; 2]);
+        }
+    }
+
+    /// The timing a sample of this iteration carries: woken at `wake_ns` for `deadline_ns`.
+    #[inline]
+    pub fn timing(&self, deadline_ns: u64, wake_ns: u64) -> LoopTiming {
+        LoopTiming {
+            deadline_ns,
+            wakeup_latency_ns: wake_ns.saturating_sub(deadline_ns),
+            period_ns: wake_ns.saturating_sub(self.previous_wake_ns),
+            previous_compute_ns: self.previous_compute_ns,
+            deadline_misses_total: self.deadline_misses,
+            overruns_total: self.overruns.total(),
+        }
+    }
+
+    /// Records `timing` (from [`Self::timing`]) of the iteration at `tick` in the loop's
+    /// histograms: period and compute only once there is a previous iteration.
+    #[inline]
+    pub fn record(
+        &self,
+        stats: &StatsRecorder,
+        ids: TimingHistograms,
+        tick: u64,
+        timing: &LoopTiming,
+    ) {
+        stats.record(ids.wakeup_latency, tick, timing.wakeup_latency_ns);
+        stats.record_corrected(ids.wakeup_latency_corrected, tick, timing.wakeup_latency_ns);
+        if self.previous_wake_ns != 0 {
+            stats.record(ids.period, tick, timing.period_ns);
+        }
+        if self.previous_compute_ns != 0 {
+            stats.record(ids.compute, tick, self.previous_compute_ns);
+        }
+    }
+
+    /// Ends the iteration at `tick` woken at `wake_ns`: its work (wake-up to now) becomes the
+    /// next sample's `previous_compute_ns`, and an overrun episode it closes is reported.
+    #[inline]
+    pub fn end(&mut self, tick: u64, wake_ns: u64, events: &mut EventSink) {
+        self.previous_wake_ns = wake_ns;
+        self.previous_compute_ns = monotonic_ns().saturating_sub(wake_ns);
+        self.record_work(tick, self.previous_compute_ns, events);
+    }
+
+    /// Counts an iteration's work without ending it as a published one (a wake-up that published
+    /// nothing): an overrun when it exceeded the period.
+    #[inline]
+    pub fn record_work(&mut self, tick: u64, work_ns: u64, events: &mut EventSink) {
+        if let Some(episode) = self.overruns.record(tick, work_ns, self.period_ns) {
+            events.overrun(episode);
+        }
+    }
+
+    /// Reports the overrun episode still open at the end of the run.
+    pub fn finish(&mut self, events: &mut EventSink) {
+        if let Some(episode) = self.overruns.finish() {
+            events.overrun(episode);
+        }
+    }
+
+    /// Timer wake-ups that skipped periods so far.
+    pub fn deadline_misses(&self) -> u64 {
+        self.deadline_misses
+    }
+
+    /// Iterations whose work exceeded the period so far.
+    pub fn overruns(&self) -> u64 {
+        self.overruns.total()
+    }
+
+    /// The previous iteration's work, ns (0 before the first).
+    pub fn previous_compute_ns(&self) -> u64 {
+        self.previous_compute_ns
+    }
+
+    /// The previous iteration's wake-up, ns (0 before the first).
+    pub fn previous_wake_ns(&self) -> u64 {
+        self.previous_wake_ns
+    }
+}
+
+/// A notifier on a wake-up event.
+pub fn notifier(
+    node: &Node<ipc::Service>,
+    instance: &Instance,
+    wakeup: Wakeup,
+) -> Result<iceoryx2::port::notifier::Notifier<ipc::Service>, TopicError> {
+    open_wakeup(node, instance, wakeup)?
+        .notifier_builder()
+        .create()
+        .map_err(|e| TopicError::port("notifier", wakeup.name(), instance, e))
+}
+
+/// A listener on a wake-up event.
+pub fn listener(
+    node: &Node<ipc::Service>,
+    instance: &Instance,
+    wakeup: Wakeup,
+) -> Result<iceoryx2::port::listener::Listener<ipc::Service>, TopicError> {
+    open_wakeup(node, instance, wakeup)?
+        .listener_builder()
+        .create()
+        .map_err(|e| TopicError::port("listener", wakeup.name(), instance, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ipc::SensorTopic;
+    use wmr_shared_types::SensorSample;
+
+    /// A test instance of its own, with a node and the sensor and events topics.
+    struct Bench {
+        instance: Instance,
+        node: Node<ipc::Service>,
+        sensor: SensorTopic,
+        qos: TopicQos,
+    }
+
+    impl Bench {
+        fn new(name: &str) -> Self {
+            let instance =
+                Instance::new(&format!("kit-{name}-{}", std::process::id())).expect("name");
+            let node = instance.node("test").expect("node");
+            let qos = TopicQos {
+                logger_buffer_samples: 64,
+            };
+            let sensor = open_topic::<SensorSample>(&node, &instance, Topic::Sensor, qos)
+                .expect("sensor topic");
+            Self {
+                instance,
+                node,
+                sensor,
+                qos,
+            }
+        }
+
+        fn outbox(&self) -> Outbox<SensorSample> {
+            Outbox::new(
+                &self.sensor,
+                &self.instance,
+                Topic::Sensor,
+                ProcessId::Plant,
+            )
+            .expect("publisher")
+        }
+
+        fn inbox(&self) -> Inbox<SensorSample> {
+            Inbox::new(&self.sensor, &self.instance, Topic::Sensor, 8).expect("subscriber")
+        }
+    }
+
+    impl Drop for Bench {
+        fn drop(&mut self) {
+            let _ = self.instance.remove_segment_if_unused();
+        }
+    }
+
+    fn send_tick(outbox: &mut Outbox<SensorSample>, tick: u64, corruption: Option<Corruption>) {
+        outbox.send(
+            monotonic_ns(),
+            corruption,
+            |s| s.tick = tick,
+            |s, bad| {
+                s.flags = 1;
+                if let Some(bad) = bad {
+                    s.pose = [bad; 3];
+                }
+            },
+        );
+    }
+
+    #[test]
+    fn the_outbox_numbers_and_stamps_and_the_inbox_keeps_the_newest() {
+        let bench = Bench::new("newest");
+        let mut outbox = bench.outbox();
+        let mut inbox = bench.inbox();
+        for tick in 10..13 {
+            send_tick(&mut outbox, tick, None);
+        }
+        assert_eq!(outbox.seq(), 3);
+        let intake = inbox.take(|_| true);
+        let newest = intake.newest.expect("a fresh sample");
+        assert_eq!(newest.sample.tick, 12);
+        assert_eq!(newest.sample.header.seq, 3);
+        assert_eq!(newest.sample.header.source, ProcessId::Plant as u32);
+        assert!(newest.sample.header.has_current_layout());
+        assert!(newest.received_ns >= newest.sample.header.stamp_ns);
+        assert!(intake.refused.is_none() && intake.refusal_to_report.is_none());
+        assert!(!intake.new_publisher);
+        // Nothing pending: nothing taken.
+        assert!(inbox.take(|_| true).newest.is_none());
+    }
+
+    #[test]
+    fn corruption_spoils_values_or_headers_and_the_inbox_refuses_bad_headers() {
+        let bench = Bench::new("corrupt");
+        let mut outbox = bench.outbox();
+        let mut inbox = bench.inbox();
+        send_tick(&mut outbox, 1, None);
+        assert!(inbox.take(|_| true).newest.is_some());
+
+        send_tick(&mut outbox, 2, Some(Corruption::NotANumber));
+        let intake = inbox.take(|_| true);
+        let spoiled = intake
+            .newest
+            .expect("a value corruption keeps a good header");
+        assert!(spoiled.sample.pose.iter().all(|v| v.is_nan()));
+        assert_eq!(spoiled.sample.flags, 1);
+        // The caller's plausibility verdict refuses it like a bad header.
+        send_tick(&mut outbox, 3, Some(Corruption::OutOfRange));
+        let intake = inbox.take(|s| s.pose[0].abs() < 1e6);
+        assert!(intake.newest.is_none());
+        assert_eq!(
+            intake.refusal_to_report,
+            Some(refusal_bits::IMPLAUSIBLE_VALUE)
+        );
+
+        send_tick(&mut outbox, 4, Some(Corruption::SequenceBackwards));
+        let intake = inbox.take(|_| true);
+        let refused = intake
+            .refused
+            .expect("a sequence going backwards is refused");
+        assert_eq!(
+            refused.sample.flags, 1,
+            "spoil sees a header-corrupted sample too"
+        );
+        assert!(refused.sample.pose.iter().all(|v| v.is_finite()));
+        assert!(intake.newest.is_none());
+        // Same episode as the implausible one before: not reported again.
+        assert_eq!(intake.refusal_to_report, None);
+        // The next clean sample continues the sequence and is fresh again.
+        send_tick(&mut outbox, 5, None);
+        let intake = inbox.take(|_| true);
+        assert_eq!(intake.newest.map(|r| r.sample.header.seq), Some(5));
+        assert_eq!(inbox.refused_total(), 2);
+        // A new episode is reported.
+        send_tick(&mut outbox, 6, Some(Corruption::FutureStamp));
+        let intake = inbox.take(|_| true);
+        assert_eq!(
+            intake.refusal_to_report,
+            Some(refusal_bits::STAMP_FROM_THE_FUTURE)
+        );
+    }
+
+    use crate::header_check::refusal as refusal_bits;
+
+    #[test]
+    fn a_restarted_publisher_is_new_and_starts_its_sequence_over() {
+        let bench = Bench::new("restart");
+        let mut inbox = bench.inbox();
+        let mut first = bench.outbox();
+        send_tick(&mut first, 1, None);
+        send_tick(&mut first, 2, None);
+        assert!(!inbox.take(|_| true).new_publisher);
+        drop(first);
+        let mut second = bench.outbox();
+        send_tick(&mut second, 3, None);
+        let intake = inbox.take(|_| true);
+        assert!(intake.new_publisher);
+        assert_eq!(intake.newest.map(|r| r.sample.header.seq), Some(1));
+    }
+
+    #[test]
+    fn the_iteration_clock_counts_misses_and_reports_overrun_episodes() {
+        let bench = Bench::new("clock");
+        let events_topic =
+            open_topic::<Event>(&bench.node, &bench.instance, Topic::Events, bench.qos)
+                .expect("events topic");
+        let events_in = events_topic
+            .subscriber_builder()
+            .buffer_size(16)
+            .create()
+            .expect("events subscriber");
+        let mut events = EventSink::on(&events_topic, &bench.instance, ProcessId::Controller)
+            .expect("events publisher");
+        let period_ns = 1_000_000;
+        let mut clock = IterationClock::new(period_ns);
+        // On time, then late by 3 periods and the late-wake-up threshold.
+        clock.on_timer_wake(
+            &Wake {
+                tick: 0,
+                deadline_ns: 1_000,
+                woke_ns: 1_020,
+                skipped: 0,
+            },
+            7,
+            &mut events,
+        );
+        assert_eq!(clock.deadline_misses(), 0);
+        let late = Wake {
+            tick: 4,
+            deadline_ns: 5_000_000,
+            woke_ns: 5_000_000 + LATE_WAKEUP_EVENT_NS,
+            skipped: 3,
+        };
+        clock.on_timer_wake(&late, 11, &mut events);
+        assert_eq!(clock.deadline_misses(), 1);
+        let timing = clock.timing(late.deadline_ns, late.woke_ns);
+        assert_eq!(timing.wakeup_latency_ns, LATE_WAKEUP_EVENT_NS);
+        assert_eq!(timing.deadline_misses_total, 1);
+        // Two overrunning iterations, then one within the period: one episode.
+        clock.record_work(20, 3 * period_ns, &mut events);
+        clock.record_work(21, 2 * period_ns, &mut events);
+        assert_eq!(clock.overruns(), 2);
+        clock.record_work(22, period_ns / 2, &mut events);
+        // One still open at the end is reported by `finish`.
+        clock.record_work(30, 5 * period_ns, &mut events);
+        clock.finish(&mut events);
+        let mut received = Vec::new();
+        while let Ok(Some(event)) = events_in.receive() {
+            received.push(*event);
+        }
+        let kinds: Vec<_> = received
+            .iter()
+            .map(|e| (EventKind::from_raw(e.kind), e.tick, e.count, e.value[0]))
+            .collect();
+        assert_eq!(
+            kinds,
+            vec![
+                (Some(EventKind::LateWakeup), 11, LATE_WAKEUP_EVENT_NS, 0.0),
+                (Some(EventKind::Overrun), 20, 2, (3 * period_ns) as f64),
+                (Some(EventKind::Overrun), 30, 1, (5 * period_ns) as f64),
+            ]
+        );
+        let seqs: Vec<_> = received.iter().map(|e| e.header.seq).collect();
+        assert_eq!(seqs, vec![1, 2, 3]);
+        assert_eq!(events.seq(), 3);
+        // `end` carries the work into the next sample's timing.
+        clock.end(31, monotonic_ns(), &mut events);
+        let next = clock.timing(0, clock.previous_wake_ns() + period_ns);
+        assert_eq!(next.period_ns, period_ns);
+        assert_eq!(next.previous_compute_ns, clock.previous_compute_ns());
+    }
+}

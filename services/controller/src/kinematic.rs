@@ -1,7 +1,7 @@
 //! The backstepping kinematic controller of paper eq. 10 and the analytic derivative of its output.
 
 use serde::{Deserialize, Serialize};
-use wmr_plant::point_c_velocity;
+use wmr_model::point_c_velocity;
 
 use crate::reference::DesiredState;
 

@@ -12,7 +12,7 @@ pub mod sensor_watchdog;
 
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
-use wmr_plant::{Dynamics, ParameterError, RobotParams};
+use wmr_model::{Dynamics, ParameterError, RobotParams};
 use wmr_shared_types::{
     ControllerState, ControllerTelemetry, controller_flags, controller_state_flags,
 };

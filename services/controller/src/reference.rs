@@ -4,7 +4,7 @@
 
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
-use wmr_plant::{AngleNear, ParameterError, point_c_velocity_from, rk4_step};
+use wmr_model::{AngleNear, ParameterError, point_c_velocity_from, rk4_step};
 
 /// The `[reference]` section of a scenario: `v_d = v_d_m_s`,
 /// `w_d(t) = w_d_offset_rad_s + w_d_amplitude_rad_s * sin(w_d_omega_rad_s * t + w_d_phase_rad)`.

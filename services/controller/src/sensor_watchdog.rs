@@ -8,7 +8,7 @@
 //! `resume_after_samples` consecutive valid fresh samples.
 
 use serde::{Deserialize, Serialize};
-use wmr_plant::ParameterError;
+use wmr_model::ParameterError;
 use wmr_shared_types::controller_flags;
 
 /// The `[controller.sensor_watchdog]` section. Field names are the TOML keys.

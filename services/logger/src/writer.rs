@@ -22,6 +22,8 @@ use anyhow::Context;
 use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
 use hdrhistogram::serialization::{Deserializer, V2DeflateSerializer};
 use serde::{Deserialize, Serialize};
+use wmr_rundir::records::{EVENTS_FILE, EventRecord, RunSummary, SUMMARY_FILE};
+pub use wmr_rundir::records::{LogWriteFailure, TopicCounts};
 use wmr_runtime::ProcessSetup;
 use wmr_runtime::histogram::{HistogramSummary, LatencyHistogram};
 use wmr_shared_types::record::{
@@ -36,23 +38,9 @@ use wmr_shared_types::{
 pub const CHECKPOINT_INTERVAL: Duration = Duration::from_millis(200);
 
 const TRAJECTORY: &str = "trajectory.csv";
-const EVENTS: &str = "events.jsonl";
+const EVENTS: &str = EVENTS_FILE;
 const HISTOGRAMS: &str = "histograms.hlog";
 const LEDGER: &str = "logger-ledger.json";
-
-/// Sample accounting of one topic, as `summary.json` reports it.
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub struct TopicCounts {
-    /// Samples the publishers sent (over every restart of the publisher).
-    pub published: u64,
-    /// Samples the logger received (over every restart of the logger).
-    pub logged: u64,
-    /// Samples missed (sequence gaps, and samples after the last one received).
-    pub lost: u64,
-    /// Samples of earlier publishers (before a publisher restart).
-    #[serde(default)]
-    pub published_before_restarts: u64,
-}
 
 /// Sequence accounting of one topic from one source. A restarted publisher is a new publisher
 /// (another iceoryx2 publisher id) whose sequence starts over; a sample of the current publisher
@@ -256,44 +244,6 @@ struct Ledger {
     resumes: u32,
 }
 
-/// `summary.json` of a stack run.
-#[derive(Debug, Serialize)]
-struct Summary<'a> {
-    mode: &'static str,
-    scenario: &'a str,
-    instance: &'a str,
-    duration_s: f64,
-    steps: u64,
-    /// Steps whose output was the control law's, not the safe output.
-    tracked_steps: u64,
-    /// `tracked`, `partly`, `lost` or `never` ([`tracking_verdict`]; for `lost` and `never`,
-    /// `iae` and `final_pose_error` are null, not a perfect zero).
-    tracking: &'static str,
-    /// IAE over the tracked steps; null unless the run tracked (`tracking` above).
-    iae: [f64; 2],
-    /// Pose error of the last tracked step; null unless the run tracked.
-    final_pose_error: [f64; 3],
-    max_abs_voltage_v: f64,
-    histograms: BTreeMap<&'static str, HistogramSummary>,
-    deadline_misses: BTreeMap<&'static str, u64>,
-    overruns: BTreeMap<&'static str, u64>,
-    missed_ticks: u64,
-    safe_output_ticks: u64,
-    stale_output_steps: u64,
-    refused_input_steps: u64,
-    samples: BTreeMap<&'static str, TopicCounts>,
-    dropped_by_logger_channel: u64,
-    dropped_by_recorders: &'a BTreeMap<String, u64>,
-    allocations_per_cycle: &'a BTreeMap<String, f64>,
-    controller_stale_wakeups: u64,
-    logger_resumes: u32,
-    rt: BTreeMap<&'static str, serde_json::Value>,
-    /// The first error writing the run's files, if any: what failed, from which plant time on
-    /// nothing is in the files, and how many records of each topic were not written (they are
-    /// counted lost in `samples`).
-    log_write_failure: Option<&'a WriteFailure>,
-}
-
 /// The hlog's sink: shared between the interval-log writer (which borrows it for its lifetime)
 /// and the checkpoints (which flush it); it can swallow the header a resumed log must not repeat.
 #[derive(Clone)]
@@ -331,21 +281,7 @@ pub struct Writer {
     ledger: Ledger,
     histograms: Vec<LatencyHistogram>,
     /// The first write error: from then on nothing is written, and every record is counted lost.
-    failure: Option<WriteFailure>,
-}
-
-/// The first error writing the run's files (a full disk, an I/O error).
-#[derive(Debug, Clone, Serialize)]
-pub struct WriteFailure {
-    /// What failed, with its cause.
-    pub error: String,
-    /// The OS error number, if the cause was an OS error (28: no space left on device).
-    pub os_error: Option<i32>,
-    /// Plant time of the last sample received before the failure, s: from then on nothing of
-    /// the run is in the files.
-    pub since_plant_time_s: f64,
-    /// Records received after the failure, per topic, that are not in the files (counted lost).
-    pub unwritten: BTreeMap<&'static str, u64>,
+    failure: Option<LogWriteFailure>,
 }
 
 /// Space kept aside for `summary.json`: a file of this size, `summary.reserve`, deleted to make
@@ -459,7 +395,7 @@ impl Writer {
 
     /// Enters the failed mode on the first write error: says so at once (a log line here, the
     /// `LogWriteFailed` event through `notify`), and writes nothing more.
-    fn fail(&mut self, error: anyhow::Error, notify: &crossbeam_channel::Sender<WriteFailure>) {
+    fn fail(&mut self, error: anyhow::Error, notify: &crossbeam_channel::Sender<LogWriteFailure>) {
         if self.failure.is_some() {
             return;
         }
@@ -472,7 +408,7 @@ impl Writer {
                 _ => None,
             }
         });
-        let failure = WriteFailure {
+        let failure = LogWriteFailure {
             error: format!("{error:#}"),
             os_error,
             since_plant_time_s: self.ledger.acc.last_tick as f64 * self.period_s,
@@ -496,8 +432,8 @@ impl Writer {
     pub fn run(
         mut self,
         rx: crossbeam_channel::Receiver<Record>,
-        notify: crossbeam_channel::Sender<WriteFailure>,
-    ) -> anyhow::Result<Option<WriteFailure>> {
+        notify: crossbeam_channel::Sender<LogWriteFailure>,
+    ) -> anyhow::Result<Option<LogWriteFailure>> {
         let hlog_file = self.hlog_file.take().context("the writer runs only once")?;
         let hlog_sink = HlogSink {
             file: Rc::new(RefCell::new(hlog_file)),
@@ -687,29 +623,7 @@ impl Writer {
     }
 
     fn write_event(&mut self, event: &Event) -> anyhow::Result<()> {
-        let name = |raw: u32| match ProcessId::from_raw(raw) {
-            Some(ProcessId::Plant) => "plant",
-            Some(ProcessId::Controller) => "controller",
-            Some(ProcessId::Logger) => "logger",
-            Some(ProcessId::Supervisor) => "supervisor",
-            Some(ProcessId::Simulator) => "simulator",
-            Some(ProcessId::FaultInjector) => "fault-injector",
-            None => "unknown",
-        };
-        let kind = EventKind::from_raw(event.kind)
-            .map_or_else(|| format!("unknown({})", event.kind), |k| format!("{k:?}"));
-        let mut line = serde_json::json!({
-            "stamp_ns": event.header.stamp_ns,
-            "source": name(event.header.source),
-            "seq": event.header.seq,
-            "kind": kind,
-            "tick": event.tick,
-            "count": event.count,
-            "value": event.value,
-        });
-        if event.subject != 0 {
-            line["subject"] = serde_json::Value::from(name(event.subject));
-        }
+        let line = serde_json::to_string(&EventRecord::of(event)).context("encoding an event")?;
         writeln!(self.events, "{line}").context("writing events.jsonl")
     }
 
@@ -746,7 +660,7 @@ impl Writer {
                 .ok()
                 .and_then(|text| serde_json::from_str(&text).ok())
                 .unwrap_or(serde_json::Value::Null);
-            rt.insert(process, value);
+            rt.insert(process.to_owned(), value);
         }
         let t = &self.ledger.trackers;
         let acc = &self.ledger.acc;
@@ -770,14 +684,14 @@ impl Writer {
         ];
         let tracking = tracking_verdict(acc.steps, acc.tracked_steps, acc.ended_lost);
         let has_figures = verdict_has_figures(tracking);
-        let summary = Summary {
-            mode: self.mode,
-            scenario: &self.scenario,
-            instance: &self.instance,
+        let summary = RunSummary {
+            mode: self.mode.to_owned(),
+            scenario: self.scenario.clone(),
+            instance: self.instance.clone(),
             duration_s: acc.steps as f64 * self.period_s,
             steps: acc.steps,
             tracked_steps: acc.tracked_steps,
-            tracking,
+            tracking: tracking.to_owned(),
             iae: if has_figures { acc.iae } else { [f64::NAN; 2] },
             final_pose_error: if has_figures {
                 acc.final_pose_error
@@ -791,7 +705,7 @@ impl Writer {
                 .zip(&acc.clamped)
                 .map(|((name, h), clamped)| {
                     (
-                        *name,
+                        (*name).to_owned(),
                         HistogramSummary {
                             clamped: *clamped,
                             ..h.summary()
@@ -799,32 +713,37 @@ impl Writer {
                     )
                 })
                 .collect(),
-            dropped_by_recorders: &acc.dropped_by_recorders,
+            dropped_by_recorders: acc.dropped_by_recorders.clone(),
             deadline_misses: [
                 ("plant", acc.plant_deadline_misses),
                 ("controller", acc.controller_deadline_misses),
             ]
             .into_iter()
+            .map(|(k, v)| (k.to_owned(), v))
             .collect(),
             overruns: [
                 ("plant", acc.plant_overruns),
                 ("controller", acc.controller_overruns),
             ]
             .into_iter()
+            .map(|(k, v)| (k.to_owned(), v))
             .collect(),
             missed_ticks: acc.missed_ticks,
             safe_output_ticks: acc.safe_output_ticks,
             stale_output_steps: acc.stale_output_steps,
             refused_input_steps: acc.refused_input_steps,
-            samples: samples.into_iter().collect(),
+            samples: samples
+                .into_iter()
+                .map(|(k, v)| (k.to_owned(), v))
+                .collect(),
             dropped_by_logger_channel: dropped,
-            allocations_per_cycle: &acc.allocations_per_cycle,
+            allocations_per_cycle: acc.allocations_per_cycle.clone(),
             controller_stale_wakeups: acc.controller_stale_wakeups,
             logger_resumes: self.ledger.resumes,
             rt,
-            log_write_failure: self.failure.as_ref(),
+            log_write_failure: self.failure.clone(),
         };
-        let path = self.dir.join("summary.json");
+        let path = self.dir.join(SUMMARY_FILE);
         let text = serde_json::to_string_pretty(&summary).context("encoding summary.json")? + "\n";
         let reserve = self.dir.join(SUMMARY_RESERVE);
         let written = std::fs::write(&path, &text).or_else(|first| {
@@ -843,7 +762,7 @@ impl Writer {
 /// After a write failure, the record `tracker` just accepted is not in the files: it is counted
 /// lost (and as unwritten for `topic`). Returns whether the writer is in the failed mode.
 fn lost_after_failure(
-    failure: &mut Option<WriteFailure>,
+    failure: &mut Option<LogWriteFailure>,
     tracker: &mut SeqTracker,
     topic: &'static str,
 ) -> bool {
@@ -851,7 +770,7 @@ fn lost_after_failure(
         return false;
     };
     tracker.unlog_last();
-    *failure.unwritten.entry(topic).or_insert(0) += 1;
+    *failure.unwritten.entry(topic.to_owned()).or_insert(0) += 1;
     true
 }
 

@@ -11,5 +11,6 @@ pub mod hlog;
 pub mod load;
 pub mod logging;
 pub mod machine;
+pub mod records;
 
 pub use logging::init_logging;

@@ -344,9 +344,9 @@ impl Instance {
     }
 
     /// How many nodes of this instance iceoryx2 lists, alive and dead (read only).
-    pub fn node_counts(&self) -> anyhow::Result<crate::doctor::NodeCounts> {
+    pub fn node_counts(&self) -> anyhow::Result<NodeCounts> {
         let config = self.iceoryx_config()?;
-        let mut counts = crate::doctor::NodeCounts::default();
+        let mut counts = NodeCounts::default();
         let _ = Node::<ipc::Service>::list(&config, |state| {
             if matches!(state, NodeState::Dead(_)) {
                 counts.dead += 1;
@@ -371,6 +371,15 @@ impl Instance {
         }
         Ok(())
     }
+}
+
+/// What iceoryx2 says of the nodes of one instance.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct NodeCounts {
+    /// Nodes whose process is alive.
+    pub alive: usize,
+    /// Nodes whose process is gone (their resources are stale).
+    pub dead: usize,
 }
 
 /// The publish-subscribe topics of a stack.

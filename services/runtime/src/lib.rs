@@ -7,7 +7,6 @@ pub mod alloc_count;
 /// The run-directory pieces (no IPC) live in `wmr-rundir`; re-exported here for the processes.
 pub use wmr_rundir::{histogram, hlog, load, logging, machine};
 pub mod clock;
-pub mod doctor;
 pub mod header_check;
 pub mod ipc;
 pub mod loop_kit;

@@ -16,6 +16,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
+use wmr_rundir::records::{RunSummary, SUMMARY_FILE};
 
 use anyhow::Context;
 use hdrhistogram::Histogram;
@@ -610,11 +611,12 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
             Duration::from_secs_f64(args.duration),
             &stored,
         )?;
-        let summary: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(run_dir.join("summary.json"))
-                .with_context(|| format!("reading {}", run_dir.join("summary.json").display()))?,
+        let summary_path = run_dir.join(SUMMARY_FILE);
+        let summary: RunSummary = serde_json::from_str(
+            &std::fs::read_to_string(&summary_path)
+                .with_context(|| format!("reading {}", summary_path.display()))?,
         )
-        .context("parsing summary.json")?;
+        .with_context(|| format!("parsing {}", summary_path.display()))?;
         bench.cells.push(Cell {
             name: name.clone(),
             load: value_name(spec.load),
@@ -639,10 +641,10 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
                 .map(|(k, h)| (k.clone(), summarise(h, 0)))
                 .collect(),
             comparisons: comparisons(spec.trigger, &stack, &baselines, &cell_pingpong),
-            deadline_misses: summary["deadline_misses"].clone(),
-            allocations_per_cycle: summary["allocations_per_cycle"].clone(),
-            missed_ticks: summary["missed_ticks"].clone(),
-            rt: summary["rt"].clone(),
+            deadline_misses: summary.deadline_misses,
+            allocations_per_cycle: summary.allocations_per_cycle,
+            missed_ticks: summary.missed_ticks,
+            rt: summary.rt,
         });
         // Written after every cell: an interrupted benchmark keeps what it measured.
         write_bench(&args.out, &bench)?;

@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
+use wmr_rundir::records::{EVENTS_FILE, EventDetail, EventRecord, RunSummary, SUMMARY_FILE};
 use wmr_runtime::{Instance, ProcessArgs};
 
 use crate::inject::{self, CorruptionMode, Observer, Target};
@@ -578,20 +579,20 @@ fn children_gone(instance: &Instance) -> Observed {
 /// What the evaluation reads from a run directory.
 #[derive(Debug, Default)]
 pub struct RunFiles {
-    /// `events.jsonl`, one value per line.
-    pub events: Vec<serde_json::Value>,
+    /// `events.jsonl`.
+    pub events: Vec<EventRecord>,
     /// `(t_s, pose error norm_m)` per trajectory row.
     pub errors: Vec<(f64, f64)>,
     /// `(t_s, |v|_m_s, max(|u_r|, |u_l|)_v)` per trajectory row.
     pub motion: Vec<(f64, f64, f64)>,
-    /// `summary.json` (Null when missing).
-    pub summary: serde_json::Value,
+    /// `summary.json` (None when missing: a logger that died for good).
+    pub summary: Option<RunSummary>,
 }
 
 impl RunFiles {
     /// Reads the run directory.
     pub fn read(dir: &Path) -> anyhow::Result<Self> {
-        let events = wmr_rundir::files::read_json_lines(&dir.join("events.jsonl"))?;
+        let events = wmr_rundir::files::read_json_lines(&dir.join(EVENTS_FILE))?;
         #[derive(Deserialize)]
         struct Row {
             t: f64,
@@ -607,10 +608,17 @@ impl RunFiles {
             .iter()
             .map(|r| (r.t, r.v.abs(), r.u_r.abs().max(r.u_l.abs())))
             .collect();
-        let summary = std::fs::read_to_string(dir.join("summary.json"))
-            .ok()
-            .and_then(|t| serde_json::from_str(&t).ok())
-            .unwrap_or(serde_json::Value::Null);
+        let summary_path = dir.join(SUMMARY_FILE);
+        let summary = match std::fs::read_to_string(&summary_path) {
+            Ok(text) => Some(
+                serde_json::from_str(&text)
+                    .with_context(|| format!("parsing {}", summary_path.display()))?,
+            ),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(e) => {
+                return Err(e).with_context(|| format!("reading {}", summary_path.display()));
+            }
+        };
         Ok(Self {
             events,
             errors,
@@ -620,21 +628,29 @@ impl RunFiles {
     }
 }
 
-fn field<'a>(event: &'a serde_json::Value, key: &str) -> &'a serde_json::Value {
-    &event[key]
+fn is(event: &EventRecord, source: &str, kind: &str) -> bool {
+    event.is(source, kind)
 }
 
-fn is(event: &serde_json::Value, source: &str, kind: &str) -> bool {
-    field(event, "source") == source && field(event, "kind") == kind
+/// A loop's (`plant`, `controller`) late wake-up: the loop and how late, ms.
+fn late_wakeup(event: &EventRecord) -> Option<(&str, f64)> {
+    match event.detail {
+        EventDetail::LateWakeup { late_ns }
+            if event.source == "plant" || event.source == "controller" =>
+        {
+            Some((event.source.as_str(), late_ns as f64 / 1e6))
+        }
+        _ => None,
+    }
 }
 
 /// Measures every expectation of every injected fault in `run` (pure; unit-tested).
 pub fn evaluate(injected: &[Injected], run: &RunFiles, period_s: f64) -> Vec<Verdict> {
     let mut verdicts = Vec::new();
-    let stamp = |e: &serde_json::Value| field(e, "stamp_ns").as_u64().unwrap_or(0);
+    let stamp = |e: &EventRecord| e.stamp_ns;
     for (i, fault) in injected.iter().enumerate() {
         let end_ns = injected.get(i + 1).map_or(u64::MAX, |next| next.stamp_ns);
-        let window: Vec<&serde_json::Value> = run
+        let window: Vec<&EventRecord> = run
             .events
             .iter()
             .filter(|e| (fault.stamp_ns..end_ns).contains(&stamp(e)))
@@ -660,7 +676,13 @@ pub fn evaluate(injected: &[Injected], run: &RunFiles, period_s: f64) -> Vec<Ver
             );
         }
         if let Some(limit) = x.safe_stop_plant_clock_max_ms {
-            let measured = safe_stop.and_then(|e| field(e, "count").as_u64());
+            let measured = safe_stop.and_then(|e| match e.detail {
+                EventDetail::SafeStopEntered {
+                    since_last_command_ns,
+                    ..
+                } => Some(since_last_command_ns),
+                _ => None,
+            });
             verdict(
                 "last good command to safe stop (plant clock)",
                 format!("at most {limit} ms"),
@@ -671,23 +693,18 @@ pub fn evaluate(injected: &[Injected], run: &RunFiles, period_s: f64) -> Vec<Ver
         if x.no_safe_stop == Some(true) {
             // A safe stop within 200 ms of a loop's late wake-up (>= 10 ms) comes from a stall
             // of that loop (the host's, here), not from the fault: said, and not counted.
-            let stalled = |safe_stop: &serde_json::Value| {
+            let stalled = |safe_stop: &EventRecord| {
                 let at = stamp(safe_stop);
-                run.events.iter().find(|e| {
-                    e["kind"] == "LateWakeup"
-                        && (e["source"] == "controller" || e["source"] == "plant")
-                        && stamp(e).abs_diff(at) <= 200_000_000
-                })
+                run.events
+                    .iter()
+                    .filter(|e| stamp(e).abs_diff(at) <= 200_000_000)
+                    .find_map(late_wakeup)
             };
             let mut unexplained = 0;
             let mut explained = Vec::new();
             for safe_stop in window.iter().filter(|e| is(e, "plant", "SafeStopEntered")) {
                 match stalled(safe_stop) {
-                    Some(late) => explained.push(format!(
-                        "{} stalled {:.0} ms",
-                        late["source"].as_str().unwrap_or("?"),
-                        late["count"].as_f64().unwrap_or(0.0) / 1e6
-                    )),
+                    Some((source, ms)) => explained.push(format!("{source} stalled {ms:.0} ms")),
                     None => unexplained += 1,
                 }
             }
@@ -710,7 +727,9 @@ pub fn evaluate(injected: &[Injected], run: &RunFiles, period_s: f64) -> Vec<Ver
             let name = fault.process.map_or("", Target::name);
             let n = window
                 .iter()
-                .filter(|e| is(e, "supervisor", "ProcessRestarted") && field(e, "subject") == name)
+                .filter(|e| {
+                    is(e, "supervisor", "ProcessRestarted") && e.subject.as_deref() == Some(name)
+                })
                 .count();
             verdict(
                 "restarts",
@@ -807,18 +826,23 @@ pub fn evaluate(injected: &[Injected], run: &RunFiles, period_s: f64) -> Vec<Ver
             );
         }
         if x.plant_stopped_safely == Some(true) {
-            let plant: Vec<_> = window.iter().filter(|e| e["source"] == "plant").collect();
+            let plant: Vec<_> = window.iter().filter(|e| e.source == "plant").collect();
             let n = plant.len();
             let safe = n >= 2
-                && is(plant[n - 2], "plant", "SafeStopEntered")
-                && plant[n - 2]["value"][0] == 1.0
+                && matches!(
+                    plant[n - 2].detail,
+                    EventDetail::SafeStopEntered {
+                        plant_stopping: true,
+                        ..
+                    }
+                )
                 && is(plant[n - 1], "plant", "ProcessStopping");
             verdict(
                 "plant's last act",
                 "a safe stop, then its stop".to_owned(),
                 plant[n.saturating_sub(2)..]
                     .iter()
-                    .map(|e| e["kind"].as_str().unwrap_or("?").to_owned())
+                    .map(|e| e.kind().to_owned())
                     .collect::<Vec<_>>()
                     .join(", "),
                 safe,
@@ -852,11 +876,11 @@ pub fn evaluate(injected: &[Injected], run: &RunFiles, period_s: f64) -> Vec<Ver
             let first_bad = window
                 .iter()
                 .find(|e| is(e, "plant", "FaultInjected"))
-                .and_then(|e| field(e, "tick").as_u64());
+                .map(|e| e.tick);
             let reaction = window
                 .iter()
                 .find(|e| is(e, "controller", "SensorFault"))
-                .and_then(|e| field(e, "tick").as_u64());
+                .map(|e| e.tick);
             let measured = first_bad
                 .zip(reaction)
                 .map(|(bad, safe)| safe.saturating_sub(bad));
@@ -871,8 +895,11 @@ pub fn evaluate(injected: &[Injected], run: &RunFiles, period_s: f64) -> Vec<Ver
             let name = fault.process.map_or("", Target::name);
             let n: u64 = window
                 .iter()
-                .filter(|e| is(e, name, "Overrun"))
-                .filter_map(|e| field(e, "count").as_u64())
+                .filter(|e| e.source == name)
+                .filter_map(|e| match e.detail {
+                    EventDetail::Overrun { iterations, .. } => Some(iterations),
+                    _ => None,
+                })
                 .sum();
             verdict(
                 "overruns counted",
@@ -882,28 +909,29 @@ pub fn evaluate(injected: &[Injected], run: &RunFiles, period_s: f64) -> Vec<Ver
             );
         }
         if let Some(max) = x.max_lost_samples {
-            let lost: u64 = ["sensor", "command", "telemetry"]
-                .iter()
-                .filter_map(|t| run.summary["samples"][t]["lost"].as_u64())
-                .sum();
+            let lost: u64 = run.summary.as_ref().map_or(0, |summary| {
+                ["sensor", "command", "telemetry"]
+                    .iter()
+                    .map(|t| summary.samples_of(t).lost)
+                    .sum()
+            });
             verdict(
                 "samples lost over the run",
                 format!("at most {max}"),
                 format!("{lost}"),
-                lost <= max && !run.summary.is_null(),
+                lost <= max && run.summary.is_some(),
             );
         }
     }
     // Exact accounting: published = logged + lost on every topic.
-    if let Some(samples) = run.summary["samples"].as_object() {
-        for (topic, c) in samples {
-            let n = |k: &str| c[k].as_u64().unwrap_or(0);
+    if let Some(summary) = &run.summary {
+        for (topic, c) in &summary.samples {
             verdicts.push(Verdict {
                 fault: "run".to_owned(),
                 check: format!("{topic} accounting"),
                 expected: "published = logged + lost".to_owned(),
-                measured: format!("{} = {} + {}", n("published"), n("logged"), n("lost")),
-                pass: n("published") == n("logged") + n("lost"),
+                measured: format!("{} = {} + {}", c.published, c.logged, c.lost),
+                pass: c.published == c.logged + c.lost,
             });
         }
     } else {
@@ -925,22 +953,15 @@ const STALL_PEAK_FACTOR: f64 = 1.5;
 
 /// The loop (`plant`, `controller`) that woke up late (a `LateWakeup` event, >= 10 ms) within
 /// [`STALL_PEAK_WINDOW_S`] before plant time `t_s`, and how late, ms.
-fn stall_before(events: &[serde_json::Value], t_s: f64, period_s: f64) -> Option<(String, f64)> {
+fn stall_before(events: &[EventRecord], t_s: f64, period_s: f64) -> Option<(String, f64)> {
     events
         .iter()
         .filter(|e| {
-            e["kind"] == "LateWakeup" && (e["source"] == "plant" || e["source"] == "controller")
-        })
-        .filter(|e| {
-            let at = e["tick"].as_f64().unwrap_or(f64::NAN) * period_s;
+            let at = e.tick as f64 * period_s;
             at <= t_s && t_s - at <= STALL_PEAK_WINDOW_S
         })
-        .map(|e| {
-            (
-                e["source"].as_str().unwrap_or("?").to_owned(),
-                e["count"].as_f64().unwrap_or(0.0) / 1e6,
-            )
-        })
+        .filter_map(late_wakeup)
+        .map(|(source, ms)| (source.to_owned(), ms))
         .max_by(|a, b| a.1.total_cmp(&b.1))
 }
 
@@ -989,7 +1010,28 @@ pub fn print_table(verdicts: &[Verdict]) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use serde_json::json;
+    use wmr_rundir::records::TopicCounts;
+
+    /// An event record as the logger writes it.
+    fn event(source: &str, detail: EventDetail, stamp_ns: u64, tick: u64) -> EventRecord {
+        EventRecord {
+            stamp_ns,
+            source: source.to_owned(),
+            seq: 1,
+            tick,
+            subject: None,
+            detail,
+        }
+    }
+
+    fn late_wakeup(stamp_ns: u64, tick: u64, late_ns: u64) -> EventRecord {
+        event(
+            "controller",
+            EventDetail::LateWakeup { late_ns },
+            stamp_ns,
+            tick,
+        )
+    }
 
     fn injected(name: &str, stamp_ns: u64, tick: u64, process: Target, expect: Expect) -> Injected {
         Injected {
@@ -1005,9 +1047,37 @@ mod tests {
 
     fn run_files() -> RunFiles {
         let events = vec![
-            json!({"source":"plant","kind":"SafeStopEntered","stamp_ns":1_045_000_000u64,"count":41_000_000u64,"tick":1041}),
-            json!({"source":"supervisor","kind":"ProcessRestarted","subject":"controller","stamp_ns":1_001_000_000u64,"tick":1001}),
-            json!({"source":"controller","kind":"Overrun","stamp_ns":5_100_000_000u64,"count":60,"tick":5100}),
+            event(
+                "plant",
+                EventDetail::SafeStopEntered {
+                    since_last_command_ns: 41_000_000,
+                    plant_stopping: false,
+                },
+                1_045_000_000,
+                1041,
+            ),
+            EventRecord {
+                subject: Some("controller".to_owned()),
+                ..event(
+                    "supervisor",
+                    EventDetail::ProcessRestarted {
+                        restarts_in_window: 1,
+                        warm: true,
+                        backoff_s: 0.0,
+                    },
+                    1_001_000_000,
+                    1001,
+                )
+            },
+            event(
+                "controller",
+                EventDetail::Overrun {
+                    iterations: 60,
+                    max_work_ns: 3_000_000,
+                },
+                5_100_000_000,
+                5100,
+            ),
         ];
         // The error jumps to 0.3 m at 1 s and is back under 0.05 m from 1.8 s.
         let errors = (0..4000)
@@ -1016,10 +1086,20 @@ mod tests {
                 (t, if (1.0..1.8).contains(&t) { 0.3 } else { 0.01 })
             })
             .collect();
-        let summary = json!({"samples": {
-            "sensor": {"published": 10, "logged": 8, "lost": 2},
-            "telemetry": {"published": 10, "logged": 10, "lost": 0},
-        }});
+        let counts = |published, logged, lost| TopicCounts {
+            published,
+            logged,
+            lost,
+            published_before_restarts: 0,
+        };
+        let summary = Some(RunSummary {
+            samples: [
+                ("sensor".to_owned(), counts(10, 8, 2)),
+                ("telemetry".to_owned(), counts(10, 10, 0)),
+            ]
+            .into(),
+            ..RunSummary::default()
+        });
         RunFiles {
             events,
             errors,
@@ -1044,8 +1124,8 @@ mod tests {
                 })
                 .collect()
         };
-        let stall = json!({"source":"controller","kind":"LateWakeup","stamp_ns":2_050_000_000u64,"count":37_000_000u64,"tick":2050});
-        let verdict = |peak_v: f64, events: Vec<serde_json::Value>| {
+        let stall = late_wakeup(2_050_000_000, 2050, 37_000_000);
+        let verdict = |peak_v: f64, events: Vec<EventRecord>| {
             let run = RunFiles {
                 events,
                 motion: motion(peak_v),
@@ -1139,7 +1219,8 @@ mod tests {
         let stalled = evaluate(std::slice::from_ref(&logger), &run, 1e-3);
         let check = stalled.iter().find(|v| v.check == "no safe stop").unwrap();
         assert!(!check.pass, "no stall reported: the safe stop counts");
-        run.events.push(json!({"source":"controller","kind":"LateWakeup","stamp_ns":1_080_000_000u64,"count":45_000_000u64}));
+        run.events
+            .push(late_wakeup(1_080_000_000, 1080, 45_000_000));
         let verdicts = evaluate(&[logger], &run, 1e-3);
         let check = verdicts.iter().find(|v| v.check == "no safe stop").unwrap();
         assert!(check.pass, "{check:?}");

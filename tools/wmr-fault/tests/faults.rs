@@ -176,21 +176,16 @@ fn kill_controller_safe_stop_restart_and_warm_vs_cold_recovery() {
         let safe_stop = of(&events, "plant", "SafeStopEntered")
             .next()
             .expect("safe stop");
-        let ns = safe_stop["count"].as_u64().unwrap();
+        let ns = safe_stop["since_last_command_ns"].as_u64().unwrap();
         assert!(ns >= 40_000_000, "not before timeout + grace: {ns} ns");
         let restarted = of(&events, "supervisor", "ProcessRestarted")
             .next()
             .expect("restart event");
         assert_eq!(restarted["subject"], "controller");
-        assert_eq!(
-            restarted["value"][0],
-            if kind == "warm" { 1.0 } else { 0.0 }
-        );
-        assert!(
-            of(&events, "supervisor", "ProcessExited").any(|e| {
-                e["subject"] == "controller" && e["count"] == 9 && e["value"][0] == 1.0
-            })
-        );
+        assert_eq!(restarted["warm"], kind == "warm");
+        assert!(of(&events, "supervisor", "ProcessExited").any(|e| {
+            e["subject"] == "controller" && e["signal"] == 9 && e["exit_code"].is_null()
+        }));
         assert!(
             of(&events, "plant", "SafeStopCleared").next().is_some(),
             "re-armed"
@@ -289,7 +284,7 @@ fn kill_plant_stale_sensor_safe_output_then_the_loop_resumes() {
         .next()
         .expect("stale sensor event");
     assert_eq!(
-        stale["count"],
+        stale["reasons"],
         controller_flags::SENSOR_STALE,
         "the SENSOR_STALE bit"
     );
@@ -301,7 +296,7 @@ fn kill_plant_stale_sensor_safe_output_then_the_loop_resumes() {
     // The restarted plant resumed where the old one stopped: the loop goes on to the end.
     let started: Vec<_> = of(&events, "plant", "ProcessStarted").collect();
     assert_eq!(started.len(), 2);
-    assert_eq!(started[1]["value"][0], 1.0, "resumed, not from tick 0");
+    assert_eq!(started[1]["warm"], true, "resumed, not from tick 0");
     let rows = trajectory(&run);
     assert!(rows.last().unwrap().0 > 4.9, "tracking went on to the end");
     assert!(
@@ -353,7 +348,7 @@ fn logger_kill_and_stall_leave_the_loops_alone_and_losses_are_counted_exactly() 
     let worst_ms = events
         .iter()
         .filter(|e| e["kind"] == "LateWakeup" && e["source"] != "logger")
-        .map(|e| e["count"].as_f64().unwrap() / 1e6)
+        .map(|e| e["late_ns"].as_f64().unwrap() / 1e6)
         .fold(0.0, f64::max);
     println!(
         "worst late wake-up of a loop {worst_ms:.1} ms; {} plant deadline misses, {} missed ticks",
@@ -386,15 +381,14 @@ fn a_logger_killed_together_with_a_publisher_still_accounts_for_every_sample() {
     // Among the verdicts: published = logged + lost on every topic.
     assert_passed(&verdicts);
     let events = events(&run);
-    let last_published = |subject: &str, topic: f64| {
+    let last_published = |subject: &str, topic: &str| {
         of(&events, "supervisor", "LastPublished")
-            .filter(|e| e["subject"] == subject && e["value"][1] == topic)
+            .filter(|e| e["subject"] == subject && e["topic"] == topic)
             .count()
     };
-    // Sensor 1, command 2, telemetry 3 (AccountedTopic).
-    assert_eq!(last_published("controller", 2.0), 1, "{events:#?}");
-    assert_eq!(last_published("controller", 3.0), 1);
-    assert_eq!(last_published("plant", 1.0), 1);
+    assert_eq!(last_published("controller", "command"), 1, "{events:#?}");
+    assert_eq!(last_published("controller", "telemetry"), 1);
+    assert_eq!(last_published("plant", "sensor"), 1);
     let s = summary(&run);
     assert_eq!(s["logger_resumes"], 2);
     for topic in ["sensor", "command", "telemetry"] {
@@ -438,7 +432,7 @@ fn delay_injection_counts_overruns_without_burst_and_the_plant_holds() {
     // noise can add a few of its own.
     let overruns: u64 = of(&events, "controller", "Overrun")
         .filter(|e| (first..first + 300).contains(&e["tick"].as_u64().unwrap()))
-        .map(|e| e["count"].as_u64().unwrap())
+        .map(|e| e["iterations"].as_u64().unwrap())
         .sum();
     assert!((50..=250).contains(&overruns), "{overruns} overruns");
     // No burst: an iteration that takes 1.5 ms serves the next deadline late or skips it, never
@@ -482,7 +476,7 @@ fn corrupted_sensor_samples_give_a_safe_output_within_one_tick_then_recovery() {
         .find(|e| e["tick"].as_u64().unwrap() >= corrupted_at)
         .unwrap();
     assert_eq!(
-        fault["count"],
+        fault["reasons"],
         controller_flags::SENSOR_OUT_OF_RANGE,
         "the SENSOR_OUT_OF_RANGE bit"
     );
@@ -534,7 +528,7 @@ fn samples_with_garbage_headers_give_the_safe_output_and_say_so() {
             .find(|e| e["tick"].as_u64().unwrap() >= *from)
             .unwrap_or_else(|| panic!("no sensor fault after tick {from}"));
         assert_eq!(
-            fault["count"],
+            fault["reasons"],
             controller_flags::SENSOR_BAD_HEADER,
             "the SENSOR_BAD_HEADER bit: {fault}"
         );
@@ -595,12 +589,12 @@ fn garbage_commands_are_not_applied_and_the_plant_says_so() {
         .iter()
         .find(|e| e["tick"].as_u64().unwrap() >= injected[0])
         .unwrap_or_else(|| panic!("no InputRefused after tick {}: {events:?}", injected[0]));
-    assert_eq!(first["value"][0], 1.0, "{first}");
+    assert_eq!(first["reasons"], 1, "{first}");
     let second = refusals
         .iter()
         .find(|e| e["tick"].as_u64().unwrap() >= injected[1])
         .unwrap_or_else(|| panic!("no InputRefused after tick {}", injected[1]));
-    assert_eq!(second["value"][0], 4.0, "{second}");
+    assert_eq!(second["reasons"], 4, "{second}");
     // 100 ms of absurd commands: the plant reached its safe stop (not the absurd voltage), and
     // left it once clean commands came back.
     let stop = of(&events, "plant", "SafeStopEntered")
@@ -846,7 +840,7 @@ fn explicit_rearm_rule_keeps_the_plant_in_safe_stop_until_asked() {
         .expect("safe stop");
     let cleared: Vec<_> = of(&events, "plant", "SafeStopCleared").collect();
     assert_eq!(cleared.len(), 1, "cleared once, by the request");
-    assert_eq!(cleared[0]["value"][0], 1.0, "explicitly");
+    assert_eq!(cleared[0]["by_request"], true, "explicitly");
     // ...until the request: at least 400 ms of commands came in between.
     let held_ticks = cleared[0]["tick"].as_u64().unwrap() - entered["tick"].as_u64().unwrap();
     assert!(held_ticks >= 400, "re-armed after {held_ticks} ticks");
@@ -903,7 +897,7 @@ fn a_rearm_after_a_controller_restart_never_launches_the_robot() {
         assert_passed(&verdicts);
         let events = events(&run);
         assert!(
-            of(&events, "controller", "ControllerResynced").any(|e| e["value"][1] == 1.0),
+            of(&events, "controller", "ControllerResynced").any(|e| e["paused"] == true),
             "{name}: the restarted controller paused its reference"
         );
     }

@@ -86,14 +86,14 @@ pub struct Cell {
     pub baselines: BTreeMap<String, HistogramSummary>,
     /// The key table's rows.
     pub comparisons: Vec<Comparison>,
-    /// `summary.json`'s `deadline_misses` of the run.
-    pub deadline_misses: serde_json::Value,
-    /// `summary.json`'s `allocations_per_cycle` of the run.
-    pub allocations_per_cycle: serde_json::Value,
+    /// `summary.json`'s `deadline_misses` of the run, per loop.
+    pub deadline_misses: BTreeMap<String, u64>,
+    /// `summary.json`'s `allocations_per_cycle` of the run, per loop.
+    pub allocations_per_cycle: BTreeMap<String, f64>,
     /// `summary.json`'s `missed_ticks`.
-    pub missed_ticks: serde_json::Value,
+    pub missed_ticks: u64,
     /// What the stack's loops actually got (`summary.json`'s `rt`).
-    pub rt: serde_json::Value,
+    pub rt: BTreeMap<String, serde_json::Value>,
 }
 
 /// `bench.json`.
@@ -294,8 +294,8 @@ pub fn render_bench(dir: &Path, out: Option<&Path>) -> Result<Rendered, ReportEr
             cell.trigger,
             if cell.pinned { "pinned" } else { "not pinned" },
             cell.duration_s,
-            cell.deadline_misses,
-            cell.allocations_per_cycle
+            serde_json::to_string(&cell.deadline_misses).unwrap_or_default(),
+            serde_json::to_string(&cell.allocations_per_cycle).unwrap_or_default()
         );
     }
     let report = out_dir.join("report.md");

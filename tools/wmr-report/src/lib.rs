@@ -21,11 +21,11 @@ pub mod figures;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
+use wmr_rundir::records::{EventDetail, EventRecord, RunSummary, SUMMARY_FILE, SimulationSummary};
 
 use figures::{Axis, Figure, Panel, PointMark, Series, VerticalLine};
 use hdrhistogram::Histogram;
 use plotters::style::RGBColor;
-use serde::Deserialize;
 use wmr_rundir::files;
 use wmr_rundir::hlog::{self, TaggedInterval};
 use wmr_rundir::machine::MachineInfo;
@@ -88,26 +88,56 @@ pub enum ReportError {
     },
 }
 
-/// One line of `events.jsonl`.
-#[derive(Debug, Clone, Deserialize)]
-pub struct EventLine {
-    /// CLOCK_MONOTONIC stamp, ns.
-    pub stamp_ns: u64,
-    /// Publishing process.
-    pub source: String,
-    /// Event kind (`SafeStopEntered`, ...).
-    pub kind: String,
-    /// Plant tick the event refers to.
-    pub tick: u64,
-    /// Kind-specific count.
-    #[serde(default)]
-    pub count: u64,
-    /// Kind-specific values.
-    #[serde(default)]
-    pub value: [f64; 2],
-    /// The process a supervisor's or fault injector's event is about.
-    #[serde(default)]
-    pub subject: Option<String>,
+/// A run's `summary.json`, by what wrote it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SummaryFile {
+    /// A stack run's (the logger's).
+    Stack(RunSummary),
+    /// An offline simulation's (`wmr-sim`).
+    Simulation(SimulationSummary),
+}
+
+impl SummaryFile {
+    /// The figures as JSON keys and values (for the report's table).
+    fn to_json(&self) -> serde_json::Value {
+        match self {
+            Self::Stack(s) => serde_json::to_value(s),
+            Self::Simulation(s) => serde_json::to_value(s),
+        }
+        .unwrap_or_default()
+    }
+
+    /// Reads `path`: a stack run's summary has a `mode`, a simulation's has not.
+    fn read(path: &Path) -> Result<Option<Self>, ReportError> {
+        let Some(value) = read_json(path)? else {
+            return Ok(None);
+        };
+        let format = |e: serde_json::Error| ReportError::Format {
+            path: path.to_owned(),
+            message: e.to_string(),
+        };
+        Ok(Some(if value.get("mode").is_some() {
+            Self::Stack(serde_json::from_value(value).map_err(format)?)
+        } else {
+            Self::Simulation(serde_json::from_value(value).map_err(format)?)
+        }))
+    }
+}
+
+/// An event's named figures as `name = value` pairs (its kind left out).
+fn event_figures(detail: &EventDetail) -> String {
+    let value = serde_json::to_value(detail).unwrap_or_default();
+    value
+        .as_object()
+        .map(|fields| {
+            fields
+                .iter()
+                .filter(|(name, _)| name.as_str() != "kind")
+                .map(|(name, value)| format!("{name} = {value}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        })
+        .unwrap_or_default()
 }
 
 /// What produced a run directory.
@@ -145,7 +175,7 @@ pub struct RunData {
     /// `trajectory.csv`.
     pub rows: Vec<TrajectoryRow>,
     /// `events.jsonl` (empty if absent).
-    pub events: Vec<EventLine>,
+    pub events: Vec<EventRecord>,
     /// `histograms.hlog`'s intervals (empty if absent).
     pub intervals: Vec<TaggedInterval>,
     /// The sum of the intervals of each histogram.
@@ -153,7 +183,7 @@ pub struct RunData {
     /// `baseline.hlog`'s histograms (empty if absent).
     pub baselines: BTreeMap<String, Histogram<u64>>,
     /// `summary.json`.
-    pub summary: Option<serde_json::Value>,
+    pub summary: Option<SummaryFile>,
     /// `verdicts.json` (campaigns).
     pub verdicts: Option<serde_json::Value>,
     /// The machine block, and whether it was recorded by the run (`true`) or read now.
@@ -195,7 +225,7 @@ pub fn load(dir: &Path) -> Result<RunData, ReportError> {
     let rows = files::read_csv_rows::<TrajectoryRow>(&csv_path)?;
     let events_path = dir.join("events.jsonl");
     let events = if events_path.is_file() {
-        files::read_json_lines::<EventLine>(&events_path)?
+        files::read_json_lines::<EventRecord>(&events_path)?
     } else {
         Vec::new()
     };
@@ -206,7 +236,7 @@ pub fn load(dir: &Path) -> Result<RunData, ReportError> {
     let baselines = read_optional(&dir.join(BASELINE_FILE))?
         .map(|b| hlog::totals(&hlog::read_intervals(&b)))
         .unwrap_or_default();
-    let summary = read_json(&dir.join("summary.json"))?;
+    let summary = SummaryFile::read(&dir.join(SUMMARY_FILE))?;
     let verdicts = read_json(&dir.join("verdicts.json"))?;
     let machine = match read_json(&dir.join(MACHINE_FILE))? {
         Some(value) => (
@@ -224,7 +254,7 @@ pub fn load(dir: &Path) -> Result<RunData, ReportError> {
         RunKind::BenchCell
     } else if verdicts.is_some() {
         RunKind::Campaign
-    } else if summary.as_ref().is_some_and(|s| s.get("mode").is_some()) {
+    } else if matches!(summary, Some(SummaryFile::Stack(_))) {
         RunKind::Stack
     } else {
         RunKind::Simulation
@@ -575,11 +605,11 @@ impl RunData {
     }
 
     /// The events drawn on the timeline: `(plant time s, category, event)`.
-    pub fn timeline(&self) -> Vec<(f64, usize, &EventLine)> {
+    pub fn timeline(&self) -> Vec<(f64, usize, &EventRecord)> {
         let h = self.period_s();
         self.events
             .iter()
-            .filter_map(|e| timeline_category(&e.kind).map(|c| (e.tick as f64 * h, c, e)))
+            .filter_map(|e| timeline_category(e.kind()).map(|c| (e.tick as f64 * h, c, e)))
             .collect()
     }
 
@@ -709,7 +739,8 @@ pub fn render_run(dir: &Path, out: Option<&Path>) -> Result<Rendered, ReportErro
     md.push_str("## Machine\n\n");
     md.push_str(&machine_block(&data.machine.0, data.machine.1));
     md.push_str("\n## Run\n\n");
-    if let Some(summary) = &data.summary {
+    if let Some(file) = &data.summary {
+        let summary = file.to_json();
         md.push_str("| key | value |\n|---|---|\n");
         for key in [
             "scenario",
@@ -733,13 +764,13 @@ pub fn render_run(dir: &Path, out: Option<&Path>) -> Result<Rendered, ReportErro
                 let _ = writeln!(md, "| `{key}` | `{value}` |");
             }
         }
-        if let Some(samples) = summary.get("samples").and_then(|s| s.as_object()) {
+        if let SummaryFile::Stack(stack) = file {
             md.push_str("\n| topic | published | logged | lost |\n|---|---|---|---|\n");
-            for (topic, c) in samples {
+            for (topic, c) in &stack.samples {
                 let _ = writeln!(
                     md,
                     "| {topic} | {} | {} | {} |",
-                    c["published"], c["logged"], c["lost"]
+                    c.published, c.logged, c.lost
                 );
             }
         }
@@ -777,16 +808,17 @@ pub fn render_run(dir: &Path, out: Option<&Path>) -> Result<Rendered, ReportErro
         md.push_str("_No fault, safe stop, restart, sensor fault or stall in this run._\n\n");
     } else {
         figure_links(&mut md, &faults, &captions);
-        md.push_str("| plant time (s) | source | event | subject | count | value |\n|---|---|---|---|---|---|\n");
+        md.push_str(
+            "| plant time (s) | source | event | subject | figures |\n|---|---|---|---|---|\n",
+        );
         for (t, _, e) in data.timeline() {
             let _ = writeln!(
                 md,
-                "| {t:.3} | {} | {} | {} | {} | {:?} |",
+                "| {t:.3} | {} | {} | {} | {} |",
                 e.source,
-                e.kind,
+                e.kind(),
                 e.subject.as_deref().unwrap_or(""),
-                e.count,
-                e.value
+                event_figures(&e.detail)
             );
         }
         md.push('\n');

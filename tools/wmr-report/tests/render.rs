@@ -4,6 +4,7 @@
 use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
+use wmr_rundir::records::{EventDetail, EventRecord, RunSummary};
 
 use wmr_report::figures::{FIGURE_SIZE, figure_size};
 use wmr_rundir::hlog::{empty_total, write_hlog};
@@ -59,16 +60,63 @@ fn write_rows(dir: &Path, steps: usize, cut_last_line: bool) {
 
 fn stack_like_run(dir: &Path) {
     write_rows(dir, 3000, true);
-    std::fs::write(
-        dir.join("events.jsonl"),
-        concat!(
-            r#"{"count":0,"kind":"ProcessStarted","seq":1,"source":"plant","stamp_ns":1,"tick":0,"value":[0.0,0.0]}"#, "\n",
-            r#"{"count":0,"kind":"FaultInjected","seq":1,"source":"fault","stamp_ns":2,"subject":"controller","tick":1000,"value":[0.0,0.0]}"#, "\n",
-            r#"{"count":0,"kind":"SafeStopEntered","seq":2,"source":"plant","stamp_ns":3,"tick":1041,"value":[0.041,0.0]}"#, "\n",
-            r#"{"count":1,"kind":"ProcessRestarted","seq":3,"source":"supervisor","stamp_ns":4,"subject":"controller","tick":1100,"value":[0.0,0.0]}"#, "\n",
+    let event = |source: &str, seq, tick, subject: Option<&str>, detail| EventRecord {
+        stamp_ns: seq,
+        source: source.to_owned(),
+        seq,
+        tick,
+        subject: subject.map(str::to_owned),
+        detail,
+    };
+    let events = [
+        event(
+            "plant",
+            1,
+            0,
+            None,
+            EventDetail::ProcessStarted { warm: false },
         ),
-    )
-    .unwrap();
+        event(
+            "fault-injector",
+            2,
+            1000,
+            Some("controller"),
+            EventDetail::FaultInjected {
+                fault_index: Some(0),
+                at_s: Some(1.0),
+                request: None,
+                ticks: None,
+                delay_ns: None,
+                corruption: None,
+            },
+        ),
+        event(
+            "plant",
+            3,
+            1041,
+            None,
+            EventDetail::SafeStopEntered {
+                since_last_command_ns: 41_000_000,
+                plant_stopping: false,
+            },
+        ),
+        event(
+            "supervisor",
+            4,
+            1100,
+            Some("controller"),
+            EventDetail::ProcessRestarted {
+                restarts_in_window: 1,
+                warm: true,
+                backoff_s: 0.0,
+            },
+        ),
+    ];
+    let lines: String = events
+        .iter()
+        .map(|e| serde_json::to_string(e).unwrap() + "\n")
+        .collect();
+    std::fs::write(dir.join("events.jsonl"), lines).unwrap();
     let mut wake = empty_total();
     let mut hop = empty_total();
     for v in 0..1000u64 {
@@ -93,9 +141,15 @@ fn stack_like_run(dir: &Path) {
         &[("baseline.cyclictest", &wake), ("pingpong.event", &hop)],
     )
     .unwrap();
+    let summary = RunSummary {
+        mode: "realtime".to_owned(),
+        scenario: "paper".to_owned(),
+        iae: [0.1, 0.2],
+        ..RunSummary::default()
+    };
     std::fs::write(
         dir.join("summary.json"),
-        r#"{"mode":"realtime","scenario":"paper","iae":[0.1,0.2]}"#,
+        serde_json::to_string(&summary).unwrap(),
     )
     .unwrap();
 }
@@ -137,7 +191,9 @@ fn every_figure_of_a_stack_like_run_is_a_valid_png_and_svg_of_its_size() {
     assert!(md.contains("2998 controller steps"), "{md}");
     assert!(md.contains("benchmark cell"), "{md}");
     assert!(
-        md.contains("| 1.000 | fault | FaultInjected | controller |"),
+        md.contains(
+            "| 1.000 | fault-injector | FaultInjected | controller | at_s = 1.0, fault_index = 0 |"
+        ),
         "{md}"
     );
     assert!(md.contains("| 1.041 | plant | SafeStopEntered |"), "{md}");

@@ -6,7 +6,6 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use serde::Serialize;
 use wmr_config::{Scenario, TimingConfig};
 use wmr_controller::ControlOutput;
 use wmr_plant::PlantState;
@@ -15,51 +14,9 @@ use wmr_shared_types::record::{
 };
 use wmr_shared_types::{ControllerTelemetry, controller_flags};
 
-/// Figures of one closed-loop run, written as `summary.json`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Summary {
-    /// Scenario name.
-    pub scenario: String,
-    /// Dynamic law (`asmc`, `smc`, `tanh`).
-    pub law: String,
-    /// Simulated time, s (`steps * period_s`).
-    pub duration_s: f64,
-    /// Control period, s.
-    pub period_s: f64,
-    /// Controller steps taken (one per tick, rows of `trajectory.csv`).
-    pub steps: u64,
-    /// Steps whose output was the control law's, not the safe output.
-    pub tracked_steps: u64,
-    /// `tracked`, `partly`, `lost` or `never` ([`tracking_verdict`]); for `lost` and `never`,
-    /// the IAE, ISE and final errors are NaN (null in `summary.json`), never a perfect zero.
-    pub tracking: &'static str,
-    /// `IAE_i = h sum_k |e_v,i,k|` (paper eq. 25), `[m, rad]`.
-    pub iae: [f64; 2],
-    /// `ISE_i = h sum_k e_v,i,k^2`.
-    pub ise: [f64; 2],
-    /// Largest `|u_r|` or `|u_l|` over the run, V.
-    pub max_abs_voltage_v: f64,
-    /// Pose error `[e_x_m, e_y_m, e_phi_rad]` at the last tracked tick.
-    pub final_pose_error: [f64; 3],
-    /// Velocity error `e_v` at the last tracked tick `[m/s, rad/s]`.
-    pub final_velocity_error: [f64; 2],
-    /// Eq. 11's `V0` at the last tracked tick.
-    pub final_v0: f64,
-    /// Largest `|e_x|, |e_y|, |e_phi|` over the second half of the run.
-    pub max_abs_pose_error_second_half: [f64; 3],
-    /// Total variation of each voltage per second, `sum_k |u_k - u_(k-1)| / duration`, V/s.
-    pub chattering_v_per_s: [f64; 2],
-    /// Chattering index, `mean_k |u_k - u_(k-1)|`, V.
-    pub chattering_index_v: [f64; 2],
-    /// Ticks at which the controller gave its safe output (non-finite or invalid input).
-    pub safe_output_ticks: u64,
-    /// Ticks at which the voltage was saturated (anti-windup active).
-    pub saturated_ticks: u64,
-    /// Wall time of the closed-loop simulation alone (no file output), s.
-    pub wall_time_s: f64,
-    /// Simulated time / wall time.
-    pub real_time_factor: f64,
-}
+/// Figures of one closed-loop run, written as `summary.json` (the type lives with the other
+/// run-directory records).
+pub use wmr_rundir::records::SimulationSummary as Summary;
 
 /// A finished run: every row and the figures.
 #[derive(Debug, Clone)]
@@ -273,7 +230,7 @@ impl Figures {
             period_s: h,
             steps,
             tracked_steps,
-            tracking,
+            tracking: tracking.to_owned(),
             iae: if_tracked(self.iae),
             ise: if_tracked(self.ise),
             max_abs_voltage_v: self.max_abs_voltage_v,

@@ -8,6 +8,7 @@
 
 use std::path::Path;
 use std::process::ExitCode;
+use wmr_rundir::records::{RunSummary, SUMMARY_FILE};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -75,6 +76,7 @@ struct InstanceArgs {
     instance: String,
 }
 
+mod doctor;
 mod pingpong;
 mod supervisor;
 
@@ -167,19 +169,18 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
     }
     // A run stopped before its first step tracked nothing and lost nothing.
     if let Some(s) = summary
-        && let Some(tracking) = s["tracking"].as_str()
-        && !wmr_shared_types::record::verdict_has_figures(tracking)
-        && s["steps"].as_u64().is_some_and(|steps| steps > 0)
+        && !wmr_shared_types::record::verdict_has_figures(&s.tracking)
+        && s.steps > 0
     {
         anyhow::bail!(
             "the controller {} tracking: {} of {} steps were the control law's, the run ended on its safe output (see events.jsonl)",
-            if tracking == "never" {
+            if s.tracking == "never" {
                 "never started"
             } else {
                 "lost"
             },
-            s["tracked_steps"],
-            s["steps"]
+            s.tracked_steps,
+            s.steps
         );
     }
     Ok(())
@@ -229,7 +230,7 @@ fn lock_run_directory(dir: &Path) -> anyhow::Result<std::fs::File> {
 
 /// Runs the doctor's checks and prints them (a table, or JSON).
 fn doctor(args: &DoctorArgs) -> anyhow::Result<()> {
-    use wmr_runtime::doctor::{DoctorSources, checks};
+    use crate::doctor::{DoctorSources, checks};
     let sources = DoctorSources::read(|name| {
         wmr_runtime::Instance::new(name)
             .ok()
@@ -259,10 +260,10 @@ fn doctor(args: &DoctorArgs) -> anyhow::Result<()> {
     let count = |s| checks.iter().filter(|c| c.status == s).count();
     println!(
         "wmr-stack doctor: {} ok, {} info, {} warnings, {} failures (nothing was changed)",
-        count(wmr_runtime::doctor::Status::Ok),
-        count(wmr_runtime::doctor::Status::Info),
-        count(wmr_runtime::doctor::Status::Warn),
-        count(wmr_runtime::doctor::Status::Fail)
+        count(crate::doctor::Status::Ok),
+        count(crate::doctor::Status::Info),
+        count(crate::doctor::Status::Warn),
+        count(crate::doctor::Status::Fail)
     );
     Ok(())
 }
@@ -317,67 +318,71 @@ fn rearm(args: &InstanceArgs) -> anyhow::Result<()> {
 }
 
 /// Prints the table of the run's `summary.json` and returns it (None if it is missing).
-fn print_summary(run_dir: &Path) -> anyhow::Result<Option<serde_json::Value>> {
-    let path = run_dir.join("summary.json");
+fn print_summary(run_dir: &Path) -> anyhow::Result<Option<RunSummary>> {
+    let path = run_dir.join(SUMMARY_FILE);
     let Ok(text) = std::fs::read_to_string(&path) else {
         println!("wmr-stack: no summary ({} missing)", path.display());
         return Ok(None);
     };
-    let s: serde_json::Value =
+    let s: RunSummary =
         serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let figures = |values: &[f64]| {
+        let shown: Vec<String> = values
+            .iter()
+            .map(|v| {
+                if v.is_nan() {
+                    "null".to_owned()
+                } else {
+                    v.to_string()
+                }
+            })
+            .collect();
+        format!("[{}]", shown.join(", "))
+    };
+    let of = |map: &std::collections::BTreeMap<String, u64>, key: &str| {
+        map.get(key).copied().unwrap_or(0)
+    };
     println!(
         "wmr-stack: {} run of scenario {} (instance {}), {} s, {} steps",
-        s["mode"].as_str().unwrap_or("?"),
-        s["scenario"].as_str().unwrap_or("?"),
-        s["instance"].as_str().unwrap_or("?"),
-        s["duration_s"],
-        s["steps"]
+        s.mode, s.scenario, s.instance, s.duration_s, s.steps
     );
     println!(
         "  tracking          {} ({} of {} steps the control law's)",
-        s["tracking"].as_str().unwrap_or("?"),
-        s["tracked_steps"],
-        s["steps"]
+        s.tracking, s.tracked_steps, s.steps
     );
-    println!("  IAE               {}", s["iae"]);
-    println!("  final pose error  {}", s["final_pose_error"]);
+    println!("  IAE               {}", figures(&s.iae));
+    println!("  final pose error  {}", figures(&s.final_pose_error));
     println!(
         "  deadline misses   plant {}, controller {}; missed plant ticks {}",
-        s["deadline_misses"]["plant"], s["deadline_misses"]["controller"], s["missed_ticks"]
+        of(&s.deadline_misses, "plant"),
+        of(&s.deadline_misses, "controller"),
+        s.missed_ticks
     );
     println!(
         "  {:<12} {:>10} {:>10} {:>10}",
         "topic", "published", "logged", "lost"
     );
-    if let Some(samples) = s["samples"].as_object() {
-        for (topic, c) in samples {
-            let n = |key: &str| c[key].as_u64().unwrap_or(0);
-            println!(
-                "  {:<12} {:>10} {:>10} {:>10}",
-                topic,
-                n("published"),
-                n("logged"),
-                n("lost")
-            );
-        }
+    for (topic, c) in &s.samples {
+        println!(
+            "  {:<12} {:>10} {:>10} {:>10}",
+            topic, c.published, c.logged, c.lost
+        );
     }
     println!(
         "  {:<30} {:>8} {:>10} {:>10} {:>10} {:>10}",
         "histogram (us)", "count", "p50", "p99", "p99.9", "max"
     );
-    if let Some(histograms) = s["histograms"].as_object() {
-        for (name, h) in histograms {
-            let us = |key: &str| h[key].as_f64().unwrap_or(0.0) / 1e3;
-            println!(
-                "  {:<30} {:>8} {:>10.1} {:>10.1} {:>10.1} {:>10.1}",
-                name,
-                h["count"].as_u64().unwrap_or(0),
-                us("p50_ns"),
-                us("p99_ns"),
-                us("p999_ns"),
-                us("max_ns")
-            );
-        }
+    for (name, h) in &s.histograms {
+        let us = |ns: u64| ns as f64 / 1e3;
+        println!(
+            "  {:<30} {:>8} {:>10.1} {:>10.1} {:>10.1} {:>10.1}",
+            name,
+            h.count,
+            us(h.p50_ns),
+            us(h.p99_ns),
+            us(h.p999_ns),
+            us(h.max_ns)
+        );
     }
     println!("  files in          {}", run_dir.display());
     Ok(Some(s))

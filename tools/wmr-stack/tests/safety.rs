@@ -203,7 +203,11 @@ fn a_killed_supervisor_takes_its_children_with_it_and_the_plant_stops_safely() {
     let n = plant.len();
     assert!(n >= 3, "{plant:#?}");
     assert_eq!(plant[n - 2]["kind"], "SafeStopEntered", "{plant:#?}");
-    assert_eq!(plant[n - 2]["value"][0], 1.0, "entered because it stops");
+    assert_eq!(
+        plant[n - 2]["plant_stopping"],
+        true,
+        "entered because it stops"
+    );
     assert_eq!(plant[n - 1]["kind"], "ProcessStopping");
     assert!(
         out.join("summary.json").exists(),
@@ -266,7 +270,7 @@ fn a_child_stopped_by_a_foreign_signal_is_a_failure() {
         .iter()
         .find(|e| e["kind"] == "ProcessExited" && e["subject"] == "controller")
         .expect("exit event");
-    assert_eq!(exited["count"], 143, "128 + SIGTERM: {exited}");
+    assert_eq!(exited["exit_code"], 143, "128 + SIGTERM: {exited}");
     assert!(
         events
             .iter()
@@ -347,7 +351,7 @@ fn an_io_error_on_restart_falls_back_to_a_cold_restart() {
         .collect();
     assert_eq!(started.len(), 2, "restarted");
     assert_eq!(
-        started[1]["value"][0], 0.0,
+        started[1]["warm"], false,
         "cold, since the state could not be written"
     );
 }
@@ -478,7 +482,7 @@ fn a_child_left_stopped_is_noticed_and_restarted() {
                 .filter(|e| e["kind"] == "ProcessSpawned" && e["subject"] == child)
                 .count();
             if stalled.len() == 1 && started == 2 {
-                assert_eq!(stalled[0]["value"][0], 1.0, "seen stopped: {stalled:?}");
+                assert_eq!(stalled[0]["stopped"], true, "seen stopped: {stalled:?}");
                 break;
             }
             assert!(

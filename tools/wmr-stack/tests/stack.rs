@@ -467,7 +467,7 @@ fn stalled_controller_makes_the_plant_safe_stop_then_rearm() {
     // Safe stop within command_timeout + grace + 2 ticks of the plant's clock (20 + 20 + 2 ms),
     // plus the longest stall of the plant's own loop measured in this run (a host stall of its
     // vCPU adds its length to the plant's tick count; this VM's reach tens of ms).
-    let ns = entered[0]["count"].as_u64().unwrap();
+    let ns = entered[0]["since_last_command_ns"].as_u64().unwrap();
     let longest_period_ns = summary(dir.path())["histograms"]["plant.period"]["max_ns"]
         .as_u64()
         .unwrap();

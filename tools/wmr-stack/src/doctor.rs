@@ -2,14 +2,15 @@
 //! what was found and what to do about it. It only reads (`/proc`, `/sys`, `/dev/shm`, iceoryx2's
 //! node list); it never changes the system.
 //!
-//! As with [`crate::machine`], reading ([`DoctorSources::read`]) is split from judging
+//! As with [`wmr_rundir::machine`], reading ([`DoctorSources::read`]) is split from judging
 //! ([`checks`], pure), so every check is tested on fixture text.
 
 use std::collections::BTreeMap;
 
 use serde::Serialize;
 
-use crate::machine::{MachineInfo, MachineSources, PreemptionModel};
+use wmr_rundir::machine::{MachineInfo, MachineSources, PreemptionModel};
+use wmr_runtime::ipc::NodeCounts;
 
 /// Priority the stack's loops ask for by default.
 pub const LOOP_PRIORITY: u64 = 80;
@@ -69,15 +70,6 @@ pub struct Space {
     pub free: u64,
     /// Size.
     pub total: u64,
-}
-
-/// What iceoryx2 says of the nodes of one instance.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct NodeCounts {
-    /// Nodes whose process is alive.
-    pub alive: usize,
-    /// Nodes whose process is gone (their resources are stale).
-    pub dead: usize,
 }
 
 /// Everything the checks are judged from.

@@ -1,0 +1,747 @@
+//! The run directory's records as types, for its writers and every reader: `events.jsonl`
+//! ([`EventRecord`]: one event per line, each kind with named fields) and a stack run's
+//! `summary.json` ([`RunSummary`]). `trajectory.csv`'s row is
+//! [`wmr_shared_types::record::TrajectoryRow`]. Read them with [`crate::files`]: a line that does
+//! not parse is an error naming the file and the line.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+use wmr_shared_types::{AccountedTopic, Event, EventKind, ProcessId, RequestKind};
+
+use crate::histogram::HistogramSummary;
+
+/// `events.jsonl`.
+pub const EVENTS_FILE: &str = "events.jsonl";
+/// A stack run's (and a simulation's) `summary.json`.
+pub const SUMMARY_FILE: &str = "summary.json";
+
+/// One line of `events.jsonl`: an [`Event`] as the logger received it, its kind-specific
+/// figures under their own names.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EventRecord {
+    /// CLOCK_MONOTONIC time at which the event was published, ns (the clock of every process).
+    pub stamp_ns: u64,
+    /// The publishing process ([`ProcessId::name`]).
+    pub source: String,
+    /// Its sequence number among the source's events (1, 2, ...).
+    pub seq: u64,
+    /// Plant tick at which it happened, as far as the source knew it.
+    pub tick: u64,
+    /// The process a supervisor's or fault injector's event is about.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub subject: Option<String>,
+    /// The kind (`"kind"` in the line) and its figures.
+    #[serde(flatten)]
+    pub detail: EventDetail,
+}
+
+/// What an event reports, by kind (the line's `"kind"`), with named figures (SI units in the
+/// names). See [`EventKind`] for when each is published.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind")]
+pub enum EventDetail {
+    /// A process started.
+    ProcessStarted {
+        /// A warm start (resumed from its predecessor's state), not a cold one.
+        warm: bool,
+    },
+    /// A loop process is stopping cleanly.
+    ProcessStopping {
+        /// Samples it published on its main topic (plant: sensor, controller: command).
+        published: u64,
+        /// Heap allocations per loop cycle while it ran.
+        allocations_per_cycle: f64,
+        /// Controller: wake-ups that found no fresh sample (0 for the plant).
+        stale_wakeups: u64,
+    },
+    /// The plant entered safe stop.
+    SafeStopEntered {
+        /// From the last good command to the safe stop, ns.
+        since_last_command_ns: u64,
+        /// Entered because the plant itself is stopping (a stop signal), not by its watchdog.
+        plant_stopping: bool,
+    },
+    /// The plant left safe stop.
+    SafeStopCleared {
+        /// Cleared by an explicit re-arm request (not by the automatic re-arm).
+        by_request: bool,
+    },
+    /// The controller's sensor input became stale, non-finite, out of range or refused.
+    SensorFault {
+        /// `controller_flags` bits saying why.
+        reasons: u32,
+    },
+    /// The controller's sensor input is valid again.
+    SensorRecovered,
+    /// Consecutive loop iterations overran their period.
+    Overrun {
+        /// Iterations that overran.
+        iterations: u64,
+        /// The longest iteration's work, ns.
+        max_work_ns: u64,
+    },
+    /// A fault was injected: marked by the fault injector (`fault_index`, `at_s`) or confirmed
+    /// by the loop that honours it (`request`, `ticks`, and `delay_ns` or `corruption`).
+    FaultInjected {
+        /// The campaign's fault number (fault injector's mark).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        fault_index: Option<u64>,
+        /// When the campaign scheduled it, s from the start (fault injector's mark).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        at_s: Option<f64>,
+        /// The request honoured ([`RequestKind`] name; the loop's confirmation).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        request: Option<String>,
+        /// Iterations it lasts (the loop's confirmation).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        ticks: Option<u64>,
+        /// Compute time added per iteration, ns (a delay).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        delay_ns: Option<u64>,
+        /// The [`wmr_shared_types::Corruption`] code (a corruption).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        corruption: Option<u32>,
+    },
+    /// The supervisor started a child.
+    ProcessSpawned {
+        /// Its pid.
+        pid: u64,
+    },
+    /// A child exited.
+    ProcessExited {
+        /// Its exit code, when it exited.
+        #[serde(default)]
+        exit_code: Option<u64>,
+        /// The signal that killed it, when one did.
+        #[serde(default)]
+        signal: Option<u64>,
+        /// How long it ran, s.
+        ran_s: f64,
+    },
+    /// The supervisor restarts a child.
+    ProcessRestarted {
+        /// Restarts within the policy's window so far.
+        restarts_in_window: u64,
+        /// A warm restart (from the last published state).
+        warm: bool,
+        /// Back-off before the restart, s.
+        backoff_s: f64,
+    },
+    /// A child failed more often than its restart policy allows: the stack stops.
+    RestartLimitReached {
+        /// Restarts within the window.
+        restarts_in_window: u64,
+    },
+    /// The controller re-synchronised its reference on the plant's tick.
+    ControllerResynced {
+        /// The plant tick it re-synchronised on.
+        to_tick: u64,
+        /// The adaptive state was reset (not kept).
+        reset: bool,
+        /// The reference is paused (the plant is in safe stop).
+        paused: bool,
+    },
+    /// A request was refused.
+    RequestRefused {
+        /// The request ([`RequestKind`] name, or its code when unknown).
+        request: String,
+        /// The refusal reason code (`wmr_runtime::requests::RefusalReason`).
+        reason: u32,
+    },
+    /// A loop woke up at least [`wmr_shared_types::LATE_WAKEUP_EVENT_NS`] after its deadline.
+    LateWakeup {
+        /// How late, ns.
+        late_ns: u64,
+    },
+    /// Samples were refused for their header or values (once per episode).
+    InputRefused {
+        /// `wmr_runtime::header_check::refusal` bits.
+        reasons: u32,
+        /// Samples this process refused so far.
+        refused_total: u64,
+    },
+    /// The supervisor found a child stalled and kills it.
+    ProcessStalled {
+        /// Time without progress, ms.
+        without_progress_ms: u64,
+        /// It was stopped (state T), not only silent.
+        stopped: bool,
+        /// Its `stall_timeout_s`.
+        stall_timeout_s: f64,
+    },
+    /// The instance's shared memory or IPC files were removed during the run.
+    IpcLost {
+        /// Files missing.
+        files_missing: u64,
+        /// Files expected.
+        files_expected: u64,
+    },
+    /// The logger cannot write its files any more.
+    LogWriteFailed {
+        /// The OS error number (0: not an OS error; 28: no space left on device).
+        os_error: i32,
+        /// Plant time of the failure, s.
+        since_plant_time_s: f64,
+    },
+    /// The supervisor's account of what a dead child published last on one topic.
+    LastPublished {
+        /// The publisher ([`wmr_shared_types::publisher_key`]).
+        publisher: u64,
+        /// Its last sequence number.
+        last_seq: u64,
+        /// The topic (`sensor`, `command`, `telemetry`, `events`, `histograms`).
+        topic: String,
+    },
+    /// A kind this build does not know (a newer peer): its raw figures.
+    Unknown {
+        /// The raw kind.
+        raw_kind: u32,
+        /// The raw count.
+        count: u64,
+        /// The raw values.
+        value: [f64; 2],
+    },
+}
+
+fn flag(value: f64) -> bool {
+    value == 1.0
+}
+
+fn accounted_topic_name(raw: u32) -> String {
+    match AccountedTopic::from_raw(raw) {
+        Some(AccountedTopic::Sensor) => "sensor".into(),
+        Some(AccountedTopic::Command) => "command".into(),
+        Some(AccountedTopic::Telemetry) => "telemetry".into(),
+        Some(AccountedTopic::Events) => "events".into(),
+        Some(AccountedTopic::Histograms) => "histograms".into(),
+        None => format!("unknown({raw})"),
+    }
+}
+
+fn request_name(raw: u64) -> String {
+    u32::try_from(raw)
+        .ok()
+        .and_then(RequestKind::from_raw)
+        .map_or_else(|| format!("unknown({raw})"), |k| format!("{k:?}"))
+}
+
+impl EventDetail {
+    /// The kind's name, as in the line's `"kind"`.
+    pub fn kind_name(&self) -> &'static str {
+        match self {
+            Self::ProcessStarted { .. } => "ProcessStarted",
+            Self::ProcessStopping { .. } => "ProcessStopping",
+            Self::SafeStopEntered { .. } => "SafeStopEntered",
+            Self::SafeStopCleared { .. } => "SafeStopCleared",
+            Self::SensorFault { .. } => "SensorFault",
+            Self::SensorRecovered => "SensorRecovered",
+            Self::Overrun { .. } => "Overrun",
+            Self::FaultInjected { .. } => "FaultInjected",
+            Self::ProcessSpawned { .. } => "ProcessSpawned",
+            Self::ProcessExited { .. } => "ProcessExited",
+            Self::ProcessRestarted { .. } => "ProcessRestarted",
+            Self::RestartLimitReached { .. } => "RestartLimitReached",
+            Self::ControllerResynced { .. } => "ControllerResynced",
+            Self::RequestRefused { .. } => "RequestRefused",
+            Self::LateWakeup { .. } => "LateWakeup",
+            Self::InputRefused { .. } => "InputRefused",
+            Self::ProcessStalled { .. } => "ProcessStalled",
+            Self::IpcLost { .. } => "IpcLost",
+            Self::LogWriteFailed { .. } => "LogWriteFailed",
+            Self::LastPublished { .. } => "LastPublished",
+            Self::Unknown { .. } => "Unknown",
+        }
+    }
+
+    /// Decodes the kind-specific `count` and `value` of `event` (what they mean depends on the
+    /// kind and, for `FaultInjected`, on the source).
+    pub fn of(event: &Event) -> Self {
+        let (count, value) = (event.count, event.value);
+        let Some(kind) = EventKind::from_raw(event.kind) else {
+            return Self::Unknown {
+                raw_kind: event.kind,
+                count,
+                value,
+            };
+        };
+        match kind {
+            EventKind::ProcessStarted => Self::ProcessStarted {
+                warm: flag(value[0]),
+            },
+            EventKind::ProcessStopping => Self::ProcessStopping {
+                published: count,
+                allocations_per_cycle: value[0],
+                stale_wakeups: value[1] as u64,
+            },
+            EventKind::SafeStopEntered => Self::SafeStopEntered {
+                since_last_command_ns: count,
+                plant_stopping: flag(value[0]),
+            },
+            EventKind::SafeStopCleared => Self::SafeStopCleared {
+                by_request: flag(value[0]),
+            },
+            EventKind::SensorFault => Self::SensorFault {
+                reasons: count as u32,
+            },
+            EventKind::SensorRecovered => Self::SensorRecovered,
+            EventKind::Overrun => Self::Overrun {
+                iterations: count,
+                max_work_ns: value[0] as u64,
+            },
+            EventKind::FaultInjected if event.header.source == ProcessId::FaultInjector as u32 => {
+                Self::FaultInjected {
+                    fault_index: Some(count),
+                    at_s: Some(value[0]),
+                    request: None,
+                    ticks: None,
+                    delay_ns: None,
+                    corruption: None,
+                }
+            }
+            EventKind::FaultInjected => {
+                let request = u32::try_from(count).ok().and_then(RequestKind::from_raw);
+                let is_delay = request == Some(RequestKind::Delay);
+                Self::FaultInjected {
+                    fault_index: None,
+                    at_s: None,
+                    request: Some(request_name(count)),
+                    ticks: Some(value[0] as u64),
+                    delay_ns: is_delay.then_some(value[1] as u64),
+                    corruption: (!is_delay).then_some(value[1] as u32),
+                }
+            }
+            EventKind::ProcessSpawned => Self::ProcessSpawned { pid: count },
+            EventKind::ProcessExited => {
+                let by_signal = flag(value[0]);
+                Self::ProcessExited {
+                    exit_code: (!by_signal).then_some(count),
+                    signal: by_signal.then_some(count),
+                    ran_s: value[1],
+                }
+            }
+            EventKind::ProcessRestarted => Self::ProcessRestarted {
+                restarts_in_window: count,
+                warm: flag(value[0]),
+                backoff_s: value[1],
+            },
+            EventKind::RestartLimitReached => Self::RestartLimitReached {
+                restarts_in_window: count,
+            },
+            EventKind::ControllerResynced => Self::ControllerResynced {
+                to_tick: count,
+                reset: flag(value[0]),
+                paused: flag(value[1]),
+            },
+            EventKind::RequestRefused => Self::RequestRefused {
+                request: request_name(count),
+                reason: value[0] as u32,
+            },
+            EventKind::LateWakeup => Self::LateWakeup { late_ns: count },
+            EventKind::InputRefused => Self::InputRefused {
+                reasons: value[0] as u32,
+                refused_total: count,
+            },
+            EventKind::ProcessStalled => Self::ProcessStalled {
+                without_progress_ms: count,
+                stopped: flag(value[0]),
+                stall_timeout_s: value[1],
+            },
+            EventKind::IpcLost => Self::IpcLost {
+                files_missing: count,
+                files_expected: value[0] as u64,
+            },
+            EventKind::LogWriteFailed => Self::LogWriteFailed {
+                os_error: value[0] as i32,
+                since_plant_time_s: value[1],
+            },
+            EventKind::LastPublished => Self::LastPublished {
+                publisher: count,
+                last_seq: value[0] as u64,
+                topic: accounted_topic_name(value[1] as u32),
+            },
+        }
+    }
+}
+
+impl EventRecord {
+    /// The record of a received event.
+    pub fn of(event: &Event) -> Self {
+        Self {
+            stamp_ns: event.header.stamp_ns,
+            source: ProcessId::name_of_raw(event.header.source).to_owned(),
+            seq: event.header.seq,
+            tick: event.tick,
+            subject: (event.subject != 0).then(|| ProcessId::name_of_raw(event.subject).to_owned()),
+            detail: EventDetail::of(event),
+        }
+    }
+
+    /// The kind's name.
+    pub fn kind(&self) -> &'static str {
+        self.detail.kind_name()
+    }
+
+    /// Whether it is an event of `kind` published by `source`.
+    pub fn is(&self, source: &str, kind: &str) -> bool {
+        self.source == source && self.kind() == kind
+    }
+}
+
+/// Sample accounting of one topic, as `summary.json` reports it.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TopicCounts {
+    /// Samples the publishers sent (over every restart of the publisher).
+    pub published: u64,
+    /// Samples the logger received (over every restart of the logger).
+    pub logged: u64,
+    /// Samples missed (sequence gaps, and samples after the last one received).
+    pub lost: u64,
+    /// Samples of earlier publishers (before a publisher restart).
+    #[serde(default)]
+    pub published_before_restarts: u64,
+}
+
+/// The first error writing a run's files (a full disk, an I/O error).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LogWriteFailure {
+    /// What failed, with its cause.
+    pub error: String,
+    /// The OS error number, if the cause was an OS error (28: no space left on device).
+    pub os_error: Option<i32>,
+    /// Plant time of the last sample received before the failure, s: from then on nothing of
+    /// the run is in the files.
+    pub since_plant_time_s: f64,
+    /// Records received after the failure, per topic, that are not in the files (counted lost).
+    pub unwritten: BTreeMap<String, u64>,
+}
+
+/// `summary.json` of a stack run (written by the logger; read by `wmr-stack`, `wmr-fault`,
+/// `wmr-bench` and `wmr-report`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RunSummary {
+    /// `realtime` or `lockstep`.
+    pub mode: String,
+    /// The scenario's name.
+    pub scenario: String,
+    /// The stack instance.
+    pub instance: String,
+    /// Plant time the controller's steps cover, s.
+    pub duration_s: f64,
+    /// Controller steps logged.
+    pub steps: u64,
+    /// Steps whose output was the control law's, not the safe output.
+    #[serde(default)]
+    pub tracked_steps: u64,
+    /// `tracked`, `partly`, `lost` or `never` ([`wmr_shared_types::record::tracking_verdict`];
+    /// for `lost` and `never`, `iae` and `final_pose_error` are NaN, null in the file).
+    #[serde(default)]
+    pub tracking: String,
+    /// IAE of the two tracking errors over the tracked steps (NaN unless the run tracked).
+    #[serde(with = "nan_as_null")]
+    pub iae: [f64; 2],
+    /// Pose error of the last tracked step, m, m, rad (NaN unless the run tracked).
+    #[serde(with = "nan_as_null")]
+    pub final_pose_error: [f64; 3],
+    /// Largest |u| the controller commanded, V.
+    pub max_abs_voltage_v: f64,
+    /// Every latency histogram (names: `wmr_shared_types::histogram_ids::HISTOGRAM_NAMES`).
+    pub histograms: BTreeMap<String, HistogramSummary>,
+    /// Timer wake-ups that skipped periods, per loop (`plant`, `controller`).
+    pub deadline_misses: BTreeMap<String, u64>,
+    /// Iterations whose work exceeded the period, per loop.
+    pub overruns: BTreeMap<String, u64>,
+    /// Plant ticks integrated but not published (late wake-ups).
+    pub missed_ticks: u64,
+    /// Controller steps that were the safe output.
+    pub safe_output_ticks: u64,
+    /// Safe outputs for stale input.
+    pub stale_output_steps: u64,
+    /// Safe outputs for samples refused for their header.
+    #[serde(default)]
+    pub refused_input_steps: u64,
+    /// `published = logged + lost` per topic.
+    pub samples: BTreeMap<String, TopicCounts>,
+    /// Records the logger's channel to its writer could not take.
+    pub dropped_by_logger_channel: u64,
+    /// Values the loops' recorders could not queue, per process.
+    pub dropped_by_recorders: BTreeMap<String, u64>,
+    /// Heap allocations per loop cycle, per loop.
+    pub allocations_per_cycle: BTreeMap<String, f64>,
+    /// Controller wake-ups that found no fresh sample.
+    pub controller_stale_wakeups: u64,
+    /// Times a restarted logger resumed the run directory.
+    #[serde(default)]
+    pub logger_resumes: u32,
+    /// The real-time set-up each process got (`rt-<process>.json`; null if missing).
+    #[serde(default)]
+    pub rt: BTreeMap<String, serde_json::Value>,
+    /// The first error writing the run's files, if any.
+    #[serde(default)]
+    pub log_write_failure: Option<LogWriteFailure>,
+}
+
+impl RunSummary {
+    /// The accounting of `topic` (zero if absent).
+    pub fn samples_of(&self, topic: &str) -> TopicCounts {
+        self.samples.get(topic).copied().unwrap_or_default()
+    }
+
+    /// The summary of histogram `name`, if recorded.
+    pub fn histogram(&self, name: &str) -> Option<&HistogramSummary> {
+        self.histograms.get(name)
+    }
+}
+
+/// `summary.json` of an offline simulation (`wmr-sim`): the figures of one closed-loop run.
+/// Undefined figures (a run that lost tracking) are NaN, null in the file.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct SimulationSummary {
+    /// Scenario name.
+    pub scenario: String,
+    /// Dynamic law (`asmc`, `smc`, `tanh`).
+    pub law: String,
+    /// Simulated time, s (`steps * period_s`).
+    pub duration_s: f64,
+    /// Control period, s.
+    pub period_s: f64,
+    /// Controller steps taken (one per tick, rows of `trajectory.csv`).
+    pub steps: u64,
+    /// Steps whose output was the control law's, not the safe output.
+    pub tracked_steps: u64,
+    /// `tracked`, `partly`, `lost` or `never` ([`wmr_shared_types::record::tracking_verdict`]); for `lost` and `never`,
+    /// the IAE, ISE and final errors are NaN (null in `summary.json`), never a perfect zero.
+    pub tracking: String,
+    /// `IAE_i = h sum_k |e_v,i,k|` (paper eq. 25), `[m, rad]`.
+    #[serde(with = "nan_as_null")]
+    pub iae: [f64; 2],
+    /// `ISE_i = h sum_k e_v,i,k^2`.
+    #[serde(with = "nan_as_null")]
+    pub ise: [f64; 2],
+    /// Largest `|u_r|` or `|u_l|` over the run, V.
+    #[serde(with = "nan_as_null::scalar")]
+    pub max_abs_voltage_v: f64,
+    /// Pose error `[e_x_m, e_y_m, e_phi_rad]` at the last tracked tick.
+    #[serde(with = "nan_as_null")]
+    pub final_pose_error: [f64; 3],
+    /// Velocity error `e_v` at the last tracked tick `[m/s, rad/s]`.
+    #[serde(with = "nan_as_null")]
+    pub final_velocity_error: [f64; 2],
+    /// Eq. 11's `V0` at the last tracked tick.
+    #[serde(with = "nan_as_null::scalar")]
+    pub final_v0: f64,
+    /// Largest `|e_x|, |e_y|, |e_phi|` over the second half of the run.
+    #[serde(with = "nan_as_null")]
+    pub max_abs_pose_error_second_half: [f64; 3],
+    /// Total variation of each voltage per second, `sum_k |u_k - u_(k-1)| / duration`, V/s.
+    #[serde(with = "nan_as_null")]
+    pub chattering_v_per_s: [f64; 2],
+    /// Chattering index, `mean_k |u_k - u_(k-1)|`, V.
+    #[serde(with = "nan_as_null")]
+    pub chattering_index_v: [f64; 2],
+    /// Ticks at which the controller gave its safe output (non-finite or invalid input).
+    pub safe_output_ticks: u64,
+    /// Ticks at which the voltage was saturated (anti-windup active).
+    pub saturated_ticks: u64,
+    /// Wall time of the closed-loop simulation alone (no file output), s.
+    #[serde(with = "nan_as_null::scalar")]
+    pub wall_time_s: f64,
+    /// Simulated time / wall time.
+    #[serde(with = "nan_as_null::scalar")]
+    pub real_time_factor: f64,
+}
+
+/// Arrays of figures that are NaN when not defined: JSON has no NaN, so they are written as
+/// null (as serde_json does) and read back as NaN.
+pub mod nan_as_null {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    /// Writes NaN as null.
+    pub fn serialize<S: Serializer, const N: usize>(
+        values: &[f64; N],
+        serializer: S,
+    ) -> Result<S::Ok, S::Error> {
+        let options: [Option<f64>; N] = values.map(|v| (!v.is_nan()).then_some(v));
+        options.serialize(serializer)
+    }
+
+    /// Reads null as NaN.
+    pub fn deserialize<'de, D: Deserializer<'de>, const N: usize>(
+        deserializer: D,
+    ) -> Result<[f64; N], D::Error> {
+        let options = <Vec<Option<f64>>>::deserialize(deserializer)?;
+        let n = options.len();
+        let values: Vec<f64> = options.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect();
+        values
+            .try_into()
+            .map_err(|_| serde::de::Error::invalid_length(n, &"an array of the expected length"))
+    }
+
+    /// The same for one figure.
+    pub mod scalar {
+        use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+        /// Writes NaN (and an infinity, which JSON has not either) as null.
+        pub fn serialize<S: Serializer>(value: &f64, serializer: S) -> Result<S::Ok, S::Error> {
+            value.is_finite().then_some(*value).serialize(serializer)
+        }
+
+        /// Reads null as NaN.
+        pub fn deserialize<'de, D: Deserializer<'de>>(deserializer: D) -> Result<f64, D::Error> {
+            Ok(Option::<f64>::deserialize(deserializer)?.unwrap_or(f64::NAN))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn event(source: ProcessId, kind: EventKind, count: u64, value: [f64; 2]) -> Event {
+        Event::new(source, 7, 1_000, kind, 42, count, value)
+    }
+
+    fn round_trip(record: &EventRecord) -> EventRecord {
+        let line = serde_json::to_string(record).unwrap();
+        serde_json::from_str(&line).unwrap_or_else(|e| panic!("{line}: {e}"))
+    }
+
+    #[test]
+    fn every_kind_gets_named_fields_and_round_trips() {
+        let cases = [
+            (
+                event(
+                    ProcessId::Supervisor,
+                    EventKind::ProcessExited,
+                    9,
+                    [1.0, 2.5],
+                ),
+                EventDetail::ProcessExited {
+                    exit_code: None,
+                    signal: Some(9),
+                    ran_s: 2.5,
+                },
+            ),
+            (
+                event(
+                    ProcessId::Supervisor,
+                    EventKind::ProcessExited,
+                    143,
+                    [0.0, 1.0],
+                ),
+                EventDetail::ProcessExited {
+                    exit_code: Some(143),
+                    signal: None,
+                    ran_s: 1.0,
+                },
+            ),
+            (
+                event(
+                    ProcessId::Plant,
+                    EventKind::SafeStopEntered,
+                    41_000_000,
+                    [0.0; 2],
+                ),
+                EventDetail::SafeStopEntered {
+                    since_last_command_ns: 41_000_000,
+                    plant_stopping: false,
+                },
+            ),
+            (
+                event(ProcessId::Plant, EventKind::FaultInjected, 2, [50.0, 2e6]),
+                EventDetail::FaultInjected {
+                    fault_index: None,
+                    at_s: None,
+                    request: Some("Delay".into()),
+                    ticks: Some(50),
+                    delay_ns: Some(2_000_000),
+                    corruption: None,
+                },
+            ),
+            (
+                event(
+                    ProcessId::FaultInjector,
+                    EventKind::FaultInjected,
+                    3,
+                    [1.5, 0.0],
+                ),
+                EventDetail::FaultInjected {
+                    fault_index: Some(3),
+                    at_s: Some(1.5),
+                    request: None,
+                    ticks: None,
+                    delay_ns: None,
+                    corruption: None,
+                },
+            ),
+            (
+                event(
+                    ProcessId::Supervisor,
+                    EventKind::LastPublished,
+                    77,
+                    [12.0, 1.0],
+                ),
+                EventDetail::LastPublished {
+                    publisher: 77,
+                    last_seq: 12,
+                    topic: "sensor".into(),
+                },
+            ),
+            (
+                event(
+                    ProcessId::Controller,
+                    EventKind::SensorRecovered,
+                    0,
+                    [0.0; 2],
+                ),
+                EventDetail::SensorRecovered,
+            ),
+        ];
+        for (event, detail) in cases {
+            let record = EventRecord::of(&event.about(ProcessId::Controller));
+            assert_eq!(record.detail, detail);
+            assert_eq!(record.subject.as_deref(), Some("controller"));
+            assert_eq!(round_trip(&record), record);
+        }
+        let unknown = Event {
+            kind: 999,
+            ..event(ProcessId::Plant, EventKind::Overrun, 1, [2.0, 3.0])
+        };
+        let record = EventRecord::of(&unknown);
+        assert_eq!(record.kind(), "Unknown");
+        assert_eq!(round_trip(&record), record);
+    }
+
+    #[test]
+    fn a_line_names_its_kind_and_fields() {
+        let record = EventRecord::of(&event(
+            ProcessId::Controller,
+            EventKind::LateWakeup,
+            37_000_000,
+            [0.0; 2],
+        ));
+        let line = serde_json::to_value(&record).unwrap();
+        assert_eq!(line["kind"], "LateWakeup");
+        assert_eq!(line["late_ns"], 37_000_000);
+        assert_eq!(line["source"], "controller");
+        assert!(line.get("subject").is_none());
+        assert!(record.is("controller", "LateWakeup"));
+    }
+
+    #[test]
+    fn undefined_figures_are_null_in_the_file_and_nan_in_memory() {
+        #[derive(Serialize, Deserialize)]
+        struct Figures {
+            #[serde(with = "nan_as_null")]
+            iae: [f64; 2],
+        }
+        let text = serde_json::to_string(&Figures {
+            iae: [f64::NAN, 1.5],
+        })
+        .unwrap();
+        assert_eq!(text, r#"{"iae":[null,1.5]}"#);
+        let back: Figures = serde_json::from_str(&text).unwrap();
+        assert!(back.iae[0].is_nan() && back.iae[1] == 1.5);
+        assert!(serde_json::from_str::<Figures>(r#"{"iae":[1.0]}"#).is_err());
+    }
+}

@@ -561,3 +561,197 @@ fn sensor_loop(
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use wmr_shared_types::{Corruption, Event};
+
+    type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<ipc::Service, T, ()>;
+
+    /// The controller's loop on a test instance of its own, with a plant's sensor outbox and
+    /// subscribers to what the controller publishes.
+    struct Rig {
+        setup: ProcessSetup,
+        lp: Loop,
+        sensor_topic: wmr_runtime::ipc::SensorTopic,
+        commands_in: Subscriber<ActuatorCommand>,
+        telemetry_in: Subscriber<ControllerTelemetry>,
+        events_in: Subscriber<wmr_shared_types::Event>,
+        _sensor_ready: SensorReady,
+        _node: Node<ipc::Service>,
+        _run_dir: tempfile::TempDir,
+        _cleanup: wmr_runtime::ipc::SegmentCleanup,
+    }
+
+    impl Rig {
+        fn new(name: &str) -> Self {
+            let run_dir = tempfile::tempdir().expect("run dir");
+            let instance = format!("controller-lib-{name}-{}", std::process::id());
+            let args = Args::parse_from([
+                "wmr-controller",
+                "--instance",
+                &instance,
+                "--run-dir",
+                &run_dir.path().display().to_string(),
+            ]);
+            let setup = args.common.resolve().expect("default scenario");
+            let node = setup.instance.node("controller-test").expect("node");
+            let (instance, qos) = (&setup.instance, setup.qos);
+            let sensor_topic = open_topic(&node, instance, Topic::Sensor, qos).expect("sensor");
+            fn subscriber<T: core::fmt::Debug + Copy + ZeroCopySend + 'static>(
+                node: &Node<ipc::Service>,
+                setup: &ProcessSetup,
+                topic: Topic,
+            ) -> Subscriber<T> {
+                open_topic(node, &setup.instance, topic, setup.qos)
+                    .expect("topic")
+                    .subscriber_builder()
+                    .buffer_size(16)
+                    .create()
+                    .expect("subscriber")
+            }
+            let commands_in = subscriber(&node, &setup, Topic::Command);
+            let telemetry_in = subscriber(&node, &setup, Topic::Telemetry);
+            let events_in = subscriber(&node, &setup, Topic::Events);
+            let requests = RequestHandler::new(&node, instance, qos, ProcessId::Controller, false)
+                .expect("requests");
+            let (ports, sensor_ready) = open_ports(&setup, &node).expect("ports");
+            let controller = setup.scenario.build_controller().expect("controller");
+            let sensor_watchdog =
+                SensorWatchdog::new(&setup.scenario.controller.sensor_watchdog).expect("watchdog");
+            let lp = Loop {
+                ports,
+                requests,
+                stats: None,
+                controller,
+                sensor_watchdog,
+                detect_stale: false,
+                telemetry: ControllerTelemetry::default(),
+                header_refused: false,
+                resync_pending: true,
+                first_step_flags: 0,
+                last_tick: None,
+                clock: IterationClock::new(setup.period_ns()),
+                stale_wakeups: 0,
+                realign: false,
+            };
+            let cleanup = wmr_runtime::ipc::SegmentCleanup(setup.instance.clone());
+            Self {
+                setup,
+                lp,
+                sensor_topic,
+                commands_in,
+                telemetry_in,
+                events_in,
+                _sensor_ready: sensor_ready,
+                _node: node,
+                _run_dir: run_dir,
+                _cleanup: cleanup,
+            }
+        }
+
+        fn plant(&self) -> Outbox<SensorSample> {
+            Outbox::new(
+                &self.sensor_topic,
+                &self.setup.instance,
+                Topic::Sensor,
+                ProcessId::Plant,
+            )
+            .expect("sensor publisher")
+        }
+
+        /// Publishes a sample of `tick` and lets the loop handle what it takes.
+        fn step(&mut self, plant: &mut Outbox<SensorSample>, tick: u64, c: Option<Corruption>) {
+            plant.send(monotonic_ns(), c, |s| s.tick = tick, |_, _| {});
+            let (sample, received) = self.lp.newest_sample().expect("a sample");
+            self.lp.handle(&sample, received, received, 0);
+        }
+
+        fn commands(&self) -> Vec<ActuatorCommand> {
+            std::iter::from_fn(|| self.commands_in.receive().ok().flatten().map(|s| *s)).collect()
+        }
+
+        fn events(&self) -> Vec<Event> {
+            std::iter::from_fn(|| self.events_in.receive().ok().flatten().map(|e| *e)).collect()
+        }
+    }
+
+    #[test]
+    fn each_sample_gets_one_command_and_one_telemetry_record_with_the_same_sequence() {
+        let mut rig = Rig::new("step");
+        let mut plant = rig.plant();
+        for tick in 0..3 {
+            rig.step(&mut plant, tick, None);
+        }
+        let commands = rig.commands();
+        assert_eq!(
+            commands.iter().map(|c| c.tick).collect::<Vec<_>>(),
+            [0, 1, 2]
+        );
+        assert_eq!(
+            commands.iter().map(|c| c.header.seq).collect::<Vec<_>>(),
+            [1, 2, 3]
+        );
+        assert_eq!(commands[2].sensor_seq, 3, "answers the sample it used");
+        assert!(
+            commands
+                .iter()
+                .all(|c| c.mode & controller_flags::SAFE_OUTPUT == 0)
+        );
+        let telemetry: Vec<_> =
+            std::iter::from_fn(|| rig.telemetry_in.receive().ok().flatten().map(|t| *t)).collect();
+        assert_eq!(
+            telemetry.iter().map(|t| t.header.seq).collect::<Vec<_>>(),
+            [1, 2, 3]
+        );
+        assert_eq!(rig.lp.last_tick, Some(2));
+    }
+
+    #[test]
+    fn a_sample_with_a_garbage_header_gets_the_safe_output_and_moves_nothing() {
+        let mut rig = Rig::new("garbage");
+        let mut plant = rig.plant();
+        rig.step(&mut plant, 0, None);
+        rig.step(&mut plant, 1, None);
+        rig.step(&mut plant, 500, Some(Corruption::SequenceBackwards));
+        let commands = rig.commands();
+        let last = commands.last().expect("commands");
+        assert_ne!(last.mode & controller_flags::SAFE_OUTPUT, 0);
+        assert_ne!(last.mode & controller_flags::SENSOR_BAD_HEADER, 0);
+        assert_eq!(last.voltage_v, [0.0; 2]);
+        assert_eq!(rig.lp.last_tick, Some(1), "not even its tick is used");
+        let faults: Vec<_> = rig
+            .events()
+            .into_iter()
+            .filter(|e| e.kind == EventKind::SensorFault as u32)
+            .collect();
+        assert_eq!(faults.len(), 1);
+        assert_eq!(
+            faults[0].count,
+            u64::from(controller_flags::SENSOR_BAD_HEADER)
+        );
+    }
+
+    #[test]
+    fn a_new_plant_at_another_tick_re_synchronises_the_reference() {
+        let mut rig = Rig::new("resync");
+        let mut first = rig.plant();
+        rig.step(&mut first, 0, None);
+        rig.step(&mut first, 1, None);
+        drop(first);
+        let mut restarted = rig.plant();
+        rig.step(&mut restarted, 4000, None);
+        let resynced: Vec<_> = rig
+            .events()
+            .into_iter()
+            .filter(|e| e.kind == EventKind::ControllerResynced as u32)
+            .collect();
+        assert_eq!(resynced.len(), 1, "{resynced:?}");
+        assert_eq!(resynced[0].count, 4000);
+        let last = *rig.commands().last().expect("commands");
+        assert_eq!(last.tick, 4000);
+        assert_ne!(last.mode & controller_flags::RESYNCED, 0);
+        assert_eq!(rig.lp.last_tick, Some(4000));
+    }
+}

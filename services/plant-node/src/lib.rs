@@ -523,3 +523,166 @@ fn lockstep_loop(
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use wmr_runtime::header_check::refusal;
+    use wmr_shared_types::{Corruption, Event};
+
+    type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<ipc::Service, T, ()>;
+
+    /// The plant's loop on a test instance of its own, with a controller's command outbox and
+    /// subscribers to what the plant publishes.
+    struct Rig {
+        setup: ProcessSetup,
+        lp: PlantLoop,
+        commands: Outbox<ActuatorCommand>,
+        sensor_in: Subscriber<SensorSample>,
+        events_in: Subscriber<Event>,
+        _factories: Factories,
+        _node: Node<ipc::Service>,
+        _run_dir: tempfile::TempDir,
+        _cleanup: wmr_runtime::ipc::SegmentCleanup,
+    }
+
+    impl Rig {
+        fn new(name: &str) -> Self {
+            let run_dir = tempfile::tempdir().expect("run dir");
+            let instance = format!("plant-lib-{name}-{}", std::process::id());
+            let args = Args::parse_from([
+                "wmr-plant",
+                "--instance",
+                &instance,
+                "--run-dir",
+                &run_dir.path().display().to_string(),
+            ]);
+            let setup = args.common.resolve().expect("default scenario");
+            let node = setup.instance.node("plant-test").expect("node");
+            let (ports, factories) = open_ports(&setup, &node).expect("ports");
+            let commands = Outbox::new(
+                &factories.command,
+                &setup.instance,
+                Topic::Command,
+                ProcessId::Controller,
+            )
+            .expect("command publisher");
+            let sensor_in = factories
+                .sensor
+                .subscriber_builder()
+                .buffer_size(16)
+                .create()
+                .expect("sensor subscriber");
+            let events_in = factories
+                .events
+                .subscriber_builder()
+                .buffer_size(16)
+                .create()
+                .expect("events subscriber");
+            let lp = PlantLoop::new(ports, setup.period_ns(), 0);
+            let cleanup = wmr_runtime::ipc::SegmentCleanup(setup.instance.clone());
+            Self {
+                setup,
+                lp,
+                commands,
+                sensor_in,
+                events_in,
+                _factories: factories,
+                _node: node,
+                _run_dir: run_dir,
+                _cleanup: cleanup,
+            }
+        }
+
+        fn command(&mut self, tick: u64, voltage_v: [f64; 2]) {
+            self.commands.send(
+                monotonic_ns(),
+                None,
+                |c| {
+                    c.tick = tick;
+                    c.voltage_v = voltage_v;
+                },
+                |_, _| {},
+            );
+        }
+
+        fn samples(&self) -> Vec<SensorSample> {
+            std::iter::from_fn(|| self.sensor_in.receive().ok().flatten().map(|s| *s)).collect()
+        }
+
+        fn events(&self) -> Vec<Event> {
+            std::iter::from_fn(|| self.events_in.receive().ok().flatten().map(|e| *e)).collect()
+        }
+    }
+
+    #[test]
+    fn a_refused_command_is_not_applied_flagged_once_and_reported_once_per_episode() {
+        let mut rig = Rig::new("refused");
+        let watchdog = rig.setup.scenario.plant.watchdog;
+        let plant = rig.setup.scenario.build_plant().expect("plant");
+        rig.command(0, [1.0, -1.0]);
+        let taken = rig
+            .lp
+            .take_newest_command(&watchdog, 0)
+            .expect("a good command");
+        assert_eq!(taken.voltage_v, [1.0, -1.0]);
+        assert_eq!(rig.lp.held_voltage, [1.0, -1.0]);
+        // Two absurd commands: refused, the held voltage stays, one report for the episode.
+        rig.command(1, [f64::NAN, 0.0]);
+        assert!(rig.lp.take_newest_command(&watchdog, 1).is_none());
+        rig.command(2, [1e6, 0.0]);
+        assert!(rig.lp.take_newest_command(&watchdog, 2).is_none());
+        assert_eq!(rig.lp.held_voltage, [1.0, -1.0]);
+        let refused: Vec<_> = rig
+            .events()
+            .into_iter()
+            .filter(|e| e.kind == EventKind::InputRefused as u32)
+            .collect();
+        assert_eq!(refused.len(), 1, "{refused:?}");
+        assert_eq!(refused[0].value[0], f64::from(refusal::IMPLAUSIBLE_VALUE));
+        assert_eq!(refused[0].tick, 1);
+        // The next sample says so, the one after does not.
+        rig.lp.publish(&plant, LoopTiming::default(), None);
+        rig.lp.publish(&plant, LoopTiming::default(), None);
+        let samples = rig.samples();
+        assert_eq!(samples.len(), 2);
+        assert_ne!(samples[0].flags & sensor_flags::COMMAND_REFUSED, 0);
+        assert_eq!(samples[1].flags & sensor_flags::COMMAND_REFUSED, 0);
+        assert_eq!(
+            samples[0].command_seq, 1,
+            "the last fresh command's sequence"
+        );
+        assert_eq!(samples[1].header.seq, samples[0].header.seq + 1);
+    }
+
+    #[test]
+    fn an_injected_corruption_is_flagged_and_a_stop_is_a_safe_stop_with_zero_volts() {
+        let mut rig = Rig::new("stop");
+        let plant = rig.setup.scenario.build_plant().expect("plant");
+        let mut watchdog = CommandWatchdog::new(
+            &rig.setup.scenario.plant.watchdog,
+            rig.setup.scenario.timing.period_s,
+            0,
+        )
+        .expect("watchdog");
+        rig.lp.applied.voltage_v = [3.0, 3.0];
+        rig.lp
+            .publish(&plant, LoopTiming::default(), Some(Corruption::NotANumber));
+        rig.lp.stop_safely(&plant, &mut watchdog);
+        let samples = rig.samples();
+        assert_eq!(samples.len(), 2);
+        assert_ne!(samples[0].flags & sensor_flags::FAULT_INJECTED, 0);
+        assert!(samples[0].pose.iter().all(|v| v.is_nan()));
+        let last = samples[1];
+        assert_ne!(last.flags & sensor_flags::SAFE_STOP, 0);
+        assert_eq!(last.flags & sensor_flags::FAULT_INJECTED, 0);
+        assert_eq!(last.applied_voltage_v, [0.0; 2]);
+        assert!(last.pose.iter().all(|v| v.is_finite()));
+        let events = rig.events();
+        let entered = events
+            .iter()
+            .find(|e| e.kind == EventKind::SafeStopEntered as u32)
+            .expect("SafeStopEntered");
+        assert_eq!(entered.value[0], 1.0, "entered because the plant stops");
+    }
+}

@@ -382,6 +382,18 @@ pub struct NodeCounts {
     pub dead: usize,
 }
 
+/// Removes an instance's node-counter segment when dropped, if no node of the instance is alive
+/// by then ([`Instance::remove_segment_if_unused`]): for tests and tools that create an instance
+/// of their own. Declare it after the nodes and ports it must outlive (fields drop in order).
+#[derive(Debug)]
+pub struct SegmentCleanup(pub Instance);
+
+impl Drop for SegmentCleanup {
+    fn drop(&mut self) {
+        let _ = self.0.remove_segment_if_unused();
+    }
+}
+
 /// The publish-subscribe topics of a stack.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Topic {

@@ -452,6 +452,7 @@ mod tests {
         node: Node<ipc::Service>,
         sensor: SensorTopic,
         qos: TopicQos,
+        _cleanup: crate::ipc::SegmentCleanup,
     }
 
     impl Bench {
@@ -465,6 +466,7 @@ mod tests {
             let sensor = open_topic::<SensorSample>(&node, &instance, Topic::Sensor, qos)
                 .expect("sensor topic");
             Self {
+                _cleanup: crate::ipc::SegmentCleanup(instance.clone()),
                 instance,
                 node,
                 sensor,
@@ -484,12 +486,6 @@ mod tests {
 
         fn inbox(&self) -> Inbox<SensorSample> {
             Inbox::new(&self.sensor, &self.instance, Topic::Sensor, 8).expect("subscriber")
-        }
-    }
-
-    impl Drop for Bench {
-        fn drop(&mut self) {
-            let _ = self.instance.remove_segment_if_unused();
         }
     }
 

@@ -565,6 +565,7 @@ fn sensor_loop(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use wmr_runtime::testing::{TestInstance, drain};
     use wmr_shared_types::{Corruption, Event};
 
     type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<ipc::Service, T, ()>;
@@ -572,51 +573,39 @@ mod tests {
     /// The controller's loop on a test instance of its own, with a plant's sensor outbox and
     /// subscribers to what the controller publishes.
     struct Rig {
-        setup: ProcessSetup,
         lp: Loop,
         sensor_topic: wmr_runtime::ipc::SensorTopic,
         commands_in: Subscriber<ActuatorCommand>,
         telemetry_in: Subscriber<ControllerTelemetry>,
-        events_in: Subscriber<wmr_shared_types::Event>,
+        events_in: Subscriber<Event>,
         _sensor_ready: SensorReady,
-        _node: Node<ipc::Service>,
-        _run_dir: tempfile::TempDir,
-        _cleanup: wmr_runtime::ipc::SegmentCleanup,
+        test: TestInstance,
+    }
+
+    fn subscriber<T: core::fmt::Debug + Copy + ZeroCopySend + 'static>(
+        test: &TestInstance,
+        topic: Topic,
+    ) -> Subscriber<T> {
+        open_topic(&test.node, &test.setup.instance, topic, test.setup.qos)
+            .expect("topic")
+            .subscriber_builder()
+            .buffer_size(16)
+            .create()
+            .expect("subscriber")
     }
 
     impl Rig {
-        fn new(name: &str) -> Self {
-            let run_dir = tempfile::tempdir().expect("run dir");
-            let instance = format!("controller-lib-{name}-{}", std::process::id());
-            let args = Args::parse_from([
-                "wmr-controller",
-                "--instance",
-                &instance,
-                "--run-dir",
-                &run_dir.path().display().to_string(),
-            ]);
-            let setup = args.common.resolve().expect("default scenario");
-            let node = setup.instance.node("controller-test").expect("node");
+        fn new(label: &str) -> Self {
+            let test = TestInstance::new(label);
+            let (setup, node) = (&test.setup, &test.node);
             let (instance, qos) = (&setup.instance, setup.qos);
-            let sensor_topic = open_topic(&node, instance, Topic::Sensor, qos).expect("sensor");
-            fn subscriber<T: core::fmt::Debug + Copy + ZeroCopySend + 'static>(
-                node: &Node<ipc::Service>,
-                setup: &ProcessSetup,
-                topic: Topic,
-            ) -> Subscriber<T> {
-                open_topic(node, &setup.instance, topic, setup.qos)
-                    .expect("topic")
-                    .subscriber_builder()
-                    .buffer_size(16)
-                    .create()
-                    .expect("subscriber")
-            }
-            let commands_in = subscriber(&node, &setup, Topic::Command);
-            let telemetry_in = subscriber(&node, &setup, Topic::Telemetry);
-            let events_in = subscriber(&node, &setup, Topic::Events);
-            let requests = RequestHandler::new(&node, instance, qos, ProcessId::Controller, false)
+            let sensor_topic = open_topic(node, instance, Topic::Sensor, qos).expect("sensor");
+            let commands_in = subscriber(&test, Topic::Command);
+            let telemetry_in = subscriber(&test, Topic::Telemetry);
+            let events_in = subscriber(&test, Topic::Events);
+            let requests = RequestHandler::new(node, instance, qos, ProcessId::Controller, false)
                 .expect("requests");
-            let (ports, sensor_ready) = open_ports(&setup, &node).expect("ports");
+            let (ports, sensor_ready) = open_ports(setup, node).expect("ports");
             let controller = setup.scenario.build_controller().expect("controller");
             let sensor_watchdog =
                 SensorWatchdog::new(&setup.scenario.controller.sensor_watchdog).expect("watchdog");
@@ -636,25 +625,21 @@ mod tests {
                 stale_wakeups: 0,
                 realign: false,
             };
-            let cleanup = wmr_runtime::ipc::SegmentCleanup(setup.instance.clone());
             Self {
-                setup,
                 lp,
                 sensor_topic,
                 commands_in,
                 telemetry_in,
                 events_in,
                 _sensor_ready: sensor_ready,
-                _node: node,
-                _run_dir: run_dir,
-                _cleanup: cleanup,
+                test,
             }
         }
 
         fn plant(&self) -> Outbox<SensorSample> {
             Outbox::new(
                 &self.sensor_topic,
-                &self.setup.instance,
+                &self.test.setup.instance,
                 Topic::Sensor,
                 ProcessId::Plant,
             )
@@ -667,24 +652,16 @@ mod tests {
             let (sample, received) = self.lp.newest_sample().expect("a sample");
             self.lp.handle(&sample, received, received, 0);
         }
-
-        fn commands(&self) -> Vec<ActuatorCommand> {
-            std::iter::from_fn(|| self.commands_in.receive().ok().flatten().map(|s| *s)).collect()
-        }
-
-        fn events(&self) -> Vec<Event> {
-            std::iter::from_fn(|| self.events_in.receive().ok().flatten().map(|e| *e)).collect()
-        }
     }
 
     #[test]
     fn each_sample_gets_one_command_and_one_telemetry_record_with_the_same_sequence() {
-        let mut rig = Rig::new("step");
+        let mut rig = Rig::new("ctl-step");
         let mut plant = rig.plant();
         for tick in 0..3 {
             rig.step(&mut plant, tick, None);
         }
-        let commands = rig.commands();
+        let commands = drain(&rig.commands_in);
         assert_eq!(
             commands.iter().map(|c| c.tick).collect::<Vec<_>>(),
             [0, 1, 2]
@@ -710,19 +687,18 @@ mod tests {
 
     #[test]
     fn a_sample_with_a_garbage_header_gets_the_safe_output_and_moves_nothing() {
-        let mut rig = Rig::new("garbage");
+        let mut rig = Rig::new("ctl-garbage");
         let mut plant = rig.plant();
         rig.step(&mut plant, 0, None);
         rig.step(&mut plant, 1, None);
         rig.step(&mut plant, 500, Some(Corruption::SequenceBackwards));
-        let commands = rig.commands();
+        let commands = drain(&rig.commands_in);
         let last = commands.last().expect("commands");
         assert_ne!(last.mode & controller_flags::SAFE_OUTPUT, 0);
         assert_ne!(last.mode & controller_flags::SENSOR_BAD_HEADER, 0);
         assert_eq!(last.voltage_v, [0.0; 2]);
         assert_eq!(rig.lp.last_tick, Some(1), "not even its tick is used");
-        let faults: Vec<_> = rig
-            .events()
+        let faults: Vec<_> = drain(&rig.events_in)
             .into_iter()
             .filter(|e| e.kind == EventKind::SensorFault as u32)
             .collect();
@@ -735,21 +711,20 @@ mod tests {
 
     #[test]
     fn a_new_plant_at_another_tick_re_synchronises_the_reference() {
-        let mut rig = Rig::new("resync");
+        let mut rig = Rig::new("ctl-resync");
         let mut first = rig.plant();
         rig.step(&mut first, 0, None);
         rig.step(&mut first, 1, None);
         drop(first);
         let mut restarted = rig.plant();
         rig.step(&mut restarted, 4000, None);
-        let resynced: Vec<_> = rig
-            .events()
+        let resynced: Vec<_> = drain(&rig.events_in)
             .into_iter()
             .filter(|e| e.kind == EventKind::ControllerResynced as u32)
             .collect();
         assert_eq!(resynced.len(), 1, "{resynced:?}");
         assert_eq!(resynced[0].count, 4000);
-        let last = *rig.commands().last().expect("commands");
+        let last = *drain(&rig.commands_in).last().expect("commands");
         assert_eq!(last.tick, 4000);
         assert_ne!(last.mode & controller_flags::RESYNCED, 0);
         assert_eq!(rig.lp.last_tick, Some(4000));

@@ -528,6 +528,7 @@ fn lockstep_loop(
 mod tests {
     use super::*;
     use wmr_runtime::header_check::refusal;
+    use wmr_runtime::testing::{TestInstance, drain};
     use wmr_shared_types::{Corruption, Event};
 
     type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<ipc::Service, T, ()>;
@@ -535,31 +536,19 @@ mod tests {
     /// The plant's loop on a test instance of its own, with a controller's command outbox and
     /// subscribers to what the plant publishes.
     struct Rig {
-        setup: ProcessSetup,
         lp: PlantLoop,
         commands: Outbox<ActuatorCommand>,
         sensor_in: Subscriber<SensorSample>,
         events_in: Subscriber<Event>,
         _factories: Factories,
-        _node: Node<ipc::Service>,
-        _run_dir: tempfile::TempDir,
-        _cleanup: wmr_runtime::ipc::SegmentCleanup,
+        test: TestInstance,
     }
 
     impl Rig {
-        fn new(name: &str) -> Self {
-            let run_dir = tempfile::tempdir().expect("run dir");
-            let instance = format!("plant-lib-{name}-{}", std::process::id());
-            let args = Args::parse_from([
-                "wmr-plant",
-                "--instance",
-                &instance,
-                "--run-dir",
-                &run_dir.path().display().to_string(),
-            ]);
-            let setup = args.common.resolve().expect("default scenario");
-            let node = setup.instance.node("plant-test").expect("node");
-            let (ports, factories) = open_ports(&setup, &node).expect("ports");
+        fn new(label: &str) -> Self {
+            let test = TestInstance::new(label);
+            let (setup, node) = (&test.setup, &test.node);
+            let (ports, factories) = open_ports(setup, node).expect("ports");
             let commands = Outbox::new(
                 &factories.command,
                 &setup.instance,
@@ -580,18 +569,18 @@ mod tests {
                 .create()
                 .expect("events subscriber");
             let lp = PlantLoop::new(ports, setup.period_ns(), 0);
-            let cleanup = wmr_runtime::ipc::SegmentCleanup(setup.instance.clone());
             Self {
-                setup,
                 lp,
                 commands,
                 sensor_in,
                 events_in,
                 _factories: factories,
-                _node: node,
-                _run_dir: run_dir,
-                _cleanup: cleanup,
+                test,
             }
+        }
+
+        fn scenario(&self) -> &wmr_config::Scenario {
+            &self.test.setup.scenario
         }
 
         fn command(&mut self, tick: u64, voltage_v: [f64; 2]) {
@@ -605,21 +594,13 @@ mod tests {
                 |_, _| {},
             );
         }
-
-        fn samples(&self) -> Vec<SensorSample> {
-            std::iter::from_fn(|| self.sensor_in.receive().ok().flatten().map(|s| *s)).collect()
-        }
-
-        fn events(&self) -> Vec<Event> {
-            std::iter::from_fn(|| self.events_in.receive().ok().flatten().map(|e| *e)).collect()
-        }
     }
 
     #[test]
     fn a_refused_command_is_not_applied_flagged_once_and_reported_once_per_episode() {
-        let mut rig = Rig::new("refused");
-        let watchdog = rig.setup.scenario.plant.watchdog;
-        let plant = rig.setup.scenario.build_plant().expect("plant");
+        let mut rig = Rig::new("plant-refused");
+        let watchdog = rig.scenario().plant.watchdog;
+        let plant = rig.scenario().build_plant().expect("plant");
         rig.command(0, [1.0, -1.0]);
         let taken = rig
             .lp
@@ -633,8 +614,7 @@ mod tests {
         rig.command(2, [1e6, 0.0]);
         assert!(rig.lp.take_newest_command(&watchdog, 2).is_none());
         assert_eq!(rig.lp.held_voltage, [1.0, -1.0]);
-        let refused: Vec<_> = rig
-            .events()
+        let refused: Vec<_> = drain(&rig.events_in)
             .into_iter()
             .filter(|e| e.kind == EventKind::InputRefused as u32)
             .collect();
@@ -644,7 +624,7 @@ mod tests {
         // The next sample says so, the one after does not.
         rig.lp.publish(&plant, LoopTiming::default(), None);
         rig.lp.publish(&plant, LoopTiming::default(), None);
-        let samples = rig.samples();
+        let samples = drain(&rig.sensor_in);
         assert_eq!(samples.len(), 2);
         assert_ne!(samples[0].flags & sensor_flags::COMMAND_REFUSED, 0);
         assert_eq!(samples[1].flags & sensor_flags::COMMAND_REFUSED, 0);
@@ -657,11 +637,11 @@ mod tests {
 
     #[test]
     fn an_injected_corruption_is_flagged_and_a_stop_is_a_safe_stop_with_zero_volts() {
-        let mut rig = Rig::new("stop");
-        let plant = rig.setup.scenario.build_plant().expect("plant");
+        let mut rig = Rig::new("plant-stop");
+        let plant = rig.scenario().build_plant().expect("plant");
         let mut watchdog = CommandWatchdog::new(
-            &rig.setup.scenario.plant.watchdog,
-            rig.setup.scenario.timing.period_s,
+            &rig.scenario().plant.watchdog,
+            rig.scenario().timing.period_s,
             0,
         )
         .expect("watchdog");
@@ -669,7 +649,7 @@ mod tests {
         rig.lp
             .publish(&plant, LoopTiming::default(), Some(Corruption::NotANumber));
         rig.lp.stop_safely(&plant, &mut watchdog);
-        let samples = rig.samples();
+        let samples = drain(&rig.sensor_in);
         assert_eq!(samples.len(), 2);
         assert_ne!(samples[0].flags & sensor_flags::FAULT_INJECTED, 0);
         assert!(samples[0].pose.iter().all(|v| v.is_nan()));
@@ -678,7 +658,7 @@ mod tests {
         assert_eq!(last.flags & sensor_flags::FAULT_INJECTED, 0);
         assert_eq!(last.applied_voltage_v, [0.0; 2]);
         assert!(last.pose.iter().all(|v| v.is_finite()));
-        let events = rig.events();
+        let events = drain(&rig.events_in);
         let entered = events
             .iter()
             .find(|e| e.kind == EventKind::SafeStopEntered as u32)

@@ -15,6 +15,7 @@ pub mod requests;
 pub mod restart;
 pub mod rt;
 pub mod stats;
+pub mod testing;
 
 use std::path::PathBuf;
 use std::sync::Arc;

@@ -444,40 +444,32 @@ pub fn listener(
 mod tests {
     use super::*;
     use crate::ipc::SensorTopic;
+    use crate::testing::{TestInstance, drain};
     use wmr_shared_types::SensorSample;
 
-    /// A test instance of its own, with a node and the sensor and events topics.
+    /// A test instance of its own with the sensor topic open.
     struct Bench {
-        instance: Instance,
-        node: Node<ipc::Service>,
         sensor: SensorTopic,
-        qos: TopicQos,
-        _cleanup: crate::ipc::SegmentCleanup,
+        test: TestInstance,
     }
 
     impl Bench {
-        fn new(name: &str) -> Self {
-            let instance =
-                Instance::new(&format!("kit-{name}-{}", std::process::id())).expect("name");
-            let node = instance.node("test").expect("node");
-            let qos = TopicQos {
-                logger_buffer_samples: 64,
-            };
-            let sensor = open_topic::<SensorSample>(&node, &instance, Topic::Sensor, qos)
-                .expect("sensor topic");
-            Self {
-                _cleanup: crate::ipc::SegmentCleanup(instance.clone()),
-                instance,
-                node,
-                sensor,
-                qos,
-            }
+        fn new(label: &str) -> Self {
+            let test = TestInstance::new(&format!("kit-{label}"));
+            let sensor = open_topic::<SensorSample>(
+                &test.node,
+                &test.setup.instance,
+                Topic::Sensor,
+                test.setup.qos,
+            )
+            .expect("sensor topic");
+            Self { sensor, test }
         }
 
         fn outbox(&self) -> Outbox<SensorSample> {
             Outbox::new(
                 &self.sensor,
-                &self.instance,
+                &self.test.setup.instance,
                 Topic::Sensor,
                 ProcessId::Plant,
             )
@@ -485,7 +477,8 @@ mod tests {
         }
 
         fn inbox(&self) -> Inbox<SensorSample> {
-            Inbox::new(&self.sensor, &self.instance, Topic::Sensor, 8).expect("subscriber")
+            Inbox::new(&self.sensor, &self.test.setup.instance, Topic::Sensor, 8)
+                .expect("subscriber")
         }
     }
 
@@ -597,15 +590,15 @@ mod tests {
     #[test]
     fn the_iteration_clock_counts_misses_and_reports_overrun_episodes() {
         let bench = Bench::new("clock");
-        let events_topic =
-            open_topic::<Event>(&bench.node, &bench.instance, Topic::Events, bench.qos)
-                .expect("events topic");
+        let (node, instance) = (&bench.test.node, &bench.test.setup.instance);
+        let events_topic = open_topic::<Event>(node, instance, Topic::Events, bench.test.setup.qos)
+            .expect("events topic");
         let events_in = events_topic
             .subscriber_builder()
             .buffer_size(16)
             .create()
             .expect("events subscriber");
-        let mut events = EventSink::on(&events_topic, &bench.instance, ProcessId::Controller)
+        let mut events = EventSink::on(&events_topic, instance, ProcessId::Controller)
             .expect("events publisher");
         let period_ns = 1_000_000;
         let mut clock = IterationClock::new(period_ns);
@@ -640,10 +633,7 @@ mod tests {
         // One still open at the end is reported by `finish`.
         clock.record_work(30, 5 * period_ns, &mut events);
         clock.finish(&mut events);
-        let mut received = Vec::new();
-        while let Ok(Some(event)) = events_in.receive() {
-            received.push(*event);
-        }
+        let received = drain(&events_in);
         let kinds: Vec<_> = received
             .iter()
             .map(|e| (EventKind::from_raw(e.kind), e.tick, e.count, e.value[0]))

@@ -25,7 +25,7 @@ use wmr_runtime::restart::PlantResume;
 use wmr_runtime::{ProcessSetup, Shutdown, Topic, open_topic};
 use wmr_shared_types::{
     AccountedTopic, ActuatorCommand, ControllerTelemetry, Event, EventKind, HistogramSnapshot,
-    ProcessId as Pid, SensorSample, controller_state_flags, publisher_key, sensor_flags,
+    Message, ProcessId as Pid, SensorSample, controller_state_flags, publisher_key, sensor_flags,
 };
 
 /// The restart decision for one process (pure; unit-tested).
@@ -395,6 +395,22 @@ struct Watch {
     last_published: BTreeMap<(u32, u32), (u128, u64)>,
 }
 
+/// Takes every pending sample of `subscriber`, telling `seen` its topic, source, publisher and
+/// sequence number, and handing it to `each`.
+fn drain_accounted<T: Message + ZeroCopySend>(
+    subscriber: &Subscriber<T>,
+    topic: AccountedTopic,
+    seen: &mut impl FnMut(AccountedTopic, u32, u128, u64),
+    mut each: impl FnMut(&T),
+) {
+    while let Ok(Some(sample)) = subscriber.receive() {
+        let publisher = sample.header().publisher_id().value();
+        let header = *Message::header(&*sample);
+        seen(topic, header.source, publisher, header.seq);
+        each(&sample);
+    }
+}
+
 /// What arrived in one [`Watch::drain`].
 #[derive(Debug, Clone, Copy, Default)]
 struct Arrived {
@@ -405,71 +421,45 @@ struct Arrived {
 impl Watch {
     fn drain(&mut self) -> Arrived {
         let mut arrived = Arrived::default();
+        let last_published = &mut self.last_published;
         let mut seen = |topic: AccountedTopic, source: u32, publisher: u128, seq: u64| {
-            let entry = self
-                .last_published
+            let entry = last_published
                 .entry((topic as u32, source))
                 .or_insert((publisher, 0));
             if entry.0 != publisher || seq > entry.1 {
                 *entry = (publisher, seq);
             }
         };
-        while let Ok(Some(c)) = self.command.receive() {
-            let publisher = c.header().publisher_id().value();
-            seen(
-                AccountedTopic::Command,
-                c.header.source,
-                publisher,
-                c.header.seq,
-            );
-        }
-        while let Ok(Some(e)) = self.child_events.receive() {
-            let publisher = e.header().publisher_id().value();
-            seen(
-                AccountedTopic::Events,
-                e.header.source,
-                publisher,
-                e.header.seq,
-            );
-        }
-        while let Ok(Some(h)) = self.histograms.receive() {
-            let publisher = h.header().publisher_id().value();
-            seen(
-                AccountedTopic::Histograms,
-                h.header.source,
-                publisher,
-                h.header.seq,
-            );
-        }
-        while let Ok(Some(t)) = self.telemetry.receive() {
-            let publisher = t.header().publisher_id().value();
-            seen(
-                AccountedTopic::Telemetry,
-                t.header.source,
-                publisher,
-                t.header.seq,
-            );
+        drain_accounted(&self.command, AccountedTopic::Command, &mut seen, |_| {});
+        drain_accounted(
+            &self.child_events,
+            AccountedTopic::Events,
+            &mut seen,
+            |_| {},
+        );
+        drain_accounted(
+            &self.histograms,
+            AccountedTopic::Histograms,
+            &mut seen,
+            |_| {},
+        );
+        let last_telemetry = &mut self.last_telemetry;
+        drain_accounted(&self.telemetry, AccountedTopic::Telemetry, &mut seen, |t| {
             arrived.telemetry = true;
             if t.header.has_current_layout() && t.state.flags & controller_state_flags::VALID != 0 {
-                self.last_telemetry = Some(*t);
+                *last_telemetry = Some(*t);
             }
-        }
-        while let Ok(Some(s)) = self.sensor.receive() {
-            let publisher = s.header().publisher_id().value();
-            seen(
-                AccountedTopic::Sensor,
-                s.header.source,
-                publisher,
-                s.header.seq,
-            );
+        });
+        let last_sample = &mut self.last_sample;
+        drain_accounted(&self.sensor, AccountedTopic::Sensor, &mut seen, |s| {
             arrived.sensor = true;
             if s.header.has_current_layout()
                 && s.flags & sensor_flags::FAULT_INJECTED == 0
                 && s.is_finite()
             {
-                self.last_sample = Some(*s);
+                *last_sample = Some(*s);
             }
-        }
+        });
         // Delivers the events history to a logger that (re)connected.
         self.events.update_connections();
         arrived

@@ -690,7 +690,7 @@ pub struct Request {
 
 /// Names of the latency histograms, indexed by [`HistogramSnapshot::histogram`] (tags in
 /// `histograms.hlog`, keys in `summary.json`). Plant first, then controller.
-pub const HISTOGRAM_NAMES: [&str; 11] = [
+pub const HISTOGRAM_NAMES: [&str; 19] = [
     "plant.wakeup_latency",
     "plant.wakeup_latency_co",
     "plant.period",
@@ -702,6 +702,14 @@ pub const HISTOGRAM_NAMES: [&str; 11] = [
     "controller.compute",
     "controller.sample_age",
     "controller.ipc_hop",
+    "plant.compute.receive",
+    "plant.compute.model",
+    "plant.compute.publish",
+    "plant.compute.bookkeeping",
+    "controller.compute.receive",
+    "controller.compute.law",
+    "controller.compute.publish",
+    "controller.compute.bookkeeping",
 ];
 
 /// Indices into [`HISTOGRAM_NAMES`].
@@ -728,6 +736,26 @@ pub mod histogram_ids {
     pub const CONTROLLER_SAMPLE_AGE: usize = 9;
     /// `controller.ipc_hop`: sensor publish to controller receive.
     pub const CONTROLLER_IPC_HOP: usize = 10;
+    /// `plant.compute.receive`: wake-up to the command taken (requests, an injected delay, the
+    /// command intake and its header check).
+    pub const PLANT_COMPUTE_RECEIVE: usize = 11;
+    /// `plant.compute.model`: the command watchdog and the model's integration over the tick.
+    pub const PLANT_COMPUTE_MODEL: usize = 12;
+    /// `plant.compute.publish`: the sensor sample written into its loan, sent, `sensor_ready`
+    /// notified.
+    pub const PLANT_COMPUTE_PUBLISH: usize = 13;
+    /// `plant.compute.bookkeeping`: the timing histograms recorded (the rest of `compute`).
+    pub const PLANT_COMPUTE_BOOKKEEPING: usize = 14;
+    /// `controller.compute.receive`: wake-up to the sample taken (requests, an injected delay,
+    /// the sample intake and its header check).
+    pub const CONTROLLER_COMPUTE_RECEIVE: usize = 15;
+    /// `controller.compute.law`: the sensor watchdog, re-synchronisation and the control law.
+    pub const CONTROLLER_COMPUTE_LAW: usize = 16;
+    /// `controller.compute.publish`: command and telemetry written into their loans and sent,
+    /// `command_ready` notified.
+    pub const CONTROLLER_COMPUTE_PUBLISH: usize = 17;
+    /// `controller.compute.bookkeeping`: the timing histograms recorded (the rest of `compute`).
+    pub const CONTROLLER_COMPUTE_BOOKKEEPING: usize = 18;
 }
 
 /// Bytes available for one encoded histogram interval.

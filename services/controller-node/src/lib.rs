@@ -28,7 +28,9 @@ use clap::Parser;
 use iceoryx2::prelude::*;
 use wmr_config::{ControllerTrigger, StackMode};
 use wmr_controller::{ControlOutput, Resync, SensorTransition, SensorWatchdog, TrackingController};
-use wmr_runtime::loop_kit::{EventSink, Inbox, IterationClock, Outbox, TimingHistograms};
+use wmr_runtime::loop_kit::{
+    EventSink, Inbox, IterationClock, Outbox, PhaseMarks, TimingHistograms,
+};
 use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, refusal_event};
 use wmr_runtime::stats::StatsRecorder;
 use wmr_runtime::{
@@ -36,8 +38,8 @@ use wmr_runtime::{
     open_topic, rt,
 };
 use wmr_shared_types::{
-    ActuatorCommand, ControllerState, ControllerTelemetry, EventKind, ProcessId, SensorSample,
-    controller_flags, histogram_ids as ids, sensor_flags,
+    ActuatorCommand, ControllerState, ControllerTelemetry, EventKind, LoopTiming, ProcessId,
+    SensorSample, controller_flags, histogram_ids as ids, sensor_flags,
 };
 
 /// The 1 kHz controller of the wmr-rt stack.
@@ -59,6 +61,12 @@ const TIMING_HISTOGRAMS: TimingHistograms = TimingHistograms {
     wakeup_latency_corrected: ids::CONTROLLER_WAKEUP_LATENCY_CO,
     period: ids::CONTROLLER_PERIOD,
     compute: ids::CONTROLLER_COMPUTE,
+    phases: [
+        ids::CONTROLLER_COMPUTE_RECEIVE,
+        ids::CONTROLLER_COMPUTE_LAW,
+        ids::CONTROLLER_COMPUTE_PUBLISH,
+        ids::CONTROLLER_COMPUTE_BOOKKEEPING,
+    ],
 };
 
 /// The ports of the controller process.
@@ -101,6 +109,16 @@ fn open_ports(
     Ok((ports, sensor_ready))
 }
 
+/// What the last published step measured and how it was timed.
+#[derive(Debug, Clone, Copy, Default)]
+struct LastStep {
+    pose: [f64; 3],
+    velocity: [f64; 2],
+    timing: LoopTiming,
+    sample_age_ns: u64,
+    ipc_hop_ns: u64,
+}
+
 /// Loop state around the control law.
 struct Loop {
     ports: Ports,
@@ -110,7 +128,12 @@ struct Loop {
     sensor_watchdog: SensorWatchdog,
     /// Stale detection needs a wall clock: off in lockstep mode.
     detect_stale: bool,
-    telemetry: ControllerTelemetry,
+    /// Notify `command_ready` after each command: only the lockstep plant sleeps on it (a
+    /// notify costs a syscall per tick).
+    notify_command_ready: bool,
+    /// What the last published step measured and timed (the stats record it; a stale output
+    /// repeats its measurement).
+    last_step: LastStep,
     /// The sample [`Self::newest_sample`] returned was refused for its header: it gets the safe
     /// output, and neither its tick nor its values are used.
     header_refused: bool,
@@ -240,16 +263,26 @@ impl Loop {
     #[inline]
     fn handle(&mut self, sample: &SensorSample, received_ns: u64, wake_ns: u64, deadline_ns: u64) {
         let out = self.control(sample, received_ns);
+        let worked_ns = monotonic_ns();
         self.publish(&out, sample, received_ns, wake_ns, deadline_ns);
+        let published_ns = monotonic_ns();
         if let Some(stats) = &self.stats
             && deadline_ns != 0
             && !self.header_refused
         {
-            let t = &self.telemetry;
+            let t = &self.last_step;
             let tick = sample.tick;
             self.clock.record(stats, TIMING_HISTOGRAMS, tick, &t.timing);
             stats.record(ids::CONTROLLER_SAMPLE_AGE, tick, t.sample_age_ns);
             stats.record(ids::CONTROLLER_IPC_HOP, tick, t.ipc_hop_ns);
+            let marks = PhaseMarks {
+                woke_ns: wake_ns,
+                received_ns,
+                worked_ns,
+                published_ns,
+            };
+            self.clock
+                .record_phases(stats, TIMING_HISTOGRAMS, tick, marks);
         }
         if !self.header_refused {
             self.last_tick = Some(sample.tick);
@@ -273,8 +306,8 @@ impl Loop {
             let out = self.controller.safe_output(controller_flags::SENSOR_STALE);
             let last = SensorSample {
                 tick,
-                pose: self.telemetry.measured_pose,
-                velocity: self.telemetry.measured_velocity,
+                pose: self.last_step.pose,
+                velocity: self.last_step.velocity,
                 ..SensorSample::default()
             };
             self.publish(&out, &last, wake_ns, wake_ns, deadline_ns);
@@ -315,20 +348,33 @@ impl Loop {
                 }
             },
         );
-        let _ = self.ports.command_ready.notify();
+        if self.notify_command_ready {
+            let _ = self.ports.command_ready.notify();
+        }
 
-        let t = &mut self.telemetry;
-        out.fill_telemetry(sample.tick, sample.pose, sample.velocity, t);
-        t.sensor_seq = sample.header.seq;
-        t.ipc_hop_ns = received_ns.saturating_sub(sample.header.stamp_ns);
-        t.sample_age_ns = now.saturating_sub(sample.header.stamp_ns);
-        t.timing = self.clock.timing(deadline_ns, wake_ns);
-        t.state = self.controller.snapshot();
+        let step = LastStep {
+            pose: sample.pose,
+            velocity: sample.velocity,
+            timing: self.clock.timing(deadline_ns, wake_ns),
+            sample_age_ns: now.saturating_sub(sample.header.stamp_ns),
+            ipc_hop_ns: received_ns.saturating_sub(sample.header.stamp_ns),
+        };
+        let controller = &self.controller;
         // Same sequence number as the command: both outboxes publish once per step.
-        let telemetry = *t;
-        self.ports
-            .telemetry
-            .send(monotonic_ns(), None, |t| *t = telemetry, |_, _| {});
+        self.ports.telemetry.send(
+            monotonic_ns(),
+            None,
+            |t| {
+                out.fill_telemetry(sample.tick, sample.pose, sample.velocity, t);
+                t.sensor_seq = sample.header.seq;
+                t.ipc_hop_ns = step.ipc_hop_ns;
+                t.sample_age_ns = step.sample_age_ns;
+                t.timing = step.timing;
+                t.state = controller.snapshot();
+            },
+            |_, _| {},
+        );
+        self.last_step = step;
     }
 
     #[inline]
@@ -348,7 +394,8 @@ impl Loop {
         matches!((self.last_tick, ticks), (Some(last), Some(end)) if last + 1 >= end)
     }
 
-    /// Waits up to `timeout` for a fresh sample, sleeping on the `sensor_ready` event.
+    /// Waits up to `timeout` for a fresh sample, sleeping on the `sensor_ready` event (at most 1
+    /// ms at a time: a plant under the `timer` trigger does not notify it).
     fn wait_for_sample(
         &mut self,
         sensor_ready: &SensorReady,
@@ -363,7 +410,7 @@ impl Loop {
             if shutdown.requested() || start.elapsed() > timeout {
                 return None;
             }
-            let _ = sensor_ready.timed_wait(|_| {}, Duration::from_millis(10));
+            let _ = sensor_ready.timed_wait(|_| {}, Duration::from_millis(1));
         }
     }
 }
@@ -424,7 +471,8 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         controller,
         sensor_watchdog,
         detect_stale: setup.mode == StackMode::Realtime,
-        telemetry: ControllerTelemetry::default(),
+        notify_command_ready: setup.mode == StackMode::Lockstep,
+        last_step: LastStep::default(),
         header_refused: false,
         resync_pending: true,
         first_step_flags: if warm {
@@ -616,7 +664,8 @@ mod tests {
                 controller,
                 sensor_watchdog,
                 detect_stale: false,
-                telemetry: ControllerTelemetry::default(),
+                notify_command_ready: true,
+                last_step: LastStep::default(),
                 header_refused: false,
                 resync_pending: true,
                 first_step_flags: 0,

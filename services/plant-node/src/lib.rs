@@ -29,7 +29,9 @@ use wmr_plant::{
     AppliedVoltage, CommandWatchdog, Plant, PlantState, RearmRefusal, WatchdogConfig,
     WatchdogState, WatchdogTransition,
 };
-use wmr_runtime::loop_kit::{EventSink, Inbox, IterationClock, Outbox, TimingHistograms};
+use wmr_runtime::loop_kit::{
+    EventSink, Inbox, IterationClock, Outbox, PhaseMarks, TimingHistograms,
+};
 use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, refusal_event};
 use wmr_runtime::restart::PlantResume;
 use wmr_runtime::stats::StatsRecorder;
@@ -60,6 +62,12 @@ const TIMING_HISTOGRAMS: TimingHistograms = TimingHistograms {
     wakeup_latency_corrected: ids::PLANT_WAKEUP_LATENCY_CO,
     period: ids::PLANT_PERIOD,
     compute: ids::PLANT_COMPUTE,
+    phases: [
+        ids::PLANT_COMPUTE_RECEIVE,
+        ids::PLANT_COMPUTE_MODEL,
+        ids::PLANT_COMPUTE_PUBLISH,
+        ids::PLANT_COMPUTE_BOOKKEEPING,
+    ],
 };
 
 /// The ports of the plant process.
@@ -89,10 +97,14 @@ struct PlantLoop {
     /// Ticks were integrated but not published since the previous sample.
     missed_since_previous: bool,
     period_ns: u64,
+    /// Notify `sensor_ready` after each sample: only when a controller sleeps on it (the `sensor`
+    /// trigger, lockstep); a timer-triggered controller polls at its own deadlines, and a notify
+    /// costs a syscall per tick.
+    notify_sensor_ready: bool,
 }
 
 impl PlantLoop {
-    fn new(ports: Ports, period_ns: u64, held_tick: u64) -> Self {
+    fn new(ports: Ports, period_ns: u64, held_tick: u64, notify_sensor_ready: bool) -> Self {
         Self {
             ports,
             clock: IterationClock::new(period_ns),
@@ -106,6 +118,7 @@ impl PlantLoop {
             watchdog_flags: 0,
             missed_since_previous: false,
             period_ns,
+            notify_sensor_ready,
         }
     }
 
@@ -193,8 +206,10 @@ impl PlantLoop {
                 }
             },
         );
-        // Errors here mean a broken shared-memory segment; the loop keeps its period regardless.
-        let _ = self.ports.sensor_ready.notify();
+        if self.notify_sensor_ready {
+            // An error means a broken event service; the loop keeps its period regardless.
+            let _ = self.ports.sensor_ready.notify();
+        }
     }
 
     /// Answers one request (see [`RequestOutcome`]).
@@ -347,7 +362,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         std::thread::sleep(Duration::from_millis(1));
     }
 
-    let mut lp = PlantLoop::new(ports, setup.period_ns(), plant.tick());
+    let notify = setup.mode == StackMode::Lockstep
+        || setup.scenario.runtime.controller_trigger == wmr_config::ControllerTrigger::Sensor;
+    let mut lp = PlantLoop::new(ports, setup.period_ns(), plant.tick(), notify);
     // value[0] = 1: a warm start (resumed from the previous plant's state).
     let warm = if resume.is_some() { 1.0 } else { 0.0 };
     lp.ports
@@ -439,6 +456,7 @@ fn realtime_loop(
         let fresh = lp
             .take_newest_command(&setup.scenario.plant.watchdog, tick)
             .map(|command| command.voltage_v);
+        let received_ns = monotonic_ns();
         if fresh.is_some() {
             lp.held_tick = tick;
             stats.record(ids::PLANT_LOOP_LATENCY, tick, lp.loop_latency_ns);
@@ -475,9 +493,19 @@ fn realtime_loop(
                 watchdog.output(tick, elapsed, lp.held_voltage, plant.wheel_speeds_rad_s());
             lp.applied = plant.advance(request, elapsed);
         }
+        let worked_ns = monotonic_ns();
         let timing = lp.clock.timing(wake.deadline_ns, wake.woke_ns);
         lp.publish(plant, timing, corruption);
+        let published_ns = monotonic_ns();
         lp.clock.record(stats, TIMING_HISTOGRAMS, tick, &timing);
+        let marks = PhaseMarks {
+            woke_ns: wake.woke_ns,
+            received_ns,
+            worked_ns,
+            published_ns,
+        };
+        lp.clock
+            .record_phases(stats, TIMING_HISTOGRAMS, tick, marks);
         lp.clock.end(tick, wake.woke_ns, &mut lp.ports.events);
         if tick == last_tick {
             break;
@@ -568,7 +596,7 @@ mod tests {
                 .buffer_size(16)
                 .create()
                 .expect("events subscriber");
-            let lp = PlantLoop::new(ports, setup.period_ns(), 0);
+            let lp = PlantLoop::new(ports, setup.period_ns(), 0, true);
             Self {
                 lp,
                 commands,

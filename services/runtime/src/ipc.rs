@@ -452,7 +452,7 @@ pub struct TopicQos {
     pub logger_buffer_samples: usize,
 }
 
-/// Snapshots the logger buffers on the `histograms` topic (11 per second of plant time; the
+/// Snapshots the logger buffers on the `histograms` topic (19 per second of plant time; the
 /// samples are 8 KiB, so this topic gets a small buffer of its own).
 pub const HISTOGRAM_BUFFER_SAMPLES: usize = 512;
 

@@ -162,6 +162,12 @@ impl<T: Message + ZeroCopySend> Outbox<T> {
         self.seq
     }
 
+    /// Connects subscribers that arrived since the last publish and delivers them the history.
+    pub fn update_connections(&self) {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        let _ = self.publisher.update_connections();
+    }
+
     /// Publishes the next sample: loans it (initialised to `T::default()`), lets `fill` write its
     /// fields in place, stamps its header (the next sequence number, `stamp_ns`) and sends it.
     ///
@@ -201,11 +207,9 @@ impl<T: Message + ZeroCopySend> Outbox<T> {
     }
 }
 
-/// The events publisher of one process.
+/// The events publisher of one process (an [`Outbox`] of events: numbered, written in place).
 pub struct EventSink {
-    publisher: iceoryx2::port::publisher::Publisher<ipc::Service, Event, ()>,
-    source: ProcessId,
-    seq: u64,
+    outbox: Outbox<Event>,
 }
 
 impl EventSink {
@@ -226,20 +230,14 @@ impl EventSink {
         instance: &Instance,
         source: ProcessId,
     ) -> Result<Self, TopicError> {
-        let publisher = factory
-            .publisher_builder()
-            .create()
-            .map_err(|e| TopicError::port("publisher", Topic::Events.name(), instance, e))?;
         Ok(Self {
-            publisher,
-            source,
-            seq: 0,
+            outbox: Outbox::new(factory, instance, Topic::Events, source)?,
         })
     }
 
     /// Events published so far.
     pub fn seq(&self) -> u64 {
-        self.seq
+        self.outbox.seq()
     }
 
     /// Publishes an event of `kind` at plant tick `tick` (see [`EventKind`] for what `count`
@@ -260,21 +258,26 @@ impl EventSink {
         count: u64,
         value: [f64; 2],
     ) -> u64 {
-        self.seq += 1;
         let stamp_ns = monotonic_ns();
-        let mut event = Event::new(self.source, self.seq, stamp_ns, kind, tick, count, value);
-        if let Some(subject) = subject {
-            event = event.about(subject);
-        }
-        let _ = self.publisher.send_copy(event);
+        self.outbox.send(
+            stamp_ns,
+            None,
+            |event| {
+                event.kind = kind as u32;
+                event.subject = subject.map_or(0, |s| s as u32);
+                event.tick = tick;
+                event.count = count;
+                event.value = value;
+            },
+            |_, _| {},
+        );
         stamp_ns
     }
 
     /// Connects subscribers that arrived since the last publish and delivers them the events
     /// history (a restarted logger receives the events about the crash it missed).
     pub fn update_connections(&self) {
-        use iceoryx2::port::update_connections::UpdateConnections;
-        let _ = self.publisher.update_connections();
+        self.outbox.update_connections();
     }
 
     /// Reports a closed overrun episode: `count` = iterations, `value` = [longest work, ns; 0].
@@ -301,6 +304,22 @@ pub struct TimingHistograms {
     pub period: usize,
     /// Wake-up to the end of the iteration's work (the previous iteration's).
     pub compute: usize,
+    /// `compute`'s parts: receive (wake-up to the input taken), work (the model or the law),
+    /// publish, bookkeeping (the histograms themselves).
+    pub phases: [usize; 4],
+}
+
+/// When an iteration's phases ended (CLOCK_MONOTONIC, ns), for [`IterationClock::record_phases`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct PhaseMarks {
+    /// The loop woke.
+    pub woke_ns: u64,
+    /// Its input was taken.
+    pub received_ns: u64,
+    /// The model or the law was done.
+    pub worked_ns: u64,
+    /// Its samples were sent.
+    pub published_ns: u64,
 }
 
 /// A loop's timing bookkeeping across iterations.
@@ -368,6 +387,36 @@ impl IterationClock {
         if self.previous_compute_ns != 0 {
             stats.record(ids.compute, tick, self.previous_compute_ns);
         }
+    }
+
+    /// Records where the iteration at `tick` spent its time: receive, work and publish from
+    /// `marks`, then bookkeeping (from the publish to now: the histograms recorded so far).
+    #[inline]
+    pub fn record_phases(
+        &self,
+        stats: &StatsRecorder,
+        ids: TimingHistograms,
+        tick: u64,
+        marks: PhaseMarks,
+    ) {
+        let [receive, work, publish, bookkeeping] = ids.phases;
+        stats.record(
+            receive,
+            tick,
+            marks.received_ns.saturating_sub(marks.woke_ns),
+        );
+        stats.record(
+            work,
+            tick,
+            marks.worked_ns.saturating_sub(marks.received_ns),
+        );
+        stats.record(
+            publish,
+            tick,
+            marks.published_ns.saturating_sub(marks.worked_ns),
+        );
+        let now = monotonic_ns();
+        stats.record(bookkeeping, tick, now.saturating_sub(marks.published_ns));
     }
 
     /// Ends the iteration at `tick` woken at `wake_ns`: its work (wake-up to now) becomes the

@@ -11,11 +11,10 @@ use std::time::Duration;
 use anyhow::Context;
 use crossbeam_queue::ArrayQueue;
 use hdrhistogram::serialization::{Serializer, V2DeflateSerializer};
-use wmr_shared_types::{
-    HISTOGRAM_NAMES, HISTOGRAM_SNAPSHOT_BYTES, Header, HistogramSnapshot, ProcessId,
-};
+use wmr_shared_types::{HISTOGRAM_NAMES, HISTOGRAM_SNAPSHOT_BYTES, HistogramSnapshot, ProcessId};
 
 use crate::histogram::LatencyHistogram;
+use crate::loop_kit::Outbox;
 use crate::{ProcessSetup, Topic, monotonic_ns, open_topic};
 
 /// Values in flight between the loop and the stats thread (several seconds of a 1 kHz loop).
@@ -117,10 +116,7 @@ fn stats_thread(
     let node = setup.instance.node(name)?;
     let topic =
         open_topic::<HistogramSnapshot>(&node, &setup.instance, Topic::Histograms, setup.qos)?;
-    let publisher = topic
-        .publisher_builder()
-        .create()
-        .context("histograms publisher")?;
+    let mut outbox = Outbox::new(&topic, &setup.instance, Topic::Histograms, process)?;
     let period_ns = setup.period_ns();
     let ticks_per_interval = (1e9 / period_ns as f64).round().max(1.0) as u64;
     let mut histograms: Vec<LatencyHistogram> = HISTOGRAM_NAMES
@@ -128,7 +124,6 @@ fn stats_thread(
         .map(|_| LatencyHistogram::new())
         .collect();
     let mut interval: Option<u64> = None;
-    let mut seq = 0u64;
     let mut serializer = V2DeflateSerializer::new();
     let mut buffer = Vec::with_capacity(HISTOGRAM_SNAPSHOT_BYTES);
     let mut publish = |histograms: &mut Vec<LatencyHistogram>, index: u64| {
@@ -142,17 +137,21 @@ fn stats_thread(
                 .is_ok()
                 && buffer.len() <= HISTOGRAM_SNAPSHOT_BYTES;
             if encoded {
-                seq += 1;
-                let mut snapshot = Box::<HistogramSnapshot>::default();
-                snapshot.header = Header::new(process, seq, monotonic_ns());
-                snapshot.histogram = h as u32;
-                snapshot.encoded_len = buffer.len() as u32;
-                snapshot.interval_start_ns = index * ticks_per_interval * period_ns;
-                snapshot.interval_length_ns = ticks_per_interval * period_ns;
-                snapshot.dropped_total = dropped.load(Ordering::Relaxed);
-                snapshot.clamped_total = histogram.clamped();
-                snapshot.encoded[..buffer.len()].copy_from_slice(&buffer);
-                let _ = publisher.send_copy(*snapshot);
+                // Written in place into the loaned sample (8 KiB: never built on a stack).
+                outbox.send(
+                    monotonic_ns(),
+                    None,
+                    |snapshot| {
+                        snapshot.histogram = h as u32;
+                        snapshot.encoded_len = buffer.len() as u32;
+                        snapshot.interval_start_ns = index * ticks_per_interval * period_ns;
+                        snapshot.interval_length_ns = ticks_per_interval * period_ns;
+                        snapshot.dropped_total = dropped.load(Ordering::Relaxed);
+                        snapshot.clamped_total = histogram.clamped();
+                        snapshot.encoded[..buffer.len()].copy_from_slice(&buffer);
+                    },
+                    |_, _| {},
+                );
             } else {
                 tracing::warn!(
                     histogram = HISTOGRAM_NAMES[h],

@@ -116,7 +116,8 @@ pub struct Expect {
     /// The controller reports a sensor fault and its recovery in the window.
     pub sensor_fault: Option<bool>,
     /// The controller's first safe output comes at most this many ticks after the first
-    /// corrupted sample.
+    /// corrupted sample, or on the first sample it used after it (a host stall can make it skip
+    /// samples: the newest wins).
     pub safe_output_within_ticks: Option<u64>,
     /// Overrunning iterations of the process in the window, at least.
     pub min_overruns: Option<u64>,
@@ -881,14 +882,31 @@ pub fn evaluate(injected: &[Injected], run: &RunFiles, period_s: f64) -> Vec<Ver
                 .iter()
                 .find(|e| is(e, "controller", "SensorFault"))
                 .map(|e| e.tick);
-            let measured = first_bad
-                .zip(reaction)
-                .map(|(bad, safe)| safe.saturating_sub(bad));
+            // Ticks from the first corrupted sample to the safe output, and the controller's
+            // steps in between (each a sample it used without reacting). A host stall of the
+            // controller's vCPU makes it skip samples (newest wins): more ticks, but still no
+            // step on a corrupted sample before the safe output, which passes.
+            let measured = first_bad.zip(reaction).map(|(bad, safe)| {
+                let steps = run
+                    .errors
+                    .iter()
+                    .filter(|(t, _)| {
+                        let tick = (t / period_s).round() as u64;
+                        (bad..safe).contains(&tick)
+                    })
+                    .count();
+                (safe.saturating_sub(bad), steps)
+            });
             verdict(
                 "safe output after corrupted samples",
                 format!("within {limit} ticks"),
-                measured.map_or("none".to_owned(), |t| format!("{t} ticks")),
-                measured.is_some_and(|t| t <= limit),
+                measured.map_or("none".to_owned(), |(ticks, steps)| match steps {
+                    0 if ticks > limit => {
+                        format!("{ticks} ticks, on the first sample the controller used")
+                    }
+                    _ => format!("{ticks} ticks ({steps} steps before)"),
+                }),
+                measured.is_some_and(|(ticks, steps)| ticks <= limit || steps == 0),
             );
         }
         if let Some(min) = x.min_overruns {
@@ -1228,6 +1246,50 @@ mod tests {
             check.measured.contains("controller stalled 45 ms"),
             "{check:?}"
         );
+    }
+
+    #[test]
+    fn a_late_safe_output_passes_only_when_the_controller_used_no_corrupted_sample_before_it() {
+        let expect = Expect {
+            safe_output_within_ticks: Some(1),
+            ..Expect::default()
+        };
+        let fault = injected("corrupt", 1_000_000_000, 1000, Target::Plant, expect);
+        let loop_confirmation = EventDetail::FaultInjected {
+            fault_index: None,
+            at_s: None,
+            request: Some("CorruptSensor".into()),
+            ticks: Some(20),
+            delay_ns: None,
+            corruption: Some(1),
+        };
+        let run = |rows: &[u64]| RunFiles {
+            events: vec![
+                event("plant", loop_confirmation.clone(), 1_000_100_000, 1000),
+                event(
+                    "controller",
+                    EventDetail::SensorFault { reasons: 1 << 2 },
+                    1_003_100_000,
+                    1003,
+                ),
+            ],
+            errors: rows.iter().map(|&k| (k as f64 * 1e-3, 0.01)).collect(),
+            ..RunFiles::default()
+        };
+        let check = |rows: &[u64]| {
+            evaluate(std::slice::from_ref(&fault), &run(rows), 1e-3)
+                .into_iter()
+                .find(|v| v.check == "safe output after corrupted samples")
+                .expect("verdict")
+        };
+        // A stall: the controller's next step after 999 is 1003, the safe output.
+        let stalled = check(&[998, 999, 1003, 1004]);
+        assert!(stalled.pass, "{stalled:?}");
+        assert!(stalled.measured.contains("first sample"), "{stalled:?}");
+        // It used corrupted samples 1000 to 1002 before reacting: a fault.
+        let slow = check(&[999, 1000, 1001, 1002, 1003]);
+        assert!(!slow.pass, "{slow:?}");
+        assert!(slow.measured.contains("3 steps before"), "{slow:?}");
     }
 
     #[test]

@@ -188,6 +188,19 @@ fn realtime_run_tracks_logs_everything_and_cleans_up() {
         assert_eq!(c["lost"], 0, "{topic}: {c}");
         assert_eq!(c["logged"], c["published"], "{topic}: {c}");
     }
+    // The loops allocate nothing of their own: what is counted is iceoryx2 0.10's one allocation
+    // per loaned sample (tests/iceoryx2_allocation.rs), one sample per plant cycle and two per
+    // controller step, plus the rare events.
+    let allocations = &s["allocations_per_cycle"];
+    let (plant, controller) = (
+        allocations["plant"].as_f64().unwrap(),
+        allocations["controller"].as_f64().unwrap(),
+    );
+    assert!((0.9..=1.2).contains(&plant), "plant: {allocations}");
+    assert!(
+        (1.9..=2.2).contains(&controller),
+        "controller: {allocations}"
+    );
     // Physics follows the clock: every tick is either published or counted as missed.
     let published = s["samples"]["sensor"]["published"].as_u64().unwrap();
     assert_eq!(published + s["missed_ticks"].as_u64().unwrap(), 3000, "{s}");
@@ -209,8 +222,10 @@ fn realtime_run_tracks_logs_everything_and_cleans_up() {
     let rows = trajectory_rows(dir.path());
     assert_eq!(rows.len() as u64, steps);
     let error = |r: &Vec<f64>| r[11].hypot(r[12]);
-    assert!(rows[0][0] < 0.01, "first step at t = {}", rows[0][0]);
-    assert!((error(&rows[0]) - 0.5).abs() < 0.01, "{}", error(&rows[0]));
+    // The first step comes on one of the first samples: a host stall of the controller's vCPU
+    // at start (this VM's reach tens of ms) makes it take a later one (the newest wins).
+    assert!(rows[0][0] < 0.05, "first step at t = {}", rows[0][0]);
+    assert!((error(&rows[0]) - 0.5).abs() < 0.05, "{}", error(&rows[0]));
     assert!(
         error(rows.last().unwrap()) < 0.2,
         "final error {}",

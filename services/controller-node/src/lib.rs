@@ -5,7 +5,8 @@
 //!
 //! Triggers (`runtime.controller_trigger`, realtime mode): `timer`, its own absolute-deadline loop
 //! `controller_phase_offset_s` after the plant's tick (aligned on the plant's deadlines carried in
-//! the samples); or `sensor`, woken by the plant's `sensor_ready` event through a WaitSet. In
+//! the samples); or `sensor`, woken by the plant's `sensor_ready` event (its listener's timed
+//! wait). In
 //! lockstep mode it is woken by every sample and answers each one. The reference is evaluated at
 //! the plant's tick carried in the sample, so a missed tick never shifts it.
 //!
@@ -78,7 +79,7 @@ struct Ports {
     command_ready: iceoryx2::port::notifier::Notifier<ipc::Service>,
 }
 
-/// The `sensor_ready` listener the loop sleeps on (beside the ports: a WaitSet borrows it).
+/// The `sensor_ready` listener the loop sleeps on (the `sensor` trigger, the first sample, lockstep).
 type SensorReady = iceoryx2::port::listener::Listener<ipc::Service>;
 
 fn open_ports(
@@ -511,7 +512,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             ControllerTrigger::Timer => {
                 timer_loop(&setup, &mut lp, &sensor_ready, &shutdown, startup);
             }
-            ControllerTrigger::Sensor => sensor_loop(&setup, &mut lp, &sensor_ready, &shutdown)?,
+            ControllerTrigger::Sensor => sensor_loop(&setup, &mut lp, &sensor_ready, &shutdown),
         },
     }
     lp.clock.finish(&mut lp.ports.events);
@@ -579,27 +580,22 @@ fn timer_loop(
     }
 }
 
-/// Woken by the plant's `sensor_ready` event through a WaitSet.
+/// Woken by the plant's `sensor_ready` event.
 fn sensor_loop(
     setup: &ProcessSetup,
     lp: &mut Loop,
     sensor_ready: &SensorReady,
     shutdown: &Shutdown,
-) -> anyhow::Result<()> {
-    let waitset = WaitSetBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .context("creating the WaitSet")?;
-    let _guard = waitset
-        .attach_notification(sensor_ready)
-        .context("attaching sensor_ready to the WaitSet")?;
+) {
     // --- real-time loop: no allocation, no lock, no logging, no blocking I/O below ---
-    // Woken at least once per period without samples, so that stale input is noticed.
+    // Sleeps on the listener itself (one socket receive with a timeout: no allocation, unlike a
+    // WaitSet's wait, which collects the triggered descriptors in a Vec), woken at least once per
+    // period without samples, so that stale input is noticed. `timed_wait` drains every pending
+    // notification.
     let period = Duration::from_nanos(setup.period_ns());
     while !shutdown.requested() && !lp.finished(setup.ticks) {
-        let _ = waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, period);
+        let _ = sensor_ready.timed_wait(|_| {}, period);
         let woke = monotonic_ns();
-        let _ = sensor_ready.try_wait(|_| {});
         lp.begin_iteration();
         match lp.newest_sample() {
             // In this trigger the deadline is the sample's publication.
@@ -607,7 +603,6 @@ fn sensor_loop(
             None => lp.idle(woke, 0),
         }
     }
-    Ok(())
 }
 
 #[cfg(test)]

@@ -471,6 +471,17 @@ pub enum AccountedTopic {
 }
 
 impl AccountedTopic {
+    /// The topic's name (`sensor`, `command`, `telemetry`, `events`, `histograms`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Sensor => "sensor",
+            Self::Command => "command",
+            Self::Telemetry => "telemetry",
+            Self::Events => "events",
+            Self::Histograms => "histograms",
+        }
+    }
+
     /// Decodes a code; `None` for an unknown one.
     pub fn from_raw(raw: u32) -> Option<Self> {
         Some(match raw {

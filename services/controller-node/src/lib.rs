@@ -151,6 +151,40 @@ struct Loop {
 }
 
 impl Loop {
+    /// The loop of a process set up as `setup`, before its first sample (`warm`: the controller
+    /// was restored from its predecessor's state).
+    fn new(
+        setup: &ProcessSetup,
+        ports: Ports,
+        requests: RequestHandler,
+        stats: Option<StatsRecorder>,
+        controller: TrackingController,
+        sensor_watchdog: SensorWatchdog,
+        warm: bool,
+    ) -> Self {
+        Self {
+            ports,
+            requests,
+            stats,
+            controller,
+            sensor_watchdog,
+            detect_stale: setup.mode == StackMode::Realtime,
+            notify_command_ready: setup.mode == StackMode::Lockstep,
+            last_step: LastStep::default(),
+            header_refused: false,
+            resync_pending: true,
+            first_step_flags: if warm {
+                controller_flags::WARM_STARTED
+            } else {
+                0
+            },
+            last_tick: None,
+            clock: IterationClock::new(setup.period_ns()),
+            stale_wakeups: 0,
+            realign: false,
+        }
+    }
+
     /// The newest fresh sample (increasing sequence number of the current publisher, stamp not in
     /// the future, current layout); or, if any sample of the batch was refused for its header,
     /// that sample with [`Self::header_refused`] set (garbage gets the safe output, at once).
@@ -465,27 +499,16 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     };
     // The ports last: the plant starts its clock once it sees our command publisher.
     let (ports, sensor_ready) = open_ports(&setup, &node)?;
-    let mut lp = Loop {
+    let recorder = stats.as_ref().map(|(recorder, _)| recorder.clone());
+    let mut lp = Loop::new(
+        &setup,
         ports,
         requests,
-        stats: stats.as_ref().map(|(recorder, _)| recorder.clone()),
+        recorder,
         controller,
         sensor_watchdog,
-        detect_stale: setup.mode == StackMode::Realtime,
-        notify_command_ready: setup.mode == StackMode::Lockstep,
-        last_step: LastStep::default(),
-        header_refused: false,
-        resync_pending: true,
-        first_step_flags: if warm {
-            controller_flags::WARM_STARTED
-        } else {
-            0
-        },
-        last_tick: None,
-        clock: IterationClock::new(setup.period_ns()),
-        stale_wakeups: 0,
-        realign: false,
-    };
+        warm,
+    );
     // value[0] = 1: a warm start.
     lp.event_with(
         EventKind::ProcessStarted,
@@ -652,23 +675,15 @@ mod tests {
             let controller = setup.scenario.build_controller().expect("controller");
             let sensor_watchdog =
                 SensorWatchdog::new(&setup.scenario.controller.sensor_watchdog).expect("watchdog");
-            let lp = Loop {
+            let lp = Loop::new(
+                setup,
                 ports,
                 requests,
-                stats: None,
+                None,
                 controller,
                 sensor_watchdog,
-                detect_stale: false,
-                notify_command_ready: true,
-                last_step: LastStep::default(),
-                header_refused: false,
-                resync_pending: true,
-                first_step_flags: 0,
-                last_tick: None,
-                clock: IterationClock::new(setup.period_ns()),
-                stale_wakeups: 0,
-                realign: false,
-            };
+                false,
+            );
             Self {
                 lp,
                 sensor_topic,

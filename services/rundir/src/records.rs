@@ -209,14 +209,7 @@ fn flag(value: f64) -> bool {
 }
 
 fn accounted_topic_name(raw: u32) -> String {
-    match AccountedTopic::from_raw(raw) {
-        Some(AccountedTopic::Sensor) => "sensor".into(),
-        Some(AccountedTopic::Command) => "command".into(),
-        Some(AccountedTopic::Telemetry) => "telemetry".into(),
-        Some(AccountedTopic::Events) => "events".into(),
-        Some(AccountedTopic::Histograms) => "histograms".into(),
-        None => format!("unknown({raw})"),
-    }
+    AccountedTopic::from_raw(raw).map_or_else(|| format!("unknown({raw})"), |t| t.name().into())
 }
 
 fn request_name(raw: u64) -> String {
@@ -485,11 +478,6 @@ impl RunSummary {
     /// The accounting of `topic` (zero if absent).
     pub fn samples_of(&self, topic: &str) -> TopicCounts {
         self.samples.get(topic).copied().unwrap_or_default()
-    }
-
-    /// The summary of histogram `name`, if recorded.
-    pub fn histogram(&self, name: &str) -> Option<&HistogramSummary> {
-        self.histograms.get(name)
     }
 }
 

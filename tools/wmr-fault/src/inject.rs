@@ -27,11 +27,7 @@ pub enum Target {
 impl Target {
     /// The process's name (`wmr-<name>` is its binary).
     pub fn name(self) -> &'static str {
-        match self {
-            Self::Plant => "plant",
-            Self::Controller => "controller",
-            Self::Logger => "logger",
-        }
+        self.id().name()
     }
 
     /// Its process id in messages.

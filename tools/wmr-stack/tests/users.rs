@@ -305,16 +305,20 @@ fn a_user_outside_the_stack_can_neither_publish_commands_nor_read_the_sensor_str
     );
     assert!(!alone.status.success(), "{alone:?}");
     assert!(stack.wait().unwrap().success());
-    // Nothing reached the stack: no corrupted sample, no request answered.
-    let events = std::fs::read_to_string(run.path().join("events.jsonl")).unwrap();
-    for kind in [
-        "FaultInjected",
-        "SensorFault",
-        "SafeStopCleared",
-        "RequestRefused",
-    ] {
-        assert!(!events.contains(kind), "{kind} in {events}");
-    }
+    // Nothing reached the stack: no corrupted sample, no request answered. (A host stall can
+    // make the plant safe-stop and re-arm by itself, `by_request: false`: that is no request.)
+    let events: Vec<serde_json::Value> = std::fs::read_to_string(run.path().join("events.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let answered = |e: &serde_json::Value| match e["kind"].as_str() {
+        Some("FaultInjected" | "SensorFault" | "RequestRefused") => true,
+        Some("SafeStopCleared") => e["by_request"] != false,
+        _ => false,
+    };
+    let reached: Vec<_> = events.iter().filter(|e| answered(e)).collect();
+    assert!(reached.is_empty(), "{reached:#?} in {events:#?}");
 }
 
 /// Waits until a file of `instance` whose name ends with `suffix` shows in /dev/shm; returns it.

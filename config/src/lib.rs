@@ -375,6 +375,33 @@ pub struct RuntimeConfig {
     /// restart); false: cold restart. Default true.
     #[serde(default = "default_true")]
     pub warm_restart: bool,
+    /// The canaries that attribute deadline misses (realtime mode).
+    #[serde(default)]
+    pub canary: CanaryConfig,
+}
+
+/// `[runtime.canary]`: one canary thread per CPU, run by `wmr-stack` in realtime mode, pinned,
+/// at a SCHED_FIFO priority above the loops', sleeping on absolute 1 ms deadlines and recording
+/// how late it woke. A loop's deadline miss is `outside` when the canary of its CPU was late over
+/// the same wait, `own` when it ran on time (`docs/stack.md`, "Miss attribution").
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CanaryConfig {
+    /// Run the canaries. Default true (their cost, measured in every run's summary, is well
+    /// under 1% of a CPU).
+    pub enabled: bool,
+    /// Their SCHED_FIFO priority, 2-98 and above both loops' (so that the loops never delay
+    /// them, and a load at 99 can still take the CPU from them). Default 90.
+    pub priority: u8,
+}
+
+impl Default for CanaryConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            priority: 90,
+        }
+    }
 }
 
 fn default_phase_offset_s() -> f64 {
@@ -429,6 +456,7 @@ impl Default for RuntimeConfig {
             logger: ProcessRtConfig::default(),
             fault_injection: false,
             warm_restart: true,
+            canary: CanaryConfig::default(),
         }
     }
 }
@@ -687,6 +715,20 @@ impl Scenario {
                 allowed: "an integer from 16 to 1048576",
             });
         }
+        let canary = r.canary.priority;
+        let loops = [r.plant.priority, r.controller.priority]
+            .into_iter()
+            .flatten()
+            .max()
+            .unwrap_or(0);
+        if r.canary.enabled && !(canary > loops && (2..=98).contains(&canary)) {
+            return Err(ParameterError {
+                field: "canary.priority",
+                value: f64::from(canary),
+                allowed: "a SCHED_FIFO priority from 2 to 98, above runtime.plant.priority and \
+                          runtime.controller.priority (or runtime.canary.enabled = false)",
+            });
+        }
         Ok(())
     }
 
@@ -774,6 +816,30 @@ mod tests {
             }
         }
         assert!(loaded >= 1);
+    }
+
+    #[test]
+    fn a_canary_not_above_the_loops_is_refused_naming_the_field() {
+        let mut s = Scenario::default_scenario().unwrap();
+        s.validate("t").unwrap();
+        s.runtime.controller.priority = Some(95);
+        let err = s.validate("t").unwrap_err().to_string();
+        assert!(
+            err.contains("runtime.canary.priority") && err.contains("90"),
+            "{err}"
+        );
+        s.runtime.canary.enabled = false;
+        s.validate("t").unwrap();
+        s.runtime.canary = CanaryConfig {
+            enabled: true,
+            priority: 99,
+        };
+        assert!(
+            s.validate("t").is_err(),
+            "99 leaves no room for a load above"
+        );
+        s.runtime.canary.priority = 96;
+        s.validate("t").unwrap();
     }
 
     #[test]

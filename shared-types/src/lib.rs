@@ -8,7 +8,7 @@
 //! Two processes built from different versions of this crate must refuse to talk rather than
 //! misread each other. Two mechanisms enforce it:
 //! - each type carries an iceoryx2 type name that embeds [`LAYOUT_VERSION`]
-//!   (`"wmr_rt.SensorSample.v3"`, ...). iceoryx2 compares type name, size and alignment when a
+//!   (`"wmr_rt.SensorSample.v4"`, ...). iceoryx2 compares type name, size and alignment when a
 //!   port opens a service, so a peer with another layout is refused at connection;
 //! - each sample's [`Header::layout_version`] carries the version again, so a receiver can check
 //!   a sample it got through any other path.
@@ -26,7 +26,7 @@ pub use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
 pub mod record;
 
 /// Version of the message layout; part of every type name and every [`Header`].
-pub const LAYOUT_VERSION: u32 = 3;
+pub const LAYOUT_VERSION: u32 = 4;
 
 /// Which process published a sample.
 #[repr(u32)]
@@ -82,7 +82,7 @@ impl ProcessId {
 /// Common first field of every sample.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.Header.v3")]
+#[type_name("wmr_rt.Header.v4")]
 pub struct Header {
     /// [`LAYOUT_VERSION`] of the publisher.
     pub layout_version: u32,
@@ -169,7 +169,7 @@ pub mod sensor_flags {
 /// ns). These per-tick figures feed the jitter and latency histograms.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.LoopTiming.v3")]
+#[type_name("wmr_rt.LoopTiming.v4")]
 pub struct LoopTiming {
     /// The absolute deadline this iteration was scheduled for (0 in lockstep mode).
     pub deadline_ns: u64,
@@ -183,13 +183,23 @@ pub struct LoopTiming {
     pub deadline_misses_total: u64,
     /// Overruns so far: iterations whose work (wake-up to publish) exceeded the period, total.
     pub overruns_total: u64,
+    /// The CPU the loop woke on (`sched_getcpu` right after the wake-up; [`UNKNOWN_CPU`] where
+    /// the system does not say). Deadline misses are attributed against the canaries of this
+    /// CPU and of `sleep_cpu`.
+    pub wake_cpu: u32,
+    /// The CPU the previous iteration ended on, where the loop went to sleep and its timer was
+    /// armed (an unpinned loop may wake elsewhere); [`UNKNOWN_CPU`] before the first.
+    pub sleep_cpu: u32,
 }
+
+/// [`LoopTiming::wake_cpu`] and [`CanaryBatch::cpu`] when the CPU is not known.
+pub const UNKNOWN_CPU: u32 = u32::MAX;
 
 /// Measurement published by the plant every tick: the robot's state at `tick`, before the command
 /// for that tick is applied.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.SensorSample.v3")]
+#[type_name("wmr_rt.SensorSample.v4")]
 pub struct SensorSample {
     /// Common header (sequence number, publish time).
     pub header: Header,
@@ -273,7 +283,7 @@ pub mod controller_flags {
 /// Motor voltages computed by the controller from one sensor sample.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.ActuatorCommand.v3")]
+#[type_name("wmr_rt.ActuatorCommand.v4")]
 pub struct ActuatorCommand {
     /// Common header.
     pub header: Header,
@@ -315,7 +325,7 @@ pub mod controller_state_flags {
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
-#[type_name("wmr_rt.ControllerState.v3")]
+#[type_name("wmr_rt.ControllerState.v4")]
 pub struct ControllerState {
     /// Tick of the last step taken.
     pub last_tick: u64,
@@ -346,7 +356,7 @@ pub struct ControllerState {
 /// Controller internals published every tick for the logger and for warm restarts.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.ControllerTelemetry.v3")]
+#[type_name("wmr_rt.ControllerTelemetry.v4")]
 pub struct ControllerTelemetry {
     /// Common header.
     pub header: Header,
@@ -451,6 +461,46 @@ pub enum EventKind {
     /// child; `count`: [`publisher_key`] of the publisher; `value[0]`: its last sequence number;
     /// `value[1]`: the [`AccountedTopic`]).
     LastPublished = 20,
+    /// The logger attributed a loop's deadline miss (`subject`: the loop; `tick`: the loop's
+    /// tick; `count`: ns late; `value[0]`: the CPU it woke on, `value[1]`: the [`MissCause`]).
+    DeadlineMiss = 21,
+}
+
+/// Who took the CPU from a loop that woke late ([`EventKind::DeadlineMiss`]'s `value[1]`),
+/// judged against the canary of the CPU the loop woke on (`docs/stack.md`, "Miss attribution").
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MissCause {
+    /// The canary ran on time while the loop waited: the stack itself (another loop, the
+    /// process stopped, its own work) kept the loop from running.
+    Own = 0,
+    /// The canary, above the loops' priority, was late too until about the loop's wake-up: the
+    /// machine (the host, a higher-priority thread, the kernel) took the CPU.
+    Outside = 1,
+    /// Neither could be shown: no canary deadline fell inside the wait, no canary ran on that
+    /// CPU, or its record never reached the logger.
+    Unattributed = 2,
+}
+
+impl MissCause {
+    /// The name summaries and event records use (`own`, `outside`, `unattributed`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Own => "own",
+            Self::Outside => "outside",
+            Self::Unattributed => "unattributed",
+        }
+    }
+
+    /// Decodes a code; `None` for an unknown one.
+    pub fn from_raw(raw: u32) -> Option<Self> {
+        Some(match raw {
+            0 => Self::Own,
+            1 => Self::Outside,
+            2 => Self::Unattributed,
+            _ => return None,
+        })
+    }
 }
 
 /// The topics whose samples are accounted `published = logged + lost` (the codes of
@@ -468,10 +518,12 @@ pub enum AccountedTopic {
     Events = 4,
     /// [`HistogramSnapshot`]s.
     Histograms = 5,
+    /// [`CanaryBatch`]es.
+    Canary = 6,
 }
 
 impl AccountedTopic {
-    /// The topic's name (`sensor`, `command`, `telemetry`, `events`, `histograms`).
+    /// The topic's name (`sensor`, `command`, `telemetry`, `events`, `histograms`, `canary`).
     pub fn name(self) -> &'static str {
         match self {
             Self::Sensor => "sensor",
@@ -479,6 +531,7 @@ impl AccountedTopic {
             Self::Telemetry => "telemetry",
             Self::Events => "events",
             Self::Histograms => "histograms",
+            Self::Canary => "canary",
         }
     }
 
@@ -490,6 +543,7 @@ impl AccountedTopic {
             3 => Self::Telemetry,
             4 => Self::Events,
             5 => Self::Histograms,
+            6 => Self::Canary,
             _ => return None,
         })
     }
@@ -528,6 +582,7 @@ impl EventKind {
             18 => Self::IpcLost,
             19 => Self::LogWriteFailed,
             20 => Self::LastPublished,
+            21 => Self::DeadlineMiss,
             _ => return None,
         })
     }
@@ -536,7 +591,7 @@ impl EventKind {
 /// A discrete event (safe-state change, fault, start, stop) for the log.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.Event.v3")]
+#[type_name("wmr_rt.Event.v4")]
 pub struct Event {
     /// Common header (`source` says which process reports).
     pub header: Header,
@@ -681,7 +736,7 @@ impl Corruption {
 /// `SafeStopCleared` or `RequestRefused`).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.Request.v3")]
+#[type_name("wmr_rt.Request.v4")]
 pub struct Request {
     /// Common header (`source`: the requesting tool, usually [`ProcessId::Supervisor`]).
     pub header: Header,
@@ -701,7 +756,7 @@ pub struct Request {
 
 /// Names of the latency histograms, indexed by [`HistogramSnapshot::histogram`] (tags in
 /// `histograms.hlog`, keys in `summary.json`). Plant first, then controller.
-pub const HISTOGRAM_NAMES: [&str; 19] = [
+pub const HISTOGRAM_NAMES: [&str; 20] = [
     "plant.wakeup_latency",
     "plant.wakeup_latency_co",
     "plant.period",
@@ -721,6 +776,7 @@ pub const HISTOGRAM_NAMES: [&str; 19] = [
     "controller.compute.law",
     "controller.compute.publish",
     "controller.compute.bookkeeping",
+    "canary.wakeup_latency",
 ];
 
 /// Indices into [`HISTOGRAM_NAMES`].
@@ -767,7 +823,62 @@ pub mod histogram_ids {
     pub const CONTROLLER_COMPUTE_PUBLISH: usize = 17;
     /// `controller.compute.bookkeeping`: the timing histograms recorded (the rest of `compute`).
     pub const CONTROLLER_COMPUTE_BOOKKEEPING: usize = 18;
+    /// `canary.wakeup_latency`: the canaries' wake-up latency, every CPU merged (recorded by
+    /// `wmr-stack`, which runs them).
+    pub const CANARY_WAKEUP_LATENCY: usize = 19;
 }
+
+/// Period of the canaries' absolute deadlines, ns (1 ms, like cyclictest's default interval).
+pub const CANARY_PERIOD_NS: u64 = 1_000_000;
+
+/// A canary wake-up at least this late (100 us) counts as held off its CPU (miss attribution, and
+/// the canaries' `late_wakes` in the summary).
+pub const CANARY_LATE_NS: u64 = 100_000;
+
+/// Wake-ups one [`CanaryBatch`] carries.
+pub const CANARY_BATCH_WAKES: usize = 16;
+
+/// Consecutive wake-ups of the canary of one CPU: a thread pinned to that CPU above the loops'
+/// priority that sleeps on absolute deadlines `CANARY_PERIOD_NS` apart and records how late it
+/// woke (`docs/stack.md`, "Miss attribution"). Deadline `i` of the batch is
+/// `first_deadline_ns + i * period_ns`: a canary never skips a deadline (after a stall, its one
+/// wake-up is recorded for every deadline passed, each with its own latency, as cyclictest's
+/// catch-up would record them).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("wmr_rt.CanaryBatch.v4")]
+pub struct CanaryBatch {
+    /// Common header (`source`: the supervisor, which runs the canaries).
+    pub header: Header,
+    /// The CPU the canary is pinned to.
+    pub cpu: u32,
+    /// Entries of `wakeup_latency_ns` in use (1..=[`CANARY_BATCH_WAKES`]).
+    pub wakes: u32,
+    /// Distance between two deadlines, ns.
+    pub period_ns: u64,
+    /// Deadline of the first wake-up of the batch, CLOCK_MONOTONIC ns.
+    pub first_deadline_ns: u64,
+    /// CPU time the canary's thread had used when it woke for the batch's last deadline, ns
+    /// (its cost: `cpu_time_ns` over the time it ran).
+    pub cpu_time_ns: u64,
+    /// Deadline of the canary's first wake-up ever, ns (with `cpu_time_ns`, its CPU share).
+    pub started_ns: u64,
+    /// Wake-up time minus deadline of each wake-up, ns.
+    pub wakeup_latency_ns: [u64; CANARY_BATCH_WAKES],
+}
+
+impl CanaryBatch {
+    /// `(deadline_ns, wakeup_latency_ns)` of each wake-up in the batch.
+    pub fn wakes(&self) -> impl Iterator<Item = (u64, u64)> + '_ {
+        let wakes = (self.wakes as usize).min(CANARY_BATCH_WAKES);
+        self.wakeup_latency_ns[..wakes]
+            .iter()
+            .enumerate()
+            .map(|(i, latency)| (self.first_deadline_ns + i as u64 * self.period_ns, *latency))
+    }
+}
+
+impl_message!(CanaryBatch);
 
 /// Bytes available for one encoded histogram interval.
 pub const HISTOGRAM_SNAPSHOT_BYTES: usize = 8192;
@@ -776,7 +887,7 @@ pub const HISTOGRAM_SNAPSHOT_BYTES: usize = 8192;
 /// and encoded in HdrHistogram's V2 deflate format, published on the `histograms` topic.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("wmr_rt.HistogramSnapshot.v3")]
+#[type_name("wmr_rt.HistogramSnapshot.v4")]
 pub struct HistogramSnapshot {
     /// Common header (`source`: the process that recorded it).
     pub header: Header,
@@ -833,6 +944,7 @@ mod tests {
             type_name_of::<ControllerTelemetry>(),
             type_name_of::<Event>(),
             type_name_of::<HistogramSnapshot>(),
+            type_name_of::<CanaryBatch>(),
         ] {
             assert!(name.starts_with("wmr_rt."), "{name}");
             assert!(name.ends_with(&suffix), "{name} must end with {suffix}");
@@ -843,14 +955,18 @@ mod tests {
     #[test]
     fn layouts_are_pinned() {
         assert_eq!(
-            LAYOUT_VERSION, 3,
+            LAYOUT_VERSION, 4,
             "bump the sizes below together with the version"
         );
         assert_eq!(size_of::<Header>(), 24);
-        assert_eq!(size_of::<LoopTiming>(), 48);
+        assert_eq!(size_of::<LoopTiming>(), 56);
+        assert_eq!(
+            size_of::<CanaryBatch>(),
+            24 + 8 + 32 + 8 * CANARY_BATCH_WAKES
+        );
         assert_eq!(
             size_of::<SensorSample>(),
-            24 + 16 + 24 + 16 + 16 + 16 + 16 + 8 + 8 + 48 + 8
+            24 + 16 + 24 + 16 + 16 + 16 + 16 + 8 + 8 + 56 + 8
         );
         assert_eq!(size_of::<ActuatorCommand>(), 24 + 24 + 16 + 8);
         assert_eq!(size_of::<ControllerState>(), 16 + 24 + 16 * 5 + 8 + 8);
@@ -868,7 +984,7 @@ mod tests {
                 + 16
                 + 8
                 + 16
-                + 48
+                + 56
                 + size_of::<ControllerState>()
         );
         assert_eq!(size_of::<Event>(), 24 + 8 + 16 + 16);
@@ -903,6 +1019,7 @@ mod tests {
             (CONTROLLER_COMPUTE, "controller.compute"),
             (CONTROLLER_SAMPLE_AGE, "controller.sample_age"),
             (CONTROLLER_IPC_HOP, "controller.ipc_hop"),
+            (CANARY_WAKEUP_LATENCY, "canary.wakeup_latency"),
         ] {
             assert_eq!(HISTOGRAM_NAMES[id], name);
         }
@@ -929,7 +1046,7 @@ mod tests {
             assert_eq!(ProcessId::from_raw(id as u32), Some(id));
         }
         assert_eq!(ProcessId::from_raw(0), None);
-        for raw in 1..=20 {
+        for raw in 1..=21 {
             assert_eq!(EventKind::from_raw(raw).map(|k| k as u32), Some(raw));
         }
         assert_eq!(EventKind::from_raw(99), None);

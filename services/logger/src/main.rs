@@ -15,11 +15,12 @@ use std::time::Duration;
 use wmr_runtime::loop_kit::EventSink;
 
 use clap::Parser;
+use wmr_runtime::attribution::{Attribution, LoopWait};
 use wmr_runtime::ipc::TopicError;
 use wmr_runtime::{ProcessArgs, Shutdown, Topic, open_topic, rt};
 use wmr_shared_types::{
-    ActuatorCommand, ControllerTelemetry, Event, EventKind, HistogramSnapshot, ProcessId,
-    SensorSample,
+    ActuatorCommand, CanaryBatch, ControllerTelemetry, Event, EventKind, HistogramSnapshot,
+    MissCause, ProcessId, SensorSample,
 };
 
 use writer::{Record, Writer};
@@ -81,6 +82,12 @@ fn run(args: &Args) -> anyhow::Result<()> {
         .buffer_size(wmr_runtime::ipc::HISTOGRAM_BUFFER_SAMPLES)
         .create()
         .map_err(|e| TopicError::port("subscriber", Topic::Histograms.name(), instance, e))?;
+    let canary = open_topic::<CanaryBatch>(&node, instance, Topic::Canary, qos)?;
+    let canary_sub = canary
+        .subscriber_builder()
+        .buffer_size(buffer)
+        .create()
+        .map_err(|e| TopicError::port("subscriber", Topic::Canary.name(), instance, e))?;
     // The events subscription comes last: wmr-stack waits for it before starting the others.
     let events_sub = events
         .subscriber_builder()
@@ -111,6 +118,17 @@ fn run(args: &Args) -> anyhow::Result<()> {
     // reaches the loops at the same time) the logger keeps recording until both loops announced
     // their stop (the plant's last act is a safe stop), or for `STOP_DRAIN` at most.
     let mut stop_signal_at = None;
+    // Deadline misses judged against the canaries, published as `DeadlineMiss` events.
+    let mut attribution = Attribution::default();
+    let judged = |wait: &LoopWait, cause: MissCause, events: &mut EventSink| {
+        events.emit_about(
+            EventKind::DeadlineMiss,
+            Some(wait.process),
+            wait.tick,
+            wait.late_ns(),
+            [f64::from(wait.cpu), f64::from(cause as u32)],
+        );
+    };
     loop {
         if shutdown.requested() && stop_signal_at.is_none() {
             stop_signal_at = Some(std::time::Instant::now());
@@ -120,6 +138,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
         let mut received = 0usize;
         while let Ok(Some(s)) = sensor_sub.receive() {
             let publisher = s.header().publisher_id().value();
+            attribution.observe(ProcessId::Plant, s.tick, &s.timing);
             send(Record::Sensor(publisher, *s), &mut dropped_by_channel);
             received += 1;
         }
@@ -133,9 +152,19 @@ fn run(args: &Args) -> anyhow::Result<()> {
         }
         while let Ok(Some(t)) = telemetry_sub.receive() {
             let publisher = t.header().publisher_id().value();
+            attribution.observe(ProcessId::Controller, t.tick, &t.timing);
             send(Record::Telemetry(publisher, *t), &mut dropped_by_channel);
             received += 1;
         }
+        while let Ok(Some(c)) = canary_sub.receive() {
+            let publisher = c.header().publisher_id().value();
+            attribution.add_canary(&c);
+            send(Record::Canary(publisher, *c), &mut dropped_by_channel);
+            received += 1;
+        }
+        attribution.judge_ready(wmr_runtime::monotonic_ns(), |wait, cause| {
+            judged(wait, cause, &mut events_publisher);
+        });
         while let Ok(Some(h)) = histograms_sub.receive() {
             let publisher = h.header().publisher_id().value();
             send(
@@ -175,7 +204,16 @@ fn run(args: &Args) -> anyhow::Result<()> {
             );
         }
         if stop_requested && received == 0 {
-            break;
+            // The last verdicts, with what is known; they come back on the events topic.
+            let mut last = 0;
+            attribution.finish(|wait, cause| {
+                judged(wait, cause, &mut events_publisher);
+                last += 1;
+            });
+            if last == 0 {
+                break;
+            }
+            continue;
         }
         if received == 0 {
             std::thread::sleep(Duration::from_millis(1));

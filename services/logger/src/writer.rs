@@ -22,7 +22,9 @@ use anyhow::Context;
 use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
 use hdrhistogram::serialization::{Deserializer, V2DeflateSerializer};
 use serde::{Deserialize, Serialize};
-use wmr_rundir::records::{EVENTS_FILE, EventRecord, RunSummary, SUMMARY_FILE};
+use wmr_rundir::records::{
+    CanaryCpuSummary, CanarySummary, EVENTS_FILE, EventRecord, MissCounts, RunSummary, SUMMARY_FILE,
+};
 pub use wmr_rundir::records::{LogWriteFailure, TopicCounts};
 use wmr_runtime::ProcessSetup;
 use wmr_runtime::histogram::{HistogramSummary, LatencyHistogram};
@@ -30,8 +32,9 @@ use wmr_shared_types::record::{
     TrajectoryRow, step_lost_tracking, tracking_verdict, verdict_has_figures,
 };
 use wmr_shared_types::{
-    AccountedTopic, ControllerTelemetry, Event, EventKind, HISTOGRAM_NAMES, HistogramSnapshot,
-    ProcessId, SensorSample, controller_flags, publisher_key,
+    AccountedTopic, CANARY_LATE_NS, CanaryBatch, ControllerTelemetry, Event, EventKind,
+    HISTOGRAM_NAMES, HistogramSnapshot, LATE_WAKEUP_EVENT_NS, MissCause, ProcessId, SensorSample,
+    controller_flags, publisher_key,
 };
 
 /// How often the writer flushes and checkpoints.
@@ -161,6 +164,8 @@ pub enum Record {
     Event(u128, Event),
     /// One interval of one histogram, from a loop process's stats thread.
     Histogram(u128, Box<HistogramSnapshot>),
+    /// A batch of one canary's wake-ups.
+    Canary(u128, CanaryBatch),
     /// The run is over.
     Finish {
         /// Last sequence numbers announced by the plant and the controller when they stopped.
@@ -180,6 +185,8 @@ struct Trackers {
     events: [SeqTracker; SOURCES],
     /// Per source process.
     histograms: [SeqTracker; SOURCES],
+    #[serde(default)]
+    canary: SeqTracker,
 }
 
 /// Sources a topic's samples are tracked by: every `ProcessId` raw value, 0 for unknown ones.
@@ -224,6 +231,53 @@ struct Accumulated {
     /// Plant tick of the last sensor sample recorded.
     #[serde(default)]
     last_tick: u64,
+    /// The logger's verdicts on the loops' deadline misses (`DeadlineMiss` events), per loop.
+    #[serde(default)]
+    misses: BTreeMap<String, MissCounts>,
+    /// The same for the misses that were `LateWakeup`s too.
+    #[serde(default)]
+    late_wakeups: BTreeMap<String, MissCounts>,
+    /// The canaries' figures, per CPU.
+    #[serde(default)]
+    canaries: BTreeMap<u32, CanaryAccount>,
+}
+
+/// One canary's running figures.
+#[derive(Debug, Default, Clone, Copy, Serialize, Deserialize)]
+struct CanaryAccount {
+    wakes: u64,
+    late_wakes: u64,
+    max_wakeup_latency_ns: u64,
+    cpu_time_ns: u64,
+    started_ns: u64,
+    last_deadline_ns: u64,
+}
+
+impl CanaryAccount {
+    fn add(&mut self, batch: &CanaryBatch) {
+        for (deadline_ns, latency_ns) in batch.wakes() {
+            self.wakes += 1;
+            self.late_wakes += u64::from(latency_ns >= CANARY_LATE_NS);
+            self.max_wakeup_latency_ns = self.max_wakeup_latency_ns.max(latency_ns);
+            self.last_deadline_ns = self.last_deadline_ns.max(deadline_ns);
+        }
+        self.cpu_time_ns = self.cpu_time_ns.max(batch.cpu_time_ns);
+        self.started_ns = batch.started_ns;
+    }
+
+    fn summary(&self) -> CanaryCpuSummary {
+        let ran_ns = self.last_deadline_ns.saturating_sub(self.started_ns);
+        CanaryCpuSummary {
+            wakes: self.wakes,
+            late_wakes: self.late_wakes,
+            max_wakeup_latency_ns: self.max_wakeup_latency_ns,
+            cpu_share: if ran_ns > 0 {
+                self.cpu_time_ns as f64 / ran_ns as f64
+            } else {
+                0.0
+            },
+        }
+    }
 }
 
 /// Byte lengths of the files at a checkpoint.
@@ -595,8 +649,18 @@ impl Writer {
                         Some(AccountedTopic::Histograms) => {
                             trackers.histograms[of].announce_end(key, last);
                         }
+                        Some(AccountedTopic::Canary) => trackers.canary.announce_end(key, last),
                         None => {}
                     }
+                }
+                if event.kind == EventKind::DeadlineMiss as u32
+                    && let Some(cause) = MissCause::from_raw(event.value[1] as u32)
+                {
+                    let of = ProcessId::name_of_raw(event.subject).to_owned();
+                    if event.count >= LATE_WAKEUP_EVENT_NS {
+                        acc.late_wakeups.entry(of.clone()).or_default().count(cause);
+                    }
+                    acc.misses.entry(of).or_default().count(cause);
                 }
                 if event.kind == EventKind::ProcessStopping as u32 {
                     match ProcessId::from_raw(event.header.source) {
@@ -616,6 +680,13 @@ impl Writer {
                     return Ok(());
                 }
                 self.write_event(&event)?;
+            }
+            Record::Canary(publisher, batch) => {
+                if trackers.canary.see(publisher, batch.header.seq)
+                    && !lost_after_failure(&mut self.failure, &mut trackers.canary, "canary")
+                {
+                    acc.canaries.entry(batch.cpu).or_default().add(&batch);
+                }
             }
             Record::Histogram(..) | Record::Finish { .. } => {}
         }
@@ -654,7 +725,7 @@ impl Writer {
 
     fn write_summary(&self, announced: [Option<u64>; 2], dropped: u64) -> anyhow::Result<()> {
         let mut rt = BTreeMap::new();
-        for process in ["plant", "controller", "logger"] {
+        for process in ["plant", "controller", "logger", "canary"] {
             let path = self.dir.join(format!("rt-{process}.json"));
             let value = std::fs::read_to_string(&path)
                 .ok()
@@ -681,6 +752,7 @@ impl Writer {
             ("telemetry", t.telemetry.finish(announced[1])),
             ("events", sum(&t.events)),
             ("histograms", sum(&t.histograms)),
+            ("canary", t.canary.finish(None)),
         ];
         let tracking = tracking_verdict(acc.steps, acc.tracked_steps, acc.ended_lost);
         let has_figures = verdict_has_figures(tracking);
@@ -719,8 +791,29 @@ impl Writer {
                 ("controller", acc.controller_deadline_misses),
             ]
             .into_iter()
-            .map(|(k, v)| (k.to_owned(), v))
+            .map(|(process, total)| {
+                let mut counts = acc.misses.get(process).copied().unwrap_or_default();
+                // Misses no verdict came for (the logger was down, or the last ones).
+                counts.unattributed += total.saturating_sub(counts.total());
+                (process.to_owned(), counts)
+            })
             .collect(),
+            late_wakeups: ["plant", "controller"]
+                .into_iter()
+                .map(|p| {
+                    (
+                        p.to_owned(),
+                        acc.late_wakeups.get(p).copied().unwrap_or_default(),
+                    )
+                })
+                .collect(),
+            canary: (!acc.canaries.is_empty()).then(|| CanarySummary {
+                cpus: acc
+                    .canaries
+                    .iter()
+                    .map(|(cpu, account)| (cpu.to_string(), account.summary()))
+                    .collect(),
+            }),
             overruns: [
                 ("plant", acc.plant_overruns),
                 ("controller", acc.controller_overruns),

@@ -258,6 +258,8 @@ impl PlantLoop {
             previous_compute_ns: self.clock.previous_compute_ns(),
             deadline_misses_total: self.clock.deadline_misses(),
             overruns_total: self.clock.overruns(),
+            wake_cpu: wmr_shared_types::UNKNOWN_CPU,
+            sleep_cpu: wmr_shared_types::UNKNOWN_CPU,
             ..LoopTiming::default()
         };
         self.publish(plant, timing, None);

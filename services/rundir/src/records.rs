@@ -7,7 +7,9 @@
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
-use wmr_shared_types::{AccountedTopic, Event, EventKind, ProcessId, RequestKind};
+use wmr_shared_types::{
+    AccountedTopic, Event, EventKind, MissCause, ProcessId, RequestKind, UNKNOWN_CPU,
+};
 
 use crate::histogram::HistogramSummary;
 
@@ -15,6 +17,54 @@ use crate::histogram::HistogramSummary;
 pub const EVENTS_FILE: &str = "events.jsonl";
 /// A stack run's (and a simulation's) `summary.json`.
 pub const SUMMARY_FILE: &str = "summary.json";
+
+/// Deadline misses of one loop by cause ([`MissCause`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct MissCounts {
+    /// The canary of the loop's CPU ran on time while the loop waited: the stack's doing.
+    pub own: u64,
+    /// The canary was held off the CPU too: the machine's doing.
+    pub outside: u64,
+    /// Neither could be shown (no canary deadline inside the wait, no canary, a miss the
+    /// logger did not see).
+    pub unattributed: u64,
+}
+
+impl MissCounts {
+    /// Every miss.
+    pub fn total(&self) -> u64 {
+        self.own + self.outside + self.unattributed
+    }
+
+    /// Counts one verdict.
+    pub fn count(&mut self, cause: MissCause) {
+        match cause {
+            MissCause::Own => self.own += 1,
+            MissCause::Outside => self.outside += 1,
+            MissCause::Unattributed => self.unattributed += 1,
+        }
+    }
+}
+
+/// What the canaries measured, per CPU (key: the CPU index).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct CanarySummary {
+    /// One entry per CPU a canary ran on.
+    pub cpus: BTreeMap<String, CanaryCpuSummary>,
+}
+
+/// One canary's figures.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct CanaryCpuSummary {
+    /// Wake-ups recorded.
+    pub wakes: u64,
+    /// Wake-ups [`wmr_shared_types::CANARY_LATE_NS`] or more late.
+    pub late_wakes: u64,
+    /// The latest wake-up, ns.
+    pub max_wakeup_latency_ns: u64,
+    /// Its cost: CPU time used over the time it ran (0.001 = 0.1% of that CPU).
+    pub cpu_share: f64,
+}
 
 /// One line of `events.jsonl`: an [`Event`] as the logger received it, its kind-specific
 /// figures under their own names.
@@ -190,8 +240,18 @@ pub enum EventDetail {
         publisher: u64,
         /// Its last sequence number.
         last_seq: u64,
-        /// The topic (`sensor`, `command`, `telemetry`, `events`, `histograms`).
+        /// The topic (`sensor`, `command`, `telemetry`, `events`, `histograms`, `canary`).
         topic: String,
+    },
+    /// The logger's verdict on a loop's deadline miss (the record's `subject`), judged against
+    /// the canary of the CPU the loop woke on.
+    DeadlineMiss {
+        /// How late the loop woke, ns.
+        late_ns: u64,
+        /// The CPU it woke on (null when not known).
+        cpu: Option<u32>,
+        /// `own`, `outside` or `unattributed` ([`MissCause::name`]).
+        cause: String,
     },
     /// A kind this build does not know (a newer peer): its raw figures.
     Unknown {
@@ -243,6 +303,7 @@ impl EventDetail {
             Self::IpcLost { .. } => "IpcLost",
             Self::LogWriteFailed { .. } => "LogWriteFailed",
             Self::LastPublished { .. } => "LastPublished",
+            Self::DeadlineMiss { .. } => "DeadlineMiss",
             Self::Unknown { .. } => "Unknown",
         }
     }
@@ -353,6 +414,13 @@ impl EventDetail {
                 last_seq: value[0] as u64,
                 topic: accounted_topic_name(value[1] as u32),
             },
+            EventKind::DeadlineMiss => Self::DeadlineMiss {
+                late_ns: count,
+                cpu: (value[0] >= 0.0 && value[0] < f64::from(UNKNOWN_CPU))
+                    .then_some(value[0] as u32),
+                cause: MissCause::from_raw(value[1] as u32)
+                    .map_or_else(|| format!("unknown({})", value[1]), |c| c.name().into()),
+            },
         }
     }
 }
@@ -440,8 +508,16 @@ pub struct RunSummary {
     pub max_abs_voltage_v: f64,
     /// Every latency histogram (names: `wmr_shared_types::histogram_ids::HISTOGRAM_NAMES`).
     pub histograms: BTreeMap<String, HistogramSummary>,
-    /// Timer wake-ups that skipped periods, per loop (`plant`, `controller`).
-    pub deadline_misses: BTreeMap<String, u64>,
+    /// Timer wake-ups that skipped periods, per loop (`plant`, `controller`), by cause (the
+    /// logger's `DeadlineMiss` verdicts against the canaries).
+    pub deadline_misses: BTreeMap<String, MissCounts>,
+    /// The deadline misses that woke [`wmr_shared_types::LATE_WAKEUP_EVENT_NS`] or more late
+    /// (the `LateWakeup` events), per loop, by cause.
+    #[serde(default)]
+    pub late_wakeups: BTreeMap<String, MissCounts>,
+    /// The canaries, per CPU (absent: none ran).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub canary: Option<CanarySummary>,
     /// Iterations whose work exceeded the period, per loop.
     pub overruns: BTreeMap<String, u64>,
     /// Plant ticks integrated but not published (late wake-ups).

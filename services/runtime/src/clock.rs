@@ -12,6 +12,15 @@ pub fn monotonic_ns() -> u64 {
     (ts.tv_sec as u64) * 1_000_000_000 + ts.tv_nsec as u64
 }
 
+/// The CPU the calling thread runs on (`sched_getcpu`: glibc reads it from rseq or the vDSO, no
+/// syscall, allocation-free); [`wmr_shared_types::UNKNOWN_CPU`] where the system does not say.
+#[inline]
+pub fn current_cpu() -> u32 {
+    // SAFETY: sched_getcpu takes no argument and only returns a value.
+    let cpu = unsafe { libc::sched_getcpu() };
+    u32::try_from(cpu).unwrap_or(wmr_shared_types::UNKNOWN_CPU)
+}
+
 /// Sleeps until CLOCK_MONOTONIC reaches `deadline_ns` (absolute; restarts after signals).
 #[inline]
 pub fn sleep_until_ns(deadline_ns: u64) {

@@ -410,6 +410,8 @@ pub enum Topic {
     Histograms,
     /// Tools (`wmr-fault`, `wmr-stack rearm`) -> plant, controller: [`wmr_shared_types::Request`].
     Requests,
+    /// `wmr-stack`'s canaries -> logger: [`wmr_shared_types::CanaryBatch`].
+    Canary,
 }
 
 impl Topic {
@@ -422,6 +424,7 @@ impl Topic {
             Self::Events => "events",
             Self::Histograms => "histograms",
             Self::Requests => "requests",
+            Self::Canary => "canary",
         }
     }
 }

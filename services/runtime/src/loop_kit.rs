@@ -18,7 +18,7 @@ use wmr_shared_types::{
     Corruption, Event, EventKind, Header, LATE_WAKEUP_EVENT_NS, LoopTiming, Message, ProcessId,
 };
 
-use crate::clock::{OverrunEpisode, OverrunMonitor, Wake, monotonic_ns};
+use crate::clock::{OverrunEpisode, OverrunMonitor, Wake, current_cpu, monotonic_ns};
 use crate::header_check::{HeaderCheck, HeaderVerdict};
 use crate::ipc::{Instance, Topic, TopicError, TopicQos, Wakeup, open_topic, open_wakeup};
 use crate::stats::StatsRecorder;
@@ -330,6 +330,8 @@ pub struct IterationClock {
     previous_compute_ns: u64,
     deadline_misses: u64,
     overruns: OverrunMonitor,
+    /// The CPU the previous iteration ended on (where the loop went to sleep).
+    sleep_cpu: u32,
 }
 
 impl IterationClock {
@@ -341,6 +343,7 @@ impl IterationClock {
             previous_compute_ns: 0,
             deadline_misses: 0,
             overruns: OverrunMonitor::default(),
+            sleep_cpu: wmr_shared_types::UNKNOWN_CPU,
         }
     }
 
@@ -356,10 +359,13 @@ impl IterationClock {
         }
     }
 
-    /// The timing a sample of this iteration carries: woken at `wake_ns` for `deadline_ns`.
+    /// The timing a sample of this iteration carries: woken at `wake_ns` for `deadline_ns`, on
+    /// the CPU the caller runs on now (call it right after the wake-up).
     #[inline]
     pub fn timing(&self, deadline_ns: u64, wake_ns: u64) -> LoopTiming {
         LoopTiming {
+            wake_cpu: current_cpu(),
+            sleep_cpu: self.sleep_cpu,
             deadline_ns,
             wakeup_latency_ns: wake_ns.saturating_sub(deadline_ns),
             period_ns: wake_ns.saturating_sub(self.previous_wake_ns),
@@ -425,6 +431,7 @@ impl IterationClock {
     pub fn end(&mut self, tick: u64, wake_ns: u64, events: &mut EventSink) {
         self.previous_wake_ns = wake_ns;
         self.previous_compute_ns = monotonic_ns().saturating_sub(wake_ns);
+        self.sleep_cpu = current_cpu();
         self.record_work(tick, self.previous_compute_ns, events);
     }
 

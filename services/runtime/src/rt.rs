@@ -143,3 +143,28 @@ pub fn apply(config: &ProcessRtConfig, lock_memory: bool) -> RtReport {
     }
     report
 }
+
+/// Puts the calling thread back to SCHED_OTHER on every CPU: for the helper threads a loop
+/// process starts after its own real-time set-up (a thread inherits its creator's policy,
+/// priority and affinity, and a helper at the loop's priority on the loop's CPU delays the loop:
+/// the canaries showed its misses as the stack's own). Best effort: a refusal is a warning.
+pub fn leave_realtime() {
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: sched_setscheduler on the calling thread with a valid parameter; a set with every
+    // CPU is valid (the kernel keeps the allowed ones).
+    let (policy_rc, affinity_rc) = unsafe {
+        let policy_rc = libc::sched_setscheduler(0, libc::SCHED_OTHER, &param);
+        let mut set: libc::cpu_set_t = core::mem::zeroed();
+        for cpu in 0..libc::CPU_SETSIZE as usize {
+            libc::CPU_SET(cpu, &mut set);
+        }
+        let affinity_rc = libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set);
+        (policy_rc, affinity_rc)
+    };
+    if policy_rc != 0 || affinity_rc != 0 {
+        tracing::warn!(
+            "a helper thread could not leave the loop's real-time set-up ({}): it may delay the loop",
+            std::io::Error::last_os_error()
+        );
+    }
+}

@@ -108,9 +108,12 @@ fn stats_thread(
     dropped: &AtomicU64,
     stop: &AtomicBool,
 ) -> anyhow::Result<()> {
+    // Started by a loop after its real-time set-up: not at the loop's priority, nor on its CPU.
+    crate::rt::leave_realtime();
     let name = match process {
         ProcessId::Plant => "plant-stats",
         ProcessId::Controller => "controller-stats",
+        ProcessId::Supervisor => "supervisor-stats",
         _ => "stats",
     };
     let node = setup.instance.node(name)?;

@@ -95,6 +95,7 @@ pub fn compare(
         stack: stack_p,
         baseline: baseline_p,
         ratio,
+        block_ratios: Vec::new(),
         goals,
     }
 }

@@ -16,7 +16,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
-use wmr_rundir::records::{RunSummary, SUMMARY_FILE};
+use wmr_rundir::records::{MissCounts, RunSummary, SUMMARY_FILE};
 
 use anyhow::Context;
 use hdrhistogram::Histogram;
@@ -123,6 +123,11 @@ pub struct BenchArgs {
     /// Baseline and stack one after the other, or at the same time.
     #[arg(long, value_enum, default_value = "interleaved")]
     pub schedule: Schedule,
+    /// Interleaved: blocks each cell's `--duration` is cut into, baseline and stack alternating
+    /// (A B A B ...) so that the host's drift falls on both; each ratio gets its spread over the
+    /// blocks. Each block is at least 1 s.
+    #[arg(long, default_value_t = 4)]
+    pub blocks: u32,
     /// Round trips of each raw iceoryx2 ping-pong.
     #[arg(long, default_value_t = 20_000)]
     pub pingpong_samples: u64,
@@ -400,12 +405,15 @@ fn run_stack(
 }
 
 /// Raw iceoryx2 ping-pong in the given wake-up modes, the event mode's sides at `priority`
-/// (0: SCHED_OTHER); the histograms by tag (`pingpong.busy`, `pingpong.event`).
+/// (0: SCHED_OTHER), the measuring side on `cpus.0` and the echo on `cpus.1` where given (the
+/// plant's and the controller's CPUs: the stack's hop); the histograms by tag (`pingpong.busy`,
+/// `pingpong.event`).
 fn run_pingpong(
     tools: &Tools,
     args: &BenchArgs,
     modes: &[&str],
     priority: u8,
+    cpus: (Option<usize>, Option<usize>),
     dir: &Path,
 ) -> anyhow::Result<Baselines> {
     let mut out = Baselines::new();
@@ -415,6 +423,8 @@ fn run_pingpong(
             .args(["pingpong", "--wakeup", mode, "--samples"])
             .arg(args.pingpong_samples.to_string())
             .arg(format!("--priority={priority}"))
+            .args(cpus.0.map(|cpu| format!("--leader-cpu={cpu}")))
+            .args(cpus.1.map(|cpu| format!("--echo-cpu={cpu}")))
             .args([
                 "--instance",
                 &format!("{}{}pp", args.instance, std::process::id()),
@@ -476,6 +486,21 @@ pub fn comparisons(
         &get(baselines, &source_co),
         &[],
     ));
+    // The canaries ran in the same run, on the same CPUs, over the same seconds: the loop's
+    // latency against theirs is a baseline no host drift can separate from the stack's.
+    if stack
+        .get("canary.wakeup_latency")
+        .is_some_and(|h| !h.is_empty())
+    {
+        out.push(compare::compare(
+            "wake-up latency vs the canaries (same run)",
+            timed,
+            &get(stack, timed),
+            "canary.wakeup_latency",
+            &get(stack, "canary.wakeup_latency"),
+            &[],
+        ));
+    }
     if trigger == Trigger::Timer {
         out.push(compare::compare(
             "plant wake-up latency",
@@ -498,12 +523,91 @@ pub fn comparisons(
     out
 }
 
+/// One block of a cell: a baseline measurement and a stack run.
+struct Block {
+    baselines: Baselines,
+    stack: BTreeMap<String, Histogram<u64>>,
+    summary: RunSummary,
+}
+
+impl Block {
+    /// Reads the stack run of `run_dir` and stores `baselines` beside it (`baseline.hlog`).
+    fn read(run_dir: &Path, baselines: Baselines, block_s: f64) -> anyhow::Result<Self> {
+        let stack = hlog::read_totals(&run_dir.join("histograms.hlog"))
+            .with_context(|| format!("reading {}", run_dir.join("histograms.hlog").display()))?;
+        let stored: Vec<(&str, &Histogram<u64>)> =
+            baselines.iter().map(|(k, h)| (k.as_str(), h)).collect();
+        hlog::write_hlog(
+            &run_dir.join(wmr_report::BASELINE_FILE),
+            "wmr-bench baselines measured with this run, ns",
+            Duration::from_secs_f64(block_s),
+            &stored,
+        )?;
+        let summary_path = run_dir.join(SUMMARY_FILE);
+        let summary: RunSummary = serde_json::from_str(
+            &std::fs::read_to_string(&summary_path)
+                .with_context(|| format!("reading {}", summary_path.display()))?,
+        )
+        .with_context(|| format!("parsing {}", summary_path.display()))?;
+        Ok(Self {
+            baselines,
+            stack,
+            summary,
+        })
+    }
+}
+
+/// The run directory of block `block` (from 0) of `blocks`: `run` for a single one, else
+/// `run-1`, `run-2`, ...
+pub fn block_run_dir(block: u32, blocks: u32) -> String {
+    if blocks == 1 {
+        "run".into()
+    } else {
+        format!("run-{}", block + 1)
+    }
+}
+
+/// The histograms of several blocks added up, name by name.
+pub fn merged<'a>(
+    blocks: impl Iterator<Item = &'a BTreeMap<String, Histogram<u64>>>,
+) -> BTreeMap<String, Histogram<u64>> {
+    let mut out: BTreeMap<String, Histogram<u64>> = BTreeMap::new();
+    for block in blocks {
+        for (name, h) in block {
+            let total = out.entry(name.clone()).or_insert_with(hlog::empty_total);
+            // Both have the same auto-resizing bounds: adding cannot fail.
+            let _ = total.add(h);
+        }
+    }
+    out
+}
+
+/// The blocks' deadline misses added up, per loop and cause.
+fn summed_misses(summaries: &[&RunSummary]) -> BTreeMap<String, MissCounts> {
+    let mut out: BTreeMap<String, MissCounts> = BTreeMap::new();
+    for (process, c) in summaries.iter().flat_map(|s| s.deadline_misses.iter()) {
+        let total = out.entry(process.clone()).or_default();
+        total.own += c.own;
+        total.outside += c.outside;
+        total.unattributed += c.unattributed;
+    }
+    out
+}
+
 /// Runs the benchmark and writes `bench.json` (and the report with `--report`).
 pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
     anyhow::ensure!(
         args.duration.is_finite() && args.duration >= 1.0,
         "--duration = {} is not allowed: expected at least 1 s per measurement",
         args.duration
+    );
+    anyhow::ensure!(
+        args.blocks >= 1 && args.duration / f64::from(args.blocks) >= 1.0,
+        "--blocks = {} is not allowed with --duration = {}: expected 1 to {} (blocks of at least \
+         1 s)",
+        args.blocks,
+        args.duration,
+        args.duration.floor()
     );
     anyhow::ensure!(
         args.pingpong_samples > 0,
@@ -531,7 +635,14 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
         args.duration
     );
     // The session's raw iceoryx2 figures: idle, the controller's default scheduling.
-    let pingpong = run_pingpong(&tools, args, &["busy", "event"], 80, &args.out)?;
+    let pingpong = run_pingpong(
+        &tools,
+        args,
+        &["busy", "event"],
+        80,
+        (None, None),
+        &args.out,
+    )?;
     let mut bench = BenchFile {
         machine,
         command: std::env::args().collect::<Vec<_>>().join(" "),
@@ -564,6 +675,11 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
         std::fs::write(&config, scenario.to_toml_string()?)
             .with_context(|| format!("writing {}", config.display()))?;
         let instance = format!("{}{}c{index}", args.instance, std::process::id());
+        let blocks = match args.schedule {
+            Schedule::Interleaved => args.blocks,
+            Schedule::Concurrent => 1,
+        };
+        let block_s = args.duration / f64::from(blocks);
         let measurements = match args.schedule {
             Schedule::Interleaved => 2.0,
             Schedule::Concurrent => 1.0,
@@ -572,51 +688,58 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
             spec.load,
             cpus,
             tools.stress_ng.as_deref(),
-            measurements * (args.duration + 5.0),
+            measurements * (args.duration + 5.0 * f64::from(blocks)),
         )?;
-        let measured = (|| -> anyhow::Result<(Baselines, Baselines)> {
-            // The cell's own raw hop: under its load, with its policy.
+        let measured = (|| -> anyhow::Result<(Vec<Block>, Baselines)> {
+            // The cell's own raw hop: under its load, with its policy, from the plant's CPU to
+            // the controller's (as the stack's sensor-to-controller hop runs).
             let priority = scenario.runtime.controller.priority.unwrap_or(0);
-            let cell_pingpong = run_pingpong(&tools, args, &["event"], priority, &cell_dir)?;
-            let baselines =
-                || measure_baselines(&tools, args.baseline, &scenario, args.duration, &cell_dir);
-            let stack = || run_stack(&tools, &config, &instance, args.duration, &run_dir);
-            let (baselines, mut stack) = match args.schedule {
-                Schedule::Interleaved => {
-                    let baselines = baselines()?;
-                    (Ok(baselines), stack()?)
+            let cpus = (scenario.runtime.plant.cpu, scenario.runtime.controller.cpu);
+            let cell_pingpong = run_pingpong(&tools, args, &["event"], priority, cpus, &cell_dir)?;
+            let mut measured = Vec::with_capacity(blocks as usize);
+            for block in 0..blocks {
+                let run_dir = cell_dir.join(block_run_dir(block, blocks));
+                if run_dir.exists() {
+                    std::fs::remove_dir_all(&run_dir)
+                        .with_context(|| format!("clearing {}", run_dir.display()))?;
                 }
-                Schedule::Concurrent => {
-                    let stack = stack()?;
-                    // The stack's start-up (logger, controller, plant) takes a moment.
-                    std::thread::sleep(Duration::from_millis(500));
-                    (baselines(), stack)
-                }
-            };
-            let status = stack.wait().context("waiting for wmr-stack")?;
-            anyhow::ensure!(status.success(), "wmr-stack run failed ({status})");
-            let baselines = baselines?;
-            Ok((baselines, cell_pingpong))
+                let instance = format!("{instance}b{block}");
+                let baselines =
+                    || measure_baselines(&tools, args.baseline, &scenario, block_s, &cell_dir);
+                let stack = || run_stack(&tools, &config, &instance, block_s, &run_dir);
+                // Interleaved: A (baseline) then B (stack), block after block, so that the
+                // host's drift over the cell falls on both alike.
+                let (baselines, mut stack) = match args.schedule {
+                    Schedule::Interleaved => {
+                        let baselines = baselines()?;
+                        (Ok(baselines), stack()?)
+                    }
+                    Schedule::Concurrent => {
+                        let stack = stack()?;
+                        // The stack's start-up (logger, controller, plant) takes a moment.
+                        std::thread::sleep(Duration::from_millis(500));
+                        (baselines(), stack)
+                    }
+                };
+                let status = stack.wait().context("waiting for wmr-stack")?;
+                anyhow::ensure!(status.success(), "wmr-stack run failed ({status})");
+                measured.push(Block::read(&run_dir, baselines?, block_s)?);
+            }
+            Ok((measured, cell_pingpong))
         })();
         load.stop();
-        let (baselines, cell_pingpong) = measured.with_context(|| format!("cell {name}"))?;
-        let stack = hlog::read_totals(&run_dir.join("histograms.hlog"))
-            .with_context(|| format!("reading {}", run_dir.join("histograms.hlog").display()))?;
-        let mut stored: Vec<(&str, &Histogram<u64>)> =
-            baselines.iter().map(|(k, h)| (k.as_str(), h)).collect();
-        stored.extend(cell_pingpong.iter().map(|(k, h)| (k.as_str(), h)));
-        hlog::write_hlog(
-            &run_dir.join(wmr_report::BASELINE_FILE),
-            "wmr-bench baselines measured with this run, ns",
-            Duration::from_secs_f64(args.duration),
-            &stored,
-        )?;
-        let summary_path = run_dir.join(SUMMARY_FILE);
-        let summary: RunSummary = serde_json::from_str(
-            &std::fs::read_to_string(&summary_path)
-                .with_context(|| format!("reading {}", summary_path.display()))?,
-        )
-        .with_context(|| format!("parsing {}", summary_path.display()))?;
+        let (measured, cell_pingpong) = measured.with_context(|| format!("cell {name}"))?;
+        let stack = merged(measured.iter().map(|b| &b.stack));
+        let baselines = merged(measured.iter().map(|b| &b.baselines));
+        let mut rows = comparisons(spec.trigger, &stack, &baselines, &cell_pingpong);
+        for block in &measured {
+            let of_block =
+                comparisons(spec.trigger, &block.stack, &block.baselines, &cell_pingpong);
+            for (row, block_row) in rows.iter_mut().zip(of_block) {
+                row.block_ratios.push(block_row.ratio);
+            }
+        }
+        let summaries: Vec<&RunSummary> = measured.iter().map(|b| &b.summary).collect();
         bench.cells.push(Cell {
             name: name.clone(),
             load: value_name(spec.load),
@@ -625,12 +748,16 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
             trigger: value_name(spec.trigger),
             pinned: spec.pinning == Pinning::Pinned,
             duration_s: args.duration,
+            blocks,
+            block_run_dirs: (0..blocks)
+                .map(|b| format!("cells/{name}/{}", block_run_dir(b, blocks)))
+                .collect(),
             baseline_source: if baselines.contains_key("baseline.cyclictest") {
                 "cyclictest".into()
             } else {
                 "builtin".into()
             },
-            run_dir: format!("cells/{name}/run"),
+            run_dir: format!("cells/{name}/{}", block_run_dir(0, blocks)),
             stack_histograms: stack
                 .iter()
                 .map(|(k, h)| (k.clone(), summarise(h, 0)))
@@ -640,11 +767,18 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
                 .chain(&cell_pingpong)
                 .map(|(k, h)| (k.clone(), summarise(h, 0)))
                 .collect(),
-            comparisons: comparisons(spec.trigger, &stack, &baselines, &cell_pingpong),
-            deadline_misses: summary.deadline_misses,
-            allocations_per_cycle: summary.allocations_per_cycle,
-            missed_ticks: summary.missed_ticks,
-            rt: summary.rt,
+            comparisons: rows,
+            deadline_misses: summed_misses(&summaries),
+            allocations_per_cycle: summaries
+                .iter()
+                .flat_map(|s| s.allocations_per_cycle.iter())
+                .fold(BTreeMap::new(), |mut most, (k, v)| {
+                    let entry = most.entry(k.clone()).or_insert(*v);
+                    *entry = entry.max(*v);
+                    most
+                }),
+            missed_ticks: summaries.iter().map(|s| s.missed_ticks).sum(),
+            rt: summaries.first().map(|s| s.rt.clone()).unwrap_or_default(),
         });
         // Written after every cell: an interrupted benchmark keeps what it measured.
         write_bench(&args.out, &bench)?;

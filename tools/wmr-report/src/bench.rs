@@ -54,6 +54,9 @@ pub struct Comparison {
     pub baseline: HistogramSummary,
     /// Stack / baseline.
     pub ratio: Ratios,
+    /// The same ratio in each block of an interleaved cell (A B A B ...), in order: its spread.
+    #[serde(default)]
+    pub block_ratios: Vec<Ratios>,
     /// The goals this row is held against.
     pub goals: Vec<Goal>,
 }
@@ -73,11 +76,18 @@ pub struct Cell {
     pub trigger: String,
     /// Loops pinned (plant and baseline on the last CPU, controller on the one before).
     pub pinned: bool,
-    /// Length of each measurement of the cell, s.
+    /// Length of each measurement of the cell, s (all its blocks).
     pub duration_s: f64,
+    /// Blocks the cell was measured in (interleaved: baseline and stack alternating; 1:
+    /// concurrent).
+    #[serde(default = "one_block")]
+    pub blocks: u32,
+    /// The stack's run directory of each block, relative to the bench directory.
+    #[serde(default)]
+    pub block_run_dirs: Vec<String>,
     /// The baseline the ratios use: `cyclictest` or `builtin`.
     pub baseline_source: String,
-    /// The stack's run directory, relative to the bench directory.
+    /// The stack's run directory (of the first block), relative to the bench directory.
     pub run_dir: String,
     /// Every histogram of the stack's run.
     pub stack_histograms: BTreeMap<String, HistogramSummary>,
@@ -86,14 +96,19 @@ pub struct Cell {
     pub baselines: BTreeMap<String, HistogramSummary>,
     /// The key table's rows.
     pub comparisons: Vec<Comparison>,
-    /// `summary.json`'s `deadline_misses` of the run, per loop.
-    pub deadline_misses: BTreeMap<String, u64>,
+    /// `summary.json`'s `deadline_misses` of the run, per loop, by cause (`own`, `outside`,
+    /// `unattributed`: judged against the canaries).
+    pub deadline_misses: BTreeMap<String, wmr_rundir::records::MissCounts>,
     /// `summary.json`'s `allocations_per_cycle` of the run, per loop.
     pub allocations_per_cycle: BTreeMap<String, f64>,
     /// `summary.json`'s `missed_ticks`.
     pub missed_ticks: u64,
     /// What the stack's loops actually got (`summary.json`'s `rt`).
     pub rt: BTreeMap<String, serde_json::Value>,
+}
+
+fn one_block() -> u32 {
+    1
 }
 
 /// `bench.json`.
@@ -118,12 +133,37 @@ fn ratio(r: Option<f64>) -> String {
     r.map_or_else(|| "n/a".into(), |r| format!("{r:.2}x"))
 }
 
+impl Comparison {
+    /// The spread of the p50 and p99 ratios over the blocks (`0.91-1.20x`), `-` for one block.
+    pub fn spread(&self) -> String {
+        if self.block_ratios.len() < 2 {
+            return "-".into();
+        }
+        let range = |pick: fn(&Ratios) -> Option<f64>| {
+            let values: Vec<f64> = self.block_ratios.iter().filter_map(pick).collect();
+            let min = values.iter().copied().fold(f64::INFINITY, f64::min);
+            let max = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            if values.is_empty() {
+                "n/a".to_owned()
+            } else {
+                format!("{min:.2}-{max:.2}x")
+            }
+        };
+        format!(
+            "p50 {}, p99 {} ({} blocks)",
+            range(|r| r.p50),
+            range(|r| r.p99),
+            self.block_ratios.len()
+        )
+    }
+}
+
 impl BenchFile {
     /// The key table: for each cell, the stack's p50/p99/p99.9/max next to the baseline's and
     /// their ratio, as Markdown.
     pub fn key_table_markdown(&self) -> String {
         let mut out = String::from(
-            "| cell | metric | stack p50 / p99 / p99.9 / max (us) | baseline | baseline p50 / p99 / p99.9 / max (us) | ratio p50 / p99 / p99.9 / max | goals |\n|---|---|---|---|---|---|---|\n",
+            "| cell | metric | stack p50 / p99 / p99.9 / max (us) | baseline | baseline p50 / p99 / p99.9 / max (us) | ratio p50 / p99 / p99.9 / max | spread over the blocks | goals |\n|---|---|---|---|---|---|---|---|\n",
         );
         for cell in &self.cells {
             for c in &cell.comparisons {
@@ -143,7 +183,7 @@ impl BenchFile {
                     .join("; ");
                 let _ = writeln!(
                     out,
-                    "| {} | {} | {} / {} / {} / {} | `{}` | {} / {} / {} / {} | {} / {} / {} / {} | {} |",
+                    "| {} | {} | {} / {} / {} / {} | `{}` | {} / {} / {} / {} | {} / {} / {} / {} | {} | {} |",
                     cell.name,
                     c.metric,
                     us(s.p50_ns),
@@ -159,6 +199,7 @@ impl BenchFile {
                     ratio(r.p99),
                     ratio(r.p999),
                     ratio(r.max),
+                    c.spread(),
                     goals
                 );
             }
@@ -206,6 +247,9 @@ impl BenchFile {
                         ratio(r.max)
                     ),
                 );
+                if c.block_ratios.len() > 1 {
+                    let _ = writeln!(out, "{:<30}   spread: {}", "", c.spread());
+                }
                 for g in &c.goals {
                     let _ = writeln!(
                         out,

@@ -90,6 +90,7 @@ pub enum ReportError {
 
 /// A run's `summary.json`, by what wrote it.
 #[derive(Debug, Clone, PartialEq)]
+#[allow(clippy::large_enum_variant)] // one value per report, read once: no gain in boxing
 pub enum SummaryFile {
     /// A stack run's (the logger's).
     Stack(RunSummary),
@@ -322,24 +323,40 @@ pub fn log_count_curve(h: &Histogram<u64>) -> Vec<(f64, f64)> {
     out
 }
 
-const TIMELINE_COLOURS: [(&str, RGBColor); 5] = [
+const TIMELINE_COLOURS: [(&str, RGBColor); 7] = [
     ("fault injected", RGBColor(214, 39, 40)),
     ("safe stop entered / cleared", RGBColor(255, 127, 14)),
     ("process exited / restarted", RGBColor(31, 119, 180)),
     ("sensor fault / recovered, re-sync", RGBColor(148, 103, 189)),
-    ("late wake-up (stall) / overrun", RGBColor(127, 127, 127)),
+    (
+        "deadline miss, own (the stack's) / overrun",
+        RGBColor(140, 86, 75),
+    ),
+    (
+        "deadline miss, outside (the machine's)",
+        RGBColor(127, 127, 127),
+    ),
+    ("deadline miss, unattributed", RGBColor(199, 199, 199)),
 ];
 
-/// The timeline category of an event kind (index into the colours), or `None` for start-up and
-/// shut-down events.
-fn timeline_category(kind: &str) -> Option<usize> {
-    match kind {
-        "FaultInjected" | "RequestRefused" => Some(0),
-        "SafeStopEntered" | "SafeStopCleared" => Some(1),
-        "ProcessExited" | "ProcessRestarted" | "RestartLimitReached" => Some(2),
-        "SensorFault" | "SensorRecovered" | "ControllerResynced" => Some(3),
-        "LateWakeup" | "Overrun" => Some(4),
-        _ => None,
+/// The timeline category of an event (index into the colours), or `None` for start-up and
+/// shut-down events. A deadline miss is shown by its verdict (`DeadlineMiss`, which every
+/// `LateWakeup` also has).
+fn timeline_category(event: &EventRecord) -> Option<usize> {
+    match &event.detail {
+        EventDetail::DeadlineMiss { cause, .. } => Some(match cause.as_str() {
+            "own" => 4,
+            "outside" => 5,
+            _ => 6,
+        }),
+        _ => match event.kind() {
+            "FaultInjected" | "RequestRefused" => Some(0),
+            "SafeStopEntered" | "SafeStopCleared" => Some(1),
+            "ProcessExited" | "ProcessRestarted" | "RestartLimitReached" => Some(2),
+            "SensorFault" | "SensorRecovered" | "ControllerResynced" => Some(3),
+            "Overrun" => Some(4),
+            _ => None,
+        },
     }
 }
 
@@ -609,7 +626,7 @@ impl RunData {
         let h = self.period_s();
         self.events
             .iter()
-            .filter_map(|e| timeline_category(e.kind()).map(|c| (e.tick as f64 * h, c, e)))
+            .filter_map(|e| timeline_category(e).map(|c| (e.tick as f64 * h, c, e)))
             .collect()
     }
 
@@ -753,6 +770,8 @@ pub fn render_run(dir: &Path, out: Option<&Path>) -> Result<Rendered, ReportErro
             "final_pose_error",
             "max_abs_voltage_v",
             "deadline_misses",
+            "late_wakeups",
+            "canary",
             "missed_ticks",
             "overruns",
             "safe_output_ticks",

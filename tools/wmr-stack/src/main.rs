@@ -8,7 +8,7 @@
 
 use std::path::Path;
 use std::process::ExitCode;
-use wmr_rundir::records::{RunSummary, SUMMARY_FILE};
+use wmr_rundir::records::{MissCounts, RunSummary, SUMMARY_FILE};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -339,8 +339,15 @@ fn print_summary(run_dir: &Path) -> anyhow::Result<Option<RunSummary>> {
             .collect();
         format!("[{}]", shown.join(", "))
     };
-    let of = |map: &std::collections::BTreeMap<String, u64>, key: &str| {
-        map.get(key).copied().unwrap_or(0)
+    let misses = |map: &std::collections::BTreeMap<String, MissCounts>, key: &str| {
+        let c = map.get(key).copied().unwrap_or_default();
+        format!(
+            "{} ({} own, {} outside, {} unattributed)",
+            c.total(),
+            c.own,
+            c.outside,
+            c.unattributed
+        )
     };
     println!(
         "wmr-stack: {} run of scenario {} (instance {}), {} s, {} steps",
@@ -353,11 +360,22 @@ fn print_summary(run_dir: &Path) -> anyhow::Result<Option<RunSummary>> {
     println!("  IAE               {}", figures(&s.iae));
     println!("  final pose error  {}", figures(&s.final_pose_error));
     println!(
-        "  deadline misses   plant {}, controller {}; missed plant ticks {}",
-        of(&s.deadline_misses, "plant"),
-        of(&s.deadline_misses, "controller"),
+        "  deadline misses   plant {}; controller {}; missed plant ticks {}",
+        misses(&s.deadline_misses, "plant"),
+        misses(&s.deadline_misses, "controller"),
         s.missed_ticks
     );
+    if let Some(canary) = &s.canary {
+        for (cpu, c) in &canary.cpus {
+            println!(
+                "  canary CPU {cpu:<6} {} wake-ups, {} late (>= 100 us), max {:.1} us, cost {:.3}% of the CPU",
+                c.wakes,
+                c.late_wakes,
+                c.max_wakeup_latency_ns as f64 / 1e3,
+                c.cpu_share * 100.0
+            );
+        }
+    }
     println!(
         "  {:<12} {:>10} {:>10} {:>10}",
         "topic", "published", "logged", "lost"

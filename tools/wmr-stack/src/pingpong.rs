@@ -47,6 +47,13 @@ pub struct PingPongArgs {
     /// controller's (80). Busy polling always runs SCHED_OTHER.
     #[arg(long)]
     pub priority: Option<u8>,
+    /// CPU to pin the measuring side to (the plant's, to measure as the stack's hop runs);
+    /// default: not pinned.
+    #[arg(long)]
+    pub leader_cpu: Option<usize>,
+    /// CPU to pin the echo side to (the controller's); default: not pinned.
+    #[arg(long)]
+    pub echo_cpu: Option<usize>,
     /// Internal: run as the echo side.
     #[arg(long, hide = true)]
     pub echo: bool,
@@ -152,8 +159,8 @@ impl Side {
     }
 }
 
-fn rt_for(mode: WakeupMode, priority: Option<u8>) -> rt::RtReport {
-    let config = match mode {
+fn rt_for(mode: WakeupMode, priority: Option<u8>, cpu: Option<usize>) -> rt::RtReport {
+    let mut config = match mode {
         WakeupMode::Busy => wmr_config::ProcessRtConfig::default(),
         WakeupMode::Event => {
             let mut config = wmr_config::RuntimeConfig::default().controller;
@@ -163,6 +170,7 @@ fn rt_for(mode: WakeupMode, priority: Option<u8>) -> rt::RtReport {
             config
         }
     };
+    config.cpu = cpu;
     rt::apply(&config, true)
 }
 
@@ -170,7 +178,7 @@ fn rt_for(mode: WakeupMode, priority: Option<u8>) -> rt::RtReport {
 pub fn run(args: &PingPongArgs) -> anyhow::Result<()> {
     let instance = Instance::new(&args.instance).context("--instance")?;
     if args.echo {
-        return echo(&instance, args.wakeup, args.priority);
+        return echo(&instance, args.wakeup, args.priority, args.echo_cpu);
     }
     anyhow::ensure!(
         args.samples > 0,
@@ -181,7 +189,7 @@ pub fn run(args: &PingPongArgs) -> anyhow::Result<()> {
     {
         anyhow::bail!("--priority = {priority} is not allowed: expected 0 (SCHED_OTHER) to 99");
     }
-    let report = rt_for(args.wakeup, args.priority);
+    let report = rt_for(args.wakeup, args.priority, args.leader_cpu);
     let leader = side(&instance, "ping", "pong")?;
     let exe = std::env::current_exe().context("locating wmr-stack")?;
     let mut child = Command::new(exe)
@@ -197,6 +205,7 @@ pub fn run(args: &PingPongArgs) -> anyhow::Result<()> {
             WakeupMode::Event => "event",
         })
         .args(args.priority.map(|p| format!("--priority={p}")))
+        .args(args.echo_cpu.map(|cpu| format!("--echo-cpu={cpu}")))
         .spawn()
         .context("starting the echo process")?;
     let mut histogram = LatencyHistogram::new();
@@ -271,8 +280,13 @@ pub fn run(args: &PingPongArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn echo(instance: &Instance, mode: WakeupMode, priority: Option<u8>) -> anyhow::Result<()> {
-    let _ = rt_for(mode, priority);
+fn echo(
+    instance: &Instance,
+    mode: WakeupMode,
+    priority: Option<u8>,
+    cpu: Option<usize>,
+) -> anyhow::Result<()> {
+    let _ = rt_for(mode, priority, cpu);
     let side = side(instance, "pong", "ping")?;
     let deadline = std::time::Instant::now() + Duration::from_secs(120);
     let mut last = 0;

@@ -578,6 +578,7 @@ pub fn supervise(
     let own_subscribers = events_topic.dynamic_config().number_of_subscribers();
     let logger = start(&mut slots[0], child_args, &[], &mut watch)?;
     wait_for_logger(setup, shutdown, logger, &events_topic, own_subscribers)?;
+    let canaries = start_canaries(setup);
     start(&mut slots[1], child_args, &[], &mut watch)?;
     start(&mut slots[2], child_args, &[], &mut watch)?;
 
@@ -771,6 +772,11 @@ pub fn supervise(
             }
         }
     }
+    if let Some(canaries) = canaries
+        && let Err(error) = canaries.finish()
+    {
+        tracing::warn!("stopping the canaries: {error:#}");
+    }
     watch.drain();
     if let Some(process) = logger.process.as_mut() {
         // The logger stops on its own once plant and controller announced their stop; when one
@@ -781,6 +787,28 @@ pub fn supervise(
         }
     }
     Ok(Outcome { failure })
+}
+
+/// Starts the canaries in realtime mode unless `runtime.canary.enabled` is false, and writes
+/// what they got to `rt-canary.json`. Canaries that cannot run are a warning, never a failure:
+/// the misses are then unattributed.
+fn start_canaries(setup: &ProcessSetup) -> Option<wmr_runtime::canary::Canaries> {
+    let runtime = &setup.scenario.runtime;
+    if setup.mode != wmr_config::StackMode::Realtime || !runtime.canary.enabled {
+        return None;
+    }
+    match wmr_runtime::canary::start(setup, runtime.canary.priority, runtime.lock_memory) {
+        Ok(canaries) => {
+            if let Err(error) = setup.write_json("rt-canary.json", &canaries.report) {
+                tracing::warn!("writing rt-canary.json: {error:#}");
+            }
+            Some(canaries)
+        }
+        Err(error) => {
+            tracing::warn!("no canaries, deadline misses stay unattributed: {error:#}");
+            None
+        }
+    }
 }
 
 fn start<'a>(

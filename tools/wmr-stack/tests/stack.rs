@@ -183,7 +183,7 @@ fn realtime_run_tracks_logs_everything_and_cleans_up() {
     let s = summary(dir.path());
     assert_eq!(s["mode"], "realtime");
     // Nothing lost in the logger.
-    for topic in ["sensor", "command", "telemetry", "events"] {
+    for topic in ["sensor", "command", "telemetry", "events", "canary"] {
         let c = &s["samples"][topic];
         assert_eq!(c["lost"], 0, "{topic}: {c}");
         assert_eq!(c["logged"], c["published"], "{topic}: {c}");
@@ -210,10 +210,18 @@ fn realtime_run_tracks_logs_everything_and_cleans_up() {
     assert!(steps >= 1500, "steps {steps}: {s}");
     // About one value per tick in every histogram (at most one per tick, plus the values the
     // coordinated-omission view adds for stalls).
+    // The canaries' histogram has one value per CPU per millisecond.
+    let canaries = s["canary"]["cpus"].as_object().map_or(0, |c| c.len()) as u64;
+    assert!(canaries >= 1, "no canary ran: {s}");
     for (name, h) in s["histograms"].as_object().unwrap() {
         let count = h["count"].as_u64().unwrap();
+        let per_tick = if name.starts_with("canary.") {
+            canaries
+        } else {
+            1
+        };
         assert!(
-            (1500..=3300).contains(&count),
+            (1500 * per_tick..=3300 * per_tick).contains(&count),
             "{name}: {count} values for 3000 ticks: {s}"
         );
         assert!(h["p50_ns"].as_u64().unwrap() <= h["max_ns"].as_u64().unwrap());
@@ -519,5 +527,161 @@ fn check_validates_without_running() {
     assert!(
         stderr.contains("timing.period_s") && stderr.contains('0'),
         "{stderr}"
+    );
+}
+
+/// A 5 s run of `nodist` with the plant pinned to CPU 0 and the controller to CPU 1 (the
+/// canaries run on both), in `dir`; returns the running stack.
+fn start_pinned_stack(dir: &Path, name: &str) -> std::process::Child {
+    let config = dir.join("pinned.toml");
+    std::fs::write(
+        &config,
+        "name = \"pinned\"\n[timing]\nperiod_s = 0.001\nduration_s = 5.0\n\
+         [plant]\ninitial_pose = [0.3, 0.4, 0.0]\n\
+         [runtime.plant]\ncpu = 0\n[runtime.controller]\ncpu = 1\n",
+    )
+    .unwrap();
+    let run_dir = dir.join("run");
+    let mut child = wmr_stack(&[
+        "--config",
+        config.to_str().unwrap(),
+        "--instance",
+        name,
+        "--out",
+        run_dir.to_str().unwrap(),
+    ])
+    .stdout(Stdio::null())
+    .spawn()
+    .unwrap();
+    wait_for_rows(&run_dir, 500, &mut child);
+    child
+}
+
+/// CLOCK_MONOTONIC now, ns (the clock of every process and of every stamp).
+fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: a valid, writable timespec.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// The controller's `DeadlineMiss` verdicts published between `from_ns` and `to_ns` (the
+/// logger publishes each once the canary's record has come: within a few seconds).
+fn controller_misses(run_dir: &Path, from_ns: u64, to_ns: u64) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run_dir.join("events.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|e| e["kind"] == "DeadlineMiss" && e["subject"] == "controller")
+        .filter(|e| (from_ns..=to_ns).contains(&e["stamp_ns"].as_u64().unwrap()))
+        .collect()
+}
+
+fn can_run_canaries() -> bool {
+    // SAFETY: geteuid cannot fail.
+    let root = unsafe { libc::geteuid() } == 0;
+    // SAFETY: sysconf only returns a value.
+    let cpus = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
+    assert!(root, "needs root (SCHED_FIFO loops and canaries)");
+    cpus >= 2
+}
+
+#[test]
+#[ignore = "needs root; run as root with `cargo test -- --ignored` (.ci/run does)"]
+fn a_controller_stopped_by_sigstop_misses_by_its_own_doing() {
+    if !can_run_canaries() {
+        eprintln!("skipped: one CPU");
+        return;
+    }
+    let _one = one_stack();
+    let dir = tempfile::tempdir().unwrap();
+    let name = instance("own");
+    let mut child = start_pinned_stack(dir.path(), &name);
+    let controller = pid_of("wmr-controller", &name).expect("the controller runs");
+    let stopped_ns = monotonic_ns();
+    // SAFETY: signalling a process of this test's own stack.
+    unsafe { libc::kill(controller, libc::SIGSTOP) };
+    std::thread::sleep(Duration::from_millis(20));
+    // SAFETY: as above.
+    unsafe { libc::kill(controller, libc::SIGCONT) };
+    assert!(child.wait().unwrap().success());
+    let run_dir = dir.path().join("run");
+    // The stopped wait: 20 ms and more (a host stall on top only lengthens it).
+    let stopped: Vec<_> = controller_misses(&run_dir, stopped_ns, u64::MAX)
+        .into_iter()
+        .filter(|e| e["late_ns"].as_u64().unwrap() >= 15_000_000)
+        .collect();
+    assert!(!stopped.is_empty(), "no 20 ms miss after SIGSTOP");
+    for miss in &stopped {
+        // The canary of the controller's CPU ran on time while it was stopped.
+        assert_eq!(miss["cause"], "own", "{miss}");
+        assert_eq!(miss["cpu"], 1, "{miss}");
+    }
+    let s = summary(&run_dir);
+    assert!(
+        s["deadline_misses"]["controller"]["own"].as_u64().unwrap() >= 1,
+        "{s}"
+    );
+    assert_eq!(s["samples"]["canary"]["lost"], 0, "{s}");
+}
+
+#[test]
+#[ignore = "needs root; run as root with `cargo test -- --ignored` (.ci/run does)"]
+fn a_controller_whose_cpu_a_fifo_99_load_takes_misses_by_the_machines_doing() {
+    if !can_run_canaries() {
+        eprintln!("skipped: one CPU");
+        return;
+    }
+    let _one = one_stack();
+    let dir = tempfile::tempdir().unwrap();
+    let name = instance("outside");
+    let mut child = start_pinned_stack(dir.path(), &name);
+    // A busy loop at the highest priority, pinned to the controller's CPU, for 20 ms: above the
+    // canary (90) and the loops (80), as a host stall of that vCPU would be.
+    let (from_ns, to_ns) = std::thread::spawn(|| {
+        // SAFETY: a zeroed cpu_set_t with CPU 1 set; sched_setscheduler on this thread.
+        unsafe {
+            let mut set: libc::cpu_set_t = core::mem::zeroed();
+            libc::CPU_SET(1, &mut set);
+            assert_eq!(
+                libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set),
+                0
+            );
+            let param = libc::sched_param { sched_priority: 99 };
+            assert_eq!(libc::sched_setscheduler(0, libc::SCHED_FIFO, &param), 0);
+        }
+        let from = monotonic_ns();
+        while monotonic_ns() < from + 20_000_000 {
+            std::hint::spin_loop();
+        }
+        (from, monotonic_ns())
+    })
+    .join()
+    .unwrap();
+    assert!(child.wait().unwrap().success());
+    let run_dir = dir.path().join("run");
+    // The verdicts on the misses of the load's 20 ms, published within the give-up delay.
+    let misses = controller_misses(&run_dir, from_ns, to_ns + 3_000_000_000);
+    let loaded: Vec<_> = misses
+        .iter()
+        .filter(|e| e["late_ns"].as_u64().unwrap() >= 10_000_000)
+        .collect();
+    assert!(!loaded.is_empty(), "no miss under the load: {misses:?}");
+    for miss in &loaded {
+        assert_eq!(miss["cause"], "outside", "{miss}");
+        assert_eq!(miss["cpu"], 1, "{miss}");
+    }
+    let own: Vec<_> = misses.iter().filter(|e| e["cause"] == "own").collect();
+    assert!(own.is_empty(), "own misses around the load: {own:?}");
+    let s = summary(&run_dir);
+    assert!(
+        s["deadline_misses"]["controller"]["outside"]
+            .as_u64()
+            .unwrap()
+            >= 1,
+        "{s}"
     );
 }

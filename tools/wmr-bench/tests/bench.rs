@@ -3,7 +3,7 @@
 
 use std::process::Command;
 
-use wmr_bench::{Trigger, comparisons};
+use wmr_bench::{Trigger, comparisons, merged};
 use wmr_report::bench::BenchFile;
 use wmr_runtime::hlog::read_totals;
 
@@ -13,7 +13,9 @@ fn a_short_bench_writes_bench_json_whose_ratios_come_from_the_measured_histogram
     let output = Command::new(env!("CARGO_BIN_EXE_wmr-bench"))
         .args([
             "--duration",
-            "1",
+            "2",
+            "--blocks",
+            "2",
             "--pingpong-samples",
             "300",
             "--trigger",
@@ -41,22 +43,45 @@ fn a_short_bench_writes_bench_json_whose_ratios_come_from_the_measured_histogram
     assert_eq!(bench.pingpong["busy"].count, 300);
     for cell in &bench.cells {
         let run = dir.path().join(&cell.run_dir);
-        let stack = read_totals(&run.join("histograms.hlog")).unwrap();
-        let all = read_totals(&run.join(wmr_report::BASELINE_FILE)).unwrap();
-        let (pingpong, baselines): (Vec<_>, Vec<_>) = all
-            .into_iter()
-            .partition(|(k, _)| k.starts_with("pingpong."));
+        assert_eq!(cell.blocks, 2);
+        assert_eq!(cell.block_run_dirs.len(), 2);
+        assert_eq!(cell.block_run_dirs[0], cell.run_dir);
+        // Each block's stack run and the baseline measured just before it.
+        let blocks: Vec<_> = cell
+            .block_run_dirs
+            .iter()
+            .map(|b| {
+                let run = dir.path().join(b);
+                let stack = read_totals(&run.join("histograms.hlog")).unwrap();
+                let baselines = read_totals(&run.join(wmr_report::BASELINE_FILE)).unwrap();
+                (stack, baselines)
+            })
+            .collect();
+        let cell_dir = run.parent().unwrap();
+        let pingpong = read_totals(&cell_dir.join("pingpong-event.hlog")).unwrap();
         let trigger = if cell.trigger == "timer" {
             Trigger::Timer
         } else {
             Trigger::Sensor
         };
-        let again = comparisons(
-            trigger,
-            &stack,
-            &baselines.into_iter().collect(),
-            &pingpong.into_iter().collect(),
-        );
+        let stack = merged(blocks.iter().map(|(s, _)| s));
+        let baselines = merged(blocks.iter().map(|(_, b)| b));
+        let again = comparisons(trigger, &stack, &baselines, &pingpong);
+        // The per-block ratios are each block's own.
+        for (i, (block_stack, block_baselines)) in blocks.iter().enumerate() {
+            let of_block = comparisons(trigger, block_stack, block_baselines, &pingpong);
+            for (row, block_row) in cell.comparisons.iter().zip(&of_block) {
+                let (x, y) = (row.block_ratios[i].p50, block_row.ratio.p50);
+                assert!(
+                    match (x, y) {
+                        (Some(x), Some(y)) => (x - y).abs() <= 1e-12 * x.abs().max(1.0),
+                        (x, y) => x == y,
+                    },
+                    "{} block {i}: {x:?} != {y:?}",
+                    cell.name
+                );
+            }
+        }
         // Equal, up to the last bit of the ratios lost in the JSON text.
         assert_eq!(again.len(), cell.comparisons.len());
         for (a, b) in again.iter().zip(&cell.comparisons) {
@@ -133,6 +158,20 @@ fn bad_arguments_are_refused_with_the_flag_and_value() {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(
         stderr.contains("--duration = 0.5 is not allowed"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn blocks_shorter_than_a_second_are_refused_naming_both_flags() {
+    let output = Command::new(env!("CARGO_BIN_EXE_wmr-bench"))
+        .args(["--duration", "3", "--blocks", "4"])
+        .output()
+        .unwrap();
+    assert_eq!(output.status.code(), Some(1));
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("--blocks = 4 is not allowed with --duration = 3: expected 1 to 3"),
         "{stderr}"
     );
 }

@@ -6,7 +6,9 @@
 #     tools/soak.sh [DURATION_S=600] [INSTANCE=soak] [RUN_DIR=runs/soak]
 # The load: SOAK_LOAD=stress (default: stress-ng --cpu <CPUs> --cpu-load SOAK_LOAD_PERCENT=50, at
 # SCHED_OTHER, where stress-ng is installed) or SOAK_LOAD=none. Own misses are reported, not
-# failed on (SOAK_MAX_OWN_MISSES=N makes more than N a failure).
+# failed on (SOAK_MAX_OWN_MISSES=N makes more than N a failure). SOAK_CONFIG=FILE runs that
+# scenario file instead of the embedded default (config/examples/deploy-2cpu.toml: the
+# documented deployment layout).
 # Writes RUN_DIR/soak.csv (t_s, process, pid, rss_kib, fds) beside the run's own files, prints the
 # first and last minute of each process and a verdict; exit 1 on growth or loss. Build first:
 # cargo build --release.
@@ -40,7 +42,8 @@ if [ "$LOAD" = stress ]; then
   fi
 fi
 trap '[ -n "$load_pid" ] && kill "$load_pid" 2>/dev/null || true' EXIT
-./target/release/wmr-stack run --instance "$INSTANCE" --duration "$DURATION" --out "$RUN_DIR" \
+./target/release/wmr-stack run ${SOAK_CONFIG:+--config "$SOAK_CONFIG"} --instance "$INSTANCE" \
+  --duration "$DURATION" --out "$RUN_DIR" --force \
   >"$RUN_DIR/stack.out" 2>"$RUN_DIR/stack.err" &
 stack=$!
 echo "t_s,process,pid,rss_kib,fds" >"$RUN_DIR/soak.csv"

@@ -94,10 +94,16 @@ pub fn spawn(
     };
     let setup = setup.clone();
     let thread_stop = Arc::clone(&stop);
+    let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel(1);
     let handle = std::thread::Builder::new()
         .name("wmr-stats".into())
-        .spawn(move || stats_thread(&setup, process, &queue, &dropped, &thread_stop))
+        .spawn(move || stats_thread(&setup, process, &queue, &dropped, &thread_stop, &ready_tx))
         .context("starting the stats thread")?;
+    // The loop starts only once the thread has made its node, its publisher and its histograms:
+    // their allocations (locked by mlockall, under the process's memory-map lock) would
+    // otherwise stall the loop's first iterations (the canaries showed the plant's first tick
+    // about 10 ms late, every run). A thread that failed says so at `finish`.
+    let _ = ready_rx.recv_timeout(Duration::from_secs(10));
     Ok((recorder, StatsThread { stop, handle }))
 }
 
@@ -107,6 +113,7 @@ fn stats_thread(
     queue: &ArrayQueue<Value>,
     dropped: &AtomicU64,
     stop: &AtomicBool,
+    ready: &std::sync::mpsc::SyncSender<()>,
 ) -> anyhow::Result<()> {
     // Started by a loop after its real-time set-up: not at the loop's priority, nor on its CPU.
     crate::rt::leave_realtime();
@@ -129,6 +136,7 @@ fn stats_thread(
     let mut interval: Option<u64> = None;
     let mut serializer = V2DeflateSerializer::new();
     let mut buffer = Vec::with_capacity(HISTOGRAM_SNAPSHOT_BYTES);
+    let _ = ready.send(());
     let mut publish = |histograms: &mut Vec<LatencyHistogram>, index: u64| {
         for (h, histogram) in histograms.iter_mut().enumerate() {
             if histogram.interval().is_empty() {

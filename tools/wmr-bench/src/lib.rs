@@ -60,6 +60,9 @@ pub enum Pinning {
     Unpinned,
     /// Controller (and the baseline) on CPU 0, plant on CPU 1 (CPU 0 on a one-CPU machine).
     Pinned,
+    /// Plant and controller (and the baseline) on one CPU, the last, the logger on CPU 0 (the
+    /// same CPU on a one-CPU machine).
+    Shared,
 }
 
 /// Which baseline to measure.
@@ -234,10 +237,20 @@ pub fn cell_scenario(base: &Scenario, cell: &CellSpec, logical_cpus: usize) -> S
         };
         process.cpu = None;
     }
-    if cell.pinning == Pinning::Pinned {
-        let (controller, plant) = pinned_cpus(logical_cpus);
-        s.runtime.controller.cpu = Some(controller);
-        s.runtime.plant.cpu = Some(plant);
+    s.runtime.logger.cpu = None;
+    match cell.pinning {
+        Pinning::Unpinned => {}
+        Pinning::Pinned => {
+            let (controller, plant) = pinned_cpus(logical_cpus);
+            s.runtime.controller.cpu = Some(controller);
+            s.runtime.plant.cpu = Some(plant);
+        }
+        Pinning::Shared => {
+            let loops = logical_cpus.saturating_sub(1);
+            s.runtime.controller.cpu = Some(loops);
+            s.runtime.plant.cpu = Some(loops);
+            s.runtime.logger.cpu = Some(0);
+        }
     }
     s
 }
@@ -746,7 +759,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
             load_source,
             policy: value_name(spec.policy),
             trigger: value_name(spec.trigger),
-            pinned: spec.pinning == Pinning::Pinned,
+            pinned: spec.pinning != Pinning::Unpinned,
+            pinning: value_name(spec.pinning),
             duration_s: args.duration,
             blocks,
             block_run_dirs: (0..blocks)
@@ -858,6 +872,22 @@ mod tests {
         );
         assert_eq!(fifo.runtime.plant.priority, Some(80));
         assert_eq!(fifo.runtime.plant.cpu, None);
+        let shared = cell_scenario(
+            &base,
+            &CellSpec {
+                pinning: Pinning::Shared,
+                ..cell
+            },
+            2,
+        );
+        assert_eq!(
+            (
+                shared.runtime.controller.cpu,
+                shared.runtime.plant.cpu,
+                shared.runtime.logger.cpu
+            ),
+            (Some(1), Some(1), Some(0))
+        );
     }
 
     #[test]

@@ -74,8 +74,12 @@ pub struct Cell {
     pub policy: String,
     /// `timer` or `sensor`.
     pub trigger: String,
-    /// Loops pinned (plant and baseline on the last CPU, controller on the one before).
+    /// Loops pinned (`pinning` says how).
     pub pinned: bool,
+    /// `unpinned`, `pinned` (controller and baseline on CPU 0, plant on CPU 1) or `shared`
+    /// (plant, controller and baseline on the last CPU, the logger on CPU 0).
+    #[serde(default)]
+    pub pinning: String,
     /// Length of each measurement of the cell, s (all its blocks).
     pub duration_s: f64,
     /// Blocks the cell was measured in (interleaved: baseline and stack alternating; 1:
@@ -336,7 +340,11 @@ pub fn render_bench(dir: &Path, out: Option<&Path>) -> Result<Rendered, ReportEr
             cell.load_source,
             cell.policy,
             cell.trigger,
-            if cell.pinned { "pinned" } else { "not pinned" },
+            if cell.pinning.is_empty() {
+                if cell.pinned { "pinned" } else { "not pinned" }
+            } else {
+                cell.pinning.as_str()
+            },
             cell.duration_s,
             serde_json::to_string(&cell.deadline_misses).unwrap_or_default(),
             serde_json::to_string(&cell.allocations_per_cycle).unwrap_or_default()

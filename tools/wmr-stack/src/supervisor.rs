@@ -797,7 +797,9 @@ fn start_canaries(setup: &ProcessSetup) -> Option<wmr_runtime::canary::Canaries>
     if setup.mode != wmr_config::StackMode::Realtime || !runtime.canary.enabled {
         return None;
     }
-    match wmr_runtime::canary::start(setup, runtime.canary.priority, runtime.lock_memory) {
+    // No mlockall in the supervisor: it would lock every segment it maps (about 190 MB with the
+    // default buffers); the canaries pre-fault their stacks, and their loop touches nothing else.
+    match wmr_runtime::canary::start(setup, runtime.canary.priority, false) {
         Ok(canaries) => {
             if let Err(error) = setup.write_json("rt-canary.json", &canaries.report) {
                 tracing::warn!("writing rt-canary.json: {error:#}");

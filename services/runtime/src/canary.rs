@@ -83,20 +83,6 @@ pub struct Canaries {
     pub report: CanaryReport,
 }
 
-/// CPUs the calling thread may run on.
-pub fn allowed_cpus() -> Vec<usize> {
-    // SAFETY: a zeroed cpu_set_t is a valid empty set; sched_getaffinity writes inside it.
-    unsafe {
-        let mut set: libc::cpu_set_t = core::mem::zeroed();
-        if libc::sched_getaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
-            return Vec::new();
-        }
-        (0..libc::CPU_SETSIZE as usize)
-            .filter(|cpu| libc::CPU_ISSET(*cpu, &set))
-            .collect()
-    }
-}
-
 /// CPU time the calling thread has used, ns.
 fn thread_cpu_time_ns() -> u64 {
     let mut ts = libc::timespec {
@@ -113,7 +99,7 @@ fn thread_cpu_time_ns() -> u64 {
 /// priority or its CPU is stopped with a warning (its misses would be judged by a canary the
 /// loops can delay); the others go on.
 pub fn start(setup: &ProcessSetup, priority: u8, lock_memory: bool) -> anyhow::Result<Canaries> {
-    let cpus = allowed_cpus();
+    let cpus = rt::allowed_cpus();
     let queue = Arc::new(ArrayQueue::<CanaryWake>::new(QUEUE_CAPACITY));
     let stop = Arc::new(AtomicBool::new(false));
     // Every canary starts on the same deadline, on a whole millisecond, 20 ms from now.

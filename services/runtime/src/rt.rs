@@ -122,13 +122,8 @@ pub fn apply(config: &ProcessRtConfig, lock_memory: bool) -> RtReport {
         if libc::sched_getparam(0, &mut param) == 0 {
             report.priority = param.sched_priority;
         }
-        let mut set: libc::cpu_set_t = core::mem::zeroed();
-        if libc::sched_getaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &mut set) == 0 {
-            report.affinity = (0..libc::CPU_SETSIZE as usize)
-                .filter(|cpu| libc::CPU_ISSET(*cpu, &set))
-                .collect();
-        }
     }
+    report.affinity = allowed_cpus();
     if let Some(priority) = config.priority
         && (report.policy != "SCHED_FIFO" || report.priority != i32::from(priority))
         && report.warnings.iter().all(|w| !w.contains("SCHED_FIFO"))
@@ -142,6 +137,20 @@ pub fn apply(config: &ProcessRtConfig, lock_memory: bool) -> RtReport {
         tracing::warn!("real-time set-up: {warning}");
     }
     report
+}
+
+/// CPUs the calling thread may run on (empty where the kernel does not say).
+pub fn allowed_cpus() -> Vec<usize> {
+    // SAFETY: a zeroed cpu_set_t is a valid empty set; sched_getaffinity writes inside it.
+    unsafe {
+        let mut set: libc::cpu_set_t = core::mem::zeroed();
+        if libc::sched_getaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+            return Vec::new();
+        }
+        (0..libc::CPU_SETSIZE as usize)
+            .filter(|cpu| libc::CPU_ISSET(*cpu, &set))
+            .collect()
+    }
 }
 
 /// Puts the calling thread back to SCHED_OTHER on every CPU: for the helper threads a loop

@@ -557,17 +557,6 @@ fn start_pinned_stack(dir: &Path, name: &str) -> std::process::Child {
     child
 }
 
-/// CLOCK_MONOTONIC now, ns (the clock of every process and of every stamp).
-fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: a valid, writable timespec.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
-
 /// The controller's `DeadlineMiss` verdicts published between `from_ns` and `to_ns` (the
 /// logger publishes each once the canary's record has come: within a few seconds).
 fn controller_misses(run_dir: &Path, from_ns: u64, to_ns: u64) -> Vec<serde_json::Value> {
@@ -601,7 +590,7 @@ fn a_controller_stopped_by_sigstop_misses_by_its_own_doing() {
     let name = instance("own");
     let mut child = start_pinned_stack(dir.path(), &name);
     let controller = pid_of("wmr-controller", &name).expect("the controller runs");
-    let stopped_ns = monotonic_ns();
+    let stopped_ns = wmr_runtime::monotonic_ns();
     // SAFETY: signalling a process of this test's own stack.
     unsafe { libc::kill(controller, libc::SIGSTOP) };
     std::thread::sleep(Duration::from_millis(20));
@@ -653,11 +642,11 @@ fn a_controller_whose_cpu_a_fifo_99_load_takes_misses_by_the_machines_doing() {
             let param = libc::sched_param { sched_priority: 99 };
             assert_eq!(libc::sched_setscheduler(0, libc::SCHED_FIFO, &param), 0);
         }
-        let from = monotonic_ns();
-        while monotonic_ns() < from + 20_000_000 {
+        let from = wmr_runtime::monotonic_ns();
+        while wmr_runtime::monotonic_ns() < from + 20_000_000 {
             std::hint::spin_loop();
         }
-        (from, monotonic_ns())
+        (from, wmr_runtime::monotonic_ns())
     })
     .join()
     .unwrap();

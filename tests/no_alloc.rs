@@ -32,6 +32,7 @@ fn controller_step_and_plant_advance_allocate_nothing() {
         ("paper", DynamicLaw::Asmc),
         ("paper", DynamicLaw::Smc),
         ("paper", DynamicLaw::Tanh),
+        ("paper", DynamicLaw::AsmcRobust),
         ("driver24v", DynamicLaw::Asmc),
         ("sin", DynamicLaw::Asmc),
     ] {

@@ -32,6 +32,15 @@ pub enum DynamicLaw {
     Smc,
     /// Boundary-layer SMC: `sigma = gamma tanh(S / boundary_layer)` with the fixed `smc_gamma`.
     Tanh,
+    /// The paper's adaptive SMC with a margin (`asmc-robust`, `docs/robust-law.md`): the same
+    /// `sigma` as `asmc`, but the model's dynamics `Aa` are compensated at the *virtual*
+    /// velocities, `- Aa(eta_c) eta_c`, instead of cancelled at the measured ones,
+    /// `- Aa(eta) eta`. The motor's own back-EMF damping then stays in the error dynamics
+    /// (`de_v/dt = (Aa - G C) e_v - G sigma + d`, `G = Ba Ba_model^-1`), which are stable for any
+    /// positive damping and input gain, however far the model's are off; a model error only
+    /// leaves a bounded disturbance `d`, which the sliding terms and the integral absorb.
+    #[serde(rename = "asmc-robust", alias = "asmc_robust")]
+    AsmcRobust,
 }
 
 impl DynamicLaw {
@@ -41,6 +50,7 @@ impl DynamicLaw {
             Self::Asmc => "asmc",
             Self::Smc => "smc",
             Self::Tanh => "tanh",
+            Self::AsmcRobust => "asmc-robust",
         }
     }
 }
@@ -666,7 +676,7 @@ impl TrackingController {
         }
         let sliding = velocity_error + c.component_mul(&self.integral);
         let (gamma, sigma) = match self.config.law {
-            DynamicLaw::Asmc => (
+            DynamicLaw::Asmc | DynamicLaw::AsmcRobust => (
                 self.gamma_hat,
                 self.gamma_hat.component_mul(&sliding.map(sgn))
                     + Vector2::from(self.config.beta).component_mul(&sliding),
@@ -684,9 +694,13 @@ impl TrackingController {
                 )
             }
         };
-        // Eq. 18: u = Ba^-1 (etadot_c + C e_v - Aa(eta) eta + sigma(S)).
-        let demanded =
-            etadot_c + c.component_mul(&velocity_error) - self.model.aa(eta.y) * eta + sigma;
+        // Eq. 18: u = Ba^-1 (etadot_c + C e_v - Aa(eta) eta + sigma(S)); the robust law
+        // compensates Aa at the virtual velocities instead (see DynamicLaw::AsmcRobust).
+        let compensated = match self.config.law {
+            DynamicLaw::AsmcRobust => self.model.aa(eta_c.y) * eta_c,
+            _ => self.model.aa(eta.y) * eta,
+        };
+        let demanded = etadot_c + c.component_mul(&velocity_error) - compensated + sigma;
         let mut voltage = self.model.ba_inv * demanded;
         if !voltage.iter().all(|u| u.is_finite()) {
             (self.integral, self.gamma_hat) = before;
@@ -1050,7 +1064,7 @@ mod tests {
                 tick in any::<u64>(),
                 pose in prop::array::uniform3(any::<f64>()),
                 velocity in prop::array::uniform2(any::<f64>()),
-                law in prop::sample::select(vec![DynamicLaw::Asmc, DynamicLaw::Smc, DynamicLaw::Tanh]),
+                law in prop::sample::select(vec![DynamicLaw::Asmc, DynamicLaw::Smc, DynamicLaw::Tanh, DynamicLaw::AsmcRobust]),
             ) {
                 let config = ControllerConfig { law, ..ControllerConfig::default() };
                 let mut ctrl = controller(config, Some(24.0));

@@ -45,6 +45,9 @@ enum LawArg {
     Smc,
     /// Boundary-layer sliding mode (tanh in place of sgn).
     Tanh,
+    /// Adaptive sliding mode with the model's dynamics compensated at the virtual velocities
+    /// (docs/robust-law.md): tolerates back-EMF and input-gain errors that make `asmc` diverge.
+    AsmcRobust,
 }
 
 impl From<LawArg> for DynamicLaw {
@@ -53,6 +56,7 @@ impl From<LawArg> for DynamicLaw {
             LawArg::Asmc => Self::Asmc,
             LawArg::Smc => Self::Smc,
             LawArg::Tanh => Self::Tanh,
+            LawArg::AsmcRobust => Self::AsmcRobust,
         }
     }
 }

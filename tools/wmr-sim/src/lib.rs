@@ -16,6 +16,7 @@ use wmr_shared_types::{ControllerTelemetry, controller_flags};
 
 /// Figures of one closed-loop run, written as `summary.json` (the type lives with the other
 /// run-directory records).
+pub mod sweep;
 pub use wmr_rundir::records::SimulationSummary as Summary;
 
 /// A finished run: every row and the figures.

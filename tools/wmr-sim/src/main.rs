@@ -5,14 +5,17 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
-use clap::{Parser, ValueEnum};
+use clap::{Parser, Subcommand, ValueEnum};
 use wmr_config::{Scenario, TimingConfig};
 use wmr_controller::DynamicLaw;
 
 /// Deterministic offline closed-loop simulator of the wmr-rt robot and controller.
 #[derive(Debug, Parser)]
-#[command(version, about)]
+#[command(version, about, args_conflicts_with_subcommands = true)]
 struct Args {
+    /// `sweep SPEC.toml --out DIR`: many runs with the model changed (docs/simulator.md).
+    #[command(subcommand)]
+    command: Option<Command>,
     /// Built-in scenario: paper (default), nodist, sin, driver24v.
     #[arg(long, conflicts_with = "config")]
     scenario: Option<String>,
@@ -35,6 +38,23 @@ struct Args {
     /// Render the run directory into report.md and figures/ (wmr-report) at the end.
     #[arg(long)]
     report: bool,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Runs a robustness sweep: a grid or a seeded Monte-Carlo of model (or robot) parameters,
+    /// each sample with every law of the spec, on `--jobs` threads; writes sweep.csv and
+    /// summary.json (same spec, same files, whatever --jobs).
+    Sweep {
+        /// The spec (config/sweeps/*.toml).
+        spec: PathBuf,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Threads (default: every CPU).
+        #[arg(long)]
+        jobs: Option<usize>,
+    },
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -80,6 +100,9 @@ fn run() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let args = Args::parse();
+    if let Some(Command::Sweep { spec, out, jobs }) = &args.command {
+        return sweep(spec, out, *jobs, args.quiet);
+    }
     let (mut scenario, _) = Scenario::load(args.config.as_deref(), args.scenario.as_deref())?;
     if let Some(law) = args.law {
         scenario.controller.law = law.into();
@@ -127,6 +150,35 @@ fn run() -> anyhow::Result<()> {
         if !args.quiet {
             println!("  report           {}", rendered.report.display());
         }
+    }
+    Ok(())
+}
+
+fn sweep(
+    spec: &std::path::Path,
+    out: &std::path::Path,
+    jobs: Option<usize>,
+    quiet: bool,
+) -> anyhow::Result<()> {
+    let sweep = wmr_sim::sweep::Sweep::from_file(spec)?;
+    let jobs = match jobs {
+        Some(0) => anyhow::bail!("--jobs = 0 is not allowed: expected at least 1"),
+        Some(n) => n,
+        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
+    let start = std::time::Instant::now();
+    let rows = wmr_sim::sweep::run(&sweep, jobs)?;
+    wmr_sim::sweep::write(&sweep, &rows, out)?;
+    if !quiet {
+        let wall = start.elapsed().as_secs_f64();
+        let diverged = rows.iter().filter(|r| r.diverged).count();
+        println!(
+            "wmr-sim sweep: {} runs of {} s on {jobs} thread(s) in {wall:.1} s ({:.1} runs/s), {diverged} diverged; written to {}",
+            rows.len(),
+            sweep.duration_s,
+            rows.len() as f64 / wall.max(1e-9),
+            out.display()
+        );
     }
     Ok(())
 }

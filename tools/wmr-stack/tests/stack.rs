@@ -598,17 +598,17 @@ fn a_controller_stopped_by_sigstop_misses_by_its_own_doing() {
     unsafe { libc::kill(controller, libc::SIGCONT) };
     assert!(child.wait().unwrap().success());
     let run_dir = dir.path().join("run");
-    // The stopped wait: 20 ms and more (a host stall on top only lengthens it).
-    let stopped: Vec<_> = controller_misses(&run_dir, stopped_ns, u64::MAX)
+    // The stopped wait: 20 ms and more (a host stall on top only lengthens it), judged within
+    // the give-up delay; the canary of the controller's CPU ran on time while it was stopped.
+    // (A host stall of its own in the same seconds may add an `outside` miss: not asserted.)
+    let stopped: Vec<_> = controller_misses(&run_dir, stopped_ns, stopped_ns + 3_000_000_000)
         .into_iter()
         .filter(|e| e["late_ns"].as_u64().unwrap() >= 15_000_000)
         .collect();
-    assert!(!stopped.is_empty(), "no 20 ms miss after SIGSTOP");
-    for miss in &stopped {
-        // The canary of the controller's CPU ran on time while it was stopped.
-        assert_eq!(miss["cause"], "own", "{miss}");
-        assert_eq!(miss["cpu"], 1, "{miss}");
-    }
+    assert!(
+        stopped.iter().any(|m| m["cause"] == "own" && m["cpu"] == 1),
+        "no own 20 ms miss on CPU 1 after SIGSTOP: {stopped:?}"
+    );
     let s = summary(&run_dir);
     assert!(
         s["deadline_misses"]["controller"]["own"].as_u64().unwrap() >= 1,
@@ -658,11 +658,14 @@ fn a_controller_whose_cpu_a_fifo_99_load_takes_misses_by_the_machines_doing() {
         .iter()
         .filter(|e| e["late_ns"].as_u64().unwrap() >= 10_000_000)
         .collect();
-    assert!(!loaded.is_empty(), "no miss under the load: {misses:?}");
-    for miss in &loaded {
-        assert_eq!(miss["cause"], "outside", "{miss}");
-        assert_eq!(miss["cpu"], 1, "{miss}");
-    }
+    assert!(
+        loaded
+            .iter()
+            .any(|m| m["cause"] == "outside" && m["cpu"] == 1),
+        "no outside miss on CPU 1 under the load: {misses:?}"
+    );
+    // None of them the stack's (the host may add unattributed ones: bursts the canary saw
+    // only in part).
     let own: Vec<_> = misses.iter().filter(|e| e["cause"] == "own").collect();
     assert!(own.is_empty(), "own misses around the load: {own:?}");
     let s = summary(&run_dir);

@@ -1,0 +1,584 @@
+//! Robustness sweeps: many closed-loop runs of one base scenario with the controller's model (or
+//! the robot) changed, on every core, from a spec (`config/sweeps/*.toml`):
+//!
+//! ```toml
+//! scenario = "paper"            # or config = "file.toml" (relative to the spec)
+//! laws = ["asmc", "asmc-robust"]
+//! duration_s = 100.0            # default: the scenario's
+//! [grid]                        # one or two parameters over ranges (relative factors)
+//! parameters = [{ name = "controller_model.k_e_v_s_rad", from = 0.9, to = 1.1, steps = 21 }]
+//! # or
+//! [monte_carlo]                 # every listed parameter times 1 + U(-bound, bound)
+//! samples = 1000
+//! seed = 1
+//! bounds = { "controller_model.k_e_v_s_rad" = 0.1, "robot.mass_kg" = 0.1 }
+//! ```
+//!
+//! A parameter is `robot.<key>` (the plant's robot) or `controller_model.<key>` (the nominal model
+//! the law inverts, the robot's where the scenario has none), `<key>` one of
+//! [`PARAMETER_KEYS`]; every value is a factor on the base scenario's. Each run is one row of
+//! `sweep.csv`; `summary.json` gives per law the fraction that tracked and the IAE percentiles.
+//! Same spec, same files, whatever `--jobs`: the runs are numbered and written in order.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use anyhow::Context;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use wmr_config::Scenario;
+use wmr_controller::DynamicLaw;
+use wmr_plant::RobotParams;
+
+use crate::Summary;
+
+/// The robot and model keys a sweep can change.
+pub const PARAMETER_KEYS: [&str; 9] = [
+    "d_m",
+    "b_m",
+    "r_m",
+    "mass_kg",
+    "inertia_kg_m2",
+    "gear_ratio",
+    "resistance_ohm",
+    "k_e_v_s_rad",
+    "k_tau_n_m_a",
+];
+
+/// A sweep spec (the TOML file).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SweepSpec {
+    /// Built-in base scenario (default `paper`).
+    #[serde(default)]
+    pub scenario: Option<String>,
+    /// Base scenario file, relative to the spec.
+    #[serde(default)]
+    pub config: Option<PathBuf>,
+    /// The laws to run each sample with.
+    pub laws: Vec<DynamicLaw>,
+    /// Simulated time of each run, s (default: the scenario's).
+    #[serde(default)]
+    pub duration_s: Option<f64>,
+    /// A grid over one or two parameters.
+    #[serde(default)]
+    pub grid: Option<Grid>,
+    /// A seeded Monte-Carlo.
+    #[serde(default)]
+    pub monte_carlo: Option<MonteCarlo>,
+}
+
+/// One or two parameters over ranges.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Grid {
+    /// The axes.
+    pub parameters: Vec<Axis>,
+}
+
+/// One axis of a grid: `steps` factors from `from` to `to`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Axis {
+    /// `robot.<key>` or `controller_model.<key>`.
+    pub name: String,
+    /// First factor (> 0).
+    pub from: f64,
+    /// Last factor (> 0).
+    pub to: f64,
+    /// Factors (>= 1; 1 gives `from` alone).
+    pub steps: u32,
+}
+
+/// Every listed parameter times `1 + U(-bound, bound)`, independently, `samples` times.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MonteCarlo {
+    /// Samples (>= 1).
+    pub samples: u32,
+    /// Seed of the generator (ChaCha8).
+    pub seed: u64,
+    /// Relative bound per parameter (0 <= bound < 1).
+    pub bounds: BTreeMap<String, f64>,
+}
+
+/// A spec that cannot run, naming the key.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum SweepError {
+    /// A parameter name that is not `robot.<key>` or `controller_model.<key>`.
+    #[error(
+        "{key}: unknown parameter {name:?}: expected robot.<key> or controller_model.<key>, <key> one of {keys}"
+    )]
+    UnknownParameter {
+        /// Where it was found.
+        key: String,
+        /// The name.
+        name: String,
+        /// The keys allowed.
+        keys: String,
+    },
+    /// A value out of its range.
+    #[error("{key} = {value} is not allowed: expected {allowed}")]
+    Invalid {
+        /// The key.
+        key: String,
+        /// The value.
+        value: f64,
+        /// The allowed range.
+        allowed: &'static str,
+    },
+    /// Neither or both of `[grid]` and `[monte_carlo]`.
+    #[error("a sweep spec has exactly one of [grid] and [monte_carlo] ({found})")]
+    Design {
+        /// What was found.
+        found: &'static str,
+    },
+}
+
+/// The parameter `name` (validated): which robot and which key.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Parameter {
+    model: bool,
+    key: usize,
+}
+
+fn parameter(key: &str, name: &str) -> Result<Parameter, SweepError> {
+    let unknown = || SweepError::UnknownParameter {
+        key: key.to_owned(),
+        name: name.to_owned(),
+        keys: PARAMETER_KEYS.join(", "),
+    };
+    let (robot, field) = name.split_once('.').ok_or_else(unknown)?;
+    let model = match robot {
+        "robot" => false,
+        "controller_model" => true,
+        _ => return Err(unknown()),
+    };
+    let key = PARAMETER_KEYS
+        .iter()
+        .position(|k| *k == field)
+        .ok_or_else(unknown)?;
+    Ok(Parameter { model, key })
+}
+
+fn field(params: &mut RobotParams, key: usize) -> &mut f64 {
+    match key {
+        0 => &mut params.d_m,
+        1 => &mut params.b_m,
+        2 => &mut params.r_m,
+        3 => &mut params.mass_kg,
+        4 => &mut params.inertia_kg_m2,
+        5 => &mut params.gear_ratio,
+        6 => &mut params.resistance_ohm,
+        7 => &mut params.k_e_v_s_rad,
+        _ => &mut params.k_tau_n_m_a,
+    }
+}
+
+/// One run of a sweep: its number, the factors applied, the law.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sample {
+    /// Run number (0, 1, ...), the row order.
+    pub index: usize,
+    /// The law.
+    pub law: DynamicLaw,
+    /// Factor per parameter, in the spec's parameter order.
+    pub factors: Vec<f64>,
+}
+
+/// A validated sweep: the base scenario, the parameters and every run.
+#[derive(Debug, Clone)]
+pub struct Sweep {
+    /// The base scenario.
+    pub base: Scenario,
+    /// Simulated time of each run, s.
+    pub duration_s: f64,
+    /// Parameter names, the columns of `sweep.csv`.
+    pub parameters: Vec<String>,
+    parsed: Vec<Parameter>,
+    /// Every run.
+    pub samples: Vec<Sample>,
+}
+
+impl Sweep {
+    /// Reads and validates a spec file.
+    pub fn from_file(path: &Path) -> anyhow::Result<Self> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let spec: SweepSpec = toml::from_str(&text)
+            .with_context(|| format!("{}: not a sweep spec", path.display()))?;
+        let dir = path.parent().unwrap_or(Path::new("."));
+        Self::new(&spec, dir).with_context(|| format!("{}", path.display()))
+    }
+
+    /// Validates `spec` (its `config` relative to `dir`).
+    pub fn new(spec: &SweepSpec, dir: &Path) -> anyhow::Result<Self> {
+        let config = spec.config.as_ref().map(|c| dir.join(c));
+        let (base, _) = Scenario::load(config.as_deref(), spec.scenario.as_deref())?;
+        let duration_s = spec.duration_s.unwrap_or(base.timing.duration_s);
+        wmr_config::TimingConfig::check_duration("duration_s", duration_s)?;
+        if spec.laws.is_empty() {
+            return Err(SweepError::Invalid {
+                key: "laws".into(),
+                value: 0.0,
+                allowed: "at least one law",
+            }
+            .into());
+        }
+        let design: Vec<Vec<f64>> = match (&spec.grid, &spec.monte_carlo) {
+            (Some(grid), None) => grid_design(grid)?,
+            (None, Some(mc)) => monte_carlo_design(mc)?,
+            (None, None) => return Err(SweepError::Design { found: "neither" }.into()),
+            (Some(_), Some(_)) => return Err(SweepError::Design { found: "both" }.into()),
+        };
+        let parameters: Vec<String> = match (&spec.grid, &spec.monte_carlo) {
+            (Some(grid), _) => grid.parameters.iter().map(|a| a.name.clone()).collect(),
+            (_, Some(mc)) => mc.bounds.keys().cloned().collect(),
+            _ => Vec::new(),
+        };
+        let parsed = parameters
+            .iter()
+            .map(|name| parameter("parameters", name))
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut samples = Vec::with_capacity(design.len() * spec.laws.len());
+        for factors in &design {
+            for &law in &spec.laws {
+                samples.push(Sample {
+                    index: samples.len(),
+                    law,
+                    factors: factors.clone(),
+                });
+            }
+        }
+        Ok(Self {
+            base,
+            duration_s,
+            parameters,
+            parsed,
+            samples,
+        })
+    }
+
+    /// The scenario of `sample`.
+    pub fn scenario(&self, sample: &Sample) -> Scenario {
+        let mut s = self.base.clone();
+        s.controller.law = sample.law;
+        let mut model = *s.nominal_model();
+        for (p, factor) in self.parsed.iter().zip(&sample.factors) {
+            let params = if p.model { &mut model } else { &mut s.robot };
+            *field(params, p.key) *= factor;
+        }
+        s.controller_model = Some(model);
+        s
+    }
+}
+
+fn grid_design(grid: &Grid) -> Result<Vec<Vec<f64>>, SweepError> {
+    if !(1..=2).contains(&grid.parameters.len()) {
+        return Err(SweepError::Invalid {
+            key: "grid.parameters".into(),
+            value: grid.parameters.len() as f64,
+            allowed: "one or two parameters",
+        });
+    }
+    let mut axes = Vec::new();
+    for (i, axis) in grid.parameters.iter().enumerate() {
+        parameter(&format!("grid.parameters[{i}].name"), &axis.name)?;
+        for (name, value) in [("from", axis.from), ("to", axis.to)] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(SweepError::Invalid {
+                    key: format!("grid.parameters[{i}].{name}"),
+                    value,
+                    allowed: "a factor > 0 (the parameter must stay physical)",
+                });
+            }
+        }
+        if axis.steps == 0 {
+            return Err(SweepError::Invalid {
+                key: format!("grid.parameters[{i}].steps"),
+                value: 0.0,
+                allowed: "at least 1 step (an empty range runs nothing)",
+            });
+        }
+        let n = axis.steps;
+        axes.push(
+            (0..n)
+                .map(|k| {
+                    if n == 1 {
+                        axis.from
+                    } else {
+                        axis.from + (axis.to - axis.from) * f64::from(k) / f64::from(n - 1)
+                    }
+                })
+                .collect::<Vec<f64>>(),
+        );
+    }
+    let mut out = Vec::new();
+    match axes.as_slice() {
+        [a] => out.extend(a.iter().map(|x| vec![*x])),
+        [a, b] => {
+            for x in a {
+                for y in b {
+                    out.push(vec![*x, *y]);
+                }
+            }
+        }
+        _ => {}
+    }
+    Ok(out)
+}
+
+fn monte_carlo_design(mc: &MonteCarlo) -> Result<Vec<Vec<f64>>, SweepError> {
+    if mc.samples == 0 {
+        return Err(SweepError::Invalid {
+            key: "monte_carlo.samples".into(),
+            value: 0.0,
+            allowed: "at least 1 sample",
+        });
+    }
+    if mc.bounds.is_empty() {
+        return Err(SweepError::Invalid {
+            key: "monte_carlo.bounds".into(),
+            value: 0.0,
+            allowed: "at least one parameter",
+        });
+    }
+    for (name, bound) in &mc.bounds {
+        let key = format!("monte_carlo.bounds.{name:?}");
+        parameter(&key, name)?;
+        if !(bound.is_finite() && (0.0..1.0).contains(bound)) {
+            return Err(SweepError::Invalid {
+                key,
+                value: *bound,
+                allowed: "a relative bound 0 <= bound < 1 (beyond, a parameter can reach 0 or less)",
+            });
+        }
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(mc.seed);
+    Ok((0..mc.samples)
+        .map(|_| {
+            mc.bounds
+                .values()
+                .map(|b| {
+                    if *b == 0.0 {
+                        1.0
+                    } else {
+                        1.0 + rng.gen_range(-*b..=*b)
+                    }
+                })
+                .collect()
+        })
+        .collect())
+}
+
+/// One row of `sweep.csv`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SweepRow {
+    /// Run number.
+    pub index: usize,
+    /// Law.
+    pub law: String,
+    /// Factors, in the columns' order.
+    pub factors: Vec<f64>,
+    /// IAE of `e_v`, both channels.
+    pub iae_1: f64,
+    /// IAE, second channel.
+    pub iae_2: f64,
+    /// ISE, first channel.
+    pub ise_1: f64,
+    /// ISE, second channel.
+    pub ise_2: f64,
+    /// Largest abs(u), V.
+    pub max_abs_voltage_v: f64,
+    /// Ticks the safe output was sent.
+    pub safe_output_ticks: u64,
+    /// Final pose error norm, m (NaN when it did not track).
+    pub final_position_error_m: f64,
+    /// The run diverged ([`diverged`]).
+    pub diverged: bool,
+}
+
+/// Runs every sample of `sweep` on `jobs` threads; rows in sample order.
+pub fn run(sweep: &Sweep, jobs: usize) -> anyhow::Result<Vec<SweepRow>> {
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<anyhow::Result<SweepRow>>>> =
+        Mutex::new((0..sweep.samples.len()).map(|_| None).collect());
+    std::thread::scope(|scope| {
+        for _ in 0..jobs.max(1) {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(sample) = sweep.samples.get(i) else {
+                        return;
+                    };
+                    let row = run_one(sweep, sample);
+                    if let Ok(mut results) = results.lock() {
+                        results[i] = Some(row);
+                    }
+                }
+            });
+        }
+    });
+    let results = results
+        .into_inner()
+        .map_err(|_| anyhow::anyhow!("a sweep worker panicked"))?;
+    results
+        .into_iter()
+        .enumerate()
+        .map(|(i, r)| r.unwrap_or_else(|| Err(anyhow::anyhow!("run {i} did not run"))))
+        .collect()
+}
+
+fn run_one(sweep: &Sweep, sample: &Sample) -> anyhow::Result<SweepRow> {
+    let scenario = sweep.scenario(sample);
+    // Rows are not kept: a sweep writes one line per run.
+    let s: Summary = crate::simulate_streaming(&scenario, sweep.duration_s, |_| Ok(()))
+        .with_context(|| format!("run {}", sample.index))?;
+    let diverged = diverged(&s);
+    Ok(SweepRow {
+        index: sample.index,
+        law: sample.law.name().to_owned(),
+        factors: sample.factors.clone(),
+        iae_1: s.iae[0],
+        iae_2: s.iae[1],
+        ise_1: s.ise[0],
+        ise_2: s.ise[1],
+        max_abs_voltage_v: s.max_abs_voltage_v,
+        safe_output_ticks: s.safe_output_ticks,
+        final_position_error_m: s.final_pose_error[0].hypot(s.final_pose_error[1]),
+        diverged,
+    })
+}
+
+/// A pose error in the second half of a run this large (0.5 m, or 0.5 rad) is a lost robot.
+pub const DIVERGED_POSE_ERROR: f64 = 0.5;
+
+/// Whether a run diverged: it did not track to the end (`tracking` not `tracked`: a non-finite
+/// output or input made the controller send the safe output), or its pose error in the second
+/// half reached [`DIVERGED_POSE_ERROR`].
+pub fn diverged(s: &Summary) -> bool {
+    s.tracking != "tracked"
+        || !s
+            .max_abs_pose_error_second_half
+            .iter()
+            .all(|e| e.abs() < DIVERGED_POSE_ERROR)
+}
+
+/// Per law: how many tracked, and the IAE percentiles of those that did.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LawSummary {
+    /// Runs.
+    pub runs: usize,
+    /// Fraction that tracked.
+    pub fraction_stable: f64,
+    /// IAE (first channel) p50, p90, max over the runs that tracked (NaN: none did).
+    pub iae_1_p50_p90_max: [f64; 3],
+    /// The first run that diverged, else the one with the largest IAE (first channel).
+    pub worst: Option<WorstRun>,
+}
+
+/// A sweep's worst run of one law.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct WorstRun {
+    /// Its number (the row of `sweep.csv`).
+    pub index: usize,
+    /// Whether it diverged.
+    pub diverged: bool,
+    /// Its factor per parameter.
+    pub factors: BTreeMap<String, f64>,
+}
+
+/// Writes `sweep.csv` and `summary.json` into `out`.
+pub fn write(sweep: &Sweep, rows: &[SweepRow], out: &Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let path = out.join("sweep.csv");
+    let mut csv = csv::Writer::from_path(&path).with_context(|| format!("{}", path.display()))?;
+    let mut header = vec!["index".to_owned(), "law".to_owned()];
+    header.extend(sweep.parameters.iter().cloned());
+    header.extend(
+        [
+            "iae_1",
+            "iae_2",
+            "ise_1",
+            "ise_2",
+            "max_abs_voltage_v",
+            "safe_output_ticks",
+            "final_position_error_m",
+            "diverged",
+        ]
+        .map(String::from),
+    );
+    csv.write_record(&header)?;
+    for r in rows {
+        let mut record = vec![r.index.to_string(), r.law.clone()];
+        record.extend(r.factors.iter().map(|f| format!("{f}")));
+        record.extend([
+            format!("{}", r.iae_1),
+            format!("{}", r.iae_2),
+            format!("{}", r.ise_1),
+            format!("{}", r.ise_2),
+            format!("{}", r.max_abs_voltage_v),
+            r.safe_output_ticks.to_string(),
+            format!("{}", r.final_position_error_m),
+            r.diverged.to_string(),
+        ]);
+        csv.write_record(&record)?;
+    }
+    csv.flush()
+        .with_context(|| format!("writing {}", path.display()))?;
+    let mut laws: BTreeMap<String, LawSummary> = BTreeMap::new();
+    for law in rows.iter().map(|r| r.law.clone()) {
+        if laws.contains_key(&law) {
+            continue;
+        }
+        let mine: Vec<&SweepRow> = rows.iter().filter(|r| r.law == law).collect();
+        let mut iae: Vec<(f64, &SweepRow)> = mine
+            .iter()
+            .filter(|r| !r.diverged)
+            .map(|r| (r.iae_1, *r))
+            .collect();
+        iae.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let pick = |q: f64| {
+            iae.get(((iae.len() as f64 - 1.0) * q).round() as usize)
+                .map_or(f64::NAN, |(v, _)| *v)
+        };
+        let worst = mine
+            .iter()
+            .find(|r| r.diverged)
+            .copied()
+            .or_else(|| iae.last().map(|(_, r)| *r))
+            .map(|r| WorstRun {
+                index: r.index,
+                diverged: r.diverged,
+                factors: sweep
+                    .parameters
+                    .iter()
+                    .cloned()
+                    .zip(r.factors.iter().copied())
+                    .collect(),
+            });
+        laws.insert(
+            law,
+            LawSummary {
+                runs: mine.len(),
+                fraction_stable: iae.len() as f64 / mine.len().max(1) as f64,
+                iae_1_p50_p90_max: [pick(0.5), pick(0.9), pick(1.0)],
+                worst,
+            },
+        );
+    }
+    let summary = serde_json::json!({
+        "scenario": sweep.base.name,
+        "duration_s": sweep.duration_s,
+        "parameters": sweep.parameters,
+        "runs": rows.len(),
+        "laws": laws,
+    });
+    let path = out.join("summary.json");
+    // serde_json writes a NaN (no run of a law tracked) as null.
+    let text = serde_json::to_string_pretty(&summary).context("encoding summary.json")?;
+    std::fs::write(&path, text + "\n").with_context(|| format!("writing {}", path.display()))
+}

@@ -54,6 +54,14 @@ enum Command {
         /// Threads (default: every CPU).
         #[arg(long)]
         jobs: Option<usize>,
+        /// Run only slice I of N (`I/N`, from 0: the runs whose number is I modulo N), for a
+        /// batch scheduler's array of jobs; `--merge` joins the slices.
+        #[arg(long, conflicts_with = "merge")]
+        shard: Option<String>,
+        /// Join the `sweep.csv` of these shard directories (each run exactly once) into `--out`
+        /// instead of running anything.
+        #[arg(long, num_args = 1..)]
+        merge: Vec<PathBuf>,
     },
 }
 
@@ -100,8 +108,15 @@ fn run() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let args = Args::parse();
-    if let Some(Command::Sweep { spec, out, jobs }) = &args.command {
-        return sweep(spec, out, *jobs, args.quiet);
+    if let Some(Command::Sweep {
+        spec,
+        out,
+        jobs,
+        shard,
+        merge,
+    }) = &args.command
+    {
+        return sweep(spec, out, *jobs, shard.as_deref(), merge, args.quiet);
     }
     let (mut scenario, _) = Scenario::load(args.config.as_deref(), args.scenario.as_deref())?;
     if let Some(law) = args.law {
@@ -158,17 +173,34 @@ fn sweep(
     spec: &std::path::Path,
     out: &std::path::Path,
     jobs: Option<usize>,
+    shard: Option<&str>,
+    merge: &[PathBuf],
     quiet: bool,
 ) -> anyhow::Result<()> {
-    let sweep = wmr_sim::sweep::Sweep::from_file(spec)?;
+    use wmr_sim::sweep::{self as sw, Shard};
+    let sweep = sw::Sweep::from_file(spec)?;
+    if !merge.is_empty() {
+        let rows = sw::merge(&sweep, merge)?;
+        sw::write(&sweep, &rows, out)?;
+        if !quiet {
+            println!(
+                "wmr-sim sweep: {} runs merged from {} shards into {}",
+                rows.len(),
+                merge.len(),
+                out.display()
+            );
+        }
+        return Ok(());
+    }
+    let shard = shard.map(Shard::parse).transpose()?.unwrap_or(Shard::WHOLE);
     let jobs = match jobs {
         Some(0) => anyhow::bail!("--jobs = 0 is not allowed: expected at least 1"),
         Some(n) => n,
         None => std::thread::available_parallelism().map_or(1, |n| n.get()),
     };
     let start = std::time::Instant::now();
-    let rows = wmr_sim::sweep::run(&sweep, jobs)?;
-    wmr_sim::sweep::write(&sweep, &rows, out)?;
+    let rows = sw::run_shard(&sweep, jobs, shard)?;
+    sw::write(&sweep, &rows, out)?;
     if !quiet {
         let wall = start.elapsed().as_secs_f64();
         let diverged = rows.iter().filter(|r| r.diverged).count();

@@ -130,6 +130,12 @@ pub enum SweepError {
         /// The allowed range.
         allowed: &'static str,
     },
+    /// A `--shard` that is not `I/N` with `0 <= I < N`.
+    #[error("--shard {text} is not allowed: expected I/N with 0 <= I < N (slice I of N, from 0)")]
+    Shard {
+        /// What was given.
+        text: String,
+    },
     /// Neither or both of `[grid]` and `[monte_carlo]`.
     #[error("a sweep spec has exactly one of [grid] and [monte_carlo] ({found})")]
     Design {
@@ -401,17 +407,63 @@ pub struct SweepRow {
     pub diverged: bool,
 }
 
+/// One slice of a sweep: the runs whose number is `index` modulo `of` (`0 <= index < of`), so
+/// that a batch scheduler (a Slurm job array, a Kubernetes indexed Job) runs a large sweep as
+/// `of` independent jobs; `merge` joins their directories.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shard {
+    /// This slice, from 0.
+    pub index: usize,
+    /// Slices in all (>= 1).
+    pub of: usize,
+}
+
+impl Shard {
+    /// The whole sweep.
+    pub const WHOLE: Self = Self { index: 0, of: 1 };
+
+    /// Parses `I/N` (`--shard`).
+    pub fn parse(text: &str) -> Result<Self, SweepError> {
+        let invalid = || SweepError::Shard {
+            text: text.to_owned(),
+        };
+        let (i, n) = text.split_once('/').ok_or_else(invalid)?;
+        let (index, of) = (
+            i.trim().parse().map_err(|_| invalid())?,
+            n.trim().parse().map_err(|_| invalid())?,
+        );
+        if of == 0 || index >= of {
+            return Err(invalid());
+        }
+        Ok(Self { index, of })
+    }
+
+    fn has(&self, run: usize) -> bool {
+        run % self.of == self.index
+    }
+}
+
 /// Runs every sample of `sweep` on `jobs` threads; rows in sample order.
 pub fn run(sweep: &Sweep, jobs: usize) -> anyhow::Result<Vec<SweepRow>> {
+    run_shard(sweep, jobs, Shard::WHOLE)
+}
+
+/// Runs the samples of one slice of `sweep` on `jobs` threads; rows in sample order.
+pub fn run_shard(sweep: &Sweep, jobs: usize, shard: Shard) -> anyhow::Result<Vec<SweepRow>> {
+    let mine: Vec<&Sample> = sweep
+        .samples
+        .iter()
+        .filter(|s| shard.has(s.index))
+        .collect();
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<anyhow::Result<SweepRow>>>> =
-        Mutex::new((0..sweep.samples.len()).map(|_| None).collect());
+        Mutex::new((0..mine.len()).map(|_| None).collect());
     std::thread::scope(|scope| {
         for _ in 0..jobs.max(1) {
             scope.spawn(|| {
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
-                    let Some(sample) = sweep.samples.get(i) else {
+                    let Some(sample) = mine.get(i) else {
                         return;
                     };
                     let row = run_one(sweep, sample);
@@ -491,11 +543,91 @@ pub struct WorstRun {
     pub factors: BTreeMap<String, f64>,
 }
 
-/// Writes `sweep.csv` and `summary.json` into `out`.
-pub fn write(sweep: &Sweep, rows: &[SweepRow], out: &Path) -> anyhow::Result<()> {
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let path = out.join("sweep.csv");
-    let mut csv = csv::Writer::from_path(&path).with_context(|| format!("{}", path.display()))?;
+/// Reads the rows of a `sweep.csv` written for `sweep` (a shard's), checking its columns.
+pub fn read_rows(sweep: &Sweep, path: &Path) -> anyhow::Result<Vec<SweepRow>> {
+    let mut reader =
+        csv::Reader::from_path(path).with_context(|| format!("reading {}", path.display()))?;
+    let header = reader
+        .headers()
+        .with_context(|| format!("reading {}", path.display()))?
+        .clone();
+    let expected = columns(sweep);
+    anyhow::ensure!(
+        header.iter().eq(expected.iter().map(String::as_str)),
+        "{}: its columns ({}) are not this spec's ({}): a shard of another sweep",
+        path.display(),
+        header.iter().collect::<Vec<_>>().join(","),
+        expected.join(",")
+    );
+    let p = sweep.parameters.len();
+    let mut rows = Vec::new();
+    for (line, record) in reader.records().enumerate() {
+        let record = record.with_context(|| format!("{}: row {}", path.display(), line + 1))?;
+        let field = |i: usize| -> anyhow::Result<&str> {
+            record.get(i).with_context(|| {
+                format!("{}: row {}: column {i} missing", path.display(), line + 1)
+            })
+        };
+        let number = |i: usize| -> anyhow::Result<f64> {
+            field(i)?.parse::<f64>().with_context(|| {
+                format!(
+                    "{}: row {}: column {}",
+                    path.display(),
+                    line + 1,
+                    expected[i]
+                )
+            })
+        };
+        rows.push(SweepRow {
+            index: field(0)?
+                .parse()
+                .with_context(|| format!("{}: row {}: index", path.display(), line + 1))?,
+            law: field(1)?.to_owned(),
+            factors: (0..p)
+                .map(|i| number(2 + i))
+                .collect::<anyhow::Result<_>>()?,
+            iae_1: number(2 + p)?,
+            iae_2: number(3 + p)?,
+            ise_1: number(4 + p)?,
+            ise_2: number(5 + p)?,
+            max_abs_voltage_v: number(6 + p)?,
+            safe_output_ticks: number(7 + p)? as u64,
+            final_position_error_m: number(8 + p)?,
+            diverged: field(9 + p)? == "true",
+        });
+    }
+    Ok(rows)
+}
+
+/// Joins the `sweep.csv` of every shard directory: each run of `sweep` exactly once.
+pub fn merge(sweep: &Sweep, shards: &[PathBuf]) -> anyhow::Result<Vec<SweepRow>> {
+    let mut rows: Vec<Option<SweepRow>> = vec![None; sweep.samples.len()];
+    for dir in shards {
+        let path = dir.join("sweep.csv");
+        for row in read_rows(sweep, &path)? {
+            let index = row.index;
+            let slot = rows.get_mut(index).with_context(|| {
+                format!(
+                    "{}: run {index} is not in this sweep ({} runs)",
+                    path.display(),
+                    sweep.samples.len()
+                )
+            })?;
+            anyhow::ensure!(
+                slot.is_none(),
+                "{}: run {index} is in two shards",
+                path.display()
+            );
+            *slot = Some(row);
+        }
+    }
+    rows.into_iter()
+        .enumerate()
+        .map(|(i, r)| r.with_context(|| format!("run {i} is in no shard: a slice is missing")))
+        .collect()
+}
+
+fn columns(sweep: &Sweep) -> Vec<String> {
     let mut header = vec!["index".to_owned(), "law".to_owned()];
     header.extend(sweep.parameters.iter().cloned());
     header.extend(
@@ -511,7 +643,15 @@ pub fn write(sweep: &Sweep, rows: &[SweepRow], out: &Path) -> anyhow::Result<()>
         ]
         .map(String::from),
     );
-    csv.write_record(&header)?;
+    header
+}
+
+/// Writes `sweep.csv` and `summary.json` into `out`.
+pub fn write(sweep: &Sweep, rows: &[SweepRow], out: &Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let path = out.join("sweep.csv");
+    let mut csv = csv::Writer::from_path(&path).with_context(|| format!("{}", path.display()))?;
+    csv.write_record(columns(sweep))?;
     for r in rows {
         let mut record = vec![r.index.to_string(), r.law.clone()];
         record.extend(r.factors.iter().map(|f| format!("{f}")));

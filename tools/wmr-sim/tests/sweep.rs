@@ -153,3 +153,83 @@ fn specs_that_cannot_run_are_refused_naming_the_key() {
         assert!(stderr.contains(name), "{name} names the file: {stderr}");
     }
 }
+
+#[test]
+fn shards_merged_equal_the_whole_sweep() {
+    let dir = tempfile::tempdir().unwrap();
+    let mc = spec(
+        dir.path(),
+        "mc.toml",
+        "scenario = \"nodist\"\nlaws = [\"asmc\", \"asmc-robust\"]\nduration_s = 2.0\n\
+         [monte_carlo]\nsamples = 5\nseed = 7\nbounds = { \"controller_model.k_e_v_s_rad\" = 0.1 }\n",
+    );
+    let whole = sweep_ok(&mc, &dir.path().join("whole"), "2");
+    for i in 0..3 {
+        let out = dir.path().join(format!("s{i}"));
+        let output = wmr_sim(&[
+            "sweep",
+            &mc,
+            "--out",
+            out.to_str().unwrap(),
+            "--shard",
+            &format!("{i}/3"),
+        ]);
+        assert!(
+            output.status.success(),
+            "{}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+    }
+    let shards: Vec<String> = (0..3)
+        .map(|i| {
+            dir.path()
+                .join(format!("s{i}"))
+                .to_str()
+                .unwrap()
+                .to_owned()
+        })
+        .collect();
+    let merged_dir = dir.path().join("merged");
+    let mut args = vec![
+        "sweep",
+        mc.as_str(),
+        "--out",
+        merged_dir.to_str().unwrap(),
+        "--merge",
+    ];
+    args.extend(shards.iter().map(String::as_str));
+    let output = wmr_sim(&args);
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let merged = (
+        std::fs::read_to_string(merged_dir.join("sweep.csv")).unwrap(),
+        std::fs::read_to_string(merged_dir.join("summary.json")).unwrap(),
+    );
+    assert_eq!(merged, whole);
+    // A missing slice is refused, naming the run.
+    let output = wmr_sim(&[
+        "sweep",
+        &mc,
+        "--out",
+        merged_dir.to_str().unwrap(),
+        "--merge",
+        &shards[0],
+        &shards[1],
+    ]);
+    assert_eq!(output.status.code(), Some(1));
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("is in no shard"), "{stderr}");
+    let output = wmr_sim(&[
+        "sweep",
+        &mc,
+        "--out",
+        merged_dir.to_str().unwrap(),
+        "--shard",
+        "3/3",
+    ]);
+    assert_eq!(output.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&output.stderr).contains("--shard 3/3"));
+}

@@ -199,7 +199,24 @@ fn sweep(
         None => std::thread::available_parallelism().map_or(1, |n| n.get()),
     };
     let start = std::time::Instant::now();
-    let rows = sw::run_shard(&sweep, jobs, shard)?;
+    // A progress bar on a terminal only (a batch job's log gets the closing line alone).
+    let bar = (!quiet && std::io::IsTerminal::is_terminal(&std::io::stderr())).then(|| {
+        let bar = indicatif::ProgressBar::new(sw::runs_in(&sweep, shard) as u64);
+        if let Ok(style) = indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} runs, {per_sec}, {eta} left",
+        ) {
+            bar.set_style(style);
+        }
+        bar
+    });
+    let rows = sw::run_shard(&sweep, jobs, shard, &|| {
+        if let Some(bar) = &bar {
+            bar.inc(1);
+        }
+    })?;
+    if let Some(bar) = &bar {
+        bar.finish_and_clear();
+    }
     sw::write(&sweep, &rows, out)?;
     if !quiet {
         let wall = start.elapsed().as_secs_f64();

@@ -445,11 +445,22 @@ impl Shard {
 
 /// Runs every sample of `sweep` on `jobs` threads; rows in sample order.
 pub fn run(sweep: &Sweep, jobs: usize) -> anyhow::Result<Vec<SweepRow>> {
-    run_shard(sweep, jobs, Shard::WHOLE)
+    run_shard(sweep, jobs, Shard::WHOLE, &|| {})
 }
 
-/// Runs the samples of one slice of `sweep` on `jobs` threads; rows in sample order.
-pub fn run_shard(sweep: &Sweep, jobs: usize, shard: Shard) -> anyhow::Result<Vec<SweepRow>> {
+/// Runs in the slice `shard` of `sweep`.
+pub fn runs_in(sweep: &Sweep, shard: Shard) -> usize {
+    sweep.samples.iter().filter(|s| shard.has(s.index)).count()
+}
+
+/// Runs the samples of one slice of `sweep` on `jobs` threads, calling `done` after each run (a
+/// progress bar); rows in sample order.
+pub fn run_shard(
+    sweep: &Sweep,
+    jobs: usize,
+    shard: Shard,
+    done: &(dyn Fn() + Sync),
+) -> anyhow::Result<Vec<SweepRow>> {
     let mine: Vec<&Sample> = sweep
         .samples
         .iter()
@@ -470,6 +481,7 @@ pub fn run_shard(sweep: &Sweep, jobs: usize, shard: Shard) -> anyhow::Result<Vec
                     if let Ok(mut results) = results.lock() {
                         results[i] = Some(row);
                     }
+                    done();
                 }
             });
         }

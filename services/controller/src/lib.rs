@@ -18,7 +18,7 @@ use wmr_shared_types::{
 };
 
 pub use kinematic::{ErrorRotation, KinematicGains, KinematicLaw, KinematicOutput};
-pub use reference::{DesiredState, ReferenceConfig, ReferenceGenerator};
+pub use reference::{DesiredState, ReferenceConfig, ReferenceGenerator, ReferenceTable};
 pub use sensor_watchdog::{SampleVerdict, SensorTransition, SensorWatchdog, SensorWatchdogConfig};
 
 /// The dynamic (velocity-loop) law, `sigma(S)` in eq. 18.
@@ -348,6 +348,13 @@ pub struct TrackingController {
 }
 
 impl TrackingController {
+    /// Reads the reference's poses from `table` (integrated once for many runs: a sweep) where
+    /// it was made for this controller's reference; returns whether it was. The outputs are
+    /// bit-identical either way.
+    pub fn share_reference(&mut self, table: &ReferenceTable) -> bool {
+        self.initial_reference.share(table) && self.reference.share(table)
+    }
+
     /// A controller at tick 0. `model` is the nominal robot the law inverts (it may differ from
     /// the simulated one); `reference_substeps` the RK4 sub-steps of the reference integration;
     /// `voltage_limit_v` the actuator limit used for anti-windup (`None`: unlimited).

@@ -126,6 +126,52 @@ pub struct ReferenceGenerator {
     substep_s: f64,
     tick: u64,
     pose: Vector3<f64>,
+    /// Poses already integrated by an identical generator ([`ReferenceTable`]), read instead of
+    /// integrated again while they last.
+    table: Option<ReferenceTable>,
+}
+
+/// The desired poses of one reference, tick by tick, integrated once and shared (`Arc`) by every
+/// generator with the same configuration: what every run of a sweep has in common. A generator
+/// reading it gives exactly the poses it would have integrated itself (the table is made by the
+/// same arithmetic).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReferenceTable {
+    key: (ReferenceConfig, u64, u64, u32),
+    poses: std::sync::Arc<[Vector3<f64>]>,
+}
+
+impl ReferenceTable {
+    /// The poses of ticks `0..=ticks` of a generator made with these arguments.
+    pub fn new(
+        config: &ReferenceConfig,
+        d_m: f64,
+        period_s: f64,
+        substeps: u32,
+        ticks: u64,
+    ) -> Result<Self, ParameterError> {
+        let mut generator = ReferenceGenerator::new(config, d_m, period_s, substeps)?;
+        let mut poses = Vec::with_capacity(usize::try_from(ticks).unwrap_or(0).saturating_add(1));
+        poses.push(generator.pose);
+        for tick in 1..=ticks {
+            generator.advance_to(tick);
+            poses.push(generator.pose);
+        }
+        Ok(Self {
+            key: (*config, d_m.to_bits(), period_s.to_bits(), substeps),
+            poses: poses.into(),
+        })
+    }
+
+    fn fits(&self, generator: &ReferenceGenerator) -> bool {
+        self.key
+            == (
+                generator.config,
+                generator.d_m.to_bits(),
+                generator.period_s.to_bits(),
+                generator.substeps,
+            )
+    }
 }
 
 impl ReferenceGenerator {
@@ -154,7 +200,18 @@ impl ReferenceGenerator {
             substep_s: period_s / f64::from(substeps),
             tick: 0,
             pose: Vector3::from(config.initial_pose),
+            table: None,
         })
+    }
+
+    /// Reads its poses from `table` from now on where the table was made for the same
+    /// configuration (returns whether it was); beyond the table's last tick it integrates again.
+    pub fn share(&mut self, table: &ReferenceTable) -> bool {
+        let fits = table.fits(self);
+        if fits {
+            self.table = Some(table.clone());
+        }
+        fits
     }
 
     /// The tick the desired pose belongs to.
@@ -178,6 +235,15 @@ impl ReferenceGenerator {
     pub fn advance_to(&mut self, tick: u64) -> bool {
         if tick < self.tick {
             return false;
+        }
+        if let Some(pose) = self
+            .table
+            .as_ref()
+            .and_then(|t| t.poses.get(usize::try_from(tick).ok()?))
+        {
+            self.pose = *pose;
+            self.tick = tick;
+            return true;
         }
         while self.tick < tick {
             let t0 = self.tick as f64 * self.period_s;
@@ -216,6 +282,23 @@ impl ReferenceGenerator {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_shared_table_gives_exactly_the_integrated_poses() {
+        let config = ReferenceConfig::default();
+        let table = ReferenceTable::new(&config, 0.15, 1e-3, 10, 5_000).unwrap();
+        let mut own = ReferenceGenerator::new(&config, 0.15, 1e-3, 10).unwrap();
+        let mut shared = own.clone();
+        assert!(shared.share(&table));
+        for tick in [1, 2, 7, 4_999, 5_000, 5_001, 6_000] {
+            assert!(own.advance_to(tick) && shared.advance_to(tick));
+            assert_eq!(own.pose(), shared.pose(), "tick {tick}");
+            assert_eq!(own.desired(), shared.desired());
+        }
+        // A table of another point C is refused.
+        let mut other = ReferenceGenerator::new(&config, 0.16, 1e-3, 10).unwrap();
+        assert!(!other.share(&table));
+    }
 
     #[test]
     fn heading_matches_its_closed_form() {

@@ -76,6 +76,18 @@ pub fn simulate(scenario: &Scenario, duration_s: f64) -> anyhow::Result<SimRun> 
 pub fn simulate_streaming(
     scenario: &Scenario,
     duration_s: f64,
+    on_rows: impl FnMut(&[TrajectoryRow]) -> anyhow::Result<()>,
+) -> anyhow::Result<Summary> {
+    simulate_sharing(scenario, duration_s, None, on_rows)
+}
+
+/// [`simulate_streaming`] with the reference's poses read from `reference` where it fits the
+/// scenario's controller (a sweep integrates each reference once): the same results, bit for
+/// bit.
+pub fn simulate_sharing(
+    scenario: &Scenario,
+    duration_s: f64,
+    reference: Option<&wmr_controller::ReferenceTable>,
     mut on_rows: impl FnMut(&[TrajectoryRow]) -> anyhow::Result<()>,
 ) -> anyhow::Result<Summary> {
     let steps = checked_steps(scenario, duration_s)?;
@@ -85,6 +97,9 @@ pub fn simulate_streaming(
     let mut controller = scenario
         .build_controller()
         .with_context(|| format!("building the controller of scenario {}", scenario.name))?;
+    if let Some(table) = reference {
+        controller.share_reference(table);
+    }
     let h = scenario.timing.period_s;
     let chunk_len = usize::try_from(steps).map_or(CHUNK_ROWS, |n| n.min(CHUNK_ROWS));
     let mut chunk = Vec::with_capacity(chunk_len);

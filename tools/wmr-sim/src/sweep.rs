@@ -467,6 +467,7 @@ pub fn run_shard(
         .filter(|s| shard.has(s.index))
         .collect();
     let next = AtomicUsize::new(0);
+    let references = References::default();
     let results: Mutex<Vec<Option<anyhow::Result<SweepRow>>>> =
         Mutex::new((0..mine.len()).map(|_| None).collect());
     std::thread::scope(|scope| {
@@ -477,7 +478,7 @@ pub fn run_shard(
                     let Some(sample) = mine.get(i) else {
                         return;
                     };
-                    let row = run_one(sweep, sample);
+                    let row = run_one(sweep, sample, &references);
                     if let Ok(mut results) = results.lock() {
                         results[i] = Some(row);
                     }
@@ -496,11 +497,54 @@ pub fn run_shard(
         .collect()
 }
 
-fn run_one(sweep: &Sweep, sample: &Sample) -> anyhow::Result<SweepRow> {
+/// The reference tables of a sweep, one per point-C offset of the controller's model (the only
+/// thing of the reference a sweep changes), each integrated once; the last
+/// [`KEPT_REFERENCES`] only (a Monte-Carlo over `d_m` makes one per sample, used by its laws).
+type References =
+    Mutex<std::collections::VecDeque<(u64, std::sync::Arc<wmr_controller::ReferenceTable>)>>;
+
+/// Reference tables a sweep keeps (2.4 MB each for 100 s at 1 kHz).
+const KEPT_REFERENCES: usize = 16;
+
+fn reference_for(
+    sweep: &Sweep,
+    scenario: &Scenario,
+    references: &References,
+) -> anyhow::Result<std::sync::Arc<wmr_controller::ReferenceTable>> {
+    let d_m = scenario.nominal_model().d_m;
+    let key = d_m.to_bits();
+    let cached = references.lock().ok().and_then(|kept| {
+        kept.iter()
+            .find(|(k, _)| *k == key)
+            .map(|(_, table)| table.clone())
+    });
+    if let Some(table) = cached {
+        return Ok(table);
+    }
+    let ticks = (sweep.duration_s / scenario.timing.period_s).ceil() as u64 + 1;
+    let table = std::sync::Arc::new(wmr_controller::ReferenceTable::new(
+        &scenario.reference,
+        d_m,
+        scenario.timing.period_s,
+        scenario.plant.substeps,
+        ticks,
+    )?);
+    if let Ok(mut kept) = references.lock() {
+        if kept.len() >= KEPT_REFERENCES {
+            kept.pop_front();
+        }
+        kept.push_back((key, table.clone()));
+    }
+    Ok(table)
+}
+
+fn run_one(sweep: &Sweep, sample: &Sample, references: &References) -> anyhow::Result<SweepRow> {
     let scenario = sweep.scenario(sample);
+    let reference = reference_for(sweep, &scenario, references)?;
     // Rows are not kept: a sweep writes one line per run.
-    let s: Summary = crate::simulate_streaming(&scenario, sweep.duration_s, |_| Ok(()))
-        .with_context(|| format!("run {}", sample.index))?;
+    let s: Summary =
+        crate::simulate_sharing(&scenario, sweep.duration_s, Some(&reference), |_| Ok(()))
+            .with_context(|| format!("run {}", sample.index))?;
     let diverged = diverged(&s);
     Ok(SweepRow {
         index: sample.index,

@@ -233,3 +233,33 @@ fn shards_merged_equal_the_whole_sweep() {
     assert_eq!(output.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&output.stderr).contains("--shard 3/3"));
 }
+
+#[test]
+fn a_shared_reference_gives_the_same_run_bit_for_bit() {
+    let mut scenario = wmr_config::Scenario::builtin("paper").unwrap();
+    scenario.controller.law = wmr_controller::DynamicLaw::AsmcRobust;
+    let duration_s = 10.0;
+    let table = wmr_controller::ReferenceTable::new(
+        &scenario.reference,
+        scenario.nominal_model().d_m,
+        scenario.timing.period_s,
+        scenario.plant.substeps,
+        (duration_s / scenario.timing.period_s) as u64 + 1,
+    )
+    .unwrap();
+    let mut own_rows = Vec::new();
+    let own = wmr_sim::simulate_streaming(&scenario, duration_s, |rows| {
+        own_rows.extend_from_slice(rows);
+        Ok(())
+    })
+    .unwrap();
+    let mut shared_rows = Vec::new();
+    let shared = wmr_sim::simulate_sharing(&scenario, duration_s, Some(&table), |rows| {
+        shared_rows.extend_from_slice(rows);
+        Ok(())
+    })
+    .unwrap();
+    assert_eq!(own_rows, shared_rows);
+    assert_eq!(own.iae.map(f64::to_bits), shared.iae.map(f64::to_bits));
+    assert_eq!(own.chattering_v_per_s, shared.chattering_v_per_s);
+}

@@ -14,7 +14,7 @@ use iceoryx2::config::Config;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
-use wmr_shared_types::{ActuatorCommand, ControllerTelemetry, Event, SensorSample};
+use wmr_shared_types::{AccountedTopic, ActuatorCommand, ControllerTelemetry, Event, SensorSample};
 
 /// Longest instance name accepted.
 pub const MAX_INSTANCE_NAME_LEN: usize = 32;
@@ -415,17 +415,23 @@ pub enum Topic {
 }
 
 impl Topic {
-    /// The topic's part of the service name.
+    /// The topic's part of the service name (an accounted topic's is its
+    /// [`AccountedTopic::name`]).
     pub fn name(self) -> &'static str {
-        match self {
-            Self::Sensor => "sensor",
-            Self::Command => "command",
-            Self::Telemetry => "telemetry",
-            Self::Events => "events",
-            Self::Histograms => "histograms",
-            Self::Requests => "requests",
-            Self::Canary => "canary",
-        }
+        self.accounted().map_or("requests", AccountedTopic::name)
+    }
+
+    /// The topic as accounted `published = logged + lost` (`None`: `requests`, not logged).
+    pub fn accounted(self) -> Option<AccountedTopic> {
+        Some(match self {
+            Self::Sensor => AccountedTopic::Sensor,
+            Self::Command => AccountedTopic::Command,
+            Self::Telemetry => AccountedTopic::Telemetry,
+            Self::Events => AccountedTopic::Events,
+            Self::Histograms => AccountedTopic::Histograms,
+            Self::Canary => AccountedTopic::Canary,
+            Self::Requests => return None,
+        })
     }
 }
 

@@ -623,50 +623,25 @@ impl McapRun {
             path: path.to_owned(),
             source,
         })?;
-        let corrupt = |message: String, messages: u64| McapReadError::Corrupt {
-            path: path.to_owned(),
-            message,
-            messages,
-        };
         let mut channels: BTreeMap<String, ChannelInfo> = BTreeMap::new();
         let mut last_time: BTreeMap<String, u64> = BTreeMap::new();
-        // Without the end magic, a file cut short reads up to the cut, then fails there, saying
-        // how many messages came before.
-        let options = mcap::read::Options::ValidateChunkCrcs | mcap::read::Options::IgnoreEndMagic;
-        let stream = mcap::MessageStream::new_with_options(&bytes, options)
-            .map_err(|e| corrupt(e.to_string(), 0))?;
-        for (count, message) in (0u64..).zip(stream) {
-            let message = message.map_err(|e| corrupt(e.to_string(), count))?;
-            let topic = &message.channel.topic;
-            let info = channels.entry(topic.clone()).or_insert_with(|| {
-                let schema = message.channel.schema.as_ref();
-                ChannelInfo {
-                    schema_name: schema.map(|s| s.name.clone()).unwrap_or_default(),
-                    schema_encoding: schema.map(|s| s.encoding.clone()).unwrap_or_default(),
-                    message_encoding: message.channel.message_encoding.clone(),
-                    messages: 0,
-                    log_times_monotonic: true,
-                }
-            });
+        let metadata = scan(path, &bytes, |channel, log_time, _| {
+            let info = channels
+                .entry(channel.topic.clone())
+                .or_insert_with(|| channel.info.clone());
             info.messages += 1;
-            let last = last_time.entry(topic.clone()).or_insert(0);
-            info.log_times_monotonic &= message.log_time >= *last;
-            *last = message.log_time;
-        }
+            let last = last_time.entry(channel.topic.clone()).or_insert(0);
+            info.log_times_monotonic &= log_time >= *last;
+            *last = log_time;
+            Ok(())
+        })?;
         let messages = channels.values().map(|c| c.messages).sum();
-        let mut metadata = None;
-        let records = mcap::read::LinearReader::new(&bytes)
-            .map_err(|e| corrupt(format!("{e} (the writer did not finish it)"), messages))?;
-        for record in records {
-            if let mcap::records::Record::Metadata(m) =
-                record.map_err(|e| corrupt(e.to_string(), messages))?
-                && m.name == RUN_METADATA
-            {
-                metadata = Some(m.metadata);
-            }
-        }
         let finished = mcap::read::Summary::read(&bytes)
-            .map_err(|e| corrupt(e.to_string(), messages))?
+            .map_err(|e| McapReadError::Corrupt {
+                path: path.to_owned(),
+                message: e.to_string(),
+                messages,
+            })?
             .is_some();
         let metadata = metadata.ok_or_else(|| McapReadError::NoMetadata {
             path: path.to_owned(),
@@ -732,30 +707,108 @@ impl McapRun {
         decode: impl Fn(&[u8]) -> Result<T, String>,
     ) -> Result<Vec<(u64, T)>, McapReadError> {
         let mut out = Vec::new();
-        let stream = mcap::MessageStream::new(&self.bytes).map_err(|e| McapReadError::Corrupt {
-            path: self.path.clone(),
-            message: e.to_string(),
-            messages: 0,
-        })?;
-        for message in stream {
-            let message = message.map_err(|e| McapReadError::Corrupt {
-                path: self.path.clone(),
-                message: e.to_string(),
-                messages: out.len() as u64,
-            })?;
-            if message.channel.topic != topic {
-                continue;
+        scan(&self.path, &self.bytes, |channel, log_time, data| {
+            if channel.topic != topic {
+                return Ok(());
             }
-            let value = decode(&message.data).map_err(|message| McapReadError::Decode {
+            let value = decode(data).map_err(|message| McapReadError::Decode {
                 path: self.path.clone(),
                 topic: topic.to_owned(),
                 index: out.len() as u64,
                 message,
             })?;
-            out.push((message.log_time, value));
-        }
+            out.push((log_time, value));
+            Ok(())
+        })?;
         Ok(out)
     }
+}
+
+/// The longest record the reader accepts, bytes (a damaged length field is refused, never
+/// allocated; this recorder's chunks are 1 MiB before compression).
+const RECORD_LENGTH_LIMIT: usize = 256 << 20;
+
+/// A channel as its messages refer to it.
+struct ScannedChannel {
+    topic: String,
+    /// Its schema and encodings (no messages counted).
+    info: ChannelInfo,
+}
+
+/// Reads every record of `bytes` (the file `path`) in file order, chunk CRCs checked, calling
+/// `visit(channel, log_time_ns, data)` for each message; returns the `wmr-run` metadata if the
+/// file has it. A file cut short reads up to the cut and then fails there (no end magic is
+/// required), saying how many messages came before; a damaged length is refused by
+/// [`RECORD_LENGTH_LIMIT`]. (The `mcap` crate's `MessageStream` sets no such limit: on some
+/// damaged lengths it tries to allocate them and panics.)
+fn scan(
+    path: &Path,
+    bytes: &[u8],
+    mut visit: impl FnMut(&ScannedChannel, u64, &[u8]) -> Result<(), McapReadError>,
+) -> Result<Option<BTreeMap<String, String>>, McapReadError> {
+    use mcap::records::Record;
+    use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+    let mut messages = 0u64;
+    let corrupt = |message: String, messages: u64| McapReadError::Corrupt {
+        path: path.to_owned(),
+        message,
+        messages,
+    };
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default()
+            .with_skip_end_magic(true)
+            .with_validate_chunk_crcs(true)
+            .with_validate_data_section_crc(true)
+            .with_validate_summary_section_crc(true)
+            .with_record_length_limit(RECORD_LENGTH_LIMIT),
+    );
+    let mut unread = bytes;
+    let mut schemas: BTreeMap<u16, (String, String)> = BTreeMap::new();
+    let mut channels: BTreeMap<u16, ScannedChannel> = BTreeMap::new();
+    let mut metadata = None;
+    while let Some(event) = reader.next_event() {
+        let (opcode, data) = match event.map_err(|e| corrupt(e.to_string(), messages))? {
+            LinearReadEvent::ReadRequest(need) => {
+                let len = need.min(unread.len());
+                reader.insert(len).copy_from_slice(&unread[..len]);
+                reader.notify_read(len);
+                unread = &unread[len..];
+                continue;
+            }
+            LinearReadEvent::Record { data, opcode } => (opcode, data),
+        };
+        let record =
+            mcap::parse_record(opcode, data).map_err(|e| corrupt(e.to_string(), messages))?;
+        match record {
+            Record::Schema { header, .. } => {
+                schemas.insert(header.id, (header.name, header.encoding));
+            }
+            Record::Channel(channel) => {
+                let (schema_name, schema_encoding) =
+                    schemas.get(&channel.schema_id).cloned().unwrap_or_default();
+                let info = ChannelInfo {
+                    schema_name,
+                    schema_encoding,
+                    message_encoding: channel.message_encoding,
+                    messages: 0,
+                    log_times_monotonic: true,
+                };
+                let topic = channel.topic;
+                channels.insert(channel.id, ScannedChannel { topic, info });
+            }
+            Record::Message { header, data } => {
+                let channel = channels.get(&header.channel_id).ok_or_else(|| {
+                    let message = format!("a message on unknown channel {}", header.channel_id);
+                    corrupt(message, messages)
+                })?;
+                visit(channel, header.log_time, &data)?;
+                messages += 1;
+            }
+            Record::Metadata(m) if m.name == RUN_METADATA => metadata = Some(m.metadata),
+            _ => {}
+        }
+    }
+    Ok(metadata)
 }
 
 /// `repeated double` back into a fixed-size array; the error names the field.
@@ -1182,15 +1235,25 @@ mod tests {
         );
         assert!(err.to_string().contains("damaged.mcap"), "{err}");
         eprintln!("cut: {err}");
-        // Bytes flipped in the middle of the data.
-        let mut flipped = bytes.clone();
-        for b in &mut flipped[bytes.len() / 3..bytes.len() / 3 + 64] {
-            *b ^= 0x5a;
+        // Bytes flipped anywhere: in the header, the chunks (lengths included), the summary.
+        for at in (0..bytes.len() - 64).step_by(bytes.len() / 97) {
+            let mut flipped = bytes.clone();
+            for b in &mut flipped[at..at + 64] {
+                *b ^= 0x5a;
+            }
+            std::fs::write(&damaged, &flipped).unwrap();
+            let err = McapRun::read(&damaged)
+                .map(|_| ())
+                .expect_err(&format!("flipped at {at}"));
+            assert!(err.to_string().contains("damaged.mcap"), "{err}");
+            eprintln!("flipped at {at}: {err}");
         }
-        std::fs::write(&damaged, &flipped).unwrap();
-        let err = McapRun::read(&damaged).unwrap_err();
-        assert!(err.to_string().contains("damaged.mcap"), "{err}");
-        eprintln!("flipped: {err}");
+        // Every cut, to the byte, around a chunk boundary and at the end.
+        for len in (bytes.len() - 300..bytes.len()).chain(1..200) {
+            std::fs::write(&damaged, &bytes[..len]).unwrap();
+            let err = McapRun::read(&damaged).unwrap_err();
+            assert!(err.to_string().contains("damaged.mcap"), "{err}");
+        }
         // Not MCAP at all; missing.
         std::fs::write(&damaged, b"trajectory,csv\n").unwrap();
         assert!(McapRun::read(&damaged).is_err());

@@ -525,6 +525,10 @@ pub enum EventKind {
     /// The logger attributed a loop's deadline miss (`subject`: the loop; `tick`: the loop's
     /// tick; `count`: ns late; `value[0]`: the CPU it woke on, `value[1]`: the [`MissCause`]).
     DeadlineMiss = 21,
+    /// The logger took an operator's request for a black-box dump ([`RequestKind::Dump`]):
+    /// its black box writes the seconds before now as a fault would (`tick`: the last plant tick
+    /// it received; `count`: the request kind, 5).
+    DumpRequested = 22,
 }
 
 /// Who took the CPU from a loop that woke late ([`EventKind::DeadlineMiss`]'s `value[1]`),
@@ -644,6 +648,7 @@ impl EventKind {
             19 => Self::LogWriteFailed,
             20 => Self::LastPublished,
             21 => Self::DeadlineMiss,
+            22 => Self::DumpRequested,
             _ => return None,
         })
     }
@@ -711,6 +716,10 @@ pub enum RequestKind {
     /// Fault injection: the controller publishes `ticks` corrupted commands ([`Corruption`]:
     /// NaN or out-of-range voltages, or a bad header).
     CorruptCommand = 4,
+    /// Ask the logger's black box (`logger.mode = "blackbox"`) to write the last
+    /// `logger.blackbox_window_s` seconds now, as a fault would (always honoured; refused by a
+    /// logger that records everything).
+    Dump = 5,
 }
 
 impl RequestKind {
@@ -720,7 +729,7 @@ impl RequestKind {
         match self {
             Self::CorruptSensor => Some(ProcessId::Plant),
             Self::CorruptCommand => Some(ProcessId::Controller),
-            Self::Rearm | Self::Delay => None,
+            Self::Rearm | Self::Delay | Self::Dump => None,
         }
     }
 
@@ -731,6 +740,7 @@ impl RequestKind {
             2 => Some(Self::Delay),
             3 => Some(Self::CorruptSensor),
             4 => Some(Self::CorruptCommand),
+            5 => Some(Self::Dump),
             _ => None,
         }
     }
@@ -1110,7 +1120,7 @@ mod tests {
             assert_eq!(ProcessId::from_raw(id as u32), Some(id));
         }
         assert_eq!(ProcessId::from_raw(0), None);
-        for raw in 1..=21 {
+        for raw in 1..=22 {
             assert_eq!(EventKind::from_raw(raw).map(|k| k as u32), Some(raw));
         }
         assert_eq!(EventKind::from_raw(99), None);
@@ -1119,6 +1129,7 @@ mod tests {
             RequestKind::Delay,
             RequestKind::CorruptSensor,
             RequestKind::CorruptCommand,
+            RequestKind::Dump,
         ] {
             assert_eq!(RequestKind::from_raw(kind as u32), Some(kind));
         }

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use wmr_config::LoggerConfig;
 use wmr_rundir::mcap_log::{HistogramInterval, RunMetadata, RunRecorder};
-use wmr_rundir::records::{BlackboxDump, EventRecord};
+use wmr_rundir::records::{BlackboxDump, EventDetail, EventRecord};
 use wmr_shared_types::{ActuatorCommand, ControllerTelemetry, SensorSample};
 
 /// The folder of the dumps, in the run directory.
@@ -115,11 +115,13 @@ impl BlackBox {
         self.histograms.push_back(interval.clone());
     }
 
-    /// Keeps an event; a fault ([`wmr_rundir::records::EventDetail::is_fault`]) starts a dump (unless one is being collected, which then covers
-    /// it too, or the run wrote its `blackbox_max_dumps`).
+    /// Keeps an event; a fault ([`wmr_rundir::records::EventDetail::is_fault`]) or an operator's
+    /// request (`DumpRequested`, from `wmr-stack dump`) starts a dump (unless one is being
+    /// collected, which then covers it too, or the run wrote its `blackbox_max_dumps`).
     pub fn event(&mut self, event: &EventRecord) {
         self.events.push_back(event.clone());
-        if !event.detail.is_fault() || self.pending.is_some() {
+        let triggers = event.detail.is_fault() || event.detail == EventDetail::DumpRequested;
+        if !triggers || self.pending.is_some() {
             return;
         }
         if self.dumps.len() >= self.max_dumps as usize {

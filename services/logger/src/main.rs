@@ -6,7 +6,9 @@
 //! `wmr-sim`), `events.jsonl`, `histograms.hlog` (HdrHistogram interval log, one tag per
 //! histogram, one interval per second of plant time), `summary.json`, and `logger-ledger.json`
 //! (its checkpoint). On SIGINT/SIGTERM, or once plant and controller have both announced their
-//! stop, it drains, flushes and closes. With `--resume` it continues the run directory of a logger
+//! stop, it drains, flushes and closes. In black-box mode it also takes the operator's dump
+//! request (`wmr-stack dump`) from the `requests` topic, answered with a `DumpRequested` event
+//! that its black box takes as a trigger. With `--resume` it continues the run directory of a logger
 //! that died (see the writer's checkpoints); the loops never wait for it, dead or alive.
 
 mod blackbox;
@@ -18,6 +20,7 @@ use wmr_runtime::loop_kit::EventSink;
 use clap::Parser;
 use wmr_runtime::attribution::{Attribution, LoopWait};
 use wmr_runtime::ipc::TopicError;
+use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, refusal_event};
 use wmr_runtime::{ProcessArgs, Shutdown, Topic, open_topic, rt};
 use wmr_shared_types::{
     ActuatorCommand, CanaryBatch, ControllerTelemetry, Event, EventKind, HistogramSnapshot,
@@ -89,6 +92,9 @@ fn run(args: &Args) -> anyhow::Result<()> {
         .buffer_size(buffer)
         .create()
         .map_err(|e| TopicError::port("subscriber", Topic::Canary.name(), instance, e))?;
+    // Dump requests (the logger serves no fault injection).
+    let mut requests = RequestHandler::new(&node, instance, qos, ProcessId::Logger, false)?;
+    let blackbox = setup.scenario.logger.mode == wmr_config::LoggerMode::Blackbox;
     // The events subscription comes last: wmr-stack waits for it before starting the others.
     let events_sub = events
         .subscriber_builder()
@@ -121,6 +127,8 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let mut stop_signal_at = None;
     // Deadline misses judged against the canaries, published as `DeadlineMiss` events.
     let mut attribution = Attribution::default();
+    // The newest plant tick received: the tick of a dump request.
+    let mut newest_tick = 0u64;
     let judged = |wait: &LoopWait, cause: MissCause, events: &mut EventSink| {
         events.emit_about(
             EventKind::DeadlineMiss,
@@ -140,6 +148,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
         while let Ok(Some(s)) = sensor_sub.receive() {
             let publisher = s.header().publisher_id().value();
             attribution.observe(ProcessId::Plant, s.tick, &s.timing);
+            newest_tick = newest_tick.max(s.tick);
             send(Record::Sensor(publisher, *s), &mut dropped_by_channel);
             received += 1;
         }
@@ -171,6 +180,22 @@ fn run(args: &Args) -> anyhow::Result<()> {
             );
             received += 1;
         }
+        requests.poll(|outcome| {
+            let (kind, count, value) = match outcome {
+                RequestOutcome::Dump(request) if blackbox => {
+                    (EventKind::DumpRequested, u64::from(request.kind), [0.0; 2])
+                }
+                RequestOutcome::Dump(request) => {
+                    refusal_event(&request, RefusalReason::NotBlackBox)
+                }
+                other => match other.answer_event() {
+                    Some(answer) => answer,
+                    None => return,
+                },
+            };
+            // It comes back on the events topic, to the black box and the files.
+            events_publisher.emit(kind, newest_tick, count, value);
+        });
         while let Ok(Some(e)) = events_sub.receive() {
             let publisher = e.header().publisher_id().value();
             let event = *e;

@@ -253,6 +253,9 @@ pub enum EventDetail {
         /// `own`, `outside` or `unattributed` ([`MissCause::name`]).
         cause: String,
     },
+    /// The logger took an operator's request for a black-box dump (`wmr-stack dump`): the
+    /// record's `tick` is the last plant tick it had received.
+    DumpRequested,
     /// A kind this build does not know (a newer peer): its raw figures.
     Unknown {
         /// The raw kind.
@@ -324,6 +327,7 @@ impl EventDetail {
             Self::LogWriteFailed { .. } => "LogWriteFailed",
             Self::LastPublished { .. } => "LastPublished",
             Self::DeadlineMiss { .. } => "DeadlineMiss",
+            Self::DumpRequested => "DumpRequested",
             Self::Unknown { .. } => "Unknown",
         }
     }
@@ -441,6 +445,7 @@ impl EventDetail {
                 cause: MissCause::from_raw(value[1] as u32)
                     .map_or_else(|| format!("unknown({})", value[1]), |c| c.name().into()),
             },
+            EventKind::DumpRequested => Self::DumpRequested,
         }
     }
 }
@@ -809,6 +814,10 @@ mod tests {
                     [0.0; 2],
                 ),
                 EventDetail::SensorRecovered,
+            ),
+            (
+                event(ProcessId::Logger, EventKind::DumpRequested, 5, [0.0; 2]),
+                EventDetail::DumpRequested,
             ),
         ];
         for (event, detail) in cases {

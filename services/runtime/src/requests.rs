@@ -1,5 +1,5 @@
-//! The `requests` topic: operator requests (re-arm) and fault injection (delay, sensor
-//! corruption) for the loop processes, and the tool side that sends them.
+//! The `requests` topic: operator requests (re-arm, black-box dump) and fault injection (delay,
+//! sensor corruption) for the loop processes and the logger, and the tool side that sends them.
 //!
 //! A loop polls its [`RequestHandler`] once per tick (a non-blocking `receive`, no allocation).
 //! Fault-injection requests are honoured only when the scenario sets `runtime.fault_injection`;
@@ -34,6 +34,8 @@ pub enum RefusalReason {
     /// A re-arm while no fresh command arrives (no controller is driving): the plant stays in
     /// safe stop.
     NoFreshCommand = 5,
+    /// A black-box dump asked of a logger that records everything (`logger.mode = "full"`).
+    NotBlackBox = 6,
 }
 
 impl RefusalReason {
@@ -45,6 +47,7 @@ impl RefusalReason {
             3 => Self::NothingToDo,
             4 => Self::CommandOutsideEnvelope,
             5 => Self::NoFreshCommand,
+            6 => Self::NotBlackBox,
             _ => return None,
         })
     }
@@ -62,6 +65,10 @@ impl RefusalReason {
                  (plant.watchdog.rearm_max_command_v)"
             }
             Self::NoFreshCommand => "no fresh command arrives (no controller is driving)",
+            Self::NotBlackBox => {
+                "the logger records everything (logger.mode = \"full\"): there is no black box \
+                 to dump; run.mcap holds the whole run"
+            }
         }
     }
 }
@@ -71,6 +78,8 @@ impl RefusalReason {
 pub enum RequestOutcome {
     /// Re-arm the plant's watchdog (the plant answers with `SafeStopCleared` or a refusal).
     Rearm(Request),
+    /// Write the black box now (the logger answers with `DumpRequested` or a refusal).
+    Dump(Request),
     /// A fault was accepted and is now active (answer: `FaultInjected`).
     FaultAccepted(Request),
     /// The request is refused (answer: `RequestRefused`).
@@ -158,12 +167,14 @@ impl FaultState {
         let Some(kind) = RequestKind::from_raw(request.kind) else {
             return refuse(RefusalReason::Malformed);
         };
-        if kind == RequestKind::Rearm {
-            return if self.me == ProcessId::Plant {
-                RequestOutcome::Rearm(request)
-            } else {
-                refuse(RefusalReason::Malformed)
-            };
+        // The operator's requests: always honoured by the one process that serves them.
+        match (kind, self.me) {
+            (RequestKind::Rearm, ProcessId::Plant) => return RequestOutcome::Rearm(request),
+            (RequestKind::Dump, ProcessId::Logger) => return RequestOutcome::Dump(request),
+            (RequestKind::Rearm | RequestKind::Dump, _) | (_, ProcessId::Logger) => {
+                return refuse(RefusalReason::Malformed);
+            }
+            _ => {}
         }
         if !self.fault_injection {
             return refuse(RefusalReason::FaultInjectionDisabled);
@@ -220,10 +231,11 @@ impl RequestOutcome {
     /// The answering event `(kind, count, value)` of a fault request: `FaultInjected`
     /// (`count`: the request kind; `value`: ticks and the delay in ns or the corruption code) or
     /// `RequestRefused` (`value[0]`: the [`RefusalReason`]). `None` for a re-arm, which only the
-    /// plant's watchdog can answer (see [`refusal_event`]).
+    /// plant's watchdog can answer (see [`refusal_event`]), and a dump, which only the logger's
+    /// mode can (`DumpRequested` or [`RefusalReason::NotBlackBox`]).
     pub fn answer_event(&self) -> Option<(EventKind, u64, [f64; 2])> {
         match self {
-            Self::Rearm(_) => None,
+            Self::Rearm(_) | Self::Dump(_) => None,
             Self::FaultAccepted(request) => {
                 let detail = match RequestKind::from_raw(request.kind) {
                     Some(RequestKind::Delay) => request.delay_ns as f64,
@@ -252,7 +264,8 @@ pub fn refusal_event(request: &Request, reason: RefusalReason) -> (EventKind, u6
 /// How the target process answered a request.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Answer {
-    /// The fault is active (`FaultInjected`) or the plant re-armed (`SafeStopCleared`).
+    /// The fault is active (`FaultInjected`), the plant re-armed (`SafeStopCleared`) or the
+    /// logger's black box is writing (`DumpRequested`).
     Done,
     /// Refused, and why.
     Refused(Option<RefusalReason>),
@@ -308,7 +321,9 @@ pub fn send_request(
             }
             let about_this = event.count == u64::from(request.kind);
             match EventKind::from_raw(event.kind) {
-                Some(EventKind::FaultInjected) if about_this => return Ok(Answer::Done),
+                Some(EventKind::FaultInjected | EventKind::DumpRequested) if about_this => {
+                    return Ok(Answer::Done);
+                }
                 Some(EventKind::SafeStopCleared) if request.kind == RequestKind::Rearm as u32 => {
                     return Ok(Answer::Done);
                 }
@@ -371,6 +386,34 @@ mod tests {
             controller.accept(corrupt),
             RequestOutcome::Refused(_, RefusalReason::Malformed)
         ));
+    }
+
+    #[test]
+    fn only_the_logger_takes_a_dump_and_takes_nothing_else() {
+        let mut logger = FaultState::new(ProcessId::Logger, false);
+        let dump = request(ProcessId::Logger, RequestKind::Dump, 0, 0);
+        assert_eq!(logger.accept(dump), RequestOutcome::Dump(dump));
+        assert_eq!(RequestOutcome::Dump(dump).answer_event(), None);
+        let mut on = FaultState::new(ProcessId::Logger, true);
+        for other in [
+            RequestKind::Rearm,
+            RequestKind::Delay,
+            RequestKind::CorruptSensor,
+        ] {
+            let request = request(ProcessId::Logger, other, 5, 1000);
+            assert_eq!(
+                on.accept(request),
+                RequestOutcome::Refused(request, RefusalReason::Malformed),
+                "{other:?}"
+            );
+        }
+        let mut plant = FaultState::new(ProcessId::Plant, true);
+        let dump = request(ProcessId::Plant, RequestKind::Dump, 0, 0);
+        assert_eq!(
+            plant.accept(dump),
+            RequestOutcome::Refused(dump, RefusalReason::Malformed)
+        );
+        assert_eq!(RefusalReason::from_raw(6), Some(RefusalReason::NotBlackBox));
     }
 
     #[test]

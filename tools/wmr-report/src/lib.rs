@@ -440,7 +440,7 @@ fn timeline_category(event: &EventRecord) -> Option<usize> {
             _ => 6,
         }),
         _ => match event.kind() {
-            "FaultInjected" | "RequestRefused" => Some(0),
+            "FaultInjected" | "RequestRefused" | "DumpRequested" => Some(0),
             "SafeStopEntered" | "SafeStopCleared" => Some(1),
             "ProcessExited" | "ProcessRestarted" | "RestartLimitReached" => Some(2),
             "SensorFault" | "SensorRecovered" | "ControllerResynced" => Some(3),

@@ -13,6 +13,7 @@ use wmr_rundir::records::{MissCounts, RunSummary, SUMMARY_FILE};
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use wmr_runtime::{ProcessArgs, Shutdown, exit_on_error};
+use wmr_shared_types::{ProcessId, RequestKind};
 
 /// Launcher of the wmr-rt real-time stack.
 #[derive(Debug, Parser)]
@@ -30,6 +31,9 @@ enum Commands {
     Pingpong(pingpong::PingPongArgs),
     /// Ask the plant of a running instance to leave safe stop (explicit re-arm).
     Rearm(InstanceArgs),
+    /// Ask the black-box logger of a running instance (`logger.mode = "blackbox"`) to write the
+    /// last `logger.blackbox_window_s` seconds now, as a fault would (into `blackbox/`).
+    Dump(InstanceArgs),
     /// Validate a scenario without running it (errors name the key, the value and the range).
     Check(CheckArgs),
     /// Check what stands between this machine and a good 1 kHz loop (reads only; changes nothing).
@@ -88,7 +92,24 @@ fn main() -> ExitCode {
             exit_on_error("wmr-stack", || run(&args))
         }
         Commands::Pingpong(args) => exit_on_error("wmr-stack pingpong", || pingpong::run(&args)),
-        Commands::Rearm(args) => exit_on_error("wmr-stack rearm", || rearm(&args)),
+        Commands::Rearm(args) => exit_on_error("wmr-stack rearm", || {
+            ask(
+                &args,
+                ProcessId::Plant,
+                RequestKind::Rearm,
+                "re-arm",
+                "re-armed",
+            )
+        }),
+        Commands::Dump(args) => exit_on_error("wmr-stack dump", || {
+            ask(
+                &args,
+                ProcessId::Logger,
+                RequestKind::Dump,
+                "dump its black box",
+                "is writing its black box (blackbox/ in the run directory)",
+            )
+        }),
         Commands::Check(args) => exit_on_error("wmr-stack check", || check(&args)),
         Commands::Doctor(args) => exit_on_error("wmr-stack doctor", || doctor(&args)),
     }
@@ -290,28 +311,28 @@ fn check(args: &CheckArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Asks the plant of a running instance to leave safe stop (the explicit re-arm rule).
-fn rearm(args: &InstanceArgs) -> anyhow::Result<()> {
+/// Sends an operator's request (`rearm`: the explicit re-arm rule; `dump`: the black box) to the
+/// one process of a running instance that serves it, and says what it answered.
+/// `verb` names the request in a refusal, `done` says what the target did.
+fn ask(
+    args: &InstanceArgs,
+    target: ProcessId,
+    kind: RequestKind,
+    verb: &str,
+    done: &str,
+) -> anyhow::Result<()> {
     let instance = wmr_runtime::Instance::new(&args.instance).context("--instance")?;
-    let request = wmr_runtime::requests::new_request(
-        wmr_shared_types::ProcessId::Supervisor,
-        1,
-        wmr_shared_types::ProcessId::Plant,
-        wmr_shared_types::RequestKind::Rearm,
-    );
+    let request = wmr_runtime::requests::new_request(ProcessId::Supervisor, 1, target, kind);
     let answer =
         wmr_runtime::requests::send_request(&instance, request, std::time::Duration::from_secs(2))?;
+    let who = format!("the {} of instance {}", target.name(), instance.name());
     match answer {
         wmr_runtime::requests::Answer::Done => {
-            println!(
-                "wmr-stack: the plant of instance {} re-armed",
-                instance.name()
-            );
+            println!("wmr-stack: {who} {done}");
             Ok(())
         }
         wmr_runtime::requests::Answer::Refused(reason) => anyhow::bail!(
-            "the plant of instance {} refused to re-arm: {}",
-            instance.name(),
+            "{who} refused to {verb}: {}",
             wmr_runtime::requests::describe_refusal(reason)
         ),
     }

@@ -670,7 +670,8 @@ fn renamed_ipc_files_are_detected() {
 /// The tools talk to a running stack whatever its scenario's buffer sizes: against a stack with
 /// `logger_buffer_samples = 1024` (not the default 8192), `wmr-fault corrupt` is accepted and
 /// `wmr-stack rearm` gets the plant's answer (refused: not in safe stop), where both used to fail
-/// opening the events topic, leaving a robot that waits for an explicit re-arm stopped.
+/// opening the events topic, leaving a robot that waits for an explicit re-arm stopped; and
+/// `wmr-stack dump` gets the full-mode logger's refusal.
 #[test]
 fn the_tools_work_against_a_stack_with_non_default_buffer_sizes() {
     let _one = one_stack();
@@ -709,6 +710,14 @@ fn the_tools_work_against_a_stack_with_non_default_buffer_sizes() {
     assert!(
         stderr.contains("refused to re-arm") && stderr.contains("not in safe stop"),
         "the plant's own answer: {stderr}"
+    );
+    // A black-box dump asked of a logger that records everything: the logger's own refusal.
+    let dump = stack(&["dump", "--instance", &name]).output().unwrap();
+    let stderr = stderr_of(&dump);
+    assert!(!dump.status.success());
+    assert!(
+        stderr.contains("the logger of instance") && stderr.contains("records everything"),
+        "the logger's own answer: {stderr}"
     );
     wait_for_event(&out, &mut run, "plant", "FaultInjected");
     signal(run.id() as i32, libc::SIGTERM);

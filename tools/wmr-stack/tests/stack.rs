@@ -661,6 +661,18 @@ fn a_black_box_run_dumps_the_seconds_before_a_fault_and_keeps_no_continuous_log(
     .stdout(Stdio::null())
     .spawn()
     .unwrap();
+    // The operator's request: the black box writes the seconds before it.
+    wait_for_plant_seconds(&run_dir, 2, &mut child);
+    let dump = Command::new(env!("CARGO_BIN_EXE_wmr-stack"))
+        .args(["dump", "--instance", &name])
+        .output()
+        .unwrap();
+    assert!(
+        dump.status.success(),
+        "{}",
+        String::from_utf8_lossy(&dump.stderr)
+    );
+    assert!(String::from_utf8_lossy(&dump.stdout).contains("is writing its black box"));
     wait_for_plant_seconds(&run_dir, 3, &mut child);
     // The fault: the controller stopped for 200 ms makes the plant safe-stop.
     stop_for(
@@ -684,6 +696,19 @@ fn a_black_box_run_dumps_the_seconds_before_a_fault_and_keeps_no_continuous_log(
     // the fault itself.
     assert!(first + 1500 <= trigger, "{dump}");
     assert!(last >= trigger, "{dump}");
+    let requested = dumps
+        .iter()
+        .find(|d| d["trigger"] == "DumpRequested")
+        .unwrap_or_else(|| panic!("no dump for the request: {dumps:?}"));
+    let requested_at = requested["trigger_tick"].as_u64().unwrap();
+    assert!(
+        requested_at >= 2000 && requested_at < trigger,
+        "{requested}"
+    );
+    assert!(
+        requested["first_tick"].as_u64().unwrap() + 1500 <= requested_at,
+        "{requested}"
+    );
     let recording = McapRun::read(&run_dir.join(dump["file"].as_str().unwrap())).unwrap();
     assert_eq!(
         recording.count(topics::SENSOR),

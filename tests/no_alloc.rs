@@ -2,7 +2,7 @@
 //! counts every allocation made on the test's own thread while the hot loop runs.
 
 use wmr_rt::config::Scenario;
-use wmr_rt::controller::DynamicLaw;
+use wmr_rt::controller::{DynamicLaw, parameters};
 use wmr_runtime::alloc_count::{CountingAllocator, allocations};
 
 // The same counting allocator the loop processes install: a per-thread counter, so the other
@@ -59,6 +59,15 @@ fn controller_step_and_plant_advance_allocate_nothing() {
                     std::hint::black_box(controller.step(k, [f64::NAN; 3], [0.0; 2]));
                 }
                 std::hint::black_box(controller.snapshot());
+                // A run-time parameter change (a law switch and a gain) and its bumpless transfer.
+                if k % 1500 == 700 {
+                    let mut requested = controller.parameters();
+                    let next = (requested.values[parameters::LAW] + 1.0) % 4.0;
+                    requested.values[parameters::LAW] = next;
+                    requested.values[1] *= 1.01;
+                    requested.generation += 1;
+                    assert!(controller.set_parameters(&requested).is_ok());
+                }
                 let ticks = if k % 1000 == 500 { 3 } else { 1 };
                 plant.advance(out.voltage_v, ticks);
                 std::hint::black_box(plant.wheel_speeds_rad_s());

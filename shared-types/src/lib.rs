@@ -8,7 +8,7 @@
 //! Two processes built from different versions of this crate must refuse to talk rather than
 //! misread each other. Two mechanisms enforce it:
 //! - each type carries an iceoryx2 type name that embeds [`LAYOUT_VERSION`]
-//!   (`"wmr_rt.SensorSample.v5"`, ...). iceoryx2 compares type name, size and alignment when a
+//!   (`"wmr_rt.SensorSample.v6"`, ...). iceoryx2 compares type name, size and alignment when a
 //!   port opens a service, so a peer with another layout is refused at connection;
 //! - each sample's [`Header::layout_version`] carries the version again, so a receiver can check
 //!   a sample it got through any other path.
@@ -26,7 +26,7 @@ pub use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
 pub mod record;
 
 /// Version of the message layout; part of every type name and every [`Header`].
-pub const LAYOUT_VERSION: u32 = 5;
+pub const LAYOUT_VERSION: u32 = 6;
 
 /// Which process published a sample.
 #[repr(u32)]
@@ -84,7 +84,7 @@ impl ProcessId {
 #[derive(
     Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
-#[type_name("wmr_rt.Header.v5")]
+#[type_name("wmr_rt.Header.v6")]
 pub struct Header {
     /// [`LAYOUT_VERSION`] of the publisher.
     pub layout_version: u32,
@@ -173,7 +173,7 @@ pub mod sensor_flags {
 #[derive(
     Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
-#[type_name("wmr_rt.LoopTiming.v5")]
+#[type_name("wmr_rt.LoopTiming.v6")]
 pub struct LoopTiming {
     /// The absolute deadline this iteration was scheduled for (0 in lockstep mode).
     pub deadline_ns: u64,
@@ -205,7 +205,7 @@ pub const UNKNOWN_CPU: u32 = u32::MAX;
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
-#[type_name("wmr_rt.SensorSample.v5")]
+#[type_name("wmr_rt.SensorSample.v6")]
 pub struct SensorSample {
     /// Common header (sequence number, publish time).
     pub header: Header,
@@ -284,6 +284,12 @@ pub mod controller_flags {
     /// The first step after a hold: the integral was initialised from the current state so that
     /// the sliding variable starts at zero (bumpless re-engagement).
     pub const REENGAGED: u32 = 1 << 11;
+    /// The law changed at this step (on request or to the fallback): the bumpless transfer
+    /// started (`transfer_v` of the state).
+    pub const LAW_SWITCHED: u32 = 1 << 12;
+    /// The sliding variable or the voltage left its fallback bound at this step: the next step
+    /// runs `controller.fallback_law`.
+    pub const FALLBACK_ENGAGED: u32 = 1 << 13;
 }
 
 /// Motor voltages computed by the controller from one sensor sample.
@@ -291,7 +297,7 @@ pub mod controller_flags {
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
-#[type_name("wmr_rt.ActuatorCommand.v5")]
+#[type_name("wmr_rt.ActuatorCommand.v6")]
 pub struct ActuatorCommand {
     /// Common header.
     pub header: Header,
@@ -322,6 +328,38 @@ pub mod controller_state_flags {
     /// The last output was a hold (the plant was in safe stop): the next step re-engages
     /// bumplessly (integral initialised so that the sliding variable starts at zero).
     pub const REENGAGE_PENDING: u32 = 1 << 4;
+    /// The law changed since the last step: the next step starts the bumpless transfer from
+    /// `last_voltage_v`.
+    pub const SWITCH_PENDING: u32 = 1 << 5;
+}
+
+/// How many run-time parameters a controller has ([`ControllerParameters::values`]); their keys,
+/// order, units and ranges are the controller library's (`wmr_controller::parameters`).
+pub const PARAMETER_COUNT: usize = 21;
+
+/// The run-time parameters a controller runs with: every `[controller]` key that may change while
+/// it runs (gains, limits, the law), as numbers in the controller library's order
+/// (`wmr_controller::parameters::KEYS`; a law is its index in `DynamicLaw::ALL`, an absent
+/// optional bound is 0, an absent fallback law -1): finite numbers only, so that the JSON of a
+/// resume file and of an event carries them.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize)]
+#[type_name("wmr_rt.ControllerParameters.v6")]
+pub struct ControllerParameters {
+    /// How many requested changes were applied since the controller started from its scenario
+    /// (0: the scenario's parameters). A replay applies `values` where it changes.
+    pub generation: u64,
+    /// The values, in `wmr_controller::parameters::KEYS` order.
+    pub values: [f64; PARAMETER_COUNT],
+}
+
+impl Default for ControllerParameters {
+    fn default() -> Self {
+        Self {
+            generation: 0,
+            values: [0.0; PARAMETER_COUNT],
+        }
+    }
 }
 
 /// Everything a controller needs to resume without a transient (warm restart): the reference
@@ -333,7 +371,7 @@ pub mod controller_state_flags {
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
-#[type_name("wmr_rt.ControllerState.v5")]
+#[type_name("wmr_rt.ControllerState.v6")]
 pub struct ControllerState {
     /// Tick of the last step taken.
     pub last_tick: u64,
@@ -359,6 +397,17 @@ pub struct ControllerState {
     pub flags: u32,
     /// Padding, always 0.
     pub reserved: u32,
+    /// The bumpless-transfer term still added to the law's voltage after a law switch
+    /// `[u_r, u_l]`, V (decays to 0 with the time constant `controller.switch_blend_s`).
+    #[serde(default)]
+    pub transfer_v: [f64; 2],
+    /// The last step's voltage `[u_r, u_l]`, V (where a law switch starts from).
+    #[serde(default)]
+    pub last_voltage_v: [f64; 2],
+    /// The run-time parameters in effect (a warm restart keeps what was set while running;
+    /// `generation` 0 with all-zero values in a resume file of an older layout: the scenario's).
+    #[serde(default)]
+    pub parameters: ControllerParameters,
 }
 
 /// Which call of the control law made a telemetry record's output ([`ControllerInput::call`]).
@@ -393,9 +442,9 @@ pub mod controller_resync {
 /// bit (`wmr-replay`).
 #[repr(C)]
 #[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
-#[type_name("wmr_rt.ControllerInput.v5")]
+#[type_name("wmr_rt.ControllerInput.v6")]
 pub struct ControllerInput {
     /// A [`controller_call`] value.
     pub call: u32,
@@ -408,6 +457,9 @@ pub struct ControllerInput {
     pub added_flags: u32,
     /// `resync_paused`'s `driven_until_tick` (0 otherwise).
     pub driven_until_tick: u64,
+    /// The run-time parameters the call was made with: a `generation` other than the previous
+    /// call's means a requested change was applied just before this call (`set_parameters`).
+    pub parameters: ControllerParameters,
 }
 
 /// Controller internals published every tick for the logger and for warm restarts.
@@ -415,7 +467,7 @@ pub struct ControllerInput {
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
-#[type_name("wmr_rt.ControllerTelemetry.v5")]
+#[type_name("wmr_rt.ControllerTelemetry.v6")]
 pub struct ControllerTelemetry {
     /// Common header.
     pub header: Header,
@@ -529,6 +581,15 @@ pub enum EventKind {
     /// its black box writes the seconds before now as a fault would (`tick`: the last plant tick
     /// it received; `count`: the request kind, 5).
     DumpRequested = 22,
+    /// A run-time parameter changed on request (`wmr-stack set`, the monitor): one event per
+    /// value (`tick`: the first tick computed with the new value; `count`: the value's index in
+    /// `wmr_controller::parameters::KEYS`; `value`: `[old, new]`).
+    ParameterChanged = 23,
+    /// The controller switched to `controller.fallback_law` by itself: the sliding variable or
+    /// the voltage left its bound (`tick`; `count`: the law it left, as an index in
+    /// `DynamicLaw::ALL`; `value[0]`: 1 for the sliding bound, 2 for the voltage bound;
+    /// `value[1]`: the value that crossed it). Back only on request.
+    FallbackEngaged = 24,
 }
 
 /// Who took the CPU from a loop that woke late ([`EventKind::DeadlineMiss`]'s `value[1]`),
@@ -649,6 +710,8 @@ impl EventKind {
             20 => Self::LastPublished,
             21 => Self::DeadlineMiss,
             22 => Self::DumpRequested,
+            23 => Self::ParameterChanged,
+            24 => Self::FallbackEngaged,
             _ => return None,
         })
     }
@@ -657,7 +720,7 @@ impl EventKind {
 /// A discrete event (safe-state change, fault, start, stop) for the log.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.Event.v5")]
+#[type_name("wmr_rt.Event.v6")]
 pub struct Event {
     /// Common header (`source` says which process reports).
     pub header: Header,
@@ -807,7 +870,7 @@ impl Corruption {
 /// `SafeStopCleared` or `RequestRefused`).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.Request.v5")]
+#[type_name("wmr_rt.Request.v6")]
 pub struct Request {
     /// Common header (`source`: the requesting tool, usually [`ProcessId::Supervisor`]).
     pub header: Header,
@@ -917,7 +980,7 @@ pub const CANARY_BATCH_WAKES: usize = 16;
 /// catch-up would record them).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("wmr_rt.CanaryBatch.v5")]
+#[type_name("wmr_rt.CanaryBatch.v6")]
 pub struct CanaryBatch {
     /// Common header (`source`: the supervisor, which runs the canaries).
     pub header: Header,
@@ -958,7 +1021,7 @@ pub const HISTOGRAM_SNAPSHOT_BYTES: usize = 8192;
 /// and encoded in HdrHistogram's V2 deflate format, published on the `histograms` topic.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("wmr_rt.HistogramSnapshot.v5")]
+#[type_name("wmr_rt.HistogramSnapshot.v6")]
 pub struct HistogramSnapshot {
     /// Common header (`source`: the process that recorded it).
     pub header: Header,
@@ -1014,6 +1077,7 @@ mod tests {
             type_name_of::<ControllerState>(),
             type_name_of::<ControllerTelemetry>(),
             type_name_of::<ControllerInput>(),
+            type_name_of::<ControllerParameters>(),
             type_name_of::<Event>(),
             type_name_of::<HistogramSnapshot>(),
             type_name_of::<CanaryBatch>(),
@@ -1027,7 +1091,7 @@ mod tests {
     #[test]
     fn layouts_are_pinned() {
         assert_eq!(
-            LAYOUT_VERSION, 5,
+            LAYOUT_VERSION, 6,
             "bump the sizes below together with the version"
         );
         assert_eq!(size_of::<Header>(), 24);
@@ -1041,7 +1105,11 @@ mod tests {
             24 + 16 + 24 + 16 + 16 + 16 + 16 + 8 + 8 + 56 + 8
         );
         assert_eq!(size_of::<ActuatorCommand>(), 24 + 24 + 16 + 8);
-        assert_eq!(size_of::<ControllerState>(), 16 + 24 + 16 * 5 + 8 + 8);
+        assert_eq!(size_of::<ControllerParameters>(), 8 + 8 * PARAMETER_COUNT);
+        assert_eq!(
+            size_of::<ControllerState>(),
+            16 + 24 + 16 * 5 + 8 + 8 + 16 + 16 + size_of::<ControllerParameters>()
+        );
         assert_eq!(
             size_of::<ControllerTelemetry>(),
             24 + 16
@@ -1060,7 +1128,10 @@ mod tests {
                 + size_of::<ControllerState>()
                 + size_of::<ControllerInput>()
         );
-        assert_eq!(size_of::<ControllerInput>(), 16 + 8);
+        assert_eq!(
+            size_of::<ControllerInput>(),
+            16 + 8 + size_of::<ControllerParameters>()
+        );
         assert_eq!(size_of::<Event>(), 24 + 8 + 16 + 16);
         assert_eq!(size_of::<Request>(), 24 + 8 + 16 + 8);
         assert_eq!(
@@ -1120,7 +1191,7 @@ mod tests {
             assert_eq!(ProcessId::from_raw(id as u32), Some(id));
         }
         assert_eq!(ProcessId::from_raw(0), None);
-        for raw in 1..=22 {
+        for raw in 1..=24 {
             assert_eq!(EventKind::from_raw(raw).map(|k| k as u32), Some(raw));
         }
         assert_eq!(EventKind::from_raw(99), None);

@@ -7,6 +7,7 @@
 //! input; a non-finite input (or an output that overflows) gives zero voltage and a flag.
 
 pub mod kinematic;
+pub mod parameters;
 pub mod reference;
 pub mod sensor_watchdog;
 
@@ -14,7 +15,8 @@ use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 use wmr_model::{Dynamics, ParameterError, RobotParams};
 use wmr_shared_types::{
-    ControllerState, ControllerTelemetry, controller_flags, controller_state_flags,
+    ControllerParameters, ControllerState, ControllerTelemetry, controller_flags,
+    controller_state_flags,
 };
 
 pub use kinematic::{ErrorRotation, KinematicGains, KinematicLaw, KinematicOutput};
@@ -138,6 +140,27 @@ pub struct ControllerConfig {
     /// (used by the real-time controller process; validated on its own).
     #[serde(default)]
     pub sensor_watchdog: SensorWatchdogConfig,
+    /// Time constant of the bumpless transfer after a law switch, s: the new law's voltage plus
+    /// a term that starts at the last voltage's difference from it and decays as
+    /// `exp(-t / switch_blend_s)` (0: switch hard). Default 0.1, at most 10.
+    #[serde(default = "default_switch_blend_s")]
+    pub switch_blend_s: f64,
+    /// The law the controller switches to by itself (bumplessly, with an event) when the
+    /// sliding variable or the voltage leaves its bound below; back only on request. Default:
+    /// none.
+    #[serde(default)]
+    pub fallback_law: Option<DynamicLaw>,
+    /// Bound of `max |S_i|` that engages `fallback_law` (> 0). Default: none.
+    #[serde(default)]
+    pub fallback_max_abs_sliding: Option<f64>,
+    /// Bound of `max |u_i|`, the law's voltage before the actuator limit, that engages
+    /// `fallback_law`, V (> 0). Default: none.
+    #[serde(default)]
+    pub fallback_max_abs_voltage_v: Option<f64>,
+}
+
+fn default_switch_blend_s() -> f64 {
+    0.1
 }
 
 fn one() -> f64 {
@@ -188,6 +211,10 @@ impl Default for ControllerConfig {
             integral_limit: None,
             max_catch_up_ticks: default_max_catch_up_ticks(),
             sensor_watchdog: SensorWatchdogConfig::default(),
+            switch_blend_s: default_switch_blend_s(),
+            fallback_law: None,
+            fallback_max_abs_sliding: None,
+            fallback_max_abs_voltage_v: None,
         }
     }
 }
@@ -227,6 +254,35 @@ impl ControllerConfig {
                     });
                 }
             }
+        }
+        if !(0.0..=10.0).contains(&self.switch_blend_s) {
+            return Err(ParameterError {
+                field: "switch_blend_s",
+                value: self.switch_blend_s,
+                allowed: "0 to 10 s",
+            });
+        }
+        for (field, bound) in [
+            ("fallback_max_abs_sliding", self.fallback_max_abs_sliding),
+            (
+                "fallback_max_abs_voltage_v",
+                self.fallback_max_abs_voltage_v,
+            ),
+        ] {
+            if let Some(value) = bound {
+                ParameterError::check_positive(field, value)?;
+            }
+        }
+        if let Some(fallback) = self.fallback_law
+            && self.fallback_max_abs_sliding.is_none()
+            && self.fallback_max_abs_voltage_v.is_none()
+        {
+            return Err(ParameterError {
+                field: "fallback_law",
+                value: parameters::law_code(fallback),
+                allowed: "a fallback law only with fallback_max_abs_sliding or \
+                          fallback_max_abs_voltage_v set",
+            });
         }
         if self.max_catch_up_ticks == 0 {
             return Err(ParameterError {
@@ -269,7 +325,41 @@ pub struct ControlOutput {
     pub sliding: [f64; 2],
     /// Switching gain used at this tick (`gamma_hat` for `asmc`, `smc_gamma` otherwise).
     pub gamma: [f64; 2],
+    /// The fallback law engaged at this step (`FALLBACK_ENGAGED` in `flags`): why.
+    pub fallback: Option<FallbackTrigger>,
 }
+
+/// Which bound engaged the fallback law.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FallbackBound {
+    /// `fallback_max_abs_sliding`.
+    Sliding = 1,
+    /// `fallback_max_abs_voltage_v`.
+    Voltage = 2,
+}
+
+/// The fallback law engaged: the law it left, the bound crossed and the value that crossed it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FallbackTrigger {
+    /// The law that ran until this step.
+    pub from: DynamicLaw,
+    /// The bound crossed.
+    pub bound: FallbackBound,
+    /// `max |S_i|` or `max |u_i|` (V) at this step.
+    pub value: f64,
+}
+
+/// Per-tick decay factor of the bumpless transfer term for a time constant `blend_s`.
+fn transfer_decay(blend_s: f64, period_s: f64) -> f64 {
+    if blend_s > 0.0 {
+        (-period_s / blend_s).exp()
+    } else {
+        0.0
+    }
+}
+
+/// A transfer term smaller than this is dropped, V.
+const TRANSFER_NEGLIGIBLE_V: f64 = 1e-12;
 
 impl ControlOutput {
     /// Whether the voltage is the safe output rather than the control law's.
@@ -360,6 +450,16 @@ pub struct TrackingController {
     reference_lag_ticks: u64,
     /// The last output was a [`Self::hold`]: the next step re-engages bumplessly.
     reengage_pending: bool,
+    /// Requested parameter changes applied ([`Self::set_parameters`]).
+    generation: u64,
+    /// Bumpless transfer term added to the law's voltage after a law switch, V.
+    transfer_v: Vector2<f64>,
+    /// Its per-tick decay (`exp(-h / switch_blend_s)`).
+    transfer_decay: f64,
+    /// The voltage of the last output, V (a safe output's is 0).
+    last_voltage_v: Vector2<f64>,
+    /// The law changed since the last step: the next step starts the transfer.
+    switch_pending: bool,
 }
 
 impl TrackingController {
@@ -405,7 +505,49 @@ impl TrackingController {
             previous_eta_c: None,
             reference_lag_ticks: 0,
             reengage_pending: false,
+            generation: 0,
+            transfer_v: Vector2::zeros(),
+            transfer_decay: transfer_decay(config.switch_blend_s, period_s),
+            last_voltage_v: Vector2::zeros(),
+            switch_pending: false,
         })
+    }
+
+    /// The run-time parameters in effect ([`parameters`]), with the number of requested changes
+    /// applied so far.
+    pub fn parameters(&self) -> ControllerParameters {
+        parameters::of_config(&self.config, self.generation)
+    }
+
+    /// Applies requested run-time parameters (all at once, before the next call), validated as
+    /// a configuration file is; on an error nothing changes. A new law starts with a bumpless
+    /// transfer at the next step: the voltage continues from the last output's and the
+    /// difference decays with the time constant `switch_blend_s` (the integral and the adaptive
+    /// gain are shared by every law, so the new law starts from the old one's state).
+    /// Allocation-free.
+    pub fn set_parameters(
+        &mut self,
+        parameters: &ControllerParameters,
+    ) -> Result<(), ParameterError> {
+        let config = parameters::apply(&self.config, &parameters.values)?;
+        self.switch_law_to(config.law);
+        self.use_config(config);
+        self.generation = parameters.generation;
+        Ok(())
+    }
+
+    /// The law becomes `law` (a switch if it is another, from the next step on).
+    fn switch_law_to(&mut self, law: DynamicLaw) {
+        if law != self.config.law && self.last_tick.is_some() && self.config.switch_blend_s > 0.0 {
+            self.switch_pending = true;
+        }
+        self.config.law = law;
+    }
+
+    fn use_config(&mut self, config: ControllerConfig) {
+        self.config = config;
+        self.gains = config.kinematic_gains();
+        self.transfer_decay = transfer_decay(config.switch_blend_s, self.period_s);
     }
 
     /// The configuration in use.
@@ -467,6 +609,8 @@ impl TrackingController {
         self.reengage_pending = false;
         self.integral = Vector2::zeros();
         self.gamma_hat = Vector2::zeros();
+        self.transfer_v = Vector2::zeros();
+        self.switch_pending = false;
     }
 
     /// The next step is a first step: nothing is held over the gap before it.
@@ -538,6 +682,9 @@ impl TrackingController {
         if self.reengage_pending {
             flags |= controller_state_flags::REENGAGE_PENDING;
         }
+        if self.switch_pending {
+            flags |= controller_state_flags::SWITCH_PENDING;
+        }
         ControllerState {
             last_tick: self.last_tick.unwrap_or(0),
             reference_tick: self.reference.tick(),
@@ -550,6 +697,9 @@ impl TrackingController {
             reference_lag_ticks: self.reference_lag_ticks,
             flags,
             reserved: 0,
+            transfer_v: self.transfer_v.into(),
+            last_voltage_v: self.last_voltage_v.into(),
+            parameters: self.parameters(),
         }
     }
 
@@ -564,10 +714,27 @@ impl TrackingController {
             .chain(&state.last_velocity_error)
             .chain(&state.last_sliding)
             .chain(&state.previous_eta_c)
+            .chain(&state.transfer_v)
+            .chain(&state.last_voltage_v)
             .all(|x| x.is_finite());
         if state.flags & controller_state_flags::VALID == 0 || !finite {
             return false;
         }
+        // The parameters set while running (all zeros: a state of an older layout, which had
+        // none: the scenario's stay).
+        let parameters = &state.parameters;
+        let config = if parameters.values.iter().all(|v| *v == 0.0) {
+            self.config
+        } else {
+            match parameters::apply(&self.config, &parameters.values) {
+                Ok(config) => config,
+                Err(_) => return false,
+            }
+        };
+        self.use_config(config);
+        self.generation = parameters.generation;
+        self.transfer_v = Vector2::from(state.transfer_v);
+        self.last_voltage_v = Vector2::from(state.last_voltage_v);
         let has = |bit: u32| state.flags & bit != 0;
         self.reference
             .restore(state.reference_tick, state.reference_pose);
@@ -579,6 +746,7 @@ impl TrackingController {
         self.last_sliding = Vector2::from(state.last_sliding);
         self.last_frozen = has(controller_state_flags::LAST_STEP_FROZEN);
         self.reengage_pending = has(controller_state_flags::REENGAGE_PENDING);
+        self.switch_pending = has(controller_state_flags::SWITCH_PENDING);
         self.previous_eta_c = has(controller_state_flags::HAS_PREVIOUS_ETA_C)
             .then_some(Vector2::from(state.previous_eta_c));
         true
@@ -590,6 +758,9 @@ impl TrackingController {
         self.last_tick = Some(tick);
         self.last_frozen = true;
         self.previous_eta_c = None;
+        // The output is 0 V: a later switch continues from there, and no transfer is left.
+        self.last_voltage_v = Vector2::zeros();
+        self.transfer_v = Vector2::zeros();
         self.safe_output(flags)
     }
 
@@ -732,6 +903,24 @@ impl TrackingController {
         if core::mem::take(&mut self.reengage_pending) {
             flags |= controller_flags::REENGAGED;
         }
+        // A law switch: the voltage continues from the last output's, the difference decays.
+        let law_voltage = voltage;
+        if core::mem::take(&mut self.switch_pending) {
+            self.transfer_v = self.last_voltage_v - voltage;
+            flags |= controller_flags::LAW_SWITCHED;
+        } else if self.transfer_v != Vector2::zeros() {
+            self.transfer_v *= self.transfer_decay;
+            if self.transfer_v.abs().max() < TRANSFER_NEGLIGIBLE_V {
+                self.transfer_v = Vector2::zeros();
+            }
+        }
+        if self.transfer_v != Vector2::zeros() {
+            voltage += self.transfer_v;
+        }
+        let fallback = self.check_fallback(&sliding, &law_voltage);
+        if fallback.is_some() {
+            flags |= controller_flags::FALLBACK_ENGAGED;
+        }
         if let Some(limit) = self.voltage_limit_v {
             for u in voltage.iter_mut() {
                 if u.abs() > limit {
@@ -749,6 +938,7 @@ impl TrackingController {
         self.last_sliding = sliding;
         self.last_frozen = frozen;
         self.previous_eta_c = Some(eta_c);
+        self.last_voltage_v = voltage;
         ControlOutput {
             voltage_v: voltage.into(),
             flags,
@@ -758,7 +948,34 @@ impl TrackingController {
             velocity_error: velocity_error.into(),
             sliding: sliding.into(),
             gamma: gamma.into(),
+            fallback,
         }
+    }
+
+    /// Engages `fallback_law` (from the next step, bumplessly) when this step's sliding variable
+    /// or law voltage (before the actuator limit) left its bound; returns why.
+    fn check_fallback(
+        &mut self,
+        sliding: &Vector2<f64>,
+        law_voltage: &Vector2<f64>,
+    ) -> Option<FallbackTrigger> {
+        let fallback = self.config.fallback_law?;
+        if fallback == self.config.law {
+            return None;
+        }
+        let sliding_max = sliding.abs().max();
+        let voltage_max = law_voltage.abs().max();
+        let (bound, value) = match (
+            self.config.fallback_max_abs_sliding,
+            self.config.fallback_max_abs_voltage_v,
+        ) {
+            (Some(limit), _) if sliding_max > limit => (FallbackBound::Sliding, sliding_max),
+            (_, Some(limit)) if voltage_max > limit => (FallbackBound::Voltage, voltage_max),
+            _ => return None,
+        };
+        let from = self.config.law;
+        self.switch_law_to(fallback);
+        Some(FallbackTrigger { from, bound, value })
     }
 }
 

@@ -38,8 +38,8 @@ use foxglove::{Encode, McapWriteOptions};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use wmr_shared_types::{
-    ActuatorCommand, ControllerInput, ControllerState, ControllerTelemetry, Header, LoopTiming,
-    SensorSample,
+    ActuatorCommand, ControllerInput, ControllerParameters, ControllerState, ControllerTelemetry,
+    Header, LoopTiming, SensorSample,
 };
 
 use foxglove::messages::log::Level;
@@ -956,7 +956,40 @@ impl From<&ControllerState> for wire::ControllerState {
             flags: s.flags,
             reserved: s.reserved,
             reference_lag_ticks: s.reference_lag_ticks,
+            transfer_v: s.transfer_v.to_vec(),
+            last_voltage_v: s.last_voltage_v.to_vec(),
+            parameters: Some((&s.parameters).into()),
         }
+    }
+}
+
+impl From<&ControllerParameters> for wire::ControllerParameters {
+    fn from(p: &ControllerParameters) -> Self {
+        Self {
+            generation: p.generation,
+            values: p.values.to_vec(),
+        }
+    }
+}
+
+/// The parameters of a wire message; absent (a recording without run-time parameters): all
+/// zeros, "none recorded".
+fn parameters_of(p: Option<wire::ControllerParameters>) -> Result<ControllerParameters, String> {
+    let Some(p) = p else {
+        return Ok(ControllerParameters::default());
+    };
+    Ok(ControllerParameters {
+        generation: p.generation,
+        values: array("parameters.values", &p.values)?,
+    })
+}
+
+/// Like [`array`], with an absent field (a recording made before it existed) as zeros.
+fn array_or_zeros<const N: usize>(field: &str, values: &[f64]) -> Result<[f64; N], String> {
+    if values.is_empty() {
+        Ok([0.0; N])
+    } else {
+        array(field, values)
     }
 }
 
@@ -975,6 +1008,9 @@ impl TryFrom<wire::ControllerState> for ControllerState {
             reference_lag_ticks: s.reference_lag_ticks,
             flags: s.flags,
             reserved: s.reserved,
+            transfer_v: array_or_zeros("state.transfer_v", &s.transfer_v)?,
+            last_voltage_v: array_or_zeros("state.last_voltage_v", &s.last_voltage_v)?,
+            parameters: parameters_of(s.parameters)?,
         })
     }
 }
@@ -1006,6 +1042,7 @@ impl From<&ControllerTelemetry> for wire::ControllerTelemetry {
                 resync: t.input.resync,
                 added_flags: t.input.added_flags,
                 driven_until_tick: t.input.driven_until_tick,
+                parameters: Some((&t.input.parameters).into()),
             }),
         }
     }
@@ -1033,15 +1070,17 @@ impl TryFrom<wire::ControllerTelemetry> for ControllerTelemetry {
             ipc_hop_ns: t.ipc_hop_ns,
             timing: t.timing.unwrap_or_default().into(),
             state: t.state.unwrap_or_default().try_into()?,
-            input: t
-                .input
-                .map_or_else(ControllerInput::default, |i| ControllerInput {
+            input: match t.input {
+                None => ControllerInput::default(),
+                Some(i) => ControllerInput {
                     call: i.call,
                     call_flags: i.call_flags,
                     resync: i.resync,
                     added_flags: i.added_flags,
                     driven_until_tick: i.driven_until_tick,
-                }),
+                    parameters: parameters_of(i.parameters)?,
+                },
+            },
         })
     }
 }
@@ -1098,6 +1137,12 @@ mod tests {
                 reference_lag_ticks: k + 39,
                 flags: 5,
                 reserved: 1,
+                transfer_v: [f(47), f(48)],
+                last_voltage_v: [f(49), f(50)],
+                parameters: ControllerParameters {
+                    generation: k + 51,
+                    values: std::array::from_fn(|i| f(52 + i as u64)),
+                },
             },
             input: ControllerInput {
                 call: 3,
@@ -1105,6 +1150,10 @@ mod tests {
                 resync: 2,
                 added_flags: 0x100,
                 driven_until_tick: k + 46,
+                parameters: ControllerParameters {
+                    generation: k + 80,
+                    values: std::array::from_fn(|i| f(81 + i as u64)),
+                },
             },
         }
     }

@@ -7,6 +7,7 @@
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
+use wmr_controller::parameters::{self, KEYS};
 use wmr_shared_types::{
     AccountedTopic, Event, EventKind, MissCause, ProcessId, RequestKind, UNKNOWN_CPU,
 };
@@ -256,6 +257,30 @@ pub enum EventDetail {
     /// The logger took an operator's request for a black-box dump (`wmr-stack dump`): the
     /// record's `tick` is the last plant tick it had received.
     DumpRequested,
+    /// A run-time parameter changed on request (`wmr-stack set`, the monitor); the record's
+    /// `tick` is the first tick computed with the new value.
+    ParameterChanged {
+        /// The value's name (`wmr_controller::parameters::KEYS`: `k_x`, `c[0]`, `law`, ...).
+        key: String,
+        /// Its value before (a law's index in `DynamicLaw::ALL`; for an optional bound 0 is
+        /// none).
+        old: f64,
+        /// Its value from `tick` on.
+        new: f64,
+        /// For `law` and `fallback_law`: the names (`asmc` to `smc`); otherwise null.
+        laws: Option<[String; 2]>,
+    },
+    /// The controller switched to `controller.fallback_law` by itself at the record's `tick`;
+    /// back only on request.
+    FallbackEngaged {
+        /// The law it left.
+        from: String,
+        /// The bound crossed: `sliding` (`fallback_max_abs_sliding`) or `voltage`
+        /// (`fallback_max_abs_voltage_v`).
+        bound: String,
+        /// The value that crossed it (`max |S_i|`, or `max |u_i|` in V).
+        value: f64,
+    },
     /// A kind this build does not know (a newer peer): its raw figures.
     Unknown {
         /// The raw kind.
@@ -273,6 +298,14 @@ fn flag(value: f64) -> bool {
 
 fn accounted_topic_name(raw: u32) -> String {
     AccountedTopic::from_raw(raw).map_or_else(|| format!("unknown({raw})"), |t| t.name().into())
+}
+
+/// A law's name from its code (`none` for -1, no fallback law).
+fn law_name(code: f64) -> String {
+    if code == -1.0 {
+        return "none".into();
+    }
+    parameters::law_of_code(code).map_or_else(|| format!("unknown({code})"), |l| l.name().into())
 }
 
 fn request_name(raw: u64) -> String {
@@ -328,6 +361,8 @@ impl EventDetail {
             Self::LastPublished { .. } => "LastPublished",
             Self::DeadlineMiss { .. } => "DeadlineMiss",
             Self::DumpRequested => "DumpRequested",
+            Self::ParameterChanged { .. } => "ParameterChanged",
+            Self::FallbackEngaged { .. } => "FallbackEngaged",
             Self::Unknown { .. } => "Unknown",
         }
     }
@@ -446,6 +481,29 @@ impl EventDetail {
                     .map_or_else(|| format!("unknown({})", value[1]), |c| c.name().into()),
             },
             EventKind::DumpRequested => Self::DumpRequested,
+            EventKind::ParameterChanged => {
+                let index = count as usize;
+                let key = KEYS
+                    .get(index)
+                    .map_or_else(|| format!("unknown({count})"), |k| (*k).to_owned());
+                let laws = (index == parameters::LAW || index == parameters::FALLBACK_LAW)
+                    .then(|| value.map(law_name));
+                Self::ParameterChanged {
+                    key,
+                    old: value[0],
+                    new: value[1],
+                    laws,
+                }
+            }
+            EventKind::FallbackEngaged => Self::FallbackEngaged {
+                from: law_name(count as f64),
+                bound: match value[0] as u32 {
+                    1 => "sliding".into(),
+                    2 => "voltage".into(),
+                    other => format!("unknown({other})"),
+                },
+                value: value[1],
+            },
         }
     }
 }
@@ -818,6 +876,47 @@ mod tests {
             (
                 event(ProcessId::Logger, EventKind::DumpRequested, 5, [0.0; 2]),
                 EventDetail::DumpRequested,
+            ),
+            (
+                event(
+                    ProcessId::Controller,
+                    EventKind::ParameterChanged,
+                    1,
+                    [1.0, 1.5],
+                ),
+                EventDetail::ParameterChanged {
+                    key: "k_x".into(),
+                    old: 1.0,
+                    new: 1.5,
+                    laws: None,
+                },
+            ),
+            (
+                event(
+                    ProcessId::Controller,
+                    EventKind::ParameterChanged,
+                    0,
+                    [0.0, 1.0],
+                ),
+                EventDetail::ParameterChanged {
+                    key: "law".into(),
+                    old: 0.0,
+                    new: 1.0,
+                    laws: Some(["asmc".into(), "smc".into()]),
+                },
+            ),
+            (
+                event(
+                    ProcessId::Controller,
+                    EventKind::FallbackEngaged,
+                    0,
+                    [2.0, 400.0],
+                ),
+                EventDetail::FallbackEngaged {
+                    from: "asmc".into(),
+                    bound: "voltage".into(),
+                    value: 400.0,
+                },
             ),
         ];
         for (event, detail) in cases {

@@ -76,6 +76,14 @@ mod tests {
     use super::*;
     use wmr_shared_types::ControllerState;
 
+    /// A parameter set with every value finite and distinct (the JSON has no infinity).
+    fn distinct_parameters() -> wmr_shared_types::ControllerParameters {
+        wmr_shared_types::ControllerParameters {
+            generation: 2,
+            values: std::array::from_fn(|i| i as f64 * 0.5 - 1.0),
+        }
+    }
+
     #[test]
     fn controller_state_round_trips_through_json() {
         let state = ControllerState {
@@ -90,6 +98,9 @@ mod tests {
             reference_lag_ticks: 7,
             flags: 0b1011,
             reserved: 0,
+            transfer_v: [0.5, -0.25],
+            last_voltage_v: [3.0, -4.0],
+            parameters: distinct_parameters(),
         };
         let dir = std::env::temp_dir().join(format!("wmr-resume-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -5,6 +5,8 @@
 //! Every error names the key (`robot.mass_kg`, `plant.disturbance[1].end_s`, ...), the rejected
 //! value and what is allowed.
 
+pub mod parameters;
+
 use std::fmt;
 use std::path::{Path, PathBuf};
 

@@ -888,6 +888,137 @@ pub struct Request {
     pub reserved: u32,
 }
 
+/// Bytes of text a [`ParameterRequest`] or [`ParameterResponse`] carries.
+pub const PARAMETER_TEXT_BYTES: usize = 2048;
+
+/// What a [`ParameterRequest`] asks.
+pub mod parameter_request {
+    /// The parameters in effect (`text`: empty, or keys separated by spaces).
+    pub const GET: u32 = 1;
+    /// Change them (`text`: `KEY=VALUE` assignments separated by newlines, all or none).
+    pub const SET: u32 = 2;
+}
+
+/// How a [`ParameterResponse`] answers.
+pub mod parameter_status {
+    /// The change took effect on `tick` (`parameters`: the new ones; `text`: what changed).
+    pub const APPLIED: u32 = 1;
+    /// Refused, nothing applied (`text`: why, naming the key, the value and the range).
+    pub const REFUSED: u32 = 2;
+    /// The parameters in effect (`text`: one `key = value` line each).
+    pub const CURRENT: u32 = 3;
+}
+
+/// A request to the controller's parameter service (`wmr/<instance>/parameters`, request-
+/// response): read or change its run-time parameters. The controller validates and prepares a
+/// change outside its loop, which applies it between two ticks.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("wmr_rt.ParameterRequest.v6")]
+pub struct ParameterRequest {
+    /// Common header (`source`: the requesting tool).
+    pub header: Header,
+    /// A [`parameter_request`] value.
+    pub kind: u32,
+    /// Bytes of `text` used.
+    pub len: u32,
+    /// UTF-8 text (see [`parameter_request`]).
+    pub text: [u8; PARAMETER_TEXT_BYTES],
+}
+
+/// The controller's answer to a [`ParameterRequest`].
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("wmr_rt.ParameterResponse.v6")]
+pub struct ParameterResponse {
+    /// Common header (`source`: the controller).
+    pub header: Header,
+    /// A [`parameter_status`] value.
+    pub status: u32,
+    /// Bytes of `text` used.
+    pub len: u32,
+    /// The first tick computed with the change (`APPLIED`); the controller's last tick otherwise.
+    pub tick: u64,
+    /// The parameters in effect after the request.
+    pub parameters: ControllerParameters,
+    /// UTF-8 text (see [`parameter_status`]).
+    pub text: [u8; PARAMETER_TEXT_BYTES],
+}
+
+/// `text` into a fixed text field: the bytes used (cut at a character boundary when longer).
+fn write_text(field: &mut [u8; PARAMETER_TEXT_BYTES], text: &str) -> u32 {
+    let mut end = text.len().min(PARAMETER_TEXT_BYTES);
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    field[..end].copy_from_slice(&text.as_bytes()[..end]);
+    end as u32
+}
+
+/// The text of a fixed text field (invalid UTF-8 replaced).
+fn read_text(field: &[u8; PARAMETER_TEXT_BYTES], len: u32) -> String {
+    let len = (len as usize).min(PARAMETER_TEXT_BYTES);
+    String::from_utf8_lossy(&field[..len]).into_owned()
+}
+
+impl Default for ParameterRequest {
+    fn default() -> Self {
+        Self::new(Header::default(), 0, "")
+    }
+}
+
+impl Default for ParameterResponse {
+    fn default() -> Self {
+        Self::new(Header::default(), 0, 0, ControllerParameters::default(), "")
+    }
+}
+
+impl ParameterRequest {
+    /// A request of `kind` with `text` (cut at [`PARAMETER_TEXT_BYTES`]).
+    pub fn new(header: Header, kind: u32, text: &str) -> Self {
+        let mut request = Self {
+            header,
+            kind,
+            len: 0,
+            text: [0; PARAMETER_TEXT_BYTES],
+        };
+        request.len = write_text(&mut request.text, text);
+        request
+    }
+
+    /// Its text.
+    pub fn text(&self) -> String {
+        read_text(&self.text, self.len)
+    }
+}
+
+impl ParameterResponse {
+    /// An answer with `status`, `tick`, `parameters` and `text`.
+    pub fn new(
+        header: Header,
+        status: u32,
+        tick: u64,
+        parameters: ControllerParameters,
+        text: &str,
+    ) -> Self {
+        let mut response = Self {
+            header,
+            status,
+            len: 0,
+            tick,
+            parameters,
+            text: [0; PARAMETER_TEXT_BYTES],
+        };
+        response.len = write_text(&mut response.text, text);
+        response
+    }
+
+    /// Its text.
+    pub fn text(&self) -> String {
+        read_text(&self.text, self.len)
+    }
+}
+
 /// Names of the latency histograms, indexed by [`HistogramSnapshot::histogram`] (tags in
 /// `histograms.hlog`, keys in `summary.json`). Plant first, then controller.
 pub const HISTOGRAM_NAMES: [&str; 20] = [
@@ -1078,6 +1209,8 @@ mod tests {
             type_name_of::<ControllerTelemetry>(),
             type_name_of::<ControllerInput>(),
             type_name_of::<ControllerParameters>(),
+            type_name_of::<ParameterRequest>(),
+            type_name_of::<ParameterResponse>(),
             type_name_of::<Event>(),
             type_name_of::<HistogramSnapshot>(),
             type_name_of::<CanaryBatch>(),

@@ -28,10 +28,13 @@ use anyhow::Context;
 use clap::Parser;
 use iceoryx2::prelude::*;
 use wmr_config::{ControllerTrigger, StackMode};
-use wmr_controller::{ControlOutput, Resync, SensorTransition, SensorWatchdog, TrackingController};
+use wmr_controller::{
+    ControlOutput, Resync, SensorTransition, SensorWatchdog, TrackingController, parameters,
+};
 use wmr_runtime::loop_kit::{
     EventSink, Inbox, IterationClock, Outbox, PhaseMarks, TimingHistograms,
 };
+use wmr_runtime::parameters::ParameterInbox;
 use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, refusal_event};
 use wmr_runtime::stats::StatsRecorder;
 use wmr_runtime::{
@@ -121,10 +124,19 @@ struct LastStep {
     ipc_hop_ns: u64,
 }
 
+/// What operators and tools send the loop: requests (re-arm, fault injection) and run-time
+/// parameter changes.
+struct OperatorInputs {
+    requests: RequestHandler,
+    parameters: ParameterInbox,
+}
+
 /// Loop state around the control law.
 struct Loop {
     ports: Ports,
     requests: RequestHandler,
+    /// Run-time parameter changes from the parameter thread (lock-free).
+    parameters: ParameterInbox,
     stats: Option<StatsRecorder>,
     controller: TrackingController,
     sensor_watchdog: SensorWatchdog,
@@ -159,7 +171,7 @@ impl Loop {
     fn new(
         setup: &ProcessSetup,
         ports: Ports,
-        requests: RequestHandler,
+        operator: OperatorInputs,
         stats: Option<StatsRecorder>,
         controller: TrackingController,
         sensor_watchdog: SensorWatchdog,
@@ -167,7 +179,8 @@ impl Loop {
     ) -> Self {
         Self {
             ports,
-            requests,
+            requests: operator.requests,
+            parameters: operator.parameters,
             stats,
             controller,
             sensor_watchdog,
@@ -231,7 +244,32 @@ impl Loop {
     /// a re-synchronisation. Allocation-free.
     #[inline]
     fn control(&mut self, sample: &SensorSample, received_ns: u64) -> ControlOutput {
-        self.input = ControllerInput::default();
+        // A run-time parameter change takes effect at this tick, before the call (not on a
+        // sample whose header, and so its tick, cannot be trusted).
+        if !self.header_refused {
+            self.parameters.apply(&mut self.controller, sample.tick);
+        }
+        self.input = ControllerInput {
+            parameters: self.controller.parameters(),
+            ..ControllerInput::default()
+        };
+        let out = self.call_controller(sample, received_ns);
+        if let Some(fallback) = out.fallback {
+            self.event_with(
+                EventKind::FallbackEngaged,
+                sample.tick,
+                parameters::law_code(fallback.from) as u64,
+                [f64::from(fallback.bound as u8), fallback.value],
+            );
+            self.parameters
+                .changed_by_controller(self.controller.parameters());
+        }
+        out
+    }
+
+    /// The control law's call for one sample (see [`Self::control`]). Allocation-free.
+    #[inline]
+    fn call_controller(&mut self, sample: &SensorSample, received_ns: u64) -> ControlOutput {
         let verdict = if self.header_refused {
             self.sensor_watchdog
                 .on_refused(received_ns, controller_flags::SENSOR_BAD_HEADER)
@@ -356,6 +394,7 @@ impl Loop {
             self.input = ControllerInput {
                 call: controller_call::SAFE_OUTPUT,
                 call_flags: controller_flags::SENSOR_STALE,
+                parameters: self.controller.parameters(),
                 ..ControllerInput::default()
             };
             let out = self.controller.safe_output(controller_flags::SENSOR_STALE);
@@ -519,13 +558,20 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         StackMode::Realtime => Some(wmr_runtime::stats::spawn(&setup, ProcessId::Controller)?),
         StackMode::Lockstep => None,
     };
+    // The parameter service starts from what the controller runs with (a warm restart keeps
+    // what was set while running).
+    let (parameter_inbox, parameter_thread) =
+        wmr_runtime::parameters::spawn(&setup, controller.parameters())?;
     // The ports last: the plant starts its clock once it sees our command publisher.
     let (ports, sensor_ready) = open_ports(&setup, &node)?;
     let recorder = stats.as_ref().map(|(recorder, _)| recorder.clone());
     let mut lp = Loop::new(
         &setup,
         ports,
-        requests,
+        OperatorInputs {
+            requests,
+            parameters: parameter_inbox,
+        },
         recorder,
         controller,
         sensor_watchdog,
@@ -564,6 +610,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     if let Some((_, thread)) = stats {
         thread.finish()?;
     }
+    parameter_thread.finish()?;
     let last = lp.last_tick.unwrap_or(0);
     let allocations_per_cycle = (wmr_runtime::alloc_count::allocations() - allocations_before)
         as f64
@@ -667,6 +714,7 @@ mod tests {
         telemetry_in: Subscriber<ControllerTelemetry>,
         events_in: Subscriber<Event>,
         _sensor_ready: SensorReady,
+        _parameter_thread: wmr_runtime::parameters::ParameterThread,
         test: TestInstance,
     }
 
@@ -697,10 +745,15 @@ mod tests {
             let controller = setup.scenario.build_controller().expect("controller");
             let sensor_watchdog =
                 SensorWatchdog::new(&setup.scenario.controller.sensor_watchdog).expect("watchdog");
+            let (parameters, parameter_thread) =
+                wmr_runtime::parameters::spawn(setup, controller.parameters()).expect("parameters");
             let lp = Loop::new(
                 setup,
                 ports,
-                requests,
+                OperatorInputs {
+                    requests,
+                    parameters,
+                },
                 None,
                 controller,
                 sensor_watchdog,
@@ -713,6 +766,7 @@ mod tests {
                 telemetry_in,
                 events_in,
                 _sensor_ready: sensor_ready,
+                _parameter_thread: parameter_thread,
                 test,
             }
         }

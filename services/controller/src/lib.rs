@@ -13,7 +13,8 @@ pub mod sensor_watchdog;
 
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
-use wmr_model::{Dynamics, ParameterError, RobotParams};
+pub use wmr_model::ParameterError;
+use wmr_model::{Dynamics, RobotParams};
 use wmr_shared_types::{
     ControllerParameters, ControllerState, ControllerTelemetry, controller_flags,
     controller_state_flags,

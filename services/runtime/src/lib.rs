@@ -13,6 +13,7 @@ pub mod header_check;
 pub mod ipc;
 pub mod loop_kit;
 pub mod ownership;
+pub mod parameters;
 pub mod requests;
 pub mod restart;
 pub mod rt;

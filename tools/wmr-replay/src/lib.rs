@@ -17,7 +17,9 @@ use wmr_config::Scenario;
 use wmr_controller::{ControlOutput, TrackingController};
 use wmr_rundir::mcap_log::{MCAP_FILE, McapReadError, McapRun, topics};
 use wmr_rundir::records::{EventDetail, EventRecord};
-use wmr_shared_types::{ControllerTelemetry, controller_call, controller_resync};
+use wmr_shared_types::{
+    ControllerParameters, ControllerTelemetry, controller_call, controller_resync,
+};
 
 /// Why a replay could not run.
 #[derive(Debug, thiserror::Error)]
@@ -95,6 +97,8 @@ pub struct ReplayReport {
     /// The recording began inside a controller's life (a black-box dump): the replay resumed
     /// from its first record's state and compared from the second.
     pub resumed_mid_run: bool,
+    /// Run-time parameter changes applied (`wmr-stack set`, the monitor), as recorded.
+    pub parameter_changes: usize,
     /// The first divergence.
     pub divergence: Option<Divergence>,
 }
@@ -184,6 +188,13 @@ pub fn replay(
     let mut controller: Option<TrackingController> = None;
     let mut last_seq = 0;
     let mut last_state = None;
+    // The run-time parameters the last call was recorded with: a new generation is a change an
+    // operator made, applied before the call (as the values that changed, so that a
+    // counterfactual configuration gets the same changes).
+    let mut last_parameters = telemetry
+        .first()
+        .map(|(_, t)| t.input.parameters)
+        .unwrap_or_default();
     // A recording that begins inside a controller's life (a black-box dump) resumes it from its
     // first record's state and compares from the next record on; its later processes are matched
     // to the `ProcessStarted` events it holds.
@@ -214,6 +225,7 @@ pub fn replay(
             }
             report.controllers += 1;
             controller = Some(fresh);
+            last_parameters = t.input.parameters;
         }
         last_seq = t.header.seq;
         last_state = Some(t.state);
@@ -221,6 +233,12 @@ pub fn replay(
             continue;
         };
         let input = t.input;
+        if input.parameters.generation != last_parameters.generation {
+            apply_recorded_change(c, &last_parameters, &input.parameters)
+                .map_err(|e| ReplayError::Controller(format!("tick {}: {e}", t.tick)))?;
+            report.parameter_changes += 1;
+        }
+        last_parameters = input.parameters;
         match input.resync {
             controller_resync::RESYNC => {
                 c.resync(t.tick);
@@ -271,13 +289,31 @@ pub fn replay(
     Ok(report)
 }
 
+/// Applies the change from the recorded parameters `before` to `after` to `controller`: the
+/// values that differ, with the recorded generation (the replayed controller's other values
+/// stay, which for a replay on the recorded configuration are the same).
+fn apply_recorded_change(
+    controller: &mut TrackingController,
+    before: &ControllerParameters,
+    after: &ControllerParameters,
+) -> Result<(), wmr_controller::ParameterError> {
+    let mut requested = controller.parameters();
+    requested.generation = after.generation;
+    for (i, value) in after.values.iter().enumerate() {
+        if value.to_bits() != before.values[i].to_bits() {
+            requested.values[i] = *value;
+        }
+    }
+    controller.set_parameters(&requested)
+}
+
 /// The first field of what the controller computes that differs between `a` (recorded) and `b`
 /// (replayed), bit for bit: `(name, a, b)`.
 pub fn first_difference(
     a: &ControllerTelemetry,
     b: &ControllerTelemetry,
 ) -> Option<(String, f64, f64)> {
-    let arrays: [(&str, &[f64], &[f64]); 14] = [
+    let arrays: [(&str, &[f64], &[f64]); 17] = [
         ("voltage_v", &a.voltage_v, &b.voltage_v),
         ("reference_pose", &a.reference_pose, &b.reference_pose),
         ("virtual_velocity", &a.virtual_velocity, &b.virtual_velocity),
@@ -312,6 +348,17 @@ pub fn first_difference(
             &b.state.previous_eta_c,
         ),
         ("measured_pose", &a.measured_pose, &b.measured_pose),
+        ("state.transfer_v", &a.state.transfer_v, &b.state.transfer_v),
+        (
+            "state.last_voltage_v",
+            &a.state.last_voltage_v,
+            &b.state.last_voltage_v,
+        ),
+        (
+            "state.parameters.values",
+            &a.state.parameters.values,
+            &b.state.parameters.values,
+        ),
     ];
     for (name, x, y) in arrays {
         for (i, (x, y)) in x.iter().zip(y).enumerate() {
@@ -337,6 +384,11 @@ pub fn first_difference(
             "state.flags",
             u64::from(a.state.flags),
             u64::from(b.state.flags),
+        ),
+        (
+            "state.parameters.generation",
+            a.state.parameters.generation,
+            b.state.parameters.generation,
         ),
     ];
     counters

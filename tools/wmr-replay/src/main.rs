@@ -66,11 +66,12 @@ fn run() -> anyhow::Result<ExitCode> {
     if !counterfactual {
         let report = replay(&recorded, &recorded.scenario, true, |_, _| {})?;
         println!(
-            "wmr-replay: {}: {} records compared ({} controller process(es), {} warm start(s), {} without a call{})",
+            "wmr-replay: {}: {} records compared ({} controller process(es), {} warm start(s), {} parameter change(s), {} without a call{})",
             path.display(),
             report.compared,
             report.controllers,
             report.warm_starts,
+            report.parameter_changes,
             report.skipped,
             if report.resumed_mid_run {
                 "; it begins mid-run: resumed from its first record's state"

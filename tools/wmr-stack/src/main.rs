@@ -34,6 +34,11 @@ enum Commands {
     /// Ask the black-box logger of a running instance (`logger.mode = "blackbox"`) to write the
     /// last `logger.blackbox_window_s` seconds now, as a fault would (into `blackbox/`).
     Dump(InstanceArgs),
+    /// Print the run-time parameters of a running instance's controller (all, or the KEYs given).
+    Get(GetArgs),
+    /// Change run-time parameters of a running controller (KEY=VALUE...): validated as the
+    /// scenario file is, applied together on one tick (printed), or refused whole.
+    Set(SetArgs),
     /// Validate a scenario without running it (errors name the key, the value and the range).
     Check(CheckArgs),
     /// Check what stands between this machine and a good 1 kHz loop (reads only; changes nothing).
@@ -70,6 +75,26 @@ struct CheckArgs {
     /// Built-in scenario name.
     #[arg(long)]
     scenario: Option<String>,
+}
+
+/// Arguments of `get`.
+#[derive(Debug, clap::Args)]
+struct GetArgs {
+    #[command(flatten)]
+    instance: InstanceArgs,
+    /// Keys to print (default: every run-time parameter).
+    keys: Vec<String>,
+}
+
+/// Arguments of `set`.
+#[derive(Debug, clap::Args)]
+struct SetArgs {
+    #[command(flatten)]
+    instance: InstanceArgs,
+    /// `KEY=VALUE` assignments, TOML values as in the scenario file (`k_x=1.2`, `c=[40,40]`,
+    /// `law=smc`, `gamma_max=none`).
+    #[arg(required = true)]
+    assignments: Vec<String>,
 }
 
 /// Arguments of the commands that talk to a running instance.
@@ -110,6 +135,8 @@ fn main() -> ExitCode {
                 "is writing its black box (blackbox/ in the run directory)",
             )
         }),
+        Commands::Get(args) => exit_on_error("wmr-stack get", || get(&args)),
+        Commands::Set(args) => exit_on_error("wmr-stack set", || set(&args)),
         Commands::Check(args) => exit_on_error("wmr-stack check", || check(&args)),
         Commands::Doctor(args) => exit_on_error("wmr-stack doctor", || doctor(&args)),
     }
@@ -336,6 +363,49 @@ fn ask(
             wmr_runtime::requests::describe_refusal(reason)
         ),
     }
+}
+
+/// How long `get` and `set` wait for the controller's parameter service to appear.
+const PARAMETER_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// Prints the run-time parameters of a running controller.
+fn get(args: &GetArgs) -> anyhow::Result<()> {
+    use wmr_shared_types::{parameter_request, parameter_status};
+    let instance = wmr_runtime::Instance::new(&args.instance.instance).context("--instance")?;
+    let response = wmr_runtime::parameters::ask(
+        &instance,
+        parameter_request::GET,
+        &args.keys.join(" "),
+        PARAMETER_TIMEOUT,
+    )?;
+    anyhow::ensure!(
+        response.status == parameter_status::CURRENT,
+        "the controller of instance {}: {}",
+        instance.name(),
+        response.text()
+    );
+    print!("{}", response.text());
+    Ok(())
+}
+
+/// Changes run-time parameters of a running controller and says from which tick.
+fn set(args: &SetArgs) -> anyhow::Result<()> {
+    use wmr_shared_types::{parameter_request, parameter_status};
+    let instance = wmr_runtime::Instance::new(&args.instance.instance).context("--instance")?;
+    let response = wmr_runtime::parameters::ask(
+        &instance,
+        parameter_request::SET,
+        &args.assignments.join("\n"),
+        PARAMETER_TIMEOUT,
+    )?;
+    anyhow::ensure!(
+        response.status == parameter_status::APPLIED,
+        "the controller of instance {} refused the change: {}",
+        instance.name(),
+        response.text()
+    );
+    println!("wmr-stack: {}", response.text());
+    Ok(())
 }
 
 /// Prints the table of the run's `summary.json` and returns it (None if it is missing).

@@ -888,6 +888,49 @@ pub struct Request {
     pub reserved: u32,
 }
 
+/// A running stack's figures so far, published by the logger about once a second on the
+/// `status` topic (history 1, so a tool that subscribes late gets the last one): what
+/// `wmr-stack status`, the live status line, the monitor and a fleet bridge show.
+#[repr(C)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
+#[type_name("wmr_rt.RunStatus.v6")]
+pub struct RunStatus {
+    /// Common header (`source`: the logger).
+    pub header: Header,
+    /// Plant time of the newest sensor sample, s.
+    pub plant_time_s: f64,
+    /// The run's length, s (0: until stopped).
+    pub duration_s: f64,
+    /// Integral of `|e_v|` so far, `[m, rad]` (as `summary.json`'s `iae`).
+    pub iae: [f64; 2],
+    /// [`sensor_flags`] of the newest sensor sample (`SAFE_STOP`, `HOLDING_COMMAND`, ...).
+    pub plant_flags: u32,
+    /// [`controller_flags`] of the newest telemetry record.
+    pub controller_mode: u32,
+    /// The law in effect (its index in `DynamicLaw::ALL`).
+    pub law: u32,
+    /// Padding, always 0.
+    pub reserved: u32,
+    /// Run-time parameter changes applied so far (the newest telemetry's `generation`).
+    pub parameters_generation: u64,
+    /// Deadline misses judged so far `[own, outside, unattributed]`, of the plant and of the
+    /// controller.
+    pub deadline_misses: [[u64; 3]; 2],
+    /// Samples lost so far per accounted topic, in [`AccountedTopic`] order (sensor, command,
+    /// telemetry, events, histograms, canary).
+    pub lost: [u64; 6],
+    /// Child restarts so far (`ProcessRestarted` events).
+    pub restarts: u64,
+    /// The newest event's [`EventKind`] (0: none yet) and tick.
+    pub last_event_kind: u32,
+    /// Padding, always 0.
+    pub reserved2: u32,
+    /// The tick of that event.
+    pub last_event_tick: u64,
+}
+
 /// Bytes of text a [`ParameterRequest`] or [`ParameterResponse`] carries.
 pub const PARAMETER_TEXT_BYTES: usize = 2048;
 
@@ -1143,7 +1186,7 @@ impl CanaryBatch {
     }
 }
 
-impl_message!(CanaryBatch);
+impl_message!(CanaryBatch, RunStatus);
 
 /// Bytes available for one encoded histogram interval.
 pub const HISTOGRAM_SNAPSHOT_BYTES: usize = 8192;
@@ -1210,6 +1253,7 @@ mod tests {
             type_name_of::<ControllerInput>(),
             type_name_of::<ControllerParameters>(),
             type_name_of::<ParameterRequest>(),
+            type_name_of::<RunStatus>(),
             type_name_of::<ParameterResponse>(),
             type_name_of::<Event>(),
             type_name_of::<HistogramSnapshot>(),

@@ -15,7 +15,7 @@ mod blackbox;
 mod writer;
 
 use std::time::Duration;
-use wmr_runtime::loop_kit::EventSink;
+use wmr_runtime::loop_kit::{EventSink, Outbox};
 
 use clap::Parser;
 use wmr_runtime::attribution::{Attribution, LoopWait};
@@ -24,7 +24,7 @@ use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, refus
 use wmr_runtime::{ProcessArgs, Shutdown, Topic, open_topic, rt};
 use wmr_shared_types::{
     ActuatorCommand, CanaryBatch, ControllerTelemetry, Event, EventKind, HistogramSnapshot,
-    MissCause, ProcessId, SensorSample,
+    MissCause, ProcessId, RunStatus, SensorSample,
 };
 
 use writer::{Record, Writer};
@@ -106,10 +106,14 @@ fn run(args: &Args) -> anyhow::Result<()> {
     setup.write_json("rt-logger.json", &report)?;
     let (tx, rx) = crossbeam_channel::bounded::<Record>(CHANNEL_CAPACITY);
     let (failed_tx, failed_rx) = crossbeam_channel::bounded(1);
+    let (status_tx, status_rx) = crossbeam_channel::bounded::<RunStatus>(1);
     let writer = Writer::create(&setup, args.resume)?;
     let writer_thread = std::thread::Builder::new()
         .name("wmr-logger-writer".into())
-        .spawn(move || writer.run(rx, failed_tx))?;
+        .spawn(move || writer.run(rx, failed_tx, status_tx))?;
+    // The run's figures so far, about once a second (the last kept for late subscribers).
+    let status_topic = open_topic::<RunStatus>(&node, instance, Topic::Status, qos)?;
+    let mut status_outbox = Outbox::new(&status_topic, instance, Topic::Status, ProcessId::Logger)?;
     // The logger's own events (a write failure) go to every subscriber of the events topic.
     let mut events_publisher = EventSink::on(&events, &setup.instance, ProcessId::Logger)?;
 
@@ -214,6 +218,14 @@ fn run(args: &Args) -> anyhow::Result<()> {
             }
             send(Record::Event(publisher, event), &mut dropped_by_channel);
             received += 1;
+        }
+        if let Ok(status) = status_rx.try_recv() {
+            status_outbox.send(
+                wmr_runtime::monotonic_ns(),
+                None,
+                |sample| *sample = status,
+                |_, _| {},
+            );
         }
         if let Ok(failure) = failed_rx.try_recv() {
             events_publisher.emit(

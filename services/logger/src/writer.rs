@@ -38,7 +38,7 @@ use wmr_shared_types::record::{
 use wmr_shared_types::{
     AccountedTopic, ActuatorCommand, CANARY_LATE_NS, CanaryBatch, ControllerTelemetry, Event,
     EventKind, HISTOGRAM_NAMES, HistogramSnapshot, LATE_WAKEUP_EVENT_NS, MissCause, ProcessId,
-    SensorSample, controller_flags, publisher_key,
+    RunStatus, SensorSample, controller_flags, publisher_key,
 };
 
 /// How often the writer flushes and checkpoints.
@@ -349,7 +349,13 @@ pub struct Writer {
     blackbox: Option<BlackBox>,
     /// Checkpoints since the recording was last flushed.
     checkpoints_since_flush: u32,
+    /// The live figures of the `status` topic that the ledger does not keep (the newest flags,
+    /// law, event), and the run's length.
+    status: RunStatus,
 }
+
+/// A status is sent to the drain loop (for the `status` topic) about this often.
+const STATUS_INTERVAL: Duration = Duration::from_secs(1);
 
 /// The recording is flushed (its chunk closed) every this many checkpoints (1 s): chunks of about
 /// a second compress well, and a logger killed loses at most that much of `run.mcap`.
@@ -484,6 +490,12 @@ impl Writer {
             metadata,
             blackbox,
             checkpoints_since_flush: 0,
+            status: RunStatus {
+                duration_s: setup
+                    .ticks
+                    .map_or(0.0, |t| t as f64 * setup.scenario.timing.period_s),
+                ..RunStatus::default()
+            },
             csv,
             events,
             hlog_file: Some(hlog_file),
@@ -539,6 +551,7 @@ impl Writer {
         mut self,
         rx: crossbeam_channel::Receiver<Record>,
         notify: crossbeam_channel::Sender<LogWriteFailure>,
+        status: crossbeam_channel::Sender<RunStatus>,
     ) -> anyhow::Result<Option<LogWriteFailure>> {
         let hlog_file = self.hlog_file.take().context("the writer runs only once")?;
         let hlog_sink = HlogSink {
@@ -558,6 +571,7 @@ impl Writer {
         let mut deserializer = Deserializer::new();
         let mut finish = None;
         let mut last_checkpoint = Instant::now();
+        let mut last_status = Instant::now();
         loop {
             let record = match rx.recv_timeout(CHECKPOINT_INTERVAL) {
                 Ok(record) => Some(record),
@@ -637,6 +651,11 @@ impl Writer {
                 }
                 last_checkpoint = Instant::now();
             }
+            if last_status.elapsed() >= STATUS_INTERVAL {
+                // The drain loop publishes it; a full slot drops this one (the next follows).
+                let _ = status.try_send(self.status());
+                last_status = Instant::now();
+            }
         }
         drop(hlog);
         if self.failure.is_none()
@@ -672,6 +691,8 @@ impl Writer {
                         return Ok(());
                     }
                     acc.last_tick = sample.tick;
+                    self.status.plant_time_s = sample.tick as f64 * self.period_s;
+                    self.status.plant_flags = sample.flags;
                     acc.plant_deadline_misses = sample.timing.deadline_misses_total;
                     acc.plant_overruns = sample.timing.overruns_total;
                     acc.missed_ticks = sample.missed_ticks_total;
@@ -703,6 +724,9 @@ impl Writer {
                 if lost_after_failure(&mut self.failure, &mut trackers.telemetry, "telemetry") {
                     return Ok(());
                 }
+                self.status.controller_mode = t.mode;
+                self.status.law = t.state.parameters.values[0] as u32;
+                self.status.parameters_generation = t.state.parameters.generation;
                 // Every record as received, the safe outputs below included.
                 match &mut self.blackbox {
                     Some(blackbox) => blackbox.telemetry(&t),
@@ -757,6 +781,11 @@ impl Writer {
                     }
                     acc.misses.entry(of).or_default().count(cause);
                 }
+                self.status.last_event_kind = event.kind;
+                self.status.last_event_tick = event.tick;
+                if event.kind == EventKind::ProcessRestarted as u32 {
+                    self.status.restarts += 1;
+                }
                 if event.kind == EventKind::ProcessStopping as u32 {
                     match ProcessId::from_raw(event.header.source) {
                         Some(ProcessId::Plant) => {
@@ -786,6 +815,30 @@ impl Writer {
             Record::Histogram(..) | Record::Finish { .. } => {}
         }
         Ok(())
+    }
+
+    /// The run's figures so far, for the `status` topic.
+    fn status(&self) -> RunStatus {
+        let (acc, trackers) = (&self.ledger.acc, &self.ledger.trackers);
+        let misses = |process: &str| {
+            acc.misses
+                .get(process)
+                .map_or([0; 3], |m| [m.own, m.outside, m.unattributed])
+        };
+        let lost = |trackers: &[SeqTracker]| trackers.iter().map(|t| t.counts.lost).sum();
+        RunStatus {
+            iae: acc.iae,
+            deadline_misses: [misses("plant"), misses("controller")],
+            lost: [
+                trackers.sensor.counts.lost,
+                trackers.command.counts.lost,
+                trackers.telemetry.counts.lost,
+                lost(&trackers.events),
+                lost(&trackers.histograms),
+                trackers.canary.counts.lost,
+            ],
+            ..self.status
+        }
     }
 
     fn write_event(&mut self, event: &Event) -> anyhow::Result<()> {

@@ -9,7 +9,8 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 use wmr_controller::parameters::{self, KEYS};
 use wmr_shared_types::{
-    AccountedTopic, Event, EventKind, MissCause, ProcessId, RequestKind, UNKNOWN_CPU,
+    AccountedTopic, Event, EventKind, MissCause, ProcessId, RequestKind, RunStatus, UNKNOWN_CPU,
+    controller_flags, sensor_flags,
 };
 
 use crate::histogram::HistogramSummary;
@@ -767,6 +768,125 @@ pub mod nan_as_null {
         pub fn deserialize<'de, D: Deserializer<'de>>(deserializer: D) -> Result<f64, D::Error> {
             Ok(Option::<f64>::deserialize(deserializer)?.unwrap_or(f64::NAN))
         }
+    }
+}
+
+/// A running stack's [`RunStatus`] with names and units: what `wmr-stack status --json` prints,
+/// what the live status line and the monitor's `/status` channel show.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StatusReport {
+    /// Plant time of the newest sample, s.
+    pub plant_time_s: f64,
+    /// The run's length, s (null: until stopped).
+    pub duration_s: Option<f64>,
+    /// Integral of `|e_v|` so far, `[m, rad]`.
+    pub iae: [f64; 2],
+    /// The plant's state: `running`, `holding` (the last command held, none fresh), `safe_stop`.
+    pub plant: String,
+    /// Whether the controller's newest output was the control law's (`tracking`) or the safe
+    /// output (`safe_output`).
+    pub controller: String,
+    /// The law in effect.
+    pub law: String,
+    /// Run-time parameter changes applied so far.
+    pub parameters_generation: u64,
+    /// Deadline misses judged so far, per loop.
+    pub deadline_misses: BTreeMap<String, MissCounts>,
+    /// Samples lost so far, per topic.
+    pub lost: BTreeMap<String, u64>,
+    /// Child restarts so far.
+    pub restarts: u64,
+    /// The newest event's kind (null: none yet).
+    pub last_event: Option<String>,
+    /// Its tick.
+    pub last_event_tick: u64,
+}
+
+impl StatusReport {
+    /// The report of `status`.
+    pub fn of(status: &RunStatus) -> Self {
+        let misses = |m: [u64; 3]| MissCounts {
+            own: m[0],
+            outside: m[1],
+            unattributed: m[2],
+        };
+        let topics = [
+            AccountedTopic::Sensor,
+            AccountedTopic::Command,
+            AccountedTopic::Telemetry,
+            AccountedTopic::Events,
+            AccountedTopic::Histograms,
+            AccountedTopic::Canary,
+        ];
+        let plant = if status.plant_flags & sensor_flags::SAFE_STOP != 0 {
+            "safe_stop"
+        } else if status.plant_flags & sensor_flags::HOLDING_COMMAND != 0 {
+            "holding"
+        } else {
+            "running"
+        };
+        Self {
+            plant_time_s: status.plant_time_s,
+            duration_s: (status.duration_s > 0.0).then_some(status.duration_s),
+            iae: status.iae,
+            plant: plant.into(),
+            controller: if status.controller_mode & controller_flags::SAFE_OUTPUT != 0 {
+                "safe_output".into()
+            } else {
+                "tracking".into()
+            },
+            law: law_name(f64::from(status.law)),
+            parameters_generation: status.parameters_generation,
+            deadline_misses: BTreeMap::from([
+                ("plant".to_owned(), misses(status.deadline_misses[0])),
+                ("controller".to_owned(), misses(status.deadline_misses[1])),
+            ]),
+            lost: topics
+                .iter()
+                .zip(status.lost)
+                .map(|(t, n)| (t.name().to_owned(), n))
+                .collect(),
+            restarts: status.restarts,
+            last_event: EventKind::from_raw(status.last_event_kind).map(|k| {
+                EventDetail::of(&Event {
+                    kind: k as u32,
+                    ..Event::default()
+                })
+                .kind_name()
+                .to_owned()
+            }),
+            last_event_tick: status.last_event_tick,
+        }
+    }
+
+    /// One line for a terminal: elapsed and total time, IAE so far, states, law, misses (own /
+    /// outside / unattributed), lost samples, the newest event.
+    pub fn line(&self) -> String {
+        let total = self
+            .duration_s
+            .map_or_else(|| "-".to_owned(), |d| format!("{d:.0}"));
+        let misses = |loop_name: &str| {
+            self.deadline_misses
+                .get(loop_name)
+                .map_or_else(String::new, |m| {
+                    format!("{}/{}/{}", m.own, m.outside, m.unattributed)
+                })
+        };
+        let lost: u64 = self.lost.values().sum();
+        let event = self.last_event.as_ref().map_or_else(String::new, |e| {
+            format!(" | last {e} @ {}", self.last_event_tick)
+        });
+        format!(
+            "t {:.1}/{total} s | IAE {:.4} m {:.4} rad | plant {} | {} {} | misses own/outside/? plant {} controller {} | lost {lost}{event}",
+            self.plant_time_s,
+            self.iae[0],
+            self.iae[1],
+            self.plant,
+            self.law,
+            self.controller,
+            misses("plant"),
+            misses("controller"),
+        )
     }
 }
 

@@ -412,13 +412,21 @@ pub enum Topic {
     Requests,
     /// `wmr-stack`'s canaries -> logger: [`wmr_shared_types::CanaryBatch`].
     Canary,
+    /// Logger -> `wmr-stack` (status line, `status`), the monitor:
+    /// [`wmr_shared_types::RunStatus`], about once a second, the last one kept for late
+    /// subscribers.
+    Status,
 }
 
 impl Topic {
     /// The topic's part of the service name (an accounted topic's is its
     /// [`AccountedTopic::name`]).
     pub fn name(self) -> &'static str {
-        self.accounted().map_or("requests", AccountedTopic::name)
+        match self {
+            Self::Requests => "requests",
+            Self::Status => "status",
+            accounted => accounted.accounted().map_or("", AccountedTopic::name),
+        }
     }
 
     /// The topic as accounted `published = logged + lost` (`None`: `requests`, not logged).
@@ -430,7 +438,7 @@ impl Topic {
             Self::Events => AccountedTopic::Events,
             Self::Histograms => AccountedTopic::Histograms,
             Self::Canary => AccountedTopic::Canary,
-            Self::Requests => return None,
+            Self::Requests | Self::Status => return None,
         })
     }
 }
@@ -464,6 +472,9 @@ pub struct TopicQos {
 /// Snapshots the logger buffers on the `histograms` topic (19 per second of plant time; the
 /// samples are 8 KiB, so this topic gets a small buffer of its own).
 pub const HISTOGRAM_BUFFER_SAMPLES: usize = 512;
+
+/// Status samples a subscriber buffers (one a second).
+pub const STATUS_BUFFER_SAMPLES: usize = 4;
 
 /// Requests a loop's subscriber buffers between two polls (one poll per tick).
 pub const REQUEST_BUFFER_SAMPLES: usize = 16;
@@ -629,6 +640,7 @@ pub fn open_topic<T: core::fmt::Debug + ZeroCopySend + 'static>(
         // The logger, a restarted one overlapping a dead one, and the supervisor.
         Topic::Histograms => (HISTOGRAM_BUFFER_SAMPLES, 3, 0),
         Topic::Requests => (REQUEST_BUFFER_SAMPLES, MAX_SUBSCRIBERS, 0),
+        Topic::Status => (STATUS_BUFFER_SAMPLES, MAX_SUBSCRIBERS, 1),
         Topic::Events => (qos.logger_buffer_samples, MAX_SUBSCRIBERS, EVENT_HISTORY),
         _ => (qos.logger_buffer_samples, MAX_SUBSCRIBERS, 0),
     };
@@ -668,6 +680,41 @@ pub fn open_running_topic<T: core::fmt::Debug + ZeroCopySend + 'static>(
         .publish_subscribe::<T>()
         .open()
         .map_err(|error| TopicError::from_open::<T>(topic.name(), instance, error))
+}
+
+/// The newest sample of a running instance's `topic` that keeps a history (`status`), as a tool
+/// reads it: waits up to `timeout` for one.
+pub fn newest_sample<T: core::fmt::Debug + Copy + ZeroCopySend + 'static>(
+    instance: &Instance,
+    topic: Topic,
+    timeout: core::time::Duration,
+) -> anyhow::Result<T> {
+    instance.require_running()?;
+    let node = instance.node("tool")?;
+    let subscriber = open_running_topic::<T>(&node, instance, topic)?
+        .subscriber_builder()
+        .create()
+        .with_context(|| format!("{} subscriber", topic.name()))?;
+    let start = std::time::Instant::now();
+    let mut newest = None;
+    loop {
+        while let Some(sample) = subscriber
+            .receive()
+            .with_context(|| format!("receiving {}", topic.name()))?
+        {
+            newest = Some(*sample);
+        }
+        if let Some(sample) = newest {
+            return Ok(sample);
+        }
+        anyhow::ensure!(
+            start.elapsed() < timeout,
+            "no {} sample from instance {} within {timeout:?} (is its logger running?)",
+            topic.name(),
+            instance.name()
+        );
+        std::thread::sleep(core::time::Duration::from_millis(10));
+    }
 }
 
 /// Opens (or creates) a wake-up event service.

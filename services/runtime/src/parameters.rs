@@ -34,6 +34,13 @@ pub const SERVICE: &str = "parameters";
 /// How long the thread waits for the loop to apply a change before taking it back.
 const APPLY_TIMEOUT: Duration = Duration::from_secs(2);
 
+/// Requests a tool sends at most for one answer (see [`ask`]).
+const MAX_ATTEMPTS: usize = 3;
+
+/// A tool sends its request again after this long without an answer (longer than a live
+/// controller takes to answer a change: [`APPLY_TIMEOUT`]).
+const RESEND_AFTER: Duration = Duration::from_millis(2500);
+
 /// The request-response service of run-time parameters.
 pub type ParameterService = iceoryx2::service::port_factory::request_response::PortFactory<
     ipc::Service,
@@ -61,7 +68,7 @@ pub fn open_service(
         .max_servers(2)
         .max_clients(8)
         .max_nodes(10)
-        .max_active_requests_per_client(1)
+        .max_active_requests_per_client(MAX_ATTEMPTS)
         .max_response_buffer_size(2)
         .open_or_create()
         .map_err(|e| TopicError::Open {
@@ -402,15 +409,31 @@ pub fn ask(
         );
         std::thread::sleep(Duration::from_millis(10));
     }
-    let header = Header::new(ProcessId::Supervisor, 1, monotonic_ns());
-    let pending = client
-        .send_copy(ParameterRequest::new(header, kind, text))
-        .context("sending the parameter request")?;
-    // A change waits up to APPLY_TIMEOUT for the loop, then takes it back and answers.
-    let deadline = timeout + APPLY_TIMEOUT;
+    let deadline = timeout + RESEND_AFTER * MAX_ATTEMPTS as u32;
+    // A request can reach a server that just died (a controller killed and not yet cleaned
+    // up) and never be answered: without an answer it is sent again (to the restarted server),
+    // every earlier one still awaited. Sending again is harmless: a request states values, not
+    // steps (a repeated change finds nothing to change).
+    let mut pending = Vec::new();
+    let mut next_send = Instant::now();
     while start.elapsed() < deadline {
-        if let Some(response) = pending.receive().context("receiving the answer")? {
-            return Ok(*response);
+        if Instant::now() >= next_send && pending.len() < MAX_ATTEMPTS {
+            let header = Header::new(
+                ProcessId::Supervisor,
+                pending.len() as u64 + 1,
+                monotonic_ns(),
+            );
+            pending.push(
+                client
+                    .send_copy(ParameterRequest::new(header, kind, text))
+                    .context("sending the parameter request")?,
+            );
+            next_send = Instant::now() + RESEND_AFTER;
+        }
+        for request in &pending {
+            if let Some(response) = request.receive().context("receiving the answer")? {
+                return Ok(*response);
+            }
         }
         std::thread::sleep(Duration::from_millis(2));
     }

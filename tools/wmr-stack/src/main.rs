@@ -34,6 +34,8 @@ enum Commands {
     /// Ask the black-box logger of a running instance (`logger.mode = "blackbox"`) to write the
     /// last `logger.blackbox_window_s` seconds now, as a fault would (into `blackbox/`).
     Dump(InstanceArgs),
+    /// Print a running instance's figures so far (the live status line; `--json` for scripts).
+    Status(StatusArgs),
     /// Print the run-time parameters of a running instance's controller (all, or the KEYs given).
     Get(GetArgs),
     /// Change run-time parameters of a running controller (KEY=VALUE...): validated as the
@@ -75,6 +77,16 @@ struct CheckArgs {
     /// Built-in scenario name.
     #[arg(long)]
     scenario: Option<String>,
+}
+
+/// Arguments of `status`.
+#[derive(Debug, clap::Args)]
+struct StatusArgs {
+    #[command(flatten)]
+    instance: InstanceArgs,
+    /// Print the status as JSON.
+    #[arg(long)]
+    json: bool,
 }
 
 /// Arguments of `get`.
@@ -135,6 +147,7 @@ fn main() -> ExitCode {
                 "is writing its black box (blackbox/ in the run directory)",
             )
         }),
+        Commands::Status(args) => exit_on_error("wmr-stack status", || status(&args)),
         Commands::Get(args) => exit_on_error("wmr-stack get", || get(&args)),
         Commands::Set(args) => exit_on_error("wmr-stack set", || set(&args)),
         Commands::Check(args) => exit_on_error("wmr-stack check", || check(&args)),
@@ -367,6 +380,23 @@ fn ask(
 
 /// How long `get` and `set` wait for the controller's parameter service to appear.
 const PARAMETER_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// Prints a running instance's status (the logger's newest `status` sample).
+fn status(args: &StatusArgs) -> anyhow::Result<()> {
+    let instance = wmr_runtime::Instance::new(&args.instance.instance).context("--instance")?;
+    let status: wmr_shared_types::RunStatus = wmr_runtime::ipc::newest_sample(
+        &instance,
+        wmr_runtime::Topic::Status,
+        std::time::Duration::from_secs(3),
+    )?;
+    let report = wmr_rundir::records::StatusReport::of(&status);
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!("{}", report.line());
+    }
+    Ok(())
+}
 
 /// Prints the run-time parameters of a running controller.
 fn get(args: &GetArgs) -> anyhow::Result<()> {

@@ -25,7 +25,8 @@ use wmr_runtime::restart::PlantResume;
 use wmr_runtime::{ProcessSetup, Shutdown, Topic, open_topic};
 use wmr_shared_types::{
     AccountedTopic, ActuatorCommand, ControllerTelemetry, Event, EventKind, HistogramSnapshot,
-    Message, ProcessId as Pid, SensorSample, controller_state_flags, publisher_key, sensor_flags,
+    Message, ProcessId as Pid, RunStatus, SensorSample, controller_state_flags, publisher_key,
+    sensor_flags,
 };
 
 /// The restart decision for one process (pure; unit-tested).
@@ -584,9 +585,13 @@ pub fn supervise(
 
     let mut failure = None;
     let mut run_over = false;
+    let mut status_line = StatusLine::on_terminal(&node, setup);
     'supervise: while !shutdown.requested() {
         let arrived = watch.drain();
         let now = Instant::now();
+        if let Some(line) = &mut status_line {
+            line.show();
+        }
         let [logger_slot, controller_slot, plant_slot] = &mut slots;
         if arrived.sensor {
             plant_slot.stall.progressed(now);
@@ -735,6 +740,9 @@ pub fn supervise(
         }
         std::thread::sleep(Duration::from_millis(2));
     }
+    if let Some(line) = status_line {
+        line.end();
+    }
     if shutdown.requested() {
         tracing::info!("termination requested: stopping the stack");
     }
@@ -787,6 +795,60 @@ pub fn supervise(
         }
     }
     Ok(Outcome { failure })
+}
+
+/// The live status line of `wmr-stack run` on a terminal: the logger's `status` samples (about one
+/// a second), each shown in place of the previous one. Off a terminal (systemd, CI) there is none.
+struct StatusLine {
+    subscriber: iceoryx2::port::subscriber::Subscriber<ipc::Service, RunStatus, ()>,
+    shown: bool,
+}
+
+impl StatusLine {
+    /// The status line when stdout is a terminal (a failure to subscribe: none, with a warning).
+    fn on_terminal(node: &Node<ipc::Service>, setup: &ProcessSetup) -> Option<Self> {
+        use std::io::IsTerminal;
+        if !std::io::stdout().is_terminal() {
+            return None;
+        }
+        let subscriber = open_topic::<RunStatus>(node, &setup.instance, Topic::Status, setup.qos)
+            .map_err(anyhow::Error::from)
+            .and_then(|topic| Ok(topic.subscriber_builder().create()?));
+        match subscriber {
+            Ok(subscriber) => Some(Self {
+                subscriber,
+                shown: false,
+            }),
+            Err(e) => {
+                tracing::warn!("no live status line: {e:#}");
+                None
+            }
+        }
+    }
+
+    /// Shows the newest status, if one arrived.
+    fn show(&mut self) {
+        use std::io::Write;
+        let mut newest = None;
+        while let Ok(Some(sample)) = self.subscriber.receive() {
+            newest = Some(*sample);
+        }
+        if let Some(status) = newest {
+            let line = wmr_rundir::records::StatusReport::of(&status).line();
+            let mut out = std::io::stdout().lock();
+            // Back to the line's start, clear it, the new one.
+            let _ = write!(out, "\r\x1b[2K{line}");
+            let _ = out.flush();
+            self.shown = true;
+        }
+    }
+
+    /// Leaves the last line on the terminal.
+    fn end(self) {
+        if self.shown {
+            println!();
+        }
+    }
 }
 
 /// Starts the canaries in realtime mode unless `runtime.canary.enabled` is false, and writes

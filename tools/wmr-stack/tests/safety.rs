@@ -406,8 +406,12 @@ fn inputs_that_cannot_work_are_refused_and_a_failed_run_never_looks_perfect() {
     .arg(&out)
     .output()
     .unwrap();
-    assert!(!output.status.success(), "a run that lost tracking fails");
     let stderr = stderr_of(&output);
+    assert!(
+        !output.status.success(),
+        "a run that lost tracking fails: {stderr}\n{}",
+        String::from_utf8_lossy(&output.stdout)
+    );
     assert!(stderr.contains("lost tracking"), "{stderr}");
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();

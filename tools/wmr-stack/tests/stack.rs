@@ -949,7 +949,7 @@ fn set_changes_the_running_controller_from_the_answered_tick_and_replays_bit_for
     let run_dir = dir.path().join("run");
     let mut child = wmr_stack(&[
         "--duration",
-        "7",
+        "10",
         "--instance",
         &name,
         "--out",
@@ -1003,20 +1003,45 @@ fn set_changes_the_running_controller_from_the_answered_tick_and_replays_bit_for
         out.contains("k_x: 1 -> 1.5") && out.contains("law: asmc -> smc"),
         "{out}"
     );
+    // `wmr-stack status` shows it within about a second (the logger's status samples).
+    let start = Instant::now();
+    loop {
+        let (ok, out, err) = stack_says(&["status", "--instance", &name, "--json"]);
+        assert!(ok, "{err}");
+        let status: serde_json::Value = serde_json::from_str(&out).unwrap();
+        if status["parameters_generation"] == 1 {
+            assert_eq!(status["law"], "smc", "{status}");
+            assert_eq!(status["duration_s"], 10.0, "{status}");
+            assert!(status["plant_time_s"].as_f64().unwrap() > 2.0, "{status}");
+            assert!(status["lost"]["sensor"].is_u64(), "{status}");
+            break;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(5),
+            "status never showed the change"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let (ok, line, _) = stack_says(&["status", "--instance", &name]);
+    assert!(
+        ok && line.starts_with("t ") && line.contains("smc"),
+        "{line}"
+    );
     // A warm restart of the controller keeps what was set.
     let controller = pid_of("wmr-controller", &name).expect("the controller runs");
     // SAFETY: killing a process of this test's own stack.
     unsafe { libc::kill(controller, libc::SIGKILL) };
     let start = Instant::now();
     loop {
-        let (ok, out, _) = stack_says(&["get", "--instance", &name, "k_x", "law"]);
-        if ok && pid_of("wmr-controller", &name).is_some_and(|pid| pid != controller) {
+        let (ok, out, err) = stack_says(&["get", "--instance", &name, "k_x", "law"]);
+        let pid = pid_of("wmr-controller", &name);
+        if ok && pid.is_some_and(|pid| pid != controller) {
             assert_eq!(out, "law = \"smc\"\nk_x = 1.5\n", "after the warm restart");
             break;
         }
         assert!(
             start.elapsed() < Duration::from_secs(10),
-            "no restarted controller"
+            "no restarted controller: {pid:?} (killed {controller}): {out} {err}"
         );
         std::thread::sleep(Duration::from_millis(50));
     }

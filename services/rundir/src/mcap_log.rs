@@ -25,7 +25,7 @@
 //! that a simulation and a real-time run of one scenario line up in one Foxglove window; the
 //! moment each sample was published is in its header (`header.stamp_ns`, CLOCK_MONOTONIC).
 
-use std::cell::{Cell, RefCell};
+use std::cell::RefCell;
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
@@ -211,57 +211,223 @@ pub enum RecordingError {
     },
 }
 
-/// The channels of a recording, by their ids in the file.
-#[derive(Debug, Clone, Copy)]
-struct Channels {
-    sensor: u16,
-    command: u16,
-    telemetry: u16,
-    events: u16,
-    log: u16,
-    histograms: u16,
-    robot_pose: u16,
-    reference_pose: u16,
-    tf: u16,
+/// One channel of a run, as `run.mcap` and the live monitor's WebSocket carry it.
+#[derive(Debug, Clone)]
+pub struct ChannelSpec {
+    /// The topic ([`topics`]).
+    pub topic: &'static str,
+    /// Its schema (`None`: schemaless).
+    pub schema: Option<foxglove::Schema>,
+    /// Its messages' encoding (`protobuf`, `json`).
+    pub message_encoding: String,
 }
 
-impl Channels {
-    fn add(writer: &mut mcap::Writer<BufWriter<File>>) -> mcap::McapResult<Self> {
-        let none = BTreeMap::new();
-        let mut protobuf = |topic: &str, message: &str| -> mcap::McapResult<u16> {
-            let schema =
-                writer.add_schema(&format!("wmr_rt.{message}"), "protobuf", DESCRIPTOR_SET)?;
-            writer.add_channel(schema, topic, "protobuf", &none)
-        };
-        let sensor = protobuf(topics::SENSOR, "SensorSample")?;
-        let command = protobuf(topics::COMMAND, "ActuatorCommand")?;
-        let telemetry = protobuf(topics::TELEMETRY, "ControllerTelemetry")?;
-        Ok(Self {
-            sensor,
-            command,
-            telemetry,
-            events: add_encoded::<EventRecord>(writer, topics::EVENTS)?,
-            log: add_encoded::<Log>(writer, topics::LOG)?,
-            histograms: add_encoded::<HistogramInterval>(writer, topics::HISTOGRAMS)?,
-            robot_pose: add_encoded::<PoseInFrame>(writer, topics::ROBOT_POSE)?,
-            reference_pose: add_encoded::<PoseInFrame>(writer, topics::REFERENCE_POSE)?,
-            tf: add_encoded::<FrameTransforms>(writer, topics::TF)?,
-        })
-    }
+/// A channel of a run ([`topics::ALL`] order, the index of [`channel_specs`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RunChannel {
+    /// [`topics::SENSOR`].
+    Sensor = 0,
+    /// [`topics::COMMAND`].
+    Command = 1,
+    /// [`topics::TELEMETRY`].
+    Telemetry = 2,
+    /// [`topics::EVENTS`].
+    Events = 3,
+    /// [`topics::LOG`].
+    Log = 4,
+    /// [`topics::HISTOGRAMS`].
+    Histograms = 5,
+    /// [`topics::ROBOT_POSE`].
+    RobotPose = 6,
+    /// [`topics::REFERENCE_POSE`].
+    ReferencePose = 7,
+    /// [`topics::TF`].
+    Tf = 8,
 }
 
-/// A channel for a type the Foxglove SDK encodes (its well-known schemas, protobuf; our JSON
-/// types through schemars), with the SDK's schema and encoding.
-fn add_encoded<T: Encode>(
-    writer: &mut mcap::Writer<BufWriter<File>>,
-    topic: &str,
-) -> mcap::McapResult<u16> {
-    let encoding = T::get_message_encoding();
-    let schema = match T::get_schema() {
-        Some(schema) => writer.add_schema(&schema.name, &schema.encoding, &schema.data)?,
-        None => 0,
+/// Every channel of a run, in [`topics::ALL`] order: our protobuf types with the descriptor set
+/// of `proto/wmr_rt.proto`, Foxglove's well-known types and our JSON types with the Foxglove
+/// SDK's schemas and encodings.
+pub fn channel_specs() -> [ChannelSpec; 9] {
+    let protobuf = |topic: &'static str, message: &str| ChannelSpec {
+        topic,
+        schema: Some(foxglove::Schema::new(
+            format!("wmr_rt.{message}"),
+            "protobuf",
+            DESCRIPTOR_SET,
+        )),
+        message_encoding: "protobuf".into(),
     };
-    writer.add_channel(schema, topic, &encoding, &BTreeMap::new())
+    fn encoded<T: Encode>(topic: &'static str) -> ChannelSpec {
+        ChannelSpec {
+            topic,
+            schema: T::get_schema(),
+            message_encoding: T::get_message_encoding(),
+        }
+    }
+    [
+        protobuf(topics::SENSOR, "SensorSample"),
+        protobuf(topics::COMMAND, "ActuatorCommand"),
+        protobuf(topics::TELEMETRY, "ControllerTelemetry"),
+        encoded::<EventRecord>(topics::EVENTS),
+        encoded::<Log>(topics::LOG),
+        encoded::<HistogramInterval>(topics::HISTOGRAMS),
+        encoded::<PoseInFrame>(topics::ROBOT_POSE),
+        encoded::<PoseInFrame>(topics::REFERENCE_POSE),
+        encoded::<FrameTransforms>(topics::TF),
+    ]
+}
+
+/// Turns a run's records into the messages of its channels, for any sink: `run.mcap`
+/// ([`RunRecorder`]) and the live monitor. Log time is plant time. Each message is handed to
+/// `emit(channel, log_time_ns, bytes)`; the encoding buffer is reused.
+#[derive(Debug)]
+pub struct RunEncoder {
+    period_s: f64,
+    buffer: Vec<u8>,
+    /// Plant time from which the next view message is due, ns.
+    next_view_ns: u64,
+    /// Last log time of the channels that clamp ([`topics::EVENTS`], [`topics::HISTOGRAMS`]), ns.
+    last_event_ns: u64,
+    last_histogram_ns: u64,
+}
+
+impl RunEncoder {
+    /// An encoder for a run of control period `period_s`.
+    pub fn new(period_s: f64) -> Self {
+        Self {
+            period_s,
+            buffer: Vec::with_capacity(1024),
+            next_view_ns: 0,
+            last_event_ns: 0,
+            last_histogram_ns: 0,
+        }
+    }
+
+    fn protobuf(
+        &mut self,
+        channel: RunChannel,
+        message: &impl prost::Message,
+        ns: u64,
+        emit: &mut impl FnMut(RunChannel, u64, &[u8]),
+    ) {
+        self.buffer.clear();
+        // Encoding into a Vec cannot fail (it grows).
+        let _ = message.encode(&mut self.buffer);
+        emit(channel, ns, &self.buffer);
+    }
+
+    fn encoded<T: Encode>(
+        &mut self,
+        channel: RunChannel,
+        message: &T,
+        ns: u64,
+        emit: &mut impl FnMut(RunChannel, u64, &[u8]),
+    ) {
+        self.buffer.clear();
+        // Our types encode into a Vec without failing; a failure leaves an empty message.
+        let _ = message.encode(&mut self.buffer);
+        emit(channel, ns, &self.buffer);
+    }
+
+    /// A sensor sample.
+    pub fn sensor(&mut self, sample: &SensorSample, mut emit: impl FnMut(RunChannel, u64, &[u8])) {
+        let ns = tick_ns(sample.tick, self.period_s);
+        self.protobuf(
+            RunChannel::Sensor,
+            &wire::SensorSample::from(sample),
+            ns,
+            &mut emit,
+        );
+    }
+
+    /// An actuator command.
+    pub fn command(
+        &mut self,
+        command: &ActuatorCommand,
+        mut emit: impl FnMut(RunChannel, u64, &[u8]),
+    ) {
+        let ns = tick_ns(command.tick, self.period_s);
+        let message = wire::ActuatorCommand::from(command);
+        self.protobuf(RunChannel::Command, &message, ns, &mut emit);
+    }
+
+    /// A telemetry record, and, at [`VIEW_RATE_HZ`], the robot's and the reference's poses it
+    /// holds.
+    pub fn telemetry(
+        &mut self,
+        t: &ControllerTelemetry,
+        mut emit: impl FnMut(RunChannel, u64, &[u8]),
+    ) {
+        let ns = tick_ns(t.tick, self.period_s);
+        let message = wire::ControllerTelemetry::from(t);
+        self.protobuf(RunChannel::Telemetry, &message, ns, &mut emit);
+        if ns < self.next_view_ns {
+            return;
+        }
+        let view_period_ns = (1e9 / VIEW_RATE_HZ) as u64;
+        self.next_view_ns = (ns / view_period_ns + 1) * view_period_ns;
+        let stamp = Some(timestamp(ns));
+        let in_world = |pose: [f64; 3]| PoseInFrame {
+            timestamp: stamp,
+            frame_id: WORLD_FRAME.to_owned(),
+            pose: Some(pose_3d(pose)),
+        };
+        self.encoded(
+            RunChannel::RobotPose,
+            &in_world(t.measured_pose),
+            ns,
+            &mut emit,
+        );
+        let reference = in_world(t.reference_pose);
+        self.encoded(RunChannel::ReferencePose, &reference, ns, &mut emit);
+        let frame = |child: &str, pose: [f64; 3]| {
+            let p = pose_3d(pose);
+            FrameTransform {
+                timestamp: stamp,
+                parent_frame_id: WORLD_FRAME.to_owned(),
+                child_frame_id: child.to_owned(),
+                translation: p.position,
+                rotation: p.orientation,
+            }
+        };
+        let transforms = FrameTransforms {
+            transforms: vec![
+                frame("robot", t.measured_pose),
+                frame("reference", t.reference_pose),
+            ],
+        };
+        self.encoded(RunChannel::Tf, &transforms, ns, &mut emit);
+    }
+
+    /// An event on `/events` and as a log message on `/log`. Its log time is its tick's plant
+    /// time, never earlier than the previous event's (a source's view of the tick can lag
+    /// another's).
+    pub fn event(&mut self, event: &EventRecord, mut emit: impl FnMut(RunChannel, u64, &[u8])) {
+        let ns = tick_ns(event.tick, self.period_s).max(self.last_event_ns);
+        self.last_event_ns = ns;
+        self.encoded(RunChannel::Events, event, ns, &mut emit);
+        let log = Log {
+            timestamp: Some(timestamp(ns)),
+            level: log_level(&event.detail) as i32,
+            message: serde_json::to_string(&event.detail).unwrap_or_default(),
+            name: event.source.clone(),
+            file: String::new(),
+            line: 0,
+        };
+        self.encoded(RunChannel::Log, &log, ns, &mut emit);
+    }
+
+    /// A histogram interval (log time: its start, never earlier than the previous one's).
+    pub fn histogram(
+        &mut self,
+        interval: &HistogramInterval,
+        mut emit: impl FnMut(RunChannel, u64, &[u8]),
+    ) {
+        let ns = ((interval.start_s * 1e9).round() as u64).max(self.last_histogram_ns);
+        self.last_histogram_ns = ns;
+        self.encoded(RunChannel::Histograms, interval, ns, &mut emit);
+    }
 }
 
 /// The writer of one `run.mcap`, through the `mcap` crate's writer (the Foxglove SDK encodes the
@@ -271,18 +437,12 @@ fn add_encoded<T: Encode>(
 /// after it.
 pub struct RunRecorder {
     path: PathBuf,
-    period_s: f64,
     writer: RefCell<Option<mcap::Writer<BufWriter<File>>>>,
-    channels: Channels,
+    /// The file's channel id of each [`RunChannel`].
+    channels: [u16; 9],
     /// The first write error.
     error: RefCell<Option<mcap::McapError>>,
-    /// The encoding buffer (reused).
-    buffer: RefCell<Vec<u8>>,
-    /// Plant time from which the next view message is due, ns.
-    next_view_ns: Cell<u64>,
-    /// Last log time of the channels that clamp ([`topics::EVENTS`], [`topics::HISTOGRAMS`]), ns.
-    last_event_ns: Cell<u64>,
-    last_histogram_ns: Cell<u64>,
+    encoder: RefCell<RunEncoder>,
 }
 
 impl std::fmt::Debug for RunRecorder {
@@ -360,17 +520,24 @@ impl RunRecorder {
                 metadata: metadata.to_map(),
             })
             .map_err(fail)?;
-        let channels = Channels::add(&mut writer).map_err(fail)?;
+        let mut channels = [0u16; 9];
+        for (id, spec) in channels.iter_mut().zip(channel_specs()) {
+            let schema = match &spec.schema {
+                Some(schema) => writer
+                    .add_schema(&schema.name, &schema.encoding, &schema.data)
+                    .map_err(fail)?,
+                None => 0,
+            };
+            *id = writer
+                .add_channel(schema, spec.topic, &spec.message_encoding, &BTreeMap::new())
+                .map_err(fail)?;
+        }
         Ok(Self {
             path: path.to_owned(),
-            period_s: metadata.period_s,
             writer: RefCell::new(Some(writer)),
             channels,
             error: RefCell::new(None),
-            buffer: RefCell::new(Vec::with_capacity(1024)),
-            next_view_ns: Cell::new(0),
-            last_event_ns: Cell::new(0),
-            last_histogram_ns: Cell::new(0),
+            encoder: RefCell::new(RunEncoder::new(metadata.period_s)),
         })
     }
 
@@ -379,128 +546,55 @@ impl RunRecorder {
         &self.path
     }
 
-    /// Writes one message, encoded by `encode` into the reused buffer.
-    fn write(&self, channel: u16, log_time_ns: u64, encode: impl FnOnce(&mut Vec<u8>)) {
+    /// Writes one encoded message.
+    fn write(&self, channel: RunChannel, log_time_ns: u64, data: &[u8]) {
         if self.error.borrow().is_some() {
             return;
         }
-        let mut buffer = self.buffer.borrow_mut();
-        buffer.clear();
-        encode(&mut buffer);
         let mut writer = self.writer.borrow_mut();
         let Some(writer) = writer.as_mut() else {
             return;
         };
         let header = mcap::records::MessageHeader {
-            channel_id: channel,
+            channel_id: self.channels[channel as usize],
             sequence: 0,
             log_time: log_time_ns,
             publish_time: log_time_ns,
         };
-        if let Err(e) = writer.write_to_known_channel(&header, &buffer) {
+        if let Err(e) = writer.write_to_known_channel(&header, data) {
             *self.error.borrow_mut() = Some(e);
         }
     }
 
-    fn write_protobuf(&self, channel: u16, message: &impl prost::Message, log_time_ns: u64) {
-        // Encoding into a Vec cannot fail (it grows).
-        self.write(channel, log_time_ns, |buffer| {
-            let _ = message.encode(buffer);
-        });
-    }
-
-    fn write_encoded<T: Encode>(&self, channel: u16, message: &T, log_time_ns: u64) {
-        self.write(channel, log_time_ns, |buffer| {
-            // Our types encode into a Vec without failing; a failure leaves an empty message.
-            let _ = message.encode(buffer);
-        });
-    }
-
     /// Records a sensor sample.
     pub fn sensor(&self, sample: &SensorSample) {
-        let ns = tick_ns(sample.tick, self.period_s);
-        self.write_protobuf(self.channels.sensor, &wire::SensorSample::from(sample), ns);
+        let mut encoder = self.encoder.borrow_mut();
+        encoder.sensor(sample, |c, ns, data| self.write(c, ns, data));
     }
 
     /// Records an actuator command.
     pub fn command(&self, command: &ActuatorCommand) {
-        let ns = tick_ns(command.tick, self.period_s);
-        self.write_protobuf(
-            self.channels.command,
-            &wire::ActuatorCommand::from(command),
-            ns,
-        );
+        let mut encoder = self.encoder.borrow_mut();
+        encoder.command(command, |c, ns, data| self.write(c, ns, data));
     }
 
     /// Records a telemetry record, and, at [`VIEW_RATE_HZ`], the robot's and the reference's
     /// poses it holds.
     pub fn telemetry(&self, t: &ControllerTelemetry) {
-        let ns = tick_ns(t.tick, self.period_s);
-        self.write_protobuf(
-            self.channels.telemetry,
-            &wire::ControllerTelemetry::from(t),
-            ns,
-        );
-        if ns < self.next_view_ns.get() {
-            return;
-        }
-        let view_period_ns = (1e9 / VIEW_RATE_HZ) as u64;
-        self.next_view_ns
-            .set((ns / view_period_ns + 1) * view_period_ns);
-        let stamp = Some(timestamp(ns));
-        let in_world = |pose: [f64; 3]| PoseInFrame {
-            timestamp: stamp,
-            frame_id: WORLD_FRAME.to_owned(),
-            pose: Some(pose_3d(pose)),
-        };
-        self.write_encoded(self.channels.robot_pose, &in_world(t.measured_pose), ns);
-        self.write_encoded(
-            self.channels.reference_pose,
-            &in_world(t.reference_pose),
-            ns,
-        );
-        let frame = |child: &str, pose: [f64; 3]| {
-            let p = pose_3d(pose);
-            FrameTransform {
-                timestamp: stamp,
-                parent_frame_id: WORLD_FRAME.to_owned(),
-                child_frame_id: child.to_owned(),
-                translation: p.position,
-                rotation: p.orientation,
-            }
-        };
-        let transforms = FrameTransforms {
-            transforms: vec![
-                frame("robot", t.measured_pose),
-                frame("reference", t.reference_pose),
-            ],
-        };
-        self.write_encoded(self.channels.tf, &transforms, ns);
+        let mut encoder = self.encoder.borrow_mut();
+        encoder.telemetry(t, |c, ns, data| self.write(c, ns, data));
     }
 
-    /// Records an event on `/events` and as a log message on `/log`. Its log time is its tick's
-    /// plant time, never earlier than the previous event's (a source's view of the tick can lag
-    /// another's).
+    /// Records an event on `/events` and as a log message on `/log`.
     pub fn event(&self, event: &EventRecord) {
-        let ns = tick_ns(event.tick, self.period_s).max(self.last_event_ns.get());
-        self.last_event_ns.set(ns);
-        self.write_encoded(self.channels.events, event, ns);
-        let log = Log {
-            timestamp: Some(timestamp(ns)),
-            level: log_level(&event.detail) as i32,
-            message: serde_json::to_string(&event.detail).unwrap_or_default(),
-            name: event.source.clone(),
-            file: String::new(),
-            line: 0,
-        };
-        self.write_encoded(self.channels.log, &log, ns);
+        let mut encoder = self.encoder.borrow_mut();
+        encoder.event(event, |c, ns, data| self.write(c, ns, data));
     }
 
-    /// Records a histogram interval (log time: its start, never earlier than the previous one's).
+    /// Records a histogram interval.
     pub fn histogram(&self, interval: &HistogramInterval) {
-        let ns = ((interval.start_s * 1e9).round() as u64).max(self.last_histogram_ns.get());
-        self.last_histogram_ns.set(ns);
-        self.write_encoded(self.channels.histograms, interval, ns);
+        let mut encoder = self.encoder.borrow_mut();
+        encoder.histogram(interval, |c, ns, data| self.write(c, ns, data));
     }
 
     fn write_error(&self, source: mcap::McapError) -> RecordingError {

@@ -21,7 +21,9 @@ pub const EVENTS_FILE: &str = "events.jsonl";
 pub const SUMMARY_FILE: &str = "summary.json";
 
 /// Deadline misses of one loop by cause ([`MissCause`]).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema,
+)]
 pub struct MissCounts {
     /// The canary of the loop's CPU ran on time while the loop waited: the stack's doing.
     pub own: u64,
@@ -773,7 +775,7 @@ pub mod nan_as_null {
 
 /// A running stack's [`RunStatus`] with names and units: what `wmr-stack status --json` prints,
 /// what the live status line and the monitor's `/status` channel show.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct StatusReport {
     /// Plant time of the newest sample, s.
     pub plant_time_s: f64,

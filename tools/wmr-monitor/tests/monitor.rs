@@ -1,0 +1,354 @@
+//! The monitor against a real stack (issue 16): a WebSocket client receives the advertised
+//! channels (those of run.mcap), subscribes and decodes more than a second of poses and latency
+//! intervals; gets and sets the controller's parameters through the Foxglove protocol (a bad
+//! value refused with the reason, a good one applied and replayed bit for bit); a monitor killed
+//! with -9 or stopped for a second costs the stack nothing, and a new one reconnects.
+
+use std::collections::BTreeMap;
+use std::net::TcpStream;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use tungstenite::client::IntoClientRequest;
+use tungstenite::stream::MaybeTlsStream;
+use tungstenite::{Message, WebSocket};
+
+type Socket = WebSocket<MaybeTlsStream<TcpStream>>;
+
+fn sibling(binary: &str) -> std::path::PathBuf {
+    Path::new(env!("CARGO_BIN_EXE_wmr-monitor")).with_file_name(binary)
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn start_monitor(instance: &str, port: u16) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_wmr-monitor"))
+        .args([
+            "--instance",
+            instance,
+            "--listen",
+            &format!("127.0.0.1:{port}"),
+        ])
+        .args(["--rate", "50"])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+/// Connects to the monitor (it accepts once its server is up) with Foxglove's subprotocol.
+fn connect(port: u16, monitor: &mut Child) -> Socket {
+    let start = Instant::now();
+    loop {
+        let mut request = format!("ws://127.0.0.1:{port}")
+            .into_client_request()
+            .unwrap();
+        request
+            .headers_mut()
+            .insert("Sec-WebSocket-Protocol", "foxglove.sdk.v1".parse().unwrap());
+        if let Ok((socket, _)) = tungstenite::connect(request) {
+            if let MaybeTlsStream::Plain(stream) = socket.get_ref() {
+                stream
+                    .set_read_timeout(Some(Duration::from_secs(5)))
+                    .unwrap();
+            }
+            return socket;
+        }
+        assert!(monitor.try_wait().unwrap().is_none(), "the monitor exited");
+        assert!(
+            start.elapsed() < Duration::from_secs(20),
+            "no WebSocket server"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// The next JSON message with `"op" == op` (binary messages before it are skipped).
+fn next_op(socket: &mut Socket, op: &str) -> serde_json::Value {
+    let start = Instant::now();
+    loop {
+        assert!(start.elapsed() < Duration::from_secs(10), "no {op}");
+        if let Message::Text(text) = socket.read().unwrap() {
+            let value: serde_json::Value = serde_json::from_str(&text).unwrap();
+            if value["op"] == op {
+                return value;
+            }
+        }
+    }
+}
+
+/// The `parameterValues` answering the request `id`.
+fn values_for(socket: &mut Socket, id: &str) -> serde_json::Value {
+    loop {
+        let values = next_op(socket, "parameterValues");
+        if values["id"] == id {
+            return values;
+        }
+    }
+}
+
+/// The advertised channels: topic -> (id, schema name, encoding).
+fn channels(socket: &mut Socket) -> BTreeMap<String, (u64, String, String)> {
+    let mut out = BTreeMap::new();
+    // The server advertises what exists on connection (possibly in several messages).
+    let start = Instant::now();
+    while out.len() < 10 && start.elapsed() < Duration::from_secs(10) {
+        let advertise = next_op(socket, "advertise");
+        for c in advertise["channels"].as_array().unwrap() {
+            out.insert(
+                c["topic"].as_str().unwrap().to_owned(),
+                (
+                    c["id"].as_u64().unwrap(),
+                    c["schemaName"].as_str().unwrap_or_default().to_owned(),
+                    c["encoding"].as_str().unwrap().to_owned(),
+                ),
+            );
+        }
+    }
+    out
+}
+
+fn send(socket: &mut Socket, value: serde_json::Value) {
+    socket
+        .send(Message::Text(value.to_string().into()))
+        .unwrap();
+}
+
+/// A parameter's value in a `parameterValues` message.
+fn parameter(values: &serde_json::Value, name: &str) -> serde_json::Value {
+    values["parameters"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["name"] == name)
+        .map(|p| p["value"].clone())
+        .unwrap_or(serde_json::Value::Null)
+}
+
+fn stop_for(pid: u32, how_long: Duration) {
+    // SAFETY: signalling the monitor this test started.
+    unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
+    std::thread::sleep(how_long);
+    // SAFETY: as above.
+    unsafe { libc::kill(pid as i32, libc::SIGCONT) };
+}
+
+#[test]
+fn a_websocket_client_watches_and_tunes_a_running_stack_through_the_monitor() {
+    use foxglove::Decode;
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let instance = format!("t{}-monitor", std::process::id());
+    let mut stack = Command::new(sibling("wmr-stack"))
+        .args(["run", "--instance", &instance, "--duration", "12", "--out"])
+        .arg(&run_dir)
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let port = free_port();
+    let mut monitor = start_monitor(&instance, port);
+    let mut socket = connect(port, &mut monitor);
+    let info = next_op(&mut socket, "serverInfo");
+    assert!(
+        info["capabilities"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|c| c == "parameters"),
+        "{info}"
+    );
+    let advertised = channels(&mut socket);
+    for (topic, schema) in [
+        ("/robot/pose", "foxglove.PoseInFrame"),
+        ("/reference/pose", "foxglove.PoseInFrame"),
+        ("/tf", "foxglove.FrameTransforms"),
+        ("/telemetry", "wmr_rt.ControllerTelemetry"),
+        ("/sensor", "wmr_rt.SensorSample"),
+        ("/log", "foxglove.Log"),
+    ] {
+        assert_eq!(advertised[topic].1, schema, "{topic}: {advertised:?}");
+    }
+    for topic in ["/events", "/histograms", "/status", "/command"] {
+        assert!(advertised.contains_key(topic), "{topic}: {advertised:?}");
+    }
+    let id = |topic: &str| advertised[topic].0;
+    send(
+        &mut socket,
+        serde_json::json!({"op": "subscribe", "subscriptions": [
+            {"id": 1, "channelId": id("/robot/pose")},
+            {"id": 2, "channelId": id("/histograms")},
+            {"id": 3, "channelId": id("/status")},
+        ]}),
+    );
+    // More than a second of poses (by their plant time), latency intervals and a status.
+    let (mut poses, mut first_ns, mut last_ns) = (0, None, 0u64);
+    let (mut intervals, mut statuses) = (Vec::new(), 0);
+    let start = Instant::now();
+    while !(last_ns.saturating_sub(first_ns.unwrap_or(u64::MAX)) > 1_000_000_000
+        && !intervals.is_empty()
+        && statuses > 0)
+    {
+        assert!(start.elapsed() < Duration::from_secs(15), "not enough data");
+        let Message::Binary(data) = socket.read().unwrap() else {
+            continue;
+        };
+        assert_eq!(data[0], 1, "message data");
+        let subscription = u32::from_le_bytes(data[1..5].try_into().unwrap());
+        let log_time = u64::from_le_bytes(data[5..13].try_into().unwrap());
+        let payload = &data[13..];
+        match subscription {
+            1 => {
+                let pose = foxglove::messages::PoseInFrame::decode(payload).unwrap();
+                assert_eq!(pose.frame_id, "world");
+                assert!(pose.pose.unwrap().position.unwrap().x.is_finite());
+                poses += 1;
+                first_ns.get_or_insert(log_time);
+                last_ns = log_time;
+            }
+            2 => {
+                let interval: serde_json::Value = serde_json::from_slice(payload).unwrap();
+                assert!(interval["p99_ns"].as_u64().is_some(), "{interval}");
+                intervals.push(interval["name"].as_str().unwrap().to_owned());
+            }
+            3 => {
+                let status: serde_json::Value = serde_json::from_slice(payload).unwrap();
+                assert!(status["lost"]["sensor"].is_u64(), "{status}");
+                statuses += 1;
+            }
+            other => panic!("subscription {other}"),
+        }
+    }
+    // Decimated to about 50 Hz: about 50 poses a second, not 1000.
+    let seconds = (last_ns - first_ns.unwrap()) as f64 * 1e-9;
+    assert!(
+        (poses as f64) < 80.0 * (seconds + 0.1),
+        "{poses} poses in {seconds} s"
+    );
+    send(
+        &mut socket,
+        serde_json::json!({"op": "unsubscribe", "subscriptionIds": [1, 2, 3]}),
+    );
+
+    // The controller's parameters as Foxglove parameters.
+    send(
+        &mut socket,
+        serde_json::json!({"op": "getParameters", "parameterNames": [], "id": "all"}),
+    );
+    let all = values_for(&mut socket, "all");
+    assert_eq!(parameter(&all, "k_x"), serde_json::json!(1.0), "{all}");
+    assert_eq!(parameter(&all, "law"), serde_json::json!("asmc"), "{all}");
+    assert_eq!(
+        parameter(&all, "c"),
+        serde_json::json!([50.0, 50.0]),
+        "{all}"
+    );
+    // Refused, each saying why, nothing applied.
+    for (value, says) in [
+        (
+            serde_json::json!(-1.0),
+            "controller.k_x = -1 is not allowed",
+        ),
+        (serde_json::json!("fast"), "k_x = \"fast\""),
+        (serde_json::json!(true), "k_x = true"),
+    ] {
+        send(
+            &mut socket,
+            serde_json::json!({"op": "setParameters", "id": says,
+                "parameters": [{"name": "k_x", "value": value}]}),
+        );
+        let status = next_op(&mut socket, "status");
+        let message = status["message"].as_str().unwrap();
+        assert!(
+            message.contains("refused") && message.contains(says),
+            "{status}"
+        );
+        let values = values_for(&mut socket, says);
+        assert_eq!(
+            parameter(&values, "k_x"),
+            serde_json::json!(1.0),
+            "{values}"
+        );
+    }
+    send(
+        &mut socket,
+        serde_json::json!({"op": "setParameters", "id": "bad",
+            "parameters": [{"name": "speed", "value": 3.0}]}),
+    );
+    let status = next_op(&mut socket, "status");
+    assert!(
+        status["message"]
+            .as_str()
+            .unwrap()
+            .contains("unknown key `speed`"),
+        "{status}"
+    );
+    // Applied: the answer names the tick.
+    send(
+        &mut socket,
+        serde_json::json!({"op": "setParameters", "id": "good",
+            "parameters": [{"name": "k_x", "value": 1.25}]}),
+    );
+    let status = next_op(&mut socket, "status");
+    assert!(
+        status["message"]
+            .as_str()
+            .unwrap()
+            .contains("applied from tick"),
+        "{status}"
+    );
+    let values = values_for(&mut socket, "good");
+    assert_eq!(
+        parameter(&values, "k_x"),
+        serde_json::json!(1.25),
+        "{values}"
+    );
+    drop(socket);
+
+    // The monitor stopped for a second, then killed with -9: the stack does not notice; a new
+    // monitor serves again.
+    stop_for(monitor.id(), Duration::from_secs(1));
+    monitor.kill().unwrap();
+    monitor.wait().unwrap();
+    let port = free_port();
+    let mut monitor = start_monitor(&instance, port);
+    let mut socket = connect(port, &mut monitor);
+    assert!(channels(&mut socket).contains_key("/robot/pose"));
+    drop(socket);
+    assert!(stack.wait().unwrap().success());
+    let _ = monitor.wait();
+
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary["tracking"], "tracked", "{summary}");
+    for topic in ["sensor", "command", "telemetry", "events"] {
+        assert_eq!(summary["samples"][topic]["lost"], 0, "{topic}: {summary}");
+    }
+    let events = std::fs::read_to_string(run_dir.join("events.jsonl")).unwrap();
+    assert!(
+        !events.contains("ProcessRestarted") && !events.contains("ProcessStalled"),
+        "{events}"
+    );
+    assert_eq!(
+        events.matches("\"ParameterChanged\"").count(),
+        1,
+        "{events}"
+    );
+    // The run, with its change made through the WebSocket, replays bit for bit.
+    let replay = Command::new(sibling("wmr-replay"))
+        .arg(&run_dir)
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&replay.stdout);
+    assert!(
+        replay.status.success() && said.contains("1 parameter change(s)"),
+        "{said}{}",
+        String::from_utf8_lossy(&replay.stderr)
+    );
+}

@@ -16,7 +16,7 @@ PREFIX=${PREFIX:-/usr/local}
 UNIT_DIR=${UNIT_DIR:-/etc/systemd/system}
 CONFIG_DIR=${CONFIG_DIR:-/etc/wmr-rt}
 BUILD_DIR=${BUILD_DIR:-target/release}
-BINARIES=(wmr-stack wmr-plant wmr-controller wmr-logger wmr-fault wmr-bench wmr-report wmr-sim wmr-replay)
+BINARIES=(wmr-stack wmr-plant wmr-controller wmr-logger wmr-fault wmr-bench wmr-report wmr-sim wmr-replay wmr-monitor)
 
 if [ "$(id -u)" -ne 0 ]; then
   echo "install.sh: run as root (sudo tools/install.sh)" >&2
@@ -45,8 +45,10 @@ fi
 "$PREFIX/bin/wmr-stack" check --config "$CONFIG_DIR/default.toml"
 
 install -d "$UNIT_DIR"
-sed "s|/usr/local/|$PREFIX/|g" config/systemd/wmr-stack@.service >"$UNIT_DIR/wmr-stack@.service"
-chmod 0644 "$UNIT_DIR/wmr-stack@.service"
+for unit in wmr-stack@.service wmr-monitor@.service; do
+  sed "s|/usr/local/|$PREFIX/|g" "config/systemd/$unit" >"$UNIT_DIR/$unit"
+  chmod 0644 "$UNIT_DIR/$unit"
+done
 
 install -d "$PREFIX/share/doc/wmr-rt"
 install -m 0644 README.md ARCHITECTURE.md "$PREFIX/share/doc/wmr-rt/"

@@ -16,6 +16,13 @@ use tungstenite::{Message, WebSocket};
 
 type Socket = WebSocket<MaybeTlsStream<TcpStream>>;
 
+/// One stack at a time: the first test asserts that nothing was lost.
+fn one_stack() -> std::sync::MutexGuard<'static, ()> {
+    static ONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    ONE.lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 fn sibling(binary: &str) -> std::path::PathBuf {
     Path::new(env!("CARGO_BIN_EXE_wmr-monitor")).with_file_name(binary)
 }
@@ -60,7 +67,7 @@ fn connect(port: u16, monitor: &mut Child) -> Socket {
             }
             return socket;
         }
-        assert!(monitor.try_wait().unwrap().is_none(), "the monitor exited");
+        assert!(monitor.try_wait().unwrap().is_none(), "it exited");
         assert!(
             start.elapsed() < Duration::from_secs(20),
             "no WebSocket server"
@@ -142,6 +149,7 @@ fn stop_for(pid: u32, how_long: Duration) {
 #[test]
 fn a_websocket_client_watches_and_tunes_a_running_stack_through_the_monitor() {
     use foxglove::Decode;
+    let _one = one_stack();
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
     let instance = format!("t{}-monitor", std::process::id());
@@ -351,4 +359,26 @@ fn a_websocket_client_watches_and_tunes_a_running_stack_through_the_monitor() {
         "{said}{}",
         String::from_utf8_lossy(&replay.stderr)
     );
+}
+
+#[test]
+fn wmr_stack_run_with_monitor_serves_the_run_and_stops_it_at_the_end() {
+    let _one = one_stack();
+    let dir = tempfile::tempdir().unwrap();
+    let instance = format!("t{}-with-monitor", std::process::id());
+    let port = free_port();
+    let mut stack = Command::new(sibling("wmr-stack"))
+        .args(["run", "--instance", &instance, "--duration", "3", "--out"])
+        .arg(dir.path().join("run"))
+        .arg("--monitor")
+        .arg(format!("127.0.0.1:{port}"))
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut socket = connect(port, &mut stack);
+    assert!(channels(&mut socket).contains_key("/telemetry"));
+    drop(socket);
+    assert!(stack.wait().unwrap().success());
+    // The monitor went with the run: nothing listens any more.
+    assert!(std::net::TcpStream::connect(("127.0.0.1", port)).is_err());
 }

@@ -66,6 +66,10 @@ struct RunArgs {
     /// Write into `--out`/`--run-dir` even when it is not empty (its files are replaced).
     #[arg(long)]
     force: bool,
+    /// Also start `wmr-monitor` (Foxglove WebSocket) on ADDR (default 127.0.0.1:8765) for the
+    /// run: not real-time, never restarted, its death costs the stack nothing.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
+    monitor: Option<String>,
 }
 
 /// Arguments of `check`.
@@ -216,7 +220,18 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
     // were deleted under it leaves the rest: clean them first.
     setup.instance.remove_stale_files(&instance_lock)?;
     let child = child_args(args, &setup);
-    let outcome = supervisor::supervise(&setup, &shutdown, &child)?;
+    let mut monitor = run_args
+        .monitor
+        .as_deref()
+        .map(|listen| start_monitor(&setup, listen))
+        .transpose()?;
+    let outcome = supervisor::supervise(&setup, &shutdown, &child);
+    if let Some(monitor) = &mut monitor {
+        // It would stop by itself once the instance is gone; the run is over now.
+        let _ = monitor.kill();
+        let _ = monitor.wait();
+    }
+    let outcome = outcome?;
     setup.instance.remove_dead_nodes()?;
     setup.instance.remove_segment_if_unused()?;
     let summary = print_summary(&setup.run_dir)?;
@@ -245,6 +260,21 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// Starts `wmr-monitor` for the instance of `setup` on `listen` (it waits for the topics).
+fn start_monitor(
+    setup: &wmr_runtime::ProcessSetup,
+    listen: &str,
+) -> anyhow::Result<std::process::Child> {
+    let exe = std::env::current_exe().context("finding wmr-stack's own path")?;
+    let monitor = exe.with_file_name("wmr-monitor");
+    let child = std::process::Command::new(&monitor)
+        .args(["--instance", setup.instance.name(), "--listen", listen])
+        .spawn()
+        .with_context(|| format!("starting {}", monitor.display()))?;
+    println!("wmr-stack: Foxglove monitor on ws://{listen}");
+    Ok(child)
 }
 
 /// The run directory to write: `dir` if it is empty or new; a non-empty one given with `--out`

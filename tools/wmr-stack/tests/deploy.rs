@@ -54,15 +54,30 @@ fn the_unit_template_is_valid_and_matches_the_stack() {
         eprintln!("SKIPPED the systemd-analyze part: systemd-analyze is not installed");
         return;
     }
-    // systemd checks the unit with the binaries of this build in place of /usr/local/bin.
+    // systemd checks the units (the stack's and the monitor's beside it) with the binaries of
+    // this build in place of /usr/local/bin.
     let dir = tempfile::tempdir().unwrap();
     let bin = Path::new(env!("CARGO_BIN_EXE_wmr-stack")).parent().unwrap();
-    let text = unit.replace("/usr/local/bin/", &format!("{}/", bin.display()));
-    let path = dir.path().join("wmr-stack@default.service");
-    std::fs::write(&path, text).unwrap();
+    let monitor =
+        std::fs::read_to_string(repo().join("config/systemd/wmr-monitor@.service")).unwrap();
+    assert!(monitor.contains("ExecStart=/usr/local/bin/wmr-monitor --instance %i"));
+    assert!(monitor.contains("Environment=WMR_IPC_DIR=%t/wmr-rt/%i"));
+    let mut paths = Vec::new();
+    for (name, text) in [
+        ("wmr-stack@default.service", &unit),
+        ("wmr-monitor@default.service", &monitor),
+    ] {
+        let path = dir.path().join(name);
+        std::fs::write(
+            &path,
+            text.replace("/usr/local/bin/", &format!("{}/", bin.display())),
+        )
+        .unwrap();
+        paths.push(path);
+    }
     let out = Command::new("systemd-analyze")
         .arg("verify")
-        .arg(&path)
+        .args(&paths)
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);

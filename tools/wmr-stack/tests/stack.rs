@@ -1101,3 +1101,50 @@ fn set_changes_the_running_controller_from_the_answered_tick_and_replays_bit_for
     assert!(seen_switch, "no record of tick {tick}");
     assert_replays_bit_for_bit(&run_dir);
 }
+
+/// The fallback law on the real stack: the paper's law on a model whose back-EMF constant is 3%
+/// high diverges; with `fallback_law` the controller switches by itself at the voltage bound,
+/// records `FallbackEngaged`, keeps the fallback law, and the run replays bit for bit.
+#[test]
+fn the_controller_falls_back_by_itself_records_it_and_replays() {
+    let _one = one_stack();
+    let dir = tempfile::tempdir().unwrap();
+    let name = instance("fallback");
+    let mut scenario = Scenario::builtin("paper").unwrap();
+    let mut model = scenario.robot;
+    model.k_e_v_s_rad *= 1.03;
+    scenario.controller_model = Some(model);
+    scenario.controller.fallback_law = Some(wmr_controller::DynamicLaw::AsmcRobust);
+    scenario.controller.fallback_max_abs_voltage_v = Some(40.0);
+    let config = dir.path().join("fallback.toml");
+    std::fs::write(&config, scenario.to_toml_string().unwrap()).unwrap();
+    let run_dir = dir.path().join("run");
+    run_ok(&[
+        "--config",
+        config.to_str().unwrap(),
+        "--mode",
+        "lockstep",
+        "--duration",
+        "3",
+        "--instance",
+        &name,
+        "--out",
+        run_dir.to_str().unwrap(),
+    ]);
+    let events = std::fs::read_to_string(run_dir.join("events.jsonl")).unwrap();
+    let engaged: Vec<serde_json::Value> = events
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|e| e["kind"] == "FallbackEngaged")
+        .collect();
+    assert_eq!(engaged.len(), 1, "{events}");
+    let e = &engaged[0];
+    assert_eq!(
+        (&e["source"], &e["from"], &e["bound"]),
+        (&"controller".into(), &"asmc".into(), &"voltage".into()),
+        "{e}"
+    );
+    assert!(e["value"].as_f64().unwrap() > 40.0, "{e}");
+    assert_eq!(summary(&run_dir)["tracking"], "tracked");
+    assert_replays_bit_for_bit(&run_dir);
+}

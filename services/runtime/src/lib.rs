@@ -10,6 +10,7 @@ pub mod canary;
 pub use wmr_rundir::{histogram, hlog, load, logging, machine};
 pub mod clock;
 pub mod header_check;
+pub mod helper_thread;
 pub mod ipc;
 pub mod loop_kit;
 pub mod ownership;

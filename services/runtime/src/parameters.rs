@@ -149,22 +149,8 @@ impl ParameterInbox {
     }
 }
 
-/// The thread serving the parameter service; [`ParameterThread::finish`] stops it.
-pub struct ParameterThread {
-    stop: Arc<AtomicBool>,
-    handle: std::thread::JoinHandle<anyhow::Result<()>>,
-}
-
-impl ParameterThread {
-    /// Stops the thread.
-    pub fn finish(self) -> anyhow::Result<()> {
-        self.stop.store(true, Ordering::Relaxed);
-        match self.handle.join() {
-            Ok(result) => result,
-            Err(_) => anyhow::bail!("the parameter thread panicked"),
-        }
-    }
-}
+/// The thread serving the parameter service; its `finish` stops it.
+pub type ParameterThread = crate::helper_thread::HelperThread;
 
 /// Starts the parameter service of the controller that starts with `initial` (its scenario's
 /// parameters, or those a warm restart restored); returns the loop's inbox. The thread owns its
@@ -178,25 +164,12 @@ pub fn spawn(
         answers: Arc::new(ArrayQueue::new(1)),
         changed_by_loop: Arc::new(ArrayQueue::new(4)),
     };
-    let stop = Arc::new(AtomicBool::new(false));
     let thread_inbox = inbox.clone();
-    let thread_stop = Arc::clone(&stop);
     let setup = setup.clone();
-    let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel(1);
-    let handle = std::thread::Builder::new()
-        .name("wmr-parameters".into())
-        .spawn(move || {
-            crate::rt::leave_realtime();
-            let result = serve(&setup, initial, &thread_inbox, &thread_stop, &ready_tx);
-            if let Err(e) = &result {
-                tracing::error!("the parameter service stopped: {e:#}");
-            }
-            result
-        })
-        .context("starting the parameter thread")?;
-    // As the stats thread: the loop starts once the thread's allocations are done.
-    let _ = ready_rx.recv_timeout(Duration::from_secs(10));
-    Ok((inbox, ParameterThread { stop, handle }))
+    let thread = ParameterThread::spawn("parameters", move |stop, ready| {
+        serve(&setup, initial, &thread_inbox, stop, ready)
+    })?;
+    Ok((inbox, thread))
 }
 
 /// The thread: answers requests until `stop`.
@@ -205,7 +178,7 @@ fn serve(
     initial: ControllerParameters,
     inbox: &ParameterInbox,
     stop: &AtomicBool,
-    ready: &std::sync::mpsc::SyncSender<()>,
+    ready: crate::helper_thread::Ready,
 ) -> anyhow::Result<()> {
     let node = setup.instance.node("controller-parameters")?;
     let service = open_service(&node, &setup.instance)?;
@@ -220,7 +193,7 @@ fn serve(
         current: initial,
         last_tick: 0,
     };
-    let _ = ready.send(());
+    ready.signal();
     let mut seq = 0u64;
     while !stop.load(Ordering::Relaxed) {
         while let Some(parameters) = inbox.changed_by_loop.pop() {

@@ -8,7 +8,6 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
-use anyhow::Context;
 use crossbeam_queue::ArrayQueue;
 use hdrhistogram::serialization::{Serializer, V2DeflateSerializer};
 use wmr_shared_types::{HISTOGRAM_NAMES, HISTOGRAM_SNAPSHOT_BYTES, HistogramSnapshot, ProcessId};
@@ -63,22 +62,8 @@ impl StatsRecorder {
     }
 }
 
-/// The stats thread; [`StatsThread::finish`] flushes the last interval and joins it.
-pub struct StatsThread {
-    stop: Arc<AtomicBool>,
-    handle: std::thread::JoinHandle<anyhow::Result<()>>,
-}
-
-impl StatsThread {
-    /// Publishes the last (partial) interval and stops the thread.
-    pub fn finish(self) -> anyhow::Result<()> {
-        self.stop.store(true, Ordering::Relaxed);
-        match self.handle.join() {
-            Ok(result) => result,
-            Err(_) => anyhow::bail!("the stats thread panicked"),
-        }
-    }
-}
+/// The stats thread; its `finish` publishes the last (partial) interval and joins it.
+pub type StatsThread = crate::helper_thread::HelperThread;
 
 /// Starts the stats thread of `process`; it owns its own iceoryx2 node (ports are not `Send`).
 pub fn spawn(
@@ -87,24 +72,15 @@ pub fn spawn(
 ) -> anyhow::Result<(StatsRecorder, StatsThread)> {
     let queue = Arc::new(ArrayQueue::new(QUEUE_CAPACITY));
     let dropped = Arc::new(AtomicU64::new(0));
-    let stop = Arc::new(AtomicBool::new(false));
     let recorder = StatsRecorder {
         queue: Arc::clone(&queue),
         dropped: Arc::clone(&dropped),
     };
     let setup = setup.clone();
-    let thread_stop = Arc::clone(&stop);
-    let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel(1);
-    let handle = std::thread::Builder::new()
-        .name("wmr-stats".into())
-        .spawn(move || stats_thread(&setup, process, &queue, &dropped, &thread_stop, &ready_tx))
-        .context("starting the stats thread")?;
-    // The loop starts only once the thread has made its node, its publisher and its histograms:
-    // their allocations (locked by mlockall, under the process's memory-map lock) would
-    // otherwise stall the loop's first iterations (the canaries showed the plant's first tick
-    // about 10 ms late, every run). A thread that failed says so at `finish`.
-    let _ = ready_rx.recv_timeout(Duration::from_secs(10));
-    Ok((recorder, StatsThread { stop, handle }))
+    let thread = StatsThread::spawn("stats", move |stop, ready| {
+        stats_thread(&setup, process, &queue, &dropped, stop, ready)
+    })?;
+    Ok((recorder, thread))
 }
 
 fn stats_thread(
@@ -113,10 +89,8 @@ fn stats_thread(
     queue: &ArrayQueue<Value>,
     dropped: &AtomicU64,
     stop: &AtomicBool,
-    ready: &std::sync::mpsc::SyncSender<()>,
+    ready: crate::helper_thread::Ready,
 ) -> anyhow::Result<()> {
-    // Started by a loop after its real-time set-up: not at the loop's priority, nor on its CPU.
-    crate::rt::leave_realtime();
     let name = match process {
         ProcessId::Plant => "plant-stats",
         ProcessId::Controller => "controller-stats",
@@ -136,7 +110,7 @@ fn stats_thread(
     let mut interval: Option<u64> = None;
     let mut serializer = V2DeflateSerializer::new();
     let mut buffer = Vec::with_capacity(HISTOGRAM_SNAPSHOT_BYTES);
-    let _ = ready.send(());
+    ready.signal();
     let mut publish = |histograms: &mut Vec<LatencyHistogram>, index: u64| {
         for (h, histogram) in histograms.iter_mut().enumerate() {
             if histogram.interval().is_empty() {

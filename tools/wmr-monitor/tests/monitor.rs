@@ -303,13 +303,14 @@ fn a_websocket_client_watches_and_tunes_a_running_stack_through_the_monitor() {
             "parameters": [{"name": "k_x", "value": 1.25}]}),
     );
     let status = next_op(&mut socket, "status");
-    assert!(
-        status["message"]
-            .as_str()
-            .unwrap()
-            .contains("applied from tick"),
-        "{status}"
-    );
+    let applied_tick: u64 = status["message"]
+        .as_str()
+        .unwrap()
+        .split("applied from tick ")
+        .nth(1)
+        .and_then(|rest| rest.split_whitespace().next())
+        .and_then(|tick| tick.parse().ok())
+        .unwrap_or_else(|| panic!("no tick in {status}"));
     let values = values_for(&mut socket, "good");
     assert_eq!(
         parameter(&values, "k_x"),
@@ -348,6 +349,16 @@ fn a_websocket_client_watches_and_tunes_a_running_stack_through_the_monitor() {
         1,
         "{events}"
     );
+    // The telemetry: k_x 1 before the answered tick, 1.25 from it on.
+    let telemetry = wmr_rundir::mcap_log::McapRun::read(&run_dir.join("run.mcap"))
+        .unwrap()
+        .telemetry()
+        .unwrap();
+    for (_, t) in &telemetry {
+        let expected = if t.tick < applied_tick { 1.0 } else { 1.25 };
+        assert_eq!(t.state.parameters.values[1], expected, "tick {}", t.tick);
+    }
+    assert!(telemetry.iter().any(|(_, t)| t.tick == applied_tick));
     // The run, with its change made through the WebSocket, replays bit for bit.
     let replay = Command::new(sibling("wmr-replay"))
         .arg(&run_dir)

@@ -980,7 +980,8 @@ pub struct ParameterResponse {
     pub status: u32,
     /// Bytes of `text` used.
     pub len: u32,
-    /// The first tick computed with the change (`APPLIED`); the controller's last tick otherwise.
+    /// The first tick computed with the change (`APPLIED`); otherwise the tick of the last change
+    /// this controller applied (0: none yet).
     pub tick: u64,
     /// The parameters in effect after the request.
     pub parameters: ControllerParameters,

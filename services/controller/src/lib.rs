@@ -531,8 +531,12 @@ impl TrackingController {
         parameters: &ControllerParameters,
     ) -> Result<(), ParameterError> {
         let config = parameters::apply(&self.config, &parameters.values)?;
+        // The new configuration (its switch_blend_s included) with the old law, then the switch.
+        self.use_config(ControllerConfig {
+            law: self.config.law,
+            ..config
+        });
         self.switch_law_to(config.law);
-        self.use_config(config);
         self.generation = parameters.generation;
         Ok(())
     }

@@ -116,6 +116,33 @@ pub fn of_config(config: &ControllerConfig, generation: u64) -> ControllerParame
     }
 }
 
+/// The mask of the values that differ between `a` and `b`, bit for bit (bit `i`: `KEYS[i]`).
+pub fn differing(a: &[f64; PARAMETER_COUNT], b: &[f64; PARAMETER_COUNT]) -> u32 {
+    (0..PARAMETER_COUNT)
+        .filter(|&i| a[i].to_bits() != b[i].to_bits())
+        .fold(0, |mask, i| mask | (1 << i))
+}
+
+/// `current` with `values` where `mask` has the value's bit, as `generation`: a change applied
+/// to what a controller runs with (the loop, a replay). Allocation-free.
+pub fn merged(
+    current: &ControllerParameters,
+    values: &[f64; PARAMETER_COUNT],
+    mask: u32,
+    generation: u64,
+) -> ControllerParameters {
+    let mut merged = ControllerParameters {
+        generation,
+        values: current.values,
+    };
+    for (i, value) in values.iter().enumerate() {
+        if mask & (1 << i) != 0 {
+            merged.values[i] = *value;
+        }
+    }
+    merged
+}
+
 /// `config` with the run-time parameters `values` (its other keys kept), validated as a
 /// configuration file is ([`ControllerConfig::validate`]); the error names the key, the value
 /// and the range. Allocation-free.

@@ -117,15 +117,7 @@ impl ParameterInbox {
             return false;
         };
         let old = controller.parameters();
-        let mut requested = ControllerParameters {
-            generation: change.generation,
-            values: old.values,
-        };
-        for (i, value) in change.values.iter().enumerate() {
-            if change.mask & (1 << i) != 0 {
-                requested.values[i] = *value;
-            }
-        }
+        let requested = parameters::merged(&old, &change.values, change.mask, change.generation);
         let refused = controller.set_parameters(&requested).err();
         // The thread waits for exactly this answer; its slot is free.
         let _ = self.answers.push(ChangeAnswer {
@@ -272,9 +264,7 @@ impl ServiceState {
         events: &mut EventSink,
     ) -> (u32, u64, String) {
         let wanted = parameters::of_config(changed, self.current.generation + 1);
-        let mask = (0..PARAMETER_COUNT)
-            .filter(|&i| wanted.values[i].to_bits() != self.current.values[i].to_bits())
-            .fold(0u32, |mask, i| mask | (1 << i));
+        let mask = parameters::differing(&wanted.values, &self.current.values);
         if mask == 0 {
             return (
                 parameter_status::APPLIED,
@@ -324,11 +314,9 @@ impl ServiceState {
             );
         }
         let mut lines = Vec::new();
-        for i in 0..PARAMETER_COUNT {
+        let changed = parameters::differing(&answer.old.values, &answer.new.values);
+        for i in (0..PARAMETER_COUNT).filter(|i| changed & (1 << i) != 0) {
             let (old, new) = (answer.old.values[i], answer.new.values[i]);
-            if old.to_bits() == new.to_bits() {
-                continue;
-            }
             events.emit(
                 EventKind::ParameterChanged,
                 answer.tick,
@@ -355,6 +343,38 @@ impl ServiceState {
         );
         (parameter_status::APPLIED, answer.tick, text)
     }
+}
+
+/// The run-time parameters in effect on a running instance's controller, one `key = value` line
+/// each (`keys`, space-separated: only those; empty: all); an error says why not.
+pub fn get(instance: &Instance, keys: &str, timeout: Duration) -> anyhow::Result<String> {
+    let response = ask(instance, parameter_request::GET, keys, timeout)?;
+    anyhow::ensure!(
+        response.status == parameter_status::CURRENT,
+        "the controller of instance {}: {}",
+        instance.name(),
+        response.text()
+    );
+    Ok(response.text())
+}
+
+/// Changes run-time parameters of a running instance's controller (`KEY=VALUE` assignments,
+/// all or none): the controller's account of the change (`applied from tick N ...`), or an error
+/// carrying its refusal.
+pub fn set<S: AsRef<str>>(
+    instance: &Instance,
+    assignments: &[S],
+    timeout: Duration,
+) -> anyhow::Result<String> {
+    let lines: Vec<&str> = assignments.iter().map(AsRef::as_ref).collect();
+    let response = ask(instance, parameter_request::SET, &lines.join("\n"), timeout)?;
+    anyhow::ensure!(
+        response.status == parameter_status::APPLIED,
+        "the controller of instance {} refused the change: {}",
+        instance.name(),
+        response.text()
+    );
+    Ok(response.text())
 }
 
 /// Asks the controller of a running instance (tool side): `kind` is a [`parameter_request`]

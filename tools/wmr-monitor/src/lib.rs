@@ -28,7 +28,7 @@ use wmr_rundir::records::{EventRecord, StatusReport};
 use wmr_runtime::{Instance, Shutdown, Topic, open_running_topic};
 use wmr_shared_types::{
     ActuatorCommand, ControllerTelemetry, Event, HISTOGRAM_NAMES, HistogramSnapshot, RunStatus,
-    SensorSample, parameter_request, parameter_status,
+    SensorSample,
 };
 
 /// The monitor's own channel beside the run's: the logger's status, about once a second.
@@ -129,7 +129,7 @@ pub fn run(options: &MonitorOptions) -> anyhow::Result<()> {
             .context("channel /status")?
     };
     let server_handle = Arc::new(OnceLock::new());
-    let parameters = Arc::new(ControllerParameters {
+    let parameters = Arc::new(FoxgloveParameters {
         instance: instance.clone(),
         server: Arc::clone(&server_handle),
     });
@@ -283,7 +283,7 @@ impl Relay {
 /// The controller's run-time parameters as the server's Foxglove parameters: each get and set
 /// goes through the controller's parameter service (on a thread of its own: it waits for the
 /// controller's answer).
-struct ControllerParameters {
+struct FoxgloveParameters {
     instance: Instance,
     server: Arc<OnceLock<WebSocketServerHandle>>,
 }
@@ -291,21 +291,11 @@ struct ControllerParameters {
 /// How long a Foxglove parameter request waits for the parameter service.
 const PARAMETER_TIMEOUT: Duration = Duration::from_secs(2);
 
-impl ControllerParameters {
+impl FoxgloveParameters {
     /// The parameters in effect (`names`: all when empty), as Foxglove parameters.
     fn current(instance: &Instance, names: &[String]) -> anyhow::Result<Vec<Parameter>> {
-        let response = wmr_runtime::parameters::ask(
-            instance,
-            parameter_request::GET,
-            &names.join(" "),
-            PARAMETER_TIMEOUT,
-        )?;
-        anyhow::ensure!(
-            response.status == parameter_status::CURRENT,
-            "{}",
-            response.text()
-        );
-        Ok(parse_listing(&response.text()))
+        let listing = wmr_runtime::parameters::get(instance, &names.join(" "), PARAMETER_TIMEOUT)?;
+        Ok(parse_listing(&listing))
     }
 
     fn status(&self, status: Status) {
@@ -315,7 +305,7 @@ impl ControllerParameters {
     }
 }
 
-impl ParameterHandler for ControllerParameters {
+impl ParameterHandler for FoxgloveParameters {
     fn get(
         &self,
         _client: foxglove::websocket::AnyClient,
@@ -352,21 +342,10 @@ impl ParameterHandler for ControllerParameters {
         };
         std::thread::spawn(move || {
             let outcome = assignments.map_err(anyhow::Error::msg).and_then(|lines| {
-                wmr_runtime::parameters::ask(
-                    &instance,
-                    parameter_request::SET,
-                    &lines.join("\n"),
-                    PARAMETER_TIMEOUT,
-                )
+                wmr_runtime::parameters::set(&instance, &lines, PARAMETER_TIMEOUT)
             });
             match outcome {
-                Ok(response) if response.status == parameter_status::APPLIED => {
-                    this.status(Status::info(response.text()));
-                }
-                Ok(response) => this.status(Status::error(format!(
-                    "refused, nothing applied: {}",
-                    response.text()
-                ))),
+                Ok(applied) => this.status(Status::info(applied)),
                 Err(e) => this.status(Status::error(format!("refused, nothing applied: {e:#}"))),
             }
             // The values in effect now, changed or not.

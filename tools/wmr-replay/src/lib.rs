@@ -14,7 +14,7 @@
 use std::path::{Path, PathBuf};
 
 use wmr_config::Scenario;
-use wmr_controller::{ControlOutput, TrackingController};
+use wmr_controller::{ControlOutput, TrackingController, parameters};
 use wmr_rundir::mcap_log::{MCAP_FILE, McapReadError, McapRun, topics};
 use wmr_rundir::records::{EventDetail, EventRecord};
 use wmr_shared_types::{
@@ -297,13 +297,13 @@ fn apply_recorded_change(
     before: &ControllerParameters,
     after: &ControllerParameters,
 ) -> Result<(), wmr_controller::ParameterError> {
-    let mut requested = controller.parameters();
-    requested.generation = after.generation;
-    for (i, value) in after.values.iter().enumerate() {
-        if value.to_bits() != before.values[i].to_bits() {
-            requested.values[i] = *value;
-        }
-    }
+    let changed = parameters::differing(&before.values, &after.values);
+    let requested = parameters::merged(
+        &controller.parameters(),
+        &after.values,
+        changed,
+        after.generation,
+    );
     controller.set_parameters(&requested)
 }
 

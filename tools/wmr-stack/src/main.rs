@@ -430,41 +430,17 @@ fn status(args: &StatusArgs) -> anyhow::Result<()> {
 
 /// Prints the run-time parameters of a running controller.
 fn get(args: &GetArgs) -> anyhow::Result<()> {
-    use wmr_shared_types::{parameter_request, parameter_status};
     let instance = wmr_runtime::Instance::new(&args.instance.instance).context("--instance")?;
-    let response = wmr_runtime::parameters::ask(
-        &instance,
-        parameter_request::GET,
-        &args.keys.join(" "),
-        PARAMETER_TIMEOUT,
-    )?;
-    anyhow::ensure!(
-        response.status == parameter_status::CURRENT,
-        "the controller of instance {}: {}",
-        instance.name(),
-        response.text()
-    );
-    print!("{}", response.text());
+    let listing = wmr_runtime::parameters::get(&instance, &args.keys.join(" "), PARAMETER_TIMEOUT)?;
+    print!("{listing}");
     Ok(())
 }
 
 /// Changes run-time parameters of a running controller and says from which tick.
 fn set(args: &SetArgs) -> anyhow::Result<()> {
-    use wmr_shared_types::{parameter_request, parameter_status};
     let instance = wmr_runtime::Instance::new(&args.instance.instance).context("--instance")?;
-    let response = wmr_runtime::parameters::ask(
-        &instance,
-        parameter_request::SET,
-        &args.assignments.join("\n"),
-        PARAMETER_TIMEOUT,
-    )?;
-    anyhow::ensure!(
-        response.status == parameter_status::APPLIED,
-        "the controller of instance {} refused the change: {}",
-        instance.name(),
-        response.text()
-    );
-    println!("wmr-stack: {}", response.text());
+    let applied = wmr_runtime::parameters::set(&instance, &args.assignments, PARAMETER_TIMEOUT)?;
+    println!("wmr-stack: {applied}");
     Ok(())
 }
 

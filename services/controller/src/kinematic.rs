@@ -1,7 +1,7 @@
 //! The backstepping kinematic controller of paper eq. 10 and the analytic derivative of its output.
 
 use serde::{Deserialize, Serialize};
-use wmr_model::point_c_velocity;
+use wmr_model::{point_c_velocity, point_c_velocity_from};
 
 use crate::reference::DesiredState;
 
@@ -84,7 +84,7 @@ impl KinematicGains {
         let e_y = -sigma * sin * dx + cos * dy;
         let e_phi = phi_d - phi;
 
-        let robot = point_c_velocity(d_m, phi, v, w);
+        let robot = point_c_velocity_from(d_m, (sin, cos), v, w);
         let reference = point_c_velocity(d_m, phi_d, v_d, w_d);
         let (ddx, ddy) = (reference[0] - robot[0], reference[1] - robot[1]);
         let edot_x = w * (-sin * dx + sigma * cos * dy) + cos * ddx + sigma * sin * ddy;

@@ -4,7 +4,7 @@
 
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
-use wmr_model::{AngleNear, ParameterError, point_c_velocity_from, rk4_step};
+use wmr_model::{AngleNear, ParameterError};
 
 /// The `[reference]` section of a scenario: `v_d = v_d_m_s`,
 /// `w_d(t) = w_d_offset_rad_s + w_d_amplitude_rad_s * sin(w_d_omega_rad_s * t + w_d_phase_rad)`.
@@ -87,21 +87,34 @@ impl ReferenceConfig {
     /// [`Self::velocity`] with the sine's phase anchored near `t_s` (no libm call).
     #[inline]
     fn velocity_near(&self, t_s: f64, phase: &AngleNear) -> [f64; 2] {
-        let sin = phase.sin_cos(self.w_d_angle_rad(t_s)).0;
+        self.velocity_from_sin(phase.sin_cos(self.w_d_angle_rad(t_s)).0)
+    }
+
+    /// Their time derivatives `[vdot_d_m_s2, wdot_d_rad_s2]` at `t_s`.
+    #[inline]
+    pub fn acceleration(&self, t_s: f64) -> [f64; 2] {
+        self.acceleration_from_cos(self.w_d_angle_rad(t_s).cos())
+    }
+
+    /// [`Self::velocity`] and [`Self::acceleration`] at `t_s`, the sine's phase evaluated once
+    /// (one `sin_cos`, the values of the two apart bit for bit).
+    #[inline]
+    pub fn velocity_acceleration(&self, t_s: f64) -> ([f64; 2], [f64; 2]) {
+        let (sin, cos) = self.w_d_angle_rad(t_s).sin_cos();
+        (self.velocity_from_sin(sin), self.acceleration_from_cos(cos))
+    }
+
+    #[inline]
+    fn velocity_from_sin(&self, sin: f64) -> [f64; 2] {
         [
             self.v_d_m_s,
             self.w_d_offset_rad_s + self.w_d_amplitude_rad_s * sin,
         ]
     }
 
-    /// Their time derivatives `[vdot_d_m_s2, wdot_d_rad_s2]` at `t_s`.
     #[inline]
-    pub fn acceleration(&self, t_s: f64) -> [f64; 2] {
-        let angle = self.w_d_omega_rad_s * t_s + self.w_d_phase_rad;
-        [
-            0.0,
-            self.w_d_amplitude_rad_s * self.w_d_omega_rad_s * angle.cos(),
-        ]
+    fn acceleration_from_cos(&self, cos: f64) -> [f64; 2] {
+        [0.0, self.w_d_amplitude_rad_s * self.w_d_omega_rad_s * cos]
     }
 }
 
@@ -150,17 +163,57 @@ impl ReferenceTable {
         substeps: u32,
         ticks: u64,
     ) -> Result<Self, ParameterError> {
-        let mut generator = ReferenceGenerator::new(config, d_m, period_s, substeps)?;
-        let mut poses = Vec::with_capacity(usize::try_from(ticks).unwrap_or(0).saturating_add(1));
-        poses.push(generator.pose);
-        for tick in 1..=ticks {
-            generator.advance_to(tick);
-            poses.push(generator.pose);
-        }
-        Ok(Self {
-            key: (*config, d_m.to_bits(), period_s.to_bits(), substeps),
-            poses: poses.into(),
+        let mut tables = Self::for_offsets(config, &[d_m], period_s, substeps, ticks)?;
+        tables.pop().ok_or(ParameterError {
+            field: "d_m",
+            value: d_m,
+            allowed: "one point-C offset",
         })
+    }
+
+    /// The tables of several point-C offsets `d_m` (one per offset, in order), integrated
+    /// together: the heading and the desired velocities do not depend on `d_m`, so their sines
+    /// are computed once for all. Each table equals [`Self::new`]'s for its offset, bit for bit.
+    pub fn for_offsets(
+        config: &ReferenceConfig,
+        d_m: &[f64],
+        period_s: f64,
+        substeps: u32,
+        ticks: u64,
+    ) -> Result<Vec<Self>, ParameterError> {
+        let generators = d_m
+            .iter()
+            .map(|d| ReferenceGenerator::new(config, *d, period_s, substeps))
+            .collect::<Result<Vec<_>, _>>()?;
+        let Some(first) = generators.first() else {
+            return Ok(Vec::new());
+        };
+        let capacity = usize::try_from(ticks).unwrap_or(0).saturating_add(1);
+        let mut poses: Vec<Vec<Vector3<f64>>> = generators
+            .iter()
+            .map(|g| {
+                let mut poses = Vec::with_capacity(capacity);
+                poses.push(g.pose);
+                poses
+            })
+            .collect();
+        let mut x: Vec<f64> = generators.iter().map(|g| g.pose.x).collect();
+        let mut y: Vec<f64> = generators.iter().map(|g| g.pose.y).collect();
+        let mut heading_rad = first.pose.z;
+        for tick in 0..ticks {
+            first.integrate_tick(tick, &mut heading_rad, &mut x, &mut y, d_m);
+            for (l, poses) in poses.iter_mut().enumerate() {
+                poses.push(Vector3::new(x[l], y[l], heading_rad));
+            }
+        }
+        Ok(generators
+            .iter()
+            .zip(poses)
+            .map(|(g, poses)| Self {
+                key: (*config, g.d_m.to_bits(), period_s.to_bits(), substeps),
+                poses: poses.into(),
+            })
+            .collect())
     }
 
     fn fits(&self, generator: &ReferenceGenerator) -> bool {
@@ -246,35 +299,74 @@ impl ReferenceGenerator {
             return true;
         }
         while self.tick < tick {
-            let t0 = self.tick as f64 * self.period_s;
-            let phase = AngleNear::new(self.config.w_d_angle_rad(t0));
-            let heading = AngleNear::new(self.pose.z);
-            let mut pose = self.pose;
-            for j in 0..self.substeps {
-                let t = t0 + f64::from(j) * self.substep_s;
-                pose = rk4_step(t, &pose, self.substep_s, |t, q| {
-                    let [v_d, w_d] = self.config.velocity_near(t, &phase);
-                    Vector3::from(point_c_velocity_from(
-                        self.d_m,
-                        heading.sin_cos(q.z),
-                        v_d,
-                        w_d,
-                    ))
-                });
-            }
-            self.pose = pose;
+            let (mut x, mut y, mut heading_rad) = (self.pose.x, self.pose.y, self.pose.z);
+            self.integrate_tick(
+                self.tick,
+                &mut heading_rad,
+                std::slice::from_mut(&mut x),
+                std::slice::from_mut(&mut y),
+                &[self.d_m],
+            );
+            self.pose = Vector3::new(x, y, heading_rad);
             self.tick += 1;
         }
         true
     }
 
+    /// Integrates the desired pose from `tick` to `tick + 1` (RK4, `substeps` sub-steps) for
+    /// point C at each offset `d_m[l]`, from `(x_m[l], y_m[l])` and the common `heading_rad`.
+    ///
+    /// This is `rk4_step` on eq. 2 with `(v_d, w_d)(t)`, written out: the derivative depends on
+    /// the heading and the time only, so the stages' `(sin, cos)` of the heading and the desired
+    /// velocities are shared by every offset, and each offset adds its own `x`, `y` with the
+    /// operations `rk4_step` performs, in its order.
+    fn integrate_tick(
+        &self,
+        tick: u64,
+        heading_rad: &mut f64,
+        x_m: &mut [f64],
+        y_m: &mut [f64],
+        d_m: &[f64],
+    ) {
+        let t0 = tick as f64 * self.period_s;
+        let phase = AngleNear::new(self.config.w_d_angle_rad(t0));
+        let heading = AngleNear::new(*heading_rad);
+        let h = self.substep_s;
+        let half = 0.5 * h;
+        let sixth = h / 6.0;
+        for j in 0..self.substeps {
+            let t = t0 + f64::from(j) * h;
+            let z = *heading_rad;
+            // The four stages: (v_d, w_d, sin, cos); the heading's stage values as rk4_step
+            // forms them (`y + k * h`, whose third component is `z + w_d * h`).
+            let stage = |t_s: f64, z: f64| {
+                let [v, w] = self.config.velocity_near(t_s, &phase);
+                let (sin, cos) = heading.sin_cos(z);
+                (v, w, sin, cos)
+            };
+            let k1 = stage(t, z);
+            let k2 = stage(t + half, z + k1.1 * half);
+            let k3 = stage(t + half, z + k2.1 * half);
+            let k4 = stage(t + h, z + k3.1 * h);
+            for ((x, y), d) in x_m.iter_mut().zip(y_m.iter_mut()).zip(d_m) {
+                // point_c_velocity_from: [v cos - d w sin, v sin + d w cos, w].
+                let kx = |(v, w, sin, cos): (f64, f64, f64, f64)| v * cos - d * w * sin;
+                let ky = |(v, w, sin, cos): (f64, f64, f64, f64)| v * sin + d * w * cos;
+                *x += (kx(k1) + (kx(k2) + kx(k3)) * 2.0 + kx(k4)) * sixth;
+                *y += (ky(k1) + (ky(k2) + ky(k3)) * 2.0 + ky(k4)) * sixth;
+            }
+            *heading_rad = z + (k1.1 + (k2.1 + k3.1) * 2.0 + k4.1) * sixth;
+        }
+    }
+
     /// The desired state at the current tick.
     pub fn desired(&self) -> DesiredState {
         let t = self.tick as f64 * self.period_s;
+        let (velocity, acceleration) = self.config.velocity_acceleration(t);
         DesiredState {
             pose: self.pose.into(),
-            velocity: self.config.velocity(t),
-            acceleration: self.config.acceleration(t),
+            velocity,
+            acceleration,
         }
     }
 }
@@ -282,6 +374,23 @@ impl ReferenceGenerator {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn velocity_and_acceleration_together_equal_them_apart() {
+        let config = ReferenceConfig::default();
+        for k in 0..20_000 {
+            let t = f64::from(k) * 0.005 - 3.0;
+            let (velocity, acceleration) = config.velocity_acceleration(t);
+            assert_eq!(
+                velocity.map(f64::to_bits),
+                config.velocity(t).map(f64::to_bits)
+            );
+            assert_eq!(
+                acceleration.map(f64::to_bits),
+                config.acceleration(t).map(f64::to_bits)
+            );
+        }
+    }
 
     #[test]
     fn a_shared_table_gives_exactly_the_integrated_poses() {
@@ -298,6 +407,68 @@ mod tests {
         // A table of another point C is refused.
         let mut other = ReferenceGenerator::new(&config, 0.16, 1e-3, 10).unwrap();
         assert!(!other.share(&table));
+    }
+
+    #[test]
+    fn tables_integrated_together_equal_tables_integrated_alone() {
+        let config = ReferenceConfig {
+            w_d_amplitude_rad_s: 0.8,
+            w_d_offset_rad_s: 0.2,
+            initial_pose: [0.1, -0.2, 2.0],
+            ..ReferenceConfig::default()
+        };
+        let offsets = [0.15, 0.135, 0.0, 0.9, 0.15 * 1.1];
+        let together = ReferenceTable::for_offsets(&config, &offsets, 1e-3, 10, 20_000).unwrap();
+        assert_eq!(together.len(), offsets.len());
+        for (d, table) in offsets.iter().zip(&together) {
+            let alone = ReferenceTable::new(&config, *d, 1e-3, 10, 20_000).unwrap();
+            assert_eq!(table.key, alone.key);
+            let bits = |t: &ReferenceTable| -> Vec<u64> {
+                t.poses
+                    .iter()
+                    .flat_map(|p| p.iter().map(|v| v.to_bits()))
+                    .collect()
+            };
+            assert_eq!(bits(table), bits(&alone), "d = {d}");
+        }
+        // The offsets differ, so the tables do.
+        assert_ne!(together[0].poses[20_000], together[1].poses[20_000]);
+        let err = ReferenceTable::for_offsets(&config, &[0.1, -1.0], 1e-3, 10, 10).unwrap_err();
+        assert_eq!(err.field, "d_m");
+    }
+
+    #[test]
+    fn the_generator_is_rk4_on_point_c_kinematics_bit_for_bit() {
+        // The plain formulation: rk4_step on eq. 2, sines anchored at the tick's start.
+        use wmr_model::{point_c_velocity_from, rk4_step};
+        let config = ReferenceConfig {
+            w_d_amplitude_rad_s: 0.9,
+            ..ReferenceConfig::default()
+        };
+        let (d_m, period_s, substeps) = (0.15, 1e-3, 10);
+        let mut generator = ReferenceGenerator::new(&config, d_m, period_s, substeps).unwrap();
+        let h = period_s / f64::from(substeps);
+        let mut pose = Vector3::from(config.initial_pose);
+        for tick in 0..5_000u64 {
+            let t0 = tick as f64 * period_s;
+            let phase = AngleNear::new(config.w_d_angle_rad(t0));
+            let heading = AngleNear::new(pose.z);
+            for j in 0..substeps {
+                let t = t0 + f64::from(j) * h;
+                pose = rk4_step(t, &pose, h, |t, q| {
+                    let [v_d, w_d] = config.velocity_near(t, &phase);
+                    Vector3::from(point_c_velocity_from(d_m, heading.sin_cos(q.z), v_d, w_d))
+                });
+            }
+            assert!(generator.advance_to(tick + 1));
+            let bits = |p: [f64; 3]| p.map(f64::to_bits);
+            assert_eq!(
+                bits(generator.pose()),
+                bits(pose.into()),
+                "tick {}",
+                tick + 1
+            );
+        }
     }
 
     #[test]

@@ -38,9 +38,28 @@ impl AngleNear {
     pub fn sin_cos(&self, angle_rad: f64) -> (f64, f64) {
         let e = angle_rad - self.anchor_rad;
         // NaN offsets also take the libm path.
-        if e.is_nan() || e.abs() > Self::MAX_OFFSET_RAD {
+        if !Self::serves(e) {
             return angle_rad.sin_cos();
         }
+        self.combine(Self::offset_sin_cos(e))
+    }
+
+    /// The anchor, rad.
+    #[inline]
+    pub fn anchor_rad(&self) -> f64 {
+        self.anchor_rad
+    }
+
+    /// Whether an offset `e_rad` from the anchor is served by the polynomials (false for NaN).
+    #[inline]
+    pub fn serves(e_rad: f64) -> bool {
+        e_rad.abs() <= Self::MAX_OFFSET_RAD
+    }
+
+    /// `(sin e, cos e)` of a small offset by the Taylor polynomials (`|e| <= MAX_OFFSET_RAD`);
+    /// branch-free, so that a batch of lanes vectorises.
+    #[inline]
+    pub fn offset_sin_cos(e_rad: f64) -> (f64, f64) {
         const S3: f64 = 1.0 / 6.0;
         const S5: f64 = 1.0 / 20.0;
         const S7: f64 = 1.0 / 42.0;
@@ -48,9 +67,16 @@ impl AngleNear {
         const C4: f64 = 1.0 / 12.0;
         const C6: f64 = 1.0 / 30.0;
         const C8: f64 = 1.0 / 56.0;
+        let e = e_rad;
         let e2 = e * e;
         let sin_e = e * (1.0 - e2 * S3 * (1.0 - e2 * S5 * (1.0 - e2 * S7)));
         let cos_e = 1.0 - e2 * C2 * (1.0 - e2 * C4 * (1.0 - e2 * C6 * (1.0 - e2 * C8)));
+        (sin_e, cos_e)
+    }
+
+    /// `(sin, cos)` of anchor + e from `(sin e, cos e)` (angle addition).
+    #[inline]
+    pub fn combine(&self, (sin_e, cos_e): (f64, f64)) -> (f64, f64) {
         (
             self.sin_anchor * cos_e + self.cos_anchor * sin_e,
             self.cos_anchor * cos_e - self.sin_anchor * sin_e,

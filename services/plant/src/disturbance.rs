@@ -280,27 +280,83 @@ impl DisturbanceNear<'_> {
     pub fn value(&self, t_s: f64) -> Vector2<f64> {
         let mut total = Vector2::zeros();
         for (term, anchor) in self.terms.iter().zip(&self.anchors) {
-            total += match term {
+            total += Self::term_value(term, anchor, t_s);
+        }
+        total
+    }
+
+    /// One term's value at `t_s`.
+    #[inline]
+    fn term_value(term: &Term, anchor: &AngleNear, t_s: f64) -> Vector2<f64> {
+        match term {
+            Term::Sine {
+                amplitude,
+                omega_rad_s,
+                phase_rad,
+            } => amplitude * anchor.sin_cos(omega_rad_s * t_s + phase_rad).0,
+            Term::Step {
+                amplitude,
+                start_s,
+                end_s,
+            } => {
+                if (*start_s..*end_s).contains(&t_s) {
+                    *amplitude
+                } else {
+                    Vector2::zeros()
+                }
+            }
+            Term::Noise(noise) => noise.value(t_s),
+        }
+    }
+
+    /// `Fa` at each of `N` times, each equal to [`Self::value`] bit for bit; the sines of all the
+    /// times are computed side by side (they vectorise), a term at a time as `value` sums them.
+    #[inline(always)]
+    pub fn values<const N: usize>(&self, t_s: &[f64; N]) -> [Vector2<f64>; N] {
+        let mut total = [Vector2::zeros(); N];
+        for (term, anchor) in self.terms.iter().zip(&self.anchors) {
+            match term {
                 Term::Sine {
                     amplitude,
                     omega_rad_s,
                     phase_rad,
-                } => amplitude * anchor.sin_cos(omega_rad_s * t_s + phase_rad).0,
-                Term::Step {
-                    amplitude,
-                    start_s,
-                    end_s,
                 } => {
-                    if (*start_s..*end_s).contains(&t_s) {
-                        *amplitude
-                    } else {
-                        Vector2::zeros()
+                    let angle: [f64; N] = std::array::from_fn(|i| omega_rad_s * t_s[i] + phase_rad);
+                    let mut sin: [f64; N] = std::array::from_fn(|i| {
+                        let e = angle[i] - anchor.anchor_rad();
+                        anchor.combine(AngleNear::offset_sin_cos(e)).0
+                    });
+                    // Checked apart, so that libm is not called speculatively for every time.
+                    let served = angle.iter().fold(true, |all, a| {
+                        all & AngleNear::serves(a - anchor.anchor_rad())
+                    });
+                    if !served {
+                        libm_where_unserved(anchor, &angle, &mut sin);
+                    }
+                    for (total, sin) in total.iter_mut().zip(sin) {
+                        *total += amplitude * sin;
                     }
                 }
-                Term::Noise(noise) => noise.value(t_s),
-            };
+                _ => {
+                    for (total, t) in total.iter_mut().zip(t_s) {
+                        *total += Self::term_value(term, anchor, *t);
+                    }
+                }
+            }
         }
         total
+    }
+}
+
+/// `sin` of the angles the polynomials of `anchor` do not serve, from libm (as
+/// `AngleNear::sin_cos`); kept out of line so that the common path never calls it.
+#[cold]
+#[inline(never)]
+fn libm_where_unserved(anchor: &AngleNear, angle: &[f64], sin: &mut [f64]) {
+    for (sin, angle) in sin.iter_mut().zip(angle) {
+        if !AngleNear::serves(angle - anchor.anchor_rad()) {
+            *sin = angle.sin_cos().0;
+        }
     }
 }
 

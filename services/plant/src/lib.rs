@@ -4,10 +4,12 @@
 //! the tests and the benchmarks alike. See `../shared/MODEL.md` for the equations.
 
 pub mod disturbance;
+pub mod lanes;
 pub mod plant;
 pub mod watchdog;
 
 pub use disturbance::{Disturbance, DisturbanceSpec};
+pub use lanes::{LANES, LanesError, PlantLanes};
 pub use plant::{AppliedVoltage, Plant, PlantConfig, PlantState};
 pub use watchdog::{
     CommandWatchdog, RearmRefusal, SafeStopLaw, WatchdogConfig, WatchdogState, WatchdogTransition,

@@ -180,6 +180,37 @@ impl Plant {
         self.period_s
     }
 
+    /// The driver's symmetric voltage limit, V (`None`: unlimited).
+    pub fn voltage_limit_v(&self) -> Option<f64> {
+        self.voltage_limit_v
+    }
+
+    /// RK4 sub-steps per control period.
+    pub fn substeps(&self) -> u32 {
+        self.substeps
+    }
+
+    /// One RK4 sub-step, s.
+    pub(crate) fn substep_s(&self) -> f64 {
+        self.substep_s
+    }
+
+    /// The model's matrices (eq. 9).
+    pub fn dynamics(&self) -> &Dynamics {
+        &self.dynamics
+    }
+
+    /// The state as the integrator holds it.
+    pub(crate) fn state_vector(&self) -> SVector<f64, 5> {
+        self.state
+    }
+
+    /// Ends a tick integrated elsewhere ([`crate::lanes::PlantLanes`]) with its final state.
+    pub(crate) fn finish_tick(&mut self, state: SVector<f64, 5>) {
+        self.state = state;
+        self.tick += 1;
+    }
+
     /// The robot's physical parameters.
     pub fn robot(&self) -> &RobotParams {
         &self.robot
@@ -247,8 +278,7 @@ impl Plant {
                     self.derivative(t, s, &ba_u, &heading, &disturbance)
                 });
             }
-            self.state = state;
-            self.tick += 1;
+            self.finish_tick(state);
         }
         applied
     }

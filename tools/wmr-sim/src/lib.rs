@@ -277,6 +277,108 @@ fn record_tick(
     recorder.telemetry(&telemetry);
 }
 
+/// The controller's side of one run, tick by tick: what the controller measures, steps and
+/// sends, and the run's figures. The same for a lone run ([`simulate_with`]) and for a lane of
+/// [`simulate_lanes`].
+struct ClosedLoop<'a> {
+    controller: wmr_controller::TrackingController,
+    imperfect: Imperfect,
+    figures: Figures,
+    recorder: Option<&'a RunRecorder>,
+    period_s: f64,
+    last_output: ControlOutput,
+    /// Whether `last_output` is a step's (not the initial default).
+    stepped_once: bool,
+    /// The last step's output that was not the safe output, once a later one was.
+    last_tracked: Option<ControlOutput>,
+}
+
+fn is_safe(output: &ControlOutput) -> bool {
+    output.flags & controller_flags::SAFE_OUTPUT != 0
+}
+
+impl<'a> ClosedLoop<'a> {
+    fn new(scenario: &Scenario, steps: u64, options: &RunOptions<'a>) -> anyhow::Result<Self> {
+        let mut controller = scenario
+            .build_controller()
+            .with_context(|| format!("building the controller of scenario {}", scenario.name))?;
+        if let Some(table) = options.reference {
+            controller.share_reference(table);
+        }
+        Ok(Self {
+            controller,
+            imperfect: Imperfect::new(options.perturbations)?,
+            figures: Figures::new(steps),
+            recorder: options.recorder,
+            period_s: scenario.timing.period_s,
+            last_output: ControlOutput::default(),
+            stepped_once: false,
+            last_tracked: None,
+        })
+    }
+
+    /// Tick `tick` with the plant in `state`, its state before `u_k`: the controller steps (or
+    /// misses the tick), the tick's figures are added, and the voltage the plant applies over the
+    /// tick is returned. [`Self::row`] is the tick's row.
+    fn tick(&mut self, tick: u64, plant: &wmr_plant::Plant, state: &PlantState) -> [f64; 2] {
+        let stepped = !self.imperfect.misses_tick();
+        let mut measured = *state;
+        if stepped {
+            measured = self.imperfect.measure(state);
+            let output = self.controller.step(tick, measured.pose, measured.velocity);
+            // Kept only where tracking ends: a copy per tick is a sweep's measurable cost.
+            if is_safe(&output) && self.stepped_once && !is_safe(&self.last_output) {
+                self.last_tracked = Some(self.last_output);
+            }
+            self.last_output = output;
+            self.stepped_once = true;
+        }
+        let out = &self.last_output;
+        self.figures.counts.add(out.flags);
+        self.figures.add(
+            &FigureInputs {
+                virtual_velocity: out.kinematic.eta_c,
+                velocity: state.velocity,
+                voltage_v: out.voltage_v,
+                pose_error: out.kinematic.pose_error,
+            },
+            self.period_s,
+        );
+        let applied_v = self.imperfect.applied(out.voltage_v);
+        if let Some(recorder) = self.recorder {
+            let step = RecordedStep {
+                tick,
+                period_s: self.period_s,
+                measured: &measured,
+                stepped,
+                out,
+                applied_v,
+            };
+            record_tick(recorder, plant, &self.controller, &step);
+        }
+        applied_v
+    }
+
+    /// The row of the tick just stepped, `state` the plant's state before `u_k`.
+    fn row(&self, tick: u64, state: &PlantState) -> TrajectoryRow {
+        trajectory_row(tick, self.period_s, state, &self.last_output)
+    }
+
+    fn summary(&self, scenario: &Scenario, wall_time_s: f64) -> Summary {
+        let last_tracked = if self.stepped_once && !is_safe(&self.last_output) {
+            Some(&self.last_output)
+        } else {
+            self.last_tracked.as_ref()
+        };
+        self.figures.summary(
+            scenario,
+            last_tracked,
+            step_lost_tracking(self.last_output.flags),
+            wall_time_s,
+        )
+    }
+}
+
 /// [`simulate_streaming`] with [`RunOptions`]: a shared reference table, perturbations.
 pub fn simulate_with(
     scenario: &Scenario,
@@ -288,19 +390,9 @@ pub fn simulate_with(
     let mut plant = scenario
         .build_plant()
         .with_context(|| format!("building the plant of scenario {}", scenario.name))?;
-    let mut controller = scenario
-        .build_controller()
-        .with_context(|| format!("building the controller of scenario {}", scenario.name))?;
-    if let Some(table) = options.reference {
-        controller.share_reference(table);
-    }
-    let mut imperfect = Imperfect::new(options.perturbations)?;
-    let h = scenario.timing.period_s;
+    let mut closed_loop = ClosedLoop::new(scenario, steps, options)?;
     let chunk_len = usize::try_from(steps).map_or(CHUNK_ROWS, |n| n.min(CHUNK_ROWS));
     let mut chunk = Vec::with_capacity(chunk_len);
-    let mut figures = Figures::new(steps);
-    let mut last_output = ControlOutput::default();
-    let mut last_tracked = None;
     let mut wall_time = Duration::ZERO;
     let mut k = 0;
     while k < steps {
@@ -308,45 +400,75 @@ pub fn simulate_with(
         let start = Instant::now();
         for tick in k..end {
             let state = plant.state();
-            let stepped = !imperfect.misses_tick();
-            let mut measured = state;
-            if stepped {
-                measured = imperfect.measure(&state);
-                last_output = controller.step(tick, measured.pose, measured.velocity);
-                if last_output.flags & controller_flags::SAFE_OUTPUT == 0 {
-                    last_tracked = Some(last_output);
-                }
-            }
-            figures.counts.add(last_output.flags);
-            chunk.push(trajectory_row(tick, h, &state, &last_output));
-            let applied_v = imperfect.applied(last_output.voltage_v);
-            if let Some(recorder) = options.recorder {
-                let step = RecordedStep {
-                    tick,
-                    period_s: h,
-                    measured: &measured,
-                    stepped,
-                    out: &last_output,
-                    applied_v,
-                };
-                record_tick(recorder, &plant, &controller, &step);
-            }
+            let applied_v = closed_loop.tick(tick, &plant, &state);
+            chunk.push(closed_loop.row(tick, &state));
             plant.advance(applied_v, 1);
         }
         wall_time += start.elapsed();
-        for row in &chunk {
-            figures.add(row, h);
-        }
         on_rows(&chunk)?;
         chunk.clear();
         k = end;
     }
-    Ok(figures.summary(
-        scenario,
-        last_tracked.as_ref(),
-        step_lost_tracking(last_output.flags),
-        wall_time.as_secs_f64(),
-    ))
+    Ok(closed_loop.summary(scenario, wall_time.as_secs_f64()))
+}
+
+/// Runs up to [`wmr_plant::LANES`] scenarios side by side for `duration_s`, their plants as the
+/// lanes of one [`wmr_plant::PlantLanes`] (a sweep's fast path): each summary equals the one
+/// [`simulate_with`] gives for its run alone, bit for bit, but no rows are kept and
+/// `wall_time_s` is the batch's. The scenarios must share the period and the sub-steps (else
+/// use [`simulate_with`]); fewer than [`wmr_plant::LANES`] runs fill the spare lanes with copies
+/// of the first, whose results are dropped.
+pub fn simulate_lanes(
+    runs: &[(&Scenario, RunOptions<'_>)],
+    duration_s: f64,
+) -> anyhow::Result<Vec<Summary>> {
+    use wmr_plant::{LANES, PlantLanes};
+    let (first, _) = runs
+        .first()
+        .context("simulate_lanes needs at least one run")?;
+    anyhow::ensure!(
+        runs.len() <= LANES,
+        "simulate_lanes runs at most {LANES} runs, not {}",
+        runs.len()
+    );
+    let steps = checked_steps(first, duration_s)?;
+    let lane_run = |l: usize| runs.get(l).unwrap_or(&runs[0]);
+    let mut plants = Vec::with_capacity(LANES);
+    let mut loops = Vec::with_capacity(LANES);
+    for l in 0..LANES {
+        let (scenario, options) = lane_run(l);
+        anyhow::ensure!(
+            checked_steps(scenario, duration_s)? == steps,
+            "simulate_lanes: scenario {} runs {} ticks, not {steps}",
+            scenario.name,
+            scenario.timing.ticks(duration_s)
+        );
+        plants.push(
+            scenario
+                .build_plant()
+                .with_context(|| format!("building the plant of scenario {}", scenario.name))?,
+        );
+        loops.push(ClosedLoop::new(scenario, steps, options)?);
+    }
+    let plants: [wmr_plant::Plant; LANES] = plants
+        .try_into()
+        .map_err(|_| anyhow::anyhow!("simulate_lanes built the wrong number of plants"))?;
+    let mut lanes = PlantLanes::new(plants).context("the runs cannot share plant lanes")?;
+    let start = Instant::now();
+    let mut applied_v = [[0.0; 2]; LANES];
+    for tick in 0..steps {
+        for (l, closed_loop) in loops.iter_mut().enumerate() {
+            let plant = &lanes.plants()[l];
+            applied_v[l] = closed_loop.tick(tick, plant, &plant.state());
+        }
+        lanes.advance(applied_v);
+    }
+    let wall_time_s = start.elapsed().as_secs_f64();
+    Ok(runs
+        .iter()
+        .zip(&loops)
+        .map(|((scenario, _), closed_loop)| closed_loop.summary(scenario, wall_time_s))
+        .collect())
 }
 
 /// Ticks of a run of `duration_s`: refused beyond [`wmr_config::MAX_DURATION_S`] or below one
@@ -375,7 +497,19 @@ impl FlagCounts {
     }
 }
 
-/// The running figures of a run, row by row, in tick order.
+/// What the figures of a run take from one tick: the values of its trajectory row that they use.
+struct FigureInputs {
+    /// `[v_c_m_s, w_c_rad_s]`, the kinematic law's virtual velocities.
+    virtual_velocity: [f64; 2],
+    /// `[v_m_s, w_rad_s]`, the robot's body velocities before `u_k`.
+    velocity: [f64; 2],
+    /// `[u_r_v, u_l_v]`, the controller's output.
+    voltage_v: [f64; 2],
+    /// `[e_x_m, e_y_m, e_phi_rad]`.
+    pose_error: [f64; 3],
+}
+
+/// The running figures of a run, tick by tick, in tick order.
 struct Figures {
     steps: u64,
     seen: u64,
@@ -403,24 +537,24 @@ impl Figures {
         }
     }
 
-    fn add(&mut self, row: &TrajectoryRow, h: f64) {
-        let e_v = [row.v_c - row.v, row.w_c - row.w];
+    fn add(&mut self, tick: &FigureInputs, h: f64) {
+        let e_v = [
+            tick.virtual_velocity[0] - tick.velocity[0],
+            tick.virtual_velocity[1] - tick.velocity[1],
+        ];
         for (i, e) in e_v.into_iter().enumerate() {
             self.iae[i] += h * e.abs();
             self.ise[i] += h * e * e;
         }
-        self.max_abs_voltage_v = self.max_abs_voltage_v.max(row.u_r.abs()).max(row.u_l.abs());
-        if let Some([u_r, u_l]) = self.previous_voltage_v {
-            self.variation[0] += (row.u_r - u_r).abs();
-            self.variation[1] += (row.u_l - u_l).abs();
+        let [u_r, u_l] = tick.voltage_v;
+        self.max_abs_voltage_v = self.max_abs_voltage_v.max(u_r.abs()).max(u_l.abs());
+        if let Some([previous_r, previous_l]) = self.previous_voltage_v {
+            self.variation[0] += (u_r - previous_r).abs();
+            self.variation[1] += (u_l - previous_l).abs();
         }
-        self.previous_voltage_v = Some([row.u_r, row.u_l]);
+        self.previous_voltage_v = Some(tick.voltage_v);
         if 2 * self.seen >= self.steps {
-            for (m, e) in self
-                .max_second_half
-                .iter_mut()
-                .zip([row.e_x, row.e_y, row.e_phi])
-            {
+            for (m, e) in self.max_second_half.iter_mut().zip(tick.pose_error) {
                 *m = m.max(e.abs());
             }
         }
@@ -620,6 +754,78 @@ mod tests {
         })
         .unwrap();
         rows
+    }
+
+    #[test]
+    fn runs_side_by_side_give_each_its_lone_summary() {
+        use wmr_controller::DynamicLaw;
+        let paper = Scenario::builtin("paper").unwrap();
+        let with_law = |law| {
+            let mut scenario = paper.clone();
+            scenario.controller.law = law;
+            scenario
+        };
+        // k_e 3% high in the model: the paper's law diverges, its safe output takes over.
+        let mut diverging = paper.clone();
+        let mut model = paper.robot.clone();
+        model.k_e_v_s_rad *= 1.03;
+        diverging.controller_model = Some(model);
+        let mut driver = Scenario::builtin("driver24v").unwrap();
+        driver.controller.law = DynamicLaw::AsmcRobust;
+        let noisy = Perturbations {
+            pose_noise_std: [1e-3, 1e-3, 2e-3],
+            missed_tick_probability: 0.02,
+            command_latency_ticks: 1,
+            seed: 3,
+            ..Perturbations::default()
+        };
+        let scenarios = [
+            with_law(DynamicLaw::Asmc),
+            with_law(DynamicLaw::AsmcRobust),
+            diverging,
+            driver,
+            with_law(DynamicLaw::Tanh),
+        ];
+        let options = |i: usize| RunOptions {
+            perturbations: if i == 4 {
+                noisy
+            } else {
+                Perturbations::default()
+            },
+            ..RunOptions::default()
+        };
+        let duration_s = 20.0;
+        // Fewer runs than lanes: the spare lanes are filled and dropped.
+        assert!(scenarios.len() < wmr_plant::LANES);
+        let runs: Vec<_> = scenarios
+            .iter()
+            .enumerate()
+            .map(|(i, s)| (s, options(i)))
+            .collect();
+        let side_by_side = simulate_lanes(&runs, duration_s).unwrap();
+        assert_eq!(side_by_side.len(), scenarios.len());
+        // Debug text: NaN figures compare equal, every value round-trips.
+        let timeless = |s: &Summary| {
+            format!(
+                "{:?}",
+                Summary {
+                    wall_time_s: 0.0,
+                    real_time_factor: 0.0,
+                    ..s.clone()
+                }
+            )
+        };
+        for (i, (scenario, lanes)) in scenarios.iter().zip(&side_by_side).enumerate() {
+            let alone = simulate_with(scenario, duration_s, &options(i), |_| Ok(())).unwrap();
+            assert_eq!(timeless(lanes), timeless(&alone), "run {i}");
+        }
+        // The k_e +3% run diverges (its voltages blow up), the robust law's do not.
+        assert!(
+            side_by_side[2].max_abs_voltage_v > 1e3,
+            "{:?}",
+            side_by_side[2]
+        );
+        assert!(side_by_side[1].max_abs_voltage_v < 100.0);
     }
 
     #[test]

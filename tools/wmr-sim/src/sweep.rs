@@ -35,7 +35,7 @@ use serde::{Deserialize, Serialize};
 
 use wmr_config::Scenario;
 use wmr_controller::DynamicLaw;
-use wmr_plant::{DisturbanceSpec, RobotParams};
+use wmr_plant::{DisturbanceSpec, LANES, RobotParams};
 
 use crate::Summary;
 
@@ -628,6 +628,7 @@ pub fn run_shard(
         .filter(|s| shard.has(s.index))
         .collect();
     let next = AtomicUsize::new(0);
+    let block_runs = block_runs(mine.len(), jobs);
     let references = References::default();
     let results: Mutex<Vec<Option<anyhow::Result<SweepRow>>>> =
         Mutex::new((0..mine.len()).map(|_| None).collect());
@@ -635,15 +636,18 @@ pub fn run_shard(
         for _ in 0..jobs.max(1) {
             scope.spawn(|| {
                 loop {
-                    let i = next.fetch_add(1, Ordering::Relaxed);
-                    let Some(sample) = mine.get(i) else {
+                    let block = next.fetch_add(1, Ordering::Relaxed);
+                    let first = block * block_runs;
+                    let Some(samples) = mine.get(first..mine.len().min(first + block_runs)) else {
                         return;
                     };
-                    let row = run_one(sweep, sample, &references);
+                    let rows = run_block(sweep, samples, &references);
                     if let Ok(mut results) = results.lock() {
-                        results[i] = Some(row);
+                        for (i, row) in rows.into_iter().enumerate() {
+                            results[first + i] = Some(row);
+                        }
                     }
-                    done();
+                    samples.iter().for_each(|_| done());
                 }
             });
         }
@@ -658,6 +662,13 @@ pub fn run_shard(
         .collect()
 }
 
+/// Runs a worker takes at a time: groups of [`LANES`] runs side by side, whose references are
+/// integrated together (a Monte-Carlo over `d_m` needs one per sample). Up to four groups, fewer
+/// when that leaves each worker at least four blocks (the last blocks then balance the load).
+fn block_runs(runs: usize, jobs: usize) -> usize {
+    (runs / (4 * jobs.max(1))).clamp(LANES, 4 * LANES) / LANES * LANES
+}
+
 /// The reference tables of a sweep, one per point-C offset of the controller's model (the only
 /// thing of the reference a sweep changes), each integrated once; the last
 /// [`KEPT_REFERENCES`] only (a Monte-Carlo over `d_m` makes one per sample, used by its laws).
@@ -667,41 +678,116 @@ type References =
 /// Reference tables a sweep keeps (2.4 MB each for 100 s at 1 kHz).
 const KEPT_REFERENCES: usize = 16;
 
-fn reference_for(
+/// The reference table of each scenario (same base, so same reference, period and sub-steps;
+/// they differ in the model's `d_m` only): from `references` where kept, the others integrated
+/// together ([`wmr_controller::ReferenceTable::for_offsets`]) and kept.
+fn references_for(
     sweep: &Sweep,
-    scenario: &Scenario,
+    scenarios: &[Scenario],
     references: &References,
-) -> anyhow::Result<std::sync::Arc<wmr_controller::ReferenceTable>> {
-    let d_m = scenario.nominal_model().d_m;
-    let key = d_m.to_bits();
-    let cached = references.lock().ok().and_then(|kept| {
-        kept.iter()
-            .find(|(k, _)| *k == key)
-            .map(|(_, table)| table.clone())
-    });
-    if let Some(table) = cached {
-        return Ok(table);
-    }
-    let ticks = (sweep.duration_s / scenario.timing.period_s).ceil() as u64 + 1;
-    let table = std::sync::Arc::new(wmr_controller::ReferenceTable::new(
-        &scenario.reference,
-        d_m,
-        scenario.timing.period_s,
-        scenario.plant.substeps,
-        ticks,
-    )?);
-    if let Ok(mut kept) = references.lock() {
-        if kept.len() >= KEPT_REFERENCES {
-            kept.pop_front();
+) -> anyhow::Result<Vec<std::sync::Arc<wmr_controller::ReferenceTable>>> {
+    let offset = |scenario: &Scenario| scenario.nominal_model().d_m;
+    let kept = |d_m: f64| {
+        references.lock().ok().and_then(|kept| {
+            kept.iter()
+                .find(|(key, _)| *key == d_m.to_bits())
+                .map(|(_, table)| table.clone())
+        })
+    };
+    let mut missing: Vec<f64> = Vec::new();
+    for scenario in scenarios {
+        let d_m = offset(scenario);
+        if kept(d_m).is_none() && !missing.iter().any(|m| m.to_bits() == d_m.to_bits()) {
+            missing.push(d_m);
         }
-        kept.push_back((key, table.clone()));
     }
-    Ok(table)
+    let mut made = Vec::new();
+    if let Some(base) = scenarios.first().filter(|_| !missing.is_empty()) {
+        let ticks = (sweep.duration_s / base.timing.period_s).ceil() as u64 + 1;
+        let tables = wmr_controller::ReferenceTable::for_offsets(
+            &base.reference,
+            &missing,
+            base.timing.period_s,
+            base.plant.substeps,
+            ticks,
+        )?;
+        for (d_m, table) in missing.iter().zip(tables) {
+            let table = std::sync::Arc::new(table);
+            if let Ok(mut kept) = references.lock() {
+                if kept.len() >= KEPT_REFERENCES {
+                    kept.pop_front();
+                }
+                kept.push_back((d_m.to_bits(), table.clone()));
+            }
+            made.push((d_m.to_bits(), table));
+        }
+    }
+    scenarios
+        .iter()
+        .map(|scenario| {
+            let key = offset(scenario).to_bits();
+            made.iter()
+                .find(|(k, _)| *k == key)
+                .map(|(_, table)| table.clone())
+                .or_else(|| kept(offset(scenario)))
+                .context("a reference table of the sweep went missing")
+        })
+        .collect()
+}
+
+/// Runs a block of samples: their references integrated together, then [`LANES`] runs at a
+/// time side by side ([`crate::simulate_lanes`]). Where runs cannot share lanes, or one fails,
+/// each runs alone (so that an error names its run).
+fn run_block(
+    sweep: &Sweep,
+    samples: &[&Sample],
+    references: &References,
+) -> Vec<anyhow::Result<SweepRow>> {
+    let alone = |samples: &[&Sample]| -> Vec<anyhow::Result<SweepRow>> {
+        samples
+            .iter()
+            .map(|sample| run_one(sweep, sample, references))
+            .collect()
+    };
+    let scenarios: Vec<Scenario> = samples.iter().map(|s| sweep.scenario(s)).collect();
+    let Ok(tables) = references_for(sweep, &scenarios, references) else {
+        return alone(samples);
+    };
+    let mut rows = Vec::with_capacity(samples.len());
+    for (group, first) in samples.chunks(LANES).zip((0..).step_by(LANES)) {
+        let scenarios = &scenarios[first..first + group.len()];
+        let runs: Vec<(&Scenario, crate::RunOptions<'_>)> = group
+            .iter()
+            .zip(scenarios)
+            .zip(&tables[first..])
+            .map(|((sample, scenario), table)| {
+                let options = crate::RunOptions {
+                    reference: Some(table),
+                    perturbations: sweep.perturbations(sample),
+                    ..crate::RunOptions::default()
+                };
+                (scenario, options)
+            })
+            .collect();
+        // simulate_lanes refuses runs whose plants cannot share lanes.
+        match crate::simulate_lanes(&runs, sweep.duration_s) {
+            Ok(summaries) => rows.extend(
+                group
+                    .iter()
+                    .zip(&summaries)
+                    .map(|(sample, s)| Ok(row_of(sample, s))),
+            ),
+            Err(_) => rows.extend(alone(group)),
+        }
+    }
+    rows
 }
 
 fn run_one(sweep: &Sweep, sample: &Sample, references: &References) -> anyhow::Result<SweepRow> {
     let scenario = sweep.scenario(sample);
-    let reference = reference_for(sweep, &scenario, references)?;
+    let reference = references_for(sweep, std::slice::from_ref(&scenario), references)?
+        .pop()
+        .context("no reference table")?;
     // Rows are not kept: a sweep writes one line per run.
     let options = crate::RunOptions {
         reference: Some(&reference),
@@ -710,8 +796,12 @@ fn run_one(sweep: &Sweep, sample: &Sample, references: &References) -> anyhow::R
     };
     let s: Summary = crate::simulate_with(&scenario, sweep.duration_s, &options, |_| Ok(()))
         .with_context(|| format!("run {}", sample.index))?;
-    let diverged = diverged(&s);
-    Ok(SweepRow {
+    Ok(row_of(sample, &s))
+}
+
+/// The row of `sweep.csv` of a run.
+fn row_of(sample: &Sample, s: &Summary) -> SweepRow {
+    SweepRow {
         index: sample.index,
         law: sample.law.name().to_owned(),
         values: sample.values.clone(),
@@ -723,8 +813,8 @@ fn run_one(sweep: &Sweep, sample: &Sample, references: &References) -> anyhow::R
         saturated_s: s.saturated_ticks as f64 * s.period_s,
         safe_output_s: s.safe_output_ticks as f64 * s.period_s,
         final_position_error_m: s.final_pose_error[0].hypot(s.final_pose_error[1]),
-        diverged,
-    })
+        diverged: diverged(s),
+    }
 }
 
 /// Runs run `index` of `sweep` in full into `dir` (`trajectory.csv`, `summary.json`, as

@@ -767,7 +767,7 @@ mod tests {
         };
         // k_e 3% high in the model: the paper's law diverges, its safe output takes over.
         let mut diverging = paper.clone();
-        let mut model = paper.robot.clone();
+        let mut model = paper.robot;
         model.k_e_v_s_rad *= 1.03;
         diverging.controller_model = Some(model);
         let mut driver = Scenario::builtin("driver24v").unwrap();

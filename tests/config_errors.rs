@@ -244,6 +244,12 @@ fn fault_and_supervision_keys_are_checked_and_named() {
         ">= 1",
     );
     assert_invalid(
+        &with("[controller.model_uncertainty]\nk_e_v_s_rad = 0.8"),
+        "controller.model_uncertainty.k_e_v_s_rad",
+        "0.8",
+        "0 to 0.5",
+    );
+    assert_invalid(
         &with("[runtime.controller]\nmax_restarts = 500"),
         "runtime.controller.max_restarts",
         "500",

@@ -2,14 +2,24 @@
 //! paper scenario with a controller model that differs from the robot.
 
 use wmr_rt::config::Scenario;
-use wmr_rt::controller::DynamicLaw;
+use wmr_rt::controller::{DynamicLaw, ModelUncertainty};
 use wmr_rt::plant::RobotParams;
 use wmr_rt::sim::{Summary as SimulationSummary, simulate};
 
 /// The paper scenario run by `law` with a controller model whose parameters `change` alters.
 fn run(law: DynamicLaw, change: impl Fn(&mut RobotParams)) -> SimulationSummary {
+    run_declaring(law, ModelUncertainty::default(), change)
+}
+
+/// [`run`] with `bounds` declared in `[controller.model_uncertainty]`.
+fn run_declaring(
+    law: DynamicLaw,
+    bounds: ModelUncertainty,
+    change: impl Fn(&mut RobotParams),
+) -> SimulationSummary {
     let mut scenario = Scenario::builtin("paper").unwrap();
     scenario.controller.law = law;
+    scenario.controller.model_uncertainty = bounds;
     let mut model = scenario.robot;
     change(&mut model);
     scenario.controller_model = Some(model);
@@ -87,4 +97,25 @@ fn asmc_robust_chatters_no_more_than_twice_the_paper_law() {
             paper.chattering_v_per_s[i]
         );
     }
+}
+
+#[test]
+fn the_declared_model_uncertainty_sizes_the_robust_gain() {
+    let high_k_e: fn(&mut RobotParams) = |m| m.k_e_v_s_rad *= 1.1;
+    // The structure alone keeps the loop stable (no robust gain: all bounds 0) ...
+    let without = run_declaring(
+        DynamicLaw::AsmcRobust,
+        ModelUncertainty::uniform(0.0),
+        high_k_e,
+    );
+    assert!(tracks(&without), "{without:?}");
+    // ... and the gain sized for the default ±10% shrinks the error a model error leaves.
+    let with = run(DynamicLaw::AsmcRobust, high_k_e);
+    assert!(tracks(&with), "{with:?}");
+    assert!(
+        with.iae[0] < 0.95 * without.iae[0],
+        "IAE with the robust gain {:?}, without {:?}",
+        with.iae,
+        without.iae
+    );
 }

@@ -745,6 +745,10 @@ impl Scenario {
             .sensor_watchdog
             .validate()
             .map_err(|e| invalid("controller.sensor_watchdog", e))?;
+        self.controller
+            .model_uncertainty
+            .validate()
+            .map_err(|e| invalid("controller.model_uncertainty", e))?;
         self.validate_runtime().map_err(|e| invalid("runtime", e))?;
         self.logger.validate().map_err(|e| invalid("logger", e))?;
         self.validate_across_sections(origin)?;

@@ -7,6 +7,7 @@
 //! input; a non-finite input (or an output that overflows) gives zero voltage and a flag.
 
 pub mod kinematic;
+pub mod model_uncertainty;
 pub mod parameters;
 pub mod reference;
 pub mod sensor_watchdog;
@@ -21,6 +22,7 @@ use wmr_shared_types::{
 };
 
 pub use kinematic::{ErrorRotation, KinematicGains, KinematicLaw, KinematicOutput};
+pub use model_uncertainty::ModelUncertainty;
 pub use reference::{DesiredState, ReferenceConfig, ReferenceGenerator, ReferenceTable};
 pub use sensor_watchdog::{SampleVerdict, SensorTransition, SensorWatchdog, SensorWatchdogConfig};
 
@@ -41,7 +43,9 @@ pub enum DynamicLaw {
     /// `- Aa(eta) eta`. The motor's own back-EMF damping then stays in the error dynamics
     /// (`de_v/dt = (Aa - G C) e_v - G sigma + d`, `G = Ba Ba_model^-1`), which are stable for any
     /// positive damping and input gain, however far the model's are off; a model error only
-    /// leaves a bounded disturbance `d`, which the sliding terms and the integral absorb.
+    /// leaves a bounded disturbance `d`, which the sliding terms and the integral absorb. It adds
+    /// `K_r e_v`, `K_r` sized from `[controller.model_uncertainty]`, so that the error decays at
+    /// least at the model's rate for every robot within the declared bounds.
     #[serde(rename = "asmc-robust", alias = "asmc_robust")]
     AsmcRobust,
 }
@@ -141,6 +145,11 @@ pub struct ControllerConfig {
     /// (used by the real-time controller process; validated on its own).
     #[serde(default)]
     pub sensor_watchdog: SensorWatchdogConfig,
+    /// `[controller.model_uncertainty]`: the declared bounds of the robot's parameters around
+    /// the model's, from which `asmc-robust` sizes its robust gain (validated on its own; not a
+    /// run-time parameter). Default: every parameter within ±10%.
+    #[serde(default)]
+    pub model_uncertainty: ModelUncertainty,
     /// Time constant of the bumpless transfer after a law switch, s: the new law's voltage plus
     /// a term that starts at the last voltage's difference from it and decays as
     /// `exp(-t / switch_blend_s)` (0: switch hard). Default 0.1, at most 10.
@@ -212,6 +221,7 @@ impl Default for ControllerConfig {
             integral_limit: None,
             max_catch_up_ticks: default_max_catch_up_ticks(),
             sensor_watchdog: SensorWatchdogConfig::default(),
+            model_uncertainty: ModelUncertainty::default(),
             switch_blend_s: default_switch_blend_s(),
             fallback_law: None,
             fallback_max_abs_sliding: None,
@@ -434,6 +444,9 @@ pub struct TrackingController {
     config: ControllerConfig,
     gains: KinematicGains,
     model: Dynamics,
+    /// `asmc-robust`'s gain on the velocity error, `K_r`, 1/s
+    /// ([`ModelUncertainty::robust_gain_per_s`]).
+    robust_gain_per_s: Vector2<f64>,
     reference: ReferenceGenerator,
     /// The reference at tick 0, for a reset on a plant that restarted from its start.
     initial_reference: ReferenceGenerator,
@@ -487,12 +500,14 @@ impl TrackingController {
             ParameterError::check_positive("voltage_limit_v", limit)?;
         }
         let dynamics = Dynamics::new(model)?;
+        let robust_gain_per_s = config.model_uncertainty.robust_gain_per_s(model)?;
         let reference =
             ReferenceGenerator::new(reference, model.d_m, period_s, reference_substeps)?;
         Ok(Self {
             config: *config,
             gains: config.kinematic_gains(),
             model: dynamics,
+            robust_gain_per_s: Vector2::from(robust_gain_per_s),
             initial_reference: reference.clone(),
             reference,
             voltage_limit_v,
@@ -893,9 +908,13 @@ impl TrackingController {
             }
         };
         // Eq. 18: u = Ba^-1 (etadot_c + C e_v - Aa(eta) eta + sigma(S)); the robust law
-        // compensates Aa at the virtual velocities instead (see DynamicLaw::AsmcRobust).
+        // compensates Aa at the virtual velocities instead, and adds K_r e_v (see
+        // DynamicLaw::AsmcRobust).
         let compensated = match self.config.law {
-            DynamicLaw::AsmcRobust => self.model.aa(eta_c.y) * eta_c,
+            DynamicLaw::AsmcRobust => {
+                self.model.aa(eta_c.y) * eta_c
+                    - self.robust_gain_per_s.component_mul(&velocity_error)
+            }
             _ => self.model.aa(eta.y) * eta,
         };
         let demanded = etadot_c + c.component_mul(&velocity_error) - compensated + sigma;

@@ -132,13 +132,10 @@ impl Recorded {
             .get("scenario_toml")
             .cloned()
             .unwrap_or_default();
-        let scenario =
-            Scenario::from_toml_str(&text, "the recorded scenario.toml").map_err(|e| {
-                ReplayError::Scenario {
-                    path: file.clone(),
-                    message: e.to_string(),
-                }
-            })?;
+        let scenario = recorded_scenario(&text).map_err(|e| ReplayError::Scenario {
+            path: file.clone(),
+            message: e.to_string(),
+        })?;
         Ok(Self { run, scenario })
     }
 
@@ -149,6 +146,23 @@ impl Recorded {
             .get("program_version")
             .map_or("(not recorded)", String::as_str)
     }
+}
+
+/// The scenario a recording ran, from its `scenario.toml` (which holds every key, defaults
+/// included). Keys added to the controller after the recording was made take the value that
+/// reproduces the program that made it: without `[controller.model_uncertainty]` (recorded before
+/// `asmc-robust` had a robust gain), every bound is 0.
+pub fn recorded_scenario(text: &str) -> Result<Scenario, wmr_config::ConfigError> {
+    let mut scenario = Scenario::from_toml_str(text, "the recorded scenario.toml")?;
+    let has_bounds = text
+        .parse::<toml::Table>()
+        .ok()
+        .and_then(|table| table.get("controller")?.get("model_uncertainty").cloned())
+        .is_some();
+    if !has_bounds {
+        scenario.controller.model_uncertainty = wmr_controller::ModelUncertainty::uniform(0.0);
+    }
+    Ok(scenario)
 }
 
 /// The program version of this replay, as recordings name theirs.
@@ -395,4 +409,43 @@ pub fn first_difference(
         .into_iter()
         .find(|(_, x, y)| x != y)
         .map(|(name, x, y)| (name.to_owned(), x as f64, y as f64))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use wmr_controller::ModelUncertainty;
+
+    #[test]
+    fn a_recording_made_before_the_robust_gain_replays_without_it() {
+        let mut ran = Scenario::builtin("paper").unwrap();
+        ran.controller.model_uncertainty = ModelUncertainty::uniform(0.2);
+        let text = ran.to_toml_string().unwrap();
+        // Recorded now: the section is in the file, as it ran.
+        assert_eq!(
+            recorded_scenario(&text)
+                .unwrap()
+                .controller
+                .model_uncertainty,
+            ModelUncertainty::uniform(0.2)
+        );
+        // Recorded before the section existed: no robust gain, as that program ran it.
+        let mut table: toml::Table = text.parse().unwrap();
+        table["controller"]
+            .as_table_mut()
+            .unwrap()
+            .remove("model_uncertainty")
+            .unwrap();
+        let older = recorded_scenario(&toml::to_string(&table).unwrap()).unwrap();
+        assert_eq!(
+            older.controller.model_uncertainty,
+            ModelUncertainty::uniform(0.0)
+        );
+        // A scenario written by hand without it still gets the documented defaults.
+        let by_hand = Scenario::from_toml_str(&toml::to_string(&table).unwrap(), "x").unwrap();
+        assert_eq!(
+            by_hand.controller.model_uncertainty,
+            ModelUncertainty::default()
+        );
+    }
 }

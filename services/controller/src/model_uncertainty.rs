@@ -98,10 +98,38 @@ impl ModelUncertainty {
     /// `[0, 1)`. The damping is a product of powers of the parameters, so its extremes are at
     /// the corners of the box: all 512 are evaluated.
     pub fn damping_shortfall(&self, model: &RobotParams) -> Result<[f64; 2], ParameterError> {
+        Ok(self.corners(model)?.shortfall)
+    }
+
+    /// `K_r`, 1/s: `shortfall * |Aa_ii(model)|`, the gain on the velocity error that restores,
+    /// for the robot with the least damping within the bounds, the model's decay rate; capped
+    /// at [`LATENCY_MARGIN`] times the least `|Aa_ii(robot)| / g_i(robot)` over the bounds
+    /// (`g_i` the robot's input gain over the model's): a proportional gain through the motor's
+    /// first-order lag that stays below the lag's own rate, `g K_r < |Aa|`, is stable whatever
+    /// the command latency, for every robot within them. The defaults are not capped for Table I
+    /// (`g K_r / |Aa|` at most 0.75 and 0.96).
+    pub fn robust_gain_per_s(&self, model: &RobotParams) -> Result<[f64; 2], ParameterError> {
+        let corners = self.corners(model)?;
+        let nominal = Dynamics::new(model)?;
+        let sized = [
+            corners.shortfall[0] * nominal.aa11_per_s.abs(),
+            corners.shortfall[1] * nominal.aa22_per_s.abs(),
+        ];
+        Ok(std::array::from_fn(|i| {
+            sized[i].min(LATENCY_MARGIN * corners.least_damping_over_gain_per_s[i])
+        }))
+    }
+
+    /// The extremes of the box of bounds around `model`, from its 512 corners.
+    fn corners(&self, model: &RobotParams) -> Result<Corners, ParameterError> {
         self.validate()?;
         let nominal = Dynamics::new(model)?;
+        // `Ba = diag(alpha1, alpha2) [[1, 1], [1, -1]]`: the input-gain ratio of each channel.
+        let gains = |d: &Dynamics| [d.ba[(0, 0)], d.ba[(1, 0)]];
+        let nominal_gain = gains(&nominal);
         let bounds = self.bounds();
         let mut lowest = [1.0_f64; 2];
+        let mut least_damping_over_gain_per_s = [f64::INFINITY; 2];
         for corner in 0..1_u32 << bounds.len() {
             let factor = |i: usize| {
                 let sign = if corner >> i & 1 == 1 { 1.0 } else { -1.0 };
@@ -119,23 +147,33 @@ impl ModelUncertainty {
                 k_tau_n_m_a: model.k_tau_n_m_a * factor(8),
             };
             let corner = Dynamics::new(&robot)?;
-            lowest[0] = lowest[0].min(corner.aa11_per_s / nominal.aa11_per_s);
-            lowest[1] = lowest[1].min(corner.aa22_per_s / nominal.aa22_per_s);
+            let damping = [corner.aa11_per_s, corner.aa22_per_s];
+            let nominal_damping = [nominal.aa11_per_s, nominal.aa22_per_s];
+            let gain = gains(&corner);
+            for i in 0..2 {
+                lowest[i] = lowest[i].min(damping[i] / nominal_damping[i]);
+                let g = gain[i] / nominal_gain[i];
+                least_damping_over_gain_per_s[i] =
+                    least_damping_over_gain_per_s[i].min(damping[i].abs() / g);
+            }
         }
-        Ok(lowest.map(|ratio| (1.0 - ratio).max(0.0)))
-    }
-
-    /// `K_r = shortfall * |Aa_ii(model)|`, 1/s: the gain on the velocity error that restores, for
-    /// the robot with the least damping within the bounds, the model's decay rate.
-    pub fn robust_gain_per_s(&self, model: &RobotParams) -> Result<[f64; 2], ParameterError> {
-        let shortfall = self.damping_shortfall(model)?;
-        let nominal = Dynamics::new(model)?;
-        Ok([
-            shortfall[0] * nominal.aa11_per_s.abs(),
-            shortfall[1] * nominal.aa22_per_s.abs(),
-        ])
+        Ok(Corners {
+            shortfall: lowest.map(|ratio| (1.0 - ratio).max(0.0)),
+            least_damping_over_gain_per_s,
+        })
     }
 }
+
+/// What [`ModelUncertainty::corners`] finds.
+struct Corners {
+    shortfall: [f64; 2],
+    /// The least `|Aa_ii| / g_i` of a robot within the bounds, 1/s.
+    least_damping_over_gain_per_s: [f64; 2],
+}
+
+/// The largest `g K_r / |Aa|` [`ModelUncertainty::robust_gain_per_s`] allows: below 1, the
+/// gain alone cannot destabilise the loop through any latency.
+pub const LATENCY_MARGIN: f64 = 0.99;
 
 #[cfg(test)]
 mod tests {
@@ -164,6 +202,36 @@ mod tests {
         let gain = k_e_only.robust_gain_per_s(&model).unwrap();
         let nominal = Dynamics::new(&model).unwrap();
         assert!((gain[0] - 0.03 * nominal.aa11_per_s.abs()).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_gain_stays_below_the_latency_independent_limit() {
+        let model = RobotParams::table_i();
+        let nominal = Dynamics::new(&model).unwrap();
+        let sized = |bounds: ModelUncertainty| {
+            let shortfall = bounds.damping_shortfall(&model).unwrap();
+            [
+                shortfall[0] * nominal.aa11_per_s.abs(),
+                shortfall[1] * nominal.aa22_per_s.abs(),
+            ]
+        };
+        // The defaults: g K_r / |Aa| is at most 0.75 (N and k_e low, r high) and 0.96: not capped.
+        let defaults = ModelUncertainty::default();
+        assert_eq!(defaults.robust_gain_per_s(&model).unwrap(), sized(defaults));
+        let worst = 1.1 / (0.9 * 0.9);
+        let gain = defaults.robust_gain_per_s(&model).unwrap();
+        assert!((worst * gain[0] / nominal.aa11_per_s.abs() - 0.75).abs() < 0.01);
+        // Every bound at its ceiling would size K_r beyond what the loop carries: capped.
+        let wide = ModelUncertainty::uniform(MAX_BOUND);
+        let gain = wide.robust_gain_per_s(&model).unwrap();
+        let uncapped = sized(wide);
+        assert!(gain[0] < uncapped[0], "{gain:?} {uncapped:?}");
+        // The least |Aa11| / g11 of that box: N, k_e low, r high (g = N k_tau / (R r m)).
+        let least = nominal.aa11_per_s.abs() * 0.5 * 0.5 / 1.5;
+        assert!(
+            (gain[0] - LATENCY_MARGIN * least).abs() < 1e-6 * least,
+            "{gain:?}"
+        );
     }
 
     #[test]

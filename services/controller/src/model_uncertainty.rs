@@ -65,18 +65,20 @@ impl ModelUncertainty {
         }
     }
 
+    /// Every bound with the key of its parameter, in the order of [`RobotParams::FIELD_NAMES`].
     fn bounds(&self) -> [(&'static str, f64); 9] {
-        [
-            ("d_m", self.d_m),
-            ("b_m", self.b_m),
-            ("r_m", self.r_m),
-            ("mass_kg", self.mass_kg),
-            ("inertia_kg_m2", self.inertia_kg_m2),
-            ("gear_ratio", self.gear_ratio),
-            ("resistance_ohm", self.resistance_ohm),
-            ("k_e_v_s_rad", self.k_e_v_s_rad),
-            ("k_tau_n_m_a", self.k_tau_n_m_a),
-        ]
+        let values = [
+            self.d_m,
+            self.b_m,
+            self.r_m,
+            self.mass_kg,
+            self.inertia_kg_m2,
+            self.gear_ratio,
+            self.resistance_ohm,
+            self.k_e_v_s_rad,
+            self.k_tau_n_m_a,
+        ];
+        std::array::from_fn(|i| (RobotParams::FIELD_NAMES[i], values[i]))
     }
 
     /// Checks every bound (0 to [`MAX_BOUND`]); errors name the field.
@@ -131,21 +133,10 @@ impl ModelUncertainty {
         let mut lowest = [1.0_f64; 2];
         let mut least_damping_over_gain_per_s = [f64::INFINITY; 2];
         for corner in 0..1_u32 << bounds.len() {
-            let factor = |i: usize| {
+            let robot = model.scaled(std::array::from_fn(|i| {
                 let sign = if corner >> i & 1 == 1 { 1.0 } else { -1.0 };
                 1.0 + sign * bounds[i].1
-            };
-            let robot = RobotParams {
-                d_m: model.d_m * factor(0),
-                b_m: model.b_m * factor(1),
-                r_m: model.r_m * factor(2),
-                mass_kg: model.mass_kg * factor(3),
-                inertia_kg_m2: model.inertia_kg_m2 * factor(4),
-                gear_ratio: model.gear_ratio * factor(5),
-                resistance_ohm: model.resistance_ohm * factor(6),
-                k_e_v_s_rad: model.k_e_v_s_rad * factor(7),
-                k_tau_n_m_a: model.k_tau_n_m_a * factor(8),
-            };
+            }));
             let corner = Dynamics::new(&robot)?;
             let damping = [corner.aa11_per_s, corner.aa22_per_s];
             let nominal_damping = [nominal.aa11_per_s, nominal.aa22_per_s];

@@ -55,20 +55,57 @@ impl RobotParams {
     /// Checks that every value is finite and physical. `d_m` may be 0 (C on the axle); every other
     /// value must be strictly positive.
     pub fn validate(&self) -> Result<(), ParameterError> {
-        ParameterError::check_non_negative("d_m", self.d_m)?;
-        for (field, value) in [
-            ("b_m", self.b_m),
-            ("r_m", self.r_m),
-            ("mass_kg", self.mass_kg),
-            ("inertia_kg_m2", self.inertia_kg_m2),
-            ("gear_ratio", self.gear_ratio),
-            ("resistance_ohm", self.resistance_ohm),
-            ("k_e_v_s_rad", self.k_e_v_s_rad),
-            ("k_tau_n_m_a", self.k_tau_n_m_a),
-        ] {
+        let [(d_field, d_m), others @ ..] = self.fields();
+        ParameterError::check_non_negative(d_field, d_m)?;
+        for (field, value) in others {
             ParameterError::check_positive(field, value)?;
         }
         Ok(())
+    }
+
+    /// The TOML keys of the parameters, in declaration order.
+    pub const FIELD_NAMES: [&'static str; 9] = [
+        "d_m",
+        "b_m",
+        "r_m",
+        "mass_kg",
+        "inertia_kg_m2",
+        "gear_ratio",
+        "resistance_ohm",
+        "k_e_v_s_rad",
+        "k_tau_n_m_a",
+    ];
+
+    /// Every parameter with its TOML key, in the order of [`Self::FIELD_NAMES`].
+    pub fn fields(&self) -> [(&'static str, f64); 9] {
+        let values = [
+            self.d_m,
+            self.b_m,
+            self.r_m,
+            self.mass_kg,
+            self.inertia_kg_m2,
+            self.gear_ratio,
+            self.resistance_ohm,
+            self.k_e_v_s_rad,
+            self.k_tau_n_m_a,
+        ];
+        std::array::from_fn(|i| (Self::FIELD_NAMES[i], values[i]))
+    }
+
+    /// These parameters, each multiplied by its factor (in the order of [`Self::FIELD_NAMES`]).
+    pub fn scaled(&self, factors: [f64; 9]) -> Self {
+        let [d, b, r, m, i, n, res, k_e, k_tau] = factors;
+        Self {
+            d_m: self.d_m * d,
+            b_m: self.b_m * b,
+            r_m: self.r_m * r,
+            mass_kg: self.mass_kg * m,
+            inertia_kg_m2: self.inertia_kg_m2 * i,
+            gear_ratio: self.gear_ratio * n,
+            resistance_ohm: self.resistance_ohm * res,
+            k_e_v_s_rad: self.k_e_v_s_rad * k_e,
+            k_tau_n_m_a: self.k_tau_n_m_a * k_tau,
+        }
     }
 
     /// Voltage gain of the motor torque, `k1 = N k_tau / R` (eq. 8), N m/V.

@@ -154,11 +154,12 @@ impl Recorded {
 /// `asmc-robust` had a robust gain), every bound is 0.
 pub fn recorded_scenario(text: &str) -> Result<Scenario, wmr_config::ConfigError> {
     let mut scenario = Scenario::from_toml_str(text, "the recorded scenario.toml")?;
-    let has_bounds = text
-        .parse::<toml::Table>()
-        .ok()
-        .and_then(|table| table.get("controller")?.get("model_uncertainty").cloned())
-        .is_some();
+    let has_bounds = text.parse::<toml::Table>().is_ok_and(|table| {
+        table
+            .get("controller")
+            .and_then(|controller| controller.get("model_uncertainty"))
+            .is_some()
+    });
     if !has_bounds {
         scenario.controller.model_uncertainty = wmr_controller::ModelUncertainty::uniform(0.0);
     }

@@ -40,17 +40,7 @@ use wmr_plant::{DisturbanceSpec, LANES, RobotParams};
 use crate::Summary;
 
 /// The robot and model keys a sweep can change.
-pub const PARAMETER_KEYS: [&str; 9] = [
-    "d_m",
-    "b_m",
-    "r_m",
-    "mass_kg",
-    "inertia_kg_m2",
-    "gear_ratio",
-    "resistance_ohm",
-    "k_e_v_s_rad",
-    "k_tau_n_m_a",
-];
+pub const PARAMETER_KEYS: [&str; 9] = RobotParams::FIELD_NAMES;
 
 /// The factor on every disturbance term's amplitude (a sine's or step's amplitude, a noise's
 /// standard deviation).

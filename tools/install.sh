@@ -5,7 +5,8 @@
 #     sudo tools/install.sh            # PREFIX=/usr/local by default
 # It installs the binaries to $PREFIX/bin (wmr-stack finds its children next to itself), creates
 # the system user and group `wmr`, /etc/wmr-rt/default.toml (the embedded default scenario, only if
-# absent), the unit template /etc/systemd/system/wmr-stack@.service, and the README. Then:
+# absent), the unit templates /etc/systemd/system/wmr-stack@.service (and wmr-monitor@, wmr-bridge@:
+# docs/monitor.md, docs/fleet.md), and the README. Then:
 #     systemctl enable --now wmr-stack@default
 # Re-running it upgrades the binaries and the unit and keeps /etc/wmr-rt as it is. PREFIX,
 # UNIT_DIR, CONFIG_DIR and BUILD_DIR (default target/release) can be set in the environment.
@@ -16,7 +17,7 @@ PREFIX=${PREFIX:-/usr/local}
 UNIT_DIR=${UNIT_DIR:-/etc/systemd/system}
 CONFIG_DIR=${CONFIG_DIR:-/etc/wmr-rt}
 BUILD_DIR=${BUILD_DIR:-target/release}
-BINARIES=(wmr-stack wmr-plant wmr-controller wmr-logger wmr-fault wmr-bench wmr-report wmr-sim wmr-replay wmr-monitor)
+BINARIES=(wmr-stack wmr-plant wmr-controller wmr-logger wmr-fault wmr-bench wmr-report wmr-sim wmr-replay wmr-monitor wmr-bridge wmr-fleet)
 
 if [ "$(id -u)" -ne 0 ]; then
   echo "install.sh: run as root (sudo tools/install.sh)" >&2
@@ -45,7 +46,7 @@ fi
 "$PREFIX/bin/wmr-stack" check --config "$CONFIG_DIR/default.toml"
 
 install -d "$UNIT_DIR"
-for unit in wmr-stack@.service wmr-monitor@.service; do
+for unit in wmr-stack@.service wmr-monitor@.service wmr-bridge@.service; do
   sed "s|/usr/local/|$PREFIX/|g" "config/systemd/$unit" >"$UNIT_DIR/$unit"
   chmod 0644 "$UNIT_DIR/$unit"
 done

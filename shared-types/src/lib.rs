@@ -44,6 +44,8 @@ pub enum ProcessId {
     Simulator = 5,
     /// The fault-injection tool (`wmr-fault`).
     FaultInjector = 6,
+    /// The fleet bridge (`wmr-bridge`): the stack's relay to Zenoh.
+    Bridge = 7,
 }
 
 impl ProcessId {
@@ -56,12 +58,13 @@ impl ProcessId {
             4 => Some(Self::Supervisor),
             5 => Some(Self::Simulator),
             6 => Some(Self::FaultInjector),
+            7 => Some(Self::Bridge),
             _ => None,
         }
     }
 
     /// The name run-directory files use (`plant`, `controller`, `logger`, `supervisor`,
-    /// `simulator`, `fault-injector`).
+    /// `simulator`, `fault-injector`, `bridge`).
     pub fn name(self) -> &'static str {
         match self {
             Self::Plant => "plant",
@@ -70,6 +73,7 @@ impl ProcessId {
             Self::Supervisor => "supervisor",
             Self::Simulator => "simulator",
             Self::FaultInjector => "fault-injector",
+            Self::Bridge => "bridge",
         }
     }
 
@@ -590,6 +594,74 @@ pub enum EventKind {
     /// `DynamicLaw::ALL`; `value[0]`: 1 for the sliding bound, 2 for the voltage bound;
     /// `value[1]`: the value that crossed it). Back only on request.
     FallbackEngaged = 24,
+    /// The fleet bridge refused a request that came from the network ([`NetworkRequest`] as
+    /// `count`; `value[0]`: the [`NetworkRefusal`] reason): nothing was handed to the stack.
+    NetworkRequestRefused = 25,
+}
+
+/// A request that reaches the stack from the network through the fleet bridge
+/// ([`EventKind::NetworkRequestRefused`]'s `count`).
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NetworkRequest {
+    /// Re-arm the plant (`wmr-fleet rearm`).
+    Rearm = 1,
+    /// Change run-time parameters (`wmr-fleet set`).
+    Set = 2,
+    /// Inject a fault (`wmr-fleet fault`).
+    Fault = 3,
+}
+
+impl NetworkRequest {
+    /// Decodes the raw value; `None` for an unknown one.
+    pub fn from_raw(raw: u64) -> Option<Self> {
+        Some(match raw {
+            1 => Self::Rearm,
+            2 => Self::Set,
+            3 => Self::Fault,
+            _ => return None,
+        })
+    }
+
+    /// The request's name on the network (`rearm`, `set`, `fault`: the last chunk of its key).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Rearm => "rearm",
+            Self::Set => "set",
+            Self::Fault => "fault",
+        }
+    }
+}
+
+/// Why the fleet bridge refused a network request ([`EventKind::NetworkRequestRefused`]'s
+/// `value[0]`).
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NetworkRefusal {
+    /// It came from an unauthenticated peer (the bridge's open endpoint): requests are taken
+    /// only on the authenticated one.
+    Unauthenticated = 1,
+    /// Not a request this bridge knows.
+    UnknownRequest = 2,
+}
+
+impl NetworkRefusal {
+    /// Decodes the raw value; `None` for an unknown one.
+    pub fn from_raw(raw: u32) -> Option<Self> {
+        Some(match raw {
+            1 => Self::Unauthenticated,
+            2 => Self::UnknownRequest,
+            _ => return None,
+        })
+    }
+
+    /// The reason's name in `events.jsonl` (`unauthenticated`, `unknown_request`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Unauthenticated => "unauthenticated",
+            Self::UnknownRequest => "unknown_request",
+        }
+    }
 }
 
 /// Who took the CPU from a loop that woke late ([`EventKind::DeadlineMiss`]'s `value[1]`),
@@ -712,6 +784,7 @@ impl EventKind {
             22 => Self::DumpRequested,
             23 => Self::ParameterChanged,
             24 => Self::FallbackEngaged,
+            25 => Self::NetworkRequestRefused,
             _ => return None,
         })
     }
@@ -1365,11 +1438,12 @@ mod tests {
             ProcessId::Supervisor,
             ProcessId::Simulator,
             ProcessId::FaultInjector,
+            ProcessId::Bridge,
         ] {
             assert_eq!(ProcessId::from_raw(id as u32), Some(id));
         }
         assert_eq!(ProcessId::from_raw(0), None);
-        for raw in 1..=24 {
+        for raw in 1..=25 {
             assert_eq!(EventKind::from_raw(raw).map(|k| k as u32), Some(raw));
         }
         assert_eq!(EventKind::from_raw(99), None);

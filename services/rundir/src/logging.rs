@@ -74,9 +74,14 @@ impl LogTarget {
     }
 }
 
+/// The filter without `WMR_LOG`: `info`, Zenoh's crates (the fleet tools) at `warn` (their
+/// `info` lines are a session's set-up, not the tool's news).
+pub const DEFAULT_LOG_FILTER: &str = "info,zenoh=warn,zenoh_transport=warn,zenoh_link_tcp=warn,\
+zenoh_config=warn,zenoh_runtime=warn,zenoh_util=warn,zenoh_plugin_trait=warn";
+
 /// Starts tracing for `process` (`plant`, `controller`, ...; lines say `wmr-<process>`). The
 /// filter is `log` (tracing env-filter syntax, from `--log`), else the `WMR_LOG` environment
-/// variable, else `info`; an invalid filter is reported and `info` used.
+/// variable, else [`DEFAULT_LOG_FILTER`]; an invalid filter is reported and the default used.
 pub fn init_logging(log: Option<&str>, process: &str) {
     let requested = log
         .map(str::to_owned)
@@ -85,10 +90,10 @@ pub fn init_logging(log: Option<&str>, process: &str) {
         .as_deref()
         .map(tracing_subscriber::EnvFilter::try_new)
     {
-        None => (tracing_subscriber::EnvFilter::new("info"), None),
+        None => (tracing_subscriber::EnvFilter::new(DEFAULT_LOG_FILTER), None),
         Some(Ok(filter)) => (filter, None),
         Some(Err(error)) => (
-            tracing_subscriber::EnvFilter::new("info"),
+            tracing_subscriber::EnvFilter::new(DEFAULT_LOG_FILTER),
             Some(error.to_string()),
         ),
     };

@@ -9,8 +9,8 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 use wmr_controller::parameters::{self, KEYS};
 use wmr_shared_types::{
-    AccountedTopic, Event, EventKind, MissCause, ProcessId, RequestKind, RunStatus, UNKNOWN_CPU,
-    controller_flags, sensor_flags,
+    AccountedTopic, Event, EventKind, MissCause, NetworkRefusal, NetworkRequest, ProcessId,
+    RequestKind, RunStatus, UNKNOWN_CPU, controller_flags, sensor_flags,
 };
 
 use crate::histogram::HistogramSummary;
@@ -284,6 +284,13 @@ pub enum EventDetail {
         /// The value that crossed it (`max |S_i|`, or `max |u_i|` in V).
         value: f64,
     },
+    /// The fleet bridge refused a request from the network; nothing reached the stack.
+    NetworkRequestRefused {
+        /// The request (`rearm`, `set`, `fault`, or its code when unknown).
+        request: String,
+        /// Why (`unauthenticated`: it came from a peer without credentials).
+        reason: String,
+    },
     /// A kind this build does not know (a newer peer): its raw figures.
     Unknown {
         /// The raw kind.
@@ -366,6 +373,7 @@ impl EventDetail {
             Self::DumpRequested => "DumpRequested",
             Self::ParameterChanged { .. } => "ParameterChanged",
             Self::FallbackEngaged { .. } => "FallbackEngaged",
+            Self::NetworkRequestRefused { .. } => "NetworkRequestRefused",
             Self::Unknown { .. } => "Unknown",
         }
     }
@@ -506,6 +514,12 @@ impl EventDetail {
                     other => format!("unknown({other})"),
                 },
                 value: value[1],
+            },
+            EventKind::NetworkRequestRefused => Self::NetworkRequestRefused {
+                request: NetworkRequest::from_raw(count)
+                    .map_or_else(|| format!("unknown({count})"), |r| r.name().to_owned()),
+                reason: NetworkRefusal::from_raw(value[0] as u32)
+                    .map_or_else(|| format!("unknown({})", value[0]), |r| r.name().to_owned()),
             },
         }
     }
@@ -1038,6 +1052,18 @@ mod tests {
                     from: "asmc".into(),
                     bound: "voltage".into(),
                     value: 400.0,
+                },
+            ),
+            (
+                event(
+                    ProcessId::Bridge,
+                    EventKind::NetworkRequestRefused,
+                    2,
+                    [1.0, 0.0],
+                ),
+                EventDetail::NetworkRequestRefused {
+                    request: "set".into(),
+                    reason: "unauthenticated".into(),
                 },
             ),
         ];

@@ -19,6 +19,7 @@ pub mod requests;
 pub mod restart;
 pub mod rt;
 pub mod stats;
+pub mod tap;
 pub mod testing;
 
 use std::path::PathBuf;

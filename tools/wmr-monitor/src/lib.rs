@@ -21,11 +21,11 @@ use foxglove::websocket::{
 use foxglove::{
     ChannelBuilder, PartialMetadata, RawChannel, WebSocketServer, WebSocketServerHandle,
 };
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use wmr_rundir::mcap_log::{HistogramInterval, RunChannel, RunEncoder, channel_specs};
 use wmr_rundir::records::{EventRecord, StatusReport};
-use wmr_runtime::{Instance, Shutdown, Topic, open_running_topic};
+use wmr_runtime::tap::{TapSubscriber, TickDecimator, subscribe};
+use wmr_runtime::{Instance, Shutdown, Topic};
 use wmr_shared_types::{
     ActuatorCommand, ControllerTelemetry, Event, HISTOGRAM_NAMES, HistogramSnapshot, RunStatus,
     SensorSample,
@@ -56,7 +56,7 @@ const SAMPLE_BUFFER: usize = 64;
 /// Poll period of the monitor's loop.
 const POLL: Duration = Duration::from_millis(5);
 
-type Sub<T> = Subscriber<ipc::Service, T, ()>;
+type Sub<T> = TapSubscriber<T>;
 
 struct Subscribers {
     sensor: Sub<SensorSample>,
@@ -65,19 +65,6 @@ struct Subscribers {
     events: Sub<Event>,
     histograms: Sub<HistogramSnapshot>,
     status: Sub<RunStatus>,
-}
-
-fn subscribe<T: core::fmt::Debug + Copy + ZeroCopySend + 'static>(
-    node: &Node<ipc::Service>,
-    instance: &Instance,
-    topic: Topic,
-    buffer: usize,
-) -> anyhow::Result<Sub<T>> {
-    open_running_topic::<T>(node, instance, topic)?
-        .subscriber_builder()
-        .buffer_size(buffer)
-        .create()
-        .with_context(|| format!("{} subscriber", topic.name()))
 }
 
 /// Runs the monitor until a termination signal or the instance stops.
@@ -153,10 +140,9 @@ pub fn run(options: &MonitorOptions) -> anyhow::Result<()> {
         channels,
         status_channel,
         rate_hz: options.rate_hz,
-        min_step_ticks: 1,
-        next_sensor_tick: 0,
-        next_command_tick: 0,
-        next_telemetry_tick: 0,
+        sensor: TickDecimator::new(1),
+        command: TickDecimator::new(1),
+        telemetry: TickDecimator::new(1),
         deserializer: hdrhistogram::serialization::Deserializer::new(),
     };
     let mut last_running_check = Instant::now();
@@ -196,23 +182,11 @@ struct Relay {
     channels: Vec<Arc<RawChannel>>,
     status_channel: Arc<RawChannel>,
     rate_hz: f64,
-    /// Ticks between two relayed samples of a decimated channel.
-    min_step_ticks: u64,
-    next_sensor_tick: u64,
-    next_command_tick: u64,
-    next_telemetry_tick: u64,
+    /// The decimation of the 1 kHz channels to `rate_hz`.
+    sensor: TickDecimator,
+    command: TickDecimator,
+    telemetry: TickDecimator,
     deserializer: hdrhistogram::serialization::Deserializer,
-}
-
-/// Whether a sample at `tick` is due (then the next one is `step` ticks later). A tick behind
-/// (a restarted plant) restarts the schedule.
-fn due(tick: u64, next: &mut u64, step: u64) -> bool {
-    if tick >= *next || tick + step < *next {
-        *next = tick + step;
-        true
-    } else {
-        false
-    }
 }
 
 impl Relay {
@@ -223,7 +197,9 @@ impl Relay {
                 if s.tick > 0 {
                     let period_s = s.plant_time_ns as f64 * 1e-9 / s.tick as f64;
                     self.encoder = Some(RunEncoder::new(period_s));
-                    self.min_step_ticks = ((1.0 / self.rate_hz) / period_s).round().max(1.0) as u64;
+                    self.sensor = TickDecimator::for_rate(period_s, self.rate_hz);
+                    self.command = self.sensor;
+                    self.telemetry = self.sensor;
                 }
             }
         }
@@ -235,17 +211,17 @@ impl Relay {
             channels[c as usize].log_with_meta(data, PartialMetadata::with_log_time(ns));
         };
         while let Ok(Some(s)) = subscribers.sensor.receive() {
-            if due(s.tick, &mut self.next_sensor_tick, self.min_step_ticks) {
+            if self.sensor.due(s.tick) {
                 encoder.sensor(&s, emit);
             }
         }
         while let Ok(Some(c)) = subscribers.command.receive() {
-            if due(c.tick, &mut self.next_command_tick, self.min_step_ticks) {
+            if self.command.due(c.tick) {
                 encoder.command(&c, emit);
             }
         }
         while let Ok(Some(t)) = subscribers.telemetry.receive() {
-            if due(t.tick, &mut self.next_telemetry_tick, self.min_step_ticks) {
+            if self.telemetry.due(t.tick) {
                 encoder.telemetry(&t, emit);
             }
         }

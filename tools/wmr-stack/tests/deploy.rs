@@ -54,7 +54,7 @@ fn the_unit_template_is_valid_and_matches_the_stack() {
         eprintln!("SKIPPED the systemd-analyze part: systemd-analyze is not installed");
         return;
     }
-    // systemd checks the units (the stack's and the monitor's beside it) with the binaries of
+    // systemd checks the units (the stack's, and the monitor's and the bridge's beside it) with the binaries of
     // this build in place of /usr/local/bin.
     let dir = tempfile::tempdir().unwrap();
     let bin = Path::new(env!("CARGO_BIN_EXE_wmr-stack")).parent().unwrap();
@@ -62,10 +62,17 @@ fn the_unit_template_is_valid_and_matches_the_stack() {
         std::fs::read_to_string(repo().join("config/systemd/wmr-monitor@.service")).unwrap();
     assert!(monitor.contains("ExecStart=/usr/local/bin/wmr-monitor --instance %i"));
     assert!(monitor.contains("Environment=WMR_IPC_DIR=%t/wmr-rt/%i"));
+    let bridge =
+        std::fs::read_to_string(repo().join("config/systemd/wmr-bridge@.service")).unwrap();
+    assert!(
+        bridge.contains("ExecStart=/usr/local/bin/wmr-bridge --config /etc/wmr-rt/%i-bridge.toml")
+    );
+    assert!(bridge.contains("Environment=WMR_IPC_DIR=%t/wmr-rt/%i"));
     let mut paths = Vec::new();
     for (name, text) in [
         ("wmr-stack@default.service", &unit),
         ("wmr-monitor@default.service", &monitor),
+        ("wmr-bridge@default.service", &bridge),
     ] {
         let path = dir.path().join(name);
         std::fs::write(

@@ -1,0 +1,110 @@
+//! `wmr-bridge`: one robot's stack on Zenoh (see [`wmr_fleet::bridge`]).
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Parser;
+use wmr_fleet::bridge::{BridgeConfig, RequestsConfig};
+
+/// Publishes a running stack's telemetry, events, histograms and safe state on Zenoh under
+/// wmr/<robot>/, answers status and summary, and hands authenticated peers' requests to the
+/// stack's own request path.
+#[derive(Debug, Parser)]
+#[command(version, about)]
+struct Args {
+    /// Bridge configuration file (TOML; config/fleet/bridge.toml documents every key). The
+    /// options below override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// The robot's name on the network (required without --config).
+    #[arg(long)]
+    robot: Option<String>,
+    /// Stack instance to bridge.
+    #[arg(long)]
+    instance: Option<String>,
+    /// Telemetry rate, Hz.
+    #[arg(long)]
+    rate: Option<f64>,
+    /// Zenoh mode of the open session: peer or client (of a zenohd router).
+    #[arg(long, value_parser = parse_mode)]
+    mode: Option<wmr_fleet::ZenohMode>,
+    /// Endpoint of the open session (tcp/HOST:PORT), repeatable; replaces the file's.
+    #[arg(long)]
+    listen: Vec<String>,
+    /// Endpoint to connect to (a router or a peer), repeatable; replaces the file's.
+    #[arg(long)]
+    connect: Vec<String>,
+    /// No UDP multicast scouting (explicit endpoints only).
+    #[arg(long)]
+    no_multicast: bool,
+    /// Endpoint of the authenticated session that takes requests, repeatable (needs --users).
+    #[arg(long)]
+    requests_listen: Vec<String>,
+    /// The `user:password` file of the peers allowed to send requests.
+    #[arg(long)]
+    users: Option<PathBuf>,
+    /// Users allowed to send requests (comma-separated; default: every user of --users).
+    #[arg(long, value_delimiter = ',')]
+    operators: Vec<String>,
+}
+
+fn parse_mode(text: &str) -> Result<wmr_fleet::ZenohMode, String> {
+    match text {
+        "peer" => Ok(wmr_fleet::ZenohMode::Peer),
+        "client" => Ok(wmr_fleet::ZenohMode::Client),
+        other => Err(format!("{other:?}: expected peer or client")),
+    }
+}
+
+fn config(args: &Args) -> anyhow::Result<BridgeConfig> {
+    let mut config = match (&args.config, &args.robot) {
+        (Some(path), _) => BridgeConfig::from_file(path)?,
+        (None, Some(robot)) => BridgeConfig::new(robot),
+        (None, None) => anyhow::bail!("--robot NAME (or --config FILE) is required"),
+    };
+    if let Some(robot) = &args.robot {
+        config.robot.clone_from(robot);
+    }
+    if let Some(instance) = &args.instance {
+        config.instance.clone_from(instance);
+    }
+    if let Some(rate) = args.rate {
+        config.rate_hz = rate;
+    }
+    if let Some(mode) = args.mode {
+        config.network.mode = mode;
+    }
+    if !args.listen.is_empty() {
+        config.network.listen.clone_from(&args.listen);
+    }
+    if !args.connect.is_empty() {
+        config.network.connect.clone_from(&args.connect);
+    }
+    if args.no_multicast {
+        config.network.multicast_scouting = false;
+    }
+    match (&args.users, args.requests_listen.is_empty()) {
+        (Some(users), false) => {
+            config.requests = Some(RequestsConfig {
+                listen: args.requests_listen.clone(),
+                dictionary_file: users.clone(),
+                operators: (!args.operators.is_empty()).then(|| args.operators.clone()),
+                advertise: None,
+            });
+        }
+        (None, true) => {}
+        _ => anyhow::bail!("--requests-listen and --users go together"),
+    }
+    config.validate().context("the bridge's settings")?;
+    Ok(config)
+}
+
+fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    wmr_runtime::init_logging(None, "bridge");
+    wmr_runtime::exit_on_error_or_stop_signal("wmr-bridge", || {
+        let config = config(&args)?;
+        let shutdown = wmr_runtime::Shutdown::install()?;
+        wmr_fleet::bridge::run(&config, &shutdown)
+    })
+}

@@ -1,0 +1,884 @@
+//! `wmr-bridge`: one robot's stack on Zenoh.
+//!
+//! A non-real-time process beside the stack. It taps the instance's topics as one more
+//! subscriber with safe overflow (a stopped or slow bridge loses its own oldest samples; no
+//! loop ever waits for it) and publishes under `wmr/<robot>/` ([`crate::keys`]). It never
+//! writes to a loop's input: the only things it sends the stack are the requests of
+//! authenticated peers, through the stack's own request path (the `requests` topic and the
+//! controller's parameter service), which checks them as it checks `wmr-stack rearm` and `set`.
+//!
+//! Two Zenoh sessions that never meet: the open one (reading: publications, liveliness,
+//! `status`, `summary`, and a `request/**` queryable that only refuses and logs the refusal as
+//! an event) and, when `[requests]` is configured, an authenticated one (user-password, with
+//! access control by user name) that alone declares the request queryables, listens on its own
+//! endpoints, and neither scouts nor gossips.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use serde::{Deserialize, Serialize};
+use wmr_rundir::histogram::LatencyHistogram;
+use wmr_rundir::mcap_log::HistogramInterval;
+use wmr_rundir::records::{EventDetail, EventRecord, StatusReport};
+use wmr_runtime::loop_kit::EventSink;
+use wmr_runtime::requests::{Answer, describe_refusal, new_request, send_request};
+use wmr_runtime::tap::{TapSubscriber, subscribe};
+use wmr_runtime::{Instance, Shutdown, Topic, open_running_topic};
+use wmr_shared_types::{
+    ControllerTelemetry, Corruption, Event, EventKind, HISTOGRAM_NAMES, HistogramSnapshot,
+    NetworkRefusal, NetworkRequest, ProcessId, Request, RequestKind, RunStatus,
+};
+use zenoh::Wait;
+use zenoh::bytes::Encoding;
+
+use crate::{
+    Authentication, FleetConfigError, NetworkConfig, RobotSummary, SafeState, ZenohMode,
+    check_endpoint, check_robot_name, invalid, keys,
+};
+
+/// Highest `rate_hz`, Hz (the loops' own rate).
+pub const MAX_RATE_HZ: f64 = 1000.0;
+
+/// Default telemetry rate, Hz.
+pub const DEFAULT_RATE_HZ: f64 = 20.0;
+
+/// The bridge's settings (`config/fleet/bridge.toml` documents every key).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BridgeConfig {
+    /// The robot's name on the network (one key chunk: `wmr/<robot>/...`).
+    pub robot: String,
+    /// The stack instance to bridge.
+    #[serde(default = "default_instance")]
+    pub instance: String,
+    /// Telemetry rate, Hz (events, histograms, status: all of them).
+    #[serde(default = "default_rate")]
+    pub rate_hz: f64,
+    /// The open session: what everyone on the network may read.
+    #[serde(default)]
+    pub network: NetworkConfig,
+    /// The authenticated session that takes requests (absent: every request is refused).
+    #[serde(default)]
+    pub requests: Option<RequestsConfig>,
+}
+
+fn default_instance() -> String {
+    wmr_runtime::DEFAULT_INSTANCE.to_owned()
+}
+
+fn default_rate() -> f64 {
+    DEFAULT_RATE_HZ
+}
+
+/// The authenticated session of a bridge.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RequestsConfig {
+    /// Its endpoints (`tcp/HOST:PORT`), apart from the open session's.
+    pub listen: Vec<String>,
+    /// The `user:password` file (one pair per line) of the peers that may connect; a relative
+    /// path is relative to the bridge's configuration file.
+    pub dictionary_file: PathBuf,
+    /// Users allowed to send requests (Zenoh's access control); absent: every user of the
+    /// file.
+    #[serde(default)]
+    pub operators: Option<Vec<String>>,
+    /// Where operators reach this session, as the summary tells them (`tcp/robot1.lan:7448`);
+    /// absent: `listen` (right unless it listens on a wildcard address such as 0.0.0.0).
+    #[serde(default)]
+    pub advertise: Option<Vec<String>>,
+}
+
+impl RequestsConfig {
+    /// The endpoints the summary advertises.
+    pub fn advertised(&self) -> Vec<String> {
+        self.advertise
+            .clone()
+            .unwrap_or_else(|| self.listen.clone())
+    }
+}
+
+impl BridgeConfig {
+    /// Settings for `robot` with every default (open session in peer mode, no requests).
+    pub fn new(robot: &str) -> Self {
+        Self {
+            robot: robot.to_owned(),
+            instance: default_instance(),
+            rate_hz: DEFAULT_RATE_HZ,
+            network: NetworkConfig::default(),
+            requests: None,
+        }
+    }
+
+    /// Reads a bridge configuration file (a relative `dictionary_file` is taken from the
+    /// file's directory).
+    pub fn from_file(path: &Path) -> Result<Self, FleetConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| FleetConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        let mut config: Self = toml::from_str(&text).map_err(|e| FleetConfigError::Parse {
+            path: path.to_owned(),
+            message: e.to_string(),
+        })?;
+        if let Some(requests) = config.requests.as_mut()
+            && requests.dictionary_file.is_relative()
+        {
+            let dir = path.parent().unwrap_or(Path::new("."));
+            requests.dictionary_file = dir.join(&requests.dictionary_file);
+        }
+        Ok(config)
+    }
+
+    /// Checks every field; the error names the field, its value and what is allowed.
+    pub fn validate(&self) -> Result<(), FleetConfigError> {
+        check_robot_name("robot", &self.robot)?;
+        Instance::new(&self.instance)
+            .map_err(|e| invalid("instance", &self.instance, &e.to_string()))?;
+        if !(self.rate_hz.is_finite() && self.rate_hz > 0.0 && self.rate_hz <= MAX_RATE_HZ) {
+            return Err(invalid(
+                "rate_hz",
+                self.rate_hz,
+                "expected > 0 and <= 1000 Hz",
+            ));
+        }
+        self.network.validate("network")?;
+        if let Some(requests) = &self.requests {
+            if requests.listen.is_empty() {
+                return Err(invalid(
+                    "requests.listen",
+                    "[]",
+                    "expected at least one tcp/HOST:PORT endpoint of its own",
+                ));
+            }
+            for endpoint in &requests.listen {
+                check_endpoint("requests.listen", endpoint)?;
+                if self.network.listen.contains(endpoint) {
+                    return Err(invalid(
+                        "requests.listen",
+                        endpoint,
+                        "expected an endpoint apart from network.listen's",
+                    ));
+                }
+            }
+            for endpoint in requests.advertise.iter().flatten() {
+                check_endpoint("requests.advertise", endpoint)?;
+            }
+            if let Some(operators) = &requests.operators
+                && operators.is_empty()
+            {
+                return Err(invalid(
+                    "requests.operators",
+                    "[]",
+                    "expected at least one user name (or no key: every user of the file)",
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The error reply of `wmr/<robot>/status` while the robot's stack does not run (JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StatusUnavailable {
+    /// The robot.
+    pub robot: String,
+    /// Why there is no status.
+    pub error: String,
+}
+
+/// What a request answer carries (JSON), accepted or not.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RequestReply {
+    /// Whether the stack did it.
+    pub ok: bool,
+    /// The stack's answer (`re-armed`, `applied from tick N: ...`), or why not.
+    pub answer: String,
+    /// For a refusal by the bridge itself: `unauthenticated` or `unknown_request`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refusal: Option<String>,
+}
+
+/// A fault asked through `wmr/<robot>/request/fault` (JSON), honoured only by a stack that
+/// allows fault injection.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, tag = "kind", rename_all = "snake_case")]
+pub enum FaultRequest {
+    /// `delay_ns` of busy compute in each of the next `ticks` iterations of a loop.
+    Delay {
+        /// `plant` or `controller`.
+        target: String,
+        /// Iterations.
+        ticks: u64,
+        /// Extra compute per iteration, ns.
+        delay_ns: u64,
+    },
+    /// `ticks` corrupted sensor samples from the plant.
+    CorruptSensor {
+        /// Samples.
+        ticks: u64,
+        /// `nan`, `out_of_range`, `sequence_backwards`, `future_stamp`.
+        corruption: String,
+    },
+    /// `ticks` corrupted commands from the controller.
+    CorruptCommand {
+        /// Commands.
+        ticks: u64,
+        /// As for [`FaultRequest::CorruptSensor`].
+        corruption: String,
+    },
+}
+
+impl FaultRequest {
+    /// The stack's request for this fault (`seq`: the bridge's request count).
+    pub fn to_request(&self, seq: u64) -> Result<Request, String> {
+        let corruption = |name: &str| {
+            Ok(match name {
+                "nan" => Corruption::NotANumber,
+                "out_of_range" => Corruption::OutOfRange,
+                "sequence_backwards" => Corruption::SequenceBackwards,
+                "future_stamp" => Corruption::FutureStamp,
+                other => {
+                    return Err(format!(
+                        "corruption = {other:?}: expected nan, out_of_range, \
+                         sequence_backwards or future_stamp"
+                    ));
+                }
+            } as u32)
+        };
+        Ok(match self {
+            Self::Delay {
+                target,
+                ticks,
+                delay_ns,
+            } => {
+                let target = match target.as_str() {
+                    "plant" => ProcessId::Plant,
+                    "controller" => ProcessId::Controller,
+                    other => {
+                        return Err(format!("target = {other:?}: expected plant or controller"));
+                    }
+                };
+                Request {
+                    ticks: *ticks,
+                    delay_ns: *delay_ns,
+                    ..new_request(ProcessId::Bridge, seq, target, RequestKind::Delay)
+                }
+            }
+            Self::CorruptSensor {
+                ticks,
+                corruption: c,
+            } => Request {
+                ticks: *ticks,
+                corruption: corruption(c)?,
+                ..new_request(
+                    ProcessId::Bridge,
+                    seq,
+                    ProcessId::Plant,
+                    RequestKind::CorruptSensor,
+                )
+            },
+            Self::CorruptCommand {
+                ticks,
+                corruption: c,
+            } => Request {
+                ticks: *ticks,
+                corruption: corruption(c)?,
+                ..new_request(
+                    ProcessId::Bridge,
+                    seq,
+                    ProcessId::Controller,
+                    RequestKind::CorruptCommand,
+                )
+            },
+        })
+    }
+}
+
+/// How long the bridge waits for the stack's answer to a request.
+const REQUEST_TIMEOUT: Duration = Duration::from_secs(2);
+/// The bridge's poll period.
+const POLL: Duration = Duration::from_millis(5);
+/// How often the bridge checks that the stack still holds its instance.
+const RUNNING_CHECK: Duration = Duration::from_millis(50);
+/// A stack from which no sample came for this long is down (a hung stack, a lockstep run
+/// that waits): its token is withdrawn.
+const STALE_AFTER: Duration = Duration::from_secs(1);
+/// Subscriber buffers of the tap (the bridge polls every 5 ms).
+const TAP_BUFFER: usize = 64;
+
+fn zenoh_error(what: &str) -> impl FnOnce(zenoh::Error) -> anyhow::Error + '_ {
+    move |e| anyhow::anyhow!("{what}: {e}")
+}
+
+/// Runs the bridge until a termination signal. Prints one line on stdout once both sessions
+/// listen (`wmr-bridge: robot R ready: reading on ..., requests on ...`).
+pub fn run(config: &BridgeConfig, shutdown: &Shutdown) -> anyhow::Result<()> {
+    config.validate()?;
+    let robot = config.robot.as_str();
+    let instance = Instance::new(&config.instance).context("instance")?;
+    let open = zenoh::open(config.network.zenoh_config(&Authentication::None)?)
+        .wait()
+        .map_err(zenoh_error("opening the Zenoh session"))?;
+    let authenticated = match &config.requests {
+        None => None,
+        Some(requests) => {
+            let network = NetworkConfig {
+                mode: ZenohMode::Peer,
+                listen: requests.listen.clone(),
+                connect: Vec::new(),
+                multicast_scouting: false,
+                lease_ms: config.network.lease_ms,
+            };
+            let authentication = Authentication::Acceptor {
+                dictionary_file: requests.dictionary_file.clone(),
+                operators: requests.operators.clone(),
+                robot: robot.to_owned(),
+            };
+            anyhow::ensure!(
+                requests.dictionary_file.is_file(),
+                "requests.dictionary_file = {}: no such file",
+                requests.dictionary_file.display()
+            );
+            Some(
+                zenoh::open(network.zenoh_config(&authentication)?)
+                    .wait()
+                    .map_err(zenoh_error("opening the authenticated Zenoh session"))?,
+            )
+        }
+    };
+    let counters = Arc::new(Counters::default());
+    let stop = Arc::new(AtomicBool::new(false));
+    let requests_endpoints = config
+        .requests
+        .as_ref()
+        .map(RequestsConfig::advertised)
+        .unwrap_or_default();
+    let server = match authenticated {
+        Some(session) => {
+            let queryable = session
+                .declare_queryable(keys::of(robot, &format!("{}/**", keys::REQUEST)))
+                .wait()
+                .map_err(zenoh_error("the request queryable"))?;
+            let (instance, stop, counters) =
+                (instance.clone(), Arc::clone(&stop), Arc::clone(&counters));
+            Some(
+                std::thread::Builder::new()
+                    .name("requests".into())
+                    .spawn(move || {
+                        serve_requests(&queryable, &instance, &stop, &counters);
+                        drop(session);
+                    })
+                    .context("spawning the request thread")?,
+            )
+        }
+        None => None,
+    };
+    let mut relay = Relay::new(
+        &open,
+        config,
+        requests_endpoints.clone(),
+        Arc::clone(&counters),
+    )?;
+    println!(
+        "wmr-bridge: robot {robot} ready: reading on {}, requests on {}",
+        config.network.listen.join(" "),
+        if requests_endpoints.is_empty() {
+            "none (every request is refused)".to_owned()
+        } else {
+            requests_endpoints.join(" ")
+        }
+    );
+    tracing::info!(robot, instance = instance.name(), "bridge ready");
+    let result = relay.run(&instance, shutdown);
+    stop.store(true, Ordering::Relaxed);
+    if let Some(server) = server {
+        let _ = server.join();
+    }
+    result
+}
+
+/// What the request thread and the relay count together.
+#[derive(Debug, Default)]
+struct Counters {
+    taken: AtomicU64,
+    refused: AtomicU64,
+}
+
+/// Answers the authenticated peers' requests through the stack's own request path, one at a
+/// time (each waits for the stack's answer), until `stop`.
+fn serve_requests(
+    queryable: &zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+    instance: &Instance,
+    stop: &AtomicBool,
+    counters: &Counters,
+) {
+    let mut seq = 0;
+    while !stop.load(Ordering::Relaxed) {
+        let query = match queryable.recv_timeout(Duration::from_millis(100)) {
+            Ok(Some(query)) => query,
+            Ok(None) => continue,
+            Err(_) => break,
+        };
+        seq += 1;
+        let name = query
+            .key_expr()
+            .as_str()
+            .rsplit('/')
+            .next()
+            .unwrap_or_default()
+            .to_owned();
+        let text = query
+            .payload()
+            .map(|p| {
+                p.try_to_string()
+                    .map(|s| s.into_owned())
+                    .unwrap_or_default()
+            })
+            .unwrap_or_default();
+        let outcome = handle_request(instance, &name, &text, seq);
+        counters.taken.fetch_add(1, Ordering::Relaxed);
+        tracing::info!(
+            request = name,
+            ok = outcome.is_ok(),
+            "request from an authenticated peer"
+        );
+        let reply = match outcome {
+            Ok(answer) => RequestReply {
+                ok: true,
+                answer,
+                refusal: None,
+            },
+            Err(e) => RequestReply {
+                ok: false,
+                answer: format!("{e:#}"),
+                refusal: None,
+            },
+        };
+        let json = serde_json::to_string(&reply).unwrap_or_default();
+        let _ = query
+            .reply(query.key_expr().clone(), json)
+            .encoding(Encoding::APPLICATION_JSON)
+            .wait();
+    }
+}
+
+/// Hands one request to the stack; its answer, or why it was refused.
+fn handle_request(instance: &Instance, name: &str, text: &str, seq: u64) -> anyhow::Result<String> {
+    let ask = |request: Request| -> anyhow::Result<String> {
+        match send_request(instance, request, REQUEST_TIMEOUT)? {
+            Answer::Done => Ok("done".to_owned()),
+            Answer::Refused(reason) => {
+                anyhow::bail!("refused by the stack: {}", describe_refusal(reason))
+            }
+        }
+    };
+    match name {
+        "rearm" => ask(new_request(
+            ProcessId::Bridge,
+            seq,
+            ProcessId::Plant,
+            RequestKind::Rearm,
+        ))
+        .map(|_| "re-armed".to_owned()),
+        "set" => {
+            let assignments: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
+            anyhow::ensure!(!assignments.is_empty(), "set: expected KEY=VALUE lines");
+            wmr_runtime::parameters::set(instance, &assignments, REQUEST_TIMEOUT)
+        }
+        "fault" => {
+            let fault: FaultRequest =
+                serde_json::from_str(text).context("fault: not a fault request")?;
+            let request = fault.to_request(seq).map_err(anyhow::Error::msg)?;
+            ask(request).map(|_| "injected".to_owned())
+        }
+        other => anyhow::bail!("unknown request {other:?}: expected rearm, set or fault"),
+    }
+}
+
+/// The stack as the bridge sees it while it runs: the tap and the events publisher.
+struct Attached {
+    _node: iceoryx2::node::Node<iceoryx2::prelude::ipc::Service>,
+    telemetry: TapSubscriber<ControllerTelemetry>,
+    events: TapSubscriber<Event>,
+    histograms: TapSubscriber<HistogramSnapshot>,
+    status: TapSubscriber<RunStatus>,
+    event_sink: EventSink,
+    last_sample: Instant,
+    last_tick: u64,
+    /// Declared while attached; dropping it withdraws it.
+    _token: zenoh::liveliness::LivelinessToken,
+}
+
+/// The open session's side of the bridge: publishers, queryables, and what it knows.
+struct Relay<'a> {
+    session: &'a zenoh::Session,
+    robot: String,
+    rate_hz: f64,
+    telemetry: zenoh::pubsub::Publisher<'a>,
+    events: zenoh::pubsub::Publisher<'a>,
+    histograms: zenoh::pubsub::Publisher<'a>,
+    safe_state: zenoh::pubsub::Publisher<'a>,
+    status_queryable:
+        zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+    summary_queryable:
+        zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+    refusing_queryable:
+        zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+    /// When the next telemetry sample is due.
+    next_telemetry: Instant,
+    deserializer: hdrhistogram::serialization::Deserializer,
+    status: Option<StatusReport>,
+    state: Option<SafeState>,
+    summary: RobotSummary,
+    histogram_totals: BTreeMap<String, LatencyHistogram>,
+    counters: Arc<Counters>,
+    buffer: Vec<u8>,
+}
+
+impl<'a> Relay<'a> {
+    fn new(
+        session: &'a zenoh::Session,
+        config: &BridgeConfig,
+        requests_endpoints: Vec<String>,
+        counters: Arc<Counters>,
+    ) -> anyhow::Result<Self> {
+        let robot = config.robot.as_str();
+        let publisher = |topic: &str, encoding: Encoding| {
+            session
+                .declare_publisher(keys::of(robot, topic))
+                .encoding(encoding)
+                .wait()
+                .map_err(zenoh_error("a publisher"))
+        };
+        let queryable = |key: String| {
+            session
+                .declare_queryable(key)
+                .wait()
+                .map_err(zenoh_error("a queryable"))
+        };
+        Ok(Self {
+            session,
+            robot: robot.to_owned(),
+            rate_hz: config.rate_hz,
+            telemetry: publisher(
+                keys::TELEMETRY,
+                Encoding::APPLICATION_PROTOBUF.with_schema("wmr_rt.ControllerTelemetry"),
+            )?,
+            events: publisher(keys::EVENTS, Encoding::APPLICATION_JSON)?,
+            histograms: publisher(keys::HISTOGRAMS, Encoding::APPLICATION_JSON)?,
+            safe_state: publisher(keys::SAFE_STATE, Encoding::APPLICATION_JSON)?,
+            status_queryable: queryable(keys::of(robot, keys::STATUS))?,
+            summary_queryable: queryable(keys::of(robot, keys::SUMMARY))?,
+            refusing_queryable: queryable(keys::of(robot, &format!("{}/**", keys::REQUEST)))?,
+            next_telemetry: Instant::now(),
+            deserializer: hdrhistogram::serialization::Deserializer::new(),
+            status: None,
+            state: None,
+            summary: RobotSummary {
+                robot: robot.to_owned(),
+                instance: config.instance.clone(),
+                stack_up: false,
+                rate_hz: config.rate_hz,
+                requests_endpoints,
+                published: BTreeMap::new(),
+                requests_taken: 0,
+                requests_refused: 0,
+                histograms: BTreeMap::new(),
+            },
+            histogram_totals: BTreeMap::new(),
+            counters,
+            buffer: Vec::with_capacity(1024),
+        })
+    }
+
+    fn run(&mut self, instance: &Instance, shutdown: &Shutdown) -> anyhow::Result<()> {
+        let mut attached: Option<Attached> = None;
+        let mut last_check = Instant::now() - RUNNING_CHECK;
+        while !shutdown.requested() {
+            if last_check.elapsed() >= RUNNING_CHECK {
+                last_check = Instant::now();
+                match attached.as_ref() {
+                    None if instance.require_running().is_ok() => {
+                        match self.attach(instance) {
+                            Ok(stack) => {
+                                tracing::info!(robot = self.robot, "the stack runs: up");
+                                attached = Some(stack);
+                            }
+                            // A stack that is starting has its lock before its topics.
+                            Err(e) => tracing::debug!("not attached yet: {e:#}"),
+                        }
+                    }
+                    Some(stack)
+                        if instance.require_running().is_err()
+                            || stack.last_sample.elapsed() > STALE_AFTER =>
+                    {
+                        tracing::warn!(robot = self.robot, "the stack stopped: down");
+                        attached = None;
+                        self.detached();
+                    }
+                    _ => {}
+                }
+            }
+            if let Some(stack) = attached.as_mut() {
+                self.drain(stack);
+            }
+            self.answer_queries(attached.as_mut());
+            std::thread::sleep(POLL);
+        }
+        Ok(())
+    }
+
+    fn attach(&mut self, instance: &Instance) -> anyhow::Result<Attached> {
+        let node = instance.node("bridge")?;
+        let events_topic = open_running_topic::<Event>(&node, instance, Topic::Events)?;
+        let stack = Attached {
+            telemetry: subscribe(&node, instance, Topic::Telemetry, TAP_BUFFER)?,
+            events: subscribe(&node, instance, Topic::Events, TAP_BUFFER)?,
+            histograms: subscribe(&node, instance, Topic::Histograms, TAP_BUFFER)?,
+            status: subscribe(&node, instance, Topic::Status, 2)?,
+            event_sink: EventSink::on(&events_topic, instance, ProcessId::Bridge)?,
+            _node: node,
+            last_sample: Instant::now(),
+            last_tick: 0,
+            _token: self
+                .session
+                .liveliness()
+                .declare_token(keys::of(&self.robot, keys::ALIVE))
+                .wait()
+                .map_err(zenoh_error("the liveliness token"))?,
+        };
+        self.summary.stack_up = true;
+        self.histogram_totals.clear();
+        Ok(stack)
+    }
+
+    fn detached(&mut self) {
+        self.summary.stack_up = false;
+        self.status = None;
+        if let Some(state) = self.state.as_mut() {
+            state.plant = "down".into();
+            state.controller = "down".into();
+        }
+        self.publish_state();
+    }
+
+    fn put(&mut self, which: Which, payload: Vec<u8>) {
+        let (publisher, key) = match which {
+            Which::Telemetry => (&self.telemetry, keys::TELEMETRY),
+            Which::Events => (&self.events, keys::EVENTS),
+            Which::Histograms => (&self.histograms, keys::HISTOGRAMS),
+            Which::SafeState => (&self.safe_state, keys::SAFE_STATE),
+        };
+        // Zenoh drops what a congested link cannot take (the default for puts): a cut-off
+        // network costs the bridge nothing but the samples.
+        if publisher.put(payload).wait().is_ok() {
+            *self.summary.published.entry(key.to_owned()).or_default() += 1;
+        }
+    }
+
+    fn publish_state(&mut self) {
+        if let Some(json) = self.state.as_ref().and_then(|s| serde_json::to_vec(s).ok()) {
+            self.put(Which::SafeState, json);
+        }
+    }
+
+    fn drain(&mut self, stack: &mut Attached) {
+        let mut newest = None;
+        while let Ok(Some(t)) = stack.telemetry.receive() {
+            stack.last_sample = Instant::now();
+            stack.last_tick = t.tick;
+            newest = Some(*t);
+        }
+        // The newest sample at most every 1/rate s of the bridge's clock: the network's rate,
+        // whatever the stack's period.
+        if let Some(t) = newest
+            && Instant::now() >= self.next_telemetry
+        {
+            self.next_telemetry = Instant::now() + Duration::from_secs_f64(1.0 / self.rate_hz);
+            self.relay_telemetry(&t);
+        }
+        while let Ok(Some(event)) = stack.events.receive() {
+            let record = EventRecord::of(&event);
+            match record.detail {
+                EventDetail::SafeStopEntered { .. } | EventDetail::SafeStopCleared { .. } => {
+                    let plant = if matches!(record.detail, EventDetail::SafeStopEntered { .. }) {
+                        "safe_stop"
+                    } else {
+                        "running"
+                    };
+                    let controller = self
+                        .state
+                        .as_ref()
+                        .map_or_else(|| "tracking".to_owned(), |s| s.controller.clone());
+                    let plant_time_s = self.state.as_ref().map_or(0.0, |s| s.plant_time_s);
+                    self.state = Some(SafeState {
+                        plant: plant.into(),
+                        controller,
+                        plant_time_s,
+                    });
+                    self.publish_state();
+                }
+                _ => {}
+            }
+            if let Ok(json) = serde_json::to_vec(&record) {
+                self.put(Which::Events, json);
+            }
+        }
+        while let Ok(Some(h)) = stack.histograms.receive() {
+            let len = (h.encoded_len as usize).min(h.encoded.len());
+            let (Some(name), Ok(interval)) = (
+                HISTOGRAM_NAMES.get(h.histogram as usize),
+                self.deserializer
+                    .deserialize::<u64, _>(&mut &h.encoded[..len]),
+            ) else {
+                continue;
+            };
+            self.histogram_totals
+                .entry((*name).to_owned())
+                .or_default()
+                .add_interval(&interval);
+            let recorded = HistogramInterval::of(
+                name,
+                &interval,
+                &h.encoded[..len],
+                h.interval_start_ns,
+                h.interval_length_ns,
+            );
+            if let Ok(json) = serde_json::to_vec(&recorded) {
+                self.put(Which::Histograms, json);
+            }
+        }
+        let mut newest_status = None;
+        while let Ok(Some(status)) = stack.status.receive() {
+            stack.last_sample = Instant::now();
+            newest_status = Some(StatusReport::of(&status));
+        }
+        if let Some(report) = newest_status {
+            self.state = Some(SafeState {
+                plant: report.plant.clone(),
+                controller: report.controller.clone(),
+                plant_time_s: report.plant_time_s,
+            });
+            self.status = Some(report);
+            self.publish_state();
+        }
+    }
+
+    fn relay_telemetry(&mut self, t: &ControllerTelemetry) {
+        use prost::Message;
+        self.buffer.clear();
+        if wmr_rundir::mcap_log::wire::ControllerTelemetry::from(t)
+            .encode(&mut self.buffer)
+            .is_ok()
+        {
+            let payload = self.buffer.clone();
+            self.put(Which::Telemetry, payload);
+        }
+    }
+
+    /// Answers `status` and `summary`, and refuses every request that reached the open session
+    /// (an event in the stack's log when it runs).
+    fn answer_queries(&mut self, mut stack: Option<&mut Attached>) {
+        while let Ok(Some(query)) = self.status_queryable.try_recv() {
+            let _ = match &self.status {
+                Some(status) => query
+                    .reply(
+                        keys::of(&self.robot, keys::STATUS),
+                        serde_json::to_vec(status).unwrap_or_default(),
+                    )
+                    .encoding(Encoding::APPLICATION_JSON)
+                    .wait(),
+                // A robot whose bridge is up but whose stack is not: the fleet lists it down.
+                None => query
+                    .reply_err(
+                        serde_json::to_vec(&StatusUnavailable {
+                            robot: self.robot.clone(),
+                            error: "its stack is not running (or has no status yet)".into(),
+                        })
+                        .unwrap_or_default(),
+                    )
+                    .encoding(Encoding::APPLICATION_JSON)
+                    .wait(),
+            };
+        }
+        while let Ok(Some(query)) = self.summary_queryable.try_recv() {
+            self.summary.requests_taken = self.counters.taken.load(Ordering::Relaxed);
+            self.summary.requests_refused = self.counters.refused.load(Ordering::Relaxed);
+            self.summary.histograms = self
+                .histogram_totals
+                .iter()
+                .map(|(name, h)| (name.clone(), h.summary()))
+                .collect();
+            let _ = query
+                .reply(
+                    keys::of(&self.robot, keys::SUMMARY),
+                    serde_json::to_vec(&self.summary).unwrap_or_default(),
+                )
+                .encoding(Encoding::APPLICATION_JSON)
+                .wait();
+        }
+        while let Ok(Some(query)) = self.refusing_queryable.try_recv() {
+            let name = query
+                .key_expr()
+                .as_str()
+                .rsplit('/')
+                .next()
+                .unwrap_or_default();
+            let request = [
+                NetworkRequest::Rearm,
+                NetworkRequest::Set,
+                NetworkRequest::Fault,
+            ]
+            .into_iter()
+            .find(|r| r.name() == name);
+            let refusal = match request {
+                Some(_) => NetworkRefusal::Unauthenticated,
+                None => NetworkRefusal::UnknownRequest,
+            };
+            self.counters.refused.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(
+                robot = self.robot,
+                request = name,
+                "refused a request from an unauthenticated peer"
+            );
+            if let Some(stack) = stack.as_deref_mut() {
+                stack.event_sink.emit(
+                    EventKind::NetworkRequestRefused,
+                    stack.last_tick,
+                    request.map_or(0, |r| r as u64),
+                    [f64::from(refusal as u32), 0.0],
+                );
+            }
+            let reply = RequestReply {
+                ok: false,
+                answer: format!(
+                    "refused: robot {} takes requests only from authenticated peers (wmr-fleet \
+                     --user and --password-file; docs/fleet.md)",
+                    self.robot
+                ),
+                refusal: Some(refusal.name().to_owned()),
+            };
+            let _ = query
+                .reply(
+                    query.key_expr().clone(),
+                    serde_json::to_vec(&reply).unwrap_or_default(),
+                )
+                .encoding(Encoding::APPLICATION_JSON)
+                .wait();
+        }
+    }
+}
+
+/// The bridge's publications.
+#[derive(Debug, Clone, Copy)]
+enum Which {
+    Telemetry,
+    Events,
+    Histograms,
+    SafeState,
+}

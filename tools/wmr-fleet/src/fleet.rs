@@ -1,0 +1,456 @@
+//! `wmr-fleet`: every robot's state from anywhere on the network, and the operator's requests.
+//!
+//! Reading goes through an open Zenoh session (peer or client of a router). A request goes,
+//! with credentials, through a second session that authenticates to the robot's bridge (its
+//! `requests` endpoints, from the robot's summary); without credentials it goes over the open
+//! network, where the bridge refuses it and logs the refusal.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use wmr_rundir::records::StatusReport;
+use zenoh::Wait;
+use zenoh::sample::SampleKind;
+
+use crate::bridge::{RequestReply, StatusUnavailable};
+use crate::{Authentication, FleetRow, NetworkConfig, RobotSummary, SafeState, ZenohMode, keys};
+
+/// How long `status` waits for the peers it connects to and for their answers.
+pub const DEFAULT_TIMEOUT: Duration = Duration::from_millis(800);
+
+/// How long a request waits for the stack's answer (the bridge waits up to 2 s for the
+/// stack, the parameter service resends for a few more).
+pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(10);
+
+fn zenoh_error(what: &str) -> impl FnOnce(zenoh::Error) -> anyhow::Error + '_ {
+    move |e| anyhow::anyhow!("{what}: {e}")
+}
+
+/// Opens the fleet tool's reading session and waits (up to `timeout`) until it is connected
+/// to every endpoint it was given (to at least one peer or router when it was given none).
+pub fn open(network: &NetworkConfig, timeout: Duration) -> anyhow::Result<zenoh::Session> {
+    network.validate("--connect")?;
+    let session = zenoh::open(network.zenoh_config(&Authentication::None)?)
+        .wait()
+        .map_err(zenoh_error("opening the Zenoh session"))?;
+    let wanted = network.connect.len().max(1);
+    let start = Instant::now();
+    while start.elapsed() < timeout {
+        let connected =
+            session.info().peers_zid().wait().count() + session.info().routers_zid().wait().count();
+        if connected >= wanted {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    Ok(session)
+}
+
+/// The robots that answer on `session`, with `expected` ones that do not listed as down:
+/// liveliness says who is up, each bridge's `status` queryable gives the figures.
+pub fn status(
+    session: &zenoh::Session,
+    expected: &[String],
+    timeout: Duration,
+) -> anyhow::Result<Vec<FleetRow>> {
+    let alive_key = keys::of("*", keys::ALIVE);
+    let status_key = keys::of("*", keys::STATUS);
+    // Both questions at once; each ends when every answerer said its last word, or at the
+    // timeout.
+    let tokens = session
+        .liveliness()
+        .get(&alive_key)
+        .timeout(timeout)
+        .wait()
+        .map_err(zenoh_error("asking who is alive"))?;
+    let statuses = session
+        .get(&status_key)
+        .timeout(timeout)
+        .wait()
+        .map_err(zenoh_error("asking for the status"))?;
+    let mut alive = std::collections::BTreeSet::new();
+    while let Ok(reply) = tokens.recv() {
+        if let Ok(sample) = reply.result()
+            && let Some(robot) = keys::robot_of(sample.key_expr().as_str())
+        {
+            alive.insert(robot.to_owned());
+        }
+    }
+    let mut reports: BTreeMap<String, StatusReport> = BTreeMap::new();
+    let mut known = alive.clone();
+    while let Ok(reply) = statuses.recv() {
+        match reply.result() {
+            Ok(sample) => {
+                if let Some(robot) = keys::robot_of(sample.key_expr().as_str())
+                    && let Ok(report) = serde_json::from_slice(&sample.payload().to_bytes())
+                {
+                    known.insert(robot.to_owned());
+                    reports.insert(robot.to_owned(), report);
+                }
+            }
+            // A bridge whose stack does not run says so.
+            Err(error) => {
+                if let Ok(unavailable) =
+                    serde_json::from_slice::<StatusUnavailable>(&error.payload().to_bytes())
+                {
+                    known.insert(unavailable.robot);
+                }
+            }
+        }
+    }
+    let mut robots = known;
+    robots.extend(expected.iter().cloned());
+    Ok(robots
+        .into_iter()
+        .map(|robot| {
+            let up = alive.contains(&robot);
+            match reports.get(&robot) {
+                Some(report) if up => FleetRow::of(&robot, true, report),
+                _ => FleetRow::down(&robot),
+            }
+        })
+        .collect())
+}
+
+/// The table of `wmr-fleet status`.
+pub fn table(rows: &[FleetRow]) -> String {
+    let mut out = format!(
+        "{:<16} {:<5} {:<10} {:<12} {:>9} {:>16} {:>7} {:>7}  {}\n",
+        "robot",
+        "alive",
+        "safe state",
+        "controller",
+        "time s",
+        "IAE [m, rad]",
+        "misses",
+        "lost",
+        "last event"
+    );
+    let dash = "-";
+    for row in rows {
+        let iae = row
+            .iae
+            .map_or_else(|| dash.to_owned(), |[a, b]| format!("{a:.3}, {b:.3}"));
+        let number = |n: Option<u64>| n.map_or_else(|| dash.to_owned(), |n| n.to_string());
+        out.push_str(&format!(
+            "{:<16} {:<5} {:<10} {:<12} {:>9} {:>16} {:>7} {:>7}  {}\n",
+            row.robot,
+            row.alive,
+            row.safe_state.as_deref().unwrap_or(dash),
+            row.controller.as_deref().unwrap_or(dash),
+            row.plant_time_s
+                .map_or_else(|| dash.to_owned(), |t| format!("{t:.1}")),
+            iae,
+            number(row.misses),
+            number(row.lost),
+            row.last_event.as_deref().unwrap_or(dash),
+        ));
+    }
+    out
+}
+
+/// One robot's summary (its bridge's `summary` queryable).
+pub fn summary(
+    session: &zenoh::Session,
+    robot: &str,
+    timeout: Duration,
+) -> anyhow::Result<RobotSummary> {
+    let replies = session
+        .get(keys::of(robot, keys::SUMMARY))
+        .timeout(timeout)
+        .wait()
+        .map_err(zenoh_error("asking for the summary"))?;
+    while let Ok(reply) = replies.recv() {
+        if let Ok(sample) = reply.result() {
+            return serde_json::from_slice(&sample.payload().to_bytes())
+                .context("the bridge's summary");
+        }
+    }
+    anyhow::bail!("robot {robot}: no bridge answered within {timeout:?} (is it up?)")
+}
+
+/// A user and password for the robots' authenticated sessions.
+#[derive(Debug, Clone)]
+pub struct Credentials {
+    /// The user.
+    pub user: String,
+    /// The password.
+    pub password: String,
+}
+
+/// Sends request `name` (`rearm`, `set`, `fault`) with `payload` to `robot`. With
+/// `credentials`, through a session authenticated to the robot's `requests` endpoints
+/// (`endpoints`, or those its summary advertises); without, over the open `session`, where the
+/// bridge refuses it. Returns the answer; a refusal is an error that says who refused and why.
+pub fn request(
+    session: &zenoh::Session,
+    robot: &str,
+    name: &str,
+    payload: &str,
+    credentials: Option<&Credentials>,
+    endpoints: Option<Vec<String>>,
+) -> anyhow::Result<String> {
+    let reply = match credentials {
+        None => ask(session, robot, name, payload)?,
+        Some(credentials) => {
+            let endpoints = match endpoints {
+                Some(endpoints) => endpoints,
+                None => summary(session, robot, DEFAULT_TIMEOUT * 2)?.requests_endpoints,
+            };
+            anyhow::ensure!(
+                !endpoints.is_empty(),
+                "robot {robot} takes no requests (its bridge has no [requests] section)"
+            );
+            let network = NetworkConfig {
+                mode: ZenohMode::Client,
+                listen: Vec::new(),
+                connect: endpoints.clone(),
+                multicast_scouting: false,
+                lease_ms: crate::DEFAULT_LEASE_MS,
+            };
+            network.validate("requests endpoint")?;
+            let authentication = Authentication::Initiator {
+                user: credentials.user.clone(),
+                password: credentials.password.clone(),
+            };
+            let authenticated = zenoh::open(network.zenoh_config(&authentication)?)
+                .wait()
+                .map_err(|e| {
+                    anyhow::anyhow!(
+                        "robot {robot}: no authenticated session at {} (wrong user or \
+                         password, or unreachable): {e}",
+                        endpoints.join(" ")
+                    )
+                })?;
+            let reply = ask(&authenticated, robot, name, payload);
+            let _ = authenticated.close().wait();
+            reply?
+        }
+    };
+    if reply.ok {
+        Ok(reply.answer)
+    } else {
+        anyhow::bail!("robot {robot}: {}", reply.answer)
+    }
+}
+
+fn ask(
+    session: &zenoh::Session,
+    robot: &str,
+    name: &str,
+    payload: &str,
+) -> anyhow::Result<RequestReply> {
+    let replies = session
+        .get(keys::request(robot, name))
+        .payload(payload)
+        .timeout(REQUEST_TIMEOUT)
+        .wait()
+        .map_err(zenoh_error("sending the request"))?;
+    let Ok(reply) = replies.recv() else {
+        anyhow::bail!(
+            "robot {robot}: nothing answered {name}: its bridge is gone, or this user may not \
+             send requests (the bridge's requests.operators)"
+        )
+    };
+    match reply.result() {
+        Ok(sample) => {
+            serde_json::from_slice(&sample.payload().to_bytes()).context("the bridge's answer")
+        }
+        Err(e) => anyhow::bail!(
+            "robot {robot}: {}",
+            e.payload().try_to_string().unwrap_or_default()
+        ),
+    }
+}
+
+/// What `watch` prints, one line each (`--json`: one JSON object per line).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum WatchLine {
+    /// The robot's liveliness token appeared (`up`) or went (`down`).
+    Alive {
+        /// The robot.
+        robot: String,
+        /// `up` or `down`.
+        state: String,
+        /// Seconds since the watch started.
+        at_s: f64,
+    },
+    /// A telemetry sample (at most one per `--every` per robot).
+    Telemetry {
+        /// The robot.
+        robot: String,
+        /// Seconds since the watch started.
+        at_s: f64,
+        /// Plant tick.
+        tick: u64,
+        /// Measured pose `[x_m, y_m, phi_rad]`.
+        pose: Vec<f64>,
+        /// Pose error `[e_x_m, e_y_m, e_phi_rad]`.
+        pose_error: Vec<f64>,
+        /// Voltages `[u_r, u_l]`, V.
+        voltage_v: Vec<f64>,
+    },
+    /// An event of the stack.
+    Event {
+        /// The robot.
+        robot: String,
+        /// Seconds since the watch started.
+        at_s: f64,
+        /// The event, as a line of `events.jsonl`.
+        event: serde_json::Value,
+    },
+    /// The safe state changed.
+    SafeState {
+        /// The robot.
+        robot: String,
+        /// Seconds since the watch started.
+        at_s: f64,
+        /// The state.
+        state: SafeState,
+    },
+}
+
+impl WatchLine {
+    /// The line for a terminal.
+    pub fn text(&self) -> String {
+        let fmt = |v: &[f64]| {
+            v.iter()
+                .map(|x| format!("{x:.3}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        match self {
+            Self::Alive { robot, state, at_s } => format!("{at_s:9.3} {robot} {state}"),
+            Self::Telemetry {
+                robot,
+                at_s,
+                tick,
+                pose,
+                pose_error,
+                voltage_v,
+            } => format!(
+                "{at_s:9.3} {robot} tick {tick} pose [{}] error [{}] u [{}] V",
+                fmt(pose),
+                fmt(pose_error),
+                fmt(voltage_v)
+            ),
+            Self::Event { robot, at_s, event } => {
+                format!("{at_s:9.3} {robot} event {event}")
+            }
+            Self::SafeState { robot, at_s, state } => format!(
+                "{at_s:9.3} {robot} plant {} controller {}",
+                state.plant, state.controller
+            ),
+        }
+    }
+}
+
+/// Watches `robot` (`*`: every robot) until `stop()` says so, handing each line to `emit`:
+/// liveliness changes, events and safe-state changes as they come, telemetry at most every
+/// `every`.
+pub fn watch(
+    session: &zenoh::Session,
+    robot: &str,
+    every: Duration,
+    stop: impl Fn() -> bool,
+    mut emit: impl FnMut(&WatchLine),
+) -> anyhow::Result<()> {
+    use prost::Message;
+    let start = Instant::now();
+    let alive = session
+        .liveliness()
+        .declare_subscriber(keys::of(robot, keys::ALIVE))
+        .history(true)
+        .wait()
+        .map_err(zenoh_error("the liveliness subscriber"))?;
+    let data = session
+        .declare_subscriber(keys::of(robot, "*"))
+        .wait()
+        .map_err(zenoh_error("the subscriber"))?;
+    let mut next_telemetry: BTreeMap<String, Instant> = BTreeMap::new();
+    let mut states: BTreeMap<String, SafeState> = BTreeMap::new();
+    while !stop() {
+        let mut idle = true;
+        while let Ok(Some(sample)) = alive.try_recv() {
+            idle = false;
+            if let Some(name) = keys::robot_of(sample.key_expr().as_str()) {
+                let state = if sample.kind() == SampleKind::Put {
+                    "up"
+                } else {
+                    "down"
+                };
+                emit(&WatchLine::Alive {
+                    robot: name.to_owned(),
+                    state: state.into(),
+                    at_s: start.elapsed().as_secs_f64(),
+                });
+            }
+        }
+        while let Ok(Some(sample)) = data.try_recv() {
+            idle = false;
+            let key = sample.key_expr().as_str();
+            let Some(name) = keys::robot_of(key) else {
+                continue;
+            };
+            let topic = key.rsplit('/').next().unwrap_or_default();
+            let at_s = start.elapsed().as_secs_f64();
+            let bytes = sample.payload().to_bytes();
+            let line = match topic {
+                keys::TELEMETRY => {
+                    let due = next_telemetry
+                        .get(name)
+                        .is_none_or(|t| Instant::now() >= *t);
+                    let Ok(t) = wmr_rundir::mcap_log::wire::ControllerTelemetry::decode(&*bytes)
+                    else {
+                        continue;
+                    };
+                    if !due {
+                        continue;
+                    }
+                    next_telemetry.insert(name.to_owned(), Instant::now() + every);
+                    WatchLine::Telemetry {
+                        robot: name.to_owned(),
+                        at_s,
+                        tick: t.tick,
+                        pose: t.measured_pose,
+                        pose_error: t.pose_error,
+                        voltage_v: t.voltage_v,
+                    }
+                }
+                keys::EVENTS => match serde_json::from_slice(&bytes) {
+                    Ok(event) => WatchLine::Event {
+                        robot: name.to_owned(),
+                        at_s,
+                        event,
+                    },
+                    Err(_) => continue,
+                },
+                keys::SAFE_STATE => {
+                    let Ok(state) = serde_json::from_slice::<SafeState>(&bytes) else {
+                        continue;
+                    };
+                    let changed = states.get(name).is_none_or(|old| {
+                        old.plant != state.plant || old.controller != state.controller
+                    });
+                    states.insert(name.to_owned(), state.clone());
+                    if !changed {
+                        continue;
+                    }
+                    WatchLine::SafeState {
+                        robot: name.to_owned(),
+                        at_s,
+                        state,
+                    }
+                }
+                _ => continue,
+            };
+            emit(&line);
+        }
+        if idle {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,500 @@
+//! Many robots, one view: the stack on the network through Zenoh.
+//!
+//! On one robot iceoryx2 carries the samples; between robots and operators Zenoh does. This
+//! crate holds both ends of that relay:
+//!
+//! - [`bridge`] (`wmr-bridge`, one per robot): a non-real-time process that taps the instance's
+//!   topics as one more subscriber with safe overflow ([`wmr_runtime::tap`]) and publishes them
+//!   under `wmr/<robot>/...` ([`keys`]), declares the liveliness token `wmr/<robot>/alive` while
+//!   the stack runs, answers `status` and `summary`, and hands the requests of authenticated
+//!   peers to the stack's own request path (`wmr_runtime::requests`, `wmr_runtime::parameters`),
+//!   so every check the stack makes still applies.
+//! - [`fleet`] (`wmr-fleet`): status of every robot, live lines of one, and the operator's
+//!   requests (`rearm`, `set`, `fault`); [`simulate`] publishes what many bridges would, for the
+//!   scale benchmark.
+//!
+//! Who may send what: reading is open; requests are taken only on a second Zenoh session of the
+//! bridge that authenticates its peers (Zenoh's user-password authentication, and its access
+//! control by user name). A request that reaches the open session is refused and logged as a
+//! `NetworkRequestRefused` event ([`docs/fleet.md`](../../../docs/fleet.md)).
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+pub mod bridge;
+pub mod fleet;
+pub mod simulate;
+
+/// The key expressions of the fleet: every robot's keys live under `wmr/<robot>/`.
+pub mod keys {
+    /// The root of every key.
+    pub const ROOT: &str = "wmr";
+    /// Liveliness token, declared while the robot's stack runs and its bridge is up.
+    pub const ALIVE: &str = "alive";
+    /// Controller telemetry, decimated to the bridge's rate (protobuf
+    /// `wmr_rt.ControllerTelemetry`, as `/telemetry` in `run.mcap`).
+    pub const TELEMETRY: &str = "telemetry";
+    /// Every event of the stack (JSON `EventRecord`, as a line of `events.jsonl`).
+    pub const EVENTS: &str = "events";
+    /// Every histogram interval (JSON `HistogramInterval`, as `/histograms` in `run.mcap`).
+    pub const HISTOGRAMS: &str = "histograms";
+    /// The robot's safe state (JSON [`crate::SafeState`]), on every change and once a second.
+    pub const SAFE_STATE: &str = "safe_state";
+    /// Queryable: the stack's status (JSON, what `wmr-stack status --json` prints).
+    pub const STATUS: &str = "status";
+    /// Queryable: the bridge's summary (JSON [`crate::RobotSummary`]).
+    pub const SUMMARY: &str = "summary";
+    /// Queryables of the requests: `request/rearm`, `request/set`, `request/fault`.
+    pub const REQUEST: &str = "request";
+
+    /// `wmr/<robot>/<topic>`.
+    pub fn of(robot: &str, topic: &str) -> String {
+        format!("{ROOT}/{robot}/{topic}")
+    }
+
+    /// `wmr/<robot>/request/<name>`.
+    pub fn request(robot: &str, name: &str) -> String {
+        format!("{ROOT}/{robot}/{REQUEST}/{name}")
+    }
+
+    /// The robot named by a key `wmr/<robot>/...` (None for another key).
+    pub fn robot_of(key: &str) -> Option<&str> {
+        let rest = key.strip_prefix(ROOT)?.strip_prefix('/')?;
+        rest.split('/').next().filter(|robot| !robot.is_empty())
+    }
+}
+
+/// A bad setting of the bridge or the fleet tool: names the field, the value and what is
+/// allowed.
+#[derive(Debug, thiserror::Error)]
+pub enum FleetConfigError {
+    /// A field out of its range or format.
+    #[error("{field} = {value}: {allowed}")]
+    Invalid {
+        /// The field (`robot`, `rate_hz`, `network.listen`, ...).
+        field: String,
+        /// Its value.
+        value: String,
+        /// What is allowed.
+        allowed: String,
+    },
+    /// The configuration file cannot be read.
+    #[error("reading {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The configuration file is not valid TOML for this schema.
+    #[error("{path}: {message}")]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// The parser's message (it names the key).
+        message: String,
+    },
+    /// Zenoh refused the configuration built from these settings.
+    #[error("the Zenoh configuration: {0}")]
+    Zenoh(String),
+}
+
+fn invalid(field: &str, value: impl std::fmt::Display, allowed: &str) -> FleetConfigError {
+    FleetConfigError::Invalid {
+        field: field.to_owned(),
+        value: value.to_string(),
+        allowed: allowed.to_owned(),
+    }
+}
+
+/// Longest robot name, characters.
+pub const MAX_ROBOT_NAME: usize = 64;
+
+/// Checks a robot name: one chunk of a key expression, 1 to [`MAX_ROBOT_NAME`] characters from
+/// `A-Z a-z 0-9 - _ .` (no `/`, `*`, `$`, `?`, `#`: Zenoh gives them meaning).
+pub fn check_robot_name(field: &str, name: &str) -> Result<(), FleetConfigError> {
+    let ok = !name.is_empty()
+        && name.len() <= MAX_ROBOT_NAME
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'));
+    if ok {
+        Ok(())
+    } else {
+        Err(invalid(
+            field,
+            format!("{name:?}"),
+            "expected 1 to 64 characters from A-Z a-z 0-9 - _ .",
+        ))
+    }
+}
+
+/// Zenoh's role for a session.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ZenohMode {
+    /// A peer: talks to other peers directly (one machine, or a LAN without a router).
+    #[default]
+    Peer,
+    /// A client of a router (`zenohd`): a fleet with a router.
+    Client,
+}
+
+impl ZenohMode {
+    fn name(self) -> &'static str {
+        match self {
+            Self::Peer => "peer",
+            Self::Client => "client",
+        }
+    }
+}
+
+/// Shortest and longest Zenoh lease, ms.
+pub const LEASE_RANGE_MS: (u64, u64) = (200, 60_000);
+
+/// Default lease, ms: a peer that stops answering (its process stopped, its link cut) is
+/// dropped, with its liveliness tokens, within this time (Zenoh's own default is 10 s).
+pub const DEFAULT_LEASE_MS: u64 = 1000;
+
+/// How a session joins the Zenoh network.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NetworkConfig {
+    /// `peer` or `client`.
+    pub mode: ZenohMode,
+    /// Endpoints to listen on (`tcp/HOST:PORT`; port 0: any free port).
+    pub listen: Vec<String>,
+    /// Endpoints to connect to (a router, or peers).
+    pub connect: Vec<String>,
+    /// Find peers by UDP multicast (a LAN without a router); off for tests and routed fleets.
+    pub multicast_scouting: bool,
+    /// Zenoh's lease, ms: how soon a silent peer and its tokens are dropped.
+    pub lease_ms: u64,
+}
+
+impl Default for NetworkConfig {
+    fn default() -> Self {
+        Self {
+            mode: ZenohMode::Peer,
+            listen: Vec::new(),
+            connect: Vec::new(),
+            multicast_scouting: true,
+            lease_ms: DEFAULT_LEASE_MS,
+        }
+    }
+}
+
+/// How a session authenticates itself or its peers.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Authentication {
+    /// No authentication (the open, reading session).
+    None,
+    /// An acceptor that takes only peers with a user and password from `dictionary_file`
+    /// (`user:password` lines); with `operators`, Zenoh's access control also lets only those
+    /// users query the requests of `robot`.
+    Acceptor {
+        /// The `user:password` file.
+        dictionary_file: PathBuf,
+        /// Users allowed to send requests (None: every user of the file).
+        operators: Option<Vec<String>>,
+        /// The robot whose request keys the rules cover.
+        robot: String,
+    },
+    /// A peer that presents `user` and `password`.
+    Initiator {
+        /// The user.
+        user: String,
+        /// The password.
+        password: String,
+    },
+}
+
+impl NetworkConfig {
+    /// Checks every field (`section` prefixes the field names in errors: `network`).
+    pub fn validate(&self, section: &str) -> Result<(), FleetConfigError> {
+        for (name, endpoints) in [("listen", &self.listen), ("connect", &self.connect)] {
+            for endpoint in endpoints {
+                check_endpoint(&format!("{section}.{name}"), endpoint)?;
+            }
+        }
+        if !(LEASE_RANGE_MS.0..=LEASE_RANGE_MS.1).contains(&self.lease_ms) {
+            return Err(invalid(
+                &format!("{section}.lease_ms"),
+                self.lease_ms,
+                "expected 200 to 60000 ms",
+            ));
+        }
+        Ok(())
+    }
+
+    /// The Zenoh configuration of a session with these settings and `authentication`.
+    pub fn zenoh_config(
+        &self,
+        authentication: &Authentication,
+    ) -> Result<zenoh::Config, FleetConfigError> {
+        let mut config = serde_json::json!({
+            "mode": self.mode.name(),
+            "listen": { "endpoints": self.listen },
+            "connect": { "endpoints": self.connect },
+            "scouting": {
+                "multicast": { "enabled": self.multicast_scouting },
+                "gossip": { "enabled": true },
+            },
+            "transport": { "link": { "tx": { "lease": self.lease_ms, "keep_alive": 4 } } },
+        });
+        match authentication {
+            Authentication::None => {}
+            Authentication::Acceptor {
+                dictionary_file,
+                operators,
+                robot,
+            } => {
+                // The authenticated session never tells anyone of other peers, nor looks for
+                // them: it only takes the peers that connect to it.
+                config["scouting"] = serde_json::json!({
+                    "multicast": { "enabled": false },
+                    "gossip": { "enabled": false },
+                });
+                config["transport"]["auth"] = serde_json::json!({
+                    "usrpwd": { "dictionary_file": dictionary_file.display().to_string() }
+                });
+                if let Some(operators) = operators {
+                    config["access_control"] = serde_json::json!({
+                        "enabled": true,
+                        "default_permission": "deny",
+                        "rules": [{
+                            "id": "requests",
+                            "messages": ["query", "reply", "declare_queryable"],
+                            "flows": ["ingress", "egress"],
+                            "permission": "allow",
+                            "key_exprs": [keys::of(robot, &format!("{}/**", keys::REQUEST))],
+                        }],
+                        "subjects": [{ "id": "operators", "usernames": operators }],
+                        "policies": [{ "rules": ["requests"], "subjects": ["operators"] }],
+                    });
+                }
+            }
+            Authentication::Initiator { user, password } => {
+                config["transport"]["auth"] = serde_json::json!({
+                    "usrpwd": { "user": user, "password": password }
+                });
+            }
+        }
+        zenoh::Config::from_json5(&config.to_string())
+            .map_err(|e| FleetConfigError::Zenoh(e.to_string()))
+    }
+}
+
+/// Checks an endpoint: this build carries Zenoh's TCP transport only.
+pub fn check_endpoint(field: &str, endpoint: &str) -> Result<(), FleetConfigError> {
+    let address = endpoint.strip_prefix("tcp/").unwrap_or_default();
+    let port_ok = address
+        .rsplit_once(':')
+        .is_some_and(|(host, port)| !host.is_empty() && port.parse::<u16>().is_ok());
+    if port_ok {
+        Ok(())
+    } else {
+        Err(invalid(
+            field,
+            format!("{endpoint:?}"),
+            "expected tcp/HOST:PORT (this build carries Zenoh's TCP transport only)",
+        ))
+    }
+}
+
+/// Reads a password file: its first line (the line's end is not part of the password).
+pub fn read_password(path: &Path) -> Result<String, FleetConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|source| FleetConfigError::Read {
+        path: path.to_owned(),
+        source,
+    })?;
+    let password = text.lines().next().unwrap_or_default().to_owned();
+    if password.is_empty() {
+        return Err(invalid(
+            "--password-file",
+            path.display(),
+            "expected the password on the file's first line",
+        ));
+    }
+    Ok(password)
+}
+
+/// The robot's safe state, as `wmr/<robot>/safe_state` carries it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SafeState {
+    /// The plant: `running`, `holding` (the last command held, none fresh) or `safe_stop`.
+    pub plant: String,
+    /// The controller's newest output: `tracking` (the law's) or `safe_output`.
+    pub controller: String,
+    /// Plant time it refers to, s.
+    pub plant_time_s: f64,
+}
+
+/// The bridge's summary of its robot (`wmr/<robot>/summary`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RobotSummary {
+    /// The robot's name on the network.
+    pub robot: String,
+    /// The stack instance it bridges.
+    pub instance: String,
+    /// Whether the stack runs (the liveliness token is declared).
+    pub stack_up: bool,
+    /// Telemetry rate, Hz.
+    pub rate_hz: f64,
+    /// Endpoints of the authenticated session that takes requests (empty: requests refused).
+    pub requests_endpoints: Vec<String>,
+    /// Samples the bridge published since it started, per key.
+    pub published: std::collections::BTreeMap<String, u64>,
+    /// Requests taken from authenticated peers.
+    pub requests_taken: u64,
+    /// Requests refused on the open session (from unauthenticated peers).
+    pub requests_refused: u64,
+    /// Latency histograms of the stack since the bridge attached, by name.
+    pub histograms: std::collections::BTreeMap<String, wmr_rundir::histogram::HistogramSummary>,
+}
+
+/// One robot in `wmr-fleet status`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FleetRow {
+    /// The robot.
+    pub robot: String,
+    /// `up` (its liveliness token is present) or `down`.
+    pub alive: String,
+    /// The plant's state (`running`, `holding`, `safe_stop`), null when down.
+    pub safe_state: Option<String>,
+    /// The controller's (`tracking`, `safe_output`), null when down.
+    pub controller: Option<String>,
+    /// Plant time, s.
+    pub plant_time_s: Option<f64>,
+    /// Integral of `|e_v|` so far, `[m, rad]`.
+    pub iae: Option<[f64; 2]>,
+    /// Deadline misses so far, all loops and causes.
+    pub misses: Option<u64>,
+    /// Samples lost so far, all topics.
+    pub lost: Option<u64>,
+    /// The newest event's kind.
+    pub last_event: Option<String>,
+}
+
+impl FleetRow {
+    /// A robot known to be down (or that did not answer).
+    pub fn down(robot: &str) -> Self {
+        Self {
+            robot: robot.to_owned(),
+            alive: "down".into(),
+            safe_state: None,
+            controller: None,
+            plant_time_s: None,
+            iae: None,
+            misses: None,
+            lost: None,
+            last_event: None,
+        }
+    }
+
+    /// The row of a robot from its status (the JSON of `wmr-stack status --json`).
+    pub fn of(robot: &str, alive: bool, status: &wmr_rundir::records::StatusReport) -> Self {
+        Self {
+            robot: robot.to_owned(),
+            alive: if alive { "up" } else { "down" }.into(),
+            safe_state: Some(status.plant.clone()),
+            controller: Some(status.controller.clone()),
+            plant_time_s: Some(status.plant_time_s),
+            iae: Some(status.iae),
+            misses: Some(
+                status
+                    .deadline_misses
+                    .values()
+                    .map(|m| m.own + m.outside + m.unattributed)
+                    .sum(),
+            ),
+            lost: Some(status.lost.values().sum()),
+            last_event: status.last_event.clone(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_are_built_and_read_back() {
+        assert_eq!(keys::of("r1", keys::STATUS), "wmr/r1/status");
+        assert_eq!(keys::request("r1", "set"), "wmr/r1/request/set");
+        assert_eq!(keys::robot_of("wmr/r-2/alive"), Some("r-2"));
+        assert_eq!(keys::robot_of("other/r-2/alive"), None);
+        assert_eq!(keys::robot_of("wmr//alive"), None);
+    }
+
+    #[test]
+    fn bad_names_endpoints_and_leases_are_refused_by_field() {
+        for bad in ["", "a/b", "r*", "$r", &"x".repeat(65)] {
+            let e = check_robot_name("robot", bad).unwrap_err().to_string();
+            assert!(e.starts_with("robot = "), "{e}");
+        }
+        check_robot_name("robot", "lab-robot_1.a").unwrap();
+        for bad in [
+            "udp/1.2.3.4:7447",
+            "tcp/1.2.3.4",
+            "tcp/:7447",
+            "tcp/h:99999",
+        ] {
+            let e = check_endpoint("network.listen", bad)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains("network.listen") && e.contains("tcp/HOST:PORT"),
+                "{e}"
+            );
+        }
+        check_endpoint("network.listen", "tcp/0.0.0.0:0").unwrap();
+        check_endpoint("network.listen", "tcp/[::1]:7447").unwrap();
+        let short = NetworkConfig {
+            lease_ms: 50,
+            ..NetworkConfig::default()
+        };
+        let e = short.validate("network").unwrap_err().to_string();
+        assert_eq!(e, "network.lease_ms = 50: expected 200 to 60000 ms");
+    }
+
+    #[test]
+    fn the_zenoh_configurations_carry_the_settings() {
+        let network = NetworkConfig {
+            listen: vec!["tcp/127.0.0.1:0".into()],
+            multicast_scouting: false,
+            lease_ms: 700,
+            ..NetworkConfig::default()
+        };
+        let open = network.zenoh_config(&Authentication::None).unwrap();
+        assert_eq!(open.get_json("transport/link/tx/lease").unwrap(), "700");
+        assert_eq!(
+            open.get_json("scouting/multicast/enabled").unwrap(),
+            "false"
+        );
+        let acceptor = network
+            .zenoh_config(&Authentication::Acceptor {
+                dictionary_file: "/etc/users".into(),
+                operators: Some(vec!["alice".into()]),
+                robot: "r1".into(),
+            })
+            .unwrap();
+        assert_eq!(
+            acceptor
+                .get_json("transport/auth/usrpwd/dictionary_file")
+                .unwrap(),
+            "\"/etc/users\""
+        );
+        assert_eq!(
+            acceptor.get_json("scouting/gossip/enabled").unwrap(),
+            "false"
+        );
+        let acl = acceptor.get_json("access_control").unwrap();
+        assert!(
+            acl.contains("wmr/r1/request/**") && acl.contains("alice"),
+            "{acl}"
+        );
+    }
+}

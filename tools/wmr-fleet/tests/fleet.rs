@@ -1,0 +1,589 @@
+//! The fleet over Zenoh as an operator uses it: real stacks, their bridges, and `wmr-fleet`, in
+//! peer mode on this machine (multicast scouting off, explicit TCP endpoints on 127.0.0.1).
+//! Every test uses its own instance and robot names and its own ports; the tests that start
+//! stacks run one at a time. Readiness is waited for on what the processes print or answer,
+//! never on a fixed sleep; timing bounds are generous (a small, shared VM).
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+/// One test with stacks at a time: two SCHED_FIFO stacks of two tests at once on a 2-vCPU
+/// machine would make each other miss.
+static ONE_TEST_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    ONE_TEST_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn bin(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_BIN_EXE_wmr-fleet")).with_file_name(name)
+}
+
+fn name(test: &str) -> String {
+    format!("f{}-{test}", std::process::id())
+}
+
+/// A free TCP port on 127.0.0.1 (the kernel's choice, released for the process that takes it).
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn endpoint(port: u16) -> String {
+    format!("tcp/127.0.0.1:{port}")
+}
+
+/// A child process stopped when the test is done with it, failed or not: SIGINT (a stack
+/// stops its children and flushes its files), SIGKILL if it is still there 10 s later.
+struct Running(Child);
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        self.signal(libc::SIGCONT);
+        self.signal(libc::SIGINT);
+        let start = Instant::now();
+        while start.elapsed() < Duration::from_secs(10) {
+            if !matches!(self.0.try_wait(), Ok(None)) {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+impl Running {
+    fn pid(&self) -> libc::pid_t {
+        self.0.id() as libc::pid_t
+    }
+
+    fn signal(&self, signal: libc::c_int) {
+        // SAFETY: kill(2) on this test's own child.
+        unsafe { libc::kill(self.pid(), signal) };
+    }
+
+    /// Stops it with SIGINT and waits for its end.
+    fn interrupt(mut self) -> std::process::ExitStatus {
+        self.signal(libc::SIGINT);
+        let status = self.0.wait().unwrap();
+        std::mem::forget(self);
+        status
+    }
+}
+
+/// A stack on `instance` for `duration_s`, with `config` (default: the paper scenario).
+fn start_stack(instance: &str, run_dir: &Path, config: Option<&Path>, duration_s: f64) -> Running {
+    let mut command = Command::new(bin("wmr-stack"));
+    command
+        .args(["run", "--instance", instance, "--log", "warn", "--force"])
+        .args(["--duration", &duration_s.to_string()])
+        .arg("--run-dir")
+        .arg(run_dir)
+        .stdout(Stdio::null());
+    if let Some(config) = config {
+        command.arg("--config").arg(config);
+    }
+    Running(command.spawn().expect("wmr-stack starts"))
+}
+
+/// A bridge for `robot` on `instance`, listening on `port`, with `extra` options; returns once
+/// it printed its ready line.
+fn start_bridge(robot: &str, instance: &str, port: u16, extra: &[String]) -> Running {
+    let mut child = Command::new(bin("wmr-bridge"))
+        .args(["--robot", robot, "--instance", instance, "--no-multicast"])
+        .args(["--listen", &endpoint(port)])
+        .args(extra)
+        .env("WMR_LOG", "warn")
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("wmr-bridge starts");
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let line = rx
+        .recv_timeout(Duration::from_secs(20))
+        .expect("the bridge says it is ready");
+    assert!(line.contains(&format!("robot {robot} ready")), "{line}");
+    Running(child)
+}
+
+fn fleet(connect: &[u16], args: &[&str]) -> Output {
+    let mut command = Command::new(bin("wmr-fleet"));
+    command.arg("--no-multicast").env("WMR_LOG", "warn");
+    for port in connect {
+        command.args(["--connect", &endpoint(*port)]);
+    }
+    command.args(args).output().expect("wmr-fleet runs")
+}
+
+/// `wmr-fleet status --json` as rows by robot.
+fn fleet_status(connect: &[u16]) -> std::collections::BTreeMap<String, serde_json::Value> {
+    let output = fleet(connect, &["status", "--json"]);
+    assert!(
+        output.status.success(),
+        "wmr-fleet status: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let rows: Vec<serde_json::Value> = serde_json::from_slice(&output.stdout).unwrap();
+    rows.into_iter()
+        .map(|row| (row["robot"].as_str().unwrap().to_owned(), row))
+        .collect()
+}
+
+/// Waits until `wmr-fleet status` shows every robot of `robots` up with live figures (plant
+/// time beyond `after_s`).
+fn wait_until_up(connect: &[u16], robots: &[&str], after_s: f64) {
+    let start = Instant::now();
+    loop {
+        let rows = fleet_status(connect);
+        let live = robots.iter().all(|robot| {
+            rows.get(*robot).is_some_and(|row| {
+                row["alive"] == "up" && row["plant_time_s"].as_f64().is_some_and(|t| t > after_s)
+            })
+        });
+        if live {
+            return;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(40),
+            "{robots:?} not up with live figures after 40 s: {rows:?}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// `wmr-fleet watch '*' --json` on `connect`: its lines as they come, with when they came.
+fn start_watch(connect: &[u16]) -> (Running, mpsc::Receiver<(Instant, serde_json::Value)>) {
+    let mut command = Command::new(bin("wmr-fleet"));
+    command.arg("--no-multicast").env("WMR_LOG", "warn");
+    for port in connect {
+        command.args(["--connect", &endpoint(*port)]);
+    }
+    let mut child = command
+        .args(["watch", "*", "--json", "--every", "3600"])
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if let Ok(value) = serde_json::from_str(&line) {
+                let _ = tx.send((Instant::now(), value));
+            }
+        }
+    });
+    (Running(child), rx)
+}
+
+/// Waits up to `timeout` for the watch line `alive` `state` of `robot`; when it came.
+fn wait_for_alive(
+    lines: &mpsc::Receiver<(Instant, serde_json::Value)>,
+    robot: &str,
+    state: &str,
+    timeout: Duration,
+    seen: &mut Vec<serde_json::Value>,
+) -> Instant {
+    let start = Instant::now();
+    loop {
+        let left = timeout.saturating_sub(start.elapsed());
+        let (at, line) = lines
+            .recv_timeout(left)
+            .unwrap_or_else(|_| panic!("no {robot} {state} within {timeout:?}: {seen:?}"));
+        seen.push(line.clone());
+        if line["kind"] == "alive" && line["robot"] == robot && line["state"] == state {
+            return at;
+        }
+    }
+}
+
+#[test]
+fn two_robots_are_listed_a_killed_stack_is_down_within_2_s_and_comes_back() {
+    let _one = one_at_a_time();
+    let dir = tempfile::tempdir().unwrap();
+    let (instance_a, instance_b) = (name("fleet-a"), name("fleet-b"));
+    let (robot_a, robot_b) = (format!("{instance_a}-robot"), format!("{instance_b}-robot"));
+    let (port_a, port_b) = (free_port(), free_port());
+    let stack_a = start_stack(&instance_a, &dir.path().join("a"), None, 120.0);
+    let _stack_b = start_stack(&instance_b, &dir.path().join("b"), None, 120.0);
+    let _bridge_a = start_bridge(&robot_a, &instance_a, port_a, &[]);
+    let _bridge_b = start_bridge(&robot_b, &instance_b, port_b, &[]);
+    let ports = [port_a, port_b];
+    wait_until_up(&ports, &[&robot_a, &robot_b], 0.5);
+    let rows = fleet_status(&ports);
+    for robot in [&robot_a, &robot_b] {
+        let row = &rows[robot.as_str()];
+        assert_eq!(row["safe_state"], "running", "{row}");
+        assert_eq!(row["controller"], "tracking", "{row}");
+        assert!(row["iae"][0].as_f64().unwrap() > 0.0, "{row}");
+        assert!(row["misses"].is_u64() && row["lost"].is_u64(), "{row}");
+    }
+    // The table says the same.
+    let table = fleet(&ports, &["status"]);
+    let table = String::from_utf8_lossy(&table.stdout);
+    assert!(
+        table
+            .lines()
+            .any(|l| l.starts_with(&robot_a) && l.contains(" up ")),
+        "{table}"
+    );
+
+    let (_watch, lines) = start_watch(&ports);
+    let mut seen = Vec::new();
+    wait_for_alive(&lines, &robot_a, "up", Duration::from_secs(10), &mut seen);
+    wait_for_alive(&lines, &robot_b, "up", Duration::from_secs(10), &mut seen);
+    // kill -9 of the stack (its children follow it): down within 2 s.
+    let killed = Instant::now();
+    stack_a.signal(libc::SIGKILL);
+    let down = wait_for_alive(&lines, &robot_a, "down", Duration::from_secs(10), &mut seen);
+    let took = down.duration_since(killed);
+    assert!(
+        took < Duration::from_secs(2),
+        "down {took:?} after the kill"
+    );
+    drop(stack_a);
+    let rows = fleet_status(&ports);
+    assert_eq!(rows[&robot_a]["alive"], "down", "{rows:?}");
+    assert_eq!(rows[&robot_b]["alive"], "up", "{rows:?}");
+
+    // The same instance started again: up again by itself, with figures of the new run.
+    let _stack_a = start_stack(&instance_a, &dir.path().join("a2"), None, 120.0);
+    wait_for_alive(&lines, &robot_a, "up", Duration::from_secs(30), &mut seen);
+    wait_until_up(&ports, &[&robot_a, &robot_b], 0.2);
+    while let Ok((_, line)) = lines.try_recv() {
+        seen.push(line);
+    }
+    assert!(
+        !seen.iter().any(|l| l["kind"] == "alive"
+            && l["robot"] == robot_b.as_str()
+            && l["state"] == "down"),
+        "robot b went down: {seen:?}"
+    );
+    // The watch relayed the stack's events and safe state too.
+    assert!(seen.iter().any(|l| l["kind"] == "event"), "{seen:?}");
+}
+
+fn write(path: &Path, text: &str) {
+    std::fs::write(path, text).unwrap();
+}
+
+fn events(run_dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run_dir.join("events.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn stack_says(instance: &str, args: &[&str]) -> String {
+    let output = Command::new(bin("wmr-stack"))
+        .args(args)
+        .args(["--instance", instance])
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "wmr-stack {args:?}: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    String::from_utf8_lossy(&output.stdout).into_owned()
+}
+
+fn plant_state(instance: &str) -> String {
+    let status: serde_json::Value =
+        serde_json::from_str(&stack_says(instance, &["status", "--json"])).unwrap();
+    status["plant"].as_str().unwrap().to_owned()
+}
+
+#[test]
+fn rearm_and_set_work_with_credentials_and_are_refused_and_logged_without() {
+    let _one = one_at_a_time();
+    let dir = tempfile::tempdir().unwrap();
+    let instance = name("requests");
+    let robot = format!("{instance}-robot");
+    let paper = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/paper.toml"),
+    )
+    .unwrap();
+    let config = dir.path().join("explicit-rearm.toml");
+    write(
+        &config,
+        &format!("{paper}\n[plant.watchdog]\nrearm_after_commands = 0\n"),
+    );
+    let users = dir.path().join("users");
+    write(&users, "operator:s3cret\nviewer:look\n");
+    let operator_password = dir.path().join("operator.password");
+    write(&operator_password, "s3cret\n");
+    let viewer_password = dir.path().join("viewer.password");
+    write(&viewer_password, "look\n");
+    let wrong_password = dir.path().join("wrong.password");
+    write(&wrong_password, "guess\n");
+    let (port, requests_port) = (free_port(), free_port());
+    let run_dir = dir.path().join("run");
+    let stack = start_stack(&instance, &run_dir, Some(&config), 60.0);
+    let bridge = start_bridge(
+        &robot,
+        &instance,
+        port,
+        &[
+            "--requests-listen".into(),
+            endpoint(requests_port),
+            "--users".into(),
+            users.display().to_string(),
+            "--operators".into(),
+            "operator".into(),
+        ],
+    );
+    wait_until_up(&[port], &[&robot], 0.2);
+    let as_user = |user: &str, password: &Path, args: &[&str]| {
+        let mut all = args.to_vec();
+        all.extend([
+            "--user",
+            user,
+            "--password-file",
+            password.to_str().unwrap(),
+        ]);
+        fleet(&[port], &all)
+    };
+    let before = stack_says(&instance, &["get", "k_x"]);
+
+    // Without credentials: refused by the bridge, nothing reaches the stack.
+    let refused = fleet(&[port], &["set", &robot, "k_x=2.5"]);
+    assert!(!refused.status.success());
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(stderr.contains("authenticated"), "{stderr}");
+    assert_eq!(stack_says(&instance, &["get", "k_x"]), before);
+    // An authenticated user who is not an operator (access control), and a wrong password.
+    let viewer = as_user("viewer", &viewer_password, &["set", &robot, "k_x=2.5"]);
+    assert!(!viewer.status.success(), "{viewer:?}");
+    let wrong = as_user("operator", &wrong_password, &["set", &robot, "k_x=2.5"]);
+    assert!(!wrong.status.success(), "{wrong:?}");
+    assert_eq!(stack_says(&instance, &["get", "k_x"]), before);
+    // The operator: applied by the controller's own parameter service.
+    let set = as_user("operator", &operator_password, &["set", &robot, "k_x=2.5"]);
+    assert!(set.status.success(), "{set:?}");
+    assert!(
+        String::from_utf8_lossy(&set.stdout).contains("applied from tick"),
+        "{set:?}"
+    );
+    assert!(stack_says(&instance, &["get", "k_x"]).contains("2.5"));
+    // The stack's own checks still apply: a value out of range is refused by the controller.
+    let bad = as_user("operator", &operator_password, &["set", &robot, "k_x=-1"]);
+    assert!(!bad.status.success());
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("k_x"),
+        "{bad:?}"
+    );
+
+    // A stalled controller puts the plant in safe stop; only an explicit re-arm clears it.
+    let controller = pid_of("wmr-controller", &instance).expect("the controller runs");
+    // SAFETY: signalling this test's own stack's controller.
+    unsafe { libc::kill(controller, libc::SIGSTOP) };
+    std::thread::sleep(Duration::from_millis(200));
+    // SAFETY: as above.
+    unsafe { libc::kill(controller, libc::SIGCONT) };
+    let start = Instant::now();
+    while plant_state(&instance) != "safe_stop" {
+        assert!(start.elapsed() < Duration::from_secs(10), "no safe stop");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let refused = fleet(&[port], &["rearm", &robot]);
+    assert!(!refused.status.success());
+    let rearm = as_user("operator", &operator_password, &["rearm", &robot]);
+    assert!(rearm.status.success(), "{rearm:?}");
+    assert!(String::from_utf8_lossy(&rearm.stdout).contains("re-armed"));
+    let start = Instant::now();
+    while plant_state(&instance) == "safe_stop" {
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "still in safe stop"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+
+    drop(bridge);
+    assert!(stack.interrupt().success());
+    let events = events(&run_dir);
+    let refusals: Vec<_> = events
+        .iter()
+        .filter(|e| e["kind"] == "NetworkRequestRefused")
+        .collect();
+    assert_eq!(refusals.len(), 2, "{refusals:?}");
+    assert!(
+        refusals
+            .iter()
+            .all(|e| e["source"] == "bridge" && e["reason"] == "unauthenticated")
+    );
+    assert_eq!(refusals[0]["request"], "set");
+    assert_eq!(refusals[1]["request"], "rearm");
+    assert!(
+        events
+            .iter()
+            .any(|e| e["kind"] == "ParameterChanged" && e["key"] == "k_x")
+    );
+    assert!(
+        events
+            .iter()
+            .any(|e| e["kind"] == "SafeStopCleared" && e["by_request"] == true),
+        "{events:?}"
+    );
+}
+
+fn pid_of(process: &str, instance: &str) -> Option<libc::pid_t> {
+    std::fs::read_dir("/proc")
+        .ok()?
+        .filter_map(Result::ok)
+        .find_map(|entry| {
+            let pid: libc::pid_t = entry.file_name().to_str()?.parse().ok()?;
+            let cmdline = std::fs::read(entry.path().join("cmdline")).ok()?;
+            let args: Vec<String> = cmdline
+                .split(|b| *b == 0)
+                .map(|a| String::from_utf8_lossy(a).into_owned())
+                .collect();
+            let matches = args.first()?.ends_with(process) && args.iter().any(|a| a == instance);
+            matches.then_some(pid)
+        })
+}
+
+/// Lost samples and deadline misses of a running stack so far, all topics and loops.
+fn lost_and_misses(instance: &str) -> (u64, u64) {
+    let status: serde_json::Value =
+        serde_json::from_str(&stack_says(instance, &["status", "--json"])).unwrap();
+    let sum = |v: &serde_json::Value| -> u64 {
+        v.as_object()
+            .unwrap()
+            .values()
+            .map(|x| match x.as_u64() {
+                Some(n) => n,
+                None => x
+                    .as_object()
+                    .unwrap()
+                    .values()
+                    .filter_map(|n| n.as_u64())
+                    .sum(),
+            })
+            .sum()
+    };
+    (sum(&status["lost"]), sum(&status["deadline_misses"]))
+}
+
+/// Waits until the stack's status moves on by a second of plant time (the logger publishes it
+/// about once a second).
+fn next_status(instance: &str) {
+    let time = |s: &str| -> f64 {
+        serde_json::from_str::<serde_json::Value>(s).unwrap()["plant_time_s"]
+            .as_f64()
+            .unwrap()
+    };
+    let first = time(&stack_says(instance, &["status", "--json"]));
+    let start = Instant::now();
+    while time(&stack_says(instance, &["status", "--json"])) < first + 1.0 {
+        assert!(start.elapsed() < Duration::from_secs(10), "no progress");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn a_bridge_stalled_for_a_second_changes_nothing_in_the_loops() {
+    let _one = one_at_a_time();
+    let dir = tempfile::tempdir().unwrap();
+    let instance = name("stall");
+    let robot = format!("{instance}-robot");
+    let port = free_port();
+    let stack = start_stack(&instance, &dir.path().join("run"), None, 60.0);
+    let bridge = start_bridge(&robot, &instance, port, &[]);
+    wait_until_up(&[port], &[&robot], 0.5);
+    // A second with the bridge running, then a second with it stopped (SIGSTOP).
+    let start = lost_and_misses(&instance);
+    next_status(&instance);
+    let running = lost_and_misses(&instance);
+    bridge.signal(libc::SIGSTOP);
+    next_status(&instance);
+    next_status(&instance);
+    bridge.signal(libc::SIGCONT);
+    let stalled = lost_and_misses(&instance);
+    let (lost_running, misses_running) = (running.0 - start.0, running.1 - start.1);
+    let (lost_stalled, misses_stalled) = (stalled.0 - running.0, stalled.1 - running.1);
+    // Beyond noise: as many as in a second without the stall, plus what this VM's host can
+    // take from a loop now and then.
+    assert!(
+        lost_stalled <= 2 * lost_running + 5,
+        "lost {lost_stalled} while the bridge was stopped, {lost_running} before"
+    );
+    assert!(
+        misses_stalled <= 2 * misses_running + 20,
+        "{misses_stalled} misses while the bridge was stopped, {misses_running} before"
+    );
+    // The bridge goes on where it was.
+    wait_until_up(&[port], &[&robot], 0.5);
+    drop(bridge);
+    assert!(stack.interrupt().success());
+}
+
+#[test]
+fn status_answers_for_100_simulated_robots() {
+    let port = free_port();
+    let mut child = Command::new(bin("wmr-fleet"))
+        .args(["--no-multicast", "simulate", "--robots", "100", "--prefix"])
+        .arg(name("sim"))
+        .args(["--listen", &endpoint(port)])
+        .env("WMR_LOG", "warn")
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut ready = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut ready)
+        .unwrap();
+    let _simulate = Running(child);
+    assert!(ready.contains("100 robots ready"), "{ready}");
+    let start = Instant::now();
+    let rows = fleet_status(&[port]);
+    let took = start.elapsed();
+    let up = rows.values().filter(|r| r["alive"] == "up").count();
+    assert_eq!(up, 100, "{rows:?}");
+    // The benchmark measures it (docs/fleet.md); here only a generous bound.
+    assert!(took < Duration::from_secs(5), "status took {took:?}");
+}
+
+#[test]
+fn bad_settings_are_refused_by_name() {
+    let bridge = |args: &[&str]| {
+        let output = Command::new(bin("wmr-bridge"))
+            .args(args)
+            .env("WMR_LOG", "warn")
+            .output()
+            .unwrap();
+        assert!(!output.status.success());
+        String::from_utf8_lossy(&output.stderr).into_owned()
+    };
+    let stderr = bridge(&["--robot", "a/b"]);
+    assert!(stderr.contains("robot = \"a/b\""), "{stderr}");
+    let stderr = bridge(&["--robot", "r", "--rate", "0"]);
+    assert!(stderr.contains("rate_hz = 0"), "{stderr}");
+    let stderr = bridge(&["--robot", "r", "--listen", "udp/1.2.3.4:1"]);
+    assert!(
+        stderr.contains("network.listen") && stderr.contains("tcp/HOST:PORT"),
+        "{stderr}"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("bridge.toml");
+    write(&file, "robot = 'r'\nrate = 5\n");
+    let stderr = bridge(&["--config", file.to_str().unwrap()]);
+    assert!(stderr.contains("unknown field `rate`"), "{stderr}");
+    // The documented example parses and validates.
+    let example = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/fleet/bridge.toml");
+    let config = wmr_fleet::bridge::BridgeConfig::from_file(&example).unwrap();
+    config.validate().unwrap();
+}

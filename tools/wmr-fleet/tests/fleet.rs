@@ -10,8 +10,10 @@ use std::process::{Child, Command, Output, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-/// One test with stacks at a time: two SCHED_FIFO stacks of two tests at once on a 2-vCPU
-/// machine would make each other miss.
+use wmr_fleet::{Authentication, NetworkConfig, check_endpoint, check_robot_name, keys};
+
+/// One test with stacks or a load generator at a time: two at once on a 2-vCPU machine would
+/// make each other miss, and the stall test compares misses.
 static ONE_TEST_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
@@ -187,22 +189,31 @@ fn start_watch(connect: &[u16]) -> (Running, mpsc::Receiver<(Instant, serde_json
     (Running(child), rx)
 }
 
-/// Waits up to `timeout` for the watch line `alive` `state` of `robot`; when it came.
+/// Waits up to `timeout` for the watch line `alive` `state` of `robot` among the lines from
+/// `seen[from..]` on (those already received first, in any order); when it came.
 fn wait_for_alive(
     lines: &mpsc::Receiver<(Instant, serde_json::Value)>,
     robot: &str,
     state: &str,
     timeout: Duration,
-    seen: &mut Vec<serde_json::Value>,
+    seen: &mut Vec<(Instant, serde_json::Value)>,
+    from: usize,
 ) -> Instant {
+    let matches = |line: &serde_json::Value| {
+        line["kind"] == "alive" && line["robot"] == robot && line["state"] == state
+    };
+    if let Some((at, _)) = seen.iter().skip(from).find(|(_, line)| matches(line)) {
+        return *at;
+    }
     let start = Instant::now();
     loop {
         let left = timeout.saturating_sub(start.elapsed());
-        let (at, line) = lines
-            .recv_timeout(left)
-            .unwrap_or_else(|_| panic!("no {robot} {state} within {timeout:?}: {seen:?}"));
-        seen.push(line.clone());
-        if line["kind"] == "alive" && line["robot"] == robot && line["state"] == state {
+        let (at, line) = lines.recv_timeout(left).unwrap_or_else(|_| {
+            let seen: Vec<_> = seen.iter().map(|(_, l)| l).collect();
+            panic!("no {robot} {state} within {timeout:?}: {seen:?}")
+        });
+        seen.push((at, line.clone()));
+        if matches(&line) {
             return at;
         }
     }
@@ -241,12 +252,34 @@ fn two_robots_are_listed_a_killed_stack_is_down_within_2_s_and_comes_back() {
 
     let (_watch, lines) = start_watch(&ports);
     let mut seen = Vec::new();
-    wait_for_alive(&lines, &robot_a, "up", Duration::from_secs(10), &mut seen);
-    wait_for_alive(&lines, &robot_b, "up", Duration::from_secs(10), &mut seen);
+    wait_for_alive(
+        &lines,
+        &robot_a,
+        "up",
+        Duration::from_secs(10),
+        &mut seen,
+        0,
+    );
+    wait_for_alive(
+        &lines,
+        &robot_b,
+        "up",
+        Duration::from_secs(10),
+        &mut seen,
+        0,
+    );
     // kill -9 of the stack (its children follow it): down within 2 s.
     let killed = Instant::now();
     stack_a.signal(libc::SIGKILL);
-    let down = wait_for_alive(&lines, &robot_a, "down", Duration::from_secs(10), &mut seen);
+    let from = seen.len();
+    let down = wait_for_alive(
+        &lines,
+        &robot_a,
+        "down",
+        Duration::from_secs(10),
+        &mut seen,
+        from,
+    );
     let took = down.duration_since(killed);
     assert!(
         took < Duration::from_secs(2),
@@ -259,11 +292,18 @@ fn two_robots_are_listed_a_killed_stack_is_down_within_2_s_and_comes_back() {
 
     // The same instance started again: up again by itself, with figures of the new run.
     let _stack_a = start_stack(&instance_a, &dir.path().join("a2"), None, 120.0);
-    wait_for_alive(&lines, &robot_a, "up", Duration::from_secs(30), &mut seen);
+    let from = seen.len();
+    wait_for_alive(
+        &lines,
+        &robot_a,
+        "up",
+        Duration::from_secs(30),
+        &mut seen,
+        from,
+    );
     wait_until_up(&ports, &[&robot_a, &robot_b], 0.2);
-    while let Ok((_, line)) = lines.try_recv() {
-        seen.push(line);
-    }
+    seen.extend(lines.try_iter());
+    let seen: Vec<serde_json::Value> = seen.into_iter().map(|(_, line)| line).collect();
     assert!(
         !seen.iter().any(|l| l["kind"] == "alive"
             && l["robot"] == robot_b.as_str()
@@ -456,26 +496,25 @@ fn pid_of(process: &str, instance: &str) -> Option<libc::pid_t> {
         })
 }
 
-/// Lost samples and deadline misses of a running stack so far, all topics and loops.
+/// Lost samples (all topics) and the loops' own deadline misses (judged `own` against the
+/// canaries: the loop late while its CPU was free; `outside` ones are the machine's doing) of a
+/// running stack so far.
 fn lost_and_misses(instance: &str) -> (u64, u64) {
     let status: serde_json::Value =
         serde_json::from_str(&stack_says(instance, &["status", "--json"])).unwrap();
-    let sum = |v: &serde_json::Value| -> u64 {
-        v.as_object()
-            .unwrap()
-            .values()
-            .map(|x| match x.as_u64() {
-                Some(n) => n,
-                None => x
-                    .as_object()
-                    .unwrap()
-                    .values()
-                    .filter_map(|n| n.as_u64())
-                    .sum(),
-            })
-            .sum()
-    };
-    (sum(&status["lost"]), sum(&status["deadline_misses"]))
+    let lost = status["lost"]
+        .as_object()
+        .unwrap()
+        .values()
+        .filter_map(serde_json::Value::as_u64)
+        .sum();
+    let own = status["deadline_misses"]
+        .as_object()
+        .unwrap()
+        .values()
+        .filter_map(|loop_misses| loop_misses["own"].as_u64())
+        .sum();
+    (lost, own)
 }
 
 /// Waits until the stack's status moves on by a second of plant time (the logger publishes it
@@ -494,45 +533,75 @@ fn next_status(instance: &str) {
     }
 }
 
+/// Lost samples and misses of the stack over the next two seconds of plant time.
+fn over_two_seconds(instance: &str) -> (u64, u64) {
+    let before = lost_and_misses(instance);
+    next_status(instance);
+    next_status(instance);
+    let after = lost_and_misses(instance);
+    (after.0 - before.0, after.1 - before.1)
+}
+
+/// Beyond noise: no more than in as long a window with everything running, plus what this
+/// VM's host takes from a loop now and then.
+fn assert_within_noise(what: &str, (lost, misses): (u64, u64), (lost_0, misses_0): (u64, u64)) {
+    assert!(
+        lost <= 2 * lost_0 + 5,
+        "{what}: {lost} samples lost, {lost_0} with everything running"
+    );
+    assert!(
+        misses <= 2 * misses_0 + 10,
+        "{what}: {misses} own deadline misses, {misses_0} with everything running"
+    );
+    eprintln!(
+        "{what}: {lost} lost, {misses} own misses ({lost_0}, {misses_0} with everything running)"
+    );
+}
+
 #[test]
-fn a_bridge_stalled_for_a_second_changes_nothing_in_the_loops() {
+fn a_stalled_bridge_or_an_unreachable_peer_changes_nothing_in_the_loops() {
     let _one = one_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     let instance = name("stall");
     let robot = format!("{instance}-robot");
     let port = free_port();
     let stack = start_stack(&instance, &dir.path().join("run"), None, 60.0);
-    let bridge = start_bridge(&robot, &instance, port, &[]);
+    // At the loops' own rate: the most a bridge can push.
+    let bridge = start_bridge(&robot, &instance, port, &["--rate".into(), "1000".into()]);
     wait_until_up(&[port], &[&robot], 0.5);
-    // A second with the bridge running, then a second with it stopped (SIGSTOP).
-    let start = lost_and_misses(&instance);
-    next_status(&instance);
-    let running = lost_and_misses(&instance);
+    let (watch, lines) = start_watch(&[port]);
+    let mut seen = Vec::new();
+    wait_for_alive(&lines, &robot, "up", Duration::from_secs(10), &mut seen, 0);
+    let running = over_two_seconds(&instance);
+    // A peer that stops reading (stopped: its TCP window fills, as for a cut-off link): the
+    // bridge goes on answering others, and the loops do not notice.
+    watch.signal(libc::SIGSTOP);
+    let peer_stopped = over_two_seconds(&instance);
+    let rows = fleet_status(&[port]);
+    assert_eq!(
+        rows[&robot]["alive"], "up",
+        "the bridge stopped answering: {rows:?}"
+    );
+    watch.signal(libc::SIGCONT);
+    assert_within_noise("a peer stopped", peer_stopped, running);
+    // The bridge itself stopped (SIGSTOP) for two seconds.
     bridge.signal(libc::SIGSTOP);
-    next_status(&instance);
-    next_status(&instance);
+    let bridge_stopped = over_two_seconds(&instance);
     bridge.signal(libc::SIGCONT);
-    let stalled = lost_and_misses(&instance);
-    let (lost_running, misses_running) = (running.0 - start.0, running.1 - start.1);
-    let (lost_stalled, misses_stalled) = (stalled.0 - running.0, stalled.1 - running.1);
-    // Beyond noise: as many as in a second without the stall, plus what this VM's host can
-    // take from a loop now and then.
-    assert!(
-        lost_stalled <= 2 * lost_running + 5,
-        "lost {lost_stalled} while the bridge was stopped, {lost_running} before"
-    );
-    assert!(
-        misses_stalled <= 2 * misses_running + 20,
-        "{misses_stalled} misses while the bridge was stopped, {misses_running} before"
-    );
-    // The bridge goes on where it was.
+    assert_within_noise("the bridge stopped", bridge_stopped, running);
+    // It goes on where it was; killed, it costs nothing either.
     wait_until_up(&[port], &[&robot], 0.5);
+    bridge.signal(libc::SIGKILL);
     drop(bridge);
+    let bridge_killed = over_two_seconds(&instance);
+    assert_within_noise("the bridge killed", bridge_killed, running);
+    drop(watch);
     assert!(stack.interrupt().success());
 }
 
 #[test]
 fn status_answers_for_100_simulated_robots() {
+    let _one = one_at_a_time();
     let port = free_port();
     let mut child = Command::new(bin("wmr-fleet"))
         .args(["--no-multicast", "simulate", "--robots", "100", "--prefix"])
@@ -586,4 +655,138 @@ fn bad_settings_are_refused_by_name() {
     let example = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/fleet/bridge.toml");
     let config = wmr_fleet::bridge::BridgeConfig::from_file(&example).unwrap();
     config.validate().unwrap();
+}
+
+#[test]
+fn router_mode_goes_through_the_documented_router() {
+    let _one = one_at_a_time();
+    use zenoh::Wait;
+    // config/fleet/zenohd.json5, as zenohd would run it, on a free port of this machine.
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/fleet/zenohd.json5");
+    let mut config = zenoh::Config::from_file(&path).unwrap();
+    let port = free_port();
+    config
+        .insert_json5("listen/endpoints", &format!("[\"{}\"]", endpoint(port)))
+        .unwrap();
+    let _router = zenoh::open(config).wait().unwrap();
+    // Robots and the fleet tool are clients of the router, and never meet directly.
+    let prefix = name("routed");
+    let mut child = Command::new(bin("wmr-fleet"))
+        .args([
+            "--mode",
+            "client",
+            "--no-multicast",
+            "--connect",
+            &endpoint(port),
+        ])
+        .args(["simulate", "--robots", "3", "--prefix", &prefix])
+        .env("WMR_LOG", "warn")
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut ready = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut ready)
+        .unwrap();
+    let _simulate = Running(child);
+    assert!(ready.contains("3 robots ready"), "{ready}");
+    let output = Command::new(bin("wmr-fleet"))
+        .args([
+            "--mode",
+            "client",
+            "--no-multicast",
+            "--connect",
+            &endpoint(port),
+        ])
+        .args(["status", "--json"])
+        .env("WMR_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "{output:?}");
+    let rows: Vec<serde_json::Value> = serde_json::from_slice(&output.stdout).unwrap();
+    let up: Vec<_> = rows
+        .iter()
+        .filter(|r| r["alive"] == "up" && r["robot"].as_str().unwrap().starts_with(&prefix))
+        .collect();
+    assert_eq!(up.len(), 3, "{rows:?}");
+}
+
+// The settings and key expressions, without a network.
+
+#[test]
+fn keys_are_built_and_read_back() {
+    assert_eq!(keys::of("r1", keys::STATUS), "wmr/r1/status");
+    assert_eq!(keys::request("r1", "set"), "wmr/r1/request/set");
+    assert_eq!(keys::robot_of("wmr/r-2/alive"), Some("r-2"));
+    assert_eq!(keys::robot_of("other/r-2/alive"), None);
+    assert_eq!(keys::robot_of("wmr//alive"), None);
+}
+
+#[test]
+fn bad_names_endpoints_and_leases_are_refused_by_field() {
+    for bad in ["", "a/b", "r*", "$r", &"x".repeat(65)] {
+        let e = check_robot_name("robot", bad).unwrap_err().to_string();
+        assert!(e.starts_with("robot = "), "{e}");
+    }
+    check_robot_name("robot", "lab-robot_1.a").unwrap();
+    for bad in [
+        "udp/1.2.3.4:7447",
+        "tcp/1.2.3.4",
+        "tcp/:7447",
+        "tcp/h:99999",
+    ] {
+        let e = check_endpoint("network.listen", bad)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("network.listen") && e.contains("tcp/HOST:PORT"),
+            "{e}"
+        );
+    }
+    check_endpoint("network.listen", "tcp/0.0.0.0:0").unwrap();
+    check_endpoint("network.listen", "tcp/[::1]:7447").unwrap();
+    let short = NetworkConfig {
+        lease_ms: 50,
+        ..NetworkConfig::default()
+    };
+    let e = short.validate("network").unwrap_err().to_string();
+    assert_eq!(e, "network.lease_ms = 50: expected 200 to 60000 ms");
+}
+
+#[test]
+fn the_zenoh_configurations_carry_the_settings() {
+    let network = NetworkConfig {
+        listen: vec!["tcp/127.0.0.1:0".into()],
+        multicast_scouting: false,
+        lease_ms: 700,
+        ..NetworkConfig::default()
+    };
+    let open = network.zenoh_config(&Authentication::None).unwrap();
+    assert_eq!(open.get_json("transport/link/tx/lease").unwrap(), "700");
+    assert_eq!(
+        open.get_json("scouting/multicast/enabled").unwrap(),
+        "false"
+    );
+    let acceptor = network
+        .zenoh_config(&Authentication::Acceptor {
+            dictionary_file: "/etc/users".into(),
+            operators: Some(vec!["alice".into()]),
+            robot: "r1".into(),
+        })
+        .unwrap();
+    assert_eq!(
+        acceptor
+            .get_json("transport/auth/usrpwd/dictionary_file")
+            .unwrap(),
+        "\"/etc/users\""
+    );
+    assert_eq!(
+        acceptor.get_json("scouting/gossip/enabled").unwrap(),
+        "false"
+    );
+    let acl = acceptor.get_json("access_control").unwrap();
+    assert!(
+        acl.contains("wmr/r1/request/**") && acl.contains("alice"),
+        "{acl}"
+    );
 }

@@ -37,6 +37,9 @@ pub struct BlackBox {
     newest_tick: u64,
     period_s: f64,
     pending: Option<Pending>,
+    /// A trigger of another kind that came while `pending` was being collected (an operator's
+    /// request or a safe stop during an overrun's dump): its own dump follows.
+    next: Option<Pending>,
     /// The dumps written, for `summary.json`.
     pub dumps: Vec<BlackboxDump>,
     /// Faults that arrived once `max_dumps` were written (not dumped).
@@ -59,6 +62,7 @@ impl BlackBox {
             newest_tick: 0,
             period_s,
             pending: None,
+            next: None,
             dumps: Vec::new(),
             faults_not_dumped: 0,
         }
@@ -116,26 +120,40 @@ impl BlackBox {
     }
 
     /// Keeps an event; a fault ([`wmr_rundir::records::EventDetail::is_fault`]) or an operator's
-    /// request (`DumpRequested`, from `wmr-stack dump`) starts a dump (unless one is being
-    /// collected, which then covers it too, or the run wrote its `blackbox_max_dumps`).
+    /// request (`DumpRequested`, from `wmr-stack dump`) starts a dump, unless the run wrote its
+    /// `blackbox_max_dumps`. While one is being collected, a trigger of the same kind is covered
+    /// by it; the first of another kind gets its own dump right after (an operator's request or
+    /// a safe stop is never swallowed by an overrun's dump).
     pub fn event(&mut self, event: &EventRecord) {
         self.events.push_back(event.clone());
         let triggers = event.detail.is_fault() || event.detail == EventDetail::DumpRequested;
-        if !triggers || self.pending.is_some() {
+        if !triggers {
+            return;
+        }
+        let kind = event.detail.kind_name();
+        if let Some(pending) = &self.pending {
+            if pending.trigger != kind && self.next.is_none() {
+                self.next = Some(self.pending_for(kind, event.tick));
+            }
             return;
         }
         if self.dumps.len() >= self.max_dumps as usize {
             self.faults_not_dumped += 1;
             return;
         }
+        self.pending = Some(self.pending_for(kind, event.tick));
+    }
+
+    /// A dump for a trigger of `kind` at the source's `tick`.
+    fn pending_for(&self, kind: &str, tick: u64) -> Pending {
         // A source's view of the tick can lag: the fault is at least as late as the newest
         // sample received.
-        let trigger_tick = self.newest_tick.max(event.tick);
-        self.pending = Some(Pending {
-            trigger: event.detail.kind_name().to_owned(),
+        let trigger_tick = self.newest_tick.max(tick);
+        Pending {
+            trigger: kind.to_owned(),
             trigger_tick,
             until_tick: trigger_tick + self.after_ticks,
-        });
+        }
     }
 
     /// Whether the dump being collected has all its seconds after the fault.
@@ -225,6 +243,68 @@ impl BlackBox {
             last_tick: last,
             sensor_samples: samples,
         });
+        // The trigger that came during this dump is collected next.
+        if let Some(next) = self.next.take() {
+            if self.dumps.len() < self.max_dumps as usize {
+                self.pending = Some(next);
+            } else {
+                self.faults_not_dumped += 1;
+            }
+        }
         Ok(Some(path))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use wmr_shared_types::{Event, EventKind, ProcessId};
+
+    fn event(kind: EventKind, tick: u64) -> EventRecord {
+        EventRecord::of(&Event::new(
+            ProcessId::Plant,
+            tick,
+            0,
+            kind,
+            tick,
+            1,
+            [1e6, 0.0],
+        ))
+    }
+
+    #[test]
+    fn a_trigger_of_another_kind_during_a_dump_gets_its_own_dump_next() {
+        let config = LoggerConfig::default();
+        let mut black_box = BlackBox::new(&config, 1e-3);
+        let dir = std::env::temp_dir().join(format!("wmr-blackbox-test-{}", std::process::id()));
+        let metadata = RunMetadata::default();
+        let mut written = Vec::new();
+        for tick in 0..5000 {
+            black_box.sensor(&SensorSample {
+                tick,
+                ..SensorSample::default()
+            });
+            match tick {
+                // An overrun's dump, during which an operator asks for one and more overruns
+                // come (covered by the first).
+                100 | 160 => black_box.event(&event(EventKind::Overrun, tick)),
+                150 => black_box.event(&event(EventKind::DumpRequested, tick)),
+                _ => {}
+            }
+            if black_box.due() {
+                written.push(black_box.write_dump(&dir, &metadata).unwrap().unwrap());
+            }
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+        let triggers: Vec<(&str, u64)> = black_box
+            .dumps
+            .iter()
+            .map(|d| (d.trigger.as_str(), d.trigger_tick))
+            .collect();
+        assert_eq!(triggers, [("Overrun", 100), ("DumpRequested", 150)]);
+        assert_eq!(written.len(), 2);
+        // The second dump has its own window before its trigger.
+        assert_eq!(black_box.dumps[1].first_tick, 0);
+        assert!(black_box.dumps[1].last_tick >= 150 + black_box.after_ticks);
     }
 }

@@ -194,7 +194,7 @@ struct Trackers {
 }
 
 /// Sources a topic's samples are tracked by: every `ProcessId` raw value, 0 for unknown ones.
-const SOURCES: usize = 7;
+const SOURCES: usize = 8;
 
 fn source_index(raw: u32) -> usize {
     let index = raw as usize;
@@ -668,12 +668,15 @@ impl Writer {
         {
             self.fail(e.into(), &notify);
         }
-        // A dump still collecting its seconds after the fault when the run ended: what there is.
-        if self.failure.is_none()
-            && let Some(blackbox) = &mut self.blackbox
-            && let Err(e) = blackbox.write_dump(&self.dir, &self.metadata)
-        {
-            self.fail(e, &notify);
+        // Dumps still collecting their seconds after the fault when the run ended (the one being
+        // collected, and the one that follows it): what there is.
+        for _ in 0..2 {
+            if self.failure.is_none()
+                && let Some(blackbox) = &mut self.blackbox
+                && let Err(e) = blackbox.write_dump(&self.dir, &self.metadata)
+            {
+                self.fail(e, &notify);
+            }
         }
         let (announced, dropped) = finish.unwrap_or(([None; 2], 0));
         self.write_summary(announced, dropped)?;

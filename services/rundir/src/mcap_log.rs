@@ -39,7 +39,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use wmr_shared_types::{
     ActuatorCommand, ControllerInput, ControllerParameters, ControllerState, ControllerTelemetry,
-    Header, LoopTiming, SensorSample,
+    HISTOGRAM_NAMES, Header, HistogramSnapshot, LoopTiming, SensorSample,
 };
 
 use foxglove::messages::log::Level;
@@ -151,6 +151,27 @@ impl HistogramInterval {
             max_ns: histogram.max(),
             encoded: base64::engine::general_purpose::STANDARD.encode(encoded),
         }
+    }
+
+    /// The interval a loop's stats thread published (`snapshot`), with the decoded histogram
+    /// (to add to a running total); None for an unknown histogram or an encoding that does not
+    /// decode.
+    pub fn of_snapshot(
+        snapshot: &HistogramSnapshot,
+        deserializer: &mut hdrhistogram::serialization::Deserializer,
+    ) -> Option<(Self, hdrhistogram::Histogram<u64>)> {
+        let len = (snapshot.encoded_len as usize).min(snapshot.encoded.len());
+        let name = HISTOGRAM_NAMES.get(snapshot.histogram as usize)?;
+        let encoded = &snapshot.encoded[..len];
+        let interval = deserializer.deserialize::<u64, _>(&mut &encoded[..]).ok()?;
+        let recorded = Self::of(
+            name,
+            &interval,
+            encoded,
+            snapshot.interval_start_ns,
+            snapshot.interval_length_ns,
+        );
+        Some((recorded, interval))
     }
 }
 

@@ -29,8 +29,8 @@ use wmr_runtime::requests::{Answer, describe_refusal, new_request, send_request}
 use wmr_runtime::tap::{TapSubscriber, subscribe};
 use wmr_runtime::{Instance, Shutdown, Topic, open_running_topic};
 use wmr_shared_types::{
-    ControllerTelemetry, Corruption, Event, EventKind, HISTOGRAM_NAMES, HistogramSnapshot,
-    NetworkRefusal, NetworkRequest, ProcessId, Request, RequestKind, RunStatus,
+    ControllerTelemetry, Corruption, Event, EventKind, HistogramSnapshot, NetworkRefusal,
+    NetworkRequest, ProcessId, Request, RequestKind, RunStatus,
 };
 use zenoh::Wait;
 use zenoh::bytes::Encoding;
@@ -537,7 +537,6 @@ struct Relay<'a> {
     summary: RobotSummary,
     histogram_totals: BTreeMap<String, LatencyHistogram>,
     counters: Arc<Counters>,
-    buffer: Vec<u8>,
 }
 
 impl<'a> Relay<'a> {
@@ -592,7 +591,6 @@ impl<'a> Relay<'a> {
             },
             histogram_totals: BTreeMap::new(),
             counters,
-            buffer: Vec::with_capacity(1024),
         })
     }
 
@@ -677,7 +675,12 @@ impl<'a> Relay<'a> {
         // Zenoh drops what a congested link cannot take (the default for puts): a cut-off
         // network costs the bridge nothing but the samples.
         if publisher.put(payload).wait().is_ok() {
-            *self.summary.published.entry(key.to_owned()).or_default() += 1;
+            match self.summary.published.get_mut(key) {
+                Some(count) => *count += 1,
+                None => {
+                    self.summary.published.insert(key.to_owned(), 1);
+                }
+            }
         }
     }
 
@@ -730,25 +733,19 @@ impl<'a> Relay<'a> {
             }
         }
         while let Ok(Some(h)) = stack.histograms.receive() {
-            let len = (h.encoded_len as usize).min(h.encoded.len());
-            let (Some(name), Ok(interval)) = (
-                HISTOGRAM_NAMES.get(h.histogram as usize),
-                self.deserializer
-                    .deserialize::<u64, _>(&mut &h.encoded[..len]),
-            ) else {
+            let Some((recorded, interval)) =
+                HistogramInterval::of_snapshot(&h, &mut self.deserializer)
+            else {
                 continue;
             };
-            self.histogram_totals
-                .entry((*name).to_owned())
-                .or_default()
-                .add_interval(&interval);
-            let recorded = HistogramInterval::of(
-                name,
-                &interval,
-                &h.encoded[..len],
-                h.interval_start_ns,
-                h.interval_length_ns,
-            );
+            match self.histogram_totals.get_mut(&recorded.name) {
+                Some(total) => total.add_interval(&interval),
+                None => {
+                    let mut total = LatencyHistogram::new();
+                    total.add_interval(&interval);
+                    self.histogram_totals.insert(recorded.name.clone(), total);
+                }
+            }
             if let Ok(json) = serde_json::to_vec(&recorded) {
                 self.put(Which::Histograms, json);
             }
@@ -771,14 +768,8 @@ impl<'a> Relay<'a> {
 
     fn relay_telemetry(&mut self, t: &ControllerTelemetry) {
         use prost::Message;
-        self.buffer.clear();
-        if wmr_rundir::mcap_log::wire::ControllerTelemetry::from(t)
-            .encode(&mut self.buffer)
-            .is_ok()
-        {
-            let payload = self.buffer.clone();
-            self.put(Which::Telemetry, payload);
-        }
+        let payload = wmr_rundir::mcap_log::wire::ControllerTelemetry::from(t).encode_to_vec();
+        self.put(Which::Telemetry, payload);
     }
 
     /// Answers `status` and `summary`, and refuses every request that reached the open session

@@ -426,6 +426,14 @@ fn rearm_and_set_work_with_credentials_and_are_refused_and_logged_without() {
         "{bad:?}"
     );
 
+    // A fault reaches the stack's own request path, which refuses it: this stack runs without
+    // fault injection.
+    let fault = r#"{"kind":"delay","target":"controller","ticks":5,"delay_ns":100000}"#;
+    let refused = as_user("operator", &operator_password, &["fault", &robot, fault]);
+    assert!(!refused.status.success());
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(stderr.contains("fault injection is disabled"), "{stderr}");
+
     // A stalled controller puts the plant in safe stop; only an explicit re-arm clears it.
     let controller = pid_of("wmr-controller", &instance).expect("the controller runs");
     // SAFETY: signalling this test's own stack's controller.
@@ -566,8 +574,8 @@ fn a_stalled_bridge_or_an_unreachable_peer_changes_nothing_in_the_loops() {
     let robot = format!("{instance}-robot");
     let port = free_port();
     let stack = start_stack(&instance, &dir.path().join("run"), None, 60.0);
-    // At the loops' own rate: the most a bridge can push.
-    let bridge = start_bridge(&robot, &instance, port, &["--rate".into(), "1000".into()]);
+    // At the default rate, as deployed (see docs/fleet.md for what 1000 Hz did once).
+    let bridge = start_bridge(&robot, &instance, port, &[]);
     wait_until_up(&[port], &[&robot], 0.5);
     let (watch, lines) = start_watch(&[port]);
     let mut seen = Vec::new();
@@ -599,14 +607,19 @@ fn a_stalled_bridge_or_an_unreachable_peer_changes_nothing_in_the_loops() {
     assert!(stack.interrupt().success());
 }
 
-#[test]
-fn status_answers_for_100_simulated_robots() {
-    let _one = one_at_a_time();
-    let port = free_port();
+/// `wmr-fleet simulate` with the `network` options (and `simulate`'s own `listen` ones),
+/// `robots` robots named `prefix-NNN`; returns once it says they are all declared.
+fn start_simulate(network: &[&str], listen: &[&str], robots: usize, prefix: &str) -> Running {
     let mut child = Command::new(bin("wmr-fleet"))
-        .args(["--no-multicast", "simulate", "--robots", "100", "--prefix"])
-        .arg(name("sim"))
-        .args(["--listen", &endpoint(port)])
+        .args(network)
+        .args([
+            "simulate",
+            "--robots",
+            &robots.to_string(),
+            "--prefix",
+            prefix,
+        ])
+        .args(listen)
         .env("WMR_LOG", "warn")
         .stdout(Stdio::piped())
         .spawn()
@@ -615,8 +628,20 @@ fn status_answers_for_100_simulated_robots() {
     BufReader::new(child.stdout.take().unwrap())
         .read_line(&mut ready)
         .unwrap();
-    let _simulate = Running(child);
-    assert!(ready.contains("100 robots ready"), "{ready}");
+    assert!(ready.contains(&format!("{robots} robots ready")), "{ready}");
+    Running(child)
+}
+
+#[test]
+fn status_answers_for_100_simulated_robots() {
+    let _one = one_at_a_time();
+    let port = free_port();
+    let _simulate = start_simulate(
+        &["--no-multicast"],
+        &["--listen", &endpoint(port)],
+        100,
+        &name("sim"),
+    );
     let start = Instant::now();
     let rows = fleet_status(&[port]);
     let took = start.elapsed();
@@ -671,25 +696,18 @@ fn router_mode_goes_through_the_documented_router() {
     let _router = zenoh::open(config).wait().unwrap();
     // Robots and the fleet tool are clients of the router, and never meet directly.
     let prefix = name("routed");
-    let mut child = Command::new(bin("wmr-fleet"))
-        .args([
+    let _simulate = start_simulate(
+        &[
             "--mode",
             "client",
             "--no-multicast",
             "--connect",
             &endpoint(port),
-        ])
-        .args(["simulate", "--robots", "3", "--prefix", &prefix])
-        .env("WMR_LOG", "warn")
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut ready = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut ready)
-        .unwrap();
-    let _simulate = Running(child);
-    assert!(ready.contains("3 robots ready"), "{ready}");
+        ],
+        &[],
+        3,
+        &prefix,
+    );
     let output = Command::new(bin("wmr-fleet"))
         .args([
             "--mode",

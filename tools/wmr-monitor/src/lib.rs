@@ -27,8 +27,7 @@ use wmr_rundir::records::{EventRecord, StatusReport};
 use wmr_runtime::tap::{TapSubscriber, TickDecimator, subscribe};
 use wmr_runtime::{Instance, Shutdown, Topic};
 use wmr_shared_types::{
-    ActuatorCommand, ControllerTelemetry, Event, HISTOGRAM_NAMES, HistogramSnapshot, RunStatus,
-    SensorSample,
+    ActuatorCommand, ControllerTelemetry, Event, HistogramSnapshot, RunStatus, SensorSample,
 };
 
 /// The monitor's own channel beside the run's: the logger's status, about once a second.
@@ -229,22 +228,10 @@ impl Relay {
             encoder.event(&EventRecord::of(&e), emit);
         }
         while let Ok(Some(h)) = subscribers.histograms.receive() {
-            let len = (h.encoded_len as usize).min(h.encoded.len());
-            let (Some(name), Ok(interval)) = (
-                HISTOGRAM_NAMES.get(h.histogram as usize),
-                self.deserializer
-                    .deserialize::<u64, _>(&mut &h.encoded[..len]),
-            ) else {
-                continue;
-            };
-            let recorded = HistogramInterval::of(
-                name,
-                &interval,
-                &h.encoded[..len],
-                h.interval_start_ns,
-                h.interval_length_ns,
-            );
-            encoder.histogram(&recorded, emit);
+            if let Some((recorded, _)) = HistogramInterval::of_snapshot(&h, &mut self.deserializer)
+            {
+                encoder.histogram(&recorded, emit);
+            }
         }
         while let Ok(Some(status)) = subscribers.status.receive() {
             if let Ok(json) = serde_json::to_vec(&StatusReport::of(&status)) {

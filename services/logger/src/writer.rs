@@ -594,11 +594,9 @@ impl Writer {
                         continue;
                     }
                     let index = snapshot.histogram as usize;
-                    let len = (snapshot.encoded_len as usize).min(snapshot.encoded.len());
-                    let (Some(name), Ok(interval)) = (
-                        HISTOGRAM_NAMES.get(index),
-                        deserializer.deserialize::<u64, _>(&mut &snapshot.encoded[..len]),
-                    ) else {
+                    let Some((recorded, interval)) =
+                        HistogramInterval::of_snapshot(&snapshot, &mut deserializer)
+                    else {
                         tracing::warn!(index, "unreadable histogram snapshot skipped");
                         continue;
                     };
@@ -615,13 +613,6 @@ impl Writer {
                         .entry(source.to_owned())
                         .or_insert(0);
                     *dropped = (*dropped).max(snapshot.dropped_total);
-                    let recorded = HistogramInterval::of(
-                        name,
-                        &interval,
-                        &snapshot.encoded[..len],
-                        snapshot.interval_start_ns,
-                        snapshot.interval_length_ns,
-                    );
                     self.recorder.histogram(&recorded);
                     if let Some(blackbox) = &mut self.blackbox {
                         blackbox.histogram(&recorded);
@@ -630,7 +621,7 @@ impl Writer {
                         &interval,
                         Duration::from_nanos(snapshot.interval_start_ns),
                         Duration::from_nanos(snapshot.interval_length_ns),
-                        Tag::new(name),
+                        Tag::new(&recorded.name),
                     ) {
                         self.fail(anyhow::anyhow!("writing histograms.hlog: {e:?}"), &notify);
                     }

@@ -46,6 +46,10 @@ pub enum ProcessId {
     FaultInjector = 6,
     /// The fleet bridge (`wmr-bridge`): the stack's relay to Zenoh.
     Bridge = 7,
+    /// The controller's parameter thread (`wmr-stack set`, `get`): a second events publisher of
+    /// the controller process, with a sequence of its own, told apart from the loop's so that a
+    /// reader tracks each ([`ProcessId::process`] is [`ProcessId::Controller`]).
+    ControllerParameters = 8,
 }
 
 impl ProcessId {
@@ -59,12 +63,13 @@ impl ProcessId {
             5 => Some(Self::Simulator),
             6 => Some(Self::FaultInjector),
             7 => Some(Self::Bridge),
+            8 => Some(Self::ControllerParameters),
             _ => None,
         }
     }
 
     /// The name run-directory files use (`plant`, `controller`, `logger`, `supervisor`,
-    /// `simulator`, `fault-injector`, `bridge`).
+    /// `simulator`, `fault-injector`, `bridge`, `controller-parameters`).
     pub fn name(self) -> &'static str {
         match self {
             Self::Plant => "plant",
@@ -74,6 +79,16 @@ impl ProcessId {
             Self::Simulator => "simulator",
             Self::FaultInjector => "fault-injector",
             Self::Bridge => "bridge",
+            Self::ControllerParameters => "controller-parameters",
+        }
+    }
+
+    /// The process this source publishes from: itself, but [`ProcessId::Controller`] for its
+    /// parameter thread.
+    pub fn process(self) -> Self {
+        match self {
+            Self::ControllerParameters => Self::Controller,
+            other => other,
         }
     }
 
@@ -1439,9 +1454,14 @@ mod tests {
             ProcessId::Simulator,
             ProcessId::FaultInjector,
             ProcessId::Bridge,
+            ProcessId::ControllerParameters,
         ] {
             assert_eq!(ProcessId::from_raw(id as u32), Some(id));
         }
+        assert_eq!(
+            ProcessId::ControllerParameters.process(),
+            ProcessId::Controller
+        );
         assert_eq!(ProcessId::from_raw(0), None);
         for raw in 1..=25 {
             assert_eq!(EventKind::from_raw(raw).map(|k| k as u32), Some(raw));

@@ -193,8 +193,9 @@ struct Trackers {
     canary: SeqTracker,
 }
 
-/// Sources a topic's samples are tracked by: every `ProcessId` raw value, 0 for unknown ones.
-const SOURCES: usize = 8;
+/// Sources a topic's samples are tracked by: every `ProcessId` raw value, 0 for unknown ones
+/// (one tracker per publisher: the controller's loop and its parameter thread are two sources).
+const SOURCES: usize = 9;
 
 fn source_index(raw: u32) -> usize {
     let index = raw as usize;

@@ -179,7 +179,12 @@ fn serve(
         .create()
         .context("parameter service: server")?;
     let events_topic = open_topic(&node, &setup.instance, Topic::Events, setup.qos)?;
-    let mut events = EventSink::on(&events_topic, &setup.instance, ProcessId::Controller)?;
+    // Its own source: the loop publishes events too, each publisher with its own sequence.
+    let mut events = EventSink::on(
+        &events_topic,
+        &setup.instance,
+        ProcessId::ControllerParameters,
+    )?;
     let mut state = ServiceState {
         base: setup.scenario.controller,
         current: initial,

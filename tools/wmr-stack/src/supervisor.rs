@@ -468,19 +468,23 @@ impl Watch {
 
     /// After `child` died: what its publishers sent last, one `LastPublished` event per topic,
     /// so that the logger counts what it did not receive as lost (it may have been down too).
+    /// Announces the last sample of every publisher of `child` (each of its sources: the
+    /// controller's parameter thread is one of the controller's).
     fn announce_last_published(&mut self, child: Pid) {
         self.drain();
         let ended: Vec<_> = self
             .last_published
             .iter()
-            .filter(|((_, source), _)| *source == child as u32)
-            .map(|(&(topic, _), &(publisher, seq))| (topic, publisher, seq))
+            .filter_map(|(&(topic, source), &(publisher, seq))| {
+                let source = Pid::from_raw(source).filter(|s| s.process() == child)?;
+                Some((topic, source, publisher, seq))
+            })
             .collect();
-        for (topic, publisher, seq) in ended {
-            self.last_published.remove(&(topic, child as u32));
+        for (topic, source, publisher, seq) in ended {
+            self.last_published.remove(&(topic, source as u32));
             self.event(
                 EventKind::LastPublished,
-                child,
+                source,
                 publisher_key(publisher),
                 [seq as f64, f64::from(topic)],
             );

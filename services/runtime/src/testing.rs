@@ -65,3 +65,120 @@ pub fn drain<T: core::fmt::Debug + Copy + ZeroCopySend + 'static>(
 ) -> Vec<T> {
     std::iter::from_fn(|| subscriber.receive().ok().flatten().map(|sample| *sample)).collect()
 }
+
+/// CPU time the hypervisor has taken from each CPU of this machine so far (the `steal` column
+/// of `/proc/stat`, converted from clock ticks to ms); empty where it cannot be read (not Linux,
+/// no such column).
+pub fn steal_ms_per_cpu() -> Vec<u64> {
+    // SAFETY: sysconf(3) has no preconditions.
+    let ticks_per_s = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    let ms_per_tick = if ticks_per_s > 0 {
+        1000 / ticks_per_s as u64
+    } else {
+        10
+    };
+    let Ok(stat) = std::fs::read_to_string("/proc/stat") else {
+        return Vec::new();
+    };
+    stat.lines()
+        .filter(|line| line.starts_with("cpu") && !line.starts_with("cpu "))
+        .filter_map(|line| line.split_whitespace().nth(8)?.parse::<u64>().ok())
+        .map(|ticks| ticks * ms_per_tick)
+        .collect()
+}
+
+/// How much CPU time the host must have taken from one CPU during a failed attempt for
+/// [`run_again_if_the_host_stole`] to run it again (ms). `/proc/stat` counts in 10 ms clock
+/// ticks, so this is at least one whole tick of steal.
+pub const HOST_STEAL_MS: u64 = 20;
+
+/// How many attempts [`run_again_if_the_host_stole`] makes at most.
+pub const ATTEMPTS: usize = 3;
+
+/// Runs `attempt`, a test of the stack's timing behaviour on this machine, and runs it again
+/// (up to [`ATTEMPTS`] in all) when it failed (panicked) *while the hypervisor stole at least
+/// [`HOST_STEAL_MS`] from a CPU of this VM*: a host stall of tens of ms is something no loop on
+/// a guest can prevent, and the verdict on such an attempt says nothing about the stack. An
+/// attempt that fails on a quiet host, or the last attempt, fails the test with its own panic.
+/// Every attempt run again is written to the real standard error (not the test's captured
+/// output), with its failure and the steal seen, so that a CI log shows it.
+///
+/// # Panics
+/// With the failed attempt's panic, as described.
+pub fn run_again_if_the_host_stole(test: &str, mut attempt: impl FnMut()) {
+    use std::io::Write;
+    for n in 1..=ATTEMPTS {
+        let before = steal_ms_per_cpu();
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(&mut attempt));
+        let Err(panic) = outcome else {
+            return;
+        };
+        let stolen: Vec<u64> = steal_ms_per_cpu()
+            .iter()
+            .zip(&before)
+            .map(|(after, before)| after.saturating_sub(*before))
+            .collect();
+        if !worth_another_attempt(n, &stolen) {
+            let _ = writeln!(
+                std::io::stderr(),
+                "{test}: attempt {n} of {ATTEMPTS} failed with host steal {stolen:?} ms per CPU: \
+                 not run again"
+            );
+            std::panic::resume_unwind(panic);
+        }
+        let message = panic
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| panic.downcast_ref::<&str>().copied())
+            .unwrap_or("(no message)");
+        let _ = writeln!(
+            std::io::stderr(),
+            "{test}: attempt {n} of {ATTEMPTS} failed while the host stole {stolen:?} ms per CPU \
+             from this VM (at least {HOST_STEAL_MS} ms counts as a host stall): run again. It \
+             failed with: {message}"
+        );
+    }
+}
+
+/// Whether attempt `n` (from 1), failed while the host stole `stolen_ms` per CPU, is run again.
+fn worth_another_attempt(n: usize, stolen_ms: &[u64]) -> bool {
+    n < ATTEMPTS && stolen_ms.iter().any(|ms| *ms >= HOST_STEAL_MS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_a_failure_under_host_steal_is_run_again_and_never_past_the_last_attempt() {
+        assert!(worth_another_attempt(1, &[0, HOST_STEAL_MS]));
+        assert!(worth_another_attempt(ATTEMPTS - 1, &[HOST_STEAL_MS * 5, 0]));
+        assert!(!worth_another_attempt(1, &[HOST_STEAL_MS - 10, 0]));
+        assert!(!worth_another_attempt(1, &[]));
+        assert!(!worth_another_attempt(ATTEMPTS, &[HOST_STEAL_MS * 5, 0]));
+    }
+
+    #[test]
+    fn a_passing_attempt_runs_once_and_a_failing_one_fails_the_test() {
+        let mut runs = 0;
+        run_again_if_the_host_stole("passes", || runs += 1);
+        assert_eq!(runs, 1);
+        let mut runs = 0;
+        let failed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            run_again_if_the_host_stole("fails", || {
+                runs += 1;
+                panic!("always");
+            })
+        }));
+        assert!(failed.is_err());
+        assert!((1..=ATTEMPTS).contains(&runs), "{runs}");
+    }
+
+    #[test]
+    fn steal_is_read_per_cpu_on_linux() {
+        let steal = steal_ms_per_cpu();
+        // Every CPU this process may run on is a line of /proc/stat (and there may be more).
+        let usable = std::thread::available_parallelism().map_or(1, usize::from);
+        assert!(steal.len() >= usable, "{steal:?} for {usable} CPUs");
+    }
+}

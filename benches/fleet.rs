@@ -17,6 +17,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use wmr_runtime::testing::free_port;
 use zenoh::Wait;
 
 fn bin_dir() -> PathBuf {
@@ -25,13 +26,6 @@ fn bin_dir() -> PathBuf {
         .ok()
         .and_then(|exe| exe.parent()?.parent().map(Path::to_path_buf))
         .unwrap_or_else(|| PathBuf::from("target/release"))
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .unwrap_or(17_447)
 }
 
 struct Stopped(Child);

@@ -1,5 +1,6 @@
 //! Fixtures for the tests of the node libraries and the tools (never for a loop: they allocate
-//! and panic freely): a stack instance of a test's own, and draining a subscriber.
+//! and panic freely): a stack instance of a test's own, draining a subscriber, finding a
+//! process or a free port, and running a timing test again when the host stole the CPU.
 
 use std::path::PathBuf;
 
@@ -66,6 +67,35 @@ pub fn drain<T: core::fmt::Debug + Copy + ZeroCopySend + 'static>(
     std::iter::from_fn(|| subscriber.receive().ok().flatten().map(|sample| *sample)).collect()
 }
 
+/// A free TCP port on 127.0.0.1 (the kernel's choice, released for the process that takes it).
+///
+/// # Panics
+/// When no socket can be bound on loopback (a test fixture).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|listener| listener.local_addr())
+        .map(|address| address.port())
+        .expect("a free port on 127.0.0.1")
+}
+
+/// The pid of the running process whose program name ends with `program` and one of whose
+/// arguments is `instance` (a stack's child, say), read from `/proc`.
+pub fn pid_of(program: &str, instance: &str) -> Option<libc::pid_t> {
+    std::fs::read_dir("/proc")
+        .ok()?
+        .filter_map(Result::ok)
+        .find_map(|entry| {
+            let pid: libc::pid_t = entry.file_name().to_str()?.parse().ok()?;
+            let cmdline = std::fs::read(entry.path().join("cmdline")).ok()?;
+            let args: Vec<String> = cmdline
+                .split(|b| *b == 0)
+                .map(|a| String::from_utf8_lossy(a).into_owned())
+                .collect();
+            let matches = args.first()?.ends_with(program) && args.iter().any(|a| a == instance);
+            matches.then_some(pid)
+        })
+}
+
 /// CPU time the hypervisor has taken from each CPU of this machine so far (the `steal` column
 /// of `/proc/stat`, converted from clock ticks to ms); empty where it cannot be read (not Linux,
 /// no such column).
@@ -101,12 +131,15 @@ pub const ATTEMPTS: usize = 3;
 /// a guest can prevent, and the verdict on such an attempt says nothing about the stack. An
 /// attempt that fails on a quiet host, or the last attempt, fails the test with its own panic.
 /// Every attempt run again is written to the real standard error (not the test's captured
-/// output), with its failure and the steal seen, so that a CI log shows it.
+/// output), with the test's name (its thread's), its failure and the steal seen, so that a CI
+/// log shows it.
 ///
 /// # Panics
 /// With the failed attempt's panic, as described.
-pub fn run_again_if_the_host_stole(test: &str, mut attempt: impl FnMut()) {
+pub fn run_again_if_the_host_stole(mut attempt: impl FnMut()) {
     use std::io::Write;
+    let thread = std::thread::current();
+    let test = thread.name().unwrap_or("a test");
     for n in 1..=ATTEMPTS {
         let before = steal_ms_per_cpu();
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(&mut attempt));
@@ -161,11 +194,11 @@ mod tests {
     #[test]
     fn a_passing_attempt_runs_once_and_a_failing_one_fails_the_test() {
         let mut runs = 0;
-        run_again_if_the_host_stole("passes", || runs += 1);
+        run_again_if_the_host_stole(|| runs += 1);
         assert_eq!(runs, 1);
         let mut runs = 0;
         let failed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            run_again_if_the_host_stole("fails", || {
+            run_again_if_the_host_stole(|| {
                 runs += 1;
                 panic!("always");
             })

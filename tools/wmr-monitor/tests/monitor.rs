@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 use tungstenite::client::IntoClientRequest;
 use tungstenite::stream::MaybeTlsStream;
 use tungstenite::{Message, WebSocket};
+use wmr_runtime::testing::free_port;
 
 type Socket = WebSocket<MaybeTlsStream<TcpStream>>;
 
@@ -25,14 +26,6 @@ fn one_stack() -> std::sync::MutexGuard<'static, ()> {
 
 fn sibling(binary: &str) -> std::path::PathBuf {
     Path::new(env!("CARGO_BIN_EXE_wmr-monitor")).with_file_name(binary)
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
 }
 
 fn start_monitor(instance: &str, port: u16) -> Child {

@@ -9,7 +9,7 @@ use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use wmr_config::Scenario;
-use wmr_runtime::testing::run_again_if_the_host_stole;
+use wmr_runtime::testing::{pid_of, run_again_if_the_host_stole};
 
 /// One real-time stack at a time: these tests assert that nothing is lost, and two SCHED_FIFO
 /// stacks at once on a 2-vCPU machine would make each other lose samples.
@@ -267,7 +267,7 @@ fn a_realtime_runs_mcap_holds_every_logged_record_with_its_schema_and_the_scenar
 #[test]
 fn realtime_run_tracks_logs_everything_and_cleans_up() {
     let _one = one_stack();
-    run_again_if_the_host_stole("realtime_run_tracks_logs_everything_and_cleans_up", || {
+    run_again_if_the_host_stole(|| {
         let dir = tempfile::tempdir().unwrap();
         let name = instance("rt");
         let output = run_ok(&[
@@ -468,7 +468,7 @@ fn sigint_stops_the_stack_cleanly_with_files_flushed() {
 #[test]
 fn two_instances_run_at_once_without_interfering() {
     let _one = one_stack();
-    run_again_if_the_host_stole("two_instances_run_at_once_without_interfering", || {
+    run_again_if_the_host_stole(|| {
         let dirs = [tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap()];
         let names = [instance("twin-a"), instance("twin-b")];
         let children: Vec<_> = dirs
@@ -541,81 +541,61 @@ fn pingpong_measures_the_raw_iceoryx2_hop() {
     }
 }
 
-/// The pid of this instance's process `name` (`wmr-controller`, ...), from /proc.
-fn pid_of(name: &str, instance: &str) -> Option<libc::pid_t> {
-    std::fs::read_dir("/proc")
-        .ok()?
-        .filter_map(Result::ok)
-        .find_map(|entry| {
-            let pid: libc::pid_t = entry.file_name().to_str()?.parse().ok()?;
-            let cmdline = std::fs::read(entry.path().join("cmdline")).ok()?;
-            let args: Vec<String> = cmdline
-                .split(|b| *b == 0)
-                .map(|a| String::from_utf8_lossy(a).into_owned())
-                .collect();
-            let matches = args.first()?.ends_with(name) && args.iter().any(|a| a == instance);
-            matches.then_some(pid)
-        })
-}
-
 #[test]
 fn stalled_controller_makes_the_plant_safe_stop_then_rearm() {
     let _one = one_stack();
-    run_again_if_the_host_stole(
-        "stalled_controller_makes_the_plant_safe_stop_then_rearm",
-        || {
-            let dir = tempfile::tempdir().unwrap();
-            let name = instance("stall");
-            let mut child = wmr_stack(&[
-                "--scenario",
-                "nodist",
-                "--duration",
-                "4",
-                "--instance",
-                &name,
-                "--out",
-                dir.path().to_str().unwrap(),
-            ])
-            .stdout(Stdio::null())
-            .spawn()
+    run_again_if_the_host_stole(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let name = instance("stall");
+        let mut child = wmr_stack(&[
+            "--scenario",
+            "nodist",
+            "--duration",
+            "4",
+            "--instance",
+            &name,
+            "--out",
+            dir.path().to_str().unwrap(),
+        ])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+        wait_for_rows(dir.path(), 500, &mut child);
+        stop_for(
+            pid_of("wmr-controller", &name).expect("the controller runs"),
+            Duration::from_millis(200),
+        );
+        assert!(child.wait().unwrap().success());
+        let events = std::fs::read_to_string(dir.path().join("events.jsonl")).unwrap();
+        let events: Vec<serde_json::Value> = events
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        let entered: Vec<_> = events
+            .iter()
+            .filter(|e| e["kind"] == "SafeStopEntered")
+            .collect();
+        let cleared: Vec<_> = events
+            .iter()
+            .filter(|e| e["kind"] == "SafeStopCleared")
+            .collect();
+        assert!(!entered.is_empty(), "no safe stop: {events:?}");
+        assert!(!cleared.is_empty(), "no re-arm after SIGCONT: {events:?}");
+        // Safe stop within command_timeout + grace + 2 ticks of the plant's clock (20 + 20 + 2 ms),
+        // plus the longest stall of the plant's own loop measured in this run (a host stall of its
+        // vCPU adds its length to the plant's tick count; this VM's reach tens of ms).
+        let ns = entered[0]["since_last_command_ns"].as_u64().unwrap();
+        let longest_period_ns = summary(dir.path())["histograms"]["plant.period"]["max_ns"]
+            .as_u64()
             .unwrap();
-            wait_for_rows(dir.path(), 500, &mut child);
-            stop_for(
-                pid_of("wmr-controller", &name).expect("the controller runs"),
-                Duration::from_millis(200),
-            );
-            assert!(child.wait().unwrap().success());
-            let events = std::fs::read_to_string(dir.path().join("events.jsonl")).unwrap();
-            let events: Vec<serde_json::Value> = events
-                .lines()
-                .map(|l| serde_json::from_str(l).unwrap())
-                .collect();
-            let entered: Vec<_> = events
-                .iter()
-                .filter(|e| e["kind"] == "SafeStopEntered")
-                .collect();
-            let cleared: Vec<_> = events
-                .iter()
-                .filter(|e| e["kind"] == "SafeStopCleared")
-                .collect();
-            assert!(!entered.is_empty(), "no safe stop: {events:?}");
-            assert!(!cleared.is_empty(), "no re-arm after SIGCONT: {events:?}");
-            // Safe stop within command_timeout + grace + 2 ticks of the plant's clock (20 + 20 + 2 ms),
-            // plus the longest stall of the plant's own loop measured in this run (a host stall of its
-            // vCPU adds its length to the plant's tick count; this VM's reach tens of ms).
-            let ns = entered[0]["since_last_command_ns"].as_u64().unwrap();
-            let longest_period_ns = summary(dir.path())["histograms"]["plant.period"]["max_ns"]
-                .as_u64()
-                .unwrap();
-            let stall_ns = longest_period_ns.saturating_sub(1_000_000);
-            assert!(
-                (40_000_000..=42_000_000 + stall_ns).contains(&ns),
-                "{ns} ns from last command to safe stop (longest plant period {longest_period_ns} ns)"
-            );
-            assert!(cleared[0]["tick"].as_u64() > entered[0]["tick"].as_u64());
-            assert_eq!(entered[0]["source"], "plant");
-        },
-    );
+        let stall_ns = longest_period_ns.saturating_sub(1_000_000);
+        assert!(
+            (40_000_000..=42_000_000 + stall_ns).contains(&ns),
+            "{ns} ns from last command to safe stop (longest plant period {longest_period_ns} ns)"
+        );
+        assert!(cleared[0]["tick"].as_u64() > entered[0]["tick"].as_u64());
+        assert_eq!(entered[0]["source"], "plant");
+    });
 }
 
 /// Stops process `pid` of this test's own stack (SIGSTOP) for `how_long`, then lets it go on.
@@ -649,128 +629,122 @@ fn wait_for_plant_seconds(dir: &Path, seconds: usize, stack: &mut std::process::
 
 #[test]
 fn a_black_box_run_dumps_the_seconds_before_a_fault_and_keeps_no_continuous_log() {
-    run_again_if_the_host_stole(
-        "a_black_box_run_dumps_the_seconds_before_a_fault_and_keeps_no_continuous_log",
-        || {
-            use wmr_rundir::mcap_log::{McapRun, topics};
-            let _one = one_stack();
-            let dir = tempfile::tempdir().unwrap();
-            let name = instance("blackbox");
-            let mut scenario = Scenario::builtin("nodist").unwrap();
-            scenario.logger.mode = wmr_config::LoggerMode::Blackbox;
-            scenario.logger.blackbox_window_s = 2.0;
-            scenario.logger.blackbox_after_s = 0.5;
-            let config = dir.path().join("blackbox.toml");
-            std::fs::write(&config, scenario.to_toml_string().unwrap()).unwrap();
-            let run_dir = dir.path().join("run");
-            let mut child = wmr_stack(&[
-                "--config",
-                config.to_str().unwrap(),
-                "--duration",
-                "6",
-                "--instance",
-                &name,
-                "--out",
-                run_dir.to_str().unwrap(),
-            ])
-            .stdout(Stdio::null())
-            .spawn()
+    run_again_if_the_host_stole(|| {
+        use wmr_rundir::mcap_log::{McapRun, topics};
+        let _one = one_stack();
+        let dir = tempfile::tempdir().unwrap();
+        let name = instance("blackbox");
+        let mut scenario = Scenario::builtin("nodist").unwrap();
+        scenario.logger.mode = wmr_config::LoggerMode::Blackbox;
+        scenario.logger.blackbox_window_s = 2.0;
+        scenario.logger.blackbox_after_s = 0.5;
+        let config = dir.path().join("blackbox.toml");
+        std::fs::write(&config, scenario.to_toml_string().unwrap()).unwrap();
+        let run_dir = dir.path().join("run");
+        let mut child = wmr_stack(&[
+            "--config",
+            config.to_str().unwrap(),
+            "--duration",
+            "6",
+            "--instance",
+            &name,
+            "--out",
+            run_dir.to_str().unwrap(),
+        ])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+        // The operator's request: the black box writes the seconds before it.
+        wait_for_plant_seconds(&run_dir, 2, &mut child);
+        let dump = Command::new(env!("CARGO_BIN_EXE_wmr-stack"))
+            .args(["dump", "--instance", &name])
+            .output()
             .unwrap();
-            // The operator's request: the black box writes the seconds before it.
-            wait_for_plant_seconds(&run_dir, 2, &mut child);
-            let dump = Command::new(env!("CARGO_BIN_EXE_wmr-stack"))
-                .args(["dump", "--instance", &name])
-                .output()
-                .unwrap();
-            assert!(
-                dump.status.success(),
-                "{}",
-                String::from_utf8_lossy(&dump.stderr)
-            );
-            assert!(String::from_utf8_lossy(&dump.stdout).contains("is writing its black box"));
-            wait_for_plant_seconds(&run_dir, 3, &mut child);
-            // The fault: the controller stopped for 200 ms makes the plant safe-stop.
-            stop_for(
-                pid_of("wmr-controller", &name).expect("the controller runs"),
-                Duration::from_millis(200),
-            );
-            assert!(child.wait().unwrap().success());
-            let s = summary(&run_dir);
-            assert_eq!(s["logger_mode"], "blackbox");
-            let dumps = s["blackbox_dumps"].as_array().unwrap();
-            // The SIGSTOP's safe stop, after three seconds of histograms (tick 2500 at least, less what
-            // a host stall skipped); a host stall may have made an earlier one, with a dump of its own.
-            let dump = dumps
+        assert!(
+            dump.status.success(),
+            "{}",
+            String::from_utf8_lossy(&dump.stderr)
+        );
+        assert!(String::from_utf8_lossy(&dump.stdout).contains("is writing its black box"));
+        wait_for_plant_seconds(&run_dir, 3, &mut child);
+        // The fault: the controller stopped for 200 ms makes the plant safe-stop.
+        stop_for(
+            pid_of("wmr-controller", &name).expect("the controller runs"),
+            Duration::from_millis(200),
+        );
+        assert!(child.wait().unwrap().success());
+        let s = summary(&run_dir);
+        assert_eq!(s["logger_mode"], "blackbox");
+        let dumps = s["blackbox_dumps"].as_array().unwrap();
+        // The SIGSTOP's safe stop, after three seconds of histograms (tick 2500 at least, less what
+        // a host stall skipped); a host stall may have made an earlier one, with a dump of its own.
+        let dump = dumps
+            .iter()
+            .find(|d| d["trigger"] == "SafeStopEntered" && d["trigger_tick"].as_u64() >= Some(2500))
+            .unwrap_or_else(|| panic!("no dump for the safe stop: {dumps:?}"));
+        let (trigger, first, last) = (
+            dump["trigger_tick"].as_u64().unwrap(),
+            dump["first_tick"].as_u64().unwrap(),
+            dump["last_tick"].as_u64().unwrap(),
+        );
+        // It covers the seconds before the fault (2 s, less the ticks a host stall skipped) and
+        // the fault itself.
+        assert!(first + 1500 <= trigger, "{dump}");
+        assert!(last >= trigger, "{dump}");
+        let requested = dumps
+            .iter()
+            .find(|d| d["trigger"] == "DumpRequested")
+            .unwrap_or_else(|| panic!("no dump for the request: {dumps:?}"));
+        let requested_at = requested["trigger_tick"].as_u64().unwrap();
+        assert!(
+            requested_at >= 2000 && requested_at < trigger,
+            "{requested}"
+        );
+        assert!(
+            requested["first_tick"].as_u64().unwrap() + 1500 <= requested_at,
+            "{requested}"
+        );
+        let recording = McapRun::read(&run_dir.join(dump["file"].as_str().unwrap())).unwrap();
+        assert_eq!(
+            recording.count(topics::SENSOR),
+            dump["sensor_samples"].as_u64().unwrap()
+        );
+        assert!(recording.count(topics::TELEMETRY) > 1000);
+        assert_eq!(recording.metadata["blackbox_trigger"], "SafeStopEntered");
+        let events: Vec<(u64, wmr_rundir::records::EventRecord)> =
+            recording.decode(topics::EVENTS).unwrap();
+        assert!(
+            events
                 .iter()
-                .find(|d| {
-                    d["trigger"] == "SafeStopEntered" && d["trigger_tick"].as_u64() >= Some(2500)
-                })
-                .unwrap_or_else(|| panic!("no dump for the safe stop: {dumps:?}"));
-            let (trigger, first, last) = (
-                dump["trigger_tick"].as_u64().unwrap(),
-                dump["first_tick"].as_u64().unwrap(),
-                dump["last_tick"].as_u64().unwrap(),
-            );
-            // It covers the seconds before the fault (2 s, less the ticks a host stall skipped) and
-            // the fault itself.
-            assert!(first + 1500 <= trigger, "{dump}");
-            assert!(last >= trigger, "{dump}");
-            let requested = dumps
-                .iter()
-                .find(|d| d["trigger"] == "DumpRequested")
-                .unwrap_or_else(|| panic!("no dump for the request: {dumps:?}"));
-            let requested_at = requested["trigger_tick"].as_u64().unwrap();
-            assert!(
-                requested_at >= 2000 && requested_at < trigger,
-                "{requested}"
-            );
-            assert!(
-                requested["first_tick"].as_u64().unwrap() + 1500 <= requested_at,
-                "{requested}"
-            );
-            let recording = McapRun::read(&run_dir.join(dump["file"].as_str().unwrap())).unwrap();
-            assert_eq!(
-                recording.count(topics::SENSOR),
-                dump["sensor_samples"].as_u64().unwrap()
-            );
-            assert!(recording.count(topics::TELEMETRY) > 1000);
-            assert_eq!(recording.metadata["blackbox_trigger"], "SafeStopEntered");
-            let events: Vec<(u64, wmr_rundir::records::EventRecord)> =
-                recording.decode(topics::EVENTS).unwrap();
-            assert!(
-                events
-                    .iter()
-                    .any(|(_, e)| e.detail.kind_name() == "SafeStopEntered")
-            );
-            // No continuous log: no rows, and run.mcap holds the events and histograms only.
-            assert_eq!(trajectory_rows(&run_dir).len(), 0);
-            let run = McapRun::read(&run_dir.join("run.mcap")).unwrap();
-            assert_eq!(run.count(topics::SENSOR), 0);
-            assert!(run.count(topics::EVENTS) > 0 && run.count(topics::HISTOGRAMS) > 0);
-            // The dump replays: from its first record's state, every later command bit for bit.
-            let dump_recording =
-                wmr_replay::Recorded::open(&run_dir.join(dump["file"].as_str().unwrap())).unwrap();
-            let report =
-                wmr_replay::replay(&dump_recording, &dump_recording.scenario, true, |_, _| {})
-                    .unwrap();
-            assert_eq!(report.divergence, None, "{report:?}");
-            assert!(
-                report.resumed_mid_run && report.compared > 1000,
-                "{report:?}"
-            );
-            // The dump alone makes a report.
-            let rendered = wmr_report::render(
-                &run_dir.join(dump["file"].as_str().unwrap()),
-                Some(dir.path()),
-            )
-            .unwrap();
-            assert!(
-                rendered.figures.iter().any(|f| f == "path.png"),
-                "{:?}",
-                rendered.figures
-            );
-        },
-    );
+                .any(|(_, e)| e.detail.kind_name() == "SafeStopEntered")
+        );
+        // No continuous log: no rows, and run.mcap holds the events and histograms only.
+        assert_eq!(trajectory_rows(&run_dir).len(), 0);
+        let run = McapRun::read(&run_dir.join("run.mcap")).unwrap();
+        assert_eq!(run.count(topics::SENSOR), 0);
+        assert!(run.count(topics::EVENTS) > 0 && run.count(topics::HISTOGRAMS) > 0);
+        // The dump replays: from its first record's state, every later command bit for bit.
+        let dump_recording =
+            wmr_replay::Recorded::open(&run_dir.join(dump["file"].as_str().unwrap())).unwrap();
+        let report =
+            wmr_replay::replay(&dump_recording, &dump_recording.scenario, true, |_, _| {}).unwrap();
+        assert_eq!(report.divergence, None, "{report:?}");
+        assert!(
+            report.resumed_mid_run && report.compared > 1000,
+            "{report:?}"
+        );
+        // The dump alone makes a report.
+        let rendered = wmr_report::render(
+            &run_dir.join(dump["file"].as_str().unwrap()),
+            Some(dir.path()),
+        )
+        .unwrap();
+        assert!(
+            rendered.figures.iter().any(|f| f == "path.png"),
+            "{:?}",
+            rendered.figures
+        );
+    });
 }
 
 #[test]
@@ -851,108 +825,101 @@ fn can_run_canaries() -> bool {
 #[test]
 #[ignore = "needs root; run as root with `cargo test -- --ignored` (.ci/run does)"]
 fn a_controller_stopped_by_sigstop_misses_by_its_own_doing() {
-    run_again_if_the_host_stole(
-        "a_controller_stopped_by_sigstop_misses_by_its_own_doing",
-        || {
-            if !can_run_canaries() {
-                eprintln!("skipped: one CPU");
-                return;
-            }
-            let _one = one_stack();
-            let dir = tempfile::tempdir().unwrap();
-            let name = instance("own");
-            let mut child = start_pinned_stack(dir.path(), &name);
-            let controller = pid_of("wmr-controller", &name).expect("the controller runs");
-            let stopped_ns = wmr_runtime::monotonic_ns();
-            stop_for(controller, Duration::from_millis(20));
-            assert!(child.wait().unwrap().success());
-            let run_dir = dir.path().join("run");
-            // The stopped wait: 20 ms and more (a host stall on top only lengthens it), judged within
-            // the give-up delay; the canary of the controller's CPU ran on time while it was stopped.
-            // (A host stall of its own in the same seconds may add an `outside` miss: not asserted.)
-            let stopped: Vec<_> =
-                controller_misses(&run_dir, stopped_ns, stopped_ns + 3_000_000_000)
-                    .into_iter()
-                    .filter(|e| e["late_ns"].as_u64().unwrap() >= 15_000_000)
-                    .collect();
-            assert!(
-                stopped.iter().any(|m| m["cause"] == "own" && m["cpu"] == 1),
-                "no own 20 ms miss on CPU 1 after SIGSTOP: {stopped:?}"
-            );
-            let s = summary(&run_dir);
-            assert!(
-                s["deadline_misses"]["controller"]["own"].as_u64().unwrap() >= 1,
-                "{s}"
-            );
-            assert_eq!(s["samples"]["canary"]["lost"], 0, "{s}");
-        },
-    );
+    run_again_if_the_host_stole(|| {
+        if !can_run_canaries() {
+            eprintln!("skipped: one CPU");
+            return;
+        }
+        let _one = one_stack();
+        let dir = tempfile::tempdir().unwrap();
+        let name = instance("own");
+        let mut child = start_pinned_stack(dir.path(), &name);
+        let controller = pid_of("wmr-controller", &name).expect("the controller runs");
+        let stopped_ns = wmr_runtime::monotonic_ns();
+        stop_for(controller, Duration::from_millis(20));
+        assert!(child.wait().unwrap().success());
+        let run_dir = dir.path().join("run");
+        // The stopped wait: 20 ms and more (a host stall on top only lengthens it), judged within
+        // the give-up delay; the canary of the controller's CPU ran on time while it was stopped.
+        // (A host stall of its own in the same seconds may add an `outside` miss: not asserted.)
+        let stopped: Vec<_> = controller_misses(&run_dir, stopped_ns, stopped_ns + 3_000_000_000)
+            .into_iter()
+            .filter(|e| e["late_ns"].as_u64().unwrap() >= 15_000_000)
+            .collect();
+        assert!(
+            stopped.iter().any(|m| m["cause"] == "own" && m["cpu"] == 1),
+            "no own 20 ms miss on CPU 1 after SIGSTOP: {stopped:?}"
+        );
+        let s = summary(&run_dir);
+        assert!(
+            s["deadline_misses"]["controller"]["own"].as_u64().unwrap() >= 1,
+            "{s}"
+        );
+        assert_eq!(s["samples"]["canary"]["lost"], 0, "{s}");
+    });
 }
 
 #[test]
 #[ignore = "needs root; run as root with `cargo test -- --ignored` (.ci/run does)"]
 fn a_controller_whose_cpu_a_fifo_99_load_takes_misses_by_the_machines_doing() {
-    run_again_if_the_host_stole(
-        "a_controller_whose_cpu_a_fifo_99_load_takes_misses_by_the_machines_doing",
-        || {
-            if !can_run_canaries() {
-                eprintln!("skipped: one CPU");
-                return;
+    run_again_if_the_host_stole(|| {
+        if !can_run_canaries() {
+            eprintln!("skipped: one CPU");
+            return;
+        }
+        let _one = one_stack();
+        let dir = tempfile::tempdir().unwrap();
+        let name = instance("outside");
+        let mut child = start_pinned_stack(dir.path(), &name);
+        // A busy loop at the highest priority, pinned to the controller's CPU, for 20 ms: above the
+        // canary (90) and the loops (80), as a host stall of that vCPU would be.
+        let (from_ns, to_ns) = std::thread::spawn(|| {
+            // SAFETY: a zeroed cpu_set_t with CPU 1 set; sched_setscheduler on this thread.
+            unsafe {
+                let mut set: libc::cpu_set_t = core::mem::zeroed();
+                libc::CPU_SET(1, &mut set);
+                assert_eq!(
+                    libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set),
+                    0
+                );
+                let param = libc::sched_param { sched_priority: 99 };
+                assert_eq!(libc::sched_setscheduler(0, libc::SCHED_FIFO, &param), 0);
             }
-            let _one = one_stack();
-            let dir = tempfile::tempdir().unwrap();
-            let name = instance("outside");
-            let mut child = start_pinned_stack(dir.path(), &name);
-            // A busy loop at the highest priority, pinned to the controller's CPU, for 20 ms: above the
-            // canary (90) and the loops (80), as a host stall of that vCPU would be.
-            let (from_ns, to_ns) = std::thread::spawn(|| {
-                // SAFETY: a zeroed cpu_set_t with CPU 1 set; sched_setscheduler on this thread.
-                unsafe {
-                    let mut set: libc::cpu_set_t = core::mem::zeroed();
-                    libc::CPU_SET(1, &mut set);
-                    assert_eq!(
-                        libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set),
-                        0
-                    );
-                    let param = libc::sched_param { sched_priority: 99 };
-                    assert_eq!(libc::sched_setscheduler(0, libc::SCHED_FIFO, &param), 0);
-                }
-                let from = wmr_runtime::monotonic_ns();
-                while wmr_runtime::monotonic_ns() < from + 20_000_000 {
-                    std::hint::spin_loop();
-                }
-                (from, wmr_runtime::monotonic_ns())
-            })
-            .join()
-            .unwrap();
-            assert!(child.wait().unwrap().success());
-            let run_dir = dir.path().join("run");
-            // The verdicts on the misses of the load's 20 ms, published within the give-up delay.
-            let misses = controller_misses(&run_dir, from_ns, to_ns + 3_000_000_000);
-            let loaded: Vec<_> = misses
+            let from = wmr_runtime::monotonic_ns();
+            while wmr_runtime::monotonic_ns() < from + 20_000_000 {
+                std::hint::spin_loop();
+            }
+            (from, wmr_runtime::monotonic_ns())
+        })
+        .join()
+        .unwrap();
+        assert!(child.wait().unwrap().success());
+        let run_dir = dir.path().join("run");
+        // The verdicts on the misses of the load's 20 ms, published within the give-up delay.
+        let misses = controller_misses(&run_dir, from_ns, to_ns + 3_000_000_000);
+        let loaded: Vec<_> = misses
+            .iter()
+            .filter(|e| e["late_ns"].as_u64().unwrap() >= 10_000_000)
+            .collect();
+        assert!(
+            loaded
                 .iter()
-                .filter(|e| e["late_ns"].as_u64().unwrap() >= 10_000_000)
-                .collect();
-            assert!(
-                loaded
-                    .iter()
-                    .any(|m| m["cause"] == "outside" && m["cpu"] == 1),
-                "no outside miss on CPU 1 under the load: {misses:?}"
-            );
-            // None of them the stack's (the host may add unattributed ones: bursts the canary saw
-            // only in part).
-            let own: Vec<_> = misses.iter().filter(|e| e["cause"] == "own").collect();
-            assert!(own.is_empty(), "own misses around the load: {own:?}");
-            let s = summary(&run_dir);
-            assert!(
-                s["deadline_misses"]["controller"]["outside"]
-                    .as_u64()
-                    .unwrap()
-                    >= 1,
-                "{s}"
-            );
-        },
-    );
+                .any(|m| m["cause"] == "outside" && m["cpu"] == 1),
+            "no outside miss on CPU 1 under the load: {misses:?}"
+        );
+        // None of them the stack's (the host may add unattributed ones: bursts the canary saw
+        // only in part).
+        let own: Vec<_> = misses.iter().filter(|e| e["cause"] == "own").collect();
+        assert!(own.is_empty(), "own misses around the load: {own:?}");
+        let s = summary(&run_dir);
+        assert!(
+            s["deadline_misses"]["controller"]["outside"]
+                .as_u64()
+                .unwrap()
+                >= 1,
+            "{s}"
+        );
+    });
 }
 
 /// `wmr-stack` with `args`, its exit status, stdout and stderr.

@@ -170,168 +170,165 @@ fn an_unprivileged_user_runs_the_stack_with_one_warning_per_missing_feature() {
 #[test]
 #[ignore = "needs root; run as root with `cargo test -- --ignored` (.ci/run does)"]
 fn a_user_outside_the_stack_can_neither_publish_commands_nor_read_the_sensor_stream() {
-    run_again_if_the_host_stole(
-        "a_user_outside_the_stack_can_neither_publish_commands_nor_read_the_sensor_stream",
-        || {
-            if let Some(why) = cannot_run() {
-                panic!("cannot run here: {why}");
-            }
-            let (_bin_dir, bin) = public_binaries();
-            let run = tempfile::tempdir().unwrap();
-            let instance = format!("o{}", std::process::id());
-            let mut stack = Command::new(bin.join("wmr-stack"))
-                .args([
-                    "run",
-                    "--instance",
-                    &instance,
-                    "--duration",
-                    "4",
-                    "--fault-injection",
-                    "--out",
-                ])
-                .arg(run.path())
-                .env("WMR_LOG", "warn")
-                .stdout(Stdio::null())
-                .spawn()
-                .unwrap();
-            // Wait until the plant publishes.
-            let prefix = format!("wmr_{instance}_");
-            let deadline = Instant::now() + Duration::from_secs(10);
-            let files = loop {
-                let files: Vec<PathBuf> = std::fs::read_dir("/dev/shm")
-                    .unwrap()
-                    .filter_map(Result::ok)
-                    .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
-                    .map(|e| e.path())
-                    .collect();
-                if files
-                    .iter()
-                    .filter(|f| f.extension().is_some_and(|e| e == "data"))
-                    .count()
-                    >= 5
-                {
-                    break files;
-                }
-                assert!(
-                    Instant::now() < deadline,
-                    "the stack did not start: {files:?}"
-                );
-                std::thread::sleep(Duration::from_millis(50));
-            };
-            // Every process has its node (and has made the node counter its own) once the plant started.
-            let started = Instant::now();
-            while !std::fs::read_to_string(run.path().join("events.jsonl"))
-                .unwrap_or_default()
-                .lines()
-                .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-                .any(|e| e["source"] == "plant" && e["kind"] == "ProcessStarted")
-            {
-                assert!(
-                    started.elapsed() < Duration::from_secs(20),
-                    "the plant never started"
-                );
-                std::thread::sleep(Duration::from_millis(20));
-            }
-            // Every file of the instance is the stack user's alone, the node counter included.
-            for file in &files {
-                let Ok(meta) = std::fs::metadata(file) else {
-                    continue; // removed meanwhile
-                };
-                assert_eq!(meta.uid(), 0, "{}", file.display());
-                assert_eq!(
-                    meta.mode() & 0o077,
-                    0,
-                    "{} is {:o}",
-                    file.display(),
-                    meta.mode()
-                );
-            }
-            // The outsider cannot open the shared memory, for reading or for writing.
-            for file in files
+    run_again_if_the_host_stole(|| {
+        if let Some(why) = cannot_run() {
+            panic!("cannot run here: {why}");
+        }
+        let (_bin_dir, bin) = public_binaries();
+        let run = tempfile::tempdir().unwrap();
+        let instance = format!("o{}", std::process::id());
+        let mut stack = Command::new(bin.join("wmr-stack"))
+            .args([
+                "run",
+                "--instance",
+                &instance,
+                "--duration",
+                "4",
+                "--fault-injection",
+                "--out",
+            ])
+            .arg(run.path())
+            .env("WMR_LOG", "warn")
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap();
+        // Wait until the plant publishes.
+        let prefix = format!("wmr_{instance}_");
+        let deadline = Instant::now() + Duration::from_secs(10);
+        let files = loop {
+            let files: Vec<PathBuf> = std::fs::read_dir("/dev/shm")
+                .unwrap()
+                .filter_map(Result::ok)
+                .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+                .map(|e| e.path())
+                .collect();
+            if files
                 .iter()
                 .filter(|f| f.extension().is_some_and(|e| e == "data"))
+                .count()
+                >= 5
             {
-                let read = as_outsider(
-                    Path::new("/bin/dd"),
-                    &[&format!("if={}", file.display()), "of=/dev/null", "count=1"],
-                    &[],
-                );
-                assert!(!read.status.success(), "read {}", file.display());
-                assert!(
-                    String::from_utf8_lossy(&read.stderr).contains("Permission denied"),
-                    "{read:?}"
-                );
-                let write = as_outsider(
-                    Path::new("/bin/dd"),
-                    &[
-                        "if=/dev/zero",
-                        &format!("of={}", file.display()),
-                        "count=1",
-                        "conv=notrunc",
-                    ],
-                    &[],
-                );
-                assert!(!write.status.success(), "write {}", file.display());
+                break files;
             }
-            // The tools, run as the outsider against the stack's IPC directory, fail and say why.
-            let ipc_dir = wmr_runtime::ipc::ipc_root_dir();
-            let ipc_dir = ipc_dir.as_str();
-            let corrupt = as_outsider(
-                &bin.join("wmr-fault"),
-                &[
-                    "--instance",
-                    &instance,
-                    "corrupt",
-                    "sensor",
-                    "--ticks",
-                    "100",
-                    "--mode",
-                    "nan",
-                ],
-                &[("WMR_IPC_DIR", ipc_dir)],
-            );
-            assert!(!corrupt.status.success(), "{corrupt:?}");
-            let message = String::from_utf8_lossy(&corrupt.stderr);
             assert!(
-                message.contains(&format!("instance {instance} is not this user's"))
-                    && message.contains("belongs to uid 0 (root)"),
-                "{message}"
+                Instant::now() < deadline,
+                "the stack did not start: {files:?}"
             );
-            let rearm = as_outsider(
-                &bin.join("wmr-stack"),
-                &["rearm", "--instance", &instance],
-                &[("WMR_IPC_DIR", ipc_dir)],
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        // Every process has its node (and has made the node counter its own) once the plant started.
+        let started = Instant::now();
+        while !std::fs::read_to_string(run.path().join("events.jsonl"))
+            .unwrap_or_default()
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .any(|e| e["source"] == "plant" && e["kind"] == "ProcessStarted")
+        {
+            assert!(
+                started.elapsed() < Duration::from_secs(20),
+                "the plant never started"
             );
-            assert!(!rearm.status.success(), "{rearm:?}");
-            // With its own iceoryx2 directory the outsider sees no such instance at all.
-            let alone = as_outsider(
-                &bin.join("wmr-stack"),
-                &["rearm", "--instance", &instance],
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        // Every file of the instance is the stack user's alone, the node counter included.
+        for file in &files {
+            let Ok(meta) = std::fs::metadata(file) else {
+                continue; // removed meanwhile
+            };
+            assert_eq!(meta.uid(), 0, "{}", file.display());
+            assert_eq!(
+                meta.mode() & 0o077,
+                0,
+                "{} is {:o}",
+                file.display(),
+                meta.mode()
+            );
+        }
+        // The outsider cannot open the shared memory, for reading or for writing.
+        for file in files
+            .iter()
+            .filter(|f| f.extension().is_some_and(|e| e == "data"))
+        {
+            let read = as_outsider(
+                Path::new("/bin/dd"),
+                &[&format!("if={}", file.display()), "of=/dev/null", "count=1"],
                 &[],
             );
-            assert!(!alone.status.success(), "{alone:?}");
-            assert!(stack.wait().unwrap().success());
-            // Nothing reached the stack: no corrupted sample, no request answered. (A host stall can
-            // make the plant safe-stop and re-arm by itself, `by_request: false`, and the controller's
-            // input go stale, a `SensorFault` for `SENSOR_STALE` alone: neither is a request.)
-            let events: Vec<serde_json::Value> =
-                std::fs::read_to_string(run.path().join("events.jsonl"))
-                    .unwrap()
-                    .lines()
-                    .map(|l| serde_json::from_str(l).unwrap())
-                    .collect();
-            let answered = |e: &serde_json::Value| match e["kind"].as_str() {
-                Some("FaultInjected" | "RequestRefused") => true,
-                Some("SensorFault") => {
-                    e["reasons"].as_u64().map(|r| r as u32) != Some(controller_flags::SENSOR_STALE)
-                }
-                Some("SafeStopCleared") => e["by_request"] != false,
-                _ => false,
-            };
-            let reached: Vec<_> = events.iter().filter(|e| answered(e)).collect();
-            assert!(reached.is_empty(), "{reached:#?} in {events:#?}");
-        },
-    );
+            assert!(!read.status.success(), "read {}", file.display());
+            assert!(
+                String::from_utf8_lossy(&read.stderr).contains("Permission denied"),
+                "{read:?}"
+            );
+            let write = as_outsider(
+                Path::new("/bin/dd"),
+                &[
+                    "if=/dev/zero",
+                    &format!("of={}", file.display()),
+                    "count=1",
+                    "conv=notrunc",
+                ],
+                &[],
+            );
+            assert!(!write.status.success(), "write {}", file.display());
+        }
+        // The tools, run as the outsider against the stack's IPC directory, fail and say why.
+        let ipc_dir = wmr_runtime::ipc::ipc_root_dir();
+        let ipc_dir = ipc_dir.as_str();
+        let corrupt = as_outsider(
+            &bin.join("wmr-fault"),
+            &[
+                "--instance",
+                &instance,
+                "corrupt",
+                "sensor",
+                "--ticks",
+                "100",
+                "--mode",
+                "nan",
+            ],
+            &[("WMR_IPC_DIR", ipc_dir)],
+        );
+        assert!(!corrupt.status.success(), "{corrupt:?}");
+        let message = String::from_utf8_lossy(&corrupt.stderr);
+        assert!(
+            message.contains(&format!("instance {instance} is not this user's"))
+                && message.contains("belongs to uid 0 (root)"),
+            "{message}"
+        );
+        let rearm = as_outsider(
+            &bin.join("wmr-stack"),
+            &["rearm", "--instance", &instance],
+            &[("WMR_IPC_DIR", ipc_dir)],
+        );
+        assert!(!rearm.status.success(), "{rearm:?}");
+        // With its own iceoryx2 directory the outsider sees no such instance at all.
+        let alone = as_outsider(
+            &bin.join("wmr-stack"),
+            &["rearm", "--instance", &instance],
+            &[],
+        );
+        assert!(!alone.status.success(), "{alone:?}");
+        assert!(stack.wait().unwrap().success());
+        // Nothing reached the stack: no corrupted sample, no request answered. (A host stall can
+        // make the plant safe-stop and re-arm by itself, `by_request: false`, and the controller's
+        // input go stale, a `SensorFault` for `SENSOR_STALE` alone: neither is a request.)
+        let events: Vec<serde_json::Value> =
+            std::fs::read_to_string(run.path().join("events.jsonl"))
+                .unwrap()
+                .lines()
+                .map(|l| serde_json::from_str(l).unwrap())
+                .collect();
+        let answered = |e: &serde_json::Value| match e["kind"].as_str() {
+            Some("FaultInjected" | "RequestRefused") => true,
+            Some("SensorFault") => {
+                e["reasons"].as_u64().map(|r| r as u32) != Some(controller_flags::SENSOR_STALE)
+            }
+            Some("SafeStopCleared") => e["by_request"] != false,
+            _ => false,
+        };
+        let reached: Vec<_> = events.iter().filter(|e| answered(e)).collect();
+        assert!(reached.is_empty(), "{reached:#?} in {events:#?}");
+    });
 }
 
 /// Waits until a file of `instance` whose name ends with `suffix` shows in /dev/shm; returns it.

@@ -386,7 +386,14 @@ pub fn run(config: &BridgeConfig, shutdown: &Shutdown) -> anyhow::Result<()> {
     )?;
     println!(
         "wmr-bridge: robot {robot} ready: reading on {}, requests on {}",
-        config.network.listen.join(" "),
+        match (
+            config.network.listen.is_empty(),
+            config.network.connect.is_empty()
+        ) {
+            (false, _) => config.network.listen.join(" "),
+            (true, false) => format!("the session to {}", config.network.connect.join(" ")),
+            (true, true) => "the scouted network".to_owned(),
+        },
         if requests_endpoints.is_empty() {
             "none (every request is refused)".to_owned()
         } else {

@@ -30,7 +30,8 @@ fn zenoh_error(what: &str) -> impl FnOnce(zenoh::Error) -> anyhow::Error + '_ {
 /// Opens the fleet tool's reading session and waits (up to `timeout`) until it is connected
 /// to every endpoint it was given (to at least one peer or router when it was given none).
 pub fn open(network: &NetworkConfig, timeout: Duration) -> anyhow::Result<zenoh::Session> {
-    network.validate("--connect")?;
+    // The tool's settings are its command-line options.
+    network.validate_as(|key| format!("--{}", key.replace('_', "-")))?;
     let session = zenoh::open(network.zenoh_config(&Authentication::None)?)
         .wait()
         .map_err(zenoh_error("opening the Zenoh session"))?;
@@ -209,7 +210,7 @@ pub fn request(
                 multicast_scouting: false,
                 lease_ms: crate::DEFAULT_LEASE_MS,
             };
-            network.validate("requests endpoint")?;
+            network.validate_as(|_| format!("robot {robot}'s advertised requests endpoint"))?;
             let authentication = Authentication::Initiator {
                 user: credentials.user.clone(),
                 password: credentials.password.clone(),

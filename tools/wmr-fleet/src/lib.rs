@@ -214,14 +214,20 @@ pub enum Authentication {
 impl NetworkConfig {
     /// Checks every field (`section` prefixes the field names in errors: `network`).
     pub fn validate(&self, section: &str) -> Result<(), FleetConfigError> {
+        self.validate_as(|key| format!("{section}.{key}"))
+    }
+
+    /// [`NetworkConfig::validate`], each key named by `field` (`--connect` for a command-line
+    /// option, say).
+    pub fn validate_as(&self, field: impl Fn(&str) -> String) -> Result<(), FleetConfigError> {
         for (name, endpoints) in [("listen", &self.listen), ("connect", &self.connect)] {
             for endpoint in endpoints {
-                check_endpoint(&format!("{section}.{name}"), endpoint)?;
+                check_endpoint(&field(name), endpoint)?;
             }
         }
         if !(LEASE_RANGE_MS.0..=LEASE_RANGE_MS.1).contains(&self.lease_ms) {
             return Err(invalid(
-                &format!("{section}.lease_ms"),
+                &field("lease_ms"),
                 self.lease_ms,
                 "expected 200 to 60000 ms",
             ));

@@ -13,7 +13,7 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use wmr_fleet::{Authentication, NetworkConfig, check_endpoint, check_robot_name, keys};
-use wmr_runtime::testing::run_again_if_the_host_stole;
+use wmr_runtime::testing::{free_port, pid_of, run_again_if_the_host_stole};
 
 /// One test with stacks or a load generator at a time: two at once on a 2-vCPU machine would
 /// make each other miss, and the stall test compares misses.
@@ -29,15 +29,6 @@ fn bin(name: &str) -> PathBuf {
 
 fn name(test: &str) -> String {
     format!("f{}-{test}", std::process::id())
-}
-
-/// A free TCP port on 127.0.0.1 (the kernel's choice, released for the process that takes it).
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
 }
 
 fn endpoint(port: u16) -> String {
@@ -225,101 +216,98 @@ fn wait_for_alive(
 #[test]
 fn two_robots_are_listed_a_killed_stack_is_down_within_2_s_and_comes_back() {
     let _one = one_at_a_time();
-    run_again_if_the_host_stole(
-        "two_robots_are_listed_a_killed_stack_is_down_within_2_s_and_comes_back",
-        || {
-            let dir = tempfile::tempdir().unwrap();
-            let (instance_a, instance_b) = (name("fleet-a"), name("fleet-b"));
-            let (robot_a, robot_b) = (format!("{instance_a}-robot"), format!("{instance_b}-robot"));
-            let (port_a, port_b) = (free_port(), free_port());
-            let stack_a = start_stack(&instance_a, &dir.path().join("a"), None, 120.0);
-            let _stack_b = start_stack(&instance_b, &dir.path().join("b"), None, 120.0);
-            let _bridge_a = start_bridge(&robot_a, &instance_a, port_a, &[]);
-            let _bridge_b = start_bridge(&robot_b, &instance_b, port_b, &[]);
-            let ports = [port_a, port_b];
-            wait_until_up(&ports, &[&robot_a, &robot_b], 0.5);
-            let rows = fleet_status(&ports);
-            for robot in [&robot_a, &robot_b] {
-                let row = &rows[robot.as_str()];
-                assert_eq!(row["safe_state"], "running", "{row}");
-                assert_eq!(row["controller"], "tracking", "{row}");
-                assert!(row["iae"][0].as_f64().unwrap() > 0.0, "{row}");
-                assert!(row["misses"].is_u64() && row["lost"].is_u64(), "{row}");
-            }
-            // The table says the same.
-            let table = fleet(&ports, &["status"]);
-            let table = String::from_utf8_lossy(&table.stdout);
-            assert!(
-                table
-                    .lines()
-                    .any(|l| l.starts_with(&robot_a) && l.contains(" up ")),
-                "{table}"
-            );
+    run_again_if_the_host_stole(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let (instance_a, instance_b) = (name("fleet-a"), name("fleet-b"));
+        let (robot_a, robot_b) = (format!("{instance_a}-robot"), format!("{instance_b}-robot"));
+        let (port_a, port_b) = (free_port(), free_port());
+        let stack_a = start_stack(&instance_a, &dir.path().join("a"), None, 120.0);
+        let _stack_b = start_stack(&instance_b, &dir.path().join("b"), None, 120.0);
+        let _bridge_a = start_bridge(&robot_a, &instance_a, port_a, &[]);
+        let _bridge_b = start_bridge(&robot_b, &instance_b, port_b, &[]);
+        let ports = [port_a, port_b];
+        wait_until_up(&ports, &[&robot_a, &robot_b], 0.5);
+        let rows = fleet_status(&ports);
+        for robot in [&robot_a, &robot_b] {
+            let row = &rows[robot.as_str()];
+            assert_eq!(row["safe_state"], "running", "{row}");
+            assert_eq!(row["controller"], "tracking", "{row}");
+            assert!(row["iae"][0].as_f64().unwrap() > 0.0, "{row}");
+            assert!(row["misses"].is_u64() && row["lost"].is_u64(), "{row}");
+        }
+        // The table says the same.
+        let table = fleet(&ports, &["status"]);
+        let table = String::from_utf8_lossy(&table.stdout);
+        assert!(
+            table
+                .lines()
+                .any(|l| l.starts_with(&robot_a) && l.contains(" up ")),
+            "{table}"
+        );
 
-            let (_watch, lines) = start_watch(&ports);
-            let mut seen = Vec::new();
-            wait_for_alive(
-                &lines,
-                &robot_a,
-                "up",
-                Duration::from_secs(10),
-                &mut seen,
-                0,
-            );
-            wait_for_alive(
-                &lines,
-                &robot_b,
-                "up",
-                Duration::from_secs(10),
-                &mut seen,
-                0,
-            );
-            // kill -9 of the stack (its children follow it): down within 2 s.
-            let killed = Instant::now();
-            stack_a.signal(libc::SIGKILL);
-            let from = seen.len();
-            let down = wait_for_alive(
-                &lines,
-                &robot_a,
-                "down",
-                Duration::from_secs(10),
-                &mut seen,
-                from,
-            );
-            let took = down.duration_since(killed);
-            assert!(
-                took < Duration::from_secs(2),
-                "down {took:?} after the kill"
-            );
-            drop(stack_a);
-            let rows = fleet_status(&ports);
-            assert_eq!(rows[&robot_a]["alive"], "down", "{rows:?}");
-            assert_eq!(rows[&robot_b]["alive"], "up", "{rows:?}");
+        let (_watch, lines) = start_watch(&ports);
+        let mut seen = Vec::new();
+        wait_for_alive(
+            &lines,
+            &robot_a,
+            "up",
+            Duration::from_secs(10),
+            &mut seen,
+            0,
+        );
+        wait_for_alive(
+            &lines,
+            &robot_b,
+            "up",
+            Duration::from_secs(10),
+            &mut seen,
+            0,
+        );
+        // kill -9 of the stack (its children follow it): down within 2 s.
+        let killed = Instant::now();
+        stack_a.signal(libc::SIGKILL);
+        let from = seen.len();
+        let down = wait_for_alive(
+            &lines,
+            &robot_a,
+            "down",
+            Duration::from_secs(10),
+            &mut seen,
+            from,
+        );
+        let took = down.duration_since(killed);
+        assert!(
+            took < Duration::from_secs(2),
+            "down {took:?} after the kill"
+        );
+        drop(stack_a);
+        let rows = fleet_status(&ports);
+        assert_eq!(rows[&robot_a]["alive"], "down", "{rows:?}");
+        assert_eq!(rows[&robot_b]["alive"], "up", "{rows:?}");
 
-            // The same instance started again: up again by itself, with figures of the new run.
-            let _stack_a = start_stack(&instance_a, &dir.path().join("a2"), None, 120.0);
-            let from = seen.len();
-            wait_for_alive(
-                &lines,
-                &robot_a,
-                "up",
-                Duration::from_secs(30),
-                &mut seen,
-                from,
-            );
-            wait_until_up(&ports, &[&robot_a, &robot_b], 0.2);
-            seen.extend(lines.try_iter());
-            let seen: Vec<serde_json::Value> = seen.into_iter().map(|(_, line)| line).collect();
-            assert!(
-                !seen.iter().any(|l| l["kind"] == "alive"
-                    && l["robot"] == robot_b.as_str()
-                    && l["state"] == "down"),
-                "robot b went down: {seen:?}"
-            );
-            // The watch relayed the stack's events and safe state too.
-            assert!(seen.iter().any(|l| l["kind"] == "event"), "{seen:?}");
-        },
-    );
+        // The same instance started again: up again by itself, with figures of the new run.
+        let _stack_a = start_stack(&instance_a, &dir.path().join("a2"), None, 120.0);
+        let from = seen.len();
+        wait_for_alive(
+            &lines,
+            &robot_a,
+            "up",
+            Duration::from_secs(30),
+            &mut seen,
+            from,
+        );
+        wait_until_up(&ports, &[&robot_a, &robot_b], 0.2);
+        seen.extend(lines.try_iter());
+        let seen: Vec<serde_json::Value> = seen.into_iter().map(|(_, line)| line).collect();
+        assert!(
+            !seen.iter().any(|l| l["kind"] == "alive"
+                && l["robot"] == robot_b.as_str()
+                && l["state"] == "down"),
+            "robot b went down: {seen:?}"
+        );
+        // The watch relayed the stack's events and safe state too.
+        assert!(seen.iter().any(|l| l["kind"] == "event"), "{seen:?}");
+    });
 }
 
 fn write(path: &Path, text: &str) {
@@ -504,22 +492,6 @@ fn rearm_and_set_work_with_credentials_and_are_refused_and_logged_without() {
     }
 }
 
-fn pid_of(process: &str, instance: &str) -> Option<libc::pid_t> {
-    std::fs::read_dir("/proc")
-        .ok()?
-        .filter_map(Result::ok)
-        .find_map(|entry| {
-            let pid: libc::pid_t = entry.file_name().to_str()?.parse().ok()?;
-            let cmdline = std::fs::read(entry.path().join("cmdline")).ok()?;
-            let args: Vec<String> = cmdline
-                .split(|b| *b == 0)
-                .map(|a| String::from_utf8_lossy(a).into_owned())
-                .collect();
-            let matches = args.first()?.ends_with(process) && args.iter().any(|a| a == instance);
-            matches.then_some(pid)
-        })
-}
-
 /// Lost samples (all topics) and the loops' own deadline misses (judged `own` against the
 /// canaries: the loop late while its CPU was free; `outside` ones are the machine's doing) of a
 /// running stack so far.
@@ -585,55 +557,52 @@ fn assert_within_noise(what: &str, (lost, misses): (u64, u64), (lost_0, misses_0
 #[test]
 fn a_stalled_bridge_or_an_unreachable_peer_changes_nothing_in_the_loops() {
     let _one = one_at_a_time();
-    run_again_if_the_host_stole(
-        "a_stalled_bridge_or_an_unreachable_peer_changes_nothing_in_the_loops",
-        || {
-            let dir = tempfile::tempdir().unwrap();
-            let instance = name("stall");
-            let robot = format!("{instance}-robot");
-            let port = free_port();
-            let stack = start_stack(&instance, &dir.path().join("run"), None, 60.0);
-            // At the default rate, as deployed (see docs/fleet.md for what 1000 Hz did once).
-            let bridge = start_bridge(&robot, &instance, port, &[]);
-            wait_until_up(&[port], &[&robot], 0.5);
-            let (watch, lines) = start_watch(&[port]);
-            let mut seen = Vec::new();
-            wait_for_alive(&lines, &robot, "up", Duration::from_secs(10), &mut seen, 0);
-            let running = over_two_seconds(&instance);
-            // A peer that stops reading (stopped: its TCP window fills, as for a cut-off link): the
-            // bridge goes on answering others, and the loops do not notice.
-            watch.signal(libc::SIGSTOP);
-            let peer_stopped = over_two_seconds(&instance);
-            let rows = fleet_status(&[port]);
-            assert_eq!(
-                rows[&robot]["alive"], "up",
-                "the bridge stopped answering: {rows:?}"
-            );
-            watch.signal(libc::SIGCONT);
-            assert_within_noise("a peer stopped", peer_stopped, running);
-            // The bridge itself stopped (SIGSTOP) for two seconds.
-            bridge.signal(libc::SIGSTOP);
-            let bridge_stopped = over_two_seconds(&instance);
-            bridge.signal(libc::SIGCONT);
-            assert_within_noise("the bridge stopped", bridge_stopped, running);
-            // It goes on where it was; killed, it costs nothing either.
-            wait_until_up(&[port], &[&robot], 0.5);
-            bridge.signal(libc::SIGKILL);
-            drop(bridge);
-            // Killed, it costs no sample (as the monitor's test asserts). Its misses are printed, not
-            // asserted: one CI run under heavy host stalls counted 62 own misses in these two seconds
-            // (none by hand); whether the loops' publishers pay for a dead subscriber's cleanup is open.
-            let (lost_killed, misses_killed) = over_two_seconds(&instance);
-            eprintln!("the bridge killed: {lost_killed} lost, {misses_killed} own misses");
-            assert!(
-                lost_killed <= 2 * running.0 + 5,
-                "the bridge killed: {lost_killed} samples lost, {} with everything running",
-                running.0
-            );
-            drop(watch);
-            assert!(stack.interrupt().success());
-        },
-    );
+    run_again_if_the_host_stole(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let instance = name("stall");
+        let robot = format!("{instance}-robot");
+        let port = free_port();
+        let stack = start_stack(&instance, &dir.path().join("run"), None, 60.0);
+        // At the default rate, as deployed (see docs/fleet.md for what 1000 Hz did once).
+        let bridge = start_bridge(&robot, &instance, port, &[]);
+        wait_until_up(&[port], &[&robot], 0.5);
+        let (watch, lines) = start_watch(&[port]);
+        let mut seen = Vec::new();
+        wait_for_alive(&lines, &robot, "up", Duration::from_secs(10), &mut seen, 0);
+        let running = over_two_seconds(&instance);
+        // A peer that stops reading (stopped: its TCP window fills, as for a cut-off link): the
+        // bridge goes on answering others, and the loops do not notice.
+        watch.signal(libc::SIGSTOP);
+        let peer_stopped = over_two_seconds(&instance);
+        let rows = fleet_status(&[port]);
+        assert_eq!(
+            rows[&robot]["alive"], "up",
+            "the bridge stopped answering: {rows:?}"
+        );
+        watch.signal(libc::SIGCONT);
+        assert_within_noise("a peer stopped", peer_stopped, running);
+        // The bridge itself stopped (SIGSTOP) for two seconds.
+        bridge.signal(libc::SIGSTOP);
+        let bridge_stopped = over_two_seconds(&instance);
+        bridge.signal(libc::SIGCONT);
+        assert_within_noise("the bridge stopped", bridge_stopped, running);
+        // It goes on where it was; killed, it costs nothing either.
+        wait_until_up(&[port], &[&robot], 0.5);
+        bridge.signal(libc::SIGKILL);
+        drop(bridge);
+        // Killed, it costs no sample (as the monitor's test asserts). Its misses are printed, not
+        // asserted: one CI run under heavy host stalls counted 62 own misses in these two seconds
+        // (none by hand); whether the loops' publishers pay for a dead subscriber's cleanup is open.
+        let (lost_killed, misses_killed) = over_two_seconds(&instance);
+        eprintln!("the bridge killed: {lost_killed} lost, {misses_killed} own misses");
+        assert!(
+            lost_killed <= 2 * running.0 + 5,
+            "the bridge killed: {lost_killed} samples lost, {} with everything running",
+            running.0
+        );
+        drop(watch);
+        assert!(stack.interrupt().success());
+    });
 }
 
 /// `wmr-fleet simulate` with the `network` options (and `simulate`'s own `listen` ones),
@@ -705,6 +674,18 @@ fn bad_settings_are_refused_by_name() {
     write(&file, "robot = 'r'\nrate = 5\n");
     let stderr = bridge(&["--config", file.to_str().unwrap()]);
     assert!(stderr.contains("unknown field `rate`"), "{stderr}");
+    // The fleet tool names its own option.
+    let output = Command::new(bin("wmr-fleet"))
+        .args(["--no-multicast", "--connect", "udp/1.2.3.4:1", "status"])
+        .env("WMR_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("--connect = \"udp/1.2.3.4:1\"") && stderr.contains("tcp/HOST:PORT"),
+        "{stderr}"
+    );
     // The documented example parses and validates.
     let example = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/fleet/bridge.toml");
     let config = wmr_fleet::bridge::BridgeConfig::from_file(&example).unwrap();

@@ -119,7 +119,7 @@ pub fn steal_ms_per_cpu() -> Vec<u64> {
 
 /// How much CPU time the host must have taken from one CPU during a failed attempt for
 /// [`run_again_if_the_host_stole`] to run it again (ms). `/proc/stat` counts in 10 ms clock
-/// ticks, so this is at least one whole tick of steal.
+/// ticks: two of them, so more than one whole tick was stolen.
 pub const HOST_STEAL_MS: u64 = 20;
 
 /// How many attempts [`run_again_if_the_host_stole`] makes at most.

@@ -117,18 +117,27 @@ pub fn steal_ms_per_cpu() -> Vec<u64> {
         .collect()
 }
 
-/// How much CPU time the host must have taken from one CPU during a failed attempt for
-/// [`run_again_if_the_host_stole`] to run it again (ms). `/proc/stat` counts in 10 ms clock
-/// ticks: two of them, so more than one whole tick was stolen.
-pub const HOST_STEAL_MS: u64 = 20;
+/// How much CPU time the host must have taken from one CPU *within one second*
+/// ([`STALL_WINDOW_MS`]) during a failed attempt for [`run_again_if_the_host_stole`] to run it
+/// again (ms): 3% of that CPU's second. `/proc/stat` counts in 10 ms clock ticks, so this is
+/// three of them. A quiet hour on this 2-vCPU VM steals about 3 ticks per CPU in 30 s, spread
+/// out; the stalls that cost a loop tens of misses steal hundreds of ms in a few seconds.
+pub const HOST_STALL_MS: u64 = 30;
+
+/// The window [`HOST_STALL_MS`] is counted in (ms).
+pub const STALL_WINDOW_MS: u64 = 1000;
+
+/// How often the steal time is sampled during an attempt (ms).
+const STEAL_SAMPLE_MS: u64 = 100;
 
 /// How many attempts [`run_again_if_the_host_stole`] makes at most.
 pub const ATTEMPTS: usize = 3;
 
 /// Runs `attempt`, a test of the stack's timing behaviour on this machine, and runs it again
-/// (up to [`ATTEMPTS`] in all) when it failed (panicked) *while the hypervisor stole at least
-/// [`HOST_STEAL_MS`] from a CPU of this VM*: a host stall of tens of ms is something no loop on
-/// a guest can prevent, and the verdict on such an attempt says nothing about the stack. An
+/// (up to [`ATTEMPTS`] in all) when it failed (panicked) *while the hypervisor stalled this VM*:
+/// took at least [`HOST_STALL_MS`] from one of its CPUs within one second ([`StealWindow`],
+/// sampled every 100 ms in a thread of its own). A host stall of tens of ms is something no loop
+/// on a guest can prevent, and the verdict on such an attempt says nothing about the stack. An
 /// attempt that fails on a quiet host, or the last attempt, fails the test with its own panic.
 /// Every attempt run again is written to the real standard error (not the test's captured
 /// output), with the test's name (its thread's), its failure and the steal seen, so that a CI
@@ -141,21 +150,19 @@ pub fn run_again_if_the_host_stole(mut attempt: impl FnMut()) {
     let thread = std::thread::current();
     let test = thread.name().unwrap_or("a test");
     for n in 1..=ATTEMPTS {
-        let before = steal_ms_per_cpu();
+        let sampler = StealSampler::start();
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(&mut attempt));
+        let steal = sampler.stop();
         let Err(panic) = outcome else {
             return;
         };
-        let stolen: Vec<u64> = steal_ms_per_cpu()
-            .iter()
-            .zip(&before)
-            .map(|(after, before)| after.saturating_sub(*before))
-            .collect();
-        if !worth_another_attempt(n, &stolen) {
+        if !worth_another_attempt(n, &steal.worst_window_ms) {
             let _ = writeln!(
                 std::io::stderr(),
-                "{test}: attempt {n} of {ATTEMPTS} failed with host steal {stolen:?} ms per CPU: \
-                 not run again"
+                "{test}: attempt {n} of {ATTEMPTS} failed; the host stole at most {:?} ms per \
+                 CPU within a second ({:?} ms in all): not run again",
+                steal.worst_window_ms,
+                steal.total_ms
             );
             std::panic::resume_unwind(panic);
         }
@@ -166,16 +173,123 @@ pub fn run_again_if_the_host_stole(mut attempt: impl FnMut()) {
             .unwrap_or("(no message)");
         let _ = writeln!(
             std::io::stderr(),
-            "{test}: attempt {n} of {ATTEMPTS} failed while the host stole {stolen:?} ms per CPU \
-             from this VM (at least {HOST_STEAL_MS} ms counts as a host stall): run again. It \
-             failed with: {message}"
+            "{test}: attempt {n} of {ATTEMPTS} failed while the host stole up to {:?} ms per CPU \
+             within a second from this VM ({:?} ms in all; {HOST_STALL_MS} ms within a second \
+             counts as a host stall): run again. It failed with: {message}",
+            steal.worst_window_ms,
+            steal.total_ms
         );
     }
 }
 
-/// Whether attempt `n` (from 1), failed while the host stole `stolen_ms` per CPU, is run again.
-fn worth_another_attempt(n: usize, stolen_ms: &[u64]) -> bool {
-    n < ATTEMPTS && stolen_ms.iter().any(|ms| *ms >= HOST_STEAL_MS)
+/// Whether attempt `n` (from 1), failed while the host stole at most `worst_window_ms` per CPU
+/// within one second, is run again.
+fn worth_another_attempt(n: usize, worst_window_ms: &[u64]) -> bool {
+    n < ATTEMPTS && worst_window_ms.iter().any(|ms| *ms >= HOST_STALL_MS)
+}
+
+/// What the host stole from each CPU during an attempt (ms).
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct StealSeen {
+    /// The most stolen within any [`STALL_WINDOW_MS`] (ms per CPU).
+    pub worst_window_ms: Vec<u64>,
+    /// Stolen over the whole attempt (ms per CPU).
+    pub total_ms: Vec<u64>,
+}
+
+/// The steal time of each CPU over a sliding window: fed samples of [`steal_ms_per_cpu`] with
+/// when they were taken, it keeps the most stolen within any window of `window_ms` (measured
+/// from a sample at most `window_ms` older, so a stall is never counted across a longer span).
+#[derive(Debug)]
+pub struct StealWindow {
+    window_ms: u64,
+    /// Samples of the last `window_ms`: (when, ms), steal per CPU.
+    recent: std::collections::VecDeque<(u64, Vec<u64>)>,
+    first: Option<Vec<u64>>,
+    seen: StealSeen,
+}
+
+impl StealWindow {
+    /// A window of `window_ms`.
+    pub fn new(window_ms: u64) -> Self {
+        Self {
+            window_ms,
+            recent: std::collections::VecDeque::new(),
+            first: None,
+            seen: StealSeen::default(),
+        }
+    }
+
+    /// One sample: `steal_ms` per CPU (cumulative, as `/proc/stat` counts) at `at_ms`.
+    pub fn add(&mut self, at_ms: u64, steal_ms: Vec<u64>) {
+        while self
+            .recent
+            .front()
+            .is_some_and(|(then, _)| at_ms.saturating_sub(*then) > self.window_ms)
+        {
+            self.recent.pop_front();
+        }
+        let since = |earlier: &[u64]| -> Vec<u64> {
+            steal_ms
+                .iter()
+                .zip(earlier)
+                .map(|(now, then)| now.saturating_sub(*then))
+                .collect()
+        };
+        if let Some((_, oldest)) = self.recent.front() {
+            let in_window = since(oldest);
+            let worst = &mut self.seen.worst_window_ms;
+            worst.resize(in_window.len(), 0);
+            for (worst, now) in worst.iter_mut().zip(in_window) {
+                *worst = (*worst).max(now);
+            }
+        }
+        let first = self.first.get_or_insert_with(|| steal_ms.clone());
+        self.seen.total_ms = since(first);
+        self.recent.push_back((at_ms, steal_ms));
+    }
+
+    /// What was seen so far.
+    pub fn seen(&self) -> &StealSeen {
+        &self.seen
+    }
+}
+
+/// A thread sampling [`steal_ms_per_cpu`] every [`STEAL_SAMPLE_MS`] into a [`StealWindow`] of
+/// [`STALL_WINDOW_MS`] until stopped.
+struct StealSampler {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: std::thread::JoinHandle<StealSeen>,
+}
+
+impl StealSampler {
+    fn start() -> Self {
+        use std::sync::atomic::Ordering;
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let stopped = stop.clone();
+        let start = std::time::Instant::now();
+        let thread = std::thread::spawn(move || {
+            let mut window = StealWindow::new(STALL_WINDOW_MS);
+            let sample = |window: &mut StealWindow| {
+                let at_ms = u64::try_from(start.elapsed().as_millis()).unwrap_or(u64::MAX);
+                window.add(at_ms, steal_ms_per_cpu());
+            };
+            while !stopped.load(Ordering::Acquire) {
+                sample(&mut window);
+                std::thread::park_timeout(std::time::Duration::from_millis(STEAL_SAMPLE_MS));
+            }
+            sample(&mut window);
+            window.seen().clone()
+        });
+        Self { stop, thread }
+    }
+
+    /// Stops the thread; what it saw (nothing if it could not run).
+    fn stop(self) -> StealSeen {
+        self.stop.store(true, std::sync::atomic::Ordering::Release);
+        self.thread.thread().unpark();
+        self.thread.join().unwrap_or_default()
+    }
 }
 
 #[cfg(test)]
@@ -184,11 +298,38 @@ mod tests {
 
     #[test]
     fn only_a_failure_under_host_steal_is_run_again_and_never_past_the_last_attempt() {
-        assert!(worth_another_attempt(1, &[0, HOST_STEAL_MS]));
-        assert!(worth_another_attempt(ATTEMPTS - 1, &[HOST_STEAL_MS * 5, 0]));
-        assert!(!worth_another_attempt(1, &[HOST_STEAL_MS - 10, 0]));
+        assert!(worth_another_attempt(1, &[0, HOST_STALL_MS]));
+        assert!(worth_another_attempt(ATTEMPTS - 1, &[HOST_STALL_MS * 5, 0]));
+        assert!(!worth_another_attempt(1, &[HOST_STALL_MS - 10, 0]));
         assert!(!worth_another_attempt(1, &[]));
-        assert!(!worth_another_attempt(ATTEMPTS, &[HOST_STEAL_MS * 5, 0]));
+        assert!(!worth_another_attempt(ATTEMPTS, &[HOST_STALL_MS * 5, 0]));
+    }
+
+    #[test]
+    fn steal_spread_over_a_long_attempt_is_no_stall_and_a_burst_is() {
+        // 10 ms stolen every 5 s for a minute: 120 ms in all, never 30 ms within a second.
+        let mut spread = StealWindow::new(STALL_WINDOW_MS);
+        for step in 0..=600u64 {
+            let at_ms = step * 100;
+            spread.add(at_ms, vec![at_ms / 5000 * 10, 0]);
+        }
+        assert_eq!(spread.seen().total_ms, vec![120, 0]);
+        assert_eq!(spread.seen().worst_window_ms, vec![10, 0]);
+        assert!(!worth_another_attempt(1, &spread.seen().worst_window_ms));
+        // Then 200 ms stolen from the second CPU within half a second.
+        let mut burst = StealWindow::new(STALL_WINDOW_MS);
+        burst.add(0, vec![0, 0]);
+        burst.add(800, vec![0, 0]);
+        burst.add(1300, vec![0, 200]);
+        burst.add(2600, vec![0, 200]);
+        assert_eq!(burst.seen().worst_window_ms, vec![0, 200]);
+        assert!(worth_another_attempt(1, &burst.seen().worst_window_ms));
+        // A sample late by more than the window is not compared across the gap.
+        let mut gap = StealWindow::new(STALL_WINDOW_MS);
+        gap.add(0, vec![0]);
+        gap.add(5000, vec![50]);
+        assert_eq!(gap.seen().worst_window_ms, Vec::<u64>::new());
+        assert_eq!(gap.seen().total_ms, vec![50]);
     }
 
     #[test]

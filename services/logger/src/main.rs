@@ -95,12 +95,6 @@ fn run(args: &Args) -> anyhow::Result<()> {
     // Dump requests (the logger serves no fault injection).
     let mut requests = RequestHandler::new(&node, instance, qos, ProcessId::Logger, false)?;
     let blackbox = setup.scenario.logger.mode == wmr_config::LoggerMode::Blackbox;
-    // The events subscription comes last: wmr-stack waits for it before starting the others.
-    let events_sub = events
-        .subscriber_builder()
-        .buffer_size(buffer)
-        .create()
-        .map_err(|e| TopicError::port("subscriber", Topic::Events.name(), instance, e))?;
 
     let report = rt::apply(&setup.scenario.runtime.logger, false);
     setup.write_json("rt-logger.json", &report)?;
@@ -116,6 +110,17 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let mut status_outbox = Outbox::new(&status_topic, instance, Topic::Status, ProcessId::Logger)?;
     // The logger's own events (a write failure) go to every subscriber of the events topic.
     let mut events_publisher = EventSink::on(&events, &setup.instance, ProcessId::Logger)?;
+
+    // The events subscription comes last, after every file is open and right before the first
+    // receive: wmr-stack waits for it before starting the loops, and a subscriber connects to a
+    // publisher only when it receives, so a set-up still running here (files created, a thread
+    // started: hundreds of ms on a loaded machine) once let a short lockstep run start, finish
+    // and take its publishers away before the logger had received anything.
+    let events_sub = events
+        .subscriber_builder()
+        .buffer_size(buffer)
+        .create()
+        .map_err(|e| TopicError::port("subscriber", Topic::Events.name(), instance, e))?;
 
     let mut dropped_by_channel = 0u64;
     let mut stopped = [false; 2]; // plant, controller announced their stop

@@ -243,7 +243,16 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
     if let Some(failure) = outcome.failure {
         anyhow::bail!("the stack did not run cleanly: {failure}");
     }
-    // A run stopped before its first step tracked nothing and lost nothing.
+    // A run stopped (by a signal) before its first step tracked nothing and lost nothing; a run
+    // that ended by itself with no step recorded lost its whole record.
+    if let Some(s) = &summary
+        && s.steps == 0
+        && !shutdown.requested()
+    {
+        anyhow::bail!(
+            "the run ended with none of its steps recorded: the logger received nothing from the loops (see events.jsonl)"
+        );
+    }
     if let Some(s) = summary
         && !wmr_shared_types::record::verdict_has_figures(&s.tracking)
         && s.steps > 0

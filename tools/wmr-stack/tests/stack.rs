@@ -944,166 +944,168 @@ fn set_changes_the_running_controller_from_the_answered_tick_and_replays_bit_for
     use wmr_rundir::mcap_log::McapRun;
     use wmr_shared_types::controller_flags;
     let _one = one_stack();
-    let dir = tempfile::tempdir().unwrap();
-    let name = instance("set");
-    let run_dir = dir.path().join("run");
-    let mut child = wmr_stack(&[
-        "--duration",
-        "10",
-        "--instance",
-        &name,
-        "--out",
-        run_dir.to_str().unwrap(),
-    ])
-    .stdout(Stdio::null())
-    .spawn()
-    .unwrap();
-    wait_for_plant_seconds(&run_dir, 2, &mut child);
-    let (ok, out, err) = stack_says(&["get", "--instance", &name, "k_x", "law"]);
-    assert!(ok, "{err}");
-    assert_eq!(out, "law = \"asmc\"\nk_x = 1.0\n");
-    // Refused, each naming what is wrong; nothing of a partly valid change is applied.
-    for (assignments, says) in [
-        (
-            &["k_x=-1"][..],
-            "controller.k_x = -1 is not allowed: expected a finite number > 0",
-        ),
-        (&["k_x=nan"][..], "controller.k_x = NaN is not allowed"),
-        (&["speed=3"][..], "unknown key `speed`"),
-        (&["k_x=fast"][..], "k_x = fast"),
-        (&["law=pid"][..], "unknown variant `pid`"),
-        (
-            &["k_x=2", "alpha1=0"][..],
-            "controller.alpha1 = 0 is not allowed",
-        ),
-    ] {
-        let mut args = vec!["set", "--instance", &name];
-        args.extend_from_slice(assignments);
-        let (ok, _, err) = stack_says(&args);
-        assert!(
-            !ok && err.contains("refused the change") && err.contains(says),
-            "{err}"
-        );
-    }
-    let (_, out, _) = stack_says(&["get", "--instance", &name, "k_x"]);
-    assert_eq!(
-        out, "k_x = 1.0\n",
-        "a refused change left the controller untouched"
-    );
-    // Accepted: a gain and the law on one tick.
-    let (ok, out, err) = stack_says(&["set", "--instance", &name, "k_x=1.5", "law=smc"]);
-    assert!(ok, "{err}");
-    let tick: u64 = out
-        .split("applied from tick ")
-        .nth(1)
-        .and_then(|rest| rest.split_whitespace().next())
-        .and_then(|t| t.parse().ok())
-        .unwrap_or_else(|| panic!("no tick in {out:?}"));
-    assert!(
-        out.contains("k_x: 1 -> 1.5") && out.contains("law: asmc -> smc"),
-        "{out}"
-    );
-    // `wmr-stack status` shows it within about a second (the logger's status samples).
-    let start = Instant::now();
-    loop {
-        let (ok, out, err) = stack_says(&["status", "--instance", &name, "--json"]);
-        assert!(ok, "{err}");
-        let status: serde_json::Value = serde_json::from_str(&out).unwrap();
-        if status["parameters_generation"] == 1 {
-            assert_eq!(status["law"], "smc", "{status}");
-            assert_eq!(status["duration_s"], 10.0, "{status}");
-            assert!(status["plant_time_s"].as_f64().unwrap() > 2.0, "{status}");
-            assert!(status["lost"]["sensor"].is_u64(), "{status}");
-            break;
-        }
-        assert!(
-            start.elapsed() < Duration::from_secs(5),
-            "status never showed the change"
-        );
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    let (ok, line, _) = stack_says(&["status", "--instance", &name]);
-    assert!(
-        ok && line.starts_with("t ") && line.contains("smc"),
-        "{line}"
-    );
-    // A warm restart of the controller keeps what was set.
-    let controller = pid_of("wmr-controller", &name).expect("the controller runs");
-    // SAFETY: killing a process of this test's own stack.
-    unsafe { libc::kill(controller, libc::SIGKILL) };
-    let start = Instant::now();
-    loop {
+    run_again_if_the_host_stole(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let name = instance("set");
+        let run_dir = dir.path().join("run");
+        let mut child = wmr_stack(&[
+            "--duration",
+            "10",
+            "--instance",
+            &name,
+            "--out",
+            run_dir.to_str().unwrap(),
+        ])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+        wait_for_plant_seconds(&run_dir, 2, &mut child);
         let (ok, out, err) = stack_says(&["get", "--instance", &name, "k_x", "law"]);
-        let pid = pid_of("wmr-controller", &name);
-        if ok && pid.is_some_and(|pid| pid != controller) {
-            assert_eq!(out, "law = \"smc\"\nk_x = 1.5\n", "after the warm restart");
-            break;
+        assert!(ok, "{err}");
+        assert_eq!(out, "law = \"asmc\"\nk_x = 1.0\n");
+        // Refused, each naming what is wrong; nothing of a partly valid change is applied.
+        for (assignments, says) in [
+            (
+                &["k_x=-1"][..],
+                "controller.k_x = -1 is not allowed: expected a finite number > 0",
+            ),
+            (&["k_x=nan"][..], "controller.k_x = NaN is not allowed"),
+            (&["speed=3"][..], "unknown key `speed`"),
+            (&["k_x=fast"][..], "k_x = fast"),
+            (&["law=pid"][..], "unknown variant `pid`"),
+            (
+                &["k_x=2", "alpha1=0"][..],
+                "controller.alpha1 = 0 is not allowed",
+            ),
+        ] {
+            let mut args = vec!["set", "--instance", &name];
+            args.extend_from_slice(assignments);
+            let (ok, _, err) = stack_says(&args);
+            assert!(
+                !ok && err.contains("refused the change") && err.contains(says),
+                "{err}"
+            );
         }
-        assert!(
-            start.elapsed() < Duration::from_secs(10),
-            "no restarted controller: {pid:?} (killed {controller}): {out} {err}"
+        let (_, out, _) = stack_says(&["get", "--instance", &name, "k_x"]);
+        assert_eq!(
+            out, "k_x = 1.0\n",
+            "a refused change left the controller untouched"
         );
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    assert!(child.wait().unwrap().success());
+        // Accepted: a gain and the law on one tick.
+        let (ok, out, err) = stack_says(&["set", "--instance", &name, "k_x=1.5", "law=smc"]);
+        assert!(ok, "{err}");
+        let tick: u64 = out
+            .split("applied from tick ")
+            .nth(1)
+            .and_then(|rest| rest.split_whitespace().next())
+            .and_then(|t| t.parse().ok())
+            .unwrap_or_else(|| panic!("no tick in {out:?}"));
+        assert!(
+            out.contains("k_x: 1 -> 1.5") && out.contains("law: asmc -> smc"),
+            "{out}"
+        );
+        // `wmr-stack status` shows it within about a second (the logger's status samples).
+        let start = Instant::now();
+        loop {
+            let (ok, out, err) = stack_says(&["status", "--instance", &name, "--json"]);
+            assert!(ok, "{err}");
+            let status: serde_json::Value = serde_json::from_str(&out).unwrap();
+            if status["parameters_generation"] == 1 {
+                assert_eq!(status["law"], "smc", "{status}");
+                assert_eq!(status["duration_s"], 10.0, "{status}");
+                assert!(status["plant_time_s"].as_f64().unwrap() > 2.0, "{status}");
+                assert!(status["lost"]["sensor"].is_u64(), "{status}");
+                break;
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(5),
+                "status never showed the change"
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let (ok, line, _) = stack_says(&["status", "--instance", &name]);
+        assert!(
+            ok && line.starts_with("t ") && line.contains("smc"),
+            "{line}"
+        );
+        // A warm restart of the controller keeps what was set.
+        let controller = pid_of("wmr-controller", &name).expect("the controller runs");
+        // SAFETY: killing a process of this test's own stack.
+        unsafe { libc::kill(controller, libc::SIGKILL) };
+        let start = Instant::now();
+        loop {
+            let (ok, out, err) = stack_says(&["get", "--instance", &name, "k_x", "law"]);
+            let pid = pid_of("wmr-controller", &name);
+            if ok && pid.is_some_and(|pid| pid != controller) {
+                assert_eq!(out, "law = \"smc\"\nk_x = 1.5\n", "after the warm restart");
+                break;
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(10),
+                "no restarted controller: {pid:?} (killed {controller}): {out} {err}"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        assert!(child.wait().unwrap().success());
 
-    let events = std::fs::read_to_string(run_dir.join("events.jsonl")).unwrap();
-    let changed: Vec<serde_json::Value> = events
-        .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
-        .filter(|e| e["kind"] == "ParameterChanged")
-        .collect();
-    assert_eq!(changed.len(), 2, "{changed:?}");
-    assert!(
+        let events = std::fs::read_to_string(run_dir.join("events.jsonl")).unwrap();
+        let changed: Vec<serde_json::Value> = events
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+            .filter(|e| e["kind"] == "ParameterChanged")
+            .collect();
+        assert_eq!(changed.len(), 2, "{changed:?}");
+        assert!(
         changed
             .iter()
             .all(|e| e["tick"].as_u64() == Some(tick) && e["source"] == "controller-parameters")
     );
-    assert!(
-        changed
-            .iter()
-            .any(|e| e["key"] == "k_x" && e["old"] == 1.0 && e["new"] == 1.5)
-    );
-    assert!(
-        changed
-            .iter()
-            .any(|e| e["key"] == "law" && e["laws"][1] == "smc")
-    );
-    // The telemetry: the old values before the tick, the new ones from it on; the law switched
-    // there (smc's fixed gain from then on).
-    let telemetry = McapRun::read(&run_dir.join("run.mcap"))
-        .unwrap()
-        .telemetry()
-        .unwrap();
-    let mut seen_switch = false;
-    for (_, t) in &telemetry {
-        let k_x = t.state.parameters.values[1];
-        if t.tick < tick {
-            assert_eq!(
-                (k_x, t.state.parameters.generation),
-                (1.0, 0),
-                "tick {}",
-                t.tick
-            );
-        } else {
-            assert_eq!(
-                (k_x, t.state.parameters.generation),
-                (1.5, 1),
-                "tick {}",
-                t.tick
-            );
-            assert_eq!(t.input.parameters.generation, 1);
-            if t.tick == tick {
-                assert_ne!(t.mode & controller_flags::LAW_SWITCHED, 0);
-                seen_switch = true;
-            }
-            if t.mode & controller_flags::SAFE_OUTPUT == 0 {
-                assert_eq!(t.gamma_hat, [5.0, 5.0], "smc's gain at tick {}", t.tick);
+        assert!(
+            changed
+                .iter()
+                .any(|e| e["key"] == "k_x" && e["old"] == 1.0 && e["new"] == 1.5)
+        );
+        assert!(
+            changed
+                .iter()
+                .any(|e| e["key"] == "law" && e["laws"][1] == "smc")
+        );
+        // The telemetry: the old values before the tick, the new ones from it on; the law switched
+        // there (smc's fixed gain from then on).
+        let telemetry = McapRun::read(&run_dir.join("run.mcap"))
+            .unwrap()
+            .telemetry()
+            .unwrap();
+        let mut seen_switch = false;
+        for (_, t) in &telemetry {
+            let k_x = t.state.parameters.values[1];
+            if t.tick < tick {
+                assert_eq!(
+                    (k_x, t.state.parameters.generation),
+                    (1.0, 0),
+                    "tick {}",
+                    t.tick
+                );
+            } else {
+                assert_eq!(
+                    (k_x, t.state.parameters.generation),
+                    (1.5, 1),
+                    "tick {}",
+                    t.tick
+                );
+                assert_eq!(t.input.parameters.generation, 1);
+                if t.tick == tick {
+                    assert_ne!(t.mode & controller_flags::LAW_SWITCHED, 0);
+                    seen_switch = true;
+                }
+                if t.mode & controller_flags::SAFE_OUTPUT == 0 {
+                    assert_eq!(t.gamma_hat, [5.0, 5.0], "smc's gain at tick {}", t.tick);
+                }
             }
         }
-    }
-    assert!(seen_switch, "no record of tick {tick}");
-    assert_replays_bit_for_bit(&run_dir);
+        assert!(seen_switch, "no record of tick {tick}");
+        assert_replays_bit_for_bit(&run_dir);
+    });
 }
 
 /// The fallback law on the real stack: the paper's law on a model whose back-EMF constant is 3%

@@ -102,69 +102,72 @@ fn an_unprivileged_user_runs_the_stack_with_one_warning_per_missing_feature() {
     if let Some(why) = cannot_run() {
         panic!("cannot run here: {why}");
     }
-    let (_bin_dir, bin) = public_binaries();
-    let run = tempfile::tempdir().unwrap();
-    let status = Command::new("chown")
-        .arg(OUTSIDER)
-        .arg(run.path())
-        .status()
-        .unwrap();
-    assert!(status.success());
-    let out = run.path().join("r");
-    let instance = format!("u{}", std::process::id());
-    let output = as_outsider(
-        &bin.join("wmr-stack"),
-        &[
-            "run",
-            "--instance",
-            &instance,
-            "--duration",
-            "2",
-            "--out",
-            out.to_str().unwrap(),
-        ],
-        &[("WMR_LOG", "warn")],
-    );
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(output.status.success(), "{stderr}");
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
-    for process in ["plant", "controller"] {
-        let rt = &summary["rt"][process];
-        assert_eq!(rt["policy"], "SCHED_OTHER", "{process}: {rt}");
-        assert_eq!(rt["memory_locked"], false, "{process}: {rt}");
-        let warnings: Vec<&str> = rt["warnings"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|w| w.as_str().unwrap())
-            .collect();
-        assert_eq!(warnings.len(), 2, "{process}: {warnings:?}");
-        assert!(
-            warnings
+    run_again_if_the_host_stole(|| {
+        let (_bin_dir, bin) = public_binaries();
+        let run = tempfile::tempdir().unwrap();
+        let status = Command::new("chown")
+            .arg(OUTSIDER)
+            .arg(run.path())
+            .status()
+            .unwrap();
+        assert!(status.success());
+        let out = run.path().join("r");
+        let instance = format!("u{}", std::process::id());
+        let output = as_outsider(
+            &bin.join("wmr-stack"),
+            &[
+                "run",
+                "--instance",
+                &instance,
+                "--duration",
+                "2",
+                "--out",
+                out.to_str().unwrap(),
+            ],
+            &[("WMR_LOG", "warn")],
+        );
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(output.status.success(), "{stderr}");
+        let summary: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap())
+                .unwrap();
+        for process in ["plant", "controller"] {
+            let rt = &summary["rt"][process];
+            assert_eq!(rt["policy"], "SCHED_OTHER", "{process}: {rt}");
+            assert_eq!(rt["memory_locked"], false, "{process}: {rt}");
+            let warnings: Vec<&str> = rt["warnings"]
+                .as_array()
+                .unwrap()
                 .iter()
-                .any(|w| w.contains("SCHED_FIFO") && w.contains("RLIMIT_RTPRIO")),
-            "{warnings:?}"
-        );
-        assert!(
-            warnings
-                .iter()
-                .any(|w| w.contains("mlockall") && w.contains("RLIMIT_MEMLOCK")),
-            "{warnings:?}"
-        );
-        // One line each on stderr, named by the process.
-        assert_eq!(
-            stderr
-                .lines()
-                .filter(|l| l.starts_with(&format!("wmr-{process}:")) && l.contains("WARN"))
-                .count(),
-            2,
-            "{stderr}"
-        );
-    }
-    // The loops ran and nothing was lost.
-    assert_eq!(summary["samples"]["sensor"]["lost"], 0, "{summary}");
-    assert!(summary["steps"].as_u64().unwrap() > 1000, "{summary}");
+                .map(|w| w.as_str().unwrap())
+                .collect();
+            assert_eq!(warnings.len(), 2, "{process}: {warnings:?}");
+            assert!(
+                warnings
+                    .iter()
+                    .any(|w| w.contains("SCHED_FIFO") && w.contains("RLIMIT_RTPRIO")),
+                "{warnings:?}"
+            );
+            assert!(
+                warnings
+                    .iter()
+                    .any(|w| w.contains("mlockall") && w.contains("RLIMIT_MEMLOCK")),
+                "{warnings:?}"
+            );
+            // One line each on stderr, named by the process.
+            assert_eq!(
+                stderr
+                    .lines()
+                    .filter(|l| l.starts_with(&format!("wmr-{process}:")) && l.contains("WARN"))
+                    .count(),
+                2,
+                "{stderr}"
+            );
+        }
+        // The loops ran and nothing was lost.
+        assert_eq!(summary["samples"]["sensor"]["lost"], 0, "{summary}");
+        assert!(summary["steps"].as_u64().unwrap() > 1000, "{summary}");
+    });
 }
 
 #[test]

@@ -7,12 +7,17 @@
 
 pub mod parameters;
 
+/// How every error and line of the stack writes a number (shortest round-trip form).
+pub use wmr_plant::shown_value;
+
 use std::fmt;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use wmr_controller::{ControllerConfig, ReferenceConfig, TrackingController};
-use wmr_plant::{Disturbance, ParameterError, Plant, PlantConfig, RobotParams, shown_value};
+use wmr_plant::{
+    Disturbance, EnvelopeConfig, ParameterError, Plant, PlantConfig, RobotParams, SafetyEnvelope,
+};
 
 /// The built-in scenarios, embedded at compile time: `(name, TOML text)`.
 pub const BUILTIN_SCENARIOS: [(&str, &str); 4] = [
@@ -29,6 +34,13 @@ pub const MIN_TIMEOUT_PERIODS: f64 = 2.0;
 /// The longest run a scenario or `--duration` may ask for, s (11.6 days; 1e9 ticks at 1 kHz).
 /// A deployment that must run longer runs until it is stopped (`wmr-stack run --duration 0`).
 pub const MAX_DURATION_S: f64 = 1e6;
+
+/// The shortest control period a real-time run may ask for, s (2 kHz). On the 2-vCPU machines
+/// this stack is measured on, a loop's wake-up latency reaches 60 us to 1.7 ms at p99 and the
+/// plant, the controller and the hop between them take about 100 us at p99: a shorter period is
+/// mostly missed ticks (a 1e-5 s run missed 176166 of 500000 ticks and lost 92% of its samples).
+/// Offline (`wmr-sim`, lockstep) the model's own bound, 1e-5 s, applies.
+pub const MIN_REALTIME_PERIOD_S: f64 = 5e-4;
 
 /// The most samples a subscriber of the logger may buffer per topic (`logger_buffer_samples`;
 /// a lockstep run buffers its whole length, so this also bounds a lockstep run's ticks).
@@ -166,6 +178,43 @@ impl TimingConfig {
                 allowed: "seconds > 0 and at most 1e6 (11.6 days; a longer deployment runs until stopped: --duration 0)",
             })
         }
+    }
+
+    /// A real-time run's period: at least [`MIN_REALTIME_PERIOD_S`].
+    pub fn check_realtime_period(&self) -> Result<(), ConfigError> {
+        if self.period_s >= MIN_REALTIME_PERIOD_S {
+            return Ok(());
+        }
+        Err(ConfigError::Invalid {
+            origin: "real-time run".to_owned(),
+            key: "timing.period_s".to_owned(),
+            value: self.period_s,
+            allowed: format!(
+                "a period of at least {MIN_REALTIME_PERIOD_S} s in realtime mode (the loops' wake-up \
+                 latency and work on this class of machine; lockstep and wmr-sim allow 1e-5 s)"
+            ),
+        })
+    }
+
+    /// A run length of at least one period (a shorter one would run one tick and call it done);
+    /// the error names `field`.
+    pub fn check_at_least_one_period(
+        &self,
+        field: &str,
+        duration_s: f64,
+    ) -> Result<(), ConfigError> {
+        if duration_s >= self.period_s {
+            return Ok(());
+        }
+        Err(ConfigError::Invalid {
+            origin: "run".to_owned(),
+            key: field.to_owned(),
+            value: duration_s,
+            allowed: format!(
+                "a run of at least one period, timing.period_s = {} s",
+                shown_value(self.period_s)
+            ),
+        })
     }
 
     /// Number of control ticks in `duration_s` (rounded to the nearest tick).
@@ -600,6 +649,11 @@ pub struct Scenario {
     /// `[logger]`: what the logger keeps.
     #[serde(default)]
     pub logger: LoggerConfig,
+    /// `[envelope]`: the safety envelope the drive enforces (voltage, wheel and robot speed);
+    /// set only here, never at run time. Absent keys are derived on load
+    /// ([`EnvelopeConfig::resolve`]) and written out resolved.
+    #[serde(default)]
+    pub envelope: EnvelopeConfig,
 }
 
 impl fmt::Display for Scenario {
@@ -692,7 +746,37 @@ impl Scenario {
         let mut scenario = scenario;
         scenario.runtime.resolve_priorities();
         scenario.validate(origin)?;
+        // The envelope's absent keys take their derived values now, so that the scenario
+        // records the envelope it runs with (and a later change of the robot or the reference
+        // does not move it).
+        scenario.envelope = scenario
+            .safety_envelope()
+            .map_err(|e| ConfigError::Invalid {
+                origin: origin.to_owned(),
+                key: format!("envelope.{}", e.field),
+                value: e.value,
+                allowed: e.allowed.to_owned(),
+            })?
+            .into();
         Ok(scenario)
+    }
+
+    /// The fastest wheel speed the scenario's reference asks for, rad/s: `(|v_d| + b max|w_d|)
+    /// / r` with `max|w_d| = |amplitude| + |offset|`.
+    pub fn reference_wheel_speed_rad_s(&self) -> f64 {
+        let r = &self.reference;
+        let w_max = r.w_d_amplitude_rad_s.abs() + r.w_d_offset_rad_s.abs();
+        (r.v_d_m_s.abs() + self.robot.b_m * w_max) / self.robot.r_m
+    }
+
+    /// The safety envelope in force: the `[envelope]` keys given, the others derived from the
+    /// robot, the driver limit and the reference ([`EnvelopeConfig::resolve`]).
+    pub fn safety_envelope(&self) -> Result<SafetyEnvelope, ParameterError> {
+        self.envelope.resolve(
+            &self.robot,
+            self.actuator.voltage_limit_v,
+            self.reference_wheel_speed_rad_s(),
+        )
     }
 
     /// Checks every value; errors name the dotted key.
@@ -751,6 +835,19 @@ impl Scenario {
             .map_err(|e| invalid("controller.model_uncertainty", e))?;
         self.validate_runtime().map_err(|e| invalid("runtime", e))?;
         self.logger.validate().map_err(|e| invalid("logger", e))?;
+        let envelope = self.safety_envelope().map_err(|e| invalid("envelope", e))?;
+        let rearm_v = self.plant.watchdog.rearm_max_command_v;
+        if rearm_v > envelope.max_voltage_v {
+            return Err(ConfigError::Invalid {
+                origin: origin.to_owned(),
+                key: "plant.watchdog.rearm_max_command_v".to_owned(),
+                value: rearm_v,
+                allowed: format!(
+                    "at most envelope.max_voltage_v = {} V (a re-arm never lands outside the envelope)",
+                    shown_value(envelope.max_voltage_v)
+                ),
+            });
+        }
         self.validate_across_sections(origin)?;
         for (section, process) in [
             ("runtime.plant", &self.runtime.plant),

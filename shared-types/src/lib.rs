@@ -184,6 +184,9 @@ pub mod sensor_flags {
     /// The plant re-armed less than `plant.watchdog.rearm_ramp_s` ago: the growth of the
     /// applied voltage is limited to `rearm_slew_v_per_s` (the re-arm ramp).
     pub const REARM_RAMP: u32 = 1 << 6;
+    /// The safe stop is latched because the drive left the safety envelope (`[envelope]`):
+    /// only an explicit re-arm, with the robot back inside, clears it.
+    pub const ENVELOPE_STOP: u32 = 1 << 7;
 }
 
 /// Timing of one loop iteration, measured by the process that publishes the sample (CLOCK_MONOTONIC,
@@ -612,6 +615,10 @@ pub enum EventKind {
     /// The fleet bridge refused a request that came from the network ([`NetworkRequest`] as
     /// `count`; `value[0]`: the [`NetworkRefusal`] reason): nothing was handed to the stack.
     NetworkRequestRefused = 25,
+    /// The drive left the safety envelope (`[envelope]`): a latched safe stop, cleared only by
+    /// an explicit re-arm with the robot back inside (`count`: the limit, 1 voltage, 2 wheel
+    /// speed, 3 robot speed; `value`: `[the value seen, the limit]`, V, rad/s or m/s).
+    EnvelopeExceeded = 26,
 }
 
 /// A request that reaches the stack from the network through the fleet bridge
@@ -800,6 +807,7 @@ impl EventKind {
             23 => Self::ParameterChanged,
             24 => Self::FallbackEngaged,
             25 => Self::NetworkRequestRefused,
+            26 => Self::EnvelopeExceeded,
             _ => return None,
         })
     }

@@ -93,16 +93,34 @@ impl TrajectoryRow {
     }
 }
 
-/// Whether a run tracked, as its `summary.json` says it (`tracking`): `tracked` if every step's
-/// output was the control law's; `partly` if some were the safe output but the run ended
-/// tracking; `lost` if its last step was the safe output for want of a usable measurement (not a
-/// hold during the plant's safe stop: [`step_lost_tracking`]); `never` if no step tracked. For
-/// `lost` and `never` the run's figures mean nothing: its IAE and final pose error are written
-/// as null, never as a perfect zero, and `wmr-stack` exits non-zero.
-pub fn tracking_verdict(steps: u64, tracked_steps: u64, ended_lost: bool) -> &'static str {
+/// The tracking bound, m: a run tracked only if the position error of point C at its last step,
+/// `hypot(e_x, e_y)`, is at most the larger of this and the error at its first step (a run may
+/// end before its start-up transient has settled, but never farther off than it began).
+pub const TRACKING_BOUND_M: f64 = 0.05;
+
+/// Whether a run that began `initial_error_m` and ended `final_error_m` from its reference (the
+/// position error of point C, m) kept within [`TRACKING_BOUND_M`]. NaN is never within.
+pub fn within_tracking_bound(initial_error_m: f64, final_error_m: f64) -> bool {
+    final_error_m <= TRACKING_BOUND_M.max(initial_error_m)
+}
+
+/// Whether a run tracked, as its `summary.json` says it (`tracking`): `never` if no step
+/// tracked; `lost` if its last step was the safe output for want of a usable measurement (not a
+/// hold during the plant's safe stop: [`step_lost_tracking`]), if it ended in the latched stop of
+/// the safety envelope, or if its tracking error ended beyond the bound
+/// ([`within_tracking_bound`]): a run is judged by its error, never by whose steps they were;
+/// otherwise `tracked` if every step's output was the control law's, `partly` if some were the
+/// safe output. For `lost` and `never` the run's figures mean nothing: its IAE and final pose
+/// error are written as null, never as a perfect zero, and `wmr-stack` exits non-zero.
+pub fn tracking_verdict(
+    steps: u64,
+    tracked_steps: u64,
+    ended_lost: bool,
+    within_bound: bool,
+) -> &'static str {
     if tracked_steps == 0 {
         "never"
-    } else if ended_lost {
+    } else if ended_lost || !within_bound {
         "lost"
     } else if tracked_steps < steps {
         "partly"
@@ -126,16 +144,24 @@ pub fn step_lost_tracking(flags: u32) -> bool {
 
 #[cfg(test)]
 mod tracking_tests {
-    use super::{step_lost_tracking, tracking_verdict, verdict_has_figures};
+    use super::{step_lost_tracking, tracking_verdict, verdict_has_figures, within_tracking_bound};
     use crate::controller_flags::{PLANT_STOPPED, SAFE_OUTPUT, SENSOR_STALE};
 
     #[test]
     fn a_run_is_judged_by_its_tracked_steps_and_how_it_ended() {
-        assert_eq!(tracking_verdict(0, 0, false), "never");
-        assert_eq!(tracking_verdict(40, 0, true), "never");
-        assert_eq!(tracking_verdict(40, 1, true), "lost");
-        assert_eq!(tracking_verdict(40, 39, false), "partly");
-        assert_eq!(tracking_verdict(40, 40, false), "tracked");
+        assert_eq!(tracking_verdict(0, 0, false, true), "never");
+        assert_eq!(tracking_verdict(40, 0, true, true), "never");
+        assert_eq!(tracking_verdict(40, 1, true, true), "lost");
+        assert_eq!(tracking_verdict(40, 39, false, true), "partly");
+        assert_eq!(tracking_verdict(40, 40, false, true), "tracked");
+        assert_eq!(
+            tracking_verdict(40, 40, false, false),
+            "lost",
+            "every step the law's, but off the reference"
+        );
+        assert!(within_tracking_bound(0.5, 0.5) && within_tracking_bound(0.0, 0.05));
+        assert!(!within_tracking_bound(0.5, 0.51) && !within_tracking_bound(0.01, 0.06));
+        assert!(!within_tracking_bound(0.5, f64::NAN));
         assert!(verdict_has_figures("partly") && !verdict_has_figures("lost"));
         assert!(step_lost_tracking(SAFE_OUTPUT | SENSOR_STALE));
         assert!(!step_lost_tracking(SAFE_OUTPUT | PLANT_STOPPED));

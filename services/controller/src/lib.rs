@@ -167,6 +167,11 @@ pub struct ControllerConfig {
     /// `fallback_law`, V (> 0). Default: none.
     #[serde(default)]
     pub fallback_max_abs_voltage_v: Option<f64>,
+    /// Whether a run-time change may remove the fallback (`fallback_law = none`, or a bound of
+    /// the file taken away). Default false: the fallback the file sets stays armed whatever is
+    /// asked while the robot runs. Not a run-time parameter itself.
+    #[serde(default)]
+    pub fallback_may_be_disabled_at_runtime: bool,
 }
 
 fn default_switch_blend_s() -> f64 {
@@ -226,6 +231,7 @@ impl Default for ControllerConfig {
             fallback_law: None,
             fallback_max_abs_sliding: None,
             fallback_max_abs_voltage_v: None,
+            fallback_may_be_disabled_at_runtime: false,
         }
     }
 }

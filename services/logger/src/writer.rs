@@ -27,18 +27,20 @@ use wmr_rundir::mcap_log::{HistogramInterval, MCAP_FILE, RunMetadata, RunRecorde
 
 use crate::blackbox::BlackBox;
 use wmr_rundir::records::{
-    CanaryCpuSummary, CanarySummary, EVENTS_FILE, EventRecord, MissCounts, RunSummary, SUMMARY_FILE,
+    CanaryCpuSummary, CanarySummary, EVENTS_FILE, EnvelopeStop, EventDetail, EventRecord,
+    MissCounts, RunSummary, SUMMARY_FILE,
 };
 pub use wmr_rundir::records::{LogWriteFailure, TopicCounts};
 use wmr_runtime::ProcessSetup;
 use wmr_runtime::histogram::{HistogramSummary, LatencyHistogram};
 use wmr_shared_types::record::{
     TRAJECTORY_HEADER, TrajectoryRow, step_lost_tracking, tracking_verdict, verdict_has_figures,
+    within_tracking_bound,
 };
 use wmr_shared_types::{
     AccountedTopic, ActuatorCommand, CANARY_LATE_NS, CanaryBatch, ControllerTelemetry, Event,
     EventKind, HISTOGRAM_NAMES, HistogramSnapshot, LATE_WAKEUP_EVENT_NS, MissCause, ProcessId,
-    RunStatus, SensorSample, controller_flags, publisher_key,
+    RunStatus, SensorSample, controller_flags, publisher_key, sensor_flags,
 };
 
 /// How often the writer flushes and checkpoints.
@@ -219,6 +221,18 @@ struct Accumulated {
     /// The last step was the safe output for want of a usable measurement.
     #[serde(default)]
     ended_lost: bool,
+    /// The position error of point C at the first step the law computed, m (`hypot(e_x, e_y)`).
+    #[serde(default)]
+    initial_position_error_m: Option<f64>,
+    /// The position error of point C at the last step the law computed, m.
+    #[serde(default)]
+    last_position_error_m: f64,
+    /// The last sensor sample said the plant is in the envelope's latched stop.
+    #[serde(default)]
+    ended_in_envelope_stop: bool,
+    /// The envelope stops of the run (`EnvelopeExceeded`), the first [`MAX_ENVELOPE_STOPS`].
+    #[serde(default)]
+    envelope_stops: Vec<EnvelopeStop>,
     max_abs_voltage_v: f64,
     safe_output_ticks: u64,
     stale_output_steps: u64,
@@ -686,6 +700,7 @@ impl Writer {
                         return Ok(());
                     }
                     acc.last_tick = sample.tick;
+                    acc.ended_in_envelope_stop = sample.flags & sensor_flags::ENVELOPE_STOP != 0;
                     self.status.plant_time_s = sample.tick as f64 * self.period_s;
                     self.status.plant_flags = sample.flags;
                     acc.plant_deadline_misses = sample.timing.deadline_misses_total;
@@ -766,6 +781,21 @@ impl Writer {
                         Some(AccountedTopic::Canary) => trackers.canary.announce_end(key, last),
                         None => {}
                     }
+                }
+                if event.kind == EventKind::EnvelopeExceeded as u32
+                    && acc.envelope_stops.len() < MAX_ENVELOPE_STOPS
+                    && let EventDetail::EnvelopeExceeded {
+                        limit,
+                        value,
+                        bound,
+                    } = EventRecord::of(&event).detail
+                {
+                    acc.envelope_stops.push(EnvelopeStop {
+                        limit,
+                        value,
+                        bound,
+                        plant_time_s: event.tick as f64 * self.period_s,
+                    });
                 }
                 if event.kind == EventKind::DeadlineMiss as u32
                     && let Some(cause) = MissCause::from_raw(event.value[1] as u32)
@@ -907,13 +937,29 @@ impl Writer {
             ("histograms", sum(&t.histograms)),
             ("canary", t.canary.finish(None)),
         ];
-        let tracking = tracking_verdict(acc.steps, acc.tracked_steps, acc.ended_lost);
+        let within_bound = within_tracking_bound(
+            acc.initial_position_error_m.unwrap_or(f64::NAN),
+            acc.last_position_error_m,
+        );
+        let tracking = tracking_verdict(
+            acc.steps,
+            acc.tracked_steps,
+            acc.ended_lost || acc.ended_in_envelope_stop,
+            within_bound,
+        );
         let has_figures = verdict_has_figures(tracking);
+        // The plant time that ran (tick k covers [k h, (k + 1) h)), not the steps' share of it:
+        // a run whose controller missed ticks still ran its whole plant time.
+        let plant_time_s = if acc.last_tick > 0 || acc.steps > 0 {
+            (acc.last_tick + 1).max(acc.steps) as f64 * self.period_s
+        } else {
+            0.0
+        };
         let summary = RunSummary {
             mode: self.mode.to_owned(),
             scenario: self.scenario.clone(),
             instance: self.instance.clone(),
-            duration_s: acc.steps as f64 * self.period_s,
+            duration_s: plant_time_s,
             steps: acc.steps,
             tracked_steps: acc.tracked_steps,
             tracking: tracking.to_owned(),
@@ -924,6 +970,8 @@ impl Writer {
                 [f64::NAN; 3]
             },
             max_abs_voltage_v: acc.max_abs_voltage_v,
+            final_position_error_m: acc.last_position_error_m,
+            envelope_stops: acc.envelope_stops.clone(),
             histograms: HISTOGRAM_NAMES
                 .iter()
                 .zip(&self.histograms)
@@ -1034,8 +1082,17 @@ fn lost_after_failure(
     true
 }
 
+/// The most envelope stops `summary.json` lists (a robot in a loop of re-arms and stops).
+const MAX_ENVELOPE_STOPS: usize = 100;
+
 fn record_controller(acc: &mut Accumulated, t: &ControllerTelemetry, period_s: f64) {
     acc.steps += 1;
+    if t.mode & controller_flags::SAFE_OUTPUT == 0 {
+        // The errors of a step the law computed (a safe output computes none).
+        let position_error_m = t.pose_error[0].hypot(t.pose_error[1]);
+        acc.initial_position_error_m.get_or_insert(position_error_m);
+        acc.last_position_error_m = position_error_m;
+    }
     for i in 0..2 {
         acc.iae[i] += period_s * t.velocity_error[i].abs();
         acc.max_abs_voltage_v = acc.max_abs_voltage_v.max(t.voltage_v[i].abs());

@@ -26,8 +26,8 @@ use clap::Parser;
 use iceoryx2::prelude::*;
 use wmr_config::StackMode;
 use wmr_plant::{
-    AppliedVoltage, CommandWatchdog, Plant, PlantState, RearmRefusal, WatchdogConfig,
-    WatchdogState, WatchdogTransition,
+    AppliedVoltage, CommandWatchdog, EnvelopeBreach, EnvelopeGuard, Plant, PlantState,
+    RearmRefusal, SafetyEnvelope, WatchdogConfig, WatchdogState, WatchdogTransition,
 };
 use wmr_runtime::loop_kit::{
     EventSink, Inbox, IterationClock, Outbox, PhaseMarks, TimingHistograms,
@@ -101,10 +101,18 @@ struct PlantLoop {
     /// trigger, lockstep); a timer-triggered controller polls at its own deadlines, and a notify
     /// costs a syscall per tick.
     notify_sensor_ready: bool,
+    /// The safety envelope (`[envelope]`): checked on every command and after every tick.
+    envelope: EnvelopeGuard,
 }
 
 impl PlantLoop {
-    fn new(ports: Ports, period_ns: u64, held_tick: u64, notify_sensor_ready: bool) -> Self {
+    fn new(
+        ports: Ports,
+        period_ns: u64,
+        held_tick: u64,
+        notify_sensor_ready: bool,
+        envelope: SafetyEnvelope,
+    ) -> Self {
         Self {
             ports,
             clock: IterationClock::new(period_ns),
@@ -119,6 +127,49 @@ impl PlantLoop {
             missed_since_previous: false,
             period_ns,
             notify_sensor_ready,
+            envelope: EnvelopeGuard::new(envelope),
+        }
+    }
+
+    /// Reports a breach of the safety envelope (`EnvelopeExceeded`: `count` the limit, `value`
+    /// `[value seen, limit]`) and latches the safe stop (`SafeStopEntered` unless it was in safe
+    /// stop already). Allocation-free.
+    #[inline]
+    fn envelope_left(
+        &mut self,
+        breach: EnvelopeBreach,
+        tick: u64,
+        watchdog: Option<&mut CommandWatchdog>,
+    ) {
+        self.ports.events.emit(
+            EventKind::EnvelopeExceeded,
+            tick,
+            breach.limit as u64,
+            [breach.value, breach.bound],
+        );
+        if let Some(WatchdogTransition::SafeStopEntered {
+            ticks_since_last_command,
+        }) = watchdog.and_then(|w| w.stop_latched(tick))
+        {
+            self.ports.events.emit(
+                EventKind::SafeStopEntered,
+                tick,
+                ticks_since_last_command * self.period_ns,
+                [0.0; 2],
+            );
+        }
+        self.watchdog_flags = sensor_flags::SAFE_STOP | sensor_flags::ENVELOPE_STOP;
+    }
+
+    /// Checks the motion of `plant` against the envelope after a tick.
+    #[inline]
+    fn check_motion(&mut self, plant: &Plant, watchdog: Option<&mut CommandWatchdog>) {
+        let velocity = plant.state().velocity;
+        if let Some(breach) = self
+            .envelope
+            .on_motion(plant.wheel_speeds_rad_s(), velocity)
+        {
+            self.envelope_left(breach, plant.tick(), watchdog);
         }
     }
 
@@ -213,11 +264,33 @@ impl PlantLoop {
     }
 
     /// Answers one request (see [`RequestOutcome`]).
-    fn answer(&mut self, outcome: RequestOutcome, tick: u64, watchdog: &mut CommandWatchdog) {
+    fn answer(
+        &mut self,
+        outcome: RequestOutcome,
+        plant: &Plant,
+        tick: u64,
+        watchdog: &mut CommandWatchdog,
+    ) {
+        let (wheels, velocity) = (plant.wheel_speeds_rad_s(), plant.state().velocity);
         let (kind, count, value) = match outcome {
+            // A latched stop (the envelope was left) re-arms only with the robot inside it.
+            RequestOutcome::Rearm(request)
+                if self.envelope.tripped().is_some()
+                    && self
+                        .envelope
+                        .envelope()
+                        .check_motion(wheels, velocity)
+                        .is_some() =>
+            {
+                refusal_event(&request, RefusalReason::OutsideEnvelope)
+            }
             RequestOutcome::Rearm(request) => match watchdog.rearm(tick, self.held_voltage) {
                 // value[0] = 1: cleared by an explicit request.
-                Ok(_) => (EventKind::SafeStopCleared, 0, [1.0, 0.0]),
+                Ok(_) => {
+                    // Inside the envelope (checked above): the latch lifts with the re-arm.
+                    let _ = self.envelope.clear(wheels, velocity);
+                    (EventKind::SafeStopCleared, 0, [1.0, 0.0])
+                }
                 Err(refusal) => refusal_event(
                     &request,
                     match refusal {
@@ -366,7 +439,11 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
 
     let notify = setup.mode == StackMode::Lockstep
         || setup.scenario.runtime.controller_trigger == wmr_config::ControllerTrigger::Sensor;
-    let mut lp = PlantLoop::new(ports, setup.period_ns(), plant.tick(), notify);
+    let envelope = setup
+        .scenario
+        .safety_envelope()
+        .context("the safety envelope ([envelope])")?;
+    let mut lp = PlantLoop::new(ports, setup.period_ns(), plant.tick(), notify, envelope);
     // value[0] = 1: a warm start (resumed from the previous plant's state).
     let warm = if resume.is_some() { 1.0 } else { 0.0 };
     lp.ports
@@ -452,16 +529,19 @@ fn realtime_loop(
             break;
         }
         lp.clock.on_timer_wake(&wake, tick, &mut lp.ports.events);
-        requests.poll(|outcome| lp.answer(outcome, tick, watchdog));
+        requests.poll(|outcome| lp.answer(outcome, plant, tick, watchdog));
         requests.inject_delay();
         let corruption = requests.take_corruption();
         let fresh = lp
             .take_newest_command(&setup.scenario.plant.watchdog, tick)
             .map(|command| command.voltage_v);
         let received_ns = monotonic_ns();
-        if fresh.is_some() {
+        if let Some(voltage_v) = fresh {
             lp.held_tick = tick;
             stats.record(ids::PLANT_LOOP_LATENCY, tick, lp.loop_latency_ns);
+            if let Some(breach) = lp.envelope.on_command(voltage_v) {
+                lp.envelope_left(breach, tick, Some(watchdog));
+            }
         }
         match watchdog.update(tick, fresh) {
             Some(WatchdogTransition::SafeStopEntered {
@@ -481,20 +561,29 @@ fn realtime_loop(
             }
             Some(WatchdogTransition::Holding) | None => {}
         }
-        lp.watchdog_flags = match watchdog.state() {
-            WatchdogState::Armed if watchdog.ramping(tick) => sensor_flags::REARM_RAMP,
-            WatchdogState::Armed => 0,
-            WatchdogState::Holding => sensor_flags::HOLDING_COMMAND,
-            WatchdogState::SafeStop { .. } => sensor_flags::SAFE_STOP,
-        };
         let elapsed = tick - plant.tick();
         lp.missed_since_previous = elapsed > 1;
         if elapsed > 0 {
             lp.missed_ticks_total += elapsed - 1;
-            let request =
-                watchdog.output(tick, elapsed, lp.held_voltage, plant.wheel_speeds_rad_s());
+            // The brake law's voltage too stays inside the envelope.
+            let request = lp.envelope.envelope().clamp_voltage(watchdog.output(
+                tick,
+                elapsed,
+                lp.held_voltage,
+                plant.wheel_speeds_rad_s(),
+            ));
             lp.applied = plant.advance(request, elapsed);
+            lp.check_motion(plant, Some(watchdog));
         }
+        lp.watchdog_flags = match watchdog.state() {
+            WatchdogState::Armed if watchdog.ramping(tick) => sensor_flags::REARM_RAMP,
+            WatchdogState::Armed => 0,
+            WatchdogState::Holding => sensor_flags::HOLDING_COMMAND,
+            WatchdogState::SafeStop { .. } if watchdog.latched() => {
+                sensor_flags::SAFE_STOP | sensor_flags::ENVELOPE_STOP
+            }
+            WatchdogState::SafeStop { .. } => sensor_flags::SAFE_STOP,
+        };
         let worked_ns = monotonic_ns();
         let timing = lp.clock.timing(wake.deadline_ns, wake.woke_ns);
         lp.publish(plant, timing, corruption);
@@ -549,7 +638,13 @@ fn lockstep_loop(
                 .command_ready
                 .timed_wait(|_| {}, Duration::from_millis(10));
         }
-        lp.applied = plant.advance(lp.held_voltage, 1);
+        // The envelope as in wmr-sim: the command checked before it is applied, the motion
+        // after the tick; a breach latches 0 V for the rest of the run (no re-arm here).
+        if let Some(breach) = lp.envelope.on_command(lp.held_voltage) {
+            lp.envelope_left(breach, tick, None);
+        }
+        lp.applied = plant.advance(lp.envelope.gate(lp.held_voltage), 1);
+        lp.check_motion(plant, None);
     }
     Ok(())
 }
@@ -598,7 +693,8 @@ mod tests {
                 .buffer_size(16)
                 .create()
                 .expect("events subscriber");
-            let lp = PlantLoop::new(ports, setup.period_ns(), 0, true);
+            let envelope = setup.scenario.safety_envelope().expect("envelope");
+            let lp = PlantLoop::new(ports, setup.period_ns(), 0, true, envelope);
             Self {
                 lp,
                 commands,

@@ -4,11 +4,13 @@
 //! the tests and the benchmarks alike. See `../shared/MODEL.md` for the equations.
 
 pub mod disturbance;
+pub mod envelope;
 pub mod lanes;
 pub mod plant;
 pub mod watchdog;
 
 pub use disturbance::{Disturbance, DisturbanceSpec};
+pub use envelope::{EnvelopeBreach, EnvelopeConfig, EnvelopeGuard, EnvelopeLimit, SafetyEnvelope};
 pub use lanes::{LANES, LanesError, PlantLanes};
 pub use plant::{AppliedVoltage, Plant, PlantConfig, PlantState};
 pub use watchdog::{

@@ -37,8 +37,9 @@ pub struct WatchdogConfig {
     pub brake_gain_v_per_rad_s: f64,
     /// Largest plausible commanded voltage `|u_r|`, `|u_l|`, V (> 0). A command beyond it (or
     /// NaN, infinite) is refused like one with a bad header: not applied, flagged, reported.
-    /// Default 1000.
-    pub max_abs_command_v: f64,
+    /// Default: none (only a non-finite voltage is implausible; a finite one beyond the
+    /// `[envelope]`'s `max_voltage_v` is an envelope stop, not a refusal).
+    pub max_abs_command_v: Option<f64>,
     /// Largest `|u_r|`, `|u_l|` of a command the plant re-arms onto, V (> 0): in safe stop, only
     /// fresh commands within it count towards `rearm_after_commands`, and an explicit re-arm
     /// onto a larger one is refused. Default 12 (a controller that follows the plant's safe stop
@@ -60,7 +61,7 @@ impl Default for WatchdogConfig {
             rearm_after_commands: 10,
             safe_stop: SafeStopLaw::Zero,
             brake_gain_v_per_rad_s: 0.5,
-            max_abs_command_v: 1000.0,
+            max_abs_command_v: None,
             rearm_max_command_v: 12.0,
             rearm_ramp_s: 0.5,
             rearm_slew_v_per_s: 1000.0,
@@ -74,7 +75,9 @@ impl WatchdogConfig {
         ParameterError::check_positive("command_timeout_s", self.command_timeout_s)?;
         ParameterError::check_non_negative("grace_s", self.grace_s)?;
         ParameterError::check_non_negative("brake_gain_v_per_rad_s", self.brake_gain_v_per_rad_s)?;
-        ParameterError::check_positive("max_abs_command_v", self.max_abs_command_v)?;
+        if let Some(limit) = self.max_abs_command_v {
+            ParameterError::check_positive("max_abs_command_v", limit)?;
+        }
         ParameterError::check_positive("rearm_max_command_v", self.rearm_max_command_v)?;
         ParameterError::check_non_negative("rearm_ramp_s", self.rearm_ramp_s)?;
         ParameterError::check_positive("rearm_slew_v_per_s", self.rearm_slew_v_per_s)
@@ -87,11 +90,11 @@ impl WatchdogConfig {
             .all(|u| u.is_finite() && u.abs() <= self.rearm_max_command_v)
     }
 
-    /// Whether a commanded voltage pair may be applied: finite and within `max_abs_command_v`.
+    /// Whether a commanded voltage pair may be applied: finite and within `max_abs_command_v`
+    /// (when set).
     pub fn command_is_plausible(&self, voltage_v: [f64; 2]) -> bool {
-        voltage_v
-            .iter()
-            .all(|u| u.is_finite() && u.abs() <= self.max_abs_command_v)
+        let limit = self.max_abs_command_v.unwrap_or(f64::INFINITY);
+        voltage_v.iter().all(|u| u.is_finite() && u.abs() <= limit)
     }
 }
 
@@ -149,6 +152,9 @@ pub struct CommandWatchdog {
     ramp_start_tick: Option<u64>,
     /// The last output, V (the ramp starts from it).
     last_output_v: [f64; 2],
+    /// The safe stop is latched (the safety envelope was left): no automatic re-arm, only an
+    /// explicit one.
+    latched: bool,
 }
 
 impl CommandWatchdog {
@@ -171,6 +177,7 @@ impl CommandWatchdog {
             state: WatchdogState::Armed,
             ramp_start_tick: None,
             last_output_v: [0.0; 2],
+            latched: false,
         })
     }
 
@@ -220,9 +227,10 @@ impl CommandWatchdog {
             }
             WatchdogState::Holding => self.check_safe_stop(since),
             WatchdogState::SafeStop { fresh: count } => {
-                // Only commands inside the envelope count: never re-arm onto a wild one.
+                // Only commands inside the envelope count: never re-arm onto a wild one. A
+                // latched stop (the safety envelope was left) never re-arms by itself.
                 let count = match fresh_command_v {
-                    Some(v) if self.config.command_allows_rearm(v) => count + 1,
+                    Some(v) if self.config.command_allows_rearm(v) && !self.latched => count + 1,
                     _ => 0,
                 };
                 let rearm = self.config.rearm_after_commands;
@@ -283,8 +291,21 @@ impl CommandWatchdog {
         })
     }
 
+    /// Enters a latched safe stop at once (the safety envelope was left): only an explicit
+    /// [`Self::rearm`] leaves it. Returns the transition unless it was in safe stop already.
+    pub fn stop_latched(&mut self, tick: u64) -> Option<WatchdogTransition> {
+        self.latched = true;
+        self.stop_now(tick)
+    }
+
+    /// Whether the safe stop is latched (only an explicit re-arm leaves it).
+    pub fn latched(&self) -> bool {
+        self.latched
+    }
+
     /// Armed at `tick`, with the re-arm ramp starting there.
     fn arm(&mut self, tick: u64) {
+        self.latched = false;
         self.state = WatchdogState::Armed;
         self.last_fresh_tick = tick;
         self.ramp_start_tick = (self.ramp_ticks > 0).then_some(tick);
@@ -348,11 +369,19 @@ mod tests {
     fn implausible_commands_are_told_from_plausible_ones() {
         let config = WatchdogConfig::default();
         assert!(config.command_is_plausible([51.7, -1000.0]));
-        assert!(!config.command_is_plausible([1000.5, 0.0]));
+        assert!(
+            config.command_is_plausible([1000.5, 0.0]),
+            "no bound by default"
+        );
         assert!(!config.command_is_plausible([f64::NAN, 0.0]));
         assert!(!config.command_is_plausible([0.0, f64::NEG_INFINITY]));
+        let bounded = WatchdogConfig {
+            max_abs_command_v: Some(1000.0),
+            ..config
+        };
+        assert!(!bounded.command_is_plausible([1000.5, 0.0]));
         let bad = WatchdogConfig {
-            max_abs_command_v: 0.0,
+            max_abs_command_v: Some(0.0),
             ..config
         };
         assert_eq!(bad.validate().unwrap_err().field, "max_abs_command_v");
@@ -437,6 +466,28 @@ mod tests {
         );
         assert!(!w.in_safe_stop());
         assert_eq!(w.rearm(101, [0.0; 2]), Err(RearmRefusal::NotInSafeStop));
+    }
+
+    #[test]
+    fn a_latched_stop_never_rearms_by_itself_only_on_request() {
+        let mut w = watchdog(3);
+        for tick in 0..=10 {
+            w.update(tick, OK);
+        }
+        assert!(matches!(
+            w.stop_latched(11),
+            Some(WatchdogTransition::SafeStopEntered { .. })
+        ));
+        assert!(w.latched());
+        for tick in 12..200 {
+            assert_eq!(w.update(tick, OK), None, "tick {tick}");
+        }
+        assert!(w.in_safe_stop());
+        assert_eq!(
+            w.rearm(200, [0.0; 2]),
+            Ok(WatchdogTransition::SafeStopCleared)
+        );
+        assert!(!w.latched() && !w.in_safe_stop());
     }
 
     #[test]

@@ -291,6 +291,16 @@ pub enum EventDetail {
         /// Why (`unauthenticated`: it came from a peer without credentials).
         reason: String,
     },
+    /// The drive left the safety envelope: a latched safe stop at the record's `tick`.
+    EnvelopeExceeded {
+        /// The `[envelope]` key of the limit left (`max_voltage_v`, `max_wheel_speed_rad_s`,
+        /// `max_speed_m_s`).
+        limit: String,
+        /// The value seen (V, rad/s or m/s).
+        value: f64,
+        /// The limit's value.
+        bound: f64,
+    },
     /// A kind this build does not know (a newer peer): its raw figures.
     Unknown {
         /// The raw kind.
@@ -374,6 +384,7 @@ impl EventDetail {
             Self::ParameterChanged { .. } => "ParameterChanged",
             Self::FallbackEngaged { .. } => "FallbackEngaged",
             Self::NetworkRequestRefused { .. } => "NetworkRequestRefused",
+            Self::EnvelopeExceeded { .. } => "EnvelopeExceeded",
             Self::Unknown { .. } => "Unknown",
         }
     }
@@ -521,6 +532,12 @@ impl EventDetail {
                 reason: NetworkRefusal::from_raw(value[0] as u32)
                     .map_or_else(|| format!("unknown({})", value[0]), |r| r.name().to_owned()),
             },
+            EventKind::EnvelopeExceeded => Self::EnvelopeExceeded {
+                limit: wmr_plant::EnvelopeLimit::from_raw(count as u32)
+                    .map_or_else(|| format!("unknown({count})"), |l| l.key().to_owned()),
+                value: value[0],
+                bound: value[1],
+            },
         }
     }
 }
@@ -594,6 +611,19 @@ pub struct LogWriteFailure {
     pub unwritten: BTreeMap<String, u64>,
 }
 
+/// One stop of the safety envelope (`EnvelopeExceeded`), as the summaries list it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvelopeStop {
+    /// The `[envelope]` key of the limit left.
+    pub limit: String,
+    /// The value seen (V, rad/s or m/s).
+    pub value: f64,
+    /// The limit's value.
+    pub bound: f64,
+    /// Plant time of the stop, s.
+    pub plant_time_s: f64,
+}
+
 /// `summary.json` of a stack run (written by the logger; read by `wmr-stack`, `wmr-fault`,
 /// `wmr-bench` and `wmr-report`).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -623,6 +653,13 @@ pub struct RunSummary {
     pub final_pose_error: [f64; 3],
     /// Largest |u| the controller commanded, V.
     pub max_abs_voltage_v: f64,
+    /// The position error of point C at the last step the law computed, m (`hypot(e_x, e_y)`;
+    /// judged against `wmr_shared_types::record::TRACKING_BOUND_M` for `tracking`).
+    #[serde(default, with = "nan_as_null::scalar")]
+    pub final_position_error_m: f64,
+    /// The stops of the safety envelope, in order (at most 100).
+    #[serde(default)]
+    pub envelope_stops: Vec<EnvelopeStop>,
     /// Every latency histogram (names: `wmr_shared_types::histogram_ids::HISTOGRAM_NAMES`).
     pub histograms: BTreeMap<String, HistogramSummary>,
     /// Timer wake-ups that skipped periods, per loop (`plant`, `controller`), by cause (the
@@ -718,6 +755,13 @@ pub struct SimulationSummary {
     /// Pose error `[e_x_m, e_y_m, e_phi_rad]` at the last tracked tick.
     #[serde(with = "nan_as_null")]
     pub final_pose_error: [f64; 3],
+    /// The position error of point C at the last tick the law computed, m (`hypot(e_x, e_y)`;
+    /// judged against `wmr_shared_types::record::TRACKING_BOUND_M` for `tracking`).
+    #[serde(default, with = "nan_as_null::scalar")]
+    pub final_position_error_m: f64,
+    /// The stop of the safety envelope, if the run ended in one.
+    #[serde(default)]
+    pub envelope_stops: Vec<EnvelopeStop>,
     /// Velocity error `e_v` at the last tracked tick `[m/s, rad/s]`.
     #[serde(with = "nan_as_null")]
     pub final_velocity_error: [f64; 2],
@@ -1064,6 +1108,19 @@ mod tests {
                 EventDetail::NetworkRequestRefused {
                     request: "set".into(),
                     reason: "unauthenticated".into(),
+                },
+            ),
+            (
+                event(
+                    ProcessId::Plant,
+                    EventKind::EnvelopeExceeded,
+                    2,
+                    [25.0, 20.6],
+                ),
+                EventDetail::EnvelopeExceeded {
+                    limit: "max_wheel_speed_rad_s".into(),
+                    value: 25.0,
+                    bound: 20.6,
                 },
             ),
         ];

@@ -130,6 +130,12 @@ impl ProcessArgs {
         let duration_s = self.duration.unwrap_or(scenario.timing.duration_s);
         if duration_s != 0.0 {
             TimingConfig::check_duration("--duration", duration_s)?;
+            scenario
+                .timing
+                .check_at_least_one_period("--duration", duration_s)?;
+        }
+        if mode == StackMode::Realtime {
+            scenario.timing.check_realtime_period()?;
         }
         let ticks = (duration_s > 0.0).then(|| scenario.timing.ticks(duration_s).max(1));
         if mode == StackMode::Lockstep && ticks.is_none() {

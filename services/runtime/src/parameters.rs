@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use crossbeam_queue::ArrayQueue;
 use iceoryx2::prelude::*;
-use wmr_config::parameters::{apply_assignments, describe};
+use wmr_config::parameters::{apply_runtime_change, describe};
 use wmr_controller::{ControllerConfig, TrackingController, parameters};
 use wmr_shared_types::{
     ControllerParameters, EventKind, Header, PARAMETER_COUNT, ParameterRequest, ParameterResponse,
@@ -187,6 +187,7 @@ fn serve(
     )?;
     let mut state = ServiceState {
         base: setup.scenario.controller,
+        period_s: setup.scenario.timing.period_s,
         current: initial,
         last_tick: 0,
     };
@@ -221,8 +222,11 @@ fn serve(
 
 /// What the thread knows of the loop's parameters.
 struct ServiceState {
-    /// The scenario's `[controller]` (the keys that cannot change come from it).
+    /// The scenario's `[controller]` (the keys that cannot change come from it, and the
+    /// run-time ranges are drawn around its values).
     base: ControllerConfig,
+    /// The control period, s (the sampled loop's limits).
+    period_s: f64,
     current: ControllerParameters,
     last_tick: u64,
 }
@@ -252,7 +256,8 @@ impl ServiceState {
             parameter_request::SET => {
                 let assignments: Vec<&str> =
                     text.lines().filter(|l| !l.trim().is_empty()).collect();
-                match apply_assignments(&self.config(), &assignments) {
+                match apply_runtime_change(&self.base, &self.config(), &assignments, self.period_s)
+                {
                     Ok(changed) => self.hand_over(&changed, inbox, events),
                     Err(e) => refused(e.to_string()),
                 }

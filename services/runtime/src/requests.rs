@@ -36,6 +36,9 @@ pub enum RefusalReason {
     NoFreshCommand = 5,
     /// A black-box dump asked of a logger that records everything (`logger.mode = "full"`).
     NotBlackBox = 6,
+    /// A re-arm while the robot moves outside the safety envelope (`[envelope]`): the plant
+    /// stays in its latched stop.
+    OutsideEnvelope = 7,
 }
 
 impl RefusalReason {
@@ -48,6 +51,7 @@ impl RefusalReason {
             4 => Self::CommandOutsideEnvelope,
             5 => Self::NoFreshCommand,
             6 => Self::NotBlackBox,
+            7 => Self::OutsideEnvelope,
             _ => return None,
         })
     }
@@ -68,6 +72,10 @@ impl RefusalReason {
             Self::NotBlackBox => {
                 "the logger records everything (logger.mode = \"full\"): there is no black box \
                  to dump; run.mcap holds the whole run"
+            }
+            Self::OutsideEnvelope => {
+                "the robot still moves outside the safety envelope ([envelope]): the plant stays \
+                 in its latched stop until it is inside"
             }
         }
     }

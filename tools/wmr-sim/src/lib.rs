@@ -8,10 +8,11 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use wmr_config::{Scenario, TimingConfig};
 use wmr_controller::ControlOutput;
-use wmr_plant::PlantState;
+use wmr_plant::{EnvelopeGuard, PlantState};
 use wmr_rundir::mcap_log::{RunMetadata, RunRecorder};
+use wmr_rundir::records::EnvelopeStop;
 use wmr_shared_types::record::{
-    TrajectoryRow, step_lost_tracking, tracking_verdict, verdict_has_figures,
+    TrajectoryRow, step_lost_tracking, tracking_verdict, verdict_has_figures, within_tracking_bound,
 };
 use wmr_shared_types::{
     ActuatorCommand, ControllerInput, ControllerTelemetry, Header, ProcessId, SensorSample,
@@ -291,6 +292,11 @@ struct ClosedLoop<'a> {
     stepped_once: bool,
     /// The last step's output that was not the safe output, once a later one was.
     last_tracked: Option<ControlOutput>,
+    /// The safety envelope, applied as the plant process applies it in lockstep: a breach
+    /// latches 0 V and the controller holds, as it does on the plant's `SAFE_STOP`.
+    envelope: EnvelopeGuard,
+    /// The envelope's stop, if it tripped.
+    envelope_stop: Option<EnvelopeStop>,
 }
 
 fn is_safe(output: &ControlOutput) -> bool {
@@ -314,7 +320,33 @@ impl<'a> ClosedLoop<'a> {
             last_output: ControlOutput::default(),
             stepped_once: false,
             last_tracked: None,
+            envelope: EnvelopeGuard::new(
+                scenario
+                    .safety_envelope()
+                    .context("the safety envelope ([envelope])")?,
+            ),
+            envelope_stop: None,
         })
+    }
+
+    /// Notes a breach of the envelope at `tick`.
+    fn envelope_left(&mut self, breach: Option<wmr_plant::EnvelopeBreach>, tick: u64) {
+        if let Some(breach) = breach {
+            self.envelope_stop = Some(EnvelopeStop {
+                limit: breach.limit.key().to_owned(),
+                value: breach.value,
+                bound: breach.bound,
+                plant_time_s: tick as f64 * self.period_s,
+            });
+        }
+    }
+
+    /// After the plant advanced to `plant`'s tick: its motion checked against the envelope.
+    fn after_advance(&mut self, plant: &wmr_plant::Plant) {
+        let breach = self
+            .envelope
+            .on_motion(plant.wheel_speeds_rad_s(), plant.state().velocity);
+        self.envelope_left(breach, plant.tick());
     }
 
     /// Tick `tick` with the plant in `state`, its state before `u_k`: the controller steps (or
@@ -325,7 +357,12 @@ impl<'a> ClosedLoop<'a> {
         let mut measured = *state;
         if stepped {
             measured = self.imperfect.measure(state);
-            let output = self.controller.step(tick, measured.pose, measured.velocity);
+            let output = if self.envelope.tripped().is_some() {
+                // The plant is in the envelope's stop: the controller holds, as on `SAFE_STOP`.
+                self.controller.hold(tick)
+            } else {
+                self.controller.step(tick, measured.pose, measured.velocity)
+            };
             // Kept only where tracking ends: a copy per tick is a sweep's measurable cost.
             if is_safe(&output) && self.stepped_once && !is_safe(&self.last_output) {
                 self.last_tracked = Some(self.last_output);
@@ -341,10 +378,13 @@ impl<'a> ClosedLoop<'a> {
                 velocity: state.velocity,
                 voltage_v: out.voltage_v,
                 pose_error: out.kinematic.pose_error,
+                computed: !is_safe(out),
             },
             self.period_s,
         );
-        let applied_v = self.imperfect.applied(out.voltage_v);
+        let commanded_v = self.imperfect.applied(out.voltage_v);
+        let breach = self.envelope.on_command(commanded_v);
+        let applied_v = self.envelope.gate(commanded_v);
         if let Some(recorder) = self.recorder {
             let step = RecordedStep {
                 tick,
@@ -356,6 +396,7 @@ impl<'a> ClosedLoop<'a> {
             };
             record_tick(recorder, plant, &self.controller, &step);
         }
+        self.envelope_left(breach, tick);
         applied_v
     }
 
@@ -370,12 +411,14 @@ impl<'a> ClosedLoop<'a> {
         } else {
             self.last_tracked.as_ref()
         };
-        self.figures.summary(
+        let mut summary = self.figures.summary(
             scenario,
             last_tracked,
-            step_lost_tracking(self.last_output.flags),
+            step_lost_tracking(self.last_output.flags) || self.envelope.tripped().is_some(),
             wall_time_s,
-        )
+        );
+        summary.envelope_stops = self.envelope_stop.iter().cloned().collect();
+        summary
     }
 }
 
@@ -403,6 +446,7 @@ pub fn simulate_with(
             let applied_v = closed_loop.tick(tick, &plant, &state);
             chunk.push(closed_loop.row(tick, &state));
             plant.advance(applied_v, 1);
+            closed_loop.after_advance(&plant);
         }
         wall_time += start.elapsed();
         on_rows(&chunk)?;
@@ -462,6 +506,9 @@ pub fn simulate_lanes(
             applied_v[l] = closed_loop.tick(tick, plant, &plant.state());
         }
         lanes.advance(applied_v);
+        for (l, closed_loop) in loops.iter_mut().enumerate() {
+            closed_loop.after_advance(&lanes.plants()[l]);
+        }
     }
     let wall_time_s = start.elapsed().as_secs_f64();
     Ok(runs
@@ -507,6 +554,8 @@ struct FigureInputs {
     voltage_v: [f64; 2],
     /// `[e_x_m, e_y_m, e_phi_rad]`.
     pose_error: [f64; 3],
+    /// The law computed the output (not the safe output): the errors are the tick's own.
+    computed: bool,
 }
 
 /// The running figures of a run, tick by tick, in tick order.
@@ -520,6 +569,8 @@ struct Figures {
     max_abs_voltage_v: f64,
     max_second_half: [f64; 3],
     previous_voltage_v: Option<[f64; 2]>,
+    /// The position error of point C at the first and the latest tick, m.
+    position_error_m: Option<[f64; 2]>,
 }
 
 impl Figures {
@@ -534,6 +585,7 @@ impl Figures {
             max_abs_voltage_v: 0.0,
             max_second_half: [0.0; 3],
             previous_voltage_v: None,
+            position_error_m: None,
         }
     }
 
@@ -553,6 +605,11 @@ impl Figures {
             self.variation[1] += (u_l - previous_l).abs();
         }
         self.previous_voltage_v = Some(tick.voltage_v);
+        if tick.computed {
+            let position_error_m = tick.pose_error[0].hypot(tick.pose_error[1]);
+            let [first, _] = self.position_error_m.unwrap_or([position_error_m; 2]);
+            self.position_error_m = Some([first, position_error_m]);
+        }
         if 2 * self.seen >= self.steps {
             for (m, e) in self.max_second_half.iter_mut().zip(tick.pose_error) {
                 *m = m.max(e.abs());
@@ -575,7 +632,14 @@ impl Figures {
         let duration_s = steps as f64 * h;
         let transitions = (steps.saturating_sub(1)).max(1) as f64;
         let tracked_steps = steps - self.counts.safe_output;
-        let tracking = tracking_verdict(steps, tracked_steps, ended_lost);
+        let [initial_error_m, final_position_error_m] =
+            self.position_error_m.unwrap_or([f64::NAN; 2]);
+        let tracking = tracking_verdict(
+            steps,
+            tracked_steps,
+            ended_lost,
+            within_tracking_bound(initial_error_m, final_position_error_m),
+        );
         let figures = last_tracked.filter(|_| verdict_has_figures(tracking));
         let if_tracked = |values: [f64; 2]| {
             if figures.is_some() {
@@ -597,6 +661,8 @@ impl Figures {
             ise: if_tracked(self.ise),
             max_abs_voltage_v: self.max_abs_voltage_v,
             final_pose_error: pose_error,
+            final_position_error_m,
+            envelope_stops: Vec::new(),
             final_velocity_error: figures.map_or([f64::NAN; 2], |out| out.velocity_error),
             final_v0: scenario
                 .controller
@@ -819,13 +885,18 @@ mod tests {
             let alone = simulate_with(scenario, duration_s, &options(i), |_| Ok(())).unwrap();
             assert_eq!(timeless(lanes), timeless(&alone), "run {i}");
         }
-        // The k_e +3% run diverges (its voltages blow up), the robust law's do not.
+        // The k_e +3% run diverges until the safety envelope stops it (it once reached
+        // thousands of volts); the robust law's does not.
+        let stopped = &side_by_side[2];
+        assert_eq!(stopped.tracking, "lost", "{stopped:?}");
+        assert_eq!(stopped.envelope_stops.len(), 1, "{stopped:?}");
+        let envelope = scenarios[2].safety_envelope().unwrap();
         assert!(
-            side_by_side[2].max_abs_voltage_v > 1e3,
-            "{:?}",
-            side_by_side[2]
+            stopped.max_abs_voltage_v <= envelope.max_voltage_v,
+            "{stopped:?}"
         );
         assert!(side_by_side[1].max_abs_voltage_v < 100.0);
+        assert!(side_by_side[1].envelope_stops.is_empty());
     }
 
     #[test]

@@ -12,6 +12,7 @@ use wmr_rundir::records::{MissCounts, RunSummary, SUMMARY_FILE};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use wmr_config::shown_value;
 use wmr_runtime::{ProcessArgs, Shutdown, exit_on_error};
 use wmr_shared_types::{ProcessId, RequestKind};
 
@@ -373,9 +374,17 @@ fn check(args: &CheckArgs) -> anyhow::Result<()> {
     let (scenario, origin) =
         wmr_config::Scenario::load(args.config.as_deref(), args.scenario.as_deref())?;
     let r = &scenario.runtime;
+    if r.mode == wmr_config::StackMode::Realtime {
+        scenario
+            .timing
+            .check_realtime_period()
+            .with_context(|| format!("{origin} cannot run in realtime mode"))?;
+    }
+    let envelope = scenario.safety_envelope()?;
     println!(
         "wmr-stack check: {origin} is valid: scenario {}, period {} s, {} s, {} mode, {} trigger, \
-         law {}, restart plant/controller/logger {}/{}/{}, fault injection {}",
+         law {}, restart plant/controller/logger {}/{}/{}, fault injection {}, envelope {} V, \
+         {} rad/s per wheel, {} m/s",
         scenario.name,
         scenario.timing.period_s,
         scenario.timing.duration_s,
@@ -386,6 +395,9 @@ fn check(args: &CheckArgs) -> anyhow::Result<()> {
         r.controller.restart.name(),
         r.logger.restart.name(),
         if r.fault_injection { "on" } else { "off" },
+        shown_value(envelope.max_voltage_v),
+        shown_value(envelope.max_wheel_speed_rad_s),
+        shown_value(envelope.max_speed_m_s),
     );
     Ok(())
 }

@@ -50,6 +50,8 @@ pub enum ProcessId {
     /// the controller process, with a sequence of its own, told apart from the loop's so that a
     /// reader tracks each ([`ProcessId::process`] is [`ProcessId::Controller`]).
     ControllerParameters = 8,
+    /// The Foxglove monitor (`wmr-monitor`): it records the requests it refused.
+    Monitor = 9,
 }
 
 impl ProcessId {
@@ -64,12 +66,13 @@ impl ProcessId {
             6 => Some(Self::FaultInjector),
             7 => Some(Self::Bridge),
             8 => Some(Self::ControllerParameters),
+            9 => Some(Self::Monitor),
             _ => None,
         }
     }
 
     /// The name run-directory files use (`plant`, `controller`, `logger`, `supervisor`,
-    /// `simulator`, `fault-injector`, `bridge`, `controller-parameters`).
+    /// `simulator`, `fault-injector`, `bridge`, `controller-parameters`, `monitor`).
     pub fn name(self) -> &'static str {
         match self {
             Self::Plant => "plant",
@@ -80,6 +83,7 @@ impl ProcessId {
             Self::FaultInjector => "fault-injector",
             Self::Bridge => "bridge",
             Self::ControllerParameters => "controller-parameters",
+            Self::Monitor => "monitor",
         }
     }
 
@@ -619,6 +623,16 @@ pub enum EventKind {
     /// an explicit re-arm with the robot back inside (`count`: the limit, 1 voltage, 2 wheel
     /// speed, 3 robot speed; `value`: `[the value seen, the limit]`, V, rad/s or m/s).
     EnvelopeExceeded = 26,
+    /// The monitor refused a client's request to change the robot (a Foxglove `setParameters`):
+    /// writes are off (`--writes none`, the default), or the client is not the stack's owner.
+    /// One event per key asked (`count`: the key's index in
+    /// `wmr_controller::parameters::SETTABLE`, `u64::MAX` for a name that is none;
+    /// `value[0]`: the client's uid, -1 when unknown; `value[1]`: the client's IPv4 address and
+    /// port as `address * 65536 + port`, -1 for another address family).
+    MonitorRequestRefused = 27,
+    /// The monitor could not serve on its address (`count`: the port; `value[0]`: the OS error
+    /// number, 98 when another process holds the port): no Foxglove view of this run.
+    MonitorUnavailable = 28,
 }
 
 /// A request that reaches the stack from the network through the fleet bridge
@@ -808,6 +822,8 @@ impl EventKind {
             24 => Self::FallbackEngaged,
             25 => Self::NetworkRequestRefused,
             26 => Self::EnvelopeExceeded,
+            27 => Self::MonitorRequestRefused,
+            28 => Self::MonitorUnavailable,
             _ => return None,
         })
     }

@@ -197,7 +197,7 @@ struct Trackers {
 
 /// Sources a topic's samples are tracked by: every `ProcessId` raw value, 0 for unknown ones
 /// (one tracker per publisher: the controller's loop and its parameter thread are two sources).
-const SOURCES: usize = 9;
+const SOURCES: usize = 10;
 
 fn source_index(raw: u32) -> usize {
     let index = raw as usize;

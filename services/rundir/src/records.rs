@@ -301,6 +301,22 @@ pub enum EventDetail {
         /// The limit's value.
         bound: f64,
     },
+    /// The monitor refused a client's request to change the robot.
+    MonitorRequestRefused {
+        /// The run-time key asked for (`k_x`, `c`, ...; `unknown` for a name that is none).
+        key: String,
+        /// The client's uid (null when unknown).
+        uid: Option<u32>,
+        /// The client's address and port (`127.0.0.1:40522`; null for another address family).
+        client: Option<String>,
+    },
+    /// The monitor could not serve on its address: no Foxglove view of this run.
+    MonitorUnavailable {
+        /// The port it tried.
+        port: u64,
+        /// The OS error number (98: the address is in use by another process).
+        os_error: i64,
+    },
     /// A kind this build does not know (a newer peer): its raw figures.
     Unknown {
         /// The raw kind.
@@ -385,6 +401,8 @@ impl EventDetail {
             Self::FallbackEngaged { .. } => "FallbackEngaged",
             Self::NetworkRequestRefused { .. } => "NetworkRequestRefused",
             Self::EnvelopeExceeded { .. } => "EnvelopeExceeded",
+            Self::MonitorRequestRefused { .. } => "MonitorRequestRefused",
+            Self::MonitorUnavailable { .. } => "MonitorUnavailable",
             Self::Unknown { .. } => "Unknown",
         }
     }
@@ -537,6 +555,22 @@ impl EventDetail {
                     .map_or_else(|| format!("unknown({count})"), |l| l.key().to_owned()),
                 value: value[0],
                 bound: value[1],
+            },
+            EventKind::MonitorRequestRefused => Self::MonitorRequestRefused {
+                key: usize::try_from(count)
+                    .ok()
+                    .and_then(|i| parameters::SETTABLE.get(i))
+                    .map_or_else(|| "unknown".to_owned(), |k| (*k).to_owned()),
+                uid: (value[0] >= 0.0).then_some(value[0] as u32),
+                client: (value[1] >= 0.0).then(|| {
+                    let packed = value[1] as u64;
+                    let ip = std::net::Ipv4Addr::from((packed >> 16) as u32);
+                    format!("{ip}:{}", packed & 0xffff)
+                }),
+            },
+            EventKind::MonitorUnavailable => Self::MonitorUnavailable {
+                port: count,
+                os_error: value[0] as i64,
             },
         }
     }

@@ -484,9 +484,10 @@ pub const REQUEST_BUFFER_SAMPLES: usize = 16;
 /// publisher and sequence number).
 pub const EVENT_HISTORY: usize = 64;
 
-/// Publishers per topic allowed at once (events: plant, controller, supervisor, logger and tools;
+/// Publishers per topic allowed at once (events: plant, controller and its parameter thread,
+/// supervisor, logger, monitor, bridge and tools;
 /// a restarted process may briefly overlap a dead one).
-const MAX_PUBLISHERS: usize = 8;
+const MAX_PUBLISHERS: usize = 12;
 /// Subscribers per topic allowed at once.
 const MAX_SUBSCRIBERS: usize = 8;
 

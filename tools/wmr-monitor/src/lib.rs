@@ -7,10 +7,23 @@
 //! command and telemetry decimated to `--rate`, the poses of the robot and the reference in
 //! `world`, every event (also as a log message), every histogram interval, and `/status` (the
 //! logger's figures so far: lost samples, misses). The controller's run-time parameters are the
-//! server's Foxglove parameters: a client's get and set go through the controller's own
-//! parameter service, so every check of `wmr-stack set` applies.
+//! server's Foxglove parameters: a client's get goes through the controller's own parameter
+//! service.
+//!
+//! **Only the owner changes the robot.** The monitor is read-only by default (`--writes none`):
+//! every `setParameters` is refused and recorded (`MonitorRequestRefused`: the client's address,
+//! its uid, each key asked). With `--writes owner`, a set goes through the parameter service
+//! (every check of `wmr-stack set` applies) only for a client on loopback whose socket belongs to
+//! the uid running the monitor (the kernel's socket tables say whose it is: [`peer`]); any other
+//! client is refused and recorded the same way. Each connection gets a Foxglove server of its
+//! own behind the monitor's listener, so that every request is known to come from that client.
+//! A monitor that cannot listen on its address says so as an event (`MonitorUnavailable`).
 
-use std::sync::{Arc, OnceLock};
+pub mod peer;
+
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, mpsc};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -24,11 +37,15 @@ use foxglove::{
 use iceoryx2::prelude::*;
 use wmr_rundir::mcap_log::{HistogramInterval, RunChannel, RunEncoder, channel_specs};
 use wmr_rundir::records::{EventRecord, StatusReport};
+use wmr_runtime::loop_kit::EventSink;
 use wmr_runtime::tap::{TapSubscriber, TickDecimator, subscribe};
 use wmr_runtime::{Instance, Shutdown, Topic};
 use wmr_shared_types::{
-    ActuatorCommand, ControllerTelemetry, Event, HistogramSnapshot, RunStatus, SensorSample,
+    ActuatorCommand, ControllerTelemetry, Event, EventKind, HistogramSnapshot, ProcessId,
+    RunStatus, SensorSample,
 };
+
+use crate::peer::Peer;
 
 /// The monitor's own channel beside the run's: the logger's status, about once a second.
 pub const STATUS_TOPIC: &str = "/status";
@@ -47,7 +64,35 @@ pub struct MonitorOptions {
     pub rate_hz: f64,
     /// How long to wait for the instance to run, s.
     pub wait_s: f64,
+    /// Who may change the robot's parameters through the monitor.
+    pub writes: Writes,
 }
+
+/// Who may change the robot through the monitor (`--writes`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Writes {
+    /// Nobody: every set is refused and recorded (the default).
+    #[default]
+    None,
+    /// Clients on loopback whose socket belongs to the monitor's own uid (the stack's owner).
+    Owner,
+}
+
+impl Writes {
+    /// Parses `none` or `owner`.
+    pub fn parse(text: &str) -> Result<Self, String> {
+        match text {
+            "none" => Ok(Self::None),
+            "owner" => Ok(Self::Owner),
+            other => Err(format!(
+                "--writes {other} is not allowed: expected none (read-only, the default) or owner"
+            )),
+        }
+    }
+}
+
+/// The most clients served at once (each has a Foxglove server of its own).
+pub const MAX_CLIENTS: usize = 8;
 
 /// Subscriber buffers: a few polls of a 1 kHz topic (the monitor polls every 5 ms; what
 /// overflows is the monitor's loss alone).
@@ -114,26 +159,47 @@ pub fn run(options: &MonitorOptions) -> anyhow::Result<()> {
             .build_raw()
             .context("channel /status")?
     };
-    let server_handle = Arc::new(OnceLock::new());
-    let parameters = Arc::new(FoxgloveParameters {
+    let node = instance.node("monitor-events")?;
+    let events_topic =
+        wmr_runtime::ipc::open_running_topic::<Event>(&node, &instance, Topic::Events)?;
+    let mut event_sink = EventSink::on(&events_topic, &instance, ProcessId::Monitor)?;
+    let listener = match TcpListener::bind((host.as_str(), port)) {
+        Ok(listener) => listener,
+        Err(e) => {
+            // value[0]: the OS error (98: another process holds the port).
+            let os_error = e.raw_os_error().unwrap_or(-1);
+            event_sink.emit(
+                EventKind::MonitorUnavailable,
+                0,
+                u64::from(port),
+                [f64::from(os_error), 0.0],
+            );
+            return Err(anyhow::Error::new(e).context(format!(
+                "listening on {} (event MonitorUnavailable)",
+                options.listen
+            )));
+        }
+    };
+    let local = listener.local_addr().context("the listener's address")?;
+    let (refusals, refused) = mpsc::channel::<Refusal>();
+    let context = Arc::new(ClientContext {
         instance: instance.clone(),
-        server: Arc::clone(&server_handle),
+        writes: options.writes,
+        owner_uid: owner_uid(),
+        refusals,
+        clients: AtomicUsize::new(0),
     });
-    let server = WebSocketServer::new()
-        .name(format!("wmr-rt {}", instance.name()))
-        .bind(host, port)
-        .capabilities([Capability::Parameters])
-        .parameter_handler(parameters)
-        .start_blocking()
-        .with_context(|| format!("starting the WebSocket server on {}", options.listen))?;
+    std::thread::Builder::new()
+        .name("monitor-accept".into())
+        .spawn(move || accept_loop(&listener, local, &context))
+        .context("starting the monitor's accept thread")?;
     tracing::info!(
         instance = instance.name(),
-        port = server.port(),
+        port = local.port(),
+        writes = ?options.writes,
         "serving Foxglove on ws://{}",
         options.listen
     );
-    // The parameter handler publishes statuses through it; the process's end stops it.
-    let _ = server_handle.set(server);
     let mut relay = Relay {
         encoder: None,
         channels,
@@ -147,6 +213,17 @@ pub fn run(options: &MonitorOptions) -> anyhow::Result<()> {
     let mut last_running_check = Instant::now();
     while !shutdown.requested() {
         relay.drain(&subscribers);
+        while let Ok(refusal) = refused.try_recv() {
+            event_sink.emit(
+                EventKind::MonitorRequestRefused,
+                0,
+                refusal.key_index,
+                [
+                    refusal.peer.uid.map_or(-1.0, f64::from),
+                    refusal.peer.packed_ipv4(),
+                ],
+            );
+        }
         if last_running_check.elapsed() > Duration::from_secs(1) {
             last_running_check = Instant::now();
             if instance.require_running().is_err() {
@@ -243,13 +320,133 @@ impl Relay {
     }
 }
 
-/// The controller's run-time parameters as the server's Foxglove parameters: each get and set
-/// goes through the controller's parameter service (on a thread of its own: it waits for the
-/// controller's answer).
-struct FoxgloveParameters {
-    instance: Instance,
-    server: Arc<OnceLock<WebSocketServerHandle>>,
+/// The uid the monitor runs as: the stack's owner (the instance's IPC files are owner-only).
+fn owner_uid() -> u32 {
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    unsafe { libc::geteuid() }
 }
+
+/// A refused request, handed to the main loop (which owns the events publisher).
+#[derive(Debug, Clone, Copy)]
+struct Refusal {
+    /// The key's index in `SETTABLE` (`u64::MAX`: no such key).
+    key_index: u64,
+    peer: Peer,
+}
+
+/// What every client's server shares.
+struct ClientContext {
+    instance: Instance,
+    writes: Writes,
+    owner_uid: u32,
+    refusals: mpsc::Sender<Refusal>,
+    clients: AtomicUsize,
+}
+
+/// Accepts clients until the process ends: each gets a Foxglove server of its own on loopback,
+/// spliced to its connection.
+fn accept_loop(listener: &TcpListener, local: SocketAddr, context: &Arc<ClientContext>) {
+    for stream in listener.incoming() {
+        let stream = match stream {
+            Ok(stream) => stream,
+            Err(e) => {
+                tracing::warn!("monitor: accepting a client: {e}");
+                std::thread::sleep(Duration::from_millis(50));
+                continue;
+            }
+        };
+        let Ok(addr) = stream.peer_addr() else {
+            continue;
+        };
+        if context.clients.fetch_add(1, Ordering::SeqCst) >= MAX_CLIENTS {
+            context.clients.fetch_sub(1, Ordering::SeqCst);
+            tracing::warn!("monitor: {addr} refused: already {MAX_CLIENTS} clients");
+            continue;
+        }
+        let peer = Peer::identify(addr, local);
+        let context = Arc::clone(context);
+        let served = std::thread::Builder::new()
+            .name("monitor-client".into())
+            .spawn(move || {
+                if let Err(e) = serve_client(stream, peer, &context) {
+                    tracing::warn!("monitor: client {}: {e:#}", peer.addr);
+                }
+                context.clients.fetch_sub(1, Ordering::SeqCst);
+            });
+        if let Err(e) = served {
+            tracing::warn!("monitor: no thread for client {addr}: {e}");
+        }
+    }
+}
+
+/// Serves one client: a Foxglove server of its own on an ephemeral loopback port (the channels
+/// are the process's, so it sees them all), the client's connection spliced to it both ways.
+fn serve_client(client: TcpStream, peer: Peer, context: &Arc<ClientContext>) -> anyhow::Result<()> {
+    let may_write = context.writes == Writes::Owner && peer.uid == Some(context.owner_uid);
+    tracing::info!(
+        client = %peer.addr,
+        uid = ?peer.uid,
+        may_write,
+        "monitor: a client connected"
+    );
+    let server_handle: SharedServer = Arc::new(Mutex::new(None));
+    let parameters = Arc::new(FoxgloveParameters {
+        context: Arc::clone(context),
+        peer,
+        may_write,
+        server: Arc::clone(&server_handle),
+    });
+    let server = WebSocketServer::new()
+        .name(format!("wmr-rt {}", context.instance.name()))
+        .bind("127.0.0.1", 0)
+        .capabilities([Capability::Parameters])
+        .parameter_handler(parameters)
+        .start_blocking()
+        .context("starting the client's WebSocket server")?;
+    let inner = match TcpStream::connect(("127.0.0.1", server.port())) {
+        Ok(inner) => inner,
+        Err(e) => {
+            let _ = server.stop();
+            return Err(anyhow::Error::new(e).context("connecting to the client's server"));
+        }
+    };
+    let port = server.port();
+    if let Ok(mut slot) = server_handle.lock() {
+        *slot = Some(server);
+    }
+    tracing::debug!(port, "monitor: the client's server");
+    let (client_read, inner_write) = (client.try_clone()?, inner.try_clone()?);
+    let upstream = std::thread::Builder::new()
+        .name("monitor-splice".into())
+        .spawn(move || splice(client_read, inner_write))?;
+    splice(inner, client);
+    let _ = upstream.join();
+    let server = server_handle.lock().ok().and_then(|mut slot| slot.take());
+    if let Some(server) = server {
+        let _ = server.stop();
+    }
+    Ok(())
+}
+
+/// Copies `from` into `to` until either closes, then shuts both down.
+fn splice(mut from: TcpStream, mut to: TcpStream) {
+    let _ = std::io::copy(&mut from, &mut to);
+    let _ = from.shutdown(std::net::Shutdown::Both);
+    let _ = to.shutdown(std::net::Shutdown::Both);
+}
+
+/// The controller's run-time parameters as one client's Foxglove parameters: a get goes through
+/// the controller's parameter service (on a thread of its own: it waits for the controller's
+/// answer); a set too, when this client may write, else it is refused and recorded.
+struct FoxgloveParameters {
+    context: Arc<ClientContext>,
+    peer: Peer,
+    may_write: bool,
+    server: SharedServer,
+}
+
+/// One client's server, once started (taken out to stop it).
+type SharedServer = Arc<Mutex<Option<WebSocketServerHandle>>>;
 
 /// How long a Foxglove parameter request waits for the parameter service.
 const PARAMETER_TIMEOUT: Duration = Duration::from_secs(2);
@@ -261,9 +458,30 @@ impl FoxgloveParameters {
         Ok(parse_listing(&listing))
     }
 
-    fn status(&self, status: Status) {
-        if let Some(server) = self.server.get() {
+    fn status(server: &SharedServer, status: Status) {
+        if let Ok(slot) = server.lock()
+            && let Some(server) = slot.as_ref()
+        {
             server.publish_status(status);
+        }
+    }
+
+    /// Why this client may not write, for its status line.
+    fn refusal_reason(&self) -> String {
+        match (self.context.writes, self.peer.uid) {
+            (Writes::None, _) => {
+                "the monitor is read-only (start it with --writes owner to allow the stack's owner)"
+                    .into()
+            }
+            (Writes::Owner, Some(uid)) => format!(
+                "only the stack's owner (uid {}) may change the robot; this client is uid {uid}",
+                self.context.owner_uid
+            ),
+            (Writes::Owner, None) => format!(
+                "only the stack's owner (uid {}) on loopback may change the robot; client {} \
+                 could not be identified",
+                self.context.owner_uid, self.peer.addr
+            ),
         }
     }
 }
@@ -276,14 +494,12 @@ impl ParameterHandler for FoxgloveParameters {
         _request_id: Option<String>,
         responder: GetParametersResponder,
     ) {
-        let instance = self.instance.clone();
+        let instance = self.context.instance.clone();
         let server = Arc::clone(&self.server);
         std::thread::spawn(move || match Self::current(&instance, &names) {
             Ok(parameters) => responder.respond(parameters),
             Err(e) => {
-                if let Some(server) = server.get() {
-                    server.publish_status(Status::error(format!("parameters: {e:#}")));
-                }
+                Self::status(&server, Status::error(format!("parameters: {e:#}")));
                 responder.respond(Vec::new());
             }
         });
@@ -296,24 +512,54 @@ impl ParameterHandler for FoxgloveParameters {
         _request_id: Option<String>,
         responder: SetParametersResponder,
     ) {
-        let instance = self.instance.clone();
+        let instance = self.context.instance.clone();
         let names: Vec<String> = parameters.iter().map(|p| p.name.clone()).collect();
+        let server = Arc::clone(&self.server);
+        if !self.may_write {
+            let reason = self.refusal_reason();
+            tracing::warn!(
+                client = %self.peer.addr,
+                uid = ?self.peer.uid,
+                keys = ?names,
+                "monitor: a set was refused: {reason}"
+            );
+            for name in &names {
+                let key = name.strip_prefix("controller.").unwrap_or(name);
+                let key_index = wmr_controller::parameters::SETTABLE
+                    .iter()
+                    .position(|k| *k == key)
+                    .map_or(u64::MAX, |i| i as u64);
+                let _ = self.context.refusals.send(Refusal {
+                    key_index,
+                    peer: self.peer,
+                });
+            }
+            std::thread::spawn(move || {
+                Self::status(
+                    &server,
+                    Status::error(format!("refused, nothing applied: {reason}")),
+                );
+                responder.respond(Self::current(&instance, &names).unwrap_or_default());
+            });
+            return;
+        }
         let assignments: Result<Vec<String>, String> = parameters.iter().map(assignment).collect();
-        let this = Self {
-            instance: instance.clone(),
-            server: Arc::clone(&self.server),
-        };
         std::thread::spawn(move || {
             let outcome = assignments.map_err(anyhow::Error::msg).and_then(|lines| {
                 wmr_runtime::parameters::set(&instance, &lines, PARAMETER_TIMEOUT)
             });
             match outcome {
-                Ok(applied) => this.status(Status::info(applied)),
-                Err(e) => this.status(Status::error(format!("refused, nothing applied: {e:#}"))),
+                Ok(applied) => Self::status(&server, Status::info(applied)),
+                Err(e) => Self::status(
+                    &server,
+                    Status::error(format!("refused, nothing applied: {e:#}")),
+                ),
             }
             // The values in effect now, changed or not.
             let current = Self::current(&instance, &names).unwrap_or_default();
-            if let Some(server) = this.server.get() {
+            if let Ok(slot) = server.lock()
+                && let Some(server) = slot.as_ref()
+            {
                 server.publish_parameter_values(current.clone());
             }
             responder.respond(current);

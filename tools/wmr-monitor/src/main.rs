@@ -20,6 +20,10 @@ struct Args {
     /// How long to wait for the instance to run, s.
     #[arg(long, default_value_t = 30.0)]
     wait: f64,
+    /// Who may change the robot's parameters: `none` (read-only: every set is refused and
+    /// recorded) or `owner` (clients on loopback running as this monitor's uid).
+    #[arg(long, default_value = "none", value_parser = wmr_monitor::Writes::parse)]
+    writes: wmr_monitor::Writes,
 }
 
 fn main() -> std::process::ExitCode {
@@ -31,6 +35,7 @@ fn main() -> std::process::ExitCode {
             listen: args.listen.clone(),
             rate_hz: args.rate,
             wait_s: args.wait,
+            writes: args.writes,
         })
     })
 }

@@ -28,7 +28,8 @@ fn sibling(binary: &str) -> std::path::PathBuf {
     Path::new(env!("CARGO_BIN_EXE_wmr-monitor")).with_file_name(binary)
 }
 
-fn start_monitor(instance: &str, port: u16) -> Child {
+/// A monitor of `instance` on `port`; `writes`: `none` (read-only) or `owner`.
+fn start_monitor(instance: &str, port: u16, writes: &str) -> Child {
     Command::new(env!("CARGO_BIN_EXE_wmr-monitor"))
         .args([
             "--instance",
@@ -36,7 +37,7 @@ fn start_monitor(instance: &str, port: u16) -> Child {
             "--listen",
             &format!("127.0.0.1:{port}"),
         ])
-        .args(["--rate", "50"])
+        .args(["--rate", "50", "--writes", writes])
         .stdout(Stdio::null())
         .spawn()
         .unwrap()
@@ -153,7 +154,7 @@ fn a_websocket_client_watches_and_tunes_a_running_stack_through_the_monitor() {
         .spawn()
         .unwrap();
     let port = free_port();
-    let mut monitor = start_monitor(&instance, port);
+    let mut monitor = start_monitor(&instance, port, "owner");
     let mut socket = connect(port, &mut monitor);
     let info = next_op(&mut socket, "serverInfo");
     assert!(
@@ -313,14 +314,37 @@ fn a_websocket_client_watches_and_tunes_a_running_stack_through_the_monitor() {
     drop(socket);
 
     // The monitor stopped for a second, then killed with -9: the stack does not notice; a new
-    // monitor serves again.
+    // monitor serves again, read-only by default: a set is refused, nothing applied, recorded.
     stop_for(monitor.id(), Duration::from_secs(1));
     monitor.kill().unwrap();
     monitor.wait().unwrap();
     let port = free_port();
-    let mut monitor = start_monitor(&instance, port);
+    let mut monitor = start_monitor(&instance, port, "none");
     let mut socket = connect(port, &mut monitor);
     assert!(channels(&mut socket).contains_key("/robot/pose"));
+    let client_port = match socket.get_ref() {
+        MaybeTlsStream::Plain(stream) => stream.local_addr().unwrap().port(),
+        _ => unreachable!("a plain connection"),
+    };
+    send(
+        &mut socket,
+        serde_json::json!({"op": "setParameters", "id": "ro",
+            "parameters": [{"name": "c", "value": [0.0, 0.0]}, {"name": "beta", "value": [0.0, 0.0]}]}),
+    );
+    let status = next_op(&mut socket, "status");
+    assert!(
+        status["message"]
+            .as_str()
+            .unwrap()
+            .contains("refused, nothing applied: the monitor is read-only"),
+        "{status}"
+    );
+    let values = values_for(&mut socket, "ro");
+    assert_eq!(
+        parameter(&values, "c"),
+        serde_json::json!([50.0, 50.0]),
+        "{values}"
+    );
     drop(socket);
     assert!(stack.wait().unwrap().success());
     let _ = monitor.wait();
@@ -342,6 +366,22 @@ fn a_websocket_client_watches_and_tunes_a_running_stack_through_the_monitor() {
         1,
         "{events}"
     );
+    // The read-only monitor's refusals: one per key, with the client's address and uid.
+    // SAFETY: geteuid cannot fail.
+    let me = unsafe { libc::geteuid() };
+    for key in ["c", "beta"] {
+        let refusal = events
+            .lines()
+            .find(|l| {
+                l.contains("\"MonitorRequestRefused\"") && l.contains(&format!("\"key\":\"{key}\""))
+            })
+            .unwrap_or_else(|| panic!("no refusal of {key}: {events}"));
+        assert!(
+            refusal.contains(&format!("\"uid\":{me}"))
+                && refusal.contains(&format!("\"client\":\"127.0.0.1:{client_port}\"")),
+            "{refusal}"
+        );
+    }
     // The telemetry: k_x 1 before the answered tick, 1.25 from it on.
     let telemetry = wmr_rundir::mcap_log::McapRun::read(&run_dir.join("run.mcap"))
         .unwrap()

@@ -71,6 +71,11 @@ struct RunArgs {
     /// run: not real-time, never restarted, its death costs the stack nothing.
     #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
     monitor: Option<String>,
+    /// Who may change the robot's parameters through the monitor: `none` (read-only, the
+    /// default: every set is refused and recorded) or `owner` (Foxglove clients on loopback
+    /// running as this stack's user).
+    #[arg(long, value_name = "WHO", default_value = "none", requires = "monitor")]
+    monitor_writes: String,
 }
 
 /// Arguments of `check`.
@@ -224,7 +229,7 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
     let mut monitor = run_args
         .monitor
         .as_deref()
-        .map(|listen| start_monitor(&setup, listen))
+        .map(|listen| start_monitor(&setup, listen, &run_args.monitor_writes))
         .transpose()?;
     let outcome = supervisor::supervise(&setup, &shutdown, &child);
     if let Some(monitor) = &mut monitor {
@@ -276,14 +281,21 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
 fn start_monitor(
     setup: &wmr_runtime::ProcessSetup,
     listen: &str,
+    writes: &str,
 ) -> anyhow::Result<std::process::Child> {
     let exe = std::env::current_exe().context("finding wmr-stack's own path")?;
     let monitor = exe.with_file_name("wmr-monitor");
     let child = std::process::Command::new(&monitor)
         .args(["--instance", setup.instance.name(), "--listen", listen])
+        .args(["--writes", writes])
         .spawn()
         .with_context(|| format!("starting {}", monitor.display()))?;
-    println!("wmr-stack: Foxglove monitor on ws://{listen}");
+    let who = if writes == "owner" {
+        "parameter changes from this user only"
+    } else {
+        "read-only"
+    };
+    println!("wmr-stack: Foxglove monitor on ws://{listen} ({who})");
     Ok(child)
 }
 

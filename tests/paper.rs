@@ -111,17 +111,28 @@ fn boundary_layer_law_tracks_without_chattering() {
 }
 
 /// Regression guard on MODEL.md: the rotation printed in the paper diverges once phi passes about
-/// pi/2; the standard rotation tracks the whole 100 s.
+/// pi/2 (until the safety envelope stops the robot, if it leaves the envelope first); the
+/// standard rotation tracks the whole 100 s.
 #[test]
 fn printed_rotation_diverges_standard_rotation_does_not() {
     let mut printed = Scenario::builtin("paper").unwrap();
     printed.controller.error_rotation = ErrorRotation::PaperPrinted;
     let printed = run(&printed);
-    let diverged_at = printed
+    let errors_grew_at = printed
         .rows
         .iter()
         .find(|r| !(r.e_x.abs() < 1.0 && r.e_y.abs() < 1.0 && r.u_r.is_finite()))
         .map(|r| r.t);
+    let stopped_at = printed
+        .summary
+        .envelope_stops
+        .first()
+        .map(|stop| stop.plant_time_s);
+    let diverged_at = match (errors_grew_at, stopped_at) {
+        (Some(a), Some(b)) => Some(a.min(b)),
+        (a, b) => a.or(b),
+    };
+    assert_eq!(printed.summary.tracking, "lost", "{:?}", printed.summary);
     let t = diverged_at.expect("the printed rotation must diverge");
     assert!((10.0..60.0).contains(&t), "diverged at t = {t}");
 
@@ -132,6 +143,7 @@ fn printed_rotation_diverges_standard_rotation_does_not() {
             .iter()
             .all(|r| r.e_x.abs() < 0.6 && r.e_y.abs() < 0.6 && r.u_r.abs() < 100.0)
     );
+    assert!(standard.summary.envelope_stops.is_empty());
 }
 
 #[test]

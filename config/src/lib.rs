@@ -955,16 +955,19 @@ impl Scenario {
         )
     }
 
-    /// The controller of this scenario at tick 0 (the reference uses the plant's sub-steps).
+    /// The controller of this scenario at tick 0 (the reference uses the plant's sub-steps), its
+    /// internal state bounded by what the envelope's voltage can deliver.
     pub fn build_controller(&self) -> Result<TrackingController, ParameterError> {
-        TrackingController::new(
+        let mut controller = TrackingController::new(
             &self.controller,
             self.nominal_model(),
             &self.reference,
             self.timing.period_s,
             self.plant.substeps,
             self.actuator.voltage_limit_v,
-        )
+        )?;
+        controller.set_state_bound_v(self.safety_envelope()?.max_voltage_v);
+        Ok(controller)
     }
 }
 

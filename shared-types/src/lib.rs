@@ -316,6 +316,10 @@ pub mod controller_flags {
     /// The sliding variable or the voltage left its fallback bound at this step: the next step
     /// runs `controller.fallback_law`.
     pub const FALLBACK_ENGAGED: u32 = 1 << 13;
+    /// The controller's internal state (integral, adaptive gain, transfer term) was poisoned
+    /// (non-finite, or beyond what the drive can deliver) and reset: the safe output this step,
+    /// a bumpless re-engagement the next.
+    pub const STATE_RESET: u32 = 1 << 14;
 }
 
 /// Motor voltages computed by the controller from one sensor sample.
@@ -633,6 +637,10 @@ pub enum EventKind {
     /// The monitor could not serve on its address (`count`: the port; `value[0]`: the OS error
     /// number, 98 when another process holds the port): no Foxglove view of this run.
     MonitorUnavailable = 28,
+    /// The controller found its internal state poisoned and reset it (`count`: which parts, 1
+    /// the integral, 2 the adaptive gain, 4 the transfer term; `value[0]`: 1 when it was the
+    /// state a warm restart offered, refused for a cold start).
+    ControllerStateReset = 29,
 }
 
 /// A request that reaches the stack from the network through the fleet bridge
@@ -824,6 +832,7 @@ impl EventKind {
             26 => Self::EnvelopeExceeded,
             27 => Self::MonitorRequestRefused,
             28 => Self::MonitorUnavailable,
+            29 => Self::ControllerStateReset,
             _ => return None,
         })
     }

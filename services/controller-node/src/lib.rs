@@ -264,6 +264,15 @@ impl Loop {
             self.parameters
                 .changed_by_controller(self.controller.parameters());
         }
+        if out.state_reset != 0 {
+            // value[0] = 0: found while running (1: a warm restart's state, at start-up).
+            self.event_with(
+                EventKind::ControllerStateReset,
+                sample.tick,
+                u64::from(out.state_reset),
+                [0.0, 0.0],
+            );
+        }
         out
     }
 
@@ -532,6 +541,11 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let sensor_watchdog = SensorWatchdog::new(&setup.scenario.controller.sensor_watchdog)
         .context("controller.sensor_watchdog")?;
     let resume = wmr_runtime::restart::read_resume::<ControllerState>(args.resume_from.as_deref());
+    // A warm-restart state whose integral, gain or transfer term is poisoned is refused: cold
+    // start, and an event once the events publisher exists.
+    let poisoned_resume = resume
+        .as_ref()
+        .map_or(0, |state| controller.restored_state_fault(state));
     let warm = match resume {
         Some(state) if controller.restore(&state) => {
             tracing::info!(
@@ -584,6 +598,18 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         0,
         [if warm { 1.0 } else { 0.0 }, 0.0],
     );
+    if poisoned_resume != 0 {
+        tracing::warn!(
+            parts = poisoned_resume,
+            "the warm-restart state is poisoned (beyond what the drive can deliver): cold start"
+        );
+        lp.event_with(
+            EventKind::ControllerStateReset,
+            0,
+            u64::from(poisoned_resume),
+            [1.0, 0.0],
+        );
+    }
     let startup = Duration::from_secs_f64(setup.scenario.runtime.startup_timeout_s);
     let allocations_before = wmr_runtime::alloc_count::allocations();
     match setup.mode {

@@ -344,6 +344,9 @@ pub struct ControlOutput {
     pub gamma: [f64; 2],
     /// The fallback law engaged at this step (`FALLBACK_ENGAGED` in `flags`): why.
     pub fallback: Option<FallbackTrigger>,
+    /// The internal state was poisoned and reset at this step (`STATE_RESET` in `flags`): which
+    /// parts ([`state_fault`] bits; 0: none).
+    pub state_reset: u32,
 }
 
 /// Which bound engaged the fallback law.
@@ -480,9 +483,73 @@ pub struct TrackingController {
     last_voltage_v: Vector2<f64>,
     /// The law changed since the last step: the next step starts the transfer.
     switch_pending: bool,
+    /// The largest acceleration the drive can ask for, per channel `[m/s^2, rad/s^2]`
+    /// (`|Ba|` row sums times the envelope's voltage; infinite when no bound is set): the
+    /// internal state is poisoned beyond [`STATE_BOUND_FACTOR`] times it.
+    state_bound: Vector2<f64>,
+    /// The envelope's voltage, V (infinite: none), for the transfer term's bound.
+    state_bound_v: f64,
+}
+
+/// How far beyond what the drive can deliver the controller's internal state may reach before it
+/// is poisoned (a wound-up or overflowed value no law means): ten times.
+pub const STATE_BOUND_FACTOR: f64 = 10.0;
+
+/// Which part of the controller's internal state was poisoned ([`ControlOutput::state_reset`]).
+pub mod state_fault {
+    /// The integral of the velocity error (non-finite, or `c_i |I_i|` times the faster of
+    /// `beta_i` and `c_i` beyond the bound).
+    pub const INTEGRAL: u32 = 1 << 0;
+    /// The adaptive gain `gamma_hat` (non-finite, negative, or beyond the bound).
+    pub const GAMMA: u32 = 1 << 1;
+    /// The law-switch transfer term (non-finite, or beyond the bound in volts).
+    pub const TRANSFER: u32 = 1 << 2;
 }
 
 impl TrackingController {
+    /// Bounds the internal state by what a drive limited to `max_voltage_v` (the safety
+    /// envelope's voltage) can deliver ([`STATE_BOUND_FACTOR`]); checked before every step.
+    pub fn set_state_bound_v(&mut self, max_voltage_v: f64) {
+        let ba = self.model.ba.abs();
+        self.state_bound = Vector2::new(ba[(0, 0)] + ba[(0, 1)], ba[(1, 0)] + ba[(1, 1)])
+            * (STATE_BOUND_FACTOR * max_voltage_v);
+        self.state_bound_v = STATE_BOUND_FACTOR * max_voltage_v;
+    }
+
+    /// Which parts of an internal state are poisoned ([`state_fault`] bits; 0: sound).
+    fn poisoned(
+        &self,
+        integral: &Vector2<f64>,
+        gamma: &Vector2<f64>,
+        transfer: &Vector2<f64>,
+    ) -> u32 {
+        let mut bits = 0;
+        for i in 0..2 {
+            let reach = self.config.c[i].max(self.config.beta[i]);
+            let integral_share = self.config.c[i] * integral[i].abs() * reach;
+            if !integral[i].is_finite() || integral_share > self.state_bound[i] {
+                bits |= state_fault::INTEGRAL;
+            }
+            if !(gamma[i].is_finite() && gamma[i] >= 0.0 && gamma[i] <= self.state_bound[i]) {
+                bits |= state_fault::GAMMA;
+            }
+            if !(transfer[i].is_finite() && transfer[i].abs() <= self.state_bound_v) {
+                bits |= state_fault::TRANSFER;
+            }
+        }
+        bits
+    }
+
+    /// Which parts of a warm-restart state are poisoned ([`state_fault`] bits; 0: sound), by
+    /// the bounds of this controller.
+    pub fn restored_state_fault(&self, state: &ControllerState) -> u32 {
+        self.poisoned(
+            &Vector2::from(state.integral_ev),
+            &Vector2::from(state.gamma_hat),
+            &Vector2::from(state.transfer_v),
+        )
+    }
+
     /// Reads the reference's poses from `table` (integrated once for many runs: a sweep) where
     /// it was made for this controller's reference; returns whether it was. The outputs are
     /// bit-identical either way.
@@ -527,6 +594,8 @@ impl TrackingController {
             previous_eta_c: None,
             reference_lag_ticks: 0,
             reengage_pending: false,
+            state_bound: Vector2::repeat(f64::INFINITY),
+            state_bound_v: f64::INFINITY,
             generation: 0,
             transfer_v: Vector2::zeros(),
             transfer_decay: transfer_decay(config.switch_blend_s, period_s),
@@ -743,7 +812,10 @@ impl TrackingController {
             .chain(&state.transfer_v)
             .chain(&state.last_voltage_v)
             .all(|x| x.is_finite());
-        if state.flags & controller_state_flags::VALID == 0 || !finite {
+        if state.flags & controller_state_flags::VALID == 0
+            || !finite
+            || self.restored_state_fault(state) != 0
+        {
             return false;
         }
         // The parameters set while running (all zeros: a state of an older layout, which had
@@ -849,6 +921,19 @@ impl TrackingController {
     pub fn step(&mut self, tick: u64, pose: [f64; 3], velocity: [f64; 2]) -> ControlOutput {
         if !self.tick_is_valid(tick) {
             return self.safe_output(controller_flags::INVALID_TICK);
+        }
+        // The internal state, checked every step: a poisoned one (non-finite, or beyond what the
+        // drive can deliver) is reset, this step is the safe output, and the next re-engages
+        // bumplessly from the reset state.
+        let poisoned = self.poisoned(&self.integral, &self.gamma_hat, &self.transfer_v);
+        if poisoned != 0 {
+            self.integral = Vector2::zeros();
+            self.gamma_hat = Vector2::zeros();
+            self.reengage_pending = true;
+            self.reference.advance_to(tick - self.reference_lag_ticks);
+            let mut out = self.reject_input(tick, controller_flags::STATE_RESET);
+            out.state_reset = poisoned;
+            return out;
         }
         // The reference depends on time alone: it follows the tick even when the input is bad.
         self.reference.advance_to(tick - self.reference_lag_ticks);
@@ -979,6 +1064,7 @@ impl TrackingController {
             sliding: sliding.into(),
             gamma: gamma.into(),
             fallback,
+            state_reset: 0,
         }
     }
 
@@ -1230,6 +1316,51 @@ mod tests {
         .unwrap();
         reference.advance_to(tick);
         reference.pose()
+    }
+
+    #[test]
+    fn a_poisoned_state_is_reset_with_a_safe_output_and_a_warm_restart_refuses_it() {
+        let mut ctrl = controller(ControllerConfig::default(), None);
+        ctrl.set_state_bound_v(100.0);
+        let pose = [0.3, 0.4, 0.0];
+        for k in 0..50 {
+            let out = ctrl.step(k, pose, [0.05, 0.0]);
+            assert_eq!(out.state_reset, 0, "a sound state at tick {k}");
+        }
+        // A gain wound up to 9e294 (k_x = 1e300 once did it): reset, safe output, then the law
+        // again from the reset state.
+        let mut poisoned = ctrl.snapshot();
+        poisoned.gamma_hat = [9e294, 0.0];
+        assert_eq!(ctrl.restored_state_fault(&poisoned), state_fault::GAMMA);
+        let mut fresh = controller(ControllerConfig::default(), None);
+        fresh.set_state_bound_v(100.0);
+        assert!(!fresh.restore(&poisoned), "a warm restart refuses it");
+        let sound = ctrl.snapshot();
+        assert!(fresh.restore(&sound));
+        ctrl.gamma_hat = Vector2::new(9e294, 0.0);
+        ctrl.integral = Vector2::new(f64::NAN, 0.0);
+        let out = ctrl.step(50, pose, [0.05, 0.0]);
+        assert_eq!(out.state_reset, state_fault::GAMMA | state_fault::INTEGRAL);
+        assert_ne!(out.flags & controller_flags::STATE_RESET, 0);
+        assert_ne!(out.flags & controller_flags::SAFE_OUTPUT, 0);
+        assert_eq!(out.voltage_v, [0.0; 2]);
+        let next = ctrl.step(51, pose, [0.05, 0.0]);
+        assert_eq!(next.state_reset, 0);
+        assert_eq!(next.flags & controller_flags::SAFE_OUTPUT, 0);
+        assert_ne!(
+            next.flags & controller_flags::REENGAGED,
+            0,
+            "bumpless from the reset"
+        );
+        assert!(
+            next.voltage_v
+                .iter()
+                .all(|u| u.is_finite() && u.abs() < 100.0)
+        );
+        // Without a bound (a controller built outside a scenario) only non-finite values are.
+        let mut unbounded = controller(ControllerConfig::default(), None);
+        unbounded.gamma_hat = Vector2::new(1e200, 0.0);
+        assert_eq!(unbounded.step(0, pose, [0.0; 2]).state_reset, 0);
     }
 
     #[test]

@@ -183,10 +183,11 @@ impl PlantLoop {
         watchdog: &WatchdogConfig,
         tick: u64,
     ) -> Option<ActuatorCommand> {
+        let bound_v = watchdog.plausible_command_v(self.envelope.envelope().max_voltage_v);
         let intake = self
             .ports
             .command
-            .take(|command| watchdog.command_is_plausible(command.voltage_v));
+            .take(|command| WatchdogConfig::command_is_plausible(command.voltage_v, bound_v));
         if intake.refused.is_some() {
             self.refused_since_previous = true;
         }

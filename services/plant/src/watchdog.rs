@@ -9,6 +9,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::ParameterError;
 
+/// How far beyond the envelope's voltage limit a command is taken for a corrupted sample rather
+/// than a controller asking too much (the default `max_abs_command_v`): no law means ten times
+/// what the drive may ever apply.
+pub const PLAUSIBLE_TO_ENVELOPE: f64 = 10.0;
+
 /// What the driver applies in safe stop.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -36,9 +41,10 @@ pub struct WatchdogConfig {
     /// Gain of the `brake` law, V per rad/s of wheel speed (>= 0). Default 0.5.
     pub brake_gain_v_per_rad_s: f64,
     /// Largest plausible commanded voltage `|u_r|`, `|u_l|`, V (> 0). A command beyond it (or
-    /// NaN, infinite) is refused like one with a bad header: not applied, flagged, reported.
-    /// Default: none (only a non-finite voltage is implausible; a finite one beyond the
-    /// `[envelope]`'s `max_voltage_v` is an envelope stop, not a refusal).
+    /// NaN, infinite) is a corrupted sample, refused like one with a bad header: not applied,
+    /// flagged, reported. Default: [`PLAUSIBLE_TO_ENVELOPE`] x the `[envelope]`'s
+    /// `max_voltage_v`; a finite command between the envelope's limit and this one is an
+    /// envelope stop, not a refusal.
     pub max_abs_command_v: Option<f64>,
     /// Largest `|u_r|`, `|u_l|` of a command the plant re-arms onto, V (> 0): in safe stop, only
     /// fresh commands within it count towards `rearm_after_commands`, and an explicit re-arm
@@ -90,11 +96,19 @@ impl WatchdogConfig {
             .all(|u| u.is_finite() && u.abs() <= self.rearm_max_command_v)
     }
 
-    /// Whether a commanded voltage pair may be applied: finite and within `max_abs_command_v`
-    /// (when set).
-    pub fn command_is_plausible(&self, voltage_v: [f64; 2]) -> bool {
-        let limit = self.max_abs_command_v.unwrap_or(f64::INFINITY);
-        voltage_v.iter().all(|u| u.is_finite() && u.abs() <= limit)
+    /// The plausibility bound for a drive whose envelope allows `envelope_max_voltage_v`:
+    /// `max_abs_command_v`, or [`PLAUSIBLE_TO_ENVELOPE`] times the envelope's limit.
+    pub fn plausible_command_v(&self, envelope_max_voltage_v: f64) -> f64 {
+        self.max_abs_command_v
+            .unwrap_or(PLAUSIBLE_TO_ENVELOPE * envelope_max_voltage_v)
+    }
+
+    /// Whether a commanded voltage pair is plausible (not a corrupted sample): finite and
+    /// within `bound_v` ([`Self::plausible_command_v`]).
+    pub fn command_is_plausible(voltage_v: [f64; 2], bound_v: f64) -> bool {
+        voltage_v
+            .iter()
+            .all(|u| u.is_finite() && u.abs() <= bound_v)
     }
 }
 
@@ -368,18 +382,23 @@ mod tests {
     #[test]
     fn implausible_commands_are_told_from_plausible_ones() {
         let config = WatchdogConfig::default();
-        assert!(config.command_is_plausible([51.7, -1000.0]));
-        assert!(
-            config.command_is_plausible([1000.5, 0.0]),
-            "no bound by default"
-        );
-        assert!(!config.command_is_plausible([f64::NAN, 0.0]));
-        assert!(!config.command_is_plausible([0.0, f64::NEG_INFINITY]));
+        let bound = config.plausible_command_v(100.0);
+        assert_eq!(bound, 1000.0, "ten times the envelope by default");
+        assert!(WatchdogConfig::command_is_plausible([51.7, -1000.0], bound));
+        assert!(!WatchdogConfig::command_is_plausible([1000.5, 0.0], bound));
+        assert!(!WatchdogConfig::command_is_plausible(
+            [f64::NAN, 0.0],
+            bound
+        ));
+        assert!(!WatchdogConfig::command_is_plausible(
+            [0.0, f64::NEG_INFINITY],
+            bound
+        ));
         let bounded = WatchdogConfig {
-            max_abs_command_v: Some(1000.0),
+            max_abs_command_v: Some(60.0),
             ..config
         };
-        assert!(!bounded.command_is_plausible([1000.5, 0.0]));
+        assert_eq!(bounded.plausible_command_v(100.0), 60.0);
         let bad = WatchdogConfig {
             max_abs_command_v: Some(0.0),
             ..config

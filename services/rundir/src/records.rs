@@ -296,7 +296,9 @@ pub enum EventDetail {
         /// The `[envelope]` key of the limit left (`max_voltage_v`, `max_wheel_speed_rad_s`,
         /// `max_speed_m_s`).
         limit: String,
-        /// The value seen (V, rad/s or m/s).
+        /// The value seen (V, rad/s or m/s; null when it was not finite).
+        #[serde(with = "nan_as_null::scalar")]
+        #[schemars(with = "Option<f64>")]
         value: f64,
         /// The limit's value.
         bound: f64,
@@ -309,6 +311,13 @@ pub enum EventDetail {
         uid: Option<u32>,
         /// The client's address and port (`127.0.0.1:40522`; null for another address family).
         client: Option<String>,
+    },
+    /// The controller found its internal state poisoned and reset it (cold for that part).
+    ControllerStateReset {
+        /// The parts reset: `integral`, `gamma_hat`, `transfer_v`.
+        parts: Vec<String>,
+        /// Whether it was the state a warm restart offered (refused: a cold start).
+        at_restart: bool,
     },
     /// The monitor could not serve on its address: no Foxglove view of this run.
     MonitorUnavailable {
@@ -403,6 +412,7 @@ impl EventDetail {
             Self::EnvelopeExceeded { .. } => "EnvelopeExceeded",
             Self::MonitorRequestRefused { .. } => "MonitorRequestRefused",
             Self::MonitorUnavailable { .. } => "MonitorUnavailable",
+            Self::ControllerStateReset { .. } => "ControllerStateReset",
             Self::Unknown { .. } => "Unknown",
         }
     }
@@ -568,6 +578,18 @@ impl EventDetail {
                     format!("{ip}:{}", packed & 0xffff)
                 }),
             },
+            EventKind::ControllerStateReset => Self::ControllerStateReset {
+                parts: [
+                    (wmr_controller::state_fault::INTEGRAL, "integral"),
+                    (wmr_controller::state_fault::GAMMA, "gamma_hat"),
+                    (wmr_controller::state_fault::TRANSFER, "transfer_v"),
+                ]
+                .into_iter()
+                .filter(|(bit, _)| count & u64::from(*bit) != 0)
+                .map(|(_, name)| name.to_owned())
+                .collect(),
+                at_restart: value[0] == 1.0,
+            },
             EventKind::MonitorUnavailable => Self::MonitorUnavailable {
                 port: count,
                 os_error: value[0] as i64,
@@ -650,7 +672,8 @@ pub struct LogWriteFailure {
 pub struct EnvelopeStop {
     /// The `[envelope]` key of the limit left.
     pub limit: String,
-    /// The value seen (V, rad/s or m/s).
+    /// The value seen (V, rad/s or m/s; null when it was not finite).
+    #[serde(with = "nan_as_null::scalar")]
     pub value: f64,
     /// The limit's value.
     pub bound: f64,

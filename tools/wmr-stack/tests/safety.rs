@@ -424,17 +424,52 @@ fn inputs_that_cannot_work_are_refused_and_a_failed_run_never_looks_perfect() {
     );
 }
 
-/// Case 13: a duration beyond the documented maximum is refused in one line, before anything
-/// runs (no clamping, no overflowing buffer).
+/// Case 13: a duration beyond the documented maximum, or shorter than one period, is refused
+/// in one line, before anything runs (no clamping, no overflowing buffer); so is a real-time
+/// period the machine cannot serve (issue 27: 1e-5 s once ran with 176166 missed ticks).
 #[test]
 fn durations_beyond_the_maximum_are_refused_in_one_line() {
     let _one = one_stack();
     let name = instance("duration");
     let (_keep, out) = temp_dir();
+    let fast = paper_with(&out.with_file_name("fast.toml"), "")
+        .to_str()
+        .unwrap()
+        .to_owned();
+    let text = std::fs::read_to_string(&fast).unwrap().replacen(
+        "period_s = 0.001",
+        "period_s = 0.00001",
+        1,
+    );
+    std::fs::write(&fast, text).unwrap();
+    let out_arg = out.to_str().unwrap();
+    for command in [
+        &["check"][..],
+        &[
+            "run",
+            "--instance",
+            &name,
+            "--duration",
+            "1",
+            "--out",
+            out_arg,
+        ][..],
+    ] {
+        let output = stack(command).args(["--config", &fast]).output().unwrap();
+        let stderr = stderr_of(&output);
+        assert!(!output.status.success(), "{command:?}");
+        assert!(
+            stderr.contains("timing.period_s = 1e-5") && stderr.contains("at least 0.0005 s"),
+            "{stderr}"
+        );
+        assert!(!out.exists(), "nothing written");
+    }
     for (mode, duration, expected) in [
         ("realtime", "1e300", "at most 1e6"),
         ("realtime", "1e9", "at most 1e6"),
         ("lockstep", "2000", "at most 1048.512 s"),
+        ("realtime", "1e-300", "at least one period"),
+        ("lockstep", "0.0004", "at least one period"),
     ] {
         let output = run_to_end(&name, &out, &["--mode", mode, "--duration", duration]);
         assert!(!output.status.success(), "{mode} {duration}");
@@ -761,4 +796,126 @@ fn a_restarted_child_runs_the_scenario_the_stack_started_with() {
     );
     let toml = std::fs::read_to_string(out.join("scenario.toml")).unwrap();
     assert!(toml.contains("name = \"paper\""), "{toml}");
+}
+
+/// Issue 27: gains that make the paper's loop diverge (`c = 0`, `beta = 0`: it reached
+/// 1.79 m/s and 354 V, and was called `tracked`) are stopped by the safety envelope the plant
+/// enforces: a latched safe stop with an event naming the limit and the value, no automatic
+/// re-arm, the robot bounded near the envelope's speed, the run judged lost and exiting non-zero.
+#[test]
+fn leaving_the_safety_envelope_is_a_latched_stop_and_a_failed_run() {
+    let _one = one_stack();
+    let name = instance("envelope");
+    let (_keep, out) = temp_dir();
+    let paper = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/paper.toml"),
+    )
+    .unwrap();
+    let config = out.with_file_name("diverging.toml");
+    std::fs::write(
+        &config,
+        paper
+            .replacen("c = [50.0, 50.0]", "c = [0.0, 0.0]", 1)
+            .replacen("beta = [30.0, 30.0]", "beta = [0.0, 0.0]", 1),
+    )
+    .unwrap();
+    let output = run_to_end(
+        &name,
+        &out,
+        &["--config", config.to_str().unwrap(), "--duration", "4"],
+    );
+    assert!(!output.status.success(), "{}", stderr_of(&output));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["tracking"], "lost", "{summary}");
+    let stop = &summary["envelope_stops"][0];
+    assert_eq!(stop["limit"], "max_wheel_speed_rad_s", "{summary}");
+    let bound = stop["bound"].as_f64().unwrap();
+    assert!((bound - 20.6).abs() < 1e-9, "{summary}");
+    assert!(stop["value"].as_f64().unwrap().abs() > bound, "{summary}");
+    let events = events(&out);
+    let exceeded: Vec<_> = events
+        .iter()
+        .filter(|e| e["kind"] == "EnvelopeExceeded")
+        .collect();
+    assert_eq!(exceeded.len(), 1, "{exceeded:?}");
+    assert_eq!(exceeded[0]["source"], "plant");
+    assert!(
+        events
+            .iter()
+            .any(|e| e["kind"] == "SafeStopEntered" && e["source"] == "plant"),
+        "{events:?}"
+    );
+    assert!(
+        !events.iter().any(|e| e["kind"] == "SafeStopCleared"),
+        "a latched stop never re-arms by itself: {events:?}"
+    );
+    // The robot never went far beyond the envelope's 0.618 m/s (it went to 1.79 m/s).
+    let mut rows = csv::Reader::from_path(out.join("trajectory.csv")).unwrap();
+    let v = rows
+        .headers()
+        .unwrap()
+        .iter()
+        .position(|h| h == "v")
+        .unwrap();
+    let peak = rows
+        .records()
+        .map(|r| r.unwrap()[v].parse::<f64>().unwrap().abs())
+        .fold(0.0, f64::max);
+    assert!(peak < 0.8, "peak speed {peak} m/s");
+}
+
+/// Issue 27: a run-time change that would make the loop unstable or take away its fallback is
+/// refused, naming the key, the value and the range; the run goes on tracking.
+#[test]
+fn run_time_changes_outside_their_ranges_are_refused() {
+    let _one = one_stack();
+    let name = instance("ranges");
+    let (_keep, out) = temp_dir();
+    let config = paper_with(&out.with_file_name("fallback.toml"), "");
+    let text = std::fs::read_to_string(&config)
+        .unwrap()
+        .replacen(
+            "etadot_c = \"analytic\"",
+            "etadot_c = \"analytic\"\nfallback_law = \"asmc-robust\"\nfallback_max_abs_voltage_v = 80.0",
+            1,
+        );
+    std::fs::write(&config, text).unwrap();
+    let mut running = start(
+        &name,
+        &out,
+        &["--config", config.to_str().unwrap(), "--duration", "6"],
+    );
+    wait_for_event(&out, &mut running, "plant", "ProcessStarted");
+    for (assignment, says) in [
+        (
+            "c=[0, 0]",
+            "controller.c[0] = 0 is not allowed while running: expected 5 to 100",
+        ),
+        (
+            "beta=[0,0]",
+            "controller.beta[0] = 0 is not allowed while running",
+        ),
+        (
+            "controller.k_x=1e300",
+            "controller.k_x = 1e300 is not allowed while running",
+        ),
+        (
+            "fallback_law=none",
+            "controller.fallback_law = none is not allowed while running",
+        ),
+    ] {
+        let output = stack(&["set", "--instance", &name, assignment])
+            .output()
+            .unwrap();
+        assert!(!output.status.success(), "{assignment}");
+        let stderr = stderr_of(&output);
+        assert!(stderr.contains(says), "{assignment}: {stderr}");
+    }
+    let status = wait_for_exit(&mut running, "the run ends");
+    assert!(status.success());
+    assert!(
+        !events(&out).iter().any(|e| e["kind"] == "ParameterChanged"),
+        "nothing applied"
+    );
 }

@@ -173,6 +173,53 @@ fn assert_replays_bit_for_bit(dir: &Path) -> Vec<[f64; 2]> {
     voltages
 }
 
+/// Issue 27: the safety envelope is applied alike in the plant process and in `wmr-sim`, so a
+/// lockstep run that leaves it (gains that diverge: `c = 0`, `beta = 0`) is still byte-identical
+/// to the simulator, through the stop and the controller's hold after it.
+#[test]
+fn lockstep_run_through_an_envelope_stop_is_bit_identical_to_wmr_sim() {
+    let _one = one_stack();
+    let dir = tempfile::tempdir().unwrap();
+    let name = instance("lock-envelope");
+    let mut diverging = Scenario::builtin("paper").unwrap();
+    diverging.controller.c = [0.0, 0.0];
+    diverging.controller.beta = [0.0, 0.0];
+    let config = dir.path().join("diverging.toml");
+    std::fs::write(&config, diverging.to_toml_string().unwrap()).unwrap();
+    let out = dir.path().join("run");
+    let output = wmr_stack(&["--mode", "lockstep", "--duration", "3", "--instance", &name])
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        !output.status.success(),
+        "a run stopped by the envelope fails"
+    );
+    let s = summary(&out);
+    assert_eq!(s["tracking"], "lost", "{s}");
+    assert_eq!(
+        s["envelope_stops"][0]["limit"], "max_wheel_speed_rad_s",
+        "{s}"
+    );
+    let sim = wmr_sim::simulate(&Scenario::from_file(&config).unwrap(), 3.0).unwrap();
+    assert_eq!(sim.summary.envelope_stops.len(), 1, "{:?}", sim.summary);
+    assert_eq!(
+        s["envelope_stops"][0]["plant_time_s"].as_f64().unwrap(),
+        sim.summary.envelope_stops[0].plant_time_s
+    );
+    let sim_dir = tempfile::tempdir().unwrap();
+    wmr_sim::write_run(&sim, sim_dir.path()).unwrap();
+    let stack_csv = std::fs::read(out.join("trajectory.csv")).unwrap();
+    let sim_csv = std::fs::read(sim_dir.path().join("trajectory.csv")).unwrap();
+    assert!(
+        stack_csv == sim_csv,
+        "the lockstep stack and wmr-sim differ"
+    );
+}
+
 #[test]
 fn lockstep_run_is_bit_identical_to_wmr_sim_on_nodist() {
     assert_lockstep_equals_sim("nodist", "lock-nodist");

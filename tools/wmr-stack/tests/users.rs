@@ -527,3 +527,138 @@ fn tools_on_a_missing_instance_say_so_and_leave_nothing_behind() {
         .collect();
     assert!(left.is_empty(), "{left:?}");
 }
+
+/// A Foxglove client in plain Python (no package needed): connects with the Foxglove
+/// subprotocol, sends one `setParameters` and prints the first `status` message it gets.
+const SET_CLIENT_PY: &str = r#"
+import base64, json, os, socket, struct, sys
+port, params = int(sys.argv[1]), json.loads(sys.argv[2])
+s = socket.create_connection(("127.0.0.1", port), timeout=10)
+key = base64.b64encode(os.urandom(16)).decode()
+s.sendall(("GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+           "Sec-WebSocket-Key: %s\r\nSec-WebSocket-Version: 13\r\n"
+           "Sec-WebSocket-Protocol: foxglove.sdk.v1\r\n\r\n" % key).encode())
+buf = b""
+while b"\r\n\r\n" not in buf:
+    buf += s.recv(4096)
+buf = buf.split(b"\r\n\r\n", 1)[1]
+def send_text(text):
+    data, mask = text.encode(), os.urandom(4)
+    head = bytes([0x81]) + (bytes([0x80 | len(data)]) if len(data) < 126 else bytes([0x80 | 126]) + struct.pack(">H", len(data)))
+    s.sendall(head + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(data)))
+def read_exact(n):
+    global buf
+    while len(buf) < n:
+        chunk = s.recv(65536)
+        if not chunk:
+            raise SystemExit("closed")
+        buf += chunk
+    out, buf = buf[:n], buf[n:]
+    return out
+send_text(json.dumps({"op": "setParameters", "id": "outsider", "parameters": params}))
+while True:
+    b0, b1 = read_exact(2)
+    n = b1 & 0x7f
+    if n == 126:
+        n = struct.unpack(">H", read_exact(2))[0]
+    elif n == 127:
+        n = struct.unpack(">Q", read_exact(8))[0]
+    payload = read_exact(n)
+    if b0 & 0x0f == 1:
+        message = json.loads(payload)
+        if message.get("op") == "status":
+            print(message["message"])
+            break
+"#;
+
+/// The hostile trial of issue 27: another local user drives the robot through the monitor of a
+/// stack that allows its owner to tune it. Every set is refused (the client is not the owner),
+/// recorded with its uid and address, nothing changes, the robot keeps its normal speed.
+#[test]
+#[ignore = "needs root; run as root with `cargo test -- --ignored` (.ci/run does)"]
+fn another_user_cannot_change_the_robot_through_the_monitor() {
+    if let Some(why) = cannot_run() {
+        panic!("cannot run here: {why}");
+    }
+    let outsider_uid: u32 = String::from_utf8(
+        Command::new("id")
+            .args(["-u", OUTSIDER])
+            .output()
+            .unwrap()
+            .stdout,
+    )
+    .unwrap()
+    .trim()
+    .parse()
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::set_permissions(dir.path(), std::fs::Permissions::from_mode(0o755)).unwrap();
+    let client = dir.path().join("set_client.py");
+    std::fs::write(&client, SET_CLIENT_PY).unwrap();
+    std::fs::set_permissions(&client, std::fs::Permissions::from_mode(0o644)).unwrap();
+    let out = dir.path().join("run");
+    let instance = format!("u{}-monitor", std::process::id());
+    let port = wmr_runtime::testing::free_port();
+    let listen = format!("127.0.0.1:{port}");
+    let mut stack = Command::new(env!("CARGO_BIN_EXE_wmr-stack"))
+        .args(["run", "--instance", &instance, "--duration", "6", "--out"])
+        .arg(&out)
+        .args(["--monitor", &listen, "--monitor-writes", "owner"])
+        .env("WMR_LOG", "warn")
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    // The monitor serves once it accepts a connection.
+    let start = Instant::now();
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(stack.try_wait().unwrap().is_none(), "the stack exited");
+        assert!(start.elapsed() < Duration::from_secs(20), "no monitor");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let attack = r#"[{"name": "c", "value": [0.0, 0.0]}, {"name": "beta", "value": [0.0, 0.0]}]"#;
+    // The system's Python (the outsider cannot enter root's home, where a pyenv would be).
+    let python = Path::new("/usr/bin/python3");
+    assert!(python.exists(), "cannot run here: no /usr/bin/python3");
+    let output = as_outsider(
+        python,
+        &[client.to_str().unwrap(), &port.to_string(), attack],
+        &[],
+    );
+    let said = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        said.contains("refused, nothing applied")
+            && said.contains(&format!("this client is uid {outsider_uid}")),
+        "{said}{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let status = stack.wait().unwrap();
+    assert!(status.success(), "the run tracked to its end");
+    let events = std::fs::read_to_string(out.join("events.jsonl")).unwrap();
+    assert!(!events.contains("\"ParameterChanged\""), "{events}");
+    for key in ["c", "beta"] {
+        let refusal = events
+            .lines()
+            .find(|l| {
+                l.contains("\"MonitorRequestRefused\"") && l.contains(&format!("\"key\":\"{key}\""))
+            })
+            .unwrap_or_else(|| panic!("no refusal of {key}: {events}"));
+        assert!(
+            refusal.contains(&format!("\"uid\":{outsider_uid}"))
+                && refusal.contains("\"client\":\"127.0.0.1:"),
+            "{refusal}"
+        );
+    }
+    // The robot kept the paper's speed (about 0.31 m/s; it was driven to 6 m/s).
+    let mut rows = csv::Reader::from_path(out.join("trajectory.csv")).unwrap();
+    let v = rows
+        .headers()
+        .unwrap()
+        .iter()
+        .position(|h| h == "v")
+        .unwrap();
+    let peak = rows
+        .records()
+        .map(|r| r.unwrap()[v].parse::<f64>().unwrap().abs())
+        .fold(0.0, f64::max);
+    assert!(peak < 0.35, "peak speed {peak} m/s");
+}

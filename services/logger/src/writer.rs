@@ -394,7 +394,9 @@ fn open(dir: &Path, name: &str, resume_length: Option<u64>) -> anyhow::Result<Bu
                 .with_context(|| format!("truncating {} to its checkpoint", path.display()))?;
             file
         }
-        None => File::create(&path).with_context(|| format!("creating {}", path.display()))?,
+        // Never through a link planted in the run directory, never onto a file left there.
+        None => wmr_rundir::private_dir::create_new(&path)
+            .with_context(|| format!("creating {}", path.display()))?,
     };
     Ok(BufWriter::new(file))
 }
@@ -466,7 +468,7 @@ impl Writer {
         // Room for summary.json should the disk fill up during the run.
         let reserve = dir.join(SUMMARY_RESERVE);
         if !reserve.exists() {
-            std::fs::write(&reserve, vec![b' '; SUMMARY_RESERVE_BYTES])
+            wmr_rundir::private_dir::replace_file(&reserve, &vec![b' '; SUMMARY_RESERVE_BYTES])
                 .with_context(|| format!("creating {}", reserve.display()))?;
         }
         let recording = if ledger.resumes == 0 {
@@ -901,9 +903,8 @@ impl Writer {
             histograms: length(HISTOGRAMS)?,
         };
         let text = serde_json::to_string(&self.ledger).context("encoding the ledger")?;
-        let tmp = self.dir.join(format!("{LEDGER}.tmp"));
-        std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-        std::fs::rename(&tmp, self.dir.join(LEDGER)).with_context(|| format!("replacing {LEDGER}"))
+        wmr_rundir::private_dir::replace_file(&self.dir.join(LEDGER), text.as_bytes())
+            .with_context(|| format!("replacing {LEDGER}"))
     }
 
     fn write_summary(&self, announced: [Option<u64>; 2], dropped: u64) -> anyhow::Result<()> {
@@ -1054,10 +1055,11 @@ impl Writer {
         let path = self.dir.join(SUMMARY_FILE);
         let text = serde_json::to_string_pretty(&summary).context("encoding summary.json")? + "\n";
         let reserve = self.dir.join(SUMMARY_RESERVE);
-        let written = std::fs::write(&path, &text).or_else(|first| {
+        let replace = || wmr_rundir::private_dir::replace_file(&path, text.as_bytes());
+        let written = replace().or_else(|first| {
             // A full disk: the space kept aside makes room for the summary.
             if std::fs::remove_file(&reserve).is_ok() {
-                std::fs::write(&path, &text)
+                replace()
             } else {
                 Err(first)
             }

@@ -12,6 +12,7 @@ pub mod load;
 pub mod logging;
 pub mod machine;
 pub mod mcap_log;
+pub mod private_dir;
 pub mod records;
 
 pub use logging::init_logging;

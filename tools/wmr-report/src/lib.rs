@@ -961,7 +961,9 @@ pub fn render_data(data: RunData, out: Option<&Path>) -> Result<Rendered, Report
 pub fn record_run_context(dir: &Path, scenario_toml: &str) -> Result<(), ReportError> {
     let write = |name: &str, text: String| {
         let path = dir.join(name);
-        std::fs::write(&path, text).map_err(|source| ReportError::Write { path, source })
+        // Never through a link planted in the run directory.
+        wmr_rundir::private_dir::replace_file(&path, text.as_bytes())
+            .map_err(|source| ReportError::Write { path, source })
     };
     std::fs::create_dir_all(dir).map_err(|source| ReportError::Write {
         path: dir.to_owned(),

@@ -61,6 +61,15 @@ pub const PERTURBATION_KEYS: [&str; 6] = [
 /// Largest command latency a sweep may set, ticks.
 pub const MAX_COMMAND_LATENCY_TICKS: f64 = 1000.0;
 
+/// The most runs one sweep may ask for (points x laws): about five hours at the 55 runs/s
+/// measured on 2 jobs, and some 300 MB of samples and rows held until `sweep.csv` is written.
+/// A larger study is several sweeps (`--shard I/N` splits one).
+pub const MAX_SWEEP_RUNS: u64 = 1_000_000;
+
+/// Bytes a run of a sweep holds until the end (its sample and its row), for the estimate a
+/// refusal states.
+const BYTES_PER_RUN: u64 = 320;
+
 /// A sweep spec (the TOML file).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -150,6 +159,20 @@ pub enum SweepError {
         value: f64,
         /// The allowed range.
         allowed: &'static str,
+    },
+    /// A sweep of more runs than [`MAX_SWEEP_RUNS`].
+    #[error(
+        "the sweep asks for {runs} runs (points x laws): at most {MAX_SWEEP_RUNS} are allowed \
+         (this one would take about {hours:.0} h at 55 runs/s and hold about {megabytes:.0} MB); \
+         split it into several sweeps"
+    )]
+    TooLarge {
+        /// Runs asked for.
+        runs: u64,
+        /// The time estimate, h.
+        hours: f64,
+        /// The memory estimate, MB.
+        megabytes: f64,
     },
     /// A `--shard` that is not `I/N` with `0 <= I < N`.
     #[error("--shard {text} is not allowed: expected I/N with 0 <= I < N (slice I of N, from 0)")]
@@ -368,6 +391,27 @@ impl Sweep {
                 key: "laws".into(),
                 value: 0.0,
                 allowed: "at least one law",
+            }
+            .into());
+        }
+        // The size first, before anything is allocated: a grid of 4e9 x 4e9 once aborted on a
+        // 32 GB allocation.
+        let points: u64 = match (&spec.grid, &spec.monte_carlo) {
+            (Some(grid), None) => grid
+                .parameters
+                .iter()
+                .map(|axis| u64::from(axis.steps))
+                .try_fold(1u64, u64::checked_mul)
+                .unwrap_or(u64::MAX),
+            (None, Some(mc)) => u64::from(mc.samples),
+            _ => 0,
+        };
+        let runs = points.saturating_mul(spec.laws.len() as u64);
+        if runs > MAX_SWEEP_RUNS {
+            return Err(SweepError::TooLarge {
+                runs,
+                hours: runs as f64 / 55.0 / 3600.0,
+                megabytes: runs.saturating_mul(BYTES_PER_RUN) as f64 / 1e6,
             }
             .into());
         }

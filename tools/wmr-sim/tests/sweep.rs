@@ -170,6 +170,17 @@ fn specs_that_cannot_run_are_refused_naming_the_key() {
             "",
             "exactly one of [grid] and [monte_carlo] (neither)",
         ),
+        (
+            // Issue 27: once aborted on a 32 GB allocation; now refused with the estimate.
+            "huge.toml",
+            "[grid]\nparameters = [{ name = \"robot.mass_kg\", from = 0.9, to = 1.1, steps = 4000000000 }, { name = \"robot.r_m\", from = 0.9, to = 1.1, steps = 4000000000 }]\n",
+            "the sweep asks for 16000000000000000000 runs (points x laws): at most 1000000 are allowed",
+        ),
+        (
+            "large.toml",
+            "[grid]\nparameters = [{ name = \"robot.mass_kg\", from = 0.9, to = 1.1, steps = 20000 }, { name = \"robot.r_m\", from = 0.9, to = 1.1, steps = 20000 }]\n",
+            "the sweep asks for 400000000 runs",
+        ),
     ] {
         let path = spec(dir.path(), name, &format!("{head}{body}"));
         let output = wmr_sim(&[

@@ -221,10 +221,11 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
         ),
     }
     text.push_str(&ran.to_toml_string()?);
-    wmr_report::record_run_context(&setup.run_dir, &text)?;
     // A previous stack of this instance killed with -9 leaves dead nodes, and one whose files
-    // were deleted under it leaves the rest: clean them first.
+    // were deleted under it leaves the rest: clean them first (a file another user squats is
+    // refused here, before anything is written into the run directory).
     setup.instance.remove_stale_files(&instance_lock)?;
+    wmr_report::record_run_context(&setup.run_dir, &text)?;
     let child = child_args(args, &setup);
     let mut monitor = run_args
         .monitor
@@ -326,8 +327,9 @@ fn run_directory(dir: &Path, explicit: bool, force: bool) -> anyhow::Result<std:
 /// Creates the run directory and locks it (`flock` on the directory) for the run: two stacks
 /// given the same `--out` never write into one directory.
 fn lock_run_directory(dir: &Path) -> anyhow::Result<std::fs::File> {
-    std::fs::create_dir_all(dir)
-        .with_context(|| format!("creating run directory {}", dir.display()))?;
+    // Ours and writable by nobody else (or refused by name), like the IPC directory: nobody can
+    // plant a link or swap a file in it while the run writes there.
+    wmr_rundir::private_dir::prepare_private_dir(dir)?;
     let handle = std::fs::File::open(dir)
         .with_context(|| format!("opening run directory {}", dir.display()))?;
     match handle.try_lock() {

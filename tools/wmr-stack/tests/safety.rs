@@ -919,3 +919,38 @@ fn run_time_changes_outside_their_ranges_are_refused() {
         "nothing applied"
     );
 }
+
+/// Issue 27: `--out` must be a directory of ours that nobody else may write to (else another
+/// user could plant a link there and have the run overwrite a file elsewhere); a refused start
+/// writes nothing into it.
+#[test]
+fn a_run_directory_others_may_write_to_is_refused_and_left_untouched() {
+    use std::os::unix::fs::PermissionsExt;
+    let _one = one_stack();
+    let name = instance("opendir");
+    let (_keep, out) = temp_dir();
+    std::fs::create_dir(&out).unwrap();
+    std::fs::set_permissions(&out, std::fs::Permissions::from_mode(0o777)).unwrap();
+    let output = run_to_end(&name, &out, &["--duration", "1"]);
+    assert!(!output.status.success());
+    let stderr = stderr_of(&output);
+    assert!(
+        stderr.contains(&out.display().to_string()) && stderr.contains("mode 777"),
+        "{stderr}"
+    );
+    assert_eq!(
+        std::fs::read_dir(&out).unwrap().count(),
+        0,
+        "nothing written"
+    );
+    // A link in place of the directory is refused too.
+    let link = out.with_file_name("link");
+    std::os::unix::fs::symlink(&out, &link).unwrap();
+    let output = run_to_end(&name, &link, &["--duration", "1"]);
+    assert!(!output.status.success());
+    assert!(
+        stderr_of(&output).contains("not a directory"),
+        "{}",
+        stderr_of(&output)
+    );
+}

@@ -1,0 +1,187 @@
+//! Run directories as safe as the IPC directory: a run writes only into a directory that is
+//! ours and that nobody else may write to (so nobody can plant a symlink or swap a file in it
+//! while we run), and it creates its files without following a symlink and without taking over
+//! one that is already there.
+
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::os::unix::fs::{DirBuilderExt, MetadataExt, OpenOptionsExt};
+use std::path::{Path, PathBuf};
+
+/// Why a run directory or one of its files was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum PrivateDirError {
+    /// The directory (or the path) is not ours, or others may write to it.
+    #[error(
+        "run directory {} is not safe to use: owned by uid {owner} with mode {mode:o} (expected \
+         a directory of uid {expected_owner} that nobody else may write to: chmod go-w, or \
+         another --out)",
+        path.display()
+    )]
+    NotPrivate {
+        /// The directory.
+        path: PathBuf,
+        /// Its owner.
+        owner: u32,
+        /// Its permission bits.
+        mode: u32,
+        /// Our uid.
+        expected_owner: u32,
+    },
+    /// The path is a symbolic link or not a directory.
+    #[error("run directory {} is not a directory (a symbolic link, or a file): refused", path.display())]
+    NotADirectory {
+        /// The path.
+        path: PathBuf,
+    },
+    /// An OS error on the path.
+    #[error("{action} {}", path.display())]
+    Io {
+        /// What was being done.
+        action: &'static str,
+        /// The path.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+}
+
+fn effective_uid() -> u32 {
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    unsafe { libc::geteuid() }
+}
+
+/// Checks that `dir` is a directory (not a symbolic link) owned by this process's uid that
+/// neither group nor others may write to.
+pub fn check_private_dir(dir: &Path) -> Result<(), PrivateDirError> {
+    let meta = std::fs::symlink_metadata(dir).map_err(|source| PrivateDirError::Io {
+        action: "reading",
+        path: dir.to_owned(),
+        source,
+    })?;
+    if !meta.file_type().is_dir() {
+        return Err(PrivateDirError::NotADirectory {
+            path: dir.to_owned(),
+        });
+    }
+    let (owner, mode) = (meta.uid(), meta.mode() & 0o7777);
+    if owner != effective_uid() || mode & 0o022 != 0 {
+        return Err(PrivateDirError::NotPrivate {
+            path: dir.to_owned(),
+            owner,
+            mode,
+            expected_owner: effective_uid(),
+        });
+    }
+    Ok(())
+}
+
+/// Creates `dir` if it is missing (mode 0750; its parents as `create_dir_all` does), then
+/// [`check_private_dir`]: a directory another user created first, or made writable to others,
+/// is refused by name, and nothing is written into it.
+pub fn prepare_private_dir(dir: &Path) -> Result<(), PrivateDirError> {
+    if std::fs::symlink_metadata(dir).is_err() {
+        if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
+            std::fs::create_dir_all(parent).map_err(|source| PrivateDirError::Io {
+                action: "creating",
+                path: parent.to_owned(),
+                source,
+            })?;
+        }
+        let made = std::fs::DirBuilder::new().mode(0o750).create(dir);
+        if let Err(source) = made
+            && source.kind() != std::io::ErrorKind::AlreadyExists
+        {
+            return Err(PrivateDirError::Io {
+                action: "creating",
+                path: dir.to_owned(),
+                source,
+            });
+        }
+    }
+    check_private_dir(dir)
+}
+
+/// Creates `path` as a new file: never through a symbolic link (`O_NOFOLLOW`), never onto a
+/// file that is there (`O_EXCL`): a file left by an earlier run is removed first (removing a
+/// link removes the link, not what it points to).
+pub fn create_new(path: &Path) -> std::io::Result<File> {
+    match std::fs::remove_file(path) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => return Err(e),
+    }
+    OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o644)
+        .custom_flags(libc::O_NOFOLLOW | libc::O_CLOEXEC)
+        .open(path)
+}
+
+/// Replaces `path` with `bytes` as a whole: written to a new temporary file beside it
+/// ([`create_new`]), then renamed over it (a rename replaces a link itself, never its target).
+pub fn replace_file(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let mut tmp_name = path.as_os_str().to_owned();
+    tmp_name.push(".tmp");
+    let tmp = PathBuf::from(tmp_name);
+    let mut file = create_new(&tmp)?;
+    file.write_all(bytes)?;
+    file.sync_data()?;
+    drop(file);
+    std::fs::rename(&tmp, path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::os::unix::fs::PermissionsExt;
+
+    #[test]
+    fn only_our_own_private_directory_is_used() {
+        let base = tempfile::tempdir().unwrap();
+        let dir = base.path().join("a/b/run");
+        prepare_private_dir(&dir).unwrap();
+        assert_eq!(std::fs::metadata(&dir).unwrap().mode() & 0o777, 0o750);
+        // Writable by others: refused by name, with its mode.
+        std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o777)).unwrap();
+        let err = prepare_private_dir(&dir).unwrap_err().to_string();
+        assert!(
+            err.contains(&dir.display().to_string()) && err.contains("mode 777"),
+            "{err}"
+        );
+        std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o755)).unwrap();
+        prepare_private_dir(&dir).unwrap();
+        // A symbolic link to a directory is no run directory.
+        let link = base.path().join("link");
+        std::os::unix::fs::symlink(&dir, &link).unwrap();
+        assert!(matches!(
+            prepare_private_dir(&link),
+            Err(PrivateDirError::NotADirectory { .. })
+        ));
+    }
+
+    #[test]
+    fn files_are_never_written_through_a_planted_link() {
+        let base = tempfile::tempdir().unwrap();
+        let victim = base.path().join("victim");
+        std::fs::write(&victim, "precious").unwrap();
+        let planted = base.path().join("summary.json");
+        std::os::unix::fs::symlink(&victim, &planted).unwrap();
+        replace_file(&planted, b"{}").unwrap();
+        assert_eq!(std::fs::read_to_string(&victim).unwrap(), "precious");
+        assert_eq!(std::fs::read_to_string(&planted).unwrap(), "{}");
+        assert!(
+            !std::fs::symlink_metadata(&planted)
+                .unwrap()
+                .file_type()
+                .is_symlink()
+        );
+        std::os::unix::fs::symlink(&victim, &planted).ok();
+        let _ = std::fs::remove_file(&planted);
+        std::os::unix::fs::symlink(&victim, &planted).unwrap();
+        let mut file = create_new(&planted).unwrap();
+        file.write_all(b"new").unwrap();
+        assert_eq!(std::fs::read_to_string(&victim).unwrap(), "precious");
+    }
+}

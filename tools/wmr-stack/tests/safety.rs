@@ -432,10 +432,13 @@ fn durations_beyond_the_maximum_are_refused_in_one_line() {
     let _one = one_stack();
     let name = instance("duration");
     let (_keep, out) = temp_dir();
-    let fast = paper_with(&out.with_file_name("fast.toml"), "")
-        .to_str()
-        .unwrap()
-        .to_owned();
+    let fast = paper_with(
+        &out.with_file_name("fast.toml"),
+        "[runtime]\ncontroller_phase_offset_s = 0.000002",
+    )
+    .to_str()
+    .unwrap()
+    .to_owned();
     let text = std::fs::read_to_string(&fast).unwrap().replacen(
         "period_s = 0.001",
         "period_s = 0.00001",
@@ -459,7 +462,7 @@ fn durations_beyond_the_maximum_are_refused_in_one_line() {
         let stderr = stderr_of(&output);
         assert!(!output.status.success(), "{command:?}");
         assert!(
-            stderr.contains("timing.period_s = 1e-5") && stderr.contains("at least 0.0005 s"),
+            stderr.contains("timing.period_s` = 1e-5") && stderr.contains("at least 0.0005 s"),
             "{stderr}"
         );
         assert!(!out.exists(), "nothing written");

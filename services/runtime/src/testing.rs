@@ -78,6 +78,34 @@ pub fn free_port() -> u16 {
         .expect("a free port on 127.0.0.1")
 }
 
+/// The largest `|v|`, the robot's forward speed, in a run directory's `trajectory.csv`, m/s.
+///
+/// # Panics
+/// When the file cannot be read (a test fixture).
+pub fn peak_forward_speed_m_s(run_dir: &std::path::Path) -> f64 {
+    wmr_rundir::files::read_csv_rows::<wmr_shared_types::record::TrajectoryRow>(
+        &run_dir.join("trajectory.csv"),
+    )
+    .expect("trajectory.csv")
+    .iter()
+    .map(|row| row.v.abs())
+    .fold(0.0, f64::max)
+}
+
+/// The line of `events.jsonl` text that records the monitor's refusal of `key`.
+///
+/// # Panics
+/// When there is none (a test fixture).
+pub fn monitor_refusal_of<'a>(events: &'a str, key: &str) -> &'a str {
+    events
+        .lines()
+        .find(|line| {
+            line.contains("\"MonitorRequestRefused\"")
+                && line.contains(&format!("\"key\":\"{key}\""))
+        })
+        .unwrap_or_else(|| panic!("no refusal of {key}: {events}"))
+}
+
 /// The pid of the running process whose program name ends with `program` and one of whose
 /// arguments is `instance` (a stack's child, say), read from `/proc`.
 pub fn pid_of(program: &str, instance: &str) -> Option<libc::pid_t> {

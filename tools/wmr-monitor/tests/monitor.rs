@@ -370,12 +370,7 @@ fn a_websocket_client_watches_and_tunes_a_running_stack_through_the_monitor() {
     // SAFETY: geteuid cannot fail.
     let me = unsafe { libc::geteuid() };
     for key in ["c", "beta"] {
-        let refusal = events
-            .lines()
-            .find(|l| {
-                l.contains("\"MonitorRequestRefused\"") && l.contains(&format!("\"key\":\"{key}\""))
-            })
-            .unwrap_or_else(|| panic!("no refusal of {key}: {events}"));
+        let refusal = wmr_runtime::testing::monitor_refusal_of(&events, key);
         assert!(
             refusal.contains(&format!("\"uid\":{me}"))
                 && refusal.contains(&format!("\"client\":\"127.0.0.1:{client_port}\"")),

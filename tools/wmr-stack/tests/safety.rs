@@ -854,17 +854,7 @@ fn leaving_the_safety_envelope_is_a_latched_stop_and_a_failed_run() {
         "a latched stop never re-arms by itself: {events:?}"
     );
     // The robot never went far beyond the envelope's 0.618 m/s (it went to 1.79 m/s).
-    let mut rows = csv::Reader::from_path(out.join("trajectory.csv")).unwrap();
-    let v = rows
-        .headers()
-        .unwrap()
-        .iter()
-        .position(|h| h == "v")
-        .unwrap();
-    let peak = rows
-        .records()
-        .map(|r| r.unwrap()[v].parse::<f64>().unwrap().abs())
-        .fold(0.0, f64::max);
+    let peak = wmr_runtime::testing::peak_forward_speed_m_s(&out);
     assert!(peak < 0.8, "peak speed {peak} m/s");
 }
 

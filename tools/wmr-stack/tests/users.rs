@@ -636,12 +636,7 @@ fn another_user_cannot_change_the_robot_through_the_monitor() {
     let events = std::fs::read_to_string(out.join("events.jsonl")).unwrap();
     assert!(!events.contains("\"ParameterChanged\""), "{events}");
     for key in ["c", "beta"] {
-        let refusal = events
-            .lines()
-            .find(|l| {
-                l.contains("\"MonitorRequestRefused\"") && l.contains(&format!("\"key\":\"{key}\""))
-            })
-            .unwrap_or_else(|| panic!("no refusal of {key}: {events}"));
+        let refusal = wmr_runtime::testing::monitor_refusal_of(&events, key);
         assert!(
             refusal.contains(&format!("\"uid\":{outsider_uid}"))
                 && refusal.contains("\"client\":\"127.0.0.1:"),
@@ -649,16 +644,6 @@ fn another_user_cannot_change_the_robot_through_the_monitor() {
         );
     }
     // The robot kept the paper's speed (about 0.31 m/s; it was driven to 6 m/s).
-    let mut rows = csv::Reader::from_path(out.join("trajectory.csv")).unwrap();
-    let v = rows
-        .headers()
-        .unwrap()
-        .iter()
-        .position(|h| h == "v")
-        .unwrap();
-    let peak = rows
-        .records()
-        .map(|r| r.unwrap()[v].parse::<f64>().unwrap().abs())
-        .fold(0.0, f64::max);
+    let peak = wmr_runtime::testing::peak_forward_speed_m_s(&out);
     assert!(peak < 0.35, "peak speed {peak} m/s");
 }

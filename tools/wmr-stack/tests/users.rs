@@ -64,6 +64,16 @@ fn cannot_run() -> Option<String> {
     None
 }
 
+/// The outsider's uid (`id -u`).
+fn outsider_uid() -> u32 {
+    let output = Command::new("id").args(["-u", OUTSIDER]).output().unwrap();
+    String::from_utf8(output.stdout)
+        .unwrap()
+        .trim()
+        .parse()
+        .unwrap()
+}
+
 /// A directory everybody may enter, holding copies of the binaries (the checkout may sit in a
 /// home directory the outsider cannot traverse).
 fn public_binaries() -> (tempfile::TempDir, PathBuf) {
@@ -435,16 +445,7 @@ fn an_ipc_directory_created_first_by_someone_else_is_refused() {
         panic!("cannot run here: {why}");
     }
     let (_bin_dir, bin) = public_binaries();
-    let uid = String::from_utf8(
-        Command::new("id")
-            .args(["-u", OUTSIDER])
-            .output()
-            .unwrap()
-            .stdout,
-    )
-    .unwrap()
-    .trim()
-    .to_owned();
+    let uid = outsider_uid().to_string();
     let squatted = PathBuf::from(format!("/tmp/wmr-rt-{uid}"));
     let _ = std::fs::remove_dir_all(&squatted);
     std::fs::create_dir(&squatted).unwrap();
@@ -580,17 +581,7 @@ fn another_user_cannot_change_the_robot_through_the_monitor() {
     if let Some(why) = cannot_run() {
         panic!("cannot run here: {why}");
     }
-    let outsider_uid: u32 = String::from_utf8(
-        Command::new("id")
-            .args(["-u", OUTSIDER])
-            .output()
-            .unwrap()
-            .stdout,
-    )
-    .unwrap()
-    .trim()
-    .parse()
-    .unwrap();
+    let outsider_uid = outsider_uid();
     let dir = tempfile::tempdir().unwrap();
     std::fs::set_permissions(dir.path(), std::fs::Permissions::from_mode(0o755)).unwrap();
     let client = dir.path().join("set_client.py");

@@ -125,10 +125,8 @@ pub fn replace_file(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let mut tmp_name = path.as_os_str().to_owned();
     tmp_name.push(".tmp");
     let tmp = PathBuf::from(tmp_name);
-    let mut file = create_new(&tmp)?;
-    file.write_all(bytes)?;
-    file.sync_data()?;
-    drop(file);
+    // No fsync: the ledger is replaced every 200 ms, as `std::fs::write` did before.
+    create_new(&tmp)?.write_all(bytes)?;
     std::fs::rename(&tmp, path)
 }
 

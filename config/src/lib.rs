@@ -36,9 +36,10 @@ pub const MIN_TIMEOUT_PERIODS: f64 = 2.0;
 pub const MAX_DURATION_S: f64 = 1e6;
 
 /// The shortest control period a real-time run may ask for, s (2 kHz). On the 2-vCPU machines
-/// this stack is measured on, a loop's wake-up latency reaches 60 us to 1.7 ms at p99 and the
-/// plant, the controller and the hop between them take about 100 us at p99: a shorter period is
-/// mostly missed ticks (a 1e-5 s run missed 176166 of 500000 ticks and lost 92% of its samples).
+/// this stack is measured on, a loop's wake-up latency alone reaches 60 us to 1.7 ms at p99
+/// (cyclictest at 1 kHz), and a 5 s default run here measured `plant.compute` p99 370 us and
+/// `controller.ipc_hop` p50 193 us: a shorter period is mostly missed ticks (a 1e-5 s run missed
+/// 176166 ticks and lost 298122 of 323332 sensor samples).
 /// Offline (`wmr-sim`, lockstep) the model's own bound, 1e-5 s, applies.
 pub const MIN_REALTIME_PERIOD_S: f64 = 5e-4;
 

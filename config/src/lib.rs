@@ -553,6 +553,40 @@ pub struct LoggerConfig {
     /// 10000. Default 100.
     #[serde(default = "default_blackbox_max_dumps")]
     pub blackbox_max_dumps: u32,
+    /// The logger closes the recording file and starts the next (`run.1.mcap`, `run.2.mcap`,
+    /// ...) after this much plant time in it, s (as `ros2 bag record --max-bag-duration`), 1 s
+    /// to 1e6 s. Default 600 (ten minutes, about 265 MB at the default rate).
+    #[serde(default = "default_split_after_s")]
+    pub split_after_s: f64,
+    /// The same once the file holds this many bytes (as `--max-bag-size`), 1 MiB to 1 TiB;
+    /// absent: by time only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub split_after_bytes: Option<u64>,
+    /// The most bytes the run's recording files may take together: once over it, the oldest
+    /// whole files are removed (never the one being written), each an event; 16 MiB at least.
+    /// Absent: a tenth of the file system the run directory is on, at most 4 GiB (journald's
+    /// `SystemMaxUse=` rule).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub disk_budget_bytes: Option<u64>,
+    /// Whether the logger writes `trajectory.csv` (every controller step as a row; about 0.4 MB
+    /// per second at 1 kHz, and it is never split). Absent: on for a run with an end (a
+    /// duration), off for one without (`--duration 0`: a deployment under systemd):
+    /// `run.mcap` has every row's figures (`wmr-report` reads them from it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trajectory_csv: Option<bool>,
+}
+
+/// Bounds of `[logger] split_after_bytes`, bytes.
+pub const SPLIT_AFTER_BYTES_RANGE: std::ops::RangeInclusive<u64> = (1 << 20)..=(1 << 40);
+
+/// The least `[logger] disk_budget_bytes`, bytes (a few seconds of the default run's recording).
+pub const MIN_DISK_BUDGET_BYTES: u64 = 16 << 20;
+
+/// The most a run's recording files take when the scenario sets no budget, bytes: 4 GiB.
+pub const DEFAULT_DISK_BUDGET_CAP_BYTES: u64 = 4 << 30;
+
+fn default_split_after_s() -> f64 {
+    600.0
 }
 
 fn default_blackbox_window_s() -> f64 {
@@ -574,11 +608,32 @@ impl Default for LoggerConfig {
             blackbox_window_s: default_blackbox_window_s(),
             blackbox_after_s: default_blackbox_after_s(),
             blackbox_max_dumps: default_blackbox_max_dumps(),
+            split_after_s: default_split_after_s(),
+            split_after_bytes: None,
+            disk_budget_bytes: None,
+            trajectory_csv: None,
         }
     }
 }
 
 impl LoggerConfig {
+    /// The recording budget, bytes: `disk_budget_bytes`, or, absent, a tenth of the file system
+    /// of `filesystem_bytes` the run directory is on, within [`MIN_DISK_BUDGET_BYTES`] and
+    /// [`DEFAULT_DISK_BUDGET_CAP_BYTES`] (systemd-journald's `SystemMaxUse=` rule, for the same
+    /// reason: a robot left running must not fill its disk); the cap when the size is unknown.
+    pub fn disk_budget(&self, filesystem_bytes: Option<u64>) -> u64 {
+        self.disk_budget_bytes.unwrap_or_else(|| {
+            filesystem_bytes.map_or(DEFAULT_DISK_BUDGET_CAP_BYTES, |total| {
+                (total / 10).clamp(MIN_DISK_BUDGET_BYTES, DEFAULT_DISK_BUDGET_CAP_BYTES)
+            })
+        })
+    }
+
+    /// Whether the logger writes `trajectory.csv` for a run with an end (`has_end`) or without.
+    pub fn writes_trajectory_csv(&self, has_end: bool) -> bool {
+        self.trajectory_csv.unwrap_or(has_end)
+    }
+
     /// Checks every key's range.
     pub fn validate(&self) -> Result<(), ParameterError> {
         let checks = [
@@ -599,6 +654,26 @@ impl LoggerConfig {
                 f64::from(self.blackbox_max_dumps),
                 (1..=10_000).contains(&self.blackbox_max_dumps),
                 "an integer from 1 to 10000",
+            ),
+            (
+                "split_after_s",
+                self.split_after_s,
+                (1.0..=1e6).contains(&self.split_after_s),
+                "1 s to 1e6 s",
+            ),
+            (
+                "split_after_bytes",
+                self.split_after_bytes.unwrap_or(1 << 20) as f64,
+                self.split_after_bytes
+                    .is_none_or(|b| SPLIT_AFTER_BYTES_RANGE.contains(&b)),
+                "1048576 (1 MiB) to 1099511627776 (1 TiB) bytes",
+            ),
+            (
+                "disk_budget_bytes",
+                self.disk_budget_bytes.unwrap_or(MIN_DISK_BUDGET_BYTES) as f64,
+                self.disk_budget_bytes
+                    .is_none_or(|b| b >= MIN_DISK_BUDGET_BYTES),
+                "at least 16777216 bytes (16 MiB)",
             ),
         ];
         for (field, value, ok, allowed) in checks {
@@ -975,6 +1050,46 @@ impl Scenario {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_recording_keys_have_bounds_and_defaults_for_runs_with_and_without_an_end() {
+        let logger = LoggerConfig::default();
+        assert_eq!(logger.split_after_s, 600.0);
+        assert!(logger.writes_trajectory_csv(true));
+        assert!(
+            !logger.writes_trajectory_csv(false),
+            "no CSV for an endless run"
+        );
+        let forced = LoggerConfig {
+            trajectory_csv: Some(true),
+            ..logger
+        };
+        assert!(forced.writes_trajectory_csv(false));
+        assert_eq!(logger.disk_budget(Some(32 << 30)), (32u64 << 30) / 10);
+        assert_eq!(
+            logger.disk_budget(Some(1 << 40)),
+            DEFAULT_DISK_BUDGET_CAP_BYTES
+        );
+        assert_eq!(logger.disk_budget(Some(1 << 20)), MIN_DISK_BUDGET_BYTES);
+        assert_eq!(logger.disk_budget(None), DEFAULT_DISK_BUDGET_CAP_BYTES);
+        for (text, field) in [
+            ("split_after_s = 0.5", "split_after_s"),
+            ("split_after_bytes = 1000", "split_after_bytes"),
+            ("disk_budget_bytes = 1000", "disk_budget_bytes"),
+        ] {
+            let toml = format!("name = \"t\"\n[logger]\n{text}\n");
+            let err = Scenario::from_toml_str(&toml, "t.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(field), "{text}: {err}");
+        }
+        let toml = "name = \"t\"\n[logger]\nsplit_after_bytes = 1048576\ndisk_budget_bytes = 16777216\ntrajectory_csv = false\n";
+        let s = Scenario::from_toml_str(toml, "t.toml").unwrap();
+        assert_eq!(s.logger.split_after_bytes, Some(1 << 20));
+        assert_eq!(s.logger.disk_budget(Some(1 << 40)), 16 << 20);
+        let back = Scenario::from_toml_str(&s.to_toml_string().unwrap(), "back").unwrap();
+        assert_eq!(back, s);
+    }
 
     #[test]
     fn every_builtin_scenario_loads() {

@@ -555,7 +555,9 @@ pub enum EventKind {
     SensorFault = 5,
     /// The controller's sensor input is valid again.
     SensorRecovered = 6,
-    /// A loop overran its period (`count`: ticks skipped).
+    /// A loop overran its period (`count`: iterations that overran; `value[0]`: the longest
+    /// one's work, ns; `value[1]`: 1 when the episode began at the loop's start-up, its cold
+    /// start, which is no fault).
     Overrun = 7,
     /// A fault was injected (`count`: the [`RequestKind`], `value[0]`: ticks, `value[1]`: the
     /// delay in ns or the [`Corruption`] code).
@@ -641,6 +643,14 @@ pub enum EventKind {
     /// the integral, 2 the adaptive gain, 4 the transfer term; `value[0]`: 1 when it was the
     /// state a warm restart offered, refused for a cold start).
     ControllerStateReset = 29,
+    /// The logger closed the run's recording file and started the next (`[logger]
+    /// split_after_s` / `split_after_bytes`; `count`: the new file's number, `run.N.mcap`;
+    /// `value`: `[the closed file's bytes, its plant time, s]`).
+    RecordingSplit = 30,
+    /// The logger removed a whole recording file to keep the run within `[logger]
+    /// disk_budget_bytes`, oldest first (`count`: its number, 0 for `run.mcap`; `value`: `[its
+    /// bytes, the budget, bytes]`).
+    RecordingRemoved = 31,
 }
 
 /// A request that reaches the stack from the network through the fleet bridge
@@ -833,6 +843,8 @@ impl EventKind {
             27 => Self::MonitorRequestRefused,
             28 => Self::MonitorUnavailable,
             29 => Self::ControllerStateReset,
+            30 => Self::RecordingSplit,
+            31 => Self::RecordingRemoved,
             _ => return None,
         })
     }
@@ -1496,9 +1508,10 @@ mod tests {
             ProcessId::Controller
         );
         assert_eq!(ProcessId::from_raw(0), None);
-        for raw in 1..=25 {
+        for raw in 1..=31 {
             assert_eq!(EventKind::from_raw(raw).map(|k| k as u32), Some(raw));
         }
+        assert_eq!(EventKind::from_raw(32), None);
         assert_eq!(EventKind::from_raw(99), None);
         for kind in [
             RequestKind::Rearm,

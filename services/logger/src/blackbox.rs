@@ -3,6 +3,12 @@
 //! that window, `blackbox_after_s` more, and the events and histogram intervals of the same
 //! seconds (`blackbox/dump-NNN-<kind>-t<tick>.mcap`, the channels of `run.mcap`). Nothing of the
 //! loops changes: this is what the logger keeps of what it receives anyway.
+//!
+//! Triggers wait in a queue: one of a kind whose dump is already waiting for its seconds after
+//! the fault (a burst of overruns) is covered by that dump; any other gets its own, in order, so
+//! that an operator's request is never swallowed by a fault's dump. A restarted logger continues
+//! the list and the numbering of its predecessor ([`BlackBox::resume`]). A loop's start-up
+//! overrun (its cold start) is no fault and no trigger ([`EventDetail::is_fault`]).
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -36,13 +42,13 @@ pub struct BlackBox {
     histograms: VecDeque<HistogramInterval>,
     newest_tick: u64,
     period_s: f64,
-    pending: Option<Pending>,
-    /// A trigger of another kind that came while `pending` was being collected (an operator's
-    /// request or a safe stop during an overrun's dump): its own dump follows.
-    next: Option<Pending>,
+    /// Dumps waiting for their seconds after the trigger, oldest first (written in order).
+    queue: VecDeque<Pending>,
+    /// The number of the next dump's file (continues a predecessor's).
+    next_number: u32,
     /// The dumps written, for `summary.json`.
     pub dumps: Vec<BlackboxDump>,
-    /// Faults that arrived once `max_dumps` were written (not dumped).
+    /// Triggers that arrived once `max_dumps` were written or queued (not dumped).
     pub faults_not_dumped: u64,
 }
 
@@ -61,11 +67,49 @@ impl BlackBox {
             histograms: VecDeque::new(),
             newest_tick: 0,
             period_s,
-            pending: None,
-            next: None,
+            queue: VecDeque::new(),
+            next_number: 1,
             dumps: Vec::new(),
             faults_not_dumped: 0,
         }
+    }
+
+    /// Continues the black box of a logger of the same run directory `dir` that died: its dumps
+    /// (`dumps`, `faults_not_dumped`, from its ledger) are kept, a dump it wrote after its last
+    /// checkpoint is listed too (read back from its file), and the numbering goes on after the
+    /// highest number on disk, so that no file is ever written over.
+    pub fn resume(&mut self, dir: &Path, dumps: Vec<BlackboxDump>, faults_not_dumped: u64) {
+        self.dumps = dumps;
+        self.faults_not_dumped = faults_not_dumped;
+        let folder = dir.join(BLACKBOX_DIR);
+        let mut on_disk: Vec<(u32, String)> = std::fs::read_dir(&folder)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter_map(|entry| {
+                let name = entry.file_name().to_str()?.to_owned();
+                let number = name
+                    .strip_prefix("dump-")?
+                    .split('-')
+                    .next()?
+                    .parse()
+                    .ok()?;
+                Some((number, name))
+            })
+            .collect();
+        on_disk.sort();
+        for (_, name) in &on_disk {
+            let file = format!("{BLACKBOX_DIR}/{name}");
+            if self.dumps.iter().any(|d| d.file == file) {
+                continue;
+            }
+            match listed(&dir.join(&file), file.clone()) {
+                Some(dump) => self.dumps.push(dump),
+                None => tracing::warn!("black box: {file} is not a whole dump: not listed"),
+            }
+        }
+        let highest = on_disk.last().map_or(0, |(n, _)| *n);
+        self.next_number = highest.max(self.dumps.len() as u32) + 1;
     }
 
     /// Drops what is older than the window (and the seconds after a fault) from `tick` on.
@@ -120,10 +164,10 @@ impl BlackBox {
     }
 
     /// Keeps an event; a fault ([`wmr_rundir::records::EventDetail::is_fault`]) or an operator's
-    /// request (`DumpRequested`, from `wmr-stack dump`) starts a dump, unless the run wrote its
-    /// `blackbox_max_dumps`. While one is being collected, a trigger of the same kind is covered
-    /// by it; the first of another kind gets its own dump right after (an operator's request or
-    /// a safe stop is never swallowed by an overrun's dump).
+    /// request (`DumpRequested`, from `wmr-stack dump`) queues a dump, unless the run wrote or
+    /// queued its `blackbox_max_dumps` (then it is counted in `faults_not_dumped`). A trigger of
+    /// the same kind as a queued dump, within that dump's seconds, is covered by it; any other
+    /// gets a dump of its own.
     pub fn event(&mut self, event: &EventRecord) {
         self.events.push_back(event.clone());
         let triggers = event.detail.is_fault() || event.detail == EventDetail::DumpRequested;
@@ -131,17 +175,19 @@ impl BlackBox {
             return;
         }
         let kind = event.detail.kind_name();
-        if let Some(pending) = &self.pending {
-            if pending.trigger != kind && self.next.is_none() {
-                self.next = Some(self.pending_for(kind, event.tick));
-            }
+        let candidate = self.pending_for(kind, event.tick);
+        let covered = self.queue.iter().any(|queued| {
+            queued.trigger == kind
+                && (queued.trigger_tick..=queued.until_tick).contains(&candidate.trigger_tick)
+        });
+        if covered {
             return;
         }
-        if self.dumps.len() >= self.max_dumps as usize {
+        if self.dumps.len() + self.queue.len() >= self.max_dumps as usize {
             self.faults_not_dumped += 1;
             return;
         }
-        self.pending = Some(self.pending_for(kind, event.tick));
+        self.queue.push_back(candidate);
     }
 
     /// A dump for a trigger of `kind` at the source's `tick`.
@@ -156,21 +202,26 @@ impl BlackBox {
         }
     }
 
-    /// Whether the dump being collected has all its seconds after the fault.
+    /// Whether the oldest queued dump has all its seconds after the fault.
     pub fn due(&self) -> bool {
-        self.pending
-            .as_ref()
+        self.queue
+            .front()
             .is_some_and(|p| self.newest_tick >= p.until_tick)
     }
 
-    /// Writes the dump being collected (if any) into `dir/blackbox/`, with `metadata` and the
+    /// Dumps queued, not yet written.
+    pub fn queued(&self) -> usize {
+        self.queue.len()
+    }
+
+    /// Writes the oldest queued dump (if any) into `dir/blackbox/`, with `metadata` and the
     /// trigger; returns its file.
     pub fn write_dump(
         &mut self,
         dir: &Path,
         metadata: &RunMetadata,
     ) -> anyhow::Result<Option<PathBuf>> {
-        let Some(pending) = self.pending.take() else {
+        let Some(pending) = self.queue.pop_front() else {
             return Ok(None);
         };
         let folder = dir.join(BLACKBOX_DIR);
@@ -178,10 +229,9 @@ impl BlackBox {
             .map_err(|e| anyhow::anyhow!("creating {}: {e}", folder.display()))?;
         let name = format!(
             "dump-{:03}-{}-t{}.mcap",
-            self.dumps.len() + 1,
-            pending.trigger,
-            pending.trigger_tick
+            self.next_number, pending.trigger, pending.trigger_tick
         );
+        self.next_number += 1;
         let path = folder.join(&name);
         let mut metadata = metadata.clone();
         metadata
@@ -243,16 +293,26 @@ impl BlackBox {
             last_tick: last,
             sensor_samples: samples,
         });
-        // The trigger that came during this dump is collected next.
-        if let Some(next) = self.next.take() {
-            if self.dumps.len() < self.max_dumps as usize {
-                self.pending = Some(next);
-            } else {
-                self.faults_not_dumped += 1;
-            }
-        }
         Ok(Some(path))
     }
+}
+
+/// The summary's entry of the dump `path` (`file`, relative to the run directory), read back from
+/// it; `None` when it is not a whole dump.
+fn listed(path: &Path, file: String) -> Option<BlackboxDump> {
+    let run = wmr_rundir::mcap_log::McapRun::read(path).ok()?;
+    if !run.cuts.is_empty() {
+        return None;
+    }
+    let sensor = run.sensor().ok()?;
+    Some(BlackboxDump {
+        file,
+        trigger: run.metadata.get("blackbox_trigger")?.clone(),
+        trigger_tick: run.metadata.get("blackbox_trigger_tick")?.parse().ok()?,
+        first_tick: sensor.first().map_or(0, |(_, s)| s.tick),
+        last_tick: sensor.last().map_or(0, |(_, s)| s.tick),
+        sensor_samples: sensor.len() as u64,
+    })
 }
 
 #[cfg(test)]
@@ -306,5 +366,112 @@ mod tests {
         // The second dump has its own window before its trigger.
         assert_eq!(black_box.dumps[1].first_tick, 0);
         assert!(black_box.dumps[1].last_tick >= 150 + black_box.after_ticks);
+    }
+
+    #[test]
+    fn every_trigger_of_another_kind_is_queued_and_a_request_is_never_swallowed() {
+        let config = LoggerConfig::default();
+        let mut black_box = BlackBox::new(&config, 1e-3);
+        let dir = tempfile::tempdir().unwrap();
+        let metadata = RunMetadata::default();
+        let start_up = EventRecord::of(&Event::new(
+            ProcessId::Plant,
+            0,
+            0,
+            EventKind::Overrun,
+            0,
+            1,
+            [2e6, 1.0],
+        ));
+        for tick in 0..6000 {
+            black_box.sensor(&SensorSample {
+                tick,
+                ..SensorSample::default()
+            });
+            match tick {
+                1 => black_box.event(&start_up),
+                // An overrun's dump, a safe stop during it and the operator's request during
+                // both (the old single slot after the overrun's dump held the safe stop only).
+                100 => black_box.event(&event(EventKind::Overrun, tick)),
+                120 => black_box.event(&event(EventKind::SafeStopEntered, tick)),
+                130 => black_box.event(&event(EventKind::DumpRequested, tick)),
+                // Later overruns within the first one's seconds: covered; after them: their own.
+                140 => black_box.event(&event(EventKind::Overrun, tick)),
+                3000 => black_box.event(&event(EventKind::Overrun, tick)),
+                _ => {}
+            }
+            while black_box.due() {
+                black_box
+                    .write_dump(dir.path(), &metadata)
+                    .unwrap()
+                    .unwrap();
+            }
+        }
+        let triggers: Vec<(&str, u64)> = black_box
+            .dumps
+            .iter()
+            .map(|d| (d.trigger.as_str(), d.trigger_tick))
+            .collect();
+        assert_eq!(
+            triggers,
+            [
+                ("Overrun", 100),
+                ("SafeStopEntered", 120),
+                ("DumpRequested", 130),
+                ("Overrun", 3000)
+            ],
+            "the start-up overrun is no trigger"
+        );
+        assert_eq!(black_box.faults_not_dumped, 0);
+    }
+
+    #[test]
+    fn a_restarted_logger_continues_the_list_and_the_numbering() {
+        let config = LoggerConfig::default();
+        let dir = tempfile::tempdir().unwrap();
+        let metadata = RunMetadata::default();
+        let mut first = BlackBox::new(&config, 1e-3);
+        for tick in 0..3000 {
+            first.sensor(&SensorSample {
+                tick,
+                ..SensorSample::default()
+            });
+            if tick == 100 || tick == 1500 {
+                first.event(&event(EventKind::SafeStopEntered, tick));
+            }
+            while first.due() {
+                first.write_dump(dir.path(), &metadata).unwrap();
+            }
+        }
+        assert_eq!(first.dumps.len(), 2);
+        // The ledger knew of the first dump only (the logger died before its next checkpoint).
+        let mut second = BlackBox::new(&config, 1e-3);
+        second.resume(dir.path(), first.dumps[..1].to_vec(), 3);
+        assert_eq!(
+            second.dumps, first.dumps,
+            "the dump after the checkpoint is read back"
+        );
+        assert_eq!(second.faults_not_dumped, 3);
+        for tick in 5000..7000 {
+            second.sensor(&SensorSample {
+                tick,
+                ..SensorSample::default()
+            });
+            if tick == 5100 {
+                second.event(&event(EventKind::SafeStopEntered, tick));
+            }
+            while second.due() {
+                second.write_dump(dir.path(), &metadata).unwrap();
+            }
+        }
+        let files: Vec<&str> = second.dumps.iter().map(|d| d.file.as_str()).collect();
+        assert_eq!(
+            files,
+            [
+                "blackbox/dump-001-SafeStopEntered-t100.mcap",
+                "blackbox/dump-002-SafeStopEntered-t1500.mcap",
+                "blackbox/dump-003-SafeStopEntered-t5100.mcap"
+            ]
+        );
     }
 }

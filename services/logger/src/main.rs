@@ -101,7 +101,9 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let (tx, rx) = crossbeam_channel::bounded::<Record>(CHANNEL_CAPACITY);
     let (failed_tx, failed_rx) = crossbeam_channel::bounded(1);
     let (status_tx, status_rx) = crossbeam_channel::bounded::<RunStatus>(1);
-    let writer = Writer::create(&setup, args.resume)?;
+    // The writer's own events (a recording split, a file removed for the disk budget).
+    let (said_tx, said_rx) = crossbeam_channel::bounded::<writer::WriterEvent>(64);
+    let writer = Writer::create(&setup, args.resume, said_tx)?;
     let writer_thread = std::thread::Builder::new()
         .name("wmr-logger-writer".into())
         .spawn(move || writer.run(rx, failed_tx, status_tx))?;
@@ -231,6 +233,9 @@ fn run(args: &Args) -> anyhow::Result<()> {
                 |sample| *sample = status,
                 |_, _| {},
             );
+        }
+        while let Ok(said) = said_rx.try_recv() {
+            events_publisher.emit(said.kind, said.tick, said.count, said.value);
         }
         if let Ok(failure) = failed_rx.try_recv() {
             events_publisher.emit(

@@ -23,12 +23,14 @@ use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
 use hdrhistogram::serialization::{Deserializer, V2DeflateSerializer};
 use serde::{Deserialize, Serialize};
 use wmr_config::LoggerMode;
-use wmr_rundir::mcap_log::{HistogramInterval, MCAP_FILE, RunMetadata, RunRecorder};
+use wmr_rundir::mcap_log::{
+    HistogramInterval, RunMetadata, RunRecorder, segment_file_name, segments_in,
+};
 
 use crate::blackbox::BlackBox;
 use wmr_rundir::records::{
-    CanaryCpuSummary, CanarySummary, EVENTS_FILE, EnvelopeStop, EventDetail, EventRecord,
-    MissCounts, RunSummary, SUMMARY_FILE,
+    BlackboxDump, CanaryCpuSummary, CanarySummary, EVENTS_FILE, EnvelopeStop, EventDetail,
+    EventRecord, MissCounts, RunSummary, SUMMARY_FILE,
 };
 pub use wmr_rundir::records::{LogWriteFailure, TopicCounts};
 use wmr_runtime::ProcessSetup;
@@ -315,6 +317,32 @@ struct Ledger {
     acc: Accumulated,
     /// Times a logger resumed this run directory.
     resumes: u32,
+    /// The recording file being written (its number, [`segment_file_name`]).
+    #[serde(default)]
+    segment: u32,
+    /// Recording files removed for the disk budget (their numbers).
+    #[serde(default)]
+    removed_segments: Vec<u32>,
+    /// The black box's dumps written so far.
+    #[serde(default)]
+    blackbox_dumps: Vec<BlackboxDump>,
+    /// The black box's triggers not dumped so far.
+    #[serde(default)]
+    blackbox_faults_not_dumped: u64,
+}
+
+/// What the writer itself reports, for the drain loop to publish as an event (it comes back on
+/// the events topic to every file).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WriterEvent {
+    /// Its kind.
+    pub kind: EventKind,
+    /// Plant tick.
+    pub tick: u64,
+    /// As [`EventKind`] says.
+    pub count: u64,
+    /// As [`EventKind`] says.
+    pub value: [f64; 2],
 }
 
 /// The hlog's sink: shared between the interval-log writer (which borrows it for its lifetime)
@@ -345,7 +373,8 @@ pub struct Writer {
     mode: &'static str,
     scenario: String,
     instance: String,
-    csv: csv::Writer<BufWriter<File>>,
+    /// `trajectory.csv` (`None`: off, `[logger] trajectory_csv`).
+    csv: Option<csv::Writer<BufWriter<File>>>,
     events: BufWriter<File>,
     /// Moved into an [`HlogSink`] when the writer runs (on its own thread).
     hlog_file: Option<BufWriter<File>>,
@@ -355,9 +384,24 @@ pub struct Writer {
     histograms: Vec<LatencyHistogram>,
     /// The first write error: from then on nothing is written, and every record is counted lost.
     failure: Option<LogWriteFailure>,
-    /// `run.mcap` (`run.N.mcap` after the N-th resume: an MCAP file cannot be appended to); in
-    /// black-box mode it holds the events and histograms only.
+    /// The recording file being written: `run.mcap`, then `run.N.mcap` after each split
+    /// ([`Writer::split_if_due`]) or resume (an MCAP file cannot be appended to); in black-box
+    /// mode it holds the events and histograms only.
     recorder: RunRecorder,
+    /// Plant tick of the first sample in the recording file being written.
+    segment_first_tick: Option<u64>,
+    /// The newest plant tick recorded.
+    newest_tick: u64,
+    /// Plant ticks after which the recording file is split (`[logger] split_after_s`).
+    split_after_ticks: u64,
+    /// Bytes after which it is split (`[logger] split_after_bytes`).
+    split_after_bytes: Option<u64>,
+    /// The most bytes the recording files take (`[logger] disk_budget_bytes`).
+    disk_budget_bytes: u64,
+    /// The writer's own events, to the drain loop.
+    announce: crossbeam_channel::Sender<WriterEvent>,
+    /// A checkpoint is due now (a black-box dump was written: the ledger lists it at once).
+    checkpoint_now: bool,
     /// The recording's metadata (a black-box dump's too).
     metadata: RunMetadata,
     /// `[logger] mode = "blackbox"`: the samples go here, not into the files.
@@ -401,6 +445,22 @@ fn open(dir: &Path, name: &str, resume_length: Option<u64>) -> anyhow::Result<Bu
     Ok(BufWriter::new(file))
 }
 
+/// Whether `event` is the echo of one the writer recorded itself ([`Writer::say`]).
+fn is_own_event(event: &Event) -> bool {
+    event.header.source == ProcessId::Logger as u32
+        && (event.kind == EventKind::RecordingSplit as u32
+            || event.kind == EventKind::RecordingRemoved as u32)
+}
+
+/// The metadata of the recording file number `segment`: the run's, with its number.
+fn segment_metadata(metadata: &RunMetadata, segment: u32) -> RunMetadata {
+    let mut metadata = metadata.clone();
+    metadata
+        .extra
+        .insert("segment".to_owned(), segment.to_string());
+    metadata
+}
+
 /// Re-reads the intervals of a resumed `histograms.hlog` into running totals.
 fn read_histograms(path: &Path) -> anyhow::Result<Vec<LatencyHistogram>> {
     let mut totals: Vec<LatencyHistogram> = HISTOGRAM_NAMES
@@ -419,7 +479,11 @@ fn read_histograms(path: &Path) -> anyhow::Result<Vec<LatencyHistogram>> {
 impl Writer {
     /// Creates the run directory and its files; with `resume`, continues the files and the
     /// accounting of a previous logger of this run directory (from its ledger).
-    pub fn create(setup: &ProcessSetup, resume: bool) -> anyhow::Result<Self> {
+    pub fn create(
+        setup: &ProcessSetup,
+        resume: bool,
+        announce: crossbeam_channel::Sender<WriterEvent>,
+    ) -> anyhow::Result<Self> {
         let dir = setup.run_dir.clone();
         std::fs::create_dir_all(&dir)
             .with_context(|| format!("creating run directory {}", dir.display()))?;
@@ -443,9 +507,16 @@ impl Writer {
         let resumed = ledger.is_some();
         let mut ledger = ledger.unwrap_or_default();
         let lengths = resumed.then_some(ledger.files);
-        let csv = csv::WriterBuilder::new()
-            .has_headers(!resumed)
-            .from_writer(open(&dir, TRAJECTORY, lengths.map(|l| l.trajectory))?);
+        let logger = &setup.scenario.logger;
+        let csv = if logger.writes_trajectory_csv(setup.ticks.is_some()) {
+            Some(
+                csv::WriterBuilder::new()
+                    .has_headers(!resumed)
+                    .from_writer(open(&dir, TRAJECTORY, lengths.map(|l| l.trajectory))?),
+            )
+        } else {
+            None
+        };
         let events = open(&dir, EVENTS, lengths.map(|l| l.events))?;
         let hlog_file = open(&dir, HISTOGRAMS, lengths.map(|l| l.histograms))?;
         let histograms = if resumed {
@@ -471,14 +542,11 @@ impl Writer {
             wmr_rundir::private_dir::replace_file(&reserve, &vec![b' '; SUMMARY_RESERVE_BYTES])
                 .with_context(|| format!("creating {}", reserve.display()))?;
         }
-        let recording = if ledger.resumes == 0 {
-            dir.join(MCAP_FILE)
-        } else {
-            dir.join(format!("run.{}.mcap", ledger.resumes))
-        };
-        if recording.exists() {
-            std::fs::remove_file(&recording)
-                .with_context(|| format!("replacing {}", recording.display()))?;
+        if resumed {
+            // After every file on disk: the dead logger may have split after its last
+            // checkpoint, and nothing recorded is ever written over.
+            let newest = segments_in(&dir)?.last().map_or(0, |(n, _)| *n);
+            ledger.segment = ledger.segment.max(newest) + 1;
         }
         let metadata = RunMetadata {
             scenario_toml: setup.scenario.to_toml_string()?,
@@ -492,20 +560,43 @@ impl Writer {
                 setup.scenario.logger.mode.name().to_owned(),
             )]),
         };
-        let recorder = RunRecorder::create_file(&recording, &metadata)?;
-        let logger = &setup.scenario.logger;
-        let blackbox = (logger.mode == LoggerMode::Blackbox)
+        let recorder = RunRecorder::create_file(
+            &dir.join(segment_file_name(ledger.segment)),
+            &segment_metadata(&metadata, ledger.segment),
+        )?;
+        let mut blackbox = (logger.mode == LoggerMode::Blackbox)
             .then(|| BlackBox::new(logger, setup.scenario.timing.period_s));
+        if let Some(blackbox) = &mut blackbox
+            && resumed
+        {
+            blackbox.resume(
+                &dir,
+                std::mem::take(&mut ledger.blackbox_dumps),
+                ledger.blackbox_faults_not_dumped,
+            );
+        }
         let mut csv = csv;
-        if blackbox.is_some() && !resumed {
+        if let Some(csv) = &mut csv
+            && blackbox.is_some()
+            && !resumed
+        {
             // No rows in black-box mode: the header alone, so that readers see the columns.
             csv.write_record(TRAJECTORY_HEADER)
                 .context("writing trajectory.csv")?;
         }
+        let period_s = setup.scenario.timing.period_s;
         Ok(Self {
             recorder,
             metadata,
             blackbox,
+            segment_first_tick: None,
+            newest_tick: 0,
+            split_after_ticks: ((logger.split_after_s / period_s).round() as u64).max(1),
+            split_after_bytes: logger.split_after_bytes,
+            disk_budget_bytes: logger
+                .disk_budget(wmr_rundir::disk::space_of(&dir).map(|space| space.total)),
+            announce,
+            checkpoint_now: false,
             checkpoints_since_flush: 0,
             status: RunStatus {
                 duration_s: setup
@@ -653,8 +744,14 @@ impl Writer {
                     }
                 }
             }
-            if self.failure.is_none() && last_checkpoint.elapsed() >= CHECKPOINT_INTERVAL {
-                if let Err(e) = self.checkpoint(&hlog_sink) {
+            if self.failure.is_none()
+                && (self.checkpoint_now || last_checkpoint.elapsed() >= CHECKPOINT_INTERVAL)
+            {
+                self.checkpoint_now = false;
+                if let Err(e) = self
+                    .split_if_due()
+                    .and_then(|()| self.checkpoint(&hlog_sink))
+                {
                     self.fail(e, &notify);
                 }
                 last_checkpoint = Instant::now();
@@ -676,13 +773,13 @@ impl Writer {
         {
             self.fail(e.into(), &notify);
         }
-        // Dumps still collecting their seconds after the fault when the run ended (the one being
-        // collected, and the one that follows it): what there is.
-        for _ in 0..2 {
-            if self.failure.is_none()
-                && let Some(blackbox) = &mut self.blackbox
-                && let Err(e) = blackbox.write_dump(&self.dir, &self.metadata)
-            {
+        // Dumps still collecting their seconds after the fault when the run ended: what there
+        // is.
+        while self.failure.is_none()
+            && let Some(blackbox) = &mut self.blackbox
+            && blackbox.queued() > 0
+        {
+            if let Err(e) = blackbox.write_dump(&self.dir, &self.metadata) {
                 self.fail(e, &notify);
             }
         }
@@ -702,6 +799,8 @@ impl Writer {
                         return Ok(());
                     }
                     acc.last_tick = sample.tick;
+                    self.newest_tick = self.newest_tick.max(sample.tick);
+                    self.segment_first_tick.get_or_insert(sample.tick);
                     acc.ended_in_envelope_stop = sample.flags & sensor_flags::ENVELOPE_STOP != 0;
                     self.status.plant_time_s = sample.tick as f64 * self.period_s;
                     self.status.plant_flags = sample.flags;
@@ -711,8 +810,9 @@ impl Writer {
                     match &mut self.blackbox {
                         Some(blackbox) => {
                             blackbox.sensor(&sample);
-                            if blackbox.due() {
+                            while blackbox.due() {
                                 blackbox.write_dump(&self.dir, &self.metadata)?;
+                                self.checkpoint_now = true;
                             }
                         }
                         None => self.recorder.sensor(&sample),
@@ -756,15 +856,17 @@ impl Writer {
                     return Ok(());
                 }
                 record_controller(acc, &t, self.period_s);
-                if self.blackbox.is_none() {
-                    self.csv
-                        .serialize(TrajectoryRow::from_telemetry(&t, self.period_s))
+                if self.blackbox.is_none()
+                    && let Some(csv) = &mut self.csv
+                {
+                    csv.serialize(TrajectoryRow::from_telemetry(&t, self.period_s))
                         .context("writing trajectory.csv")?;
                 }
             }
             Record::Event(publisher, event) => {
                 let source = source_index(event.header.source);
-                if !trackers.events[source].see(publisher, event.header.seq) {
+                if !trackers.events[source].see(publisher, event.header.seq) || is_own_event(&event)
+                {
                     return Ok(());
                 }
                 if event.kind == EventKind::LastPublished as u32 {
@@ -885,7 +987,9 @@ impl Writer {
             self.checkpoints_since_flush = 0;
             self.recorder.flush()?;
         }
-        self.csv.flush().context("writing trajectory.csv")?;
+        if let Some(csv) = &mut self.csv {
+            csv.flush().context("writing trajectory.csv")?;
+        }
         self.events.flush().context("writing events.jsonl")?;
         hlog.file
             .borrow_mut()
@@ -897,14 +1001,119 @@ impl Writer {
                 .with_context(|| format!("reading the length of {}", path.display()))?
                 .len())
         };
+        if let Some(blackbox) = &self.blackbox {
+            self.ledger.blackbox_dumps.clone_from(&blackbox.dumps);
+            self.ledger.blackbox_faults_not_dumped = blackbox.faults_not_dumped;
+        }
         self.ledger.files = FileLengths {
-            trajectory: length(TRAJECTORY)?,
+            trajectory: if self.csv.is_some() {
+                length(TRAJECTORY)?
+            } else {
+                0
+            },
             events: length(EVENTS)?,
             histograms: length(HISTOGRAMS)?,
         };
         let text = serde_json::to_string(&self.ledger).context("encoding the ledger")?;
         wmr_rundir::private_dir::replace_file(&self.dir.join(LEDGER), text.as_bytes())
             .with_context(|| format!("replacing {LEDGER}"))
+    }
+
+    /// Closes the recording file and starts the next when it holds `split_after_s` of plant time
+    /// or `split_after_bytes` (as flushed: within a checkpoint's records of the bound), then keeps
+    /// the disk budget. Each split is a `RecordingSplit` event.
+    fn split_if_due(&mut self) -> anyhow::Result<()> {
+        let Some(first_tick) = self.segment_first_tick else {
+            return Ok(());
+        };
+        let path = self.recorder.path().to_owned();
+        let bytes = std::fs::metadata(&path)
+            .with_context(|| format!("reading the length of {}", path.display()))?
+            .len();
+        let ticks = self.newest_tick.saturating_sub(first_tick);
+        let by_time = ticks >= self.split_after_ticks;
+        let by_size = self.split_after_bytes.is_some_and(|limit| bytes >= limit);
+        if !(by_time || by_size) {
+            return Ok(());
+        }
+        let next = self.ledger.segment + 1;
+        let recorder = RunRecorder::create_file(
+            &self.dir.join(segment_file_name(next)),
+            &segment_metadata(&self.metadata, next),
+        )?;
+        let mut closed = std::mem::replace(&mut self.recorder, recorder);
+        closed.finish()?;
+        let closed_bytes = std::fs::metadata(&path).map_or(bytes, |m| m.len());
+        self.ledger.segment = next;
+        self.segment_first_tick = None;
+        tracing::info!(
+            "recording split: {} closed ({closed_bytes} bytes, {:.1} s), {} started",
+            path.display(),
+            ticks as f64 * self.period_s,
+            segment_file_name(next)
+        );
+        self.say(
+            EventKind::RecordingSplit,
+            u64::from(next),
+            [closed_bytes as f64, ticks as f64 * self.period_s],
+        )?;
+        self.keep_disk_budget()
+    }
+
+    /// Removes the oldest whole recording files (never the one being written) while they take
+    /// more than the budget together. Each removal is a `RecordingRemoved` event.
+    fn keep_disk_budget(&mut self) -> anyhow::Result<()> {
+        let mut files: Vec<(u32, PathBuf, u64)> = segments_in(&self.dir)?
+            .into_iter()
+            .filter_map(|(n, path)| Some((n, path.clone(), std::fs::metadata(&path).ok()?.len())))
+            .collect();
+        let mut total: u64 = files.iter().map(|(_, _, bytes)| bytes).sum();
+        files.retain(|(n, _, _)| *n != self.ledger.segment);
+        for (n, path, bytes) in files {
+            if total <= self.disk_budget_bytes {
+                break;
+            }
+            std::fs::remove_file(&path)
+                .with_context(|| format!("removing {} for the disk budget", path.display()))?;
+            total -= bytes;
+            self.ledger.removed_segments.push(n);
+            tracing::warn!(
+                "recording budget of {} bytes: {} removed ({bytes} bytes)",
+                self.disk_budget_bytes,
+                path.display()
+            );
+            self.say(
+                EventKind::RecordingRemoved,
+                u64::from(n),
+                [bytes as f64, self.disk_budget_bytes as f64],
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Records an event of the writer's own in the files at once (a split at the very end of a
+    /// run is recorded too), and hands it to the drain loop to publish for the other subscribers
+    /// (the monitor, the fleet bridge; a full channel drops it there only). Its echo on the
+    /// events topic is not written again ([`is_own_event`]).
+    fn say(&mut self, kind: EventKind, count: u64, value: [f64; 2]) -> anyhow::Result<()> {
+        let tick = self.newest_tick;
+        let event = Event::new(
+            ProcessId::Logger,
+            0,
+            wmr_runtime::monotonic_ns(),
+            kind,
+            tick,
+            count,
+            value,
+        );
+        self.write_event(&event)?;
+        let _ = self.announce.try_send(WriterEvent {
+            kind,
+            tick,
+            count,
+            value,
+        });
+        Ok(())
     }
 
     fn write_summary(&self, announced: [Option<u64>; 2], dropped: u64) -> anyhow::Result<()> {
@@ -1049,6 +1258,17 @@ impl Writer {
                 .map(|b| b.dumps.clone())
                 .unwrap_or_default(),
             blackbox_faults_not_dumped: self.blackbox.as_ref().map_or(0, |b| b.faults_not_dumped),
+            recording_files: segments_in(&self.dir)
+                .unwrap_or_default()
+                .into_iter()
+                .map(|(n, _)| segment_file_name(n))
+                .collect(),
+            recording_files_removed: self
+                .ledger
+                .removed_segments
+                .iter()
+                .map(|n| segment_file_name(*n))
+                .collect(),
             rt,
             log_write_failure: self.failure.clone(),
         };

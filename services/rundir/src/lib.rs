@@ -5,6 +5,7 @@
 //! set-up every process shares. `wmr-report` and `wmr-sim` depend on this crate, never on the
 //! process shell (`wmr-runtime`, which links iceoryx2); `.ci/run` checks it with `cargo tree`.
 
+pub mod disk;
 pub mod files;
 pub mod histogram;
 pub mod hlog;

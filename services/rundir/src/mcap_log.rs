@@ -717,56 +717,251 @@ pub struct ChannelInfo {
     pub log_times_monotonic: bool,
 }
 
-/// A `run.mcap` read back and checked: every chunk decompressed and its CRC checked, every
-/// message's channel known.
+/// Where an unfinished recording (its writer killed: a crash, a power cut) was cut: what was read
+/// of it, up to its last whole record, and what was not.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RecordingCut {
+    /// The file.
+    pub file: PathBuf,
+    /// Messages read before the cut.
+    pub messages_read: u64,
+    /// The log time of the last message read, ns (plant time); `None` when none was.
+    pub last_log_time_ns: Option<u64>,
+    /// Bytes of the file after the last record read (the chunk being written when the writer
+    /// died, at most about [`CHUNK_BYTES`] compressed or a second of the run): not read.
+    pub bytes_not_read: u64,
+    /// What the reader found there (empty when the file ends right after a whole record).
+    pub reason: String,
+}
+
+impl std::fmt::Display for RecordingCut {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let name = self.file.file_name().map_or_else(
+            || self.file.display().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        );
+        write!(f, "{name} was not finished (its writer died): ")?;
+        match self.last_log_time_ns {
+            Some(ns) => write!(
+                f,
+                "{} messages read, up to plant time {:.3} s",
+                self.messages_read,
+                ns as f64 * 1e-9
+            )?,
+            None => write!(f, "no message in it")?,
+        }
+        write!(
+            f,
+            "; {} bytes after the last whole record not read",
+            self.bytes_not_read
+        )?;
+        if !self.reason.is_empty() {
+            write!(f, " ({})", self.reason)?;
+        }
+        Ok(())
+    }
+}
+
+/// One file of a recording.
+#[derive(Debug, Clone)]
+struct Segment {
+    path: PathBuf,
+    bytes: Vec<u8>,
+    /// Unfinished (no end magic): read up to its last whole record.
+    unfinished: bool,
+}
+
+/// The file name of a run's recording file number `segment`: `run.mcap` for the first, then
+/// `run.1.mcap`, `run.2.mcap`, ... (the logger starts the next one when it splits the recording,
+/// `[logger] split_after_s` / `split_after_bytes`, or when a restarted logger resumes the run: an
+/// MCAP file cannot be appended to).
+pub fn segment_file_name(segment: u32) -> String {
+    if segment == 0 {
+        MCAP_FILE.to_owned()
+    } else {
+        format!("run.{segment}.mcap")
+    }
+}
+
+/// The number of a recording file's name ([`segment_file_name`]'s inverse).
+pub fn segment_of_file_name(name: &str) -> Option<u32> {
+    if name == MCAP_FILE {
+        return Some(0);
+    }
+    let number = name.strip_prefix("run.")?.strip_suffix(".mcap")?;
+    // Only the spelling segment_file_name writes (no sign, no leading zero).
+    if number.starts_with('0') || !number.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    number.parse().ok().filter(|n| *n > 0)
+}
+
+/// The recording files of the run directory `dir`, by number (oldest first).
+pub fn segments_in(dir: &Path) -> Result<Vec<(u32, PathBuf)>, McapReadError> {
+    let read = |source| McapReadError::Read {
+        path: dir.to_owned(),
+        source,
+    };
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(read)? {
+        let entry = entry.map_err(read)?;
+        if let Some(n) = entry.file_name().to_str().and_then(segment_of_file_name) {
+            found.push((n, entry.path()));
+        }
+    }
+    found.sort();
+    Ok(found)
+}
+
+/// The `wmr-run` metadata record of the recording file `path`, read from its start alone (it is
+/// the first record the writers write: cheap on a recording of any length, whole or cut).
+pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, String>, McapReadError> {
+    use std::io::Read as _;
+    /// The metadata (the scenario and the machine block) fits well within this, bytes.
+    const HEAD_BYTES: u64 = 4 << 20;
+    let read = |source| McapReadError::Read {
+        path: path.to_owned(),
+        source,
+    };
+    let mut head = Vec::new();
+    File::open(path)
+        .map_err(read)?
+        .take(HEAD_BYTES)
+        .read_to_end(&mut head)
+        .map_err(read)?;
+    let unfinished = !head.ends_with(mcap::MAGIC) || head.len() as u64 == HEAD_BYTES;
+    scan(path, &head, unfinished, |_, _, _| Ok(()))?
+        .metadata
+        .ok_or_else(|| McapReadError::NoMetadata {
+            path: path.to_owned(),
+        })
+}
+
+/// A recording read back and checked: every chunk decompressed and its CRC checked, every
+/// message's channel known. One file ([`McapRun::read`]) or a whole run's, split in several
+/// ([`McapRun::read_run`]), read as one. A finished file (one that ends with MCAP's end magic) must
+/// be whole; an unfinished one (its writer died) is read up to its last whole record, and the cut
+/// is in [`McapRun::cuts`].
 #[derive(Debug, Clone)]
 pub struct McapRun {
     path: PathBuf,
-    bytes: Vec<u8>,
-    /// The `wmr-run` metadata record.
+    segments: Vec<Segment>,
+    /// The `wmr-run` metadata record (of the first file read).
     pub metadata: BTreeMap<String, String>,
-    /// Per topic.
+    /// Per topic, over every file.
     pub channels: BTreeMap<String, ChannelInfo>,
-    /// Whether the file has its summary section (the writer finished it).
+    /// Whether every file has its summary section (the writer finished it).
     pub finished: bool,
+    /// The unfinished files, where each was cut.
+    pub cuts: Vec<RecordingCut>,
+    /// The run's recording files that are gone (removed by the logger's disk budget, oldest
+    /// first, or by hand): their names.
+    pub missing: Vec<String>,
 }
 
 impl McapRun {
-    /// Reads and checks `path`.
+    /// Reads and checks the one file `path`.
     pub fn read(path: &Path) -> Result<Self, McapReadError> {
-        let bytes = std::fs::read(path).map_err(|source| McapReadError::Read {
-            path: path.to_owned(),
-            source,
-        })?;
+        Self::read_files(path, vec![path.to_owned()], Vec::new())
+    }
+
+    /// Reads and checks every recording file of the run directory `dir` ([`segments_in`]), in
+    /// order, as one recording; the numbers missing before the newest are in
+    /// [`McapRun::missing`].
+    pub fn read_run(dir: &Path) -> Result<Self, McapReadError> {
+        let found = segments_in(dir)?;
+        let Some(&(newest, _)) = found.last() else {
+            return Err(McapReadError::Read {
+                path: dir.join(MCAP_FILE),
+                source: std::io::Error::from(std::io::ErrorKind::NotFound),
+            });
+        };
+        let missing = (0..newest)
+            .filter(|n| !found.iter().any(|(m, _)| m == n))
+            .map(segment_file_name)
+            .collect();
+        let first = found[0].1.clone();
+        Self::read_files(&first, found.into_iter().map(|(_, p)| p).collect(), missing)
+    }
+
+    /// [`Self::read_run`] for a directory, [`Self::read`] for a file.
+    pub fn open(path: &Path) -> Result<Self, McapReadError> {
+        if path.is_dir() {
+            Self::read_run(path)
+        } else {
+            Self::read(path)
+        }
+    }
+
+    fn read_files(
+        path: &Path,
+        files: Vec<PathBuf>,
+        missing: Vec<String>,
+    ) -> Result<Self, McapReadError> {
         let mut channels: BTreeMap<String, ChannelInfo> = BTreeMap::new();
         let mut last_time: BTreeMap<String, u64> = BTreeMap::new();
-        let metadata = scan(path, &bytes, |channel, log_time, _| {
-            let info = channels
-                .entry(channel.topic.clone())
-                .or_insert_with(|| channel.info.clone());
-            info.messages += 1;
-            let last = last_time.entry(channel.topic.clone()).or_insert(0);
-            info.log_times_monotonic &= log_time >= *last;
-            *last = log_time;
-            Ok(())
-        })?;
-        let messages = channels.values().map(|c| c.messages).sum();
-        let finished = mcap::read::Summary::read(&bytes)
-            .map_err(|e| McapReadError::Corrupt {
-                path: path.to_owned(),
-                message: e.to_string(),
-                messages,
-            })?
-            .is_some();
+        let mut segments = Vec::new();
+        let mut cuts = Vec::new();
+        let mut metadata = None;
+        let mut finished = true;
+        for file in files {
+            let bytes = std::fs::read(&file).map_err(|source| McapReadError::Read {
+                path: file.clone(),
+                source,
+            })?;
+            let unfinished = !bytes.ends_with(mcap::MAGIC);
+            let mut messages = 0u64;
+            let mut newest = None;
+            let end = scan(&file, &bytes, unfinished, |channel, log_time, _| {
+                let info = channels
+                    .entry(channel.topic.clone())
+                    .or_insert_with(|| channel.info.clone());
+                info.messages += 1;
+                let last = last_time.entry(channel.topic.clone()).or_insert(0);
+                info.log_times_monotonic &= log_time >= *last;
+                *last = log_time;
+                messages += 1;
+                newest = Some(log_time);
+                Ok(())
+            })?;
+            if let Some(cut) = end.cut {
+                finished = false;
+                cuts.push(RecordingCut {
+                    file: file.clone(),
+                    messages_read: messages,
+                    last_log_time_ns: newest,
+                    bytes_not_read: cut.bytes_not_read,
+                    reason: cut.reason,
+                });
+            } else {
+                let summary =
+                    mcap::read::Summary::read(&bytes).map_err(|e| McapReadError::Corrupt {
+                        path: file.clone(),
+                        message: e.to_string(),
+                        messages,
+                    })?;
+                finished &= summary.is_some();
+            }
+            if metadata.is_none() {
+                metadata = end.metadata;
+            }
+            segments.push(Segment {
+                path: file,
+                bytes,
+                unfinished,
+            });
+        }
         let metadata = metadata.ok_or_else(|| McapReadError::NoMetadata {
             path: path.to_owned(),
         })?;
         Ok(Self {
             path: path.to_owned(),
-            bytes,
+            segments,
             metadata,
             channels,
             finished,
+            cuts,
+            missing,
         })
     }
 
@@ -822,19 +1017,26 @@ impl McapRun {
         decode: impl Fn(&[u8]) -> Result<T, String>,
     ) -> Result<Vec<(u64, T)>, McapReadError> {
         let mut out = Vec::new();
-        scan(&self.path, &self.bytes, |channel, log_time, data| {
-            if channel.topic != topic {
-                return Ok(());
-            }
-            let value = decode(data).map_err(|message| McapReadError::Decode {
-                path: self.path.clone(),
-                topic: topic.to_owned(),
-                index: out.len() as u64,
-                message,
-            })?;
-            out.push((log_time, value));
-            Ok(())
-        })?;
+        for segment in &self.segments {
+            scan(
+                &segment.path,
+                &segment.bytes,
+                segment.unfinished,
+                |channel, log_time, data| {
+                    if channel.topic != topic {
+                        return Ok(());
+                    }
+                    let value = decode(data).map_err(|message| McapReadError::Decode {
+                        path: segment.path.clone(),
+                        topic: topic.to_owned(),
+                        index: out.len() as u64,
+                        message,
+                    })?;
+                    out.push((log_time, value));
+                    Ok(())
+                },
+            )?;
+        }
         Ok(out)
     }
 }
@@ -850,17 +1052,32 @@ struct ScannedChannel {
     info: ChannelInfo,
 }
 
+/// How a scan ended.
+struct ScanEnd {
+    /// The `wmr-run` metadata, if the file has it.
+    metadata: Option<BTreeMap<String, String>>,
+    /// Where an unfinished file stopped being readable.
+    cut: Option<ScanCut>,
+}
+
+struct ScanCut {
+    bytes_not_read: u64,
+    reason: String,
+}
+
 /// Reads every record of `bytes` (the file `path`) in file order, chunk CRCs checked, calling
-/// `visit(channel, log_time_ns, data)` for each message; returns the `wmr-run` metadata if the
-/// file has it. A file cut short reads up to the cut and then fails there (no end magic is
-/// required), saying how many messages came before; a damaged length is refused by
-/// [`RECORD_LENGTH_LIMIT`]. (The `mcap` crate's `MessageStream` sets no such limit: on some
-/// damaged lengths it tries to allocate them and panics.)
+/// `visit(channel, log_time_ns, data)` for each message. A whole file must read to its end: a
+/// damaged one fails where the damage is, saying how many messages came before; a damaged length
+/// is refused by [`RECORD_LENGTH_LIMIT`]. An `unfinished` file (no end magic: its writer died) is
+/// read up to its last whole record and the rest reported as [`ScanEnd::cut`] (a chunk is
+/// yielded only once it is whole and its CRC checks). (The `mcap` crate's `MessageStream` sets no
+/// such limit: on some damaged lengths it tries to allocate them and panics.)
 fn scan(
     path: &Path,
     bytes: &[u8],
+    unfinished: bool,
     mut visit: impl FnMut(&ScannedChannel, u64, &[u8]) -> Result<(), McapReadError>,
-) -> Result<Option<BTreeMap<String, String>>, McapReadError> {
+) -> Result<ScanEnd, McapReadError> {
     use mcap::records::Record;
     use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
     let mut messages = 0u64;
@@ -878,22 +1095,32 @@ fn scan(
             .with_record_length_limit(RECORD_LENGTH_LIMIT),
     );
     let mut unread = bytes;
+    // Bytes handed to the reader when it last yielded a record.
+    let mut read_at_last_record = 0usize;
     let mut schemas: BTreeMap<u16, (String, String)> = BTreeMap::new();
     let mut channels: BTreeMap<u16, ScannedChannel> = BTreeMap::new();
     let mut metadata = None;
-    while let Some(event) = reader.next_event() {
-        let (opcode, data) = match event.map_err(|e| corrupt(e.to_string(), messages))? {
-            LinearReadEvent::ReadRequest(need) => {
+    // The first thing the reader could not read, if any.
+    let failure = loop {
+        let Some(event) = reader.next_event() else {
+            break None;
+        };
+        let (opcode, data) = match event {
+            Err(e) => break Some(e.to_string()),
+            Ok(LinearReadEvent::ReadRequest(need)) => {
                 let len = need.min(unread.len());
                 reader.insert(len).copy_from_slice(&unread[..len]);
                 reader.notify_read(len);
                 unread = &unread[len..];
                 continue;
             }
-            LinearReadEvent::Record { data, opcode } => (opcode, data),
+            Ok(LinearReadEvent::Record { data, opcode }) => (opcode, data),
         };
-        let record =
-            mcap::parse_record(opcode, data).map_err(|e| corrupt(e.to_string(), messages))?;
+        read_at_last_record = bytes.len() - unread.len();
+        let record = match mcap::parse_record(opcode, data) {
+            Ok(record) => record,
+            Err(e) => break Some(e.to_string()),
+        };
         match record {
             Record::Schema { header, .. } => {
                 schemas.insert(header.id, (header.name, header.encoding));
@@ -922,8 +1149,19 @@ fn scan(
             Record::Metadata(m) if m.name == RUN_METADATA => metadata = Some(m.metadata),
             _ => {}
         }
+    };
+    match failure {
+        Some(reason) if !unfinished => Err(corrupt(reason, messages)),
+        // An unfinished file that ends right after a whole record (the writer died just after
+        // a chunk was closed, or while it wrote the summary) is still a cut: it has no index.
+        reason => Ok(ScanEnd {
+            metadata,
+            cut: unfinished.then(|| ScanCut {
+                bytes_not_read: (bytes.len() - read_at_last_record) as u64,
+                reason: reason.unwrap_or_default(),
+            }),
+        }),
     }
-    Ok(metadata)
 }
 
 /// `repeated double` back into a fixed-size array; the error names the field.
@@ -1385,21 +1623,35 @@ mod tests {
     }
 
     #[test]
-    fn a_cut_or_damaged_file_is_refused_naming_it_never_a_panic() {
+    fn a_damaged_file_is_refused_naming_it_and_a_cut_one_reads_to_its_last_whole_record() {
         let dir = tempfile::tempdir().unwrap();
         let path = record(dir.path(), 3000);
         let bytes = std::fs::read(&path).unwrap();
+        let whole = McapRun::read(&path).unwrap();
         let damaged = dir.path().join("damaged.mcap");
-        // Cut mid-file (inside the data: chunks are about 1 MiB before compression).
+        // Cut mid-file (inside the data: chunks are about 1 MiB before compression): what is
+        // whole is read, the cut is reported.
         std::fs::write(&damaged, &bytes[..bytes.len() / 2]).unwrap();
-        let err = McapRun::read(&damaged).unwrap_err();
+        let cut = McapRun::read(&damaged).unwrap();
+        assert!(!cut.finished);
+        let [at] = cut.cuts.as_slice() else {
+            panic!("{:?}", cut.cuts)
+        };
+        assert!(at.messages_read > 0, "{at}");
         assert!(
-            matches!(err, McapReadError::Corrupt { messages, .. } if messages > 0),
-            "{err}"
+            at.messages_read < whole.channels.values().map(|c| c.messages).sum(),
+            "{at}"
         );
-        assert!(err.to_string().contains("damaged.mcap"), "{err}");
-        eprintln!("cut: {err}");
-        // Bytes flipped anywhere: in the header, the chunks (lengths included), the summary.
+        assert!(at.bytes_not_read > 0, "{at}");
+        assert!(at.to_string().contains("damaged.mcap"), "{at}");
+        let read = cut.telemetry().unwrap();
+        assert_eq!(read.len() as u64, cut.count(topics::TELEMETRY));
+        for (k, (_, t)) in read.iter().enumerate() {
+            assert_eq!(*t, telemetry(k as u64));
+        }
+        eprintln!("cut: {at}");
+        // Bytes flipped anywhere in a finished file: in the header, the chunks (lengths
+        // included), the summary: refused.
         for at in (0..bytes.len() - 64).step_by(bytes.len() / 97) {
             let mut flipped = bytes.clone();
             for b in &mut flipped[at..at + 64] {
@@ -1412,16 +1664,108 @@ mod tests {
             assert!(err.to_string().contains("damaged.mcap"), "{err}");
             eprintln!("flipped at {at}: {err}");
         }
-        // Every cut, to the byte, around a chunk boundary and at the end.
+        // Every cut, to the byte, around a chunk boundary and at the end: read up to the cut
+        // (never more than the whole), or refused naming the file when not even the metadata
+        // is whole; never a panic.
+        let total = |run: &McapRun| run.channels.values().map(|c| c.messages).sum::<u64>();
         for len in (bytes.len() - 300..bytes.len()).chain(1..200) {
             std::fs::write(&damaged, &bytes[..len]).unwrap();
-            let err = McapRun::read(&damaged).unwrap_err();
-            assert!(err.to_string().contains("damaged.mcap"), "{err}");
+            match McapRun::read(&damaged) {
+                Ok(run) => {
+                    assert_eq!(run.cuts.len(), 1, "cut at {len}");
+                    assert!(total(&run) <= total(&whole), "cut at {len}");
+                }
+                Err(err) => assert!(err.to_string().contains("damaged.mcap"), "{err}"),
+            }
         }
+        // Cut in the summary: every message is read.
+        std::fs::write(&damaged, &bytes[..bytes.len() - 20]).unwrap();
+        assert_eq!(total(&McapRun::read(&damaged).unwrap()), total(&whole));
         // Not MCAP at all; missing.
         std::fs::write(&damaged, b"trajectory,csv\n").unwrap();
         assert!(McapRun::read(&damaged).is_err());
         let err = McapRun::read(&dir.path().join("none.mcap")).unwrap_err();
         assert!(matches!(err, McapReadError::Read { .. }), "{err}");
+    }
+
+    #[test]
+    fn a_recording_whose_writer_died_reads_up_to_the_last_closed_chunk() {
+        let dir = tempfile::tempdir().unwrap();
+        let metadata = RunMetadata {
+            mode: "realtime".into(),
+            period_s: 1e-3,
+            ..RunMetadata::default()
+        };
+        let recorder = RunRecorder::create(dir.path(), &metadata).unwrap();
+        for k in 0..2000 {
+            recorder.telemetry(&telemetry(k));
+        }
+        // A checkpoint closes the chunk; what follows is in the chunk being written.
+        recorder.flush().unwrap();
+        for k in 2000..6000 {
+            recorder.telemetry(&telemetry(k));
+        }
+        // What a kill -9 leaves on disk now.
+        let left = std::fs::read(dir.path().join(MCAP_FILE)).unwrap();
+        drop(recorder);
+        let crashed = dir.path().join("crashed.mcap");
+        std::fs::write(&crashed, &left).unwrap();
+        let run = McapRun::read(&crashed).unwrap();
+        assert!(run.count(topics::TELEMETRY) >= 2000, "{:?}", run.cuts);
+        assert!(run.count(topics::TELEMETRY) < 6000, "{:?}", run.cuts);
+        assert_eq!(run.metadata["mode"], "realtime");
+        let [cut] = run.cuts.as_slice() else {
+            panic!("{:?}", run.cuts)
+        };
+        assert_eq!(
+            cut.last_log_time_ns,
+            Some((run.count(topics::TELEMETRY) - 1) * 1_000_000)
+        );
+    }
+
+    #[test]
+    fn a_split_run_reads_as_one_and_names_the_files_that_are_gone() {
+        let dir = tempfile::tempdir().unwrap();
+        let metadata = RunMetadata {
+            mode: "realtime".into(),
+            period_s: 1e-3,
+            ..RunMetadata::default()
+        };
+        for (segment, ticks) in [(0u32, 0..100u64), (1, 100..250), (2, 250..300)] {
+            let mut recorder =
+                RunRecorder::create_file(&dir.path().join(segment_file_name(segment)), &metadata)
+                    .unwrap();
+            for k in ticks {
+                recorder.telemetry(&telemetry(k));
+            }
+            recorder.finish().unwrap();
+        }
+        let run = McapRun::read_run(dir.path()).unwrap();
+        assert!(run.finished && run.missing.is_empty());
+        let ticks: Vec<u64> = run
+            .telemetry()
+            .unwrap()
+            .iter()
+            .map(|(_, t)| t.tick)
+            .collect();
+        assert_eq!(ticks, (0..300).collect::<Vec<_>>());
+        assert!(run.channels[topics::TELEMETRY].log_times_monotonic);
+        std::fs::remove_file(dir.path().join(MCAP_FILE)).unwrap();
+        let run = McapRun::open(dir.path()).unwrap();
+        assert_eq!(run.missing, vec![MCAP_FILE.to_owned()]);
+        assert_eq!(run.count(topics::TELEMETRY), 200);
+        // Names: only what segment_file_name writes.
+        for n in [0, 1, 7, 4_000_000_000] {
+            assert_eq!(segment_of_file_name(&segment_file_name(n)), Some(n));
+        }
+        for name in [
+            "run.0.mcap",
+            "run.01.mcap",
+            "run.-1.mcap",
+            "run.x.mcap",
+            "run.mcap.tmp",
+        ] {
+            assert_eq!(segment_of_file_name(name), None, "{name}");
+        }
     }
 }

@@ -46,6 +46,93 @@ pub enum PrivateDirError {
     },
 }
 
+/// Why a secret file (a users file, a password file) was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum PrivateFileError {
+    /// Others may read or write it, or another user owns it.
+    #[error(
+        "{field} = {}: owned by uid {owner} with mode {mode:o}: expected a file of uid          {expected_owner} that only its owner may read (chmod 600)",
+        path.display()
+    )]
+    NotPrivate {
+        /// The key or option that names it.
+        field: String,
+        /// The file.
+        path: PathBuf,
+        /// Its owner.
+        owner: u32,
+        /// Its permission bits.
+        mode: u32,
+        /// Our uid.
+        expected_owner: u32,
+    },
+    /// A symbolic link, a directory, a device: not a regular file.
+    #[error("{field} = {}: not a regular file (a symbolic link is refused)", path.display())]
+    NotAFile {
+        /// The key or option that names it.
+        field: String,
+        /// The path.
+        path: PathBuf,
+    },
+    /// It could not be read.
+    #[error("{field} = {}: {source}", path.display())]
+    Read {
+        /// The key or option that names it.
+        field: String,
+        /// The path.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+}
+
+/// Reads the secret file `path` (named by `field` in errors): opened without following a link,
+/// and only when it is a regular file owned by this process's uid that neither group nor others
+/// may read or write (as `ssh` wants of a private key), checked on the file opened.
+pub fn read_private_file(field: &str, path: &Path) -> Result<String, PrivateFileError> {
+    use std::io::Read as _;
+    let read_error = |source| PrivateFileError::Read {
+        field: field.to_owned(),
+        path: path.to_owned(),
+        source,
+    };
+    let opened = OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NOFOLLOW)
+        .open(path);
+    let mut file = match opened {
+        Ok(file) => file,
+        // O_NOFOLLOW on a link: ELOOP.
+        Err(e) if e.raw_os_error() == Some(libc::ELOOP) => {
+            return Err(PrivateFileError::NotAFile {
+                field: field.to_owned(),
+                path: path.to_owned(),
+            });
+        }
+        Err(e) => return Err(read_error(e)),
+    };
+    let meta = file.metadata().map_err(read_error)?;
+    if !meta.file_type().is_file() {
+        return Err(PrivateFileError::NotAFile {
+            field: field.to_owned(),
+            path: path.to_owned(),
+        });
+    }
+    let (owner, mode) = (meta.uid(), meta.mode() & 0o7777);
+    if owner != effective_uid() || mode & 0o077 != 0 {
+        return Err(PrivateFileError::NotPrivate {
+            field: field.to_owned(),
+            path: path.to_owned(),
+            owner,
+            mode,
+            expected_owner: effective_uid(),
+        });
+    }
+    let mut text = String::new();
+    file.read_to_string(&mut text).map_err(read_error)?;
+    Ok(text)
+}
+
 fn effective_uid() -> u32 {
     // SAFETY: geteuid has no preconditions and cannot fail.
     unsafe { libc::geteuid() }
@@ -134,6 +221,38 @@ pub fn replace_file(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 mod tests {
     use super::*;
     use std::os::unix::fs::PermissionsExt;
+
+    #[test]
+    fn a_secret_file_is_read_only_when_it_is_ours_alone_and_no_link() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("users");
+        std::fs::write(&file, "operator:pw\n").unwrap();
+        std::fs::set_permissions(&file, std::fs::Permissions::from_mode(0o600)).unwrap();
+        assert_eq!(read_private_file("users", &file).unwrap(), "operator:pw\n");
+        for mode in [0o644, 0o640, 0o604, 0o660] {
+            std::fs::set_permissions(&file, std::fs::Permissions::from_mode(mode)).unwrap();
+            let err = read_private_file("requests.dictionary_file", &file)
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains("requests.dictionary_file"), "{err}");
+            assert!(err.contains(&format!("mode {mode:o}")), "{err}");
+            assert!(err.contains("chmod 600"), "{err}");
+        }
+        std::fs::set_permissions(&file, std::fs::Permissions::from_mode(0o400)).unwrap();
+        assert!(read_private_file("users", &file).is_ok());
+        let link = dir.path().join("link");
+        std::os::unix::fs::symlink(&file, &link).unwrap();
+        let err = read_private_file("users", &link).unwrap_err().to_string();
+        assert!(err.contains("symbolic link"), "{err}");
+        let err = read_private_file("users", dir.path())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("not a regular file"), "{err}");
+        let err = read_private_file("users", &dir.path().join("none"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("none"), "{err}");
+    }
 
     #[test]
     fn only_our_own_private_directory_is_used() {

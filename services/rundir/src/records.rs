@@ -134,6 +134,10 @@ pub enum EventDetail {
         iterations: u64,
         /// The longest iteration's work, ns.
         max_work_ns: u64,
+        /// It began within the loop's first iterations (its cold start: the first touches of
+        /// its code, data and IPC pages): expected, not a fault, and no black-box trigger.
+        #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+        at_start: bool,
     },
     /// A fault was injected: marked by the fault injector (`fault_index`, `at_s`) or confirmed
     /// by the loop that honours it (`request`, `ticks`, and `delay_ns` or `corruption`).
@@ -319,6 +323,24 @@ pub enum EventDetail {
         /// Whether it was the state a warm restart offered (refused: a cold start).
         at_restart: bool,
     },
+    /// The logger closed the recording file and started the next.
+    RecordingSplit {
+        /// The new file (`run.N.mcap`).
+        file: String,
+        /// The closed file's size, bytes.
+        closed_bytes: u64,
+        /// The closed file's plant time, s.
+        closed_s: f64,
+    },
+    /// The logger removed a whole recording file to keep the disk budget.
+    RecordingRemoved {
+        /// The file removed (`run.mcap`, `run.N.mcap`).
+        file: String,
+        /// Its size, bytes.
+        bytes: u64,
+        /// `[logger] disk_budget_bytes` in effect, bytes.
+        budget_bytes: u64,
+    },
     /// The monitor could not serve on its address: no Foxglove view of this run.
     MonitorUnavailable {
         /// The port it tried.
@@ -371,9 +393,9 @@ impl EventDetail {
             Self::ProcessExited {
                 exit_code, signal, ..
             } => signal.is_some() || exit_code.is_some_and(|code| code != 0),
+            Self::Overrun { at_start, .. } => !at_start,
             Self::SensorFault { .. }
             | Self::ProcessStalled { .. }
-            | Self::Overrun { .. }
             | Self::RestartLimitReached { .. }
             | Self::IpcLost { .. }
             | Self::LogWriteFailed { .. } => true,
@@ -413,6 +435,8 @@ impl EventDetail {
             Self::MonitorRequestRefused { .. } => "MonitorRequestRefused",
             Self::MonitorUnavailable { .. } => "MonitorUnavailable",
             Self::ControllerStateReset { .. } => "ControllerStateReset",
+            Self::RecordingSplit { .. } => "RecordingSplit",
+            Self::RecordingRemoved { .. } => "RecordingRemoved",
             Self::Unknown { .. } => "Unknown",
         }
     }
@@ -451,6 +475,7 @@ impl EventDetail {
             EventKind::Overrun => Self::Overrun {
                 iterations: count,
                 max_work_ns: value[0] as u64,
+                at_start: flag(value[1]),
             },
             EventKind::FaultInjected if event.header.source == ProcessId::FaultInjector as u32 => {
                 Self::FaultInjected {
@@ -577,6 +602,16 @@ impl EventDetail {
                     let ip = std::net::Ipv4Addr::from((packed >> 16) as u32);
                     format!("{ip}:{}", packed & 0xffff)
                 }),
+            },
+            EventKind::RecordingSplit => Self::RecordingSplit {
+                file: crate::mcap_log::segment_file_name(count.min(u64::from(u32::MAX)) as u32),
+                closed_bytes: value[0] as u64,
+                closed_s: value[1],
+            },
+            EventKind::RecordingRemoved => Self::RecordingRemoved {
+                file: crate::mcap_log::segment_file_name(count.min(u64::from(u32::MAX)) as u32),
+                bytes: value[0] as u64,
+                budget_bytes: value[1] as u64,
             },
             EventKind::ControllerStateReset => Self::ControllerStateReset {
                 parts: [
@@ -766,6 +801,13 @@ pub struct RunSummary {
     /// Black box: faults that arrived after `blackbox_max_dumps` dumps (not dumped).
     #[serde(default)]
     pub blackbox_faults_not_dumped: u64,
+    /// The run's recording files at its end, oldest first (`run.mcap`, `run.1.mcap`, ...: split
+    /// by `[logger] split_after_s` / `split_after_bytes`, or started by a resumed logger).
+    #[serde(default)]
+    pub recording_files: Vec<String>,
+    /// Recording files removed to keep `[logger] disk_budget_bytes`, oldest first.
+    #[serde(default)]
+    pub recording_files_removed: Vec<String>,
     /// The real-time set-up each process got (`rt-<process>.json`; null if missing).
     #[serde(default)]
     pub rt: BTreeMap<String, serde_json::Value>,
@@ -1180,6 +1222,40 @@ mod tests {
                     bound: 20.6,
                 },
             ),
+            (
+                event(
+                    ProcessId::Logger,
+                    EventKind::RecordingSplit,
+                    3,
+                    [2.5e8, 600.0],
+                ),
+                EventDetail::RecordingSplit {
+                    file: "run.3.mcap".into(),
+                    closed_bytes: 250_000_000,
+                    closed_s: 600.0,
+                },
+            ),
+            (
+                event(
+                    ProcessId::Logger,
+                    EventKind::RecordingRemoved,
+                    0,
+                    [2.5e8, 4e9],
+                ),
+                EventDetail::RecordingRemoved {
+                    file: "run.mcap".into(),
+                    bytes: 250_000_000,
+                    budget_bytes: 4_000_000_000,
+                },
+            ),
+            (
+                event(ProcessId::Plant, EventKind::Overrun, 2, [3e6, 1.0]),
+                EventDetail::Overrun {
+                    iterations: 2,
+                    max_work_ns: 3_000_000,
+                    at_start: true,
+                },
+            ),
         ];
         for (event, detail) in cases {
             let record = EventRecord::of(&event.about(ProcessId::Controller));
@@ -1194,6 +1270,17 @@ mod tests {
         let record = EventRecord::of(&unknown);
         assert_eq!(record.kind(), "Unknown");
         assert_eq!(round_trip(&record), record);
+    }
+
+    #[test]
+    fn a_start_up_overrun_is_no_fault_and_a_later_one_is() {
+        let overrun = |at_start| EventDetail::Overrun {
+            iterations: 1,
+            max_work_ns: 2_000_000,
+            at_start,
+        };
+        assert!(!overrun(true).is_fault());
+        assert!(overrun(false).is_fault());
     }
 
     #[test]

@@ -142,7 +142,13 @@ pub struct OverrunEpisode {
     pub iterations: u64,
     /// Longest work of the episode, ns.
     pub max_work_ns: u64,
+    /// It began within the loop's first [`START_UP_ITERATIONS`] iterations: the cold start (first
+    /// touches of the loop's code, data and IPC pages), expected, and no fault.
+    pub at_start: bool,
 }
+
+/// Iterations of a loop counted as its start-up for [`OverrunEpisode::at_start`].
+pub const START_UP_ITERATIONS: u64 = 3;
 
 /// Counts overruns (an iteration whose work, wake-up to publish, exceeded the period) and groups
 /// consecutive ones into episodes, so that a loop reports one event per episode instead of one
@@ -151,6 +157,8 @@ pub struct OverrunEpisode {
 #[derive(Debug, Clone, Default)]
 pub struct OverrunMonitor {
     total: u64,
+    /// Iterations recorded (overrunning or not).
+    iterations: u64,
     episode: Option<OverrunEpisode>,
 }
 
@@ -164,12 +172,15 @@ impl OverrunMonitor {
     /// episode that this iteration ends (the first one that did not overrun after some that did).
     #[inline]
     pub fn record(&mut self, tick: u64, work_ns: u64, period_ns: u64) -> Option<OverrunEpisode> {
+        self.iterations += 1;
         if work_ns > period_ns {
             self.total += 1;
+            let at_start = self.iterations <= START_UP_ITERATIONS;
             let episode = self.episode.get_or_insert(OverrunEpisode {
                 first_tick: tick,
                 iterations: 0,
                 max_work_ns: 0,
+                at_start,
             });
             episode.iterations += 1;
             episode.max_work_ns = episode.max_work_ns.max(work_ns);
@@ -221,13 +232,16 @@ mod tests {
             OverrunEpisode {
                 first_tick: 1,
                 iterations: 2,
-                max_work_ns: 2500
+                max_work_ns: 2500,
+                at_start: true,
             }
         );
         assert_eq!(m.total(), 2);
         assert_eq!(m.record(6, 900, 1000), None, "one report per episode");
         m.record(7, 1001, 1000);
-        assert_eq!(m.finish().map(|e| e.iterations), Some(1));
+        let last = m.finish().unwrap();
+        assert_eq!(last.iterations, 1);
+        assert!(!last.at_start, "the 6th iteration is past the start-up");
         assert_eq!(m.total(), 3);
     }
 }

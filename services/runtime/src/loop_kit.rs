@@ -280,14 +280,18 @@ impl EventSink {
         self.outbox.update_connections();
     }
 
-    /// Reports a closed overrun episode: `count` = iterations, `value` = [longest work, ns; 0].
+    /// Reports a closed overrun episode: `count` = iterations, `value` = [longest work, ns; 1
+    /// when it began at the loop's start-up ([`OverrunEpisode::at_start`]), else 0].
     #[inline]
     pub fn overrun(&mut self, episode: OverrunEpisode) {
         self.emit(
             EventKind::Overrun,
             episode.first_tick,
             episode.iterations,
-            [episode.max_work_ns as f64, 0.0],
+            [
+                episode.max_work_ns as f64,
+                if episode.at_start { 1.0 } else { 0.0 },
+            ],
         );
     }
 }

@@ -1092,6 +1092,7 @@ mod tests {
                 EventDetail::Overrun {
                     iterations: 60,
                     max_work_ns: 3_000_000,
+                    at_start: false,
                 },
                 5_100_000_000,
                 5100,

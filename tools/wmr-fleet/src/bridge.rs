@@ -319,6 +319,14 @@ fn zenoh_error(what: &str) -> impl FnOnce(zenoh::Error) -> anyhow::Error + '_ {
 /// listen (`wmr-bridge: robot R ready: reading on ..., requests on ...`).
 pub fn run(config: &BridgeConfig, shutdown: &Shutdown) -> anyhow::Result<()> {
     config.validate()?;
+    if let Some(requests) = &config.requests {
+        // The users file: ours alone, no link (Zenoh reads it by its path), before anything
+        // opens.
+        wmr_rundir::private_dir::read_private_file(
+            "requests.dictionary_file",
+            &requests.dictionary_file,
+        )?;
+    }
     let robot = config.robot.as_str();
     let instance = Instance::new(&config.instance).context("instance")?;
     let open = zenoh::open(config.network.zenoh_config(&Authentication::None)?)
@@ -339,11 +347,6 @@ pub fn run(config: &BridgeConfig, shutdown: &Shutdown) -> anyhow::Result<()> {
                 operators: requests.operators.clone(),
                 robot: robot.to_owned(),
             };
-            anyhow::ensure!(
-                requests.dictionary_file.is_file(),
-                "requests.dictionary_file = {}: no such file",
-                requests.dictionary_file.display()
-            );
             Some(
                 zenoh::open(network.zenoh_config(&authentication)?)
                     .wait()

@@ -99,6 +99,10 @@ pub enum FleetConfigError {
     /// Zenoh refused the configuration built from these settings.
     #[error("the Zenoh configuration: {0}")]
     Zenoh(String),
+    /// A secret file (a users file, a password file) that others may read, another user owns,
+    /// or that is a link: refused by name.
+    #[error(transparent)]
+    Secret(#[from] wmr_rundir::private_dir::PrivateFileError),
 }
 
 fn invalid(field: &str, value: impl std::fmt::Display, allowed: &str) -> FleetConfigError {
@@ -310,12 +314,10 @@ pub fn check_endpoint(field: &str, endpoint: &str) -> Result<(), FleetConfigErro
     }
 }
 
-/// Reads a password file: its first line (the line's end is not part of the password).
+/// Reads a password file: its first line (the line's end is not part of the password). It must
+/// be a regular file of this user that nobody else may read (no link), or it is refused by name.
 pub fn read_password(path: &Path) -> Result<String, FleetConfigError> {
-    let text = std::fs::read_to_string(path).map_err(|source| FleetConfigError::Read {
-        path: path.to_owned(),
-        source,
-    })?;
+    let text = wmr_rundir::private_dir::read_private_file("--password-file", path)?;
     let password = text.lines().next().unwrap_or_default().to_owned();
     if password.is_empty() {
         return Err(invalid(

@@ -314,6 +314,13 @@ fn write(path: &Path, text: &str) {
     std::fs::write(path, text).unwrap();
 }
 
+/// Writes a secret file (a users or password file) readable by its owner only.
+fn write_secret(path: &Path, text: &str) {
+    use std::os::unix::fs::PermissionsExt;
+    write(path, text);
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600)).unwrap();
+}
+
 fn events(run_dir: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(run_dir.join("events.jsonl"))
         .unwrap()
@@ -358,14 +365,35 @@ fn rearm_and_set_work_with_credentials_and_are_refused_and_logged_without() {
         &format!("{paper}\n[plant.watchdog]\nrearm_after_commands = 0\n"),
     );
     let users = dir.path().join("users");
-    write(&users, "operator:s3cret\nviewer:look\n");
     let operator_password = dir.path().join("operator.password");
-    write(&operator_password, "s3cret\n");
     let viewer_password = dir.path().join("viewer.password");
-    write(&viewer_password, "look\n");
     let wrong_password = dir.path().join("wrong.password");
-    write(&wrong_password, "guess\n");
     let (port, requests_port) = (free_port(), free_port());
+    // A users file others may read (or a link to one) is refused by name before anything opens.
+    write(&users, "operator:s3cret\nviewer:look\n");
+    let link = dir.path().join("users.link");
+    std::os::unix::fs::symlink(&users, &link).unwrap();
+    for (file, says) in [(&users, "mode 644"), (&link, "symbolic link")] {
+        let refused = Command::new(bin("wmr-bridge"))
+            .args(["--robot", &robot, "--instance", &instance, "--no-multicast"])
+            .args(["--listen", &endpoint(port)])
+            .args(["--requests-listen", &endpoint(requests_port)])
+            .arg("--users")
+            .arg(file)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&refused.stderr);
+        assert!(!refused.status.success(), "{stderr}");
+        assert!(
+            stderr.contains("requests.dictionary_file") && stderr.contains(says),
+            "{stderr}"
+        );
+        assert_eq!(stderr.trim().lines().count(), 1, "one line: {stderr}");
+    }
+    write_secret(&users, "operator:s3cret\nviewer:look\n");
+    write_secret(&operator_password, "s3cret\n");
+    write_secret(&viewer_password, "look\n");
+    write_secret(&wrong_password, "guess\n");
     let run_dir = dir.path().join("run");
     let stack = start_stack(&instance, &run_dir, Some(&config), 60.0);
     let bridge = start_bridge(

@@ -99,6 +99,10 @@ pub struct ReplayReport {
     pub resumed_mid_run: bool,
     /// Run-time parameter changes applied (`wmr-stack set`, the monitor), as recorded.
     pub parameter_changes: usize,
+    /// Gaps in one controller's records (its telemetry sequence jumped: a logger that was down,
+    /// samples lost on the way, a recording file removed for the disk budget): at each, the
+    /// replay resumed from the record after the gap, as for a recording that begins mid-run.
+    pub gaps: usize,
     /// The first divergence.
     pub divergence: Option<Divergence>,
 }
@@ -113,20 +117,21 @@ pub struct Recorded {
 }
 
 impl Recorded {
-    /// Opens `path`: a run directory (its `run.mcap`) or an MCAP file.
+    /// Opens `path`: a run directory (its recording files, `run.mcap` and the ones it was split
+    /// into, read as one) or an MCAP file. An unfinished file (its writer was killed) is read up
+    /// to its last whole record: [`McapRun::cuts`] says where.
     pub fn open(path: &Path) -> Result<Self, ReplayError> {
         let file = if path.is_dir() {
-            let file = path.join(MCAP_FILE);
-            if !file.is_file() {
+            if wmr_rundir::mcap_log::segments_in(path).map_or(true, |found| found.is_empty()) {
                 return Err(ReplayError::NoRecording {
                     dir: path.to_owned(),
                 });
             }
-            file
+            path.join(MCAP_FILE)
         } else {
             path.to_owned()
         };
-        let run = McapRun::read(&file)?;
+        let run = McapRun::open(path)?;
         let text = run
             .metadata
             .get("scenario_toml")
@@ -241,6 +246,18 @@ pub fn replay(
             report.controllers += 1;
             controller = Some(fresh);
             last_parameters = t.input.parameters;
+        }
+        // A gap in this controller's records: what it computed in between is not here, so
+        // the replay resumes from the first record after it.
+        if t.header.seq > last_seq + 1
+            && let Some(c) = controller.as_mut()
+        {
+            c.restore(&t.state);
+            report.gaps += 1;
+            last_seq = t.header.seq;
+            last_state = Some(t.state);
+            last_parameters = t.input.parameters;
+            continue;
         }
         last_seq = t.header.seq;
         last_state = Some(t.state);

@@ -52,6 +52,15 @@ fn run() -> anyhow::Result<ExitCode> {
             this_version()
         );
     }
+    for cut in &recorded.run.cuts {
+        println!("wmr-replay: note: {cut}: replaying what it holds");
+    }
+    if !recorded.run.missing.is_empty() {
+        println!(
+            "wmr-replay: note: recording files gone (removed for the disk budget): {}",
+            recorded.run.missing.join(", ")
+        );
+    }
     if let Some(dir) = args.run.is_dir().then_some(&args.run)
         && let Ok(on_disk) = std::fs::read_to_string(dir.join("scenario.toml"))
         && Some(&on_disk) != recorded.run.metadata.get("scenario_toml")
@@ -66,13 +75,14 @@ fn run() -> anyhow::Result<ExitCode> {
     if !counterfactual {
         let report = replay(&recorded, &recorded.scenario, true, |_, _| {})?;
         println!(
-            "wmr-replay: {}: {} records compared ({} controller process(es), {} warm start(s), {} parameter change(s), {} without a call{})",
+            "wmr-replay: {}: {} records compared ({} controller process(es), {} warm start(s), {} parameter change(s), {} without a call, {} gap(s) resumed after{})",
             path.display(),
             report.compared,
             report.controllers,
             report.warm_starts,
             report.parameter_changes,
             report.skipped,
+            report.gaps,
             if report.resumed_mid_run {
                 "; it begins mid-run: resumed from its first record's state"
             } else {

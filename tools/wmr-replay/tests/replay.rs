@@ -78,10 +78,16 @@ fn a_directory_without_a_recording_or_a_damaged_one_is_refused_by_name() {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert_eq!(output.status.code(), Some(2), "{stderr}");
     assert!(stderr.contains("has no run.mcap"), "{stderr}");
-    simulate(dir.path(), 1.0);
+    simulate(dir.path(), 3.0);
     let mcap = dir.path().join("run.mcap");
     let bytes = std::fs::read(&mcap).unwrap();
-    std::fs::write(&mcap, &bytes[..bytes.len() / 2]).unwrap();
+    // Changed bytes in a finished file (its end magic is there): refused by name.
+    let mut damaged = bytes.clone();
+    let middle = damaged.len() / 2;
+    for b in &mut damaged[middle..middle + 64] {
+        *b ^= 0x5a;
+    }
+    std::fs::write(&mcap, &damaged).unwrap();
     let output = wmr_replay(&[dir.path().to_str().unwrap()]);
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert_eq!(output.status.code(), Some(2), "{stderr}");
@@ -89,6 +95,13 @@ fn a_directory_without_a_recording_or_a_damaged_one_is_refused_by_name() {
         stderr.contains("run.mcap is not a readable MCAP file"),
         "{stderr}"
     );
+    // Cut (its writer died): replayed up to its last whole record, and the cut said.
+    std::fs::write(&mcap, &bytes[..bytes.len() / 2]).unwrap();
+    let output = wmr_replay(&[dir.path().to_str().unwrap()]);
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(output.status.success(), "{stdout}");
+    assert!(stdout.contains("run.mcap was not finished"), "{stdout}");
+    assert!(stdout.contains("bit-identical"), "{stdout}");
 }
 
 #[test]

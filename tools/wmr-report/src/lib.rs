@@ -30,7 +30,9 @@ use plotters::style::RGBColor;
 use wmr_rundir::files;
 use wmr_rundir::hlog::{self, TaggedInterval};
 use wmr_rundir::machine::MachineInfo;
-use wmr_rundir::mcap_log::{HistogramInterval, MCAP_FILE, McapReadError, McapRun, topics};
+use wmr_rundir::mcap_log::{
+    HistogramInterval, McapReadError, McapRun, read_metadata, segments_in, topics,
+};
 use wmr_shared_types::record::TrajectoryRow;
 
 /// File a tool writes beside its run to say which machine it ran on.
@@ -196,6 +198,9 @@ pub struct RunData {
     pub machine: (MachineInfo, bool),
     /// `scenario.toml`: the configuration that ran.
     pub scenario_toml: Option<String>,
+    /// What the recording lacks: each unfinished file's cut (its writer died) and the files
+    /// removed for the disk budget, one line each (empty: whole).
+    pub recording_notes: Vec<String>,
 }
 
 fn read_optional(path: &Path) -> Result<Option<Vec<u8>>, ReportError> {
@@ -225,9 +230,36 @@ fn read_json(path: &Path) -> Result<Option<serde_json::Value>, ReportError> {
 /// `trajectory.csv`), the events from `/events`, the histogram intervals from `/histograms`, the
 /// scenario and the machine from its metadata. It has no `summary.json`.
 pub fn load_mcap(path: &Path) -> Result<RunData, ReportError> {
-    let run = McapRun::read(path)?;
+    let dir = path.parent().unwrap_or(Path::new(".")).to_owned();
+    from_recording(dir, &McapRun::read(path)?)
+}
+
+/// What a run's kind is when it left no `summary.json` (killed): the recording's `mode`.
+fn kind_of_mode(mode: Option<&str>) -> RunKind {
+    if mode == Some("simulation") {
+        RunKind::Simulation
+    } else {
+        RunKind::Stack
+    }
+}
+
+/// One line per cut and per missing file of `run`.
+fn recording_notes(run: &McapRun) -> Vec<String> {
+    let mut notes: Vec<String> = run.cuts.iter().map(ToString::to_string).collect();
+    if !run.missing.is_empty() {
+        notes.push(format!(
+            "recording files gone (removed for the disk budget, oldest first): {}",
+            run.missing.join(", ")
+        ));
+    }
+    notes
+}
+
+/// A run read from a recording (one file or a run directory's, split or not).
+fn from_recording(dir: PathBuf, run: &McapRun) -> Result<RunData, ReportError> {
+    let path = run.path().to_owned();
     let format = |message: String| ReportError::Format {
-        path: path.to_owned(),
+        path: path.clone(),
         message,
     };
     let period_s: f64 = run
@@ -269,14 +301,9 @@ pub fn load_mcap(path: &Path) -> Result<RunData, ReportError> {
         .get("machine_json")
         .and_then(|m| serde_json::from_str(m).ok())
         .map_or_else(|| (MachineInfo::probe(), false), |m| (m, true));
-    let kind = if run.metadata.get("mode").map(String::as_str) == Some("simulation") {
-        RunKind::Simulation
-    } else {
-        RunKind::Stack
-    };
     Ok(RunData {
-        dir: path.parent().unwrap_or(Path::new(".")).to_owned(),
-        kind,
+        dir,
+        kind: kind_of_mode(run.metadata.get("mode").map(String::as_str)),
         rows,
         events,
         intervals,
@@ -286,20 +313,31 @@ pub fn load_mcap(path: &Path) -> Result<RunData, ReportError> {
         verdicts: None,
         machine,
         scenario_toml: run.metadata.get("scenario_toml").cloned(),
+        recording_notes: recording_notes(run),
     })
 }
 
-/// Reads a run directory; one with `run.mcap` and no `trajectory.csv` (a recording copied on its
-/// own, a black-box dump) is read from the recording ([`load_mcap`]).
+/// Reads a run directory. One with no `trajectory.csv` (a run with no end, whose logger writes
+/// none; a recording copied on its own) is read from its recording files, split or not
+/// ([`McapRun::read_run`]), with its `summary.json` and other files where they are.
 pub fn load(dir: &Path) -> Result<RunData, ReportError> {
     let csv_path = dir.join("trajectory.csv");
+    let has_recording = segments_in(dir).is_ok_and(|found| !found.is_empty());
     if !csv_path.is_file() {
-        if dir.join(MCAP_FILE).is_file() {
-            return load_mcap(&dir.join(MCAP_FILE));
+        if !has_recording {
+            return Err(ReportError::NotARunDirectory {
+                dir: dir.to_owned(),
+            });
         }
-        return Err(ReportError::NotARunDirectory {
-            dir: dir.to_owned(),
-        });
+        let mut data = from_recording(dir.to_owned(), &McapRun::read_run(dir)?)?;
+        data.summary = SummaryFile::read(&dir.join(SUMMARY_FILE))?;
+        data.verdicts = read_json(&dir.join("verdicts.json"))?;
+        if let Some(SummaryFile::Stack(_)) = data.summary {
+            data.kind = RunKind::Stack;
+        } else if let Some(SummaryFile::Simulation(_)) = data.summary {
+            data.kind = RunKind::Simulation;
+        }
+        return Ok(data);
     }
     let rows = files::read_csv_rows::<TrajectoryRow>(&csv_path)?;
     let events_path = dir.join("events.jsonl");
@@ -329,14 +367,34 @@ pub fn load(dir: &Path) -> Result<RunData, ReportError> {
     };
     let scenario_toml =
         read_optional(&dir.join(SCENARIO_FILE))?.map(|b| String::from_utf8_lossy(&b).into_owned());
+    // A run killed before its logger wrote the summary: its kind is its recording's mode.
+    let recorded_mode = (summary.is_none() && has_recording)
+        .then(|| read_metadata(&segments_in(dir).ok()?.first()?.1).ok())
+        .flatten()
+        .and_then(|metadata| metadata.get("mode").cloned());
     let kind = if !baselines.is_empty() {
         RunKind::BenchCell
     } else if verdicts.is_some() {
         RunKind::Campaign
     } else if matches!(summary, Some(SummaryFile::Stack(_))) {
         RunKind::Stack
+    } else if summary.is_none() && recorded_mode.is_some() {
+        kind_of_mode(recorded_mode.as_deref())
     } else {
         RunKind::Simulation
+    };
+    // What the recording lacks, when it is not whole (a killed run): cut or files gone.
+    let incomplete = match &summary {
+        None => true,
+        Some(SummaryFile::Stack(s)) => !s.recording_files_removed.is_empty(),
+        Some(SummaryFile::Simulation(_)) => false,
+    };
+    let recording_notes = if has_recording && incomplete {
+        McapRun::read_run(dir)
+            .map(|run| recording_notes(&run))
+            .unwrap_or_else(|e| vec![format!("the recording does not read: {e}")])
+    } else {
+        Vec::new()
     };
     Ok(RunData {
         dir: dir.to_owned(),
@@ -350,6 +408,7 @@ pub fn load(dir: &Path) -> Result<RunData, ReportError> {
         verdicts,
         machine,
         scenario_toml,
+        recording_notes,
     })
 }
 
@@ -850,6 +909,13 @@ pub fn render_data(data: RunData, out: Option<&Path>) -> Result<Rendered, Report
     let mut md = String::new();
     let _ = writeln!(md, "# wmr-rt report: `{}`\n", dir.display());
     let _ = writeln!(md, "Run: {}.\n", data.kind.describe());
+    if !data.recording_notes.is_empty() {
+        md.push_str("**The recording is not whole:**\n\n");
+        for note in &data.recording_notes {
+            let _ = writeln!(md, "- {note}");
+        }
+        md.push('\n');
+    }
     md.push_str("## Machine\n\n");
     md.push_str(&machine_block(&data.machine.0, data.machine.1));
     md.push_str("\n## Run\n\n");
@@ -863,8 +929,11 @@ pub fn render_data(data: RunData, out: Option<&Path>) -> Result<Rendered, Report
             "instance",
             "duration_s",
             "steps",
+            "tracking",
             "iae",
             "final_pose_error",
+            "final_position_error_m",
+            "envelope_stops",
             "max_abs_voltage_v",
             "deadline_misses",
             "late_wakeups",
@@ -875,6 +944,8 @@ pub fn render_data(data: RunData, out: Option<&Path>) -> Result<Rendered, Report
             "stale_output_steps",
             "allocations_per_cycle",
             "logger_resumes",
+            "recording_files",
+            "recording_files_removed",
         ] {
             if let Some(value) = summary.get(key) {
                 let _ = writeln!(md, "| `{key}` | `{value}` |");
@@ -895,7 +966,7 @@ pub fn render_data(data: RunData, out: Option<&Path>) -> Result<Rendered, Report
     }
     let _ = writeln!(
         md,
-        "\n{} controller steps in `trajectory.csv`.\n",
+        "\n{} controller steps (`trajectory.csv`, or the recording's `/telemetry` where the run wrote no CSV).\n",
         data.rows.len()
     );
     md.push_str("## Tracking\n\n");

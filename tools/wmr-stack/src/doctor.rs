@@ -63,14 +63,7 @@ pub struct Check {
     pub advice: String,
 }
 
-/// Free and total space of a file system, bytes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Space {
-    /// Bytes available to an unprivileged process.
-    pub free: u64,
-    /// Size.
-    pub total: u64,
-}
+pub use wmr_rundir::disk::Space;
 
 /// Everything the checks are judged from.
 #[derive(Debug, Clone, Default)]
@@ -448,28 +441,13 @@ impl DoctorSources {
             status: text("/proc/self/status"),
             sched_rt_runtime_us: text("/proc/sys/kernel/sched_rt_runtime_us"),
             sched_rt_period_us: text("/proc/sys/kernel/sched_rt_period_us"),
-            shm_space: shm_space("/dev/shm"),
+            shm_space: wmr_rundir::disk::space_of(std::path::Path::new("/dev/shm")),
             shm_files,
             nodes,
             // SAFETY: geteuid cannot fail.
             euid: unsafe { libc::geteuid() },
         }
     }
-}
-
-fn shm_space(path: &str) -> Option<Space> {
-    let c_path = std::ffi::CString::new(path).ok()?;
-    // SAFETY: a zeroed statvfs is a valid out-buffer; the path is NUL-terminated.
-    let mut stat: libc::statvfs = unsafe { std::mem::zeroed() };
-    // SAFETY: see above.
-    if unsafe { libc::statvfs(c_path.as_ptr(), &mut stat) } != 0 {
-        return None;
-    }
-    let block = stat.f_frsize as u64;
-    Some(Space {
-        free: stat.f_bavail as u64 * block,
-        total: stat.f_blocks as u64 * block,
-    })
 }
 
 #[cfg(test)]

@@ -947,3 +947,318 @@ fn a_run_directory_others_may_write_to_is_refused_and_left_untouched() {
         stderr_of(&output)
     );
 }
+
+/// Lines of `dir/trajectory.csv` written so far (its header included).
+fn csv_lines(dir: &Path) -> usize {
+    std::fs::read_to_string(dir.join("trajectory.csv"))
+        .map(|text| text.lines().count())
+        .unwrap_or(0)
+}
+
+/// Issue 27, recordings: a power cut (`kill -9` of every process of the stack at once) leaves a
+/// `run.mcap` with no index and a chunk half written. `wmr-replay` replays it up to its last
+/// whole record (bit for bit) and says where it was cut; `wmr-report` reads it as the real-time
+/// run it was (its kind from the recording, not a simulation) and says what is missing; what
+/// the crash lost of the recording is at most the chunk the logger had open (a second).
+#[test]
+fn a_power_cut_leaves_a_recording_that_replay_and_report_read_to_its_last_whole_record() {
+    let _one = one_stack();
+    let name = instance("powercut");
+    let (_keep, out) = temp_dir();
+    let mut run = start(&name, &out, &["--duration", "60"]);
+    wait_for_event(&out, &mut run, "plant", "ProcessStarted");
+    let start = Instant::now();
+    // Three seconds of rows flushed (the logger checkpoints every 200 ms).
+    while csv_lines(&out) < 3000 {
+        assert!(run.try_wait().unwrap().is_none(), "the stack exited early");
+        assert!(start.elapsed() < Duration::from_secs(30), "no rows");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let mut everyone = pids(&name, &["wmr-logger", "wmr-plant", "wmr-controller"]);
+    everyone.extend(pids(&name, &["wmr-stack"]));
+    for pid in &everyone {
+        signal(*pid, libc::SIGKILL);
+    }
+    run.wait().unwrap();
+    let killed = Instant::now();
+    while !pids(&name, &CHILDREN).is_empty() {
+        assert!(killed.elapsed() < Duration::from_secs(5), "children left");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert!(
+        !out.join("summary.json").exists(),
+        "nobody finished the run"
+    );
+    let recording = wmr_rundir::mcap_log::McapRun::read_run(&out).unwrap();
+    let [cut] = recording.cuts.as_slice() else {
+        panic!("one cut file: {:?}", recording.cuts)
+    };
+    println!("{cut}");
+    assert!(cut.messages_read > 1000, "{cut}");
+    // The rows (flushed every 200 ms) went on at most about a chunk (1 s) past the recording.
+    let rows = wmr_rundir::files::read_csv_rows::<wmr_shared_types::record::TrajectoryRow>(
+        &out.join("trajectory.csv"),
+    )
+    .unwrap();
+    let rows_until_s = rows.last().unwrap().t;
+    let recorded_until_s = cut.last_log_time_ns.unwrap() as f64 * 1e-9;
+    assert!(
+        rows_until_s - recorded_until_s < 2.5,
+        "rows until {rows_until_s} s, the recording until {recorded_until_s} s"
+    );
+    // Replay: up to the cut, bit for bit, knowing where it was cut.
+    let recorded = wmr_replay::Recorded::open(&out).unwrap();
+    assert_eq!(recorded.run.cuts.len(), 1);
+    let report = wmr_replay::replay(&recorded, &recorded.scenario, true, |_, _| {}).unwrap();
+    assert_eq!(report.divergence, None, "{report:?}");
+    assert!(report.compared > 1000, "{report:?}");
+    // Report: a real-time run, not a simulation, and the cut said.
+    let data = wmr_report::load(&out).unwrap();
+    assert_eq!(data.kind, wmr_report::RunKind::Stack);
+    assert!(
+        data.recording_notes
+            .iter()
+            .any(|n| n.contains("was not finished")),
+        "{:?}",
+        data.recording_notes
+    );
+    let rendered = wmr_report::render(&out, None).unwrap();
+    let report = std::fs::read_to_string(rendered.report).unwrap();
+    assert!(report.contains("real-time stack run"), "{report}");
+    assert!(report.contains("The recording is not whole"), "{report}");
+}
+
+/// Issue 27, recordings: the black box of a run whose logger is killed and restarted keeps every
+/// dump (the summary lists the dead logger's too, the numbering goes on), and an operator's
+/// request that comes while a fault's dump is being collected gets its own dump (it was
+/// swallowed when its slot was taken by a safe stop).
+#[test]
+fn black_box_dumps_survive_a_logger_restart_and_no_request_is_swallowed() {
+    let _one = one_stack();
+    let name = instance("bbrestart");
+    let (keep, out) = temp_dir();
+    let config = keep.path().join("blackbox.toml");
+    paper_with(
+        &config,
+        "[logger]\nmode = \"blackbox\"\nblackbox_window_s = 2.0\nblackbox_after_s = 0.5\n",
+    );
+    let mut run = start(
+        &name,
+        &out,
+        &["--config", config.to_str().unwrap(), "--duration", "0"],
+    );
+    wait_for_event(&out, &mut run, "plant", "ProcessStarted");
+    let dump = || {
+        let output = stack(&["dump", "--instance", &name]).output().unwrap();
+        assert!(output.status.success(), "{}", stderr_of(&output));
+    };
+    let dumps_in_ledger = || -> usize {
+        std::fs::read_to_string(out.join("logger-ledger.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .and_then(|l| l["blackbox_dumps"].as_array().map(Vec::len))
+            .unwrap_or(0)
+    };
+    let wait_for_dumps = |n: usize, run: &mut Running| {
+        let start = Instant::now();
+        while dumps_in_ledger() < n {
+            assert!(run.try_wait().unwrap().is_none(), "the stack exited early");
+            assert!(
+                start.elapsed() < Duration::from_secs(30),
+                "not {n} dumps in the ledger"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    };
+    // A safe stop (the controller stopped for 200 ms) and the operator's request during its
+    // dump's seconds after the fault.
+    let controller = pids(&name, &["wmr-controller"]);
+    assert_eq!(controller.len(), 1);
+    signal(controller[0], libc::SIGSTOP);
+    wait_for_event(&out, &mut run, "plant", "SafeStopEntered");
+    dump();
+    signal(controller[0], libc::SIGCONT);
+    wait_for_dumps(2, &mut run);
+    // The logger killed: the supervisor restarts it (--resume); one more request.
+    let logger = pids(&name, &["wmr-logger"]);
+    assert_eq!(logger.len(), 1);
+    signal(logger[0], libc::SIGKILL);
+    let start = Instant::now();
+    while !events(&out)
+        .iter()
+        .any(|e| e["kind"] == "ProcessRestarted" && e["subject"] == "logger")
+    {
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "no logger restart"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // The restarted logger answers (its request topic is served once it runs).
+    let start = Instant::now();
+    loop {
+        let output = stack(&["dump", "--instance", &name]).output().unwrap();
+        if output.status.success() {
+            break;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "{}",
+            stderr_of(&output)
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    wait_for_dumps(3, &mut run);
+    signal(run.id() as i32, libc::SIGINT);
+    wait_for_exit(&mut run, "the stack did not stop on SIGINT");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let dumps = summary["blackbox_dumps"].as_array().unwrap();
+    let triggers: Vec<&str> = dumps
+        .iter()
+        .map(|d| d["trigger"].as_str().unwrap())
+        .collect();
+    println!("{triggers:?}");
+    assert!(triggers.contains(&"SafeStopEntered"), "{triggers:?}");
+    assert_eq!(
+        triggers.iter().filter(|t| **t == "DumpRequested").count(),
+        2,
+        "both requests dumped: {triggers:?}"
+    );
+    // Numbered on, each file there, none written twice; no start-up overrun dumped.
+    let files: Vec<&str> = dumps.iter().map(|d| d["file"].as_str().unwrap()).collect();
+    for (k, file) in files.iter().enumerate() {
+        assert!(
+            file.starts_with(&format!("blackbox/dump-{:03}-", k + 1)),
+            "{files:?}"
+        );
+        assert!(out.join(file).is_file(), "{file}");
+    }
+    assert!(
+        !dumps
+            .iter()
+            .any(|d| d["trigger"] == "Overrun" && d["trigger_tick"].as_u64() < Some(10)),
+        "{dumps:?}"
+    );
+    assert_eq!(summary["logger_resumes"], 1, "{summary}");
+}
+
+/// Issue 27, recordings: a run split by size under a disk budget. Every split and every removal
+/// is an event, the files left stay within the budget (give or take the one being written),
+/// the summary names them and the ones removed, and replay and report read what is left as one
+/// run (replay from the first record left, bit for bit).
+#[test]
+fn a_split_recording_keeps_its_disk_budget_and_reads_as_one_run() {
+    let _one = one_stack();
+    let name = instance("split");
+    let (keep, out) = temp_dir();
+    let config = keep.path().join("split.toml");
+    let (split, budget) = (1u64 << 20, 16u64 << 20);
+    paper_with(
+        &config,
+        &format!("[logger]\nsplit_after_bytes = {split}\ndisk_budget_bytes = {budget}\n"),
+    );
+    let output = run_to_end(
+        &name,
+        &out,
+        &[
+            "--config",
+            config.to_str().unwrap(),
+            "--mode",
+            "lockstep",
+            "--duration",
+            "60",
+        ],
+    );
+    assert_ran(&output);
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let files: Vec<String> = serde_json::from_value(summary["recording_files"].clone()).unwrap();
+    let removed: Vec<String> =
+        serde_json::from_value(summary["recording_files_removed"].clone()).unwrap();
+    println!("{} files left, {} removed", files.len(), removed.len());
+    assert!(files.len() >= 2 && !removed.is_empty(), "{summary}");
+    assert_eq!(removed[0], "run.mcap", "the oldest first");
+    let left: u64 = files
+        .iter()
+        .map(|f| std::fs::metadata(out.join(f)).unwrap().len())
+        .sum();
+    assert!(left <= budget + 3 * split, "{left} bytes left");
+    let events = events(&out);
+    let splits = events
+        .iter()
+        .filter(|e| e["kind"] == "RecordingSplit")
+        .count();
+    let removals: Vec<&str> = events
+        .iter()
+        .filter(|e| e["kind"] == "RecordingRemoved")
+        .map(|e| e["file"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        splits,
+        files.len() + removed.len() - 1,
+        "one event per split"
+    );
+    assert_eq!(removals, removed, "one event per removal");
+    // Read as one: contiguous ticks from the first record left to the end.
+    let recording = wmr_rundir::mcap_log::McapRun::read_run(&out).unwrap();
+    assert_eq!(recording.missing, removed);
+    assert!(recording.cuts.is_empty() && recording.finished);
+    let ticks: Vec<u64> = recording
+        .telemetry()
+        .unwrap()
+        .iter()
+        .map(|(_, t)| t.tick)
+        .collect();
+    assert!(ticks.windows(2).all(|w| w[1] == w[0] + 1), "a gap");
+    assert!(*ticks.last().unwrap() >= 59_990, "the run's end is there");
+    let recorded = wmr_replay::Recorded::open(&out).unwrap();
+    assert_eq!(recorded.run.missing, removed);
+    let report = wmr_replay::replay(&recorded, &recorded.scenario, true, |_, _| {}).unwrap();
+    assert_eq!(report.divergence, None, "{report:?}");
+    assert!(report.resumed_mid_run && report.gaps == 0, "{report:?}");
+}
+
+/// Issue 27, recordings: a run with no end writes no `trajectory.csv` (it would grow without
+/// bound and is never split), splits its recording by time, and the report reads its rows from
+/// the recording files, every step the summary counted.
+#[test]
+fn a_run_with_no_end_writes_no_csv_and_its_report_reads_the_split_recording() {
+    let _one = one_stack();
+    let name = instance("endless");
+    let (keep, out) = temp_dir();
+    let config = keep.path().join("endless.toml");
+    paper_with(&config, "[logger]\nsplit_after_s = 1.0\n");
+    let mut run = start(
+        &name,
+        &out,
+        &["--config", config.to_str().unwrap(), "--duration", "0"],
+    );
+    wait_for_event(&out, &mut run, "plant", "ProcessStarted");
+    let start = Instant::now();
+    while events(&out)
+        .iter()
+        .filter(|e| e["kind"] == "RecordingSplit")
+        .count()
+        < 2
+    {
+        assert!(run.try_wait().unwrap().is_none(), "the stack exited early");
+        assert!(start.elapsed() < Duration::from_secs(30), "no splits");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    signal(run.id() as i32, libc::SIGINT);
+    wait_for_exit(&mut run, "the stack did not stop on SIGINT");
+    assert!(!out.join("trajectory.csv").exists());
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let files = summary["recording_files"].as_array().unwrap();
+    assert!(files.len() >= 3, "{summary}");
+    let data = wmr_report::load(&out).unwrap();
+    assert_eq!(data.kind, wmr_report::RunKind::Stack);
+    assert_eq!(data.rows.len() as u64, summary["steps"].as_u64().unwrap());
+    assert!(
+        data.recording_notes.is_empty(),
+        "{:?}",
+        data.recording_notes
+    );
+}

@@ -472,11 +472,12 @@ fn sigint_stops_the_stack_cleanly_with_files_flushed() {
     let _one = one_stack();
     let dir = tempfile::tempdir().unwrap();
     let name = instance("sigint");
+    // A run with an end (a run with none writes no trajectory.csv), stopped long before it.
     let mut child = wmr_stack(&[
         "--scenario",
         "paper",
         "--duration",
-        "0",
+        "600",
         "--instance",
         &name,
         "--out",

@@ -58,10 +58,14 @@ pub mod keys {
         format!("{ROOT}/{robot}/{REQUEST}/{name}")
     }
 
-    /// The robot named by a key `wmr/<robot>/...` (None for another key).
+    /// The robot named by a key `wmr/<robot>/...`: `None` for another key, and for a chunk that
+    /// is no robot name ([`crate::check_robot_name`]: a reply on `wmr/*/status` once showed a
+    /// robot named `*`).
     pub fn robot_of(key: &str) -> Option<&str> {
         let rest = key.strip_prefix(ROOT)?.strip_prefix('/')?;
-        rest.split('/').next().filter(|robot| !robot.is_empty())
+        rest.split('/')
+            .next()
+            .filter(|robot| crate::check_robot_name("robot", robot).is_ok())
     }
 }
 

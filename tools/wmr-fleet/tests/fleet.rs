@@ -776,6 +776,14 @@ fn keys_are_built_and_read_back() {
     assert_eq!(keys::robot_of("wmr/r-2/alive"), Some("r-2"));
     assert_eq!(keys::robot_of("other/r-2/alive"), None);
     assert_eq!(keys::robot_of("wmr//alive"), None);
+    for spoofed in [
+        "wmr/*/status",
+        "wmr/**/status",
+        "wmr/$*/alive",
+        "wmr/a?b/alive",
+    ] {
+        assert_eq!(keys::robot_of(spoofed), None, "{spoofed}");
+    }
 }
 
 #[test]

@@ -255,6 +255,23 @@ fn recording_notes(run: &McapRun) -> Vec<String> {
     notes
 }
 
+/// How much of the run a cut recording lacks, from the rows that went on (`trajectory.csv`,
+/// flushed every 200 ms, to `rows_until_s`): the plant time after the last message recorded and
+/// the controller steps in it.
+fn cut_extent(run: &McapRun, rows_until_s: Option<f64>) -> Option<String> {
+    let recorded_until_s = run.cuts.last()?.last_log_time_ns? as f64 * 1e-9;
+    let rows_until_s = rows_until_s?;
+    let period_s: f64 = run.metadata.get("period_s")?.parse().ok()?;
+    (rows_until_s > recorded_until_s).then(|| {
+        let cut_s = rows_until_s - recorded_until_s;
+        format!(
+            "cut: `trajectory.csv` goes on to plant time {rows_until_s:.3} s, so the recording \
+             lacks the last {cut_s:.3} s (about {} controller steps and their sensor samples)",
+            (cut_s / period_s).round()
+        )
+    })
+}
+
 /// A run read from a recording (one file or a run directory's, split or not).
 fn from_recording(dir: PathBuf, run: &McapRun) -> Result<RunData, ReportError> {
     let path = run.path().to_owned();
@@ -391,7 +408,11 @@ pub fn load(dir: &Path) -> Result<RunData, ReportError> {
     };
     let recording_notes = if has_recording && incomplete {
         McapRun::read_run(dir)
-            .map(|run| recording_notes(&run))
+            .map(|run| {
+                let mut notes = recording_notes(&run);
+                notes.extend(cut_extent(&run, rows.last().map(|row| row.t)));
+                notes
+            })
             .unwrap_or_else(|e| vec![format!("the recording does not read: {e}")])
     } else {
         Vec::new()

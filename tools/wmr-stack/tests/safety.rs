@@ -1022,6 +1022,17 @@ fn a_power_cut_leaves_a_recording_that_replay_and_report_read_to_its_last_whole_
         "{:?}",
         data.recording_notes
     );
+    // How much was cut, where the rows went on past the recording (they are flushed five
+    // times as often: a crash right after a whole second's flush leaves both at one point).
+    assert!(
+        rows_until_s <= recorded_until_s + 0.001
+            || data
+                .recording_notes
+                .iter()
+                .any(|n| n.contains("the recording lacks the last")),
+        "how much was cut: {:?}",
+        data.recording_notes
+    );
     let rendered = wmr_report::render(&out, None).unwrap();
     let report = std::fs::read_to_string(rendered.report).unwrap();
     assert!(report.contains("real-time stack run"), "{report}");

@@ -88,7 +88,15 @@ fn one_robot(seconds: f64) {
             .expect("wmr-stack starts"),
     );
     let mut bridge = Command::new(bins.join("wmr-bridge"))
-        .args(["--robot", robot, "--instance", &instance, "--no-multicast"])
+        // The open mode: this measures the relay, and the reader below does not log in.
+        .args([
+            "--robot",
+            robot,
+            "--instance",
+            &instance,
+            "--no-multicast",
+            "--open",
+        ])
         .args(["--listen", &format!("tcp/127.0.0.1:{port}")])
         .env("WMR_LOG", "warn")
         .stdout(Stdio::piped())
@@ -211,6 +219,7 @@ fn hundred_robots(runs: usize) {
         let output = Command::new(bins.join("wmr-fleet"))
             .args([
                 "--no-multicast",
+                "--open",
                 "--connect",
                 &format!("tcp/127.0.0.1:{port}"),
             ])

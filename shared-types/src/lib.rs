@@ -623,7 +623,8 @@ pub enum EventKind {
     /// `value[1]`: the value that crossed it). Back only on request.
     FallbackEngaged = 24,
     /// The fleet bridge refused a request that came from the network ([`NetworkRequest`] as
-    /// `count`; `value[0]`: the [`NetworkRefusal`] reason): nothing was handed to the stack.
+    /// `count`; `value[0]`: the [`NetworkRefusal`] reason; `value[1]`: the asking user's line in
+    /// the bridge's users file, 0 when no user is known): nothing was handed to the stack.
     NetworkRequestRefused = 25,
     /// The drive left the safety envelope (`[envelope]`): a latched safe stop, cleared only by
     /// an explicit re-arm with the robot back inside (`count`: the limit, 1 voltage, 2 wheel
@@ -651,6 +652,10 @@ pub enum EventKind {
     /// disk_budget_bytes`, oldest first (`count`: its number, 0 for `run.mcap`; `value`: `[its
     /// bytes, the budget, bytes]`).
     RecordingRemoved = 31,
+    /// The fleet bridge handed an operator's request to the stack ([`NetworkRequest`] as
+    /// `count`; `value[0]`: 1 when the stack did it, 0 when the stack refused it; `value[1]`:
+    /// the operator's line in the bridge's users file). Who asked, for every accepted request.
+    NetworkRequestTaken = 32,
 }
 
 /// A request that reaches the stack from the network through the fleet bridge
@@ -667,6 +672,9 @@ pub enum NetworkRequest {
 }
 
 impl NetworkRequest {
+    /// Every request.
+    pub const ALL: [Self; 3] = [Self::Rearm, Self::Set, Self::Fault];
+
     /// Decodes the raw value; `None` for an unknown one.
     pub fn from_raw(raw: u64) -> Option<Self> {
         Some(match raw {
@@ -697,6 +705,11 @@ pub enum NetworkRefusal {
     Unauthenticated = 1,
     /// Not a request this bridge knows.
     UnknownRequest = 2,
+    /// An authenticated user who is not one of the bridge's `requests.operators`.
+    NotAnOperator = 3,
+    /// It came on the reading session (authenticated, but reading only): requests are taken
+    /// only on the requests endpoint.
+    ReadingSession = 4,
 }
 
 impl NetworkRefusal {
@@ -705,15 +718,20 @@ impl NetworkRefusal {
         Some(match raw {
             1 => Self::Unauthenticated,
             2 => Self::UnknownRequest,
+            3 => Self::NotAnOperator,
+            4 => Self::ReadingSession,
             _ => return None,
         })
     }
 
-    /// The reason's name in `events.jsonl` (`unauthenticated`, `unknown_request`).
+    /// The reason's name in `events.jsonl` (`unauthenticated`, `unknown_request`,
+    /// `not_an_operator`, `reading_session`).
     pub fn name(self) -> &'static str {
         match self {
             Self::Unauthenticated => "unauthenticated",
             Self::UnknownRequest => "unknown_request",
+            Self::NotAnOperator => "not_an_operator",
+            Self::ReadingSession => "reading_session",
         }
     }
 }
@@ -845,6 +863,7 @@ impl EventKind {
             29 => Self::ControllerStateReset,
             30 => Self::RecordingSplit,
             31 => Self::RecordingRemoved,
+            32 => Self::NetworkRequestTaken,
             _ => return None,
         })
     }
@@ -1508,10 +1527,22 @@ mod tests {
             ProcessId::Controller
         );
         assert_eq!(ProcessId::from_raw(0), None);
-        for raw in 1..=31 {
+        for raw in 1..=32 {
             assert_eq!(EventKind::from_raw(raw).map(|k| k as u32), Some(raw));
         }
-        assert_eq!(EventKind::from_raw(32), None);
+        assert_eq!(EventKind::from_raw(33), None);
+        for refusal in [
+            NetworkRefusal::Unauthenticated,
+            NetworkRefusal::UnknownRequest,
+            NetworkRefusal::NotAnOperator,
+            NetworkRefusal::ReadingSession,
+        ] {
+            assert_eq!(NetworkRefusal::from_raw(refusal as u32), Some(refusal));
+        }
+        assert_eq!(NetworkRefusal::from_raw(5), None);
+        for request in NetworkRequest::ALL {
+            assert_eq!(NetworkRequest::from_raw(request as u64), Some(request));
+        }
         assert_eq!(EventKind::from_raw(99), None);
         for kind in [
             RequestKind::Rearm,

@@ -75,9 +75,14 @@ impl LogTarget {
 }
 
 /// The filter without `WMR_LOG`: `info`, Zenoh's crates (the fleet tools) at `warn` (their
-/// `info` lines are a session's set-up, not the tool's news).
-pub const DEFAULT_LOG_FILTER: &str = "info,zenoh=warn,zenoh_transport=warn,zenoh_link_tcp=warn,\
-zenoh_config=warn,zenoh_runtime=warn,zenoh_util=warn,zenoh_plugin_trait=warn";
+/// `info` lines are a session's set-up, not the tool's news), and none of Zenoh's link
+/// establishment lines nor its start-up warning (a refused login is an ERROR of several lines
+/// of Zenoh's internals and a "scouting delay elapsed" warning; the fleet tools say it in one
+/// line of their own: `WMR_LOG=zenoh_transport=debug,zenoh=debug` shows them).
+pub const DEFAULT_LOG_FILTER: &str = "info,zenoh=warn,zenoh::net::runtime::orchestrator=error,\
+zenoh_transport=warn,\
+zenoh_transport::unicast::establishment=off,zenoh_link_tcp=warn,zenoh_config=warn,\
+zenoh_runtime=warn,zenoh_util=warn,zenoh_plugin_trait=warn";
 
 /// Starts tracing for `process` (`plant`, `controller`, ...; lines say `wmr-<process>`). The
 /// filter is `log` (tracing env-filter syntax, from `--log`), else the `WMR_LOG` environment

@@ -292,8 +292,22 @@ pub enum EventDetail {
     NetworkRequestRefused {
         /// The request (`rearm`, `set`, `fault`, or its code when unknown).
         request: String,
-        /// Why (`unauthenticated`: it came from a peer without credentials).
+        /// Why: `unauthenticated` (a peer without credentials, on an open bridge),
+        /// `not_an_operator`, `reading_session` (an authenticated reader asked on the reading
+        /// endpoint), `unknown_request`.
         reason: String,
+        /// The asking user's line in the bridge's users file (null: no user known).
+        user_line: Option<u32>,
+    },
+    /// The fleet bridge handed an operator's request to the stack: who asked, and whether the
+    /// stack did it (what it did has its own events: `ParameterChanged`, `SafeStopCleared`, ...).
+    NetworkRequestTaken {
+        /// The request (`rearm`, `set`, `fault`, or its code when unknown).
+        request: String,
+        /// Whether the stack did it (false: the stack refused it, as it would `wmr-stack`'s).
+        done: bool,
+        /// The operator's line in the bridge's users file.
+        user_line: Option<u32>,
     },
     /// The drive left the safety envelope: a latched safe stop at the record's `tick`.
     EnvelopeExceeded {
@@ -361,6 +375,11 @@ pub enum EventDetail {
 
 fn flag(value: f64) -> bool {
     value == 1.0
+}
+
+/// A users-file line carried in an event's value (0: no user known).
+fn user_line(value: f64) -> Option<u32> {
+    (value >= 1.0 && value <= f64::from(u32::MAX)).then_some(value as u32)
 }
 
 fn accounted_topic_name(raw: u32) -> String {
@@ -431,6 +450,7 @@ impl EventDetail {
             Self::ParameterChanged { .. } => "ParameterChanged",
             Self::FallbackEngaged { .. } => "FallbackEngaged",
             Self::NetworkRequestRefused { .. } => "NetworkRequestRefused",
+            Self::NetworkRequestTaken { .. } => "NetworkRequestTaken",
             Self::EnvelopeExceeded { .. } => "EnvelopeExceeded",
             Self::MonitorRequestRefused { .. } => "MonitorRequestRefused",
             Self::MonitorUnavailable { .. } => "MonitorUnavailable",
@@ -584,6 +604,13 @@ impl EventDetail {
                     .map_or_else(|| format!("unknown({count})"), |r| r.name().to_owned()),
                 reason: NetworkRefusal::from_raw(value[0] as u32)
                     .map_or_else(|| format!("unknown({})", value[0]), |r| r.name().to_owned()),
+                user_line: user_line(value[1]),
+            },
+            EventKind::NetworkRequestTaken => Self::NetworkRequestTaken {
+                request: NetworkRequest::from_raw(count)
+                    .map_or_else(|| format!("unknown({count})"), |r| r.name().to_owned()),
+                done: value[0] == 1.0,
+                user_line: user_line(value[1]),
             },
             EventKind::EnvelopeExceeded => Self::EnvelopeExceeded {
                 limit: wmr_plant::EnvelopeLimit::from_raw(count as u32)
@@ -1207,6 +1234,33 @@ mod tests {
                 EventDetail::NetworkRequestRefused {
                     request: "set".into(),
                     reason: "unauthenticated".into(),
+                    user_line: None,
+                },
+            ),
+            (
+                event(
+                    ProcessId::Bridge,
+                    EventKind::NetworkRequestRefused,
+                    1,
+                    [3.0, 2.0],
+                ),
+                EventDetail::NetworkRequestRefused {
+                    request: "rearm".into(),
+                    reason: "not_an_operator".into(),
+                    user_line: Some(2),
+                },
+            ),
+            (
+                event(
+                    ProcessId::Bridge,
+                    EventKind::NetworkRequestTaken,
+                    2,
+                    [1.0, 1.0],
+                ),
+                EventDetail::NetworkRequestTaken {
+                    request: "set".into(),
+                    done: true,
+                    user_line: Some(1),
                 },
             ),
             (

@@ -7,11 +7,13 @@
 //! authenticated peers, through the stack's own request path (the `requests` topic and the
 //! controller's parameter service), which checks them as it checks `wmr-stack rearm` and `set`.
 //!
-//! Two Zenoh sessions that never meet: the open one (reading: publications, liveliness,
-//! `status`, `summary`, and a `request/**` queryable that only refuses and logs the refusal as
-//! an event) and, when `[requests]` is configured, an authenticated one (user-password, with
-//! access control by user name) that alone declares the request queryables, listens on its own
-//! endpoints, and neither scouts nor gossips.
+//! Two Zenoh sessions that never meet: the reading one (publications, liveliness, `status`,
+//! `summary`, and a `request/**` queryable that only refuses and logs the refusal as an event),
+//! which by default takes only peers that log in and lets them read and nothing else
+//! ([`crate::Authentication::Reading`]; `[reading] open = true` is the explicit open mode),
+//! and, when `[requests]` is configured, the requests one (user-password, access control that
+//! lets each user ask only under its own name) that alone declares the request queryables,
+//! listens on its own endpoints, never scouts, and connects to no peer it hears of.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -58,9 +60,12 @@ pub struct BridgeConfig {
     /// Telemetry rate, Hz (events, histograms, status: all of them).
     #[serde(default = "default_rate")]
     pub rate_hz: f64,
-    /// The open session: what everyone on the network may read.
+    /// The reading session: where it listens and connects.
     #[serde(default)]
     pub network: NetworkConfig,
+    /// Who may read (default: only peers that log in).
+    #[serde(default)]
+    pub reading: ReadingConfig,
     /// The authenticated session that takes requests (absent: every request is refused).
     #[serde(default)]
     pub requests: Option<RequestsConfig>,
@@ -72,6 +77,24 @@ fn default_instance() -> String {
 
 fn default_rate() -> f64 {
     DEFAULT_RATE_HZ
+}
+
+/// Who may read what the bridge publishes (`[reading]`).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReadingConfig {
+    /// `true`: the open mode: anyone on the network reads, and anyone may declare this robot's
+    /// keys (a spoofed robot cannot be told from the real one); `wmr-fleet` marks every row it
+    /// reads so. Default `false`: authenticated reading.
+    pub open: bool,
+    /// The `user:password` file of the peers that may connect to the reading session (readers
+    /// and operators); absent: `requests.dictionary_file`. A relative path is relative to the
+    /// bridge's configuration file. Mode 600, ours, no link.
+    pub users_file: Option<PathBuf>,
+    /// The bridge's own user where the reading session connects (a router: `network.connect`).
+    pub user: Option<String>,
+    /// The file whose first line is that user's password (mode 600, ours, no link).
+    pub password_file: Option<PathBuf>,
 }
 
 /// The authenticated session of a bridge.
@@ -110,8 +133,17 @@ impl BridgeConfig {
             instance: default_instance(),
             rate_hz: DEFAULT_RATE_HZ,
             network: NetworkConfig::default(),
+            reading: ReadingConfig::default(),
             requests: None,
         }
+    }
+
+    /// The users file of the reading session: `reading.users_file`, else the requests'.
+    pub fn reading_users_file(&self) -> Option<&Path> {
+        self.reading
+            .users_file
+            .as_deref()
+            .or(self.requests.as_ref().map(|r| r.dictionary_file.as_path()))
     }
 
     /// Reads a bridge configuration file (a relative `dictionary_file` is taken from the
@@ -125,11 +157,23 @@ impl BridgeConfig {
             path: path.to_owned(),
             message: e.to_string(),
         })?;
-        if let Some(requests) = config.requests.as_mut()
-            && requests.dictionary_file.is_relative()
+        let dir = path.parent().unwrap_or(Path::new("."));
+        let from_here = |file: &mut PathBuf| {
+            if file.is_relative() {
+                *file = dir.join(&*file);
+            }
+        };
+        if let Some(requests) = config.requests.as_mut() {
+            from_here(&mut requests.dictionary_file);
+        }
+        for file in [
+            config.reading.users_file.as_mut(),
+            config.reading.password_file.as_mut(),
+        ]
+        .into_iter()
+        .flatten()
         {
-            let dir = path.parent().unwrap_or(Path::new("."));
-            requests.dictionary_file = dir.join(&requests.dictionary_file);
+            from_here(file);
         }
         Ok(config)
     }
@@ -147,6 +191,7 @@ impl BridgeConfig {
             ));
         }
         self.network.validate("network")?;
+        self.validate_reading()?;
         if let Some(requests) = &self.requests {
             if requests.listen.is_empty() {
                 return Err(invalid(
@@ -182,7 +227,62 @@ impl BridgeConfig {
     }
 }
 
-/// The error reply of `wmr/<robot>/status` while the robot's stack does not run (JSON).
+impl BridgeConfig {
+    fn validate_reading(&self) -> Result<(), FleetConfigError> {
+        let reading = &self.reading;
+        if let Some(user) = &reading.user {
+            check_robot_name("reading.user", user)?;
+        }
+        if reading.user.is_some() != reading.password_file.is_some() {
+            return Err(invalid(
+                "reading.password_file",
+                reading
+                    .password_file
+                    .as_ref()
+                    .map_or_else(|| "(none)".to_owned(), |p| p.display().to_string()),
+                "expected reading.user and reading.password_file together",
+            ));
+        }
+        if reading.open {
+            return Ok(());
+        }
+        const OPEN: &str =
+            "(or reading.open = true, --open: anyone reads, and may spoof this robot)";
+        if self.network.listen.is_empty() && self.network.connect.is_empty() {
+            return Err(invalid(
+                "network.listen",
+                "[]",
+                &format!(
+                    "expected an endpoint to listen or connect on: authenticated reading takes \
+                     explicit endpoints {OPEN}"
+                ),
+            ));
+        }
+        if !self.network.listen.is_empty() && self.reading_users_file().is_none() {
+            return Err(invalid(
+                "reading.users_file",
+                "(none)",
+                &format!(
+                    "expected the user:password file of the peers that may read (--users) {OPEN}"
+                ),
+            ));
+        }
+        if !self.network.connect.is_empty() && reading.user.is_none() {
+            return Err(invalid(
+                "reading.user",
+                "(none)",
+                &format!(
+                    "expected the bridge's user and password file where it connects \
+                     (network.connect) {OPEN}"
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The reply of `wmr/<robot>/status` while the robot's stack does not run (JSON, in place of a
+/// status report).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StatusUnavailable {
     /// The robot.
@@ -319,19 +419,63 @@ fn zenoh_error(what: &str) -> impl FnOnce(zenoh::Error) -> anyhow::Error + '_ {
 /// listen (`wmr-bridge: robot R ready: reading on ..., requests on ...`).
 pub fn run(config: &BridgeConfig, shutdown: &Shutdown) -> anyhow::Result<()> {
     config.validate()?;
-    if let Some(requests) = &config.requests {
-        // The users file: ours alone, no link (Zenoh reads it by its path), before anything
-        // opens.
-        wmr_rundir::private_dir::read_private_file(
-            "requests.dictionary_file",
-            &requests.dictionary_file,
-        )?;
-    }
+    // The users files: ours alone, no link (Zenoh reads them by their path), before anything
+    // opens; their users, by line, for the events that name who asked.
+    let users = match &config.requests {
+        Some(requests) => {
+            let text = wmr_rundir::private_dir::read_private_file(
+                "requests.dictionary_file",
+                &requests.dictionary_file,
+            )?;
+            let users = crate::users_of("requests.dictionary_file", &text)?;
+            for operator in requests.operators.iter().flatten() {
+                if !users.iter().any(|(_, u)| u == operator) {
+                    return Err(invalid(
+                        "requests.operators",
+                        operator,
+                        "expected a user of requests.dictionary_file",
+                    )
+                    .into());
+                }
+            }
+            users
+        }
+        None => Vec::new(),
+    };
+    let reading = if config.reading.open {
+        tracing::warn!(
+            robot = config.robot,
+            "reading is open: anyone on the network reads, and may declare this robot's keys"
+        );
+        Authentication::None
+    } else {
+        let users_file = match (&config.reading.users_file, config.reading_users_file()) {
+            (Some(file), _) => {
+                let text = wmr_rundir::private_dir::read_private_file("reading.users_file", file)?;
+                crate::users_of("reading.users_file", &text)?;
+                Some(file.clone())
+            }
+            (None, file) => file.map(Path::to_path_buf),
+        }
+        .filter(|_| !config.network.listen.is_empty());
+        let login = match (&config.reading.user, &config.reading.password_file) {
+            (Some(user), Some(file)) => Some(crate::Credentials {
+                user: user.clone(),
+                password: crate::read_password_as("reading.password_file", file)?,
+            }),
+            _ => None,
+        };
+        Authentication::Reading {
+            users_file,
+            login,
+            robot: config.robot.clone(),
+        }
+    };
     let robot = config.robot.as_str();
     let instance = Instance::new(&config.instance).context("instance")?;
-    let open = zenoh::open(config.network.zenoh_config(&Authentication::None)?)
+    let open = zenoh::open(config.network.zenoh_config(&reading)?)
         .wait()
-        .map_err(zenoh_error("opening the Zenoh session"))?;
+        .map_err(zenoh_error("opening the reading Zenoh session"))?;
     let authenticated = match &config.requests {
         None => None,
         Some(requests) => {
@@ -344,7 +488,7 @@ pub fn run(config: &BridgeConfig, shutdown: &Shutdown) -> anyhow::Result<()> {
             };
             let authentication = Authentication::Acceptor {
                 dictionary_file: requests.dictionary_file.clone(),
-                operators: requests.operators.clone(),
+                users: users.iter().map(|(_, u)| u.clone()).collect(),
                 robot: robot.to_owned(),
             };
             Some(
@@ -356,6 +500,9 @@ pub fn run(config: &BridgeConfig, shutdown: &Shutdown) -> anyhow::Result<()> {
     };
     let counters = Arc::new(Counters::default());
     let stop = Arc::new(AtomicBool::new(false));
+    // The request thread's events (who asked, who was refused), emitted by the relay, which
+    // holds the stack's events topic.
+    let (audit_sender, audit) = std::sync::mpsc::channel::<AuditEvent>();
     let requests_endpoints = config
         .requests
         .as_ref()
@@ -369,11 +516,17 @@ pub fn run(config: &BridgeConfig, shutdown: &Shutdown) -> anyhow::Result<()> {
                 .map_err(zenoh_error("the request queryable"))?;
             let (instance, stop, counters) =
                 (instance.clone(), Arc::clone(&stop), Arc::clone(&counters));
+            let askers = Askers {
+                robot: robot.to_owned(),
+                users: users.clone(),
+                operators: config.requests.as_ref().and_then(|r| r.operators.clone()),
+                events: audit_sender,
+            };
             Some(
                 std::thread::Builder::new()
                     .name("requests".into())
                     .spawn(move || {
-                        serve_requests(&queryable, &instance, &stop, &counters);
+                        serve_requests(&queryable, &instance, &stop, &counters, &askers);
                         drop(session);
                     })
                     .context("spawning the request thread")?,
@@ -386,9 +539,15 @@ pub fn run(config: &BridgeConfig, shutdown: &Shutdown) -> anyhow::Result<()> {
         config,
         requests_endpoints.clone(),
         Arc::clone(&counters),
+        audit,
     )?;
     println!(
-        "wmr-bridge: robot {robot} ready: reading on {}, requests on {}",
+        "wmr-bridge: robot {robot} ready: reading ({}) on {}, requests on {}",
+        if config.reading.open {
+            "OPEN: anyone reads"
+        } else {
+            "authenticated"
+        },
         match (
             config.network.listen.is_empty(),
             config.network.connect.is_empty()
@@ -419,13 +578,51 @@ struct Counters {
     refused: AtomicU64,
 }
 
+/// An event the request thread asks the relay to emit on the stack's events topic.
+#[derive(Debug, Clone, Copy)]
+struct AuditEvent {
+    kind: EventKind,
+    request: Option<NetworkRequest>,
+    value: [f64; 2],
+}
+
+/// Who may ask the request thread, and where it reports.
+struct Askers {
+    robot: String,
+    /// The users of the requests' users file, with their lines.
+    users: Vec<(u32, String)>,
+    /// `requests.operators` (None: every user).
+    operators: Option<Vec<String>>,
+    events: std::sync::mpsc::Sender<AuditEvent>,
+}
+
+impl Askers {
+    fn line_of(&self, user: &str) -> Option<u32> {
+        self.users
+            .iter()
+            .find(|(_, u)| u == user)
+            .map(|(line, _)| *line)
+    }
+
+    fn is_operator(&self, user: &str) -> bool {
+        self.line_of(user).is_some()
+            && self
+                .operators
+                .as_ref()
+                .is_none_or(|operators| operators.iter().any(|o| o == user))
+    }
+}
+
 /// Answers the authenticated peers' requests through the stack's own request path, one at a
-/// time (each waits for the stack's answer), until `stop`.
+/// time (each waits for the stack's answer), until `stop`. The key names the user (the
+/// session's access control lets each user ask only under its own name); a user who is not an
+/// operator is refused, and every request taken or refused is an event naming the user's line.
 fn serve_requests(
     queryable: &zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
     instance: &Instance,
     stop: &AtomicBool,
     counters: &Counters,
+    askers: &Askers,
 ) {
     let mut seq = 0;
     while !stop.load(Ordering::Relaxed) {
@@ -435,39 +632,77 @@ fn serve_requests(
             Err(_) => break,
         };
         seq += 1;
-        let name = query
-            .key_expr()
-            .as_str()
-            .rsplit('/')
-            .next()
-            .unwrap_or_default()
-            .to_owned();
-        let text = query
-            .payload()
-            .map(|p| {
-                p.try_to_string()
-                    .map(|s| s.into_owned())
-                    .unwrap_or_default()
-            })
+        let (user, name) = keys::user_and_request(query.key_expr().as_str())
+            .map(|(u, n)| (u.to_owned(), n.to_owned()))
             .unwrap_or_default();
-        let outcome = handle_request(instance, &name, &text, seq);
-        counters.taken.fetch_add(1, Ordering::Relaxed);
-        tracing::info!(
-            request = name,
-            ok = outcome.is_ok(),
-            "request from an authenticated peer"
-        );
-        let reply = match outcome {
-            Ok(answer) => RequestReply {
-                ok: true,
-                answer,
-                refusal: None,
-            },
-            Err(e) => RequestReply {
+        let request = NetworkRequest::ALL.into_iter().find(|r| r.name() == name);
+        let line = askers.line_of(&user);
+        let user_value = f64::from(line.unwrap_or(0));
+        let refusal = match request {
+            None => Some(NetworkRefusal::UnknownRequest),
+            Some(_) if !askers.is_operator(&user) => Some(NetworkRefusal::NotAnOperator),
+            Some(_) => None,
+        };
+        let reply = if let Some(refusal) = refusal {
+            counters.refused.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(
+                robot = askers.robot,
+                user,
+                request = name,
+                reason = refusal.name(),
+                "refused a request of an authenticated peer"
+            );
+            let _ = askers.events.send(AuditEvent {
+                kind: EventKind::NetworkRequestRefused,
+                request,
+                value: [f64::from(refusal as u32), user_value],
+            });
+            RequestReply {
                 ok: false,
-                answer: format!("{e:#}"),
-                refusal: None,
-            },
+                answer: match refusal {
+                    NetworkRefusal::NotAnOperator => format!(
+                        "refused: user {user} is not an operator of robot {} (the bridge's \
+                         requests.operators)",
+                        askers.robot
+                    ),
+                    _ => format!("unknown request {name:?}: expected rearm, set or fault"),
+                },
+                refusal: Some(refusal.name().to_owned()),
+            }
+        } else {
+            let text = query
+                .payload()
+                .map(|p| {
+                    p.try_to_string()
+                        .map(|s| s.into_owned())
+                        .unwrap_or_default()
+                })
+                .unwrap_or_default();
+            let outcome = handle_request(instance, &name, &text, seq);
+            counters.taken.fetch_add(1, Ordering::Relaxed);
+            tracing::info!(
+                user,
+                request = name,
+                ok = outcome.is_ok(),
+                "request from an operator"
+            );
+            let _ = askers.events.send(AuditEvent {
+                kind: EventKind::NetworkRequestTaken,
+                request,
+                value: [if outcome.is_ok() { 1.0 } else { 0.0 }, user_value],
+            });
+            match outcome {
+                Ok(answer) => RequestReply {
+                    ok: true,
+                    answer,
+                    refusal: None,
+                },
+                Err(e) => RequestReply {
+                    ok: false,
+                    answer: format!("{e:#}"),
+                    refusal: None,
+                },
+            }
         };
         let json = serde_json::to_string(&reply).unwrap_or_default();
         let _ = query
@@ -547,6 +782,10 @@ struct Relay<'a> {
     summary: RobotSummary,
     histogram_totals: BTreeMap<String, LatencyHistogram>,
     counters: Arc<Counters>,
+    /// The request thread's events, emitted while the stack runs.
+    audit: std::sync::mpsc::Receiver<AuditEvent>,
+    /// Whether reading is open (a request on the reading session is then unauthenticated).
+    open_reading: bool,
 }
 
 impl<'a> Relay<'a> {
@@ -555,6 +794,7 @@ impl<'a> Relay<'a> {
         config: &BridgeConfig,
         requests_endpoints: Vec<String>,
         counters: Arc<Counters>,
+        audit: std::sync::mpsc::Receiver<AuditEvent>,
     ) -> anyhow::Result<Self> {
         let robot = config.robot.as_str();
         let publisher = |topic: &str, encoding: Encoding| {
@@ -601,6 +841,8 @@ impl<'a> Relay<'a> {
             },
             histogram_totals: BTreeMap::new(),
             counters,
+            audit,
+            open_reading: config.reading.open,
         })
     }
 
@@ -782,9 +1024,19 @@ impl<'a> Relay<'a> {
         self.put(Which::Telemetry, payload);
     }
 
-    /// Answers `status` and `summary`, and refuses every request that reached the open session
-    /// (an event in the stack's log when it runs).
+    /// Answers `status` and `summary`, refuses every request that reached the reading session,
+    /// and emits the request thread's events (in the stack's log when it runs).
     fn answer_queries(&mut self, mut stack: Option<&mut Attached>) {
+        while let Ok(audit) = self.audit.try_recv() {
+            if let Some(stack) = stack.as_deref_mut() {
+                stack.event_sink.emit(
+                    audit.kind,
+                    stack.last_tick,
+                    audit.request.map_or(0, |r| r as u64),
+                    audit.value,
+                );
+            }
+        }
         while let Ok(Some(query)) = self.status_queryable.try_recv() {
             let _ = match &self.status {
                 Some(status) => query
@@ -795,8 +1047,11 @@ impl<'a> Relay<'a> {
                     .encoding(Encoding::APPLICATION_JSON)
                     .wait(),
                 // A robot whose bridge is up but whose stack is not: the fleet lists it down.
+                // A reply on the robot's own key (an error reply carries the query's key,
+                // `wmr/*/status`, which the reading session's access control does not let out).
                 None => query
-                    .reply_err(
+                    .reply(
+                        keys::of(&self.robot, keys::STATUS),
                         serde_json::to_vec(&StatusUnavailable {
                             robot: self.robot.clone(),
                             error: "its stack is not running (or has no status yet)".into(),
@@ -830,22 +1085,18 @@ impl<'a> Relay<'a> {
                 .rsplit('/')
                 .next()
                 .unwrap_or_default();
-            let request = [
-                NetworkRequest::Rearm,
-                NetworkRequest::Set,
-                NetworkRequest::Fault,
-            ]
-            .into_iter()
-            .find(|r| r.name() == name);
+            let request = NetworkRequest::ALL.into_iter().find(|r| r.name() == name);
             let refusal = match request {
-                Some(_) => NetworkRefusal::Unauthenticated,
                 None => NetworkRefusal::UnknownRequest,
+                Some(_) if self.open_reading => NetworkRefusal::Unauthenticated,
+                Some(_) => NetworkRefusal::ReadingSession,
             };
             self.counters.refused.fetch_add(1, Ordering::Relaxed);
             tracing::warn!(
                 robot = self.robot,
                 request = name,
-                "refused a request from an unauthenticated peer"
+                reason = refusal.name(),
+                "refused a request on the reading session"
             );
             if let Some(stack) = stack.as_deref_mut() {
                 stack.event_sink.emit(
@@ -858,8 +1109,8 @@ impl<'a> Relay<'a> {
             let reply = RequestReply {
                 ok: false,
                 answer: format!(
-                    "refused: robot {} takes requests only from authenticated peers (wmr-fleet \
-                     --user and --password-file; docs/fleet.md)",
+                    "refused: robot {} takes requests only on its requests endpoint, from its \
+                     operators (wmr-fleet --user and --password-file; docs/fleet.md)",
                     self.robot
                 ),
                 refusal: Some(refusal.name().to_owned()),

@@ -1,9 +1,11 @@
 //! `wmr-fleet`: every robot's state from anywhere on the network, and the operator's requests.
 //!
-//! Reading goes through an open Zenoh session (peer or client of a router). A request goes,
-//! with credentials, through a second session that authenticates to the robot's bridge (its
-//! `requests` endpoints, from the robot's summary); without credentials it goes over the open
-//! network, where the bridge refuses it and logs the refusal.
+//! Reading goes through a Zenoh session (peer, or client of a router) that logs in with the
+//! operator's user and password (`--user`, `--password-file`); `--open` reads without, from
+//! bridges in the open mode, and every row it shows says so. A request goes through a second
+//! session that logs in to the robot's requests endpoint (from the robot's summary), under the
+//! user's own key (`request/<user>/<name>`); without credentials it goes over the reading
+//! session, where the bridge refuses it and logs the refusal.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -13,6 +15,7 @@ use wmr_rundir::records::StatusReport;
 use zenoh::Wait;
 use zenoh::sample::SampleKind;
 
+pub use crate::Credentials;
 use crate::bridge::{RequestReply, StatusUnavailable};
 use crate::{Authentication, FleetRow, NetworkConfig, RobotSummary, SafeState, ZenohMode, keys};
 
@@ -27,14 +30,34 @@ fn zenoh_error(what: &str) -> impl FnOnce(zenoh::Error) -> anyhow::Error + '_ {
     move |e| anyhow::anyhow!("{what}: {e}")
 }
 
-/// Opens the fleet tool's reading session and waits (up to `timeout`) until it is connected
-/// to every endpoint it was given (to at least one peer or router when it was given none).
-pub fn open(network: &NetworkConfig, timeout: Duration) -> anyhow::Result<zenoh::Session> {
+/// Opens the fleet tool's reading session, logged in with `credentials` (None: the open mode),
+/// and waits (up to `timeout`) until it is connected to every endpoint it was given (to at
+/// least one peer or router when it was given none). Logged in, it reads only from the
+/// endpoints it was given, and connected to none of them it fails in one line (a wrong user or
+/// password, or nothing listens there: Zenoh does not say which).
+pub fn open(
+    network: &NetworkConfig,
+    credentials: Option<&Credentials>,
+    timeout: Duration,
+) -> anyhow::Result<zenoh::Session> {
     // The tool's settings are its command-line options.
     network.validate_as(|key| format!("--{}", key.replace('_', "-")))?;
-    let session = zenoh::open(network.zenoh_config(&Authentication::None)?)
+    anyhow::ensure!(
+        credentials.is_none() || !network.connect.is_empty(),
+        "--connect: expected the endpoints of the bridges or the router to read from (logged \
+         in, wmr-fleet reads only from the endpoints it is given)"
+    );
+    // Zenoh's error lists its internals (debug log); the line says what matters.
+    let session = zenoh::open(network.zenoh_config(&Authentication::login(credentials))?)
         .wait()
-        .map_err(zenoh_error("opening the Zenoh session"))?;
+        .map_err(|e| {
+            tracing::debug!("opening the Zenoh session: {e}");
+            anyhow::anyhow!(
+                "connected to none of {}{}: a wrong user or password, or nothing listens there",
+                network.connect.join(" "),
+                credentials.map_or_else(String::new, |c| format!(" as user {}", c.user))
+            )
+        })?;
     let wanted = network.connect.len().max(1);
     let start = Instant::now();
     while start.elapsed() < timeout {
@@ -45,15 +68,31 @@ pub fn open(network: &NetworkConfig, timeout: Duration) -> anyhow::Result<zenoh:
         }
         std::thread::sleep(Duration::from_millis(5));
     }
+    if let Some(credentials) = credentials {
+        let connected =
+            session.info().peers_zid().wait().count() + session.info().routers_zid().wait().count();
+        if connected == 0 {
+            let _ = session.close().wait();
+            anyhow::bail!(
+                "connected to none of {} within {} ms as user {}: a wrong user or password, or \
+                 nothing listens there",
+                network.connect.join(" "),
+                timeout.as_millis(),
+                credentials.user
+            );
+        }
+    }
     Ok(session)
 }
 
 /// The robots that answer on `session`, with `expected` ones that do not listed as down:
-/// liveliness says who is up, each bridge's `status` queryable gives the figures.
+/// liveliness says who is up, each bridge's `status` queryable gives the figures. Every row
+/// says how it was read (`authenticated`: a session that logged in, or `open`).
 pub fn status(
     session: &zenoh::Session,
     expected: &[String],
     timeout: Duration,
+    authenticated: bool,
 ) -> anyhow::Result<Vec<FleetRow>> {
     let alive_key = keys::of("*", keys::ALIVE);
     let status_key = keys::of("*", keys::STATUS);
@@ -83,14 +122,19 @@ pub fn status(
     while let Ok(reply) = statuses.recv() {
         match reply.result() {
             Ok(sample) => {
-                if let Some(robot) = keys::robot_of(sample.key_expr().as_str())
-                    && let Ok(report) = serde_json::from_slice(&sample.payload().to_bytes())
-                {
+                let Some(robot) = keys::robot_of(sample.key_expr().as_str()) else {
+                    continue;
+                };
+                let bytes = sample.payload().to_bytes();
+                if let Ok(report) = serde_json::from_slice(&bytes) {
                     known.insert(robot.to_owned());
                     reports.insert(robot.to_owned(), report);
+                } else if serde_json::from_slice::<StatusUnavailable>(&bytes).is_ok() {
+                    // Its bridge is up, its stack is not.
+                    known.insert(robot.to_owned());
                 }
             }
-            // A bridge whose stack does not run says so.
+            // A bridge of an earlier version says its stack does not run in an error reply.
             Err(error) => {
                 if let Ok(unavailable) =
                     serde_json::from_slice::<StatusUnavailable>(&error.payload().to_bytes())
@@ -102,14 +146,21 @@ pub fn status(
     }
     let mut robots = known;
     robots.extend(expected.iter().cloned());
+    let reading = if authenticated {
+        crate::READ_AUTHENTICATED
+    } else {
+        crate::READ_OPEN
+    };
     Ok(robots
         .into_iter()
         .map(|robot| {
             let up = alive.contains(&robot);
-            match reports.get(&robot) {
+            let mut row = match reports.get(&robot) {
                 Some(report) if up => FleetRow::of(&robot, true, report),
                 _ => FleetRow::down(&robot),
-            }
+            };
+            reading.clone_into(&mut row.reading);
+            row
         })
         .collect())
 }
@@ -117,8 +168,9 @@ pub fn status(
 /// The table of `wmr-fleet status`.
 pub fn table(rows: &[FleetRow]) -> String {
     let mut out = format!(
-        "{:<16} {:<5} {:<10} {:<12} {:>9} {:>16} {:>7} {:>7}  {}\n",
+        "{:<16} {:<13} {:<5} {:<10} {:<12} {:>9} {:>16} {:>7} {:>7}  {}\n",
         "robot",
+        "read",
         "alive",
         "safe state",
         "controller",
@@ -135,8 +187,13 @@ pub fn table(rows: &[FleetRow]) -> String {
             .map_or_else(|| dash.to_owned(), |[a, b]| format!("{a:.3}, {b:.3}"));
         let number = |n: Option<u64>| n.map_or_else(|| dash.to_owned(), |n| n.to_string());
         out.push_str(&format!(
-            "{:<16} {:<5} {:<10} {:<12} {:>9} {:>16} {:>7} {:>7}  {}\n",
+            "{:<16} {:<13} {:<5} {:<10} {:<12} {:>9} {:>16} {:>7} {:>7}  {}\n",
             row.robot,
+            if row.reading == crate::READ_OPEN {
+                "OPEN(unauth)"
+            } else {
+                row.reading.as_str()
+            },
             row.alive,
             row.safe_state.as_deref().unwrap_or(dash),
             row.controller.as_deref().unwrap_or(dash),
@@ -171,15 +228,6 @@ pub fn summary(
     anyhow::bail!("robot {robot}: no bridge answered within {timeout:?} (is it up?)")
 }
 
-/// A user and password for the robots' authenticated sessions.
-#[derive(Debug, Clone)]
-pub struct Credentials {
-    /// The user.
-    pub user: String,
-    /// The password.
-    pub password: String,
-}
-
 /// Sends request `name` (`rearm`, `set`, `fault`) with `payload` to `robot`. With
 /// `credentials`, through a session authenticated to the robot's `requests` endpoints
 /// (`endpoints`, or those its summary advertises); without, over the open `session`, where the
@@ -193,7 +241,7 @@ pub fn request(
     endpoints: Option<Vec<String>>,
 ) -> anyhow::Result<String> {
     let reply = match credentials {
-        None => ask(session, robot, name, payload)?,
+        None => ask(session, robot, ANONYMOUS, name, payload)?,
         Some(credentials) => {
             let endpoints = match endpoints {
                 Some(endpoints) => endpoints,
@@ -215,16 +263,19 @@ pub fn request(
                 user: credentials.user.clone(),
                 password: credentials.password.clone(),
             };
+            // Zenoh's error lists its internals; the line says what matters.
             let authenticated = zenoh::open(network.zenoh_config(&authentication)?)
                 .wait()
                 .map_err(|e| {
+                    tracing::debug!("opening the requests session: {e}");
                     anyhow::anyhow!(
-                        "robot {robot}: no authenticated session at {} (wrong user or \
-                         password, or unreachable): {e}",
-                        endpoints.join(" ")
+                        "robot {robot}: its requests endpoint {} refused user {} or is \
+                         unreachable (a wrong user or password, or nothing listens there)",
+                        endpoints.join(" "),
+                        credentials.user
                     )
                 })?;
-            let reply = ask(&authenticated, robot, name, payload);
+            let reply = ask(&authenticated, robot, &credentials.user, name, payload);
             let _ = authenticated.close().wait();
             reply?
         }
@@ -236,22 +287,26 @@ pub fn request(
     }
 }
 
+/// The user chunk of a request sent without credentials (refused by every bridge).
+const ANONYMOUS: &str = "anonymous";
+
 fn ask(
     session: &zenoh::Session,
     robot: &str,
+    user: &str,
     name: &str,
     payload: &str,
 ) -> anyhow::Result<RequestReply> {
     let replies = session
-        .get(keys::request(robot, name))
+        .get(keys::request(robot, user, name))
         .payload(payload)
         .timeout(REQUEST_TIMEOUT)
         .wait()
         .map_err(zenoh_error("sending the request"))?;
     let Ok(reply) = replies.recv() else {
         anyhow::bail!(
-            "robot {robot}: nothing answered {name}: its bridge is gone, or this user may not \
-             send requests (the bridge's requests.operators)"
+            "robot {robot}: nothing answered {name}: its bridge is gone, or it does not know \
+             user {user}"
         )
     };
     match reply.result() {

@@ -13,10 +13,14 @@
 //!   requests (`rearm`, `set`, `fault`); [`simulate`] publishes what many bridges would, for the
 //!   scale benchmark.
 //!
-//! Who may send what: reading is open; requests are taken only on a second Zenoh session of the
-//! bridge that authenticates its peers (Zenoh's user-password authentication, and its access
-//! control by user name). A request that reaches the open session is refused and logged as a
-//! `NetworkRequestRefused` event ([`docs/fleet.md`](../../../docs/fleet.md)).
+//! Who may read and send what ([`docs/fleet.md`](../../../docs/fleet.md)): by default a bridge's
+//! reading session takes only peers that log in (Zenoh's user-password authentication), and
+//! its access control lets them read and nothing else, so that no peer can declare a robot's
+//! keys through it; an open, unauthenticated mode exists only as an explicit option, and
+//! `wmr-fleet` marks every row it reads that way. Requests are taken only on a second session
+//! whose access control lets user `U` ask only under `request/U/`, so the key says who asked;
+//! the bridge takes them from its `requests.operators` only. Every refusal it sees, and every
+//! request it takes, is an event naming the user's line in the users file.
 
 use std::path::{Path, PathBuf};
 
@@ -45,7 +49,9 @@ pub mod keys {
     pub const STATUS: &str = "status";
     /// Queryable: the bridge's summary (JSON [`crate::RobotSummary`]).
     pub const SUMMARY: &str = "summary";
-    /// Queryables of the requests: `request/rearm`, `request/set`, `request/fault`.
+    /// Queryables of the requests: `request/<user>/rearm`, `request/<user>/set`,
+    /// `request/<user>/fault` (the requests session's access control lets each user ask only
+    /// under its own name).
     pub const REQUEST: &str = "request";
 
     /// `wmr/<robot>/<topic>`.
@@ -53,9 +59,17 @@ pub mod keys {
         format!("{ROOT}/{robot}/{topic}")
     }
 
-    /// `wmr/<robot>/request/<name>`.
-    pub fn request(robot: &str, name: &str) -> String {
-        format!("{ROOT}/{robot}/{REQUEST}/{name}")
+    /// `wmr/<robot>/request/<user>/<name>`.
+    pub fn request(robot: &str, user: &str, name: &str) -> String {
+        format!("{ROOT}/{robot}/{REQUEST}/{user}/{name}")
+    }
+
+    /// The user and request named by a request key `wmr/<robot>/request/<user>/<name>`.
+    pub fn user_and_request(key: &str) -> Option<(&str, &str)> {
+        let rest = key.strip_prefix(ROOT)?.strip_prefix('/')?;
+        let (_robot, rest) = rest.split_once('/')?;
+        let rest = rest.strip_prefix(REQUEST)?.strip_prefix('/')?;
+        rest.split_once('/')
     }
 
     /// The robot named by a key `wmr/<robot>/...`: `None` for another key, and for a chunk that
@@ -194,29 +208,113 @@ impl Default for NetworkConfig {
     }
 }
 
-/// How a session authenticates itself or its peers.
+/// A user and the password it logs in with (Zenoh's user-password authentication).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Credentials {
+    /// The user.
+    pub user: String,
+    /// The password.
+    pub password: String,
+}
+
+/// How a session authenticates itself or its peers, and what Zenoh's access control lets
+/// through it.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Authentication {
-    /// No authentication (the open, reading session).
+    /// No authentication, no access control: the open mode (`open = true`, `--open`), where
+    /// anyone on the network reads, and may declare any robot's keys.
     None,
-    /// An acceptor that takes only peers with a user and password from `dictionary_file`
-    /// (`user:password` lines); with `operators`, Zenoh's access control also lets only those
-    /// users query the requests of `robot`.
+    /// A bridge's reading session (the default): a peer that connects must log in with a user
+    /// of `users_file`; where the session connects (a router), it logs in with `login`. Zenoh's
+    /// access control, default deny: every authenticated peer may subscribe, query and watch
+    /// liveliness on `wmr/**`; this session itself puts, replies and declares only on
+    /// `wmr/<robot>/**`; nothing a peer puts, replies or declares is taken.
+    Reading {
+        /// The `user:password` file of the peers that may connect (None: it only connects).
+        users_file: Option<PathBuf>,
+        /// How it logs in where it connects (None: it only listens).
+        login: Option<Credentials>,
+        /// The robot whose keys it publishes.
+        robot: String,
+    },
+    /// A bridge's requests session: only peers with a user and password from
+    /// `dictionary_file`; Zenoh's access control lets user `U` query
+    /// `wmr/<robot>/request/U/**` only, so the key of a request names the user who sent it.
     Acceptor {
         /// The `user:password` file.
         dictionary_file: PathBuf,
-        /// Users allowed to send requests (None: every user of the file).
-        operators: Option<Vec<String>>,
+        /// The users of the file ([`users_of`]).
+        users: Vec<String>,
         /// The robot whose request keys the rules cover.
         robot: String,
     },
-    /// A peer that presents `user` and `password`.
+    /// A peer that logs in with `user` and `password` (the fleet tool, a simulated fleet).
     Initiator {
         /// The user.
         user: String,
         /// The password.
         password: String,
     },
+}
+
+impl Authentication {
+    /// [`Authentication::Initiator`] with `credentials`, or [`Authentication::None`].
+    pub fn login(credentials: Option<&Credentials>) -> Self {
+        match credentials {
+            Some(c) => Self::Initiator {
+                user: c.user.clone(),
+                password: c.password.clone(),
+            },
+            None => Self::None,
+        }
+    }
+}
+
+/// The users of a `user:password` file (Zenoh's format: one pair per line, blank lines
+/// skipped, the user before the first `:`), in file order, each with its line number (from
+/// 1). Every user must be usable as a key chunk ([`check_robot_name`]'s rule: the requests
+/// session's access control puts it in a key), non-empty, with a password, and named once;
+/// otherwise refused, naming `field`, the line and what is wrong (the password is never shown).
+pub fn users_of(field: &str, text: &str) -> Result<Vec<(u32, String)>, FleetConfigError> {
+    let mut users: Vec<(u32, String)> = Vec::new();
+    for (index, line) in text.lines().enumerate() {
+        let number = u32::try_from(index + 1).unwrap_or(u32::MAX);
+        let line = line.trim();
+        if line.is_empty() {
+            continue;
+        }
+        let at = format!("{field} line {number}");
+        let Some((user, password)) = line.split_once(':') else {
+            return Err(invalid(&at, "(no ':')", "expected user:password"));
+        };
+        let user = user.trim();
+        if password.trim().is_empty() {
+            return Err(invalid(
+                &at,
+                format!("user {user:?}"),
+                "expected a password after the ':'",
+            ));
+        }
+        check_robot_name(&at, user).map_err(|_| {
+            invalid(
+                &at,
+                format!("user {user:?}"),
+                "expected 1 to 64 characters from A-Z a-z 0-9 - _ . (a user names a key)",
+            )
+        })?;
+        if let Some((first, _)) = users.iter().find(|(_, u)| u == user) {
+            return Err(invalid(
+                &at,
+                format!("user {user:?}"),
+                &format!("expected each user once (also on line {first})"),
+            ));
+        }
+        users.push((number, user.to_owned()));
+    }
+    if users.is_empty() {
+        return Err(invalid(field, "(no user)", "expected user:password lines"));
+    }
+    Ok(users)
 }
 
 impl NetworkConfig {
@@ -260,37 +358,110 @@ impl NetworkConfig {
         });
         match authentication {
             Authentication::None => {}
-            Authentication::Acceptor {
-                dictionary_file,
-                operators,
+            Authentication::Reading {
+                users_file,
+                login,
                 robot,
             } => {
-                // The authenticated session never tells anyone of other peers, nor looks for
-                // them: it only takes the peers that connect to it.
+                // Only the endpoints it was given: it connects to no peer it hears of.
+                config["scouting"]["gossip"] = gossip_without_autoconnect();
+                let mut usrpwd = serde_json::Map::new();
+                if let Some(file) = users_file {
+                    usrpwd.insert("dictionary_file".into(), file.display().to_string().into());
+                }
+                if let Some(login) = login {
+                    usrpwd.insert("user".into(), login.user.clone().into());
+                    usrpwd.insert("password".into(), login.password.clone().into());
+                }
+                config["transport"]["auth"] = serde_json::json!({ "usrpwd": usrpwd });
+                config["access_control"] = serde_json::json!({
+                    "enabled": true,
+                    "default_permission": "deny",
+                    "rules": [
+                        {
+                            "id": "read",
+                            "messages": [
+                                "declare_subscriber",
+                                "query",
+                                "declare_liveliness_subscriber",
+                                "liveliness_query",
+                            ],
+                            "flows": ["ingress"],
+                            "permission": "allow",
+                            "key_exprs": [format!("{}/**", keys::ROOT)],
+                        },
+                        {
+                            "id": "publish",
+                            "messages": [
+                                "put",
+                                "delete",
+                                "reply",
+                                "declare_queryable",
+                                "liveliness_token",
+                            ],
+                            "flows": ["egress"],
+                            "permission": "allow",
+                            "key_exprs": [keys::of(robot, "**")],
+                        },
+                    ],
+                    "subjects": [{ "id": "everyone" }],
+                    "policies": [{ "rules": ["read", "publish"], "subjects": ["everyone"] }],
+                });
+            }
+            Authentication::Acceptor {
+                dictionary_file,
+                users,
+                robot,
+            } => {
+                // The requests session never looks for peers nor connects to one it hears of:
+                // it only takes the peers that connect to it.
                 config["scouting"] = serde_json::json!({
                     "multicast": { "enabled": false },
-                    "gossip": { "enabled": false },
+                    "gossip": gossip_without_autoconnect(),
                 });
                 config["transport"]["auth"] = serde_json::json!({
                     "usrpwd": { "dictionary_file": dictionary_file.display().to_string() }
                 });
-                if let Some(operators) = operators {
-                    config["access_control"] = serde_json::json!({
-                        "enabled": true,
-                        "default_permission": "deny",
-                        "rules": [{
-                            "id": "requests",
-                            "messages": ["query", "reply", "declare_queryable"],
-                            "flows": ["ingress", "egress"],
-                            "permission": "allow",
-                            "key_exprs": [keys::of(robot, &format!("{}/**", keys::REQUEST))],
-                        }],
-                        "subjects": [{ "id": "operators", "usernames": operators }],
-                        "policies": [{ "rules": ["requests"], "subjects": ["operators"] }],
-                    });
+                // User U may ask only under request/U/: the key names who asked.
+                let mut rules = vec![serde_json::json!({
+                    "id": "answer",
+                    "messages": ["declare_queryable", "reply"],
+                    "flows": ["egress"],
+                    "permission": "allow",
+                    "key_exprs": [keys::of(robot, &format!("{}/**", keys::REQUEST))],
+                })];
+                let mut subjects = vec![serde_json::json!({ "id": "everyone" })];
+                let mut policies = vec![serde_json::json!({
+                    "rules": ["answer"], "subjects": ["everyone"]
+                })];
+                for (index, user) in users.iter().enumerate() {
+                    rules.push(serde_json::json!({
+                        "id": format!("ask-{index}"),
+                        "messages": ["query"],
+                        "flows": ["ingress"],
+                        "permission": "allow",
+                        "key_exprs": [keys::request(robot, user, "**")],
+                    }));
+                    subjects.push(serde_json::json!({
+                        "id": format!("user-{index}"),
+                        "usernames": [user],
+                    }));
+                    policies.push(serde_json::json!({
+                        "rules": [format!("ask-{index}")],
+                        "subjects": [format!("user-{index}")],
+                    }));
                 }
+                config["access_control"] = serde_json::json!({
+                    "enabled": true,
+                    "default_permission": "deny",
+                    "rules": rules,
+                    "subjects": subjects,
+                    "policies": policies,
+                });
             }
             Authentication::Initiator { user, password } => {
+                // Only the endpoints it was given: it connects to no peer it hears of.
+                config["scouting"]["gossip"] = gossip_without_autoconnect();
                 config["transport"]["auth"] = serde_json::json!({
                     "usrpwd": { "user": user, "password": password }
                 });
@@ -299,6 +470,140 @@ impl NetworkConfig {
         zenoh::Config::from_json5(&config.to_string())
             .map_err(|e| FleetConfigError::Zenoh(e.to_string()))
     }
+}
+
+/// A fleet router's settings (`wmr-fleet router-config`): the configuration of a `zenohd` that
+/// takes only peers that log in, and whose access control lets each robot's bridge user alone
+/// publish, reply and declare on that robot's keys.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RouterPlan {
+    /// Endpoints the router listens on (`tcp/0.0.0.0:7447`).
+    pub listen: Vec<String>,
+    /// The `user:password` file of every peer: bridges, operators, readers (absolute, as
+    /// zenohd reads it from wherever it runs).
+    pub users_file: PathBuf,
+    /// Each robot and the user its bridge logs in as.
+    pub robots: Vec<(String, String)>,
+    /// Lease, ms ([`DEFAULT_LEASE_MS`]).
+    pub lease_ms: u64,
+}
+
+impl RouterPlan {
+    /// Checks every field; the error names it.
+    pub fn validate(&self) -> Result<(), FleetConfigError> {
+        if self.listen.is_empty() {
+            return Err(invalid(
+                "--listen",
+                "[]",
+                "expected at least one tcp/HOST:PORT",
+            ));
+        }
+        for endpoint in &self.listen {
+            check_endpoint("--listen", endpoint)?;
+        }
+        if self.robots.is_empty() {
+            return Err(invalid(
+                "--robot",
+                "[]",
+                "expected at least one ROBOT=USER (the robot and its bridge's user)",
+            ));
+        }
+        for (index, (robot, user)) in self.robots.iter().enumerate() {
+            check_robot_name("--robot", robot)?;
+            check_robot_name("--robot (its user)", user)?;
+            if self.robots[..index].iter().any(|(r, _)| r == robot) {
+                return Err(invalid("--robot", robot, "expected each robot once"));
+            }
+        }
+        if !(LEASE_RANGE_MS.0..=LEASE_RANGE_MS.1).contains(&self.lease_ms) {
+            return Err(invalid(
+                "--lease-ms",
+                self.lease_ms,
+                "expected 200 to 60000 ms",
+            ));
+        }
+        Ok(())
+    }
+
+    /// The router's configuration (JSON, which zenohd reads as JSON5).
+    pub fn zenoh_json(&self) -> Result<serde_json::Value, FleetConfigError> {
+        self.validate()?;
+        let mut rules = vec![
+            serde_json::json!({
+                "id": "read",
+                "messages": [
+                    "declare_subscriber",
+                    "query",
+                    "declare_liveliness_subscriber",
+                    "liveliness_query",
+                ],
+                "flows": ["ingress"],
+                "permission": "allow",
+                "key_exprs": [format!("{}/**", keys::ROOT)],
+            }),
+            serde_json::json!({
+                "id": "route",
+                "messages": [
+                    "put",
+                    "delete",
+                    "declare_subscriber",
+                    "query",
+                    "declare_queryable",
+                    "reply",
+                    "liveliness_token",
+                    "declare_liveliness_subscriber",
+                    "liveliness_query",
+                ],
+                "flows": ["egress"],
+                "permission": "allow",
+                "key_exprs": [format!("{}/**", keys::ROOT)],
+            }),
+        ];
+        let mut subjects = vec![serde_json::json!({ "id": "everyone" })];
+        let mut policies = vec![serde_json::json!({
+            "rules": ["read", "route"], "subjects": ["everyone"]
+        })];
+        for (index, (robot, user)) in self.robots.iter().enumerate() {
+            rules.push(serde_json::json!({
+                "id": format!("publish-{index}"),
+                "messages": ["put", "delete", "reply", "declare_queryable", "liveliness_token"],
+                "flows": ["ingress"],
+                "permission": "allow",
+                "key_exprs": [keys::of(robot, "**")],
+            }));
+            subjects.push(serde_json::json!({
+                "id": format!("bridge-{index}"),
+                "usernames": [user],
+            }));
+            policies.push(serde_json::json!({
+                "rules": [format!("publish-{index}")],
+                "subjects": [format!("bridge-{index}")],
+            }));
+        }
+        Ok(serde_json::json!({
+            "mode": "router",
+            "listen": { "endpoints": self.listen },
+            "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
+            "transport": {
+                "link": { "tx": { "lease": self.lease_ms, "keep_alive": 4 } },
+                "auth": { "usrpwd": { "dictionary_file": self.users_file.display().to_string() } },
+            },
+            "access_control": {
+                "enabled": true,
+                "default_permission": "deny",
+                "rules": rules,
+                "subjects": subjects,
+                "policies": policies,
+            },
+        }))
+    }
+}
+
+/// Zenoh's gossip kept (Zenoh warns without it: it de-duplicates routed data) but with no
+/// autoconnection: an authenticated session never connects to a peer it only heard of (such a
+/// peer could declare a robot's keys to a reader that trusts its session).
+fn gossip_without_autoconnect() -> serde_json::Value {
+    serde_json::json!({ "enabled": true, "autoconnect": [] })
 }
 
 /// Checks an endpoint: this build carries Zenoh's TCP transport only.
@@ -321,11 +626,16 @@ pub fn check_endpoint(field: &str, endpoint: &str) -> Result<(), FleetConfigErro
 /// Reads a password file: its first line (the line's end is not part of the password). It must
 /// be a regular file of this user that nobody else may read (no link), or it is refused by name.
 pub fn read_password(path: &Path) -> Result<String, FleetConfigError> {
-    let text = wmr_rundir::private_dir::read_private_file("--password-file", path)?;
+    read_password_as("--password-file", path)
+}
+
+/// [`read_password`], the file named `field` in errors (`reading.password_file`).
+pub fn read_password_as(field: &str, path: &Path) -> Result<String, FleetConfigError> {
+    let text = wmr_rundir::private_dir::read_private_file(field, path)?;
     let password = text.lines().next().unwrap_or_default().to_owned();
     if password.is_empty() {
         return Err(invalid(
-            "--password-file",
+            field,
             path.display(),
             "expected the password on the file's first line",
         ));
@@ -367,11 +677,19 @@ pub struct RobotSummary {
     pub histograms: std::collections::BTreeMap<String, wmr_rundir::histogram::HistogramSummary>,
 }
 
+/// [`FleetRow::reading`] of a row read by a session that logged in.
+pub const READ_AUTHENTICATED: &str = "authenticated";
+/// [`FleetRow::reading`] of a row read in the open mode: anyone could have declared it.
+pub const READ_OPEN: &str = "open";
+
 /// One robot in `wmr-fleet status`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FleetRow {
     /// The robot.
     pub robot: String,
+    /// How it was read: `authenticated` (through bridges or a router that took only
+    /// logged-in peers) or `open` (unauthenticated: anyone could have declared it).
+    pub reading: String,
     /// `up` (its liveliness token is present) or `down`.
     pub alive: String,
     /// The plant's state (`running`, `holding`, `safe_stop`), null when down.
@@ -395,6 +713,7 @@ impl FleetRow {
     pub fn down(robot: &str) -> Self {
         Self {
             robot: robot.to_owned(),
+            reading: READ_AUTHENTICATED.into(),
             alive: "down".into(),
             safe_state: None,
             controller: None,
@@ -410,6 +729,7 @@ impl FleetRow {
     pub fn of(robot: &str, alive: bool, status: &wmr_rundir::records::StatusReport) -> Self {
         Self {
             robot: robot.to_owned(),
+            reading: READ_AUTHENTICATED.into(),
             alive: if alive { "up" } else { "down" }.into(),
             safe_state: Some(status.plant.clone()),
             controller: Some(status.controller.clone()),

@@ -28,10 +28,12 @@ fn zenoh_error(what: &str) -> impl FnOnce(zenoh::Error) -> anyhow::Error + '_ {
     move |e| anyhow::anyhow!("{what}: {e}")
 }
 
-/// Serves `robots` simulated robots on `network` until `stop`; prints a ready line once every
+/// Serves `robots` simulated robots on `network` until `stop`, logged in as `authentication`
+/// says (a router's user; [`Authentication::None`]: open); prints a ready line once every
 /// robot is declared.
 pub fn run(
     network: &NetworkConfig,
+    authentication: &Authentication,
     prefix: &str,
     robots: usize,
     rate_hz: f64,
@@ -47,7 +49,7 @@ pub fn run(
     );
     crate::check_robot_name("--prefix", &robot_name(prefix, 0))?;
     network.validate("network")?;
-    let session = zenoh::open(network.zenoh_config(&Authentication::None)?)
+    let session = zenoh::open(network.zenoh_config(authentication)?)
         .wait()
         .map_err(zenoh_error("opening the Zenoh session"))?;
     let start = Arc::new(Instant::now());

@@ -35,6 +35,40 @@ fn endpoint(port: u16) -> String {
     format!("tcp/127.0.0.1:{port}")
 }
 
+/// The reader every test logs in as unless it says otherwise (authenticated reading is the
+/// default), and its password.
+const READER: &str = "reader";
+const READER_PASSWORD: &str = "r3ad-0nly";
+
+/// A users file with the reader alone, and the reader's password file, both mode 600, shared
+/// by the tests of this process (under cargo's temporary directory for tests).
+fn reader_files() -> (&'static Path, &'static Path) {
+    static FILES: std::sync::OnceLock<(tempfile::TempDir, PathBuf, PathBuf)> =
+        std::sync::OnceLock::new();
+    let (_, users, password) = FILES.get_or_init(|| {
+        let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
+        let (users, password) = (dir.path().join("users"), dir.path().join("reader.password"));
+        write_secret(&users, &format!("{READER}:{READER_PASSWORD}\n"));
+        write_secret(&password, &format!("{READER_PASSWORD}\n"));
+        (dir, users, password)
+    });
+    (users, password)
+}
+
+/// `args` with the reader's login added, unless they choose another login or the open mode.
+fn logged_in(args: &[&str]) -> Vec<String> {
+    let mut all: Vec<String> = args.iter().map(|a| (*a).to_owned()).collect();
+    if !args.iter().any(|a| *a == "--user" || *a == "--open") {
+        all.extend([
+            "--user".into(),
+            READER.into(),
+            "--password-file".into(),
+            reader_files().1.display().to_string(),
+        ]);
+    }
+    all
+}
+
 /// A child process stopped when the test is done with it, failed or not: SIGINT (a stack
 /// stops its children and flushes its files), SIGKILL if it is still there 10 s later.
 struct Running(Child);
@@ -89,13 +123,18 @@ fn start_stack(instance: &str, run_dir: &Path, config: Option<&Path>, duration_s
     Running(command.spawn().expect("wmr-stack starts"))
 }
 
-/// A bridge for `robot` on `instance`, listening on `port`, with `extra` options; returns once
-/// it printed its ready line.
+/// A bridge for `robot` on `instance`, listening on `port`, with `extra` options (by default
+/// its readers are the reader's users file); returns once it printed its ready line.
 fn start_bridge(robot: &str, instance: &str, port: u16, extra: &[String]) -> Running {
-    let mut child = Command::new(bin("wmr-bridge"))
+    let mut command = Command::new(bin("wmr-bridge"));
+    command
         .args(["--robot", robot, "--instance", instance, "--no-multicast"])
         .args(["--listen", &endpoint(port)])
-        .args(extra)
+        .args(extra);
+    if !extra.iter().any(|a| a == "--users" || a == "--open") {
+        command.arg("--users").arg(reader_files().0);
+    }
+    let mut child = command
         .env("WMR_LOG", "warn")
         .stdout(Stdio::piped())
         .spawn()
@@ -114,18 +153,26 @@ fn start_bridge(robot: &str, instance: &str, port: u16, extra: &[String]) -> Run
     Running(child)
 }
 
+/// `wmr-fleet` on `connect` with `args` (logged in as the reader unless they say otherwise).
 fn fleet(connect: &[u16], args: &[&str]) -> Output {
     let mut command = Command::new(bin("wmr-fleet"));
     command.arg("--no-multicast").env("WMR_LOG", "warn");
     for port in connect {
         command.args(["--connect", &endpoint(*port)]);
     }
-    command.args(args).output().expect("wmr-fleet runs")
+    command
+        .args(logged_in(args))
+        .output()
+        .expect("wmr-fleet runs")
 }
 
 /// `wmr-fleet status --json` as rows by robot.
 fn fleet_status(connect: &[u16]) -> std::collections::BTreeMap<String, serde_json::Value> {
-    let output = fleet(connect, &["status", "--json"]);
+    rows_by_robot(&fleet(connect, &["status", "--json"]))
+}
+
+/// The rows of a `wmr-fleet status --json` by robot.
+fn rows_by_robot(output: &Output) -> std::collections::BTreeMap<String, serde_json::Value> {
     assert!(
         output.status.success(),
         "wmr-fleet status: {}",
@@ -167,7 +214,7 @@ fn start_watch(connect: &[u16]) -> (Running, mpsc::Receiver<(Instant, serde_json
         command.args(["--connect", &endpoint(*port)]);
     }
     let mut child = command
-        .args(["watch", "*", "--json", "--every", "3600"])
+        .args(logged_in(&["watch", "*", "--json", "--every", "3600"]))
         .stdout(Stdio::piped())
         .spawn()
         .unwrap();
@@ -390,7 +437,10 @@ fn rearm_and_set_work_with_credentials_and_are_refused_and_logged_without() {
         );
         assert_eq!(stderr.trim().lines().count(), 1, "one line: {stderr}");
     }
-    write_secret(&users, "operator:s3cret\nviewer:look\n");
+    write_secret(
+        &users,
+        &format!("operator:s3cret\nviewer:look\n{READER}:{READER_PASSWORD}\n"),
+    );
     write_secret(&operator_password, "s3cret\n");
     write_secret(&viewer_password, "look\n");
     write_secret(&wrong_password, "guess\n");
@@ -422,17 +472,54 @@ fn rearm_and_set_work_with_credentials_and_are_refused_and_logged_without() {
     };
     let before = stack_says(&instance, &["get", "k_x"]);
 
-    // Without credentials: refused by the bridge, nothing reaches the stack.
-    let refused = fleet(&[port], &["set", &robot, "k_x=2.5"]);
-    assert!(!refused.status.success());
-    let stderr = String::from_utf8_lossy(&refused.stderr);
-    assert!(stderr.contains("authenticated"), "{stderr}");
+    // Without credentials: the bridge takes no peer that does not log in, nothing reaches
+    // the stack.
+    let refused = fleet(&[port], &["--open", "set", &robot, "k_x=2.5"]);
+    assert!(!refused.status.success(), "{refused:?}");
     assert_eq!(stack_says(&instance, &["get", "k_x"]), before);
-    // An authenticated user who is not an operator (access control), and a wrong password.
+    // A reader who asks on the reading endpoint: refused there (reading only).
+    let reader_password = reader_files().1;
+    let on_reading = as_user(
+        READER,
+        reader_password,
+        &[
+            "set",
+            &robot,
+            "k_x=2.5",
+            "--requests-endpoint",
+            &endpoint(port),
+        ],
+    );
+    assert!(!on_reading.status.success(), "{on_reading:?}");
+    let stderr = String::from_utf8_lossy(&on_reading.stderr);
+    assert!(stderr.contains("requests endpoint"), "{stderr}");
+    // An authenticated user who is not an operator, and a wrong password (one line).
     let viewer = as_user("viewer", &viewer_password, &["set", &robot, "k_x=2.5"]);
     assert!(!viewer.status.success(), "{viewer:?}");
-    let wrong = as_user("operator", &wrong_password, &["set", &robot, "k_x=2.5"]);
+    let stderr = String::from_utf8_lossy(&viewer.stderr);
+    assert!(
+        stderr.contains("user viewer is not an operator"),
+        "{stderr}"
+    );
+    // (With the default log filter, as an operator runs it.)
+    let wrong = Command::new(bin("wmr-fleet"))
+        .args([
+            "--no-multicast",
+            "--connect",
+            &endpoint(port),
+            "set",
+            &robot,
+            "k_x=2.5",
+        ])
+        .args(["--user", "operator", "--password-file"])
+        .arg(&wrong_password)
+        .env_remove("WMR_LOG")
+        .output()
+        .unwrap();
     assert!(!wrong.status.success(), "{wrong:?}");
+    let stderr = String::from_utf8_lossy(&wrong.stderr);
+    assert!(stderr.contains("wrong user or password"), "{stderr}");
+    assert_eq!(stderr.trim().lines().count(), 1, "one line: {stderr}");
     assert_eq!(stack_says(&instance, &["get", "k_x"]), before);
     // The operator: applied by the controller's own parameter service.
     let set = as_user("operator", &operator_password, &["set", &robot, "k_x=2.5"]);
@@ -470,7 +557,7 @@ fn rearm_and_set_work_with_credentials_and_are_refused_and_logged_without() {
         assert!(start.elapsed() < Duration::from_secs(10), "no safe stop");
         std::thread::sleep(Duration::from_millis(50));
     }
-    let refused = fleet(&[port], &["rearm", &robot]);
+    let refused = fleet(&[port], &["--open", "rearm", &robot]);
     assert!(!refused.status.success());
     let rearm = as_user("operator", &operator_password, &["rearm", &robot]);
     assert!(rearm.status.success(), "{rearm:?}");
@@ -487,18 +574,55 @@ fn rearm_and_set_work_with_credentials_and_are_refused_and_logged_without() {
     drop(bridge);
     assert!(stack.interrupt().success());
     let events = events(&run_dir);
+    // Every refusal the bridge saw, and every request it took, names the user's line in the
+    // users file (operator 1, viewer 2, reader 3; on the reading endpoint the user is not
+    // proven, so none).
     let refusals: Vec<_> = events
         .iter()
         .filter(|e| e["kind"] == "NetworkRequestRefused")
+        .map(|e| {
+            (
+                e["request"].as_str().unwrap().to_owned(),
+                e["reason"].as_str().unwrap().to_owned(),
+                e["user_line"].as_u64(),
+            )
+        })
         .collect();
-    assert_eq!(refusals.len(), 2, "{refusals:?}");
-    assert!(
-        refusals
-            .iter()
-            .all(|e| e["source"] == "bridge" && e["reason"] == "unauthenticated")
+    assert_eq!(
+        refusals,
+        [
+            ("set".into(), "reading_session".into(), None),
+            ("set".into(), "not_an_operator".into(), Some(2)),
+        ],
+        "{events:?}"
     );
-    assert_eq!(refusals[0]["request"], "set");
-    assert_eq!(refusals[1]["request"], "rearm");
+    let taken: Vec<_> = events
+        .iter()
+        .filter(|e| e["kind"] == "NetworkRequestTaken")
+        .map(|e| {
+            (
+                e["request"].as_str().unwrap().to_owned(),
+                e["done"].as_bool().unwrap(),
+                e["user_line"].as_u64(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        taken,
+        [
+            ("set".into(), true, Some(1)),
+            ("set".into(), false, Some(1)),
+            ("fault".into(), false, Some(1)),
+            ("rearm".into(), true, Some(1)),
+        ],
+        "{events:?}"
+    );
+    assert!(
+        events
+            .iter()
+            .filter(|e| e["kind"].as_str().unwrap().starts_with("NetworkRequest"))
+            .all(|e| e["source"] == "bridge")
+    );
     assert!(events.iter().any(|e| e["kind"] == "ParameterChanged"
         && e["key"] == "k_x"
         && e["source"] == "controller-parameters"));
@@ -669,10 +793,12 @@ fn status_answers_for_100_simulated_robots() {
         &name("sim"),
     );
     let start = Instant::now();
-    let rows = fleet_status(&[port]);
+    // The load generator publishes open: read so, and every row says it.
+    let rows = rows_by_robot(&fleet(&[port], &["--open", "status", "--json"]));
     let took = start.elapsed();
     let up = rows.values().filter(|r| r["alive"] == "up").count();
     assert_eq!(up, 100, "{rows:?}");
+    assert!(rows.values().all(|r| r["reading"] == "open"), "{rows:?}");
     // The benchmark measures it (docs/fleet.md); here only a generous bound.
     assert!(took < Duration::from_secs(5), "status took {took:?}");
 }
@@ -720,51 +846,258 @@ fn bad_settings_are_refused_by_name() {
     config.validate().unwrap();
 }
 
+/// A Zenoh session in `mode` connected to `port`, logged in as `login` (user, password) when
+/// given: a peer the tests play a spoofer with.
+fn zenoh_peer(mode: &str, port: u16, login: Option<(&str, &str)>) -> zenoh::Session {
+    use zenoh::Wait;
+    let mut config = zenoh::Config::default();
+    let set =
+        |c: &mut zenoh::Config, key: &str, value: String| c.insert_json5(key, &value).unwrap();
+    set(&mut config, "mode", format!("{mode:?}"));
+    set(&mut config, "scouting/multicast/enabled", "false".into());
+    set(
+        &mut config,
+        "connect/endpoints",
+        format!("[{:?}]", endpoint(port)),
+    );
+    set(&mut config, "listen/endpoints", "[]".into());
+    if let Some((user, password)) = login {
+        set(
+            &mut config,
+            "transport/auth/usrpwd/user",
+            format!("{user:?}"),
+        );
+        set(
+            &mut config,
+            "transport/auth/usrpwd/password",
+            format!("{password:?}"),
+        );
+    }
+    zenoh::open(config).wait().unwrap()
+}
+
+/// What a spoofer declares for `robot`: its liveliness token and a `status` that says it runs
+/// (plant time 9999 s). Dropping the pair withdraws both.
+fn spoof(
+    session: &zenoh::Session,
+    robot: &str,
+) -> (
+    zenoh::liveliness::LivelinessToken,
+    zenoh::query::Queryable<()>,
+) {
+    use zenoh::Wait;
+    let token = session
+        .liveliness()
+        .declare_token(keys::of(robot, keys::ALIVE))
+        .wait()
+        .unwrap();
+    let key = keys::of(robot, keys::STATUS);
+    let fake = serde_json::to_vec(&wmr_rundir::records::StatusReport::of(
+        &wmr_shared_types::RunStatus {
+            plant_time_s: 9999.0,
+            ..Default::default()
+        },
+    ))
+    .unwrap();
+    let queryable = session
+        .declare_queryable(key.clone())
+        .callback(move |query| {
+            let _ = query.reply(key.clone(), fake.clone()).wait();
+        })
+        .wait()
+        .unwrap();
+    (token, queryable)
+}
+
 #[test]
-fn router_mode_goes_through_the_documented_router() {
+fn a_peer_cannot_spoof_a_robot_through_an_authenticated_bridge_and_open_rows_say_open() {
+    let _one = one_at_a_time();
+    // No stack runs on this instance: the robot's own bridge says it is down.
+    let instance = name("spoofed");
+    let robot = format!("{instance}-robot");
+    for open in [false, true] {
+        let port = free_port();
+        let extra: Vec<String> = if open {
+            vec!["--open".into()]
+        } else {
+            Vec::new()
+        };
+        let _bridge = start_bridge(&robot, &instance, port, &extra);
+        // The spoofer is a client of the bridge, as the fleet tool is: the bridge routes for
+        // its clients. Authenticated, it logs in as a reader (it knows a reader's password).
+        let login = (!open).then_some((READER, READER_PASSWORD));
+        let spoofer = zenoh_peer("client", port, login);
+        let _spoofed = spoof(&spoofer, &robot);
+        let read: &[&str] = if open { &["--open"] } else { &[] };
+        let status = |args: &[&str]| {
+            let mut all = vec!["--mode", "client"];
+            all.extend_from_slice(read);
+            all.extend_from_slice(args);
+            rows_by_robot(&fleet(&[port], &all))
+        };
+        let start = Instant::now();
+        loop {
+            let rows = status(&["status", "--json", "--expect", &robot]);
+            let row = &rows[&robot];
+            if open {
+                // Open: anyone may declare the robot, and the row says how it was read.
+                assert_eq!(row["reading"], "open", "{row}");
+                if row["alive"] == "up" && row["plant_time_s"] == 9999.0 {
+                    break;
+                }
+                assert!(
+                    start.elapsed() < Duration::from_secs(10),
+                    "the open bridge did not pass the spoof on: {row}"
+                );
+            } else {
+                // Authenticated: the bridge's access control takes nothing the spoofer declares.
+                assert_eq!(row["reading"], "authenticated", "{row}");
+                assert_eq!(row["alive"], "down", "spoofed: {row}");
+                if start.elapsed() > Duration::from_secs(2) {
+                    break;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        }
+        // The table marks an open row.
+        let table = fleet(
+            &[port],
+            &[
+                &["--mode", "client"][..],
+                read,
+                &["status", "--expect", &robot],
+            ]
+            .concat(),
+        );
+        let table = String::from_utf8_lossy(&table.stdout);
+        let line = table.lines().find(|l| l.starts_with(&robot)).unwrap();
+        assert_eq!(line.contains("OPEN"), open, "{table}");
+    }
+    // A peer that does not log in reads nothing from an authenticated bridge, and reading
+    // without a login needs --open.
+    let port = free_port();
+    let _bridge = start_bridge(&robot, &instance, port, &[]);
+    let no_login = Command::new(bin("wmr-fleet"))
+        .args(["--no-multicast", "--connect", &endpoint(port), "status"])
+        .output()
+        .unwrap();
+    assert!(!no_login.status.success());
+    let stderr = String::from_utf8_lossy(&no_login.stderr);
+    assert!(
+        stderr.contains("--user") && stderr.contains("--open"),
+        "{stderr}"
+    );
+    let open_reader = rows_by_robot(&fleet(&[port], &["--open", "status", "--json"]));
+    assert!(!open_reader.contains_key(&robot), "{open_reader:?}");
+}
+
+#[test]
+fn a_fleet_router_takes_only_logins_and_each_robot_only_from_its_own_bridge_user() {
     let _one = one_at_a_time();
     use zenoh::Wait;
-    // config/fleet/zenohd.json5, as zenohd would run it, on a free port of this machine.
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/fleet/zenohd.json5");
-    let mut config = zenoh::Config::from_file(&path).unwrap();
-    let port = free_port();
-    config
-        .insert_json5("listen/endpoints", &format!("[\"{}\"]", endpoint(port)))
-        .unwrap();
-    let _router = zenoh::open(config).wait().unwrap();
-    // Robots and the fleet tool are clients of the router, and never meet directly.
-    let prefix = name("routed");
-    let _simulate = start_simulate(
-        &[
-            "--mode",
-            "client",
-            "--no-multicast",
-            "--connect",
-            &endpoint(port),
-        ],
-        &[],
-        3,
-        &prefix,
+    let dir = tempfile::tempdir().unwrap();
+    let users = dir.path().join("users");
+    write_secret(
+        &users,
+        &format!("sim:s1m\nmallory:m4l\n{READER}:{READER_PASSWORD}\n"),
     );
-    let output = Command::new(bin("wmr-fleet"))
-        .args([
-            "--mode",
-            "client",
-            "--no-multicast",
-            "--connect",
-            &endpoint(port),
-        ])
-        .args(["status", "--json"])
+    let sim_password = dir.path().join("sim.password");
+    write_secret(&sim_password, "s1m\n");
+    let port = free_port();
+    let prefix = name("routed");
+    // The router's configuration as `wmr-fleet router-config` prints it: robots 000 to 002 are
+    // user sim's; 003, which sim also publishes, is nobody's.
+    let robots: Vec<String> = (0..3)
+        .map(|i| format!("{}=sim", wmr_fleet::simulate::robot_name(&prefix, i)))
+        .collect();
+    let mut args = vec!["router-config", "--users", users.to_str().unwrap()];
+    let listen = endpoint(port);
+    args.extend(["--listen", &listen]);
+    for robot in &robots {
+        args.extend(["--robot", robot]);
+    }
+    let printed = Command::new(bin("wmr-fleet")).args(&args).output().unwrap();
+    assert!(printed.status.success(), "{printed:?}");
+    let config = zenoh::Config::from_json5(&String::from_utf8_lossy(&printed.stdout)).unwrap();
+    let _router = zenoh::open(config).wait().unwrap();
+    // Bridges (simulated) and the fleet tool are clients of the router and never meet.
+    let client = ["--mode", "client", "--no-multicast", "--connect", &listen];
+    let sim_login = [
+        "--user",
+        "sim",
+        "--password-file",
+        sim_password.to_str().unwrap(),
+    ];
+    let _simulate = start_simulate(&[&client[..], &sim_login[..]].concat(), &[], 4, &prefix);
+    // Mallory, a user of the router, declares robot 000 (and a robot of her own) up.
+    let mallory = zenoh_peer("client", port, Some(("mallory", "m4l")));
+    let _spoof_000 = spoof(&mallory, &wmr_fleet::simulate::robot_name(&prefix, 0));
+    let _spoof_009 = spoof(&mallory, &wmr_fleet::simulate::robot_name(&prefix, 9));
+    let rows_of = |output: Output| {
+        assert!(output.status.success(), "{output:?}");
+        let rows: Vec<serde_json::Value> = serde_json::from_slice(&output.stdout).unwrap();
+        rows.into_iter()
+            .filter(|r| r["robot"].as_str().unwrap().starts_with(&prefix))
+            .map(|r| (r["robot"].as_str().unwrap().to_owned(), r))
+            .collect::<std::collections::BTreeMap<_, _>>()
+    };
+    let status = || {
+        Command::new(bin("wmr-fleet"))
+            .args(client)
+            .args(logged_in(&["status", "--json"]))
+            .env("WMR_LOG", "warn")
+            .output()
+            .unwrap()
+    };
+    let start = Instant::now();
+    let rows = loop {
+        let rows = rows_of(status());
+        if rows.len() >= 3 || start.elapsed() > Duration::from_secs(10) {
+            break rows;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    let names: Vec<_> = rows.keys().cloned().collect();
+    let expected: Vec<_> = (0..3)
+        .map(|i| wmr_fleet::simulate::robot_name(&prefix, i))
+        .collect();
+    assert_eq!(names, expected, "{rows:?}");
+    for row in rows.values() {
+        assert_eq!(row["alive"], "up", "{row}");
+        assert_eq!(row["reading"], "authenticated", "{row}");
+        assert_ne!(row["plant_time_s"], 9999.0, "mallory's status: {row}");
+    }
+    // Without a login the router takes no one.
+    let open = Command::new(bin("wmr-fleet"))
+        .args(client)
+        .args(["--open", "status", "--json"])
         .env("WMR_LOG", "warn")
         .output()
         .unwrap();
-    assert!(output.status.success(), "{output:?}");
-    let rows: Vec<serde_json::Value> = serde_json::from_slice(&output.stdout).unwrap();
-    let up: Vec<_> = rows
-        .iter()
-        .filter(|r| r["alive"] == "up" && r["robot"].as_str().unwrap().starts_with(&prefix))
-        .collect();
-    assert_eq!(up.len(), 3, "{rows:?}");
+    assert!(!open.status.success(), "{open:?}");
+    // The documented router is what router-config prints for the documented fleet.
+    let documented = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/fleet/zenohd.json5");
+    let documented = zenoh::Config::from_file(&documented).unwrap();
+    let plan = wmr_fleet::RouterPlan {
+        listen: vec!["tcp/0.0.0.0:7447".into()],
+        users_file: "/etc/wmr/fleet-users".into(),
+        robots: vec![("robot-1".into(), "bridge-robot-1".into())],
+        lease_ms: wmr_fleet::DEFAULT_LEASE_MS,
+    };
+    let generated = zenoh::Config::from_json5(&plan.zenoh_json().unwrap().to_string()).unwrap();
+    for key in [
+        "access_control",
+        "transport/auth",
+        "listen",
+        "mode",
+        "scouting",
+    ] {
+        assert_eq!(
+            documented.get_json(key).unwrap(),
+            generated.get_json(key).unwrap(),
+            "{key}"
+        );
+    }
 }
 
 // The settings and key expressions, without a network.
@@ -772,7 +1105,16 @@ fn router_mode_goes_through_the_documented_router() {
 #[test]
 fn keys_are_built_and_read_back() {
     assert_eq!(keys::of("r1", keys::STATUS), "wmr/r1/status");
-    assert_eq!(keys::request("r1", "set"), "wmr/r1/request/set");
+    assert_eq!(
+        keys::request("r1", "alice", "set"),
+        "wmr/r1/request/alice/set"
+    );
+    assert_eq!(
+        keys::user_and_request("wmr/r1/request/alice/set"),
+        Some(("alice", "set"))
+    );
+    assert_eq!(keys::user_and_request("wmr/r1/request/set"), None);
+    assert_eq!(keys::user_and_request("wmr/r1/status"), None);
     assert_eq!(keys::robot_of("wmr/r-2/alive"), Some("r-2"));
     assert_eq!(keys::robot_of("other/r-2/alive"), None);
     assert_eq!(keys::robot_of("wmr//alive"), None);
@@ -817,6 +1159,9 @@ fn bad_names_endpoints_and_leases_are_refused_by_field() {
     assert_eq!(e, "network.lease_ms = 50: expected 200 to 60000 ms");
 }
 
+/// How Zenoh prints an autoconnection to no one.
+const NO_AUTOCONNECT: &str = "[]";
+
 #[test]
 fn the_zenoh_configurations_carry_the_settings() {
     let network = NetworkConfig {
@@ -834,7 +1179,7 @@ fn the_zenoh_configurations_carry_the_settings() {
     let acceptor = network
         .zenoh_config(&Authentication::Acceptor {
             dictionary_file: "/etc/users".into(),
-            operators: Some(vec!["alice".into()]),
+            users: vec!["alice".into(), "bob".into()],
             robot: "r1".into(),
         })
         .unwrap();
@@ -845,12 +1190,61 @@ fn the_zenoh_configurations_carry_the_settings() {
         "\"/etc/users\""
     );
     assert_eq!(
-        acceptor.get_json("scouting/gossip/enabled").unwrap(),
-        "false"
+        acceptor.get_json("scouting/gossip/autoconnect").unwrap(),
+        NO_AUTOCONNECT
     );
     let acl = acceptor.get_json("access_control").unwrap();
+    // Each user asks under its own name only.
     assert!(
-        acl.contains("wmr/r1/request/**") && acl.contains("alice"),
+        acl.contains("wmr/r1/request/alice/**") && acl.contains("wmr/r1/request/bob/**"),
         "{acl}"
     );
+    let reading = network
+        .zenoh_config(&Authentication::Reading {
+            users_file: Some("/etc/readers".into()),
+            login: None,
+            robot: "r1".into(),
+        })
+        .unwrap();
+    assert_eq!(
+        reading
+            .get_json("transport/auth/usrpwd/dictionary_file")
+            .unwrap(),
+        "\"/etc/readers\""
+    );
+    assert_eq!(
+        reading.get_json("scouting/gossip/autoconnect").unwrap(),
+        NO_AUTOCONNECT
+    );
+    let acl = reading.get_json("access_control").unwrap();
+    assert!(
+        acl.contains("\"deny\"") && acl.contains("wmr/r1/**"),
+        "{acl}"
+    );
+}
+
+#[test]
+fn users_files_are_read_as_zenoh_reads_them_and_bad_lines_refused_by_line() {
+    let users = wmr_fleet::users_of("f", "alice:a\n\n  bob : b:c \n").unwrap();
+    assert_eq!(users, [(1, "alice".to_owned()), (3, "bob".to_owned())]);
+    for (text, says) in [
+        (
+            "alice:a\nbob\n",
+            "f line 2 = (no ':'): expected user:password",
+        ),
+        ("alice:\n", "f line 1 = user \"alice\": expected a password"),
+        ("a/b:x\n", "f line 1 = user \"a/b\": expected 1 to 64"),
+        (
+            "alice:a\nalice:b\n",
+            "f line 2 = user \"alice\": expected each user once (also on line 1)",
+        ),
+        ("\n", "f = (no user)"),
+    ] {
+        let e = wmr_fleet::users_of("f", text).unwrap_err().to_string();
+        assert!(e.starts_with(says), "{text:?}: {e}");
+        assert!(
+            !e.contains(":a") && !e.contains(":b"),
+            "a password shown: {e}"
+        );
+    }
 }

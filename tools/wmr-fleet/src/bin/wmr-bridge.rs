@@ -40,9 +40,20 @@ struct Args {
     /// Endpoint of the authenticated session that takes requests, repeatable (needs --users).
     #[arg(long)]
     requests_listen: Vec<String>,
-    /// The `user:password` file of the peers allowed to send requests.
+    /// The `user:password` file of the peers that may connect (read, and with
+    /// --requests-listen send requests); mode 600, ours, no link.
     #[arg(long)]
     users: Option<PathBuf>,
+    /// The open mode: anyone on the network reads without logging in, and anyone may declare
+    /// this robot's keys (wmr-fleet marks every row it reads so).
+    #[arg(long)]
+    open: bool,
+    /// The bridge's own user where it connects (a router: --connect).
+    #[arg(long)]
+    user: Option<String>,
+    /// File whose first line is that user's password (mode 600, ours, no link).
+    #[arg(long)]
+    password_file: Option<PathBuf>,
     /// Users allowed to send requests (comma-separated; default: every user of --users).
     #[arg(long, value_delimiter = ',')]
     operators: Vec<String>,
@@ -83,8 +94,17 @@ fn config(args: &Args) -> anyhow::Result<BridgeConfig> {
     if args.no_multicast {
         config.network.multicast_scouting = false;
     }
+    if args.open {
+        config.reading.open = true;
+    }
+    if args.user.is_some() || args.password_file.is_some() {
+        config.reading.user.clone_from(&args.user);
+        config.reading.password_file.clone_from(&args.password_file);
+    }
     match (&args.users, args.requests_listen.is_empty()) {
+        (Some(users), true) => config.reading.users_file = Some(users.clone()),
         (Some(users), false) => {
+            config.reading.users_file = Some(users.clone());
             config.requests = Some(RequestsConfig {
                 listen: args.requests_listen.clone(),
                 dictionary_file: users.clone(),
@@ -93,7 +113,7 @@ fn config(args: &Args) -> anyhow::Result<BridgeConfig> {
             });
         }
         (None, true) => {}
-        _ => anyhow::bail!("--requests-listen and --users go together"),
+        (None, false) => anyhow::bail!("--requests-listen needs --users"),
     }
     config.validate().context("the bridge's settings")?;
     Ok(config)

@@ -24,6 +24,17 @@ struct Cli {
     /// No UDP multicast scouting (explicit endpoints only).
     #[arg(long, global = true)]
     no_multicast: bool,
+    /// User to log in with: to read (the bridges' or the router's reading endpoints) and to
+    /// send requests (the robot's requests endpoint).
+    #[arg(long, global = true)]
+    user: Option<String>,
+    /// File whose first line is the user's password (mode 600, ours, no link).
+    #[arg(long, global = true)]
+    password_file: Option<PathBuf>,
+    /// Read without logging in, from bridges in the open mode: anyone on the network could
+    /// have declared what it shows, and every row says `open`.
+    #[arg(long, global = true)]
+    open: bool,
     #[command(subcommand)]
     command: Command,
 }
@@ -83,6 +94,19 @@ enum Command {
         #[command(flatten)]
         credentials: CredentialArgs,
     },
+    /// Print the configuration of a fleet router (zenohd -c FILE) that takes only peers that
+    /// log in, and lets each robot's bridge user alone publish and declare that robot's keys.
+    RouterConfig {
+        /// The user:password file of every peer (bridges, operators, readers).
+        #[arg(long)]
+        users: PathBuf,
+        /// Endpoint to listen on, repeatable.
+        #[arg(long, default_values_t = ["tcp/0.0.0.0:7447".to_owned()])]
+        listen: Vec<String>,
+        /// A robot and the user its bridge logs in as (ROBOT=USER), repeatable.
+        #[arg(long = "robot", required = true)]
+        robots: Vec<String>,
+    },
     /// Publish what N bridges would (the scale benchmark's load generator).
     Simulate {
         /// How many robots.
@@ -102,28 +126,36 @@ enum Command {
 
 #[derive(Debug, clap::Args)]
 struct CredentialArgs {
-    /// User for the robot's authenticated session (without it the request goes over the
-    /// open network, and the robot refuses it).
-    #[arg(long)]
-    user: Option<String>,
-    /// File whose first line is the user's password.
-    #[arg(long)]
-    password_file: Option<PathBuf>,
     /// The robot's requests endpoint (default: what its summary advertises).
     #[arg(long)]
     requests_endpoint: Vec<String>,
 }
 
-impl CredentialArgs {
+impl Cli {
+    /// The user and password (`--user`, `--password-file`), if given.
     fn credentials(&self) -> anyhow::Result<Option<Credentials>> {
         match (&self.user, &self.password_file) {
             (None, None) => Ok(None),
-            (Some(user), Some(file)) => Ok(Some(Credentials {
-                user: user.clone(),
-                password: wmr_fleet::read_password(file)?,
-            })),
+            (Some(user), Some(file)) => {
+                wmr_fleet::check_robot_name("--user", user)?;
+                Ok(Some(Credentials {
+                    user: user.clone(),
+                    password: wmr_fleet::read_password(file)?,
+                }))
+            }
             _ => anyhow::bail!("--user and --password-file go together"),
         }
+    }
+
+    /// The credentials to read with: None only with `--open`.
+    fn reading_credentials(&self) -> anyhow::Result<Option<Credentials>> {
+        let credentials = self.credentials()?;
+        anyhow::ensure!(
+            credentials.is_some() || self.open,
+            "reading needs --user USER --password-file FILE (or --open, for bridges in the open \
+             mode: anyone could have declared what it shows)"
+        );
+        Ok(credentials)
     }
 }
 
@@ -148,8 +180,11 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
         multicast_scouting: !cli.no_multicast,
         ..NetworkConfig::default()
     };
+    // The tool's settings are its command-line options: checked before anything else.
+    network.validate_as(|key| format!("--{}", key.replace('_', "-")))?;
     let request = |robot: &str, name: &str, payload: &str, args: &CredentialArgs| {
-        let session = fleet::open(&network, fleet::DEFAULT_TIMEOUT)?;
+        let credentials = cli.reading_credentials()?;
+        let session = fleet::open(&network, credentials.as_ref(), fleet::DEFAULT_TIMEOUT)?;
         let endpoints =
             (!args.requests_endpoint.is_empty()).then(|| args.requests_endpoint.clone());
         let answer = fleet::request(
@@ -157,7 +192,7 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
             robot,
             name,
             payload,
-            args.credentials()?.as_ref(),
+            credentials.as_ref(),
             endpoints,
         )?;
         println!("wmr-fleet: robot {robot}: {answer}");
@@ -170,8 +205,9 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
             timeout_ms,
         } => {
             let timeout = Duration::from_millis(*timeout_ms);
-            let session = fleet::open(&network, timeout)?;
-            let rows = fleet::status(&session, expect, timeout)?;
+            let credentials = cli.reading_credentials()?;
+            let session = fleet::open(&network, credentials.as_ref(), timeout)?;
+            let rows = fleet::status(&session, expect, timeout, credentials.is_some())?;
             if *json {
                 println!("{}", serde_json::to_string_pretty(&rows)?);
             } else {
@@ -193,7 +229,14 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
                 "--every {every}: expected a number of seconds >= 0"
             );
             let shutdown = wmr_runtime::Shutdown::install()?;
-            let session = fleet::open(&network, fleet::DEFAULT_TIMEOUT)?;
+            let credentials = cli.reading_credentials()?;
+            let session = fleet::open(&network, credentials.as_ref(), fleet::DEFAULT_TIMEOUT)?;
+            if credentials.is_none() {
+                eprintln!(
+                    "wmr-fleet: reading OPEN (unauthenticated): anyone on the network could have \
+                     declared what follows"
+                );
+            }
             let start = Instant::now();
             let until = for_s.map(Duration::from_secs_f64);
             let stop = || shutdown.requested() || until.is_some_and(|u| start.elapsed() >= u);
@@ -231,6 +274,40 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
                 credentials,
             )
         }
+        Command::RouterConfig {
+            users,
+            listen,
+            robots,
+        } => {
+            let robots = robots
+                .iter()
+                .map(|pair| {
+                    pair.split_once('=')
+                        .map(|(r, u)| (r.to_owned(), u.to_owned()))
+                        .with_context(|| format!("--robot {pair:?}: expected ROBOT=USER"))
+                })
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let users_file = std::path::absolute(users)
+                .with_context(|| format!("--users {}", users.display()))?;
+            // Checked as the router will need it: ours, mode 600, no link, every user valid.
+            let text = wmr_rundir::private_dir::read_private_file("--users", &users_file)?;
+            let known = wmr_fleet::users_of("--users", &text)?;
+            for (robot, user) in &robots {
+                anyhow::ensure!(
+                    known.iter().any(|(_, u)| u == user),
+                    "--robot {robot}={user}: expected a user of {}",
+                    users_file.display()
+                );
+            }
+            let plan = wmr_fleet::RouterPlan {
+                listen: listen.clone(),
+                users_file,
+                robots,
+                lease_ms: wmr_fleet::DEFAULT_LEASE_MS,
+            };
+            println!("{}", serde_json::to_string_pretty(&plan.zenoh_json()?)?);
+            Ok(())
+        }
         Command::Simulate {
             robots,
             prefix,
@@ -248,7 +325,17 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
                     }
                     stop.store(true, std::sync::atomic::Ordering::Relaxed);
                 });
-                let result = wmr_fleet::simulate::run(&network, prefix, *robots, *rate, &stop);
+                let result = cli.credentials().and_then(|credentials| {
+                    let authentication = wmr_fleet::Authentication::login(credentials.as_ref());
+                    wmr_fleet::simulate::run(
+                        &network,
+                        &authentication,
+                        prefix,
+                        *robots,
+                        *rate,
+                        &stop,
+                    )
+                });
                 stop.store(true, std::sync::atomic::Ordering::Relaxed);
                 result
             })

@@ -175,6 +175,11 @@ impl BridgeConfig {
         {
             from_here(file);
         }
+        if let Some(tls) = config.network.tls.as_mut() {
+            for file in [&mut tls.ca, &mut tls.certificate, &mut tls.private_key] {
+                from_here(file);
+            }
+        }
         Ok(config)
     }
 
@@ -202,6 +207,13 @@ impl BridgeConfig {
             }
             for endpoint in &requests.listen {
                 check_endpoint("requests.listen", endpoint)?;
+                if endpoint.starts_with("tls/") && self.network.tls.is_none() {
+                    return Err(invalid(
+                        "requests.listen",
+                        format!("{endpoint:?}"),
+                        "expected network.tls (ca, certificate, private_key) for a tls/ endpoint",
+                    ));
+                }
                 if self.network.listen.contains(endpoint) {
                     return Err(invalid(
                         "requests.listen",
@@ -471,6 +483,9 @@ pub fn run(config: &BridgeConfig, shutdown: &Shutdown) -> anyhow::Result<()> {
             robot: config.robot.clone(),
         }
     };
+    if let Some(tls) = &config.network.tls {
+        tls.check("network.tls")?;
+    }
     let robot = config.robot.as_str();
     let instance = Instance::new(&config.instance).context("instance")?;
     let open = zenoh::open(config.network.zenoh_config(&reading)?)
@@ -485,6 +500,7 @@ pub fn run(config: &BridgeConfig, shutdown: &Shutdown) -> anyhow::Result<()> {
                 connect: Vec::new(),
                 multicast_scouting: false,
                 lease_ms: config.network.lease_ms,
+                tls: config.network.tls.clone(),
             };
             let authentication = Authentication::Acceptor {
                 dictionary_file: requests.dictionary_file.clone(),

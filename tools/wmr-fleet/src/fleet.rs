@@ -42,6 +42,9 @@ pub fn open(
 ) -> anyhow::Result<zenoh::Session> {
     // The tool's settings are its command-line options.
     network.validate_as(|key| format!("--{}", key.replace('_', "-")))?;
+    if let Some(tls) = &network.tls {
+        tls.check("--tls")?;
+    }
     anyhow::ensure!(
         credentials.is_none() || !network.connect.is_empty(),
         "--connect: expected the endpoints of the bridges or the router to read from (logged \
@@ -239,6 +242,7 @@ pub fn request(
     payload: &str,
     credentials: Option<&Credentials>,
     endpoints: Option<Vec<String>>,
+    tls: Option<&crate::TlsFiles>,
 ) -> anyhow::Result<String> {
     let reply = match credentials {
         None => ask(session, robot, ANONYMOUS, name, payload)?,
@@ -257,6 +261,7 @@ pub fn request(
                 connect: endpoints.clone(),
                 multicast_scouting: false,
                 lease_ms: crate::DEFAULT_LEASE_MS,
+                tls: tls.cloned(),
             };
             network.validate_as(|_| format!("robot {robot}'s advertised requests endpoint"))?;
             let authentication = Authentication::Initiator {

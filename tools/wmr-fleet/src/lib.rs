@@ -186,7 +186,7 @@ pub const DEFAULT_LEASE_MS: u64 = 1000;
 pub struct NetworkConfig {
     /// `peer` or `client`.
     pub mode: ZenohMode,
-    /// Endpoints to listen on (`tcp/HOST:PORT`; port 0: any free port).
+    /// Endpoints to listen on (`tcp/HOST:PORT`, `tls/HOST:PORT`; port 0: any free port).
     pub listen: Vec<String>,
     /// Endpoints to connect to (a router, or peers).
     pub connect: Vec<String>,
@@ -194,6 +194,68 @@ pub struct NetworkConfig {
     pub multicast_scouting: bool,
     /// Zenoh's lease, ms: how soon a silent peer and its tokens are dropped.
     pub lease_ms: u64,
+    /// TLS for the `tls/` endpoints (absent: none may be used).
+    pub tls: Option<TlsFiles>,
+}
+
+/// The TLS files of a session (`[network.tls]`; `--tls-ca`, `--tls-cert`, `--tls-key`): for a
+/// link that leaves the machine. Both ends prove themselves with a certificate the fleet's
+/// authority signed (mutual TLS); the connecting end checks that the other's certificate names
+/// the host it connects to; the access control takes a certificate's common name as its
+/// holder's name (an operator's user, a bridge's user), and the link is encrypted.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TlsFiles {
+    /// The fleet's certificate authority (PEM): every peer's certificate must be signed by it.
+    pub ca: PathBuf,
+    /// This end's certificate (PEM), signed by `ca`. Its common name is its holder's name in
+    /// the access control (the user it logs in as); a listener's must also name, as a subject
+    /// alternative name, the host or address its peers connect to.
+    pub certificate: PathBuf,
+    /// Its private key (PEM: PKCS#8, RSA or EC): mode 600, ours, no link.
+    pub private_key: PathBuf,
+}
+
+impl TlsFiles {
+    /// Checks the files before a session opens: the private key ours alone (mode 600, no
+    /// link), the certificates readable PEM; the error names `field` and the file.
+    pub fn check(&self, field: &str) -> Result<(), FleetConfigError> {
+        wmr_rundir::private_dir::read_private_file(
+            &format!("{field}.private_key"),
+            &self.private_key,
+        )?;
+        for (name, path) in [("ca", &self.ca), ("certificate", &self.certificate)] {
+            let text = std::fs::read_to_string(path).map_err(|e| {
+                invalid(
+                    &format!("{field}.{name}"),
+                    path.display(),
+                    &format!("unreadable: {e}"),
+                )
+            })?;
+            if !text.contains("-----BEGIN CERTIFICATE-----") {
+                return Err(invalid(
+                    &format!("{field}.{name}"),
+                    path.display(),
+                    "expected a PEM certificate (-----BEGIN CERTIFICATE-----)",
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The Zenoh settings (`transport/link/tls`).
+    fn zenoh_json(&self) -> serde_json::Value {
+        let path = |p: &PathBuf| p.display().to_string();
+        serde_json::json!({
+            "root_ca_certificate": path(&self.ca),
+            "listen_certificate": path(&self.certificate),
+            "listen_private_key": path(&self.private_key),
+            "connect_certificate": path(&self.certificate),
+            "connect_private_key": path(&self.private_key),
+            "enable_mtls": true,
+            "verify_name_on_connect": true,
+        })
+    }
 }
 
 impl Default for NetworkConfig {
@@ -204,6 +266,7 @@ impl Default for NetworkConfig {
             connect: Vec::new(),
             multicast_scouting: true,
             lease_ms: DEFAULT_LEASE_MS,
+            tls: None,
         }
     }
 }
@@ -329,6 +392,16 @@ impl NetworkConfig {
         for (name, endpoints) in [("listen", &self.listen), ("connect", &self.connect)] {
             for endpoint in endpoints {
                 check_endpoint(&field(name), endpoint)?;
+                if endpoint.starts_with("tls/") && self.tls.is_none() {
+                    return Err(invalid(
+                        &field(name),
+                        format!("{endpoint:?}"),
+                        &format!(
+                            "expected {} (ca, certificate, private_key) for a tls/ endpoint",
+                            field("tls")
+                        ),
+                    ));
+                }
             }
         }
         if !(LEASE_RANGE_MS.0..=LEASE_RANGE_MS.1).contains(&self.lease_ms) {
@@ -356,6 +429,9 @@ impl NetworkConfig {
             },
             "transport": { "link": { "tx": { "lease": self.lease_ms, "keep_alive": 4 } } },
         });
+        if let Some(tls) = &self.tls {
+            config["transport"]["link"]["tls"] = tls.zenoh_json();
+        }
         match authentication {
             Authentication::None => {}
             Authentication::Reading {
@@ -442,10 +518,11 @@ impl NetworkConfig {
                         "permission": "allow",
                         "key_exprs": [keys::request(robot, user, "**")],
                     }));
-                    subjects.push(serde_json::json!({
-                        "id": format!("user-{index}"),
-                        "usernames": [user],
-                    }));
+                    subjects.push(user_subject(
+                        &format!("user-{index}"),
+                        user,
+                        self.tls.is_some(),
+                    ));
                     policies.push(serde_json::json!({
                         "rules": [format!("ask-{index}")],
                         "subjects": [format!("user-{index}")],
@@ -486,6 +563,8 @@ pub struct RouterPlan {
     pub robots: Vec<(String, String)>,
     /// Lease, ms ([`DEFAULT_LEASE_MS`]).
     pub lease_ms: u64,
+    /// TLS for its `tls/` endpoints; with it, a bridge's certificate must name its user too.
+    pub tls: Option<TlsFiles>,
 }
 
 impl RouterPlan {
@@ -495,11 +574,18 @@ impl RouterPlan {
             return Err(invalid(
                 "--listen",
                 "[]",
-                "expected at least one tcp/HOST:PORT",
+                "expected at least one tcp/HOST:PORT or tls/HOST:PORT",
             ));
         }
         for endpoint in &self.listen {
             check_endpoint("--listen", endpoint)?;
+            if endpoint.starts_with("tls/") && self.tls.is_none() {
+                return Err(invalid(
+                    "--listen",
+                    format!("{endpoint:?}"),
+                    "expected --tls-ca, --tls-cert and --tls-key for a tls/ endpoint",
+                ));
+            }
         }
         if self.robots.is_empty() {
             return Err(invalid(
@@ -571,21 +657,26 @@ impl RouterPlan {
                 "permission": "allow",
                 "key_exprs": [keys::of(robot, "**")],
             }));
-            subjects.push(serde_json::json!({
-                "id": format!("bridge-{index}"),
-                "usernames": [user],
-            }));
+            subjects.push(user_subject(
+                &format!("bridge-{index}"),
+                user,
+                self.tls.is_some(),
+            ));
             policies.push(serde_json::json!({
                 "rules": [format!("publish-{index}")],
                 "subjects": [format!("bridge-{index}")],
             }));
+        }
+        let mut link = serde_json::json!({ "tx": { "lease": self.lease_ms, "keep_alive": 4 } });
+        if let Some(tls) = &self.tls {
+            link["tls"] = tls.zenoh_json();
         }
         Ok(serde_json::json!({
             "mode": "router",
             "listen": { "endpoints": self.listen },
             "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
             "transport": {
-                "link": { "tx": { "lease": self.lease_ms, "keep_alive": 4 } },
+                "link": link,
                 "auth": { "usrpwd": { "dictionary_file": self.users_file.display().to_string() } },
             },
             "access_control": {
@@ -599,6 +690,16 @@ impl RouterPlan {
     }
 }
 
+/// The access-control subject of `user`: its login, and with TLS its certificate's common name
+/// too (both must name it: a TCP link, which has no certificate, matches no such subject).
+fn user_subject(id: &str, user: &str, tls: bool) -> serde_json::Value {
+    if tls {
+        serde_json::json!({ "id": id, "usernames": [user], "cert_common_names": [user] })
+    } else {
+        serde_json::json!({ "id": id, "usernames": [user] })
+    }
+}
+
 /// Zenoh's gossip kept (Zenoh warns without it: it de-duplicates routed data) but with no
 /// autoconnection: an authenticated session never connects to a peer it only heard of (such a
 /// peer could declare a robot's keys to a reader that trusts its session).
@@ -606,9 +707,12 @@ fn gossip_without_autoconnect() -> serde_json::Value {
     serde_json::json!({ "enabled": true, "autoconnect": [] })
 }
 
-/// Checks an endpoint: this build carries Zenoh's TCP transport only.
+/// Checks an endpoint: this build carries Zenoh's TCP and TLS transports only.
 pub fn check_endpoint(field: &str, endpoint: &str) -> Result<(), FleetConfigError> {
-    let address = endpoint.strip_prefix("tcp/").unwrap_or_default();
+    let address = endpoint
+        .strip_prefix("tcp/")
+        .or_else(|| endpoint.strip_prefix("tls/"))
+        .unwrap_or_default();
     let port_ok = address
         .rsplit_once(':')
         .is_some_and(|(host, port)| !host.is_empty() && port.parse::<u16>().is_ok());
@@ -618,7 +722,8 @@ pub fn check_endpoint(field: &str, endpoint: &str) -> Result<(), FleetConfigErro
         Err(invalid(
             field,
             format!("{endpoint:?}"),
-            "expected tcp/HOST:PORT (this build carries Zenoh's TCP transport only)",
+            "expected tcp/HOST:PORT or tls/HOST:PORT (this build carries Zenoh's TCP and TLS \
+             transports only)",
         ))
     }
 }

@@ -126,14 +126,21 @@ fn start_stack(instance: &str, run_dir: &Path, config: Option<&Path>, duration_s
 /// A bridge for `robot` on `instance`, listening on `port`, with `extra` options (by default
 /// its readers are the reader's users file); returns once it printed its ready line.
 fn start_bridge(robot: &str, instance: &str, port: u16, extra: &[String]) -> Running {
+    let mut args = vec!["--listen".to_owned(), endpoint(port)];
+    args.extend_from_slice(extra);
+    if !extra.iter().any(|a| a == "--users" || a == "--open") {
+        args.extend(["--users".to_owned(), reader_files().0.display().to_string()]);
+    }
+    start_bridge_with(robot, instance, &args)
+}
+
+/// A bridge for `robot` on `instance` with `args` (its endpoints among them); returns once it
+/// printed its ready line.
+fn start_bridge_with(robot: &str, instance: &str, args: &[String]) -> Running {
     let mut command = Command::new(bin("wmr-bridge"));
     command
         .args(["--robot", robot, "--instance", instance, "--no-multicast"])
-        .args(["--listen", &endpoint(port)])
-        .args(extra);
-    if !extra.iter().any(|a| a == "--users" || a == "--open") {
-        command.arg("--users").arg(reader_files().0);
-    }
+        .args(args);
     let mut child = command
         .env("WMR_LOG", "warn")
         .stdout(Stdio::piped())
@@ -1083,6 +1090,7 @@ fn a_fleet_router_takes_only_logins_and_each_robot_only_from_its_own_bridge_user
         users_file: "/etc/wmr/fleet-users".into(),
         robots: vec![("robot-1".into(), "bridge-robot-1".into())],
         lease_ms: wmr_fleet::DEFAULT_LEASE_MS,
+        tls: None,
     };
     let generated = zenoh::Config::from_json5(&plan.zenoh_json().unwrap().to_string()).unwrap();
     for key in [
@@ -1098,6 +1106,221 @@ fn a_fleet_router_takes_only_logins_and_each_robot_only_from_its_own_bridge_user
             "{key}"
         );
     }
+}
+
+/// A certificate authority in `dir` (`NAME.pem`, `NAME.key`, CN `NAME`) and, signed by it, one
+/// certificate per name of `holders` (CN the name, naming 127.0.0.1 and localhost, for servers
+/// and clients), made with the openssl command; every key mode 600.
+fn certificates(dir: &Path, authority: &str, holders: &[&str]) {
+    let openssl = |args: &[&str]| {
+        let output = Command::new("openssl")
+            .args(args)
+            .current_dir(dir)
+            .output()
+            .expect("the openssl command (Debian package openssl)");
+        assert!(output.status.success(), "openssl {args:?}: {output:?}");
+    };
+    let ec = [
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:prime256v1",
+        "-nodes",
+    ];
+    let ca = (format!("{authority}.pem"), format!("{authority}.key"));
+    let subject = format!("/CN={authority}");
+    openssl(
+        &[
+            &["req", "-x509"][..],
+            &ec[..],
+            &[
+                "-keyout", &ca.1, "-out", &ca.0, "-days", "2", "-subj", &subject,
+            ][..],
+        ]
+        .concat(),
+    );
+    write(
+        &dir.join("holder.ext"),
+        "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature\n\
+         extendedKeyUsage=serverAuth,clientAuth\nsubjectAltName=IP:127.0.0.1,DNS:localhost\n",
+    );
+    for holder in holders {
+        let (pem, key, csr) = (
+            format!("{holder}.pem"),
+            format!("{holder}.key"),
+            format!("{holder}.csr"),
+        );
+        let subject = format!("/CN={holder}");
+        openssl(
+            &[
+                &["req"][..],
+                &ec[..],
+                &["-keyout", &key, "-out", &csr, "-subj", &subject][..],
+            ]
+            .concat(),
+        );
+        openssl(&[
+            "x509",
+            "-req",
+            "-in",
+            &csr,
+            "-CA",
+            &ca.0,
+            "-CAkey",
+            &ca.1,
+            "-CAcreateserial",
+            "-out",
+            &pem,
+            "-days",
+            "2",
+            "-extfile",
+            "holder.ext",
+        ]);
+    }
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "key") {
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600)).unwrap();
+        }
+    }
+}
+
+#[test]
+fn tls_links_take_only_the_fleets_certificates_and_requests_need_the_users_own() {
+    let _one = one_at_a_time();
+    let dir = tempfile::tempdir().unwrap();
+    let (fleet_ca, other_ca) = (dir.path().join("fleet"), dir.path().join("other"));
+    std::fs::create_dir_all(&fleet_ca).unwrap();
+    std::fs::create_dir_all(&other_ca).unwrap();
+    certificates(&fleet_ca, "fleet-ca", &["bridge", "operator", "viewer"]);
+    certificates(&other_ca, "other-ca", &["operator"]);
+    let users = dir.path().join("users");
+    write_secret(&users, "operator:s3cret\nviewer:look\n");
+    let (operator_password, viewer_password) = (
+        dir.path().join("operator.password"),
+        dir.path().join("viewer.password"),
+    );
+    write_secret(&operator_password, "s3cret\n");
+    write_secret(&viewer_password, "look\n");
+    // No stack runs: the bridge answers for a robot that is down, and takes requests (the
+    // stack's absence is then the answer).
+    let instance = name("tls");
+    let robot = format!("{instance}-robot");
+    let (port, requests_port) = (free_port(), free_port());
+    let tls = |port: u16| format!("tls/127.0.0.1:{port}");
+    let in_dir = |d: &Path, f: &str| d.join(f).display().to_string();
+    let _bridge = start_bridge_with(
+        &robot,
+        &instance,
+        &[
+            "--listen".into(),
+            tls(port),
+            "--requests-listen".into(),
+            tls(requests_port),
+            "--users".into(),
+            users.display().to_string(),
+            "--operators".into(),
+            "operator".into(),
+            "--tls-ca".into(),
+            in_dir(&fleet_ca, "fleet-ca.pem"),
+            "--tls-cert".into(),
+            in_dir(&fleet_ca, "bridge.pem"),
+            "--tls-key".into(),
+            in_dir(&fleet_ca, "bridge.key"),
+        ],
+    );
+    // wmr-fleet over TLS with the certificate of `holder` (signed by `ca`), as `user`.
+    let over_tls =
+        |ca: &Path, ca_name: &str, holder: &str, user: &str, password: &Path, args: &[&str]| {
+            Command::new(bin("wmr-fleet"))
+                .args(["--no-multicast", "--connect", &tls(port)])
+                .args(["--tls-ca", &in_dir(ca, &format!("{ca_name}.pem"))])
+                .args(["--tls-cert", &in_dir(ca, &format!("{holder}.pem"))])
+                .args(["--tls-key", &in_dir(ca, &format!("{holder}.key"))])
+                .args([
+                    "--user",
+                    user,
+                    "--password-file",
+                    password.to_str().unwrap(),
+                ])
+                .args(args)
+                .env("WMR_LOG", "warn")
+                .output()
+                .unwrap()
+        };
+    let status = ["status", "--json", "--expect", &robot];
+    let rows = rows_by_robot(&over_tls(
+        &fleet_ca,
+        "fleet-ca",
+        "operator",
+        "operator",
+        &operator_password,
+        &status,
+    ));
+    assert_eq!(rows[&robot]["reading"], "authenticated", "{rows:?}");
+    // A certificate another authority signed, and plain TCP to the TLS endpoint: no link.
+    let stranger = over_tls(
+        &other_ca,
+        "other-ca",
+        "operator",
+        "operator",
+        &operator_password,
+        &status,
+    );
+    assert!(!stranger.status.success(), "{stranger:?}");
+    let plain = Command::new(bin("wmr-fleet"))
+        .args(["--no-multicast", "--connect", &endpoint(port), "status"])
+        .args([
+            "--user",
+            "operator",
+            "--password-file",
+            operator_password.to_str().unwrap(),
+        ])
+        .env("WMR_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(!plain.status.success(), "{plain:?}");
+    // Requests: the operator's own certificate reaches the bridge (which asks the stack: not
+    // running); the operator's password with the viewer's certificate is not the operator
+    // (the access control wants both to name the user); the viewer is no operator.
+    let set = ["set", &robot, "k_x=1.2"];
+    let own = over_tls(
+        &fleet_ca,
+        "fleet-ca",
+        "operator",
+        "operator",
+        &operator_password,
+        &set,
+    );
+    let stderr = String::from_utf8_lossy(&own.stderr);
+    assert!(
+        !own.status.success() && !stderr.contains("nothing answered"),
+        "{stderr}"
+    );
+    let borrowed = over_tls(
+        &fleet_ca,
+        "fleet-ca",
+        "viewer",
+        "operator",
+        &operator_password,
+        &set,
+    );
+    let stderr = String::from_utf8_lossy(&borrowed.stderr);
+    assert!(stderr.contains("nothing answered"), "{stderr}");
+    let viewer = over_tls(
+        &fleet_ca,
+        "fleet-ca",
+        "viewer",
+        "viewer",
+        &viewer_password,
+        &set,
+    );
+    let stderr = String::from_utf8_lossy(&viewer.stderr);
+    assert!(
+        stderr.contains("user viewer is not an operator"),
+        "{stderr}"
+    );
 }
 
 // The settings and key expressions, without a network.
@@ -1157,6 +1380,18 @@ fn bad_names_endpoints_and_leases_are_refused_by_field() {
     };
     let e = short.validate("network").unwrap_err().to_string();
     assert_eq!(e, "network.lease_ms = 50: expected 200 to 60000 ms");
+    let tls_without_files = NetworkConfig {
+        listen: vec!["tls/0.0.0.0:7447".into()],
+        ..NetworkConfig::default()
+    };
+    let e = tls_without_files
+        .validate("network")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.starts_with("network.listen = \"tls/0.0.0.0:7447\": expected network.tls"),
+        "{e}"
+    );
 }
 
 /// How Zenoh prints an autoconnection to no one.
@@ -1221,6 +1456,29 @@ fn the_zenoh_configurations_carry_the_settings() {
         acl.contains("\"deny\"") && acl.contains("wmr/r1/**"),
         "{acl}"
     );
+    // With TLS: mutual, names checked, and a user's subject its login and its certificate.
+    let with_tls = NetworkConfig {
+        tls: Some(wmr_fleet::TlsFiles {
+            ca: "/etc/ca.pem".into(),
+            certificate: "/etc/me.pem".into(),
+            private_key: "/etc/me.key".into(),
+        }),
+        ..network.clone()
+    };
+    let acceptor = with_tls
+        .zenoh_config(&Authentication::Acceptor {
+            dictionary_file: "/etc/users".into(),
+            users: vec!["alice".into()],
+            robot: "r1".into(),
+        })
+        .unwrap();
+    let tls = acceptor.get_json("transport/link/tls").unwrap();
+    assert!(
+        tls.contains("\"enable_mtls\":true") && tls.contains("\"verify_name_on_connect\":true"),
+        "{tls}"
+    );
+    let acl = acceptor.get_json("access_control").unwrap();
+    assert!(acl.contains("\"cert_common_names\":[\"alice\"]"), "{acl}");
 }
 
 #[test]

@@ -54,6 +54,16 @@ struct Args {
     /// File whose first line is that user's password (mode 600, ours, no link).
     #[arg(long)]
     password_file: Option<PathBuf>,
+    /// The fleet's certificate authority (PEM), for tls/ endpoints (with --tls-cert, --tls-key).
+    #[arg(long)]
+    tls_ca: Option<PathBuf>,
+    /// The bridge's certificate (PEM), signed by --tls-ca, naming its host (and its user, where
+    /// it logs in to a router).
+    #[arg(long)]
+    tls_cert: Option<PathBuf>,
+    /// Its private key (PEM; mode 600, ours, no link).
+    #[arg(long)]
+    tls_key: Option<PathBuf>,
     /// Users allowed to send requests (comma-separated; default: every user of --users).
     #[arg(long, value_delimiter = ',')]
     operators: Vec<String>,
@@ -96,6 +106,17 @@ fn config(args: &Args) -> anyhow::Result<BridgeConfig> {
     }
     if args.open {
         config.reading.open = true;
+    }
+    match (&args.tls_ca, &args.tls_cert, &args.tls_key) {
+        (None, None, None) => {}
+        (Some(ca), Some(certificate), Some(private_key)) => {
+            config.network.tls = Some(wmr_fleet::TlsFiles {
+                ca: ca.clone(),
+                certificate: certificate.clone(),
+                private_key: private_key.clone(),
+            });
+        }
+        _ => anyhow::bail!("--tls-ca, --tls-cert and --tls-key go together"),
     }
     if args.user.is_some() || args.password_file.is_some() {
         config.reading.user.clone_from(&args.user);

@@ -35,6 +35,15 @@ struct Cli {
     /// have declared what it shows, and every row says `open`.
     #[arg(long, global = true)]
     open: bool,
+    /// The fleet's certificate authority (PEM), for tls/ endpoints (with --tls-cert, --tls-key).
+    #[arg(long, global = true)]
+    tls_ca: Option<PathBuf>,
+    /// This end's certificate (PEM), signed by --tls-ca; its common name must be --user.
+    #[arg(long, global = true)]
+    tls_cert: Option<PathBuf>,
+    /// Its private key (PEM; mode 600, ours, no link).
+    #[arg(long, global = true)]
+    tls_key: Option<PathBuf>,
     #[command(subcommand)]
     command: Command,
 }
@@ -132,6 +141,19 @@ struct CredentialArgs {
 }
 
 impl Cli {
+    /// The TLS files (`--tls-ca`, `--tls-cert`, `--tls-key`), if given.
+    fn tls(&self) -> anyhow::Result<Option<wmr_fleet::TlsFiles>> {
+        match (&self.tls_ca, &self.tls_cert, &self.tls_key) {
+            (None, None, None) => Ok(None),
+            (Some(ca), Some(certificate), Some(private_key)) => Ok(Some(wmr_fleet::TlsFiles {
+                ca: ca.clone(),
+                certificate: certificate.clone(),
+                private_key: private_key.clone(),
+            })),
+            _ => anyhow::bail!("--tls-ca, --tls-cert and --tls-key go together"),
+        }
+    }
+
     /// The user and password (`--user`, `--password-file`), if given.
     fn credentials(&self) -> anyhow::Result<Option<Credentials>> {
         match (&self.user, &self.password_file) {
@@ -178,6 +200,7 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
         mode: cli.mode,
         connect: cli.connect.clone(),
         multicast_scouting: !cli.no_multicast,
+        tls: cli.tls()?,
         ..NetworkConfig::default()
     };
     // The tool's settings are its command-line options: checked before anything else.
@@ -194,6 +217,7 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
             payload,
             credentials.as_ref(),
             endpoints,
+            network.tls.as_ref(),
         )?;
         println!("wmr-fleet: robot {robot}: {answer}");
         anyhow::Ok(())
@@ -304,6 +328,7 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
                 users_file,
                 robots,
                 lease_ms: wmr_fleet::DEFAULT_LEASE_MS,
+                tls: network.tls.clone(),
             };
             println!("{}", serde_json::to_string_pretty(&plan.zenoh_json()?)?);
             Ok(())

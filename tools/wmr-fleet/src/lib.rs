@@ -454,18 +454,7 @@ impl NetworkConfig {
                     "enabled": true,
                     "default_permission": "deny",
                     "rules": [
-                        {
-                            "id": "read",
-                            "messages": [
-                                "declare_subscriber",
-                                "query",
-                                "declare_liveliness_subscriber",
-                                "liveliness_query",
-                            ],
-                            "flows": ["ingress"],
-                            "permission": "allow",
-                            "key_exprs": [format!("{}/**", keys::ROOT)],
-                        },
+                        read_rule(),
                         {
                             "id": "publish",
                             "messages": [
@@ -615,18 +604,7 @@ impl RouterPlan {
     pub fn zenoh_json(&self) -> Result<serde_json::Value, FleetConfigError> {
         self.validate()?;
         let mut rules = vec![
-            serde_json::json!({
-                "id": "read",
-                "messages": [
-                    "declare_subscriber",
-                    "query",
-                    "declare_liveliness_subscriber",
-                    "liveliness_query",
-                ],
-                "flows": ["ingress"],
-                "permission": "allow",
-                "key_exprs": [format!("{}/**", keys::ROOT)],
-            }),
+            read_rule(),
             serde_json::json!({
                 "id": "route",
                 "messages": [
@@ -688,6 +666,23 @@ impl RouterPlan {
             },
         }))
     }
+}
+
+/// The access-control rule `read`: a peer may declare subscribers, query and watch liveliness
+/// on `wmr/**` (what a reader does; nothing it could declare for a robot).
+fn read_rule() -> serde_json::Value {
+    serde_json::json!({
+        "id": "read",
+        "messages": [
+            "declare_subscriber",
+            "query",
+            "declare_liveliness_subscriber",
+            "liveliness_query",
+        ],
+        "flows": ["ingress"],
+        "permission": "allow",
+        "key_exprs": [format!("{}/**", keys::ROOT)],
+    })
 }
 
 /// The access-control subject of `user`: its login, and with TLS its certificate's common name

@@ -1093,6 +1093,30 @@ fn a_fleet_router_takes_only_logins_and_each_robot_only_from_its_own_bridge_user
         tls: None,
     };
     let generated = zenoh::Config::from_json5(&plan.zenoh_json().unwrap().to_string()).unwrap();
+    // With TLS, a bridge's subject is its login and its certificate's common name.
+    let with_tls = wmr_fleet::RouterPlan {
+        listen: vec!["tls/0.0.0.0:7447".into()],
+        tls: Some(wmr_fleet::TlsFiles {
+            ca: "/etc/wmr/ca.pem".into(),
+            certificate: "/etc/wmr/router.pem".into(),
+            private_key: "/etc/wmr/router.key".into(),
+        }),
+        ..plan.clone()
+    };
+    let json = with_tls.zenoh_json().unwrap().to_string();
+    assert!(
+        json.contains(r#""cert_common_names":["bridge-robot-1"]"#)
+            && json.contains(r#""enable_mtls":true"#),
+        "{json}"
+    );
+    let e = wmr_fleet::RouterPlan {
+        tls: None,
+        ..with_tls
+    }
+    .validate()
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("--tls-ca"), "{e}");
     for key in [
         "access_control",
         "transport/auth",

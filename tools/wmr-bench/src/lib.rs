@@ -368,7 +368,7 @@ fn measure_baselines(
             .output()
             .with_context(|| format!("running {}", binary.display()))?;
         let text = String::from_utf8_lossy(&output.stdout).into_owned();
-        std::fs::write(cell_dir.join("cyclictest.txt"), &text)
+        wmr_rundir::private_dir::replace_file(&cell_dir.join("cyclictest.txt"), text.as_bytes())
             .with_context(|| format!("writing {}", cell_dir.join("cyclictest.txt").display()))?;
         anyhow::ensure!(
             output.status.success(),
@@ -639,8 +639,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
     }
     let machine = MachineInfo::probe();
     let cpus = machine.logical_cpus.max(1);
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
+    // Ours and writable by nobody else (or refused by name), every file created anew.
+    wmr_rundir::private_dir::prepare_private_dir(&args.out)?;
     let specs = cells(args);
     eprintln!(
         "wmr-bench: {} cell(s) of {} s per measurement; raw iceoryx2 ping-pong first",
@@ -681,11 +681,10 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
             std::fs::remove_dir_all(&run_dir)
                 .with_context(|| format!("clearing {}", run_dir.display()))?;
         }
-        std::fs::create_dir_all(&cell_dir)
-            .with_context(|| format!("creating {}", cell_dir.display()))?;
+        wmr_rundir::private_dir::prepare_private_dir(&cell_dir)?;
         let scenario = cell_scenario(&base, spec, cpus);
         let config = cell_dir.join("cell.toml");
-        std::fs::write(&config, scenario.to_toml_string()?)
+        wmr_rundir::private_dir::replace_file(&config, scenario.to_toml_string()?.as_bytes())
             .with_context(|| format!("writing {}", config.display()))?;
         let instance = format!("{}{}c{index}", args.instance, std::process::id());
         let blocks = match args.schedule {
@@ -809,7 +808,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<BenchFile> {
 pub fn write_bench(dir: &Path, bench: &BenchFile) -> anyhow::Result<()> {
     let path = dir.join("bench.json");
     let text = serde_json::to_string_pretty(bench).context("encoding bench.json")?;
-    std::fs::write(&path, text + "\n").with_context(|| format!("writing {}", path.display()))
+    wmr_rundir::private_dir::replace_file(&path, (text + "\n").as_bytes())
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 #[cfg(test)]

@@ -292,8 +292,8 @@ pub fn run(
     run_dir: &Path,
     log: Option<&str>,
 ) -> anyhow::Result<Vec<Verdict>> {
-    std::fs::create_dir_all(run_dir)
-        .with_context(|| format!("creating run directory {}", run_dir.display()))?;
+    // Ours and writable by nobody else (or refused by name), as `wmr-stack run`'s.
+    wmr_rundir::private_dir::prepare_private_dir(run_dir)?;
     let process_args = ProcessArgs {
         scenario: campaign.scenario.clone(),
         config: campaign.config.clone(),
@@ -348,9 +348,10 @@ pub fn run(
         }
     };
     let injected = result?;
-    std::fs::write(
-        run_dir.join("faults.json"),
-        serde_json::to_string_pretty(&injected).context("encoding faults.json")? + "\n",
+    wmr_rundir::private_dir::replace_file(
+        &run_dir.join("faults.json"),
+        (serde_json::to_string_pretty(&injected).context("encoding faults.json")? + "\n")
+            .as_bytes(),
     )
     .context("writing faults.json")?;
     let run = RunFiles::read(run_dir)?;
@@ -382,9 +383,10 @@ pub fn run(
         "passed": verdicts.iter().all(|v| v.pass),
         "verdicts": verdicts,
     });
-    std::fs::write(
-        run_dir.join("verdicts.json"),
-        serde_json::to_string_pretty(&report).context("encoding verdicts.json")? + "\n",
+    wmr_rundir::private_dir::replace_file(
+        &run_dir.join("verdicts.json"),
+        (serde_json::to_string_pretty(&report).context("encoding verdicts.json")? + "\n")
+            .as_bytes(),
     )
     .context("writing verdicts.json")?;
     Ok(verdicts)

@@ -446,9 +446,12 @@ impl Rendered {
     /// Writes `markdown` as `<out_dir>/report.md`, beside the `figures` already rendered.
     fn write(out_dir: &Path, markdown: String, figures: Vec<String>) -> Result<Self, ReportError> {
         let report = out_dir.join("report.md");
-        std::fs::write(&report, markdown).map_err(|source| ReportError::Write {
-            path: report.clone(),
-            source,
+        // Never through a link planted beside the run.
+        wmr_rundir::private_dir::replace_file(&report, markdown.as_bytes()).map_err(|source| {
+            ReportError::Write {
+                path: report.clone(),
+                source,
+            }
         })?;
         Ok(Self { report, figures })
     }

@@ -702,11 +702,14 @@ pub fn simulate_to_dir_with(
     options: &RunOptions<'_>,
     dir: &Path,
 ) -> anyhow::Result<Summary> {
-    std::fs::create_dir_all(dir)
-        .with_context(|| format!("creating run directory {}", dir.display()))?;
+    // Ours and writable by nobody else (or refused by name), as `wmr-stack run`'s, and every
+    // file created anew, never through a link.
+    wmr_rundir::private_dir::prepare_private_dir(dir)?;
     let csv_path = dir.join("trajectory.csv");
-    let mut writer = csv::Writer::from_path(&csv_path)
-        .with_context(|| format!("creating {}", csv_path.display()))?;
+    let mut writer = csv::Writer::from_writer(
+        wmr_rundir::private_dir::create_new(&csv_path)
+            .with_context(|| format!("creating {}", csv_path.display()))?,
+    );
     let mcap_path = dir.join(wmr_rundir::mcap_log::MCAP_FILE);
     // A rerun into the same directory replaces its recording.
     if mcap_path.exists() {
@@ -749,17 +752,20 @@ pub fn simulate_to_dir_with(
 fn write_summary(summary: &Summary, dir: &Path) -> anyhow::Result<()> {
     let json_path = dir.join("summary.json");
     let json = serde_json::to_string_pretty(summary).context("encoding summary.json")?;
-    std::fs::write(&json_path, json + "\n")
+    wmr_rundir::private_dir::replace_file(&json_path, (json + "\n").as_bytes())
         .with_context(|| format!("writing {}", json_path.display()))
 }
 
 /// Writes `trajectory.csv` and `summary.json` into `dir` (created if needed).
 pub fn write_run(run: &SimRun, dir: &Path) -> anyhow::Result<()> {
-    std::fs::create_dir_all(dir)
-        .with_context(|| format!("creating run directory {}", dir.display()))?;
+    // Ours and writable by nobody else (or refused by name), as `wmr-stack run`'s, and every
+    // file created anew, never through a link.
+    wmr_rundir::private_dir::prepare_private_dir(dir)?;
     let csv_path = dir.join("trajectory.csv");
-    let mut writer = csv::Writer::from_path(&csv_path)
-        .with_context(|| format!("creating {}", csv_path.display()))?;
+    let mut writer = csv::Writer::from_writer(
+        wmr_rundir::private_dir::create_new(&csv_path)
+            .with_context(|| format!("creating {}", csv_path.display()))?,
+    );
     for row in &run.rows {
         writer
             .serialize(row)

@@ -1016,9 +1016,12 @@ fn columns(sweep: &Sweep) -> Vec<String> {
 
 /// Writes `sweep.csv` and `summary.json` into `out`.
 pub fn write(sweep: &Sweep, rows: &[SweepRow], out: &Path) -> anyhow::Result<()> {
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    wmr_rundir::private_dir::prepare_private_dir(out)?;
     let path = out.join("sweep.csv");
-    let mut csv = csv::Writer::from_path(&path).with_context(|| format!("{}", path.display()))?;
+    let mut csv = csv::Writer::from_writer(
+        wmr_rundir::private_dir::create_new(&path)
+            .with_context(|| format!("creating {}", path.display()))?,
+    );
     csv.write_record(columns(sweep))?;
     for r in rows {
         let mut record = vec![r.index.to_string(), r.law.clone()];
@@ -1090,5 +1093,6 @@ pub fn write(sweep: &Sweep, rows: &[SweepRow], out: &Path) -> anyhow::Result<()>
     let path = out.join("summary.json");
     // serde_json writes a NaN (no run of a law tracked) as null.
     let text = serde_json::to_string_pretty(&summary).context("encoding summary.json")?;
-    std::fs::write(&path, text + "\n").with_context(|| format!("writing {}", path.display()))
+    wmr_rundir::private_dir::replace_file(&path, (text + "\n").as_bytes())
+        .with_context(|| format!("writing {}", path.display()))
 }

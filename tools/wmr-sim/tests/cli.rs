@@ -25,6 +25,36 @@ fn run_ok(out: &Path, extra: &[&str]) -> Output {
 }
 
 #[test]
+fn an_out_directory_others_may_write_or_a_link_is_refused_by_name_before_anything_is_written() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let shared = dir.path().join("shared");
+    std::fs::create_dir(&shared).unwrap();
+    std::fs::set_permissions(&shared, std::fs::Permissions::from_mode(0o777)).unwrap();
+    let link = dir.path().join("link");
+    std::os::unix::fs::symlink(dir.path(), &link).unwrap();
+    for (out, says) in [(&shared, "mode 777"), (&link, "symbolic link")] {
+        let output = wmr_sim(&["--out", out.to_str().unwrap(), "--quiet"]);
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{stderr}");
+        assert!(
+            stderr.contains(&out.display().to_string()) && stderr.contains(says),
+            "{stderr}"
+        );
+    }
+    assert_eq!(
+        std::fs::read_dir(&shared).unwrap().count(),
+        0,
+        "written into"
+    );
+    // The directory it makes is ours, and nobody else may write to it.
+    let made = dir.path().join("made");
+    run_ok(&made, &["--duration", "0.5"]);
+    let mode = std::fs::metadata(&made).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode & 0o022, 0, "mode {mode:o}");
+}
+
+#[test]
 fn writes_the_documented_csv_and_json() {
     let dir = tempfile::tempdir().unwrap();
     run_ok(dir.path(), &["--duration", "2"]);

@@ -1063,8 +1063,9 @@ pub struct RunStatus {
     pub controller_mode: u32,
     /// The law in effect (its index in `DynamicLaw::ALL`).
     pub law: u32,
-    /// Padding, always 0.
-    pub reserved: u32,
+    /// [`service_flags`] of the stack's services that are down (0: none); once padding, always
+    /// 0, so the layout is unchanged.
+    pub services_down: u32,
     /// Run-time parameter changes applied so far (the newest telemetry's `generation`).
     pub parameters_generation: u64,
     /// Deadline misses judged so far `[own, outside, unattributed]`, of the plant and of the
@@ -1081,6 +1082,12 @@ pub struct RunStatus {
     pub reserved2: u32,
     /// The tick of that event.
     pub last_event_tick: u64,
+}
+
+/// The services of a run that can be down while its loops run ([`RunStatus::services_down`]).
+pub mod service_flags {
+    /// The monitor could not serve on its address (`MonitorUnavailable`): no Foxglove view.
+    pub const MONITOR: u32 = 1;
 }
 
 /// Bytes of text a [`ParameterRequest`] or [`ParameterResponse`] carries.

@@ -912,6 +912,9 @@ impl Writer {
                 }
                 self.status.last_event_kind = event.kind;
                 self.status.last_event_tick = event.tick;
+                if event.kind == EventKind::MonitorUnavailable as u32 {
+                    self.status.services_down |= wmr_shared_types::service_flags::MONITOR;
+                }
                 if event.kind == EventKind::ProcessRestarted as u32 {
                     self.status.restarts += 1;
                 }

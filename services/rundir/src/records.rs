@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use wmr_controller::parameters::{self, KEYS};
 use wmr_shared_types::{
     AccountedTopic, Event, EventKind, MissCause, NetworkRefusal, NetworkRequest, ProcessId,
-    RequestKind, RunStatus, UNKNOWN_CPU, controller_flags, sensor_flags,
+    RequestKind, RunStatus, UNKNOWN_CPU, controller_flags, sensor_flags, service_flags,
 };
 
 use crate::histogram::HistogramSummary;
@@ -986,6 +986,10 @@ pub struct StatusReport {
     pub last_event: Option<String>,
     /// Its tick.
     pub last_event_tick: u64,
+    /// The run's services that are down while its loops run (`monitor`: it could not serve on
+    /// its address), empty when none.
+    #[serde(default)]
+    pub services_down: Vec<String>,
 }
 
 impl StatusReport {
@@ -1042,6 +1046,11 @@ impl StatusReport {
                 .to_owned()
             }),
             last_event_tick: status.last_event_tick,
+            services_down: [(service_flags::MONITOR, "monitor")]
+                .into_iter()
+                .filter(|(flag, _)| status.services_down & flag != 0)
+                .map(|(_, name)| name.to_owned())
+                .collect(),
         }
     }
 
@@ -1062,8 +1071,13 @@ impl StatusReport {
         let event = self.last_event.as_ref().map_or_else(String::new, |e| {
             format!(" | last {e} @ {}", self.last_event_tick)
         });
+        let down = if self.services_down.is_empty() {
+            String::new()
+        } else {
+            format!(" | DOWN: {}", self.services_down.join(", "))
+        };
         format!(
-            "t {:.1}/{total} s | IAE {:.4} m {:.4} rad | plant {} | {} {} | misses own/outside/? plant {} controller {} | lost {lost}{event}",
+            "t {:.1}/{total} s | IAE {:.4} m {:.4} rad | plant {} | {} {} | misses own/outside/? plant {} controller {} | lost {lost}{event}{down}",
             self.plant_time_s,
             self.iae[0],
             self.iae[1],

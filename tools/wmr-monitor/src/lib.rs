@@ -111,6 +111,38 @@ struct Subscribers {
     status: Sub<RunStatus>,
 }
 
+/// How long a monitor that cannot serve waits for the logger to take its `MonitorUnavailable`.
+const RECORD_TIMEOUT: Duration = Duration::from_secs(3);
+
+/// Waits until the logger's status says the monitor is down (the logger took the
+/// `MonitorUnavailable` event: a publisher that went at once would take its event with it, as
+/// it once did), at most [`RECORD_TIMEOUT`] (then a warning: the event may be lost).
+fn wait_until_recorded(
+    node: &iceoryx2::node::Node<ipc::Service>,
+    instance: &wmr_runtime::Instance,
+    events: &EventSink,
+) {
+    let subscriber =
+        wmr_runtime::ipc::open_running_topic::<RunStatus>(node, instance, Topic::Status)
+            .ok()
+            .and_then(|topic| topic.subscriber_builder().create().ok());
+    let start = Instant::now();
+    while start.elapsed() < RECORD_TIMEOUT {
+        events.update_connections();
+        if let Some(subscriber) = &subscriber {
+            while let Ok(Some(status)) = subscriber.receive() {
+                if status.services_down & wmr_shared_types::service_flags::MONITOR != 0 {
+                    return;
+                }
+            }
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    tracing::warn!(
+        "the logger did not confirm the MonitorUnavailable event within {RECORD_TIMEOUT:?}"
+    );
+}
+
 /// Runs the monitor until a termination signal or the instance stops.
 pub fn run(options: &MonitorOptions) -> anyhow::Result<()> {
     anyhow::ensure!(
@@ -174,6 +206,7 @@ pub fn run(options: &MonitorOptions) -> anyhow::Result<()> {
                 u64::from(port),
                 [f64::from(os_error), 0.0],
             );
+            wait_until_recorded(&node, &instance, &event_sink);
             return Err(anyhow::Error::new(e).context(format!(
                 "listening on {} (event MonitorUnavailable)",
                 options.listen

@@ -421,3 +421,63 @@ fn wmr_stack_run_with_monitor_serves_the_run_and_stops_it_at_the_end() {
     // The monitor went with the run: nothing listens any more.
     assert!(std::net::TcpStream::connect(("127.0.0.1", port)).is_err());
 }
+
+#[test]
+fn a_monitor_that_cannot_listen_is_an_event_and_a_status_the_operator_sees() {
+    let _one = one_stack();
+    let dir = tempfile::tempdir().unwrap();
+    let instance = format!("t{}-monitor-down", std::process::id());
+    // Another process holds the port.
+    let holder = std::net::TcpListener::bind(("127.0.0.1", 0)).unwrap();
+    let port = holder.local_addr().unwrap().port();
+    let run_dir = dir.path().join("run");
+    let mut stack = Command::new(sibling("wmr-stack"))
+        .args(["run", "--instance", &instance, "--duration", "8", "--out"])
+        .arg(&run_dir)
+        .arg("--monitor")
+        .arg(format!("127.0.0.1:{port}"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // The run goes on without its view, and its status says so.
+    let start = Instant::now();
+    let status = loop {
+        let output = Command::new(sibling("wmr-stack"))
+            .args(["status", "--instance", &instance, "--json"])
+            .output()
+            .unwrap();
+        if output.status.success() {
+            let status: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+            if status["services_down"] == serde_json::json!(["monitor"]) {
+                break status;
+            }
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(7),
+            "no status with the monitor down: {}",
+            String::from_utf8_lossy(&output.stdout)
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert_eq!(status["plant"], "running", "{status}");
+    let line = Command::new(sibling("wmr-stack"))
+        .args(["status", "--instance", &instance])
+        .output()
+        .unwrap();
+    assert!(
+        String::from_utf8_lossy(&line.stdout).contains("DOWN: monitor"),
+        "{line:?}"
+    );
+    assert!(stack.wait().unwrap().success());
+    let events = std::fs::read_to_string(run_dir.join("events.jsonl")).unwrap();
+    let unavailable: Vec<serde_json::Value> = events
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .filter(|e: &serde_json::Value| e["kind"] == "MonitorUnavailable")
+        .collect();
+    assert_eq!(unavailable.len(), 1, "{events}");
+    assert_eq!(unavailable[0]["port"], port, "{unavailable:?}");
+    assert_eq!(unavailable[0]["os_error"], 98, "{unavailable:?}");
+    drop(holder);
+}

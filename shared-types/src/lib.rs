@@ -656,6 +656,9 @@ pub enum EventKind {
     /// `count`; `value[0]`: 1 when the stack did it, 0 when the stack refused it; `value[1]`:
     /// the operator's line in the bridge's users file). Who asked, for every accepted request.
     NetworkRequestTaken = 32,
+    /// The fleet bridge's Zenoh refused a peer's login (`count`: 1 a wrong password, 2 a user
+    /// the users file does not know). Zenoh says neither the user nor the address.
+    NetworkLoginRefused = 33,
 }
 
 /// A request that reaches the stack from the network through the fleet bridge
@@ -864,6 +867,7 @@ impl EventKind {
             30 => Self::RecordingSplit,
             31 => Self::RecordingRemoved,
             32 => Self::NetworkRequestTaken,
+            33 => Self::NetworkLoginRefused,
             _ => return None,
         })
     }
@@ -1534,10 +1538,10 @@ mod tests {
             ProcessId::Controller
         );
         assert_eq!(ProcessId::from_raw(0), None);
-        for raw in 1..=32 {
+        for raw in 1..=33 {
             assert_eq!(EventKind::from_raw(raw).map(|k| k as u32), Some(raw));
         }
-        assert_eq!(EventKind::from_raw(33), None);
+        assert_eq!(EventKind::from_raw(34), None);
         for refusal in [
             NetworkRefusal::Unauthenticated,
             NetworkRefusal::UnknownRequest,

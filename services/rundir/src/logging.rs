@@ -84,10 +84,24 @@ zenoh_transport=warn,\
 zenoh_transport::unicast::establishment=off,zenoh_link_tcp=warn,zenoh_config=warn,\
 zenoh_runtime=warn,zenoh_util=warn,zenoh_plugin_trait=warn";
 
+/// A tracing layer a process adds beside its log lines, with its own filter (it sees what its
+/// filter lets through, whatever the log filter: the fleet bridge watches Zenoh's refused logins
+/// at debug level while the log shows none of them).
+pub type ExtraLayer =
+    Box<dyn tracing_subscriber::Layer<tracing_subscriber::Registry> + Send + Sync>;
+
 /// Starts tracing for `process` (`plant`, `controller`, ...; lines say `wmr-<process>`). The
 /// filter is `log` (tracing env-filter syntax, from `--log`), else the `WMR_LOG` environment
 /// variable, else [`DEFAULT_LOG_FILTER`]; an invalid filter is reported and the default used.
 pub fn init_logging(log: Option<&str>, process: &str) {
+    init_logging_with(log, process, None);
+}
+
+/// [`init_logging`] with an `extra` layer beside the log lines (filtered by itself).
+pub fn init_logging_with(log: Option<&str>, process: &str, extra: Option<ExtraLayer>) {
+    use tracing_subscriber::Layer;
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
     let requested = log
         .map(str::to_owned)
         .or_else(|| std::env::var("WMR_LOG").ok());
@@ -103,13 +117,13 @@ pub fn init_logging(log: Option<&str>, process: &str) {
         ),
     };
     let target = LogTarget::detect();
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
+    let lines = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
-        .with_ansi(target == LogTarget::Terminal);
+        .with_ansi(target == LogTarget::Terminal)
+        .fmt_fields(DefaultFields::new());
     let name = format!("wmr-{process}");
-    let installed = if target == LogTarget::Journald {
-        builder
+    let lines: ExtraLayer = if target == LogTarget::Journald {
+        lines
             .event_format(ProcessLines {
                 process: name,
                 journald: true,
@@ -118,10 +132,10 @@ pub fn init_logging(log: Option<&str>, process: &str) {
                     .with_target(false)
                     .with_ansi(false),
             })
-            .fmt_fields(DefaultFields::new())
-            .try_init()
+            .with_filter(filter)
+            .boxed()
     } else {
-        builder
+        lines
             .event_format(ProcessLines {
                 process: name,
                 journald: false,
@@ -129,9 +143,12 @@ pub fn init_logging(log: Option<&str>, process: &str) {
                     .with_target(false)
                     .with_ansi(target == LogTarget::Terminal),
             })
-            .fmt_fields(DefaultFields::new())
-            .try_init()
+            .with_filter(filter)
+            .boxed()
     };
+    let mut layers = vec![lines];
+    layers.extend(extra);
+    let installed = tracing_subscriber::registry().with(layers).try_init();
     if installed.is_ok()
         && let Some(error) = invalid
     {

@@ -299,6 +299,12 @@ pub enum EventDetail {
         /// The asking user's line in the bridge's users file (null: no user known).
         user_line: Option<u32>,
     },
+    /// The fleet bridge's Zenoh refused a peer's login (it says neither the user nor the
+    /// address).
+    NetworkLoginRefused {
+        /// `wrong_password` or `unknown_user`.
+        reason: String,
+    },
     /// The fleet bridge handed an operator's request to the stack: who asked, and whether the
     /// stack did it (what it did has its own events: `ParameterChanged`, `SafeStopCleared`, ...).
     NetworkRequestTaken {
@@ -451,6 +457,7 @@ impl EventDetail {
             Self::FallbackEngaged { .. } => "FallbackEngaged",
             Self::NetworkRequestRefused { .. } => "NetworkRequestRefused",
             Self::NetworkRequestTaken { .. } => "NetworkRequestTaken",
+            Self::NetworkLoginRefused { .. } => "NetworkLoginRefused",
             Self::EnvelopeExceeded { .. } => "EnvelopeExceeded",
             Self::MonitorRequestRefused { .. } => "MonitorRequestRefused",
             Self::MonitorUnavailable { .. } => "MonitorUnavailable",
@@ -605,6 +612,13 @@ impl EventDetail {
                 reason: NetworkRefusal::from_raw(value[0] as u32)
                     .map_or_else(|| format!("unknown({})", value[0]), |r| r.name().to_owned()),
                 user_line: user_line(value[1]),
+            },
+            EventKind::NetworkLoginRefused => Self::NetworkLoginRefused {
+                reason: match count {
+                    1 => "wrong_password".into(),
+                    2 => "unknown_user".into(),
+                    other => format!("unknown({other})"),
+                },
             },
             EventKind::NetworkRequestTaken => Self::NetworkRequestTaken {
                 request: NetworkRequest::from_raw(count)
@@ -1275,6 +1289,17 @@ mod tests {
                     request: "set".into(),
                     done: true,
                     user_line: Some(1),
+                },
+            ),
+            (
+                event(
+                    ProcessId::Bridge,
+                    EventKind::NetworkLoginRefused,
+                    1,
+                    [0.0, 0.0],
+                ),
+                EventDetail::NetworkLoginRefused {
+                    reason: "wrong_password".into(),
                 },
             ),
             (

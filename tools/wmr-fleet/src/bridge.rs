@@ -42,6 +42,78 @@ use crate::{
     check_endpoint, check_robot_name, invalid, keys,
 };
 
+/// Why Zenoh refused a peer's login, as the bridge learns it ([`LoginWatch`]); the code is the
+/// `NetworkLoginRefused` event's `count`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LoginRefusal {
+    /// A user of the file with a wrong password.
+    WrongPassword = 1,
+    /// A user the file does not know.
+    UnknownUser = 2,
+}
+
+/// Where Zenoh says it refused a login: its debug lines on link establishment.
+const ZENOH_ESTABLISHMENT: &str = "zenoh_transport::unicast::establishment";
+
+/// A tracing layer that watches for Zenoh's refused logins. Zenoh refuses a wrong user or
+/// password inside its transport and tells the application nothing; its only account is a
+/// debug line (`UsrPwd extension - Recv OpenSyn. Invalid password.` or `Invalid user.`, with
+/// neither the user nor the address), which this layer sees whatever the log filter.
+pub struct LoginWatch {
+    refused: std::sync::mpsc::Sender<LoginRefusal>,
+}
+
+impl LoginWatch {
+    /// The layer, filtered to Zenoh's establishment lines, for
+    /// [`wmr_rundir::logging::init_logging_with`], and where its refusals arrive (for
+    /// [`run`]).
+    pub fn layer() -> (
+        wmr_rundir::logging::ExtraLayer,
+        std::sync::mpsc::Receiver<LoginRefusal>,
+    ) {
+        use tracing_subscriber::Layer;
+        let (refused, arrive) = std::sync::mpsc::channel();
+        let filter = tracing_subscriber::filter::Targets::new()
+            .with_target(ZENOH_ESTABLISHMENT, tracing::Level::DEBUG);
+        (Box::new(Self { refused }.with_filter(filter)), arrive)
+    }
+
+    /// The refusal a line of Zenoh's says, if any.
+    pub fn refusal_in(line: &str) -> Option<LoginRefusal> {
+        const SAYS: &str = "UsrPwd extension - Recv OpenSyn. Invalid ";
+        let rest = &line[line.find(SAYS)? + SAYS.len()..];
+        if rest.starts_with("password") {
+            Some(LoginRefusal::WrongPassword)
+        } else if rest.starts_with("user") {
+            Some(LoginRefusal::UnknownUser)
+        } else {
+            None
+        }
+    }
+}
+
+impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for LoginWatch {
+    fn on_event(
+        &self,
+        event: &tracing::Event<'_>,
+        _context: tracing_subscriber::layer::Context<'_, S>,
+    ) {
+        struct Message(String);
+        impl tracing::field::Visit for Message {
+            fn record_debug(&mut self, field: &tracing::field::Field, value: &dyn std::fmt::Debug) {
+                if field.name() == "message" {
+                    self.0 = format!("{value:?}");
+                }
+            }
+        }
+        let mut message = Message(String::new());
+        event.record(&mut message);
+        if let Some(refusal) = Self::refusal_in(&message.0) {
+            let _ = self.refused.send(refusal);
+        }
+    }
+}
+
 /// Highest `rate_hz`, Hz (the loops' own rate).
 pub const MAX_RATE_HZ: f64 = 1000.0;
 
@@ -428,8 +500,13 @@ fn zenoh_error(what: &str) -> impl FnOnce(zenoh::Error) -> anyhow::Error + '_ {
 }
 
 /// Runs the bridge until a termination signal. Prints one line on stdout once both sessions
-/// listen (`wmr-bridge: robot R ready: reading on ..., requests on ...`).
-pub fn run(config: &BridgeConfig, shutdown: &Shutdown) -> anyhow::Result<()> {
+/// listen (`wmr-bridge: robot R ready: reading on ..., requests on ...`). `logins`: the
+/// refused logins a [`LoginWatch`] sees, each a `NetworkLoginRefused` event.
+pub fn run(
+    config: &BridgeConfig,
+    shutdown: &Shutdown,
+    logins: std::sync::mpsc::Receiver<LoginRefusal>,
+) -> anyhow::Result<()> {
     config.validate()?;
     // The users files: ours alone, no link (Zenoh reads them by their path), before anything
     // opens; their users, by line, for the events that name who asked.
@@ -556,6 +633,7 @@ pub fn run(config: &BridgeConfig, shutdown: &Shutdown) -> anyhow::Result<()> {
         requests_endpoints.clone(),
         Arc::clone(&counters),
         audit,
+        logins,
     )?;
     println!(
         "wmr-bridge: robot {robot} ready: reading ({}) on {}, requests on {}",
@@ -800,6 +878,8 @@ struct Relay<'a> {
     counters: Arc<Counters>,
     /// The request thread's events, emitted while the stack runs.
     audit: std::sync::mpsc::Receiver<AuditEvent>,
+    /// Zenoh's refused logins ([`LoginWatch`]).
+    logins: std::sync::mpsc::Receiver<LoginRefusal>,
     /// Whether reading is open (a request on the reading session is then unauthenticated).
     open_reading: bool,
 }
@@ -811,6 +891,7 @@ impl<'a> Relay<'a> {
         requests_endpoints: Vec<String>,
         counters: Arc<Counters>,
         audit: std::sync::mpsc::Receiver<AuditEvent>,
+        logins: std::sync::mpsc::Receiver<LoginRefusal>,
     ) -> anyhow::Result<Self> {
         let robot = config.robot.as_str();
         let publisher = |topic: &str, encoding: Encoding| {
@@ -853,11 +934,13 @@ impl<'a> Relay<'a> {
                 published: BTreeMap::new(),
                 requests_taken: 0,
                 requests_refused: 0,
+                logins_refused: 0,
                 histograms: BTreeMap::new(),
             },
             histogram_totals: BTreeMap::new(),
             counters,
             audit,
+            logins,
             open_reading: config.reading.open,
         })
     }
@@ -1043,6 +1126,18 @@ impl<'a> Relay<'a> {
     /// Answers `status` and `summary`, refuses every request that reached the reading session,
     /// and emits the request thread's events (in the stack's log when it runs).
     fn answer_queries(&mut self, mut stack: Option<&mut Attached>) {
+        while let Ok(refusal) = self.logins.try_recv() {
+            self.summary.logins_refused += 1;
+            tracing::warn!(robot = self.robot, ?refusal, "Zenoh refused a peer's login");
+            if let Some(stack) = stack.as_deref_mut() {
+                stack.event_sink.emit(
+                    EventKind::NetworkLoginRefused,
+                    stack.last_tick,
+                    refusal as u64,
+                    [0.0, 0.0],
+                );
+            }
+        }
         while let Ok(audit) = self.audit.try_recv() {
             if let Some(stack) = stack.as_deref_mut() {
                 stack.event_sink.emit(

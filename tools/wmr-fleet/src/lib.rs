@@ -771,8 +771,11 @@ pub struct RobotSummary {
     pub published: std::collections::BTreeMap<String, u64>,
     /// Requests taken from authenticated peers.
     pub requests_taken: u64,
-    /// Requests refused on the open session (from unauthenticated peers).
+    /// Requests refused (on the reading session, or of a user who is not an operator).
     pub requests_refused: u64,
+    /// Logins Zenoh refused (a wrong password or an unknown user), since the bridge started.
+    #[serde(default)]
+    pub logins_refused: u64,
     /// Latency histograms of the stack since the bridge attached, by name.
     pub histograms: std::collections::BTreeMap<String, wmr_rundir::histogram::HistogramSummary>,
 }

@@ -151,6 +151,7 @@ fn simulated_summary(robot: &str) -> RobotSummary {
         published: Default::default(),
         requests_taken: 0,
         requests_refused: 0,
+        logins_refused: 0,
         histograms: Default::default(),
     }
 }

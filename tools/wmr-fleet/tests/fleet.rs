@@ -527,6 +527,9 @@ fn rearm_and_set_work_with_credentials_and_are_refused_and_logged_without() {
     let stderr = String::from_utf8_lossy(&wrong.stderr);
     assert!(stderr.contains("wrong user or password"), "{stderr}");
     assert_eq!(stderr.trim().lines().count(), 1, "one line: {stderr}");
+    // A user the file does not know.
+    let unknown = as_user("mallory", &wrong_password, &["set", &robot, "k_x=2.5"]);
+    assert!(!unknown.status.success(), "{unknown:?}");
     assert_eq!(stack_says(&instance, &["get", "k_x"]), before);
     // The operator: applied by the controller's own parameter service.
     let set = as_user("operator", &operator_password, &["set", &robot, "k_x=2.5"]);
@@ -601,6 +604,17 @@ fn rearm_and_set_work_with_credentials_and_are_refused_and_logged_without() {
             ("set".into(), "reading_session".into(), None),
             ("set".into(), "not_an_operator".into(), Some(2)),
         ],
+        "{events:?}"
+    );
+    // Zenoh's refused logins (it retries a connection, so one attempt may be two refusals).
+    let logins: std::collections::BTreeSet<_> = events
+        .iter()
+        .filter(|e| e["kind"] == "NetworkLoginRefused" && e["source"] == "bridge")
+        .map(|e| e["reason"].as_str().unwrap().to_owned())
+        .collect();
+    assert_eq!(
+        logins,
+        ["unknown_user".to_owned(), "wrong_password".to_owned()].into(),
         "{events:?}"
     );
     let taken: Vec<_> = events
@@ -1503,6 +1517,31 @@ fn the_zenoh_configurations_carry_the_settings() {
     );
     let acl = acceptor.get_json("access_control").unwrap();
     assert!(acl.contains("\"cert_common_names\":[\"alice\"]"), "{acl}");
+}
+
+#[test]
+fn zenohs_refused_login_lines_are_read_as_refusals() {
+    use wmr_fleet::bridge::{LoginRefusal, LoginWatch};
+    // The lines as Zenoh 1.10 writes them (seen in a bridge's debug log).
+    let at = " at /root/.cargo/registry/src/x/zenoh-transport-1.10.2/src/unicast/establishment/ext/auth/usrpwd.rs:424.";
+    assert_eq!(
+        LoginWatch::refusal_in(&format!(
+            "UsrPwd extension - Recv OpenSyn. Invalid password.{at}"
+        )),
+        Some(LoginRefusal::WrongPassword)
+    );
+    assert_eq!(
+        LoginWatch::refusal_in(&format!(
+            "UsrPwd extension - Recv OpenSyn. Invalid user.{at}"
+        )),
+        Some(LoginRefusal::UnknownUser)
+    );
+    assert_eq!(
+        LoginWatch::refusal_in(
+            "UsrPwd extension - From config. User-password authentication is enabled."
+        ),
+        None
+    );
 }
 
 #[test]

@@ -142,10 +142,12 @@ fn config(args: &Args) -> anyhow::Result<BridgeConfig> {
 
 fn main() -> std::process::ExitCode {
     let args = Args::parse();
-    wmr_runtime::init_logging(None, "bridge");
+    // Zenoh's refused logins, which only its debug lines tell, become events.
+    let (login_watch, logins) = wmr_fleet::bridge::LoginWatch::layer();
+    wmr_rundir::logging::init_logging_with(None, "bridge", Some(login_watch));
     wmr_runtime::exit_on_error_or_stop_signal("wmr-bridge", || {
         let config = config(&args)?;
         let shutdown = wmr_runtime::Shutdown::install()?;
-        wmr_fleet::bridge::run(&config, &shutdown)
+        wmr_fleet::bridge::run(&config, &shutdown, logins)
     })
 }

@@ -512,11 +512,8 @@ pub fn run(
     // opens; their users, by line, for the events that name who asked.
     let users = match &config.requests {
         Some(requests) => {
-            let text = wmr_rundir::private_dir::read_private_file(
-                "requests.dictionary_file",
-                &requests.dictionary_file,
-            )?;
-            let users = crate::users_of("requests.dictionary_file", &text)?;
+            let users =
+                crate::read_users_file("requests.dictionary_file", &requests.dictionary_file)?;
             for operator in requests.operators.iter().flatten() {
                 if !users.iter().any(|(_, u)| u == operator) {
                     return Err(invalid(
@@ -540,8 +537,7 @@ pub fn run(
     } else {
         let users_file = match (&config.reading.users_file, config.reading_users_file()) {
             (Some(file), _) => {
-                let text = wmr_rundir::private_dir::read_private_file("reading.users_file", file)?;
-                crate::users_of("reading.users_file", &text)?;
+                crate::read_users_file("reading.users_file", file)?;
                 Some(file.clone())
             }
             (None, file) => file.map(Path::to_path_buf),

@@ -333,6 +333,13 @@ impl Authentication {
     }
 }
 
+/// Reads a users file (`user:password` lines) and its users ([`users_of`]): a regular file of
+/// this user that nobody else may read (no link), or it is refused by `field`.
+pub fn read_users_file(field: &str, path: &Path) -> Result<Vec<(u32, String)>, FleetConfigError> {
+    let text = wmr_rundir::private_dir::read_private_file(field, path)?;
+    users_of(field, &text)
+}
+
 /// The users of a `user:password` file (Zenoh's format: one pair per line, blank lines
 /// skipped, the user before the first `:`), in file order, each with its line number (from
 /// 1). Every user must be usable as a key chunk ([`check_robot_name`]'s rule: the requests

@@ -314,8 +314,7 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
             let users_file = std::path::absolute(users)
                 .with_context(|| format!("--users {}", users.display()))?;
             // Checked as the router will need it: ours, mode 600, no link, every user valid.
-            let text = wmr_rundir::private_dir::read_private_file("--users", &users_file)?;
-            let known = wmr_fleet::users_of("--users", &text)?;
+            let known = wmr_fleet::read_users_file("--users", &users_file)?;
             for (robot, user) in &robots {
                 anyhow::ensure!(
                     known.iter().any(|(_, u)| u == user),

@@ -657,8 +657,91 @@ pub enum EventKind {
     /// the operator's line in the bridge's users file). Who asked, for every accepted request.
     NetworkRequestTaken = 32,
     /// The fleet bridge's Zenoh refused a peer's login (`count`: 1 a wrong password, 2 a user
-    /// the users file does not know). Zenoh says neither the user nor the address.
+    /// the users file does not know; `value[0]`: the peer's address as
+    /// [`pack_ipv4_endpoint`], -1 when unknown). Zenoh never says which user tried.
     NetworkLoginRefused = 33,
+    /// The monitor took a client's request to change the robot (a Foxglove `setParameters`
+    /// from the stack's owner, with `--writes owner`) and handed it to the controller: one
+    /// event per key asked, whether the controller applied it or not (what it applied are its
+    /// `ParameterChanged` events). Who asked, for every accepted write (`count`: the key's index
+    /// in `wmr_controller::parameters::SETTABLE`; `value[0]`: the client's uid; `value[1]`: its
+    /// address as [`pack_ipv4_endpoint`]).
+    MonitorRequestTaken = 34,
+    /// The fleet bridge's Zenoh access control denied a peer a write on the fleet's keys: a
+    /// put, a delete, a reply, a queryable or a liveliness token (what a spoofer declares).
+    /// One event per peer, write and key (`count`: the [`NetworkWrite`]; `value[0]`: the
+    /// peer's user's line in the bridge's reading users file, 0 when it logged in as none;
+    /// `value[1]`: 1 when the key is the bridge's own robot's, 0 another's).
+    NetworkWriteDenied = 35,
+}
+
+/// A write on the network that Zenoh's access control denied
+/// ([`EventKind::NetworkWriteDenied`]'s `count`).
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NetworkWrite {
+    /// A put (a publication).
+    Put = 1,
+    /// A delete.
+    Delete = 2,
+    /// A reply to a query.
+    Reply = 3,
+    /// A queryable declared (an answer to `status`, `summary`, requests).
+    Queryable = 4,
+    /// A liveliness token declared (`alive`).
+    LivelinessToken = 5,
+}
+
+impl NetworkWrite {
+    /// Every write, in code order.
+    pub const ALL: [Self; 5] = [
+        Self::Put,
+        Self::Delete,
+        Self::Reply,
+        Self::Queryable,
+        Self::LivelinessToken,
+    ];
+
+    /// Decodes the raw value; `None` for an unknown one.
+    pub fn from_raw(raw: u64) -> Option<Self> {
+        Self::ALL.into_iter().find(|w| *w as u64 == raw)
+    }
+
+    /// The write's name in `events.jsonl` (`put`, `delete`, `reply`, `queryable`,
+    /// `liveliness_token`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Put => "put",
+            Self::Delete => "delete",
+            Self::Reply => "reply",
+            Self::Queryable => "queryable",
+            Self::LivelinessToken => "liveliness_token",
+        }
+    }
+}
+
+/// An IPv4 endpoint as one event value: `address * 65536 + port` (exact in an f64, below
+/// 2^48); -1 for another address family. An IPv4-mapped IPv6 address counts as IPv4.
+pub fn pack_ipv4_endpoint(endpoint: std::net::SocketAddr) -> f64 {
+    let ip = match endpoint.ip() {
+        std::net::IpAddr::V4(v4) => Some(v4),
+        std::net::IpAddr::V6(v6) => v6.to_ipv4_mapped(),
+    };
+    ip.map_or(-1.0, |ip| {
+        (u64::from(u32::from(ip)) * 65536 + u64::from(endpoint.port())) as f64
+    })
+}
+
+/// [`pack_ipv4_endpoint`] read back; `None` for -1 (or any value that is not one).
+pub fn unpack_ipv4_endpoint(value: f64) -> Option<std::net::SocketAddrV4> {
+    if !(0.0..281_474_976_710_656.0).contains(&value) || value.fract() != 0.0 {
+        return None;
+    }
+    let packed = value as u64;
+    Some(std::net::SocketAddrV4::new(
+        std::net::Ipv4Addr::from((packed >> 16) as u32),
+        (packed & 0xffff) as u16,
+    ))
 }
 
 /// A request that reaches the stack from the network through the fleet bridge
@@ -868,6 +951,8 @@ impl EventKind {
             31 => Self::RecordingRemoved,
             32 => Self::NetworkRequestTaken,
             33 => Self::NetworkLoginRefused,
+            34 => Self::MonitorRequestTaken,
+            35 => Self::NetworkWriteDenied,
             _ => return None,
         })
     }
@@ -1538,10 +1623,14 @@ mod tests {
             ProcessId::Controller
         );
         assert_eq!(ProcessId::from_raw(0), None);
-        for raw in 1..=33 {
+        for raw in 1..=35 {
             assert_eq!(EventKind::from_raw(raw).map(|k| k as u32), Some(raw));
         }
-        assert_eq!(EventKind::from_raw(34), None);
+        assert_eq!(EventKind::from_raw(36), None);
+        for write in NetworkWrite::ALL {
+            assert_eq!(NetworkWrite::from_raw(write as u64), Some(write));
+        }
+        assert_eq!(NetworkWrite::from_raw(0), None);
         for refusal in [
             NetworkRefusal::Unauthenticated,
             NetworkRefusal::UnknownRequest,
@@ -1574,6 +1663,29 @@ mod tests {
             assert_eq!(Corruption::from_raw(corruption as u32), Some(corruption));
         }
         assert_eq!(Corruption::from_raw(5), None);
+    }
+
+    #[test]
+    fn ipv4_endpoints_round_trip_through_one_event_value() {
+        for text in [
+            "127.0.0.1:7447",
+            "255.255.255.255:65535",
+            "0.0.0.0:0",
+            "[::ffff:10.0.0.2]:80",
+        ] {
+            let endpoint: std::net::SocketAddr = text.parse().unwrap();
+            let packed = pack_ipv4_endpoint(endpoint);
+            let back = unpack_ipv4_endpoint(packed).unwrap();
+            assert_eq!(back.port(), endpoint.port());
+            assert_eq!(
+                std::net::IpAddr::V4(*back.ip()).to_canonical(),
+                endpoint.ip().to_canonical()
+            );
+        }
+        assert_eq!(pack_ipv4_endpoint("[::1]:7447".parse().unwrap()), -1.0);
+        for not_one in [-1.0, 0.5, f64::NAN, 2.0f64.powi(48)] {
+            assert_eq!(unpack_ipv4_endpoint(not_one), None);
+        }
     }
 
     #[test]

@@ -9,8 +9,8 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 use wmr_controller::parameters::{self, KEYS};
 use wmr_shared_types::{
-    AccountedTopic, Event, EventKind, MissCause, NetworkRefusal, NetworkRequest, ProcessId,
-    RequestKind, RunStatus, UNKNOWN_CPU, controller_flags, sensor_flags, service_flags,
+    AccountedTopic, Event, EventKind, MissCause, NetworkRefusal, NetworkRequest, NetworkWrite,
+    ProcessId, RequestKind, RunStatus, UNKNOWN_CPU, controller_flags, sensor_flags, service_flags,
 };
 
 use crate::histogram::HistogramSummary;
@@ -299,11 +299,23 @@ pub enum EventDetail {
         /// The asking user's line in the bridge's users file (null: no user known).
         user_line: Option<u32>,
     },
-    /// The fleet bridge's Zenoh refused a peer's login (it says neither the user nor the
-    /// address).
+    /// The fleet bridge's Zenoh refused a peer's login (Zenoh never says which user tried).
     NetworkLoginRefused {
         /// `wrong_password` or `unknown_user`.
         reason: String,
+        /// The peer's address and port (`127.0.0.1:40522`; null when unknown or not IPv4).
+        peer: Option<String>,
+    },
+    /// The fleet bridge's Zenoh access control denied a peer a write on the fleet's keys (a
+    /// put, a delete, a reply, a queryable or a liveliness token: what a spoofer declares).
+    NetworkWriteDenied {
+        /// `put`, `delete`, `reply`, `queryable`, `liveliness_token`.
+        write: String,
+        /// The peer's user's line in the bridge's reading users file (null: it logged in as
+        /// none).
+        user_line: Option<u32>,
+        /// Whether the key was the bridge's own robot's (false: another robot's, or none).
+        own_robot: bool,
     },
     /// The fleet bridge handed an operator's request to the stack: who asked, and whether the
     /// stack did it (what it did has its own events: `ParameterChanged`, `SafeStopCleared`, ...).
@@ -361,6 +373,16 @@ pub enum EventDetail {
         /// `[logger] disk_budget_bytes` in effect, bytes.
         budget_bytes: u64,
     },
+    /// The monitor took a client's request to change the robot and handed it to the controller
+    /// (whose `ParameterChanged` events say what it applied).
+    MonitorRequestTaken {
+        /// The run-time key asked for (`k_x`, `c`, ...; `unknown` for a name that is none).
+        key: String,
+        /// The client's uid (null when unknown).
+        uid: Option<u32>,
+        /// The client's address and port (`127.0.0.1:40522`; null for another address family).
+        client: Option<String>,
+    },
     /// The monitor could not serve on its address: no Foxglove view of this run.
     MonitorUnavailable {
         /// The port it tried.
@@ -381,6 +403,20 @@ pub enum EventDetail {
 
 fn flag(value: f64) -> bool {
     value == 1.0
+}
+
+/// An IPv4 endpoint carried in an event's value ([`wmr_shared_types::pack_ipv4_endpoint`]) as
+/// `address:port`; `None` for -1.
+fn endpoint(value: f64) -> Option<String> {
+    wmr_shared_types::unpack_ipv4_endpoint(value).map(|e| e.to_string())
+}
+
+/// A run-time key carried as its index in `SETTABLE` (`unknown` for one that is none).
+fn settable_key(index: u64) -> String {
+    usize::try_from(index)
+        .ok()
+        .and_then(|i| parameters::SETTABLE.get(i))
+        .map_or_else(|| "unknown".to_owned(), |k| (*k).to_owned())
 }
 
 /// A users-file line carried in an event's value (0: no user known).
@@ -458,6 +494,8 @@ impl EventDetail {
             Self::NetworkRequestRefused { .. } => "NetworkRequestRefused",
             Self::NetworkRequestTaken { .. } => "NetworkRequestTaken",
             Self::NetworkLoginRefused { .. } => "NetworkLoginRefused",
+            Self::NetworkWriteDenied { .. } => "NetworkWriteDenied",
+            Self::MonitorRequestTaken { .. } => "MonitorRequestTaken",
             Self::EnvelopeExceeded { .. } => "EnvelopeExceeded",
             Self::MonitorRequestRefused { .. } => "MonitorRequestRefused",
             Self::MonitorUnavailable { .. } => "MonitorUnavailable",
@@ -619,6 +657,14 @@ impl EventDetail {
                     2 => "unknown_user".into(),
                     other => format!("unknown({other})"),
                 },
+                // 0 (0.0.0.0:0) is no peer: what bridges before the address wrote.
+                peer: (value[0] != 0.0).then(|| endpoint(value[0])).flatten(),
+            },
+            EventKind::NetworkWriteDenied => Self::NetworkWriteDenied {
+                write: NetworkWrite::from_raw(count)
+                    .map_or_else(|| format!("unknown({count})"), |w| w.name().to_owned()),
+                user_line: user_line(value[0]),
+                own_robot: flag(value[1]),
             },
             EventKind::NetworkRequestTaken => Self::NetworkRequestTaken {
                 request: NetworkRequest::from_raw(count)
@@ -633,16 +679,14 @@ impl EventDetail {
                 bound: value[1],
             },
             EventKind::MonitorRequestRefused => Self::MonitorRequestRefused {
-                key: usize::try_from(count)
-                    .ok()
-                    .and_then(|i| parameters::SETTABLE.get(i))
-                    .map_or_else(|| "unknown".to_owned(), |k| (*k).to_owned()),
+                key: settable_key(count),
                 uid: (value[0] >= 0.0).then_some(value[0] as u32),
-                client: (value[1] >= 0.0).then(|| {
-                    let packed = value[1] as u64;
-                    let ip = std::net::Ipv4Addr::from((packed >> 16) as u32);
-                    format!("{ip}:{}", packed & 0xffff)
-                }),
+                client: endpoint(value[1]),
+            },
+            EventKind::MonitorRequestTaken => Self::MonitorRequestTaken {
+                key: settable_key(count),
+                uid: (value[0] >= 0.0).then_some(value[0] as u32),
+                client: endpoint(value[1]),
             },
             EventKind::RecordingSplit => Self::RecordingSplit {
                 file: crate::mcap_log::segment_file_name(count.min(u64::from(u32::MAX)) as u32),
@@ -1300,6 +1344,51 @@ mod tests {
                 ),
                 EventDetail::NetworkLoginRefused {
                     reason: "wrong_password".into(),
+                    peer: None,
+                },
+            ),
+            (
+                event(
+                    ProcessId::Bridge,
+                    EventKind::NetworkLoginRefused,
+                    2,
+                    [
+                        wmr_shared_types::pack_ipv4_endpoint("127.0.0.1:40522".parse().unwrap()),
+                        0.0,
+                    ],
+                ),
+                EventDetail::NetworkLoginRefused {
+                    reason: "unknown_user".into(),
+                    peer: Some("127.0.0.1:40522".into()),
+                },
+            ),
+            (
+                event(
+                    ProcessId::Bridge,
+                    EventKind::NetworkWriteDenied,
+                    5,
+                    [3.0, 1.0],
+                ),
+                EventDetail::NetworkWriteDenied {
+                    write: "liveliness_token".into(),
+                    user_line: Some(3),
+                    own_robot: true,
+                },
+            ),
+            (
+                event(
+                    ProcessId::Monitor,
+                    EventKind::MonitorRequestTaken,
+                    0,
+                    [
+                        1000.0,
+                        wmr_shared_types::pack_ipv4_endpoint("127.0.0.1:5000".parse().unwrap()),
+                    ],
+                ),
+                EventDetail::MonitorRequestTaken {
+                    key: wmr_controller::parameters::SETTABLE[0].into(),
+                    uid: Some(1000),
+                    client: Some("127.0.0.1:5000".into()),
                 },
             ),
             (

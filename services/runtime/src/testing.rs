@@ -97,13 +97,21 @@ pub fn peak_forward_speed_m_s(run_dir: &std::path::Path) -> f64 {
 /// # Panics
 /// When there is none (a test fixture).
 pub fn monitor_refusal_of<'a>(events: &'a str, key: &str) -> &'a str {
+    monitor_event_of(events, "MonitorRequestRefused", key)
+}
+
+/// The line of `events.jsonl` text of the monitor's event `kind` (`MonitorRequestRefused`,
+/// `MonitorRequestTaken`) for `key`.
+///
+/// # Panics
+/// When there is none (a test fixture).
+pub fn monitor_event_of<'a>(events: &'a str, kind: &str, key: &str) -> &'a str {
     events
         .lines()
         .find(|line| {
-            line.contains("\"MonitorRequestRefused\"")
-                && line.contains(&format!("\"key\":\"{key}\""))
+            line.contains(&format!("\"{kind}\"")) && line.contains(&format!("\"key\":\"{key}\""))
         })
-        .unwrap_or_else(|| panic!("no refusal of {key}: {events}"))
+        .unwrap_or_else(|| panic!("no {kind} of {key}: {events}"))
 }
 
 /// The pid of the running process whose program name ends with `program` and one of whose

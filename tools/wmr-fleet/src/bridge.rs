@@ -32,7 +32,7 @@ use wmr_runtime::tap::{TapSubscriber, subscribe};
 use wmr_runtime::{Instance, Shutdown, Topic, open_running_topic};
 use wmr_shared_types::{
     ControllerTelemetry, Corruption, Event, EventKind, HistogramSnapshot, NetworkRefusal,
-    NetworkRequest, ProcessId, Request, RequestKind, RunStatus,
+    NetworkRequest, NetworkWrite, ProcessId, Request, RequestKind, RunStatus,
 };
 use zenoh::Wait;
 use zenoh::bytes::Encoding;
@@ -42,7 +42,7 @@ use crate::{
     check_endpoint, check_robot_name, invalid, keys,
 };
 
-/// Why Zenoh refused a peer's login, as the bridge learns it ([`LoginWatch`]); the code is the
+/// Why Zenoh refused a peer's login, as the bridge learns it ([`ZenohWatch`]); the code is the
 /// `NetworkLoginRefused` event's `count`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum LoginRefusal {
@@ -52,30 +52,90 @@ pub enum LoginRefusal {
     UnknownUser = 2,
 }
 
-/// Where Zenoh says it refused a login: its debug lines on link establishment.
-const ZENOH_ESTABLISHMENT: &str = "zenoh_transport::unicast::establishment";
-
-/// A tracing layer that watches for Zenoh's refused logins. Zenoh refuses a wrong user or
-/// password inside its transport and tells the application nothing; its only account is a
-/// debug line (`UsrPwd extension - Recv OpenSyn. Invalid password.` or `Invalid user.`, with
-/// neither the user nor the address), which this layer sees whatever the log filter.
-pub struct LoginWatch {
-    refused: std::sync::mpsc::Sender<LoginRefusal>,
+/// A write Zenoh's access control denied a peer ([`ZenohWatch`]): what a spoofer declares.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct WriteDenial {
+    /// The peer's Zenoh id.
+    pub zid: String,
+    /// The user it logged in as (`None`: none, or not known from Zenoh's lines).
+    pub user: Option<String>,
+    /// What it tried.
+    pub write: NetworkWrite,
+    /// On which key expression.
+    pub key: String,
+    /// Whether Zenoh decided from its cache (it then names no user).
+    pub cached: bool,
 }
 
-impl LoginWatch {
-    /// The layer, filtered to Zenoh's establishment lines, for
-    /// [`wmr_rundir::logging::init_logging_with`], and where its refusals arrive (for
+/// What the bridge learns from Zenoh's own log lines.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ZenohSaw {
+    /// A refused login, with the peer's address when Zenoh's establishment said it.
+    LoginRefused {
+        /// Why.
+        refusal: LoginRefusal,
+        /// The peer's address (the far end of the link that failed).
+        peer: Option<std::net::SocketAddr>,
+    },
+    /// A write on the fleet's keys that access control denied.
+    WriteDenied(WriteDenial),
+}
+
+/// Where Zenoh says it refused a login: its debug lines on link establishment (and, at trace
+/// level, the link each handshake message came on).
+const ZENOH_ESTABLISHMENT: &str = "zenoh_transport::unicast::establishment";
+
+/// Where Zenoh's access control says what it denied (trace level).
+const ZENOH_ACCESS_CONTROL: &str = "zenoh::net::routing::interceptor::access_control";
+
+/// A tracing layer that watches Zenoh for what it refuses and tells the application nothing
+/// of: refused logins (a debug line, `UsrPwd extension - Recv OpenSyn. Invalid password.` or
+/// `Invalid user.`, naming neither the user nor the address: the address is the link of the
+/// `OpenSyn` that the same thread received just before, from Zenoh's trace line) and writes
+/// its access control denied (a trace line naming the peer's id, the message and the key, and
+/// the first time for a key also the peer's subject with the user it logged in as). Zenoh
+/// also decides every message kind ahead for a key it caches (`caching permissions for`,
+/// then one line per kind, the last `Declare Liveliness Subscriber`, all on one thread): those
+/// lines are no peer's doing and teach only who each peer is. It sees them whatever the log
+/// filter.
+pub struct ZenohWatch {
+    saw: std::sync::mpsc::Sender<ZenohSaw>,
+    /// Per Zenoh thread: the far end of the link of the last `OpenSyn` it received, and
+    /// whether it is filling access control's cache.
+    threads: std::sync::Mutex<std::collections::HashMap<std::thread::ThreadId, ThreadSeen>>,
+    /// The user each peer (by Zenoh id) logged in as, from access control's lines.
+    users_by_zid: std::sync::Mutex<std::collections::HashMap<String, String>>,
+}
+
+/// What [`ZenohWatch`] remembers of one of Zenoh's threads.
+#[derive(Debug, Default)]
+struct ThreadSeen {
+    last_open_syn: Option<std::net::SocketAddr>,
+    filling_cache: bool,
+}
+
+/// Most peers whose user [`ZenohWatch`] remembers (beyond, it forgets them all and learns anew).
+const MAX_PEERS_REMEMBERED: usize = 4096;
+
+impl ZenohWatch {
+    /// The layer, filtered to Zenoh's establishment and access-control lines, for
+    /// [`wmr_rundir::logging::init_logging_with`], and where what it saw arrives (for
     /// [`run`]).
     pub fn layer() -> (
         wmr_rundir::logging::ExtraLayer,
-        std::sync::mpsc::Receiver<LoginRefusal>,
+        std::sync::mpsc::Receiver<ZenohSaw>,
     ) {
         use tracing_subscriber::Layer;
-        let (refused, arrive) = std::sync::mpsc::channel();
+        let (saw, arrive) = std::sync::mpsc::channel();
         let filter = tracing_subscriber::filter::Targets::new()
-            .with_target(ZENOH_ESTABLISHMENT, tracing::Level::DEBUG);
-        (Box::new(Self { refused }.with_filter(filter)), arrive)
+            .with_target(ZENOH_ESTABLISHMENT, tracing::Level::TRACE)
+            .with_target(ZENOH_ACCESS_CONTROL, tracing::Level::TRACE);
+        let watch = Self {
+            saw,
+            threads: std::sync::Mutex::new(std::collections::HashMap::new()),
+            users_by_zid: std::sync::Mutex::new(std::collections::HashMap::new()),
+        };
+        (Box::new(watch.with_filter(filter)), arrive)
     }
 
     /// The refusal a line of Zenoh's says, if any.
@@ -90,9 +150,70 @@ impl LoginWatch {
             None
         }
     }
+
+    /// The peer's address in Zenoh's trace line of a received `OpenSyn`
+    /// (`Establishment Accept OpenSyn: tcp/127.0.0.1:7447 => tcp/127.0.0.1:40522. Received:
+    /// ...`: the far end is after `=>`).
+    pub fn open_syn_peer_in(line: &str) -> Option<std::net::SocketAddr> {
+        const SAYS: &str = "Establishment Accept OpenSyn: ";
+        let link = &line[line.find(SAYS)? + SAYS.len()..];
+        let far = link.split(" => ").nth(1)?;
+        let far = far.split(". Received").next()?;
+        let (_protocol, address) = far.split_once('/')?;
+        let address = address.split(['?', '#']).next()?;
+        address.parse().ok()
+    }
+
+    /// The peer (Zenoh id) and the user it logged in as, from a line of access control's that
+    /// names its subject (`{zid} on Interface(lo)+Username(reader)+... is ...`).
+    pub fn peer_user_in(line: &str) -> Option<(String, String)> {
+        let (zid, rest) = line.split_once(" on ")?;
+        let subject = rest.split(" is ").next()?;
+        // The subject's parts joined by `+`: `Interface(lo)+Username(reader)+...`.
+        let user = subject.split('+').find_map(|part| {
+            part.strip_prefix("Username(")
+                .and_then(|u| u.strip_suffix(')'))
+        })?;
+        Some((zid.trim().to_owned(), user.to_owned()))
+    }
+
+    /// The write a line of Zenoh's access control says it denied, if any: `{zid} on {subject}
+    /// is unauthorized to {message} (ingress) on {key}`, or from its cache `Using cached
+    /// result: {zid} is unauthorized to ...`. Only the writes a spoofer makes (puts, deletes,
+    /// replies, queryables, liveliness tokens) coming in from a peer count. (A line of a cache
+    /// fill reads the same for puts, deletes and replies: [`ZenohWatch`] tells them apart.)
+    pub fn denial_in(line: &str) -> Option<WriteDenial> {
+        const DENIED: &str = " is unauthorized to ";
+        const CACHED: &str = "Using cached result: ";
+        let at = line.find(DENIED)?;
+        let (who, rest) = (&line[..at], &line[at + DENIED.len()..]);
+        let (message, key) = rest.split_once(" (ingress) on ")?;
+        let write = match message {
+            "Put" => NetworkWrite::Put,
+            "Delete" => NetworkWrite::Delete,
+            "Reply" => NetworkWrite::Reply,
+            "Declare Queryable" => NetworkWrite::Queryable,
+            "Liveliness Token" => NetworkWrite::LivelinessToken,
+            _ => return None,
+        };
+        let (zid, user, cached) = match who.strip_prefix(CACHED) {
+            Some(zid) => (zid, None, true),
+            None => {
+                let (zid, _subject) = who.split_once(" on ")?;
+                (zid, Self::peer_user_in(line).map(|(_, user)| user), false)
+            }
+        };
+        Some(WriteDenial {
+            zid: zid.trim().to_owned(),
+            user,
+            write,
+            key: key.trim().to_owned(),
+            cached,
+        })
+    }
 }
 
-impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for LoginWatch {
+impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for ZenohWatch {
     fn on_event(
         &self,
         event: &tracing::Event<'_>,
@@ -108,8 +229,47 @@ impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for LoginWatch {
         }
         let mut message = Message(String::new());
         event.record(&mut message);
-        if let Some(refusal) = Self::refusal_in(&message.0) {
-            let _ = self.refused.send(refusal);
+        let line = message.0.as_str();
+        let Ok(mut threads) = self.threads.lock() else {
+            return;
+        };
+        let seen = threads.entry(std::thread::current().id()).or_default();
+        if let Some(peer) = Self::open_syn_peer_in(line) {
+            seen.last_open_syn = Some(peer);
+            return;
+        }
+        if let Some(refusal) = Self::refusal_in(line) {
+            let peer = seen.last_open_syn.take();
+            let _ = self.saw.send(ZenohSaw::LoginRefused { refusal, peer });
+            return;
+        }
+        if line.contains("caching permissions for") {
+            seen.filling_cache = true;
+            return;
+        }
+        let filling = seen.filling_cache;
+        if filling && line.contains("Declare Liveliness Subscriber (") {
+            // The cache fill's last line.
+            seen.filling_cache = false;
+        }
+        drop(threads);
+        let Ok(mut users) = self.users_by_zid.lock() else {
+            return;
+        };
+        if let Some((zid, user)) = Self::peer_user_in(line) {
+            if users.len() >= MAX_PEERS_REMEMBERED && !users.contains_key(&zid) {
+                users.clear();
+            }
+            users.insert(zid, user);
+        }
+        if filling {
+            return;
+        }
+        if let Some(mut denial) = Self::denial_in(line) {
+            if denial.user.is_none() {
+                denial.user = users.get(&denial.zid).cloned();
+            }
+            let _ = self.saw.send(ZenohSaw::WriteDenied(denial));
         }
     }
 }
@@ -500,12 +660,13 @@ fn zenoh_error(what: &str) -> impl FnOnce(zenoh::Error) -> anyhow::Error + '_ {
 }
 
 /// Runs the bridge until a termination signal. Prints one line on stdout once both sessions
-/// listen (`wmr-bridge: robot R ready: reading on ..., requests on ...`). `logins`: the
-/// refused logins a [`LoginWatch`] sees, each a `NetworkLoginRefused` event.
+/// listen (`wmr-bridge: robot R ready: reading on ..., requests on ...`). `zenoh_saw`: what a
+/// [`ZenohWatch`] sees, each refused login a `NetworkLoginRefused` event and each denied write
+/// a `NetworkWriteDenied`.
 pub fn run(
     config: &BridgeConfig,
     shutdown: &Shutdown,
-    logins: std::sync::mpsc::Receiver<LoginRefusal>,
+    zenoh_saw: std::sync::mpsc::Receiver<ZenohSaw>,
 ) -> anyhow::Result<()> {
     config.validate()?;
     // The users files: ours alone, no link (Zenoh reads them by their path), before anything
@@ -528,6 +689,8 @@ pub fn run(
         }
         None => Vec::new(),
     };
+    // Who may read, by line, for the events that name a peer whose write was denied.
+    let mut reading_users = Vec::new();
     let reading = if config.reading.open {
         tracing::warn!(
             robot = config.robot,
@@ -537,10 +700,13 @@ pub fn run(
     } else {
         let users_file = match (&config.reading.users_file, config.reading_users_file()) {
             (Some(file), _) => {
-                crate::read_users_file("reading.users_file", file)?;
+                reading_users = crate::read_users_file("reading.users_file", file)?;
                 Some(file.clone())
             }
-            (None, file) => file.map(Path::to_path_buf),
+            (None, file) => {
+                reading_users.clone_from(&users);
+                file.map(Path::to_path_buf)
+            }
         }
         .filter(|_| !config.network.listen.is_empty());
         let login = match (&config.reading.user, &config.reading.password_file) {
@@ -629,7 +795,11 @@ pub fn run(
         requests_endpoints.clone(),
         Arc::clone(&counters),
         audit,
-        logins,
+        Watched {
+            saw: zenoh_saw,
+            reading_users,
+            denials_seen: std::collections::BTreeSet::new(),
+        },
     )?;
     println!(
         "wmr-bridge: robot {robot} ready: reading ({}) on {}, requests on {}",
@@ -874,8 +1044,8 @@ struct Relay<'a> {
     counters: Arc<Counters>,
     /// The request thread's events, emitted while the stack runs.
     audit: std::sync::mpsc::Receiver<AuditEvent>,
-    /// Zenoh's refused logins ([`LoginWatch`]).
-    logins: std::sync::mpsc::Receiver<LoginRefusal>,
+    /// What Zenoh refused ([`ZenohWatch`]).
+    watched: Watched,
     /// Whether reading is open (a request on the reading session is then unauthenticated).
     open_reading: bool,
 }
@@ -887,7 +1057,7 @@ impl<'a> Relay<'a> {
         requests_endpoints: Vec<String>,
         counters: Arc<Counters>,
         audit: std::sync::mpsc::Receiver<AuditEvent>,
-        logins: std::sync::mpsc::Receiver<LoginRefusal>,
+        watched: Watched,
     ) -> anyhow::Result<Self> {
         let robot = config.robot.as_str();
         let publisher = |topic: &str, encoding: Encoding| {
@@ -931,12 +1101,13 @@ impl<'a> Relay<'a> {
                 requests_taken: 0,
                 requests_refused: 0,
                 logins_refused: 0,
+                writes_denied: 0,
                 histograms: BTreeMap::new(),
             },
             histogram_totals: BTreeMap::new(),
             counters,
             audit,
-            logins,
+            watched,
             open_reading: config.reading.open,
         })
     }
@@ -1122,16 +1293,61 @@ impl<'a> Relay<'a> {
     /// Answers `status` and `summary`, refuses every request that reached the reading session,
     /// and emits the request thread's events (in the stack's log when it runs).
     fn answer_queries(&mut self, mut stack: Option<&mut Attached>) {
-        while let Ok(refusal) = self.logins.try_recv() {
-            self.summary.logins_refused += 1;
-            tracing::warn!(robot = self.robot, ?refusal, "Zenoh refused a peer's login");
-            if let Some(stack) = stack.as_deref_mut() {
-                stack.event_sink.emit(
-                    EventKind::NetworkLoginRefused,
-                    stack.last_tick,
-                    refusal as u64,
-                    [0.0, 0.0],
-                );
+        while let Ok(saw) = self.watched.saw.try_recv() {
+            match saw {
+                ZenohSaw::LoginRefused { refusal, peer } => {
+                    self.summary.logins_refused += 1;
+                    tracing::warn!(
+                        robot = self.robot,
+                        ?refusal,
+                        peer = ?peer,
+                        "Zenoh refused a peer's login"
+                    );
+                    if let Some(stack) = stack.as_deref_mut() {
+                        stack.event_sink.emit(
+                            EventKind::NetworkLoginRefused,
+                            stack.last_tick,
+                            refusal as u64,
+                            [peer.map_or(-1.0, wmr_shared_types::pack_ipv4_endpoint), 0.0],
+                        );
+                    }
+                }
+                ZenohSaw::WriteDenied(denial) => {
+                    self.summary.writes_denied += 1;
+                    // One event per peer, write and key (a spoofer's every put would be one
+                    // otherwise), for at most MAX_DENIALS_RECORDED of them: the count goes on.
+                    if self.watched.denials_seen.len() >= MAX_DENIALS_RECORDED
+                        || !self.watched.denials_seen.insert((
+                            denial.zid.clone(),
+                            denial.write as u32,
+                            denial.key.clone(),
+                        ))
+                    {
+                        continue;
+                    }
+                    let own_robot = denial.key.starts_with(&keys::of(&self.robot, ""));
+                    let user_line = denial
+                        .user
+                        .as_ref()
+                        .and_then(|user| self.watched.reading_users.iter().find(|(_, u)| u == user))
+                        .map_or(0, |(line, _)| *line);
+                    tracing::warn!(
+                        robot = self.robot,
+                        zid = denial.zid,
+                        user = denial.user.as_deref().unwrap_or("(none)"),
+                        write = denial.write.name(),
+                        key = denial.key,
+                        "access control denied a peer's write on the fleet's keys"
+                    );
+                    if let Some(stack) = stack.as_deref_mut() {
+                        stack.event_sink.emit(
+                            EventKind::NetworkWriteDenied,
+                            stack.last_tick,
+                            denial.write as u64,
+                            [f64::from(user_line), f64::from(u8::from(own_robot))],
+                        );
+                    }
+                }
             }
         }
         while let Ok(audit) = self.audit.try_recv() {
@@ -1231,6 +1447,19 @@ impl<'a> Relay<'a> {
                 .wait();
         }
     }
+}
+
+/// Most distinct denied writes (peer, write, key) recorded as events; beyond, only counted.
+const MAX_DENIALS_RECORDED: usize = 256;
+
+/// What the relay learns from Zenoh's own lines, and what it needs to record it.
+struct Watched {
+    /// What a [`ZenohWatch`] saw.
+    saw: std::sync::mpsc::Receiver<ZenohSaw>,
+    /// The reading users file's users, by line (a denied peer's user as its line).
+    reading_users: Vec<(u32, String)>,
+    /// The denied writes recorded so far (peer, write, key).
+    denials_seen: std::collections::BTreeSet<(String, u32, String)>,
 }
 
 /// The bridge's publications.

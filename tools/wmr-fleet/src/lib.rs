@@ -783,6 +783,11 @@ pub struct RobotSummary {
     /// Logins Zenoh refused (a wrong password or an unknown user), since the bridge started.
     #[serde(default)]
     pub logins_refused: u64,
+    /// Writes on the fleet's keys (puts, replies, queryables, liveliness tokens) the reading
+    /// session's access control denied a peer, since the bridge started (what a spoofer
+    /// tries; each distinct one is a `NetworkWriteDenied` event).
+    #[serde(default)]
+    pub writes_denied: u64,
     /// Latency histograms of the stack since the bridge attached, by name.
     pub histograms: std::collections::BTreeMap<String, wmr_rundir::histogram::HistogramSummary>,
 }

@@ -152,6 +152,7 @@ fn simulated_summary(robot: &str) -> RobotSummary {
         requests_taken: 0,
         requests_refused: 0,
         logins_refused: 0,
+        writes_denied: 0,
         histograms: Default::default(),
     }
 }

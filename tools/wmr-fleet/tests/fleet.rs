@@ -531,6 +531,24 @@ fn rearm_and_set_work_with_credentials_and_are_refused_and_logged_without() {
     let unknown = as_user("mallory", &wrong_password, &["set", &robot, "k_x=2.5"]);
     assert!(!unknown.status.success(), "{unknown:?}");
     assert_eq!(stack_says(&instance, &["get", "k_x"]), before);
+    // A reader who declares the robot's keys, as a spoofer would: denied by the bridge's
+    // access control, counted in its summary, an event naming the reader.
+    let spoofer = zenoh_peer("client", port, Some((READER, READER_PASSWORD)));
+    let spoofed = spoof(&spoofer, &robot);
+    let start = Instant::now();
+    while wmr_fleet::fleet::summary(&spoofer, &robot, Duration::from_secs(2))
+        .unwrap()
+        .writes_denied
+        < 2
+    {
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "the bridge did not count the denied writes"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    drop(spoofed);
+    drop(spoofer);
     // The operator: applied by the controller's own parameter service.
     let set = as_user("operator", &operator_password, &["set", &robot, "k_x=2.5"]);
     assert!(set.status.success(), "{set:?}");
@@ -615,6 +633,38 @@ fn rearm_and_set_work_with_credentials_and_are_refused_and_logged_without() {
     assert_eq!(
         logins,
         ["unknown_user".to_owned(), "wrong_password".to_owned()].into(),
+        "{events:?}"
+    );
+    // Each with the peer's address (Zenoh never says the user).
+    assert!(
+        events
+            .iter()
+            .filter(|e| e["kind"] == "NetworkLoginRefused")
+            .all(|e| e["peer"]
+                .as_str()
+                .is_some_and(|p| p.starts_with("127.0.0.1:"))),
+        "{events:?}"
+    );
+    // The spoofing reader's denied writes: its token and its queryable, on this robot's keys,
+    // naming the reader's line (3).
+    let denied: std::collections::BTreeSet<_> = events
+        .iter()
+        .filter(|e| e["kind"] == "NetworkWriteDenied")
+        .map(|e| {
+            (
+                e["write"].as_str().unwrap().to_owned(),
+                e["user_line"].as_u64(),
+                e["own_robot"].as_bool().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        denied,
+        [
+            ("liveliness_token".to_owned(), Some(3), true),
+            ("queryable".to_owned(), Some(3), true),
+        ]
+        .into(),
         "{events:?}"
     );
     let taken: Vec<_> = events
@@ -1520,28 +1570,92 @@ fn the_zenoh_configurations_carry_the_settings() {
 }
 
 #[test]
-fn zenohs_refused_login_lines_are_read_as_refusals() {
-    use wmr_fleet::bridge::{LoginRefusal, LoginWatch};
-    // The lines as Zenoh 1.10 writes them (seen in a bridge's debug log).
+fn zenohs_refused_login_and_denied_write_lines_are_read() {
+    use wmr_fleet::bridge::{LoginRefusal, WriteDenial, ZenohWatch};
+    use wmr_shared_types::NetworkWrite;
+    // The lines as Zenoh 1.10 writes them (seen in a bridge's debug and trace log).
     let at = " at /root/.cargo/registry/src/x/zenoh-transport-1.10.2/src/unicast/establishment/ext/auth/usrpwd.rs:424.";
     assert_eq!(
-        LoginWatch::refusal_in(&format!(
+        ZenohWatch::refusal_in(&format!(
             "UsrPwd extension - Recv OpenSyn. Invalid password.{at}"
         )),
         Some(LoginRefusal::WrongPassword)
     );
     assert_eq!(
-        LoginWatch::refusal_in(&format!(
+        ZenohWatch::refusal_in(&format!(
             "UsrPwd extension - Recv OpenSyn. Invalid user.{at}"
         )),
         Some(LoginRefusal::UnknownUser)
     );
     assert_eq!(
-        LoginWatch::refusal_in(
+        ZenohWatch::refusal_in(
             "UsrPwd extension - From config. User-password authentication is enabled."
         ),
         None
     );
+    assert_eq!(
+        ZenohWatch::open_syn_peer_in(
+            "Establishment Accept OpenSyn: tcp/127.0.0.1:7447 => tcp/127.0.0.1:40522. \
+             Received: TransportMessage { body: OpenSyn(OpenSyn { lease: 10s }) }"
+        ),
+        Some("127.0.0.1:40522".parse().unwrap())
+    );
+    assert_eq!(
+        ZenohWatch::open_syn_peer_in(
+            "Establishment Accept OpenSyn: tls/[::1]:7447 => tls/[::1]:5000. Received: x"
+        ),
+        Some("[::1]:5000".parse().unwrap())
+    );
+    assert_eq!(
+        ZenohWatch::open_syn_peer_in("Establishment Accept InitSyn: a => b"),
+        None
+    );
+    assert_eq!(
+        ZenohWatch::denial_in(
+            "4f1b0a on Interface(lo)+Username(reader)+Transport(Tcp)+4f1b0a is unauthorized \
+             to Liveliness Token (ingress) on wmr/r1/alive"
+        ),
+        Some(WriteDenial {
+            zid: "4f1b0a".into(),
+            user: Some("reader".into()),
+            write: NetworkWrite::LivelinessToken,
+            key: "wmr/r1/alive".into(),
+            cached: false,
+        })
+    );
+    assert_eq!(
+        ZenohWatch::denial_in(
+            "Using cached result: 4f1b0a is unauthorized to Put (ingress) on wmr/r1/events"
+        ),
+        Some(WriteDenial {
+            zid: "4f1b0a".into(),
+            user: None,
+            write: NetworkWrite::Put,
+            key: "wmr/r1/events".into(),
+            cached: true,
+        })
+    );
+    assert_eq!(
+        ZenohWatch::peer_user_in(
+            "5a58 on Interface(lo)+Username(reader)+Transport(Tcp)+5a58 is unauthorized to \
+             Declare/Undeclare Queryable (ingress) on wmr"
+        ),
+        Some(("5a58".into(), "reader".into()))
+    );
+    assert_eq!(
+        ZenohWatch::peer_user_in(
+            "5a58 on Interface(lo)+5a58 is authorized to Query (ingress) on a"
+        ),
+        None
+    );
+    // Reading is no write, and what the bridge itself may not send out is no peer's doing.
+    for not_a_write in [
+        "4f1b0a on Username(reader) is unauthorized to Declare Subscriber (ingress) on a/b",
+        "4f1b0a on Username(reader) is unauthorized to Reply (egress) on wmr/*/status",
+        "4f1b0a on Username(reader) is authorized to Put (ingress) on wmr/r1/events",
+    ] {
+        assert_eq!(ZenohWatch::denial_in(not_a_write), None, "{not_a_write}");
+    }
 }
 
 #[test]

@@ -214,12 +214,12 @@ pub fn run(options: &MonitorOptions) -> anyhow::Result<()> {
         }
     };
     let local = listener.local_addr().context("the listener's address")?;
-    let (refusals, refused) = mpsc::channel::<Refusal>();
+    let (requests, asked) = mpsc::channel::<Asked>();
     let context = Arc::new(ClientContext {
         instance: instance.clone(),
         writes: options.writes,
         owner_uid: owner_uid(),
-        refusals,
+        requests,
         clients: AtomicUsize::new(0),
     });
     std::thread::Builder::new()
@@ -246,14 +246,19 @@ pub fn run(options: &MonitorOptions) -> anyhow::Result<()> {
     let mut last_running_check = Instant::now();
     while !shutdown.requested() {
         relay.drain(&subscribers);
-        while let Ok(refusal) = refused.try_recv() {
+        while let Ok(request) = asked.try_recv() {
+            let kind = if request.taken {
+                EventKind::MonitorRequestTaken
+            } else {
+                EventKind::MonitorRequestRefused
+            };
             event_sink.emit(
-                EventKind::MonitorRequestRefused,
+                kind,
                 0,
-                refusal.key_index,
+                request.key_index,
                 [
-                    refusal.peer.uid.map_or(-1.0, f64::from),
-                    refusal.peer.packed_ipv4(),
+                    request.peer.uid.map_or(-1.0, f64::from),
+                    request.peer.packed_ipv4(),
                 ],
             );
         }
@@ -359,12 +364,25 @@ fn owner_uid() -> u32 {
     unsafe { libc::geteuid() }
 }
 
-/// A refused request, handed to the main loop (which owns the events publisher).
+/// A key a client asked to change, refused or taken, handed to the main loop (which owns the
+/// events publisher): who asked, for every request.
 #[derive(Debug, Clone, Copy)]
-struct Refusal {
+struct Asked {
     /// The key's index in `SETTABLE` (`u64::MAX`: no such key).
     key_index: u64,
     peer: Peer,
+    /// Taken (handed to the controller) rather than refused.
+    taken: bool,
+}
+
+/// A parameter's name as a client sends it (`k_x` or `controller.k_x`) as its index in
+/// `SETTABLE` (`u64::MAX`: no such key).
+fn settable_index(name: &str) -> u64 {
+    let key = name.strip_prefix("controller.").unwrap_or(name);
+    wmr_controller::parameters::SETTABLE
+        .iter()
+        .position(|k| *k == key)
+        .map_or(u64::MAX, |i| i as u64)
 }
 
 /// What every client's server shares.
@@ -372,7 +390,7 @@ struct ClientContext {
     instance: Instance,
     writes: Writes,
     owner_uid: u32,
-    refusals: mpsc::Sender<Refusal>,
+    requests: mpsc::Sender<Asked>,
     clients: AtomicUsize,
 }
 
@@ -557,14 +575,10 @@ impl ParameterHandler for FoxgloveParameters {
                 "monitor: a set was refused: {reason}"
             );
             for name in &names {
-                let key = name.strip_prefix("controller.").unwrap_or(name);
-                let key_index = wmr_controller::parameters::SETTABLE
-                    .iter()
-                    .position(|k| *k == key)
-                    .map_or(u64::MAX, |i| i as u64);
-                let _ = self.context.refusals.send(Refusal {
-                    key_index,
+                let _ = self.context.requests.send(Asked {
+                    key_index: settable_index(name),
                     peer: self.peer,
+                    taken: false,
                 });
             }
             std::thread::spawn(move || {
@@ -577,6 +591,23 @@ impl ParameterHandler for FoxgloveParameters {
             return;
         }
         let assignments: Result<Vec<String>, String> = parameters.iter().map(assignment).collect();
+        tracing::info!(
+            client = %self.peer.addr,
+            uid = ?self.peer.uid,
+            keys = ?names,
+            "monitor: the owner asked for a set"
+        );
+        // Who asked, for every write handed to the controller (the controller's own checks
+        // may still refuse it: its ParameterChanged events say what it applied).
+        if assignments.is_ok() {
+            for name in &names {
+                let _ = self.context.requests.send(Asked {
+                    key_index: settable_index(name),
+                    peer: self.peer,
+                    taken: true,
+                });
+            }
+        }
         std::thread::spawn(move || {
             let outcome = assignments.map_err(anyhow::Error::msg).and_then(|lines| {
                 wmr_runtime::parameters::set(&instance, &lines, PARAMETER_TIMEOUT)

@@ -25,16 +25,10 @@ impl Peer {
         Self { addr, uid }
     }
 
-    /// `value[1]` of a `MonitorRequestRefused` event: the IPv4 address and port as
-    /// `address * 65536 + port` (exact in an f64), -1 for another family.
+    /// `value[1]` of a `MonitorRequestRefused` or `MonitorRequestTaken` event: the address as
+    /// [`wmr_shared_types::pack_ipv4_endpoint`].
     pub fn packed_ipv4(&self) -> f64 {
-        let ip = match self.addr.ip() {
-            IpAddr::V4(v4) => Some(v4),
-            IpAddr::V6(v6) => v6.to_ipv4_mapped(),
-        };
-        ip.map_or(-1.0, |ip| {
-            (u64::from(u32::from(ip)) * 65536 + u64::from(self.addr.port())) as f64
-        })
+        wmr_shared_types::pack_ipv4_endpoint(self.addr)
     }
 }
 

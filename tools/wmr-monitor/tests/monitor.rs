@@ -311,6 +311,10 @@ fn a_websocket_client_watches_and_tunes_a_running_stack_through_the_monitor() {
         serde_json::json!(1.25),
         "{values}"
     );
+    let owner_port = match socket.get_ref() {
+        MaybeTlsStream::Plain(stream) => stream.local_addr().unwrap().port(),
+        _ => unreachable!("a plain connection"),
+    };
     drop(socket);
 
     // The monitor stopped for a second, then killed with -9: the stack does not notice; a new
@@ -377,6 +381,33 @@ fn a_websocket_client_watches_and_tunes_a_running_stack_through_the_monitor() {
             "{refusal}"
         );
     }
+    // Who asked, for every write the owner's monitor took and handed to the controller: k_x
+    // four times (three refused by the controller's own checks, one applied) and the unknown
+    // key, each with the owner's uid and address.
+    let taken: Vec<&str> = events
+        .lines()
+        .filter(|line| line.contains("\"MonitorRequestTaken\""))
+        .collect();
+    assert_eq!(taken.len(), 5, "{events}");
+    for line in &taken {
+        assert!(
+            line.contains(&format!("\"uid\":{me}"))
+                && line.contains(&format!("\"client\":\"127.0.0.1:{owner_port}\"")),
+            "{line}"
+        );
+    }
+    assert_eq!(
+        taken
+            .iter()
+            .filter(|line| line.contains("\"key\":\"k_x\""))
+            .count(),
+        4,
+        "{events}"
+    );
+    assert!(
+        wmr_runtime::testing::monitor_event_of(&events, "MonitorRequestTaken", "unknown")
+            .contains("\"uid\"")
+    );
     // The telemetry: k_x 1 before the answered tick, 1.25 from it on.
     let telemetry = wmr_rundir::mcap_log::McapRun::read(&run_dir.join("run.mcap"))
         .unwrap()

@@ -142,12 +142,13 @@ fn config(args: &Args) -> anyhow::Result<BridgeConfig> {
 
 fn main() -> std::process::ExitCode {
     let args = Args::parse();
-    // Zenoh's refused logins, which only its debug lines tell, become events.
-    let (login_watch, logins) = wmr_fleet::bridge::LoginWatch::layer();
-    wmr_rundir::logging::init_logging_with(None, "bridge", Some(login_watch));
+    // Zenoh's refused logins and denied writes, which only its own log lines tell, become
+    // events.
+    let (zenoh_watch, zenoh_saw) = wmr_fleet::bridge::ZenohWatch::layer();
+    wmr_rundir::logging::init_logging_with(None, "bridge", Some(zenoh_watch));
     wmr_runtime::exit_on_error_or_stop_signal("wmr-bridge", || {
         let config = config(&args)?;
         let shutdown = wmr_runtime::Shutdown::install()?;
-        wmr_fleet::bridge::run(&config, &shutdown, logins)
+        wmr_fleet::bridge::run(&config, &shutdown, zenoh_saw)
     })
 }

@@ -338,10 +338,9 @@ pub struct RequestsConfig {
     /// The `user:password` file (one pair per line) of the peers that may connect; a relative
     /// path is relative to the bridge's configuration file.
     pub dictionary_file: PathBuf,
-    /// Users allowed to send requests (Zenoh's access control); absent: every user of the
-    /// file.
-    #[serde(default)]
-    pub operators: Option<Vec<String>>,
+    /// Users of the file allowed to send requests (required, at least one: the file also
+    /// holds the readers by default, and a reader is no operator unless named here).
+    pub operators: Vec<String>,
     /// Where operators reach this session, as the summary tells them (`tcp/robot1.lan:7448`);
     /// absent: `listen` (right unless it listens on a wildcard address such as 0.0.0.0).
     #[serde(default)]
@@ -457,13 +456,12 @@ impl BridgeConfig {
             for endpoint in requests.advertise.iter().flatten() {
                 check_endpoint("requests.advertise", endpoint)?;
             }
-            if let Some(operators) = &requests.operators
-                && operators.is_empty()
-            {
+            if requests.operators.is_empty() {
                 return Err(invalid(
                     "requests.operators",
                     "[]",
-                    "expected at least one user name (or no key: every user of the file)",
+                    "expected at least one user of requests.dictionary_file who may send \
+                     requests",
                 ));
             }
         }
@@ -675,7 +673,7 @@ pub fn run(
         Some(requests) => {
             let users =
                 crate::read_users_file("requests.dictionary_file", &requests.dictionary_file)?;
-            for operator in requests.operators.iter().flatten() {
+            for operator in &requests.operators {
                 if !users.iter().any(|(_, u)| u == operator) {
                     return Err(invalid(
                         "requests.operators",
@@ -774,7 +772,11 @@ pub fn run(
             let askers = Askers {
                 robot: robot.to_owned(),
                 users: users.clone(),
-                operators: config.requests.as_ref().and_then(|r| r.operators.clone()),
+                operators: config
+                    .requests
+                    .as_ref()
+                    .map(|r| r.operators.clone())
+                    .unwrap_or_default(),
                 events: audit_sender,
             };
             Some(
@@ -851,8 +853,8 @@ struct Askers {
     robot: String,
     /// The users of the requests' users file, with their lines.
     users: Vec<(u32, String)>,
-    /// `requests.operators` (None: every user).
-    operators: Option<Vec<String>>,
+    /// `requests.operators`.
+    operators: Vec<String>,
     events: std::sync::mpsc::Sender<AuditEvent>,
 }
 
@@ -865,11 +867,7 @@ impl Askers {
     }
 
     fn is_operator(&self, user: &str) -> bool {
-        self.line_of(user).is_some()
-            && self
-                .operators
-                .as_ref()
-                .is_none_or(|operators| operators.iter().any(|o| o == user))
+        self.line_of(user).is_some() && self.operators.iter().any(|o| o == user)
     }
 }
 

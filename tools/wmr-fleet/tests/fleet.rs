@@ -432,6 +432,7 @@ fn rearm_and_set_work_with_credentials_and_are_refused_and_logged_without() {
             .args(["--robot", &robot, "--instance", &instance, "--no-multicast"])
             .args(["--listen", &endpoint(port)])
             .args(["--requests-listen", &endpoint(requests_port)])
+            .args(["--operators", "operator"])
             .arg("--users")
             .arg(file)
             .output()
@@ -899,6 +900,28 @@ fn bad_settings_are_refused_by_name() {
     write(&file, "robot = 'r'\nrate = 5\n");
     let stderr = bridge(&["--config", file.to_str().unwrap()]);
     assert!(stderr.contains("unknown field `rate`"), "{stderr}");
+    // Requests only from named operators: a bridge that takes requests must name them (the
+    // users file holds the readers too).
+    write(
+        &file,
+        "robot = 'r'\n[requests]\nlisten = ['tcp/127.0.0.1:1']\ndictionary_file = 'users'\n",
+    );
+    let stderr = bridge(&["--config", file.to_str().unwrap()]);
+    assert!(stderr.contains("missing field `operators`"), "{stderr}");
+    let stderr = bridge(&[
+        "--robot",
+        "r",
+        "--listen",
+        "tcp/127.0.0.1:2",
+        "--requests-listen",
+        "tcp/127.0.0.1:1",
+        "--users",
+        "users",
+    ]);
+    assert!(
+        stderr.contains("requests.operators = []") && stderr.contains("at least one user"),
+        "{stderr}"
+    );
     // The fleet tool names its own option.
     let output = Command::new(bin("wmr-fleet"))
         .args(["--no-multicast", "--connect", "udp/1.2.3.4:1", "status"])

@@ -64,7 +64,8 @@ struct Args {
     /// Its private key (PEM; mode 600, ours, no link).
     #[arg(long)]
     tls_key: Option<PathBuf>,
-    /// Users allowed to send requests (comma-separated; default: every user of --users).
+    /// Users of --users allowed to send requests (comma-separated; required with
+    /// --requests-listen).
     #[arg(long, value_delimiter = ',')]
     operators: Vec<String>,
 }
@@ -129,7 +130,7 @@ fn config(args: &Args) -> anyhow::Result<BridgeConfig> {
             config.requests = Some(RequestsConfig {
                 listen: args.requests_listen.clone(),
                 dictionary_file: users.clone(),
-                operators: (!args.operators.is_empty()).then(|| args.operators.clone()),
+                operators: args.operators.clone(),
                 advertise: None,
             });
         }

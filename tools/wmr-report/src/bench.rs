@@ -324,10 +324,7 @@ pub fn render_bench(dir: &Path, out: Option<&Path>) -> Result<Rendered, ReportEr
         let run_dir = dir.join(&cell.run_dir);
         let cell_out = out.map(|o| o.join(&cell.run_dir));
         if let Some(cell_out) = &cell_out {
-            std::fs::create_dir_all(cell_out).map_err(|source| ReportError::Write {
-                path: cell_out.clone(),
-                source,
-            })?;
+            wmr_rundir::private_dir::prepare_private_dir(cell_out)?;
         }
         let rendered = crate::render_run(&run_dir, cell_out.as_deref())?;
         figures.extend(rendered.figures);

@@ -403,12 +403,13 @@ fn draw_figure<DB: DrawingBackend>(
 }
 
 /// Renders the figure to `<dir>/<name>.png` and `<dir>/<name>.svg`; returns the two file names.
+/// `dir` is made (or checked) as a directory of ours that nobody else may write
+/// ([`wmr_rundir::private_dir::prepare_private_dir`]); both figures are drawn in memory and
+/// each file is written new and renamed over the old ([`wmr_rundir::private_dir::replace_file`]),
+/// never through a link planted there.
 pub fn render(figure: &Figure, dir: &Path) -> Result<[String; 2], ReportError> {
     register_font()?;
-    std::fs::create_dir_all(dir).map_err(|source| ReportError::Write {
-        path: dir.to_owned(),
-        source,
-    })?;
+    wmr_rundir::private_dir::prepare_private_dir(dir)?;
     let size = figure_size(figure.panels.len());
     let png = format!("{}.png", figure.name);
     let svg = format!("{}.svg", figure.name);
@@ -416,16 +417,30 @@ pub fn render(figure: &Figure, dir: &Path) -> Result<[String; 2], ReportError> {
         figure: figure.name.clone(),
         message,
     };
+    let mut pixels = vec![0u8; size.0 as usize * size.1 as usize * 3];
     draw_figure(
-        BitMapBackend::new(&dir.join(&png), size).into_drawing_area(),
+        BitMapBackend::with_buffer(&mut pixels, size).into_drawing_area(),
         figure,
     )
     .map_err(fail)?;
+    let mut png_bytes = Vec::new();
+    {
+        use image::ImageEncoder;
+        image::codecs::png::PngEncoder::new(&mut png_bytes)
+            .write_image(&pixels, size.0, size.1, image::ColorType::Rgb8)
+            .map_err(|e| fail(format!("encoding the PNG: {e}")))?;
+    }
+    let mut svg_text = String::new();
     draw_figure(
-        SVGBackend::new(&dir.join(&svg), size).into_drawing_area(),
+        SVGBackend::with_string(&mut svg_text, size).into_drawing_area(),
         figure,
     )
     .map_err(fail)?;
+    for (name, bytes) in [(&png, png_bytes.as_slice()), (&svg, svg_text.as_bytes())] {
+        let path = dir.join(name);
+        wmr_rundir::private_dir::replace_file(&path, bytes)
+            .map_err(|source| ReportError::Write { path, source })?;
+    }
     verify_figures(dir, &[(&figure.name, figure.panels.len())])?;
     Ok([png, svg])
 }

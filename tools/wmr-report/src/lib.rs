@@ -93,6 +93,9 @@ pub enum ReportError {
         /// What the OS said.
         source: std::io::Error,
     },
+    /// The output directory is not ours alone (another user's, writable by others, a link).
+    #[error(transparent)]
+    OutputDirectory(#[from] wmr_rundir::private_dir::PrivateDirError),
 }
 
 /// A run's `summary.json`, by what wrote it.
@@ -1072,7 +1075,18 @@ pub fn record_run_context(dir: &Path, scenario_toml: &str) -> Result<(), ReportE
 /// Renders any run directory: a `wmr-bench` directory (it has `bench.json`), a `wmr-sim sweep`
 /// directory (it has `sweep.csv`) or a single run.
 pub fn render(dir: &Path, out: Option<&Path>) -> Result<Rendered, ReportError> {
-    if dir.is_file() && dir.extension().is_some_and(|e| e == "mcap") {
+    // Where the report goes must be ours alone (as a run directory is), before anything is
+    // written into it: else refused by name.
+    let is_recording = dir.is_file() && dir.extension().is_some_and(|e| e == "mcap");
+    let out_dir = match out {
+        Some(out) => out.to_owned(),
+        None if is_recording => dir.parent().unwrap_or(Path::new(".")).to_owned(),
+        None => dir.to_owned(),
+    };
+    if out.is_some() || dir.is_dir() || is_recording {
+        wmr_rundir::private_dir::prepare_private_dir(&out_dir)?;
+    }
+    if is_recording {
         return render_data(load_mcap(dir)?, out);
     }
     if dir.join("bench.json").is_file() {

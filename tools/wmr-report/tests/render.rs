@@ -247,3 +247,53 @@ fn a_directory_without_a_run_is_refused_with_its_name() {
         "{stderr}"
     );
 }
+
+#[test]
+fn a_report_never_writes_through_a_planted_link_nor_into_a_directory_others_may_write() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    write_rows(dir.path(), 500, false);
+    // Links planted where the report and a figure go, to a file of the user's elsewhere.
+    let elsewhere = tempfile::tempdir().unwrap();
+    let victim = elsewhere.path().join("precious");
+    std::fs::write(&victim, "mine\n").unwrap();
+    let figures = dir.path().join("figures");
+    std::fs::create_dir(&figures).unwrap();
+    std::os::unix::fs::symlink(&victim, figures.join("path.png")).unwrap();
+    std::os::unix::fs::symlink(&victim, dir.path().join("report.md")).unwrap();
+    wmr_report::render(dir.path(), None).unwrap();
+    assert_eq!(std::fs::read_to_string(&victim).unwrap(), "mine\n");
+    for written in [figures.join("path.png"), dir.path().join("report.md")] {
+        let meta = std::fs::symlink_metadata(&written).unwrap();
+        assert!(meta.file_type().is_file(), "{}", written.display());
+    }
+    assert_eq!(png_size(&figures.join("path.png")), FIGURE_SIZE);
+    // An output directory others may write (or its figures folder) is refused by name, and
+    // nothing is written into it.
+    let shared = elsewhere.path().join("shared");
+    std::fs::create_dir(&shared).unwrap();
+    std::fs::set_permissions(&shared, std::fs::Permissions::from_mode(0o777)).unwrap();
+    let output = Command::new(env!("CARGO_BIN_EXE_wmr-report"))
+        .arg(dir.path())
+        .arg("--out")
+        .arg(&shared)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "{stderr}");
+    assert!(
+        stderr.contains(&shared.display().to_string()) && stderr.contains("mode 777"),
+        "{stderr}"
+    );
+    assert_eq!(std::fs::read_dir(&shared).unwrap().count(), 0);
+    let out = elsewhere.path().join("out");
+    std::fs::create_dir_all(out.join("figures")).unwrap();
+    std::fs::set_permissions(out.join("figures"), std::fs::Permissions::from_mode(0o777)).unwrap();
+    let refused = wmr_report::render(dir.path(), Some(&out))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        refused.contains("figures") && refused.contains("mode 777"),
+        "{refused}"
+    );
+}

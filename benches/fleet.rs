@@ -6,6 +6,10 @@
 //!    bridge's stream with Zenoh's framing, and the keep-alives both ways; iceoryx2 is shared
 //!    memory, not loopback), the bridge's CPU time (utime + stime) and resident memory are read
 //!    from `/proc`.
+//!    The same three ways: the open mode, authenticated reading (user-password login and
+//!    access control, the default), and authenticated over mutual TLS (certificates made with
+//!    the openssl command); in each, `wmr-fleet status --json` against the one robot is timed
+//!    (wall clock of the whole command: the login's cost per connection) `RUNS` times.
 //! 2. A hundred robots: `wmr-fleet simulate --robots 100` publishes what 100 bridges would, and
 //!    `wmr-fleet status --json` is timed (wall clock of the whole command) `RUNS` times.
 //!
@@ -71,10 +75,48 @@ fn wait_for_line(child: &mut Child, contains: &str) {
     assert!(line.contains(contains), "{line}");
 }
 
-fn one_robot(seconds: f64) {
+/// How the one robot's bridge is read.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Reading {
+    /// `--open`: no login.
+    Open,
+    /// The default: a user-password login, default-deny access control.
+    Authenticated,
+    /// Authenticated, over mutual TLS.
+    Tls,
+}
+
+/// Writes `text` to `path`, mode 600 (a users or password file the bridge takes).
+fn write_secret(path: &Path, text: &str) {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::write(path, text).expect("writing a secret");
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600)).expect("mode 600");
+}
+
+fn one_robot(seconds: f64, runs: usize, reading: Reading) {
     let bins = bin_dir();
     let dir = tempfile::tempdir().expect("a temporary directory");
-    let instance = format!("bench-fleet-{}", std::process::id());
+    let in_dir = |name: &str| dir.path().join(name);
+    let (user, password) = ("bench-reader", "bench-password");
+    write_secret(&in_dir("users"), &format!("{user}:{password}\n"));
+    write_secret(&in_dir("password"), &format!("{password}\n"));
+    let tls = (reading == Reading::Tls).then(|| {
+        wmr_runtime::testing::certificates(dir.path(), "bench-ca", &["bridge", user]);
+        (
+            wmr_fleet::TlsFiles {
+                ca: in_dir("bench-ca.pem"),
+                certificate: in_dir("bridge.pem"),
+                private_key: in_dir("bridge.key"),
+            },
+            wmr_fleet::TlsFiles {
+                ca: in_dir("bench-ca.pem"),
+                certificate: in_dir(&format!("{user}.pem")),
+                private_key: in_dir(&format!("{user}.key")),
+            },
+        )
+    });
+    let scheme = if tls.is_some() { "tls" } else { "tcp" };
+    let instance = format!("bench-fleet-{}-{reading:?}", std::process::id());
     let robot = "bench-robot";
     let port = free_port();
     let _stack = Stopped(
@@ -87,17 +129,29 @@ fn one_robot(seconds: f64) {
             .spawn()
             .expect("wmr-stack starts"),
     );
-    let mut bridge = Command::new(bins.join("wmr-bridge"))
-        // The open mode: this measures the relay, and the reader below does not log in.
-        .args([
-            "--robot",
-            robot,
-            "--instance",
-            &instance,
-            "--no-multicast",
-            "--open",
-        ])
-        .args(["--listen", &format!("tcp/127.0.0.1:{port}")])
+    let endpoint = format!("{scheme}/127.0.0.1:{port}");
+    let mut bridge = Command::new(bins.join("wmr-bridge"));
+    bridge
+        .args(["--robot", robot, "--instance", &instance, "--no-multicast"])
+        .args(["--listen", &endpoint]);
+    match reading {
+        Reading::Open => {
+            bridge.arg("--open");
+        }
+        Reading::Authenticated | Reading::Tls => {
+            bridge.arg("--users").arg(in_dir("users"));
+        }
+    }
+    if let Some((bridge_tls, _)) = &tls {
+        bridge
+            .arg("--tls-ca")
+            .arg(&bridge_tls.ca)
+            .arg("--tls-cert")
+            .arg(&bridge_tls.certificate)
+            .arg("--tls-key")
+            .arg(&bridge_tls.private_key);
+    }
+    let mut bridge = bridge
         .env("WMR_LOG", "warn")
         .stdout(Stdio::piped())
         .spawn()
@@ -105,18 +159,20 @@ fn one_robot(seconds: f64) {
     wait_for_line(&mut bridge, "ready");
     let bridge_pid = bridge.id();
     let _bridge = Stopped(bridge);
-    let mut config = zenoh::Config::default();
-    let set = |c: &mut zenoh::Config, k: &str, v: &str| {
-        c.insert_json5(k, v).expect("a valid Zenoh setting");
+    let network = wmr_fleet::NetworkConfig {
+        mode: wmr_fleet::ZenohMode::Peer,
+        listen: Vec::new(),
+        connect: vec![endpoint.clone()],
+        multicast_scouting: false,
+        lease_ms: wmr_fleet::DEFAULT_LEASE_MS,
+        tls: tls.as_ref().map(|(_, reader)| reader.clone()),
     };
-    set(&mut config, "mode", "\"peer\"");
-    set(&mut config, "scouting/multicast/enabled", "false");
-    set(
-        &mut config,
-        "connect/endpoints",
-        &format!("[\"tcp/127.0.0.1:{port}\"]"),
-    );
-    let session = zenoh::open(config).wait().expect("a Zenoh session");
+    let credentials = (reading != Reading::Open).then(|| wmr_fleet::Credentials {
+        user: user.to_owned(),
+        password: password.to_owned(),
+    });
+    let session = wmr_fleet::fleet::open(&network, credentials.as_ref(), Duration::from_secs(5))
+        .expect("the reading session");
     let subscriber = session
         .declare_subscriber(format!("wmr/{robot}/**"))
         .wait()
@@ -153,7 +209,7 @@ fn one_robot(seconds: f64) {
     let loopback = loopback_bytes().saturating_sub(loopback0);
     let rss_kb = proc_field(bridge_pid, "status", "VmRSS:");
     println!(
-        "one robot, default rate ({} Hz), {elapsed:.1} s:",
+        "one robot, reading {reading:?}, default rate ({} Hz), {elapsed:.1} s:",
         wmr_fleet::bridge::DEFAULT_RATE_HZ
     );
     println!("| key | messages/s | payload bytes/s |");
@@ -178,6 +234,56 @@ fn one_robot(seconds: f64) {
         100.0 * cpu / elapsed,
         rss_kb,
         loopback as f64 / elapsed
+    );
+    drop(subscriber);
+    let _ = session.close().wait();
+    // The whole `wmr-fleet status` command against this one robot: a new session, its login
+    // (and TLS handshake), both questions, the row.
+    let mut times = Vec::new();
+    for _ in 0..runs {
+        let mut status = Command::new(bins.join("wmr-fleet"));
+        status.args(["--no-multicast", "--connect", &endpoint]);
+        match reading {
+            Reading::Open => {
+                status.arg("--open");
+            }
+            Reading::Authenticated | Reading::Tls => {
+                status
+                    .args(["--user", user, "--password-file"])
+                    .arg(in_dir("password"));
+            }
+        }
+        if let Some((_, reader)) = &tls {
+            status
+                .arg("--tls-ca")
+                .arg(&reader.ca)
+                .arg("--tls-cert")
+                .arg(&reader.certificate)
+                .arg("--tls-key")
+                .arg(&reader.private_key);
+        }
+        let start = Instant::now();
+        let output = status
+            .args(["status", "--json", "--expect", robot])
+            .env("WMR_LOG", "warn")
+            .output()
+            .expect("wmr-fleet status runs");
+        times.push(start.elapsed().as_secs_f64() * 1e3);
+        let rows: Vec<serde_json::Value> =
+            serde_json::from_slice(&output.stdout).expect("status JSON");
+        assert!(
+            rows.iter()
+                .any(|r| r["robot"] == robot && r["alive"] == "up"),
+            "{reading:?}: the robot is not up: {rows:?} {}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+    }
+    times.sort_by(f64::total_cmp);
+    println!(
+        "wmr-fleet status (the whole command, reading {reading:?}) over {runs} runs: p50 {:.0} \
+         ms, max {:.0} ms",
+        times[times.len() / 2],
+        times[times.len() - 1]
     );
 }
 
@@ -266,6 +372,8 @@ fn main() {
             .unwrap_or("unknown CPU")
             .to_owned()
     );
-    one_robot(seconds);
+    for reading in [Reading::Open, Reading::Authenticated, Reading::Tls] {
+        one_robot(seconds, runs.max(1), reading);
+    }
     hundred_robots(runs.max(1));
 }

@@ -392,3 +392,86 @@ mod tests {
         assert!(steal.len() >= usable, "{steal:?} for {usable} CPUs");
     }
 }
+
+/// A certificate authority in `dir` (`NAME.pem`, `NAME.key`, CN `NAME`) and, signed by it, one
+/// certificate per name of `holders` (CN the name, naming 127.0.0.1 and localhost, for servers
+/// and clients), made with the openssl command; every key mode 600.
+///
+/// # Panics
+/// When openssl is missing or fails (a test fixture).
+pub fn certificates(dir: &std::path::Path, authority: &str, holders: &[&str]) {
+    let openssl = |args: &[&str]| {
+        let output = std::process::Command::new("openssl")
+            .args(args)
+            .current_dir(dir)
+            .output()
+            .expect("the openssl command (Debian package openssl)");
+        assert!(output.status.success(), "openssl {args:?}: {output:?}");
+    };
+    let ec = [
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:prime256v1",
+        "-nodes",
+    ];
+    let ca = (format!("{authority}.pem"), format!("{authority}.key"));
+    let subject = format!("/CN={authority}");
+    openssl(
+        &[
+            &["req", "-x509"][..],
+            &ec[..],
+            &[
+                "-keyout", &ca.1, "-out", &ca.0, "-days", "2", "-subj", &subject,
+            ][..],
+        ]
+        .concat(),
+    );
+    std::fs::write(
+        dir.join("holder.ext"),
+        "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature\n\
+         extendedKeyUsage=serverAuth,clientAuth\nsubjectAltName=IP:127.0.0.1,DNS:localhost\n",
+    )
+    .expect("writing holder.ext");
+    for holder in holders {
+        let (pem, key, csr) = (
+            format!("{holder}.pem"),
+            format!("{holder}.key"),
+            format!("{holder}.csr"),
+        );
+        let subject = format!("/CN={holder}");
+        openssl(
+            &[
+                &["req"][..],
+                &ec[..],
+                &["-keyout", &key, "-out", &csr, "-subj", &subject][..],
+            ]
+            .concat(),
+        );
+        openssl(&[
+            "x509",
+            "-req",
+            "-in",
+            &csr,
+            "-CA",
+            &ca.0,
+            "-CAkey",
+            &ca.1,
+            "-CAcreateserial",
+            "-out",
+            &pem,
+            "-days",
+            "2",
+            "-extfile",
+            "holder.ext",
+        ]);
+    }
+    for entry in std::fs::read_dir(dir).expect("the certificates' directory") {
+        let path = entry.expect("a directory entry").path();
+        if path.extension().is_some_and(|e| e == "key") {
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600))
+                .expect("mode 600 for a key");
+        }
+    }
+}

@@ -1219,84 +1219,6 @@ fn a_fleet_router_takes_only_logins_and_each_robot_only_from_its_own_bridge_user
     }
 }
 
-/// A certificate authority in `dir` (`NAME.pem`, `NAME.key`, CN `NAME`) and, signed by it, one
-/// certificate per name of `holders` (CN the name, naming 127.0.0.1 and localhost, for servers
-/// and clients), made with the openssl command; every key mode 600.
-fn certificates(dir: &Path, authority: &str, holders: &[&str]) {
-    let openssl = |args: &[&str]| {
-        let output = Command::new("openssl")
-            .args(args)
-            .current_dir(dir)
-            .output()
-            .expect("the openssl command (Debian package openssl)");
-        assert!(output.status.success(), "openssl {args:?}: {output:?}");
-    };
-    let ec = [
-        "-newkey",
-        "ec",
-        "-pkeyopt",
-        "ec_paramgen_curve:prime256v1",
-        "-nodes",
-    ];
-    let ca = (format!("{authority}.pem"), format!("{authority}.key"));
-    let subject = format!("/CN={authority}");
-    openssl(
-        &[
-            &["req", "-x509"][..],
-            &ec[..],
-            &[
-                "-keyout", &ca.1, "-out", &ca.0, "-days", "2", "-subj", &subject,
-            ][..],
-        ]
-        .concat(),
-    );
-    write(
-        &dir.join("holder.ext"),
-        "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature\n\
-         extendedKeyUsage=serverAuth,clientAuth\nsubjectAltName=IP:127.0.0.1,DNS:localhost\n",
-    );
-    for holder in holders {
-        let (pem, key, csr) = (
-            format!("{holder}.pem"),
-            format!("{holder}.key"),
-            format!("{holder}.csr"),
-        );
-        let subject = format!("/CN={holder}");
-        openssl(
-            &[
-                &["req"][..],
-                &ec[..],
-                &["-keyout", &key, "-out", &csr, "-subj", &subject][..],
-            ]
-            .concat(),
-        );
-        openssl(&[
-            "x509",
-            "-req",
-            "-in",
-            &csr,
-            "-CA",
-            &ca.0,
-            "-CAkey",
-            &ca.1,
-            "-CAcreateserial",
-            "-out",
-            &pem,
-            "-days",
-            "2",
-            "-extfile",
-            "holder.ext",
-        ]);
-    }
-    for entry in std::fs::read_dir(dir).unwrap() {
-        let path = entry.unwrap().path();
-        if path.extension().is_some_and(|e| e == "key") {
-            use std::os::unix::fs::PermissionsExt;
-            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600)).unwrap();
-        }
-    }
-}
-
 #[test]
 fn tls_links_take_only_the_fleets_certificates_and_requests_need_the_users_own() {
     let _one = one_at_a_time();
@@ -1304,8 +1226,8 @@ fn tls_links_take_only_the_fleets_certificates_and_requests_need_the_users_own()
     let (fleet_ca, other_ca) = (dir.path().join("fleet"), dir.path().join("other"));
     std::fs::create_dir_all(&fleet_ca).unwrap();
     std::fs::create_dir_all(&other_ca).unwrap();
-    certificates(&fleet_ca, "fleet-ca", &["bridge", "operator", "viewer"]);
-    certificates(&other_ca, "other-ca", &["operator"]);
+    wmr_runtime::testing::certificates(&fleet_ca, "fleet-ca", &["bridge", "operator", "viewer"]);
+    wmr_runtime::testing::certificates(&other_ca, "other-ca", &["operator"]);
     let users = dir.path().join("users");
     write_secret(&users, "operator:s3cret\nviewer:look\n");
     let (operator_password, viewer_password) = (

@@ -328,71 +328,6 @@ impl StealSampler {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn only_a_failure_under_host_steal_is_run_again_and_never_past_the_last_attempt() {
-        assert!(worth_another_attempt(1, &[0, HOST_STALL_MS]));
-        assert!(worth_another_attempt(ATTEMPTS - 1, &[HOST_STALL_MS * 5, 0]));
-        assert!(!worth_another_attempt(1, &[HOST_STALL_MS - 10, 0]));
-        assert!(!worth_another_attempt(1, &[]));
-        assert!(!worth_another_attempt(ATTEMPTS, &[HOST_STALL_MS * 5, 0]));
-    }
-
-    #[test]
-    fn steal_spread_over_a_long_attempt_is_no_stall_and_a_burst_is() {
-        // 10 ms stolen every 5 s for a minute: 120 ms in all, never 30 ms within a second.
-        let mut spread = StealWindow::new(STALL_WINDOW_MS);
-        for step in 0..=600u64 {
-            let at_ms = step * 100;
-            spread.add(at_ms, vec![at_ms / 5000 * 10, 0]);
-        }
-        assert_eq!(spread.seen().total_ms, vec![120, 0]);
-        assert_eq!(spread.seen().worst_window_ms, vec![10, 0]);
-        assert!(!worth_another_attempt(1, &spread.seen().worst_window_ms));
-        // Then 200 ms stolen from the second CPU within half a second.
-        let mut burst = StealWindow::new(STALL_WINDOW_MS);
-        burst.add(0, vec![0, 0]);
-        burst.add(800, vec![0, 0]);
-        burst.add(1300, vec![0, 200]);
-        burst.add(2600, vec![0, 200]);
-        assert_eq!(burst.seen().worst_window_ms, vec![0, 200]);
-        assert!(worth_another_attempt(1, &burst.seen().worst_window_ms));
-        // A sample late by more than the window is not compared across the gap.
-        let mut gap = StealWindow::new(STALL_WINDOW_MS);
-        gap.add(0, vec![0]);
-        gap.add(5000, vec![50]);
-        assert_eq!(gap.seen().worst_window_ms, Vec::<u64>::new());
-        assert_eq!(gap.seen().total_ms, vec![50]);
-    }
-
-    #[test]
-    fn a_passing_attempt_runs_once_and_a_failing_one_fails_the_test() {
-        let mut runs = 0;
-        run_again_if_the_host_stole(|| runs += 1);
-        assert_eq!(runs, 1);
-        let mut runs = 0;
-        let failed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            run_again_if_the_host_stole(|| {
-                runs += 1;
-                panic!("always");
-            })
-        }));
-        assert!(failed.is_err());
-        assert!((1..=ATTEMPTS).contains(&runs), "{runs}");
-    }
-
-    #[test]
-    fn steal_is_read_per_cpu_on_linux() {
-        let steal = steal_ms_per_cpu();
-        // Every CPU this process may run on is a line of /proc/stat (and there may be more).
-        let usable = std::thread::available_parallelism().map_or(1, usize::from);
-        assert!(steal.len() >= usable, "{steal:?} for {usable} CPUs");
-    }
-}
-
 /// A certificate authority in `dir` (`NAME.pem`, `NAME.key`, CN `NAME`) and, signed by it, one
 /// certificate per name of `holders` (CN the name, naming 127.0.0.1 and localhost, for servers
 /// and clients), made with the openssl command; every key mode 600.
@@ -473,5 +408,70 @@ pub fn certificates(dir: &std::path::Path, authority: &str, holders: &[&str]) {
             std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600))
                 .expect("mode 600 for a key");
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_a_failure_under_host_steal_is_run_again_and_never_past_the_last_attempt() {
+        assert!(worth_another_attempt(1, &[0, HOST_STALL_MS]));
+        assert!(worth_another_attempt(ATTEMPTS - 1, &[HOST_STALL_MS * 5, 0]));
+        assert!(!worth_another_attempt(1, &[HOST_STALL_MS - 10, 0]));
+        assert!(!worth_another_attempt(1, &[]));
+        assert!(!worth_another_attempt(ATTEMPTS, &[HOST_STALL_MS * 5, 0]));
+    }
+
+    #[test]
+    fn steal_spread_over_a_long_attempt_is_no_stall_and_a_burst_is() {
+        // 10 ms stolen every 5 s for a minute: 120 ms in all, never 30 ms within a second.
+        let mut spread = StealWindow::new(STALL_WINDOW_MS);
+        for step in 0..=600u64 {
+            let at_ms = step * 100;
+            spread.add(at_ms, vec![at_ms / 5000 * 10, 0]);
+        }
+        assert_eq!(spread.seen().total_ms, vec![120, 0]);
+        assert_eq!(spread.seen().worst_window_ms, vec![10, 0]);
+        assert!(!worth_another_attempt(1, &spread.seen().worst_window_ms));
+        // Then 200 ms stolen from the second CPU within half a second.
+        let mut burst = StealWindow::new(STALL_WINDOW_MS);
+        burst.add(0, vec![0, 0]);
+        burst.add(800, vec![0, 0]);
+        burst.add(1300, vec![0, 200]);
+        burst.add(2600, vec![0, 200]);
+        assert_eq!(burst.seen().worst_window_ms, vec![0, 200]);
+        assert!(worth_another_attempt(1, &burst.seen().worst_window_ms));
+        // A sample late by more than the window is not compared across the gap.
+        let mut gap = StealWindow::new(STALL_WINDOW_MS);
+        gap.add(0, vec![0]);
+        gap.add(5000, vec![50]);
+        assert_eq!(gap.seen().worst_window_ms, Vec::<u64>::new());
+        assert_eq!(gap.seen().total_ms, vec![50]);
+    }
+
+    #[test]
+    fn a_passing_attempt_runs_once_and_a_failing_one_fails_the_test() {
+        let mut runs = 0;
+        run_again_if_the_host_stole(|| runs += 1);
+        assert_eq!(runs, 1);
+        let mut runs = 0;
+        let failed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            run_again_if_the_host_stole(|| {
+                runs += 1;
+                panic!("always");
+            })
+        }));
+        assert!(failed.is_err());
+        assert!((1..=ATTEMPTS).contains(&runs), "{runs}");
+    }
+
+    #[test]
+    fn steal_is_read_per_cpu_on_linux() {
+        let steal = steal_ms_per_cpu();
+        // Every CPU this process may run on is a line of /proc/stat (and there may be more).
+        let usable = std::thread::available_parallelism().map_or(1, usize::from);
+        assert!(steal.len() >= usable, "{steal:?} for {usable} CPUs");
     }
 }

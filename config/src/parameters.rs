@@ -397,6 +397,12 @@ fn parse_value(key: &str, value: &str) -> Result<toml::Value, ParameterChangeErr
 /// The run-time parameters of `config`, one `key = value` line each (`none` for an absent
 /// optional key), in [`SETTABLE`] order; only `keys` when given.
 pub fn describe(config: &ControllerConfig, keys: &[&str]) -> Result<String, ParameterChangeError> {
+    // The keys as the scenario file spells them (`controller.k_x`) or bare (`k_x`).
+    let keys: Vec<&str> = keys
+        .iter()
+        .map(|key| key.strip_prefix("controller.").unwrap_or(key))
+        .collect();
+    let keys = keys.as_slice();
     for key in keys {
         if !SETTABLE.contains(key) {
             return Err(if known_key(key) {
@@ -461,6 +467,18 @@ mod tests {
         // The paper's tuning moves freely within its decade.
         change(&["k_x=2", "c=[20, 80]", "beta=[60, 60]", "law=smc"]).unwrap();
         assert_eq!(change(&["controller.k_x=1.2"]).unwrap().k_x, 1.2);
+        // And read back the same way.
+        assert_eq!(
+            describe(&ControllerConfig::default(), &["controller.k_x"]).unwrap(),
+            describe(&ControllerConfig::default(), &["k_x"]).unwrap()
+        );
+        assert!(matches!(
+            describe(
+                &ControllerConfig::default(),
+                &["controller.max_catch_up_ticks"]
+            ),
+            Err(ParameterChangeError::NotSettable { .. })
+        ));
         // The hostile trial's values: each refused, naming the key, the value and the range.
         for (assignments, expected) in [
             (

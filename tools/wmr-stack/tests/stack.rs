@@ -1011,6 +1011,16 @@ fn set_changes_the_running_controller_from_the_answered_tick_and_replays_bit_for
         let (ok, out, err) = stack_says(&["get", "--instance", &name, "k_x", "law"]);
         assert!(ok, "{err}");
         assert_eq!(out, "law = \"asmc\"\nk_x = 1.0\n");
+        // The keys as the scenario file spells them, too.
+        let (ok, spelled, err) = stack_says(&[
+            "get",
+            "--instance",
+            &name,
+            "controller.k_x",
+            "controller.law",
+        ]);
+        assert!(ok, "{err}");
+        assert_eq!(spelled, out);
         // Refused, each naming what is wrong; nothing of a partly valid change is applied.
         for (assignments, says) in [
             (

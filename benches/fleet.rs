@@ -21,7 +21,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use wmr_runtime::testing::free_port;
+use wmr_test_support::free_port;
 use zenoh::Wait;
 
 fn bin_dir() -> PathBuf {
@@ -93,6 +93,17 @@ fn write_secret(path: &Path, text: &str) {
     std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600)).expect("mode 600");
 }
 
+/// `--tls-ca`, `--tls-cert` and `--tls-key` of `files` (the bridge's and the fleet tool's).
+fn tls_options(command: &mut Command, files: &wmr_fleet::TlsFiles) {
+    command
+        .arg("--tls-ca")
+        .arg(&files.ca)
+        .arg("--tls-cert")
+        .arg(&files.certificate)
+        .arg("--tls-key")
+        .arg(&files.private_key);
+}
+
 fn one_robot(seconds: f64, runs: usize, reading: Reading) {
     let bins = bin_dir();
     let dir = tempfile::tempdir().expect("a temporary directory");
@@ -101,7 +112,7 @@ fn one_robot(seconds: f64, runs: usize, reading: Reading) {
     write_secret(&in_dir("users"), &format!("{user}:{password}\n"));
     write_secret(&in_dir("password"), &format!("{password}\n"));
     let tls = (reading == Reading::Tls).then(|| {
-        wmr_runtime::testing::certificates(dir.path(), "bench-ca", &["bridge", user]);
+        wmr_test_support::certificates(dir.path(), "bench-ca", &["bridge", user]);
         (
             wmr_fleet::TlsFiles {
                 ca: in_dir("bench-ca.pem"),
@@ -143,13 +154,7 @@ fn one_robot(seconds: f64, runs: usize, reading: Reading) {
         }
     }
     if let Some((bridge_tls, _)) = &tls {
-        bridge
-            .arg("--tls-ca")
-            .arg(&bridge_tls.ca)
-            .arg("--tls-cert")
-            .arg(&bridge_tls.certificate)
-            .arg("--tls-key")
-            .arg(&bridge_tls.private_key);
+        tls_options(&mut bridge, bridge_tls);
     }
     let mut bridge = bridge
         .env("WMR_LOG", "warn")
@@ -254,13 +259,7 @@ fn one_robot(seconds: f64, runs: usize, reading: Reading) {
             }
         }
         if let Some((_, reader)) = &tls {
-            status
-                .arg("--tls-ca")
-                .arg(&reader.ca)
-                .arg("--tls-cert")
-                .arg(&reader.certificate)
-                .arg("--tls-key")
-                .arg(&reader.private_key);
+            tls_options(&mut status, reader);
         }
         let start = Instant::now();
         let output = status

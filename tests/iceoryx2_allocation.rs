@@ -12,9 +12,9 @@
 use wmr_runtime::alloc_count::{
     CountingAllocator, allocations, take_traced_allocation, trace_next_allocation,
 };
-use wmr_runtime::testing::TestInstance;
 use wmr_runtime::{Topic, open_topic};
 use wmr_shared_types::SensorSample;
+use wmr_test_support::TestInstance;
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;

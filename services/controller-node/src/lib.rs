@@ -726,8 +726,8 @@ fn sensor_loop(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use wmr_runtime::testing::{TestInstance, drain};
     use wmr_shared_types::{Corruption, Event};
+    use wmr_test_support::{TestInstance, drain};
 
     type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<ipc::Service, T, ()>;
 

@@ -654,8 +654,8 @@ fn lockstep_loop(
 mod tests {
     use super::*;
     use wmr_runtime::header_check::refusal;
-    use wmr_runtime::testing::{TestInstance, drain};
     use wmr_shared_types::{Corruption, Event};
+    use wmr_test_support::{TestInstance, drain};
 
     type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<ipc::Service, T, ()>;
 

@@ -15,12 +15,12 @@ pub mod ipc;
 pub mod loop_kit;
 pub mod ownership;
 pub mod parameters;
+pub mod processes;
 pub mod requests;
 pub mod restart;
 pub mod rt;
 pub mod stats;
 pub mod tap;
-pub mod testing;
 
 use std::path::PathBuf;
 use std::sync::Arc;

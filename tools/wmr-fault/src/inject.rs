@@ -123,37 +123,7 @@ pub fn parse_delay(text: &str) -> Result<Duration, String> {
 /// The pids of `wmr-<process>` processes started with `--instance <instance>` (from /proc).
 pub fn find_pids(instance: &str, process: Target) -> anyhow::Result<Vec<libc::pid_t>> {
     let binary = format!("wmr-{}", process.name());
-    let mut pids = Vec::new();
-    for entry in std::fs::read_dir("/proc").context("listing /proc")? {
-        let Ok(entry) = entry else { continue };
-        let Some(pid) = entry
-            .file_name()
-            .to_str()
-            .and_then(|n| n.parse::<libc::pid_t>().ok())
-        else {
-            continue;
-        };
-        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
-            continue;
-        };
-        let args: Vec<&[u8]> = cmdline.split(|b| *b == 0).collect();
-        let is_binary = args.first().is_some_and(|arg0| {
-            std::path::Path::new(std::ffi::OsStr::new(
-                std::str::from_utf8(arg0).unwrap_or_default(),
-            ))
-            .file_name()
-            .is_some_and(|name| name == binary.as_str())
-        });
-        let on_instance = args
-            .windows(2)
-            .any(|w| w[0] == b"--instance" && w[1] == instance.as_bytes());
-        let default_instance =
-            instance == wmr_runtime::DEFAULT_INSTANCE && !args.iter().any(|a| *a == b"--instance");
-        if is_binary && (on_instance || default_instance) {
-            pids.push(pid);
-        }
-    }
-    Ok(pids)
+    wmr_runtime::processes::processes_on(instance, &[binary.as_str()]).context("listing /proc")
 }
 
 fn signal_all(instance: &str, process: Target, signal: libc::c_int) -> anyhow::Result<usize> {

@@ -5,20 +5,17 @@
 //! at once on a 2-vCPU machine would make each other's faults. Bounds are generous; the measured
 //! figures are printed and written to each run's `verdicts.json`. A test that fails while the
 //! hypervisor stole tens of ms from this VM is run again, and says so on standard error
-//! (`wmr_runtime::testing::run_again_if_the_host_stole`); one that fails on a quiet host fails.
+//! (`wmr_test_support::run_again_if_the_host_stole`); one that fails on a quiet host fails.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use wmr_runtime::testing::run_again_if_the_host_stole;
 use wmr_shared_types::controller_flags;
-
-static ONE_STACK_AT_A_TIME: Mutex<()> = Mutex::new(());
+use wmr_test_support::{events, one_stack_at_a_time, run_again_if_the_host_stole, summary};
 
 fn instance(test: &str) -> String {
-    format!("f{}-{test}", std::process::id())
+    wmr_test_support::instance_name("f", test)
 }
 
 /// Waits until the plant of the run in `dir` has published its `ProcessStarted` event (the
@@ -43,15 +40,7 @@ fn wait_for_plant(dir: &Path) {
     }
 }
 
-/// The events of a run directory.
-fn events(dir: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(dir.join("events.jsonl"))
-        .expect("events.jsonl")
-        .lines()
-        .map(|l| serde_json::from_str(l).expect("event parses"))
-        .collect()
-}
-
+/// The events of `source` and `kind` among `events`.
 fn of<'a>(
     events: &'a [serde_json::Value],
     source: &'a str,
@@ -60,11 +49,6 @@ fn of<'a>(
     events
         .iter()
         .filter(move |e| e["source"] == source && e["kind"] == kind)
-}
-
-fn summary(dir: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).expect("summary"))
-        .expect("summary parses")
 }
 
 /// `(t_s, gamma1, |e|)` per trajectory row.
@@ -130,35 +114,16 @@ fn assert_passed(verdicts: &serde_json::Value) {
 
 /// Kills every process of `instance` (the launcher included) with SIGKILL.
 fn kill_all(instance: &str) {
-    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
-            continue;
-        };
-        let args: Vec<&[u8]> = cmdline.split(|b| *b == 0).collect();
-        let ours = args.first().is_some_and(|a| {
-            let a = String::from_utf8_lossy(a);
-            ["wmr-stack", "wmr-plant", "wmr-controller", "wmr-logger"]
-                .iter()
-                .any(|b| a.ends_with(b))
-        });
-        let on_instance = args
-            .windows(2)
-            .any(|w| w[0] == b"--instance" && w[1] == instance.as_bytes());
-        if ours
-            && on_instance
-            && let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>()
-        {
-            // SAFETY: kill(2) on a pid read from /proc.
-            unsafe { libc::kill(pid, libc::SIGKILL) };
-        }
+    let stack = ["wmr-stack", "wmr-plant", "wmr-controller", "wmr-logger"];
+    for pid in wmr_test_support::pids_of(instance, &stack) {
+        // SAFETY: kill(2) on a pid of this test's own stack, read from /proc.
+        unsafe { libc::kill(pid, libc::SIGKILL) };
     }
 }
 
 #[test]
 fn kill_controller_safe_stop_restart_and_warm_vs_cold_recovery() {
-    let _one = ONE_STACK_AT_A_TIME
-        .lock()
-        .unwrap_or_else(|e| e.into_inner());
+    let _one = one_stack_at_a_time();
     run_again_if_the_host_stole(|| {
         let fault = "[[fault]]\nat_s = 2.0\naction = 'kill'\nprocess = 'controller'\n\
                      [fault.expect]\nsafe_stop_plant_clock_max_ms = 100.0\nrestarts = 1\n\
@@ -271,9 +236,7 @@ fn verdicts_fault_tick(run: &Path) -> u64 {
 
 #[test]
 fn sigstop_controller_50ms_safe_stop_then_recovery_without_restart() {
-    let _one = ONE_STACK_AT_A_TIME
-        .lock()
-        .unwrap_or_else(|e| e.into_inner());
+    let _one = one_stack_at_a_time();
     run_again_if_the_host_stole(|| {
         let (_keep, run, verdicts) = campaign(
             "stop-ctl",
@@ -297,9 +260,7 @@ fn sigstop_controller_50ms_safe_stop_then_recovery_without_restart() {
 
 #[test]
 fn kill_plant_stale_sensor_safe_output_then_the_loop_resumes() {
-    let _one = ONE_STACK_AT_A_TIME
-        .lock()
-        .unwrap_or_else(|e| e.into_inner());
+    let _one = one_stack_at_a_time();
     run_again_if_the_host_stole(|| {
         let (_keep, run, verdicts) = campaign(
             "kill-plant",
@@ -339,9 +300,7 @@ fn kill_plant_stale_sensor_safe_output_then_the_loop_resumes() {
 
 #[test]
 fn logger_kill_and_stall_leave_the_loops_alone_and_losses_are_counted_exactly() {
-    let _one = ONE_STACK_AT_A_TIME
-        .lock()
-        .unwrap_or_else(|e| e.into_inner());
+    let _one = one_stack_at_a_time();
     run_again_if_the_host_stole(|| {
         let (_keep, run, verdicts) = campaign(
             "logger",
@@ -398,9 +357,7 @@ fn logger_kill_and_stall_leave_the_loops_alone_and_losses_are_counted_exactly() 
 /// with about 100 samples missing from the file).
 #[test]
 fn a_logger_killed_together_with_a_publisher_still_accounts_for_every_sample() {
-    let _one = ONE_STACK_AT_A_TIME
-        .lock()
-        .unwrap_or_else(|e| e.into_inner());
+    let _one = one_stack_at_a_time();
     run_again_if_the_host_stole(|| {
         let (_keep, run, verdicts) = campaign(
             "pairs",
@@ -448,9 +405,7 @@ fn a_logger_killed_together_with_a_publisher_still_accounts_for_every_sample() {
 
 #[test]
 fn delay_injection_counts_overruns_without_burst_and_the_plant_holds() {
-    let _one = ONE_STACK_AT_A_TIME
-        .lock()
-        .unwrap_or_else(|e| e.into_inner());
+    let _one = one_stack_at_a_time();
     run_again_if_the_host_stole(|| {
         let (_keep, run, verdicts) = campaign(
             "delay",
@@ -496,9 +451,7 @@ fn delay_injection_counts_overruns_without_burst_and_the_plant_holds() {
 
 #[test]
 fn corrupted_sensor_samples_give_a_safe_output_within_one_tick_then_recovery() {
-    let _one = ONE_STACK_AT_A_TIME
-        .lock()
-        .unwrap_or_else(|e| e.into_inner());
+    let _one = one_stack_at_a_time();
     run_again_if_the_host_stole(|| {
         let (_keep, run, verdicts) = campaign(
             "corrupt",
@@ -547,9 +500,7 @@ fn corrupted_sensor_samples_give_a_safe_output_within_one_tick_then_recovery() {
 
 #[test]
 fn samples_with_garbage_headers_give_the_safe_output_and_say_so() {
-    let _one = ONE_STACK_AT_A_TIME
-        .lock()
-        .unwrap_or_else(|e| e.into_inner());
+    let _one = one_stack_at_a_time();
     run_again_if_the_host_stole(|| {
         // 20 samples whose sequence number goes backwards, then 20 stamped 1 s in the future; the
         // values in them are right, so only the header check can catch them.
@@ -609,9 +560,7 @@ fn samples_with_garbage_headers_give_the_safe_output_and_say_so() {
 
 #[test]
 fn garbage_commands_are_not_applied_and_the_plant_says_so() {
-    let _one = ONE_STACK_AT_A_TIME
-        .lock()
-        .unwrap_or_else(|e| e.into_inner());
+    let _one = one_stack_at_a_time();
     run_again_if_the_host_stole(|| {
         // 15 commands with a sequence number going backwards (shorter than the watchdog's 20 ms
         // timeout: nothing but the refusal), then 100 with absurd voltages (the plant holds, then
@@ -663,9 +612,7 @@ fn garbage_commands_are_not_applied_and_the_plant_says_so() {
 
 #[test]
 fn a_stack_killed_with_sigkill_everywhere_restarts_cleanly_on_the_same_instance() {
-    let _one = ONE_STACK_AT_A_TIME
-        .lock()
-        .unwrap_or_else(|e| e.into_inner());
+    let _one = one_stack_at_a_time();
     run_again_if_the_host_stole(|| {
         let name = instance("kill-all");
         let dir = tempfile::tempdir().unwrap();
@@ -732,9 +679,7 @@ fn a_stack_killed_with_sigkill_everywhere_restarts_cleanly_on_the_same_instance(
 
 #[test]
 fn the_default_campaign_passes_end_to_end() {
-    let _one = ONE_STACK_AT_A_TIME
-        .lock()
-        .unwrap_or_else(|e| e.into_inner());
+    let _one = one_stack_at_a_time();
     run_again_if_the_host_stole(|| {
         let file =
             Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/campaigns/default.toml");
@@ -782,9 +727,7 @@ fn the_default_campaign_passes_end_to_end() {
 
 #[test]
 fn one_shot_requests_are_refused_when_fault_injection_is_off() {
-    let _one = ONE_STACK_AT_A_TIME
-        .lock()
-        .unwrap_or_else(|e| e.into_inner());
+    let _one = one_stack_at_a_time();
     run_again_if_the_host_stole(|| {
         let name = instance("refused");
         let dir = tempfile::tempdir().unwrap();
@@ -833,9 +776,7 @@ fn one_shot_requests_are_refused_when_fault_injection_is_off() {
 
 #[test]
 fn explicit_rearm_rule_keeps_the_plant_in_safe_stop_until_asked() {
-    let _one = ONE_STACK_AT_A_TIME
-        .lock()
-        .unwrap_or_else(|e| e.into_inner());
+    let _one = one_stack_at_a_time();
     run_again_if_the_host_stole(|| {
         let name = instance("rearm");
         let dir = tempfile::tempdir().unwrap();
@@ -912,9 +853,7 @@ fn explicit_rearm_rule_keeps_the_plant_in_safe_stop_until_asked() {
 /// `wmr-sim` run).
 #[test]
 fn a_rearm_after_a_controller_restart_never_launches_the_robot() {
-    let _one = ONE_STACK_AT_A_TIME
-        .lock()
-        .unwrap_or_else(|e| e.into_inner());
+    let _one = one_stack_at_a_time();
     run_again_if_the_host_stole(|| {
         let paper_path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/paper.toml");
         let paper = std::fs::read_to_string(&paper_path).unwrap();

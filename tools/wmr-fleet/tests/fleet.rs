@@ -4,7 +4,7 @@
 //! stacks run one at a time. Readiness is waited for on what the processes print or answer,
 //! never on a fixed sleep; timing bounds are generous (a small, shared VM), and the tests of the
 //! loops' timing that fail while the host stole tens of ms from the VM are run again, saying so
-//! (`wmr_runtime::testing::run_again_if_the_host_stole`).
+//! (`wmr_test_support::run_again_if_the_host_stole`).
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -13,22 +13,16 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use wmr_fleet::{Authentication, NetworkConfig, check_endpoint, check_robot_name, keys};
-use wmr_runtime::testing::{free_port, pid_of, run_again_if_the_host_stole};
-
-/// One test with stacks or a load generator at a time: two at once on a 2-vCPU machine would
-/// make each other miss, and the stall test compares misses.
-static ONE_TEST_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
-    ONE_TEST_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
-}
+use wmr_test_support::{
+    events, free_port, one_stack_at_a_time as one_at_a_time, pid_of, run_again_if_the_host_stole,
+};
 
 fn bin(name: &str) -> PathBuf {
     Path::new(env!("CARGO_BIN_EXE_wmr-fleet")).with_file_name(name)
 }
 
 fn name(test: &str) -> String {
-    format!("f{}-{test}", std::process::id())
+    wmr_test_support::instance_name("n", test)
 }
 
 fn endpoint(port: u16) -> String {
@@ -373,14 +367,6 @@ fn write_secret(path: &Path, text: &str) {
     use std::os::unix::fs::PermissionsExt;
     write(path, text);
     std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600)).unwrap();
-}
-
-fn events(run_dir: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(run_dir.join("events.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
 }
 
 fn stack_says(instance: &str, args: &[&str]) -> String {
@@ -1226,8 +1212,8 @@ fn tls_links_take_only_the_fleets_certificates_and_requests_need_the_users_own()
     let (fleet_ca, other_ca) = (dir.path().join("fleet"), dir.path().join("other"));
     std::fs::create_dir_all(&fleet_ca).unwrap();
     std::fs::create_dir_all(&other_ca).unwrap();
-    wmr_runtime::testing::certificates(&fleet_ca, "fleet-ca", &["bridge", "operator", "viewer"]);
-    wmr_runtime::testing::certificates(&other_ca, "other-ca", &["operator"]);
+    wmr_test_support::certificates(&fleet_ca, "fleet-ca", &["bridge", "operator", "viewer"]);
+    wmr_test_support::certificates(&other_ca, "other-ca", &["operator"]);
     let users = dir.path().join("users");
     write_secret(&users, "operator:s3cret\nviewer:look\n");
     let (operator_password, viewer_password) = (

@@ -13,16 +13,9 @@ use std::time::{Duration, Instant};
 use tungstenite::client::IntoClientRequest;
 use tungstenite::stream::MaybeTlsStream;
 use tungstenite::{Message, WebSocket};
-use wmr_runtime::testing::free_port;
+use wmr_test_support::{free_port, one_stack_at_a_time as one_stack};
 
 type Socket = WebSocket<MaybeTlsStream<TcpStream>>;
-
-/// One stack at a time: the first test asserts that nothing was lost.
-fn one_stack() -> std::sync::MutexGuard<'static, ()> {
-    static ONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    ONE.lock()
-        .unwrap_or_else(std::sync::PoisonError::into_inner)
-}
 
 fn sibling(binary: &str) -> std::path::PathBuf {
     Path::new(env!("CARGO_BIN_EXE_wmr-monitor")).with_file_name(binary)
@@ -374,7 +367,7 @@ fn a_websocket_client_watches_and_tunes_a_running_stack_through_the_monitor() {
     // SAFETY: geteuid cannot fail.
     let me = unsafe { libc::geteuid() };
     for key in ["c", "beta"] {
-        let refusal = wmr_runtime::testing::monitor_refusal_of(&events, key);
+        let refusal = wmr_test_support::monitor_refusal_of(&events, key);
         assert!(
             refusal.contains(&format!("\"uid\":{me}"))
                 && refusal.contains(&format!("\"client\":\"127.0.0.1:{client_port}\"")),
@@ -405,7 +398,7 @@ fn a_websocket_client_watches_and_tunes_a_running_stack_through_the_monitor() {
         "{events}"
     );
     assert!(
-        wmr_runtime::testing::monitor_event_of(&events, "MonitorRequestTaken", "unknown")
+        wmr_test_support::monitor_event_of(&events, "MonitorRequestTaken", "unknown")
             .contains("\"uid\"")
     );
     // The telemetry: k_x 1 before the answered tick, 1.25 from it on.

@@ -5,19 +5,12 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
-use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-static ONE_STACK_AT_A_TIME: Mutex<()> = Mutex::new(());
-
-fn one_stack() -> std::sync::MutexGuard<'static, ()> {
-    ONE_STACK_AT_A_TIME
-        .lock()
-        .unwrap_or_else(|e| e.into_inner())
-}
+use wmr_test_support::{events, one_stack_at_a_time as one_stack};
 
 fn instance(test: &str) -> String {
-    format!("s{}-{test}", std::process::id())
+    wmr_test_support::instance_name("s", test)
 }
 
 fn stack(args: &[&str]) -> Command {
@@ -82,15 +75,6 @@ fn assert_ran(output: &Output) {
     );
 }
 
-/// The events of a run directory (the lines written so far).
-fn events(dir: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(dir.join("events.jsonl"))
-        .unwrap_or_default()
-        .lines()
-        .filter_map(|l| serde_json::from_str(l).ok())
-        .collect()
-}
-
 /// Waits until `events.jsonl` holds an event of `source` and `kind` (the logger checkpoints
 /// every 200 ms), failing after 30 s or when `stack` exits first.
 fn wait_for_event(dir: &Path, stack: &mut Child, source: &str, kind: &str) {
@@ -123,30 +107,10 @@ fn wait_for_exit(stack: &mut Child, why: &str) -> std::process::ExitStatus {
     }
 }
 
-/// Pids of the stack's processes (`wmr-stack`, `wmr-plant`, ...) on `instance`.
+/// Pids of the stack's processes (`wmr-stack`, `wmr-plant`, ...) on `instance` (a stopped
+/// process is listed; a zombie, which has no command line, is not).
 fn pids(instance: &str, binaries: &[&str]) -> Vec<i32> {
-    let mut found = Vec::new();
-    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
-            continue;
-        };
-        let args: Vec<&[u8]> = cmdline.split(|b| *b == 0).collect();
-        let ours = args.first().is_some_and(|a| {
-            let a = String::from_utf8_lossy(a);
-            binaries.iter().any(|b| a.ends_with(b))
-        });
-        let on_instance = args
-            .windows(2)
-            .any(|w| w[0] == b"--instance" && w[1] == instance.as_bytes());
-        // A zombie still has no cmdline; a stopped process does.
-        if ours
-            && on_instance
-            && let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>()
-        {
-            found.push(pid);
-        }
-    }
-    found
+    wmr_test_support::pids_of(instance, binaries)
 }
 
 const CHILDREN: [&str; 3] = ["wmr-plant", "wmr-controller", "wmr-logger"];
@@ -854,7 +818,7 @@ fn leaving_the_safety_envelope_is_a_latched_stop_and_a_failed_run() {
         "a latched stop never re-arms by itself: {events:?}"
     );
     // The robot never went far beyond the envelope's 0.618 m/s (it went to 1.79 m/s).
-    let peak = wmr_runtime::testing::peak_forward_speed_m_s(&out);
+    let peak = wmr_test_support::peak_forward_speed_m_s(&out);
     assert!(peak < 0.8, "peak speed {peak} m/s");
 }
 
@@ -964,6 +928,8 @@ fn csv_lines(dir: &Path) -> usize {
 fn a_power_cut_leaves_a_recording_that_replay_and_report_read_to_its_last_whole_record() {
     let _one = one_stack();
     let name = instance("powercut");
+    // The killed stack's shared memory, removed at the end whatever happens.
+    let _files = wmr_test_support::InstanceCleanup::new(&name);
     let (_keep, out) = temp_dir();
     let mut run = start(&name, &out, &["--duration", "60"]);
     wait_for_event(&out, &mut run, "plant", "ProcessStarted");

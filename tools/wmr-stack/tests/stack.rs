@@ -2,27 +2,19 @@
 //! Every test uses its own instance name, so they run in parallel without meeting. Timing bounds
 //! are generous: this machine is a small VM whose host can stall a vCPU for tens of ms. The tests
 //! of timing behaviour that fail while the host stole that much from the VM are run again, and
-//! say so on standard error (`wmr_runtime::testing::run_again_if_the_host_stole`).
+//! say so on standard error (`wmr_test_support::run_again_if_the_host_stole`).
 
 use std::path::Path;
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use wmr_config::Scenario;
-use wmr_runtime::testing::{pid_of, run_again_if_the_host_stole};
-
-/// One real-time stack at a time: these tests assert that nothing is lost, and two SCHED_FIFO
-/// stacks at once on a 2-vCPU machine would make each other lose samples.
-static ONE_STACK_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn one_stack() -> std::sync::MutexGuard<'static, ()> {
-    ONE_STACK_AT_A_TIME
-        .lock()
-        .unwrap_or_else(|e| e.into_inner())
-}
+use wmr_test_support::{
+    one_stack_at_a_time as one_stack, pid_of, run_again_if_the_host_stole, summary,
+};
 
 fn instance(test: &str) -> String {
-    format!("t{}-{test}", std::process::id())
+    wmr_test_support::instance_name("t", test)
 }
 
 fn wmr_stack(args: &[&str]) -> Command {
@@ -64,11 +56,6 @@ fn wait_for_rows(dir: &Path, rows: usize, stack: &mut std::process::Child) {
         );
         std::thread::sleep(Duration::from_millis(20));
     }
-}
-
-fn summary(dir: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary.json exists");
-    serde_json::from_str(&text).expect("summary.json parses")
 }
 
 /// Shared-memory files of an instance still in /dev/shm.

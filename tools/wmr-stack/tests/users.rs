@@ -14,8 +14,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use wmr_runtime::testing::run_again_if_the_host_stole;
 use wmr_shared_types::controller_flags;
+use wmr_test_support::run_again_if_the_host_stole;
 
 const OUTSIDER: &str = "wmr-test-outsider";
 
@@ -589,7 +589,7 @@ fn another_user_cannot_change_the_robot_through_the_monitor() {
     std::fs::set_permissions(&client, std::fs::Permissions::from_mode(0o644)).unwrap();
     let out = dir.path().join("run");
     let instance = format!("u{}-monitor", std::process::id());
-    let port = wmr_runtime::testing::free_port();
+    let port = wmr_test_support::free_port();
     let listen = format!("127.0.0.1:{port}");
     let mut stack = Command::new(env!("CARGO_BIN_EXE_wmr-stack"))
         .args(["run", "--instance", &instance, "--duration", "6", "--out"])
@@ -627,7 +627,7 @@ fn another_user_cannot_change_the_robot_through_the_monitor() {
     let events = std::fs::read_to_string(out.join("events.jsonl")).unwrap();
     assert!(!events.contains("\"ParameterChanged\""), "{events}");
     for key in ["c", "beta"] {
-        let refusal = wmr_runtime::testing::monitor_refusal_of(&events, key);
+        let refusal = wmr_test_support::monitor_refusal_of(&events, key);
         assert!(
             refusal.contains(&format!("\"uid\":{outsider_uid}"))
                 && refusal.contains("\"client\":\"127.0.0.1:"),
@@ -635,6 +635,6 @@ fn another_user_cannot_change_the_robot_through_the_monitor() {
         );
     }
     // The robot kept the paper's speed (about 0.31 m/s; it was driven to 6 m/s).
-    let peak = wmr_runtime::testing::peak_forward_speed_m_s(&out);
+    let peak = wmr_test_support::peak_forward_speed_m_s(&out);
     assert!(peak < 0.35, "peak speed {peak} m/s");
 }

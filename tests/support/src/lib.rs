@@ -1,13 +1,15 @@
 //! Fixtures for the tests of the node libraries and the tools (never for a loop: they allocate
 //! and panic freely): a stack instance of a test's own, draining a subscriber, finding a
 //! process or a free port, and running a timing test again when the host stole the CPU.
+//!
+//! A dev-dependency only: no production binary links this crate (`.ci/run` checks it).
 
 use std::path::PathBuf;
 
 use iceoryx2::prelude::*;
 
-use crate::ipc::SegmentCleanup;
-use crate::{ProcessArgs, ProcessSetup};
+use wmr_runtime::ipc::SegmentCleanup;
+use wmr_runtime::{ProcessArgs, ProcessSetup};
 
 /// A stack instance of a test's own: the default scenario resolved as a process would resolve
 /// it, a fresh run directory (removed when dropped), an iceoryx2 node, and the removal of the
@@ -58,6 +60,97 @@ impl Drop for TestInstance {
     fn drop(&mut self) {
         let _ = std::fs::remove_dir_all(&self.run_dir);
     }
+}
+
+/// One real-time stack (or load generator) at a time within a test binary: its tests assert
+/// that nothing is lost and judge timing, and two SCHED_FIFO stacks at once on a 2-vCPU machine
+/// would make each other miss and lose samples. A test that panicked leaves it usable.
+pub fn one_stack_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    static ONE_STACK_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    ONE_STACK_AT_A_TIME
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// Removes what a test's stack leaves of its instance when dropped (the test passed or
+/// panicked): its processes still running are killed (SIGKILL) and awaited (2 s at most), then
+/// the instance's files are removed as the next `wmr-stack run` on it would
+/// ([`wmr_runtime::Instance::remove_stale_files`]). Declare it before the stack it cleans up
+/// after (locals drop in reverse order). For tests that kill a stack with `kill -9`, which
+/// leaves its shared memory behind by design.
+#[derive(Debug)]
+pub struct InstanceCleanup(String);
+
+impl InstanceCleanup {
+    /// A cleanup of instance `name`.
+    pub fn new(name: &str) -> Self {
+        Self(name.to_owned())
+    }
+}
+
+impl Drop for InstanceCleanup {
+    fn drop(&mut self) {
+        const STACK: [&str; 6] = [
+            "wmr-stack",
+            "wmr-plant",
+            "wmr-controller",
+            "wmr-logger",
+            "wmr-monitor",
+            "wmr-bridge",
+        ];
+        let start = std::time::Instant::now();
+        loop {
+            let left = wmr_runtime::processes::processes_on(&self.0, &STACK).unwrap_or_default();
+            if left.is_empty() || start.elapsed() > std::time::Duration::from_secs(2) {
+                break;
+            }
+            for pid in left {
+                // SAFETY: kill(2) on a process of this test's own instance.
+                unsafe { libc::kill(pid, libc::SIGKILL) };
+            }
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+        if let Ok(instance) = wmr_runtime::Instance::new(&self.0)
+            && let Ok(lock) = instance.lock()
+        {
+            let _ = instance.remove_stale_files(&lock);
+        }
+    }
+}
+
+/// An instance name of a test's own: `<prefix><pid>-<test>` (`prefix`: one letter per test
+/// crate, so that two crates' tests running at once never share an instance).
+pub fn instance_name(prefix: &str, test: &str) -> String {
+    format!("{prefix}{}-{test}", std::process::id())
+}
+
+/// The events of a run directory's `events.jsonl` as JSON values, oldest first: none while the
+/// file is not there yet; a last line the logger is still writing is left out.
+///
+/// # Panics
+/// When a whole line does not parse (a test fixture).
+pub fn events(run_dir: &std::path::Path) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(run_dir.join("events.jsonl")).unwrap_or_default();
+    let mut events = Vec::new();
+    for (number, line) in text.split_inclusive('\n').enumerate() {
+        match serde_json::from_str(line) {
+            Ok(event) => events.push(event),
+            // The line being written (no newline yet).
+            Err(_) if !line.ends_with('\n') => {}
+            Err(e) => panic!("events.jsonl line {}: {e}: {line}", number + 1),
+        }
+    }
+    events
+}
+
+/// A run directory's `summary.json` as a JSON value.
+///
+/// # Panics
+/// When it is missing or does not parse (a test fixture).
+pub fn summary(run_dir: &std::path::Path) -> serde_json::Value {
+    let path = run_dir.join("summary.json");
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
 /// Every sample pending on `subscriber`, oldest first.
@@ -114,22 +207,19 @@ pub fn monitor_event_of<'a>(events: &'a str, kind: &str, key: &str) -> &'a str {
         .unwrap_or_else(|| panic!("no {kind} of {key}: {events}"))
 }
 
-/// The pid of the running process whose program name ends with `program` and one of whose
-/// arguments is `instance` (a stack's child, say), read from `/proc`.
+/// The pid of a running process `program` (`wmr-controller`, ...) started for `instance`
+/// ([`wmr_runtime::processes::processes_on`]).
 pub fn pid_of(program: &str, instance: &str) -> Option<libc::pid_t> {
-    std::fs::read_dir("/proc")
-        .ok()?
-        .filter_map(Result::ok)
-        .find_map(|entry| {
-            let pid: libc::pid_t = entry.file_name().to_str()?.parse().ok()?;
-            let cmdline = std::fs::read(entry.path().join("cmdline")).ok()?;
-            let args: Vec<String> = cmdline
-                .split(|b| *b == 0)
-                .map(|a| String::from_utf8_lossy(a).into_owned())
-                .collect();
-            let matches = args.first()?.ends_with(program) && args.iter().any(|a| a == instance);
-            matches.then_some(pid)
-        })
+    pids_of(instance, &[program]).first().copied()
+}
+
+/// The pids of the running processes `programs` (`wmr-stack`, `wmr-plant`, ...) started for
+/// `instance` ([`wmr_runtime::processes::processes_on`]).
+///
+/// # Panics
+/// When /proc cannot be listed (a test fixture).
+pub fn pids_of(instance: &str, programs: &[&str]) -> Vec<libc::pid_t> {
+    wmr_runtime::processes::processes_on(instance, programs).expect("listing /proc")
 }
 
 /// CPU time the hypervisor has taken from each CPU of this machine so far (the `steal` column
@@ -409,6 +499,30 @@ pub fn certificates(dir: &std::path::Path, authority: &str, holders: &[&str]) {
                 .expect("mode 600 for a key");
         }
     }
+}
+
+/// What every process of the stack refuses at its command line, each error naming what is
+/// wrong: an instance name outside `A-Z a-z 0-9 - _`, a negative `--duration`. For the node
+/// crates' own tests (which also make cargo build the binary the stack tests start).
+///
+/// # Panics
+/// When `binary` does not start, or takes either argument (a test fixture).
+pub fn bad_process_arguments_are_refused(binary: &str) {
+    let refused = |args: &[&str]| {
+        let output = std::process::Command::new(binary)
+            .args(args)
+            .output()
+            .expect("the binary starts");
+        assert!(!output.status.success(), "{binary} {args:?} was taken");
+        String::from_utf8_lossy(&output.stderr).into_owned()
+    };
+    let stderr = refused(&["--instance", "bad/name", "--duration", "1"]);
+    assert!(
+        stderr.contains("bad/name") && stderr.contains("A-Z"),
+        "{stderr}"
+    );
+    let stderr = refused(&["--duration", "-1", "--instance", "cli"]);
+    assert!(stderr.contains("--duration"), "{stderr}");
 }
 
 #[cfg(test)]

@@ -1,0 +1,220 @@
+//! The loop kit's ports and clock on a test instance of their own: an `Outbox` numbers, stamps
+//! and corrupts what it sends, an `Inbox` keeps the newest fresh sample and refuses bad headers
+//! once per episode, a restarted publisher starts over, and the `IterationClock` counts misses
+//! and reports overrun episodes.
+
+use wmr_runtime::clock::Wake;
+use wmr_runtime::header_check::refusal as refusal_bits;
+use wmr_runtime::ipc::SensorTopic;
+use wmr_runtime::loop_kit::{EventSink, Inbox, IterationClock, Outbox};
+use wmr_runtime::{Topic, monotonic_ns, open_topic};
+use wmr_shared_types::{
+    Corruption, Event, EventKind, LATE_WAKEUP_EVENT_NS, ProcessId, SensorSample,
+};
+use wmr_test_support::{TestInstance, drain};
+
+/// A test instance of its own with the sensor topic open.
+struct Bench {
+    sensor: SensorTopic,
+    test: TestInstance,
+}
+
+impl Bench {
+    fn new(label: &str) -> Self {
+        let test = TestInstance::new(&format!("kit-{label}"));
+        let sensor = open_topic::<SensorSample>(
+            &test.node,
+            &test.setup.instance,
+            Topic::Sensor,
+            test.setup.qos,
+        )
+        .expect("sensor topic");
+        Self { sensor, test }
+    }
+
+    fn outbox(&self) -> Outbox<SensorSample> {
+        Outbox::new(
+            &self.sensor,
+            &self.test.setup.instance,
+            Topic::Sensor,
+            ProcessId::Plant,
+        )
+        .expect("publisher")
+    }
+
+    fn inbox(&self) -> Inbox<SensorSample> {
+        Inbox::new(&self.sensor, &self.test.setup.instance, Topic::Sensor, 8).expect("subscriber")
+    }
+}
+
+fn send_tick(outbox: &mut Outbox<SensorSample>, tick: u64, corruption: Option<Corruption>) {
+    outbox.send(
+        monotonic_ns(),
+        corruption,
+        |s| s.tick = tick,
+        |s, bad| {
+            s.flags = 1;
+            if let Some(bad) = bad {
+                s.pose = [bad; 3];
+            }
+        },
+    );
+}
+
+#[test]
+fn the_outbox_numbers_and_stamps_and_the_inbox_keeps_the_newest() {
+    let bench = Bench::new("newest");
+    let mut outbox = bench.outbox();
+    let mut inbox = bench.inbox();
+    for tick in 10..13 {
+        send_tick(&mut outbox, tick, None);
+    }
+    assert_eq!(outbox.seq(), 3);
+    let intake = inbox.take(|_| true);
+    let newest = intake.newest.expect("a fresh sample");
+    assert_eq!(newest.sample.tick, 12);
+    assert_eq!(newest.sample.header.seq, 3);
+    assert_eq!(newest.sample.header.source, ProcessId::Plant as u32);
+    assert!(newest.sample.header.has_current_layout());
+    assert!(newest.received_ns >= newest.sample.header.stamp_ns);
+    assert!(intake.refused.is_none() && intake.refusal_to_report.is_none());
+    assert!(!intake.new_publisher);
+    // Nothing pending: nothing taken.
+    assert!(inbox.take(|_| true).newest.is_none());
+}
+
+#[test]
+fn corruption_spoils_values_or_headers_and_the_inbox_refuses_bad_headers() {
+    let bench = Bench::new("corrupt");
+    let mut outbox = bench.outbox();
+    let mut inbox = bench.inbox();
+    send_tick(&mut outbox, 1, None);
+    assert!(inbox.take(|_| true).newest.is_some());
+
+    send_tick(&mut outbox, 2, Some(Corruption::NotANumber));
+    let intake = inbox.take(|_| true);
+    let spoiled = intake
+        .newest
+        .expect("a value corruption keeps a good header");
+    assert!(spoiled.sample.pose.iter().all(|v| v.is_nan()));
+    assert_eq!(spoiled.sample.flags, 1);
+    // The caller's plausibility verdict refuses it like a bad header.
+    send_tick(&mut outbox, 3, Some(Corruption::OutOfRange));
+    let intake = inbox.take(|s| s.pose[0].abs() < 1e6);
+    assert!(intake.newest.is_none());
+    assert_eq!(
+        intake.refusal_to_report,
+        Some(refusal_bits::IMPLAUSIBLE_VALUE)
+    );
+
+    send_tick(&mut outbox, 4, Some(Corruption::SequenceBackwards));
+    let intake = inbox.take(|_| true);
+    let refused = intake
+        .refused
+        .expect("a sequence going backwards is refused");
+    assert_eq!(
+        refused.sample.flags, 1,
+        "spoil sees a header-corrupted sample too"
+    );
+    assert!(refused.sample.pose.iter().all(|v| v.is_finite()));
+    assert!(intake.newest.is_none());
+    // Same episode as the implausible one before: not reported again.
+    assert_eq!(intake.refusal_to_report, None);
+    // The next clean sample continues the sequence and is fresh again.
+    send_tick(&mut outbox, 5, None);
+    let intake = inbox.take(|_| true);
+    assert_eq!(intake.newest.map(|r| r.sample.header.seq), Some(5));
+    assert_eq!(inbox.refused_total(), 2);
+    // A new episode is reported.
+    send_tick(&mut outbox, 6, Some(Corruption::FutureStamp));
+    let intake = inbox.take(|_| true);
+    assert_eq!(
+        intake.refusal_to_report,
+        Some(refusal_bits::STAMP_FROM_THE_FUTURE)
+    );
+}
+
+#[test]
+fn a_restarted_publisher_is_new_and_starts_its_sequence_over() {
+    let bench = Bench::new("restart");
+    let mut inbox = bench.inbox();
+    let mut first = bench.outbox();
+    send_tick(&mut first, 1, None);
+    send_tick(&mut first, 2, None);
+    assert!(!inbox.take(|_| true).new_publisher);
+    drop(first);
+    let mut second = bench.outbox();
+    send_tick(&mut second, 3, None);
+    let intake = inbox.take(|_| true);
+    assert!(intake.new_publisher);
+    assert_eq!(intake.newest.map(|r| r.sample.header.seq), Some(1));
+}
+
+#[test]
+fn the_iteration_clock_counts_misses_and_reports_overrun_episodes() {
+    let bench = Bench::new("clock");
+    let (node, instance) = (&bench.test.node, &bench.test.setup.instance);
+    let events_topic = open_topic::<Event>(node, instance, Topic::Events, bench.test.setup.qos)
+        .expect("events topic");
+    let events_in = events_topic
+        .subscriber_builder()
+        .buffer_size(16)
+        .create()
+        .expect("events subscriber");
+    let mut events =
+        EventSink::on(&events_topic, instance, ProcessId::Controller).expect("events publisher");
+    let period_ns = 1_000_000;
+    let mut clock = IterationClock::new(period_ns);
+    // On time, then late by 3 periods and the late-wake-up threshold.
+    clock.on_timer_wake(
+        &Wake {
+            tick: 0,
+            deadline_ns: 1_000,
+            woke_ns: 1_020,
+            skipped: 0,
+        },
+        7,
+        &mut events,
+    );
+    assert_eq!(clock.deadline_misses(), 0);
+    let late = Wake {
+        tick: 4,
+        deadline_ns: 5_000_000,
+        woke_ns: 5_000_000 + LATE_WAKEUP_EVENT_NS,
+        skipped: 3,
+    };
+    clock.on_timer_wake(&late, 11, &mut events);
+    assert_eq!(clock.deadline_misses(), 1);
+    let timing = clock.timing(late.deadline_ns, late.woke_ns);
+    assert_eq!(timing.wakeup_latency_ns, LATE_WAKEUP_EVENT_NS);
+    assert_eq!(timing.deadline_misses_total, 1);
+    // Two overrunning iterations, then one within the period: one episode.
+    clock.record_work(20, 3 * period_ns, &mut events);
+    clock.record_work(21, 2 * period_ns, &mut events);
+    assert_eq!(clock.overruns(), 2);
+    clock.record_work(22, period_ns / 2, &mut events);
+    // One still open at the end is reported by `finish`.
+    clock.record_work(30, 5 * period_ns, &mut events);
+    clock.finish(&mut events);
+    let received = drain(&events_in);
+    let kinds: Vec<_> = received
+        .iter()
+        .map(|e| (EventKind::from_raw(e.kind), e.tick, e.count, e.value[0]))
+        .collect();
+    assert_eq!(
+        kinds,
+        vec![
+            (Some(EventKind::LateWakeup), 11, LATE_WAKEUP_EVENT_NS, 0.0),
+            (Some(EventKind::Overrun), 20, 2, (3 * period_ns) as f64),
+            (Some(EventKind::Overrun), 30, 1, (5 * period_ns) as f64),
+        ]
+    );
+    let seqs: Vec<_> = received.iter().map(|e| e.header.seq).collect();
+    assert_eq!(seqs, vec![1, 2, 3]);
+    assert_eq!(events.seq(), 3);
+    // `end` carries the work into the next sample's timing.
+    clock.end(31, monotonic_ns(), &mut events);
+    let next = clock.timing(0, clock.previous_wake_ns() + period_ns);
+    assert_eq!(next.period_ns, period_ns);
+    assert_eq!(next.previous_compute_ns, clock.previous_compute_ns());
+}

@@ -261,20 +261,12 @@ fn one_robot(seconds: f64, runs: usize, reading: Reading) {
         if let Some((_, reader)) = &tls {
             tls_options(&mut status, reader);
         }
-        let start = Instant::now();
-        let output = status
-            .args(["status", "--json", "--expect", robot])
-            .env("WMR_LOG", "warn")
-            .output()
-            .expect("wmr-fleet status runs");
-        times.push(start.elapsed().as_secs_f64() * 1e3);
-        let rows: Vec<serde_json::Value> =
-            serde_json::from_slice(&output.stdout).expect("status JSON");
+        let (ms, rows) = timed_status(status, &["--expect", robot]);
+        times.push(ms);
         assert!(
             rows.iter()
                 .any(|r| r["robot"] == robot && r["alive"] == "up"),
-            "{reading:?}: the robot is not up: {rows:?} {}",
-            String::from_utf8_lossy(&output.stderr)
+            "{reading:?}: the robot is not up: {rows:?}"
         );
     }
     times.sort_by(f64::total_cmp);
@@ -284,6 +276,26 @@ fn one_robot(seconds: f64, runs: usize, reading: Reading) {
         times[times.len() / 2],
         times[times.len() - 1]
     );
+}
+
+/// Runs `command` (a `wmr-fleet` with its connection and login options) as `status --json`
+/// with `options`, the whole command timed: its wall time, ms, and its rows.
+fn timed_status(mut command: Command, options: &[&str]) -> (f64, Vec<serde_json::Value>) {
+    let start = Instant::now();
+    let output = command
+        .args(["status", "--json"])
+        .args(options)
+        .env("WMR_LOG", "warn")
+        .output()
+        .expect("wmr-fleet status runs");
+    let ms = start.elapsed().as_secs_f64() * 1e3;
+    let rows = serde_json::from_slice(&output.stdout).unwrap_or_else(|e| {
+        panic!(
+            "status JSON: {e}: {}",
+            String::from_utf8_lossy(&output.stderr)
+        )
+    });
+    (ms, rows)
 }
 
 /// Bytes received on the loopback interface so far (`/proc/net/dev`; what is sent on it is
@@ -320,21 +332,15 @@ fn hundred_robots(runs: usize) {
     let started = Instant::now();
     let mut times = Vec::new();
     for _ in 0..runs {
-        let start = Instant::now();
-        let output = Command::new(bins.join("wmr-fleet"))
-            .args([
-                "--no-multicast",
-                "--open",
-                "--connect",
-                &format!("tcp/127.0.0.1:{port}"),
-            ])
-            .args(["status", "--json"])
-            .env("WMR_LOG", "warn")
-            .output()
-            .expect("wmr-fleet status runs");
-        times.push(start.elapsed().as_secs_f64() * 1e3);
-        let rows: Vec<serde_json::Value> =
-            serde_json::from_slice(&output.stdout).expect("status JSON");
+        let mut status = Command::new(bins.join("wmr-fleet"));
+        status.args([
+            "--no-multicast",
+            "--open",
+            "--connect",
+            &format!("tcp/127.0.0.1:{port}"),
+        ]);
+        let (ms, rows) = timed_status(status, &[]);
+        times.push(ms);
         let up = rows.iter().filter(|r| r["alive"] == "up").count();
         assert_eq!(up, 100, "only {up} of 100 robots up");
     }

@@ -63,8 +63,6 @@ pub struct WriteDenial {
     pub write: NetworkWrite,
     /// On which key expression.
     pub key: String,
-    /// Whether Zenoh decided from its cache (it then names no user).
-    pub cached: bool,
 }
 
 /// What the bridge learns from Zenoh's own log lines.
@@ -196,11 +194,12 @@ impl ZenohWatch {
             "Liveliness Token" => NetworkWrite::LivelinessToken,
             _ => return None,
         };
-        let (zid, user, cached) = match who.strip_prefix(CACHED) {
-            Some(zid) => (zid, None, true),
+        // From its cache, Zenoh names no user (the watch knows it from an earlier line).
+        let (zid, user) = match who.strip_prefix(CACHED) {
+            Some(zid) => (zid, None),
             None => {
                 let (zid, _subject) = who.split_once(" on ")?;
-                (zid, Self::peer_user_in(line).map(|(_, user)| user), false)
+                (zid, Self::peer_user_in(line).map(|(_, user)| user))
             }
         };
         Some(WriteDenial {
@@ -208,7 +207,6 @@ impl ZenohWatch {
             user,
             write,
             key: key.trim().to_owned(),
-            cached,
         })
     }
 }

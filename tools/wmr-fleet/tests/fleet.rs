@@ -1551,7 +1551,6 @@ fn zenohs_refused_login_and_denied_write_lines_are_read() {
             user: Some("reader".into()),
             write: NetworkWrite::LivelinessToken,
             key: "wmr/r1/alive".into(),
-            cached: false,
         })
     );
     assert_eq!(
@@ -1563,7 +1562,6 @@ fn zenohs_refused_login_and_denied_write_lines_are_read() {
             user: None,
             write: NetworkWrite::Put,
             key: "wmr/r1/events".into(),
-            cached: true,
         })
     );
     assert_eq!(

@@ -107,8 +107,12 @@ pub fn status(
         .timeout(timeout)
         .wait()
         .map_err(zenoh_error("asking who is alive"))?;
+    // Every answer, not Zenoh's consolidation: of two answers on one key it keeps whichever
+    // came last (neither has a timestamp), so a second answerer would hide or be hidden by
+    // the robot's own bridge depending on the race; here both count.
     let statuses = session
         .get(&status_key)
+        .consolidation(zenoh::query::ConsolidationMode::None)
         .timeout(timeout)
         .wait()
         .map_err(zenoh_error("asking for the status"))?;
@@ -120,8 +124,16 @@ pub fn status(
             alive.insert(robot.to_owned());
         }
     }
-    let mut reports: BTreeMap<String, StatusReport> = BTreeMap::new();
-    let mut known = alive.clone();
+    // Per robot: its live report (the first, if several answered with one) and how many
+    // answered.
+    let mut answers: BTreeMap<String, (Option<StatusReport>, u32)> = BTreeMap::new();
+    let mut answered = |robot: &str, report: Option<StatusReport>| {
+        let entry = answers.entry(robot.to_owned()).or_default();
+        entry.1 += 1;
+        if entry.0.is_none() {
+            entry.0 = report;
+        }
+    };
     while let Ok(reply) = statuses.recv() {
         match reply.result() {
             Ok(sample) => {
@@ -130,11 +142,10 @@ pub fn status(
                 };
                 let bytes = sample.payload().to_bytes();
                 if let Ok(report) = serde_json::from_slice(&bytes) {
-                    known.insert(robot.to_owned());
-                    reports.insert(robot.to_owned(), report);
+                    answered(robot, Some(report));
                 } else if serde_json::from_slice::<StatusUnavailable>(&bytes).is_ok() {
                     // Its bridge is up, its stack is not.
-                    known.insert(robot.to_owned());
+                    answered(robot, None);
                 }
             }
             // A bridge of an earlier version says its stack does not run in an error reply.
@@ -142,12 +153,13 @@ pub fn status(
                 if let Ok(unavailable) =
                     serde_json::from_slice::<StatusUnavailable>(&error.payload().to_bytes())
                 {
-                    known.insert(unavailable.robot);
+                    answered(&unavailable.robot, None);
                 }
             }
         }
     }
-    let mut robots = known;
+    let mut robots = alive.clone();
+    robots.extend(answers.keys().cloned());
     robots.extend(expected.iter().cloned());
     let reading = if authenticated {
         crate::READ_AUTHENTICATED
@@ -158,10 +170,14 @@ pub fn status(
         .into_iter()
         .map(|robot| {
             let up = alive.contains(&robot);
-            let mut row = match reports.get(&robot) {
+            let (report, count) = answers
+                .get(&robot)
+                .map_or((None, 0), |(r, n)| (r.as_ref(), *n));
+            let mut row = match report {
                 Some(report) if up => FleetRow::of(&robot, true, report),
                 _ => FleetRow::down(&robot),
             };
+            row.status_answers = count;
             reading.clone_into(&mut row.reading);
             row
         })
@@ -205,7 +221,14 @@ pub fn table(rows: &[FleetRow]) -> String {
             iae,
             number(row.misses),
             number(row.lost),
-            row.last_event.as_deref().unwrap_or(dash),
+            if row.status_answers > 1 {
+                format!(
+                    "{} ANSWERS: two bridges name it, or someone spoofs it",
+                    row.status_answers
+                )
+            } else {
+                row.last_event.as_deref().unwrap_or(dash).to_owned()
+            },
         ));
     }
     out

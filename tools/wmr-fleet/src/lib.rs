@@ -821,6 +821,11 @@ pub struct FleetRow {
     pub lost: Option<u64>,
     /// The newest event's kind.
     pub last_event: Option<String>,
+    /// How many answerers replied to this robot's `status` (its own bridge: 1; 0 when no
+    /// bridge answered). More than one: two bridges name the robot, or (read in the open mode)
+    /// someone declares its keys; the row shows a live report if any answer was one.
+    #[serde(default)]
+    pub status_answers: u32,
 }
 
 impl FleetRow {
@@ -837,6 +842,7 @@ impl FleetRow {
             misses: None,
             lost: None,
             last_event: None,
+            status_answers: 0,
         }
     }
 
@@ -859,6 +865,7 @@ impl FleetRow {
             ),
             lost: Some(status.lost.values().sum()),
             last_event: status.last_event.clone(),
+            status_answers: 1,
         }
     }
 }

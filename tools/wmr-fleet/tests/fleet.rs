@@ -1022,7 +1022,10 @@ fn a_peer_cannot_spoof_a_robot_through_an_authenticated_bridge_and_open_rows_say
             if open {
                 // Open: anyone may declare the robot, and the row says how it was read.
                 assert_eq!(row["reading"], "open", "{row}");
+                // Both answer: the robot's own bridge (its stack is down) and the spoofer;
+                // the row shows the live report and says that two answered.
                 if row["alive"] == "up" && row["plant_time_s"] == 9999.0 {
+                    assert_eq!(row["status_answers"], 2, "{row}");
                     break;
                 }
                 assert!(
@@ -1033,6 +1036,10 @@ fn a_peer_cannot_spoof_a_robot_through_an_authenticated_bridge_and_open_rows_say
                 // Authenticated: the bridge's access control takes nothing the spoofer declares.
                 assert_eq!(row["reading"], "authenticated", "{row}");
                 assert_eq!(row["alive"], "down", "spoofed: {row}");
+                assert_eq!(
+                    row["status_answers"], 1,
+                    "only its own bridge answers: {row}"
+                );
                 if start.elapsed() > Duration::from_secs(2) {
                     break;
                 }
@@ -1052,6 +1059,7 @@ fn a_peer_cannot_spoof_a_robot_through_an_authenticated_bridge_and_open_rows_say
         let table = String::from_utf8_lossy(&table.stdout);
         let line = table.lines().find(|l| l.starts_with(&robot)).unwrap();
         assert_eq!(line.contains("OPEN"), open, "{table}");
+        assert_eq!(line.contains("2 ANSWERS"), open, "{table}");
     }
     // A peer that does not log in reads nothing from an authenticated bridge, and reading
     // without a login needs --open.

@@ -673,6 +673,13 @@ pub enum EventKind {
     /// peer's user's line in the bridge's reading users file, 0 when it logged in as none;
     /// `value[1]`: 1 when the key is the bridge's own robot's, 0 another's).
     NetworkWriteDenied = 35,
+    /// A process could not publish samples on one of its topics: the loan or the send of
+    /// iceoryx2 failed (a broken or exhausted shared-memory segment). The samples are lost (their
+    /// sequence numbers are gaps the logger counts as lost), the loop keeps its period. At most
+    /// one event per topic and second while they fail, and one at the process's end for the
+    /// rest (`count`: samples that failed on the topic so far; `value[0]`: the
+    /// [`AccountedTopic`]; `value[1]`: how many failed since the previous such event).
+    PublishFailed = 36,
 }
 
 /// A write on the network that Zenoh's access control denied
@@ -953,6 +960,7 @@ impl EventKind {
             33 => Self::NetworkLoginRefused,
             34 => Self::MonitorRequestTaken,
             35 => Self::NetworkWriteDenied,
+            36 => Self::PublishFailed,
             _ => return None,
         })
     }
@@ -1623,10 +1631,10 @@ mod tests {
             ProcessId::Controller
         );
         assert_eq!(ProcessId::from_raw(0), None);
-        for raw in 1..=35 {
+        for raw in 1..=36 {
             assert_eq!(EventKind::from_raw(raw).map(|k| k as u32), Some(raw));
         }
-        assert_eq!(EventKind::from_raw(36), None);
+        assert_eq!(EventKind::from_raw(37), None);
         for write in NetworkWrite::ALL {
             assert_eq!(NetworkWrite::from_raw(write as u64), Some(write));
         }

@@ -482,9 +482,33 @@ impl Loop {
         self.last_step = step;
     }
 
+    /// End of every iteration: the timing bookkeeping, and the samples that could not be
+    /// published reported (`wake_ns` 0: lockstep, no wall clock read yet). Allocation-free.
     #[inline]
     fn end_iteration(&mut self, tick: u64, wake_ns: u64) {
         self.clock.end(tick, wake_ns, &mut self.ports.events);
+        let now_ns = if wake_ns == 0 {
+            monotonic_ns()
+        } else {
+            wake_ns
+        };
+        self.report_failed_publishes(tick, now_ns, false);
+    }
+
+    /// Reports the commands, telemetry and events that could not be published
+    /// (`PublishFailed`, [`EventSink::report_failed_publishes`]); `final_report` at the end.
+    #[inline]
+    fn report_failed_publishes(&mut self, tick: u64, now_ns: u64, final_report: bool) {
+        let ports = &mut self.ports;
+        ports
+            .events
+            .report_failed_publishes(&mut ports.command, tick, now_ns, final_report);
+        ports
+            .events
+            .report_failed_publishes(&mut ports.telemetry, tick, now_ns, final_report);
+        ports
+            .events
+            .report_own_failed_publishes(tick, now_ns, final_report);
     }
 
     fn event(&mut self, kind: EventKind, tick: u64, count: u64) {
@@ -638,6 +662,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     }
     parameter_thread.finish()?;
     let last = lp.last_tick.unwrap_or(0);
+    lp.report_failed_publishes(last, monotonic_ns(), true);
     let allocations_per_cycle = (wmr_runtime::alloc_count::allocations() - allocations_before)
         as f64
         / lp.ports.command.seq().max(1) as f64;

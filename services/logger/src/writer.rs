@@ -248,6 +248,9 @@ struct Accumulated {
     controller_overruns: u64,
     missed_ticks: u64,
     allocations_per_cycle: BTreeMap<String, f64>,
+    /// Samples that could not be published, per process and topic (`PublishFailed` events).
+    #[serde(default)]
+    publish_failures: BTreeMap<String, BTreeMap<String, u64>>,
     controller_stale_wakeups: u64,
     /// Plant tick of the last sensor sample recorded.
     #[serde(default)]
@@ -901,6 +904,9 @@ impl Writer {
                         plant_time_s: event.tick as f64 * self.period_s,
                     });
                 }
+                if event.kind == EventKind::PublishFailed as u32 {
+                    acc.publish_failed(&event);
+                }
                 if event.kind == EventKind::DeadlineMiss as u32
                     && let Some(cause) = MissCause::from_raw(event.value[1] as u32)
                 {
@@ -1245,6 +1251,7 @@ impl Writer {
                 .collect(),
             dropped_by_logger_channel: dropped,
             allocations_per_cycle: acc.allocations_per_cycle.clone(),
+            publish_failures: acc.publish_failures.clone(),
             controller_stale_wakeups: acc.controller_stale_wakeups,
             logger_resumes: self.ledger.resumes,
             logger_cpu_s: wmr_runtime::clock::process_cpu_time_ns() as f64 * 1e-9,
@@ -1309,6 +1316,24 @@ fn lost_after_failure(
 
 /// The most envelope stops `summary.json` lists (a robot in a loop of re-arms and stops).
 const MAX_ENVELOPE_STOPS: usize = 100;
+
+impl Accumulated {
+    /// Counts a `PublishFailed` event's samples (those since the process's previous report:
+    /// every failure is in one report, and a restarted process's count from 0 adds up).
+    fn publish_failed(&mut self, event: &Event) {
+        let process = ProcessId::name_of_raw(event.header.source).to_owned();
+        let topic = AccountedTopic::from_raw(event.value[0] as u32).map_or_else(
+            || format!("unknown({})", event.value[0]),
+            |t| t.name().to_owned(),
+        );
+        *self
+            .publish_failures
+            .entry(process)
+            .or_default()
+            .entry(topic)
+            .or_default() += event.value[1] as u64;
+    }
+}
 
 fn record_controller(acc: &mut Accumulated, t: &ControllerTelemetry, period_s: f64) {
     acc.steps += 1;
@@ -1391,6 +1416,49 @@ mod tests {
         t.announce_end(publisher_key(new), 3);
         let c = t.finish(None);
         assert_eq!((c.published, c.logged, c.lost), (7, 1, 6));
+    }
+
+    /// Every `PublishFailed` report counts its samples since the previous one, per process
+    /// and topic, a restarted process's too (its totals start over), and a resumed logger
+    /// keeps them.
+    #[test]
+    fn publish_failures_add_up_per_process_and_topic_across_restarts() {
+        let failed = |source: ProcessId, total: u64, topic: AccountedTopic, since: u64| {
+            Event::new(
+                source,
+                1,
+                0,
+                EventKind::PublishFailed,
+                0,
+                total,
+                [f64::from(topic as u32), since as f64],
+            )
+        };
+        let mut ledger = Ledger::default();
+        let acc = &mut ledger.acc;
+        acc.publish_failed(&failed(ProcessId::Plant, 1, AccountedTopic::Sensor, 1));
+        acc.publish_failed(&failed(ProcessId::Plant, 4, AccountedTopic::Sensor, 3));
+        // The plant restarted: its count starts over.
+        acc.publish_failed(&failed(ProcessId::Plant, 2, AccountedTopic::Sensor, 2));
+        acc.publish_failed(&failed(
+            ProcessId::Controller,
+            1,
+            AccountedTopic::Command,
+            1,
+        ));
+        acc.publish_failed(&failed(
+            ProcessId::Controller,
+            5,
+            AccountedTopic::Telemetry,
+            5,
+        ));
+        let text = serde_json::to_string(&ledger).unwrap();
+        let back: Ledger = serde_json::from_str(&text).unwrap();
+        let expected: BTreeMap<String, BTreeMap<String, u64>> = serde_json::from_str(
+            r#"{"plant": {"sensor": 6}, "controller": {"command": 1, "telemetry": 5}}"#,
+        )
+        .unwrap();
+        assert_eq!(back.acc.publish_failures, expected);
     }
 
     #[test]

@@ -313,6 +313,20 @@ impl PlantLoop {
 
     /// Enters safe stop at once (if not in it yet: event `SafeStopEntered` with `value[0] = 1`,
     /// the plant stopping) and publishes a last sample flagged `SAFE_STOP` with 0 V applied.
+    /// Reports the sensor samples and events that could not be published (`PublishFailed`,
+    /// [`EventSink::report_failed_publishes`]): once per iteration, and with `final_report` at
+    /// the end. Allocation-free.
+    #[inline]
+    fn report_failed_publishes(&mut self, tick: u64, now_ns: u64, final_report: bool) {
+        let ports = &mut self.ports;
+        ports
+            .events
+            .report_failed_publishes(&mut ports.sensor, tick, now_ns, final_report);
+        ports
+            .events
+            .report_own_failed_publishes(tick, now_ns, final_report);
+    }
+
     fn stop_safely(&mut self, plant: &Plant, watchdog: &mut CommandWatchdog) {
         let tick = plant.tick();
         if let Some(WatchdogTransition::SafeStopEntered {
@@ -480,6 +494,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         }
         StackMode::Lockstep => lockstep_loop(&setup, &mut lp, &mut plant, &shutdown)?,
     }
+    lp.report_failed_publishes(plant.tick(), monotonic_ns(), true);
     let published = lp.ports.sensor.seq();
     let cycles = (published - published_before).max(1);
     let allocations_per_cycle =
@@ -599,6 +614,7 @@ fn realtime_loop(
         lp.clock
             .record_phases(stats, TIMING_HISTOGRAMS, tick, marks);
         lp.clock.end(tick, wake.woke_ns, &mut lp.ports.events);
+        lp.report_failed_publishes(tick, wake.woke_ns, false);
         if tick == last_tick {
             break;
         }
@@ -618,6 +634,7 @@ fn lockstep_loop(
     while plant.tick() < ticks && !shutdown.requested() {
         lp.publish(plant, LoopTiming::default(), None);
         let tick = plant.tick();
+        lp.report_failed_publishes(tick, monotonic_ns(), false);
         let waited = std::time::Instant::now();
         loop {
             if let Some(command) = lp.take_newest_command(&setup.scenario.plant.watchdog, tick)

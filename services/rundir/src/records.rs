@@ -317,6 +317,17 @@ pub enum EventDetail {
         /// Whether the key was the bridge's own robot's (false: another robot's, or none).
         own_robot: bool,
     },
+    /// A process could not publish samples on one of its topics (an iceoryx2 loan or send
+    /// failed): they are lost, the loop kept its period. At most one a second per topic while
+    /// they fail, and one for the rest at the process's end.
+    PublishFailed {
+        /// The topic (`sensor`, `command`, `telemetry`, `events`).
+        topic: String,
+        /// Samples that failed on the topic so far.
+        total: u64,
+        /// Of them, since the previous `PublishFailed` of the topic.
+        since_previous: u64,
+    },
     /// The fleet bridge handed an operator's request to the stack: who asked, and whether the
     /// stack did it (what it did has its own events: `ParameterChanged`, `SafeStopCleared`, ...).
     NetworkRequestTaken {
@@ -459,6 +470,7 @@ impl EventDetail {
             | Self::ProcessStalled { .. }
             | Self::RestartLimitReached { .. }
             | Self::IpcLost { .. }
+            | Self::PublishFailed { .. }
             | Self::LogWriteFailed { .. } => true,
             _ => false,
         }
@@ -496,6 +508,7 @@ impl EventDetail {
             Self::NetworkLoginRefused { .. } => "NetworkLoginRefused",
             Self::NetworkWriteDenied { .. } => "NetworkWriteDenied",
             Self::MonitorRequestTaken { .. } => "MonitorRequestTaken",
+            Self::PublishFailed { .. } => "PublishFailed",
             Self::EnvelopeExceeded { .. } => "EnvelopeExceeded",
             Self::MonitorRequestRefused { .. } => "MonitorRequestRefused",
             Self::MonitorUnavailable { .. } => "MonitorUnavailable",
@@ -665,6 +678,11 @@ impl EventDetail {
                     .map_or_else(|| format!("unknown({count})"), |w| w.name().to_owned()),
                 user_line: user_line(value[0]),
                 own_robot: flag(value[1]),
+            },
+            EventKind::PublishFailed => Self::PublishFailed {
+                topic: accounted_topic_name(value[0] as u32),
+                total: count,
+                since_previous: value[1] as u64,
             },
             EventKind::NetworkRequestTaken => Self::NetworkRequestTaken {
                 request: NetworkRequest::from_raw(count)
@@ -866,6 +884,11 @@ pub struct RunSummary {
     pub dropped_by_logger_channel: u64,
     /// Values the loops' recorders could not queue, per process.
     pub dropped_by_recorders: BTreeMap<String, u64>,
+    /// Samples that could not be published (a failed iceoryx2 loan or send: `PublishFailed`
+    /// events), per process and topic (`{"plant": {"sensor": 3}}`; empty: none failed). They
+    /// are lost samples too, in `samples`.
+    #[serde(default)]
+    pub publish_failures: BTreeMap<String, BTreeMap<String, u64>>,
     /// Heap allocations per loop cycle, per loop.
     pub allocations_per_cycle: BTreeMap<String, f64>,
     /// Controller wake-ups that found no fresh sample.
@@ -1373,6 +1396,14 @@ mod tests {
                     write: "liveliness_token".into(),
                     user_line: Some(3),
                     own_robot: true,
+                },
+            ),
+            (
+                event(ProcessId::Plant, EventKind::PublishFailed, 7, [1.0, 3.0]),
+                EventDetail::PublishFailed {
+                    topic: "sensor".into(),
+                    total: 7,
+                    since_previous: 3,
                 },
             ),
             (

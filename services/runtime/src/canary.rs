@@ -306,8 +306,10 @@ fn forward(
             for p in &mut pending {
                 publish(&mut outbox, p);
             }
+            outbox.log_failed_publishes(monotonic_ns(), true);
             return Ok(());
         }
+        outbox.log_failed_publishes(monotonic_ns(), false);
         std::thread::sleep(FORWARD_PERIOD);
     }
 }

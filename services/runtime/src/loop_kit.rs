@@ -5,7 +5,8 @@
 //! - [`Outbox`]: a publisher that numbers its samples, writes each one in place into the loaned
 //!   shared-memory sample, keeps the last clean sequence number and applies an injected
 //!   [`Corruption`].
-//! - [`EventSink`]: the events publisher of one process (its own sequence).
+//! - [`EventSink`]: the events publisher of one process (its own sequence); it also reports
+//!   the samples an [`Outbox`] could not publish (`PublishFailed`).
 //! - [`IterationClock`]: a loop's timing bookkeeping (the [`LoopTiming`] every sample carries,
 //!   deadline misses, overruns and their events, the timing histograms).
 //!
@@ -128,13 +129,49 @@ impl<T: Message + ZeroCopySend> Inbox<T> {
     }
 }
 
+/// How far apart an [`Outbox`]'s `PublishFailed` events are while its samples keep failing, ns
+/// (1 s): a broken segment fails every sample, the events topic must not drown in the reports.
+pub const PUBLISH_FAILED_EVERY_NS: u64 = 1_000_000_000;
+
+/// The samples an [`Outbox`] could not publish, and how many of them were reported.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct PublishFailures {
+    /// Samples whose loan or send failed so far.
+    pub total: u64,
+    /// Of them, reported in `PublishFailed` events.
+    pub reported: u64,
+    /// When the last report was made (CLOCK_MONOTONIC, ns; 0: none yet).
+    pub reported_ns: u64,
+}
+
+impl PublishFailures {
+    /// The failures to report now (`Some((total, since the last report))`): some are
+    /// unreported and the last report is [`PUBLISH_FAILED_EVERY_NS`] old, or `final_report`
+    /// (the process ends: the rest, whenever the last was). Marks them reported.
+    #[inline]
+    pub fn due(&mut self, now_ns: u64, final_report: bool) -> Option<(u64, u64)> {
+        let unreported = self.total - self.reported;
+        let spaced = self.reported_ns == 0
+            || now_ns.saturating_sub(self.reported_ns) >= PUBLISH_FAILED_EVERY_NS;
+        if unreported == 0 || !(spaced || final_report) {
+            return None;
+        }
+        self.reported = self.total;
+        self.reported_ns = now_ns.max(1);
+        Some((self.total, unreported))
+    }
+}
+
 /// A publisher that numbers its samples (1, 2, ...), writes them in place and applies injected
-/// corruption.
+/// corruption. A sample whose loan or send fails is counted ([`Outbox::failures`]) and reported
+/// through [`EventSink::report_failed_publishes`].
 pub struct Outbox<T: Message + ZeroCopySend> {
     publisher: iceoryx2::port::publisher::Publisher<ipc::Service, T, ()>,
+    topic: Topic,
     source: ProcessId,
     seq: u64,
     last_clean_seq: u64,
+    failures: PublishFailures,
 }
 
 impl<T: Message + ZeroCopySend> Outbox<T> {
@@ -149,17 +186,48 @@ impl<T: Message + ZeroCopySend> Outbox<T> {
             .publisher_builder()
             .create()
             .map_err(|e| TopicError::port("publisher", topic.name(), instance, e))?;
-        Ok(Self {
+        Ok(Self::on(publisher, topic, source))
+    }
+
+    /// An outbox on a publisher built elsewhere (with other port settings: the tests build one
+    /// whose every loan fails).
+    pub fn on(
+        publisher: iceoryx2::port::publisher::Publisher<ipc::Service, T, ()>,
+        topic: Topic,
+        source: ProcessId,
+    ) -> Self {
+        Self {
             publisher,
+            topic,
             source,
             seq: 0,
             last_clean_seq: 0,
-        })
+            failures: PublishFailures::default(),
+        }
     }
 
     /// Sequence number of the last sample published (0: none yet).
     pub fn seq(&self) -> u64 {
         self.seq
+    }
+
+    /// The samples that could not be published, and their reporting.
+    pub fn failures(&self) -> PublishFailures {
+        self.failures
+    }
+
+    /// For the threads that may log (the stats and canary threads, never a loop): logs the
+    /// samples that could not be published since the last time, as often as
+    /// [`EventSink::report_failed_publishes`] would report them.
+    pub fn log_failed_publishes(&mut self, now_ns: u64, final_report: bool) {
+        if let Some((total, since)) = self.failures.due(now_ns, final_report) {
+            tracing::warn!(
+                topic = self.topic.name(),
+                total,
+                since,
+                "samples could not be published (an iceoryx2 loan or send failed): they are lost"
+            );
+        }
     }
 
     /// Connects subscribers that arrived since the last publish and delivers them the history.
@@ -175,7 +243,9 @@ impl<T: Message + ZeroCopySend> Outbox<T> {
     /// clean one, a stamp from the future) or `spoil` is called with the bad value to write into
     /// the sample's measurements; either way `spoil` sees the sample, so that it can flag it
     /// (`spoil(sample, None)` after a header corruption). A failed loan or send (a broken
-    /// shared-memory segment) loses the sample, never the period. Allocation-free.
+    /// shared-memory segment) loses the sample, never the period: it is counted
+    /// ([`Self::failures`]) and its sequence number stays used, a gap the subscribers count as
+    /// lost. Returns whether the sample was sent. Allocation-free.
     #[inline]
     pub fn send(
         &mut self,
@@ -183,10 +253,11 @@ impl<T: Message + ZeroCopySend> Outbox<T> {
         corruption: Option<Corruption>,
         fill: impl FnOnce(&mut T),
         spoil: impl FnOnce(&mut T, Option<f64>),
-    ) {
+    ) -> bool {
         self.seq += 1;
         let Ok(mut loaned) = self.publisher.loan() else {
-            return;
+            self.failures.total += 1;
+            return false;
         };
         let sample = loaned.payload_mut();
         fill(sample);
@@ -203,7 +274,11 @@ impl<T: Message + ZeroCopySend> Outbox<T> {
             }
         }
         *sample.header_mut() = header;
-        let _ = loaned.send();
+        let sent = loaned.send().is_ok();
+        if !sent {
+            self.failures.total += 1;
+        }
+        sent
     }
 }
 
@@ -278,6 +353,47 @@ impl EventSink {
     /// history (a restarted logger receives the events about the crash it missed).
     pub fn update_connections(&self) {
         self.outbox.update_connections();
+    }
+
+    /// Reports the samples `outbox` could not publish since its last report, as a
+    /// `PublishFailed` event: at most one per [`PUBLISH_FAILED_EVERY_NS`] while they fail
+    /// (`now_ns`: CLOCK_MONOTONIC, a time the loop already read), or the rest at once with
+    /// `final_report` (the process ends). Call it once per loop iteration. Allocation-free.
+    #[inline]
+    pub fn report_failed_publishes<T: Message + ZeroCopySend>(
+        &mut self,
+        outbox: &mut Outbox<T>,
+        tick: u64,
+        now_ns: u64,
+        final_report: bool,
+    ) {
+        if let Some(due) = outbox.failures.due(now_ns, final_report) {
+            self.emit_publish_failed(outbox.topic, due, tick);
+        }
+    }
+
+    /// [`Self::report_failed_publishes`] for the events this sink could not publish (reported
+    /// once an event gets through again).
+    #[inline]
+    pub fn report_own_failed_publishes(&mut self, tick: u64, now_ns: u64, final_report: bool) {
+        if let Some(due) = self.outbox.failures.due(now_ns, final_report) {
+            self.emit_publish_failed(Topic::Events, due, tick);
+        }
+    }
+
+    fn emit_publish_failed(&mut self, topic: Topic, (total, since): (u64, u64), tick: u64) {
+        let code = topic.accounted().map_or(0, |t| t as u32);
+        self.emit(
+            EventKind::PublishFailed,
+            tick,
+            total,
+            [f64::from(code), since as f64],
+        );
+    }
+
+    /// The events this sink could not publish, and their reporting.
+    pub fn failures(&self) -> PublishFailures {
+        self.outbox.failures()
     }
 
     /// Reports a closed overrun episode: `count` = iterations, `value` = [longest work, ns; 1

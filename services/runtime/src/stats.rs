@@ -111,7 +111,9 @@ fn stats_thread(
     let mut serializer = V2DeflateSerializer::new();
     let mut buffer = Vec::with_capacity(HISTOGRAM_SNAPSHOT_BYTES);
     ready.signal();
-    let mut publish = |histograms: &mut Vec<LatencyHistogram>, index: u64| {
+    let mut publish = |outbox: &mut Outbox<HistogramSnapshot>,
+                       histograms: &mut Vec<LatencyHistogram>,
+                       index: u64| {
         for (h, histogram) in histograms.iter_mut().enumerate() {
             if histogram.interval().is_empty() {
                 continue;
@@ -152,7 +154,7 @@ fn stats_thread(
             let index = value.tick / ticks_per_interval;
             match interval {
                 Some(current) if index > current => {
-                    publish(&mut histograms, current);
+                    publish(&mut outbox, &mut histograms, current);
                     interval = Some(index);
                 }
                 None => interval = Some(index),
@@ -168,10 +170,12 @@ fn stats_thread(
         }
         if stopping {
             if let Some(current) = interval {
-                publish(&mut histograms, current);
+                publish(&mut outbox, &mut histograms, current);
             }
+            outbox.log_failed_publishes(monotonic_ns(), true);
             return Ok(());
         }
+        outbox.log_failed_publishes(monotonic_ns(), false);
         std::thread::sleep(Duration::from_millis(5));
     }
 }

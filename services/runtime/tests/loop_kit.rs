@@ -218,3 +218,63 @@ fn the_iteration_clock_counts_misses_and_reports_overrun_episodes() {
     assert_eq!(next.period_ns, period_ns);
     assert_eq!(next.previous_compute_ns, clock.previous_compute_ns());
 }
+
+/// A publisher whose every loan fails for real (iceoryx2 allows it no loaned sample at all):
+/// each sample is counted, its sequence number stays used (a gap the subscribers count as
+/// lost), and the events report the failures once a second at most, the rest at the end.
+#[test]
+fn failed_loans_are_counted_and_reported_at_most_once_a_second() {
+    let bench = Bench::new("loanfail");
+    let (node, instance) = (&bench.test.node, &bench.test.setup.instance);
+    let events_topic = open_topic::<Event>(node, instance, Topic::Events, bench.test.setup.qos)
+        .expect("events topic");
+    let events_in = events_topic
+        .subscriber_builder()
+        .buffer_size(16)
+        .create()
+        .expect("events subscriber");
+    let mut events =
+        EventSink::on(&events_topic, instance, ProcessId::Plant).expect("events publisher");
+    let starved = bench
+        .sensor
+        .publisher_builder()
+        .max_loaned_samples(0)
+        .create()
+        .expect("a publisher with no loans");
+    let mut outbox = Outbox::on(starved, Topic::Sensor, ProcessId::Plant);
+    let mut inbox = bench.inbox();
+    let second = 1_000_000_000;
+    for tick in 1..=3 {
+        assert!(!outbox.send(monotonic_ns(), None, |s| s.tick = tick, |_, _| {}));
+        events.report_failed_publishes(&mut outbox, tick, 5 * second + tick, false);
+    }
+    assert_eq!(outbox.seq(), 3);
+    assert_eq!(outbox.failures().total, 3);
+    assert!(inbox.take(|_| true).newest.is_none(), "nothing was sent");
+    // The first failure is reported at once, the next two wait for the second to pass.
+    let reports = |received: &[Event]| -> Vec<(u64, u64, [f64; 2])> {
+        received
+            .iter()
+            .filter(|e| e.kind == EventKind::PublishFailed as u32)
+            .map(|e| (e.tick, e.count, e.value))
+            .collect()
+    };
+    assert_eq!(reports(&drain(&events_in)), [(1, 1, [1.0, 1.0])]);
+    assert!(!outbox.send(monotonic_ns(), None, |s| s.tick = 4, |_, _| {}));
+    // A second after the first report (made at 5 s + 1 ns).
+    events.report_failed_publishes(&mut outbox, 4, 6 * second + 1, false);
+    assert_eq!(reports(&drain(&events_in)), [(4, 4, [1.0, 3.0])]);
+    // Within the next second: nothing; at the end: the rest, whenever the last report was.
+    assert!(!outbox.send(monotonic_ns(), None, |s| s.tick = 5, |_, _| {}));
+    events.report_failed_publishes(&mut outbox, 5, 6 * second + 10, false);
+    assert!(reports(&drain(&events_in)).is_empty());
+    events.report_failed_publishes(&mut outbox, 5, 6 * second + 20, true);
+    assert_eq!(reports(&drain(&events_in)), [(5, 5, [1.0, 1.0])]);
+    // Nothing left: no more reports, final or not.
+    events.report_failed_publishes(&mut outbox, 6, 9 * second, true);
+    assert!(reports(&drain(&events_in)).is_empty());
+    // The events themselves were published: the sink failed none.
+    assert_eq!(events.failures().total, 0);
+    events.report_own_failed_publishes(6, 9 * second, true);
+    assert!(reports(&drain(&events_in)).is_empty());
+}

@@ -331,6 +331,8 @@ fn realtime_run_tracks_logs_everything_and_cleans_up() {
             assert_eq!(c["lost"], 0, "{topic}: {c}");
             assert_eq!(c["logged"], c["published"], "{topic}: {c}");
         }
+        // Every sample was published (no failed loan or send: `PublishFailed` would count it).
+        assert_eq!(s["publish_failures"], serde_json::json!({}), "{s}");
         // The loops allocate nothing of their own: what is counted is iceoryx2 0.10's one allocation
         // per loaned sample (tests/iceoryx2_allocation.rs), one sample per plant cycle and two per
         // controller step, plus the rare events.

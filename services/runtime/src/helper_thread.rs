@@ -22,11 +22,13 @@ impl Ready {
     }
 }
 
-/// A started helper thread; [`HelperThread::finish`] stops and joins it.
+/// A started helper thread; [`HelperThread::finish`] stops and joins it, and so does dropping it
+/// (an early return, a test's rig): the thread's node and ports never outlive their owner.
 pub struct HelperThread {
     name: &'static str,
     stop: Arc<AtomicBool>,
-    handle: std::thread::JoinHandle<anyhow::Result<()>>,
+    /// Taken by [`HelperThread::finish`] (or the drop).
+    handle: Option<std::thread::JoinHandle<anyhow::Result<()>>>,
 }
 
 impl HelperThread {
@@ -56,15 +58,31 @@ impl HelperThread {
             })
             .with_context(|| format!("starting the {name} thread"))?;
         let _ = ready_rx.recv_timeout(SETUP_TIMEOUT);
-        Ok(Self { name, stop, handle })
+        Ok(Self {
+            name,
+            stop,
+            handle: Some(handle),
+        })
     }
 
     /// Stops the thread and returns how it ended.
-    pub fn finish(self) -> anyhow::Result<()> {
+    pub fn finish(mut self) -> anyhow::Result<()> {
+        self.stop_and_join()
+    }
+
+    fn stop_and_join(&mut self) -> anyhow::Result<()> {
         self.stop.store(true, Ordering::Relaxed);
-        match self.handle.join() {
-            Ok(result) => result,
-            Err(_) => anyhow::bail!("the {} thread panicked", self.name),
+        match self.handle.take().map(std::thread::JoinHandle::join) {
+            None | Some(Ok(Ok(()))) => Ok(()),
+            Some(Ok(Err(e))) => Err(e),
+            Some(Err(_)) => anyhow::bail!("the {} thread panicked", self.name),
         }
+    }
+}
+
+impl Drop for HelperThread {
+    fn drop(&mut self) {
+        // How it ended was logged by the thread itself.
+        let _ = self.stop_and_join();
     }
 }

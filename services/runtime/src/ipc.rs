@@ -37,10 +37,34 @@ pub enum InstanceNameError {
 }
 
 /// The lock of a running instance (see [`Instance::lock`]); released when dropped and every
-/// process that inherited it is gone.
+/// process that inherited it is gone, its file removed by [`InstanceLock::release`].
 #[derive(Debug)]
 pub struct InstanceLock {
-    _file: std::fs::File,
+    file: std::fs::File,
+    path: std::path::PathBuf,
+}
+
+impl InstanceLock {
+    /// Ends the run's hold on the instance and removes the lock file (the next run creates it
+    /// again), so that a run that stopped leaves nothing behind. Call it once the processes that
+    /// inherited the lock are gone. The file is unlinked while still locked: a run starting
+    /// meanwhile either finds it locked (refused as running, as it would have been a moment
+    /// earlier) or locks the unlinked file, sees that the path no longer names it and takes the
+    /// new one ([`Instance::lock`]).
+    pub fn release(self) {
+        if Self::names(&self.path, &self.file) {
+            let _ = std::fs::remove_file(&self.path);
+        }
+    }
+
+    /// Whether `path` still names the file `file` is open on.
+    fn names(path: &std::path::Path, file: &std::fs::File) -> bool {
+        use std::os::unix::fs::MetadataExt;
+        match (std::fs::symlink_metadata(path), file.metadata()) {
+            (Ok(named), Ok(open)) => named.dev() == open.dev() && named.ino() == open.ino(),
+            _ => false,
+        }
+    }
 }
 
 /// Why an instance could not be locked.
@@ -271,43 +295,53 @@ impl Instance {
             source: e,
         };
         ownership::prepare_ipc_root()?;
-        let mut file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .mode(0o600)
-            .open(&path)
-            .map_err(io)?;
-        // SAFETY: geteuid cannot fail.
-        let euid = unsafe { libc::geteuid() };
-        let meta = file.metadata().map_err(io)?;
-        if meta.uid() != euid || meta.mode() & 0o077 != 0 {
-            return Err(InstanceLockError::Unsafe {
-                path: path.clone(),
-                owner: meta.uid(),
-                mode: meta.mode() & 0o7777,
-            });
-        }
-        match file.try_lock() {
-            Ok(()) => {}
-            Err(std::fs::TryLockError::WouldBlock) => {
-                let mut text = String::new();
-                let _ = file.read_to_string(&mut text);
-                return Err(InstanceLockError::Running {
-                    instance: self.name.clone(),
-                    pid: text.trim().parse().ok(),
+        // A run that stopped removes the file ([`InstanceLock::release`]): one locked after its
+        // path was unlinked is not the instance's lock any more; take the new one (a few tries:
+        // each needs another run to stop in between).
+        let mut tries = 0;
+        let mut file = loop {
+            tries += 1;
+            let mut file = std::fs::OpenOptions::new()
+                .read(true)
+                .write(true)
+                .create(true)
+                .truncate(false)
+                .mode(0o600)
+                .open(&path)
+                .map_err(io)?;
+            // SAFETY: geteuid cannot fail.
+            let euid = unsafe { libc::geteuid() };
+            let meta = file.metadata().map_err(io)?;
+            if meta.uid() != euid || meta.mode() & 0o077 != 0 {
+                return Err(InstanceLockError::Unsafe {
+                    path: path.clone(),
+                    owner: meta.uid(),
+                    mode: meta.mode() & 0o7777,
                 });
             }
-            Err(std::fs::TryLockError::Error(e)) => return Err(io(e)),
-        }
+            match file.try_lock() {
+                Ok(()) => {}
+                Err(std::fs::TryLockError::WouldBlock) => {
+                    let mut text = String::new();
+                    let _ = file.read_to_string(&mut text);
+                    return Err(InstanceLockError::Running {
+                        instance: self.name.clone(),
+                        pid: text.trim().parse().ok(),
+                    });
+                }
+                Err(std::fs::TryLockError::Error(e)) => return Err(io(e)),
+            }
+            if InstanceLock::names(&path, &file) || tries >= 5 {
+                break file;
+            }
+        };
         file.set_len(0).map_err(io)?;
         file.rewind().map_err(io)?;
         writeln!(file, "{}", std::process::id()).map_err(io)?;
         // Inherited by the children (no close-on-exec): the lock lives as long as the run.
         // SAFETY: fcntl on a descriptor we own.
         unsafe { libc::fcntl(file.as_raw_fd(), libc::F_SETFD, 0) };
-        Ok(InstanceLock { _file: file })
+        Ok(InstanceLock { file, path })
     }
 
     /// Removes what an earlier run of this instance left behind (segments, service files, node

@@ -79,18 +79,27 @@ pub fn one_stack_at_a_time() -> std::sync::MutexGuard<'static, ()> {
 /// after (locals drop in reverse order). For tests that kill a stack with `kill -9`, which
 /// leaves its shared memory behind by design.
 #[derive(Debug)]
-pub struct InstanceCleanup(String);
-
-impl InstanceCleanup {
-    /// A cleanup of instance `name`.
-    pub fn new(name: &str) -> Self {
-        Self(name.to_owned())
-    }
+pub struct InstanceCleanup {
+    instance: String,
+    /// The programs whose processes on the instance are killed first.
+    programs: &'static [&'static str],
 }
 
-impl Drop for InstanceCleanup {
-    fn drop(&mut self) {
-        const STACK: [&str; 6] = [
+/// The programs of a stack: `wmr-stack` and its children (the monitor of `--monitor` among
+/// them).
+const STACK_PROGRAMS: &[&str] = &[
+    "wmr-stack",
+    "wmr-plant",
+    "wmr-controller",
+    "wmr-logger",
+    "wmr-monitor",
+];
+
+impl InstanceCleanup {
+    /// A cleanup of instance `name` and every process on it: the stack's, a monitor's, a
+    /// bridge's.
+    pub fn new(name: &str) -> Self {
+        const EVERY_PROGRAM: &[&str] = &[
             "wmr-stack",
             "wmr-plant",
             "wmr-controller",
@@ -98,9 +107,28 @@ impl Drop for InstanceCleanup {
             "wmr-monitor",
             "wmr-bridge",
         ];
+        Self {
+            instance: name.to_owned(),
+            programs: EVERY_PROGRAM,
+        }
+    }
+
+    /// A cleanup of a stack on instance `name`: a bridge of the instance, which outlives its
+    /// stacks by design (a test's own [`Running`]), is left running.
+    pub fn of_stack(name: &str) -> Self {
+        Self {
+            instance: name.to_owned(),
+            programs: STACK_PROGRAMS,
+        }
+    }
+}
+
+impl Drop for InstanceCleanup {
+    fn drop(&mut self) {
         let start = std::time::Instant::now();
         loop {
-            let left = wmr_runtime::processes::processes_on(&self.0, &STACK).unwrap_or_default();
+            let left = wmr_runtime::processes::processes_on(&self.instance, self.programs)
+                .unwrap_or_default();
             if left.is_empty() || start.elapsed() > std::time::Duration::from_secs(2) {
                 break;
             }
@@ -110,11 +138,89 @@ impl Drop for InstanceCleanup {
             }
             std::thread::sleep(std::time::Duration::from_millis(10));
         }
-        if let Ok(instance) = wmr_runtime::Instance::new(&self.0)
+        if let Ok(instance) = wmr_runtime::Instance::new(&self.instance)
             && let Ok(lock) = instance.lock()
         {
             let _ = instance.remove_stale_files(&lock);
+            lock.release();
         }
+    }
+}
+
+/// A process a test started (a stack, a bridge, a monitor, a load generator), stopped when
+/// dropped, whether the test passed or panicked: SIGCONT (it may be stopped) and SIGINT, up to
+/// 10 s to end on its own, then SIGKILL. Started as a stack's ([`Running::stack`]), the
+/// instance is then cleaned up as by [`InstanceCleanup`]: nothing of it is left behind, even
+/// after the test killed the stack with `kill -9`.
+pub struct Running {
+    child: std::process::Child,
+    cleanup: Option<InstanceCleanup>,
+}
+
+impl Running {
+    /// A process that is not a stack.
+    pub fn new(child: std::process::Child) -> Self {
+        Self {
+            child,
+            cleanup: None,
+        }
+    }
+
+    /// A stack on `instance` (`wmr-stack run`, `wmr-fault campaign`).
+    pub fn stack(child: std::process::Child, instance: &str) -> Self {
+        Self {
+            child,
+            cleanup: Some(InstanceCleanup::of_stack(instance)),
+        }
+    }
+
+    /// Sends `signal` to the process.
+    pub fn signal(&self, signal: libc::c_int) {
+        if let Ok(pid) = libc::pid_t::try_from(self.child.id()) {
+            // SAFETY: kill(2) on a child of this test.
+            unsafe { libc::kill(pid, signal) };
+        }
+    }
+
+    /// Stops it with SIGINT and waits for its end.
+    ///
+    /// # Panics
+    /// When it cannot be waited for (a test fixture).
+    pub fn interrupt(mut self) -> std::process::ExitStatus {
+        self.signal(libc::SIGINT);
+        self.child.wait().expect("the process is waited for")
+    }
+}
+
+impl std::ops::Deref for Running {
+    type Target = std::process::Child;
+    fn deref(&self) -> &std::process::Child {
+        &self.child
+    }
+}
+
+impl std::ops::DerefMut for Running {
+    fn deref_mut(&mut self) -> &mut std::process::Child {
+        &mut self.child
+    }
+}
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        if matches!(self.child.try_wait(), Ok(None)) {
+            self.signal(libc::SIGCONT);
+            self.signal(libc::SIGINT);
+            let start = std::time::Instant::now();
+            while matches!(self.child.try_wait(), Ok(None))
+                && start.elapsed() < std::time::Duration::from_secs(10)
+            {
+                std::thread::sleep(std::time::Duration::from_millis(10));
+            }
+            let _ = self.child.kill();
+        }
+        let _ = self.child.wait();
+        // Then the instance's leftovers, if a stack's.
+        self.cleanup.take();
     }
 }
 

@@ -347,6 +347,18 @@ pub fn run(
             }
         }
     };
+    // A supervisor killed on purpose (`kill-supervisor`, or past the deadline above) leaves the
+    // instance's shared memory behind, as any `kill -9` does: removed now, as the next run on the
+    // instance would, so that a campaign leaves nothing behind whatever it injected.
+    match instance.lock() {
+        Ok(lock) => {
+            if let Err(e) = instance.remove_stale_files(&lock) {
+                tracing::warn!("removing what the killed stack left of its instance: {e:#}");
+            }
+            lock.release();
+        }
+        Err(e) => tracing::warn!("the instance's files are left for its next run: {e}"),
+    }
     let injected = result?;
     wmr_rundir::private_dir::replace_file(
         &run_dir.join("faults.json"),

@@ -1132,6 +1132,9 @@ impl<'a> Relay<'a> {
                         tracing::warn!(robot = self.robot, "the stack stopped: down");
                         attached = None;
                         self.detached();
+                        // The bridge's node was perhaps the instance's last: then nothing of
+                        // the stopped stack is left behind.
+                        let _ = instance.remove_segment_if_unused();
                     }
                     _ => {}
                 }
@@ -1141,6 +1144,9 @@ impl<'a> Relay<'a> {
             }
             self.answer_queries(attached.as_mut());
             std::thread::sleep(POLL);
+        }
+        if attached.take().is_some() {
+            let _ = instance.remove_segment_if_unused();
         }
         Ok(())
     }

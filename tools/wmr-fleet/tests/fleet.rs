@@ -8,13 +8,14 @@
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Command, Output, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use wmr_fleet::{Authentication, NetworkConfig, check_endpoint, check_robot_name, keys};
 use wmr_test_support::{
-    events, free_port, one_stack_at_a_time as one_at_a_time, pid_of, run_again_if_the_host_stole,
+    Running, events, free_port, one_stack_at_a_time as one_at_a_time, pid_of,
+    run_again_if_the_host_stole,
 };
 
 fn bin(name: &str) -> PathBuf {
@@ -63,45 +64,6 @@ fn logged_in(args: &[&str]) -> Vec<String> {
     all
 }
 
-/// A child process stopped when the test is done with it, failed or not: SIGINT (a stack
-/// stops its children and flushes its files), SIGKILL if it is still there 10 s later.
-struct Running(Child);
-
-impl Drop for Running {
-    fn drop(&mut self) {
-        self.signal(libc::SIGCONT);
-        self.signal(libc::SIGINT);
-        let start = Instant::now();
-        while start.elapsed() < Duration::from_secs(10) {
-            if !matches!(self.0.try_wait(), Ok(None)) {
-                return;
-            }
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-impl Running {
-    fn pid(&self) -> libc::pid_t {
-        self.0.id() as libc::pid_t
-    }
-
-    fn signal(&self, signal: libc::c_int) {
-        // SAFETY: kill(2) on this test's own child.
-        unsafe { libc::kill(self.pid(), signal) };
-    }
-
-    /// Stops it with SIGINT and waits for its end.
-    fn interrupt(mut self) -> std::process::ExitStatus {
-        self.signal(libc::SIGINT);
-        let status = self.0.wait().unwrap();
-        std::mem::forget(self);
-        status
-    }
-}
-
 /// A stack on `instance` for `duration_s`, with `config` (default: the paper scenario).
 fn start_stack(instance: &str, run_dir: &Path, config: Option<&Path>, duration_s: f64) -> Running {
     let mut command = Command::new(bin("wmr-stack"));
@@ -114,7 +76,7 @@ fn start_stack(instance: &str, run_dir: &Path, config: Option<&Path>, duration_s
     if let Some(config) = config {
         command.arg("--config").arg(config);
     }
-    Running(command.spawn().expect("wmr-stack starts"))
+    Running::stack(command.spawn().expect("wmr-stack starts"), instance)
 }
 
 /// A bridge for `robot` on `instance`, listening on `port`, with `extra` options (by default
@@ -151,7 +113,7 @@ fn start_bridge_with(robot: &str, instance: &str, args: &[String]) -> Running {
         .recv_timeout(Duration::from_secs(20))
         .expect("the bridge says it is ready");
     assert!(line.contains(&format!("robot {robot} ready")), "{line}");
-    Running(child)
+    Running::new(child)
 }
 
 /// `wmr-fleet` on `connect` with `args` (logged in as the reader unless they say otherwise).
@@ -228,7 +190,7 @@ fn start_watch(connect: &[u16]) -> (Running, mpsc::Receiver<(Instant, serde_json
             }
         }
     });
-    (Running(child), rx)
+    (Running::new(child), rx)
 }
 
 /// Waits up to `timeout` for the watch line `alive` `state` of `robot` among the lines from
@@ -837,7 +799,7 @@ fn start_simulate(network: &[&str], listen: &[&str], robots: usize, prefix: &str
         .read_line(&mut ready)
         .unwrap();
     assert!(ready.contains(&format!("{robots} robots ready")), "{ready}");
-    Running(child)
+    Running::new(child)
 }
 
 #[test]

@@ -143,8 +143,17 @@ fn wait_until_recorded(
     );
 }
 
-/// Runs the monitor until a termination signal or the instance stops.
+/// Runs the monitor until a termination signal or the instance stops. The last process of the
+/// instance to leave removes its node-counter segment: a monitor that outlived its stack leaves
+/// nothing behind.
 pub fn run(options: &MonitorOptions) -> anyhow::Result<()> {
+    let instance = Instance::new(&options.instance).context("--instance")?;
+    let served = serve(options, &instance);
+    let _ = instance.remove_segment_if_unused();
+    served
+}
+
+fn serve(options: &MonitorOptions, instance: &Instance) -> anyhow::Result<()> {
     anyhow::ensure!(
         options.rate_hz.is_finite() && options.rate_hz > 0.0 && options.rate_hz <= MAX_RATE_HZ,
         "--rate {} is not allowed: expected a rate > 0 and <= {MAX_RATE_HZ} Hz",
@@ -156,14 +165,13 @@ pub fn run(options: &MonitorOptions) -> anyhow::Result<()> {
         .and_then(|(host, port)| Some((host.to_owned(), port.parse::<u16>().ok()?)))
         .with_context(|| format!("--listen {}: expected HOST:PORT", options.listen))?;
     let shutdown = Shutdown::install()?;
-    let instance = Instance::new(&options.instance).context("--instance")?;
     // A stack that is starting has its lock before its topics: wait for both.
     let start = Instant::now();
     let (_node, subscribers) = loop {
         let attempt = instance
             .require_running()
             .map_err(anyhow::Error::new)
-            .and_then(|()| subscribe_all(&instance));
+            .and_then(|()| subscribe_all(instance));
         match attempt {
             Ok(subscribed) => break subscribed,
             Err(e) if start.elapsed().as_secs_f64() >= options.wait_s || shutdown.requested() => {
@@ -193,8 +201,8 @@ pub fn run(options: &MonitorOptions) -> anyhow::Result<()> {
     };
     let node = instance.node("monitor-events")?;
     let events_topic =
-        wmr_runtime::ipc::open_running_topic::<Event>(&node, &instance, Topic::Events)?;
-    let mut event_sink = EventSink::on(&events_topic, &instance, ProcessId::Monitor)?;
+        wmr_runtime::ipc::open_running_topic::<Event>(&node, instance, Topic::Events)?;
+    let mut event_sink = EventSink::on(&events_topic, instance, ProcessId::Monitor)?;
     let listener = match TcpListener::bind((host.as_str(), port)) {
         Ok(listener) => listener,
         Err(e) => {
@@ -206,7 +214,7 @@ pub fn run(options: &MonitorOptions) -> anyhow::Result<()> {
                 u64::from(port),
                 [f64::from(os_error), 0.0],
             );
-            wait_until_recorded(&node, &instance, &event_sink);
+            wait_until_recorded(&node, instance, &event_sink);
             return Err(anyhow::Error::new(e).context(format!(
                 "listening on {} (event MonitorUnavailable)",
                 options.listen

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use tungstenite::client::IntoClientRequest;
 use tungstenite::stream::MaybeTlsStream;
 use tungstenite::{Message, WebSocket};
-use wmr_test_support::{free_port, one_stack_at_a_time as one_stack};
+use wmr_test_support::{Running, free_port, one_stack_at_a_time as one_stack};
 
 type Socket = WebSocket<MaybeTlsStream<TcpStream>>;
 
@@ -140,12 +140,15 @@ fn a_websocket_client_watches_and_tunes_a_running_stack_through_the_monitor() {
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
     let instance = format!("t{}-monitor", std::process::id());
-    let mut stack = Command::new(sibling("wmr-stack"))
-        .args(["run", "--instance", &instance, "--duration", "12", "--out"])
-        .arg(&run_dir)
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut stack = Running::stack(
+        Command::new(sibling("wmr-stack"))
+            .args(["run", "--instance", &instance, "--duration", "12", "--out"])
+            .arg(&run_dir)
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+        &instance,
+    );
     let port = free_port();
     let mut monitor = start_monitor(&instance, port, "owner");
     let mut socket = connect(port, &mut monitor);
@@ -430,14 +433,17 @@ fn wmr_stack_run_with_monitor_serves_the_run_and_stops_it_at_the_end() {
     let dir = tempfile::tempdir().unwrap();
     let instance = format!("t{}-with-monitor", std::process::id());
     let port = free_port();
-    let mut stack = Command::new(sibling("wmr-stack"))
-        .args(["run", "--instance", &instance, "--duration", "3", "--out"])
-        .arg(dir.path().join("run"))
-        .arg("--monitor")
-        .arg(format!("127.0.0.1:{port}"))
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut stack = Running::stack(
+        Command::new(sibling("wmr-stack"))
+            .args(["run", "--instance", &instance, "--duration", "3", "--out"])
+            .arg(dir.path().join("run"))
+            .arg("--monitor")
+            .arg(format!("127.0.0.1:{port}"))
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+        &instance,
+    );
     let mut socket = connect(port, &mut stack);
     assert!(channels(&mut socket).contains_key("/telemetry"));
     drop(socket);
@@ -455,15 +461,18 @@ fn a_monitor_that_cannot_listen_is_an_event_and_a_status_the_operator_sees() {
     let holder = std::net::TcpListener::bind(("127.0.0.1", 0)).unwrap();
     let port = holder.local_addr().unwrap().port();
     let run_dir = dir.path().join("run");
-    let mut stack = Command::new(sibling("wmr-stack"))
-        .args(["run", "--instance", &instance, "--duration", "8", "--out"])
-        .arg(&run_dir)
-        .arg("--monitor")
-        .arg(format!("127.0.0.1:{port}"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut stack = Running::stack(
+        Command::new(sibling("wmr-stack"))
+            .args(["run", "--instance", &instance, "--duration", "8", "--out"])
+            .arg(&run_dir)
+            .arg("--monitor")
+            .arg(format!("127.0.0.1:{port}"))
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+        &instance,
+    );
     // The run goes on without its view, and its status says so.
     let start = Instant::now();
     let status = loop {

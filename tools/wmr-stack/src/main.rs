@@ -201,11 +201,31 @@ fn child_args(args: &ProcessArgs, setup: &wmr_runtime::ProcessSetup) -> Vec<Stri
 }
 
 fn run(run_args: &RunArgs) -> anyhow::Result<()> {
-    let args = &run_args.process;
-    let mut setup = args.resolve()?;
+    let mut setup = run_args.process.resolve()?;
     // Nothing is touched before the instance is ours: a second stack on a running instance is
     // refused here, in one line.
     let instance_lock = setup.instance.lock()?;
+    let ran = run_holding(run_args, &mut setup, &instance_lock);
+    // However the run ended (stopped, failed, refused before it started), once no process of
+    // the instance is left the lock file goes too: nothing of the run is left behind. (A child
+    // still alive keeps it: it holds the lock it inherited.)
+    if setup
+        .instance
+        .node_counts()
+        .is_ok_and(|nodes| nodes.alive == 0)
+    {
+        instance_lock.release();
+    }
+    ran
+}
+
+/// The run of [`run`], the instance locked.
+fn run_holding(
+    run_args: &RunArgs,
+    setup: &mut wmr_runtime::ProcessSetup,
+    instance_lock: &wmr_runtime::ipc::InstanceLock,
+) -> anyhow::Result<()> {
+    let args = &run_args.process;
     let shutdown = Shutdown::install()?;
     setup.run_dir = run_directory(&setup.run_dir, args.run_dir.is_some(), run_args.force)?;
     let _run_dir_lock = lock_run_directory(&setup.run_dir)?;
@@ -224,7 +244,7 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
     // A previous stack of this instance killed with -9 leaves dead nodes, and one whose files
     // were deleted under it leaves the rest: clean them first (a file another user squats is
     // refused here, before anything is written into the run directory).
-    setup.instance.remove_stale_files(&instance_lock)?;
+    setup.instance.remove_stale_files(instance_lock)?;
     wmr_report::record_run_context(&setup.run_dir, &text)?;
     let child = child_args(args, &setup);
     let mut monitor = run_args

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use wmr_test_support::{events, one_stack_at_a_time as one_stack};
+use wmr_test_support::{Running, events, one_stack_at_a_time as one_stack};
 
 fn instance(test: &str) -> String {
     wmr_test_support::instance_name("s", test)
@@ -19,33 +19,9 @@ fn stack(args: &[&str]) -> Command {
     command
 }
 
-/// A stack started by a test: killed (with its children, by their parent-death signal) if the
-/// test fails before it ends.
-struct Running(Child);
-
-impl Drop for Running {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-impl std::ops::Deref for Running {
-    type Target = Child;
-    fn deref(&self) -> &Child {
-        &self.0
-    }
-}
-
-impl std::ops::DerefMut for Running {
-    fn deref_mut(&mut self) -> &mut Child {
-        &mut self.0
-    }
-}
-
 /// `wmr-stack run --instance NAME --out DIR ARGS...`, started in the background.
 fn start(name: &str, out: &Path, args: &[&str]) -> Running {
-    Running(
+    Running::stack(
         stack(&["run", "--instance", name])
             .arg("--out")
             .arg(out)
@@ -53,6 +29,7 @@ fn start(name: &str, out: &Path, args: &[&str]) -> Running {
             .stdout(Stdio::null())
             .spawn()
             .expect("wmr-stack starts"),
+        name,
     )
 }
 
@@ -467,7 +444,7 @@ fn a_child_left_stopped_is_noticed_and_restarted() {
         .arg(&out)
         .stdout(Stdio::null())
         .spawn()
-        .map(Running)
+        .map(|child| Running::stack(child, &name))
         .unwrap();
     wait_for_event(&out, &mut run, "plant", "ProcessStarted");
     for (round, child) in ["controller", "logger", "plant"].into_iter().enumerate() {
@@ -527,7 +504,7 @@ fn deleted_shared_memory_is_detected_and_cleaned_at_the_next_start() {
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
-        .map(Running)
+        .map(|child| Running::stack(child, &name))
         .unwrap();
     wait_for_event(&out, &mut run, "plant", "ProcessStarted");
     let removed = shm_files(&name);
@@ -540,7 +517,7 @@ fn deleted_shared_memory_is_detected_and_cleaned_at_the_next_start() {
     println!("stopped {:?} after the deletion", deleted.elapsed());
     assert!(!status.success(), "{status}");
     let mut stderr = String::new();
-    std::io::Read::read_to_string(run.0.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    std::io::Read::read_to_string(run.stderr.as_mut().unwrap(), &mut stderr).unwrap();
     assert!(stderr.contains("removed during the run"), "{stderr}");
     assert!(
         events(&out).iter().any(|e| e["kind"] == "IpcLost"),
@@ -655,7 +632,7 @@ fn renamed_ipc_files_are_detected() {
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
-        .map(Running)
+        .map(|child| Running::stack(child, &name))
         .unwrap();
     wait_for_event(&out, &mut run, "plant", "ProcessStarted");
     std::fs::rename(ipc.join("services"), ipc.join("services.moved")).unwrap();
@@ -701,7 +678,7 @@ fn the_tools_work_against_a_stack_with_non_default_buffer_sizes() {
     .arg(&out)
     .stdout(Stdio::null())
     .spawn()
-    .map(Running)
+    .map(|child| Running::stack(child, &name))
     .unwrap();
     wait_for_event(&out, &mut run, "plant", "ProcessStarted");
     let fault =
@@ -746,7 +723,7 @@ fn a_restarted_child_runs_the_scenario_the_stack_started_with() {
         .arg(&out)
         .stdout(Stdio::null())
         .spawn()
-        .map(Running)
+        .map(|child| Running::stack(child, &name))
         .unwrap();
     wait_for_event(&out, &mut run, "plant", "ProcessStarted");
     std::fs::write(&scenario, "this is not a scenario any more\n").unwrap();

@@ -53,7 +53,6 @@ pub mod service_flags {
     pub const MONITOR: u32 = 1;
 }
 
-
 /// Names of the latency histograms, indexed by [`HistogramSnapshot::histogram`] (tags in
 /// `histograms.hlog`, keys in `summary.json`). Plant first, then controller.
 pub const HISTOGRAM_NAMES: [&str; 20] = [
@@ -177,7 +176,6 @@ impl CanaryBatch {
             .map(|(i, latency)| (self.first_deadline_ns + i as u64 * self.period_ns, *latency))
     }
 }
-
 
 /// Bytes available for one encoded histogram interval.
 pub const HISTOGRAM_SNAPSHOT_BYTES: usize = 8192;

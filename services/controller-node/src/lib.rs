@@ -21,12 +21,15 @@
 //! The process is this library's [`run`]; the plumbing (intake, publishing, events, timing) is
 //! the runtime's loop toolkit ([`wmr_runtime::loop_kit`]).
 
+pub mod parameter_service;
+
 use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
 use iceoryx2::prelude::*;
+use parameter_service::ParameterInbox;
 use wmr_config::{ControllerTrigger, StackMode};
 use wmr_controller::{
     ControlOutput, Resync, SensorTransition, SensorWatchdog, TrackingController, parameters,
@@ -34,7 +37,6 @@ use wmr_controller::{
 use wmr_runtime::loop_kit::{
     EventSink, Inbox, IterationClock, Outbox, PhaseMarks, TimingHistograms,
 };
-use wmr_runtime::parameters::ParameterInbox;
 use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, refusal_event};
 use wmr_runtime::stats::StatsRecorder;
 use wmr_runtime::{
@@ -599,7 +601,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     // The parameter service starts from what the controller runs with (a warm restart keeps
     // what was set while running).
     let (parameter_inbox, parameter_thread) =
-        wmr_runtime::parameters::spawn(&setup, controller.parameters())?;
+        parameter_service::spawn(&setup, controller.parameters())?;
     // The ports last: the plant starts its clock once it sees our command publisher.
     let (ports, sensor_ready) = open_ports(&setup, &node)?;
     let recorder = stats.as_ref().map(|(recorder, _)| recorder.clone());
@@ -765,7 +767,7 @@ mod tests {
         telemetry_in: Subscriber<ControllerTelemetry>,
         events_in: Subscriber<Event>,
         _sensor_ready: SensorReady,
-        _parameter_thread: wmr_runtime::parameters::ParameterThread,
+        _parameter_thread: parameter_service::ParameterThread,
         test: TestInstance,
     }
 
@@ -797,7 +799,7 @@ mod tests {
             let sensor_watchdog =
                 SensorWatchdog::new(&setup.scenario.controller.sensor_watchdog).expect("watchdog");
             let (parameters, parameter_thread) =
-                wmr_runtime::parameters::spawn(setup, controller.parameters()).expect("parameters");
+                parameter_service::spawn(setup, controller.parameters()).expect("parameters");
             let lp = Loop::new(
                 setup,
                 ports,

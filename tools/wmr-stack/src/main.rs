@@ -246,13 +246,13 @@ fn run_holding(
     // refused here, before anything is written into the run directory).
     setup.instance.remove_stale_files(instance_lock)?;
     wmr_report::record_run_context(&setup.run_dir, &text)?;
-    let child = child_args(args, &setup);
+    let child = child_args(args, setup);
     let mut monitor = run_args
         .monitor
         .as_deref()
-        .map(|listen| start_monitor(&setup, listen, &run_args.monitor_writes))
+        .map(|listen| start_monitor(setup, listen, &run_args.monitor_writes))
         .transpose()?;
-    let outcome = supervisor::supervise(&setup, &shutdown, &child);
+    let outcome = supervisor::supervise(setup, &shutdown, &child);
     if let Some(monitor) = &mut monitor {
         // It would stop by itself once the instance is gone; the run is over now.
         let _ = monitor.kill();

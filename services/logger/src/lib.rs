@@ -18,7 +18,7 @@ use std::time::Duration;
 use wmr_runtime::loop_kit::{EventSink, Outbox};
 
 use clap::Parser;
-use wmr_runtime::attribution::{Attribution, LoopWait};
+use wmr_misses::attribution::{Attribution, LoopWait};
 use wmr_runtime::ipc::TopicError;
 use wmr_runtime::requests::{RefusalReason, RequestHandler, RequestOutcome, refusal_event};
 use wmr_runtime::{ProcessArgs, Shutdown, Topic, open_topic, rt};

@@ -4,8 +4,6 @@
 //! their own libraries; this crate only moves their inputs and outputs.
 
 pub mod alloc_count;
-pub mod attribution;
-pub mod canary;
 /// The run-directory pieces (no IPC) live in `wmr-rundir`; re-exported here for the processes.
 pub use wmr_rundir::{histogram, hlog, load, logging, machine};
 pub mod clock;

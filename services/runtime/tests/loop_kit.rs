@@ -13,6 +13,9 @@ use wmr_shared_types::{
 };
 use wmr_test_support::{TestInstance, drain};
 
+type EventSubscriber =
+    iceoryx2::port::subscriber::Subscriber<iceoryx2::prelude::ipc::Service, Event, ()>;
+
 /// A test instance of its own with the sensor topic open.
 struct Bench {
     sensor: SensorTopic,
@@ -40,6 +43,20 @@ impl Bench {
             ProcessId::Plant,
         )
         .expect("publisher")
+    }
+
+    /// The events topic: a subscriber, and an events sink of `source`.
+    fn events(&self, source: ProcessId) -> (EventSubscriber, EventSink) {
+        let (node, instance) = (&self.test.node, &self.test.setup.instance);
+        let topic = open_topic::<Event>(node, instance, Topic::Events, self.test.setup.qos)
+            .expect("events topic");
+        let subscriber = topic
+            .subscriber_builder()
+            .buffer_size(16)
+            .create()
+            .expect("events subscriber");
+        let sink = EventSink::on(&topic, instance, source).expect("events publisher");
+        (subscriber, sink)
     }
 
     fn inbox(&self) -> Inbox<SensorSample> {
@@ -153,16 +170,7 @@ fn a_restarted_publisher_is_new_and_starts_its_sequence_over() {
 #[test]
 fn the_iteration_clock_counts_misses_and_reports_overrun_episodes() {
     let bench = Bench::new("clock");
-    let (node, instance) = (&bench.test.node, &bench.test.setup.instance);
-    let events_topic = open_topic::<Event>(node, instance, Topic::Events, bench.test.setup.qos)
-        .expect("events topic");
-    let events_in = events_topic
-        .subscriber_builder()
-        .buffer_size(16)
-        .create()
-        .expect("events subscriber");
-    let mut events =
-        EventSink::on(&events_topic, instance, ProcessId::Controller).expect("events publisher");
+    let (events_in, mut events) = bench.events(ProcessId::Controller);
     let period_ns = 1_000_000;
     let mut clock = IterationClock::new(period_ns);
     // On time, then late by 3 periods and the late-wake-up threshold.
@@ -225,16 +233,7 @@ fn the_iteration_clock_counts_misses_and_reports_overrun_episodes() {
 #[test]
 fn failed_loans_are_counted_and_reported_at_most_once_a_second() {
     let bench = Bench::new("loanfail");
-    let (node, instance) = (&bench.test.node, &bench.test.setup.instance);
-    let events_topic = open_topic::<Event>(node, instance, Topic::Events, bench.test.setup.qos)
-        .expect("events topic");
-    let events_in = events_topic
-        .subscriber_builder()
-        .buffer_size(16)
-        .create()
-        .expect("events subscriber");
-    let mut events =
-        EventSink::on(&events_topic, instance, ProcessId::Plant).expect("events publisher");
+    let (events_in, mut events) = bench.events(ProcessId::Plant);
     let starved = bench
         .sensor
         .publisher_builder()

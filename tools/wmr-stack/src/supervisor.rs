@@ -858,14 +858,14 @@ impl StatusLine {
 /// Starts the canaries in realtime mode unless `runtime.canary.enabled` is false, and writes
 /// what they got to `rt-canary.json`. Canaries that cannot run are a warning, never a failure:
 /// the misses are then unattributed.
-fn start_canaries(setup: &ProcessSetup) -> Option<wmr_runtime::canary::Canaries> {
+fn start_canaries(setup: &ProcessSetup) -> Option<wmr_misses::canary::Canaries> {
     let runtime = &setup.scenario.runtime;
     if setup.mode != wmr_config::StackMode::Realtime || !runtime.canary.enabled {
         return None;
     }
     // No mlockall in the supervisor: it would lock every segment it maps (about 190 MB with the
     // default buffers); the canaries pre-fault their stacks, and their loop touches nothing else.
-    match wmr_runtime::canary::start(setup, runtime.canary.priority, false) {
+    match wmr_misses::canary::start(setup, runtime.canary.priority, false) {
         Ok(canaries) => {
             if let Err(error) = setup.write_json("rt-canary.json", &canaries.report) {
                 tracing::warn!("writing rt-canary.json: {error:#}");

@@ -23,11 +23,11 @@ use wmr_shared_types::{
     CANARY_BATCH_WAKES, CANARY_PERIOD_NS, CanaryBatch, ProcessId, histogram_ids,
 };
 
-use crate::clock::{monotonic_ns, sleep_until_ns, thread_cpu_time_ns};
-use crate::loop_kit::Outbox;
-use crate::rt::{self, RtReport};
-use crate::stats::{self, StatsRecorder, StatsThread};
-use crate::{ProcessSetup, Topic, open_topic};
+use wmr_runtime::clock::{monotonic_ns, sleep_until_ns, thread_cpu_time_ns};
+use wmr_runtime::loop_kit::Outbox;
+use wmr_runtime::rt::{self, RtReport};
+use wmr_runtime::stats::{self, StatsRecorder, StatsThread};
+use wmr_runtime::{ProcessSetup, Topic, open_topic};
 
 /// Wake-ups in flight between the canaries and the forwarder (seconds of two CPUs' wake-ups).
 const QUEUE_CAPACITY: usize = 1 << 14;

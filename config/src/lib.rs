@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use wmr_controller::{ControllerConfig, ReferenceConfig, TrackingController};
-use wmr_drive::{DriveKind, RoboClawConfig};
+use wmr_drive::{DriveKind, DynamixelConfig, RoboClawConfig};
 use wmr_plant::{
     Disturbance, EnvelopeConfig, ParameterError, Plant, PlantConfig, RobotParams, SafetyEnvelope,
 };
@@ -543,8 +543,8 @@ impl LoggerMode {
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct DriveConfig {
-    /// Which drive: `emulator` (the built-in robot model, the default) or `roboclaw`
-    /// (`[drive.roboclaw]`).
+    /// Which drive: `emulator` (the built-in robot model, the default), `roboclaw`
+    /// (`[drive.roboclaw]`) or `dynamixel` (`[drive.dynamixel]`).
     #[serde(default)]
     pub kind: DriveKind,
     /// Consecutive bus faults (a missing, late or corrupt reply) after which the drive stops the
@@ -559,15 +559,15 @@ pub struct DriveConfig {
     /// `[drive.roboclaw]`: the RoboClaw (with `kind = "roboclaw"`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub roboclaw: Option<RoboClawConfig>,
+    /// `[drive.dynamixel]`: the two servos (with `kind = "dynamixel"`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dynamixel: Option<DynamixelConfig>,
 }
 
 impl DriveConfig {
     fn default_max_consecutive_faults() -> u32 {
         3
     }
-
-    /// The drives this build can run.
-    pub const AVAILABLE: &[DriveKind] = &[DriveKind::Emulator, DriveKind::RoboClaw];
 
     /// Checks every key.
     pub fn validate(&self) -> Result<(), ParameterError> {
@@ -589,7 +589,20 @@ impl DriveConfig {
                 .roboclaw
                 .as_ref()
                 .map(|r| (r.bus_time_per_tick_s(), r.bytes_per_tick())),
-            _ => None,
+            DriveKind::Dynamixel => self
+                .dynamixel
+                .as_ref()
+                .map(|d| (d.bus_time_per_tick_s(), d.bytes_per_tick())),
+            DriveKind::Emulator => None,
+        }
+    }
+
+    /// The drive's baud rate, `None` for the emulator.
+    pub fn baud(&self) -> Option<u32> {
+        match self.kind {
+            DriveKind::RoboClaw => self.roboclaw.as_ref().map(|r| r.baud),
+            DriveKind::Dynamixel => self.dynamixel.as_ref().map(|d| d.baud),
+            DriveKind::Emulator => None,
         }
     }
 
@@ -597,7 +610,8 @@ impl DriveConfig {
     pub fn port(&self) -> Option<&Path> {
         match self.kind {
             DriveKind::RoboClaw => self.roboclaw.as_ref().map(|r| r.port.as_path()),
-            _ => None,
+            DriveKind::Dynamixel => self.dynamixel.as_ref().map(|d| d.port.as_path()),
+            DriveKind::Emulator => None,
         }
     }
 }
@@ -609,6 +623,7 @@ impl Default for DriveConfig {
             max_consecutive_faults: Self::default_max_consecutive_faults(),
             emulated_device: false,
             roboclaw: None,
+            dynamixel: None,
         }
     }
 }
@@ -996,18 +1011,6 @@ impl Scenario {
         self.validate_runtime().map_err(|e| invalid("runtime", e))?;
         self.logger.validate().map_err(|e| invalid("logger", e))?;
         self.validate_drive(origin)?;
-        if !DriveConfig::AVAILABLE.contains(&self.drive.kind) {
-            let available: Vec<_> = DriveConfig::AVAILABLE.iter().map(|k| k.name()).collect();
-            return Err(ConfigError::Parse {
-                origin: origin.to_owned(),
-                key: "drive.kind".to_owned(),
-                message: format!(
-                    "`{}` is not available in this build (available: {})",
-                    self.drive.kind.name(),
-                    available.join(", ")
-                ),
-            });
-        }
         let envelope = self.safety_envelope().map_err(|e| invalid("envelope", e))?;
         let rearm_v = self.plant.watchdog.rearm_max_command_v;
         if rearm_v > envelope.max_voltage_v {
@@ -1056,7 +1059,19 @@ impl Scenario {
                     allowed: e.allowed.to_owned(),
                 })?;
             }
-            DriveKind::Emulator | DriveKind::Dynamixel => {}
+            DriveKind::Dynamixel => {
+                let dynamixel = drive
+                    .dynamixel
+                    .as_ref()
+                    .ok_or_else(|| missing("dynamixel"))?;
+                dynamixel.validate().map_err(|e| ConfigError::Invalid {
+                    origin: origin.to_owned(),
+                    key: format!("drive.dynamixel.{}", e.key),
+                    value: e.value,
+                    allowed: e.allowed.to_owned(),
+                })?;
+            }
+            DriveKind::Emulator => {}
         }
         if drive.kind != DriveKind::Emulator && self.runtime.mode == StackMode::Lockstep {
             return Err(ConfigError::Parse {
@@ -1078,7 +1093,7 @@ impl Scenario {
         if let Some((needed_s, bytes)) = drive.bus_time_per_tick() {
             let period_s = self.timing.period_s;
             if needed_s > MAX_BUS_SHARE_OF_PERIOD * period_s {
-                let baud = drive.roboclaw.as_ref().map_or(0, |r| r.baud);
+                let baud = drive.baud().unwrap_or(0);
                 return Err(ConfigError::Invalid {
                     origin: origin.to_owned(),
                     key: "timing.period_s".to_owned(),
@@ -1331,7 +1346,7 @@ mod tests {
     }
 
     #[test]
-    fn the_drive_section_defaults_to_the_emulator_and_refuses_what_this_build_lacks() {
+    fn the_drive_section_defaults_to_the_emulator_and_refuses_an_unknown_kind() {
         let s = Scenario::default_scenario().unwrap();
         assert_eq!(s.drive, DriveConfig::default());
         assert_eq!(s.drive.kind, DriveKind::Emulator);
@@ -1347,7 +1362,7 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(
-            err.contains("drive.kind") && err.contains("dynamixel") && err.contains("emulator"),
+            err.contains("drive.dynamixel") && err.contains("needs a [drive.dynamixel] section"),
             "{err}"
         );
         let err =
@@ -1362,6 +1377,53 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("drive") && err.contains("stepper"), "{err}");
+    }
+
+    #[test]
+    fn a_dynamixel_drive_is_checked_key_by_key_and_against_the_bus_time() {
+        let base = "name = \"d\"\n[timing]\nperiod_s = 0.001\n[drive]\nkind = \"dynamixel\"\n";
+        let servos = "[drive.dynamixel]\nport = \"/dev/ttyUSB0\"\nbaud = 4000000\n";
+        let ok = Scenario::from_toml_str(&format!("{base}{servos}"), "t").unwrap();
+        let (bus_s, bytes) = ok.drive.bus_time_per_tick().unwrap();
+        // Sync Write of Goal PWM (20), Sync Read of the state block (16) and two statuses of 14
+        // parameters (2 x 25), 10 bits a byte, no return delay.
+        assert_eq!(bytes, 86);
+        assert!((bus_s - 860.0 / 4e6).abs() < 1e-6, "{bus_s}");
+        let config = ok.drive.dynamixel.as_ref().unwrap();
+        assert_eq!((config.ids, config.direction), ([1, 2], [1, 1]));
+        let err = |text: String| Scenario::from_toml_str(&text, "t").unwrap_err().to_string();
+        // A TurtleBot3's 1 Mbaud cannot serve 1 kHz: 0.86 ms is more than half the period.
+        let slow = err(format!("{base}{}", servos.replace("4000000", "1000000")));
+        assert!(
+            slow.contains("timing.period_s")
+                && slow.contains("86 bytes")
+                && slow.contains("1000000 baud")
+                && slow.contains(">= 0.0017 s"),
+            "{slow}"
+        );
+        // The factory's Return Delay Time (0.5 ms a status) costs a millisecond a tick.
+        let delayed = err(format!("{base}{servos}return_delay_s = 0.0005\n"));
+        assert!(delayed.contains(">= 0.0024 s"), "{delayed}");
+        let missing = err(base.to_owned());
+        assert!(missing.contains("[drive.dynamixel]"), "{missing}");
+        for (line, key) in [
+            ("baud = 250000", "drive.dynamixel.baud"),
+            ("ids = [1, 1]", "drive.dynamixel.ids"),
+            ("ids = [1, 253]", "drive.dynamixel.ids"),
+            ("direction = [1, 0]", "drive.dynamixel.direction"),
+            ("bus_watchdog_s = 0.03", "drive.dynamixel.bus_watchdog_s"),
+            ("bus_watchdog_s = 3.0", "drive.dynamixel.bus_watchdog_s"),
+            ("return_delay_s = 0.001", "drive.dynamixel.return_delay_s"),
+        ] {
+            let text = servos.replace("baud = 4000000\n", &format!("{line}\n"));
+            let text = if line.starts_with("baud") {
+                text
+            } else {
+                format!("{text}baud = 4000000\n")
+            };
+            let error = err(format!("{base}{text}"));
+            assert!(error.contains(key), "{line}: {error}");
+        }
     }
 
     #[test]

@@ -164,6 +164,12 @@ impl BusPort {
         deadline_ns: u64,
     ) -> Result<(), BusError> {
         self.discard_input()?;
+        self.send(request, deadline_ns)?;
+        self.receive(reply, deadline_ns)
+    }
+
+    /// Writes `request` whole before `deadline_ns`. Allocation-free.
+    pub fn send(&mut self, request: &[u8], deadline_ns: u64) -> Result<(), BusError> {
         let mut written = 0;
         while written < request.len() {
             self.wait(PollFlags::OUT, deadline_ns)
@@ -177,6 +183,11 @@ impl BusPort {
                 Err(e) => return Err(BusError::of(e)),
             }
         }
+        Ok(())
+    }
+
+    /// Reads exactly `reply.len()` bytes before `deadline_ns`. Allocation-free.
+    pub fn receive(&mut self, reply: &mut [u8], deadline_ns: u64) -> Result<(), BusError> {
         let mut got = 0;
         while got < reply.len() {
             self.wait(PollFlags::IN, deadline_ns).map_err(|e| match e {

@@ -17,9 +17,11 @@
 //! blocking (a device's reply has a deadline; missing it is [`DriveError::Timeout`]).
 
 pub mod bus;
+pub mod dynamixel;
 pub mod emulator;
 pub mod roboclaw;
 
+pub use dynamixel::{DynamixelConfig, DynamixelDrive};
 pub use emulator::EmulatorDrive;
 pub use roboclaw::{RoboClawConfig, RoboClawDrive};
 pub use wmr_plant::AppliedVoltage;

@@ -25,7 +25,9 @@ use anyhow::Context;
 use clap::Parser;
 use iceoryx2::prelude::*;
 use wmr_config::StackMode;
-use wmr_drive::{Drive, DriveError, DriveKind, DriveReading, EmulatorDrive, RoboClawDrive};
+use wmr_drive::{
+    Drive, DriveError, DriveKind, DriveReading, DynamixelDrive, EmulatorDrive, RoboClawDrive,
+};
 use wmr_plant::{
     AppliedVoltage, CommandWatchdog, EnvelopeBreach, EnvelopeGuard, PlantState, RearmRefusal,
     SafetyEnvelope, WatchdogConfig, WatchdogState, WatchdogTransition,
@@ -582,10 +584,34 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             );
             run_drive(process, drive, resume.is_some())
         }
-        other => anyhow::bail!(
-            "drive.kind = {}: this build has no such drive",
-            other.name()
-        ),
+        DriveKind::Dynamixel => {
+            let scenario = &setup.scenario;
+            let config = scenario
+                .drive
+                .dynamixel
+                .as_ref()
+                .context("drive.kind = dynamixel needs [drive.dynamixel]")?;
+            let (tick, pose) = resume
+                .as_ref()
+                .map_or((0, scenario.plant.initial_pose), |r| (r.tick, r.pose));
+            let drive = DynamixelDrive::open(
+                config,
+                &scenario.robot,
+                scenario.timing.period_s,
+                tick,
+                pose,
+            )
+            .context("configuring the DYNAMIXEL drive")?;
+            tracing::info!(
+                port = %config.port.display(),
+                ids = ?config.ids,
+                models = ?drive.models(),
+                pwm_limits = ?drive.pwm_limits(),
+                supply_v = drive.supply_v(),
+                "DYNAMIXEL configured: PWM mode, torque off, Goal PWM 0, bus watchdog set"
+            );
+            run_drive(process, drive, resume.is_some())
+        }
     }
 }
 

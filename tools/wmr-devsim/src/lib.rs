@@ -4,22 +4,50 @@
 //! quantisation, its own watchdog, its error replies and optional faults.
 //!
 //! - [`roboclaw`]: a Basicmicro RoboClaw in packet serial mode.
+//! - [`dynamixel`]: two DYNAMIXEL X-series servos on a Protocol 2.0 bus.
 //! - [`pty`]: a device served on a pseudo-terminal by a thread (for tests and benchmarks).
 
+pub mod dynamixel;
 pub mod pty;
 pub mod roboclaw;
+
+/// An emulated device: the robot it drives moved on in time, the bytes a host sends taken one
+/// by one, answered as the device's manual says.
+pub trait EmulatedDevice: Send + 'static {
+    /// Steps the robot to device time `now_s` (its own timeouts checked on the way).
+    fn advance_to(&mut self, now_s: f64);
+    /// Takes one byte received at `now_s`; what the device answers is appended to `out`.
+    fn on_byte(&mut self, now_s: f64, byte: u8, out: &mut Vec<u8>);
+    /// The events so far, taken.
+    fn take_events(&mut self) -> Vec<DeviceEvent>;
+    /// The robot now.
+    fn truth(&self) -> TruthRow;
+}
+
+/// Faults to inject on a device's bus.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Faults {
+    /// Every Nth packet is lost (not executed, not answered); 0: none.
+    pub drop_every: u64,
+    /// Every Nth reply has its CRC (or acknowledgement) corrupted; 0: none.
+    pub corrupt_every: u64,
+    /// From this device time on, nothing arrives (a cut line), s.
+    pub silent_after_s: Option<f64>,
+}
 
 /// The device's record of what happened, for the checks (`--events FILE`, one JSON per line).
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 #[serde(tag = "event", rename_all = "snake_case")]
 pub enum DeviceEvent {
-    /// The first packet that changed the outputs (its time and the duties it set, `[M1, M2]`).
+    /// The first packet that changed the outputs (its time and the duties it set, `[M1, M2]`;
+    /// for the DYNAMIXEL servos: the first that touched Goal PWM or the torque with a torque on,
+    /// and the PWM then applied `[right, left]`).
     FirstOutput {
         /// Device time, s.
         t_s: f64,
-        /// The command.
+        /// The command (RoboClaw) or instruction (DYNAMIXEL).
         command: u8,
-        /// The duties it set.
+        /// The duties (PWM) it set.
         duty: [i16; 2],
     },
     /// The serial timeout stopped both motors.
@@ -30,6 +58,17 @@ pub enum DeviceEvent {
         last_packet_s: f64,
         /// The duties it stopped.
         duty_before: [i16; 2],
+    },
+    /// A DYNAMIXEL's Bus Watchdog stopped it.
+    WatchdogStop {
+        /// Device time, s.
+        t_s: f64,
+        /// The servo's id.
+        id: u8,
+        /// The last instruction it heard, s.
+        last_packet_s: f64,
+        /// The PWM it stopped.
+        output_before: i16,
     },
     /// A fault was injected on a packet.
     FaultInjected {

@@ -10,8 +10,9 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use serialport::SerialPort;
 use wmr_config::Scenario;
-use wmr_devsim::roboclaw::{Faults, RoboClawDevice, RoboClawSpec, STEP_S};
-use wmr_devsim::{DeviceEvent, TruthRow};
+use wmr_devsim::dynamixel::{self, DynamixelDevice, DynamixelSpec};
+use wmr_devsim::roboclaw::{RoboClawDevice, RoboClawSpec, STEP_S};
+use wmr_devsim::{DeviceEvent, EmulatedDevice, Faults, TruthRow};
 
 /// Emulated motor controllers for wmr-rt, on a pseudo-terminal.
 #[derive(Debug, Parser)]
@@ -29,14 +30,18 @@ enum Device {
     /// A RoboClaw in packet serial mode, wired as the scenario's `[drive.roboclaw]` says, driving
     /// the scenario's robot.
     Roboclaw(RoboClawArgs),
+    /// Two DYNAMIXEL X-series servos (XL430-W250) on a Protocol 2.0 bus, as the scenario's
+    /// `[drive.dynamixel]` says, driving the scenario's robot.
+    Dynamixel(DynamixelArgs),
 }
 
+/// What every emulated device takes: the scenario, the link, the records, the faults.
 #[derive(Debug, clap::Args)]
-struct RoboClawArgs {
-    /// The scenario (its `[robot]`, `[plant]` and `[drive.roboclaw]`).
+struct CommonArgs {
+    /// The scenario (its `[robot]`, `[plant]` and `[drive]`).
     #[arg(long)]
     config: PathBuf,
-    /// Where to link the pseudo-terminal (default: `drive.roboclaw.port`).
+    /// Where to link the pseudo-terminal (default: the drive's port).
     #[arg(long)]
     link: Option<PathBuf>,
     /// Write the true trajectory here (CSV, every 10 ms).
@@ -45,15 +50,6 @@ struct RoboClawArgs {
     /// Write the device's events here (one JSON object per line).
     #[arg(long)]
     events: Option<PathBuf>,
-    /// Main battery, V (default: the scenario's `actuator.voltage_limit_v`, else 24).
-    #[arg(long)]
-    battery_v: Option<f64>,
-    /// Both duties at boot, -32767 to 32767 (a RoboClaw left driving by a crashed host).
-    #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
-    boot_duty: i16,
-    /// The encoder registers at boot.
-    #[arg(long, default_value_t = 0)]
-    initial_count: u32,
     /// Lose every Nth packet (0: none).
     #[arg(long, default_value_t = 0)]
     drop_every: u64,
@@ -70,6 +66,65 @@ struct RoboClawArgs {
     /// by default above the loops (80) and below the canaries (90).
     #[arg(long, default_value_t = 85)]
     priority: u8,
+}
+
+impl CommonArgs {
+    fn faults(&self) -> Faults {
+        Faults {
+            drop_every: self.drop_every,
+            corrupt_every: self.corrupt_every,
+            silent_after_s: self.silent_after,
+        }
+    }
+}
+
+#[derive(Debug, clap::Args)]
+struct DynamixelArgs {
+    #[command(flatten)]
+    common: CommonArgs,
+    /// Input voltage, V (default: the scenario's `actuator.voltage_limit_v`, else 12).
+    #[arg(long)]
+    supply_v: Option<f64>,
+    /// Operating Mode at power-up (3 position, the factory's; 16 PWM).
+    #[arg(long, default_value_t = 16)]
+    boot_operating_mode: u8,
+    /// Goal PWM at power-up, -885 to 885 (default: PWM Limit, 885: what a mode change leaves).
+    #[arg(long, allow_negative_numbers = true)]
+    boot_goal_pwm: Option<i16>,
+    /// Raise a hardware error this many seconds after start.
+    #[arg(long)]
+    hardware_error_after: Option<f64>,
+    /// The Hardware Error Status bits it raises (0x20 overload, 0x04 overheating, 0x01 input
+    /// voltage, 0x10 electrical shock).
+    #[arg(long, default_value = "0x20", value_parser = parse_byte)]
+    hardware_error_bits: u8,
+    /// The servo that raises it (0 right, 1 left).
+    #[arg(long, default_value_t = 0)]
+    hardware_error_servo: usize,
+}
+
+/// A byte written in decimal or `0x` hexadecimal.
+fn parse_byte(text: &str) -> Result<u8, String> {
+    let parsed = match text.strip_prefix("0x").or_else(|| text.strip_prefix("0X")) {
+        Some(hex) => u8::from_str_radix(hex, 16),
+        None => text.parse(),
+    };
+    parsed.map_err(|e| format!("{text}: {e} (a byte, 0 to 255 or 0x00 to 0xFF)"))
+}
+
+#[derive(Debug, clap::Args)]
+struct RoboClawArgs {
+    #[command(flatten)]
+    common: CommonArgs,
+    /// Main battery, V (default: the scenario's `actuator.voltage_limit_v`, else 24).
+    #[arg(long)]
+    battery_v: Option<f64>,
+    /// Both duties at boot, -32767 to 32767 (a RoboClaw left driving by a crashed host).
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
+    boot_duty: i16,
+    /// The encoder registers at boot.
+    #[arg(long, default_value_t = 0)]
+    initial_count: u32,
 }
 
 /// SCHED_FIFO at `priority`, or a warning saying why not.
@@ -110,12 +165,14 @@ fn main() -> std::process::ExitCode {
 fn run(args: &Args) -> anyhow::Result<()> {
     match &args.device {
         Device::Roboclaw(roboclaw) => run_roboclaw(roboclaw),
+        Device::Dynamixel(dynamixel) => run_dynamixel(dynamixel),
     }
 }
 
 fn run_roboclaw(args: &RoboClawArgs) -> anyhow::Result<()> {
-    let scenario = Scenario::from_file(&args.config)
-        .with_context(|| format!("loading {}", args.config.display()))?;
+    let common = &args.common;
+    let scenario = Scenario::from_file(&common.config)
+        .with_context(|| format!("loading {}", common.config.display()))?;
     let config = scenario
         .drive
         .roboclaw
@@ -135,21 +192,72 @@ fn run_roboclaw(args: &RoboClawArgs) -> anyhow::Result<()> {
         initial_count: args.initial_count,
         boot_duty: [args.boot_duty.max(-32767); 2],
     };
-    let faults = Faults {
-        drop_every: args.drop_every,
-        corrupt_every: args.corrupt_every,
-        silent_after_s: args.silent_after,
-    };
     let plant = wmr_plant::Plant::new(&scenario.robot, &scenario.plant, None, STEP_S)
         .context("building the robot model")?;
-    let mut device = RoboClawDevice::new(spec, faults, plant);
+    let device = RoboClawDevice::new(spec, common.faults(), plant);
+    let what = format!("roboclaw {:#04x}, battery {battery_v} V", config.address);
+    serve_on_pty(device, common, &config.port, &what)
+}
 
+fn run_dynamixel(args: &DynamixelArgs) -> anyhow::Result<()> {
+    let common = &args.common;
+    let scenario = Scenario::from_file(&common.config)
+        .with_context(|| format!("loading {}", common.config.display()))?;
+    let config = scenario
+        .drive
+        .dynamixel
+        .as_ref()
+        .context("the scenario has no [drive.dynamixel] section")?;
+    let supply_v = args
+        .supply_v
+        .or(scenario.actuator.voltage_limit_v)
+        .unwrap_or(12.0);
+    if args.hardware_error_servo > 1 {
+        anyhow::bail!(
+            "--hardware-error-servo {}: 0 (right) or 1 (left)",
+            args.hardware_error_servo
+        );
+    }
+    if (config.counts_per_wheel_rev - wmr_dynamixel::xseries::PULSES_PER_REV).abs() > 1e-9 {
+        anyhow::bail!(
+            "drive.dynamixel.counts_per_wheel_rev = {}: the emulated servos drive their wheels directly (4096)",
+            config.counts_per_wheel_rev
+        );
+    }
+    let spec = DynamixelSpec {
+        ids: config.ids,
+        direction: config.direction,
+        supply_v,
+        boot_operating_mode: args.boot_operating_mode,
+        boot_goal_pwm: args.boot_goal_pwm,
+        hardware_error: args
+            .hardware_error_after
+            .map(|at| (at, args.hardware_error_servo, args.hardware_error_bits)),
+    };
+    let plant = wmr_plant::Plant::new(&scenario.robot, &scenario.plant, None, dynamixel::STEP_S)
+        .context("building the robot model")?;
+    let device = DynamixelDevice::new(spec, common.faults(), plant);
+    let what = format!(
+        "dynamixel ids {} (right) and {} (left), {supply_v} V",
+        config.ids[0], config.ids[1]
+    );
+    serve_on_pty(device, common, &config.port, &what)
+}
+
+/// Serves `device` on a new pseudo-terminal linked at `--link` (default `port`) until a signal,
+/// `--close-after`, or an error.
+fn serve_on_pty<D: EmulatedDevice>(
+    mut device: D,
+    args: &CommonArgs,
+    port: &std::path::Path,
+    what: &str,
+) -> anyhow::Result<()> {
     let (mut master, slave) = serialport::TTYPort::pair().context("opening a pseudo-terminal")?;
     let name = slave.name().context("the pseudo-terminal has no name")?;
     // The host opens the other end by its name, exclusively (TIOCEXCL and flock): this end lets
     // go of it. While no host has it open, reading this end says EIO.
     drop(slave);
-    let link = args.link.clone().unwrap_or_else(|| config.port.clone());
+    let link = args.link.clone().unwrap_or_else(|| port.to_path_buf());
     if link.symlink_metadata().is_ok() {
         std::fs::remove_file(&link).with_context(|| format!("replacing {}", link.display()))?;
     }
@@ -182,8 +290,7 @@ fn run_roboclaw(args: &RoboClawArgs) -> anyhow::Result<()> {
         .transpose()?;
     // Ready: the line a launcher waits for.
     println!(
-        "wmr-devsim: roboclaw {:#04x} on {name} (linked at {}), battery {battery_v} V",
-        config.address,
+        "wmr-devsim: {what} on {name} (linked at {})",
         link.display()
     );
     std::io::stdout().flush()?;

@@ -9,12 +9,19 @@ use std::time::{Duration, Instant};
 
 use serialport::SerialPort;
 
-use crate::DeviceEvent;
-use crate::roboclaw::{RoboClawDevice, STEP_S};
+use crate::{DeviceEvent, EmulatedDevice};
+
+/// How long the service waits for a host while none has the port open, s.
+const IDLE_STEP_S: f64 = 0.001;
 
 /// One step of a device's service: its robot brought to `now_s`, then the bytes `received`
 /// taken; what it answers is in `reply` (cleared first).
-pub fn serve(device: &mut RoboClawDevice, now_s: f64, received: &[u8], reply: &mut Vec<u8>) {
+pub fn serve<D: EmulatedDevice + ?Sized>(
+    device: &mut D,
+    now_s: f64,
+    received: &[u8],
+    reply: &mut Vec<u8>,
+) {
     device.advance_to(now_s);
     reply.clear();
     for byte in received {
@@ -22,7 +29,7 @@ pub fn serve(device: &mut RoboClawDevice, now_s: f64, received: &[u8], reply: &m
     }
 }
 
-/// An emulated RoboClaw answering on a pseudo-terminal until [`PtyDevice::finish`].
+/// An emulated device answering on a pseudo-terminal until [`PtyDevice::finish`].
 #[derive(Debug)]
 pub struct PtyDevice {
     port: String,
@@ -32,7 +39,7 @@ pub struct PtyDevice {
 
 impl PtyDevice {
     /// Serves `device` on a new pseudo-terminal; the drive opens [`Self::port`].
-    pub fn start(mut device: RoboClawDevice) -> std::io::Result<Self> {
+    pub fn start<D: EmulatedDevice>(mut device: D) -> std::io::Result<Self> {
         let (mut master, slave) = serialport::TTYPort::pair().map_err(std::io::Error::other)?;
         let port = slave
             .name()
@@ -55,7 +62,7 @@ impl PtyDevice {
                     Err(e) if e.kind() == std::io::ErrorKind::TimedOut => 0,
                     // A hang-up while no drive has the other end open: wait a step.
                     Err(_) => {
-                        std::thread::sleep(Duration::from_secs_f64(STEP_S));
+                        std::thread::sleep(Duration::from_secs_f64(IDLE_STEP_S));
                         0
                     }
                 };

@@ -14,7 +14,8 @@ use wmr_drive::roboclaw::Channel;
 use wmr_plant::Plant;
 use wmr_roboclaw::{self as rc, command};
 
-use crate::{DeviceEvent, TruthRow};
+pub use crate::Faults;
+use crate::{DeviceEvent, EmulatedDevice, TruthRow};
 
 /// A packet's bytes may be at most this far apart, s (the manual's 10 ms).
 pub const BYTE_GAP_S: f64 = 0.010;
@@ -44,17 +45,6 @@ pub struct RoboClawSpec {
     pub initial_count: u32,
     /// The duties at boot `[M1, M2]`.
     pub boot_duty: [i16; 2],
-}
-
-/// Faults to inject.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct Faults {
-    /// Every Nth packet is lost (not executed, not answered); 0: none.
-    pub drop_every: u64,
-    /// Every Nth reply has its CRC (or acknowledgement) corrupted; 0: none.
-    pub corrupt_every: u64,
-    /// From this device time on, nothing arrives (a cut line), s.
-    pub silent_after_s: Option<f64>,
 }
 
 /// The emulated RoboClaw.
@@ -352,6 +342,21 @@ impl RoboClawDevice {
             _ => return false,
         }
         true
+    }
+}
+
+impl EmulatedDevice for RoboClawDevice {
+    fn advance_to(&mut self, now_s: f64) {
+        RoboClawDevice::advance_to(self, now_s);
+    }
+    fn on_byte(&mut self, now_s: f64, byte: u8, out: &mut Vec<u8>) {
+        RoboClawDevice::on_byte(self, now_s, byte, out);
+    }
+    fn take_events(&mut self) -> Vec<DeviceEvent> {
+        RoboClawDevice::take_events(self)
+    }
+    fn truth(&self) -> TruthRow {
+        RoboClawDevice::truth(self)
     }
 }
 

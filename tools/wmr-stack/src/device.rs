@@ -32,6 +32,7 @@ impl EmulatedDevice {
         }
         let (kind, port) = match drive.kind {
             DriveKind::RoboClaw => ("roboclaw", drive.port()),
+            DriveKind::Dynamixel => ("dynamixel", drive.port()),
             other => anyhow::bail!("no emulated device for drive.kind = {}", other.name()),
         };
         let port = port.context("the drive has no port")?;

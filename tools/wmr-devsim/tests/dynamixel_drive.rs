@@ -1,0 +1,296 @@
+//! The DYNAMIXEL drive (`wmr_drive::DynamixelDrive`) against two emulated XL430-W250 servos on a
+//! real pseudo-terminal: configuration turns the torque off, sets PWM mode and zeroes Goal PWM
+//! before the torque is ever enabled (from servos that boot holding Goal PWM = PWM Limit, and
+//! from servos in position mode whose mode change resets it so); writes and reads move the
+//! emulated robot and come back as odometry; the servos' Bus Watchdog stops them when the drive
+//! falls silent; a hardware error, a silent bus, a corrupt status are reported as such.
+
+use std::time::{Duration, Instant};
+
+use wmr_devsim::dynamixel::{DynamixelDevice, DynamixelSpec};
+use wmr_devsim::pty::PtyDevice;
+use wmr_devsim::{DeviceEvent, Faults};
+use wmr_drive::dynamixel::{DynamixelConfig, DynamixelOpenError};
+use wmr_drive::{Drive, DriveError, DynamixelDrive};
+use wmr_dynamixel::xseries::{hardware_error, operating_mode};
+use wmr_plant::RobotParams;
+
+const PERIOD_S: f64 = 0.002;
+
+/// Two emulated servos served on a pseudo-terminal.
+struct Bench {
+    device: PtyDevice,
+    port: String,
+}
+
+impl Bench {
+    fn start(spec: DynamixelSpec, faults: Faults) -> Self {
+        let device = PtyDevice::start(DynamixelDevice::on_table_i(spec, faults).expect("Table I"))
+            .expect("a pty");
+        let port = device.port().to_owned();
+        Self { device, port }
+    }
+
+    /// Servos mounted as on a differential base: the left one turned round.
+    fn spec() -> DynamixelSpec {
+        DynamixelSpec {
+            ids: [3, 7],
+            direction: [1, -1],
+            supply_v: 12.0,
+            ..DynamixelSpec::default()
+        }
+    }
+
+    fn config(&self) -> DynamixelConfig {
+        DynamixelConfig {
+            port: self.port.clone().into(),
+            baud: 1_000_000,
+            ids: [3, 7],
+            direction: [1, -1],
+            counts_per_wheel_rev: 4096.0,
+            supply_v: None,
+            min_supply_v: 6.0,
+            bus_watchdog_s: 0.1,
+            return_delay_s: 0.0,
+        }
+    }
+
+    fn open(&self) -> Result<DynamixelDrive, DynamixelOpenError> {
+        DynamixelDrive::open(
+            &self.config(),
+            &RobotParams::table_i(),
+            PERIOD_S,
+            0,
+            [0.0; 3],
+        )
+    }
+
+    fn finish(self) -> Vec<DeviceEvent> {
+        self.device.finish()
+    }
+}
+
+fn now_ns() -> u64 {
+    wmr_drive::bus::now_ns()
+}
+
+/// Ticks of `volts` on both wheels for `duration`, with generous budgets (the point is what
+/// moves, not how fast the device thread answers beside whatever else runs).
+fn drive_for(drive: &mut DynamixelDrive, volts: [f64; 2], duration: Duration) -> u64 {
+    let begun = Instant::now();
+    let mut tick = drive.last().tick;
+    while begun.elapsed() < duration {
+        tick += 1;
+        drive.write(volts, now_ns() + 50_000_000).expect("written");
+        std::thread::sleep(Duration::from_millis(2));
+        drive.read(tick, now_ns() + 50_000_000).expect("read");
+    }
+    tick
+}
+
+/// The PWM the servos applied when the first of them had its torque turned on.
+fn first_output(events: &[DeviceEvent]) -> [i16; 2] {
+    events
+        .iter()
+        .find_map(|e| match e {
+            DeviceEvent::FirstOutput { duty, .. } => Some(*duty),
+            _ => None,
+        })
+        .expect("the torque was enabled")
+}
+
+#[test]
+fn activation_never_moves_servos_that_boot_holding_the_worst_goal_pwm() {
+    for boot_mode in [operating_mode::PWM, operating_mode::POSITION] {
+        // PWM mode holding Goal PWM = PWM Limit (885, full forward), or position mode (whose
+        // change to PWM mode resets Goal PWM to PWM Limit).
+        let bench = Bench::start(
+            DynamixelSpec {
+                boot_operating_mode: boot_mode,
+                boot_goal_pwm: Some(885),
+                ..Bench::spec()
+            },
+            Faults::default(),
+        );
+        let mut drive = bench.open().expect("configured");
+        assert_eq!(drive.models(), [1060, 1060], "XL430-W250");
+        assert_eq!(drive.pwm_limits(), [885, 885]);
+        assert!((drive.supply_v() - 12.0).abs() < 1e-9, "measured");
+        drive.activate().expect("activated");
+        drive.deactivate().expect("deactivated");
+        let events = bench.finish();
+        assert_eq!(
+            first_output(&events),
+            [0, 0],
+            "boot mode {boot_mode}: torque on with Goal PWM 0: {events:?}"
+        );
+    }
+}
+
+#[test]
+fn the_robot_moves_as_written_and_comes_back_as_odometry() {
+    let bench = Bench::start(Bench::spec(), Faults::default());
+    let mut drive = bench.open().expect("configured");
+    drive.activate().expect("activated");
+    let start = drive.last().pose;
+    drive_for(&mut drive, [6.0, 6.0], Duration::from_millis(400));
+    let reading = *drive.last();
+    assert!(reading.pose_estimated);
+    assert!(reading.bus_time_ns > 0, "the bus time is measured");
+    let travelled = reading.pose[0] - start[0];
+    assert!(
+        travelled > 0.002 && reading.pose[1].abs() < 0.2 * travelled,
+        "forward along x with the left servo mounted the other way: {:?}",
+        reading.pose
+    );
+    assert!(reading.velocity[0] > 0.0, "{:?}", reading.velocity);
+    let quantum = 12.0 / 885.0;
+    assert!(
+        (reading.applied.voltage_v[0] - 6.0).abs() <= quantum,
+        "{:?}",
+        reading.applied
+    );
+    // Beyond the supply: clamped at PWM Limit, marked saturated.
+    drive
+        .write([30.0, -30.0], now_ns() + 50_000_000)
+        .expect("written");
+    let reading = drive
+        .read(reading.tick + 1, now_ns() + 50_000_000)
+        .expect("read");
+    assert!(reading.applied.saturated);
+    assert!((reading.applied.voltage_v[0] - 12.0).abs() < 1e-9);
+    drive.deactivate().expect("deactivated");
+    bench.finish();
+}
+
+#[test]
+fn the_bus_watchdog_stops_the_servos_when_the_drive_falls_silent() {
+    let bench = Bench::start(Bench::spec(), Faults::default());
+    let mut drive = bench.open().expect("configured");
+    drive.activate().expect("activated");
+    let tick = drive_for(&mut drive, [4.0, 4.0], Duration::from_millis(100));
+    // The host stops talking (a crashed or stalled process): the servos stop on their own.
+    std::thread::sleep(Duration::from_millis(250));
+    let error = drive
+        .read(tick + 1, now_ns() + 50_000_000)
+        .expect_err("the servos stopped themselves");
+    assert!(
+        matches!(error, DriveError::Device { code: 0xFF, .. })
+            && error.to_string().contains("bus watchdog"),
+        "{error}"
+    );
+    let events = bench.finish();
+    let stops: Vec<(f64, f64, i16)> = events
+        .iter()
+        .filter_map(|e| match e {
+            DeviceEvent::WatchdogStop {
+                t_s,
+                last_packet_s,
+                output_before,
+                ..
+            } => Some((*t_s, *last_packet_s, *output_before)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(stops.len(), 2, "{events:?}");
+    for (t_s, last_s, before) in stops {
+        let after = t_s - last_s;
+        // Its time (0.1 s), plus one device step.
+        assert!(
+            (0.1..=0.102).contains(&after),
+            "stopped {after} s after the last packet"
+        );
+        assert_ne!(before, 0, "it was driving");
+    }
+}
+
+#[test]
+fn a_hardware_error_is_a_device_error_with_the_manuals_reason() {
+    let bench = Bench::start(
+        DynamixelSpec {
+            hardware_error: Some((0.3, 1, hardware_error::OVERHEATING)),
+            ..Bench::spec()
+        },
+        Faults::default(),
+    );
+    let mut drive = bench.open().expect("configured");
+    drive.activate().expect("activated");
+    // Ticks until the error shows (at 0.3 s of device time).
+    let begun = Instant::now();
+    let mut tick = 0;
+    let error = loop {
+        assert!(
+            begun.elapsed() < Duration::from_secs(2),
+            "no error reported"
+        );
+        tick += 1;
+        drive
+            .write([1.0, 1.0], now_ns() + 50_000_000)
+            .expect("written");
+        std::thread::sleep(Duration::from_millis(2));
+        if let Err(error) = drive.read(tick, now_ns() + 50_000_000) {
+            break error;
+        }
+    };
+    assert!(
+        matches!(error, DriveError::Device { code: 0x04, .. }),
+        "{error}"
+    );
+    assert!(
+        error.to_string().contains("dynamixel id 7") && error.to_string().contains("overheating"),
+        "{error}"
+    );
+    bench.finish();
+    // A servo that already has one is refused at configuration, with what to do.
+    let bench = Bench::start(
+        DynamixelSpec {
+            hardware_error: Some((0.0, 0, hardware_error::OVERLOAD)),
+            ..Bench::spec()
+        },
+        Faults::default(),
+    );
+    std::thread::sleep(Duration::from_millis(20));
+    let error = bench.open().expect_err("a servo in shutdown");
+    let text = error.to_string();
+    assert!(
+        text.contains("id 3") && text.contains("overload") && text.contains("reboot"),
+        "{text}"
+    );
+    bench.finish();
+}
+
+#[test]
+fn a_silent_bus_ends_at_its_deadline_and_a_corrupt_status_is_refused() {
+    let bench = Bench::start(
+        Bench::spec(),
+        Faults {
+            silent_after_s: Some(0.5),
+            ..Faults::default()
+        },
+    );
+    let mut drive = bench.open().expect("configured");
+    std::thread::sleep(Duration::from_millis(600));
+    let budget_ns = 2_000_000;
+    let asked = now_ns();
+    let error = drive.read(1, asked + budget_ns).expect_err("silent");
+    let took_ns = now_ns() - asked;
+    assert!(matches!(error, DriveError::Timeout { .. }), "{error}");
+    assert!(
+        (budget_ns..budget_ns + 5_000_000).contains(&took_ns),
+        "returned {took_ns} ns after a {budget_ns} ns budget"
+    );
+    bench.finish();
+    let error = drive.read(2, now_ns() + budget_ns).expect_err("gone");
+    assert!(matches!(error, DriveError::PortClosed { .. }), "{error}");
+
+    let bench = Bench::start(
+        Bench::spec(),
+        Faults {
+            corrupt_every: 1,
+            ..Faults::default()
+        },
+    );
+    let text = bench.open().expect_err("every status corrupt").to_string();
+    assert!(text.contains("Ping") && text.contains("corrupt"), "{text}");
+    bench.finish();
+}

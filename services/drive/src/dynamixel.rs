@@ -37,7 +37,7 @@ use wmr_model::odometry::{EncoderGeometry, EncoderUnwrap, Odometry};
 use wmr_plant::AppliedVoltage;
 
 use crate::bus::{BusError, BusPort, OpenError, now_ns};
-use crate::{DeviceName, Drive, DriveError, DriveKind, DriveReading};
+use crate::{DeviceName, Drive, DriveError, DriveKind, DriveReading, device_code};
 
 /// `[drive.dynamixel]`: the two servos, their bus and their mounting.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -594,7 +594,7 @@ impl DynamixelDrive {
             return Err(DriveError::Device {
                 device: self.device(id),
                 reason: dxl::error::name(status.error_number()),
-                code: u32::from(status.error),
+                code: device_code::STATUS_ERROR | u32::from(status.error_number()),
             });
         }
         let n = status.params.len().min(params.len());
@@ -715,7 +715,7 @@ impl DynamixelDrive {
                 return Err(DriveError::Device {
                     device,
                     reason: "bus watchdog error: the servo stopped itself (no instruction within drive.dynamixel.bus_watchdog_s)",
-                    code: 0xFF,
+                    code: device_code::BUS_WATCHDOG,
                 });
             }
         }
@@ -725,7 +725,7 @@ impl DynamixelDrive {
                 return Err(DriveError::Device {
                     device: self.device(ids[0]),
                     reason: "input voltage below drive.dynamixel.min_supply_v",
-                    code: (self.supply_v * 10.0) as u32,
+                    code: device_code::LOW_SUPPLY | ((self.supply_v * 10.0) as u32).min(0x3FF),
                 });
             }
         }

@@ -157,9 +157,35 @@ impl DriveError {
         [(self.code() + 8 * code) as f64, self.device().packed()]
     }
 
+    /// A device error's reason, in its manual's words, from its device and raw code (what the
+    /// `BusFault` event carries; see [`device_code`]).
+    pub fn device_reason(device: DeviceName, code: u32) -> String {
+        match device.kind {
+            DriveKind::Dynamixel if code & device_code::LOW_SUPPLY != 0 => format!(
+                "input voltage {:.1} V below drive.dynamixel.min_supply_v",
+                f64::from(code & 0x3FF) / 10.0
+            ),
+            DriveKind::Dynamixel if code & device_code::STATUS_ERROR != 0 => {
+                format!("status error: {}", wmr_dynamixel::error::name((code & 0x7F) as u8))
+            }
+            DriveKind::Dynamixel if code == device_code::BUS_WATCHDOG => {
+                "bus watchdog error: the servo stopped itself (no instruction within drive.dynamixel.bus_watchdog_s)".to_owned()
+            }
+            DriveKind::Dynamixel => format!(
+                "{} (Hardware Error Status {code:#04x})",
+                wmr_dynamixel::xseries::hardware_error::reason((code & 0xFF) as u8)
+            ),
+            DriveKind::RoboClaw => format!(
+                "main battery {:.1} V below drive.roboclaw.min_supply_v",
+                f64::from(code) / 10.0
+            ),
+            DriveKind::Emulator => format!("code {code}"),
+        }
+    }
+
     /// A `BusFault` event's `value` read back: the fault's name (`unknown(N)` for an unknown
-    /// kind), the device's raw code, the device's name.
-    pub fn describe_event_value(value: [f64; 2]) -> (String, Option<u32>, String) {
+    /// kind), the device's raw code, the device's name, and a device error's reason.
+    pub fn describe_event_value(value: [f64; 2]) -> (String, Option<u32>, String, Option<String>) {
         let packed = if value[0].is_finite() && value[0] >= 0.0 {
             value[0] as u64
         } else {
@@ -168,9 +194,13 @@ impl DriveError {
         let (kind, code) = (packed % 8, packed / 8);
         let fault = Self::code_name(kind).map_or_else(|| format!("unknown({kind})"), Into::into);
         let code = matches!(kind, 3 | 5).then(|| u32::try_from(code).unwrap_or(u32::MAX));
-        let device = DeviceName::unpacked(value[1])
-            .map_or_else(|| format!("unknown({})", value[1]), |d| d.to_string());
-        (fault, code, device)
+        let name = DeviceName::unpacked(value[1]);
+        let reason = match (kind, name, code) {
+            (3, Some(device), Some(code)) => Some(Self::device_reason(device, code)),
+            _ => None,
+        };
+        let device = name.map_or_else(|| format!("unknown({})", value[1]), |d| d.to_string());
+        (fault, code, device, reason)
     }
 
     /// The device the fault is about.
@@ -189,6 +219,23 @@ impl DriveError {
     pub const fn stops_at_once(&self) -> bool {
         matches!(self, Self::Device { .. } | Self::PortClosed { .. })
     }
+}
+
+/// The raw codes of device errors ([`DriveError::Device`]'s `code`), one numbering per drive
+/// kind so that an event's code says the reason:
+///
+/// - RoboClaw: the main battery in tenths of a volt (below `min_supply_v`).
+/// - DYNAMIXEL: the Hardware Error Status bits (1 to 0x3F: overload, overheating, electrical
+///   shock, motor encoder, input voltage); [`device_code::BUS_WATCHDOG`]; an instruction's status
+///   error number | [`device_code::STATUS_ERROR`]; the input voltage in tenths of a volt |
+///   [`device_code::LOW_SUPPLY`].
+pub mod device_code {
+    /// DYNAMIXEL: the servo's Bus Watchdog stopped it (its item reads -1).
+    pub const BUS_WATCHDOG: u32 = 0x100;
+    /// DYNAMIXEL: a status packet's error number, in the low 7 bits.
+    pub const STATUS_ERROR: u32 = 0x200;
+    /// DYNAMIXEL: the input voltage below `min_supply_v`, tenths of a volt in the low 10 bits.
+    pub const LOW_SUPPLY: u32 = 0x400;
 }
 
 /// A device on a drive's bus, named without allocating: its kind and its bus address.
@@ -303,7 +350,7 @@ mod tests {
             (DriveError::PortClosed { device }, ("port_closed", None)),
         ];
         for (error, (fault, code)) in cases {
-            let (name, raw, who) = DriveError::describe_event_value(error.event_value());
+            let (name, raw, who, _) = DriveError::describe_event_value(error.event_value());
             assert_eq!(
                 (name.as_str(), raw, who.as_str()),
                 (fault, code, "dynamixel id 2")
@@ -316,7 +363,7 @@ mod tests {
         assert_eq!(roboclaw.packed(), 384.0);
         assert_eq!(DeviceName::unpacked(384.0), Some(roboclaw));
         assert_eq!(DeviceName::unpacked(-1.0), None);
-        let (fault, _, who) = DriveError::describe_event_value([6.0, 1e9]);
+        let (fault, _, who, _) = DriveError::describe_event_value([6.0, 1e9]);
         assert_eq!(
             (fault.as_str(), who.as_str()),
             ("unknown(6)", "unknown(1000000000)")

@@ -349,9 +349,12 @@ pub enum EventDetail {
         device: String,
         /// What failed: `timeout`, `corrupt`, `device_error`, `port_closed`, `io_error`.
         fault: String,
-        /// The device's raw error code (device errors: its error bits; I/O errors: the OS error
-        /// number); null for the others.
+        /// The device's raw error code (device errors: `wmr_drive::device_code`; I/O errors: the
+        /// OS error number); null for the others.
         code: Option<u32>,
+        /// A device error's reason, in the device manual's words (absent for the others).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        reason: Option<String>,
         /// Bus faults of the run so far.
         total: u64,
     },
@@ -711,11 +714,13 @@ impl EventDetail {
                 user_line: user_line(value[1]),
             },
             EventKind::BusFault => {
-                let (fault, code, device) = wmr_drive::DriveError::describe_event_value(value);
+                let (fault, code, device, reason) =
+                    wmr_drive::DriveError::describe_event_value(value);
                 Self::BusFault {
                     device,
                     fault,
                     code,
+                    reason,
                     total: count,
                 }
             }
@@ -1531,6 +1536,7 @@ mod tests {
                     device: "roboclaw 0x80".into(),
                     fault: "timeout".into(),
                     code: None,
+                    reason: None,
                     total: 4,
                 },
             ),
@@ -1545,6 +1551,7 @@ mod tests {
                     device: "dynamixel id 1".into(),
                     fault: "device_error".into(),
                     code: Some(32),
+                    reason: Some("overload error (Hardware Error Status 0x20)".into()),
                     total: 5,
                 },
             ),

@@ -175,8 +175,13 @@ fn the_bus_watchdog_stops_the_servos_when_the_drive_falls_silent() {
         .read(tick + 1, now_ns() + 50_000_000)
         .expect_err("the servos stopped themselves");
     assert!(
-        matches!(error, DriveError::Device { code: 0xFF, .. })
-            && error.to_string().contains("bus watchdog"),
+        matches!(
+            error,
+            DriveError::Device {
+                code: wmr_drive::device_code::BUS_WATCHDOG,
+                ..
+            }
+        ) && error.to_string().contains("bus watchdog"),
         "{error}"
     );
     let events = bench.finish();

@@ -1,6 +1,8 @@
-//! The whole stack driving an emulated RoboClaw on a pseudo-terminal (`wmr-devsim roboclaw`):
-//! the controller on the encoders' odometry, the device's own serial timeout when the whole stack
-//! is killed, bus faults counted, reported and turned into a safe stop.
+//! The whole stack driving an emulated RoboClaw and two emulated DYNAMIXEL servos on a
+//! pseudo-terminal (`wmr-devsim roboclaw`, `wmr-devsim dynamixel`): the controller on the
+//! encoders' odometry (the pose tracked within 10 % of the emulator drive's IAE), the devices' own
+//! watchdogs (serial timeout, Bus Watchdog) when the whole stack is killed, bus faults counted,
+//! reported and turned into a safe stop, a pulled cable, a servo's hardware error.
 
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
@@ -20,14 +22,32 @@ fn repo() -> &'static Path {
         .expect("the repository")
 }
 
-/// The example `config/examples/roboclaw-devsim.toml` with its port in `dir`, its length and
+/// An emulated device kind, with its example scenario.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kind {
+    RoboClaw,
+    Dynamixel,
+}
+
+impl Kind {
+    /// `wmr-devsim`'s subcommand and `[drive] kind`.
+    fn name(self) -> &'static str {
+        match self {
+            Self::RoboClaw => "roboclaw",
+            Self::Dynamixel => "dynamixel",
+        }
+    }
+}
+
+/// The example `config/examples/KIND-devsim.toml` with its port in `dir`, its length and
 /// whether the stack starts the device itself.
-fn roboclaw_scenario(dir: &Path, duration_s: f64, emulated_device: bool) -> (PathBuf, PathBuf) {
-    let port = dir.join("roboclaw");
-    let text = std::fs::read_to_string(repo().join("config/examples/roboclaw-devsim.toml"))
+fn scenario(dir: &Path, kind: Kind, duration_s: f64, emulated_device: bool) -> PathBuf {
+    let port = dir.join(kind.name());
+    let example = format!("config/examples/{}-devsim.toml", kind.name());
+    let text = std::fs::read_to_string(repo().join(&example))
         .expect("the example")
         .replace(
-            "port = \"/tmp/wmr-roboclaw-devsim\"",
+            &format!("port = \"/tmp/wmr-{}-devsim\"", kind.name()),
             &format!("port = \"{}\"", port.display()),
         )
         .replace("duration_s = 30.0", &format!("duration_s = {duration_s}"))
@@ -39,18 +59,18 @@ fn roboclaw_scenario(dir: &Path, duration_s: f64, emulated_device: bool) -> (Pat
         text.contains(&port.display().to_string()),
         "the port is set"
     );
-    let path = dir.join("roboclaw.toml");
+    let path = dir.join(format!("{}.toml", kind.name()));
     std::fs::write(&path, text).expect("the scenario");
-    (path, port)
+    path
 }
 
-/// `wmr-devsim roboclaw` started on its own (a device outlives the stack), once its ready line
-/// is out; killed when dropped.
+/// `wmr-devsim KIND` started on its own (a device outlives the stack), once its ready line is
+/// out; killed when dropped.
 struct Device(Child);
 
 impl Device {
-    fn start(config: &Path, events: &Path, extra: &[&str]) -> Self {
-        let mut child = program("wmr-devsim", &["roboclaw", "--config"])
+    fn start(kind: Kind, config: &Path, events: &Path, extra: &[&str]) -> Self {
+        let mut child = program("wmr-devsim", &[kind.name(), "--config"])
             .arg(config)
             .arg("--events")
             .arg(events)
@@ -62,7 +82,10 @@ impl Device {
         std::io::BufReader::new(child.stdout.take().expect("its output"))
             .read_line(&mut line)
             .expect("its ready line");
-        assert!(line.starts_with("wmr-devsim: roboclaw"), "{line}");
+        assert!(
+            line.starts_with(&format!("wmr-devsim: {}", kind.name())),
+            "{line}"
+        );
         Self(child)
     }
 }
@@ -89,11 +112,33 @@ fn iae(summary: &serde_json::Value) -> [f64; 2] {
 
 #[test]
 fn a_run_through_the_emulated_roboclaw_tracks_on_odometry_close_to_the_emulator_drive() {
+    tracks_on_odometry_close_to_the_emulator_drive(Kind::RoboClaw);
+}
+
+#[test]
+fn a_run_through_the_emulated_dynamixel_servos_tracks_on_odometry_close_to_the_emulator_drive() {
+    tracks_on_odometry_close_to_the_emulator_drive(Kind::Dynamixel);
+}
+
+/// IAE of the pose tracking errors `e_x`, `e_y` (m s) of a run's `trajectory.csv`.
+fn pose_iae(run_dir: &Path) -> [f64; 2] {
+    let rows: Vec<[f64; 3]> = csv_columns(&run_dir.join("trajectory.csv"), ["t", "e_x", "e_y"]);
+    let mut iae = [0.0; 2];
+    for pair in rows.windows(2) {
+        let dt = pair[1][0] - pair[0][0];
+        for (i, sum) in iae.iter_mut().enumerate() {
+            *sum += pair[1][i + 1].abs() * dt;
+        }
+    }
+    iae
+}
+
+fn tracks_on_odometry_close_to_the_emulator_drive(kind: Kind) {
     let _one = one_stack_at_a_time();
     run_again_if_the_host_stole(|| {
         let dir = tempfile::tempdir().expect("a directory");
-        let (config, _) = roboclaw_scenario(dir.path(), 10.0, true);
-        let instance = instance_name("h", "track");
+        let config = scenario(dir.path(), kind, 10.0, true);
+        let instance = instance_name("h", &format!("track-{}", kind.name()));
         let _cleanup = InstanceCleanup::of_stack(&instance);
         let run_dir = dir.path().join("run");
         let config_arg = config.display().to_string();
@@ -115,10 +160,29 @@ fn a_run_through_the_emulated_roboclaw_tracks_on_odometry_close_to_the_emulator_
         // writes each command a tick late (the timer-triggered order: 5.2 times the emulator's
         // IAE in x, measured here).
         let (through_device, emulator) = (iae(&s), iae(&summary(&sim_dir)));
+        // The velocity errors' IAE (summary.json's) is measured on the device's quantised speed
+        // readings: a DYNAMIXEL's Present Velocity comes in 0.229 rev/min steps (a sixteenth of
+        // the reference speed here), which the IAE adds up as error; the true pose tracks as
+        // the emulator's does (below).
+        if kind == Kind::RoboClaw {
+            for i in 0..2 {
+                assert!(
+                    through_device[i] <= 3.0 * emulator[i] + 0.002,
+                    "IAE {through_device:?} through the RoboClaw against {emulator:?} with the emulator drive"
+                );
+            }
+        }
+        // The pose errors' IAE within 10 % of the emulator drive's (and 1 mm s).
+        let (pose_device, pose_emulator) = (pose_iae(&run_dir), pose_iae(&sim_dir));
+        eprintln!(
+            "{}: pose IAE {pose_device:?} (emulator drive {pose_emulator:?}), velocity IAE {through_device:?} (emulator drive {emulator:?})",
+            kind.name()
+        );
         for i in 0..2 {
             assert!(
-                through_device[i] <= 3.0 * emulator[i] + 0.002,
-                "IAE {through_device:?} through the RoboClaw against {emulator:?} with the emulator drive"
+                pose_device[i] <= 1.1 * pose_emulator[i] + 0.001,
+                "pose IAE {pose_device:?} through the {} against {pose_emulator:?} with the emulator drive",
+                kind.name()
             );
         }
         // The odometry follows the true path (the device's own record) within 5 mm.
@@ -174,10 +238,15 @@ fn csv_columns<const N: usize>(path: &Path, names: [&str; N]) -> Vec<[f64; N]> {
 fn killing_the_whole_stack_leaves_the_roboclaw_to_stop_its_motors_within_its_serial_timeout() {
     let _one = one_stack_at_a_time();
     let dir = tempfile::tempdir().expect("a directory");
-    let (config, _) = roboclaw_scenario(dir.path(), 30.0, false);
+    let config = scenario(dir.path(), Kind::RoboClaw, 30.0, false);
     let device_log = dir.path().join("device.jsonl");
     // The RoboClaw boots holding 60 % duty (left so by a crashed host).
-    let _device = Device::start(&config, &device_log, &["--boot-duty", "20000"]);
+    let _device = Device::start(
+        Kind::RoboClaw,
+        &config,
+        &device_log,
+        &["--boot-duty", "20000"],
+    );
     let instance = instance_name("h", "kill9");
     let _cleanup = InstanceCleanup::of_stack(&instance);
     let run_dir = dir.path().join("run");
@@ -233,17 +302,27 @@ fn killing_the_whole_stack_leaves_the_roboclaw_to_stop_its_motors_within_its_ser
 
 #[test]
 fn bus_faults_are_counted_and_reported_and_a_silent_roboclaw_stops_the_robot() {
+    bus_faults_are_counted_and_a_silent_device_stops_the_robot(Kind::RoboClaw);
+}
+
+#[test]
+fn bus_faults_are_counted_and_reported_and_silent_servos_stop_the_robot() {
+    bus_faults_are_counted_and_a_silent_device_stops_the_robot(Kind::Dynamixel);
+}
+
+fn bus_faults_are_counted_and_a_silent_device_stops_the_robot(kind: Kind) {
     let _one = one_stack_at_a_time();
     let dir = tempfile::tempdir().expect("a directory");
-    let (config, _) = roboclaw_scenario(dir.path(), 30.0, false);
+    let config = scenario(dir.path(), kind, 30.0, false);
     let device_log = dir.path().join("device.jsonl");
     // A corrupt reply now and then (one every 40: never three in a row), then the line cut.
     let _device = Device::start(
+        kind,
         &config,
         &device_log,
         &["--corrupt-every", "40", "--silent-after", "4"],
     );
-    let instance = instance_name("h", "busfault");
+    let instance = instance_name("h", &format!("busfault-{}", kind.name()));
     let _cleanup = InstanceCleanup::of_stack(&instance);
     let run_dir = dir.path().join("run");
     let config_arg = config.display().to_string();
@@ -252,9 +331,10 @@ fn bus_faults_are_counted_and_reported_and_a_silent_roboclaw_stops_the_robot() {
     let all = events(&run_dir);
     let faults: Vec<_> = all.iter().filter(|e| e["kind"] == "BusFault").collect();
     assert!(
-        faults
-            .iter()
-            .any(|e| e["fault"] == "corrupt" && e["device"] == "roboclaw 0x80"),
+        faults.iter().any(|e| e["fault"] == "corrupt"
+            && e["device"]
+                .as_str()
+                .is_some_and(|d| d.starts_with(kind.name()))),
         "{faults:?}"
     );
     assert!(faults.iter().any(|e| e["fault"] == "timeout"), "{faults:?}");
@@ -282,13 +362,22 @@ fn bus_faults_are_counted_and_reported_and_a_silent_roboclaw_stops_the_robot() {
 
 #[test]
 fn a_pulled_cable_is_a_safe_stop_and_the_restarted_drive_reopens_the_port_when_it_returns() {
+    a_pulled_cable_is_a_safe_stop_and_the_port_is_reopened(Kind::RoboClaw);
+}
+
+#[test]
+fn a_pulled_servo_cable_is_a_safe_stop_and_the_restarted_drive_reopens_the_port() {
+    a_pulled_cable_is_a_safe_stop_and_the_port_is_reopened(Kind::Dynamixel);
+}
+
+fn a_pulled_cable_is_a_safe_stop_and_the_port_is_reopened(kind: Kind) {
     let _one = one_stack_at_a_time();
     let dir = tempfile::tempdir().expect("a directory");
-    let (config, _) = roboclaw_scenario(dir.path(), 30.0, false);
+    let config = scenario(dir.path(), kind, 30.0, false);
     let device_log = dir.path().join("device.jsonl");
     // The first device goes away 3 s in (its pseudo-terminal closes, its link is removed).
-    let first = Device::start(&config, &device_log, &["--close-after", "3"]);
-    let instance = instance_name("h", "unplug");
+    let first = Device::start(kind, &config, &device_log, &["--close-after", "3"]);
+    let instance = instance_name("h", &format!("unplug-{}", kind.name()));
     let _cleanup = InstanceCleanup::of_stack(&instance);
     let run_dir = dir.path().join("run");
     let config_arg = config.display().to_string();
@@ -320,7 +409,7 @@ fn a_pulled_cable_is_a_safe_stop_and_the_restarted_drive_reopens_the_port_when_i
     );
     // The cable back: the restarted drive process opens the port again and drives.
     let second_log = dir.path().join("device2.jsonl");
-    let _second = Device::start(&config, &second_log, &[]);
+    let _second = Device::start(kind, &config, &second_log, &[]);
     let reopened = Instant::now();
     let plant_starts = || {
         events(&run_dir)
@@ -345,6 +434,126 @@ fn a_pulled_cable_is_a_safe_stop_and_the_restarted_drive_reopens_the_port_when_i
             .iter()
             .any(|e| e["event"] == "first_output" && e["duty"] == serde_json::json!([0, 0])),
         "the new drive process zeroed the outputs first"
+    );
+    drop(stack);
+}
+
+#[test]
+fn killing_the_whole_stack_leaves_the_servos_bus_watchdog_to_stop_them_within_its_time() {
+    let _one = one_stack_at_a_time();
+    let dir = tempfile::tempdir().expect("a directory");
+    let config = scenario(dir.path(), Kind::Dynamixel, 30.0, false);
+    let device_log = dir.path().join("device.jsonl");
+    // The servos boot in PWM mode holding Goal PWM = PWM Limit (the example's device default).
+    let _device = Device::start(Kind::Dynamixel, &config, &device_log, &[]);
+    let instance = instance_name("h", "kill9-dxl");
+    let _cleanup = InstanceCleanup::of_stack(&instance);
+    let run_dir = dir.path().join("run");
+    let config_arg = config.display().to_string();
+    let mut stack = start_stack(&instance, &run_dir, &["--config", &config_arg]);
+    wait_for_event(&run_dir, &mut stack, "controller", "ProcessStarted");
+    wait_for_event(&run_dir, &mut stack, "plant", "ProcessStarted");
+    let started = Instant::now();
+    while !std::fs::read_to_string(run_dir.join("trajectory.csv"))
+        .is_ok_and(|t| t.lines().count() > 500)
+    {
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "the run never drove"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let programs = ["wmr-stack", "wmr-plant", "wmr-controller", "wmr-logger"];
+    for pid in pids_of(&instance, &programs) {
+        wmr_test_support::launch::signal(pid, libc::SIGKILL);
+    }
+    let killed = Instant::now();
+    let stops = loop {
+        let stops: Vec<_> = device_events(&device_log)
+            .into_iter()
+            .filter(|e| e["event"] == "watchdog_stop")
+            .collect();
+        if stops.len() == 2 {
+            break stops;
+        }
+        assert!(
+            killed.elapsed() < Duration::from_secs(5),
+            "the servos never stopped: {stops:?}"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    for stop in &stops {
+        let silent_s =
+            stop["t_s"].as_f64().expect("t") - stop["last_packet_s"].as_f64().expect("t");
+        // bus_watchdog_s = 0.1, checked every 1 ms device step.
+        assert!(
+            (0.1..=0.1 + 0.002).contains(&silent_s),
+            "a servo stopped {silent_s} s after the last instruction: {stop}"
+        );
+    }
+    assert!(
+        stops.iter().any(|s| s["output_before"] != 0),
+        "the servos were driving when the stack died: {stops:?}"
+    );
+    let first = device_events(&device_log)
+        .into_iter()
+        .find(|e| e["event"] == "first_output")
+        .expect("the torque went on");
+    assert_eq!(
+        first["duty"],
+        serde_json::json!([0, 0]),
+        "Goal PWM was zeroed before the torque: {first}"
+    );
+    let _ = stack.wait();
+}
+
+#[test]
+fn a_servo_hardware_error_is_a_safe_stop_with_the_manuals_reason() {
+    let _one = one_stack_at_a_time();
+    let dir = tempfile::tempdir().expect("a directory");
+    let config = scenario(dir.path(), Kind::Dynamixel, 30.0, false);
+    let device_log = dir.path().join("device.jsonl");
+    // The left servo overheats 3 s in (its Shutdown item turns its torque off).
+    let _device = Device::start(
+        Kind::Dynamixel,
+        &config,
+        &device_log,
+        &[
+            "--hardware-error-after",
+            "3",
+            "--hardware-error-bits",
+            "0x04",
+            "--hardware-error-servo",
+            "1",
+        ],
+    );
+    let instance = instance_name("h", "hwerror");
+    let _cleanup = InstanceCleanup::of_stack(&instance);
+    let run_dir = dir.path().join("run");
+    let config_arg = config.display().to_string();
+    let mut stack = start_stack(&instance, &run_dir, &["--config", &config_arg]);
+    wait_for_event(&run_dir, &mut stack, "plant", "SafeStopEntered");
+    let all = events(&run_dir);
+    let fault = all
+        .iter()
+        .find(|e| e["kind"] == "BusFault" && e["fault"] == "device_error")
+        .unwrap_or_else(|| panic!("no device error: {all:?}"));
+    assert_eq!(fault["device"], "dynamixel id 2", "{fault}");
+    assert_eq!(fault["code"], 4, "{fault}");
+    assert!(
+        fault["reason"]
+            .as_str()
+            .is_some_and(|r| r.contains("overheating")),
+        "{fault}"
+    );
+    let stop = all
+        .iter()
+        .find(|e| e["kind"] == "SafeStopEntered" && e["source"] == "plant")
+        .expect("the safe stop");
+    assert_eq!(stop["bus_fault"], true, "{stop}");
+    assert_eq!(
+        stop["tick"], fault["tick"],
+        "a device error stops at once: {stop}"
     );
     drop(stack);
 }

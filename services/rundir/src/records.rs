@@ -842,45 +842,75 @@ pub struct LogWriteFailure {
 /// The odometry against an emulated device's true path: the distance from each estimated
 /// position of point C to the nearest point of the true path (the two clocks are not the same,
 /// so positions are compared, not times: this is the cross-track error; an error along the
-/// path does not show).
+/// path does not show), and the measured velocities against the true ones at that point.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct OdometryCheck {
     /// The largest distance, m.
     pub max_path_error_m: f64,
     /// The last estimated position's distance, m.
     pub final_path_error_m: f64,
+    /// Root mean square of the measured `[v, w]` less the true ones at the nearest point of
+    /// the true path (interpolated along its segment): the velocity measurement's noise (and
+    /// any lag of its filter), m/s and rad/s.
+    #[serde(default)]
+    pub velocity_rms_error: [f64; 2],
     /// Estimated positions compared.
     pub samples: u64,
 }
 
 impl OdometryCheck {
-    /// Compares `estimate` (positions `[x, y]`, m) with the polyline `truth`; `None` when one
-    /// is empty.
-    pub fn of(estimate: &[[f64; 2]], truth: &[[f64; 2]]) -> Option<Self> {
+    /// Compares `estimate` (rows `[x, y, v, w]`: m, m, m/s, rad/s) with the polyline `truth`
+    /// (rows of the same); `None` when one is empty.
+    pub fn of(estimate: &[[f64; 4]], truth: &[[f64; 4]]) -> Option<Self> {
         if truth.is_empty() || estimate.is_empty() {
             return None;
         }
-        let to_path = |[x, y]: [f64; 2]| {
-            let point = |[a, b]: [f64; 2]| (x - a).hypot(y - b);
-            let segment = |[a, b]: [f64; 2], [c, d]: [f64; 2]| {
-                let (dx, dy) = (c - a, d - b);
+        // The nearest point of the true path: its distance and the true velocities there.
+        let nearest = |[x, y, _, _]: [f64; 4]| {
+            let at = |row: [f64; 4], next: [f64; 4]| {
+                let (dx, dy) = (next[0] - row[0], next[1] - row[1]);
                 let length2 = dx * dx + dy * dy;
-                if length2 == 0.0 {
-                    return point([a, b]);
-                }
-                let t = (((x - a) * dx + (y - b) * dy) / length2).clamp(0.0, 1.0);
-                point([a + t * dx, b + t * dy])
+                let t = if length2 == 0.0 {
+                    0.0
+                } else {
+                    (((x - row[0]) * dx + (y - row[1]) * dy) / length2).clamp(0.0, 1.0)
+                };
+                let lerp = |i: usize| row[i] + t * (next[i] - row[i]);
+                ((x - lerp(0)).hypot(y - lerp(1)), [lerp(2), lerp(3)])
             };
+            let first = at(truth[0], truth[0]);
             truth
                 .windows(2)
-                .map(|w| segment(w[0], w[1]))
-                .fold(point(truth[0]), f64::min)
+                .map(|w| at(w[0], w[1]))
+                .fold(first, |best, candidate| {
+                    if candidate.0 < best.0 {
+                        candidate
+                    } else {
+                        best
+                    }
+                })
         };
-        let errors: Vec<f64> = estimate.iter().map(|p| to_path(*p)).collect();
+        let matched: Vec<(f64, [f64; 2], [f64; 2])> = estimate
+            .iter()
+            .map(|row| {
+                let (distance, velocity) = nearest(*row);
+                (distance, [row[2], row[3]], velocity)
+            })
+            .collect();
+        let n = matched.len() as f64;
+        let rms = |i: usize| {
+            (matched
+                .iter()
+                .map(|(_, measured, true_velocity)| (measured[i] - true_velocity[i]).powi(2))
+                .sum::<f64>()
+                / n)
+                .sqrt()
+        };
         Some(Self {
-            max_path_error_m: errors.iter().copied().fold(0.0, f64::max),
-            final_path_error_m: errors.last().copied().unwrap_or(0.0),
-            samples: errors.len() as u64,
+            max_path_error_m: matched.iter().map(|m| m.0).fold(0.0, f64::max),
+            final_path_error_m: matched.last().map_or(0.0, |m| m.0),
+            velocity_rms_error: [rms(0), rms(1)],
+            samples: matched.len() as u64,
         })
     }
 }
@@ -1261,13 +1291,29 @@ mod odometry_tests {
 
     #[test]
     fn the_odometry_is_measured_across_the_true_path() {
-        let truth = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]];
-        let check = OdometryCheck::of(&[[0.5, 0.01], [1.02, 0.5], [1.0, 1.003]], &truth).unwrap();
+        // Along x at 0.1 m/s, then up y at 0.2 m/s; the measured speeds 0.01 m/s high.
+        let truth = [
+            [0.0, 0.0, 0.1, 0.0],
+            [1.0, 0.0, 0.1, 0.0],
+            [1.0, 1.0, 0.2, 0.0],
+        ];
+        let estimate = [
+            [0.5, 0.01, 0.11, 0.0],
+            [1.02, 0.5, 0.16, 0.0],
+            [1.0, 1.003, 0.21, 0.0],
+        ];
+        let check = OdometryCheck::of(&estimate, &truth).unwrap();
         assert!((check.max_path_error_m - 0.02).abs() < 1e-12, "{check:?}");
         assert!(
             (check.final_path_error_m - 0.003).abs() < 1e-12,
             "{check:?}"
         );
+        // Halfway up the second segment the true speed is 0.15 m/s.
+        assert!(
+            (check.velocity_rms_error[0] - 0.01).abs() < 1e-9,
+            "{check:?}"
+        );
+        assert_eq!(check.velocity_rms_error[1], 0.0);
         assert_eq!(check.samples, 3);
         assert_eq!(OdometryCheck::of(&[], &truth), None);
     }

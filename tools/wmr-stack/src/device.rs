@@ -132,8 +132,8 @@ pub fn record_odometry_check(
     if !truth_path.exists() || !trajectory_path.exists() || !summary_path.exists() {
         return Ok(None);
     }
-    let truth = positions(&truth_path, "x_m", "y_m")?;
-    let estimate = positions(&trajectory_path, "x", "y")?;
+    let truth = columns(&truth_path, ["x_m", "y_m", "v_m_s", "w_rad_s"])?;
+    let estimate = columns(&trajectory_path, ["x", "y", "v", "w"])?;
     let Some(check) = wmr_rundir::records::OdometryCheck::of(&estimate, &truth) else {
         return Ok(None);
     };
@@ -152,23 +152,30 @@ pub fn record_odometry_check(
     Ok(Some(check))
 }
 
-/// The `x`, `y` columns of a CSV file with a header.
-fn positions(path: &std::path::Path, x: &str, y: &str) -> anyhow::Result<Vec<[f64; 2]>> {
+/// Columns of a CSV file with a header, as numbers (rows with a missing or bad cell skipped).
+fn columns<const N: usize>(
+    path: &std::path::Path,
+    names: [&str; N],
+) -> anyhow::Result<Vec<[f64; N]>> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
-    let column = |name: &str| {
-        header
+    let mut index = [0usize; N];
+    for (slot, name) in index.iter_mut().zip(names) {
+        *slot = header
             .iter()
             .position(|h| *h == name)
-            .with_context(|| format!("{} has no column {name}", path.display()))
-    };
-    let (ix, iy) = (column(x)?, column(y)?);
+            .with_context(|| format!("{} has no column {name}", path.display()))?;
+    }
     Ok(lines
         .filter_map(|line| {
             let cells: Vec<&str> = line.split(',').collect();
-            Some([cells.get(ix)?.parse().ok()?, cells.get(iy)?.parse().ok()?])
+            let mut row = [0.0; N];
+            for (value, i) in row.iter_mut().zip(index) {
+                *value = cells.get(i)?.parse().ok()?;
+            }
+            Some(row)
         })
         .collect())
 }

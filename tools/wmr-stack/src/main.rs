@@ -279,8 +279,12 @@ fn run_holding(
     let summary = print_summary(&setup.run_dir)?;
     if let Some(check) = odometry {
         println!(
-            "  odometry          {:.4} m from the device's true path at most, {:.4} m at the end ({} positions)",
-            check.max_path_error_m, check.final_path_error_m, check.samples
+            "  odometry          {:.5} m from the device's true path at most, {:.5} m at the end ({} positions); velocity rms error {:.5} m/s, {:.5} rad/s",
+            check.max_path_error_m,
+            check.final_path_error_m,
+            check.samples,
+            check.velocity_rms_error[0],
+            check.velocity_rms_error[1]
         );
     }
     if run_args.report {

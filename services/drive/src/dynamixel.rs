@@ -25,6 +25,9 @@
 //!   supply under `min_supply_v` is a device error (the loop stops the robot at once); a
 //!   missing, late or corrupt status is a timeout or a corrupt reply.
 //! - **Deactivate**: Goal PWM 0 (Sync Write), then Torque Enable 0 for both, confirmed.
+//! - **Recover** (a re-arm after a device error): a hardware error cannot be cleared from here
+//!   (the re-arm is refused); a Bus Watchdog error is (Bus Watchdog 0, Goal PWM 0, Bus Watchdog
+//!   again, Torque Enable 1).
 //!
 //! No allocation after `open`.
 
@@ -836,6 +839,33 @@ impl Drive for DynamixelDrive {
         self.send_pwm([0, 0], deadline)?;
         for id in self.config.ids {
             self.write_item(id, addr::TORQUE_ENABLE, &[0], deadline)?;
+        }
+        Ok(())
+    }
+
+    /// For each servo: a hardware error fails (only a reboot clears it); otherwise Bus Watchdog
+    /// 0 (which clears its error and makes the goals writable again), Goal PWM 0, Bus Watchdog
+    /// set again, Torque Enable 1. About ten exchanges: the tick of the re-arm overruns.
+    fn recover(&mut self, deadline_ns: u64) -> Result<(), DriveError> {
+        self.applied = AppliedVoltage::default();
+        for id in self.config.ids {
+            let bits = self.read_item(id, addr::HARDWARE_ERROR_STATUS, 1, deadline_ns)? as u8;
+            if bits != 0 {
+                return Err(DriveError::Device {
+                    device: self.device(id),
+                    reason: xseries::hardware_error::reason(bits),
+                    code: u32::from(bits),
+                });
+            }
+        }
+        let units = self.config.bus_watchdog_units();
+        for id in self.config.ids {
+            self.write_item(id, addr::BUS_WATCHDOG, &[0], deadline_ns)?;
+            self.write_item(id, addr::GOAL_PWM, &0i16.to_le_bytes(), deadline_ns)?;
+            self.write_item(id, addr::BUS_WATCHDOG, &[units], deadline_ns)?;
+        }
+        for id in self.config.ids {
+            self.write_item(id, addr::TORQUE_ENABLE, &[1], deadline_ns)?;
         }
         Ok(())
     }

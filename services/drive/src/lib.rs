@@ -318,6 +318,15 @@ pub trait Drive {
     /// Sets zero output, then disables the motors: on every normal stop, before the port
     /// closes.
     fn deactivate(&mut self) -> Result<(), DriveError>;
+
+    /// Clears what a device error left behind, zero output first, so that a re-arm can drive
+    /// again: called by the loop on a re-arm after a device error. A device error that cannot
+    /// be cleared from the computer (a DYNAMIXEL hardware error needs the servo rebooted) fails,
+    /// and the re-arm is refused. Its bus I/O ends by `deadline_ns`. Default: nothing to clear.
+    fn recover(&mut self, deadline_ns: u64) -> Result<(), DriveError> {
+        let _ = deadline_ns;
+        Ok(())
+    }
 }
 
 #[cfg(test)]

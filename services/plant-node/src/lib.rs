@@ -275,16 +275,48 @@ impl PlantLoop {
         }
     }
 
-    /// Answers one request (see [`RequestOutcome`]).
-    fn answer(
+    /// Answers one request (see [`RequestOutcome`]). A re-arm after a device error first has
+    /// the drive clear it ([`Drive::recover`], its bus I/O before `deadline_ns`): refused
+    /// (`DeviceFault`) when it cannot.
+    fn answer<D: Drive>(
         &mut self,
         outcome: RequestOutcome,
         reading: &DriveReading,
         tick: u64,
         watchdog: &mut CommandWatchdog,
+        drive: &mut D,
+        deadline_ns: u64,
     ) {
         let (wheels, velocity) = (reading.wheel_speed_rad_s, reading.velocity);
         let (kind, count, value) = match outcome {
+            RequestOutcome::Rearm(request)
+                if self.bus.device_error
+                    && matches!(watchdog.state(), WatchdogState::SafeStop { .. }) =>
+            {
+                match drive.recover(deadline_ns) {
+                    Ok(()) => {
+                        self.bus.device_error = false;
+                        return self.answer(
+                            RequestOutcome::Rearm(request),
+                            reading,
+                            tick,
+                            watchdog,
+                            drive,
+                            deadline_ns,
+                        );
+                    }
+                    Err(error) => {
+                        self.bus.total += 1;
+                        self.ports.events.emit(
+                            EventKind::BusFault,
+                            tick,
+                            self.bus.total,
+                            error.event_value(),
+                        );
+                        refusal_event(&request, RefusalReason::DeviceFault)
+                    }
+                }
+            }
             // A latched stop (the envelope was left) re-arms only with the robot inside it.
             RequestOutcome::Rearm(request)
                 if self.envelope.tripped().is_some()
@@ -725,6 +757,10 @@ fn run_drive<D: Drive>(mut process: LoopProcess, mut drive: D, warm: bool) -> an
     stopped.with_context(|| format!("stopping the {} drive", drive.kind().name()))
 }
 
+/// The bus budget of a drive's recovery from a device error on a re-arm, ns (an operator's
+/// request at a stopped robot: not a tick's budget).
+const RECOVERY_BUDGET_NS: u64 = 100_000_000;
+
 /// The drive's bus faults: counted, reported (`BusFault`), and the robot stopped after
 /// `drive.max_consecutive_faults` in a row, or at once for a device error or a lost port.
 #[derive(Debug, Default)]
@@ -735,6 +771,8 @@ struct BusFaults {
     total: u64,
     /// This tick had a fault (`BUS_FAULT` in its sample).
     this_tick: bool,
+    /// A device error was reported and not yet cleared by a re-arm ([`Drive::recover`]).
+    device_error: bool,
 }
 
 /// What the loop does after a bus fault.
@@ -776,8 +814,12 @@ impl BusFaults {
             _ if error.stops_at_once() || self.consecutive >= limit => BusVerdict::SafeStop,
             _ => BusVerdict::Continue,
         };
+        // Reported: the first fault of an episode, the one at the limit, the first device error
+        // (until a re-arm clears it), a lost port; not every tick of a fault that lasts.
+        let new_device_error = matches!(error, DriveError::Device { .. })
+            && !core::mem::replace(&mut self.device_error, true);
         let reported = first_of_tick && (self.consecutive == 1 || self.consecutive == limit);
-        if reported || verdict != BusVerdict::Continue {
+        if reported || new_device_error || verdict == BusVerdict::PortLost {
             events.emit(EventKind::BusFault, tick, self.total, error.event_value());
         }
         verdict
@@ -837,11 +879,23 @@ fn realtime_loop<D: Drive>(
             break;
         }
         lp.clock.on_timer_wake(&wake, tick, &mut lp.ports.events);
-        requests.poll(|outcome| lp.answer(outcome, &reading, tick, watchdog));
+        // The tick's bus I/O ends a tenth of a period before the next tick's deadline (a
+        // re-arm's recovery of a device error has a whole configuration budget: that tick
+        // overruns).
+        let bus_deadline_ns = wake.deadline_ns + period_ns - period_ns / 10;
+        requests.poll(|outcome| {
+            let recovery_deadline_ns = monotonic_ns() + RECOVERY_BUDGET_NS;
+            lp.answer(
+                outcome,
+                &reading,
+                tick,
+                watchdog,
+                drive,
+                recovery_deadline_ns,
+            )
+        });
         requests.inject_delay();
         let corruption = requests.take_corruption();
-        // The tick's bus I/O ends a tenth of a period before the next tick's deadline.
-        let bus_deadline_ns = wake.deadline_ns + period_ns - period_ns / 10;
         let elapsed = tick - reading.tick;
         lp.missed_since_previous = elapsed > 1;
         lp.bus.begin_tick();
@@ -1182,7 +1236,34 @@ mod tests {
                 (20, 7, overheated.event_value()),
                 (21, 8, DriveError::PortClosed { device }.event_value()),
             ],
-            "the first of each episode, the one at the limit, and every stop"
+            "the first of each episode, the one at the limit, a device error, a lost port"
+        );
+        // A fault that lasts is reported once: the silent device's timeouts past the limit, the
+        // device error of every tick until a re-arm clears it.
+        assert!(tick_with(&mut bus, &[], 29).is_empty());
+        for tick in 30..40 {
+            let expected = if tick < 32 {
+                BusVerdict::Continue
+            } else {
+                BusVerdict::SafeStop
+            };
+            assert_eq!(tick_with(&mut bus, &[&late], tick), [expected]);
+        }
+        for tick in 40..50 {
+            assert_eq!(
+                tick_with(&mut bus, &[&overheated], tick),
+                [BusVerdict::SafeStop]
+            );
+        }
+        let reported: Vec<_> = drain(&rig.events_in)
+            .into_iter()
+            .filter(|e| e.kind == EventKind::BusFault as u32)
+            .map(|e| e.tick)
+            .collect();
+        assert_eq!(
+            reported,
+            [30, 32],
+            "the device error was reported at tick 20 already"
         );
         // A sample of a faulty tick says so.
         let reading = *EmulatorDrive::new(rig.scenario().build_plant().expect("plant")).last();

@@ -39,6 +39,9 @@ pub enum RefusalReason {
     /// A re-arm while the robot moves outside the safety envelope (`[envelope]`): the plant
     /// stays in its latched stop.
     OutsideEnvelope = 7,
+    /// A re-arm after a device error the drive could not clear (a DYNAMIXEL hardware error
+    /// needs the servo rebooted): the plant stays in safe stop.
+    DeviceFault = 8,
 }
 
 impl RefusalReason {
@@ -52,6 +55,7 @@ impl RefusalReason {
             5 => Self::NoFreshCommand,
             6 => Self::NotBlackBox,
             7 => Self::OutsideEnvelope,
+            8 => Self::DeviceFault,
             _ => return None,
         })
     }
@@ -76,6 +80,11 @@ impl RefusalReason {
             Self::OutsideEnvelope => {
                 "the robot still moves outside the safety envelope ([envelope]): the plant stays \
                  in its latched stop until it is inside"
+            }
+            Self::DeviceFault => {
+                "the drive's device reports an error the drive could not clear (its BusFault \
+                 event says which; a DYNAMIXEL hardware error needs the servo rebooted): the \
+                 plant stays in safe stop"
             }
         }
     }

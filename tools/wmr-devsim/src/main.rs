@@ -299,6 +299,12 @@ fn serve_on_pty<D: EmulatedDevice>(
         .set_timeout(std::time::Duration::from_millis(1))
         .context("the pseudo-terminal's timeout")?;
     let started = Instant::now();
+    // The events' times on CLOCK_MONOTONIC too (the stack's events' clock), for the checks that
+    // line the two up (`wmr-fault`'s device expectations).
+    let started_mono_ns = {
+        let t = rustix::time::clock_gettime(rustix::time::ClockId::Monotonic);
+        t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
+    };
     let mut input = [0u8; 256];
     let mut reply = Vec::with_capacity(256);
     let mut next_truth_s = 0.0;
@@ -329,7 +335,7 @@ fn serve_on_pty<D: EmulatedDevice>(
         }
         if let Some(out) = events.as_mut() {
             for event in device.take_events() {
-                write_event(out, &event)?;
+                write_event(out, &event, started_mono_ns)?;
             }
         }
         while let Some(out) = truth.as_mut()
@@ -350,9 +356,22 @@ fn libc_eio() -> i32 {
     rustix::io::Errno::IO.raw_os_error()
 }
 
-fn write_event(out: &mut std::fs::File, event: &DeviceEvent) -> anyhow::Result<()> {
-    let line = serde_json::to_string(event).context("encoding an event")?;
-    writeln!(out, "{line}").context("writing an event")
+/// One event as a JSON line, with `mono_ns`: its device time on CLOCK_MONOTONIC.
+fn write_event(
+    out: &mut std::fs::File,
+    event: &DeviceEvent,
+    started_mono_ns: u64,
+) -> anyhow::Result<()> {
+    let mut value = serde_json::to_value(event).context("encoding an event")?;
+    if let Some(object) = value.as_object_mut() {
+        let t_s = object
+            .get("t_s")
+            .and_then(serde_json::Value::as_f64)
+            .unwrap_or(0.0);
+        let mono_ns = started_mono_ns + (t_s.max(0.0) * 1e9) as u64;
+        object.insert("mono_ns".to_owned(), mono_ns.into());
+    }
+    writeln!(out, "{value}").context("writing an event")
 }
 
 /// Removes the link when the device goes.

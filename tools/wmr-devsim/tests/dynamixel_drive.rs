@@ -184,6 +184,18 @@ fn the_bus_watchdog_stops_the_servos_when_the_drive_falls_silent() {
         ) && error.to_string().contains("bus watchdog"),
         "{error}"
     );
+    // A re-arm's recovery clears the watchdog's error: the servos drive again.
+    drive
+        .recover(now_ns() + 100_000_000)
+        .expect("the watchdog's error cleared");
+    let before = drive.last().pose;
+    drive_for(&mut drive, [4.0, 4.0], Duration::from_millis(150));
+    assert!(
+        drive.last().pose[0] > before[0] + 0.0005,
+        "moving again: {:?} from {before:?}",
+        drive.last().pose
+    );
+    drive.deactivate().expect("deactivated");
     let events = bench.finish();
     let stops: Vec<(f64, f64, i16)> = events
         .iter()
@@ -245,6 +257,11 @@ fn a_hardware_error_is_a_device_error_with_the_manuals_reason() {
         error.to_string().contains("dynamixel id 7") && error.to_string().contains("overheating"),
         "{error}"
     );
+    // Not from the computer: a re-arm's recovery fails with the same reason.
+    let error = drive
+        .recover(now_ns() + 100_000_000)
+        .expect_err("only a reboot clears a hardware error");
+    assert!(error.to_string().contains("overheating"), "{error}");
     bench.finish();
     // A servo that already has one is refused at configuration, with what to do.
     let bench = Bench::start(

@@ -137,6 +137,11 @@ pub struct Expect {
     /// `kill-supervisor`: the plant's last events are a safe stop (`SafeStopEntered` with
     /// `value[0]` = 1) and its stop.
     pub plant_stopped_safely: Option<bool>,
+    /// With an emulated device (`[drive] emulated_device`): the device's own watchdog (a
+    /// RoboClaw's serial timeout, a DYNAMIXEL's Bus Watchdog) stops motors that were driving,
+    /// in the window, at most this many ms after the last packet it heard
+    /// (`device-events.jsonl`).
+    pub device_stop_within_ms: Option<f64>,
 }
 
 /// A fault as injected.
@@ -605,6 +610,10 @@ pub struct RunFiles {
     pub motion: Vec<(f64, f64, f64)>,
     /// `summary.json` (None when missing: a logger that died for good).
     pub summary: Option<RunSummary>,
+    /// An emulated device's watchdog stops (`device-events.jsonl`: `serial_timeout`,
+    /// `watchdog_stop` of motors that were driving): `(CLOCK_MONOTONIC ns, ms since the last
+    /// packet the device heard)`.
+    pub device_stops: Vec<(u64, f64)>,
 }
 
 impl RunFiles {
@@ -642,8 +651,43 @@ impl RunFiles {
             errors,
             motion,
             summary,
+            device_stops: device_stops(&dir.join(DEVICE_EVENTS_FILE))?,
         })
     }
+}
+
+/// The emulated device's events file in a run directory (`wmr-stack`'s `device::EVENTS_FILE`).
+const DEVICE_EVENTS_FILE: &str = "device-events.jsonl";
+
+/// The watchdog stops of motors that were driving in a device's events file (none when there
+/// is no file).
+fn device_stops(path: &Path) -> anyhow::Result<Vec<(u64, f64)>> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    let mut stops = Vec::new();
+    for line in text.lines().filter(|l| !l.trim().is_empty()) {
+        let event: serde_json::Value = serde_json::from_str(line)
+            .with_context(|| format!("parsing a line of {}", path.display()))?;
+        let driving = match event["event"].as_str() {
+            Some("serial_timeout") => event["duty_before"] != serde_json::json!([0, 0]),
+            Some("watchdog_stop") => event["output_before"] != 0,
+            _ => false,
+        };
+        let (Some(mono_ns), Some(t_s), Some(last_s)) = (
+            event["mono_ns"].as_u64(),
+            event["t_s"].as_f64(),
+            event["last_packet_s"].as_f64(),
+        ) else {
+            continue;
+        };
+        if driving {
+            stops.push((mono_ns, (t_s - last_s) * 1e3));
+        }
+    }
+    Ok(stops)
 }
 
 fn is(event: &EventRecord, source: &str, kind: &str) -> bool {
@@ -803,6 +847,25 @@ pub fn evaluate(injected: &[Injected], run: &RunFiles, period_s: f64) -> Vec<Ver
                     pass && in_window().next().is_some(),
                 );
             }
+        }
+        if let Some(limit) = x.device_stop_within_ms {
+            let stops: Vec<f64> = run
+                .device_stops
+                .iter()
+                .filter(|(at, _)| (fault.stamp_ns..end_ns).contains(at))
+                .map(|(_, ms)| *ms)
+                .collect();
+            let worst = stops.iter().copied().fold(f64::NAN, f64::max);
+            verdict(
+                "the device's own watchdog stopped the motors",
+                format!("within {limit} ms of its last packet"),
+                if stops.is_empty() {
+                    "no stop".to_owned()
+                } else {
+                    format!("{worst:.1} ms ({} stops)", stops.len())
+                },
+                !stops.is_empty() && worst <= limit,
+            );
         }
         if x.rearmed == Some(true) {
             let cleared = window.iter().any(|e| is(e, "plant", "SafeStopCleared"));
@@ -1143,7 +1206,52 @@ mod tests {
             errors,
             motion: Vec::new(),
             summary,
+            device_stops: Vec::new(),
         }
+    }
+
+    #[test]
+    fn a_device_watchdog_stop_is_judged_in_its_faults_window() {
+        let expect = Expect {
+            device_stop_within_ms: Some(102.0),
+            ..Expect::default()
+        };
+        let faults = [
+            injected(
+                "stop plant",
+                1_000_000_000,
+                1000,
+                Target::Plant,
+                expect.clone(),
+            ),
+            injected(
+                "stop plant again",
+                3_000_000_000,
+                3000,
+                Target::Plant,
+                expect,
+            ),
+        ];
+        // A stop 100.6 ms after the last packet in the first window; 130 ms in the second.
+        let run = RunFiles {
+            device_stops: vec![(1_101_000_000, 100.6), (3_131_000_000, 130.0)],
+            ..RunFiles::default()
+        };
+        let device = |verdicts: Vec<Verdict>| -> Vec<Verdict> {
+            verdicts
+                .into_iter()
+                .filter(|v| v.check == "the device's own watchdog stopped the motors")
+                .collect()
+        };
+        let verdicts = device(evaluate(&faults, &run, 1e-3));
+        assert_eq!(verdicts.len(), 2);
+        assert!(
+            verdicts[0].pass && verdicts[0].measured.contains("100.6 ms"),
+            "{verdicts:?}"
+        );
+        assert!(!verdicts[1].pass, "{verdicts:?}");
+        let none = device(evaluate(&faults[..1], &RunFiles::default(), 1e-3));
+        assert!(!none[0].pass && none[0].measured == "no stop", "{none:?}");
     }
 
     #[test]

@@ -687,6 +687,70 @@ fn the_default_campaign_passes_end_to_end() {
 }
 
 #[test]
+fn the_devices_campaign_passes_end_to_end_against_emulated_servos() {
+    let _one = one_stack_at_a_time();
+    run_again_if_the_host_stole(|| {
+        // The campaign and its scenario in a directory of their own, the servos' port in it.
+        let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let dir = tempfile::tempdir().unwrap();
+        let port = dir.path().join("servos");
+        let scenario = std::fs::read_to_string(repo.join("config/examples/dynamixel-devsim.toml"))
+            .unwrap()
+            .replace(
+                "port = \"/tmp/wmr-dynamixel-devsim\"",
+                &format!("port = \"{}\"", port.display()),
+            );
+        assert!(scenario.contains(&port.display().to_string()));
+        std::fs::write(dir.path().join("scenario.toml"), scenario).unwrap();
+        let text = std::fs::read_to_string(repo.join("config/campaigns/devices.toml")).unwrap();
+        let campaign = text.replace(
+            "config = \"../examples/dynamixel-devsim.toml\"",
+            "config = \"scenario.toml\"",
+        );
+        assert_ne!(campaign, text, "the scenario is the example's");
+        let file = dir.path().join("devices.toml");
+        std::fs::write(&file, &campaign).unwrap();
+        let run_dir = dir.path().join("run");
+        let output = Command::new(env!("CARGO_BIN_EXE_wmr-fault"))
+            .args([
+                "--instance",
+                &instance("devices"),
+                "--log",
+                "warn",
+                "campaign",
+            ])
+            .arg(&file)
+            .arg("--run-dir")
+            .arg(&run_dir)
+            .output()
+            .unwrap();
+        println!("{}", String::from_utf8_lossy(&output.stdout));
+        let verdicts: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run_dir.join("verdicts.json")).unwrap())
+                .unwrap();
+        assert_passed(&verdicts);
+        assert!(output.status.success());
+        let checks: Vec<_> = verdicts["verdicts"].as_array().unwrap().iter().collect();
+        let faults: std::collections::BTreeSet<_> = checks
+            .iter()
+            .map(|v| v["fault"].as_str().unwrap())
+            .collect();
+        assert_eq!(
+            faults.len(),
+            campaign.matches("[[fault]]").count() + 1,
+            "{faults:?}"
+        );
+        // The device's own watchdog was measured, not skipped.
+        assert!(
+            checks
+                .iter()
+                .any(|v| v["check"] == "the device's own watchdog stopped the motors"),
+            "{checks:?}"
+        );
+    });
+}
+
+#[test]
 fn one_shot_requests_are_refused_when_fault_injection_is_off() {
     let _one = one_stack_at_a_time();
     run_again_if_the_host_stole(|| {

@@ -856,9 +856,41 @@ pub struct OdometryCheck {
     pub velocity_rms_error: [f64; 2],
     /// Estimated positions compared.
     pub samples: u64,
+    /// At equal times (each sample's publish time against the device's truth at that instant,
+    /// both on CLOCK_MONOTONIC): the last sample's pose error, estimate less truth `[x_m, y_m,
+    /// phi_rad]`; absent when the truth carries no times.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub final_pose_error: Option<[f64; 3]>,
+    /// At equal times: the largest position error, m.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_position_error_m: Option<f64>,
 }
 
 impl OdometryCheck {
+    /// Adds the equal-time errors of `pairs` (`(estimate, truth)` poses `[x_m, y_m, phi_rad]`
+    /// at the same instants, in time order); unchanged when there are none.
+    pub fn with_equal_time(mut self, pairs: &[([f64; 3], [f64; 3])]) -> Self {
+        let error = |(estimate, truth): &([f64; 3], [f64; 3])| {
+            let dphi = (estimate[2] - truth[2] + core::f64::consts::PI)
+                .rem_euclid(core::f64::consts::TAU)
+                - core::f64::consts::PI;
+            [estimate[0] - truth[0], estimate[1] - truth[1], dphi]
+        };
+        if let Some(last) = pairs.last() {
+            self.final_pose_error = Some(error(last));
+            self.max_position_error_m = Some(
+                pairs
+                    .iter()
+                    .map(|pair| {
+                        let [dx, dy, _] = error(pair);
+                        dx.hypot(dy)
+                    })
+                    .fold(0.0, f64::max),
+            );
+        }
+        self
+    }
+
     /// Compares `estimate` (rows `[x, y, v, w]`: m, m, m/s, rad/s) with the polyline `truth`
     /// (rows of the same); `None` when one is empty.
     pub fn of(estimate: &[[f64; 4]], truth: &[[f64; 4]]) -> Option<Self> {
@@ -911,6 +943,8 @@ impl OdometryCheck {
             final_path_error_m: matched.last().map_or(0.0, |m| m.0),
             velocity_rms_error: [rms(0), rms(1)],
             samples: matched.len() as u64,
+            final_pose_error: None,
+            max_position_error_m: None,
         })
     }
 }
@@ -1316,6 +1350,23 @@ mod odometry_tests {
         assert_eq!(check.velocity_rms_error[1], 0.0);
         assert_eq!(check.samples, 3);
         assert_eq!(OdometryCheck::of(&[], &truth), None);
+        // At equal times: 3 mm and 4 mm off, then 0.01 rad across the wrap of the heading.
+        let half_turn = std::f64::consts::PI;
+        let pairs = [
+            ([1.003, 0.004, 0.0], [1.0, 0.0, 0.0]),
+            (
+                [2.0, 0.0, -half_turn + 0.005],
+                [2.0, 0.0, half_turn - 0.005],
+            ),
+        ];
+        let check = check.with_equal_time(&pairs);
+        assert!(
+            (check.max_position_error_m.unwrap() - 0.005).abs() < 1e-12,
+            "{check:?}"
+        );
+        let [dx, dy, dphi] = check.final_pose_error.unwrap();
+        assert_eq!((dx, dy), (0.0, 0.0));
+        assert!((dphi - 0.01).abs() < 1e-9, "{dphi}");
     }
 }
 

@@ -785,8 +785,17 @@ impl EmulatedDevice for DynamixelDevice {
             let before = self.plant.wheel_speeds_rad_s();
             self.plant.advance(self.wheel_voltage_v(), 1);
             let after = self.plant.wheel_speeds_rad_s();
+            if self.faults.slip_starts(t, STEP_S) {
+                self.events.push(DeviceEvent::FaultInjected {
+                    t_s: t,
+                    fault: "slip",
+                });
+            }
             for wheel in 0..2 {
-                self.wheel_angle_rad[wheel] += 0.5 * (before[wheel] + after[wheel]) * STEP_S;
+                self.wheel_angle_rad[wheel] += 0.5
+                    * (before[wheel] + after[wheel])
+                    * STEP_S
+                    * self.faults.encoder_gain(t, wheel);
             }
         }
     }
@@ -1115,6 +1124,68 @@ mod tests {
         assert_eq!(one(&mut d, 0.1, &on).0 & !error::ALERT, error::RESULT_FAIL);
         let reboot = Packet::instruction(2, instruction::REBOOT, &[]).expect("reboot");
         assert_eq!(one(&mut d, 0.1, &reboot).0, 0, "a reboot clears it");
+    }
+
+    #[test]
+    fn a_slipping_wheel_counts_more_than_the_robot_moves() {
+        let faults = Faults {
+            slip: Some(crate::Slip {
+                after_s: 0.1,
+                for_s: 0.2,
+                wheel: 0,
+                ratio: 0.5,
+            }),
+            ..Faults::default()
+        };
+        let mut d = DynamixelDevice::on_table_i(
+            DynamixelSpec {
+                boot_goal_pwm: Some(400),
+                ..DynamixelSpec::default()
+            },
+            faults,
+        )
+        .expect("Table I");
+        for id in [1, 2] {
+            one(
+                &mut d,
+                0.0,
+                &Packet::write(id, addr::TORQUE_ENABLE, &[1]).expect("write"),
+            );
+        }
+        d.advance_to(0.5);
+        let truth = d.truth();
+        assert!(
+            truth.pose[2].abs() < 1e-9,
+            "the robot drove straight: {truth:?}"
+        );
+        let mut statuses = send(
+            &mut d,
+            0.5,
+            &Packet::sync_read(addr::PRESENT_POSITION, 4, &[1, 2]).expect("sync read"),
+        );
+        let right = i32::from_le_bytes(
+            dxl::parse_status(&mut statuses[0])
+                .expect("status")
+                .params
+                .try_into()
+                .expect("4"),
+        );
+        let left = i32::from_le_bytes(
+            dxl::parse_status(&mut statuses[1])
+                .expect("status")
+                .params
+                .try_into()
+                .expect("4"),
+        );
+        assert!(
+            right > left + 10,
+            "the right encoder counted the slip: {right} against {left}"
+        );
+        assert!(
+            d.take_events()
+                .iter()
+                .any(|e| matches!(e, DeviceEvent::FaultInjected { fault: "slip", .. }))
+        );
     }
 
     #[test]

@@ -33,6 +33,44 @@ pub struct Faults {
     pub corrupt_every: u64,
     /// From this device time on, nothing arrives (a cut line), s.
     pub silent_after_s: Option<f64>,
+    /// A wheel that slips for a while: its encoder turns more than the ground moves it.
+    pub slip: Option<Slip>,
+}
+
+/// Wheel slip: from `after_s` for `for_s` (device time), the encoder of `wheel` (0 right, 1
+/// left) counts `1 + ratio` times the travel the robot makes on it (a wheel spinning on a wet
+/// floor): the odometry drifts from the truth, the robot does not.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Slip {
+    /// Start, device time, s.
+    pub after_s: f64,
+    /// Length, s.
+    pub for_s: f64,
+    /// The slipping wheel: 0 right, 1 left.
+    pub wheel: usize,
+    /// Extra encoder travel, as a share of the true travel (0.5: half as much again).
+    pub ratio: f64,
+}
+
+impl Faults {
+    /// What the encoder of `wheel` counts per unit of true travel at device time `t_s`.
+    pub fn encoder_gain(&self, t_s: f64, wheel: usize) -> f64 {
+        match self.slip {
+            Some(slip)
+                if slip.wheel == wheel
+                    && (slip.after_s..slip.after_s + slip.for_s).contains(&t_s) =>
+            {
+                1.0 + slip.ratio
+            }
+            _ => 1.0,
+        }
+    }
+
+    /// Whether a slip starts in the device step `[t_s, t_s + step_s)`.
+    pub fn slip_starts(&self, t_s: f64, step_s: f64) -> bool {
+        self.slip
+            .is_some_and(|slip| (t_s..t_s + step_s).contains(&slip.after_s))
+    }
 }
 
 /// The device's record of what happened, for the checks (`--events FILE`, one JSON per line).
@@ -93,13 +131,14 @@ pub struct TruthRow {
 }
 
 impl TruthRow {
-    /// The CSV header.
-    pub const HEADER: &'static str = "t_s,x_m,y_m,phi_rad,v_m_s,w_rad_s,u_r_v,u_l_v";
+    /// The CSV header: `mono_ns` is the row's device time on CLOCK_MONOTONIC (the stack's
+    /// clock), for comparisons at equal times.
+    pub const HEADER: &'static str = "t_s,x_m,y_m,phi_rad,v_m_s,w_rad_s,u_r_v,u_l_v,mono_ns";
 
-    /// The CSV line (no newline).
-    pub fn csv(&self) -> String {
+    /// The CSV line (no newline) of a device that started at `started_mono_ns`.
+    pub fn csv(&self, started_mono_ns: u64) -> String {
         format!(
-            "{:.4},{},{},{},{},{},{},{}",
+            "{:.4},{},{},{},{},{},{},{},{}",
             self.t_s,
             self.pose[0],
             self.pose[1],
@@ -107,7 +146,8 @@ impl TruthRow {
             self.velocity[0],
             self.velocity[1],
             self.voltage_v[0],
-            self.voltage_v[1]
+            self.voltage_v[1],
+            started_mono_ns + (self.t_s.max(0.0) * 1e9) as u64
         )
     }
 }

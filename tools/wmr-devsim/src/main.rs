@@ -12,7 +12,7 @@ use serialport::SerialPort;
 use wmr_config::Scenario;
 use wmr_devsim::dynamixel::{self, DynamixelDevice, DynamixelSpec};
 use wmr_devsim::roboclaw::{RoboClawDevice, RoboClawSpec, STEP_S};
-use wmr_devsim::{DeviceEvent, EmulatedDevice, Faults, TruthRow};
+use wmr_devsim::{DeviceEvent, EmulatedDevice, Faults, Slip, TruthRow};
 
 /// Emulated motor controllers for wmr-rt, on a pseudo-terminal.
 #[derive(Debug, Parser)]
@@ -62,6 +62,19 @@ struct CommonArgs {
     /// Close the port this many seconds after start and exit (the cable pulled).
     #[arg(long)]
     close_after: Option<f64>,
+    /// A wheel slips from this many seconds after start: its encoder counts more than the
+    /// ground moves it (`--slip-for`, `--slip-wheel`, `--slip-ratio`).
+    #[arg(long)]
+    slip_after: Option<f64>,
+    /// How long the wheel slips, s.
+    #[arg(long, default_value_t = 1.0)]
+    slip_for: f64,
+    /// The slipping wheel: 0 right, 1 left.
+    #[arg(long, default_value_t = 0)]
+    slip_wheel: usize,
+    /// Extra encoder travel while slipping, as a share of the true travel.
+    #[arg(long, default_value_t = 0.5)]
+    slip_ratio: f64,
     /// SCHED_FIFO priority (1 to 99; 0: none): a device answers whatever the computer does, so
     /// by default above the loops (80) and below the canaries (90).
     #[arg(long, default_value_t = 85)]
@@ -69,12 +82,28 @@ struct CommonArgs {
 }
 
 impl CommonArgs {
-    fn faults(&self) -> Faults {
-        Faults {
+    fn faults(&self) -> anyhow::Result<Faults> {
+        if self.slip_wheel > 1 || !(self.slip_for.is_finite() && self.slip_for >= 0.0) {
+            anyhow::bail!(
+                "--slip-wheel {} --slip-for {}: the wheel 0 (right) or 1 (left), a length >= 0 s",
+                self.slip_wheel,
+                self.slip_for
+            );
+        }
+        if !(self.slip_ratio.is_finite() && self.slip_ratio > -1.0) {
+            anyhow::bail!("--slip-ratio {}: more than -1", self.slip_ratio);
+        }
+        Ok(Faults {
             drop_every: self.drop_every,
             corrupt_every: self.corrupt_every,
             silent_after_s: self.silent_after,
-        }
+            slip: self.slip_after.map(|after_s| Slip {
+                after_s,
+                for_s: self.slip_for,
+                wheel: self.slip_wheel,
+                ratio: self.slip_ratio,
+            }),
+        })
     }
 }
 
@@ -194,7 +223,7 @@ fn run_roboclaw(args: &RoboClawArgs) -> anyhow::Result<()> {
     };
     let plant = wmr_plant::Plant::new(&scenario.robot, &scenario.plant, None, STEP_S)
         .context("building the robot model")?;
-    let device = RoboClawDevice::new(spec, common.faults(), plant);
+    let device = RoboClawDevice::new(spec, common.faults()?, plant);
     let what = format!("roboclaw {:#04x}, battery {battery_v} V", config.address);
     serve_on_pty(device, common, &config.port, &what)
 }
@@ -236,7 +265,7 @@ fn run_dynamixel(args: &DynamixelArgs) -> anyhow::Result<()> {
     };
     let plant = wmr_plant::Plant::new(&scenario.robot, &scenario.plant, None, dynamixel::STEP_S)
         .context("building the robot model")?;
-    let device = DynamixelDevice::new(spec, common.faults(), plant);
+    let device = DynamixelDevice::new(spec, common.faults()?, plant);
     let what = format!(
         "dynamixel ids {} (right) and {} (left), {supply_v} V",
         config.ids[0], config.ids[1]
@@ -341,7 +370,7 @@ fn serve_on_pty<D: EmulatedDevice>(
         while let Some(out) = truth.as_mut()
             && now_s >= next_truth_s
         {
-            writeln!(out, "{}", device.truth().csv())?;
+            writeln!(out, "{}", device.truth().csv(started_mono_ns))?;
             next_truth_s += 0.01;
         }
     }

@@ -159,8 +159,17 @@ impl RoboClawDevice {
             let before = self.plant.wheel_speeds_rad_s();
             self.plant.advance(self.wheel_voltage_v(), 1);
             let after = self.plant.wheel_speeds_rad_s();
+            if self.faults.slip_starts(t, STEP_S) {
+                self.events.push(DeviceEvent::FaultInjected {
+                    t_s: t,
+                    fault: "slip",
+                });
+            }
             for wheel in 0..2 {
-                self.wheel_angle_rad[wheel] += 0.5 * (before[wheel] + after[wheel]) * STEP_S;
+                self.wheel_angle_rad[wheel] += 0.5
+                    * (before[wheel] + after[wheel])
+                    * STEP_S
+                    * self.faults.encoder_gain(t, wheel);
             }
         }
     }
@@ -468,6 +477,7 @@ mod tests {
                 drop_every: 3,
                 corrupt_every: 2,
                 silent_after_s: Some(1.0),
+                ..Faults::default()
             },
         );
         let read = rc::Request::read(0x80, 24);

@@ -960,6 +960,7 @@ pub fn render_data(data: RunData, out: Option<&Path>) -> Result<Rendered, Report
             "iae",
             "final_pose_error",
             "final_position_error_m",
+            "odometry",
             "envelope_stops",
             "max_abs_voltage_v",
             "deadline_misses",

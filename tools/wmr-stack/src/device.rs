@@ -121,7 +121,10 @@ impl Drop for EmulatedDevice {
 }
 
 /// With an emulated device: the odometry against the device's true path
-/// ([`wmr_rundir::records::OdometryCheck`]), added to `summary.json` as `odometry`. Nothing when
+/// ([`wmr_rundir::records::OdometryCheck`]: across the path, and at equal times from the
+/// recording's sensor samples, whose publish times and the truth's `mono_ns` share
+/// CLOCK_MONOTONIC), added to `summary.json` as `odometry`; the true pose at each row's tick is
+/// added to `trajectory.csv` beside the estimate (`x_true`, `y_true`, `phi_true`). Nothing when
 /// the run has no device truth or no trajectory.
 pub fn record_odometry_check(
     run_dir: &std::path::Path,
@@ -137,6 +140,21 @@ pub fn record_odometry_check(
     let Some(check) = wmr_rundir::records::OdometryCheck::of(&estimate, &truth) else {
         return Ok(None);
     };
+    // Equal times: each recorded sensor sample against the truth at its publish time.
+    let timed = columns(&truth_path, ["mono_ns", "x_m", "y_m", "phi_rad"])?;
+    let samples = wmr_rundir::mcap_log::McapRun::read_run(run_dir)
+        .and_then(|run| run.sensor())
+        .with_context(|| format!("reading the sensor samples of {}", run_dir.display()))?;
+    let mut true_at_tick = std::collections::BTreeMap::new();
+    let mut pairs = Vec::with_capacity(samples.len());
+    for (_, sample) in &samples {
+        if let Some(truth) = truth_at(&timed, sample.header.stamp_ns as f64) {
+            true_at_tick.insert(sample.tick, truth);
+            pairs.push((sample.pose, truth));
+        }
+    }
+    let check = check.with_equal_time(&pairs);
+    add_true_pose(&trajectory_path, &true_at_tick)?;
     let text = std::fs::read_to_string(&summary_path)
         .with_context(|| format!("reading {}", summary_path.display()))?;
     let mut summary: serde_json::Value = serde_json::from_str(&text)
@@ -150,6 +168,79 @@ pub fn record_odometry_check(
     )
     .with_context(|| format!("writing {}", summary_path.display()))?;
     Ok(Some(check))
+}
+
+/// The true pose `[x, y, phi]` at `mono_ns`, interpolated between the rows `[mono_ns, x, y,
+/// phi]` around it (in time order); `None` outside them.
+fn truth_at(rows: &[[f64; 4]], mono_ns: f64) -> Option<[f64; 3]> {
+    let after = rows.partition_point(|row| row[0] < mono_ns);
+    let (Some(a), Some(b)) = (rows.get(after.checked_sub(1)?), rows.get(after)) else {
+        return None;
+    };
+    let span = b[0] - a[0];
+    let t = if span > 0.0 {
+        (mono_ns - a[0]) / span
+    } else {
+        0.0
+    };
+    // The heading the short way round.
+    let dphi = (b[3] - a[3] + core::f64::consts::PI).rem_euclid(core::f64::consts::TAU)
+        - core::f64::consts::PI;
+    Some([
+        a[1] + t * (b[1] - a[1]),
+        a[2] + t * (b[2] - a[2]),
+        a[3] + t * dphi,
+    ])
+}
+
+/// Rewrites `trajectory.csv` with `x_true, y_true, phi_true` after its columns (empty for a row
+/// whose tick has no truth), through a temporary file renamed over it.
+fn add_true_pose(
+    path: &std::path::Path,
+    true_at_tick: &std::collections::BTreeMap<u64, [f64; 3]>,
+) -> anyhow::Result<()> {
+    use std::io::Write as _;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut lines = text.lines();
+    let header = lines.next().unwrap_or_default();
+    if header.split(',').any(|h| h == "x_true") {
+        return Ok(());
+    }
+    let period_s = lines
+        .clone()
+        .take(2)
+        .filter_map(|l| l.split(',').next()?.parse::<f64>().ok())
+        .collect::<Vec<_>>()
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .next()
+        .filter(|dt| *dt > 0.0);
+    let Some(period_s) = period_s else {
+        return Ok(());
+    };
+    let temporary = path.with_extension("csv.tmp");
+    let mut out = std::io::BufWriter::new(
+        std::fs::File::create(&temporary)
+            .with_context(|| format!("creating {}", temporary.display()))?,
+    );
+    writeln!(out, "{header},x_true,y_true,phi_true")?;
+    for line in lines {
+        let tick = line
+            .split(',')
+            .next()
+            .and_then(|t| t.parse::<f64>().ok())
+            .map(|t| (t / period_s).round() as u64);
+        match tick.and_then(|k| true_at_tick.get(&k)) {
+            Some([x, y, phi]) => writeln!(out, "{line},{x},{y},{phi}")?,
+            None => writeln!(out, "{line},,,")?,
+        }
+    }
+    out.flush()
+        .with_context(|| format!("writing {}", temporary.display()))?;
+    drop(out);
+    std::fs::rename(&temporary, path).with_context(|| format!("replacing {}", path.display()))?;
+    Ok(())
 }
 
 /// Columns of a CSV file with a header, as numbers (rows with a missing or bad cell skipped).

@@ -207,6 +207,31 @@ fn tracks_on_odometry_close_to_the_emulator_drive(kind: Kind) {
             worst < 0.005,
             "the odometry strays {worst} m from the true path"
         );
+        // At equal times too (the truth's CLOCK_MONOTONIC against the samples' publish times):
+        // summary.json, and the true pose beside the estimate in trajectory.csv.
+        let odometry = &s["odometry"];
+        let position_error = odometry["max_position_error_m"]
+            .as_f64()
+            .expect("equal times");
+        assert!(position_error < 0.005, "{odometry}");
+        let final_error = &odometry["final_pose_error"];
+        assert!(
+            final_error[2].as_f64().expect("phi").abs() < 0.01,
+            "{odometry}"
+        );
+        assert!(
+            odometry["velocity_rms_error"][0].as_f64().expect("v") < 0.01,
+            "{odometry}"
+        );
+        let beside: Vec<[f64; 4]> = csv_columns(
+            &run_dir.join("trajectory.csv"),
+            ["x", "x_true", "y", "y_true"],
+        );
+        let worst_x = beside
+            .iter()
+            .map(|[x, x_true, _, _]| (x - x_true).abs())
+            .fold(0.0, f64::max);
+        assert!(worst_x < 0.005, "x against x_true: {worst_x} m");
         // Every tick's bus time is measured.
         let bus = &s["histograms"]["plant.bus_time"];
         assert!(bus["count"].as_u64().unwrap_or(0) >= 2000, "{bus}");
@@ -226,10 +251,15 @@ fn csv_columns<const N: usize>(path: &Path, names: [&str; N]) -> Vec<[f64; N]> {
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().expect("a header").split(',').collect();
     let index = names.map(|n| header.iter().position(|h| *h == n).expect("the column"));
+    // A row with an empty cell (no true pose at its tick: the truth's first or last 10 ms) is
+    // left out.
     lines
-        .map(|line| {
+        .filter_map(|line| {
             let cells: Vec<&str> = line.split(',').collect();
-            index.map(|i| cells[i].parse().expect("a number"))
+            let row = index.map(|i| cells.get(i).and_then(|c| c.parse().ok()));
+            row.iter()
+                .all(Option::is_some)
+                .then(|| row.map(|v| v.unwrap_or_default()))
         })
         .collect()
 }

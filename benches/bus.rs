@@ -32,6 +32,8 @@ fn device() -> PtyDevice {
         battery_v: 24.0,
         initial_count: 0,
         boot_duty: [0, 0],
+        status_bits: 32,
+        device_error: None,
     };
     PtyDevice::start(RoboClawDevice::on_table_i(spec, Faults::default()).expect("Table I"))
         .expect("a pty")
@@ -51,6 +53,7 @@ fn roboclaw(c: &mut Criterion) {
         min_supply_v: 6.0,
         serial_timeout_s: 0.5,
         response_time_s: 0.0001,
+        status_bits: 0,
     };
     let mut drive = RoboClawDrive::open(&config, &RobotParams::table_i(), 0.004, 0, [0.0; 3])
         .expect("the drive");

@@ -1451,6 +1451,15 @@ mod tests {
             address.contains("drive.roboclaw.address") && address.contains("0x80"),
             "{address}"
         );
+        let status = err(format!("{base}{roboclaw}status_bits = 24\n"));
+        assert!(
+            status.contains("drive.roboclaw.status_bits") && status.contains("16 or 32"),
+            "{status}"
+        );
+        // The status read costs its bytes: 59 a tick with the 32-bit word.
+        let with_status =
+            Scenario::from_toml_str(&format!("{base}{roboclaw}status_bits = 32\n"), "t").unwrap();
+        assert_eq!(with_status.drive.bus_time_per_tick().unwrap().1, 59);
         let timeout = err(format!("{base}{roboclaw}serial_timeout_s = 0.25\n"));
         assert!(
             timeout.contains("drive.roboclaw.serial_timeout_s"),

@@ -175,6 +175,18 @@ impl DriveError {
                 "{} (Hardware Error Status {code:#04x})",
                 wmr_dynamixel::xseries::hardware_error::reason((code & 0xFF) as u8)
             ),
+            DriveKind::RoboClaw if code & device_code::ROBOCLAW_STATUS != 0 => {
+                let bits = if code & device_code::ROBOCLAW_STATUS_32 != 0 {
+                    32
+                } else {
+                    16
+                };
+                format!(
+                    "{} (status {:#06x})",
+                    wmr_roboclaw::status::reason(bits, code & 0xFFFF),
+                    code & 0xFFFF
+                )
+            }
             DriveKind::RoboClaw => format!(
                 "main battery {:.1} V below drive.roboclaw.min_supply_v",
                 f64::from(code) / 10.0
@@ -224,7 +236,9 @@ impl DriveError {
 /// The raw codes of device errors ([`DriveError::Device`]'s `code`), one numbering per drive
 /// kind so that an event's code says the reason:
 ///
-/// - RoboClaw: the main battery in tenths of a volt (below `min_supply_v`).
+/// - RoboClaw: the main battery in tenths of a volt (below `min_supply_v`); command 90's error
+///   bits | [`device_code::ROBOCLAW_STATUS`] (| [`device_code::ROBOCLAW_STATUS_32`] for the
+///   32-bit table).
 /// - DYNAMIXEL: the Hardware Error Status bits (1 to 0x3F: overload, overheating, electrical
 ///   shock, motor encoder, input voltage); [`device_code::BUS_WATCHDOG`]; an instruction's status
 ///   error number | [`device_code::STATUS_ERROR`]; the input voltage in tenths of a volt |
@@ -236,6 +250,16 @@ pub mod device_code {
     pub const STATUS_ERROR: u32 = 0x200;
     /// DYNAMIXEL: the input voltage below `min_supply_v`, tenths of a volt in the low 10 bits.
     pub const LOW_SUPPLY: u32 = 0x400;
+    /// RoboClaw: a status error (command 90), its error bits in the low 16 bits.
+    pub const ROBOCLAW_STATUS: u32 = 0x1_0000;
+    /// RoboClaw: the status word was the 32-bit table's.
+    pub const ROBOCLAW_STATUS_32: u32 = 0x2_0000;
+
+    /// The code of RoboClaw status `errors` read as a `bits`-bit word.
+    pub const fn roboclaw_status(bits: u8, errors: u32) -> u32 {
+        let table = if bits == 32 { ROBOCLAW_STATUS_32 } else { 0 };
+        ROBOCLAW_STATUS | table | (errors & 0xFFFF)
+    }
 }
 
 /// A device on a drive's bus, named without allocating: its kind and its bus address.

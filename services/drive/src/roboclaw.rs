@@ -11,7 +11,8 @@
 //! - **Write**: the voltage becomes signed duty (`u / supply x 32767`, clamped to +-100 %),
 //!   command 34 for both channels at once, acknowledged.
 //! - **Read**: encoder counts (16, 17: unwrapped across the 32-bit register's wrap) and speeds
-//!   (18, 19), and the battery (24) when measured. The pose is the odometry of the counts (exact
+//!   (18, 19), the battery (24) when measured, the status (90) when `status_bits` says its
+//!   size (its error bits are a device error). The pose is the odometry of the counts (exact
 //!   arc integration, point C `d` ahead of the axle); the wheel speeds are the RoboClaw's own
 //!   speed readings (counts per second), the body velocities follow from them.
 //! - **Deactivate**: duties 0.
@@ -81,6 +82,11 @@ pub struct RoboClawConfig {
     /// bus time check: 0 to 0.01. Default 0.0002 (measure it: `docs/hardware.md`).
     #[serde(default = "RoboClawConfig::default_response_time_s")]
     pub response_time_s: f64,
+    /// Read Status (command 90) every tick, and stop the robot on its error bits: 0 (the
+    /// default: not read), 16 (the older firmware's 16-bit word) or 32 (the newer firmware's
+    /// 32-bit word): the manual has the two tables; see `docs/hardware.md`.
+    #[serde(default)]
+    pub status_bits: u8,
 }
 
 /// A bad `[drive.roboclaw]` value: the key, the value, what is allowed.
@@ -172,6 +178,13 @@ impl RoboClawConfig {
         if !(self.response_time_s.is_finite() && (0.0..=0.01).contains(&self.response_time_s)) {
             return bad("response_time_s", self.response_time_s, "0 s to 0.01 s");
         }
+        if ![0, 16, 32].contains(&self.status_bits) {
+            return bad(
+                "status_bits",
+                f64::from(self.status_bits),
+                "0 (not read), 16 or 32",
+            );
+        }
         Ok(())
     }
 
@@ -192,12 +205,15 @@ impl RoboClawConfig {
             .supply_v
             .is_none()
             .then_some(rc::command::READ_MAIN_BATTERY);
-        core::iter::once((duty, reply(rc::command::DRIVE_DUTY_M1_M2))).chain(
-            reads
-                .into_iter()
-                .chain(battery)
-                .map(move |command| (2, reply(command))),
-        )
+        let status = (self.status_bits != 0).then_some((2, usize::from(self.status_bits) / 8 + 2));
+        core::iter::once((duty, reply(rc::command::DRIVE_DUTY_M1_M2)))
+            .chain(
+                reads
+                    .into_iter()
+                    .chain(battery)
+                    .map(move |command| (2, reply(command))),
+            )
+            .chain(status)
     }
 
     /// Bus time of one tick at the configured baud, with the device's turnaround per request, s.
@@ -462,6 +478,23 @@ impl RoboClawDrive {
                     code: (self.supply_v * 10.0) as u32,
                 });
             }
+        }
+        let status_errors = match self.config.status_bits {
+            16 => u32::from(u16::from_be_bytes(
+                self.read_command::<2>(rc::command::READ_STATUS, deadline_ns)?,
+            )),
+            32 => {
+                u32::from_be_bytes(self.read_command::<4>(rc::command::READ_STATUS, deadline_ns)?)
+            }
+            _ => 0,
+        };
+        let errors = rc::status::errors(self.config.status_bits, status_errors);
+        if errors != 0 {
+            return Err(DriveError::Device {
+                device: self.device,
+                reason: rc::status::reason(self.config.status_bits, errors),
+                code: crate::device_code::roboclaw_status(self.config.status_bits, errors),
+            });
         }
         let [right, left] = self.channels();
         let wheel_counts = [right, left].map(|channel| counts[channel]);

@@ -39,6 +39,65 @@ pub mod command {
     /// Drive M1 / M2 With Signed Duty Cycle: `[duty M1 (2), duty M2 (2)]`, -32768 to 32767
     /// (+-100 %).
     pub const DRIVE_DUTY_M1_M2: u8 = 34;
+    /// Read Status: reply `[status, CRC]`, the status 2 bytes in the older manuals' table and 4
+    /// in the newer ones' (see [`super::status`]).
+    pub const READ_STATUS: u8 = 90;
+}
+
+/// Command 90's status word. The manual has two tables: the older firmware's 16-bit word and
+/// the newer firmware's 32-bit one, with different bits; a drive reads the one its RoboClaw
+/// sends (`[drive.roboclaw] status_bits`). Only the **error** bits stop the robot (warnings do
+/// not); their names are the manual's.
+pub mod status {
+    /// The error bits of the 16-bit table and their names.
+    pub const ERRORS_16: [(u32, &str); 8] = [
+        (0x0004, "E-Stop"),
+        (0x0008, "Temperature Error"),
+        (0x0010, "Temperature2 Error"),
+        (0x0020, "Main Battery High Error"),
+        (0x0040, "Logic Battery High Error"),
+        (0x0080, "Logic Battery Low Error"),
+        (0x0100, "M1 Driver Fault"),
+        (0x0200, "M2 Driver Fault"),
+    ];
+
+    /// The error bits of the 32-bit table and their names.
+    pub const ERRORS_32: [(u32, &str); 14] = [
+        (0x0001, "E-Stop"),
+        (0x0002, "Temperature Error"),
+        (0x0004, "Temperature 2 Error"),
+        (0x0008, "Main Voltage High Error"),
+        (0x0010, "Logic Voltage High Error"),
+        (0x0020, "Logic Voltage Low Error"),
+        (0x0040, "M1 Driver Fault Error"),
+        (0x0080, "M2 Driver Fault Error"),
+        (0x0100, "M1 Speed Error"),
+        (0x0200, "M2 Speed Error"),
+        (0x0400, "M1 Position Error"),
+        (0x0800, "M2 Position Error"),
+        (0x1000, "M1 Current Error"),
+        (0x2000, "M2 Current Error"),
+    ];
+
+    /// The error bits set in a `bits`-bit status word (16 or 32), warnings left out.
+    pub fn errors(bits: u8, word: u32) -> u32 {
+        table(bits)
+            .iter()
+            .filter(|(mask, _)| word & mask != 0)
+            .fold(0, |all, (mask, _)| all | mask)
+    }
+
+    /// The manual's name of the first error bit set in `errors`.
+    pub fn reason(bits: u8, errors: u32) -> &'static str {
+        table(bits)
+            .iter()
+            .find(|(mask, _)| errors & mask != 0)
+            .map_or("status error", |(_, name)| name)
+    }
+
+    fn table(bits: u8) -> &'static [(u32, &'static str)] {
+        if bits == 16 { &ERRORS_16 } else { &ERRORS_32 }
+    }
 }
 
 /// Largest request this crate builds, bytes.
@@ -253,6 +312,22 @@ pub fn duty_for(voltage_v: f64, supply_v: f64) -> i16 {
 
 #[cfg(test)]
 mod tests {
+    use super::status;
+
+    #[test]
+    fn the_status_words_error_bits_are_the_manuals_warnings_left_out() {
+        // 32-bit table: M1 over-current warning (0x10000) and a temperature error (0x02).
+        assert_eq!(status::errors(32, 0x0001_0002), 0x0002);
+        assert_eq!(status::reason(32, 0x0002), "Temperature Error");
+        // 16-bit table: M1 over-current warning (0x0001) only: no error; M1 driver fault.
+        assert_eq!(status::errors(16, 0x0001), 0);
+        assert_eq!(status::errors(16, 0x0101), 0x0100);
+        assert_eq!(status::reason(16, 0x0100), "M1 Driver Fault");
+        // The same bit means different things in the two tables.
+        assert_eq!(status::reason(16, 0x0004), "E-Stop");
+        assert_eq!(status::reason(32, 0x0004), "Temperature 2 Error");
+    }
+
     use super::*;
 
     /// The catalogue's check value of CRC-16/XMODEM, the manual's routine.

@@ -154,6 +154,25 @@ struct RoboClawArgs {
     /// The encoder registers at boot.
     #[arg(long, default_value_t = 0)]
     initial_count: u32,
+    /// The status word's size (command 90): 16 (older firmware) or 32 (newer).
+    #[arg(long, default_value_t = 32)]
+    status_bits: u8,
+    /// Raise a status error this many seconds after start (both outputs cut).
+    #[arg(long)]
+    device_error_after: Option<f64>,
+    /// Its bits, in the status table of --status-bits (32-bit: 0x40 M1 driver fault, 0x02
+    /// temperature error, 0x01 E-Stop).
+    #[arg(long, default_value = "0x40", value_parser = parse_word)]
+    device_error_bits: u32,
+}
+
+/// A 32-bit word written in decimal or `0x` hexadecimal.
+fn parse_word(text: &str) -> Result<u32, String> {
+    let parsed = match text.strip_prefix("0x").or_else(|| text.strip_prefix("0X")) {
+        Some(hex) => u32::from_str_radix(hex, 16),
+        None => text.parse(),
+    };
+    parsed.map_err(|e| format!("{text}: {e} (a 32-bit word, decimal or 0x hexadecimal)"))
 }
 
 /// SCHED_FIFO at `priority`, or a warning saying why not.
@@ -220,7 +239,14 @@ fn run_roboclaw(args: &RoboClawArgs) -> anyhow::Result<()> {
         battery_v,
         initial_count: args.initial_count,
         boot_duty: [args.boot_duty.max(-32767); 2],
+        status_bits: args.status_bits,
+        device_error: args
+            .device_error_after
+            .map(|at| (at, args.device_error_bits)),
     };
+    if args.status_bits != 16 && args.status_bits != 32 {
+        anyhow::bail!("--status-bits {}: 16 or 32", args.status_bits);
+    }
     let plant = wmr_plant::Plant::new(&scenario.robot, &scenario.plant, None, STEP_S)
         .context("building the robot model")?;
     let device = RoboClawDevice::new(spec, common.faults()?, plant);

@@ -5,7 +5,8 @@
 //!
 //! Commands: 14 / 15 (serial timeout), 16 / 17 (quadrature counts, 32-bit, wrapping), 18 / 19
 //! (speeds, counts per second), 20 (reset the encoders), 21 (firmware version), 24 (main
-//! battery), 34 (both duties). The outputs are the duties `[M1, M2]` (-32767 to 32767 of the
+//! battery), 34 (both duties), 90 (status, in the 16- or 32-bit table: an injected error cuts
+//! both outputs and keeps them off). The outputs are the duties `[M1, M2]` (-32767 to 32767 of the
 //! battery); the serial timeout stops both when no valid packet came for its time (0: never).
 //! Both motors hold their duty until told otherwise: a RoboClaw boots at 0, but one left by a
 //! crashed driver with no timeout keeps driving, which `--boot-duty` reproduces.
@@ -45,6 +46,11 @@ pub struct RoboClawSpec {
     pub initial_count: u32,
     /// The duties at boot `[M1, M2]`.
     pub boot_duty: [i16; 2],
+    /// The status word's size (command 90): 16 (older firmware) or 32 (newer).
+    pub status_bits: u8,
+    /// A status error to raise `(device time s, error bits of that table)`: the RoboClaw cuts
+    /// both outputs, as it does on a driver fault, an E-Stop or an over-temperature.
+    pub device_error: Option<(f64, u32)>,
 }
 
 /// The emulated RoboClaw.
@@ -63,6 +69,7 @@ pub struct RoboClawDevice {
     packets: u64,
     replies: u64,
     first_output_seen: bool,
+    status: u32,
     events: Vec<DeviceEvent>,
 }
 
@@ -84,6 +91,7 @@ impl RoboClawDevice {
             packets: 0,
             replies: 0,
             first_output_seen: false,
+            status: 0,
             events: Vec::new(),
         }
     }
@@ -146,6 +154,17 @@ impl RoboClawDevice {
     pub fn advance_to(&mut self, now_s: f64) {
         while self.plant.time_s() + STEP_S <= now_s {
             let t = self.plant.time_s();
+            if let Some((at_s, bits)) = self.spec.device_error
+                && self.status == 0
+                && t >= at_s
+            {
+                self.status = bits;
+                self.duty = [0, 0];
+                self.events.push(DeviceEvent::FaultInjected {
+                    t_s: t,
+                    fault: "device_error",
+                });
+            }
             let timeout_s = f64::from(self.serial_timeout_tenths) / 10.0;
             if timeout_s > 0.0 && !self.timed_out && t - self.last_valid_s > timeout_s {
                 self.timed_out = true;
@@ -214,6 +233,7 @@ impl RoboClawDevice {
             | command::READ_SPEED_M1
             | command::READ_SPEED_M2
             | 21
+            | command::READ_STATUS
             | command::READ_MAIN_BATTERY => 2,
             _ => return None,
         })
@@ -305,8 +325,13 @@ impl RoboClawDevice {
             command::DRIVE_DUTY_M1_M2 => {
                 let m1 = i16::from_be_bytes([packet[2], packet[3]]);
                 let m2 = i16::from_be_bytes([packet[4], packet[5]]);
-                // -32768 is beyond the manual's -100 %: taken as -32767.
-                self.duty = [m1.max(-32767), m2.max(-32767)];
+                // -32768 is beyond the manual's -100 %: taken as -32767. In an error state the
+                // outputs stay off.
+                self.duty = if self.status == 0 {
+                    [m1.max(-32767), m2.max(-32767)]
+                } else {
+                    [0, 0]
+                };
                 if !self.first_output_seen {
                     self.first_output_seen = true;
                     self.events.push(DeviceEvent::FirstOutput {
@@ -344,6 +369,10 @@ impl RoboClawDevice {
                 data.extend_from_slice(&[10, 0]);
                 reply_with(out, &data);
             }
+            command::READ_STATUS if self.spec.status_bits == 16 => {
+                reply_with(out, &(self.status as u16).to_be_bytes());
+            }
+            command::READ_STATUS => reply_with(out, &self.status.to_be_bytes()),
             command::READ_MAIN_BATTERY => {
                 let tenths = (self.spec.battery_v * 10.0).round() as u16;
                 reply_with(out, &tenths.to_be_bytes());
@@ -387,6 +416,8 @@ mod tests {
             battery_v: 24.0,
             initial_count: u32::MAX - 10,
             boot_duty: [0, 0],
+            status_bits: 32,
+            device_error: None,
         }
     }
 

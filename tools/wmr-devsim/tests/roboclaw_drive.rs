@@ -22,6 +22,11 @@ struct Bench {
 
 impl Bench {
     fn start(boot_duty: i16, faults: Faults) -> Self {
+        Self::with_error(boot_duty, faults, None)
+    }
+
+    /// A device that raises a status error `(device time s, bits of the 32-bit table)`.
+    fn with_error(boot_duty: i16, faults: Faults, device_error: Option<(f64, u32)>) -> Self {
         let spec = RoboClawSpec {
             address: 0x80,
             counts_per_wheel_rev: 2000.0,
@@ -31,6 +36,8 @@ impl Bench {
             battery_v: 24.0,
             initial_count: u32::MAX - 500,
             boot_duty: [boot_duty; 2],
+            status_bits: 32,
+            device_error,
         };
         let device = PtyDevice::start(RoboClawDevice::on_table_i(spec, faults).expect("Table I"))
             .expect("a pty");
@@ -51,6 +58,7 @@ impl Bench {
             min_supply_v: 6.0,
             serial_timeout_s: 0.2,
             response_time_s: 0.0001,
+            status_bits: 32,
         }
     }
 
@@ -202,5 +210,45 @@ fn a_port_that_is_missing_or_taken_is_refused_with_what_to_do() {
     let error = bench.open().expect_err("taken");
     assert!(error.to_string().contains("busy"), "{error}");
     drop(first);
+    bench.finish();
+}
+
+#[test]
+fn a_status_error_is_a_device_error_with_the_manuals_name() {
+    // The RoboClaw reports an M2 driver fault 0.3 s in (and cuts its outputs).
+    let bench = Bench::with_error(0, Faults::default(), Some((0.3, 0x0080)));
+    let mut drive = bench.open().expect("configured");
+    drive.activate().expect("activated");
+    let begun = Instant::now();
+    let mut tick = 0;
+    let error = loop {
+        assert!(
+            begun.elapsed() < Duration::from_secs(2),
+            "no error reported"
+        );
+        tick += 1;
+        drive
+            .write([2.0, 2.0], now_ns() + 50_000_000)
+            .expect("written");
+        std::thread::sleep(Duration::from_millis(4));
+        if let Err(error) = drive.read(tick, now_ns() + 50_000_000) {
+            break error;
+        }
+    };
+    assert!(
+        matches!(error, DriveError::Device { .. })
+            && error.to_string().contains("M2 Driver Fault Error"),
+        "{error}"
+    );
+    let (fault, code, device, reason) = DriveError::describe_event_value(error.event_value());
+    assert_eq!(
+        (fault.as_str(), device.as_str()),
+        ("device_error", "roboclaw 0x80")
+    );
+    assert_eq!(code, Some(0x3_0080), "32-bit table, bit 0x80");
+    assert_eq!(
+        reason.as_deref(),
+        Some("M2 Driver Fault Error (status 0x0080)")
+    );
     bench.finish();
 }

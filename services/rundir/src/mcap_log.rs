@@ -232,6 +232,128 @@ pub enum RecordingError {
     },
 }
 
+/// The topic of an emulated device's true pose of point C in `world` (`foxglove.PoseInFrame`),
+/// added after the run by [`add_device_truth`] beside `/robot/pose` (the estimate).
+pub const DEVICE_TRUTH_TOPIC: &str = "/device/truth";
+
+/// Adds an emulated device's true pose to the finished recording `path` as
+/// [`DEVICE_TRUTH_TOPIC`]: `truth` is `(log_time_ns, [x_m, y_m, phi_rad])` in time order (log
+/// times are plant time, as every channel's). The file is rewritten through a temporary one
+/// renamed over it: every schema, channel (same ids), metadata record and message kept, the new
+/// channel's messages merged in time order. Returns the messages added; 0 (the file untouched)
+/// when the recording has the channel already or has no summary (a cut file).
+pub fn add_device_truth(path: &Path, truth: &[(u64, [f64; 3])]) -> Result<usize, RecordingError> {
+    let fail = |source: mcap::McapError| RecordingError::Write {
+        path: path.to_owned(),
+        source,
+    };
+    let bytes = std::fs::read(path).map_err(|e| fail(e.into()))?;
+    let Some(summary) = mcap::Summary::read(&bytes).map_err(fail)? else {
+        return Ok(0);
+    };
+    if summary
+        .channels
+        .values()
+        .any(|c| c.topic == DEVICE_TRUTH_TOPIC)
+    {
+        return Ok(0);
+    }
+    let metadata =
+        read_metadata(path).map_err(|e| fail(std::io::Error::other(e.to_string()).into()))?;
+    let temporary = path.with_extension("mcap.tmp");
+    let file = File::create(&temporary).map_err(|e| fail(e.into()))?;
+    let mut writer =
+        mcap::Writer::with_options(BufWriter::new(file), write_options()).map_err(fail)?;
+    writer
+        .write_metadata(&mcap::records::Metadata {
+            name: RUN_METADATA.to_owned(),
+            metadata,
+        })
+        .map_err(fail)?;
+    let mut schema_ids: Vec<_> = summary.schemas.keys().copied().collect();
+    schema_ids.sort_unstable();
+    for id in schema_ids {
+        let schema = &summary.schemas[&id];
+        writer
+            .add_schema_with_id(id, &schema.name, &schema.encoding, &schema.data)
+            .map_err(fail)?;
+    }
+    let mut channel_ids: Vec<_> = summary.channels.keys().copied().collect();
+    channel_ids.sort_unstable();
+    for &id in &channel_ids {
+        let channel = &summary.channels[&id];
+        let schema = channel.schema.as_ref().map_or(0, |s| s.id);
+        writer
+            .add_channel_with_id(
+                id,
+                schema,
+                &channel.topic,
+                &channel.message_encoding,
+                &channel.metadata,
+            )
+            .map_err(fail)?;
+    }
+    let pose_schema = PoseInFrame::get_schema()
+        .map(|schema| writer.add_schema(&schema.name, &schema.encoding, &schema.data))
+        .transpose()
+        .map_err(fail)?
+        .unwrap_or(0);
+    let truth_channel = writer
+        .add_channel(
+            pose_schema,
+            DEVICE_TRUTH_TOPIC,
+            &PoseInFrame::get_message_encoding(),
+            &BTreeMap::new(),
+        )
+        .map_err(fail)?;
+    let mut pending = truth.iter().peekable();
+    let mut buffer = Vec::new();
+    let mut write_truth = |writer: &mut mcap::Writer<BufWriter<File>>,
+                           (ns, pose): &(u64, [f64; 3])|
+     -> Result<(), mcap::McapError> {
+        buffer.clear();
+        let message = PoseInFrame {
+            timestamp: Some(timestamp(*ns)),
+            frame_id: WORLD_FRAME.to_owned(),
+            pose: Some(pose_3d(*pose)),
+        };
+        // Our types encode into a Vec without failing.
+        let _ = Encode::encode(&message, &mut buffer);
+        let header = mcap::records::MessageHeader {
+            channel_id: truth_channel,
+            sequence: 0,
+            log_time: *ns,
+            publish_time: *ns,
+        };
+        writer.write_to_known_channel(&header, &buffer)
+    };
+    let mut added = 0;
+    for message in mcap::MessageStream::new(&bytes).map_err(fail)? {
+        let message = message.map_err(fail)?;
+        while let Some(next) = pending.next_if(|(ns, _)| *ns <= message.log_time) {
+            write_truth(&mut writer, next).map_err(fail)?;
+            added += 1;
+        }
+        let header = mcap::records::MessageHeader {
+            channel_id: message.channel.id,
+            sequence: message.sequence,
+            log_time: message.log_time,
+            publish_time: message.publish_time,
+        };
+        writer
+            .write_to_known_channel(&header, &message.data)
+            .map_err(fail)?;
+    }
+    for next in pending {
+        write_truth(&mut writer, next).map_err(fail)?;
+        added += 1;
+    }
+    writer.finish().map_err(fail)?;
+    drop(writer);
+    std::fs::rename(&temporary, path).map_err(|e| fail(e.into()))?;
+    Ok(added)
+}
+
 /// One channel of a run, as `run.mcap` and the live monitor's WebSocket carry it.
 #[derive(Debug, Clone)]
 pub struct ChannelSpec {
@@ -1572,6 +1694,43 @@ mod tests {
         recorder.event(&event);
         recorder.finish().unwrap();
         dir.join(MCAP_FILE)
+    }
+
+    #[test]
+    fn a_devices_true_pose_is_added_beside_everything_the_recording_had() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = record(dir.path(), 50);
+        let before = McapRun::read(&path).unwrap();
+        let truth: Vec<(u64, [f64; 3])> = (0..5)
+            .map(|k| (k * 10_000_000, [0.01 * k as f64, 0.0, 0.1]))
+            .collect();
+        assert_eq!(add_device_truth(&path, &truth).unwrap(), 5);
+        let after = McapRun::read(&path).unwrap();
+        assert!(after.finished);
+        assert_eq!(after.metadata, before.metadata, "the metadata kept");
+        for (topic, channel) in &before.channels {
+            assert_eq!(after.channels[topic].messages, channel.messages, "{topic}");
+            assert_eq!(
+                after.channels[topic].schema_name, channel.schema_name,
+                "{topic}"
+            );
+        }
+        let added = &after.channels[DEVICE_TRUTH_TOPIC];
+        assert_eq!(added.messages, 5);
+        assert_eq!(added.schema_name, "foxglove.PoseInFrame");
+        assert!(added.log_times_monotonic);
+        assert_eq!(
+            after.sensor().unwrap(),
+            before.sensor().unwrap(),
+            "bit for bit"
+        );
+        assert_eq!(after.telemetry().unwrap(), before.telemetry().unwrap());
+        // Once only.
+        assert_eq!(add_device_truth(&path, &truth).unwrap(), 0);
+        assert_eq!(
+            McapRun::read(&path).unwrap().channels[DEVICE_TRUTH_TOPIC].messages,
+            5
+        );
     }
 
     #[test]

@@ -124,8 +124,9 @@ impl Drop for EmulatedDevice {
 /// ([`wmr_rundir::records::OdometryCheck`]: across the path, and at equal times from the
 /// recording's sensor samples, whose publish times and the truth's `mono_ns` share
 /// CLOCK_MONOTONIC), added to `summary.json` as `odometry`; the true pose at each row's tick is
-/// added to `trajectory.csv` beside the estimate (`x_true`, `y_true`, `phi_true`). Nothing when
-/// the run has no device truth or no trajectory.
+/// added to `trajectory.csv` beside the estimate (`x_true`, `y_true`, `phi_true`) and to
+/// `run.mcap` as `/device/truth` beside `/robot/pose`. Nothing when the run has no device truth
+/// or no trajectory.
 pub fn record_odometry_check(
     run_dir: &std::path::Path,
 ) -> anyhow::Result<Option<wmr_rundir::records::OdometryCheck>> {
@@ -155,6 +156,25 @@ pub fn record_odometry_check(
     }
     let check = check.with_equal_time(&pairs);
     add_true_pose(&trajectory_path, &true_at_tick)?;
+    // And in the recording, at the rate of its pose views (one file: a split recording keeps
+    // the truth in trajectory.csv only).
+    let segments = wmr_rundir::mcap_log::segments_in(run_dir)
+        .with_context(|| format!("listing the recording of {}", run_dir.display()))?;
+    if let [(_, recording)] = segments.as_slice() {
+        let view_ns = (1e9 / wmr_rundir::mcap_log::VIEW_RATE_HZ) as u64;
+        let mut next_ns = 0;
+        let mut truth = Vec::new();
+        for (log_time, sample) in &samples {
+            if *log_time >= next_ns
+                && let Some(pose) = true_at_tick.get(&sample.tick)
+            {
+                truth.push((*log_time, *pose));
+                next_ns = (log_time / view_ns + 1) * view_ns;
+            }
+        }
+        wmr_rundir::mcap_log::add_device_truth(recording, &truth)
+            .with_context(|| format!("adding the device's truth to {}", recording.display()))?;
+    }
     let text = std::fs::read_to_string(&summary_path)
         .with_context(|| format!("reading {}", summary_path.display()))?;
     let mut summary: serde_json::Value = serde_json::from_str(&text)

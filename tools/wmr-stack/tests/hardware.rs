@@ -232,6 +232,15 @@ fn tracks_on_odometry_close_to_the_emulator_drive(kind: Kind) {
             .map(|[x, x_true, _, _]| (x - x_true).abs())
             .fold(0.0, f64::max);
         assert!(worst_x < 0.005, "x against x_true: {worst_x} m");
+        // And in the recording, beside the estimate's pose, with everything it had.
+        let recording = wmr_rundir::mcap_log::McapRun::read_run(&run_dir).expect("run.mcap");
+        let truth = &recording.channels[wmr_rundir::mcap_log::DEVICE_TRUTH_TOPIC];
+        let estimate = &recording.channels[wmr_rundir::mcap_log::topics::ROBOT_POSE];
+        assert!(
+            truth.messages > 900 && truth.messages <= estimate.messages + 1,
+            "{truth:?} beside {estimate:?}"
+        );
+        assert!(recording.finished && truth.log_times_monotonic);
         // Every tick's bus time is measured.
         let bus = &s["histograms"]["plant.bus_time"];
         assert!(bus["count"].as_u64().unwrap_or(0) >= 2000, "{bus}");

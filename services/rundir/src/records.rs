@@ -864,6 +864,11 @@ pub struct OdometryCheck {
     /// At equal times: the largest position error, m.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_position_error_m: Option<f64>,
+    /// The IAE of the velocity errors computed on the true velocities (the controller's
+    /// virtual velocities `[v_c, w_c]` less the device's true `[v, w]` at each tick): the
+    /// robot's own tracking, where `iae` is computed on the measured, quantised velocities.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub true_velocity_iae: Option<[f64; 2]>,
 }
 
 impl OdometryCheck {
@@ -945,6 +950,7 @@ impl OdometryCheck {
             samples: matched.len() as u64,
             final_pose_error: None,
             max_position_error_m: None,
+            true_velocity_iae: None,
         })
     }
 }

@@ -19,9 +19,9 @@
 //!   may hold at power-up in PWM mode: a drive must zero it before it enables the torque.
 //! - The motor: in PWM mode with the torque on, Goal PWM / 885 of the supply; otherwise 0.
 //! - **Bus Watchdog**: with the torque on and Bus Watchdog 1 to 127, a servo that hears no
-//!   instruction for it for longer than its value x 20 ms stops (output 0), its Bus Watchdog
-//!   becomes -1 (0xFF) and its Goal values read-only (Data Range Error) until Bus Watchdog is
-//!   written 0.
+//!   instruction for it for longer than its value x 20 ms stops (Goal PWM 0, output 0), its Bus
+//!   Watchdog becomes -1 (0xFF) and its Goal values read-only (Data Range Error) until Bus
+//!   Watchdog is written 0.
 //! - **Hardware errors** (injected): the Hardware Error Status bits are set, the alert bit is
 //!   in every status the servo sends, and when the Shutdown item has the bit the torque goes off
 //!   (and stays off until a Reboot).
@@ -772,6 +772,8 @@ impl EmulatedDevice for DynamixelDevice {
                 {
                     let before = servo.output_pwm();
                     servo.table[usize::from(addr::BUS_WATCHDOG)] = 0xFF;
+                    // Stopped: Goal PWM 0 (read-only until the error is cleared).
+                    servo.put(addr::GOAL_PWM, 2, 0);
                     servo.put(addr::PROFILE_ACCELERATION, 4, 0);
                     servo.put(addr::PROFILE_VELOCITY, 4, 0);
                     self.events.push(DeviceEvent::WatchdogStop {

@@ -125,8 +125,8 @@ impl Drop for EmulatedDevice {
 /// recording's sensor samples, whose publish times and the truth's `mono_ns` share
 /// CLOCK_MONOTONIC), added to `summary.json` as `odometry`; the true pose at each row's tick is
 /// added to `trajectory.csv` beside the estimate (`x_true`, `y_true`, `phi_true`) and to
-/// `run.mcap` as `/device/truth` beside `/robot/pose`. Nothing when the run has no device truth
-/// or no trajectory.
+/// `run.mcap` as `/device/truth` beside `/robot/pose`; the velocity errors' IAE on the true
+/// velocities too. Nothing when the run has no device truth or no trajectory.
 pub fn record_odometry_check(
     run_dir: &std::path::Path,
 ) -> anyhow::Result<Option<wmr_rundir::records::OdometryCheck>> {
@@ -142,7 +142,10 @@ pub fn record_odometry_check(
         return Ok(None);
     };
     // Equal times: each recorded sensor sample against the truth at its publish time.
-    let timed = columns(&truth_path, ["mono_ns", "x_m", "y_m", "phi_rad"])?;
+    let timed = columns(
+        &truth_path,
+        ["mono_ns", "x_m", "y_m", "phi_rad", "v_m_s", "w_rad_s"],
+    )?;
     let samples = wmr_rundir::mcap_log::McapRun::read_run(run_dir)
         .and_then(|run| run.sensor())
         .with_context(|| format!("reading the sensor samples of {}", run_dir.display()))?;
@@ -151,10 +154,31 @@ pub fn record_odometry_check(
     for (_, sample) in &samples {
         if let Some(truth) = truth_at(&timed, sample.header.stamp_ns as f64) {
             true_at_tick.insert(sample.tick, truth);
-            pairs.push((sample.pose, truth));
+            pairs.push((sample.pose, [truth[0], truth[1], truth[2]]));
         }
     }
-    let check = check.with_equal_time(&pairs);
+    // The velocity errors' IAE on the true velocities (the controller's own IAE is on the
+    // measured, quantised ones): each row's virtual velocities against the truth at its tick.
+    let commanded = columns(&trajectory_path, ["t", "v_c", "w_c"])?;
+    let period_s = commanded
+        .windows(2)
+        .map(|w| w[1][0] - w[0][0])
+        .find(|dt| *dt > 0.0)
+        .unwrap_or(0.0);
+    let mut true_iae = [0.0; 2];
+    for [t, v_c, w_c] in &commanded {
+        let tick = if period_s > 0.0 {
+            (t / period_s).round() as u64
+        } else {
+            0
+        };
+        if let Some(truth) = true_at_tick.get(&tick) {
+            true_iae[0] += period_s * (v_c - truth[3]).abs();
+            true_iae[1] += period_s * (w_c - truth[4]).abs();
+        }
+    }
+    let mut check = check.with_equal_time(&pairs);
+    check.true_velocity_iae = (!true_at_tick.is_empty()).then_some(true_iae);
     add_true_pose(&trajectory_path, &true_at_tick)?;
     // And in the recording, at the rate of its pose views (one file: a split recording keeps
     // the truth in trajectory.csv only).
@@ -166,9 +190,9 @@ pub fn record_odometry_check(
         let mut truth = Vec::new();
         for (log_time, sample) in &samples {
             if *log_time >= next_ns
-                && let Some(pose) = true_at_tick.get(&sample.tick)
+                && let Some(state) = true_at_tick.get(&sample.tick)
             {
-                truth.push((*log_time, *pose));
+                truth.push((*log_time, [state[0], state[1], state[2]]));
                 next_ns = (log_time / view_ns + 1) * view_ns;
             }
         }
@@ -190,9 +214,9 @@ pub fn record_odometry_check(
     Ok(Some(check))
 }
 
-/// The true pose `[x, y, phi]` at `mono_ns`, interpolated between the rows `[mono_ns, x, y,
-/// phi]` around it (in time order); `None` outside them.
-fn truth_at(rows: &[[f64; 4]], mono_ns: f64) -> Option<[f64; 3]> {
+/// The true state `[x, y, phi, v, w]` at `mono_ns`, interpolated between the rows `[mono_ns,
+/// x, y, phi, v, w]` around it (in time order); `None` outside them.
+fn truth_at(rows: &[[f64; 6]], mono_ns: f64) -> Option<[f64; 5]> {
     let after = rows.partition_point(|row| row[0] < mono_ns);
     let (Some(a), Some(b)) = (rows.get(after.checked_sub(1)?), rows.get(after)) else {
         return None;
@@ -203,21 +227,18 @@ fn truth_at(rows: &[[f64; 4]], mono_ns: f64) -> Option<[f64; 3]> {
     } else {
         0.0
     };
+    let lerp = |i: usize| a[i] + t * (b[i] - a[i]);
     // The heading the short way round.
     let dphi = (b[3] - a[3] + core::f64::consts::PI).rem_euclid(core::f64::consts::TAU)
         - core::f64::consts::PI;
-    Some([
-        a[1] + t * (b[1] - a[1]),
-        a[2] + t * (b[2] - a[2]),
-        a[3] + t * dphi,
-    ])
+    Some([lerp(1), lerp(2), a[3] + t * dphi, lerp(4), lerp(5)])
 }
 
-/// Rewrites `trajectory.csv` with `x_true, y_true, phi_true` after its columns (empty for a row
-/// whose tick has no truth), through a temporary file renamed over it.
+/// Rewrites `trajectory.csv` with `x_true, y_true, phi_true, v_true, w_true` after its columns
+/// (empty for a row whose tick has no truth), through a temporary file renamed over it.
 fn add_true_pose(
     path: &std::path::Path,
-    true_at_tick: &std::collections::BTreeMap<u64, [f64; 3]>,
+    true_at_tick: &std::collections::BTreeMap<u64, [f64; 5]>,
 ) -> anyhow::Result<()> {
     use std::io::Write as _;
     let text =
@@ -244,7 +265,7 @@ fn add_true_pose(
         std::fs::File::create(&temporary)
             .with_context(|| format!("creating {}", temporary.display()))?,
     );
-    writeln!(out, "{header},x_true,y_true,phi_true")?;
+    writeln!(out, "{header},x_true,y_true,phi_true,v_true,w_true")?;
     for line in lines {
         let tick = line
             .split(',')
@@ -252,8 +273,8 @@ fn add_true_pose(
             .and_then(|t| t.parse::<f64>().ok())
             .map(|t| (t / period_s).round() as u64);
         match tick.and_then(|k| true_at_tick.get(&k)) {
-            Some([x, y, phi]) => writeln!(out, "{line},{x},{y},{phi}")?,
-            None => writeln!(out, "{line},,,")?,
+            Some([x, y, phi, v, w]) => writeln!(out, "{line},{x},{y},{phi},{v},{w}")?,
+            None => writeln!(out, "{line},,,,,")?,
         }
     }
     out.flush()

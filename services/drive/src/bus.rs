@@ -27,6 +27,18 @@ pub enum BusError {
 }
 
 impl BusError {
+    /// The drive's error for this failure of an exchange with `device` that had `budget_ns`.
+    pub fn for_device(self, device: crate::DeviceName, budget_ns: u64) -> crate::DriveError {
+        match self {
+            Self::Timeout { .. } => crate::DriveError::Timeout {
+                device,
+                budget_us: budget_ns / 1000,
+            },
+            Self::Closed => crate::DriveError::PortClosed { device },
+            Self::Io(errno) => crate::DriveError::Io { device, errno },
+        }
+    }
+
     /// An OS error on the port: EIO (a hung-up line: the adapter or the pseudo-terminal gone)
     /// and ENXIO / ENODEV (the device removed) are [`Self::Closed`].
     fn of(errno: Errno) -> Self {

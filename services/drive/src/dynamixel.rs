@@ -311,7 +311,6 @@ pub struct DynamixelDrive {
     config: DynamixelConfig,
     port: BusPort,
     period_s: f64,
-    robot: RobotParams,
     unwrap: [EncoderUnwrap; 2],
     odometry: Odometry,
     /// Each servo's PWM Limit `[right, left]`.
@@ -346,13 +345,7 @@ impl DynamixelDrive {
         start_pose: [f64; 3],
     ) -> Result<Self, DynamixelOpenError> {
         config.validate()?;
-        let geometry = EncoderGeometry {
-            counts_per_wheel_rev: config.counts_per_wheel_rev,
-            wheel_radius_m: robot.r_m,
-            half_track_m: robot.b_m,
-            point_c_ahead_m: robot.d_m,
-            direction: config.direction.map(f64::from),
-        };
+        let geometry = EncoderGeometry::of(robot, config.counts_per_wheel_rev, config.direction);
         let odometry =
             Odometry::new(geometry, start_pose, 1).map_err(DynamixelOpenError::Geometry)?;
         let port = BusPort::open(&config.port, config.baud)?;
@@ -360,7 +353,6 @@ impl DynamixelDrive {
             config: config.clone(),
             port,
             period_s,
-            robot: *robot,
             unwrap: [EncoderUnwrap::default(); 2],
             odometry,
             pwm_limit: [xseries::PWM_FULL_SCALE; 2],
@@ -515,15 +507,7 @@ impl DynamixelDrive {
     }
 
     fn fault(&self, id: u8, error: BusError, budget_ns: u64) -> DriveError {
-        let device = self.device(id);
-        match error {
-            BusError::Timeout { .. } => DriveError::Timeout {
-                device,
-                budget_us: budget_ns / 1000,
-            },
-            BusError::Closed => DriveError::PortClosed { device },
-            BusError::Io(errno) => DriveError::Io { device, errno },
-        }
+        error.for_device(self.device(id), budget_ns)
     }
 
     fn corrupt(&self, id: u8, what: &'static str) -> DriveError {
@@ -744,11 +728,7 @@ impl DynamixelDrive {
                 * xseries::PULSES_PER_REV
                 / self.config.counts_per_wheel_rev
         });
-        let (r, b) = (self.robot.r_m, self.robot.b_m);
-        let velocity = [
-            r * (wheel_speed_rad_s[0] + wheel_speed_rad_s[1]) / 2.0,
-            r * (wheel_speed_rad_s[0] - wheel_speed_rad_s[1]) / (2.0 * b),
-        ];
+        let velocity = self.odometry.geometry().body_velocity(wheel_speed_rad_s);
         self.reading = DriveReading {
             tick,
             pose: estimate.pose,

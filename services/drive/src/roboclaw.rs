@@ -283,7 +283,6 @@ pub struct RoboClawDrive {
     port: BusPort,
     device: DeviceName,
     period_s: f64,
-    robot: RobotParams,
     unwrap: [EncoderUnwrap; 2],
     odometry: Odometry,
     supply_v: f64,
@@ -307,13 +306,8 @@ impl RoboClawDrive {
         start_pose: [f64; 3],
     ) -> Result<Self, RoboClawOpenError> {
         config.validate()?;
-        let geometry = EncoderGeometry {
-            counts_per_wheel_rev: config.counts_per_wheel_rev,
-            wheel_radius_m: robot.r_m,
-            half_track_m: robot.b_m,
-            point_c_ahead_m: robot.d_m,
-            direction: config.encoder_direction.map(f64::from),
-        };
+        let geometry =
+            EncoderGeometry::of(robot, config.counts_per_wheel_rev, config.encoder_direction);
         let odometry =
             Odometry::new(geometry, start_pose, 1).map_err(RoboClawOpenError::Geometry)?;
         let port = BusPort::open(&config.port, config.baud)?;
@@ -326,7 +320,6 @@ impl RoboClawDrive {
             port,
             device,
             period_s,
-            robot: *robot,
             unwrap: [EncoderUnwrap::default(); 2],
             odometry,
             supply_v: config.supply_v.unwrap_or(0.0),
@@ -381,19 +374,7 @@ impl RoboClawDrive {
 
     /// The drive's error for a failed exchange that had `budget_ns` to complete.
     fn fault(&self, error: BusError, budget_ns: u64) -> DriveError {
-        match error {
-            BusError::Timeout { .. } => DriveError::Timeout {
-                device: self.device,
-                budget_us: budget_ns / 1000,
-            },
-            BusError::Closed => DriveError::PortClosed {
-                device: self.device,
-            },
-            BusError::Io(errno) => DriveError::Io {
-                device: self.device,
-                errno,
-            },
-        }
+        error.for_device(self.device, budget_ns)
     }
 
     fn corrupt(&self, error: rc::ReplyError) -> DriveError {
@@ -509,11 +490,7 @@ impl RoboClawDrive {
             let channel = [right, left][i];
             f64::from(speeds[channel]) * rad_per_count * f64::from(self.config.encoder_direction[i])
         });
-        let (r, b) = (self.robot.r_m, self.robot.b_m);
-        let velocity = [
-            r * (wheel_speed_rad_s[0] + wheel_speed_rad_s[1]) / 2.0,
-            r * (wheel_speed_rad_s[0] - wheel_speed_rad_s[1]) / (2.0 * b),
-        ];
+        let velocity = self.odometry.geometry().body_velocity(wheel_speed_rad_s);
         self.reading = DriveReading {
             tick,
             pose: estimate.pose,

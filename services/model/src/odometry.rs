@@ -15,7 +15,7 @@
 //!   encoder count of `2 pi r / counts_per_rev` metres over one 1 ms step would otherwise be a
 //!   velocity step of metres per second.
 
-use crate::ParameterError;
+use crate::{ParameterError, RobotParams};
 
 /// The encoders and the wheels they measure.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -34,6 +34,28 @@ pub struct EncoderGeometry {
 }
 
 impl EncoderGeometry {
+    /// The encoders of `robot`'s wheels (its `r`, `b`, `d`), `counts_per_wheel_rev` a
+    /// revolution, each counting in `direction` (`[right, left]`, +1 or -1).
+    pub fn of(robot: &RobotParams, counts_per_wheel_rev: f64, direction: [i8; 2]) -> Self {
+        Self {
+            counts_per_wheel_rev,
+            wheel_radius_m: robot.r_m,
+            half_track_m: robot.b_m,
+            point_c_ahead_m: robot.d_m,
+            direction: direction.map(f64::from),
+        }
+    }
+
+    /// The body velocities `[v_m_s, w_rad_s]` of wheel speeds `[omega_r, omega_l]` (rad/s):
+    /// `v = r (omega_r + omega_l) / 2`, `w = r (omega_r - omega_l) / 2b`.
+    pub fn body_velocity(&self, wheel_speed_rad_s: [f64; 2]) -> [f64; 2] {
+        let (r, b) = (self.wheel_radius_m, self.half_track_m);
+        [
+            r * (wheel_speed_rad_s[0] + wheel_speed_rad_s[1]) / 2.0,
+            r * (wheel_speed_rad_s[0] - wheel_speed_rad_s[1]) / (2.0 * b),
+        ]
+    }
+
     /// Checks every field: positive counts, radius and track; `d` not negative; directions +-1.
     pub fn validate(&self) -> Result<(), ParameterError> {
         ParameterError::check_positive("counts_per_wheel_rev", self.counts_per_wheel_rev)?;
@@ -110,6 +132,11 @@ pub struct Odometry {
 }
 
 impl Odometry {
+    /// The encoders and wheels it integrates.
+    pub fn geometry(&self) -> &EncoderGeometry {
+        &self.geometry
+    }
+
     /// Odometry starting with point C at `pose_c` (`[x, y, phi]`), its velocities averaged over
     /// the last `window` steps (1 to [`MAX_VELOCITY_WINDOW`]).
     pub fn new(

@@ -495,13 +495,7 @@ impl DynamixelDevice {
         spec: DynamixelSpec,
         faults: Faults,
     ) -> Result<Self, wmr_plant::ParameterError> {
-        let plant = Plant::new(
-            &wmr_plant::RobotParams::table_i(),
-            &wmr_plant::PlantConfig::default(),
-            None,
-            STEP_S,
-        )?;
-        Ok(Self::new(spec, faults, plant))
+        Ok(Self::new(spec, faults, crate::table_i_plant(STEP_S)?))
     }
 
     /// The PWM each motor gets now `[right, left]`.
@@ -784,21 +778,15 @@ impl EmulatedDevice for DynamixelDevice {
                     });
                 }
             }
-            let before = self.plant.wheel_speeds_rad_s();
-            self.plant.advance(self.wheel_voltage_v(), 1);
-            let after = self.plant.wheel_speeds_rad_s();
-            if self.faults.slip_starts(t, STEP_S) {
-                self.events.push(DeviceEvent::FaultInjected {
-                    t_s: t,
-                    fault: "slip",
-                });
-            }
-            for wheel in 0..2 {
-                self.wheel_angle_rad[wheel] += 0.5
-                    * (before[wheel] + after[wheel])
-                    * STEP_S
-                    * self.faults.encoder_gain(t, wheel);
-            }
+            let voltage_v = self.wheel_voltage_v();
+            crate::step_robot(
+                &mut self.plant,
+                voltage_v,
+                STEP_S,
+                &self.faults,
+                &mut self.wheel_angle_rad,
+                &mut self.events,
+            );
         }
     }
 

@@ -117,6 +117,44 @@ pub enum DeviceEvent {
     },
 }
 
+/// The robot model of Table I (the paper's) from rest at the origin, stepped every `step_s`:
+/// what the devices drive in tests and benchmarks.
+pub fn table_i_plant(step_s: f64) -> Result<wmr_plant::Plant, wmr_plant::ParameterError> {
+    wmr_plant::Plant::new(
+        &wmr_plant::RobotParams::table_i(),
+        &wmr_plant::PlantConfig::default(),
+        None,
+        step_s,
+    )
+}
+
+/// One physics step of `step_s` of an emulated device's robot with `voltage_v` on its wheels
+/// `[right, left]`: the model advanced, each wheel's encoder angle (`angle_rad`) integrated
+/// from its speeds (trapezoid), a slip of `faults` counted in (its start an event).
+pub fn step_robot(
+    plant: &mut wmr_plant::Plant,
+    voltage_v: [f64; 2],
+    step_s: f64,
+    faults: &Faults,
+    angle_rad: &mut [f64; 2],
+    events: &mut Vec<DeviceEvent>,
+) {
+    let t = plant.time_s();
+    if faults.slip_starts(t, step_s) {
+        events.push(DeviceEvent::FaultInjected {
+            t_s: t,
+            fault: "slip",
+        });
+    }
+    let before = plant.wheel_speeds_rad_s();
+    plant.advance(voltage_v, 1);
+    let after = plant.wheel_speeds_rad_s();
+    for wheel in 0..2 {
+        angle_rad[wheel] +=
+            0.5 * (before[wheel] + after[wheel]) * step_s * faults.encoder_gain(t, wheel);
+    }
+}
+
 /// One line of the true trajectory (`--truth FILE`, CSV): what the emulated robot really did.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TruthRow {

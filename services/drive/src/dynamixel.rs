@@ -540,8 +540,9 @@ impl DynamixelDrive {
             .discard_input()
             .and_then(|()| self.port.send(packet.as_bytes(), deadline_ns));
         self.bus_ns += now_ns().saturating_sub(started);
-        let id = self.config.ids[0];
-        result.map_err(|e| self.fault(id, e, deadline_ns.saturating_sub(started)))
+        // A Sync Write or Sync Read goes to the broadcast id: a failed send is the bus's, not
+        // one servo's.
+        result.map_err(|e| self.fault(dxl::BROADCAST_ID, e, deadline_ns.saturating_sub(started)))
     }
 
     /// Receives one status from `id` with `expected` parameters into `params` (the exchange
@@ -670,7 +671,7 @@ impl DynamixelDrive {
         self.port
             .discard_input()
             .and_then(|()| self.port.send(packet.as_bytes(), deadline_ns))
-            .map_err(|e| self.fault(ids[0], e, deadline_ns.saturating_sub(started)))?;
+            .map_err(|e| self.fault(dxl::BROADCAST_ID, e, deadline_ns.saturating_sub(started)))?;
         let mut states = [ServoState::default(); 2];
         for wheel in 0..2 {
             let mut block = [0u8; STATE_BLOCK_LEN];

@@ -307,6 +307,9 @@ impl core::fmt::Display for DeviceName {
         match self.kind {
             DriveKind::Emulator => f.write_str("emulator"),
             DriveKind::RoboClaw => write!(f, "roboclaw {:#04x}", self.address),
+            DriveKind::Dynamixel if self.address == wmr_dynamixel::BROADCAST_ID => {
+                f.write_str("dynamixel bus (broadcast id 254)")
+            }
             DriveKind::Dynamixel => write!(f, "dynamixel id {}", self.address),
         }
     }

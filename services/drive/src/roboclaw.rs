@@ -460,7 +460,7 @@ impl RoboClawDrive {
                 });
             }
         }
-        let status_errors = match self.config.status_bits {
+        let status_word = match self.config.status_bits {
             16 => u32::from(u16::from_be_bytes(
                 self.read_command::<2>(rc::command::READ_STATUS, deadline_ns)?,
             )),
@@ -469,7 +469,7 @@ impl RoboClawDrive {
             }
             _ => 0,
         };
-        let errors = rc::status::errors(self.config.status_bits, status_errors);
+        let errors = rc::status::errors(self.config.status_bits, status_word);
         if errors != 0 {
             return Err(DriveError::Device {
                 device: self.device,

@@ -24,7 +24,7 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::Parser;
 use iceoryx2::prelude::*;
-use wmr_config::StackMode;
+use wmr_config::{Scenario, StackMode};
 use wmr_drive::{
     Drive, DriveError, DriveKind, DriveReading, DynamixelDrive, EmulatorDrive, RoboClawDrive,
 };
@@ -557,6 +557,12 @@ fn resume_state(args: &Args) -> Option<PlantResume> {
     Some(resume)
 }
 
+/// Where a hardware drive's odometry starts: the tick and pose of point C where the previous
+/// drive process left the robot, or tick 0 at the scenario's initial pose.
+fn odometry_start(scenario: &Scenario, resume: Option<&PlantResume>) -> (u64, [f64; 3]) {
+    resume.map_or((0, scenario.plant.initial_pose), |r| (r.tick, r.pose))
+}
+
 /// The drive process: its life ([`LoopProcess`]: start, ready, run, stop) around the loop of
 /// its mode, with the drive the scenario's `[drive]` names.
 pub fn run(args: &Args) -> anyhow::Result<()> {
@@ -595,11 +601,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
                 .roboclaw
                 .as_ref()
                 .context("drive.kind = roboclaw needs [drive.roboclaw]")?;
-            // The odometry starts where the previous drive process left the robot, or at the
-            // scenario's initial pose.
-            let (tick, pose) = resume
-                .as_ref()
-                .map_or((0, scenario.plant.initial_pose), |r| (r.tick, r.pose));
+            let (tick, pose) = odometry_start(scenario, resume.as_ref());
             let drive = RoboClawDrive::open(
                 config,
                 &scenario.robot,
@@ -623,9 +625,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
                 .dynamixel
                 .as_ref()
                 .context("drive.kind = dynamixel needs [drive.dynamixel]")?;
-            let (tick, pose) = resume
-                .as_ref()
-                .map_or((0, scenario.plant.initial_pose), |r| (r.tick, r.pose));
+            let (tick, pose) = odometry_start(scenario, resume.as_ref());
             let drive = DynamixelDrive::open(
                 config,
                 &scenario.robot,

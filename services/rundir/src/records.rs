@@ -345,7 +345,8 @@ pub enum EventDetail {
     /// The drive's bus failed a tick (first fault of an episode, the episode reaching
     /// `drive.max_consecutive_faults`, a device error, a lost port).
     BusFault {
-        /// The device (`roboclaw 0x80`, `dynamixel id 1`, `unknown(N)`).
+        /// The device (`roboclaw 0x80`, `dynamixel id 1`, `dynamixel bus (broadcast id 254)` for a
+        /// Sync Write or Sync Read that could not be sent, `unknown(N)`).
         device: String,
         /// What failed: `timeout`, `corrupt`, `device_error`, `port_closed`, `io_error`.
         fault: String,

@@ -5,10 +5,12 @@
 //! emulated robot and come back as odometry; the servos' Bus Watchdog stops them when the drive
 //! falls silent; a hardware error, a silent bus, a corrupt status are reported as such.
 
-use std::time::{Duration, Instant};
+mod common;
 
+use std::time::Duration;
+
+use common::{Bench, drive_for, drive_until_error, now_ns};
 use wmr_devsim::dynamixel::{DynamixelDevice, DynamixelSpec};
-use wmr_devsim::pty::PtyDevice;
 use wmr_devsim::{DeviceEvent, Faults};
 use wmr_drive::dynamixel::{DynamixelConfig, DynamixelOpenError};
 use wmr_drive::{Drive, DriveError, DynamixelDrive};
@@ -17,28 +19,26 @@ use wmr_plant::RobotParams;
 
 const PERIOD_S: f64 = 0.002;
 
-/// Two emulated servos served on a pseudo-terminal.
-struct Bench {
-    device: PtyDevice,
-    port: String,
+/// Two emulated servos on a pseudo-terminal, as a TurtleBot3-like base mounts them.
+trait Servos {
+    fn servos(spec: DynamixelSpec, faults: Faults) -> Bench;
+    fn config(&self) -> DynamixelConfig;
+    fn open(&self) -> Result<DynamixelDrive, DynamixelOpenError>;
 }
 
-impl Bench {
-    fn start(spec: DynamixelSpec, faults: Faults) -> Self {
-        let device = PtyDevice::start(DynamixelDevice::on_table_i(spec, faults).expect("Table I"))
-            .expect("a pty");
-        let port = device.port().to_owned();
-        Self { device, port }
+/// Servos mounted as on a differential base: the left one turned round.
+fn spec() -> DynamixelSpec {
+    DynamixelSpec {
+        ids: [3, 7],
+        direction: [1, -1],
+        supply_v: 12.0,
+        ..DynamixelSpec::default()
     }
+}
 
-    /// Servos mounted as on a differential base: the left one turned round.
-    fn spec() -> DynamixelSpec {
-        DynamixelSpec {
-            ids: [3, 7],
-            direction: [1, -1],
-            supply_v: 12.0,
-            ..DynamixelSpec::default()
-        }
+impl Servos for Bench {
+    fn servos(spec: DynamixelSpec, faults: Faults) -> Bench {
+        Bench::serve(DynamixelDevice::on_table_i(spec, faults).expect("Table I"))
     }
 
     fn config(&self) -> DynamixelConfig {
@@ -64,29 +64,10 @@ impl Bench {
             [0.0; 3],
         )
     }
-
-    fn finish(self) -> Vec<DeviceEvent> {
-        self.device.finish()
-    }
 }
 
-fn now_ns() -> u64 {
-    wmr_drive::bus::now_ns()
-}
-
-/// Ticks of `volts` on both wheels for `duration`, with generous budgets (the point is what
-/// moves, not how fast the device thread answers beside whatever else runs).
-fn drive_for(drive: &mut DynamixelDrive, volts: [f64; 2], duration: Duration) -> u64 {
-    let begun = Instant::now();
-    let mut tick = drive.last().tick;
-    while begun.elapsed() < duration {
-        tick += 1;
-        drive.write(volts, now_ns() + 50_000_000).expect("written");
-        std::thread::sleep(Duration::from_millis(2));
-        drive.read(tick, now_ns() + 50_000_000).expect("read");
-    }
-    tick
-}
+/// The tick period of these tests.
+const PERIOD: Duration = Duration::from_millis(2);
 
 /// The PWM the servos applied when the first of them had its torque turned on.
 fn first_output(events: &[DeviceEvent]) -> [i16; 2] {
@@ -104,11 +85,11 @@ fn activation_never_moves_servos_that_boot_holding_the_worst_goal_pwm() {
     for boot_mode in [operating_mode::PWM, operating_mode::POSITION] {
         // PWM mode holding Goal PWM = PWM Limit (885, full forward), or position mode (whose
         // change to PWM mode resets Goal PWM to PWM Limit).
-        let bench = Bench::start(
+        let bench = Bench::servos(
             DynamixelSpec {
                 boot_operating_mode: boot_mode,
                 boot_goal_pwm: Some(885),
-                ..Bench::spec()
+                ..spec()
             },
             Faults::default(),
         );
@@ -129,12 +110,11 @@ fn activation_never_moves_servos_that_boot_holding_the_worst_goal_pwm() {
 
 #[test]
 fn the_robot_moves_as_written_and_comes_back_as_odometry() {
-    let bench = Bench::start(Bench::spec(), Faults::default());
+    let bench = Bench::servos(spec(), Faults::default());
     let mut drive = bench.open().expect("configured");
     drive.activate().expect("activated");
     let start = drive.last().pose;
-    drive_for(&mut drive, [6.0, 6.0], Duration::from_millis(400));
-    let reading = *drive.last();
+    let reading = drive_for(&mut drive, [6.0, 6.0], PERIOD, Duration::from_millis(400));
     assert!(reading.pose_estimated);
     assert!(reading.bus_time_ns > 0, "the bus time is measured");
     let travelled = reading.pose[0] - start[0];
@@ -165,10 +145,10 @@ fn the_robot_moves_as_written_and_comes_back_as_odometry() {
 
 #[test]
 fn the_bus_watchdog_stops_the_servos_when_the_drive_falls_silent() {
-    let bench = Bench::start(Bench::spec(), Faults::default());
+    let bench = Bench::servos(spec(), Faults::default());
     let mut drive = bench.open().expect("configured");
     drive.activate().expect("activated");
-    let tick = drive_for(&mut drive, [4.0, 4.0], Duration::from_millis(100));
+    let tick = drive_for(&mut drive, [4.0, 4.0], PERIOD, Duration::from_millis(100)).tick;
     // The host stops talking (a crashed or stalled process): the servos stop on their own.
     std::thread::sleep(Duration::from_millis(250));
     let error = drive
@@ -189,7 +169,7 @@ fn the_bus_watchdog_stops_the_servos_when_the_drive_falls_silent() {
         .recover(now_ns() + 100_000_000)
         .expect("the watchdog's error cleared");
     let before = drive.last().pose;
-    drive_for(&mut drive, [4.0, 4.0], Duration::from_millis(150));
+    drive_for(&mut drive, [4.0, 4.0], PERIOD, Duration::from_millis(150));
     assert!(
         drive.last().pose[0] > before[0] + 0.0005,
         "moving again: {:?} from {before:?}",
@@ -223,32 +203,17 @@ fn the_bus_watchdog_stops_the_servos_when_the_drive_falls_silent() {
 
 #[test]
 fn a_hardware_error_is_a_device_error_with_the_manuals_reason() {
-    let bench = Bench::start(
+    let bench = Bench::servos(
         DynamixelSpec {
             hardware_error: Some((0.3, 1, hardware_error::OVERHEATING)),
-            ..Bench::spec()
+            ..spec()
         },
         Faults::default(),
     );
     let mut drive = bench.open().expect("configured");
     drive.activate().expect("activated");
     // Ticks until the error shows (at 0.3 s of device time).
-    let begun = Instant::now();
-    let mut tick = 0;
-    let error = loop {
-        assert!(
-            begun.elapsed() < Duration::from_secs(2),
-            "no error reported"
-        );
-        tick += 1;
-        drive
-            .write([1.0, 1.0], now_ns() + 50_000_000)
-            .expect("written");
-        std::thread::sleep(Duration::from_millis(2));
-        if let Err(error) = drive.read(tick, now_ns() + 50_000_000) {
-            break error;
-        }
-    };
+    let error = drive_until_error(&mut drive, [1.0, 1.0], PERIOD);
     assert!(
         matches!(error, DriveError::Device { code: 0x04, .. }),
         "{error}"
@@ -264,10 +229,10 @@ fn a_hardware_error_is_a_device_error_with_the_manuals_reason() {
     assert!(error.to_string().contains("overheating"), "{error}");
     bench.finish();
     // A servo that already has one is refused at configuration, with what to do.
-    let bench = Bench::start(
+    let bench = Bench::servos(
         DynamixelSpec {
             hardware_error: Some((0.0, 0, hardware_error::OVERLOAD)),
-            ..Bench::spec()
+            ..spec()
         },
         Faults::default(),
     );
@@ -283,8 +248,8 @@ fn a_hardware_error_is_a_device_error_with_the_manuals_reason() {
 
 #[test]
 fn a_silent_bus_ends_at_its_deadline_and_a_corrupt_status_is_refused() {
-    let bench = Bench::start(
-        Bench::spec(),
+    let bench = Bench::servos(
+        spec(),
         Faults {
             silent_after_s: Some(0.5),
             ..Faults::default()
@@ -305,8 +270,8 @@ fn a_silent_bus_ends_at_its_deadline_and_a_corrupt_status_is_refused() {
     let error = drive.read(2, now_ns() + budget_ns).expect_err("gone");
     assert!(matches!(error, DriveError::PortClosed { .. }), "{error}");
 
-    let bench = Bench::start(
-        Bench::spec(),
+    let bench = Bench::servos(
+        spec(),
         Faults {
             corrupt_every: 1,
             ..Faults::default()

@@ -3,10 +3,12 @@
 //! writes and reads move the emulated robot and come back as odometry; a missing reply ends at
 //! its deadline, a corrupt one is refused, a closed port is reported.
 
-use std::time::{Duration, Instant};
+mod common;
 
+use std::time::Duration;
+
+use common::{Bench, drive_for, drive_until_error, now_ns};
 use wmr_devsim::DeviceEvent;
-use wmr_devsim::pty::PtyDevice;
 use wmr_devsim::roboclaw::{Faults, RoboClawDevice, RoboClawSpec};
 use wmr_drive::roboclaw::{Channel, RoboClawConfig, RoboClawOpenError};
 use wmr_drive::{Drive, DriveError, RoboClawDrive};
@@ -14,19 +16,21 @@ use wmr_plant::RobotParams;
 
 const PERIOD_S: f64 = 0.004;
 
-/// An emulated RoboClaw served on a pseudo-terminal.
-struct Bench {
-    device: PtyDevice,
-    port: String,
+/// An emulated RoboClaw on a pseudo-terminal, wired as a base with M2 on the right wheel.
+trait RoboClaw {
+    fn roboclaw(boot_duty: i16, faults: Faults) -> Bench;
+    fn with_error(boot_duty: i16, faults: Faults, device_error: Option<(f64, u32)>) -> Bench;
+    fn config(&self) -> RoboClawConfig;
+    fn open(&self) -> Result<RoboClawDrive, RoboClawOpenError>;
 }
 
-impl Bench {
-    fn start(boot_duty: i16, faults: Faults) -> Self {
-        Self::with_error(boot_duty, faults, None)
+impl RoboClaw for Bench {
+    fn roboclaw(boot_duty: i16, faults: Faults) -> Bench {
+        Bench::with_error(boot_duty, faults, None)
     }
 
     /// A device that raises a status error `(device time s, bits of the 32-bit table)`.
-    fn with_error(boot_duty: i16, faults: Faults, device_error: Option<(f64, u32)>) -> Self {
+    fn with_error(boot_duty: i16, faults: Faults, device_error: Option<(f64, u32)>) -> Bench {
         let spec = RoboClawSpec {
             address: 0x80,
             counts_per_wheel_rev: 2000.0,
@@ -39,10 +43,7 @@ impl Bench {
             status_bits: 32,
             device_error,
         };
-        let device = PtyDevice::start(RoboClawDevice::on_table_i(spec, faults).expect("Table I"))
-            .expect("a pty");
-        let port = device.port().to_owned();
-        Self { device, port }
+        Bench::serve(RoboClawDevice::on_table_i(spec, faults).expect("Table I"))
     }
 
     fn config(&self) -> RoboClawConfig {
@@ -71,39 +72,21 @@ impl Bench {
             [0.0; 3],
         )
     }
-
-    /// Stops the device (its pseudo-terminal closes) and returns its events.
-    fn finish(self) -> Vec<DeviceEvent> {
-        self.device.finish()
-    }
 }
 
-fn now_ns() -> u64 {
-    wmr_drive::bus::now_ns()
-}
+/// The tick period of these tests.
+const PERIOD: Duration = Duration::from_millis(4);
 
 #[test]
 fn configuration_zeroes_first_and_the_robot_moves_as_written_and_read_back_as_odometry() {
     // The RoboClaw holds full duty from a crashed host: the drive's first packet stops it.
-    let bench = Bench::start(32767, Faults::default());
+    let bench = Bench::roboclaw(32767, Faults::default());
     let mut drive = bench.open().expect("configured");
     assert!(drive.supply_v() == 24.0, "the battery is read");
     drive.activate().expect("activated");
     // 6 V forward on both wheels for 0.4 s, a tick at a time.
     let start = drive.last().pose;
-    let mut tick = 0;
-    let mut reading = *drive.last();
-    let begun = Instant::now();
-    while begun.elapsed() < Duration::from_millis(400) {
-        tick += 1;
-        // Generous budgets: the point here is what moves, not how fast the device answers
-        // (the device thread runs unprivileged, beside whatever else runs).
-        drive
-            .write([6.0, 6.0], now_ns() + 50_000_000)
-            .expect("written");
-        std::thread::sleep(Duration::from_millis(4));
-        reading = drive.read(tick, now_ns() + 50_000_000).expect("read");
-    }
+    let reading = drive_for(&mut drive, [6.0, 6.0], PERIOD, Duration::from_millis(400));
     assert!(
         reading.pose_estimated,
         "a hardware drive's pose is odometry"
@@ -140,7 +123,7 @@ fn configuration_zeroes_first_and_the_robot_moves_as_written_and_read_back_as_od
 
 #[test]
 fn a_missing_reply_ends_at_its_deadline_and_a_closed_port_is_reported() {
-    let bench = Bench::start(
+    let bench = Bench::roboclaw(
         0,
         Faults {
             silent_after_s: Some(0.5),
@@ -180,7 +163,7 @@ fn a_missing_reply_ends_at_its_deadline_and_a_closed_port_is_reported() {
 
 #[test]
 fn a_corrupt_reply_is_refused_and_configuration_says_which_step_failed() {
-    let bench = Bench::start(
+    let bench = Bench::roboclaw(
         0,
         Faults {
             corrupt_every: 1,
@@ -200,12 +183,12 @@ fn a_corrupt_reply_is_refused_and_configuration_says_which_step_failed() {
 fn a_port_that_is_missing_or_taken_is_refused_with_what_to_do() {
     let missing = RoboClawConfig {
         port: "/dev/wmr-no-such-port".into(),
-        ..Bench::start(0, Faults::default()).config()
+        ..Bench::roboclaw(0, Faults::default()).config()
     };
     let error = RoboClawDrive::open(&missing, &RobotParams::table_i(), PERIOD_S, 0, [0.0; 3])
         .expect_err("no such port");
     assert!(error.to_string().contains("no such device"), "{error}");
-    let bench = Bench::start(0, Faults::default());
+    let bench = Bench::roboclaw(0, Faults::default());
     let first = bench.open().expect("the first opener");
     let error = bench.open().expect_err("taken");
     assert!(error.to_string().contains("busy"), "{error}");
@@ -219,22 +202,7 @@ fn a_status_error_is_a_device_error_with_the_manuals_name() {
     let bench = Bench::with_error(0, Faults::default(), Some((0.3, 0x0080)));
     let mut drive = bench.open().expect("configured");
     drive.activate().expect("activated");
-    let begun = Instant::now();
-    let mut tick = 0;
-    let error = loop {
-        assert!(
-            begun.elapsed() < Duration::from_secs(2),
-            "no error reported"
-        );
-        tick += 1;
-        drive
-            .write([2.0, 2.0], now_ns() + 50_000_000)
-            .expect("written");
-        std::thread::sleep(Duration::from_millis(4));
-        if let Err(error) = drive.read(tick, now_ns() + 50_000_000) {
-            break error;
-        }
-    };
+    let error = drive_until_error(&mut drive, [2.0, 2.0], PERIOD);
     assert!(
         matches!(error, DriveError::Device { .. })
             && error.to_string().contains("M2 Driver Fault Error"),

@@ -106,6 +106,72 @@ fn device_events(path: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
+/// Starts the stack of `instance` on `config` (its device already up), waits until the
+/// controller has stepped `rows` ticks (rows of `trajectory.csv`: the commands reach the
+/// device), then kills every process of the stack with SIGKILL; the stack's process is returned
+/// to be reaped.
+fn drive_then_kill_every_process(
+    instance: &str,
+    config: &Path,
+    run_dir: &Path,
+    rows: usize,
+) -> wmr_test_support::Running {
+    let config_arg = config.display().to_string();
+    let mut stack = start_stack(instance, run_dir, &["--config", &config_arg]);
+    wait_for_event(run_dir, &mut stack, "controller", "ProcessStarted");
+    wait_for_event(run_dir, &mut stack, "plant", "ProcessStarted");
+    let started = Instant::now();
+    while !std::fs::read_to_string(run_dir.join("trajectory.csv"))
+        .is_ok_and(|t| t.lines().count() > rows)
+    {
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "the run never drove"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let programs = ["wmr-stack", "wmr-plant", "wmr-controller", "wmr-logger"];
+    for pid in pids_of(instance, &programs) {
+        wmr_test_support::launch::signal(pid, libc::SIGKILL);
+    }
+    stack
+}
+
+/// Polls the device's events until `found` finds what it looks for (5 s at most, else fails
+/// with `never`).
+fn wait_for_device<T>(
+    device_log: &Path,
+    never: &str,
+    found: impl Fn(&[serde_json::Value]) -> Option<T>,
+) -> T {
+    let since = Instant::now();
+    loop {
+        let events = device_events(device_log);
+        if let Some(it) = found(&events) {
+            return it;
+        }
+        assert!(
+            since.elapsed() < Duration::from_secs(5),
+            "{never}: {events:?}"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// The device's first output (duty or Goal PWM once the motors are enabled) was zero: the drive
+/// zeroed what the device held before enabling it.
+fn assert_first_output_zero(device_log: &Path) {
+    let first = device_events(device_log)
+        .into_iter()
+        .find(|e| e["event"] == "first_output")
+        .expect("an output");
+    assert_eq!(
+        first["duty"],
+        serde_json::json!([0, 0]),
+        "zeroed before enabled: {first}"
+    );
+}
+
 fn iae(summary: &serde_json::Value) -> [f64; 2] {
     [0, 1].map(|i| summary["iae"][i].as_f64().expect("an IAE"))
 }
@@ -309,54 +375,23 @@ fn killing_the_whole_stack_leaves_the_roboclaw_to_stop_its_motors_within_its_ser
     );
     let instance = instance_name("h", "kill9");
     let _cleanup = InstanceCleanup::of_stack(&instance);
-    let run_dir = dir.path().join("run");
-    let config_arg = config.display().to_string();
-    let mut stack = start_stack(&instance, &run_dir, &["--config", &config_arg]);
-    wait_for_event(&run_dir, &mut stack, "controller", "ProcessStarted");
-    wait_for_event(&run_dir, &mut stack, "plant", "ProcessStarted");
-    // Driving: the controller's commands reach the device (a second of them).
-    let started = Instant::now();
-    while !std::fs::read_to_string(run_dir.join("trajectory.csv"))
-        .is_ok_and(|t| t.lines().count() > 250)
-    {
-        assert!(
-            started.elapsed() < Duration::from_secs(30),
-            "the run never drove"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let programs = ["wmr-stack", "wmr-plant", "wmr-controller", "wmr-logger"];
-    for pid in pids_of(&instance, &programs) {
-        wmr_test_support::launch::signal(pid, libc::SIGKILL);
-    }
-    let killed = Instant::now();
-    let stop = loop {
-        if let Some(stop) = device_events(&device_log).into_iter().find(|e| {
-            e["event"] == "serial_timeout" && e["duty_before"] != serde_json::json!([0, 0])
-        }) {
-            break stop;
-        }
-        assert!(
-            killed.elapsed() < Duration::from_secs(5),
-            "the RoboClaw never stopped"
-        );
-        std::thread::sleep(Duration::from_millis(10));
-    };
+    // Driving for a quarter of a second (4 ms ticks), then every process killed.
+    let mut stack = drive_then_kill_every_process(&instance, &config, &dir.path().join("run"), 250);
+    let stop = wait_for_device(&device_log, "the RoboClaw never stopped", |events| {
+        events
+            .iter()
+            .find(|e| {
+                e["event"] == "serial_timeout" && e["duty_before"] != serde_json::json!([0, 0])
+            })
+            .cloned()
+    });
     let silent_s = stop["t_s"].as_f64().expect("t") - stop["last_packet_s"].as_f64().expect("t");
     // serial_timeout_s = 0.1, checked every 1 ms device step.
     assert!(
         (0.1..=0.1 + 0.002).contains(&silent_s),
         "the motors stopped {silent_s} s after the last packet: {stop}"
     );
-    let first = device_events(&device_log)
-        .into_iter()
-        .find(|e| e["event"] == "first_output")
-        .expect("an output");
-    assert_eq!(
-        first["duty"],
-        serde_json::json!([0, 0]),
-        "configuration zeroed first: {first}"
-    );
+    assert_first_output_zero(&device_log);
     let _ = stack.wait();
 }
 
@@ -518,40 +553,16 @@ fn killing_the_whole_stack_leaves_the_servos_bus_watchdog_to_stop_them_within_it
     let _device = Device::start(Kind::Dynamixel, &config, &device_log, &[]);
     let instance = instance_name("h", "kill9-dxl");
     let _cleanup = InstanceCleanup::of_stack(&instance);
-    let run_dir = dir.path().join("run");
-    let config_arg = config.display().to_string();
-    let mut stack = start_stack(&instance, &run_dir, &["--config", &config_arg]);
-    wait_for_event(&run_dir, &mut stack, "controller", "ProcessStarted");
-    wait_for_event(&run_dir, &mut stack, "plant", "ProcessStarted");
-    let started = Instant::now();
-    while !std::fs::read_to_string(run_dir.join("trajectory.csv"))
-        .is_ok_and(|t| t.lines().count() > 500)
-    {
-        assert!(
-            started.elapsed() < Duration::from_secs(30),
-            "the run never drove"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let programs = ["wmr-stack", "wmr-plant", "wmr-controller", "wmr-logger"];
-    for pid in pids_of(&instance, &programs) {
-        wmr_test_support::launch::signal(pid, libc::SIGKILL);
-    }
-    let killed = Instant::now();
-    let stops = loop {
-        let stops: Vec<_> = device_events(&device_log)
-            .into_iter()
+    // Driving for a second (2 ms ticks), then every process killed.
+    let mut stack = drive_then_kill_every_process(&instance, &config, &dir.path().join("run"), 500);
+    let stops = wait_for_device(&device_log, "the servos never stopped", |events| {
+        let stops: Vec<_> = events
+            .iter()
             .filter(|e| e["event"] == "watchdog_stop")
+            .cloned()
             .collect();
-        if stops.len() == 2 {
-            break stops;
-        }
-        assert!(
-            killed.elapsed() < Duration::from_secs(5),
-            "the servos never stopped: {stops:?}"
-        );
-        std::thread::sleep(Duration::from_millis(10));
-    };
+        (stops.len() == 2).then_some(stops)
+    });
     for stop in &stops {
         let silent_s =
             stop["t_s"].as_f64().expect("t") - stop["last_packet_s"].as_f64().expect("t");
@@ -565,15 +576,7 @@ fn killing_the_whole_stack_leaves_the_servos_bus_watchdog_to_stop_them_within_it
         stops.iter().any(|s| s["output_before"] != 0),
         "the servos were driving when the stack died: {stops:?}"
     );
-    let first = device_events(&device_log)
-        .into_iter()
-        .find(|e| e["event"] == "first_output")
-        .expect("the torque went on");
-    assert_eq!(
-        first["duty"],
-        serde_json::json!([0, 0]),
-        "Goal PWM was zeroed before the torque: {first}"
-    );
+    assert_first_output_zero(&device_log);
     let _ = stack.wait();
 }
 

@@ -399,6 +399,14 @@ mod tests {
         assert_eq!(roboclaw.packed(), 384.0);
         assert_eq!(DeviceName::unpacked(384.0), Some(roboclaw));
         assert_eq!(DeviceName::unpacked(-1.0), None);
+        // A DYNAMIXEL Sync Write or Sync Read that could not be sent is the bus's.
+        let bus = DeviceName {
+            kind: DriveKind::Dynamixel,
+            address: wmr_dynamixel::BROADCAST_ID,
+        };
+        let (_, _, who, _) =
+            DriveError::describe_event_value(DriveError::PortClosed { device: bus }.event_value());
+        assert_eq!(who, "dynamixel bus (broadcast id 254)");
         let (fault, _, who, _) = DriveError::describe_event_value([6.0, 1e9]);
         assert_eq!(
             (fault.as_str(), who.as_str()),

@@ -267,8 +267,15 @@ fn a_silent_bus_ends_at_its_deadline_and_a_corrupt_status_is_refused() {
         "returned {took_ns} ns after a {budget_ns} ns budget"
     );
     bench.finish();
+    // The Sync Read cannot even be sent: the bus's fault, not a servo's.
     let error = drive.read(2, now_ns() + budget_ns).expect_err("gone");
     assert!(matches!(error, DriveError::PortClosed { .. }), "{error}");
+    assert!(
+        error
+            .to_string()
+            .contains("dynamixel bus (broadcast id 254)"),
+        "{error}"
+    );
 
     let bench = Bench::servos(
         spec(),

@@ -446,8 +446,9 @@ pub enum Resync {
 /// the controller had run), and the reference is integrated up to the new tick.
 ///
 /// Anti-windup (when a voltage limit is set): a channel whose `|u|` exceeds the limit is clamped,
-/// and on any saturated tick neither the integral nor the adaptive gain is updated (conditional
-/// integration). Independently, `gamma_max` and `integral_limit` clamp them at every update.
+/// and on any saturated tick the integral and the adaptive gain only unwind (conditional
+/// integration: a channel's integral moves only towards `S = 0`, `gamma_hat` only decreases).
+/// Independently, `gamma_max` and `integral_limit` clamp them at every update.
 #[derive(Debug, Clone)]
 pub struct TrackingController {
     config: ControllerConfig,
@@ -890,13 +891,31 @@ impl TrackingController {
             && tick >= self.reference_tick()
     }
 
-    /// One Euler update of the integral and the adaptive gain with a step's `e_v` and `S`.
+    /// One Euler update of the integral and the adaptive gain with a step's `e_v` and `S`. On a
+    /// saturated tick (`saturated`) only the updates that unwind are made: a channel's integral
+    /// moves only when that moves its `S` towards zero (`e_v S < 0`: `S` changes by `C e_v h`),
+    /// and `gamma_hat` only decreases. Freezing both outright latched the loop in saturation: an
+    /// integral wound up while the robot accelerated kept `S` and the voltage at the limit for
+    /// good once the wheel saturated (seen after a re-arm on a 24 V drive).
     #[inline]
-    fn integrate(&mut self, velocity_error: &Vector2<f64>, sliding: &Vector2<f64>) {
+    fn integrate(
+        &mut self,
+        velocity_error: &Vector2<f64>,
+        sliding: &Vector2<f64>,
+        saturated: bool,
+    ) {
         let h = self.period_s;
         let mut integral = self.integral + velocity_error * h;
         let mut gamma = self.gamma_hat
             + (sliding.abs() - self.gamma_hat * self.config.alpha2) * (h / self.config.alpha1);
+        if saturated {
+            for i in 0..2 {
+                if velocity_error[i] * sliding[i] >= 0.0 {
+                    integral[i] = self.integral[i];
+                }
+                gamma[i] = gamma[i].min(self.gamma_hat[i]);
+            }
+        }
         if let Some(limit) = self.config.integral_limit {
             for i in 0..2 {
                 integral[i] = integral[i].clamp(-limit[i], limit[i]);
@@ -949,7 +968,7 @@ impl TrackingController {
             let held_error = self.last_velocity_error;
             let held_sliding = self.last_sliding;
             for _ in 1..(tick - last) {
-                self.integrate(&held_error, &held_sliding);
+                self.integrate(&held_error, &held_sliding, false);
             }
         }
         let kinematic = self
@@ -1044,10 +1063,12 @@ impl TrackingController {
                 }
             }
         }
-        let frozen = bumpless || flags & controller_flags::SATURATED != 0;
-        if !frozen {
-            self.integrate(&velocity_error, &sliding);
+        let saturated = flags & controller_flags::SATURATED != 0;
+        if !bumpless {
+            self.integrate(&velocity_error, &sliding, saturated);
         }
+        // A gap after a bumpless or saturated step holds nothing over (see `Self::step`).
+        let frozen = bumpless || saturated;
         self.last_tick = Some(tick);
         self.last_velocity_error = velocity_error;
         self.last_sliding = sliding;
@@ -1269,6 +1290,28 @@ mod tests {
         let snapshot = ctrl.snapshot();
         assert_eq!(snapshot.integral_ev, [0.0, 0.0]);
         assert_eq!(snapshot.gamma_hat, [0.0, 0.0]);
+    }
+
+    #[test]
+    fn a_saturated_tick_unwinds_the_integral_and_the_gain_but_never_winds_them_up() {
+        let mut ctrl = controller(ControllerConfig::default(), Some(5.0));
+        ctrl.step(0, [0.3, 0.4, 0.0], [0.0; 2]);
+        // A wound-up state: S = e_v + C I > 0 while the robot runs far faster than eta_c.
+        let mut state = ctrl.snapshot();
+        state.integral_ev = [0.1, 0.0];
+        state.gamma_hat = [0.05, 0.05];
+        assert!(ctrl.restore(&state));
+        let out = ctrl.step(1, [0.3, 0.4, 0.0], [2.0, 0.0]);
+        assert_ne!(out.flags & controller_flags::SATURATED, 0);
+        let (e_v, s) = (out.velocity_error, out.sliding);
+        assert!(e_v[0] < 0.0 && s[0] > 0.0, "e_v {e_v:?}, S {s:?}");
+        let after = ctrl.snapshot();
+        // Channel 1 unwinds (its S moves towards zero); the gain does not grow.
+        assert!((after.integral_ev[0] - (0.1 + 1e-3 * e_v[0])).abs() < 1e-15);
+        assert!(after.gamma_hat[0] <= 0.05 && after.gamma_hat[1] <= 0.05);
+        // Channel 2 would wind up (its integral is 0, so S = e_v and e_v S >= 0): frozen.
+        assert!(e_v[1] * s[1] >= 0.0);
+        assert_eq!(after.integral_ev[1], 0.0);
     }
 
     #[test]

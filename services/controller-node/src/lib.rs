@@ -735,13 +735,12 @@ fn sensor_loop(
     shutdown: &Shutdown,
 ) {
     // --- real-time loop: no allocation, no lock, no logging, no blocking I/O below ---
-    // Sleeps on the listener itself (one socket receive with a timeout: no allocation, unlike a
-    // WaitSet's wait, which collects the triggered descriptors in a Vec), woken at least once per
-    // period without samples, so that stale input is noticed. `timed_wait` drains every pending
-    // notification.
-    let period = Duration::from_nanos(setup.period_ns());
+    // Sleeps on the listener's descriptor (no allocation, unlike a WaitSet's wait, which collects
+    // the triggered descriptors in a Vec), woken at least once per period without samples, so
+    // that stale input is noticed; every pending notification is drained.
+    let period_ns = setup.period_ns();
     while !shutdown.requested() && !lp.finished(setup.ticks) {
-        let _ = sensor_ready.timed_wait(|_| {}, period);
+        loop_kit::wait_for_notification_until(sensor_ready, monotonic_ns() + period_ns);
         let woke = monotonic_ns();
         lp.begin_iteration();
         match lp.newest_sample() {

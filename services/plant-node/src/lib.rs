@@ -934,13 +934,7 @@ fn realtime_loop<D: Drive>(
         if await_command && lost_port.is_none() {
             // The command computed from this sample, written as soon as it comes.
             let await_until_ns = wake.deadline_ns + period_ns / 2;
-            let left_ns = await_until_ns.saturating_sub(monotonic_ns());
-            if left_ns > 0 {
-                let _ = lp
-                    .ports
-                    .command_ready
-                    .timed_wait(|_| {}, Duration::from_nanos(left_ns));
-            }
+            loop_kit::wait_for_notification_until(&lp.ports.command_ready, await_until_ns);
             lp.intake(&watchdog_config, tick, stats, watchdog);
             let request = lp.envelope.envelope().clamp_voltage(watchdog.output(
                 tick,

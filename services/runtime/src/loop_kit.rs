@@ -641,3 +641,42 @@ pub fn listener(
         .create()
         .map_err(|e| TopicError::port("listener", wakeup.name(), instance, e))
 }
+
+/// Waits for a notification on `listener` until `deadline_ns` (CLOCK_MONOTONIC), draining every
+/// pending one: `true` when one came (or was already pending), `false` at the deadline or when
+/// the listener fails. For a loop's bounded waits: iceoryx2's `Listener::timed_wait` is a socket
+/// receive with `SO_RCVTIMEO`, which the kernel rounds up to whole scheduler ticks (4 ms at
+/// `HZ=250`: a 2 ms wait was measured to last 4 to 8 ms), whereas this waits in `ppoll` on the
+/// listener's descriptor with a nanosecond timeout (a high-resolution timer, to the thread's
+/// timer slack). Allocation-free; no lock.
+pub fn wait_for_notification_until(
+    listener: &iceoryx2::port::listener::Listener<ipc::Service>,
+    deadline_ns: u64,
+) -> bool {
+    use iceoryx2::prelude::FileDescriptorBased;
+    use rustix::event::{PollFd, PollFlags, Timespec, poll};
+    // SAFETY: the descriptor is the listener's, open for as long as `listener` is borrowed.
+    let fd =
+        unsafe { std::os::fd::BorrowedFd::borrow_raw(listener.file_descriptor().native_handle()) };
+    loop {
+        match listener.try_wait(|_| {}) {
+            Ok(0) => {}
+            Ok(_) => return true,
+            Err(_) => return false,
+        }
+        let now = crate::clock::monotonic_ns();
+        if now >= deadline_ns {
+            return false;
+        }
+        let left = deadline_ns - now;
+        let timeout = Timespec {
+            tv_sec: (left / 1_000_000_000) as i64,
+            tv_nsec: (left % 1_000_000_000) as i64,
+        };
+        let mut fds = [PollFd::from_borrowed_fd(fd, PollFlags::IN)];
+        match poll(&mut fds, Some(&timeout)) {
+            Ok(_) | Err(rustix::io::Errno::INTR) => {}
+            Err(_) => return false,
+        }
+    }
+}

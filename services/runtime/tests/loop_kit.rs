@@ -364,3 +364,72 @@ fn the_recorder_announces_only_connected_publishers_and_then_receives_a_run_that
     recorder.join().expect("the recorder thread");
     assert_eq!(received.load(Ordering::Relaxed), 3);
 }
+
+/// Overshoots past a 2 ms deadline of `wait` with nothing notified (ns), sorted.
+fn overshoots_of_a_2_ms_wait(mut wait: impl FnMut(u64) -> bool) -> Vec<u64> {
+    let mut overshoots: Vec<u64> = (0..25)
+        .map(|_| {
+            let deadline = monotonic_ns() + 2_000_000;
+            assert!(!wait(deadline), "nothing was notified");
+            monotonic_ns().saturating_sub(deadline)
+        })
+        .collect();
+    overshoots.sort_unstable();
+    overshoots
+}
+
+#[test]
+fn a_bounded_wait_for_a_notification_ends_at_its_deadline_not_a_scheduler_tick_later() {
+    use std::time::Duration;
+    use wmr_runtime::ipc::Wakeup;
+    use wmr_runtime::loop_kit::{listener, notifier, wait_for_notification_until};
+    // The loops' timer slack (1 ns), as the real-time set-up gives them.
+    // SAFETY: prctl(PR_SET_TIMERSLACK) on this thread only.
+    unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1) };
+    let test = TestInstance::new("kit-wait");
+    let (node, instance) = (&test.node, &test.setup.instance);
+    let listener = listener(node, instance, Wakeup::CommandReady).expect("listener");
+    let pending = notifier(node, instance, Wakeup::CommandReady).expect("notifier");
+    let ours =
+        overshoots_of_a_2_ms_wait(|deadline| wait_for_notification_until(&listener, deadline));
+    let theirs = overshoots_of_a_2_ms_wait(|deadline| {
+        let left = deadline.saturating_sub(monotonic_ns());
+        listener
+            .timed_wait(|_| {}, Duration::from_nanos(left))
+            .is_ok_and(|n| n > 0)
+    });
+    eprintln!(
+        "overshoot of a 2 ms wait, p50 / max (us): wait_for_notification_until {} / {}, \
+         Listener::timed_wait {} / {}",
+        ours[12] / 1000,
+        ours[24] / 1000,
+        theirs[12] / 1000,
+        theirs[24] / 1000
+    );
+    // The median, so that a host stall on one wait does not decide; a scheduler tick is 1 to
+    // 10 ms (HZ 1000 to 100).
+    assert!(ours[12] < 500_000, "overshoots {ours:?} ns");
+    // A notification already pending is taken at once, and every pending one is drained.
+    pending.notify().expect("notify");
+    pending.notify().expect("notify");
+    assert!(wait_for_notification_until(
+        &listener,
+        monotonic_ns() + 1_000_000_000
+    ));
+    assert!(!wait_for_notification_until(&listener, monotonic_ns()));
+    // One sent while waiting ends the wait.
+    let started = monotonic_ns();
+    std::thread::scope(|scope| {
+        scope.spawn(|| {
+            let node = instance.node("notifier").expect("a node");
+            let later = notifier(&node, instance, Wakeup::CommandReady).expect("notifier");
+            std::thread::sleep(Duration::from_millis(5));
+            later.notify().expect("notify");
+        });
+        assert!(wait_for_notification_until(
+            &listener,
+            started + 10_000_000_000
+        ));
+    });
+    assert!(monotonic_ns() - started < 5_000_000_000);
+}

@@ -360,6 +360,68 @@ fn csv_columns<const N: usize>(path: &Path, names: [&str; N]) -> Vec<[f64; N]> {
         .collect()
 }
 
+/// A controller stalled for 40 ms (SIGSTOP, `wmr-fault stop`) while the RoboClaw drive awaits
+/// its commands: the drive holds the last command (its command watchdog's business, not the
+/// bus's), every bus exchange keeps its deadline, and the run tracks on. Before the drive's wait
+/// for a command was a bounded `ppoll`, iceoryx2's `timed_wait` overslept a 2 ms wait by about
+/// 6 ms, the duty write missed its deadline, three such ticks were a bus fault's safe stop, and
+/// the saturated 24 V loop then latched off its path (IAE 0.02 to 0.48, measured here).
+#[test]
+fn a_stalled_controller_is_not_a_bus_fault_and_the_roboclaw_run_keeps_tracking() {
+    let _one = one_stack_at_a_time();
+    run_again_if_the_host_stole(|| {
+        let dir = tempfile::tempdir().expect("a directory");
+        let config = scenario(dir.path(), Kind::RoboClaw, 6.0, true);
+        let instance = instance_name("h", "stall-roboclaw");
+        let run_dir = dir.path().join("run");
+        let config_arg = config.display().to_string();
+        let mut stack = start_stack(
+            &instance,
+            &run_dir,
+            &["--config", &config_arg, "--fault-injection"],
+        );
+        wait_for_event(&run_dir, &mut stack, "controller", "ProcessStarted");
+        // Stalled once the robot is under way (1 s of rows: the commands reach the device).
+        let started = Instant::now();
+        while !std::fs::read_to_string(run_dir.join("trajectory.csv"))
+            .is_ok_and(|t| t.lines().count() > 250)
+        {
+            assert!(
+                started.elapsed() < Duration::from_secs(30),
+                "the run never drove"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        run_ok(&mut program(
+            "wmr-fault",
+            &[
+                "stop",
+                "--instance",
+                &instance,
+                "controller",
+                "--for",
+                "40ms",
+            ],
+        ));
+        let status = wmr_test_support::launch::wait_for_exit(&mut stack, "the run ends");
+        assert!(status.success(), "{status}");
+        let all = events(&run_dir);
+        let unexpected: Vec<_> = all
+            .iter()
+            .filter(|e| e["kind"] == "BusFault" || e["kind"] == "SafeStopEntered")
+            .collect();
+        assert!(unexpected.is_empty(), "{unexpected:?}");
+        let s = summary(&run_dir);
+        assert_eq!(s["tracking"], "tracked", "{s}");
+        // Undisturbed, this 6 s run's IAE is about [0.0048, 0.0040] (m s) here.
+        let measured = iae(&s);
+        assert!(
+            measured[0] < 0.01 && measured[1] < 0.01,
+            "IAE {measured:?}: {s}"
+        );
+    });
+}
+
 #[test]
 fn killing_the_whole_stack_leaves_the_roboclaw_to_stop_its_motors_within_its_serial_timeout() {
     let _one = one_stack_at_a_time();

@@ -1,5 +1,6 @@
-//! Benchmarks of the core libraries: one controller step, one plant tick (10 RK4 sub-steps) and the
-//! whole 100 s `paper` scenario through the offline simulator.
+//! Benchmarks of the core libraries: one controller step (on the paper's reference and on a
+//! trajectory file's), one plant tick (10 RK4 sub-steps), loading and checking a 10,000-sample
+//! trajectory, and the whole 100 s `paper` scenario through the offline simulator.
 //!
 //! Run: `cargo bench --bench core`. Figures and the machine they ran on go in the README.
 
@@ -27,6 +28,60 @@ fn controller_step(c: &mut Criterion) {
     });
 }
 
+/// A meandering route of 10,000 samples, one a second (point C at about 0.15 m/s: 1.5 km), as
+/// CSV text.
+fn long_route_csv() -> String {
+    let mut text = String::from("t,x,y\n");
+    for k in 0..10_000 {
+        let t = f64::from(k);
+        let (x, y) = (0.15 * t, 3.0 * (0.01 * t).sin() + 0.5 * (0.037 * t).sin());
+        text.push_str(&format!("{t},{x},{y}\n"));
+    }
+    text
+}
+
+fn controller_step_on_a_trajectory(c: &mut Criterion) {
+    let path = std::env::temp_dir().join(format!("wmr-bench-route-{}.csv", std::process::id()));
+    std::fs::write(&path, long_route_csv()).unwrap();
+    let (scenario, _) = Scenario::load_with_trajectory(None, Some("paper"), &path).unwrap();
+    let _ = std::fs::remove_file(&path);
+    let mut controller = scenario.build_controller().unwrap();
+    let mut tick = 0u64;
+    c.bench_function("controller_step_trajectory", |b| {
+        b.iter(|| {
+            let out = controller.step(
+                black_box(tick),
+                black_box([0.3, 0.4, 0.01]),
+                black_box([0.2, 0.01]),
+            );
+            tick += 1;
+            out
+        })
+    });
+}
+
+fn load_a_10000_sample_trajectory(c: &mut Criterion) {
+    let text = long_route_csv();
+    let mut group = c.benchmark_group("trajectory");
+    group.sample_size(10);
+    // The load's check integrates the heading over the whole route at the period (1 ms: 1e7
+    // RK4 steps for 10,000 s).
+    group.bench_function("load_and_check_10000_samples", |b| {
+        b.iter(|| {
+            wmr_rt::controller::trajectory::Trajectory::parse_csv(
+                "route.csv",
+                black_box(&text),
+                0.15,
+                0.05,
+                1e-3,
+            )
+            .unwrap()
+            .duration_s()
+        })
+    });
+    group.finish();
+}
+
 fn plant_tick(c: &mut Criterion) {
     let scenario = Scenario::builtin("paper").unwrap();
     let mut plant = scenario.build_plant().unwrap();
@@ -47,5 +102,12 @@ fn paper_100s(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, controller_step, plant_tick, paper_100s);
+criterion_group!(
+    benches,
+    controller_step,
+    controller_step_on_a_trajectory,
+    load_a_10000_sample_trajectory,
+    plant_tick,
+    paper_100s
+);
 criterion_main!(benches);

@@ -28,6 +28,10 @@ fn the_counter_sees_an_allocation() {
 
 #[test]
 fn controller_step_and_plant_advance_allocate_nothing() {
+    // A trajectory file's reference too (issue 30): its spline and heading in the loop.
+    let figure_eight =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/examples/figure-eight.toml");
+    let figure_eight = Scenario::from_file(&figure_eight).unwrap();
     for (name, law) in [
         ("paper", DynamicLaw::Asmc),
         ("paper", DynamicLaw::Smc),
@@ -35,8 +39,13 @@ fn controller_step_and_plant_advance_allocate_nothing() {
         ("paper", DynamicLaw::AsmcRobust),
         ("driver24v", DynamicLaw::Asmc),
         ("sin", DynamicLaw::Asmc),
+        ("figure-eight", DynamicLaw::Asmc),
+        ("figure-eight", DynamicLaw::AsmcRobust),
     ] {
-        let mut scenario = Scenario::builtin(name).unwrap();
+        let mut scenario = match name {
+            "figure-eight" => figure_eight.clone(),
+            _ => Scenario::builtin(name).unwrap(),
+        };
         scenario.controller.law = law;
         // A noise term exercises the band-limited generator too.
         scenario
@@ -197,4 +206,40 @@ fn odometry_allocates_nothing() {
         }
     });
     assert_eq!(n, 0, "{n} allocations in odometry");
+}
+
+#[test]
+fn a_trajectory_references_resets_and_restores_allocate_nothing() {
+    // The reference's own paths on a trajectory file: hold, paused and forward re-syncs, a reset
+    // to tick 0 (the generator copied back from its start), a warm restart's restore.
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/examples/figure-eight.toml");
+    let scenario = Scenario::from_file(&path).unwrap();
+    let mut plant = scenario.build_plant().unwrap();
+    let mut controller = scenario.build_controller().unwrap();
+    let n = allocations_during(|| {
+        let mut tick = 0u64;
+        for k in 0..2_000u64 {
+            let state = plant.state();
+            let out = match k % 400 {
+                100..120 => controller.hold(tick),
+                120 => {
+                    std::hint::black_box(controller.resync_paused(tick, tick - 5));
+                    controller.hold(tick)
+                }
+                300 => {
+                    tick += 500;
+                    std::hint::black_box(controller.resync(tick));
+                    controller.step(tick, state.pose, state.velocity)
+                }
+                _ => controller.step(tick, state.pose, state.velocity),
+            };
+            let snapshot = controller.snapshot();
+            assert!(controller.restore(&snapshot));
+            plant.advance(out.voltage_v, 1);
+            tick += 1;
+        }
+        std::hint::black_box(controller.resync(0));
+    });
+    assert_eq!(n, 0, "{n} allocations on a trajectory's reference paths");
 }

@@ -96,6 +96,14 @@ pub enum ConfigError {
         /// What would be accepted (for a rule between keys, with the other key's value).
         allowed: String,
     },
+    /// `[reference] kind = "trajectory"`: its file was refused (the file, the line, the reason).
+    #[error("{origin}: key `reference.file`: {refusal}")]
+    Trajectory {
+        /// Where the scenario came from.
+        origin: String,
+        /// What is wrong with the trajectory file (in the message, not a source: said once).
+        refusal: wmr_controller::trajectory::TrajectoryError,
+    },
     /// `--scenario NAME` named no built-in scenario.
     #[error("unknown scenario `{name}`; built-in scenarios: {available}")]
     UnknownScenario {
@@ -841,20 +849,61 @@ impl fmt::Display for Scenario {
     }
 }
 
+/// The TOML text of a built-in scenario.
+fn builtin_text(name: &str) -> Result<&'static str, ConfigError> {
+    BUILTIN_SCENARIOS
+        .iter()
+        .find(|(n, _)| *n == name)
+        .map(|(_, text)| *text)
+        .ok_or_else(|| ConfigError::UnknownScenario {
+            name: name.to_owned(),
+            available: BUILTIN_SCENARIOS
+                .iter()
+                .map(|(n, _)| *n)
+                .collect::<Vec<_>>()
+                .join(", "),
+        })
+}
+
 impl Scenario {
     /// A built-in scenario by name.
     pub fn builtin(name: &str) -> Result<Self, ConfigError> {
-        let Some((_, text)) = BUILTIN_SCENARIOS.iter().find(|(n, _)| *n == name) else {
-            return Err(ConfigError::UnknownScenario {
-                name: name.to_owned(),
-                available: BUILTIN_SCENARIOS
-                    .iter()
-                    .map(|(n, _)| *n)
-                    .collect::<Vec<_>>()
-                    .join(", "),
-            });
+        Self::from_toml_str(builtin_text(name)?, &format!("builtin:{name}"))
+    }
+
+    /// [`Self::load`] with the reference replaced by the trajectory file `trajectory` (relative
+    /// to the working directory), as `[reference] kind = "trajectory"` with `file` would: the
+    /// file is checked, and the envelope's absent keys are derived from the trajectory.
+    pub fn load_with_trajectory(
+        config: Option<&Path>,
+        name: Option<&str>,
+        trajectory: &Path,
+    ) -> Result<(Self, String), ConfigError> {
+        let (text, origin, base) = match (config, name) {
+            (Some(path), _) => (
+                std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+                    path: path.to_owned(),
+                    source,
+                })?,
+                path.display().to_string(),
+                path.parent().unwrap_or(Path::new(".")).to_owned(),
+            ),
+            (None, name) => {
+                let name = name.unwrap_or(DEFAULT_SCENARIO);
+                (
+                    builtin_text(name)?.to_owned(),
+                    format!("builtin:{name}"),
+                    PathBuf::from("."),
+                )
+            }
         };
-        Self::from_toml_str(text, &format!("builtin:{name}"))
+        let absolute = std::path::absolute(trajectory).unwrap_or_else(|_| trajectory.to_owned());
+        let replace = |scenario: &mut Self| {
+            scenario.reference.kind = wmr_controller::ReferenceKind::Trajectory;
+            scenario.reference.file = Some(absolute.display().to_string());
+        };
+        let scenario = Self::parse(&text, &origin, &base, replace)?;
+        Ok((scenario, origin))
     }
 
     /// The default scenario (`paper`).
@@ -875,13 +924,15 @@ impl Scenario {
         }
     }
 
-    /// Loads and validates a scenario file.
+    /// Loads and validates a scenario file (a trajectory file it names is read relative to its
+    /// directory).
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
             path: path.to_owned(),
             source,
         })?;
-        Self::from_toml_str(&text, &path.display().to_string())
+        let base = path.parent().unwrap_or(Path::new("."));
+        Self::from_toml_str_in(&text, &path.display().to_string(), base)
     }
 
     /// The scenario as TOML, every key written out (defaults included), so that a run directory
@@ -892,8 +943,25 @@ impl Scenario {
         })
     }
 
-    /// Parses and validates TOML text; `origin` names the source in errors.
+    /// Parses and validates TOML text; `origin` names the source in errors; a trajectory file it
+    /// names is read relative to the working directory.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        Self::from_toml_str_in(text, origin, Path::new("."))
+    }
+
+    /// [`Self::from_toml_str`] with a trajectory file read relative to `base`.
+    pub fn from_toml_str_in(text: &str, origin: &str, base: &Path) -> Result<Self, ConfigError> {
+        Self::parse(text, origin, base, |_| {})
+    }
+
+    /// Parses TOML text, lets `amend` change what was parsed, then loads the trajectory (relative
+    /// to `base`), validates and resolves the envelope.
+    fn parse(
+        text: &str,
+        origin: &str,
+        base: &Path,
+        amend: impl FnOnce(&mut Self),
+    ) -> Result<Self, ConfigError> {
         let deserializer = toml::de::Deserializer::parse(text).map_err(|e| {
             let (line, column) = e
                 .span()
@@ -919,7 +987,9 @@ impl Scenario {
             }
         })?;
         let mut scenario = scenario;
+        amend(&mut scenario);
         scenario.runtime.resolve_priorities();
+        scenario.load_trajectory(origin, base)?;
         scenario.validate(origin)?;
         // The envelope's absent keys take their derived values now, so that the scenario
         // records the envelope it runs with (and a later change of the robot or the reference
@@ -936,12 +1006,58 @@ impl Scenario {
         Ok(scenario)
     }
 
+    /// `[reference] kind = "trajectory"`: reads and checks its file (relative to `base`) into
+    /// `reference.trajectory`, and records the file's absolute path in `reference.file` (so that
+    /// the run directory's `scenario.toml` loads it from anywhere). Other kinds: nothing.
+    fn load_trajectory(&mut self, origin: &str, base: &Path) -> Result<(), ConfigError> {
+        use wmr_controller::ReferenceKind;
+        if self.reference.kind != ReferenceKind::Trajectory {
+            return Ok(());
+        }
+        let Some(file) = self.reference.file.clone() else {
+            return Err(ConfigError::Parse {
+                origin: origin.to_owned(),
+                key: "reference.file".to_owned(),
+                message: "kind = \"trajectory\" needs `file`, the CSV of t, x, y[, phi]".to_owned(),
+            });
+        };
+        let path = base.join(&file);
+        let text = std::fs::read_to_string(&path).map_err(|source| ConfigError::Read {
+            path: path.clone(),
+            source,
+        })?;
+        let trajectory = wmr_controller::trajectory::Trajectory::parse_csv(
+            &path.display().to_string(),
+            &text,
+            self.nominal_model().d_m,
+            self.reference.heading_tolerance_rad,
+            self.timing.period_s,
+        )
+        .map_err(|refusal| ConfigError::Trajectory {
+            origin: origin.to_owned(),
+            refusal,
+        })?;
+        self.reference.trajectory = Some(std::sync::Arc::new(trajectory));
+        let absolute = std::fs::canonicalize(&path).unwrap_or(path);
+        self.reference.file = Some(absolute.display().to_string());
+        Ok(())
+    }
+
     /// The fastest wheel speed the scenario's reference asks for, rad/s: `(|v_d| + b max|w_d|)
-    /// / r` with `max|w_d| = |amplitude| + |offset|`.
+    /// / r`, with `max|w_d| = |amplitude| + |offset|` for the paper's reference and the largest
+    /// `|v|` and `|w|` along a trajectory's path.
     pub fn reference_wheel_speed_rad_s(&self) -> f64 {
         let r = &self.reference;
-        let w_max = r.w_d_amplitude_rad_s.abs() + r.w_d_offset_rad_s.abs();
-        (r.v_d_m_s.abs() + self.robot.b_m * w_max) / self.robot.r_m
+        let (v_max, w_max) = match &r.trajectory {
+            Some(trajectory) if r.kind == wmr_controller::ReferenceKind::Trajectory => {
+                trajectory.speed_bounds()
+            }
+            _ => (
+                r.v_d_m_s.abs(),
+                r.w_d_amplitude_rad_s.abs() + r.w_d_offset_rad_s.abs(),
+            ),
+        };
+        (v_max + self.robot.b_m * w_max) / self.robot.r_m
     }
 
     /// The safety envelope in force: the `[envelope]` keys given, the others derived from the

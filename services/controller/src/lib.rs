@@ -11,6 +11,7 @@ pub mod model_uncertainty;
 pub mod parameters;
 pub mod reference;
 pub mod sensor_watchdog;
+pub mod trajectory;
 
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
@@ -23,7 +24,9 @@ use wmr_shared_types::{
 
 pub use kinematic::{ErrorRotation, KinematicGains, KinematicLaw, KinematicOutput};
 pub use model_uncertainty::ModelUncertainty;
-pub use reference::{DesiredState, ReferenceConfig, ReferenceGenerator, ReferenceTable};
+pub use reference::{
+    DesiredState, ReferenceConfig, ReferenceGenerator, ReferenceKind, ReferenceTable,
+};
 pub use sensor_watchdog::{SampleVerdict, SensorTransition, SensorWatchdog, SensorWatchdogConfig};
 
 /// The dynamic (velocity-loop) law, `sigma(S)` in eq. 18.

@@ -2,15 +2,46 @@
 //! with the same point-C kinematics and RK4 sub-steps as the plant (MODEL.md, "The paper's
 //! scenario").
 
+use std::sync::Arc;
+
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use wmr_model::{AngleNear, ParameterError};
 
-/// The `[reference]` section of a scenario: `v_d = v_d_m_s`,
+use crate::trajectory::{self, Trajectory};
+
+/// Which reference the law follows (`[reference] kind`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReferenceKind {
+    /// The paper's: constant `v_d`, sinusoidal `w_d`, the pose integrated (the default).
+    #[default]
+    Paper,
+    /// A time-stamped trajectory of point C from a CSV file ([`crate::trajectory`]).
+    Trajectory,
+}
+
+/// The `[reference]` section of a scenario. `kind = "paper"` (the default): `v_d = v_d_m_s`,
 /// `w_d(t) = w_d_offset_rad_s + w_d_amplitude_rad_s * sin(w_d_omega_rad_s * t + w_d_phase_rad)`.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
+/// `kind = "trajectory"`: the samples of `file` (the `v_d`/`w_d` keys and `initial_pose` are not
+/// used), loaded by the scenario's loader into [`Self::trajectory`].
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ReferenceConfig {
+    /// Which reference. Default `paper`.
+    #[serde(default)]
+    pub kind: ReferenceKind,
+    /// `kind = "trajectory"`: the CSV file (`t, x, y[, phi]` of point C, s, m, rad), relative to
+    /// the scenario file's directory.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub file: Option<String>,
+    /// `kind = "trajectory"`: how far a `phi` the file gives may be from the heading its path
+    /// implies, rad (> 0). Default 0.05.
+    #[serde(default = "default_heading_tolerance")]
+    pub heading_tolerance_rad: f64,
+    /// The loaded trajectory of `file` (not a key: filled by the loader).
+    #[serde(skip)]
+    pub trajectory: Option<Arc<Trajectory>>,
     /// Desired linear velocity, m/s. Default 0.3 (the paper).
     #[serde(default = "default_v_d")]
     pub v_d_m_s: f64,
@@ -34,6 +65,9 @@ pub struct ReferenceConfig {
 fn default_v_d() -> f64 {
     0.3
 }
+fn default_heading_tolerance() -> f64 {
+    trajectory::DEFAULT_HEADING_TOLERANCE_RAD
+}
 fn default_w_d_amplitude() -> f64 {
     0.1
 }
@@ -44,6 +78,10 @@ fn default_w_d_omega() -> f64 {
 impl Default for ReferenceConfig {
     fn default() -> Self {
         Self {
+            kind: ReferenceKind::Paper,
+            file: None,
+            heading_tolerance_rad: default_heading_tolerance(),
+            trajectory: None,
             v_d_m_s: default_v_d(),
             w_d_amplitude_rad_s: default_w_d_amplitude(),
             w_d_omega_rad_s: default_w_d_omega(),
@@ -68,6 +106,14 @@ impl ReferenceConfig {
         }
         for value in self.initial_pose {
             ParameterError::check_finite("initial_pose", value)?;
+        }
+        ParameterError::check_positive("heading_tolerance_rad", self.heading_tolerance_rad)?;
+        if self.kind == ReferenceKind::Trajectory && self.trajectory.is_none() {
+            return Err(ParameterError {
+                field: "reference.file",
+                value: f64::NAN,
+                allowed: "a trajectory file, loaded (kind = \"trajectory\" needs `file`)",
+            });
         }
         Ok(())
     }
@@ -133,6 +179,8 @@ pub struct DesiredState {
 #[derive(Debug, Clone, PartialEq)]
 pub struct ReferenceGenerator {
     config: ReferenceConfig,
+    /// The trajectory followed (`kind = "trajectory"`), and the segment of the current tick.
+    trajectory: Option<(Arc<Trajectory>, usize)>,
     d_m: f64,
     period_s: f64,
     substeps: u32,
@@ -189,6 +237,29 @@ impl ReferenceTable {
             return Ok(Vec::new());
         };
         let capacity = usize::try_from(ticks).unwrap_or(0).saturating_add(1);
+        if first.trajectory.is_some() {
+            // A trajectory's heading depends on the offset: each table from its own generator.
+            return Ok(generators
+                .into_iter()
+                .map(|mut g| {
+                    let mut poses = Vec::with_capacity(capacity);
+                    poses.push(g.pose);
+                    for tick in 1..=ticks {
+                        g.advance_to(tick);
+                        poses.push(g.pose);
+                    }
+                    Self {
+                        key: (
+                            g.config.clone(),
+                            g.d_m.to_bits(),
+                            period_s.to_bits(),
+                            substeps,
+                        ),
+                        poses: poses.into(),
+                    }
+                })
+                .collect());
+        }
         let mut poses: Vec<Vec<Vector3<f64>>> = generators
             .iter()
             .map(|g| {
@@ -210,20 +281,23 @@ impl ReferenceTable {
             .iter()
             .zip(poses)
             .map(|(g, poses)| Self {
-                key: (*config, g.d_m.to_bits(), period_s.to_bits(), substeps),
+                key: (
+                    g.config.clone(),
+                    g.d_m.to_bits(),
+                    period_s.to_bits(),
+                    substeps,
+                ),
                 poses: poses.into(),
             })
             .collect())
     }
 
     fn fits(&self, generator: &ReferenceGenerator) -> bool {
-        self.key
-            == (
-                generator.config,
-                generator.d_m.to_bits(),
-                generator.period_s.to_bits(),
-                generator.substeps,
-            )
+        let (config, d_m, period_s, substeps) = &self.key;
+        *config == generator.config
+            && *d_m == generator.d_m.to_bits()
+            && *period_s == generator.period_s.to_bits()
+            && *substeps == generator.substeps
     }
 }
 
@@ -245,14 +319,33 @@ impl ReferenceGenerator {
                 allowed: "an integer from 1 to 1000",
             });
         }
+        let trajectory = match config.kind {
+            ReferenceKind::Paper => None,
+            ReferenceKind::Trajectory => config.trajectory.clone(),
+        };
+        let pose = match &trajectory {
+            None => Vector3::from(config.initial_pose),
+            Some(trajectory) => {
+                let start = trajectory.motion(0.0, &mut 0).position;
+                Vector3::new(start[0], start[1], trajectory.initial_heading_rad())
+            }
+        };
+        if trajectory.is_some() {
+            ParameterError::check_positive("d_m (a trajectory's point C)", d_m)?;
+        }
         Ok(Self {
-            config: *config,
+            // Without the file's name: a reset (`clone_from`) in the loop then copies no string.
+            config: ReferenceConfig {
+                file: None,
+                ..config.clone()
+            },
+            trajectory: trajectory.map(|t| (t, 0)),
             d_m,
             period_s,
             substeps,
             substep_s: period_s / f64::from(substeps),
             tick: 0,
-            pose: Vector3::from(config.initial_pose),
+            pose,
             table: None,
         })
     }
@@ -281,6 +374,9 @@ impl ReferenceGenerator {
     pub fn restore(&mut self, tick: u64, pose: [f64; 3]) {
         self.tick = tick;
         self.pose = Vector3::from(pose);
+        if let Some((trajectory, segment)) = &mut self.trajectory {
+            trajectory.motion(tick as f64 * self.period_s, segment);
+        }
     }
 
     /// Integrates forward to `tick` (no-op when already there). Returns `false`, leaving the state
@@ -296,6 +392,26 @@ impl ReferenceGenerator {
         {
             self.pose = *pose;
             self.tick = tick;
+            return true;
+        }
+        if let Some((trajectory, segment)) = &mut self.trajectory {
+            // Point C's position is the spline's; the heading is integrated (RK4, the substeps).
+            while self.tick < tick {
+                let t0 = self.tick as f64 * self.period_s;
+                let heading_rad = trajectory.integrate_heading(
+                    self.d_m,
+                    t0,
+                    self.pose.z,
+                    self.substep_s,
+                    self.substeps,
+                    segment,
+                );
+                self.tick += 1;
+                let position = trajectory
+                    .motion(self.tick as f64 * self.period_s, segment)
+                    .position;
+                self.pose = Vector3::new(position[0], position[1], heading_rad);
+            }
             return true;
         }
         while self.tick < tick {
@@ -362,6 +478,15 @@ impl ReferenceGenerator {
     /// The desired state at the current tick.
     pub fn desired(&self) -> DesiredState {
         let t = self.tick as f64 * self.period_s;
+        if let Some((trajectory, segment)) = &self.trajectory {
+            let motion = trajectory.motion(t, &mut segment.clone());
+            let phi = self.pose.z;
+            return DesiredState {
+                pose: self.pose.into(),
+                velocity: trajectory::body_velocities(&motion, phi, self.d_m),
+                acceleration: trajectory::body_accelerations(&motion, phi, self.d_m),
+            };
+        }
         let (velocity, acceleration) = self.config.velocity_acceleration(t);
         DesiredState {
             pose: self.pose.into(),

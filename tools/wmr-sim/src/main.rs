@@ -32,6 +32,10 @@ struct Args {
     /// Dynamic law, overriding the scenario's controller.law: asmc, smc, tanh or asmc-robust.
     #[arg(long, value_parser = DynamicLaw::parse)]
     law: Option<DynamicLaw>,
+    /// Follow this trajectory (CSV of `t, x, y[, phi]` of point C, docs/missions.md) instead of
+    /// the scenario's reference, as `[reference] kind = "trajectory"` would.
+    #[arg(long)]
+    reference: Option<PathBuf>,
     /// Print nothing but errors.
     #[arg(long, global = true)]
     quiet: bool,
@@ -102,7 +106,12 @@ fn run() -> anyhow::Result<()> {
         }
         return sweep(spec, out, *jobs, shard.as_deref(), merge, args.quiet);
     }
-    let (mut scenario, _) = Scenario::load(args.config.as_deref(), args.scenario.as_deref())?;
+    let (mut scenario, _) = match &args.reference {
+        None => Scenario::load(args.config.as_deref(), args.scenario.as_deref())?,
+        Some(file) => {
+            Scenario::load_with_trajectory(args.config.as_deref(), args.scenario.as_deref(), file)?
+        }
+    };
     if let Some(law) = args.law {
         scenario.controller.law = law;
     }

@@ -85,24 +85,21 @@ mod wmr_shared_types_row {
 }
 
 fn assert_lockstep_equals_sim(scenario: &str, test: &str) {
+    let scenario_config = Scenario::builtin(scenario).unwrap();
+    assert_lockstep_equals_sim_of(&["--scenario", scenario], &scenario_config, test);
+}
+
+/// [`assert_lockstep_equals_sim`] of the scenario `scenario_args` select (`scenario_config`).
+fn assert_lockstep_equals_sim_of(scenario_args: &[&str], scenario_config: &Scenario, test: &str) {
+    let scenario = &scenario_config.name;
     let _one = one_stack();
     let dir = tempfile::tempdir().unwrap();
     let name = instance(test);
-    run_ok(&mut stack_run(
-        &name,
-        dir.path(),
-        &[
-            "--scenario",
-            scenario,
-            "--mode",
-            "lockstep",
-            "--duration",
-            "10",
-        ],
-    ));
+    let mut args = scenario_args.to_vec();
+    args.extend(["--mode", "lockstep", "--duration", "10"]);
+    run_ok(&mut stack_run(&name, dir.path(), &args));
     let sim_dir = tempfile::tempdir().unwrap();
-    let scenario_config = Scenario::builtin(scenario).unwrap();
-    let run = wmr_sim::simulate(&scenario_config, 10.0).unwrap();
+    let run = wmr_sim::simulate(scenario_config, 10.0).unwrap();
     wmr_sim::write_run(&run, sim_dir.path()).unwrap();
     let stack_csv = std::fs::read(dir.path().join("trajectory.csv")).unwrap();
     let sim_csv = std::fs::read(sim_dir.path().join("trajectory.csv")).unwrap();
@@ -207,6 +204,17 @@ fn lockstep_run_is_bit_identical_to_wmr_sim_on_nodist() {
 #[test]
 fn lockstep_run_is_bit_identical_to_wmr_sim_on_paper() {
     assert_lockstep_equals_sim("paper", "lock-paper");
+}
+
+/// Issue 30: a trajectory from a file (`[reference] kind = "trajectory"`), the same in the
+/// stack's processes (which load the run directory's scenario) and in `wmr-sim`, and replayed.
+#[test]
+fn lockstep_run_is_bit_identical_to_wmr_sim_on_a_trajectory_file() {
+    let config =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/examples/figure-eight.toml");
+    let scenario = Scenario::from_file(&config).unwrap();
+    let config = config.display().to_string();
+    assert_lockstep_equals_sim_of(&["--config", &config], &scenario, "lock-fig8");
 }
 
 #[test]

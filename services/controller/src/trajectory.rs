@@ -1,0 +1,714 @@
+//! Time-stamped trajectories of point C (`[reference] kind = "trajectory"`, `docs/missions.md`):
+//! samples `t, x, y` (and optionally `phi`) of the desired position of point C, the point the law
+//! tracks `d_m` ahead of the axle, interpolated by a natural cubic spline per axis (C2: the
+//! desired velocities and their derivatives, which eq. 10 and the analytic `etadot_c` need, exist
+//! and are continuous), with the robot's heading derived from the path through point C's
+//! kinematics.
+//!
+//! **The heading.** With point C at `d > 0` ahead of the axle, eq. 2 gives `xdot_C = v cos phi -
+//! d w sin phi`, `ydot_C = v sin phi + d w cos phi`; solved for the body velocities,
+//! `v = xdot cos phi + ydot sin phi` and `d w = ydot cos phi - xdot sin phi`. So the heading is
+//! not the path's tangent: it obeys `phidot = (ydot cos phi - xdot sin phi) / d`, integrated (RK4,
+//! the reference's sub-steps) from its initial value, and tends to the tangent while the robot
+//! drives forwards (the zero dynamics of point C are stable for `v > 0`). The initial heading is
+//! the file's `phi` of the first sample when given, else the direction of the first motion (the
+//! spline's first non-zero velocity), else 0. Differentiating once more:
+//! `vdot = xddot cos phi + yddot sin phi + d w^2` and
+//! `wdot = (yddot cos phi - xddot sin phi - v w) / d`. With `d = 0` the heading is the tangent
+//! itself, which needs a path without stops; that is refused (`d_m` must be > 0 here).
+//!
+//! Pure: parsing takes the file's text, nothing here reads a file or a clock.
+
+use std::sync::Arc;
+
+use wmr_model::{AngleNear, rk4_step};
+
+/// How far a given `phi` may be from the heading the path implies before the file is refused, rad.
+pub const DEFAULT_HEADING_TOLERANCE_RAD: f64 = 0.05;
+
+/// Below this speed of point C (m/s) the motion has no direction: the initial heading is taken from
+/// the first faster motion, and a backwards `v` smaller than this is not a reversal.
+const AT_REST_M_S: f64 = 1e-6;
+
+/// Why a trajectory file is refused: the file, the line (1-based, the header is line 1 when there
+/// is one) where known, and the reason.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{file}{}: {reason}", line.map_or(String::new(), |l| format!(": line {l}")))]
+pub struct TrajectoryError {
+    /// The file's name as the user gave it.
+    pub file: String,
+    /// The line, when one is at fault.
+    pub line: Option<usize>,
+    /// What is wrong, with the value and what is allowed.
+    pub reason: String,
+}
+
+/// One natural cubic spline `s(t)` through `(t_i, y_i)`: per segment `[t_i, t_{i+1}]`,
+/// `s = a + b u + c u^2 + d u^3` with `u = t - t_i`.
+#[derive(Debug, Clone, PartialEq)]
+struct CubicSpline {
+    /// `[a, b, c, d]` of each segment.
+    coefficients: Vec<[f64; 4]>,
+}
+
+impl CubicSpline {
+    /// The natural spline (zero second derivative at both ends) through `values` at the strictly
+    /// increasing `times` (at least two): the tridiagonal system of the knots' second derivatives
+    /// solved by the Thomas algorithm.
+    fn natural(times: &[f64], values: &[f64]) -> Self {
+        let n = times.len();
+        let h: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
+        // Second derivatives m_i; m_0 = m_{n-1} = 0.
+        let mut m = vec![0.0; n];
+        if n > 2 {
+            let interior = n - 2;
+            let mut diagonal = vec![0.0; interior];
+            let mut rhs = vec![0.0; interior];
+            for k in 0..interior {
+                let i = k + 1;
+                diagonal[k] = 2.0 * (h[i - 1] + h[i]);
+                rhs[k] = 6.0
+                    * ((values[i + 1] - values[i]) / h[i] - (values[i] - values[i - 1]) / h[i - 1]);
+            }
+            // Forward sweep: the sub- and super-diagonal of row k are h[k] and h[k + 1].
+            for k in 1..interior {
+                let w = h[k] / diagonal[k - 1];
+                diagonal[k] -= w * h[k];
+                rhs[k] -= w * rhs[k - 1];
+            }
+            m[interior] = rhs[interior - 1] / diagonal[interior - 1];
+            for k in (0..interior - 1).rev() {
+                m[k + 1] = (rhs[k] - h[k + 1] * m[k + 2]) / diagonal[k];
+            }
+        }
+        let coefficients = (0..n - 1)
+            .map(|i| {
+                let a = values[i];
+                let b = (values[i + 1] - values[i]) / h[i] - h[i] * (2.0 * m[i] + m[i + 1]) / 6.0;
+                [a, b, m[i] / 2.0, (m[i + 1] - m[i]) / (6.0 * h[i])]
+            })
+            .collect();
+        Self { coefficients }
+    }
+
+    /// Value, first and second derivative on `segment` at `u` past its start.
+    #[inline]
+    fn evaluate(&self, segment: usize, u: f64) -> [f64; 3] {
+        let [a, b, c, d] = self.coefficients[segment];
+        [
+            a + u * (b + u * (c + u * d)),
+            b + u * (2.0 * c + u * 3.0 * d),
+            2.0 * c + u * 6.0 * d,
+        ]
+    }
+}
+
+/// A trajectory of point C, checked and interpolated: shared (`Arc`) by every generator that
+/// follows it, never changed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Trajectory {
+    times: Vec<f64>,
+    x: CubicSpline,
+    y: CubicSpline,
+    initial_heading_rad: f64,
+    /// The largest `|v|` and `|w|` along the path (m/s, rad/s), found by the load's check.
+    speed_bounds: (f64, f64),
+}
+
+/// Position, velocity and acceleration of point C at one time: `[x, y]`, `[xdot, ydot]`,
+/// `[xddot, yddot]` (m, m/s, m/s^2).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PointMotion {
+    /// `[x_m, y_m]`.
+    pub position: [f64; 2],
+    /// `[xdot_m_s, ydot_m_s]`.
+    pub velocity: [f64; 2],
+    /// `[xddot_m_s2, yddot_m_s2]`.
+    pub acceleration: [f64; 2],
+}
+
+impl Trajectory {
+    /// Parses a CSV trajectory: a header naming the columns `t`, `x`, `y` and optionally `phi`
+    /// (in any order; `t_s`, `x_m`, `y_m`, `phi_rad` also accepted; other columns ignored), then
+    /// one sample per line; `#` starts a comment line. Times strictly increasing (s), positions in
+    /// m, `phi` in rad. `file` names the file in errors; `tolerance_rad` bounds how far a given
+    /// `phi` may be from the derived heading; `d_m` is point C's offset and `step_s` the
+    /// integration step of the load's heading check (RK4; the scenario's period: the loop
+    /// integrates the same heading with finer sub-steps, the difference far below any
+    /// tolerance).
+    pub fn parse_csv(
+        file: &str,
+        text: &str,
+        d_m: f64,
+        tolerance_rad: f64,
+        step_s: f64,
+    ) -> Result<Self, TrajectoryError> {
+        let refuse = |line: Option<usize>, reason: String| TrajectoryError {
+            file: file.to_owned(),
+            line,
+            reason,
+        };
+        if !(d_m > 0.0 && d_m.is_finite()) {
+            return Err(refuse(
+                None,
+                format!(
+                    "robot.d_m = {d_m}: a trajectory needs point C ahead of the axle (d_m > 0), \
+                     or the heading would be the path's tangent, undefined where the robot stops"
+                ),
+            ));
+        }
+        let mut reader = csv::ReaderBuilder::new()
+            .comment(Some(b'#'))
+            .trim(csv::Trim::All)
+            .flexible(false)
+            .from_reader(text.as_bytes());
+        let headers = reader
+            .headers()
+            .map_err(|e| refuse(Some(1), format!("the header: {e}")))?
+            .clone();
+        let column = |names: &[&str]| headers.iter().position(|h| names.contains(&h));
+        let (Some(t_col), Some(x_col), Some(y_col)) = (
+            column(&["t", "t_s"]),
+            column(&["x", "x_m"]),
+            column(&["y", "y_m"]),
+        ) else {
+            return Err(refuse(
+                Some(1),
+                format!(
+                    "the header {:?} must name the columns t, x and y (phi optional)",
+                    headers.iter().collect::<Vec<_>>()
+                ),
+            ));
+        };
+        let phi_col = column(&["phi", "phi_rad"]);
+        let (mut times, mut xs, mut ys) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut phis, mut lines) = (Vec::new(), Vec::new());
+        for record in reader.records() {
+            let record = record.map_err(|e| {
+                refuse(
+                    e.position().map(|p| p.line() as usize),
+                    format!("not a CSV row: {e}"),
+                )
+            })?;
+            let line = record.position().map_or(0, |p| p.line() as usize);
+            let value = |col: usize, name: &str| -> Result<f64, TrajectoryError> {
+                let text = record.get(col).unwrap_or("");
+                let value: f64 = text.parse().map_err(|_| {
+                    refuse(Some(line), format!("{name} = {text:?} is not a number"))
+                })?;
+                if value.is_finite() {
+                    Ok(value)
+                } else {
+                    Err(refuse(
+                        Some(line),
+                        format!("{name} = {value} is not allowed: expected a finite number"),
+                    ))
+                }
+            };
+            let t = value(t_col, "t")?;
+            if let Some(&previous) = times.last()
+                && t <= previous
+            {
+                return Err(refuse(
+                    Some(line),
+                    format!(
+                        "t = {t} s is not after the previous sample's {previous} s: times must increase strictly"
+                    ),
+                ));
+            }
+            times.push(t);
+            xs.push(value(x_col, "x")?);
+            ys.push(value(y_col, "y")?);
+            phis.push(match phi_col {
+                Some(col) if !record.get(col).unwrap_or("").is_empty() => Some(value(col, "phi")?),
+                _ => None,
+            });
+            lines.push(line);
+        }
+        if times.len() < 2 {
+            return Err(refuse(
+                None,
+                format!("{} sample(s): a trajectory needs at least 2", times.len()),
+            ));
+        }
+        let x = CubicSpline::natural(&times, &xs);
+        let y = CubicSpline::natural(&times, &ys);
+        let mut trajectory = Self {
+            times,
+            x,
+            y,
+            initial_heading_rad: 0.0,
+            speed_bounds: (0.0, 0.0),
+        };
+        trajectory.initial_heading_rad = match phis[0] {
+            Some(phi) => phi,
+            None => trajectory.direction_of_first_motion(),
+        };
+        let samples = SampleLines {
+            phis: &phis,
+            lines: &lines,
+        };
+        trajectory.check_heading(file, d_m, tolerance_rad, step_s, &samples)?;
+        Ok(trajectory)
+    }
+
+    /// Time of the first sample, s (the reference's time 0 is this sample).
+    pub fn start_s(&self) -> f64 {
+        self.times[0]
+    }
+
+    /// Length in time, s.
+    pub fn duration_s(&self) -> f64 {
+        self.times[self.times.len() - 1] - self.times[0]
+    }
+
+    /// The largest `|v|` (m/s) and `|w|` (rad/s) the path asks of the robot (sampled at the
+    /// check's sub-steps).
+    pub fn speed_bounds(&self) -> (f64, f64) {
+        self.speed_bounds
+    }
+
+    /// The heading at the first sample, rad.
+    pub fn initial_heading_rad(&self) -> f64 {
+        self.initial_heading_rad
+    }
+
+    /// The segment of `t` (the last one beyond the end, the first before the start), searched
+    /// from `hint` forwards (amortised O(1) along a run), else by bisection.
+    #[inline]
+    fn segment(&self, t: f64, hint: usize) -> usize {
+        let last = self.times.len() - 2;
+        let hint = hint.min(last);
+        if self.times[hint] <= t && (hint == last || t < self.times[hint + 1]) {
+            return hint;
+        }
+        if hint < last
+            && self.times[hint + 1] <= t
+            && (hint + 1 == last || t < self.times[hint + 2])
+        {
+            return hint + 1;
+        }
+        self.times
+            .partition_point(|s| *s <= t)
+            .saturating_sub(1)
+            .min(last)
+    }
+
+    /// Point C's motion at `t` seconds after the first sample (`segment` a search hint, returned
+    /// updated). Past the last sample, the last position at rest.
+    #[inline]
+    pub fn motion(&self, t_since_start_s: f64, segment: &mut usize) -> PointMotion {
+        let t = self.times[0] + t_since_start_s.max(0.0);
+        let end = self.times[self.times.len() - 1];
+        if t >= end {
+            let last = self.times.len() - 2;
+            *segment = last;
+            let u = end - self.times[last];
+            let (x, y) = (self.x.evaluate(last, u), self.y.evaluate(last, u));
+            return PointMotion {
+                position: [x[0], y[0]],
+                ..PointMotion::default()
+            };
+        }
+        *segment = self.segment(t, *segment);
+        let u = t - self.times[*segment];
+        let (x, y) = (self.x.evaluate(*segment, u), self.y.evaluate(*segment, u));
+        PointMotion {
+            position: [x[0], y[0]],
+            velocity: [x[1], y[1]],
+            acceleration: [x[2], y[2]],
+        }
+    }
+
+    /// The direction of point C's first motion faster than [`AT_REST_M_S`] (sampled at the
+    /// knots and segment midpoints), rad; 0 for a trajectory that never moves.
+    fn direction_of_first_motion(&self) -> f64 {
+        let mut segment = 0;
+        for i in 0..self.times.len() - 1 {
+            for fraction in [0.0, 0.5] {
+                let t = self.times[i] + fraction * (self.times[i + 1] - self.times[i]);
+                let [xdot, ydot] = self.motion(t - self.times[0], &mut segment).velocity;
+                if xdot.hypot(ydot) > AT_REST_M_S {
+                    return ydot.atan2(xdot);
+                }
+            }
+        }
+        0.0
+    }
+
+    /// Integrates the heading over the whole trajectory with `step_s` and checks each given
+    /// `phi` against it and that the robot never drives backwards (a cusp: the path reverses),
+    /// naming the line of the sample at or after the fault.
+    fn check_heading(
+        &mut self,
+        file: &str,
+        d_m: f64,
+        tolerance_rad: f64,
+        step_s: f64,
+        samples: &SampleLines<'_>,
+    ) -> Result<(), TrajectoryError> {
+        let mut phi = self.initial_heading_rad;
+        let mut t = 0.0;
+        let mut segment = 0;
+        for (i, (given, line)) in samples.phis.iter().zip(samples.lines).enumerate() {
+            let knot = self.times[i] - self.times[0];
+            while t < knot {
+                let h = step_s.min(knot - t);
+                phi = self.integrate_heading(d_m, t, phi, h, 1, &mut segment);
+                t += h;
+                let motion = self.motion(t, &mut segment);
+                let [v, w] = body_velocities(&motion, phi, d_m);
+                self.speed_bounds.0 = self.speed_bounds.0.max(v.abs());
+                self.speed_bounds.1 = self.speed_bounds.1.max(w.abs());
+                if v < -AT_REST_M_S {
+                    return Err(TrajectoryError {
+                        file: file.to_owned(),
+                        line: Some(*line),
+                        reason: format!(
+                            "the robot would drive backwards (v = {v:.4} m/s) at t = {:.3} s, \
+                             x = {:.3} m, y = {:.3} m: the path reverses (a cusp); split it \
+                             into two missions",
+                            self.times[0] + t,
+                            motion.position[0],
+                            motion.position[1]
+                        ),
+                    });
+                }
+            }
+            if let Some(phi_given) = given {
+                let difference = wrap_angle(phi_given - phi);
+                if difference.abs() > tolerance_rad {
+                    return Err(TrajectoryError {
+                        file: file.to_owned(),
+                        line: Some(*line),
+                        reason: format!(
+                            "phi = {phi_given} rad is {difference:.4} rad from the heading the \
+                             path implies through point C's kinematics ({phi:.4} rad); allowed: \
+                             within {tolerance_rad} rad (leave phi out to derive it)"
+                        ),
+                    });
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The given headings of a file's samples and their lines.
+struct SampleLines<'a> {
+    phis: &'a [Option<f64>],
+    lines: &'a [usize],
+}
+
+/// `(v, w)` of a robot with heading `phi` whose point C (at `d_m`) moves as `motion`.
+#[inline]
+pub fn body_velocities(motion: &PointMotion, phi: f64, d_m: f64) -> [f64; 2] {
+    let (sin, cos) = phi.sin_cos();
+    let [xdot, ydot] = motion.velocity;
+    [xdot * cos + ydot * sin, (ydot * cos - xdot * sin) / d_m]
+}
+
+/// `(vdot, wdot)` of that robot (see the module's documentation).
+#[inline]
+pub fn body_accelerations(motion: &PointMotion, phi: f64, d_m: f64) -> [f64; 2] {
+    let (sin, cos) = phi.sin_cos();
+    let [xddot, yddot] = motion.acceleration;
+    let [v, w] = body_velocities(motion, phi, d_m);
+    [
+        xddot * cos + yddot * sin + d_m * w * w,
+        (yddot * cos - xddot * sin - v * w) / d_m,
+    ]
+}
+
+/// One RK4 step of the heading `phidot = w(t, phi)` from `t` (s after the start) over `h`: the
+/// plain formulation ([`rk4_step`]), for the tests; [`Trajectory::integrate_heading`] is the
+/// loop's.
+#[inline]
+pub fn heading_step(
+    trajectory: &Trajectory,
+    d_m: f64,
+    t: f64,
+    phi: f64,
+    h: f64,
+    segment: &mut usize,
+) -> f64 {
+    let state = nalgebra::Vector1::new(phi);
+    let next = rk4_step(t, &state, h, |t, q| {
+        let motion = trajectory.motion(t, segment);
+        nalgebra::Vector1::new(body_velocities(&motion, q.x, d_m)[1])
+    });
+    next.x
+}
+
+impl Trajectory {
+    /// Point C's velocity `[xdot, ydot]` at `t` s after the start (0 past the end).
+    #[inline]
+    fn velocity_at(&self, t_since_start_s: f64, segment: &mut usize) -> [f64; 2] {
+        let t = self.times[0] + t_since_start_s.max(0.0);
+        if t >= self.times[self.times.len() - 1] {
+            return [0.0; 2];
+        }
+        *segment = self.segment(t, *segment);
+        let u = t - self.times[*segment];
+        let derivative = |s: &CubicSpline| {
+            let [_, b, c, d] = s.coefficients[*segment];
+            b + u * (2.0 * c + u * 3.0 * d)
+        };
+        [derivative(&self.x), derivative(&self.y)]
+    }
+
+    /// The heading after `steps` RK4 steps of `h` from `phi` at `t0` s after the start
+    /// (`phidot = (ydot cos phi - xdot sin phi) / d_m`): the same as [`heading_step`] repeated,
+    /// to a few ulps, at half its cost (C's velocity depends on time only: the two mid-step stages
+    /// share one evaluation, and each step's end is the next one's start; the sines are anchored
+    /// at `phi`, [`AngleNear`]).
+    #[inline]
+    pub fn integrate_heading(
+        &self,
+        d_m: f64,
+        t0: f64,
+        phi: f64,
+        h: f64,
+        steps: u32,
+        segment: &mut usize,
+    ) -> f64 {
+        let anchor = AngleNear::new(phi);
+        let rate = |[xdot, ydot]: [f64; 2], z: f64| {
+            let (sin, cos) = anchor.sin_cos(z);
+            (ydot * cos - xdot * sin) / d_m
+        };
+        let (half, sixth) = (0.5 * h, h / 6.0);
+        let mut phi = phi;
+        let mut start = self.velocity_at(t0, segment);
+        for j in 0..steps {
+            let t = t0 + f64::from(j) * h;
+            let middle = self.velocity_at(t + half, segment);
+            let end = self.velocity_at(t0 + f64::from(j + 1) * h, segment);
+            let k1 = rate(start, phi);
+            let k2 = rate(middle, phi + k1 * half);
+            let k3 = rate(middle, phi + k2 * half);
+            let k4 = rate(end, phi + k3 * h);
+            phi += (k1 + (k2 + k3) * 2.0 + k4) * sixth;
+            start = end;
+        }
+        phi
+    }
+}
+
+/// `angle` wrapped into `(-pi, pi]`.
+fn wrap_angle(angle: f64) -> f64 {
+    let wrapped = angle.rem_euclid(std::f64::consts::TAU);
+    if wrapped > std::f64::consts::PI {
+        wrapped - std::f64::consts::TAU
+    } else {
+        wrapped
+    }
+}
+
+/// A shared trajectory.
+pub type SharedTrajectory = Arc<Trajectory>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const D: f64 = 0.15;
+    const H: f64 = 1e-4;
+
+    fn csv_of(samples: impl Iterator<Item = (f64, f64, f64)>) -> String {
+        let mut text = String::from("t,x,y\n");
+        for (t, x, y) in samples {
+            text.push_str(&format!("{t},{x},{y}\n"));
+        }
+        text
+    }
+
+    #[test]
+    fn the_spline_is_c2_and_interpolates_its_knots() {
+        let times = [0.0, 1.0, 2.5, 3.0, 5.0];
+        let values = [0.0, 1.0, -1.0, 0.5, 2.0];
+        let s = CubicSpline::natural(&times, &values);
+        for i in 0..4 {
+            let h = times[i + 1] - times[i];
+            assert!((s.evaluate(i, 0.0)[0] - values[i]).abs() < 1e-12);
+            assert!((s.evaluate(i, h)[0] - values[i + 1]).abs() < 1e-12);
+            if i < 3 {
+                let (end, start) = (s.evaluate(i, h), s.evaluate(i + 1, 0.0));
+                assert!((end[1] - start[1]).abs() < 1e-12, "C1 at knot {}", i + 1);
+                assert!((end[2] - start[2]).abs() < 1e-12, "C2 at knot {}", i + 1);
+            }
+        }
+        // Natural ends.
+        assert!(s.evaluate(0, 0.0)[2].abs() < 1e-12);
+        assert!(s.evaluate(3, 2.0)[2].abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_straight_line_gives_the_tangent_heading_and_constant_speed() {
+        // 0.2 m/s along 30 degrees: a spline through points of a line is that line.
+        let a = 30f64.to_radians();
+        let text = csv_of((0..=20).map(|k| {
+            let t = f64::from(k) * 0.5;
+            (t, 1.0 + 0.2 * t * a.cos(), -2.0 + 0.2 * t * a.sin())
+        }));
+        let trajectory = Trajectory::parse_csv("line.csv", &text, D, 0.05, H).unwrap();
+        assert!((trajectory.initial_heading_rad() - a).abs() < 1e-12);
+        let mut segment = 0;
+        let motion = trajectory.motion(3.3, &mut segment);
+        let [v, w] = body_velocities(&motion, a, D);
+        assert!((v - 0.2).abs() < 1e-12 && w.abs() < 1e-12, "v {v}, w {w}");
+        // Past the end: the last position, at rest.
+        let end = trajectory.motion(100.0, &mut segment);
+        assert_eq!(end.velocity, [0.0, 0.0]);
+        assert!((end.position[0] - (1.0 + 2.0 * a.cos())).abs() < 1e-12);
+    }
+
+    #[test]
+    fn on_a_circle_the_derived_heading_lags_the_tangent_by_the_offset_angle() {
+        // Point C on a circle of radius R at speed V: in steady state the axle's midpoint runs on
+        // a circle of radius sqrt(R^2 - d^2) and the heading lags C's tangent by asin(d / R).
+        let (radius, speed) = (1.0, 0.3);
+        let omega = speed / radius;
+        let text = csv_of((0..=400).map(|k| {
+            let t = f64::from(k) * 0.1;
+            (
+                t,
+                radius * (omega * t).sin(),
+                radius * (1.0 - (omega * t).cos()),
+            )
+        }));
+        let trajectory = Trajectory::parse_csv("circle.csv", &text, D, 0.05, H).unwrap();
+        let (mut phi, mut t, mut segment) = (trajectory.initial_heading_rad(), 0.0, 0);
+        while t < 30.0 {
+            phi = heading_step(&trajectory, D, t, phi, 1e-3, &mut segment);
+            t += 1e-3;
+        }
+        let tangent = omega * t;
+        let expected = tangent - (D / radius).asin();
+        assert!(
+            wrap_angle(phi - expected).abs() < 1e-3,
+            "phi {phi}, expected {expected}"
+        );
+        let motion = trajectory.motion(t, &mut segment);
+        let [v, w] = body_velocities(&motion, phi, D);
+        assert!((w - omega).abs() < 1e-3, "w {w}");
+        assert!(
+            (v - speed * (1.0 - (D / radius).powi(2)).sqrt()).abs() < 1e-3,
+            "v {v}"
+        );
+    }
+
+    #[test]
+    fn the_loops_heading_integration_is_the_plain_rk4() {
+        let text = csv_of((0..=60).map(|k| {
+            let t = f64::from(k) * 0.25;
+            (t, 0.2 * t + 0.3 * (0.4 * t).sin(), 0.5 * (0.3 * t).sin())
+        }));
+        let trajectory = Trajectory::parse_csv("wave.csv", &text, D, 0.05, 1e-3).unwrap();
+        let (mut plain, mut fast) = (
+            trajectory.initial_heading_rad(),
+            trajectory.initial_heading_rad(),
+        );
+        let (mut a, mut b) = (0, 0);
+        for tick in 0..15_000u32 {
+            let t0 = f64::from(tick) * 1e-3;
+            for j in 0..10 {
+                plain = heading_step(
+                    &trajectory,
+                    D,
+                    t0 + f64::from(j) * 1e-4,
+                    plain,
+                    1e-4,
+                    &mut a,
+                );
+            }
+            fast = trajectory.integrate_heading(D, t0, fast, 1e-4, 10, &mut b);
+        }
+        assert!((plain - fast).abs() < 1e-12, "{plain} vs {fast}");
+    }
+
+    #[test]
+    fn accelerations_are_the_derivatives_of_the_velocities() {
+        let text = csv_of((0..=60).map(|k| {
+            let t = f64::from(k) * 0.25;
+            (t, 0.2 * t + 0.3 * (0.4 * t).sin(), 0.5 * (0.3 * t).sin())
+        }));
+        let trajectory = Trajectory::parse_csv("wave.csv", &text, D, 0.05, H).unwrap();
+        let (mut phi, mut t, mut segment) = (trajectory.initial_heading_rad(), 0.0, 0);
+        let h = 1e-4;
+        while t < 6.0 {
+            phi = heading_step(&trajectory, D, t, phi, h, &mut segment);
+            t += h;
+        }
+        let here = trajectory.motion(t, &mut segment);
+        let [vdot, wdot] = body_accelerations(&here, phi, D);
+        let next_phi = heading_step(&trajectory, D, t, phi, h, &mut segment);
+        let next = trajectory.motion(t + h, &mut segment);
+        let (now, later) = (
+            body_velocities(&here, phi, D),
+            body_velocities(&next, next_phi, D),
+        );
+        let numeric = [(later[0] - now[0]) / h, (later[1] - now[1]) / h];
+        assert!((numeric[0] - vdot).abs() < 1e-3, "{numeric:?} vs {vdot}");
+        assert!((numeric[1] - wdot).abs() < 1e-3, "{numeric:?} vs {wdot}");
+    }
+
+    #[test]
+    fn bad_files_are_refused_with_the_line_and_the_reason() {
+        let cases = [
+            (
+                "t,x\n0,0\n1,1\n",
+                Some(1),
+                "must name the columns t, x and y",
+            ),
+            (
+                "t,x,y\n0,0,0\n1,0.1,0\n1,0.2,0\n",
+                Some(4),
+                "times must increase strictly",
+            ),
+            (
+                "t,x,y\n0,0,0\n0.5,0.1,0\n1,NaN,0\n",
+                Some(4),
+                "x = NaN is not allowed",
+            ),
+            (
+                "t,x,y\n0,0,0\n1,abc,0\n",
+                Some(3),
+                "x = \"abc\" is not a number",
+            ),
+            ("# c\nt,x,y\n0,0,0\n1,abc,0\n", Some(4), "is not a number"),
+            ("t,x,y\n0,0,0\n", None, "at least 2"),
+            ("t,x,y\n0,0,0\n1,1\n", Some(3), "not a CSV row"),
+            (
+                "t,x,y,phi\n0,0,0,0\n1,0.2,0,0\n2,0.4,0,1.0\n3,0.6,0,0\n",
+                Some(4),
+                "from the heading the path implies",
+            ),
+            (
+                "t,x,y\n0,0,0\n1,0.2,0\n2,0.4,0\n3,0.2,0\n4,0,0\n",
+                Some(5),
+                "drive backwards",
+            ),
+        ];
+        for (text, line, reason) in cases {
+            let error = Trajectory::parse_csv("bad.csv", text, D, 0.05, H).unwrap_err();
+            assert_eq!(error.file, "bad.csv");
+            assert!(error.reason.contains(reason), "{text:?}: {error}");
+            if line.is_some() {
+                assert_eq!(error.line, line, "{text:?}: {error}");
+            }
+        }
+        let error =
+            Trajectory::parse_csv("ok.csv", "t,x,y\n0,0,0\n1,1,0\n", 0.0, 0.05, H).unwrap_err();
+        assert!(error.reason.contains("d_m > 0"), "{error}");
+    }
+
+    #[test]
+    fn a_given_heading_that_agrees_is_accepted_and_starts_the_integration() {
+        let text = "# a line along y\nt_s,x_m,y_m,phi_rad\n0,0,0,1.58\n1,0,0.2,\n2,0,0.4,1.56\n";
+        let trajectory = Trajectory::parse_csv("y.csv", text, D, 0.05, H).unwrap();
+        // The given heading starts the integration (0.009 rad off the tangent: within 0.05).
+        assert_eq!(trajectory.initial_heading_rad(), 1.58);
+        assert_eq!(trajectory.duration_s(), 2.0);
+    }
+}

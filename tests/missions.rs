@@ -1,0 +1,139 @@
+//! Issue 30, references from files: `[reference] kind = "trajectory"` tracked offline with the
+//! paper's robot and Table I gains, and a bad trajectory refused at load with its file, line and
+//! reason.
+
+use std::path::{Path, PathBuf};
+
+use wmr_rt::config::{ConfigError, Scenario};
+use wmr_rt::controller::DynamicLaw;
+use wmr_rt::sim::simulate;
+
+fn repo() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn figure_eight() -> Scenario {
+    Scenario::from_file(&repo().join("config/examples/figure-eight.toml")).expect("the example")
+}
+
+#[test]
+fn the_figure_eight_trajectory_is_tracked_by_both_adaptive_laws() {
+    // Measured 2026-12-25 (70 s): asmc IAE [0.0147, 0.00047], asmc-robust [0.00090, 0.00030];
+    // final pose errors below 1e-5. The bounds are generous; a heading derived as the path's
+    // tangent (wrong for d > 0) or a reference whose velocities do not match its poses leaves
+    // a lasting error far above them.
+    for (law, bound) in [(DynamicLaw::Asmc, 0.03), (DynamicLaw::AsmcRobust, 0.01)] {
+        let mut scenario = figure_eight();
+        scenario.controller.law = law;
+        let run = simulate(&scenario, 70.0).expect("it runs");
+        let s = &run.summary;
+        assert!(
+            s.iae.iter().all(|e| *e < bound),
+            "{}: IAE {:?}",
+            law.name(),
+            s.iae
+        );
+        assert!(
+            s.final_pose_error.iter().all(|e| e.abs() < 1e-3),
+            "{}: {:?}",
+            law.name(),
+            s.final_pose_error
+        );
+        // The run's last tenth: the robot on the path (the trajectory ended at 60 s: at rest).
+        for row in run.rows.iter().filter(|r| r.t > 63.0) {
+            assert!(row.e_x.abs() < 1e-3 && row.e_y.abs() < 1e-3, "{row:?}");
+        }
+    }
+}
+
+#[test]
+fn the_envelope_is_derived_from_the_trajectory() {
+    // The figure eight asks at most 0.148 m/s of point C; the paper's reference 0.3 m/s: the
+    // derived wheel-speed limit follows the trajectory.
+    let ours = figure_eight().safety_envelope().unwrap();
+    let paper = Scenario::builtin("paper")
+        .unwrap()
+        .safety_envelope()
+        .unwrap();
+    assert!(
+        ours.max_wheel_speed_rad_s < 0.7 * paper.max_wheel_speed_rad_s,
+        "{ours:?} vs {paper:?}"
+    );
+}
+
+/// A scenario naming `csv` (written to a file of its own) as its trajectory.
+fn with_trajectory(dir: &Path, csv: &str) -> PathBuf {
+    std::fs::write(dir.join("bad.csv"), csv).unwrap();
+    let scenario = dir.join("bad.toml");
+    std::fs::write(
+        &scenario,
+        "name = \"bad\"\n[reference]\nkind = \"trajectory\"\nfile = \"bad.csv\"\n",
+    )
+    .unwrap();
+    scenario
+}
+
+#[test]
+fn a_bad_trajectory_is_refused_at_load_with_its_file_line_and_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases = [
+        (
+            "t,x,y\n0,0,0\n2,0.1,0\n1,0.2,0\n",
+            "line 4",
+            "times must increase strictly",
+        ),
+        (
+            "t,x,y\n0,0,0\n1,nan,0\n",
+            "line 3",
+            "x = NaN is not allowed",
+        ),
+        (
+            "t,x,y\n0,0,0\n1,0.2,0\n2,0.4,0\n3,0.2,0\n4,0,0\n",
+            "line",
+            "drive backwards",
+        ),
+        (
+            "t,x,y,phi\n0,0,0,0\n1,0.1,0,0.5\n",
+            "line 3",
+            "from the heading the path implies",
+        ),
+    ];
+    for (csv, line, reason) in cases {
+        let scenario = with_trajectory(dir.path(), csv);
+        let error = Scenario::from_file(&scenario).expect_err("refused");
+        assert!(matches!(error, ConfigError::Trajectory { .. }), "{error:?}");
+        let message = error.to_string();
+        for part in ["bad.toml", "reference.file", "bad.csv", line, reason] {
+            assert!(
+                message.contains(part),
+                "`{message}` should contain `{part}`"
+            );
+        }
+        // Said once, also as a program prints its error's chain.
+        let chain = format!("{:#}", anyhow::Error::new(error));
+        assert_eq!(chain.matches(reason).count(), 1, "{chain}");
+    }
+    // No file key, and a file that is not there.
+    std::fs::write(
+        dir.path().join("nofile.toml"),
+        "name = \"x\"\n[reference]\nkind = \"trajectory\"\n",
+    )
+    .unwrap();
+    let message = Scenario::from_file(&dir.path().join("nofile.toml"))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        message.contains("reference.file") && message.contains("needs `file`"),
+        "{message}"
+    );
+    std::fs::write(
+        dir.path().join("missing.toml"),
+        "name = \"x\"\n[reference]\nkind = \"trajectory\"\nfile = \"nowhere.csv\"\n",
+    )
+    .unwrap();
+    let error = Scenario::from_file(&dir.path().join("missing.toml")).unwrap_err();
+    assert!(
+        matches!(&error, ConfigError::Read { path, .. } if path.ends_with("nowhere.csv")),
+        "{error:?}"
+    );
+}

@@ -10,12 +10,12 @@ use std::time::Duration;
 use criterion::{Criterion, criterion_group, criterion_main};
 use wmr_rt::config::Scenario;
 
-fn controller_step(c: &mut Criterion) {
-    let scenario = Scenario::builtin("paper").unwrap();
+/// One step of `scenario`'s controller per iteration; the reference advances one tick per step,
+/// as in the real loop.
+fn bench_steps(c: &mut Criterion, name: &str, scenario: &Scenario) {
     let mut controller = scenario.build_controller().unwrap();
     let mut tick = 0u64;
-    // The reference advances one tick per step, as in the real loop.
-    c.bench_function("controller_step", |b| {
+    c.bench_function(name, |b| {
         b.iter(|| {
             let out = controller.step(
                 black_box(tick),
@@ -26,6 +26,10 @@ fn controller_step(c: &mut Criterion) {
             out
         })
     });
+}
+
+fn controller_step(c: &mut Criterion) {
+    bench_steps(c, "controller_step", &Scenario::builtin("paper").unwrap());
 }
 
 /// A meandering route of 10,000 samples, one a second (point C at about 0.15 m/s: 1.5 km), as
@@ -45,19 +49,7 @@ fn controller_step_on_a_trajectory(c: &mut Criterion) {
     std::fs::write(&path, long_route_csv()).unwrap();
     let (scenario, _) = Scenario::load_with_trajectory(None, Some("paper"), &path).unwrap();
     let _ = std::fs::remove_file(&path);
-    let mut controller = scenario.build_controller().unwrap();
-    let mut tick = 0u64;
-    c.bench_function("controller_step_trajectory", |b| {
-        b.iter(|| {
-            let out = controller.step(
-                black_box(tick),
-                black_box([0.3, 0.4, 0.01]),
-                black_box([0.2, 0.01]),
-            );
-            tick += 1;
-            out
-        })
-    });
+    bench_steps(c, "controller_step_trajectory", &scenario);
 }
 
 fn load_a_10000_sample_trajectory(c: &mut Criterion) {

@@ -137,3 +137,46 @@ fn a_bad_trajectory_is_refused_at_load_with_its_file_line_and_reason() {
         "{error:?}"
     );
 }
+
+/// `config/examples/figure-eight.toml` (Table I robot and gains, no disturbance) following the
+/// library's `file` instead, the robot starting at its first pose.
+fn on_library_path(file: &str) -> Scenario {
+    let path = repo().join("config/paths").join(file);
+    let (mut scenario, _) = Scenario::load_with_trajectory(
+        Some(&repo().join("config/examples/figure-eight.toml")),
+        None,
+        &path,
+    )
+    .expect("a library path");
+    let trajectory = scenario.reference.trajectory.clone().expect("loaded");
+    let start = trajectory.motion(0.0, &mut 0).position;
+    scenario.plant.initial_pose = [start[0], start[1], trajectory.initial_heading_rad()];
+    scenario.timing.duration_s = trajectory.duration_s() + 5.0;
+    scenario
+}
+
+#[test]
+fn the_library_paths_are_tracked_by_both_adaptive_laws() {
+    // docs/missions.md has the measured IAE; these bounds are 3-10x above them. The long route
+    // (2925 s) is left to the docs: its run takes longer than a test should.
+    for file in ["rounded-square.csv", "lane-change.csv", "u-turn.csv"] {
+        for law in [DynamicLaw::Asmc, DynamicLaw::AsmcRobust] {
+            let mut scenario = on_library_path(file);
+            scenario.controller.law = law;
+            let run = simulate(&scenario, scenario.timing.duration_s).expect("it runs");
+            let s = &run.summary;
+            assert!(
+                s.iae.iter().all(|e| *e < 0.01),
+                "{file} {}: IAE {:?}",
+                law.name(),
+                s.iae
+            );
+            assert!(
+                s.final_pose_error.iter().all(|e| e.abs() < 1e-3),
+                "{file} {}: {:?}",
+                law.name(),
+                s.final_pose_error
+            );
+        }
+    }
+}

@@ -249,12 +249,7 @@ impl ReferenceTable {
                         poses.push(g.pose);
                     }
                     Self {
-                        key: (
-                            g.config.clone(),
-                            g.d_m.to_bits(),
-                            period_s.to_bits(),
-                            substeps,
-                        ),
+                        key: Self::key_of(&g),
                         poses: poses.into(),
                     }
                 })
@@ -281,15 +276,21 @@ impl ReferenceTable {
             .iter()
             .zip(poses)
             .map(|(g, poses)| Self {
-                key: (
-                    g.config.clone(),
-                    g.d_m.to_bits(),
-                    period_s.to_bits(),
-                    substeps,
-                ),
+                key: Self::key_of(g),
                 poses: poses.into(),
             })
             .collect())
+    }
+
+    /// What a generator must match to read a table: its configuration, offset, period and
+    /// sub-steps.
+    fn key_of(generator: &ReferenceGenerator) -> (ReferenceConfig, u64, u64, u32) {
+        (
+            generator.config.clone(),
+            generator.d_m.to_bits(),
+            generator.period_s.to_bits(),
+            generator.substeps,
+        )
     }
 
     fn fits(&self, generator: &ReferenceGenerator) -> bool {

@@ -11,8 +11,8 @@
 //! not the path's tangent: it obeys `phidot = (ydot cos phi - xdot sin phi) / d`, integrated (RK4,
 //! the reference's sub-steps) from its initial value, and tends to the tangent while the robot
 //! drives forwards (the zero dynamics of point C are stable for `v > 0`). The initial heading is
-//! the file's `phi` of the first sample when given, else the direction of the first motion (the
-//! spline's first non-zero velocity), else 0. Differentiating once more:
+//! the file's `phi` of the first sample when given, else the direction of the first motion (from the
+//! first sample to the first one more than 1 mm away), else 0. Differentiating once more:
 //! `vdot = xddot cos phi + yddot sin phi + d w^2` and
 //! `wdot = (yddot cos phi - xddot sin phi - v w) / d`. With `d = 0` the heading is the tangent
 //! itself, which needs a path without stops; that is refused (`d_m` must be > 0 here).
@@ -26,9 +26,15 @@ use wmr_model::{AngleNear, rk4_step};
 /// How far a given `phi` may be from the heading the path implies before the file is refused, rad.
 pub const DEFAULT_HEADING_TOLERANCE_RAD: f64 = 0.05;
 
-/// Below this speed of point C (m/s) the motion has no direction: the initial heading is taken from
-/// the first faster motion, and a backwards `v` smaller than this is not a reversal.
-const AT_REST_M_S: f64 = 1e-6;
+/// How far point C must have moved from its first sample (m) for that displacement to give the
+/// initial heading.
+const FIRST_MOTION_M: f64 = 1e-3;
+
+/// A backwards `v` (m/s) beyond this is a reversal of the path (a cusp) and refused; slower, it is
+/// the natural spline's ringing where a sampled trajectory starts from or comes to rest (up to
+/// 1.3e-4 m/s measured on the library's paths), which moves the robot back by less than a
+/// tenth of a millimetre.
+const REVERSAL_M_S: f64 = 1e-3;
 
 /// Why a trajectory file is refused: the file, the line (1-based, the header is line 1 when there
 /// is one) where known, and the reason.
@@ -242,7 +248,7 @@ impl Trajectory {
         };
         trajectory.initial_heading_rad = match phis[0] {
             Some(phi) => phi,
-            None => trajectory.direction_of_first_motion(),
+            None => trajectory.direction_of_first_motion(&xs, &ys),
         };
         let samples = SampleLines {
             phis: &phis,
@@ -320,20 +326,15 @@ impl Trajectory {
         }
     }
 
-    /// The direction of point C's first motion faster than [`AT_REST_M_S`] (sampled at the
-    /// knots and segment midpoints), rad; 0 for a trajectory that never moves.
-    fn direction_of_first_motion(&self) -> f64 {
-        let mut segment = 0;
-        for i in 0..self.times.len() - 1 {
-            for fraction in [0.0, 0.5] {
-                let t = self.times[i] + fraction * (self.times[i + 1] - self.times[i]);
-                let [xdot, ydot] = self.motion(t - self.times[0], &mut segment).velocity;
-                if xdot.hypot(ydot) > AT_REST_M_S {
-                    return ydot.atan2(xdot);
-                }
-            }
-        }
-        0.0
+    /// The direction of point C's first motion, rad: from the first sample to the first one more
+    /// than [`FIRST_MOTION_M`] away (not the spline's slope at the start, which rings backwards
+    /// where a sampled trajectory starts from rest); 0 for a trajectory that never moves.
+    fn direction_of_first_motion(&self, xs: &[f64], ys: &[f64]) -> f64 {
+        xs.iter()
+            .zip(ys)
+            .map(|(x, y)| (x - xs[0], y - ys[0]))
+            .find(|(dx, dy)| dx.hypot(*dy) > FIRST_MOTION_M)
+            .map_or(0.0, |(dx, dy)| dy.atan2(dx))
     }
 
     /// Integrates the heading over the whole trajectory with `step_s` and checks each given
@@ -360,7 +361,7 @@ impl Trajectory {
                 let [v, w] = body_velocities(&motion, phi, d_m);
                 self.speed_bounds.0 = self.speed_bounds.0.max(v.abs());
                 self.speed_bounds.1 = self.speed_bounds.1.max(w.abs());
-                if v < -AT_REST_M_S {
+                if v < -REVERSAL_M_S {
                     return Err(TrajectoryError {
                         file: file.to_owned(),
                         line: Some(*line),

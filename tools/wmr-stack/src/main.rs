@@ -224,6 +224,9 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
     ran
 }
 
+/// The run directory's copy of a trajectory file (`[reference] kind = "trajectory"`).
+const REFERENCE_FILE: &str = "reference.csv";
+
 /// The run of [`run`], the instance locked.
 fn run_holding(
     run_args: &RunArgs,
@@ -236,6 +239,20 @@ fn run_holding(
     let _run_dir_lock = lock_run_directory(&setup.run_dir)?;
     let mut ran = setup.scenario.clone();
     ran.runtime.mode = setup.mode;
+    // A trajectory file runs from the run directory's copy, as the scenario does: a restarted
+    // process never reads the original again (it may have been edited since), and the run
+    // records the whole trajectory it followed.
+    if ran.reference.trajectory.is_some()
+        && let Some(original) = ran.reference.file.clone()
+    {
+        let copy = setup.run_dir.join(REFERENCE_FILE);
+        let bytes = std::fs::read(&original)
+            .with_context(|| format!("reading the trajectory file {original}"))?;
+        wmr_rundir::private_dir::replace_file(&copy, &bytes)
+            .with_context(|| format!("copying the trajectory file into {}", copy.display()))?;
+        // Relative to the run directory's scenario.toml, which the children load.
+        ran.reference.file = Some(REFERENCE_FILE.to_owned());
+    }
     // What ran, loadable as it is (the children start from it): a run without a planned end
     // keeps the scenario's own duration, and says so.
     let mut text = String::new();

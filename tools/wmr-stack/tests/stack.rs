@@ -217,6 +217,42 @@ fn lockstep_run_is_bit_identical_to_wmr_sim_on_a_trajectory_file() {
     assert_lockstep_equals_sim_of(&["--config", &config], &scenario, "lock-fig8");
 }
 
+/// The run directory holds the trajectory it followed, and its `scenario.toml` (what every child
+/// and every restart loads) names that copy, never the original file (which may be edited
+/// while the robot drives).
+#[test]
+fn a_trajectory_runs_from_the_run_directorys_copy() {
+    let _one = one_stack();
+    let dir = tempfile::tempdir().unwrap();
+    let original = dir.path().join("line.csv");
+    let text = "t,x,y\n0,0,0\n1,0.1,0\n2,0.2,0\n";
+    std::fs::write(&original, text).unwrap();
+    let config = dir.path().join("line.toml");
+    std::fs::write(
+        &config,
+        "name = \"line\"\n[reference]\nkind = \"trajectory\"\nfile = \"line.csv\"\n",
+    )
+    .unwrap();
+    let out = dir.path().join("run");
+    let config = config.display().to_string();
+    run_ok(&mut stack_run(
+        &instance("lock-copy"),
+        &out,
+        &["--config", &config, "--mode", "lockstep", "--duration", "1"],
+    ));
+    assert_eq!(
+        std::fs::read_to_string(out.join("reference.csv")).unwrap(),
+        text
+    );
+    let recorded = std::fs::read_to_string(out.join("scenario.toml")).unwrap();
+    assert!(recorded.contains("file = \"reference.csv\""), "{recorded}");
+    let ran = Scenario::from_file(&out.join("scenario.toml")).unwrap();
+    assert_eq!(
+        ran.reference.file.as_deref().map(Path::new),
+        Some(out.join("reference.csv").canonicalize().unwrap().as_path())
+    );
+}
+
 #[test]
 fn a_realtime_runs_mcap_holds_every_logged_record_with_its_schema_and_the_scenario() {
     use wmr_rundir::mcap_log::{McapRun, topics};

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use wmr_rt::config::{ConfigError, Scenario};
 use wmr_rt::controller::DynamicLaw;
-use wmr_rt::sim::simulate;
+use wmr_rt::sim::{SimRun, simulate};
 
 fn repo() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -14,6 +14,24 @@ fn repo() -> &'static Path {
 
 fn figure_eight() -> Scenario {
     Scenario::from_file(&repo().join("config/examples/figure-eight.toml")).expect("the example")
+}
+
+/// Runs `scenario` for `duration_s` and asserts each IAE below `iae_bound` (m s) and the final
+/// pose error below 1e-3; the run, for more checks.
+fn assert_tracks(scenario: &Scenario, duration_s: f64, iae_bound: f64, label: &str) -> SimRun {
+    let run = simulate(scenario, duration_s).expect("it runs");
+    let (s, law) = (&run.summary, scenario.controller.law.name());
+    assert!(
+        s.iae.iter().all(|e| *e < iae_bound),
+        "{label} {law}: IAE {:?}",
+        s.iae
+    );
+    assert!(
+        s.final_pose_error.iter().all(|e| e.abs() < 1e-3),
+        "{label} {law}: {:?}",
+        s.final_pose_error
+    );
+    run
 }
 
 #[test]
@@ -25,20 +43,7 @@ fn the_figure_eight_trajectory_is_tracked_by_both_adaptive_laws() {
     for (law, bound) in [(DynamicLaw::Asmc, 0.03), (DynamicLaw::AsmcRobust, 0.01)] {
         let mut scenario = figure_eight();
         scenario.controller.law = law;
-        let run = simulate(&scenario, 70.0).expect("it runs");
-        let s = &run.summary;
-        assert!(
-            s.iae.iter().all(|e| *e < bound),
-            "{}: IAE {:?}",
-            law.name(),
-            s.iae
-        );
-        assert!(
-            s.final_pose_error.iter().all(|e| e.abs() < 1e-3),
-            "{}: {:?}",
-            law.name(),
-            s.final_pose_error
-        );
+        let run = assert_tracks(&scenario, 70.0, bound, "figure-eight.csv");
         // The run's last tenth: the robot on the path (the trajectory ended at 60 s: at rest).
         for row in run.rows.iter().filter(|r| r.t > 63.0) {
             assert!(row.e_x.abs() < 1e-3 && row.e_y.abs() < 1e-3, "{row:?}");
@@ -163,20 +168,7 @@ fn the_library_paths_are_tracked_by_both_adaptive_laws() {
         for law in [DynamicLaw::Asmc, DynamicLaw::AsmcRobust] {
             let mut scenario = on_library_path(file);
             scenario.controller.law = law;
-            let run = simulate(&scenario, scenario.timing.duration_s).expect("it runs");
-            let s = &run.summary;
-            assert!(
-                s.iae.iter().all(|e| *e < 0.01),
-                "{file} {}: IAE {:?}",
-                law.name(),
-                s.iae
-            );
-            assert!(
-                s.final_pose_error.iter().all(|e| e.abs() < 1e-3),
-                "{file} {}: {:?}",
-                law.name(),
-                s.final_pose_error
-            );
+            assert_tracks(&scenario, scenario.timing.duration_s, 0.01, file);
         }
     }
 }

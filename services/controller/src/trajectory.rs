@@ -19,9 +19,7 @@
 //!
 //! Pure: parsing takes the file's text, nothing here reads a file or a clock.
 
-use std::sync::Arc;
-
-use wmr_model::{AngleNear, rk4_step};
+use wmr_model::AngleNear;
 
 /// How far a given `phi` may be from the heading the path implies before the file is refused, rad.
 pub const DEFAULT_HEADING_TOLERANCE_RAD: f64 = 0.05;
@@ -421,26 +419,6 @@ pub fn body_accelerations(motion: &PointMotion, phi: f64, d_m: f64) -> [f64; 2] 
     ]
 }
 
-/// One RK4 step of the heading `phidot = w(t, phi)` from `t` (s after the start) over `h`: the
-/// plain formulation ([`rk4_step`]), for the tests; [`Trajectory::integrate_heading`] is the
-/// loop's.
-#[inline]
-pub fn heading_step(
-    trajectory: &Trajectory,
-    d_m: f64,
-    t: f64,
-    phi: f64,
-    h: f64,
-    segment: &mut usize,
-) -> f64 {
-    let state = nalgebra::Vector1::new(phi);
-    let next = rk4_step(t, &state, h, |t, q| {
-        let motion = trajectory.motion(t, segment);
-        nalgebra::Vector1::new(body_velocities(&motion, q.x, d_m)[1])
-    });
-    next.x
-}
-
 impl Trajectory {
     /// Point C's velocity `[xdot, ydot]` at `t` s after the start (0 past the end).
     #[inline]
@@ -506,12 +484,30 @@ fn wrap_angle(angle: f64) -> f64 {
     }
 }
 
-/// A shared trajectory.
-pub type SharedTrajectory = Arc<Trajectory>;
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use wmr_model::rk4_step;
+
+    /// One RK4 step of the heading `phidot = w(t, phi)` from `t` (s after the start) over `h`: the
+    /// plain formulation ([`rk4_step`]), the reference [`Trajectory::integrate_heading`] is tested
+    /// against.
+    #[inline]
+    fn heading_step(
+        trajectory: &Trajectory,
+        d_m: f64,
+        t: f64,
+        phi: f64,
+        h: f64,
+        segment: &mut usize,
+    ) -> f64 {
+        let state = nalgebra::Vector1::new(phi);
+        let next = rk4_step(t, &state, h, |t, q| {
+            let motion = trajectory.motion(t, segment);
+            nalgebra::Vector1::new(body_velocities(&motion, q.x, d_m)[1])
+        });
+        next.x
+    }
 
     const D: f64 = 0.15;
     const H: f64 = 1e-4;

@@ -1,6 +1,7 @@
 //! Benchmarks of the core libraries: one controller step (on the paper's reference and on a
 //! trajectory file's), one plant tick (10 RK4 sub-steps), loading and checking a 10,000-sample
-//! trajectory, and the whole 100 s `paper` scenario through the offline simulator.
+//! trajectory, planning and checking a 10,000-waypoint path, and the whole 100 s `paper` scenario
+//! through the offline simulator.
 //!
 //! Run: `cargo bench --bench core`. Figures and the machine they ran on go in the README.
 
@@ -54,6 +55,12 @@ fn controller_step_on_a_trajectory(c: &mut Criterion) {
 
 fn load_a_10000_sample_trajectory(c: &mut Criterion) {
     let text = long_route_csv();
+    let check = wmr_rt::controller::trajectory::TrajectoryCheck {
+        d_m: 0.15,
+        heading_tolerance_rad: 0.05,
+        step_s: 1e-3,
+        limits: Default::default(),
+    };
     let mut group = c.benchmark_group("trajectory");
     group.sample_size(10);
     // The load's check integrates the heading over the whole route at the period (1 ms: 1e7
@@ -63,12 +70,51 @@ fn load_a_10000_sample_trajectory(c: &mut Criterion) {
             wmr_rt::controller::trajectory::Trajectory::parse_csv(
                 "route.csv",
                 black_box(&text),
-                0.15,
-                0.05,
-                1e-3,
+                &check,
             )
             .unwrap()
             .duration_s()
+        })
+    });
+    group.finish();
+}
+
+/// A meandering route of 10,000 waypoints 0.5 m apart along x (about 5 km), as CSV text.
+fn long_waypoints_csv() -> String {
+    let mut text = String::from("x,y\n");
+    for k in 0..10_000 {
+        let x = 0.5 * f64::from(k);
+        let y = 3.0 * (0.05 * x).sin() + 0.5 * (0.2 * x).sin();
+        text.push_str(&format!("{x},{y}\n"));
+    }
+    text
+}
+
+fn plan_a_10000_waypoint_path(c: &mut Criterion) {
+    use wmr_rt::controller::path::{PathLimits, plan_csv};
+    let text = long_waypoints_csv();
+    let limits = PathLimits {
+        speed_m_s: 0.3,
+        accel_m_s2: 0.2,
+        angular_speed_rad_s: 0.5,
+        curvature_1_m: 2.5,
+        accel_ramp_s: 0.5,
+    };
+    let check = wmr_rt::controller::trajectory::TrajectoryCheck {
+        d_m: 0.15,
+        heading_tolerance_rad: 0.05,
+        step_s: 1e-3,
+        limits: Default::default(),
+    };
+    let mut group = c.benchmark_group("path");
+    group.sample_size(10);
+    // The plan (grid, profile, averaging, samples) and the trajectory's load check over the
+    // whole route at the period.
+    group.bench_function("plan_and_check_10000_waypoints", |b| {
+        b.iter(|| {
+            plan_csv("route.csv", black_box(&text), &limits, &check)
+                .unwrap()
+                .duration_s()
         })
     });
     group.finish();
@@ -99,6 +145,7 @@ criterion_group!(
     controller_step,
     controller_step_on_a_trajectory,
     load_a_10000_sample_trajectory,
+    plan_a_10000_waypoint_path,
     plant_tick,
     paper_100s
 );

@@ -1,6 +1,6 @@
-//! Issue 30, references from files: `[reference] kind = "trajectory"` tracked offline with the
-//! paper's robot and Table I gains, and a bad trajectory refused at load with its file, line and
-//! reason.
+//! Issue 30, references from files: `[reference] kind = "trajectory"` and `kind = "path"` tracked
+//! offline with the paper's robot and Table I gains, a planned path within its limits, and a bad
+//! trajectory or path refused at load with its file, line (or key) and reason.
 
 use std::path::{Path, PathBuf};
 
@@ -171,4 +171,137 @@ fn the_library_paths_are_tracked_by_both_adaptive_laws() {
             assert_tracks(&scenario, scenario.timing.duration_s, 0.01, file);
         }
     }
+}
+
+fn warehouse_path() -> Scenario {
+    Scenario::from_file(&repo().join("config/examples/warehouse-path.toml")).expect("the example")
+}
+
+#[test]
+fn the_warehouse_path_is_tracked_by_both_adaptive_laws() {
+    // Measured 2026-12-25 (40 s): asmc IAE [0.0010, 0.00002], asmc-robust [see docs]; the
+    // bounds are 10x above.
+    for law in [DynamicLaw::Asmc, DynamicLaw::AsmcRobust] {
+        let mut scenario = warehouse_path();
+        scenario.controller.law = law;
+        let run = assert_tracks(&scenario, 40.0, 0.01, "warehouse-waypoints.csv");
+        // Parked at the last waypoint.
+        let last = run.rows.last().expect("rows");
+        assert!(
+            (last.x_d - 0.0).abs() < 1e-6 && (last.y_d - 2.5).abs() < 1e-6,
+            "{last:?}"
+        );
+    }
+}
+
+#[test]
+fn a_planned_path_keeps_its_limits_and_rests_at_both_ends() {
+    use wmr_rt::controller::trajectory::path_kinematics;
+    let scenario = warehouse_path();
+    let r = &scenario.reference;
+    let trajectory = r.trajectory.clone().expect("planned");
+    let (mut segment, mut peak) = (0, [0.0f64; 3]);
+    let steps = (trajectory.duration_s() / 1e-3) as usize;
+    for k in 0..=steps {
+        let motion = trajectory.motion(k as f64 * 1e-3, &mut segment);
+        let (speed, accel, turning, _) = path_kinematics(&motion);
+        peak[0] = peak[0].max(speed);
+        peak[1] = peak[1].max(accel.abs());
+        peak[2] = peak[2].max(turning.unwrap_or(0.0).abs());
+    }
+    let limits = [
+        r.max_speed_m_s.unwrap(),
+        r.max_accel_m_s2.unwrap(),
+        r.max_angular_speed_rad_s.unwrap(),
+    ];
+    for (value, limit) in peak.iter().zip(limits) {
+        // Within the limit, and using it (the plan aims at 98 % of each): not a crawl.
+        assert!(
+            *value <= limit && *value > 0.9 * limit,
+            "{peak:?} vs {limits:?}"
+        );
+    }
+    let (start, end) = (
+        trajectory.motion(0.0, &mut 0),
+        trajectory.motion(trajectory.duration_s(), &mut 0),
+    );
+    assert_eq!(start.position, [0.0, 0.0]);
+    assert!(start.velocity.iter().all(|v| v.abs() < 1e-4), "{start:?}");
+    assert!((end.position[0]).abs() < 1e-9 && (end.position[1] - 2.5).abs() < 1e-9);
+    assert_eq!(end.velocity, [0.0, 0.0]);
+    // Heading east at the start, as the first waypoint says.
+    assert_eq!(trajectory.initial_heading_rad(), 0.0);
+}
+
+/// A scenario of `kind = "path"` on `csv` (written to a file of its own) with `limits` (TOML
+/// lines of the `[reference]` section).
+fn with_path(dir: &Path, csv: &str, limits: &str) -> PathBuf {
+    std::fs::write(dir.join("bad.csv"), csv).unwrap();
+    let scenario = dir.join("bad.toml");
+    std::fs::write(
+        &scenario,
+        format!("name = \"bad\"\n[reference]\nkind = \"path\"\nfile = \"bad.csv\"\n{limits}"),
+    )
+    .unwrap();
+    scenario
+}
+
+const LIMITS: &str = "max_speed_m_s = 0.3\nmax_accel_m_s2 = 0.2\nmax_angular_speed_rad_s = 1.0\nmax_curvature_1_m = 4.0\n";
+
+#[test]
+fn a_bad_path_is_refused_at_load_with_its_file_line_or_key_and_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    // Refusals of the file: the file, the line, the reason.
+    let cases = [
+        ("x,y\n0,0\n1,nan\n", "line 3", "y = NaN is not allowed"),
+        ("x,y\n0,0\n", "bad.csv", "at least 2"),
+        ("x,y\n0,0\n1,0\n1,0\n", "line 4", "at least 0.001 m apart"),
+        (
+            // A hairpin 5 cm wide: a turn of radius 2.5 cm, the limit allows 25 cm.
+            "x,y\n0,0\n1,0\n1,0.05\n0,0.05\n",
+            "line 3",
+            "tighter than the reference.max_curvature_1_m = 4 1/m allows (radius 0.250 m)",
+        ),
+    ];
+    for (csv, line, reason) in cases {
+        let scenario = with_path(dir.path(), csv, LIMITS);
+        let error = Scenario::from_file(&scenario).expect_err("refused");
+        assert!(matches!(error, ConfigError::Trajectory { .. }), "{error:?}");
+        let message = error.to_string();
+        for part in ["bad.toml", "reference.file", "bad.csv", line, reason] {
+            assert!(
+                message.contains(part),
+                "`{message}` should contain `{part}`"
+            );
+        }
+    }
+    // A missing limit, and one out of range: the key, the value, what is allowed.
+    let ok = "x,y\n0,0\n1,0\n";
+    let missing = with_path(dir.path(), ok, "max_speed_m_s = 0.3\n");
+    let message = Scenario::from_file(&missing).unwrap_err().to_string();
+    assert!(
+        message.contains("reference.max_accel_m_s2") && message.contains("each is needed"),
+        "{message}"
+    );
+    let negative = with_path(
+        dir.path(),
+        ok,
+        &LIMITS.replace("max_accel_m_s2 = 0.2", "max_accel_m_s2 = -1.0"),
+    );
+    let message = Scenario::from_file(&negative).unwrap_err().to_string();
+    assert!(
+        message.contains("reference.max_accel_m_s2")
+            && message.contains("-1")
+            && message.contains("> 0"),
+        "{message}"
+    );
+    // A trajectory faster than a limit it declares: refused where it leaves it.
+    let fast = with_trajectory(dir.path(), "t,x,y\n0,0,0\n1,0.5,0\n2,1.0,0\n");
+    let text = std::fs::read_to_string(&fast).unwrap() + "max_speed_m_s = 0.3\n";
+    std::fs::write(&fast, text).unwrap();
+    let message = Scenario::from_file(&fast).unwrap_err().to_string();
+    assert!(
+        message.contains("is over reference.max_speed_m_s = 0.3 m/s") && message.contains("at t ="),
+        "{message}"
+    );
 }

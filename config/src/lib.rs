@@ -96,7 +96,8 @@ pub enum ConfigError {
         /// What would be accepted (for a rule between keys, with the other key's value).
         allowed: String,
     },
-    /// `[reference] kind = "trajectory"`: its file was refused (the file, the line, the reason).
+    /// `[reference] kind = "trajectory"` or `"path"`: its file was refused (the file, the line,
+    /// the reason).
     #[error("{origin}: key `reference.file`: {refusal}")]
     Trajectory {
         /// Where the scenario came from.
@@ -871,9 +872,10 @@ impl Scenario {
         Self::from_toml_str(builtin_text(name)?, &format!("builtin:{name}"))
     }
 
-    /// [`Self::load`] with the reference replaced by the trajectory file `trajectory` (relative
-    /// to the working directory), as `[reference] kind = "trajectory"` with `file` would: the
-    /// file is checked, and the envelope's absent keys are derived from the trajectory.
+    /// [`Self::load`] with the reference replaced by the file `trajectory` (relative to the
+    /// working directory), as `[reference] kind = "trajectory"` with `file` would, or `kind =
+    /// "path"` when its header names no time column (planned under the scenario's `max_*`
+    /// keys): the file is checked, and the envelope's absent keys are derived from it.
     pub fn load_with_trajectory(
         config: Option<&Path>,
         name: Option<&str>,
@@ -898,8 +900,15 @@ impl Scenario {
             }
         };
         let absolute = std::path::absolute(trajectory).unwrap_or_else(|_| trajectory.to_owned());
+        // A file whose header names no time column is a path of waypoints.
+        let kind = match std::fs::read_to_string(&absolute) {
+            Ok(file) if !wmr_controller::trajectory::names_times(&file) => {
+                wmr_controller::ReferenceKind::Path
+            }
+            _ => wmr_controller::ReferenceKind::Trajectory,
+        };
         let replace = |scenario: &mut Self| {
-            scenario.reference.kind = wmr_controller::ReferenceKind::Trajectory;
+            scenario.reference.kind = kind;
             scenario.reference.file = Some(absolute.display().to_string());
         };
         let scenario = Self::parse(&text, &origin, &base, replace)?;
@@ -1006,33 +1015,66 @@ impl Scenario {
         Ok(scenario)
     }
 
-    /// `[reference] kind = "trajectory"`: reads and checks its file (relative to `base`) into
-    /// `reference.trajectory`, and records the file's absolute path in `reference.file` (so that
-    /// the run directory's `scenario.toml` loads it from anywhere). Other kinds: nothing.
+    /// `[reference] kind = "trajectory"` or `"path"`: reads its file (relative to `base`), checks
+    /// it (and plans a path) into `reference.trajectory`, and records the file's absolute path in
+    /// `reference.file` (so that the run directory's `scenario.toml` loads it from anywhere).
+    /// `kind = "paper"`: nothing.
     fn load_trajectory(&mut self, origin: &str, base: &Path) -> Result<(), ConfigError> {
         use wmr_controller::ReferenceKind;
-        if self.reference.kind != ReferenceKind::Trajectory {
+        let kind = self.reference.kind;
+        if !kind.from_file() {
             return Ok(());
         }
         let Some(file) = self.reference.file.clone() else {
+            let what = match kind {
+                ReferenceKind::Path => {
+                    "kind = \"path\" needs `file`, the CSV of waypoints x, y[, phi]"
+                }
+                _ => "kind = \"trajectory\" needs `file`, the CSV of t, x, y[, phi]",
+            };
             return Err(ConfigError::Parse {
                 origin: origin.to_owned(),
                 key: "reference.file".to_owned(),
-                message: "kind = \"trajectory\" needs `file`, the CSV of t, x, y[, phi]".to_owned(),
+                message: what.to_owned(),
             });
         };
+        // The limits first: a path is planned under them.
+        self.reference
+            .validate_limits()
+            .map_err(|e| ConfigError::Invalid {
+                origin: origin.to_owned(),
+                key: format!("reference.{}", e.field),
+                value: e.value,
+                allowed: e.allowed.to_owned(),
+            })?;
         let path = base.join(&file);
         let text = std::fs::read_to_string(&path).map_err(|source| ConfigError::Read {
             path: path.clone(),
             source,
         })?;
-        let trajectory = wmr_controller::trajectory::Trajectory::parse_csv(
-            &path.display().to_string(),
-            &text,
-            self.nominal_model().d_m,
-            self.reference.heading_tolerance_rad,
-            self.timing.period_s,
-        )
+        let check = wmr_controller::trajectory::TrajectoryCheck {
+            d_m: self.nominal_model().d_m,
+            heading_tolerance_rad: self.reference.heading_tolerance_rad,
+            step_s: self.timing.period_s,
+            limits: self.reference.motion_limits(),
+        };
+        let name = path.display().to_string();
+        let trajectory = match kind {
+            ReferenceKind::Path => {
+                let limits = self
+                    .reference
+                    .path_limits()
+                    .map_err(|key| ConfigError::Parse {
+                        origin: origin.to_owned(),
+                        key: format!("reference.{key}"),
+                        message: "kind = \"path\" plans under max_speed_m_s, max_accel_m_s2, \
+                              max_angular_speed_rad_s and max_curvature_1_m: each is needed"
+                            .to_owned(),
+                    })?;
+                wmr_controller::path::plan_csv(&name, &text, &limits, &check)
+            }
+            _ => wmr_controller::trajectory::Trajectory::parse_csv(&name, &text, &check),
+        }
         .map_err(|refusal| ConfigError::Trajectory {
             origin: origin.to_owned(),
             refusal,
@@ -1049,9 +1091,7 @@ impl Scenario {
     pub fn reference_wheel_speed_rad_s(&self) -> f64 {
         let r = &self.reference;
         let (v_max, w_max) = match &r.trajectory {
-            Some(trajectory) if r.kind == wmr_controller::ReferenceKind::Trajectory => {
-                trajectory.speed_bounds()
-            }
+            Some(trajectory) if r.kind.from_file() => trajectory.speed_bounds(),
             _ => (
                 r.v_d_m_s.abs(),
                 r.w_d_amplitude_rad_s.abs() + r.w_d_offset_rad_s.abs(),

@@ -9,6 +9,7 @@
 pub mod kinematic;
 pub mod model_uncertainty;
 pub mod parameters;
+pub mod path;
 pub mod reference;
 pub mod sensor_watchdog;
 pub mod trajectory;

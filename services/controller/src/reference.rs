@@ -19,22 +19,53 @@ pub enum ReferenceKind {
     Paper,
     /// A time-stamped trajectory of point C from a CSV file ([`crate::trajectory`]).
     Trajectory,
+    /// Waypoints of point C from a CSV file, time-parametrised under the declared limits
+    /// ([`crate::path`]).
+    Path,
+}
+
+impl ReferenceKind {
+    /// Whether the reference comes from a file (`trajectory`, `path`).
+    pub fn from_file(self) -> bool {
+        !matches!(self, Self::Paper)
+    }
 }
 
 /// The `[reference]` section of a scenario. `kind = "paper"` (the default): `v_d = v_d_m_s`,
 /// `w_d(t) = w_d_offset_rad_s + w_d_amplitude_rad_s * sin(w_d_omega_rad_s * t + w_d_phase_rad)`.
-/// `kind = "trajectory"`: the samples of `file` (the `v_d`/`w_d` keys and `initial_pose` are not
-/// used), loaded by the scenario's loader into [`Self::trajectory`].
+/// `kind = "trajectory"`: the samples of `file`; `kind = "path"`: the waypoints of `file`, planned
+/// under the `max_*` keys (both: the `v_d`/`w_d` keys and `initial_pose` are not used), loaded by
+/// the scenario's loader into [`Self::trajectory`].
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ReferenceConfig {
     /// Which reference. Default `paper`.
     #[serde(default)]
     pub kind: ReferenceKind,
-    /// `kind = "trajectory"`: the CSV file (`t, x, y[, phi]` of point C, s, m, rad), relative to
-    /// the scenario file's directory.
+    /// `kind = "trajectory"`: the CSV file (`t, x, y[, phi]` of point C, s, m, rad);
+    /// `kind = "path"`: the CSV of waypoints (`x, y[, phi]`, m, rad); relative to the scenario
+    /// file's directory.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub file: Option<String>,
+    /// Point C's largest speed, m/s (> 0): `kind = "path"` plans under it (needed); a
+    /// `trajectory` is refused beyond it (when given).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_speed_m_s: Option<f64>,
+    /// Point C's largest acceleration along its path, m/s^2 (> 0): as `max_speed_m_s`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_accel_m_s2: Option<f64>,
+    /// The largest rate at which point C's direction of travel turns (speed times curvature: the
+    /// robot's `w` in a steady turn), rad/s (> 0): as `max_speed_m_s`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_angular_speed_rad_s: Option<f64>,
+    /// The largest curvature of point C's path, 1/m (> 0; the tightest turn has radius 1 / this):
+    /// as `max_speed_m_s`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_curvature_1_m: Option<f64>,
+    /// `kind = "path"`: the time over which a step of the acceleration is spread, s (> 0; the
+    /// jerk is at most `4 max_accel_m_s2 / accel_ramp_s`). Default 0.5.
+    #[serde(default = "default_accel_ramp")]
+    pub accel_ramp_s: f64,
     /// `kind = "trajectory"`: how far a `phi` the file gives may be from the heading its path
     /// implies, rad (> 0). Default 0.05.
     #[serde(default = "default_heading_tolerance")]
@@ -65,6 +96,9 @@ pub struct ReferenceConfig {
 fn default_v_d() -> f64 {
     0.3
 }
+fn default_accel_ramp() -> f64 {
+    0.5
+}
 fn default_heading_tolerance() -> f64 {
     trajectory::DEFAULT_HEADING_TOLERANCE_RAD
 }
@@ -80,6 +114,11 @@ impl Default for ReferenceConfig {
         Self {
             kind: ReferenceKind::Paper,
             file: None,
+            max_speed_m_s: None,
+            max_accel_m_s2: None,
+            max_angular_speed_rad_s: None,
+            max_curvature_1_m: None,
+            accel_ramp_s: default_accel_ramp(),
             heading_tolerance_rad: default_heading_tolerance(),
             trajectory: None,
             v_d_m_s: default_v_d(),
@@ -108,14 +147,59 @@ impl ReferenceConfig {
             ParameterError::check_finite("initial_pose", value)?;
         }
         ParameterError::check_positive("heading_tolerance_rad", self.heading_tolerance_rad)?;
-        if self.kind == ReferenceKind::Trajectory && self.trajectory.is_none() {
+        self.validate_limits()?;
+        if self.kind.from_file() && self.trajectory.is_none() {
             return Err(ParameterError {
                 field: "reference.file",
                 value: f64::NAN,
-                allowed: "a trajectory file, loaded (kind = \"trajectory\" needs `file`)",
+                allowed: "a file, loaded (kind = \"trajectory\" and kind = \"path\" need `file`)",
             });
         }
         Ok(())
+    }
+
+    /// The `max_*` keys given and `accel_ramp_s` must be finite and > 0.
+    pub fn validate_limits(&self) -> Result<(), ParameterError> {
+        ParameterError::check_positive("accel_ramp_s", self.accel_ramp_s)?;
+        for (field, value) in self.declared_limits() {
+            if let Some(value) = value {
+                ParameterError::check_positive(field, value)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The `max_*` keys with their names.
+    pub fn declared_limits(&self) -> [(&'static str, Option<f64>); 4] {
+        [
+            ("max_speed_m_s", self.max_speed_m_s),
+            ("max_accel_m_s2", self.max_accel_m_s2),
+            ("max_angular_speed_rad_s", self.max_angular_speed_rad_s),
+            ("max_curvature_1_m", self.max_curvature_1_m),
+        ]
+    }
+
+    /// The declared limits a trajectory is checked against.
+    pub fn motion_limits(&self) -> trajectory::MotionLimits {
+        trajectory::MotionLimits {
+            speed_m_s: self.max_speed_m_s,
+            accel_m_s2: self.max_accel_m_s2,
+            angular_speed_rad_s: self.max_angular_speed_rad_s,
+            curvature_1_m: self.max_curvature_1_m,
+        }
+    }
+
+    /// The limits `kind = "path"` plans under, or the first missing key's name.
+    pub fn path_limits(&self) -> Result<crate::path::PathLimits, &'static str> {
+        let need = |(name, value): (&'static str, Option<f64>)| value.ok_or(name);
+        let [speed, accel, turning, curvature] = self.declared_limits();
+        Ok(crate::path::PathLimits {
+            speed_m_s: need(speed)?,
+            accel_m_s2: need(accel)?,
+            angular_speed_rad_s: need(turning)?,
+            curvature_1_m: need(curvature)?,
+            accel_ramp_s: self.accel_ramp_s,
+        })
     }
 
     /// Phase of the `w_d` sine at `t_s`, rad.
@@ -322,7 +406,7 @@ impl ReferenceGenerator {
         }
         let trajectory = match config.kind {
             ReferenceKind::Paper => None,
-            ReferenceKind::Trajectory => config.trajectory.clone(),
+            ReferenceKind::Trajectory | ReferenceKind::Path => config.trajectory.clone(),
         };
         let pose = match &trajectory {
             None => Vector3::from(config.initial_pose),

@@ -50,45 +50,64 @@ pub struct TrajectoryError {
 /// One natural cubic spline `s(t)` through `(t_i, y_i)`: per segment `[t_i, t_{i+1}]`,
 /// `s = a + b u + c u^2 + d u^3` with `u = t - t_i`.
 #[derive(Debug, Clone, PartialEq)]
-struct CubicSpline {
+pub(crate) struct CubicSpline {
     /// `[a, b, c, d]` of each segment.
-    coefficients: Vec<[f64; 4]>,
+    pub(crate) coefficients: Vec<[f64; 4]>,
 }
 
 impl CubicSpline {
     /// The natural spline (zero second derivative at both ends) through `values` at the strictly
-    /// increasing `times` (at least two): the tridiagonal system of the knots' second derivatives
-    /// solved by the Thomas algorithm.
-    fn natural(times: &[f64], values: &[f64]) -> Self {
+    /// increasing `times` (at least two).
+    pub(crate) fn natural(times: &[f64], values: &[f64]) -> Self {
+        Self::with_end_slopes(times, values, None, None)
+    }
+
+    /// The spline through `values` at the strictly increasing `times` (at least two), each end
+    /// clamped to a given first derivative or, where `None`, natural (zero second derivative):
+    /// the tridiagonal system of the knots' second derivatives `m_i` solved by the Thomas
+    /// algorithm.
+    pub(crate) fn with_end_slopes(
+        times: &[f64],
+        values: &[f64],
+        start_slope: Option<f64>,
+        end_slope: Option<f64>,
+    ) -> Self {
         let n = times.len();
         let h: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
-        // Second derivatives m_i; m_0 = m_{n-1} = 0.
+        let chord = |i: usize| (values[i + 1] - values[i]) / h[i];
+        // Row i: lower[i] m_{i-1} + diagonal[i] m_i + upper[i] m_{i+1} = rhs[i].
+        let (mut lower, mut diagonal) = (vec![0.0; n], vec![1.0; n]);
+        let (mut upper, mut rhs) = (vec![0.0; n], vec![0.0; n]);
+        if let Some(slope) = start_slope {
+            diagonal[0] = 2.0 * h[0];
+            upper[0] = h[0];
+            rhs[0] = 6.0 * (chord(0) - slope);
+        }
+        for i in 1..n - 1 {
+            lower[i] = h[i - 1];
+            diagonal[i] = 2.0 * (h[i - 1] + h[i]);
+            upper[i] = h[i];
+            rhs[i] = 6.0 * (chord(i) - chord(i - 1));
+        }
+        if let Some(slope) = end_slope {
+            lower[n - 1] = h[n - 2];
+            diagonal[n - 1] = 2.0 * h[n - 2];
+            rhs[n - 1] = 6.0 * (slope - chord(n - 2));
+        }
+        for i in 1..n {
+            let w = lower[i] / diagonal[i - 1];
+            diagonal[i] -= w * upper[i - 1];
+            rhs[i] -= w * rhs[i - 1];
+        }
         let mut m = vec![0.0; n];
-        if n > 2 {
-            let interior = n - 2;
-            let mut diagonal = vec![0.0; interior];
-            let mut rhs = vec![0.0; interior];
-            for k in 0..interior {
-                let i = k + 1;
-                diagonal[k] = 2.0 * (h[i - 1] + h[i]);
-                rhs[k] = 6.0
-                    * ((values[i + 1] - values[i]) / h[i] - (values[i] - values[i - 1]) / h[i - 1]);
-            }
-            // Forward sweep: the sub- and super-diagonal of row k are h[k] and h[k + 1].
-            for k in 1..interior {
-                let w = h[k] / diagonal[k - 1];
-                diagonal[k] -= w * h[k];
-                rhs[k] -= w * rhs[k - 1];
-            }
-            m[interior] = rhs[interior - 1] / diagonal[interior - 1];
-            for k in (0..interior - 1).rev() {
-                m[k + 1] = (rhs[k] - h[k + 1] * m[k + 2]) / diagonal[k];
-            }
+        m[n - 1] = rhs[n - 1] / diagonal[n - 1];
+        for i in (0..n - 1).rev() {
+            m[i] = (rhs[i] - upper[i] * m[i + 1]) / diagonal[i];
         }
         let coefficients = (0..n - 1)
             .map(|i| {
                 let a = values[i];
-                let b = (values[i + 1] - values[i]) / h[i] - h[i] * (2.0 * m[i] + m[i + 1]) / 6.0;
+                let b = chord(i) - h[i] * (2.0 * m[i] + m[i + 1]) / 6.0;
                 [a, b, m[i] / 2.0, (m[i + 1] - m[i]) / (6.0 * h[i])]
             })
             .collect();
@@ -97,7 +116,7 @@ impl CubicSpline {
 
     /// Value, first and second derivative on `segment` at `u` past its start.
     #[inline]
-    fn evaluate(&self, segment: usize, u: f64) -> [f64; 3] {
+    pub(crate) fn evaluate(&self, segment: usize, u: f64) -> [f64; 3] {
         let [a, b, c, d] = self.coefficients[segment];
         [
             a + u * (b + u * (c + u * d)),
@@ -135,32 +154,19 @@ impl Trajectory {
     /// Parses a CSV trajectory: a header naming the columns `t`, `x`, `y` and optionally `phi`
     /// (in any order; `t_s`, `x_m`, `y_m`, `phi_rad` also accepted; other columns ignored), then
     /// one sample per line; `#` starts a comment line. Times strictly increasing (s), positions in
-    /// m, `phi` in rad. `file` names the file in errors; `tolerance_rad` bounds how far a given
-    /// `phi` may be from the derived heading; `d_m` is point C's offset and `step_s` the
-    /// integration step of the load's heading check (RK4; the scenario's period: the loop
-    /// integrates the same heading with finer sub-steps, the difference far below any
-    /// tolerance).
+    /// m, `phi` in rad. `file` names the file in errors; `check` says what the trajectory is checked
+    /// against (the heading's tolerance, point C's offset, the check's step, the limits).
     pub fn parse_csv(
         file: &str,
         text: &str,
-        d_m: f64,
-        tolerance_rad: f64,
-        step_s: f64,
+        check: &TrajectoryCheck,
     ) -> Result<Self, TrajectoryError> {
         let refuse = |line: Option<usize>, reason: String| TrajectoryError {
             file: file.to_owned(),
             line,
             reason,
         };
-        if !(d_m > 0.0 && d_m.is_finite()) {
-            return Err(refuse(
-                None,
-                format!(
-                    "robot.d_m = {d_m}: a trajectory needs point C ahead of the axle (d_m > 0), \
-                     or the heading would be the path's tangent, undefined where the robot stops"
-                ),
-            ));
-        }
+        check.check_offset(file)?;
         let mut reader = csv::ReaderBuilder::new()
             .comment(Some(b'#'))
             .trim(csv::Trim::All)
@@ -229,16 +235,43 @@ impl Trajectory {
             });
             lines.push(line);
         }
-        if times.len() < 2 {
-            return Err(refuse(
-                None,
-                format!("{} sample(s): a trajectory needs at least 2", times.len()),
-            ));
-        }
-        let x = CubicSpline::natural(&times, &xs);
-        let y = CubicSpline::natural(&times, &ys);
-        let mut trajectory = Self {
+        let samples = Samples {
             times,
+            xs,
+            ys,
+            phis,
+            lines,
+        };
+        Self::from_samples(file, &samples, check)
+    }
+
+    /// The trajectory through `samples` (times strictly increasing, values finite: as
+    /// [`Self::parse_csv`] leaves them), checked as `check` says; `file` names the source in
+    /// errors and the samples' `lines` the line each came from.
+    pub(crate) fn from_samples(
+        file: &str,
+        samples: &Samples,
+        check: &TrajectoryCheck,
+    ) -> Result<Self, TrajectoryError> {
+        check.check_offset(file)?;
+        let Samples {
+            times,
+            xs,
+            ys,
+            phis,
+            ..
+        } = samples;
+        if times.len() < 2 {
+            return Err(TrajectoryError {
+                file: file.to_owned(),
+                line: None,
+                reason: format!("{} sample(s): a trajectory needs at least 2", times.len()),
+            });
+        }
+        let x = CubicSpline::natural(times, xs);
+        let y = CubicSpline::natural(times, ys);
+        let mut trajectory = Self {
+            times: times.clone(),
             x,
             y,
             initial_heading_rad: 0.0,
@@ -246,13 +279,9 @@ impl Trajectory {
         };
         trajectory.initial_heading_rad = match phis[0] {
             Some(phi) => phi,
-            None => trajectory.direction_of_first_motion(&xs, &ys),
+            None => trajectory.direction_of_first_motion(xs, ys),
         };
-        let samples = SampleLines {
-            phis: &phis,
-            lines: &lines,
-        };
-        trajectory.check_heading(file, d_m, tolerance_rad, step_s, &samples)?;
+        trajectory.check_heading(file, check, samples)?;
         Ok(trajectory)
     }
 
@@ -335,55 +364,65 @@ impl Trajectory {
             .map_or(0.0, |(dx, dy)| dy.atan2(dx))
     }
 
-    /// Integrates the heading over the whole trajectory with `step_s` and checks each given
-    /// `phi` against it and that the robot never drives backwards (a cusp: the path reverses),
-    /// naming the line of the sample at or after the fault.
+    /// Integrates the heading over the whole trajectory with the check's step and checks each
+    /// given `phi` against it, that the robot never drives backwards (a cusp: the path reverses)
+    /// and that point C stays within the declared limits, naming the line of the sample at or
+    /// after the fault.
     fn check_heading(
         &mut self,
         file: &str,
-        d_m: f64,
-        tolerance_rad: f64,
-        step_s: f64,
-        samples: &SampleLines<'_>,
+        check: &TrajectoryCheck,
+        samples: &Samples,
     ) -> Result<(), TrajectoryError> {
+        let d_m = check.d_m;
         let mut phi = self.initial_heading_rad;
         let mut t = 0.0;
         let mut segment = 0;
-        for (i, (given, line)) in samples.phis.iter().zip(samples.lines).enumerate() {
+        for (i, (given, line)) in samples.phis.iter().zip(&samples.lines).enumerate() {
             let knot = self.times[i] - self.times[0];
             while t < knot {
-                let h = step_s.min(knot - t);
+                let h = check.step_s.min(knot - t);
                 phi = self.integrate_heading(d_m, t, phi, h, 1, &mut segment);
                 t += h;
                 let motion = self.motion(t, &mut segment);
                 let [v, w] = body_velocities(&motion, phi, d_m);
                 self.speed_bounds.0 = self.speed_bounds.0.max(v.abs());
                 self.speed_bounds.1 = self.speed_bounds.1.max(w.abs());
+                let at = || {
+                    format!(
+                        "at t = {:.3} s, x = {:.3} m, y = {:.3} m",
+                        self.times[0] + t,
+                        motion.position[0],
+                        motion.position[1]
+                    )
+                };
+                let refuse = |reason: String| TrajectoryError {
+                    file: file.to_owned(),
+                    line: Some(*line),
+                    reason,
+                };
                 if v < -REVERSAL_M_S {
-                    return Err(TrajectoryError {
-                        file: file.to_owned(),
-                        line: Some(*line),
-                        reason: format!(
-                            "the robot would drive backwards (v = {v:.4} m/s) at t = {:.3} s, \
-                             x = {:.3} m, y = {:.3} m: the path reverses (a cusp); split it \
-                             into two missions",
-                            self.times[0] + t,
-                            motion.position[0],
-                            motion.position[1]
-                        ),
-                    });
+                    return Err(refuse(format!(
+                        "the robot would drive backwards (v = {v:.4} m/s) {}: the path reverses \
+                         (a cusp); split it into two missions",
+                        at()
+                    )));
+                }
+                if let Some(excess) = check.limits.excess(&motion) {
+                    return Err(refuse(format!("{excess} {}", at())));
                 }
             }
             if let Some(phi_given) = given {
                 let difference = wrap_angle(phi_given - phi);
-                if difference.abs() > tolerance_rad {
+                if difference.abs() > check.heading_tolerance_rad {
                     return Err(TrajectoryError {
                         file: file.to_owned(),
                         line: Some(*line),
                         reason: format!(
                             "phi = {phi_given} rad is {difference:.4} rad from the heading the \
                              path implies through point C's kinematics ({phi:.4} rad); allowed: \
-                             within {tolerance_rad} rad (leave phi out to derive it)"
+                             within {} rad (leave phi out to derive it)",
+                            check.heading_tolerance_rad
                         ),
                     });
                 }
@@ -393,10 +432,133 @@ impl Trajectory {
     }
 }
 
-/// The given headings of a file's samples and their lines.
-struct SampleLines<'a> {
-    phis: &'a [Option<f64>],
-    lines: &'a [usize],
+/// The samples of a trajectory before interpolation: times (s, strictly increasing), point C's
+/// positions (m), the headings given (rad) and the line of the file each came from.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Samples {
+    pub(crate) times: Vec<f64>,
+    pub(crate) xs: Vec<f64>,
+    pub(crate) ys: Vec<f64>,
+    pub(crate) phis: Vec<Option<f64>>,
+    pub(crate) lines: Vec<usize>,
+}
+
+/// What a trajectory is checked against when it is loaded.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrajectoryCheck {
+    /// Point C's offset ahead of the axle, m (> 0).
+    pub d_m: f64,
+    /// How far a given `phi` may be from the derived heading, rad.
+    pub heading_tolerance_rad: f64,
+    /// The integration step of the check, s (the scenario's period: the loop integrates the same
+    /// heading with finer sub-steps, the difference far below any tolerance).
+    pub step_s: f64,
+    /// The limits point C's motion must keep.
+    pub limits: MotionLimits,
+}
+
+impl TrajectoryCheck {
+    fn check_offset(&self, file: &str) -> Result<(), TrajectoryError> {
+        let d_m = self.d_m;
+        if d_m > 0.0 && d_m.is_finite() {
+            return Ok(());
+        }
+        Err(TrajectoryError {
+            file: file.to_owned(),
+            line: None,
+            reason: format!(
+                "robot.d_m = {d_m}: a trajectory needs point C ahead of the axle (d_m > 0), or \
+                 the heading would be the path's tangent, undefined where the robot stops"
+            ),
+        })
+    }
+}
+
+/// Declared limits of point C's motion along its path (`[reference]` keys; `None`: not limited).
+/// The turning rate and the curvature are judged only where C moves faster than
+/// [`MOVING_M_S`] (at rest a path has no direction).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct MotionLimits {
+    /// Point C's speed `|(xdot, ydot)|`, m/s.
+    pub speed_m_s: Option<f64>,
+    /// Point C's acceleration along its path (tangential), m/s^2.
+    pub accel_m_s2: Option<f64>,
+    /// The rate at which point C's direction of travel turns (its speed times the path's
+    /// curvature: the robot's `w` in a steady turn), rad/s.
+    pub angular_speed_rad_s: Option<f64>,
+    /// The curvature of point C's path (1 / turning radius), 1/m.
+    pub curvature_1_m: Option<f64>,
+}
+
+/// Below this speed of point C (m/s) its path's curvature and turning rate are not judged.
+pub const MOVING_M_S: f64 = 0.01;
+
+/// Point C's speed, tangential acceleration, turning rate and curvature in `motion` (the last two
+/// `None` below [`MOVING_M_S`]).
+pub fn path_kinematics(motion: &PointMotion) -> (f64, f64, Option<f64>, Option<f64>) {
+    let [xdot, ydot] = motion.velocity;
+    let [xddot, yddot] = motion.acceleration;
+    let speed = xdot.hypot(ydot);
+    if speed < MOVING_M_S {
+        return (speed, xddot.hypot(yddot), None, None);
+    }
+    let tangential = (xdot * xddot + ydot * yddot) / speed;
+    let turning = (xdot * yddot - ydot * xddot) / (speed * speed);
+    (speed, tangential, Some(turning), Some(turning / speed))
+}
+
+impl MotionLimits {
+    /// The first limit `motion` exceeds, said with the key, the value and the limit.
+    fn excess(&self, motion: &PointMotion) -> Option<String> {
+        if *self == Self::default() {
+            return None;
+        }
+        let (speed, accel, turning, curvature) = path_kinematics(motion);
+        let over = |value: f64, limit: Option<f64>| limit.is_some_and(|l| value.abs() > l);
+        if over(speed, self.speed_m_s) {
+            return Some(format!(
+                "point C's speed {speed:.4} m/s is over reference.max_speed_m_s = {} m/s",
+                self.speed_m_s.unwrap_or_default()
+            ));
+        }
+        if over(accel, self.accel_m_s2) {
+            return Some(format!(
+                "point C's acceleration along the path {accel:.4} m/s^2 is over \
+                 reference.max_accel_m_s2 = {} m/s^2",
+                self.accel_m_s2.unwrap_or_default()
+            ));
+        }
+        if let Some(turning) = turning
+            && over(turning, self.angular_speed_rad_s)
+        {
+            return Some(format!(
+                "point C's direction turns at {turning:.4} rad/s, over \
+                 reference.max_angular_speed_rad_s = {} rad/s",
+                self.angular_speed_rad_s.unwrap_or_default()
+            ));
+        }
+        if let Some(curvature) = curvature
+            && over(curvature, self.curvature_1_m)
+        {
+            let limit = self.curvature_1_m.unwrap_or_default();
+            return Some(format!(
+                "the path's curvature {curvature:.4} 1/m (a turn of radius {:.3} m) is over \
+                 reference.max_curvature_1_m = {limit} 1/m (radius {:.3} m)",
+                1.0 / curvature.abs(),
+                1.0 / limit
+            ));
+        }
+        None
+    }
+}
+
+/// Whether the CSV `text`'s header (its first line that is not a `#` comment) names a time column
+/// (`t` or `t_s`): a trajectory's, not a path's of waypoints.
+pub fn names_times(text: &str) -> bool {
+    text.lines()
+        .map(str::trim)
+        .find(|line| !line.is_empty() && !line.starts_with('#'))
+        .is_some_and(|header| header.split(',').any(|h| matches!(h.trim(), "t" | "t_s")))
 }
 
 /// `(v, w)` of a robot with heading `phi` whose point C (at `d_m`) moves as `motion`.
@@ -512,6 +674,16 @@ mod tests {
     const D: f64 = 0.15;
     const H: f64 = 1e-4;
 
+    /// The check of a trajectory at `step_s` with point C at `D`, the default tolerance, no limits.
+    fn check(step_s: f64) -> TrajectoryCheck {
+        TrajectoryCheck {
+            d_m: D,
+            heading_tolerance_rad: DEFAULT_HEADING_TOLERANCE_RAD,
+            step_s,
+            limits: MotionLimits::default(),
+        }
+    }
+
     fn csv_of(samples: impl Iterator<Item = (f64, f64, f64)>) -> String {
         let mut text = String::from("t,x,y\n");
         for (t, x, y) in samples {
@@ -548,7 +720,7 @@ mod tests {
             let t = f64::from(k) * 0.5;
             (t, 1.0 + 0.2 * t * a.cos(), -2.0 + 0.2 * t * a.sin())
         }));
-        let trajectory = Trajectory::parse_csv("line.csv", &text, D, 0.05, H).unwrap();
+        let trajectory = Trajectory::parse_csv("line.csv", &text, &check(H)).unwrap();
         assert!((trajectory.initial_heading_rad() - a).abs() < 1e-12);
         let mut segment = 0;
         let motion = trajectory.motion(3.3, &mut segment);
@@ -574,7 +746,7 @@ mod tests {
                 radius * (1.0 - (omega * t).cos()),
             )
         }));
-        let trajectory = Trajectory::parse_csv("circle.csv", &text, D, 0.05, H).unwrap();
+        let trajectory = Trajectory::parse_csv("circle.csv", &text, &check(H)).unwrap();
         let (mut phi, mut t, mut segment) = (trajectory.initial_heading_rad(), 0.0, 0);
         while t < 30.0 {
             phi = heading_step(&trajectory, D, t, phi, 1e-3, &mut segment);
@@ -601,7 +773,7 @@ mod tests {
             let t = f64::from(k) * 0.25;
             (t, 0.2 * t + 0.3 * (0.4 * t).sin(), 0.5 * (0.3 * t).sin())
         }));
-        let trajectory = Trajectory::parse_csv("wave.csv", &text, D, 0.05, 1e-3).unwrap();
+        let trajectory = Trajectory::parse_csv("wave.csv", &text, &check(1e-3)).unwrap();
         let (mut plain, mut fast) = (
             trajectory.initial_heading_rad(),
             trajectory.initial_heading_rad(),
@@ -630,7 +802,7 @@ mod tests {
             let t = f64::from(k) * 0.25;
             (t, 0.2 * t + 0.3 * (0.4 * t).sin(), 0.5 * (0.3 * t).sin())
         }));
-        let trajectory = Trajectory::parse_csv("wave.csv", &text, D, 0.05, H).unwrap();
+        let trajectory = Trajectory::parse_csv("wave.csv", &text, &check(H)).unwrap();
         let (mut phi, mut t, mut segment) = (trajectory.initial_heading_rad(), 0.0, 0);
         let h = 1e-4;
         while t < 6.0 {
@@ -688,22 +860,29 @@ mod tests {
             ),
         ];
         for (text, line, reason) in cases {
-            let error = Trajectory::parse_csv("bad.csv", text, D, 0.05, H).unwrap_err();
+            let error = Trajectory::parse_csv("bad.csv", text, &check(H)).unwrap_err();
             assert_eq!(error.file, "bad.csv");
             assert!(error.reason.contains(reason), "{text:?}: {error}");
             if line.is_some() {
                 assert_eq!(error.line, line, "{text:?}: {error}");
             }
         }
-        let error =
-            Trajectory::parse_csv("ok.csv", "t,x,y\n0,0,0\n1,1,0\n", 0.0, 0.05, H).unwrap_err();
+        let error = Trajectory::parse_csv(
+            "ok.csv",
+            "t,x,y\n0,0,0\n1,1,0\n",
+            &TrajectoryCheck {
+                d_m: 0.0,
+                ..check(H)
+            },
+        )
+        .unwrap_err();
         assert!(error.reason.contains("d_m > 0"), "{error}");
     }
 
     #[test]
     fn a_given_heading_that_agrees_is_accepted_and_starts_the_integration() {
         let text = "# a line along y\nt_s,x_m,y_m,phi_rad\n0,0,0,1.58\n1,0,0.2,\n2,0,0.4,1.56\n";
-        let trajectory = Trajectory::parse_csv("y.csv", text, D, 0.05, H).unwrap();
+        let trajectory = Trajectory::parse_csv("y.csv", text, &check(H)).unwrap();
         // The given heading starts the integration (0.009 rad off the tangent: within 0.05).
         assert_eq!(trajectory.initial_heading_rad(), 1.58);
         assert_eq!(trajectory.duration_s(), 2.0);

@@ -33,7 +33,10 @@ struct Args {
     #[arg(long, value_parser = DynamicLaw::parse)]
     law: Option<DynamicLaw>,
     /// Follow this trajectory (CSV of `t, x, y[, phi]` of point C, docs/missions.md) instead of
-    /// the scenario's reference, as `[reference] kind = "trajectory"` would.
+    /// the scenario's reference, as `[reference] kind = "trajectory"` would; a CSV of waypoints
+    /// (`x, y[, phi]`, no time column) is planned as `kind = "path"` under the scenario's
+    /// `max_*` keys. The robot starts on the file's first pose (point C's first position, the
+    /// initial heading).
     #[arg(long)]
     reference: Option<PathBuf>,
     /// Print nothing but errors.
@@ -109,7 +112,17 @@ fn run() -> anyhow::Result<()> {
     let (mut scenario, _) = match &args.reference {
         None => Scenario::load(args.config.as_deref(), args.scenario.as_deref())?,
         Some(file) => {
-            Scenario::load_with_trajectory(args.config.as_deref(), args.scenario.as_deref(), file)?
+            let (mut scenario, origin) = Scenario::load_with_trajectory(
+                args.config.as_deref(),
+                args.scenario.as_deref(),
+                file,
+            )?;
+            // The scenario's start was made for its own reference: the robot starts on the file's.
+            if let Some(trajectory) = &scenario.reference.trajectory {
+                let [x, y] = trajectory.motion(0.0, &mut 0).position;
+                scenario.plant.initial_pose = [x, y, trajectory.initial_heading_rad()];
+            }
+            (scenario, origin)
         }
     };
     if let Some(law) = args.law {
@@ -135,6 +148,15 @@ fn run() -> anyhow::Result<()> {
             "wmr-sim: scenario {} ({} law), {} s, {} steps",
             s.scenario, s.law, s.duration_s, s.steps
         );
+        if let Some(trajectory) = &scenario.reference.trajectory {
+            let (v, w) = trajectory.speed_bounds();
+            println!(
+                "  reference        {:?} from {}: {:.2} s, |v| up to {v:.3} m/s, |w| up to {w:.3} rad/s",
+                scenario.reference.kind,
+                scenario.reference.file.as_deref().unwrap_or("?"),
+                trajectory.duration_s()
+            );
+        }
         println!("  IAE              [{:.4}, {:.4}]", s.iae[0], s.iae[1]);
         println!(
             "  final pose error [{:.3e} m, {:.3e} m, {:.3e} rad]",

@@ -217,6 +217,18 @@ fn lockstep_run_is_bit_identical_to_wmr_sim_on_a_trajectory_file() {
     assert_lockstep_equals_sim_of(&["--config", &config], &scenario, "lock-fig8");
 }
 
+/// Issue 30: a path of waypoints (`[reference] kind = "path"`), planned by every process from the
+/// run directory's copy, the same in the stack and in `wmr-sim` (which the missions tests show
+/// tracked), and replayed.
+#[test]
+fn lockstep_run_is_bit_identical_to_wmr_sim_on_a_path_of_waypoints() {
+    let config =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/examples/warehouse-path.toml");
+    let scenario = Scenario::from_file(&config).unwrap();
+    let config = config.display().to_string();
+    assert_lockstep_equals_sim_of(&["--config", &config], &scenario, "lock-path");
+}
+
 /// The run directory holds the trajectory it followed, and its `scenario.toml` (what every child
 /// and every restart loads) names that copy, never the original file (which may be edited
 /// while the robot drives).

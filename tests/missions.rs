@@ -214,6 +214,10 @@ fn a_planned_path_keeps_its_limits_and_rests_at_both_ends() {
         r.max_accel_m_s2.unwrap(),
         r.max_angular_speed_rad_s.unwrap(),
     ];
+    eprintln!(
+        "peaks {peak:?} of {limits:?}, {} s",
+        trajectory.duration_s()
+    );
     for (value, limit) in peak.iter().zip(limits) {
         // Within the limit, and using it (the plan aims at 98 % of each): not a crawl.
         assert!(
@@ -303,5 +307,121 @@ fn a_bad_path_is_refused_at_load_with_its_file_line_or_key_and_reason() {
     assert!(
         message.contains("is over reference.max_speed_m_s = 0.3 m/s") && message.contains("at t ="),
         "{message}"
+    );
+}
+
+/// The warehouse route on the scenario `edit` makes of it.
+fn warehouse_with(edit: impl FnOnce(&mut String)) -> Scenario {
+    let example = repo().join("config/examples/warehouse-path.toml");
+    let mut text = std::fs::read_to_string(&example).unwrap();
+    edit(&mut text);
+    Scenario::from_toml_str_in(&text, "edited", &repo().join("config/examples")).expect("loads")
+}
+
+#[test]
+fn the_check_before_motion_accepts_a_path_the_robot_can_follow() {
+    use wmr_rt::sim::feasibility::check;
+    let found = check(&warehouse_path()).unwrap().expect("a file reference");
+    assert_eq!(found.refusal, None, "{found:?}");
+    // Measured 2026-12-25: 43.25 V at most of the 87.9 V envelope, point C within 0.2 mm.
+    assert!(found.peak_voltage_v < found.voltage_limit_v, "{found:?}");
+    assert!(found.max_tracking_error_m < 0.005, "{found:?}");
+    assert!(
+        (found.checked_s - (warehouse_path().reference.trajectory.unwrap().duration_s() + 5.0))
+            .abs()
+            < 1e-9
+    );
+    // The paper's formula has nothing to check before motion.
+    assert_eq!(check(&Scenario::builtin("paper").unwrap()).unwrap(), None);
+}
+
+#[test]
+fn the_check_before_motion_refuses_what_the_driver_cannot_follow_and_says_where() {
+    use wmr_rt::sim::feasibility::{Infeasibility, check};
+    // A 24 V driver: 0.25 m/s of the paper's robot needs about 41 V of back-EMF.
+    let fast = warehouse_with(|t| t.push_str("\n[actuator]\nvoltage_limit_v = 24.0\n"));
+    let found = check(&fast).unwrap().expect("a file reference");
+    let Some(Infeasibility::Voltage {
+        needed_v,
+        limit_v,
+        first,
+        ..
+    }) = &found.refusal
+    else {
+        panic!("{found:?}");
+    };
+    assert_eq!(*limit_v, 24.0);
+    assert!(*needed_v > 24.0, "{found:?}");
+    // Where it first goes over: accelerating out of the bay, on the first straight.
+    assert!(
+        first.t_s > 0.0 && first.t_s < 5.0 && first.y_m.abs() < 0.05,
+        "{first:?}"
+    );
+    let message = found.refusal.as_ref().unwrap().to_string();
+    for part in [
+        "V on the",
+        "wheel at t =",
+        "over the 24.00 V",
+        "envelope.max_voltage_v",
+        "first over it at t =",
+    ] {
+        assert!(
+            message.contains(part),
+            "`{message}` should contain `{part}`"
+        );
+    }
+    // The same route at 0.1 m/s is within 24 V.
+    let slow = warehouse_with(|t| {
+        *t = t.replace("max_speed_m_s = 0.25", "max_speed_m_s = 0.1");
+        t.push_str("\n[actuator]\nvoltage_limit_v = 24.0\n");
+    });
+    let found = check(&slow).unwrap().expect("a file reference");
+    assert_eq!(found.refusal, None, "{found:?}");
+    assert!(found.peak_voltage_v <= 24.0, "{found:?}");
+}
+
+#[test]
+fn the_check_before_motion_refuses_what_does_not_track_within_its_bound() {
+    use wmr_rt::sim::feasibility::{Infeasibility, check};
+    // Within 0.2 mm measured: a 0.1 mm bound is left once the robot came within it.
+    let tight = warehouse_with(|t| {
+        *t = t.replace(
+            "accel_ramp_s = 0.5",
+            "accel_ramp_s = 0.5\nmax_tracking_error_m = 0.0001",
+        );
+    });
+    let found = check(&tight).unwrap().expect("a file reference");
+    let Some(Infeasibility::Tracking {
+        error_m, bound_m, ..
+    }) = found.refusal
+    else {
+        panic!("{found:?}");
+    };
+    assert!(error_m > bound_m && bound_m == 0.0001, "{found:?}");
+    // A robot starting 0.3 m off the route with kinematic gains 100x below Table I's (a
+    // convergence of about 100 s) never comes within the default 0.05 m in the check's 43 s.
+    let off = warehouse_with(|t| {
+        *t = t.replace(
+            "initial_pose = [0.0, 0.0, 0.0]",
+            "initial_pose = [0.0, 0.3, 0.0]",
+        );
+        t.push_str("\n[controller]\nk_x = 0.01\nk_y = 0.01\n");
+    });
+    let found = check(&off).unwrap().expect("a file reference");
+    assert!(
+        matches!(found.refusal, Some(Infeasibility::NeverConverged { closest_m, bound_m, .. }) if closest_m > bound_m),
+        "{found:?}"
+    );
+    // Accepted anyway when the owner says so: still reported.
+    let accepted = warehouse_with(|t| {
+        *t = t.replace(
+            "accel_ramp_s = 0.5",
+            "accel_ramp_s = 0.5\nmax_tracking_error_m = 0.0001\naccept_infeasible = true",
+        );
+    });
+    let found = check(&accepted).unwrap().expect("a file reference");
+    assert!(
+        found.refusal.is_some() && found.accepted_anyway,
+        "{found:?}"
     );
 }

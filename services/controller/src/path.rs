@@ -327,7 +327,11 @@ fn check_curvature(
     grid: &Grid,
     limit_1_m: f64,
 ) -> Result<(), TrajectoryError> {
-    let Some(k) = grid.curvature.iter().position(|c| c.is_nan() || c.abs() > limit_1_m) else {
+    let Some(k) = grid
+        .curvature
+        .iter()
+        .position(|c| c.is_nan() || c.abs() > limit_1_m)
+    else {
         return Ok(());
     };
     let segment = grid.segment[k];

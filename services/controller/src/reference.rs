@@ -62,6 +62,14 @@ pub struct ReferenceConfig {
     /// as `max_speed_m_s`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_curvature_1_m: Option<f64>,
+    /// `trajectory`, `path`: the farthest point C may be from its reference in the check before
+    /// motion (the offline closed loop), once it first came within it, m (> 0). Default 0.05.
+    #[serde(default = "default_max_tracking_error")]
+    pub max_tracking_error_m: f64,
+    /// `trajectory`, `path`: drive a reference the check before motion refuses anyway (with a
+    /// warning, recorded in the run directory's `feasibility.json`). Default `false`.
+    #[serde(default)]
+    pub accept_infeasible: bool,
     /// `kind = "path"`: the time over which a step of the acceleration is spread, s (> 0; the
     /// jerk is at most `4 max_accel_m_s2 / accel_ramp_s`). Default 0.5.
     #[serde(default = "default_accel_ramp")]
@@ -96,6 +104,9 @@ pub struct ReferenceConfig {
 fn default_v_d() -> f64 {
     0.3
 }
+fn default_max_tracking_error() -> f64 {
+    0.05
+}
 fn default_accel_ramp() -> f64 {
     0.5
 }
@@ -119,6 +130,8 @@ impl Default for ReferenceConfig {
             max_angular_speed_rad_s: None,
             max_curvature_1_m: None,
             accel_ramp_s: default_accel_ramp(),
+            max_tracking_error_m: default_max_tracking_error(),
+            accept_infeasible: false,
             heading_tolerance_rad: default_heading_tolerance(),
             trajectory: None,
             v_d_m_s: default_v_d(),
@@ -161,6 +174,7 @@ impl ReferenceConfig {
     /// The `max_*` keys given and `accel_ramp_s` must be finite and > 0.
     pub fn validate_limits(&self) -> Result<(), ParameterError> {
         ParameterError::check_positive("accel_ramp_s", self.accel_ramp_s)?;
+        ParameterError::check_positive("max_tracking_error_m", self.max_tracking_error_m)?;
         for (field, value) in self.declared_limits() {
             if let Some(value) = value {
                 ParameterError::check_positive(field, value)?;

@@ -21,6 +21,7 @@ use wmr_shared_types::{
 
 /// Figures of one closed-loop run, written as `summary.json` (the type lives with the other
 /// run-directory records).
+pub mod feasibility;
 pub mod sweep;
 pub use wmr_rundir::records::SimulationSummary as Summary;
 

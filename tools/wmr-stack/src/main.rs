@@ -227,6 +227,41 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
 /// The run directory's copy of a trajectory file (`[reference] kind = "trajectory"`).
 const REFERENCE_FILE: &str = "reference.csv";
 
+/// The run directory's record of the check before motion.
+const FEASIBILITY_FILE: &str = "feasibility.json";
+
+/// The check before motion of a reference from a file (`wmr_sim::feasibility`): said in one
+/// line; a refusal is an error unless `reference.accept_infeasible` (then a warning). `None` for
+/// the paper's formula.
+fn check_before_motion(
+    scenario: &wmr_config::Scenario,
+) -> anyhow::Result<Option<wmr_sim::feasibility::Feasibility>> {
+    let Some(found) = wmr_sim::feasibility::check(scenario)
+        .context("the check before motion (the offline closed loop)")?
+    else {
+        return Ok(None);
+    };
+    match &found.refusal {
+        None => println!(
+            "wmr-stack: the reference is feasible (checked offline in {:.2} s: {:.1} s of the closed loop, at most {:.2} V of the {:.2} V allowed, point C within {:.4} m of its reference, bound {} m)",
+            found.wall_time_s,
+            found.checked_s,
+            found.peak_voltage_v,
+            found.voltage_limit_v,
+            found.max_tracking_error_m,
+            found.tracking_bound_m
+        ),
+        Some(refusal) if found.accepted_anyway => tracing::warn!(
+            "driving a reference the check before motion refuses, as reference.accept_infeasible = true asks: {refusal}"
+        ),
+        Some(refusal) => anyhow::bail!(
+            "the reference is refused before motion: {refusal} (checked offline: the scenario's law and robot, {:.1} s of the closed loop; reference.accept_infeasible = true drives it anyway)",
+            found.checked_s
+        ),
+    }
+    Ok(Some(found))
+}
+
 /// The run of [`run`], the instance locked.
 fn run_holding(
     run_args: &RunArgs,
@@ -235,6 +270,7 @@ fn run_holding(
 ) -> anyhow::Result<()> {
     let args = &run_args.process;
     let shutdown = Shutdown::install()?;
+    let feasibility = check_before_motion(&setup.scenario)?;
     setup.run_dir = run_directory(&setup.run_dir, args.run_dir.is_some(), run_args.force)?;
     let _run_dir_lock = lock_run_directory(&setup.run_dir)?;
     let mut ran = setup.scenario.clone();
@@ -268,6 +304,12 @@ fn run_holding(
     // refused here, before anything is written into the run directory).
     setup.instance.remove_stale_files(instance_lock)?;
     wmr_report::record_run_context(&setup.run_dir, &text)?;
+    if let Some(found) = &feasibility {
+        let path = setup.run_dir.join(FEASIBILITY_FILE);
+        let json = serde_json::to_vec_pretty(found).context("encoding the feasibility check")?;
+        wmr_rundir::private_dir::replace_file(&path, &json)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
     let child = child_args(args, setup);
     let mut monitor = run_args
         .monitor
@@ -487,6 +529,7 @@ fn check(args: &CheckArgs) -> anyhow::Result<()> {
         shown_value(envelope.max_wheel_speed_rad_s),
         shown_value(envelope.max_speed_m_s),
     );
+    check_before_motion(&scenario)?;
     let drive = &scenario.drive;
     match (drive.bus_time_per_tick(), drive.port()) {
         (Some((bus_s, bytes)), Some(port)) => println!(

@@ -229,6 +229,72 @@ fn lockstep_run_is_bit_identical_to_wmr_sim_on_a_path_of_waypoints() {
     assert_lockstep_equals_sim_of(&["--config", &config], &scenario, "lock-path");
 }
 
+/// Issue 30: a path the driver cannot follow is refused before motion (the offline closed loop),
+/// saying where and by how much, with nothing started and no run directory made; the owner's
+/// `accept_infeasible = true` drives it anyway, with a warning, and the run directory records
+/// the check.
+#[test]
+fn a_path_the_driver_cannot_follow_is_refused_before_motion() {
+    let _one = one_stack();
+    let dir = tempfile::tempdir().unwrap();
+    let example =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/examples/warehouse-path.toml");
+    let waypoints =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/paths/warehouse-waypoints.csv");
+    // 0.25 m/s of the paper's robot needs about 41 V: a 24 V driver cannot.
+    let text = std::fs::read_to_string(&example).unwrap().replace(
+        "../paths/warehouse-waypoints.csv",
+        &waypoints.display().to_string(),
+    ) + "\n[actuator]\nvoltage_limit_v = 24.0\n";
+    let config = dir.path().join("w24.toml");
+    std::fs::write(&config, &text).unwrap();
+    let config = config.display().to_string();
+    let out = dir.path().join("run");
+    let name = instance("infeasible");
+    let args = [
+        "--config",
+        config.as_str(),
+        "--mode",
+        "lockstep",
+        "--duration",
+        "1",
+    ];
+    let output = stack_run(&name, &out, &args).output().unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    for part in [
+        "refused before motion",
+        "V on the",
+        "over the 24.00 V",
+        "at t =",
+        "accept_infeasible = true drives it anyway",
+    ] {
+        assert!(stderr.contains(part), "`{stderr}` should contain `{part}`");
+    }
+    assert!(!out.exists(), "nothing is made for a refused run");
+    assert!(shm_files(&name).is_empty(), "{:?}", shm_files(&name));
+    // The owner accepts it anyway: it runs, warned, and the check is recorded.
+    std::fs::write(
+        dir.path().join("w24.toml"),
+        text.replace(
+            "accel_ramp_s = 0.5",
+            "accel_ramp_s = 0.5\naccept_infeasible = true",
+        ),
+    )
+    .unwrap();
+    let output = run_ok(&mut stack_run(&name, &out, &args));
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("accept_infeasible = true asks") && stderr.contains("V on the"),
+        "{stderr}"
+    );
+    let recorded: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("feasibility.json")).unwrap()).unwrap();
+    assert_eq!(recorded["accepted_anyway"], true, "{recorded}");
+    assert_eq!(recorded["refusal"]["reason"], "voltage", "{recorded}");
+    assert_eq!(recorded["voltage_limit_v"], 24.0, "{recorded}");
+}
+
 /// The run directory holds the trajectory it followed, and its `scenario.toml` (what every child
 /// and every restart loads) names that copy, never the original file (which may be edited
 /// while the robot drives).

@@ -51,7 +51,7 @@ pub enum Infeasibility {
     #[error(
         "the reference needs {needed_v:.2} V on the {wheel} wheel {at}: over the {limit_v:.2} V the \
          scenario allows (envelope.max_voltage_v, the driver's limit when it has one) by \
-         {:.2} V ({:.0} %); first over it {first}",
+         {:.2} V ({:.1} %); first over it {first}",
         needed_v - limit_v,
         100.0 * (needed_v - limit_v) / limit_v
     )]
@@ -195,7 +195,7 @@ struct Scan {
     worst_overall: f64,
     /// `(error, place)` of the smallest error before converging.
     closest: (f64, Place),
-    /// `(t, x_d, y_d)` of the rows, one a period: for the place of an envelope stop.
+    /// `(t, x_d, y_d)` of the rows, one every 10 ms: for the place of an envelope stop.
     last_places: Vec<Place>,
 }
 
@@ -225,8 +225,12 @@ impl Scan {
             x_m: row.x_d,
             y_m: row.y_d,
         };
-        // One place a second is enough to name where an envelope stop happened.
-        if self.last_places.last().is_none_or(|p| row.t - p.t_s >= 1.0) {
+        // One place every 10 ms is enough to name where an envelope stop happened.
+        if self
+            .last_places
+            .last()
+            .is_none_or(|p| row.t - p.t_s >= 0.01)
+        {
             self.last_places.push(at);
         }
         for (u, wheel) in [(row.u_r, "right"), (row.u_l, "left")] {
@@ -259,17 +263,15 @@ impl Scan {
         }
     }
 
-    /// The place closest before `t_s` the scan kept (one a second).
+    /// `t_s` with the reference's position the scan kept closest before it (one every 10 ms).
     fn place_at(&self, t_s: f64) -> Place {
         let index = self.last_places.partition_point(|p| p.t_s <= t_s);
-        self.last_places
-            .get(index.saturating_sub(1))
-            .copied()
-            .unwrap_or(Place {
-                t_s,
-                x_m: f64::NAN,
-                y_m: f64::NAN,
-            })
+        let kept = self.last_places.get(index.saturating_sub(1));
+        Place {
+            t_s,
+            x_m: kept.map_or(f64::NAN, |p| p.x_m),
+            y_m: kept.map_or(f64::NAN, |p| p.y_m),
+        }
     }
 
     fn voltage_refusal(&self) -> Option<Infeasibility> {

@@ -866,6 +866,15 @@ fn builtin_text(name: &str) -> Result<&'static str, ConfigError> {
         })
 }
 
+/// Where a reference file's text comes from when a scenario is loaded.
+#[derive(Debug, Clone, Copy)]
+enum ReferenceSource<'a> {
+    /// The file the scenario names, relative to this directory.
+    Dir(&'a Path),
+    /// This text (a recording's copy).
+    Text(&'a str),
+}
+
 impl Scenario {
     /// A built-in scenario by name.
     pub fn builtin(name: &str) -> Result<Self, ConfigError> {
@@ -911,7 +920,7 @@ impl Scenario {
             scenario.reference.kind = kind;
             scenario.reference.file = Some(absolute.display().to_string());
         };
-        let scenario = Self::parse(&text, &origin, &base, replace)?;
+        let scenario = Self::parse(&text, &origin, ReferenceSource::Dir(&base), replace)?;
         Ok((scenario, origin))
     }
 
@@ -960,7 +969,18 @@ impl Scenario {
 
     /// [`Self::from_toml_str`] with a trajectory file read relative to `base`.
     pub fn from_toml_str_in(text: &str, origin: &str, base: &Path) -> Result<Self, ConfigError> {
-        Self::parse(text, origin, base, |_| {})
+        Self::parse(text, origin, ReferenceSource::Dir(base), |_| {})
+    }
+
+    /// [`Self::from_toml_str`] with the reference file's text given (`reference_text`: what a
+    /// recording holds, `run.mcap`'s `reference.csv` attachment) instead of read from the file
+    /// the scenario names.
+    pub fn from_toml_str_with_reference(
+        text: &str,
+        origin: &str,
+        reference_text: &str,
+    ) -> Result<Self, ConfigError> {
+        Self::parse(text, origin, ReferenceSource::Text(reference_text), |_| {})
     }
 
     /// Parses TOML text, lets `amend` change what was parsed, then loads the trajectory (relative
@@ -968,7 +988,7 @@ impl Scenario {
     fn parse(
         text: &str,
         origin: &str,
-        base: &Path,
+        reference: ReferenceSource<'_>,
         amend: impl FnOnce(&mut Self),
     ) -> Result<Self, ConfigError> {
         let deserializer = toml::de::Deserializer::parse(text).map_err(|e| {
@@ -998,7 +1018,7 @@ impl Scenario {
         let mut scenario = scenario;
         amend(&mut scenario);
         scenario.runtime.resolve_priorities();
-        scenario.load_trajectory(origin, base)?;
+        scenario.load_trajectory(origin, reference)?;
         scenario.validate(origin)?;
         // The envelope's absent keys take their derived values now, so that the scenario
         // records the envelope it runs with (and a later change of the robot or the reference
@@ -1019,7 +1039,11 @@ impl Scenario {
     /// it (and plans a path) into `reference.trajectory`, and records the file's absolute path in
     /// `reference.file` (so that the run directory's `scenario.toml` loads it from anywhere).
     /// `kind = "paper"`: nothing.
-    fn load_trajectory(&mut self, origin: &str, base: &Path) -> Result<(), ConfigError> {
+    fn load_trajectory(
+        &mut self,
+        origin: &str,
+        source: ReferenceSource<'_>,
+    ) -> Result<(), ConfigError> {
         use wmr_controller::ReferenceKind;
         let kind = self.reference.kind;
         if !kind.from_file() {
@@ -1047,11 +1071,17 @@ impl Scenario {
                 value: e.value,
                 allowed: e.allowed.to_owned(),
             })?;
-        let path = base.join(&file);
-        let text = std::fs::read_to_string(&path).map_err(|source| ConfigError::Read {
-            path: path.clone(),
-            source,
-        })?;
+        let (path, text) = match source {
+            ReferenceSource::Dir(base) => {
+                let path = base.join(&file);
+                let text = std::fs::read_to_string(&path).map_err(|source| ConfigError::Read {
+                    path: path.clone(),
+                    source,
+                })?;
+                (path, text)
+            }
+            ReferenceSource::Text(text) => (PathBuf::from(&file), text.to_owned()),
+        };
         let check = wmr_controller::trajectory::TrajectoryCheck {
             d_m: self.nominal_model().d_m,
             heading_tolerance_rad: self.reference.heading_tolerance_rad,
@@ -1080,8 +1110,11 @@ impl Scenario {
             refusal,
         })?;
         self.reference.trajectory = Some(std::sync::Arc::new(trajectory));
-        let absolute = std::fs::canonicalize(&path).unwrap_or(path);
-        self.reference.file = Some(absolute.display().to_string());
+        self.reference.source_text = Some(text.into());
+        if matches!(source, ReferenceSource::Dir(_)) {
+            let absolute = std::fs::canonicalize(&path).unwrap_or(path);
+            self.reference.file = Some(absolute.display().to_string());
+        }
         Ok(())
     }
 

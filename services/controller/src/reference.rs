@@ -81,6 +81,10 @@ pub struct ReferenceConfig {
     /// The loaded trajectory of `file` (not a key: filled by the loader).
     #[serde(skip)]
     pub trajectory: Option<Arc<Trajectory>>,
+    /// The text of `file` the trajectory was loaded from (not a key: filled by the loader; a
+    /// recording keeps it whole).
+    #[serde(skip)]
+    pub source_text: Option<Arc<str>>,
     /// Desired linear velocity, m/s. Default 0.3 (the paper).
     #[serde(default = "default_v_d")]
     pub v_d_m_s: f64,
@@ -134,6 +138,7 @@ impl Default for ReferenceConfig {
             accept_infeasible: false,
             heading_tolerance_rad: default_heading_tolerance(),
             trajectory: None,
+            source_text: None,
             v_d_m_s: default_v_d(),
             w_d_amplitude_rad_s: default_w_d_amplitude(),
             w_d_omega_rad_s: default_w_d_omega(),

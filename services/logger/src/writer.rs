@@ -562,6 +562,7 @@ impl Writer {
                 "logger_mode".to_owned(),
                 setup.scenario.logger.mode.name().to_owned(),
             )]),
+            reference: wmr_rundir::mcap_log::RecordedReference::of(&setup.scenario.reference),
         };
         let recorder = RunRecorder::create_file(
             &dir.join(segment_file_name(ledger.segment)),

@@ -14,14 +14,17 @@
 //!   (`foxglove.FrameTransforms`: `world` -> `robot`, `world` -> `reference`): the robot and the
 //!   reference in a `world` frame for the 3D panel (Foxglove's well-known schemas, protobuf as
 //!   the SDK encodes them), at [`VIEW_RATE_HZ`]: renderings of what `/telemetry` holds at every
-//!   tick, at a rate a 3D view needs.
+//!   tick, at a rate a 3D view needs;
+//! - `/reference/path` (`foxglove.SceneUpdate`): with a reference from a file, its whole planned
+//!   path of point C as a line in `world`, once ([`RecordedReference`]).
 //!
 //! The file is written with the `mcap` crate's writer; the Foxglove SDK (`foxglove`) gives the
 //! well-known message types, their schemas and encodings, and the JSON schemas of our JSON
 //! types (through schemars): a live view can publish the same channels with the same schemas.
 //!
 //! A metadata record `wmr-run` holds the scenario exactly as it ran (`scenario.toml`), the program
-//! version, the mode and the machine block. Log times are plant time (tick x period, from 0), so
+//! version, the mode and the machine block; with a reference from a file, the attachment
+//! `reference.csv` holds that file's text whole ([`REFERENCE_ATTACHMENT`]). Log times are plant time (tick x period, from 0), so
 //! that a simulation and a real-time run of one scenario line up in one Foxglove window; the
 //! moment each sample was published is in its header (`header.stamp_ns`, CLOCK_MONOTONIC).
 
@@ -32,7 +35,8 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use foxglove::messages::{
-    FrameTransform, FrameTransforms, Log, Pose, PoseInFrame, Quaternion, Timestamp, Vector3,
+    Color, FrameTransform, FrameTransforms, LinePrimitive, Log, Point3, Pose, PoseInFrame,
+    Quaternion, SceneEntity, SceneUpdate, Timestamp, Vector3,
 };
 use foxglove::{Encode, McapWriteOptions};
 use schemars::JsonSchema;
@@ -86,8 +90,11 @@ pub mod topics {
     pub const REFERENCE_POSE: &str = "/reference/pose";
     /// `world` -> `robot` and `world` -> `reference`.
     pub const TF: &str = "/tf";
+    /// The whole planned path of point C in `world` (`foxglove.SceneUpdate`, a line strip), when
+    /// the reference comes from a file.
+    pub const REFERENCE_PATH: &str = "/reference/path";
     /// Every topic, in the order they are created.
-    pub const ALL: [&str; 9] = [
+    pub const ALL: [&str; 10] = [
         SENSOR,
         COMMAND,
         TELEMETRY,
@@ -97,6 +104,7 @@ pub mod topics {
         ROBOT_POSE,
         REFERENCE_POSE,
         TF,
+        REFERENCE_PATH,
     ];
 }
 
@@ -203,6 +211,96 @@ pub struct RunMetadata {
     pub period_s: f64,
     /// More keys (a black-box dump's trigger).
     pub extra: BTreeMap<String, String>,
+    /// The reference file the run followed, when it came from one: recorded whole.
+    pub reference: Option<RecordedReference>,
+}
+
+/// Name of the attachment that holds a run's reference file (`[reference] kind = "trajectory"`
+/// or `"path"`): its text as the run loaded it.
+pub const REFERENCE_ATTACHMENT: &str = "reference.csv";
+
+/// A reference from a file, as a recording keeps it: the file's text whole (an attachment,
+/// [`REFERENCE_ATTACHMENT`], from which a replay loads it) and the planned path of point C (the
+/// `/reference/path` line, for the 3D panel).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct RecordedReference {
+    /// The file's text.
+    pub text: std::sync::Arc<str>,
+    /// Point C's planned positions along the whole reference, m.
+    pub path: Vec<[f64; 2]>,
+}
+
+/// Points of a recorded path at most this many (a long route is sampled more sparsely).
+pub const MAX_PATH_POINTS: usize = 20_000;
+
+impl RecordedReference {
+    /// The recording of `reference`, when it came from a file: its text and its path sampled
+    /// every 0.1 s (or more sparsely, for at most [`MAX_PATH_POINTS`]), points closer than 1 cm
+    /// to the previous one left out.
+    pub fn of(reference: &wmr_controller::ReferenceConfig) -> Option<Self> {
+        let (Some(trajectory), Some(text)) = (&reference.trajectory, &reference.source_text) else {
+            return None;
+        };
+        let duration = trajectory.duration_s();
+        let step = (duration / MAX_PATH_POINTS as f64).max(0.1);
+        let mut path: Vec<[f64; 2]> = Vec::new();
+        let mut segment = 0;
+        let count = (duration / step).ceil() as usize;
+        for k in 0..=count {
+            let point = trajectory
+                .motion((k as f64 * step).min(duration), &mut segment)
+                .position;
+            let far = path
+                .last()
+                .is_none_or(|p| (p[0] - point[0]).hypot(p[1] - point[1]) >= 0.01);
+            if far || k == count {
+                path.push(point);
+            }
+        }
+        Some(Self {
+            text: text.clone(),
+            path,
+        })
+    }
+
+    /// The path as a `foxglove.SceneUpdate`: one entity `reference-path` in `world`, a line strip
+    /// 2 cm wide, kept until replaced.
+    pub fn scene(&self) -> SceneUpdate {
+        SceneUpdate {
+            deletions: Vec::new(),
+            entities: vec![SceneEntity {
+                timestamp: Some(timestamp(0)),
+                frame_id: WORLD_FRAME.to_owned(),
+                id: "reference-path".to_owned(),
+                lifetime: None,
+                frame_locked: false,
+                lines: vec![LinePrimitive {
+                    r#type: foxglove::messages::line_primitive::Type::LineStrip as i32,
+                    pose: Some(pose_3d([0.0; 3])),
+                    thickness: 0.02,
+                    scale_invariant: false,
+                    points: self
+                        .path
+                        .iter()
+                        .map(|[x, y]| Point3 {
+                            x: *x,
+                            y: *y,
+                            z: 0.0,
+                        })
+                        .collect(),
+                    color: Some(Color {
+                        r: 0.2,
+                        g: 0.6,
+                        b: 1.0,
+                        a: 0.8,
+                    }),
+                    colors: Vec::new(),
+                    indices: Vec::new(),
+                }],
+                ..SceneEntity::default()
+            }],
+        }
+    }
 }
 
 impl RunMetadata {
@@ -239,8 +337,8 @@ pub const DEVICE_TRUTH_TOPIC: &str = "/device/truth";
 /// Adds an emulated device's true pose to the finished recording `path` as
 /// [`DEVICE_TRUTH_TOPIC`]: `truth` is `(log_time_ns, [x_m, y_m, phi_rad])` in time order (log
 /// times are plant time, as every channel's). The file is rewritten through a temporary one
-/// renamed over it: every schema, channel (same ids), metadata record and message kept, the new
-/// channel's messages merged in time order. Returns the messages added; 0 (the file untouched)
+/// renamed over it: every schema, channel (same ids), metadata record, attachment and message
+/// kept, the new channel's messages merged in time order. Returns the messages added; 0 (the file untouched)
 /// when the recording has the channel already or has no summary (a cut file).
 pub fn add_device_truth(path: &Path, truth: &[(u64, [f64; 3])]) -> Result<usize, RecordingError> {
     let fail = |source: mcap::McapError| RecordingError::Write {
@@ -292,6 +390,10 @@ pub fn add_device_truth(path: &Path, truth: &[(u64, [f64; 3])]) -> Result<usize,
                 &channel.metadata,
             )
             .map_err(fail)?;
+    }
+    for index in &summary.attachment_indexes {
+        let attachment = mcap::read::attachment(&bytes, index).map_err(fail)?;
+        writer.attach(&attachment).map_err(fail)?;
     }
     let pose_schema = PoseInFrame::get_schema()
         .map(|schema| writer.add_schema(&schema.name, &schema.encoding, &schema.data))
@@ -386,12 +488,14 @@ pub enum RunChannel {
     ReferencePose = 7,
     /// [`topics::TF`].
     Tf = 8,
+    /// [`topics::REFERENCE_PATH`].
+    ReferencePath = 9,
 }
 
 /// Every channel of a run, in [`topics::ALL`] order: our protobuf types with the descriptor set
 /// of `proto/wmr_rt.proto`, Foxglove's well-known types and our JSON types with the Foxglove
 /// SDK's schemas and encodings.
-pub fn channel_specs() -> [ChannelSpec; 9] {
+pub fn channel_specs() -> [ChannelSpec; 10] {
     let protobuf = |topic: &'static str, message: &str| ChannelSpec {
         topic,
         schema: Some(foxglove::Schema::new(
@@ -418,6 +522,7 @@ pub fn channel_specs() -> [ChannelSpec; 9] {
         encoded::<PoseInFrame>(topics::ROBOT_POSE),
         encoded::<PoseInFrame>(topics::REFERENCE_POSE),
         encoded::<FrameTransforms>(topics::TF),
+        encoded::<SceneUpdate>(topics::REFERENCE_PATH),
     ]
 }
 
@@ -582,7 +687,7 @@ pub struct RunRecorder {
     path: PathBuf,
     writer: RefCell<Option<mcap::Writer<BufWriter<File>>>>,
     /// The file's channel id of each [`RunChannel`].
-    channels: [u16; 9],
+    channels: [u16; 10],
     /// The first write error.
     error: RefCell<Option<mcap::McapError>>,
     encoder: RefCell<RunEncoder>,
@@ -663,7 +768,7 @@ impl RunRecorder {
                 metadata: metadata.to_map(),
             })
             .map_err(fail)?;
-        let mut channels = [0u16; 9];
+        let mut channels = [0u16; 10];
         for (id, spec) in channels.iter_mut().zip(channel_specs()) {
             let schema = match &spec.schema {
                 Some(schema) => writer
@@ -673,6 +778,28 @@ impl RunRecorder {
             };
             *id = writer
                 .add_channel(schema, spec.topic, &spec.message_encoding, &BTreeMap::new())
+                .map_err(fail)?;
+        }
+        if let Some(reference) = &metadata.reference {
+            writer
+                .attach(&mcap::Attachment {
+                    log_time: 0,
+                    create_time: 0,
+                    name: REFERENCE_ATTACHMENT.to_owned(),
+                    media_type: "text/csv".to_owned(),
+                    data: std::borrow::Cow::Borrowed(reference.text.as_bytes()),
+                })
+                .map_err(fail)?;
+            let mut data = Vec::new();
+            let _ = Encode::encode(&reference.scene(), &mut data);
+            let header = mcap::records::MessageHeader {
+                channel_id: channels[RunChannel::ReferencePath as usize],
+                sequence: 0,
+                log_time: 0,
+                publish_time: 0,
+            };
+            writer
+                .write_to_known_channel(&header, &data)
                 .map_err(fail)?;
         }
         Ok(Self {
@@ -970,6 +1097,9 @@ pub struct McapRun {
     segments: Vec<Segment>,
     /// The `wmr-run` metadata record (of the first file read).
     pub metadata: BTreeMap<String, String>,
+    /// The reference file the run followed, recorded whole ([`REFERENCE_ATTACHMENT`]; of the
+    /// first file that has it), when it came from a file.
+    pub reference_text: Option<String>,
     /// Per topic, over every file.
     pub channels: BTreeMap<String, ChannelInfo>,
     /// Whether every file has its summary section (the writer finished it).
@@ -1025,6 +1155,7 @@ impl McapRun {
         let mut segments = Vec::new();
         let mut cuts = Vec::new();
         let mut metadata = None;
+        let mut reference_text = None;
         let mut finished = true;
         for file in files {
             let bytes = std::fs::read(&file).map_err(|source| McapReadError::Read {
@@ -1067,6 +1198,9 @@ impl McapRun {
             if metadata.is_none() {
                 metadata = end.metadata;
             }
+            if reference_text.is_none() {
+                reference_text = end.reference_text;
+            }
             segments.push(Segment {
                 path: file,
                 bytes,
@@ -1080,6 +1214,7 @@ impl McapRun {
             path: path.to_owned(),
             segments,
             metadata,
+            reference_text,
             channels,
             finished,
             cuts,
@@ -1178,6 +1313,8 @@ struct ScannedChannel {
 struct ScanEnd {
     /// The `wmr-run` metadata, if the file has it.
     metadata: Option<BTreeMap<String, String>>,
+    /// The [`REFERENCE_ATTACHMENT`]'s text, if the file has it.
+    reference_text: Option<String>,
     /// Where an unfinished file stopped being readable.
     cut: Option<ScanCut>,
 }
@@ -1222,6 +1359,7 @@ fn scan(
     let mut schemas: BTreeMap<u16, (String, String)> = BTreeMap::new();
     let mut channels: BTreeMap<u16, ScannedChannel> = BTreeMap::new();
     let mut metadata = None;
+    let mut reference_text = None;
     // The first thing the reader could not read, if any.
     let failure = loop {
         let Some(event) = reader.next_event() else {
@@ -1269,6 +1407,9 @@ fn scan(
                 messages += 1;
             }
             Record::Metadata(m) if m.name == RUN_METADATA => metadata = Some(m.metadata),
+            Record::Attachment { header, data, .. } if header.name == REFERENCE_ATTACHMENT => {
+                reference_text = Some(String::from_utf8_lossy(&data).into_owned());
+            }
             _ => {}
         }
     };
@@ -1278,6 +1419,7 @@ fn scan(
         // a chunk was closed, or while it wrote the summary) is still a cut: it has no index.
         reason => Ok(ScanEnd {
             metadata,
+            reference_text,
             cut: unfinished.then(|| ScanCut {
                 bytes_not_read: (bytes.len() - read_at_last_record) as u64,
                 reason: reason.unwrap_or_default(),
@@ -1673,6 +1815,7 @@ mod tests {
             machine_json: "{}".into(),
             period_s: 1e-3,
             extra: BTreeMap::new(),
+            reference: None,
         }
     }
 

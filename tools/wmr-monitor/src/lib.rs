@@ -66,6 +66,35 @@ pub struct MonitorOptions {
     pub wait_s: f64,
     /// Who may change the robot's parameters through the monitor.
     pub writes: Writes,
+    /// The run directory of the instance, when known: a reference from a file (its
+    /// `scenario.toml` and the trajectory or path it names) is shown as `/reference/path`.
+    pub run_dir: Option<std::path::PathBuf>,
+}
+
+/// How often the monitor publishes the planned path again (a client that subscribes later sees
+/// it within this), s.
+pub const PATH_REPUBLISH_S: f64 = 2.0;
+
+/// The planned path of the run in `run_dir` as an encoded `/reference/path` message (`None`: no
+/// run directory, or a reference that is not from a file); a scenario that does not load is a
+/// warning, not an error (the monitor shows the rest).
+fn planned_path(run_dir: Option<&std::path::Path>) -> Option<Vec<u8>> {
+    use foxglove::Encode;
+    let scenario_file = run_dir?.join("scenario.toml");
+    let scenario = match wmr_config::Scenario::from_file(&scenario_file) {
+        Ok(scenario) => scenario,
+        Err(e) => {
+            tracing::warn!(
+                "monitor: no planned path from {}: {e}",
+                scenario_file.display()
+            );
+            return None;
+        }
+    };
+    let recorded = wmr_rundir::mcap_log::RecordedReference::of(&scenario.reference)?;
+    let mut data = Vec::new();
+    Encode::encode(&recorded.scene(), &mut data).ok()?;
+    Some(data)
 }
 
 /// Who may change the robot through the monitor (`--writes`).
@@ -250,10 +279,20 @@ fn serve(options: &MonitorOptions, instance: &Instance) -> anyhow::Result<()> {
         command: TickDecimator::new(1),
         telemetry: TickDecimator::new(1),
         deserializer: hdrhistogram::serialization::Deserializer::new(),
+        plant_time_ns: 0,
     };
+    let path = planned_path(options.run_dir.as_deref());
+    let mut last_path: Option<Instant> = None;
     let mut last_running_check = Instant::now();
     while !shutdown.requested() {
         relay.drain(&subscribers);
+        if let Some(path) = &path
+            && last_path.is_none_or(|t| t.elapsed().as_secs_f64() >= PATH_REPUBLISH_S)
+        {
+            last_path = Some(Instant::now());
+            relay.channels[RunChannel::ReferencePath as usize]
+                .log_with_meta(path, PartialMetadata::with_log_time(relay.plant_time_ns));
+        }
         while let Ok(request) = asked.try_recv() {
             let kind = if request.taken {
                 EventKind::MonitorRequestTaken
@@ -309,6 +348,8 @@ struct Relay {
     command: TickDecimator,
     telemetry: TickDecimator,
     deserializer: hdrhistogram::serialization::Deserializer,
+    /// Plant time of the newest sensor sample, ns.
+    plant_time_ns: u64,
 }
 
 impl Relay {
@@ -333,6 +374,7 @@ impl Relay {
             channels[c as usize].log_with_meta(data, PartialMetadata::with_log_time(ns));
         };
         while let Ok(Some(s)) = subscribers.sensor.receive() {
+            self.plant_time_ns = s.plant_time_ns;
             if self.sensor.due(s.tick) {
                 encoder.sensor(&s, emit);
             }

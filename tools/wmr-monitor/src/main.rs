@@ -24,6 +24,10 @@ struct Args {
     /// recorded) or `owner` (clients on loopback running as this monitor's uid).
     #[arg(long, default_value = "none", value_parser = wmr_monitor::Writes::parse)]
     writes: wmr_monitor::Writes,
+    /// The instance's run directory: a reference from a file is shown as `/reference/path`
+    /// (`wmr-stack run --monitor` passes it).
+    #[arg(long)]
+    run_dir: Option<std::path::PathBuf>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -36,6 +40,7 @@ fn main() -> std::process::ExitCode {
             rate_hz: args.rate,
             wait_s: args.wait,
             writes: args.writes,
+            run_dir: args.run_dir.clone(),
         })
     })
 }

@@ -422,6 +422,73 @@ fn a_websocket_client_watches_and_tunes_a_running_stack_through_the_monitor() {
     );
 }
 
+/// Issue 30: a run of a reference from a file shows its whole planned path on the monitor
+/// (`/reference/path`, a `foxglove.SceneUpdate` line strip in `world`), to a client that
+/// subscribes at any time (published again every 2 s).
+#[test]
+fn the_monitor_shows_the_planned_path_of_a_reference_from_a_file() {
+    use foxglove::Decode;
+    let _one = one_stack();
+    let dir = tempfile::tempdir().unwrap();
+    let instance = format!("t{}-monitor-path", std::process::id());
+    let port = free_port();
+    let config = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../config/examples/warehouse-path.toml");
+    let mut stack = Running::stack(
+        Command::new(wmr_test_support::binary("wmr-stack"))
+            .args([
+                "run",
+                "--instance",
+                &instance,
+                "--duration",
+                "6",
+                "--config",
+            ])
+            .arg(&config)
+            .arg("--out")
+            .arg(dir.path().join("run"))
+            .arg("--monitor")
+            .arg(format!("127.0.0.1:{port}"))
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+        &instance,
+    );
+    let mut socket = connect(port, &mut stack);
+    let advertised = channels(&mut socket);
+    assert_eq!(
+        advertised["/reference/path"].1, "foxglove.SceneUpdate",
+        "{advertised:?}"
+    );
+    send(
+        &mut socket,
+        serde_json::json!({"op": "subscribe", "subscriptions": [
+            {"id": 1, "channelId": advertised["/reference/path"].0},
+        ]}),
+    );
+    let start = Instant::now();
+    let scene = loop {
+        assert!(start.elapsed() < Duration::from_secs(5), "no path");
+        let Message::Binary(data) = socket.read().unwrap() else {
+            continue;
+        };
+        break foxglove::messages::SceneUpdate::decode(&data[13..]).unwrap();
+    };
+    let entity = &scene.entities[0];
+    assert_eq!(entity.frame_id, "world");
+    let points = &entity.lines[0].points;
+    // The warehouse route: 37.9 s from (0, 0) to (0, 2.5), a point at least every 1 cm.
+    assert!(points.len() > 100, "{} points", points.len());
+    let (first, last) = (&points[0], &points[points.len() - 1]);
+    assert!(first.x.abs() < 1e-9 && first.y.abs() < 1e-9, "{first:?}");
+    assert!(
+        last.x.abs() < 1e-6 && (last.y - 2.5).abs() < 1e-6,
+        "{last:?}"
+    );
+    drop(socket);
+    assert!(stack.wait().unwrap().success());
+}
+
 #[test]
 fn wmr_stack_run_with_monitor_serves_the_run_and_stops_it_at_the_end() {
     let _one = one_stack();

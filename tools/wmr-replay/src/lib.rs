@@ -137,10 +137,13 @@ impl Recorded {
             .get("scenario_toml")
             .cloned()
             .unwrap_or_default();
-        let scenario = recorded_scenario(&text).map_err(|e| ReplayError::Scenario {
-            path: file.clone(),
-            message: e.to_string(),
-        })?;
+        let scenario =
+            recorded_scenario_with(&text, run.reference_text.as_deref()).map_err(|e| {
+                ReplayError::Scenario {
+                    path: file.clone(),
+                    message: e.to_string(),
+                }
+            })?;
         Ok(Self { run, scenario })
     }
 
@@ -158,7 +161,21 @@ impl Recorded {
 /// reproduces the program that made it: without `[controller.model_uncertainty]` (recorded before
 /// `asmc-robust` had a robust gain), every bound is 0.
 pub fn recorded_scenario(text: &str) -> Result<Scenario, wmr_config::ConfigError> {
-    let mut scenario = Scenario::from_toml_str(text, "the recorded scenario.toml")?;
+    recorded_scenario_with(text, None)
+}
+
+/// [`recorded_scenario`] with the reference file's text as the recording holds it
+/// (`reference.csv` attachment): a reference from a file is loaded from it, never from the file
+/// the scenario names (which may have changed or be gone). Without it, from that file.
+pub fn recorded_scenario_with(
+    text: &str,
+    reference_text: Option<&str>,
+) -> Result<Scenario, wmr_config::ConfigError> {
+    const ORIGIN: &str = "the recorded scenario.toml";
+    let mut scenario = match reference_text {
+        Some(reference) => Scenario::from_toml_str_with_reference(text, ORIGIN, reference)?,
+        None => Scenario::from_toml_str(text, ORIGIN)?,
+    };
     let has_bounds = text.parse::<toml::Table>().is_ok_and(|table| {
         table
             .get("controller")

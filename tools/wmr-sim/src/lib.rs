@@ -727,6 +727,7 @@ pub fn simulate_to_dir_with(
             .unwrap_or_default(),
         period_s: scenario.timing.period_s,
         extra: Default::default(),
+        reference: wmr_rundir::mcap_log::RecordedReference::of(&scenario.reference),
     };
     let mut recorder = RunRecorder::create(dir, &metadata)?;
     let options = RunOptions {

@@ -393,6 +393,8 @@ fn start_monitor(
     let child = std::process::Command::new(&monitor)
         .args(["--instance", setup.instance.name(), "--listen", listen])
         .args(["--writes", writes])
+        .arg("--run-dir")
+        .arg(&setup.run_dir)
         .spawn()
         .with_context(|| format!("starting {}", monitor.display()))?;
     let who = if writes == "owner" {

@@ -115,6 +115,23 @@ fn assert_lockstep_equals_sim_of(scenario_args: &[&str], scenario_config: &Scena
         assert_eq!(s["samples"][topic]["published"], 10_000, "{topic}: {s}");
     }
     assert!(shm_files(&name).is_empty(), "{:?}", shm_files(&name));
+    // A reference from a file is in the recording whole: the replay below loads it from there
+    // (the run directory's copy removed), and the planned path is a line in `world`.
+    let copy = dir.path().join("reference.csv");
+    if copy.exists() {
+        let recorded = wmr_rundir::mcap_log::McapRun::read(&dir.path().join("run.mcap")).unwrap();
+        assert_eq!(
+            recorded.reference_text.as_deref(),
+            Some(std::fs::read_to_string(&copy).unwrap().as_str())
+        );
+        assert_eq!(
+            recorded.count(wmr_rundir::mcap_log::topics::REFERENCE_PATH),
+            1,
+            "{:?}",
+            recorded.channels
+        );
+        std::fs::remove_file(&copy).unwrap();
+    }
     // Replayed, the recorded inputs give every recorded command again, and those are wmr-sim's.
     let replayed = assert_replays_bit_for_bit(dir.path());
     assert_eq!(replayed.len(), 10_000);

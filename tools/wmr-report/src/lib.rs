@@ -201,6 +201,8 @@ pub struct RunData {
     pub machine: (MachineInfo, bool),
     /// `scenario.toml`: the configuration that ran.
     pub scenario_toml: Option<String>,
+    /// The whole planned path of point C (m), when the run followed a reference from a file.
+    pub planned_path: Option<Vec<[f64; 2]>>,
     /// What the recording lacks: each unfinished file's cut (its writer died) and the files
     /// removed for the disk budget, one line each (empty: whole).
     pub recording_notes: Vec<String>,
@@ -333,6 +335,14 @@ fn from_recording(dir: PathBuf, run: &McapRun) -> Result<RunData, ReportError> {
         verdicts: None,
         machine,
         scenario_toml: run.metadata.get("scenario_toml").cloned(),
+        planned_path: run.metadata.get("scenario_toml").and_then(|text| {
+            let reference = run.reference_text.as_deref()?;
+            planned_path(wmr_config::Scenario::from_toml_str_with_reference(
+                text,
+                "the recorded scenario.toml",
+                reference,
+            ))
+        }),
         recording_notes: recording_notes(run),
     })
 }
@@ -431,9 +441,25 @@ pub fn load(dir: &Path) -> Result<RunData, ReportError> {
         summary,
         verdicts,
         machine,
+        planned_path: scenario_toml
+            .is_some()
+            .then(|| planned_path(wmr_config::Scenario::from_file(&dir.join(SCENARIO_FILE))))
+            .flatten(),
         scenario_toml,
         recording_notes,
     })
+}
+
+/// The whole planned path of a scenario's reference from a file (`None` for the paper's formula,
+/// or when the scenario or its reference no longer loads: the report then draws what the run's
+/// rows hold).
+fn planned_path(
+    scenario: Result<wmr_config::Scenario, wmr_config::ConfigError>,
+) -> Option<Vec<[f64; 2]>> {
+    let scenario = scenario
+        .map_err(|e| tracing::debug!("report: no planned path: {e}"))
+        .ok()?;
+    wmr_rundir::mcap_log::RecordedReference::of(&scenario.reference).map(|r| r.path)
 }
 
 /// What was written.
@@ -557,6 +583,15 @@ impl RunData {
     pub fn tracking_figures(&self) -> Vec<Figure> {
         let mut path = Panel::new("Path of point C in the plane", "x (m)", "y (m)");
         path.equal_aspect = true;
+        if let Some(planned) = &self.planned_path {
+            let mut whole = Series::new(
+                "planned (the whole reference)",
+                planned.iter().map(|[x, y]| (*x, *y)).collect(),
+                4,
+            );
+            whole.width = 1;
+            path.series.push(whole);
+        }
         path.series.push(Series::new(
             "actual",
             self.rows.iter().map(|r| (r.x, r.y)).collect(),
@@ -919,7 +954,7 @@ pub fn render_data(data: RunData, out: Option<&Path>) -> Result<Rendered, Report
     let latency = render(data.latency_figures())?;
     let faults = render(data.fault_figure().into_iter().collect())?;
     let captions: BTreeMap<&str, &str> = [
-        ("path", "Desired and actual path of point C; the dots mark the start poses (paper Fig. 3)."),
+        ("path", "Desired and actual path of point C; the dots mark the start poses (paper Fig. 3); with a reference from a file, its whole planned path too."),
         ("pose_errors", "Pose errors e_x, e_y, e_phi in the robot frame (paper Fig. 4)."),
         ("velocity_errors", "Velocity errors v_c - v and w_c - w (paper Fig. 5)."),
         ("voltages", "Motor voltages u_r, u_l (paper Fig. 6)."),

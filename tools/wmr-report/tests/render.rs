@@ -230,6 +230,37 @@ fn a_simulation_has_the_tracking_figures_only_and_says_why() {
     assert!(!dir.path().join("report.md").exists());
 }
 
+/// Issue 30: a run that followed a reference from a file has its whole planned path in the path
+/// figure (from the run directory's `scenario.toml` and the file it names), not only the part the
+/// run's rows reached; a run of the paper's formula has none.
+#[test]
+fn the_path_figure_draws_the_whole_planned_path_of_a_reference_from_a_file() {
+    let dir = tempfile::tempdir().unwrap();
+    write_rows(dir.path(), 500, false);
+    std::fs::write(dir.path().join("waypoints.csv"), "x,y\n0,0\n1,0\n2,0.5\n").unwrap();
+    std::fs::write(
+        dir.path().join("scenario.toml"),
+        "name = \"p\"\n[reference]\nkind = \"path\"\nfile = \"waypoints.csv\"\n\
+         max_speed_m_s = 0.3\nmax_accel_m_s2 = 0.2\nmax_angular_speed_rad_s = 1.0\n\
+         max_curvature_1_m = 4.0\n",
+    )
+    .unwrap();
+    let data = wmr_report::load(dir.path()).unwrap();
+    let planned = data.planned_path.as_ref().expect("a planned path");
+    let last = planned[planned.len() - 1];
+    assert!(
+        (last[0] - 2.0).abs() < 1e-9 && (last[1] - 0.5).abs() < 1e-9,
+        "{last:?}"
+    );
+    let out = tempfile::tempdir().unwrap();
+    wmr_report::render_data(data, Some(out.path())).unwrap();
+    let svg = std::fs::read_to_string(out.path().join("figures/path.svg")).unwrap();
+    assert!(svg.contains("planned (the whole reference)"));
+    // The paper's formula: nothing planned beyond the rows.
+    std::fs::write(dir.path().join("scenario.toml"), "name = \"q\"\n").unwrap();
+    assert_eq!(wmr_report::load(dir.path()).unwrap().planned_path, None);
+}
+
 #[test]
 fn a_directory_without_a_run_is_refused_with_its_name() {
     let dir = tempfile::tempdir().unwrap();

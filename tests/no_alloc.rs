@@ -243,3 +243,54 @@ fn a_trajectory_references_resets_and_restores_allocate_nothing() {
     });
     assert_eq!(n, 0, "{n} allocations on a trajectory's reference paths");
 }
+
+#[test]
+fn a_live_missions_switch_and_blend_allocate_nothing() {
+    // A mission (its trajectory built before, as the controller's helper thread will) started
+    // on a running reference and blended in, then a second one after it: the generator's whole
+    // mission path, from the paper's reference and from a trajectory.
+    use std::sync::Arc;
+    use wmr_rt::controller::ReferenceGenerator;
+    use wmr_rt::controller::trajectory::{MotionLimits, Trajectory, TrajectoryCheck};
+    let scenario = Scenario::builtin("paper").unwrap();
+    let mut generator =
+        ReferenceGenerator::new(&scenario.reference, 0.15, scenario.timing.period_s, 10).unwrap();
+    generator.advance_to(5_000);
+    let [x, y, phi] = generator.pose();
+    let line = |speed: f64, angle: f64| {
+        let text: String = std::iter::once("t,x,y\n".to_owned())
+            .chain((0..=100).map(|k| {
+                let t = f64::from(k) * 0.1;
+                format!(
+                    "{t},{},{}\n",
+                    x + speed * t * angle.cos(),
+                    y + speed * t * angle.sin()
+                )
+            }))
+            .collect();
+        let check = TrajectoryCheck {
+            d_m: 0.15,
+            heading_tolerance_rad: 0.05,
+            step_s: 1e-3,
+            limits: MotionLimits::default(),
+        };
+        Arc::new(Trajectory::parse_csv("line.csv", &text, &check).unwrap())
+    };
+    let (first, second) = (line(0.3, phi + 0.2), line(0.2, phi));
+    // The owner keeps its clones: nothing is freed in the loop.
+    let keep = (first.clone(), second.clone());
+    let n = allocations_during(|| {
+        generator.start_mission(1, first, 1_000).unwrap();
+        for tick in 5_001..8_000 {
+            generator.advance_to(tick);
+            std::hint::black_box(generator.desired());
+        }
+        generator.start_mission(2, second, 500).unwrap();
+        for tick in 8_000..9_000 {
+            generator.advance_to(tick);
+            std::hint::black_box(generator.desired());
+        }
+    });
+    assert_eq!(n, 0, "{n} allocations on a mission's switch and blend");
+    drop(keep);
+}

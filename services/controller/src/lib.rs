@@ -7,6 +7,7 @@
 //! input; a non-finite input (or an output that overflows) gives zero voltage and a flag.
 
 pub mod kinematic;
+pub mod mission;
 pub mod model_uncertainty;
 pub mod parameters;
 pub mod path;

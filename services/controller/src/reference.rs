@@ -8,7 +8,10 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use wmr_model::{AngleNear, ParameterError};
 
-use crate::trajectory::{self, Trajectory};
+use crate::mission::{
+    self, Blend, BlendFrom, Followed, MissionRefused, MissionState, point_c_motion, smoothstep,
+};
+use crate::trajectory::{self, PointMotion, Trajectory};
 
 /// Which reference the law follows (`[reference] kind`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
@@ -293,6 +296,9 @@ pub struct ReferenceGenerator {
     /// Poses already integrated by an identical generator ([`ReferenceTable`]), read instead of
     /// integrated again while they last.
     table: Option<ReferenceTable>,
+    /// The live mission followed instead of the scenario's reference, once one started
+    /// ([`Self::start_mission`]).
+    mission: Option<MissionState>,
 }
 
 /// The desired poses of one reference, tick by tick, integrated once and shared (`Arc`) by every
@@ -451,6 +457,7 @@ impl ReferenceGenerator {
             tick: 0,
             pose,
             table: None,
+            mission: None,
         })
     }
 
@@ -483,11 +490,76 @@ impl ReferenceGenerator {
         }
     }
 
+    /// The live mission followed, if one started.
+    pub fn mission(&self) -> Option<&MissionState> {
+        self.mission.as_ref()
+    }
+
+    /// Follows `trajectory` as mission `id` from the current tick (its time 0), blended in over
+    /// `blend_ticks` (at least 1) from what the reference does now ([`crate::mission`]); refused
+    /// while an earlier mission is still blending in. Allocation-free (the `Arc` is moved in; the
+    /// one it replaces is dropped here: its owner keeps its own clone so that no trajectory is
+    /// freed in the loop).
+    pub fn start_mission(
+        &mut self,
+        id: u32,
+        trajectory: Arc<Trajectory>,
+        blend_ticks: u64,
+    ) -> Result<(), MissionRefused> {
+        if let Some(MissionState {
+            id: blending,
+            followed,
+            blend: Some(blend),
+        }) = &self.mission
+        {
+            let left = (followed.start_tick + blend.ticks).saturating_sub(self.tick);
+            return Err(MissionRefused::Blending {
+                id: *blending,
+                left,
+            });
+        }
+        let from = match self.mission.take() {
+            Some(previous) => BlendFrom::Trajectory(previous.followed),
+            None => match self.trajectory.take() {
+                Some((trajectory, segment)) => BlendFrom::Trajectory(Followed {
+                    trajectory,
+                    segment,
+                    start_tick: 0,
+                }),
+                None => BlendFrom::Paper {
+                    pose: self.pose.into(),
+                },
+            },
+        };
+        // The scenario's poses no longer apply.
+        self.table = None;
+        self.mission = Some(MissionState {
+            id,
+            followed: Followed {
+                trajectory,
+                segment: 0,
+                start_tick: self.tick,
+            },
+            blend: Some(Blend {
+                from,
+                ticks: blend_ticks.max(1),
+            }),
+        });
+        Ok(())
+    }
+
     /// Integrates forward to `tick` (no-op when already there). Returns `false`, leaving the state
     /// unchanged, when `tick` is in the past. Cost is proportional to the ticks advanced.
     pub fn advance_to(&mut self, tick: u64) -> bool {
         if tick < self.tick {
             return false;
+        }
+        if let Some(mut mission) = self.mission.take() {
+            while self.tick < tick {
+                self.advance_mission_tick(&mut mission);
+            }
+            self.mission = Some(mission);
+            return true;
         }
         if let Some(pose) = self
             .table
@@ -579,8 +651,169 @@ impl ReferenceGenerator {
         }
     }
 
+    /// One tick of a mission: the heading integrated through point C's kinematics (RK4, the
+    /// sub-steps) on the mission's motion, blended in from the old reference while the blend
+    /// lasts; the old reference advanced with it; the blend ended at its last tick.
+    fn advance_mission_tick(&mut self, mission: &mut MissionState) {
+        let this = self;
+        let (h, d) = (this.period_s, this.d_m);
+        let local0 = (this.tick - mission.followed.start_tick) as f64 * h;
+        let Some(blend) = &mut mission.blend else {
+            let followed = &mut mission.followed;
+            let heading_rad = followed.trajectory.integrate_heading(
+                d,
+                local0,
+                this.pose.z,
+                this.substep_s,
+                this.substeps,
+                &mut followed.segment,
+            );
+            this.tick += 1;
+            let local = (this.tick - followed.start_tick) as f64 * h;
+            let [x, y] = followed
+                .trajectory
+                .motion(local, &mut followed.segment)
+                .position;
+            this.pose = Vector3::new(x, y, heading_rad);
+            return;
+        };
+        // The old reference's motion at the tick's start (for the paper's: the Taylor expansion
+        // of its position within the tick, its velocity exact).
+        let start = this.old_motion(&mut blend.from, 0.0);
+        let blend_s = blend.ticks as f64 * h;
+        let anchor = AngleNear::new(this.pose.z);
+        let mut velocity = |tau: f64| {
+            let old = this.old_motion_within(&mut blend.from, &start, tau);
+            let new = mission
+                .followed
+                .trajectory
+                .motion(local0 + tau, &mut mission.followed.segment);
+            let [s, ds, dds] = smoothstep((local0 + tau) / blend_s);
+            mission::blended(&old, &new, [s, ds / blend_s, dds / (blend_s * blend_s)]).velocity
+        };
+        let rate = |[xdot, ydot]: [f64; 2], z: f64| {
+            let (sin, cos) = anchor.sin_cos(z);
+            (ydot * cos - xdot * sin) / d
+        };
+        let (hs, mut phi) = (this.substep_s, this.pose.z);
+        let mut begin = velocity(0.0);
+        for j in 0..this.substeps {
+            let tau = f64::from(j) * hs;
+            let middle = velocity(tau + 0.5 * hs);
+            let end = velocity(tau + hs);
+            let k1 = rate(begin, phi);
+            let k2 = rate(middle, phi + k1 * 0.5 * hs);
+            let k3 = rate(middle, phi + k2 * 0.5 * hs);
+            let k4 = rate(end, phi + k3 * hs);
+            phi += (k1 + (k2 + k3) * 2.0 + k4) * (hs / 6.0);
+            begin = end;
+        }
+        // The old reference one tick on.
+        if let BlendFrom::Paper { pose } = &mut blend.from {
+            let (mut x, mut y, mut heading) = (pose[0], pose[1], pose[2]);
+            this.integrate_tick(
+                this.tick,
+                &mut heading,
+                std::slice::from_mut(&mut x),
+                std::slice::from_mut(&mut y),
+                &[d],
+            );
+            *pose = [x, y, heading];
+        }
+        this.tick += 1;
+        let elapsed = this.tick - mission.followed.start_tick;
+        let here = this.mission_motion(mission);
+        this.pose = Vector3::new(here.position[0], here.position[1], phi);
+        if elapsed >= mission.blend.as_ref().map_or(0, |b| b.ticks) {
+            mission.blend = None;
+        }
+    }
+
+    /// The old reference's motion of point C at the current tick plus `tau` s: exact at `tau =
+    /// 0` (position, velocity, acceleration).
+    fn old_motion(&self, from: &mut BlendFrom, tau: f64) -> PointMotion {
+        let h = self.period_s;
+        match from {
+            BlendFrom::Trajectory(followed) => {
+                let local = (self.tick - followed.start_tick) as f64 * h + tau;
+                followed.trajectory.motion(local, &mut followed.segment)
+            }
+            BlendFrom::Paper { pose } => {
+                let t = self.tick as f64 * h;
+                let (velocity, acceleration) = self.config.velocity_acceleration(t);
+                point_c_motion(
+                    [pose[0], pose[1]],
+                    pose[2],
+                    velocity,
+                    acceleration,
+                    self.d_m,
+                )
+            }
+        }
+    }
+
+    /// [`Self::old_motion`] within the tick: a trajectory's exact; the paper's velocity exact
+    /// (its heading analytic: the integral of `w_d`), its position to second order from `start`.
+    fn old_motion_within(
+        &self,
+        from: &mut BlendFrom,
+        start: &PointMotion,
+        tau: f64,
+    ) -> PointMotion {
+        let heading_rad = match from {
+            BlendFrom::Paper { pose } => pose[2],
+            BlendFrom::Trajectory(_) => return self.old_motion(from, tau),
+        };
+        let c = &self.config;
+        let t = self.tick as f64 * self.period_s;
+        let turned = if c.w_d_omega_rad_s == 0.0 {
+            (c.w_d_offset_rad_s + c.w_d_amplitude_rad_s * c.w_d_phase_rad.sin()) * tau
+        } else {
+            c.w_d_offset_rad_s * tau
+                + c.w_d_amplitude_rad_s / c.w_d_omega_rad_s
+                    * (c.w_d_angle_rad(t).cos() - c.w_d_angle_rad(t + tau).cos())
+        };
+        let mut motion = point_c_motion(
+            [0.0; 2],
+            heading_rad + turned,
+            c.velocity(t + tau),
+            [0.0; 2],
+            self.d_m,
+        );
+        for i in 0..2 {
+            motion.position[i] =
+                start.position[i] + tau * (start.velocity[i] + 0.5 * tau * start.acceleration[i]);
+        }
+        motion
+    }
+
+    /// Point C's desired motion of `mission` at the current tick (blended while the blend lasts).
+    fn mission_motion(&self, mission: &mut MissionState) -> PointMotion {
+        let local = (self.tick - mission.followed.start_tick) as f64 * self.period_s;
+        let new = mission
+            .followed
+            .trajectory
+            .motion(local, &mut mission.followed.segment);
+        let Some(blend) = &mut mission.blend else {
+            return new;
+        };
+        let blend_s = blend.ticks as f64 * self.period_s;
+        let old = self.old_motion(&mut blend.from, 0.0);
+        let [s, ds, dds] = smoothstep(local / blend_s);
+        mission::blended(&old, &new, [s, ds / blend_s, dds / (blend_s * blend_s)])
+    }
+
     /// The desired state at the current tick.
     pub fn desired(&self) -> DesiredState {
+        if let Some(mission) = &self.mission {
+            let motion = self.mission_motion(&mut mission.clone());
+            let phi = self.pose.z;
+            return DesiredState {
+                pose: self.pose.into(),
+                velocity: trajectory::body_velocities(&motion, phi, self.d_m),
+                acceleration: trajectory::body_accelerations(&motion, phi, self.d_m),
+            };
+        }
         let t = self.tick as f64 * self.period_s;
         if let Some((trajectory, segment)) = &self.trajectory {
             let motion = trajectory.motion(t, &mut segment.clone());
@@ -603,6 +836,146 @@ impl ReferenceGenerator {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A straight trajectory of point C from `from` along `angle` at `speed` for `seconds`, then at
+    /// rest (samples every 0.1 s), checked with point C at 0.15 m.
+    fn straight(from: [f64; 2], angle: f64, speed: f64, seconds: f64) -> Arc<Trajectory> {
+        let mut text = String::from("t,x,y\n");
+        let samples = (seconds / 0.1).round() as u32;
+        for k in 0..=samples {
+            let t = f64::from(k) * 0.1;
+            let s = speed * t;
+            text.push_str(&format!(
+                "{t},{},{}\n",
+                from[0] + s * angle.cos(),
+                from[1] + s * angle.sin()
+            ));
+        }
+        let check = trajectory::TrajectoryCheck {
+            d_m: 0.15,
+            heading_tolerance_rad: 0.05,
+            step_s: 1e-3,
+            limits: trajectory::MotionLimits::default(),
+        };
+        Arc::new(Trajectory::parse_csv("straight.csv", &text, &check).unwrap())
+    }
+
+    /// The largest change of each desired quantity from one tick to the next over `ticks` ticks:
+    /// `[pose x, y, phi, v, w, vdot, wdot]`.
+    fn largest_steps(generator: &mut ReferenceGenerator, ticks: u64) -> [f64; 7] {
+        let flat = |d: DesiredState| {
+            [
+                d.pose[0],
+                d.pose[1],
+                d.pose[2],
+                d.velocity[0],
+                d.velocity[1],
+                d.acceleration[0],
+                d.acceleration[1],
+            ]
+        };
+        let mut last = flat(generator.desired());
+        let mut largest = [0.0f64; 7];
+        for _ in 0..ticks {
+            generator.advance_to(generator.tick() + 1);
+            let now = flat(generator.desired());
+            for i in 0..7 {
+                largest[i] = largest[i].max((now[i] - last[i]).abs());
+            }
+            last = now;
+        }
+        largest
+    }
+
+    #[test]
+    fn a_mission_takes_over_from_the_papers_reference_continuously() {
+        let config = ReferenceConfig::default();
+        let mut generator = ReferenceGenerator::new(&config, 0.15, 1e-3, 10).unwrap();
+        generator.advance_to(20_000);
+        // The paper's reference before the switch: how much its state changes in a tick.
+        let before = largest_steps(&mut generator.clone(), 200);
+        // A mission that starts where point C is but heads 0.4 rad off, at 0.2 m/s.
+        let here = generator.desired();
+        let [x, y, phi] = here.pose;
+        let mission = straight([x, y], phi + 0.4, 0.2, 20.0);
+        let at_switch = generator.desired();
+        // Without a blend (one tick) the same switch is a jump: what the bounds below exclude.
+        let mut abrupt = generator.clone();
+        abrupt.start_mission(1, mission.clone(), 1).unwrap();
+        let jump = largest_steps(&mut abrupt, 100);
+        // Measured: v jumps by 0.12 m/s, w by 0.42 rad/s in one tick.
+        assert!(jump[3] > 0.05 && jump[4] > 0.1, "{jump:?}");
+        generator.start_mission(1, mission.clone(), 1000).unwrap();
+        // At the switch the desired state is the old one.
+        let now = generator.desired();
+        assert_eq!(now.pose, at_switch.pose);
+        for i in 0..2 {
+            assert!(
+                (now.velocity[i] - at_switch.velocity[i]).abs() < 1e-12,
+                "{now:?}"
+            );
+            assert!(
+                (now.acceleration[i] - at_switch.acceleration[i]).abs() < 1e-9,
+                "{now:?}"
+            );
+        }
+        // Through the blend: no step, only smooth change (a tick's change within a few times
+        // the paper's own and the blend's accelerations: nothing like a jump).
+        let during = largest_steps(&mut generator, 1100);
+        // Measured: a tick's largest change of x, y 1e-4, 2.8e-4 m (point C at 0.3 and 0.2 m/s),
+        // phi 6.5e-4 rad, v 4.9e-4 m/s, w 2.4e-3 rad/s, vdot 5.4e-3 m/s^2, wdot 0.034 rad/s^2
+        // (a turn of 0.4 rad blended in over 1 s); the bounds are 2-3x those.
+        assert!(
+            during[0] < 1e-3 && during[1] < 1e-3,
+            "{during:?} vs {before:?}"
+        );
+        assert!(during[2] < 2e-3, "heading {during:?}");
+        assert!(
+            during[3] < 1.5e-3 && during[4] < 7.5e-3,
+            "velocity {during:?}"
+        );
+        assert!(
+            during[5] < 0.02 && during[6] < 0.1,
+            "acceleration {during:?}"
+        );
+        // After the blend: the mission's own trajectory, exactly.
+        assert!(generator.mission().unwrap().blend.is_none());
+        let local = (generator.tick() - 20_000) as f64 * 1e-3;
+        let expected = mission.motion(local, &mut 0).position;
+        assert_eq!([generator.pose()[0], generator.pose()[1]], expected);
+        // Its end: at rest at the last sample.
+        generator.advance_to(20_000 + 25_000);
+        let end = generator.desired();
+        assert!(end.velocity.iter().all(|v| v.abs() < 1e-12), "{end:?}");
+    }
+
+    #[test]
+    fn a_second_mission_waits_for_the_first_to_blend_in_then_takes_over_continuously() {
+        let config = ReferenceConfig::default();
+        let mut generator = ReferenceGenerator::new(&config, 0.15, 1e-3, 10).unwrap();
+        generator.advance_to(1000);
+        let [x, y, phi] = generator.pose();
+        generator
+            .start_mission(1, straight([x, y], phi, 0.3, 30.0), 500)
+            .unwrap();
+        generator.advance_to(1200);
+        let refused = generator.start_mission(2, straight([x, y], phi, 0.1, 5.0), 500);
+        assert_eq!(refused, Err(MissionRefused::Blending { id: 1, left: 300 }));
+        generator.advance_to(3000);
+        let [x, y, phi] = generator.pose();
+        let at_switch = generator.desired();
+        generator
+            .start_mission(2, straight([x, y], phi + 0.2, 0.2, 10.0), 800)
+            .unwrap();
+        let now = generator.desired();
+        for i in 0..2 {
+            assert!((now.velocity[i] - at_switch.velocity[i]).abs() < 1e-12);
+            assert!((now.acceleration[i] - at_switch.acceleration[i]).abs() < 1e-9);
+        }
+        let during = largest_steps(&mut generator, 900);
+        assert!(during[3] < 1e-3 && during[4] < 5e-3, "{during:?}");
+        assert_eq!(generator.mission().map(|m| m.id), Some(2));
+    }
 
     #[test]
     fn velocity_and_acceleration_together_equal_them_apart() {

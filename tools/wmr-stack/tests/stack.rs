@@ -362,7 +362,13 @@ fn a_realtime_runs_mcap_holds_every_logged_record_with_its_schema_and_the_scenar
     let s = summary(dir.path());
     let run = McapRun::read(&dir.path().join("run.mcap")).unwrap();
     assert!(run.finished, "the logger finished the file");
-    for topic in topics::ALL {
+    // `/reference/path` has a message only with a reference from a file (the lockstep trajectory
+    // and path tests check it); this run follows the paper's formula.
+    assert_eq!(run.count(topics::REFERENCE_PATH), 0);
+    for topic in topics::ALL
+        .into_iter()
+        .filter(|t| *t != topics::REFERENCE_PATH)
+    {
         let channel = run
             .channels
             .get(topic)

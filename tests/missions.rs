@@ -425,3 +425,128 @@ fn the_check_before_motion_refuses_what_does_not_track_within_its_bound() {
         "{found:?}"
     );
 }
+
+/// A live mission planned from the paper reference's state at `tick` (point C's position,
+/// direction and speed, the heading): a gentle S of waypoints ahead of it, in its frame.
+fn mission_from(
+    scenario: &Scenario,
+    tick: u64,
+) -> std::sync::Arc<wmr_rt::controller::trajectory::Trajectory> {
+    use wmr_rt::controller::ReferenceGenerator;
+    use wmr_rt::controller::mission::point_c_motion;
+    use wmr_rt::controller::path::{PathLimits, PathStart, plan_csv_from};
+    use wmr_rt::controller::trajectory::{MotionLimits, TrajectoryCheck};
+    let model = scenario.nominal_model();
+    let mut generator = ReferenceGenerator::new(
+        &scenario.reference,
+        model.d_m,
+        scenario.timing.period_s,
+        scenario.plant.substeps,
+    )
+    .unwrap();
+    generator.advance_to(tick);
+    let desired = generator.desired();
+    let [x, y, phi] = desired.pose;
+    let motion = point_c_motion(
+        [x, y],
+        phi,
+        desired.velocity,
+        desired.acceleration,
+        model.d_m,
+    );
+    let [xdot, ydot] = motion.velocity;
+    let direction = ydot.atan2(xdot);
+    let (sin, cos) = direction.sin_cos();
+    let mut text = String::from("x,y\n");
+    for (along, across) in [(1.0, 0.0), (2.0, 0.3), (3.0, 0.8), (4.5, 0.8)] {
+        let (wx, wy) = (
+            x + along * cos - across * sin,
+            y + along * sin + across * cos,
+        );
+        text.push_str(&format!("{wx},{wy}\n"));
+    }
+    let limits = PathLimits {
+        speed_m_s: 0.35,
+        accel_m_s2: 0.2,
+        angular_speed_rad_s: 0.5,
+        curvature_1_m: 2.5,
+        accel_ramp_s: 0.5,
+    };
+    let check = TrajectoryCheck {
+        d_m: model.d_m,
+        heading_tolerance_rad: 0.05,
+        step_s: scenario.timing.period_s,
+        limits: MotionLimits::default(),
+    };
+    let start = PathStart {
+        position: [x, y],
+        direction_rad: direction,
+        speed_m_s: xdot.hypot(ydot),
+        heading_rad: phi,
+    };
+    std::sync::Arc::new(plan_csv_from("live.csv", &text, &limits, &check, Some(&start)).unwrap())
+}
+
+/// The largest change of the voltages from one row to the next among `rows`.
+fn largest_voltage_step(rows: &[wmr_rt::shared_types::record::TrajectoryRow]) -> f64 {
+    rows.windows(2)
+        .map(|w| (w[1].u_r - w[0].u_r).abs().max((w[1].u_l - w[0].u_l).abs()))
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn a_live_mission_mid_run_takes_over_continuously_and_is_tracked() {
+    use wmr_rt::sim::{RunOptions, ScheduledMission, simulate_with};
+    let scenario = Scenario::builtin("nodist").unwrap();
+    let switch = 10_000u64;
+    let mission = mission_from(&scenario, switch);
+    let run = |blend_s: f64| {
+        let missions = [ScheduledMission {
+            tick: switch,
+            id: 1,
+            trajectory: mission.clone(),
+            blend_s,
+        }];
+        let options = RunOptions {
+            missions: &missions,
+            ..RunOptions::default()
+        };
+        let mut rows = Vec::new();
+        let duration = switch as f64 * 1e-3 + mission.duration_s() + 5.0;
+        let summary = simulate_with(&scenario, duration, &options, |chunk| {
+            rows.extend_from_slice(chunk);
+            Ok(())
+        })
+        .unwrap();
+        (summary, rows)
+    };
+    let (summary, rows) = run(1.0);
+    let k = switch as usize;
+    // The desired pose goes on without a jump: point C moves about 0.3 mm a tick.
+    for w in rows[k - 5..k + 5].windows(2) {
+        let step = (w[1].x_d - w[0].x_d).hypot(w[1].y_d - w[0].y_d);
+        assert!(step < 5e-4, "{step} m at t = {}", w[1].t);
+    }
+    // No step of the voltage: around the switch, a tick's change stays of the size the law's
+    // own dynamics give before it (measured below); switched without a blend, it jumps.
+    let before = largest_voltage_step(&rows[k - 500..k]);
+    let across = largest_voltage_step(&rows[k - 1..k + 50]);
+    let (_, abrupt) = run(1e-3);
+    let jump = largest_voltage_step(&abrupt[k - 1..k + 50]);
+    // Measured 2026-12-25: 0.30 mV a tick before, 0.54 mV across the blended switch, 127 mV
+    // across the same switch unblended.
+    assert!(
+        across < 3.0 * before + 1e-3,
+        "{across} V vs {before} V before"
+    );
+    assert!(
+        jump > 5.0 * across,
+        "unblended {jump} V vs blended {across} V"
+    );
+    // Tracked to its end: at rest at the last waypoint, point C on it.
+    assert_eq!(summary.tracking, "tracked", "{summary:?}");
+    let last = rows.last().unwrap();
+    let end = mission.motion(mission.duration_s(), &mut 0).position;
+    assert!((last.x_d - end[0]).abs() < 1e-9 && (last.y_d - end[1]).abs() < 1e-9);
+    assert!((last.x - end[0]).hypot(last.y - end[1]) < 1e-3, "{last:?}");
+}

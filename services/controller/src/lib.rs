@@ -723,6 +723,28 @@ impl TrackingController {
         self.previous_eta_c = None;
     }
 
+    /// Follows `trajectory` as live mission `id` from the reference's current tick on, blended
+    /// in over `blend_s` (at least one tick) from what the reference does now
+    /// ([`mission`]); returns the plant tick of the first step that uses it (the next). Refused
+    /// while an earlier mission is still blending in. Allocation-free; the trajectory's owner
+    /// keeps its own clone of the `Arc` (nothing is freed here). A reset to tick 0 (a plant that
+    /// started over) goes back to the scenario's reference.
+    pub fn start_mission(
+        &mut self,
+        id: u32,
+        trajectory: std::sync::Arc<trajectory::Trajectory>,
+        blend_s: f64,
+    ) -> Result<u64, mission::MissionRefused> {
+        let ticks = (blend_s / self.period_s).round().max(1.0) as u64;
+        self.reference.start_mission(id, trajectory, ticks)?;
+        Ok(self.reference_tick() + 1)
+    }
+
+    /// The live mission followed, if one started.
+    pub fn mission(&self) -> Option<&mission::MissionState> {
+        self.reference.mission()
+    }
+
     /// The plant tick the reference is at (its own tick plus the pause lag).
     pub fn reference_tick(&self) -> u64 {
         self.reference.tick() + self.reference_lag_ticks

@@ -156,12 +156,72 @@ pub fn plan_csv(
     limits: &PathLimits,
     check: &TrajectoryCheck,
 ) -> Result<Trajectory, TrajectoryError> {
-    let waypoints = parse_waypoints(file, text)?;
+    plan_csv_from(file, text, limits, check, None)
+}
+
+/// Where a live mission's path starts: the reference's state at the switch (point C's desired
+/// position, its direction of travel and speed, the desired heading).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PathStart {
+    /// Point C's position, m.
+    pub position: [f64; 2],
+    /// The direction point C moves in (or, at rest, the heading), rad.
+    pub direction_rad: f64,
+    /// Point C's speed, m/s (>= 0).
+    pub speed_m_s: f64,
+    /// The robot's desired heading, rad (the trajectory's initial heading).
+    pub heading_rad: f64,
+}
+
+/// [`plan_csv`] from `start` (a live mission: the path begins at the reference's current point
+/// C, in its direction of travel, at its speed, the file's first waypoint left out when it is
+/// within 1 cm of it; before its time 0 the motion is taken on at that speed along that
+/// direction, so the averaging starts from the reference's own motion), or from rest at the
+/// first waypoint (`None`). Refused when the limits do not allow the start's speed there.
+pub fn plan_csv_from(
+    file: &str,
+    text: &str,
+    limits: &PathLimits,
+    check: &TrajectoryCheck,
+    start: Option<&PathStart>,
+) -> Result<Trajectory, TrajectoryError> {
+    let mut waypoints = parse_waypoints(file, text)?;
+    let start_speed = start.map_or(0.0, |s| s.speed_m_s.max(0.0));
+    if let Some(start) = start {
+        let first = waypoints[0];
+        if (first.x - start.position[0]).hypot(first.y - start.position[1]) < 0.01 {
+            waypoints.remove(0);
+        }
+        waypoints.insert(
+            0,
+            Waypoint {
+                x: start.position[0],
+                y: start.position[1],
+                phi: Some(start.direction_rad),
+                line: first.line,
+            },
+        );
+    }
     let geometry = smooth_path(&waypoints);
     let grid = grid_along(&geometry);
     check_curvature(file, &waypoints, &geometry, &grid, limits.curvature_1_m)?;
-    let profile = SpeedProfile::fastest(&grid, limits);
-    let samples = sample_in_time(&waypoints, &geometry, &grid, &profile, limits.accel_ramp_s);
+    let profile = SpeedProfile::fastest(&grid, limits, start_speed);
+    if profile.v[0] + 1e-9 < start_speed {
+        return Err(TrajectoryError {
+            file: file.to_owned(),
+            line: None,
+            reason: format!(
+                "the reference moves at {start_speed:.4} m/s where the mission starts: its \
+                 limits allow at most {:.4} m/s there (max_speed_m_s, max_angular_speed_rad_s \
+                 over the curvature, or max_accel_m_s2 to slow down before the first turn)",
+                profile.v[0]
+            ),
+        });
+    }
+    let mut samples = sample_in_time(&waypoints, &geometry, &grid, &profile, limits.accel_ramp_s);
+    if let Some(start) = start {
+        samples.phis[0] = Some(start.heading_rad);
+    }
     let check = TrajectoryCheck {
         limits: limits.motion_limits(),
         ..*check
@@ -362,10 +422,12 @@ struct SpeedProfile {
     s: Vec<f64>,
     v: Vec<f64>,
     a: Vec<f64>,
+    /// The speed before time 0 (0: from rest), m/s.
+    start_speed: f64,
 }
 
 impl SpeedProfile {
-    fn fastest(grid: &Grid, limits: &PathLimits) -> Self {
+    fn fastest(grid: &Grid, limits: &PathLimits, start_speed: f64) -> Self {
         let n = grid.s.len();
         let limit: Vec<f64> = grid
             .curvature
@@ -375,6 +437,7 @@ impl SpeedProfile {
         let limit = windowed_minimum(&grid.s, &limit, limits.speed_m_s * limits.accel_ramp_s);
         let accel = PLAN_FRACTION * limits.accel_m_s2;
         let mut v = vec![0.0; n];
+        v[0] = start_speed.min(limit[0]);
         for k in 0..n - 1 {
             let ds = grid.s[k + 1] - grid.s[k];
             v[k + 1] = limit[k + 1].min((v[k] * v[k] + 2.0 * accel * ds).sqrt());
@@ -395,6 +458,7 @@ impl SpeedProfile {
             s: grid.s.clone(),
             v,
             a,
+            start_speed,
         }
     }
 
@@ -407,7 +471,7 @@ impl SpeedProfile {
     fn position(&self, tau: f64, hint: &mut usize) -> f64 {
         let last = self.t.len() - 1;
         if tau <= 0.0 {
-            return 0.0;
+            return self.start_speed * tau;
         }
         if tau >= self.t[last] {
             return self.s[last];
@@ -506,15 +570,24 @@ fn sample_in_time(
 ) -> Samples {
     let half = 0.5 * accel_ramp_s;
     let interval = sample_interval_s(accel_ramp_s);
-    let total = profile.duration_s() + accel_ramp_s;
+    // From rest: time 0 half a ramp before the profile starts (the kernel sees rest only); on the
+    // move: time 0 is the profile's start (the kernel sees the start's motion before it).
+    let lead = if profile.start_speed > 0.0 { 0.0 } else { half };
+    let total = profile.duration_s() + half + lead;
     let count = (total / interval).ceil() as usize;
     let mut samples = Samples::default();
     let (mut time_hint, mut grid_hint) = (0, 0);
+    let start_direction = waypoints[0].phi.unwrap_or(0.0);
     for j in 0..=count {
         let t = (j as f64 * interval).min(total);
-        let s = profile.averaged_position(t - half, half, &mut time_hint);
+        let s = profile.averaged_position(t - lead, half, &mut time_hint);
         let (segment, sigma) = locate(geometry, grid, s, &mut grid_hint);
-        let [[x, y], ..] = geometry.evaluate(segment, sigma);
+        let [[mut x, mut y], ..] = geometry.evaluate(segment, sigma);
+        if s < 0.0 {
+            // Before the path: on the start's line.
+            x = waypoints[0].x + s * start_direction.cos();
+            y = waypoints[0].y + s * start_direction.sin();
+        }
         samples.times.push(t);
         samples.xs.push(x);
         samples.ys.push(y);

@@ -132,6 +132,22 @@ pub struct RunOptions<'a> {
     pub reference: Option<&'a wmr_controller::ReferenceTable>,
     /// What is added between the plant and the controller.
     pub perturbations: Perturbations,
+    /// Live missions to start, each before the controller's step of its tick (in tick order).
+    pub missions: &'a [ScheduledMission],
+}
+
+/// A live mission started at a tick of an offline run, as `wmr-stack mission` starts one on the
+/// stack ([`wmr_controller::TrackingController::start_mission`]).
+#[derive(Debug, Clone)]
+pub struct ScheduledMission {
+    /// The plant tick whose step first uses it.
+    pub tick: u64,
+    /// Its number.
+    pub id: u32,
+    /// Its trajectory.
+    pub trajectory: std::sync::Arc<wmr_controller::trajectory::Trajectory>,
+    /// Its blend, s.
+    pub blend_s: f64,
 }
 
 /// The measurement, command and tick imperfections of [`Perturbations`], applied in the loop.
@@ -298,6 +314,8 @@ struct ClosedLoop<'a> {
     envelope: EnvelopeGuard,
     /// The envelope's stop, if it tripped.
     envelope_stop: Option<EnvelopeStop>,
+    /// Live missions still to start, in tick order.
+    missions: std::slice::Iter<'a, ScheduledMission>,
 }
 
 fn is_safe(output: &ControlOutput) -> bool {
@@ -327,6 +345,7 @@ impl<'a> ClosedLoop<'a> {
                     .context("the safety envelope ([envelope])")?,
             ),
             envelope_stop: None,
+            missions: options.missions.iter(),
         })
     }
 
@@ -354,6 +373,18 @@ impl<'a> ClosedLoop<'a> {
     /// misses the tick), the tick's figures are added, and the voltage the plant applies over the
     /// tick is returned. [`Self::row`] is the tick's row.
     fn tick(&mut self, tick: u64, plant: &wmr_plant::Plant, state: &PlantState) -> [f64; 2] {
+        while let Some(mission) = self.missions.as_slice().first()
+            && mission.tick <= tick
+        {
+            // Refused (an earlier one still blending in): the run goes on with the one it has,
+            // as the stack's would.
+            let _ = self.controller.start_mission(
+                mission.id,
+                mission.trajectory.clone(),
+                mission.blend_s,
+            );
+            self.missions.next();
+        }
         let stepped = !self.imperfect.misses_tick();
         let mut measured = *state;
         if stepped {

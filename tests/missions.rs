@@ -196,19 +196,10 @@ fn the_warehouse_path_is_tracked_by_both_adaptive_laws() {
 
 #[test]
 fn a_planned_path_keeps_its_limits_and_rests_at_both_ends() {
-    use wmr_rt::controller::trajectory::path_kinematics;
     let scenario = warehouse_path();
     let r = &scenario.reference;
     let trajectory = r.trajectory.clone().expect("planned");
-    let (mut segment, mut peak) = (0, [0.0f64; 3]);
-    let steps = (trajectory.duration_s() / 1e-3) as usize;
-    for k in 0..=steps {
-        let motion = trajectory.motion(k as f64 * 1e-3, &mut segment);
-        let (speed, accel, turning, _) = path_kinematics(&motion);
-        peak[0] = peak[0].max(speed);
-        peak[1] = peak[1].max(accel.abs());
-        peak[2] = peak[2].max(turning.unwrap_or(0.0).abs());
-    }
+    let peak = trajectory.peak_path_kinematics(1e-3);
     let limits = [
         r.max_speed_m_s.unwrap(),
         r.max_accel_m_s2.unwrap(),

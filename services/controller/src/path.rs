@@ -30,7 +30,8 @@
 //! Pure: parsing takes the file's text, nothing here reads a file or a clock.
 
 use crate::trajectory::{
-    CubicSpline, MotionLimits, Samples, Trajectory, TrajectoryCheck, TrajectoryError,
+    Column, CubicSpline, MotionLimits, Samples, Trajectory, TrajectoryCheck, TrajectoryError,
+    read_numbers,
 };
 
 /// The time parametrisation aims at this fraction of the speed, acceleration and turning-rate
@@ -235,56 +236,22 @@ fn parse_waypoints(file: &str, text: &str) -> Result<Vec<Waypoint>, TrajectoryEr
         line,
         reason,
     };
-    let mut reader = csv::ReaderBuilder::new()
-        .comment(Some(b'#'))
-        .trim(csv::Trim::All)
-        .flexible(false)
-        .from_reader(text.as_bytes());
-    let headers = reader
-        .headers()
-        .map_err(|e| refuse(Some(1), format!("the header: {e}")))?
-        .clone();
-    let column = |names: &[&str]| headers.iter().position(|h| names.contains(&h));
-    let (Some(x_col), Some(y_col)) = (column(&["x", "x_m"]), column(&["y", "y_m"])) else {
-        return Err(refuse(
-            Some(1),
-            format!(
-                "the header {:?} must name the columns x and y (phi optional)",
-                headers.iter().collect::<Vec<_>>()
-            ),
-        ));
-    };
-    let phi_col = column(&["phi", "phi_rad"]);
+    let rows = read_numbers(
+        file,
+        text,
+        &[
+            Column::required("x", &["x", "x_m"]),
+            Column::required("y", &["y", "y_m"]),
+            Column::optional("phi", &["phi", "phi_rad"]),
+        ],
+    )?;
     let mut waypoints: Vec<Waypoint> = Vec::new();
-    for record in reader.records() {
-        let record = record.map_err(|e| {
-            refuse(
-                e.position().map(|p| p.line() as usize),
-                format!("not a CSV row: {e}"),
-            )
-        })?;
-        let line = record.position().map_or(0, |p| p.line() as usize);
-        let value = |col: usize, name: &str| -> Result<f64, TrajectoryError> {
-            let text = record.get(col).unwrap_or("");
-            let value: f64 = text
-                .parse()
-                .map_err(|_| refuse(Some(line), format!("{name} = {text:?} is not a number")))?;
-            if value.is_finite() {
-                Ok(value)
-            } else {
-                Err(refuse(
-                    Some(line),
-                    format!("{name} = {value} is not allowed: expected a finite number"),
-                ))
-            }
-        };
+    for row in rows {
+        let line = row.line;
         let waypoint = Waypoint {
-            x: value(x_col, "x")?,
-            y: value(y_col, "y")?,
-            phi: match phi_col {
-                Some(col) if !record.get(col).unwrap_or("").is_empty() => Some(value(col, "phi")?),
-                _ => None,
-            },
+            x: row.values[0].unwrap_or_default(),
+            y: row.values[1].unwrap_or_default(),
+            phi: row.values[2],
             line,
         };
         if let Some(previous) = waypoints.last() {
@@ -633,7 +600,7 @@ fn locate(geometry: &Geometry, grid: &Grid, s: f64, hint: &mut usize) -> (usize,
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::trajectory::{DEFAULT_HEADING_TOLERANCE_RAD, body_velocities, path_kinematics};
+    use crate::trajectory::{DEFAULT_HEADING_TOLERANCE_RAD, body_velocities};
 
     const D: f64 = 0.15;
 
@@ -659,18 +626,8 @@ mod tests {
     /// The largest speed, tangential acceleration and turning rate of point C along the
     /// trajectory, sampled every millisecond, and the final position.
     fn extremes(trajectory: &Trajectory) -> ([f64; 3], [f64; 2]) {
-        let mut segment = 0;
-        let mut peak = [0.0f64; 3];
-        let steps = (trajectory.duration_s() / 1e-3) as usize;
-        for k in 0..=steps {
-            let motion = trajectory.motion(k as f64 * 1e-3, &mut segment);
-            let (speed, accel, turning, _) = path_kinematics(&motion);
-            peak[0] = peak[0].max(speed);
-            peak[1] = peak[1].max(accel.abs());
-            peak[2] = peak[2].max(turning.unwrap_or(0.0).abs());
-        }
-        let end = trajectory.motion(trajectory.duration_s() + 1.0, &mut segment);
-        (peak, end.position)
+        let end = trajectory.motion(trajectory.duration_s() + 1.0, &mut 0);
+        (trajectory.peak_path_kinematics(1e-3), end.position)
     }
 
     #[test]

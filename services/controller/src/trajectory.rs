@@ -167,81 +167,36 @@ impl Trajectory {
             reason,
         };
         check.check_offset(file)?;
-        let mut reader = csv::ReaderBuilder::new()
-            .comment(Some(b'#'))
-            .trim(csv::Trim::All)
-            .flexible(false)
-            .from_reader(text.as_bytes());
-        let headers = reader
-            .headers()
-            .map_err(|e| refuse(Some(1), format!("the header: {e}")))?
-            .clone();
-        let column = |names: &[&str]| headers.iter().position(|h| names.contains(&h));
-        let (Some(t_col), Some(x_col), Some(y_col)) = (
-            column(&["t", "t_s"]),
-            column(&["x", "x_m"]),
-            column(&["y", "y_m"]),
-        ) else {
-            return Err(refuse(
-                Some(1),
-                format!(
-                    "the header {:?} must name the columns t, x and y (phi optional)",
-                    headers.iter().collect::<Vec<_>>()
-                ),
-            ));
-        };
-        let phi_col = column(&["phi", "phi_rad"]);
-        let (mut times, mut xs, mut ys) = (Vec::new(), Vec::new(), Vec::new());
-        let (mut phis, mut lines) = (Vec::new(), Vec::new());
-        for record in reader.records() {
-            let record = record.map_err(|e| {
-                refuse(
-                    e.position().map(|p| p.line() as usize),
-                    format!("not a CSV row: {e}"),
-                )
-            })?;
-            let line = record.position().map_or(0, |p| p.line() as usize);
-            let value = |col: usize, name: &str| -> Result<f64, TrajectoryError> {
-                let text = record.get(col).unwrap_or("");
-                let value: f64 = text.parse().map_err(|_| {
-                    refuse(Some(line), format!("{name} = {text:?} is not a number"))
-                })?;
-                if value.is_finite() {
-                    Ok(value)
-                } else {
-                    Err(refuse(
-                        Some(line),
-                        format!("{name} = {value} is not allowed: expected a finite number"),
-                    ))
-                }
-            };
-            let t = value(t_col, "t")?;
-            if let Some(&previous) = times.last()
+        let rows = read_numbers(
+            file,
+            text,
+            &[
+                Column::required("t", &["t", "t_s"]),
+                Column::required("x", &["x", "x_m"]),
+                Column::required("y", &["y", "y_m"]),
+                Column::optional("phi", &["phi", "phi_rad"]),
+            ],
+        )?;
+        let mut samples = Samples::default();
+        for row in rows {
+            let [t, x, y, phi] = [0, 1, 2, 3].map(|i| row.values[i]);
+            let t = t.unwrap_or_default();
+            if let Some(&previous) = samples.times.last()
                 && t <= previous
             {
                 return Err(refuse(
-                    Some(line),
+                    Some(row.line),
                     format!(
                         "t = {t} s is not after the previous sample's {previous} s: times must increase strictly"
                     ),
                 ));
             }
-            times.push(t);
-            xs.push(value(x_col, "x")?);
-            ys.push(value(y_col, "y")?);
-            phis.push(match phi_col {
-                Some(col) if !record.get(col).unwrap_or("").is_empty() => Some(value(col, "phi")?),
-                _ => None,
-            });
-            lines.push(line);
+            samples.times.push(t);
+            samples.xs.push(x.unwrap_or_default());
+            samples.ys.push(y.unwrap_or_default());
+            samples.phis.push(phi);
+            samples.lines.push(row.line);
         }
-        let samples = Samples {
-            times,
-            xs,
-            ys,
-            phis,
-            lines,
-        };
         Self::from_samples(file, &samples, check)
     }
 
@@ -432,6 +387,132 @@ impl Trajectory {
     }
 }
 
+/// A column of a CSV file of numbers: its name in errors, the header names it goes by, and
+/// whether the file must have it.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Column {
+    name: &'static str,
+    aliases: &'static [&'static str],
+    required: bool,
+}
+
+impl Column {
+    pub(crate) const fn required(name: &'static str, aliases: &'static [&'static str]) -> Self {
+        Self {
+            name,
+            aliases,
+            required: true,
+        }
+    }
+
+    pub(crate) const fn optional(name: &'static str, aliases: &'static [&'static str]) -> Self {
+        Self {
+            name,
+            aliases,
+            required: false,
+        }
+    }
+}
+
+/// One row of a CSV file of numbers: its line (1-based, the header is line 1 when there is one)
+/// and the value of each column asked for, in their order (`None`: an optional column the file
+/// lacks, or an empty cell of it).
+pub(crate) struct NumberRow {
+    pub(crate) line: usize,
+    pub(crate) values: Vec<Option<f64>>,
+}
+
+/// Reads a CSV file of numbers (the trajectory's and the path's): a header naming `columns` (in
+/// any order; other columns ignored), `#` comment lines, every value asked for finite; refusals
+/// name `file`, the line and the value.
+pub(crate) fn read_numbers(
+    file: &str,
+    text: &str,
+    columns: &[Column],
+) -> Result<Vec<NumberRow>, TrajectoryError> {
+    let refuse = |line: Option<usize>, reason: String| TrajectoryError {
+        file: file.to_owned(),
+        line,
+        reason,
+    };
+    let mut reader = csv::ReaderBuilder::new()
+        .comment(Some(b'#'))
+        .trim(csv::Trim::All)
+        .flexible(false)
+        .from_reader(text.as_bytes());
+    let headers = reader
+        .headers()
+        .map_err(|e| refuse(Some(1), format!("the header: {e}")))?
+        .clone();
+    let positions: Vec<Option<usize>> = columns
+        .iter()
+        .map(|c| headers.iter().position(|h| c.aliases.contains(&h)))
+        .collect();
+    if columns
+        .iter()
+        .zip(&positions)
+        .any(|(c, p)| c.required && p.is_none())
+    {
+        let names = |required: bool| -> Vec<&str> {
+            columns
+                .iter()
+                .filter(|c| c.required == required)
+                .map(|c| c.name)
+                .collect()
+        };
+        let required = names(true);
+        let listed = match required.split_last() {
+            Some((last, [])) => (*last).to_owned(),
+            Some((last, rest)) => format!("{} and {last}", rest.join(", ")),
+            None => String::new(),
+        };
+        let optional = names(false);
+        let optional = if optional.is_empty() {
+            String::new()
+        } else {
+            format!(" ({} optional)", optional.join(", "))
+        };
+        return Err(refuse(
+            Some(1),
+            format!(
+                "the header {:?} must name the columns {listed}{optional}",
+                headers.iter().collect::<Vec<_>>()
+            ),
+        ));
+    }
+    let mut rows = Vec::new();
+    for record in reader.records() {
+        let record = record.map_err(|e| {
+            refuse(
+                e.position().map(|p| p.line() as usize),
+                format!("not a CSV row: {e}"),
+            )
+        })?;
+        let line = record.position().map_or(0, |p| p.line() as usize);
+        let mut values = Vec::with_capacity(columns.len());
+        for (column, position) in columns.iter().zip(&positions) {
+            let cell = position.and_then(|p| record.get(p)).unwrap_or("");
+            if !column.required && cell.is_empty() {
+                values.push(None);
+                continue;
+            }
+            let name = column.name;
+            let value: f64 = cell
+                .parse()
+                .map_err(|_| refuse(Some(line), format!("{name} = {cell:?} is not a number")))?;
+            if !value.is_finite() {
+                return Err(refuse(
+                    Some(line),
+                    format!("{name} = {value} is not allowed: expected a finite number"),
+                ));
+            }
+            values.push(Some(value));
+        }
+        rows.push(NumberRow { line, values });
+    }
+    Ok(rows)
+}
+
 /// The samples of a trajectory before interpolation: times (s, strictly increasing), point C's
 /// positions (m), the headings given (rad) and the line of the file each came from.
 #[derive(Debug, Clone, Default)]
@@ -492,6 +573,23 @@ pub struct MotionLimits {
 
 /// Below this speed of point C (m/s) its path's curvature and turning rate are not judged.
 pub const MOVING_M_S: f64 = 0.01;
+
+impl Trajectory {
+    /// The largest speed (m/s), tangential acceleration (m/s^2) and turning rate (rad/s) of
+    /// point C along the whole trajectory, sampled every `step_s`: what a plan's limits bound.
+    pub fn peak_path_kinematics(&self, step_s: f64) -> [f64; 3] {
+        let (mut segment, mut peak) = (0, [0.0f64; 3]);
+        let steps = (self.duration_s() / step_s) as usize;
+        for k in 0..=steps {
+            let motion = self.motion(k as f64 * step_s, &mut segment);
+            let (speed, accel, turning, _) = path_kinematics(&motion);
+            peak[0] = peak[0].max(speed);
+            peak[1] = peak[1].max(accel.abs());
+            peak[2] = peak[2].max(turning.unwrap_or(0.0).abs());
+        }
+        peak
+    }
+}
 
 /// Point C's speed, tangential acceleration, turning rate and curvature in `motion` (the last two
 /// `None` below [`MOVING_M_S`]).

@@ -53,14 +53,19 @@ fn controller_step_on_a_trajectory(c: &mut Criterion) {
     bench_steps(c, "controller_step_trajectory", &scenario);
 }
 
-fn load_a_10000_sample_trajectory(c: &mut Criterion) {
-    let text = long_route_csv();
-    let check = wmr_rt::controller::trajectory::TrajectoryCheck {
+/// The load check of the benchmarks' routes: point C at 0.15 m, checked every millisecond.
+fn route_check() -> wmr_rt::controller::trajectory::TrajectoryCheck {
+    wmr_rt::controller::trajectory::TrajectoryCheck {
         d_m: 0.15,
         heading_tolerance_rad: 0.05,
         step_s: 1e-3,
         limits: Default::default(),
-    };
+    }
+}
+
+fn load_a_10000_sample_trajectory(c: &mut Criterion) {
+    let text = long_route_csv();
+    let check = route_check();
     let mut group = c.benchmark_group("trajectory");
     group.sample_size(10);
     // The load's check integrates the heading over the whole route at the period (1 ms: 1e7
@@ -100,12 +105,7 @@ fn plan_a_10000_waypoint_path(c: &mut Criterion) {
         curvature_1_m: 2.5,
         accel_ramp_s: 0.5,
     };
-    let check = wmr_rt::controller::trajectory::TrajectoryCheck {
-        d_m: 0.15,
-        heading_tolerance_rad: 0.05,
-        step_s: 1e-3,
-        limits: Default::default(),
-    };
+    let check = route_check();
     let mut group = c.benchmark_group("path");
     group.sample_size(10);
     // The plan (grid, profile, averaging, samples) and the trajectory's load check over the

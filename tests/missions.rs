@@ -78,6 +78,23 @@ fn with_trajectory(dir: &Path, csv: &str) -> PathBuf {
     scenario
 }
 
+/// Loading `scenario` (`bad.toml`, naming `bad.csv`) is refused for its reference file, the
+/// message naming the scenario, the key, the file, `line` and `reason`, the reason said once
+/// (also as a program prints its error's chain).
+fn assert_file_refused(scenario: &Path, line: &str, reason: &str) {
+    let error = Scenario::from_file(scenario).expect_err("refused");
+    assert!(matches!(error, ConfigError::Trajectory { .. }), "{error:?}");
+    let message = error.to_string();
+    for part in ["bad.toml", "reference.file", "bad.csv", line, reason] {
+        assert!(
+            message.contains(part),
+            "`{message}` should contain `{part}`"
+        );
+    }
+    let chain = format!("{:#}", anyhow::Error::new(error));
+    assert_eq!(chain.matches(reason).count(), 1, "{chain}");
+}
+
 #[test]
 fn a_bad_trajectory_is_refused_at_load_with_its_file_line_and_reason() {
     let dir = tempfile::tempdir().unwrap();
@@ -104,19 +121,7 @@ fn a_bad_trajectory_is_refused_at_load_with_its_file_line_and_reason() {
         ),
     ];
     for (csv, line, reason) in cases {
-        let scenario = with_trajectory(dir.path(), csv);
-        let error = Scenario::from_file(&scenario).expect_err("refused");
-        assert!(matches!(error, ConfigError::Trajectory { .. }), "{error:?}");
-        let message = error.to_string();
-        for part in ["bad.toml", "reference.file", "bad.csv", line, reason] {
-            assert!(
-                message.contains(part),
-                "`{message}` should contain `{part}`"
-            );
-        }
-        // Said once, also as a program prints its error's chain.
-        let chain = format!("{:#}", anyhow::Error::new(error));
-        assert_eq!(chain.matches(reason).count(), 1, "{chain}");
+        assert_file_refused(&with_trajectory(dir.path(), csv), line, reason);
     }
     // No file key, and a file that is not there.
     std::fs::write(
@@ -252,23 +257,15 @@ fn a_bad_path_is_refused_at_load_with_its_file_line_or_key_and_reason() {
         ("x,y\n0,0\n", "bad.csv", "at least 2"),
         ("x,y\n0,0\n1,0\n1,0\n", "line 4", "at least 0.001 m apart"),
         (
-            // A hairpin 5 cm wide: a turn of radius 2.5 cm, the limit allows 25 cm.
+            // A hairpin 5 cm wide: the spline swings out before it, into a turn of radius 0.234 m
+            // where the limit allows 0.25 m.
             "x,y\n0,0\n1,0\n1,0.05\n0,0.05\n",
             "line 3",
             "tighter than the reference.max_curvature_1_m = 4 1/m allows (radius 0.250 m)",
         ),
     ];
     for (csv, line, reason) in cases {
-        let scenario = with_path(dir.path(), csv, LIMITS);
-        let error = Scenario::from_file(&scenario).expect_err("refused");
-        assert!(matches!(error, ConfigError::Trajectory { .. }), "{error:?}");
-        let message = error.to_string();
-        for part in ["bad.toml", "reference.file", "bad.csv", line, reason] {
-            assert!(
-                message.contains(part),
-                "`{message}` should contain `{part}`"
-            );
-        }
+        assert_file_refused(&with_path(dir.path(), csv, LIMITS), line, reason);
     }
     // A missing limit, and one out of range: the key, the value, what is allowed.
     let ok = "x,y\n0,0\n1,0\n";

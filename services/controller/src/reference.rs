@@ -738,18 +738,21 @@ impl ReferenceGenerator {
                 let local = (self.tick - followed.start_tick) as f64 * h + tau;
                 followed.trajectory.motion(local, &mut followed.segment)
             }
-            BlendFrom::Paper { pose } => {
-                let t = self.tick as f64 * h;
-                let (velocity, acceleration) = self.config.velocity_acceleration(t);
-                point_c_motion(
-                    [pose[0], pose[1]],
-                    pose[2],
-                    velocity,
-                    acceleration,
-                    self.d_m,
-                )
-            }
+            BlendFrom::Paper { pose } => self.paper_motion(pose),
         }
+    }
+
+    /// Point C's motion on the paper's reference at the current tick, its pose `pose`.
+    fn paper_motion(&self, pose: &[f64; 3]) -> PointMotion {
+        let t = self.tick as f64 * self.period_s;
+        let (velocity, acceleration) = self.config.velocity_acceleration(t);
+        point_c_motion(
+            [pose[0], pose[1]],
+            pose[2],
+            velocity,
+            acceleration,
+            self.d_m,
+        )
     }
 
     /// [`Self::old_motion`] within the tick: a trajectory's exact; the paper's velocity exact
@@ -788,17 +791,26 @@ impl ReferenceGenerator {
     }
 
     /// Point C's desired motion of `mission` at the current tick (blended while the blend lasts).
-    fn mission_motion(&self, mission: &mut MissionState) -> PointMotion {
-        let local = (self.tick - mission.followed.start_tick) as f64 * self.period_s;
-        let new = mission
-            .followed
+    /// Read-only: the segment hints are copied (the loop's advance keeps them current), so that
+    /// [`Self::desired`] neither clones the mission nor touches its `Arc`s.
+    fn mission_motion(&self, mission: &MissionState) -> PointMotion {
+        let h = self.period_s;
+        let followed = &mission.followed;
+        let local = (self.tick - followed.start_tick) as f64 * h;
+        let new = followed
             .trajectory
-            .motion(local, &mut mission.followed.segment);
-        let Some(blend) = &mut mission.blend else {
+            .motion(local, &mut followed.segment.clone());
+        let Some(blend) = &mission.blend else {
             return new;
         };
-        let blend_s = blend.ticks as f64 * self.period_s;
-        let old = self.old_motion(&mut blend.from, 0.0);
+        let blend_s = blend.ticks as f64 * h;
+        let old = match &blend.from {
+            BlendFrom::Trajectory(from) => {
+                let local = (self.tick - from.start_tick) as f64 * h;
+                from.trajectory.motion(local, &mut from.segment.clone())
+            }
+            BlendFrom::Paper { pose } => self.paper_motion(pose),
+        };
         let [s, ds, dds] = smoothstep(local / blend_s);
         mission::blended(&old, &new, [s, ds / blend_s, dds / (blend_s * blend_s)])
     }
@@ -806,7 +818,7 @@ impl ReferenceGenerator {
     /// The desired state at the current tick.
     pub fn desired(&self) -> DesiredState {
         if let Some(mission) = &self.mission {
-            let motion = self.mission_motion(&mut mission.clone());
+            let motion = self.mission_motion(mission);
             let phi = self.pose.z;
             return DesiredState {
                 pose: self.pose.into(),

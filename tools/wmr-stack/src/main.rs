@@ -224,7 +224,7 @@ fn run(run_args: &RunArgs) -> anyhow::Result<()> {
     ran
 }
 
-/// The run directory's copy of a trajectory file (`[reference] kind = "trajectory"`).
+/// The run directory's copy of a reference file (`[reference] kind = "trajectory"` or `"path"`).
 const REFERENCE_FILE: &str = "reference.csv";
 
 /// The run directory's record of the check before motion.
@@ -275,17 +275,16 @@ fn run_holding(
     let _run_dir_lock = lock_run_directory(&setup.run_dir)?;
     let mut ran = setup.scenario.clone();
     ran.runtime.mode = setup.mode;
-    // A trajectory file runs from the run directory's copy, as the scenario does: a restarted
+    // A reference file runs from the run directory's copy, as the scenario does: a restarted
     // process never reads the original again (it may have been edited since), and the run
-    // records the whole trajectory it followed.
+    // records the whole trajectory it followed. The copy is the text the scenario loaded and the
+    // check before motion ran, never the file read again.
     if ran.reference.trajectory.is_some()
-        && let Some(original) = ran.reference.file.clone()
+        && let Some(text) = ran.reference.source_text.clone()
     {
         let copy = setup.run_dir.join(REFERENCE_FILE);
-        let bytes = std::fs::read(&original)
-            .with_context(|| format!("reading the trajectory file {original}"))?;
-        wmr_rundir::private_dir::replace_file(&copy, &bytes)
-            .with_context(|| format!("copying the trajectory file into {}", copy.display()))?;
+        wmr_rundir::private_dir::replace_file(&copy, text.as_bytes())
+            .with_context(|| format!("copying the reference file into {}", copy.display()))?;
         // Relative to the run directory's scenario.toml, which the children load.
         ran.reference.file = Some(REFERENCE_FILE.to_owned());
     }
